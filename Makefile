@@ -1,0 +1,31 @@
+# Every target creates .venv on its own. DDS never leaves this machine: discovery is limited to
+# localhost and every run gets a domain id of its own (override with ROS_DOMAIN_ID=...).
+SHELL := /bin/bash
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+export ROS_DOMAIN_ID ?= $(shell echo $$(( ($$$$ % 100) + 101 )))
+export PYTHONDONTWRITEBYTECODE := 1
+
+.PHONY: venv demo test bench clean
+
+$(VENV)/.installed: setup.py package.xml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[ros,test,bench,eval]'
+	touch $@
+
+venv: $(VENV)/.installed
+
+demo: venv
+	$(PY) -m fiducial_ins_ros.cli demo
+
+test: venv
+	$(PY) -m pytest -q test
+
+bench: venv
+	$(PY) bench/run_all.py
+
+clean:
+	rm -rf $(VENV) build install log *.egg-info

@@ -1,0 +1,262 @@
+"""The estimator's configuration: one typed, validated object, filled from a nested dict.
+
+Every key is declared once in :data:`ESTIMATOR_PARAMS` with its default, unit, range and a
+description. The ROS node declares its parameters from the same table (so the descriptions and
+ranges it shows are these), ``config/estimator.yaml`` documents the same keys, and a test checks
+that the two agree.
+
+Keys are dotted (``imu.gyro_noise_density``); a YAML file may nest them (``imu: {gyro_...}``) and
+may wrap them ROS-style in ``<node_name>: {ros__parameters: {...}}``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+
+from ..errors import ConfigError
+from .rotations import matrix_from_quat
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One configuration key: dotted name, default, unit, description and allowed range."""
+
+    name: str
+    default: Any
+    description: str
+    unit: str = ""
+    min: float | None = None
+    max: float | None = None
+    length: int | None = None          # fixed length for list values
+    choices: tuple[str, ...] | None = None
+
+    @property
+    def kind(self) -> type:
+        if isinstance(self.default, bool):
+            return bool
+        if isinstance(self.default, (list, tuple)):
+            return list
+        if isinstance(self.default, int):
+            return int
+        return type(self.default)
+
+    def validate(self, value: Any) -> Any:
+        """Return ``value`` converted to this key's type, or raise ConfigError saying why."""
+        where = f"parameter '{self.name}'"
+        kind = self.kind
+        if kind is bool:
+            if not isinstance(value, bool):
+                raise ConfigError(f"{where} must be true or false, got {value!r}")
+            return value
+        if kind is str:
+            if not isinstance(value, str):
+                raise ConfigError(f"{where} must be a string, got {value!r}")
+            if self.choices is not None and value not in self.choices:
+                raise ConfigError(f"{where} must be one of {list(self.choices)}, got {value!r}")
+            return value
+        if kind is list:
+            if not isinstance(value, (list, tuple, np.ndarray)):
+                raise ConfigError(f"{where} must be a list of {self.length} numbers, got {value!r}")
+            try:
+                arr = [float(v) for v in value]
+            except (TypeError, ValueError):
+                raise ConfigError(f"{where} must hold numbers only, got {value!r}") from None
+            if self.length is not None and len(arr) != self.length:
+                raise ConfigError(f"{where} must have {self.length} elements, got {len(arr)}")
+            if not all(math.isfinite(v) for v in arr):
+                raise ConfigError(f"{where} must be finite, got {value!r}")
+            for v in arr:
+                self._check_range(v, where)
+            return arr
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where} must be a number{' (' + self.unit + ')' if self.unit else ''}, "
+                              f"got {value!r}")
+        if kind is int:
+            if float(value) != int(value):
+                raise ConfigError(f"{where} must be a whole number, got {value!r}")
+            value = int(value)
+        else:
+            value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{where} must be finite, got {value!r}")
+        self._check_range(value, where)
+        return value
+
+    def _check_range(self, v: float, where: str) -> None:
+        if self.min is not None and v < self.min:
+            raise ConfigError(f"{where} must be >= {self.min} {self.unit}, got {v}".rstrip())
+        if self.max is not None and v > self.max:
+            raise ConfigError(f"{where} must be <= {self.max} {self.unit}, got {v}".rstrip())
+
+
+#: Every key the filter core reads. Defaults: ADIS16448-class IMU, downward camera at the body
+#: origin (camera x = body x, camera z = -body z).
+ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
+    ParamSpec("gravity", 9.80665, "magnitude g of gravity; g_G = -g e3 (seed 5)", "m/s^2", 9.0, 10.5),
+    ParamSpec("imu.orientation_in_body_xyzw", [0.0, 0.0, 0.0, 1.0],
+              "rotation of the IMU frame in the body frame, as the quaternion of the TF "
+              "body -> imu transform (rotates IMU vectors into body coordinates); any 3-D mounting",
+              "", -1.0, 1.0, length=4),
+    ParamSpec("imu.gyro_noise_density", 1.7e-4, "gyro white noise Q^g (seed 3), continuous PSD sqrt",
+              "rad/s/sqrt(Hz)", 1e-7, 1.0),
+    ParamSpec("imu.gyro_bias_random_walk", 1.9e-5, "gyro bias random walk Q^{beta_g} (seed 4)",
+              "rad/s^2/sqrt(Hz)", 1e-9, 1.0),
+    ParamSpec("imu.accel_noise_density", 2.0e-3, "accelerometer white noise Q^a (seed 5)",
+              "m/s^2/sqrt(Hz)", 1e-6, 10.0),
+    ParamSpec("imu.accel_bias_random_walk", 3.0e-3, "accelerometer bias random walk Q^{beta_a} (seed 6)",
+              "m/s^3/sqrt(Hz)", 1e-8, 10.0),
+    ParamSpec("imu.max_dt", 0.05, "longest IMU interval integrated in one step; a longer gap is "
+              "bridged in steps of the nominal period, holding the last reading, and counted", "s",
+              1e-4, 5.0),
+    ParamSpec("imu.max_accel", 490.0, "readings with a larger specific force norm (50 g) are rejected",
+              "m/s^2", 1.0, 5000.0),
+    ParamSpec("imu.max_gyro", 35.0, "readings with a larger rate norm are rejected", "rad/s", 0.1, 500.0),
+    ParamSpec("camera.orientation_in_body_xyzw", [1.0, 0.0, 0.0, 0.0],
+              "rotation of the camera optical frame in the body frame (TF body -> camera_optical); "
+              "its transpose is D^{C/B} of seed (9). Default: looking down, D^{C/B} = D1(pi)",
+              "", -1.0, 1.0, length=4),
+    ParamSpec("camera.position_in_body", [0.0, 0.0, 0.0],
+              "camera origin in body coordinates, r_B^{C/B} of seed (9)", "m", -10.0, 10.0, length=3),
+    ParamSpec("gate.probability", 0.999,
+              "chi-square gate per marker (3 dof): a marker whose NIS exceeds this quantile is rejected",
+              "", 0.5, 1.0 - 1e-12),
+    ParamSpec("update.mode", "stacked", "apply the markers of one image as one stacked update or "
+              "one by one (same result; sequential is cheaper for many markers)", "",
+              choices=("stacked", "sequential")),
+    ParamSpec("initial.position_sigma", 0.1, "initial 1-sigma of each position axis when the "
+              "pose is given rather than solved from markers", "m", 1e-6, 1e3),
+    ParamSpec("initial.velocity_sigma", 0.1, "initial 1-sigma of each velocity axis", "m/s", 1e-6, 1e3),
+    ParamSpec("initial.attitude_sigma", 0.035, "initial 1-sigma of each Euler angle when the pose is "
+              "given rather than solved from markers", "rad", 1e-6, 3.2),
+    ParamSpec("initial.accel_bias_sigma", 0.05, "initial 1-sigma of each accelerometer bias axis",
+              "m/s^2", 1e-6, 10.0),
+    ParamSpec("initial.gyro_bias_sigma", 5.0e-3, "initial 1-sigma of each gyro bias axis", "rad/s",
+              1e-8, 1.0),
+)
+
+_SPECS = {s.name: s for s in ESTIMATOR_PARAMS}
+
+
+def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested mapping -> dotted keys. A ``{node: {ros__parameters: {...}}}`` wrapper is removed."""
+    if prefix == "" and len(d) == 1:
+        (only,) = d.values()
+        if isinstance(only, Mapping) and set(only) == {"ros__parameters"}:
+            d = only["ros__parameters"]
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if not isinstance(k, str):
+            raise ConfigError(f"configuration key {k!r} is not a string")
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def load_yaml(path: str | Path) -> dict[str, Any]:
+    """Read a YAML parameters file into dotted keys; ConfigError naming the file if it is malformed."""
+    import yaml
+
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except OSError as e:
+        raise ConfigError(f"cannot read parameters file {path}: {e.strerror}") from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"parameters file {path} is not valid YAML: {e}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"parameters file {path} must hold a mapping at the top level")
+    return flatten(data)
+
+
+def validate_params(values: Mapping[str, Any], specs: Iterable[ParamSpec],
+                    ignore_prefixes: Iterable[str] = ()) -> dict[str, Any]:
+    """Check dotted ``values`` against ``specs``: unknown keys and bad values raise ConfigError.
+
+    Keys missing from ``values`` take their defaults. Keys starting with one of
+    ``ignore_prefixes`` are left for another layer to check.
+    """
+    table = {s.name: s for s in specs}
+    ignore = tuple(ignore_prefixes)
+    unknown = [k for k in values if k not in table and not k.startswith(ignore)]
+    if unknown:
+        raise ConfigError(f"unknown parameter(s) {sorted(unknown)}; known: {sorted(table)}")
+    out = {}
+    for name, spec in table.items():
+        out[name] = spec.validate(values[name]) if name in values else spec.validate(spec.default)
+    return out
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Everything the EKF needs, validated. Build with :meth:`from_params` or :meth:`default`."""
+
+    gravity: float
+    D_BI: np.ndarray            # maps IMU coordinates to body coordinates (3, 3)
+    gyro_noise_density: float
+    gyro_bias_random_walk: float
+    accel_noise_density: float
+    accel_bias_random_walk: float
+    imu_max_dt: float
+    imu_max_accel: float
+    imu_max_gyro: float
+    D_CB: np.ndarray            # seed's D^{C/B}: maps body coordinates to camera coordinates
+    r_B_CB: np.ndarray          # seed's r_B^{C/B} [m]
+    gate_probability: float
+    update_mode: str
+    initial_sigmas: np.ndarray = field(repr=False)  # (15,) 1-sigma per state
+
+    @staticmethod
+    def from_params(values: Mapping[str, Any], ignore_prefixes: Iterable[str] = ()) -> "EstimatorConfig":
+        """Build from dotted (or nested) keys; raises ConfigError naming the key and the reason."""
+        if any(isinstance(v, Mapping) for v in values.values()):
+            values = flatten(values)
+        p = validate_params(values, ESTIMATOR_PARAMS, ignore_prefixes)
+        try:
+            D_BI = matrix_from_quat(p["imu.orientation_in_body_xyzw"])
+        except ValueError as e:
+            raise ConfigError(f"parameter 'imu.orientation_in_body_xyzw': {e}") from None
+        try:
+            R_BC = matrix_from_quat(p["camera.orientation_in_body_xyzw"])
+        except ValueError as e:
+            raise ConfigError(f"parameter 'camera.orientation_in_body_xyzw': {e}") from None
+        sig = np.repeat([p["initial.position_sigma"], p["initial.velocity_sigma"],
+                         p["initial.attitude_sigma"], p["initial.accel_bias_sigma"],
+                         p["initial.gyro_bias_sigma"]], 3)
+        return EstimatorConfig(
+            gravity=p["gravity"], D_BI=D_BI,
+            gyro_noise_density=p["imu.gyro_noise_density"],
+            gyro_bias_random_walk=p["imu.gyro_bias_random_walk"],
+            accel_noise_density=p["imu.accel_noise_density"],
+            accel_bias_random_walk=p["imu.accel_bias_random_walk"],
+            imu_max_dt=p["imu.max_dt"], imu_max_accel=p["imu.max_accel"],
+            imu_max_gyro=p["imu.max_gyro"],
+            D_CB=R_BC.T.copy(), r_B_CB=np.asarray(p["camera.position_in_body"], dtype=float),
+            gate_probability=p["gate.probability"], update_mode=p["update.mode"],
+            initial_sigmas=sig,
+        )
+
+    @staticmethod
+    def default() -> "EstimatorConfig":
+        return EstimatorConfig.from_params({})
+
+    @staticmethod
+    def from_yaml(path: str | Path, ignore_prefixes: Iterable[str] = ()) -> "EstimatorConfig":
+        return EstimatorConfig.from_params(load_yaml(path), ignore_prefixes)
+
+    @property
+    def Q_c(self) -> np.ndarray:
+        """Continuous-time PSD of w = [w_a, w_g, w_{beta_a}, w_{beta_g}] (seed 8), (12, 12)."""
+        return np.diag(np.repeat([self.accel_noise_density, self.gyro_noise_density,
+                                  self.accel_bias_random_walk, self.gyro_bias_random_walk], 3) ** 2)
+
+    def initial_covariance(self) -> np.ndarray:
+        return np.diag(self.initial_sigmas ** 2)

@@ -1,0 +1,42 @@
+"""Plain sample types that simulation, bag replay and live topics all feed into the filter."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True, slots=True)
+class ImuSample:
+    """One IMU reading, in the IMU's own frame (the filter applies the mounting).
+
+    t: stamp [s]; accel: specific force a_meas (3,) [m/s^2], +g on z at rest and level (seed 5);
+    gyro: angular rate omega_meas (3,) [rad/s] (seed 3).
+    """
+
+    t: float
+    accel: np.ndarray
+    gyro: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class MarkerObservation:
+    """One marker seen in one image: the seed's measurement (7) with its covariance.
+
+    marker_id: the marker's id in the map; r_C_iC: position of marker i relative to the camera, in
+    camera (optical) coordinates (3,) [m]; R_C: covariance of r_C_iC (3, 3) [m^2];
+    r_G_iG: the marker's mapped position in G (3,) [m].
+    """
+
+    marker_id: int
+    r_C_iC: np.ndarray
+    R_C: np.ndarray
+    r_G_iG: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class MarkerFrame:
+    """All mapped markers seen in one image at stamp ``t`` [s]."""
+
+    t: float
+    observations: tuple[MarkerObservation, ...]

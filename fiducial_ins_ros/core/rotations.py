@@ -1,0 +1,214 @@
+"""Attitude matrices, Euler angles 1-2-3 and quaternions, in the seed's conventions.
+
+Conventions (MODEL.md):
+
+* ``D_BG`` (the seed's D^{B/G}) maps G coordinates to B coordinates: ``a_B = D_BG @ a_G``.
+* Elementary frame rotations D1, D2, D3 (seed, "Euler Angles" slide).
+* Euler angles 1-2-3 ``alpha = [phi, theta, psi]`` with ``D(alpha) = D3(psi) D2(theta) D1(phi)``.
+  ``D(alpha).T`` equals scipy's ``Rotation.from_euler('XYZ', alpha).as_matrix()``. This is *not*
+  the ROS roll-pitch-yaw (3-2-1) convention.
+* Quaternions are ``(x, y, z, w)`` and, as in geometry_msgs, rotate child-frame vectors into the
+  parent frame: the body attitude is published as ``quat_from_matrix(D(alpha).T)``.
+
+Everything here is scalar ``math`` on purpose: these run in the IMU-rate predict step, where
+numpy's per-call overhead on 3x3 arrays would dominate.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = [
+    "D1", "D2", "D3", "euler_to_D", "euler_partials", "A_matrix", "A_partials",
+    "D_to_euler", "skew", "rotvec_to_frame_rotation", "quat_from_matrix", "matrix_from_quat",
+    "wrap_angle", "euler_to_quat_xyzw", "quat_xyzw_to_euler",
+]
+
+
+def D1(r: float) -> np.ndarray:
+    """Elementary frame rotation about axis 1 by ``r`` [rad] (seed notation)."""
+    c, s = math.cos(r), math.sin(r)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])
+
+
+def D2(r: float) -> np.ndarray:
+    """Elementary frame rotation about axis 2 by ``r`` [rad]."""
+    c, s = math.cos(r), math.sin(r)
+    return np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])
+
+
+def D3(r: float) -> np.ndarray:
+    """Elementary frame rotation about axis 3 by ``r`` [rad]."""
+    c, s = math.cos(r), math.sin(r)
+    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _trig(alpha) -> tuple[float, float, float, float, float, float]:
+    phi, theta, psi = float(alpha[0]), float(alpha[1]), float(alpha[2])
+    return (math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta),
+            math.cos(psi), math.sin(psi))
+
+
+def euler_to_D(alpha) -> np.ndarray:
+    """``D(alpha) = D3(psi) D2(theta) D1(phi)``, shape (3, 3): maps G to B coordinates."""
+    cf, sf, ct, st, cp, sp = _trig(alpha)
+    return np.array([
+        [cp * ct, cp * st * sf + sp * cf, -cp * st * cf + sp * sf],
+        [-sp * ct, -sp * st * sf + cp * cf, sp * st * cf + cp * sf],
+        [st, -ct * sf, ct * cf],
+    ])
+
+
+def euler_partials(alpha) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(dD/dphi, dD/dtheta, dD/dpsi)``, each (3, 3), for ``D = euler_to_D(alpha)``."""
+    cf, sf, ct, st, cp, sp = _trig(alpha)
+    d_phi = np.array([
+        [0.0, cp * st * cf - sp * sf, cp * st * sf + sp * cf],
+        [0.0, -sp * st * cf - cp * sf, -sp * st * sf + cp * cf],
+        [0.0, -ct * cf, -ct * sf],
+    ])
+    d_theta = np.array([
+        [-cp * st, cp * ct * sf, -cp * ct * cf],
+        [sp * st, -sp * ct * sf, sp * ct * cf],
+        [ct, st * sf, -st * cf],
+    ])
+    d_psi = np.array([
+        [-sp * ct, -sp * st * sf + cp * cf, sp * st * cf + cp * sf],
+        [-cp * ct, -cp * st * sf - sp * cf, cp * st * cf - sp * sf],
+        [0.0, 0.0, 0.0],
+    ])
+    return d_phi, d_theta, d_psi
+
+
+def A_matrix(alpha) -> np.ndarray:
+    """Seed (1): ``alpha_dot = A(alpha) omega_B^{B/G}``, shape (3, 3). Singular at theta = +-90 deg."""
+    _, _, ct, st, cp, sp = _trig(alpha)
+    return np.array([
+        [cp / ct, -sp / ct, 0.0],
+        [sp, cp, 0.0],
+        [-cp * st / ct, sp * st / ct, 1.0],
+    ])
+
+
+def A_partials(alpha) -> tuple[np.ndarray, np.ndarray]:
+    """``(dA/dtheta, dA/dpsi)`` for seed (1); ``dA/dphi`` is zero."""
+    _, _, ct, st, cp, sp = _trig(alpha)
+    ct2 = ct * ct
+    d_theta = np.array([
+        [cp * st / ct2, -sp * st / ct2, 0.0],
+        [0.0, 0.0, 0.0],
+        [-cp / ct2, sp / ct2, 0.0],
+    ])
+    tt = st / ct
+    d_psi = np.array([
+        [-sp / ct, -cp / ct, 0.0],
+        [cp, -sp, 0.0],
+        [sp * tt, cp * tt, 0.0],
+    ])
+    return d_theta, d_psi
+
+
+def wrap_angle(a: float) -> float:
+    """Wrap an angle to [-pi, pi)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def D_to_euler(D) -> np.ndarray:
+    """Inverse of :func:`euler_to_D`: Euler 1-2-3 angles (3,) with theta in [-pi/2, pi/2].
+
+    At the singularity (|theta| = 90 deg) phi and psi are not separable; psi is then set to 0
+    and phi carries the whole rotation about the common axis.
+    """
+    s_theta = max(-1.0, min(1.0, float(D[2][0])))
+    theta = math.asin(s_theta)
+    if abs(s_theta) < 1.0 - 1e-12:
+        phi = math.atan2(-float(D[2][1]), float(D[2][2]))
+        psi = math.atan2(-float(D[1][0]), float(D[0][0]))
+    else:  # gimbal lock: D[0][1], D[1][1] hold the combined angle
+        psi = 0.0
+        phi = math.atan2(float(D[1][2]), float(D[1][1]))
+    return np.array([phi, theta, psi])
+
+
+def skew(v) -> np.ndarray:
+    """``[v x]``, shape (3, 3), such that ``skew(a) @ b == cross(a, b)``."""
+    x, y, z = float(v[0]), float(v[1]), float(v[2])
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def rotvec_to_frame_rotation(phi_x: float, phi_y: float, phi_z: float) -> np.ndarray:
+    """``exp(-[phi x])``: the frame rotation after turning by rotation vector ``phi`` [rad].
+
+    From ``d/dt D = -[omega x] D``: for a constant body rate over ``dt``,
+    ``D(t + dt) = exp(-[omega dt x]) D(t)``. Rodrigues' formula, with its series near zero.
+    """
+    th2 = phi_x * phi_x + phi_y * phi_y + phi_z * phi_z
+    if th2 < 1e-10:
+        a = 1.0 - th2 / 6.0
+        b = 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a = math.sin(th) / th
+        b = (1.0 - math.cos(th)) / th2
+    # exp(-K) = I - a K + b K^2 with K = [phi x]
+    xx, yy, zz = phi_x * phi_x, phi_y * phi_y, phi_z * phi_z
+    xy, xz, yz = phi_x * phi_y, phi_x * phi_z, phi_y * phi_z
+    return np.array([
+        [1.0 - b * (yy + zz), a * phi_z + b * xy, -a * phi_y + b * xz],
+        [-a * phi_z + b * xy, 1.0 - b * (xx + zz), a * phi_x + b * yz],
+        [a * phi_y + b * xz, -a * phi_x + b * yz, 1.0 - b * (xx + yy)],
+    ])
+
+
+def quat_from_matrix(R) -> np.ndarray:
+    """Quaternion (x, y, z, w), w >= 0, of the rotation matrix ``R`` (which rotates vectors).
+
+    Shepperd's method: picks the largest of the four squared components for stability.
+    """
+    m00, m01, m02 = float(R[0][0]), float(R[0][1]), float(R[0][2])
+    m10, m11, m12 = float(R[1][0]), float(R[1][1]), float(R[1][2])
+    m20, m21, m22 = float(R[2][0]), float(R[2][1]), float(R[2][2])
+    tr = m00 + m11 + m22
+    if tr > max(m00, m11, m22):
+        s = 2.0 * math.sqrt(max(1.0 + tr, 0.0))
+        w, x, y, z = 0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s
+    elif m00 >= m11 and m00 >= m22:
+        s = 2.0 * math.sqrt(max(1.0 + m00 - m11 - m22, 0.0))
+        w, x, y, z = (m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s
+    elif m11 >= m22:
+        s = 2.0 * math.sqrt(max(1.0 + m11 - m00 - m22, 0.0))
+        w, x, y, z = (m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s
+    else:
+        s = 2.0 * math.sqrt(max(1.0 + m22 - m00 - m11, 0.0))
+        w, x, y, z = (m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s
+    q = np.array([x, y, z, w])
+    q /= math.sqrt(float(q @ q))
+    return -q if w < 0.0 else q
+
+
+def matrix_from_quat(q_xyzw) -> np.ndarray:
+    """Rotation matrix of a quaternion (x, y, z, w); normalises it first.
+
+    Raises ``ValueError`` for a zero or non-finite quaternion.
+    """
+    x, y, z, w = (float(c) for c in q_xyzw)
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if not math.isfinite(n) or n < 1e-9:
+        raise ValueError(f"quaternion {tuple(q_xyzw)} is zero or not finite")
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def euler_to_quat_xyzw(alpha) -> np.ndarray:
+    """Body attitude as a geometry_msgs quaternion: ``quat(D(alpha).T)`` (body -> ground)."""
+    return quat_from_matrix(euler_to_D(alpha).T)
+
+
+def quat_xyzw_to_euler(q_xyzw) -> np.ndarray:
+    """Inverse of :func:`euler_to_quat_xyzw`."""
+    return D_to_euler(matrix_from_quat(q_xyzw).T)

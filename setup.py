@@ -1,0 +1,47 @@
+"""ament_python package fiducial_ins_ros; also pip-installable (`pip install -e '.[ros,test]'`).
+
+rclpy and the message packages come as the ``ros`` extra, so that a colcon build under a system
+ROS install never asks pip for them.
+"""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = "fiducial_ins_ros"
+
+ROS_WHEELS = [
+    "ros-jazzy-rclpy[fastrtps]", "ros-jazzy-sensor-msgs", "ros-jazzy-nav-msgs",
+    "ros-jazzy-geometry-msgs", "ros-jazzy-std-msgs", "ros-jazzy-std-srvs",
+    "ros-jazzy-diagnostic-msgs", "ros-jazzy-visualization-msgs",
+]
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", glob("config/*.yaml")),
+    ],
+    python_requires=">=3.10",
+    install_requires=["setuptools", "numpy>=1.24", "scipy>=1.10", "pyyaml>=6",
+                      "opencv-python-headless>=4.8", "rosbags>=0.10", "mcap>=1.1",
+                      "mcap-ros2-support>=0.5", "matplotlib>=3.6"],
+    extras_require={
+        "ros": ROS_WHEELS,
+        "test": ["pytest>=7", "hypothesis>=6", "pytest-timeout>=2"],
+        "bench": ["filterpy>=1.4", "pupil-apriltags>=1.0"],
+        "eval": ["evo>=1.20"],
+    },
+    zip_safe=True,
+    maintainer="fiducial_ins_ros maintainers",
+    maintainer_email="maintainers@fiducial-ins.invalid",
+    description="IMU + mapped fiducial marker EKF for ROS 2",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+            "fiducial_ins = fiducial_ins_ros.cli:main",
+        ],
+    },
+)
