@@ -5,7 +5,7 @@ PYTHON ?= python3.11
 VENV := .venv
 PY := $(VENV)/bin/python
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
-export ROS_DOMAIN_ID ?= $(shell echo $$(( ($$$$ % 100) + 101 )))
+export ROS_DOMAIN_ID ?= $(shell echo $$(( ($$$$ % 80) + 10 )))
 export PYTHONDONTWRITEBYTECODE := 1
 
 .PHONY: venv demo test bench clean
