@@ -52,61 +52,159 @@ def G_matrix(x: np.ndarray) -> np.ndarray:
     return Gm
 
 
+# F's constant part (dr/dv = I) and the flat indices of its state-dependent entries, in the
+# order F_matrix computes them: dv/dalpha (rows 3-5, cols 6-8), dv/dbeta_a (cols 9-11),
+# dalpha/d(theta, psi) (rows 6-8, cols 7-8), dalpha/dbeta_g (rows 6-8, cols 12-14).
+_F_CONST = np.zeros((N_STATE, N_STATE))
+_F_CONST[POS, VEL] = np.eye(3)
+_F_IDX = np.array(
+    [r * N_STATE + c for r in range(3, 6) for c in range(6, 9)]
+    + [r * N_STATE + c for r in range(3, 6) for c in range(9, 12)]
+    + [r * N_STATE + c for r in range(6, 9) for c in range(7, 9)]
+    + [r * N_STATE + c for r in range(6, 9) for c in range(12, 15)])
+
+
 def F_matrix(x: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """``F = df/dx`` of seed (8) at (x, u), analytic, shape (15, 15)."""
-    alpha = x[ATT]
-    a = u[0:3] - x[BIAS_ACC]
-    w = u[3:6] - x[BIAS_GYR]
-    dD = euler_partials(alpha)
-    dA_theta, dA_psi = A_partials(alpha)
-    F = np.zeros((N_STATE, N_STATE))
-    F[0, 3] = F[1, 4] = F[2, 5] = 1.0
-    # d(D^T a)/d alpha_k = (dD/d alpha_k)^T a
-    F[VEL, ATT] = np.column_stack((dD[0].T @ a, dD[1].T @ a, dD[2].T @ a))
-    F[VEL, BIAS_ACC] = -euler_to_D(alpha).T
-    # dA/dphi = 0, so column 6 of the attitude rows stays zero
-    F[ATT, 7] = dA_theta @ w
-    F[ATT, 8] = dA_psi @ w
-    F[ATT, BIAS_GYR] = -A_matrix(alpha)
+    """``F = df/dx`` of seed (8) at (x, u), analytic, shape (15, 15).
+
+    Written out in scalars: this runs at every IMU sample, where numpy's per-call cost on
+    3x3 blocks would dominate. The entries are the products of :func:`.rotations.euler_partials`
+    and :func:`.rotations.A_partials` with the bias-corrected readings; the finite-difference
+    test checks them.
+    """
+    xs = x.tolist() if isinstance(x, np.ndarray) else x
+    us = u.tolist() if isinstance(u, np.ndarray) else u
+    phi, theta, psi = xs[6], xs[7], xs[8]
+    cf, sf, ct, st = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    ax, ay, az = us[0] - xs[9], us[1] - xs[10], us[2] - xs[11]
+    wx, wy = us[3] - xs[12], us[4] - xs[13]
+    # D = D3 D2 D1 entries (row-major)
+    d00, d01, d02 = cp * ct, cp * st * sf + sp * cf, -cp * st * cf + sp * sf
+    d10, d11, d12 = -sp * ct, -sp * st * sf + cp * cf, sp * st * cf + cp * sf
+    d20, d21, d22 = st, -ct * sf, ct * cf
+    # columns of d(D^T a)/d alpha = (dD/d alpha_k)^T a
+    # dD/dphi = D3 D2 dD1/dphi: columns [0, -D[:, 2], D[:, 1]]
+    p01, p02 = -d02, d01
+    p11, p12 = -d12, d11
+    p21, p22 = -d22, d21
+    c_phi = (0.0, p01 * ax + p11 * ay + p21 * az, p02 * ax + p12 * ay + p22 * az)
+    t00, t01, t02 = -cp * st, cp * ct * sf, -cp * ct * cf
+    t10, t11, t12 = sp * st, -sp * ct * sf, sp * ct * cf
+    t20, t21, t22 = ct, st * sf, -st * cf
+    c_theta = (t00 * ax + t10 * ay + t20 * az, t01 * ax + t11 * ay + t21 * az,
+               t02 * ax + t12 * ay + t22 * az)
+    # dD/dpsi = [row1; -row0; 0] of D
+    c_psi = (d10 * ax - d00 * ay, d11 * ax - d01 * ay, d12 * ax - d02 * ay)
+    ict = 1.0 / ct
+    tt = st * ict
+    ict2 = ict * ict
+    # A(alpha) of seed (1) and its partials applied to w
+    a00, a01 = cp * ict, -sp * ict
+    a20, a21 = -cp * tt, sp * tt
+    dth = ((cp * wx - sp * wy) * st * ict2, 0.0, (-cp * wx + sp * wy) * ict2)
+    dps = ((-sp * wx - cp * wy) * ict, cp * wx - sp * wy, (sp * wx + cp * wy) * tt)
+    F = _F_CONST.copy()
+    F.put(_F_IDX, (
+        c_phi[0], c_theta[0], c_psi[0], c_phi[1], c_theta[1], c_psi[1], c_phi[2], c_theta[2], c_psi[2],
+        -d00, -d10, -d20, -d01, -d11, -d21, -d02, -d12, -d22,
+        dth[0], dps[0], dth[1], dps[1], dth[2], dps[2],
+        -a00, -a01, -0.0, -sp, -cp, -0.0, -a20, -a21, -1.0,
+    ))
     return F
 
 
+def _euler_D(phi: float, theta: float, psi: float) -> tuple[float, ...]:
+    cf, sf, ct, st = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    return (cp * ct, cp * st * sf + sp * cf, -cp * st * cf + sp * sf,
+            -sp * ct, -sp * st * sf + cp * cf, sp * st * cf + cp * sf,
+            st, -ct * sf, ct * cf)
+
+
+def _mul(E: tuple[float, ...], D: tuple[float, ...]) -> tuple[float, ...]:
+    """Product of two 3x3 matrices stored row-major as 9-tuples."""
+    e0, e1, e2, e3, e4, e5, e6, e7, e8 = E
+    d0, d1, d2, d3, d4, d5, d6, d7, d8 = D
+    return (e0 * d0 + e1 * d3 + e2 * d6, e0 * d1 + e1 * d4 + e2 * d7, e0 * d2 + e1 * d5 + e2 * d8,
+            e3 * d0 + e4 * d3 + e5 * d6, e3 * d1 + e4 * d4 + e5 * d7, e3 * d2 + e4 * d5 + e5 * d8,
+            e6 * d0 + e7 * d3 + e8 * d6, e6 * d1 + e7 * d4 + e8 * d7, e6 * d2 + e7 * d5 + e8 * d8)
+
+
+def _frame_rotation(px: float, py: float, pz: float) -> tuple[float, ...]:
+    """``exp(-[p x])`` as a 9-tuple (see :func:`.rotations.rotvec_to_frame_rotation`)."""
+    th2 = px * px + py * py + pz * pz
+    if th2 < 1e-10:
+        a = 1.0 - th2 / 6.0
+        b = 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a = math.sin(th) / th
+        b = (1.0 - math.cos(th)) / th2
+    xx, yy, zz, xy, xz, yz = px * px, py * py, pz * pz, px * py, px * pz, py * pz
+    return (1.0 - b * (yy + zz), a * pz + b * xy, -a * py + b * xz,
+            -a * pz + b * xy, 1.0 - b * (xx + zz), a * px + b * yz,
+            a * py + b * xz, -a * px + b * yz, 1.0 - b * (xx + yy))
+
+
+def _DT_times(D: tuple[float, ...], x: float, y: float, z: float) -> tuple[float, float, float]:
+    return (D[0] * x + D[3] * y + D[6] * z, D[1] * x + D[4] * y + D[7] * z,
+            D[2] * x + D[5] * y + D[8] * z)
+
+
 def propagate_mean(x: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float, g: float) -> np.ndarray:
-    """Advance the state mean over one IMU interval (see the module docstring), returns (15,)."""
-    ba, bg = x[BIAS_ACC], x[BIAS_GYR]
-    a0x, a0y, a0z = float(u0[0]) - ba[0], float(u0[1]) - ba[1], float(u0[2]) - ba[2]
-    a1x, a1y, a1z = float(u1[0]) - ba[0], float(u1[1]) - ba[1], float(u1[2]) - ba[2]
+    """Advance the state mean over one IMU interval (see the module docstring), returns (15,).
+
+    u0, u1: body-frame readings [a_meas, omega_meas] (6,) at the start and end of the interval
+    (arrays or sequences of floats).
+    """
+    xs = x.tolist()
+    u0 = u0.tolist() if isinstance(u0, np.ndarray) else u0
+    u1 = u1.tolist() if isinstance(u1, np.ndarray) else u1
+    bax, bay, baz = xs[9], xs[10], xs[11]
+    a0x, a0y, a0z = u0[0] - bax, u0[1] - bay, u0[2] - baz
+    a1x, a1y, a1z = u1[0] - bax, u1[1] - bay, u1[2] - baz
     h = 0.5 * dt
-    wx = (float(u0[3]) + float(u1[3])) * 0.5 - bg[0]
-    wy = (float(u0[4]) + float(u1[4])) * 0.5 - bg[1]
-    wz = (float(u0[5]) + float(u1[5])) * 0.5 - bg[2]
-    D0 = euler_to_D(x[ATT])
-    D_half = rotvec_to_frame_rotation(wx * h, wy * h, wz * h)
-    D_mid = D_half @ D0
-    D1 = D_half @ D_mid
-    # Simpson's rule on D^T a over the interval (the rotations are exact for the midpoint rate).
-    acc = (D0.T @ np.array([a0x, a0y, a0z])
-           + 4.0 * (D_mid.T @ np.array([(a0x + a1x) * 0.5, (a0y + a1y) * 0.5, (a0z + a1z) * 0.5]))
-           + D1.T @ np.array([a1x, a1y, a1z])) / 6.0
-    acc[2] -= g
-    out = x.copy()
-    v0 = x[VEL]
-    v1 = v0 + acc * dt
-    out[VEL] = v1
-    out[POS] = x[POS] + (v0 + v1) * h
-    out[ATT] = D_to_euler(D1)
-    # keep the Euler angles continuous with the previous ones (no 2 pi jumps in phi, psi)
-    for k in (6, 8):
-        d = out[k] - x[k]
-        if d > math.pi:
-            out[k] -= 2.0 * math.pi
-        elif d < -math.pi:
-            out[k] += 2.0 * math.pi
-    return out
+    wx = (u0[3] + u1[3]) * 0.5 - xs[12]
+    wy = (u0[4] + u1[4]) * 0.5 - xs[13]
+    wz = (u0[5] + u1[5]) * 0.5 - xs[14]
+    phi0, psi0 = xs[6], xs[8]
+    D0 = _euler_D(phi0, xs[7], psi0)
+    E = _frame_rotation(wx * h, wy * h, wz * h)
+    D_mid = _mul(E, D0)
+    D1 = _mul(E, D_mid)
+    # Simpson's rule on D^T a (the rotations are exact for the midpoint rate).
+    s0 = _DT_times(D0, a0x, a0y, a0z)
+    sm = _DT_times(D_mid, (a0x + a1x) * 0.5, (a0y + a1y) * 0.5, (a0z + a1z) * 0.5)
+    s1 = _DT_times(D1, a1x, a1y, a1z)
+    k = dt / 6.0
+    vx0, vy0, vz0 = xs[3], xs[4], xs[5]
+    vx1 = vx0 + (s0[0] + 4.0 * sm[0] + s1[0]) * k
+    vy1 = vy0 + (s0[1] + 4.0 * sm[1] + s1[1]) * k
+    vz1 = vz0 + ((s0[2] + 4.0 * sm[2] + s1[2]) * k - g * dt)
+    # Euler angles of D1 (rotations.D_to_euler, inlined), kept continuous with the previous ones
+    st = max(-1.0, min(1.0, D1[6]))
+    theta = math.asin(st)
+    if abs(st) < 1.0 - 1e-12:
+        phi = math.atan2(-D1[7], D1[8])
+        psi = math.atan2(-D1[3], D1[0])
+    else:
+        phi, psi = math.atan2(D1[5], D1[4]), 0.0
+    if phi - phi0 > math.pi:
+        phi -= 2.0 * math.pi
+    elif phi - phi0 < -math.pi:
+        phi += 2.0 * math.pi
+    if psi - psi0 > math.pi:
+        psi -= 2.0 * math.pi
+    elif psi - psi0 < -math.pi:
+        psi += 2.0 * math.pi
+    xs[0:9] = (xs[0] + (vx0 + vx1) * h, xs[1] + (vy0 + vy1) * h, xs[2] + (vz0 + vz1) * h,
+               vx1, vy1, vz1, phi, theta, psi)
+    return np.array(xs)
 
 
 def process_noise_c(x: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    """``Qc = G(x) Q G(x)^T`` (15, 15) for the diagonal 12x12 PSD ``Q`` of seed (8)."""
+    """``Qc = G(x) Q G(x)^T`` (15, 15) for the 12x12 PSD ``Q`` of seed (8)."""
     Gm = G_matrix(x)
     return Gm @ Q @ Gm.T
 
@@ -119,17 +217,69 @@ def discretize(F: np.ndarray, Qc: np.ndarray, dt: float) -> tuple[np.ndarray, np
     return Phi, Qd
 
 
+def transition_matrix(F: np.ndarray, dt: float) -> np.ndarray:
+    """``Phi = I + F dt + F^2 dt^2 / 2`` (15, 15)."""
+    Fdt = F * dt
+    Phi = Fdt @ Fdt
+    Phi *= 0.5
+    Phi += Fdt
+    Phi.flat[::N_STATE + 1] += 1.0
+    return Phi
+
+
+def _marker_geometry(x: np.ndarray, D_CB: np.ndarray) -> np.ndarray:
+    """``D^{C/B} [D, dD/dphi, dD/dtheta, dD/dpsi]`` (3, 12), shared by all markers of an image.
+
+    The same entries as :func:`.rotations.euler_to_D` and :func:`.rotations.euler_partials`,
+    written out in one array construction (this runs for every image).
+    """
+    cf, sf, ct, st = math.cos(x[6]), math.sin(x[6]), math.cos(x[7]), math.sin(x[7])
+    cp, sp = math.cos(x[8]), math.sin(x[8])
+    d00, d01, d02 = cp * ct, cp * st * sf + sp * cf, -cp * st * cf + sp * sf
+    d10, d11, d12 = -sp * ct, -sp * st * sf + cp * cf, sp * st * cf + cp * sf
+    d20, d21, d22 = st, -ct * sf, ct * cf
+    B = np.array([
+        # D                dD/dphi = [0, -D2, D1]   dD/dtheta                                    dD/dpsi = [D1; -D0; 0]
+        [d00, d01, d02, 0.0, -d02, d01, -cp * st, cp * ct * sf, -cp * ct * cf, d10, d11, d12],
+        [d10, d11, d12, 0.0, -d12, d11, sp * st, -sp * ct * sf, sp * ct * cf, -d00, -d01, -d02],
+        [d20, d21, d22, 0.0, -d22, d21, ct, st * sf, -st * cf, 0.0, 0.0, 0.0],
+    ])
+    return D_CB @ B
+
+
+def h_markers(x: np.ndarray, r_G_iG: np.ndarray, D_CB: np.ndarray, r_B_CB: np.ndarray,
+              M: np.ndarray | None = None) -> np.ndarray:
+    """Seed (9) for q markers at once: ``r_G_iG`` (q, 3) -> predicted ``r_C^{i/C}`` (q, 3)."""
+    if M is None:
+        M = _marker_geometry(x, D_CB)
+    d = np.asarray(r_G_iG, dtype=float).reshape(-1, 3) - x[POS]
+    return d @ M[:, 0:3].T - D_CB @ r_B_CB
+
+
+def H_markers(x: np.ndarray, r_G_iG: np.ndarray, D_CB: np.ndarray,
+              M: np.ndarray | None = None) -> np.ndarray:
+    """Stacked ``H = [H^1; ...; H^q]`` of seed (9), shape (3q, 15).
+
+    ``H^i = dh^i/dx``: ``-D^{C/B} D`` in the position block and ``D^{C/B} (dD/d alpha_k)
+    (r_G^{i/G} - r_G^{B/G})`` in column k of the attitude block; zero elsewhere.
+    """
+    if M is None:
+        M = _marker_geometry(x, D_CB)
+    d = np.asarray(r_G_iG, dtype=float).reshape(-1, 3) - x[POS]
+    q = d.shape[0]
+    H = np.zeros((q, 3, N_STATE))
+    H[:, :, POS] = -M[:, 0:3]
+    # T[i, 3k + r] = (M_k d_i)[r] with M_k = D_CB dD/d alpha_k = M[:, 3 + 3k: 6 + 3k]
+    W = M[:, 3:12].reshape(3, 3, 3).transpose(2, 1, 0).reshape(3, 9)
+    H[:, :, ATT] = (d @ W).reshape(q, 3, 3).transpose(0, 2, 1)
+    return H.reshape(3 * q, N_STATE)
+
+
 def h_marker(x: np.ndarray, r_G_iG: np.ndarray, D_CB: np.ndarray, r_B_CB: np.ndarray) -> np.ndarray:
     """Seed (9): ``h^i(x) = D^{C/B} (D(alpha) (r_G^{i/G} - r_G^{B/G}) - r_B^{C/B})``, shape (3,)."""
-    return D_CB @ (euler_to_D(x[ATT]) @ (r_G_iG - x[POS]) - r_B_CB)
+    return h_markers(x, r_G_iG, D_CB, r_B_CB)[0]
 
 
 def H_marker(x: np.ndarray, r_G_iG: np.ndarray, D_CB: np.ndarray) -> np.ndarray:
-    """``H^i = dh^i/dx`` of seed (9), shape (3, 15); nonzero in the position and attitude blocks."""
-    alpha = x[ATT]
-    d = r_G_iG - x[POS]
-    dD = euler_partials(alpha)
-    H = np.zeros((3, N_STATE))
-    H[:, POS] = -D_CB @ euler_to_D(alpha)
-    H[:, ATT] = D_CB @ np.column_stack((dD[0] @ d, dD[1] @ d, dD[2] @ d))
-    return H
+    """``H^i = dh^i/dx`` of seed (9) for one marker, shape (3, 15)."""
+    return H_markers(x, r_G_iG, D_CB)

@@ -1,0 +1,461 @@
+"""The Extended Kalman Filter of seed (8)-(9): predict at every IMU sample, update per image.
+
+Steps are numbered as in the textbook (Bar-Shalom, Li, Kirubarajan, "Estimation with
+Applications to Tracking and Navigation", 2001, sections 5.2 and 10.3):
+
+Predict (one IMU interval, see :mod:`.model` for the discretisation):
+    (1) x(k+1|k) = x(k|k) integrated with f of (8)
+    (2) P(k+1|k) = Phi P Phi^T + Qd
+Update (all markers of one image, linearised once at the prior):
+    (3) nu = y - h(x),  S = H P H^T + R                innovation and its covariance
+    (4) NIS = nu^T S^-1 nu <= chi2_3(p)                 gate per marker
+    (5) K = P H^T S^-1                                   gain
+    (6) x = x + K nu,  P = (I - K H) P (I - K H)^T + K R K^T   (Joseph form, then symmetrised)
+
+Rejected inputs never touch the state; each rejection is counted by reason.
+"""
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from scipy.linalg.lapack import dposv
+from scipy.stats import chi2
+
+from .config import EstimatorConfig
+from .measurements import ImuSample, MarkerFrame, MarkerObservation
+from .model import F_matrix, H_markers, _marker_geometry, h_markers, propagate_mean, transition_matrix
+from .state import BIAS_ACC, BIAS_GYR, N_STATE, VEL
+
+#: |cos(theta)| below this: A(alpha) of seed (1) is near-singular (theta within ~2.6 deg of 90).
+SINGULARITY_COS = 0.045
+
+
+class PredictResult(NamedTuple):
+    """What one IMU sample did: accepted, or rejected with a reason (state untouched).
+
+    (NamedTuples here rather than frozen dataclasses: as immutable, and cheaper to build, which
+    counts at the IMU rate and per marker.)
+    """
+
+    accepted: bool
+    reason: str | None = None
+    dt: float = 0.0
+
+
+class UpdateResult(NamedTuple):
+    """One marker's update: innovation nu (3,) [m], S (3, 3) [m^2], NIS, gate decision, reason."""
+
+    marker_id: int
+    innovation: np.ndarray
+    S: np.ndarray
+    nis: float
+    accepted: bool
+    reason: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class FrameUpdate:
+    """One image's update: per-marker results, in input order."""
+
+    t: float
+    results: tuple[UpdateResult, ...]
+
+    @property
+    def n_accepted(self) -> int:
+        return sum(r.accepted for r in self.results)
+
+    @property
+    def n_rejected(self) -> int:
+        return len(self.results) - self.n_accepted
+
+    @property
+    def nis_accepted(self) -> float:
+        """Sum of the NIS of the accepted markers (chi-square with 3 n_accepted dof)."""
+        return float(sum(r.nis for r in self.results if r.accepted))
+
+
+@dataclass(frozen=True, slots=True)
+class EkfSnapshot:
+    """A frozen copy of everything the filter carries from one step to the next."""
+
+    t: float
+    x: np.ndarray
+    P: np.ndarray
+    u_last: tuple[float, ...] | None    # last body-frame IMU reading [a, omega], held until the next
+
+
+_OK = PredictResult(True)
+_ATT_IDX = np.array([r * N_STATE + c for r in range(6, 9) for c in range(6, 9)])
+
+
+class Ekf:
+    """The seed's EKF. Not thread-safe: one owner feeds it in stamp order."""
+
+    def __init__(self, config: EstimatorConfig | None = None):
+        self.config = config or EstimatorConfig.default()
+        c = self.config
+        self._g = c.gravity
+        self._Q = c.Q_c
+        self._q_acc = c.accel_noise_density ** 2
+        self._q_gyr = c.gyro_noise_density ** 2
+        self._q_ba = c.accel_bias_random_walk ** 2
+        self._q_bg = c.gyro_bias_random_walk ** 2
+        self._D_BI = c.D_BI
+        self._imu_is_body = bool(np.allclose(c.D_BI, np.eye(3)))
+        self._gate = float(chi2.ppf(c.gate_probability, 3))
+        self._D_CB = c.D_CB
+        self._r_B_CB = c.r_B_CB
+        Qc = np.zeros((N_STATE, N_STATE))
+        Qc[VEL, VEL] = np.eye(3) * self._q_acc
+        Qc[BIAS_ACC, BIAS_ACC] = np.eye(3) * self._q_ba
+        Qc[BIAS_GYR, BIAS_GYR] = np.eye(3) * self._q_bg
+        self._Qc_const = Qc
+        self.counters: Counter[str] = Counter()
+        self.t: float | None = None
+        self.x = np.zeros(N_STATE)
+        self.P = c.initial_covariance()
+        self._u_last: tuple[float, ...] | None = None
+
+    # ---- life cycle -----------------------------------------------------------------------
+    @property
+    def initialized(self) -> bool:
+        return self.t is not None
+
+    def initialize(self, t: float, x0: np.ndarray, P0: np.ndarray | None = None,
+                   imu: ImuSample | None = None) -> None:
+        """Start at time ``t`` [s] from state ``x0`` (15,) and covariance ``P0`` (15, 15).
+
+        ``imu``, if given, is the reading held from ``t`` to the next sample (otherwise the
+        first predicted sample is held back over its own interval).
+        """
+        x0 = np.asarray(x0, dtype=float).reshape(N_STATE)
+        P0 = self.config.initial_covariance() if P0 is None else np.asarray(P0, float)
+        if not (math.isfinite(t) and np.all(np.isfinite(x0)) and np.all(np.isfinite(P0))):
+            raise ValueError("initial time, state and covariance must be finite")
+        if P0.shape != (N_STATE, N_STATE):
+            raise ValueError(f"P0 must be ({N_STATE}, {N_STATE}), got {P0.shape}")
+        P0 = 0.5 * (P0 + P0.T)
+        try:
+            np.linalg.cholesky(P0)
+        except np.linalg.LinAlgError:
+            raise ValueError("P0 must be positive definite") from None
+        self.t = float(t)
+        self.x = x0.copy()
+        self.P = P0.copy()
+        self._u_last = None if imu is None else self._to_body(imu)
+
+    def reset(self) -> None:
+        """Back to uninitialised; counters are kept."""
+        self.t = None
+        self._u_last = None
+        self.x = np.zeros(N_STATE)
+        self.P = self.config.initial_covariance()
+
+    def snapshot(self) -> EkfSnapshot:
+        assert self.t is not None, "snapshot of an uninitialised filter"
+        return EkfSnapshot(self.t, self.x.copy(), self.P.copy(), self._u_last)
+
+    def restore(self, snap: EkfSnapshot) -> None:
+        self.t = snap.t
+        self.x = snap.x.copy()
+        self.P = snap.P.copy()
+        self._u_last = snap.u_last
+
+    # ---- predict --------------------------------------------------------------------------
+    def check_imu(self, sample: ImuSample) -> str | None:
+        """Why ``sample`` cannot be used, or None. Does not look at time."""
+        a, w = sample.accel, sample.gyro
+        ax, ay, az = float(a[0]), float(a[1]), float(a[2])
+        wx, wy, wz = float(w[0]), float(w[1]), float(w[2])
+        na2 = ax * ax + ay * ay + az * az
+        nw2 = wx * wx + wy * wy + wz * wz
+        if not (math.isfinite(na2) and math.isfinite(nw2) and math.isfinite(sample.t)):
+            return "imu_non_finite"
+        c = self.config
+        if na2 > c.imu_max_accel ** 2:
+            return "imu_accel_out_of_range"
+        if nw2 > c.imu_max_gyro ** 2:
+            return "imu_gyro_out_of_range"
+        return None
+
+    def _to_body(self, sample: ImuSample) -> tuple[float, ...]:
+        """u = [a_meas, omega_meas] in body coordinates, 6 floats: the IMU mounting applied."""
+        a, w = sample.accel, sample.gyro
+        if self._imu_is_body:
+            return (float(a[0]), float(a[1]), float(a[2]), float(w[0]), float(w[1]), float(w[2]))
+        D = self._D_BI
+        return tuple((D @ np.asarray(a, float)).tolist() + (D @ np.asarray(w, float)).tolist())
+
+    def _reject(self, reason: str, dt: float = 0.0) -> PredictResult:
+        self.counters[reason] += 1
+        return PredictResult(False, reason, dt)
+
+    def predict(self, sample: ImuSample) -> PredictResult:
+        """Propagate from the filter time to ``sample.t`` with seed (8); see :mod:`.model`.
+
+        The readings are held linear between the previous sample and this one. Rejected
+        (state untouched, counted): non-finite or absurd readings, a stamp not after the filter
+        time. A gap longer than ``imu.max_dt`` is bridged in steps of ``imu.max_dt`` holding
+        the previous reading, and counted as ``imu_gap``.
+        """
+        if self.t is None:
+            return self._reject("not_initialized")
+        reason = self.check_imu(sample)
+        if reason is not None:
+            return self._reject(reason)
+        dt = sample.t - self.t
+        if dt <= 0.0:
+            return self._reject("imu_duplicate_stamp" if dt == 0.0 else "imu_out_of_order", dt)
+        u1 = self._to_body(sample)
+        u0 = self._u_last if self._u_last is not None else u1
+        max_dt = self.config.imu_max_dt
+        if dt > max_dt:
+            self.counters["imu_gap"] += 1
+            n = int(math.ceil(dt / max_dt - 1e-9))
+            h = dt / n
+            for _ in range(n - 1):
+                self._step(u0, u0, h)
+            self._step(u0, u1, h)
+        else:
+            self._step(u0, u1, dt)
+        self.t = float(sample.t)
+        self._u_last = u1
+        if abs(math.cos(self.x[7])) < SINGULARITY_COS:
+            self.counters["near_euler_singularity"] += 1
+        return _OK if dt <= max_dt else PredictResult(True, "imu_gap", dt)
+
+    def _step(self, u0: tuple[float, ...], u1: tuple[float, ...], dt: float) -> None:
+        x = self.x
+        F = F_matrix(x, [(a + b) * 0.5 for a, b in zip(u0, u1)])
+        Phi = transition_matrix(F, dt)
+        Qh = self._half_process_noise(x, dt)
+        x_new = propagate_mean(x, u0, u1, dt, self._g)                    # (1)
+        # (2) with Qd = (Phi Qc Phi^T + Qc) dt/2:  P = Phi (P + Qc dt/2) Phi^T + Qc dt/2
+        P = Phi @ (self.P + Qh) @ Phi.T
+        P += Qh
+        if not (math.isfinite(float(x_new[6:9].sum())) and math.isfinite(float(P.trace()))):
+            # Only reachable at the Euler singularity; keep the last good state.
+            self.counters["predict_non_finite"] += 1
+            return
+        self.x = x_new
+        P += P.T
+        P *= 0.5
+        self.P = P
+
+    def _half_process_noise(self, x: np.ndarray, dt: float) -> np.ndarray:
+        """``Qc dt / 2`` with ``Qc = G Q G^T`` (seed 8), by blocks.
+
+        G is block diagonal and each 3-block of Q a multiple of I: the velocity block is
+        ``q_a D^T D = q_a I``, the attitude block ``q_g A A^T``, the biases ``q I``.
+        """
+        Qh = self._Qc_const * (0.5 * dt)
+        theta = x[7]
+        ict = 1.0 / math.cos(theta)
+        tt = math.sin(theta) * ict
+        k = self._q_gyr * 0.5 * dt
+        # A A^T for A of seed (1): [[1/ct^2, 0, -tt/ct], [0, 1, 0], [-tt/ct, 0, 1 + tt^2]]
+        a02 = -tt * ict * k
+        Qh.put(_ATT_IDX, (ict * ict * k, 0.0, a02, 0.0, k, 0.0, a02, 0.0, (tt * tt + 1.0) * k))
+        return Qh
+
+    # ---- update ---------------------------------------------------------------------------
+    def update(self, frame: MarkerFrame) -> FrameUpdate:
+        """Apply all markers of one image (seed 9) at the current filter time.
+
+        Each marker is gated on its own NIS against the prior (3 dof, ``gate.probability``);
+        the accepted ones are then applied together, stacked or sequentially per
+        ``update.mode`` (identical results: both linearise once at the prior).
+        """
+        obs = frame.observations
+        if not obs:
+            return FrameUpdate(frame.t, ())
+        if self.t is None:
+            self.counters["not_initialized"] += len(obs)
+            return FrameUpdate(frame.t, tuple(_rejected(o.marker_id, "not_initialized") for o in obs))
+        arrays = _stack_observations(obs)
+        if arrays is not None and _all_usable(*arrays):
+            valid = list(range(len(obs)))          # the usual case: one vectorised check
+            results: list[UpdateResult | None] = [None] * len(obs)
+        else:
+            arrays = None
+            reasons = [self.check_observation(o) for o in obs]
+            valid = [i for i, r in enumerate(reasons) if r is None]
+            results = [None if r is None else _rejected(obs[i].marker_id, r)
+                       for i, r in enumerate(reasons)]
+            for r in reasons:
+                if r is not None:
+                    self.counters[r] += 1
+        if valid:
+            if arrays is None:
+                arrays = _stack_observations([obs[i] for i in valid])
+            self._update_valid(obs, valid, results, *arrays)
+        return FrameUpdate(frame.t, tuple(results))  # type: ignore[arg-type]
+
+    def check_observation(self, obs: MarkerObservation) -> str | None:
+        """Why one observation cannot be used, or None."""
+        y, R, r = obs.r_C_iC, obs.R_C, obs.r_G_iG
+        if np.shape(y) != (3,) or np.shape(R) != (3, 3) or np.shape(r) != (3,):
+            return "marker_bad_shape"
+        if not (np.all(np.isfinite(y)) and np.all(np.isfinite(R)) and np.all(np.isfinite(r))):
+            return "marker_non_finite"
+        R = 0.5 * (np.asarray(R, float) + np.asarray(R, float).T)
+        try:
+            np.linalg.cholesky(R)
+        except np.linalg.LinAlgError:
+            return "marker_covariance_not_positive"
+        return None
+
+    def _update_valid(self, obs, valid: list[int], results: list, Y: np.ndarray, Rm: np.ndarray,
+                      r_G: np.ndarray) -> None:
+        """Gate and apply the usable observations ``valid``; Y, Rm, r_G stacked in that order."""
+        x, P = self.x, self.P
+        m = len(valid)
+        Rm = 0.5 * (Rm + Rm.transpose(0, 2, 1))
+        M = _marker_geometry(x, self._D_CB)
+        H = H_markers(x, r_G, self._D_CB, M)                                        # (3q, 15)
+        nu = Y - h_markers(x, r_G, self._D_CB, self._r_B_CB, M)                      # (3)
+        Rb = _block_diag(Rm)
+        HP = H @ P
+        S = HP @ H.T
+        S += Rb
+        S_rows = S.tolist()
+        keep = []
+        for j, (i, nuj) in enumerate(zip(valid, nu.tolist())):
+            k = 3 * j
+            nis = _nis3([row[k:k + 3] for row in S_rows[k:k + 3]], nuj)              # (4)
+            ok = nis <= self._gate                                                    # NaN fails
+            keep.append(ok)
+            if not ok:
+                self.counters["marker_gated"] += 1
+            results[i] = UpdateResult(obs[i].marker_id, nu[j], S[k:k + 3, k:k + 3], nis, ok,
+                                      None if ok else "marker_gated")
+        if not any(keep):
+            return
+        if not all(keep):
+            sel = np.flatnonzero(keep)
+            rows = (sel[:, None] * 3 + np.arange(3)).ravel()
+            H, HP, nu, Rm = H[rows], HP[rows], nu[sel], Rm[sel]
+            S = S[np.ix_(rows, rows)]
+            Rb = Rb[np.ix_(rows, rows)]
+        try:
+            if self.config.update_mode == "sequential":
+                x_new, P_new = _sequential_update(x, P, H, nu, Rm)
+            else:
+                x_new, P_new = _stacked_update(x, P, H, HP, S, nu, Rb)
+        except np.linalg.LinAlgError:
+            x_new = np.full(N_STATE, np.nan)
+            P_new = P
+        if math.isfinite(float(x_new.sum())) and math.isfinite(float(P_new.trace())):
+            self.x, self.P = _normalize_angles(x_new), P_new
+        else:
+            self.counters["update_non_finite"] += 1
+            for j, i in enumerate(valid):
+                r = results[i]
+                if r.accepted:
+                    results[i] = UpdateResult(r.marker_id, r.innovation, r.S, r.nis, False,
+                                              "update_non_finite")
+
+
+def _stack_observations(obs) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(Y (q, 3), R (q, 3, 3), r_G (q, 3)) of the observations, or None if a shape is wrong."""
+    try:
+        Y = np.array([o.r_C_iC for o in obs], dtype=float)
+        R = np.array([o.R_C for o in obs], dtype=float)
+        G = np.array([o.r_G_iG for o in obs], dtype=float)
+    except (ValueError, TypeError):
+        return None
+    q = len(obs)
+    if Y.shape != (q, 3) or R.shape != (q, 3, 3) or G.shape != (q, 3):
+        return None
+    return Y, R, G
+
+
+def _all_usable(Y: np.ndarray, R: np.ndarray, G: np.ndarray) -> bool:
+    """True when every observation is finite with a positive definite covariance."""
+    if not math.isfinite(float(Y.sum() + R.sum() + G.sum())):
+        return False
+    for (a, b, c), (b2, d, e), (c2, e2, f) in R.tolist():
+        b, c, e = (b + b2) * 0.5, (c + c2) * 0.5, (e + e2) * 0.5
+        m2 = a * d - b * b
+        if not (a > 0.0 and m2 > 0.0 and a * (d * f - e * e) + b * (c * e - b * f)
+                + c * (b * e - c * d) > 0.0):
+            return False
+    return True
+
+
+def _nis3(S: list, nu: list) -> float:
+    """``nu^T S^-1 nu`` for one 3x3 symmetric S (nested lists), by the adjugate; inf if singular."""
+    (a, b, c), (_, d, e), (_, _, f) = S
+    x, y, z = nu
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    det = a * A + b * B + c * C
+    if not det > 0.0:
+        return math.inf
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    return (A * x * x + D * y * y + F * z * z + 2.0 * (B * x * y + C * x * z + E * y * z)) / det
+
+
+def _rejected(marker_id: int, reason: str) -> UpdateResult:
+    return UpdateResult(marker_id, np.full(3, np.nan), np.full((3, 3), np.nan), math.nan, False, reason)
+
+
+def _block_diag(Rm: np.ndarray) -> np.ndarray:
+    m = Rm.shape[0]
+    out = np.zeros((3 * m, 3 * m))
+    ar = np.arange(m)
+    out.reshape(m, 3, m, 3)[ar, :, ar, :] = Rm
+    return out
+
+
+def _joseph(P: np.ndarray, K: np.ndarray, H: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """(6) ``(I - K H) P (I - K H)^T + K R K^T``, symmetrised."""
+    IKH = -(K @ H)
+    IKH.flat[::IKH.shape[0] + 1] += 1.0
+    P_new = IKH @ P @ IKH.T
+    P_new += K @ R @ K.T
+    P_new += P_new.T
+    P_new *= 0.5
+    return P_new
+
+
+def _gain(S: np.ndarray, HP: np.ndarray) -> np.ndarray:
+    """(5) ``K = P H^T S^-1`` from ``HP = H P``, via LAPACK's Cholesky solve (S is SPD)."""
+    _, KT, info = dposv(S, HP)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"innovation covariance not positive definite (info {info})")
+    return KT.T
+
+
+def _stacked_update(x, P, H, HP, S, nu, R):
+    """All accepted markers in one update: H (3q, 15), S and R (3q, 3q), nu (q, 3)."""
+    K = _gain(S, HP)                                                                  # (5)
+    return x + K @ nu.ravel(), _joseph(P, K, H, R)                                     # (6)
+
+
+def _sequential_update(x, P, H, nu, Rm):
+    """One marker at a time, all linearised at the prior (so equal to the stacked update)."""
+    x0 = x
+    for i in range(nu.shape[0]):
+        Hi = H[3 * i:3 * i + 3]
+        nu_i = nu[i] - Hi @ (x - x0)   # innovation w.r.t. the running estimate, same linearisation
+        HP = Hi @ P
+        K = _gain(HP @ Hi.T + Rm[i], HP)                                              # (5)
+        x = x + K @ nu_i
+        P = _joseph(P, K, Hi, Rm[i])                                                  # (6)
+    return x, P
+
+
+def _normalize_angles(x: np.ndarray) -> np.ndarray:
+    """phi and psi wrapped to [-pi, pi), in place (a 2 pi shift leaves the covariance as it is)."""
+    phi, psi = float(x[6]), float(x[8])
+    if not (-math.pi <= phi < math.pi and -math.pi <= psi < math.pi):
+        x[6] = (phi + math.pi) % (2 * math.pi) - math.pi
+        x[8] = (psi + math.pi) % (2 * math.pi) - math.pi
+    return x
+
+
+__all__ = ["Ekf", "EkfSnapshot", "FrameUpdate", "PredictResult", "UpdateResult", "SINGULARITY_COS"]
