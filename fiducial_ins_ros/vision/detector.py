@@ -1,0 +1,265 @@
+"""Marker detection: OpenCV's ArucoDetector (cv2 5.x API) plus edge-line corner refinement.
+
+``cv2.aruco.ArucoDetector`` finds and decodes the candidate quads (no corner refinement of its
+own: its contour corners are only good to about a pixel, CORNER_REFINE_SUBPIX is biased at the
+blurred corner and CORNER_REFINE_APRILTAG is slow). Each quad's corners are then refined by
+fitting straight lines to its four outer edges:
+
+1. along each edge, between 12 % and 88 % of its length (away from the rounded corners), the
+   intensity profile across the edge is sampled (bilinear, 0.5 px steps) within a window
+   narrower than one code cell, so that neither the data bits inside nor the floor outside the
+   quiet zone enter it;
+2. the edge point on each profile is the centroid of the positive intensity derivative (dark
+   inside to bright outside), which for a symmetric blur is the edge position; the window is
+   re-centred on the previous estimate and the fit repeated, which removes the truncation bias;
+3. the edge points are undistorted (so that lines are straight even with plumb_bob or
+   equidistant distortion), a total-least-squares line is fitted per edge with one pass of
+   outlier rejection, and adjacent lines are intersected; the corners are distorted back.
+
+Corners are in OpenCV's ArUco order (top-left, top-right, bottom-right, bottom-left of the
+printed marker) and pixel-centre convention (integer coordinates are pixel centres). No rclpy.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ..errors import ConfigError, InputRejected
+from .camera import CameraModel
+from .markers import MarkerMap
+
+__all__ = ["Detections", "DetectorConfig", "MarkerDetector", "aruco_dictionary",
+           "check_mono_image", "undistort_pixels"]
+
+
+def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
+    """The cv2.aruco predefined dictionary called ``name`` (e.g. ``DICT_APRILTAG_36h11``)."""
+    key = getattr(cv2.aruco, str(name), None)
+    if not str(name).startswith("DICT_") or not isinstance(key, int):
+        raise ConfigError(f"unknown marker dictionary {name!r}: use a cv2.aruco name such as "
+                          "DICT_APRILTAG_36h11 or DICT_5X5_1000")
+    return cv2.aruco.getPredefinedDictionary(key)
+
+
+def check_mono_image(image: object) -> np.ndarray:
+    """``image`` as a 2-D uint8 array, or InputRejected saying what is wrong with it."""
+    if not isinstance(image, np.ndarray):
+        raise InputRejected(f"image must be a numpy array, got {type(image).__name__}")
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.ndim != 2:
+        raise InputRejected(f"image must be mono (H, W), got shape {image.shape}")
+    if image.dtype != np.uint8:
+        raise InputRejected(f"image must be uint8 (8-bit mono), got {image.dtype}")
+    if image.shape[0] < 8 or image.shape[1] < 8:
+        raise InputRejected(f"image is too small: {image.shape[1]}x{image.shape[0]}")
+    return np.ascontiguousarray(image)
+
+
+def undistort_pixels(camera: CameraModel, uv: np.ndarray) -> np.ndarray:
+    """Distorted pixels (n, 2) -> ideal pinhole pixels (n, 2) with the same K."""
+    uv = np.asarray(uv, np.float64).reshape(-1, 1, 2)
+    if not camera.is_distorted or uv.shape[0] == 0:
+        return uv.reshape(-1, 2).copy()
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
+    if camera.distortion_model == "equidistant":
+        out = cv2.fisheye.undistortPoints(uv, camera.K, camera.D, P=camera.K, criteria=crit)
+    else:
+        out = cv2.undistortPointsIter(uv, camera.K, camera.D, None, camera.K, crit)
+    return out.reshape(-1, 2)
+
+
+def _distort_pixels(camera: CameraModel, uv_ideal: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`undistort_pixels` through the numpy camera model."""
+    uv_ideal = np.asarray(uv_ideal, float).reshape(-1, 2)
+    if not camera.is_distorted:
+        return uv_ideal.copy()
+    y = (uv_ideal[:, 1] - camera.cy) / camera.fy
+    x = (uv_ideal[:, 0] - camera.cx - camera.K[0, 1] * y) / camera.fx
+    return camera.project(np.column_stack((x, y, np.ones_like(x))))
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Tuning of the detector. Defaults were tuned on rendered 640x480 frames (bench_vision.py).
+
+    adaptive_win_*: adaptive-threshold window sizes [px] (min, max, step) of ArucoDetector; one
+    15 px window: each further window costs a full contour pass and found nothing more here;
+    min_perimeter_rate: smallest marker perimeter as a fraction of the image's larger side
+    (0.08: a 13 px edge at 640 px; smaller ones are mostly noise blobs that cost decoding time);
+    min_marker_distance_rate, min_group_distance: ArucoDetector's merging of nearby candidates;
+    both 0, because with the default values a marker's black square is merged with the
+    slightly larger square of its white quiet zone (a 1-cell zone on a darker floor), the
+    larger one is kept, fails to decode and about 4 % of the markers are lost;
+    refine: edge-line refinement on (off: the raw ArucoDetector contour corners);
+    refine_iterations: re-centred refinement passes; use_aruco3: ArucoDetector's faster
+    pyramid search (misses small markers; off by default).
+    """
+
+    adaptive_win_min: int = 15
+    adaptive_win_max: int = 15
+    adaptive_win_step: int = 10
+    adaptive_thresh_constant: float = 7.0
+    min_perimeter_rate: float = 0.08
+    polygonal_approx_accuracy_rate: float = 0.05
+    min_distance_to_border: int = 2
+    error_correction_rate: float = 0.6
+    min_marker_distance_rate: float = 0.0
+    min_group_distance: float = 0.0
+    refine: bool = True
+    refine_iterations: int = 2
+    use_aruco3: bool = False
+
+    def aruco_parameters(self) -> cv2.aruco.DetectorParameters:
+        p = cv2.aruco.DetectorParameters()
+        p.adaptiveThreshWinSizeMin = int(self.adaptive_win_min)
+        p.adaptiveThreshWinSizeMax = int(self.adaptive_win_max)
+        p.adaptiveThreshWinSizeStep = int(self.adaptive_win_step)
+        p.adaptiveThreshConstant = float(self.adaptive_thresh_constant)
+        p.minMarkerPerimeterRate = float(self.min_perimeter_rate)
+        p.polygonalApproxAccuracyRate = float(self.polygonal_approx_accuracy_rate)
+        p.minDistanceToBorder = int(self.min_distance_to_border)
+        p.errorCorrectionRate = float(self.error_correction_rate)
+        p.minMarkerDistanceRate = float(self.min_marker_distance_rate)
+        p.minGroupDistance = float(self.min_group_distance)
+        p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+        p.useAruco3Detection = bool(self.use_aruco3)
+        return p
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Markers found in one image.
+
+    ids (n,) and corners (n, 4, 2) [px, OpenCV order] of the *mapped* markers (an id seen twice
+    appears twice: :attr:`duplicate_ids` lists those); unmapped_ids: decoded ids that are not in
+    the map (ignored); refined (n,) bool: whether the edge-line refinement succeeded.
+    """
+
+    ids: np.ndarray
+    corners: np.ndarray
+    refined: np.ndarray
+    unmapped_ids: tuple[int, ...] = field(default=())
+
+    @property
+    def duplicate_ids(self) -> tuple[int, ...]:
+        vals, counts = np.unique(self.ids, return_counts=True)
+        return tuple(int(v) for v in vals[counts > 1])
+
+    def __len__(self) -> int:
+        return int(self.ids.size)
+
+
+class MarkerDetector:
+    """Finds the markers of ``marker_map``'s dictionary in 8-bit mono images of ``camera``."""
+
+    def __init__(self, marker_map: MarkerMap, camera: CameraModel,
+                 config: DetectorConfig | None = None) -> None:
+        self.marker_map = marker_map
+        self.camera = camera
+        self.config = config or DetectorConfig()
+        self.dictionary = aruco_dictionary(marker_map.dictionary)
+        self.cells = int(self.dictionary.markerSize) + 2
+        self._detector = cv2.aruco.ArucoDetector(self.dictionary, self.config.aruco_parameters())
+        self._mapped = set(int(i) for i in marker_map.ids)
+
+    def detect(self, image: np.ndarray) -> Detections:
+        """Detect, decode and refine. Raises InputRejected for an unusable image."""
+        image = check_mono_image(image)
+        corners, ids, _ = self._detector.detectMarkers(image)
+        if ids is None or len(ids) == 0:
+            return Detections(np.zeros(0, int), np.zeros((0, 4, 2)), np.zeros(0, bool))
+        ids = ids.ravel().astype(int)
+        quads = np.array(corners, np.float64).reshape(-1, 4, 2)
+        mapped = np.array([i in self._mapped for i in ids], bool)
+        unmapped = tuple(int(i) for i in ids[~mapped])
+        ids, quads = ids[mapped], quads[mapped]
+        refined = np.zeros(ids.size, bool)
+        if self.config.refine and ids.size:
+            quads, refined = refine_edges(image.astype(np.float32), quads, self.cells, self.camera,
+                                          self.config.refine_iterations)
+        return Detections(ids, quads, refined, unmapped)
+
+
+# ---- edge-line refinement --------------------------------------------------------------------
+_N_ALONG = 12          # profile positions per edge
+_N_ACROSS = 11         # samples across the edge per profile
+_T_LO, _T_HI = 0.12, 0.88
+
+
+def refine_edges(image_f32: np.ndarray, quads: np.ndarray, cells: int, camera: CameraModel,
+                 iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Refine quads (n, 4, 2) by edge-line fitting (module docstring). ``cells``: code cells
+    across the black square (bits + 2). Returns (corners (n, 4, 2), ok (n,) bool); a quad whose
+    refinement fails or moves implausibly keeps its input corners with ok False."""
+    quads = np.asarray(quads, np.float64).reshape(-1, 4, 2)
+    n = quads.shape[0]
+    cur = quads.copy()
+    ok = np.ones(n, bool)
+    t = np.linspace(_T_LO, _T_HI, _N_ALONG, dtype=np.float32)
+    steps = np.linspace(-1.0, 1.0, _N_ACROSS, dtype=np.float32)
+    s_mid = 0.5 * (steps[1:] + steps[:-1])
+    for it in range(max(1, iterations)):
+        a = cur                                   # (n, 4, 2) edge k from corner k to k+1
+        b = np.roll(cur, -1, axis=1)
+        d = b - a
+        L = np.linalg.norm(d, axis=2, keepdims=True)
+        d = d / np.maximum(L, 1e-9)
+        nrm = np.stack((d[..., 1], -d[..., 0]), axis=-1)        # right-hand normal
+        centre = cur.mean(axis=1, keepdims=True)
+        outward = np.sign(((0.5 * (a + b) - centre) * nrm).sum(-1, keepdims=True))
+        nrm = nrm * np.where(outward == 0, 1.0, outward)
+        # half-window: under one code cell (data bits and floor stay out), wider at first
+        half = np.clip((0.9 if it == 0 else 0.7) * L / cells, 1.0, 5.0)           # (n, 4, 1)
+        a32, ab32 = a.astype(np.float32), (b - a).astype(np.float32)
+        base = a32[:, :, None, :] + t[None, None, :, None] * ab32[:, :, None, :]   # (n,4,M,2)
+        across = (half * nrm).astype(np.float32)[:, :, None, None, :] * steps[:, None]
+        pts = base[:, :, :, None, :] + across                                     # (n,4,M,S,2)
+        flat = pts.reshape(-1, steps.size, 2)                  # rows stay below SHRT_MAX
+        prof = cv2.remap(image_f32, np.ascontiguousarray(flat[..., 0]),
+                         np.ascontiguousarray(flat[..., 1]), cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)                          # (rows, S)
+        grad = prof[:, 1:] - prof[:, :-1]
+        w = np.maximum(grad - 0.2 * grad.max(axis=1, keepdims=True), 0.0)
+        wsum = w.sum(1)
+        s_hat = (w @ s_mid) / np.maximum(wsum, 1e-9)
+        contrast = prof[:, -2:].sum(1) - prof[:, :2].sum(1)         # 2 x (bright out - dark in)
+        s_hat = s_hat.reshape(n, 4, -1) * half
+        valid = ((wsum > 0) & (contrast > 30.0)).reshape(n, 4, -1) & (np.abs(s_hat) < 0.95 * half)
+        edge_pts = base + s_hat[..., None] * nrm[:, :, None, :]            # (n,4,M,2) float64
+        und = undistort_pixels(camera, edge_pts.reshape(-1, 2)).reshape(edge_pts.shape)
+        lines, line_ok = _fit_lines(und, valid)                           # (n,4,3), (n,4)
+        P = np.cross(np.roll(lines, 1, axis=1), lines)       # corner k: edges k-1 and k meet
+        good = np.abs(P[..., 2]) > 1e-9
+        corners_und = P[..., :2] / np.where(good, P[..., 2], 1.0)[..., None]
+        new = _distort_pixels(camera, corners_und.reshape(-1, 2)).reshape(n, 4, 2)
+        step_ok = (line_ok.all(1) & good.all(1) & np.all(np.isfinite(new), axis=(1, 2))
+                   & (np.linalg.norm(new - quads, axis=2).max(1)
+                      < np.maximum(2.5, 0.15 * L[..., 0].min(1))))
+        ok &= step_ok
+        cur = np.where(ok[:, None, None], new, quads)
+    return cur, ok
+
+
+def _fit_lines(pts: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Total-least-squares lines (a, b, c) with a x + b y + c = 0, |(a, b)| = 1, through the valid
+    points of each edge (pts (n, 4, M, 2)), refitted once without points beyond 3 sigmas of the residual."""
+    w = valid.astype(np.float64)
+    for _ in range(2):
+        ws = np.maximum(w.sum(-1, keepdims=True), 1e-9)
+        c = (pts * w[..., None]).sum(-2) / ws                             # (n,4,2)
+        q = (pts - c[..., None, :]) * np.sqrt(w)[..., None]
+        sxx = (q[..., 0] * q[..., 0]).sum(-1)
+        syy = (q[..., 1] * q[..., 1]).sum(-1)
+        sxy = (q[..., 0] * q[..., 1]).sum(-1)
+        phi = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)                      # principal direction
+        normal = np.stack((-np.sin(phi), np.cos(phi)), axis=-1)           # (n, 4, 2)
+        cst = -(normal * c).sum(-1)
+        res = (pts * normal[..., None, :]).sum(-1) + cst[..., None]       # (n,4,M)
+        ss = (w * res * res).sum(-1, keepdims=True) / np.maximum(w.sum(-1, keepdims=True), 1e-9)
+        thr = np.maximum(3.0 * np.sqrt(ss), 0.25)
+        w = w * (np.abs(res) <= thr)
+    ok = w.sum(-1) >= 4
+    return np.concatenate((normal, cst[..., None]), axis=-1), ok
