@@ -127,9 +127,13 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("update.mode", "stacked", "apply the markers of one image as one stacked update or "
               "one by one (same result; sequential is cheaper for many markers)", "",
               choices=("stacked", "sequential")),
+    ParamSpec("update.max_iterations", 5, "iterated-EKF relinearisations per image at most; they "
+              "happen only after a large correction (start-up, after an outage); 1 = plain EKF",
+              "", 1, 20),
     ParamSpec("initial.position_sigma", 0.1, "initial 1-sigma of each position axis when the "
               "pose is given rather than solved from markers", "m", 1e-6, 1e3),
-    ParamSpec("initial.velocity_sigma", 0.1, "initial 1-sigma of each velocity axis", "m/s", 1e-6, 1e3),
+    ParamSpec("initial.velocity_sigma", 1.0, "initial 1-sigma of each velocity axis (the filter starts "
+              "at rest: this must cover the speed it may really have then)", "m/s", 1e-6, 1e3),
     ParamSpec("initial.attitude_sigma", 0.035, "initial 1-sigma of each Euler angle when the pose is "
               "given rather than solved from markers", "rad", 1e-6, 3.2),
     ParamSpec("initial.accel_bias_sigma", 0.05, "initial 1-sigma of each accelerometer bias axis",
@@ -212,6 +216,7 @@ class EstimatorConfig:
     r_B_CB: np.ndarray          # seed's r_B^{C/B} [m]
     gate_probability: float
     update_mode: str
+    update_max_iterations: int
     initial_sigmas: np.ndarray = field(repr=False)  # (15,) 1-sigma per state
 
     @staticmethod
@@ -241,6 +246,7 @@ class EstimatorConfig:
             imu_max_gyro=p["imu.max_gyro"],
             D_CB=R_BC.T.copy(), r_B_CB=np.asarray(p["camera.position_in_body"], dtype=float),
             gate_probability=p["gate.probability"], update_mode=p["update.mode"],
+            update_max_iterations=p["update.max_iterations"],
             initial_sigmas=sig,
         )
 

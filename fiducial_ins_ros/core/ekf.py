@@ -11,6 +11,9 @@ Update (all markers of one image, linearised once at the prior):
     (4) NIS = nu^T S^-1 nu <= chi2_3(p)                 gate per marker
     (5) K = P H^T S^-1                                   gain
     (6) x = x + K nu,  P = (I - K H) P (I - K H)^T + K R K^T   (Joseph form, then symmetrised)
+    (7) after a large correction, relinearise at the new estimate and repeat (5)-(6) from the
+        prior: the iterated EKF (Bar-Shalom et al. 10.5.2). ``update.max_iterations = 1`` gives
+        the plain EKF.
 
 Rejected inputs never touch the state; each rejection is counted by reason.
 """
@@ -93,7 +96,11 @@ _ATT_IDX = np.array([r * N_STATE + c for r in range(6, 9) for c in range(6, 9)])
 
 
 class Ekf:
-    """The seed's EKF. Not thread-safe: one owner feeds it in stamp order."""
+    """The seed's EKF. Not thread-safe: one owner feeds it in stamp order.
+
+    ``x`` (15,) and ``P`` (15, 15) are replaced by new arrays at every step and never edited in
+    place, so that snapshots and published estimates can share them without copies.
+    """
 
     def __init__(self, config: EstimatorConfig | None = None):
         self.config = config or EstimatorConfig.default()
@@ -107,6 +114,7 @@ class Ekf:
         self._D_BI = c.D_BI
         self._imu_is_body = bool(np.allclose(c.D_BI, np.eye(3)))
         self._gate = float(chi2.ppf(c.gate_probability, 3))
+        self._max_iterations = c.update_max_iterations
         self._D_CB = c.D_CB
         self._r_B_CB = c.r_B_CB
         Qc = np.zeros((N_STATE, N_STATE))
@@ -156,13 +164,15 @@ class Ekf:
         self.P = self.config.initial_covariance()
 
     def snapshot(self) -> EkfSnapshot:
+        """The current state, without copying: the filter replaces ``x`` and ``P`` at every step
+        and never edits them in place, so a snapshot stays valid (and costs nothing)."""
         assert self.t is not None, "snapshot of an uninitialised filter"
-        return EkfSnapshot(self.t, self.x.copy(), self.P.copy(), self._u_last)
+        return EkfSnapshot(self.t, self.x, self.P, self._u_last)
 
     def restore(self, snap: EkfSnapshot) -> None:
         self.t = snap.t
-        self.x = snap.x.copy()
-        self.P = snap.P.copy()
+        self.x = snap.x
+        self.P = snap.P
         self._u_last = snap.u_last
 
     # ---- predict --------------------------------------------------------------------------
@@ -338,14 +348,35 @@ class Ekf:
         if not all(keep):
             sel = np.flatnonzero(keep)
             rows = (sel[:, None] * 3 + np.arange(3)).ravel()
-            H, HP, nu, Rm = H[rows], HP[rows], nu[sel], Rm[sel]
+            H, HP, nu, Rm, Y, r_G = H[rows], HP[rows], nu[sel], Rm[sel], Y[sel], r_G[sel]
             S = S[np.ix_(rows, rows)]
             Rb = Rb[np.ix_(rows, rows)]
+        sequential = self.config.update_mode == "sequential"
         try:
-            if self.config.update_mode == "sequential":
-                x_new, P_new = _sequential_update(x, P, H, nu, Rm)
-            else:
-                x_new, P_new = _stacked_update(x, P, H, HP, S, nu, Rb)
+            x_new, P_new = _linearized_update(x, P, H, HP, S, nu, Rm, Rb, sequential)
+            # Iterated EKF (Gauss-Newton on the MAP cost): relinearise at the new estimate while
+            # the second-order terms of (9) the correction implies exceed a tenth of the smallest
+            # measurement sigma. After convergence this never triggers, so the cost stays one
+            # linearisation; after a large correction (initialisation, outage) it matters.
+            iterations = 1
+            if self._max_iterations > 1:
+                d_max = float(np.sqrt((Y * Y).sum(axis=1).max()))
+                tol = 0.1 * math.sqrt(float(Rm[:, [0, 1, 2], [0, 1, 2]].min()))
+                x_lin = x
+                while iterations < self._max_iterations and \
+                        _second_order_error(x_new - x_lin, d_max) > tol:
+                    x_lin = x_new
+                    M = _marker_geometry(x_lin, self._D_CB)
+                    H = H_markers(x_lin, r_G, self._D_CB, M)
+                    nu = (Y - h_markers(x_lin, r_G, self._D_CB, self._r_B_CB, M)
+                          - (H @ (x - x_lin)).reshape(-1, 3))     # innovation about the prior
+                    HP = H @ P
+                    S = HP @ H.T
+                    S += Rb
+                    x_new, P_new = _linearized_update(x, P, H, HP, S, nu, Rm, Rb, sequential)
+                    iterations += 1
+                if iterations > 1:
+                    self.counters["update_iterated"] += 1
         except np.linalg.LinAlgError:
             x_new = np.full(N_STATE, np.nan)
             P_new = P
@@ -428,6 +459,20 @@ def _gain(S: np.ndarray, HP: np.ndarray) -> np.ndarray:
     if info != 0:
         raise np.linalg.LinAlgError(f"innovation covariance not positive definite (info {info})")
     return KT.T
+
+
+def _second_order_error(dx: np.ndarray, d_max: float) -> float:
+    """Bound on the neglected second-order terms of (9) for a state change dx: attitude times
+    (position + range times attitude) [m]."""
+    da = max(abs(dx[6]), abs(dx[7]), abs(dx[8]))
+    dr = max(abs(dx[0]), abs(dx[1]), abs(dx[2]))
+    return float(da * (dr + d_max * da))
+
+
+def _linearized_update(x, P, H, HP, S, nu, Rm, Rb, sequential: bool):
+    if sequential:
+        return _sequential_update(x, P, H, nu, Rm)
+    return _stacked_update(x, P, H, HP, S, nu, Rb)
 
 
 def _stacked_update(x, P, H, HP, S, nu, R):

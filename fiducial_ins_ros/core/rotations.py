@@ -22,7 +22,8 @@ import numpy as np
 __all__ = [
     "D1", "D2", "D3", "euler_to_D", "euler_partials", "A_matrix", "A_partials",
     "D_to_euler", "skew", "rotvec_to_frame_rotation", "quat_from_matrix", "matrix_from_quat",
-    "wrap_angle", "euler_to_quat_xyzw", "quat_xyzw_to_euler",
+    "wrap_angle", "euler_to_quat_xyzw", "quat_xyzw_to_euler", "rotvec_G_from_euler_jacobian",
+    "euler_from_rotvec_G_jacobian",
 ]
 
 
@@ -212,3 +213,19 @@ def euler_to_quat_xyzw(alpha) -> np.ndarray:
 def quat_xyzw_to_euler(q_xyzw) -> np.ndarray:
     """Inverse of :func:`euler_to_quat_xyzw`."""
     return D_to_euler(matrix_from_quat(q_xyzw).T)
+
+
+def rotvec_G_from_euler_jacobian(alpha) -> np.ndarray:
+    """``d(theta_G)/d(alpha)`` (3, 3): small Euler-angle changes as a rotation vector in G.
+
+    geometry_msgs covariances of an orientation are those of a small rotation about the parent
+    (G) frame's fixed axes: ``R_GB' = exp([d theta_G x]) R_GB``. From seed (1), a body-frame
+    rotation ``d theta_B`` changes alpha by ``A(alpha) d theta_B``, and ``d theta_G = D^T d theta_B``;
+    so ``d theta_G = D(alpha)^T A(alpha)^-1 d alpha``. Singular where A is (theta = +-90 deg).
+    """
+    return euler_to_D(alpha).T @ np.linalg.inv(A_matrix(alpha))
+
+
+def euler_from_rotvec_G_jacobian(alpha) -> np.ndarray:
+    """``d(alpha)/d(theta_G) = A(alpha) D(alpha)`` (3, 3), the inverse of the above."""
+    return A_matrix(alpha) @ euler_to_D(alpha)

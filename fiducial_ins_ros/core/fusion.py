@@ -1,0 +1,276 @@
+"""IMU samples and marker frames in, states out: ordering, delayed frames, initialisation, resets.
+
+This is the one object the ROS node, the offline ``fiducial_ins run`` and the tests all feed, so
+they cannot disagree. Times are the sensors' own stamps [s].
+
+Delayed frames. Images are detected while IMU samples keep arriving, so a marker frame usually
+arrives after IMU samples newer than its stamp. The estimator keeps a short history (``history_s``)
+of raw IMU samples and of the filter state after each step. A frame stamped ``t_f`` is applied at
+``t_f`` exactly: restore the last state at or before ``t_f``, predict to ``t_f`` with the IMU
+reading interpolated there, update, then replay the newer IMU samples. A frame newer than the last
+IMU sample waits until the IMU passes its stamp. Frames older than the history are rejected
+(counted as ``frame_older_than_history``).
+
+Time jumps. An IMU stamp more than ``max_backward_jump_s`` before the last one (a bag restarted)
+or after more than ``max_imu_gap_s`` of silence resets the estimator (logged in ``events``);
+smaller backward steps and duplicates are rejected and counted, and short gaps are bridged by
+the filter (``imu.max_dt``).
+"""
+from __future__ import annotations
+
+import bisect
+import math
+from collections import Counter, deque
+from dataclasses import dataclass
+from typing import Callable, Deque
+
+import numpy as np
+
+from .config import EstimatorConfig
+from .ekf import Ekf, EkfSnapshot, FrameUpdate
+from .initialization import PoseFix, initial_state, pose_from_markers
+from .measurements import ImuSample, MarkerFrame
+from .state import BIAS_ACC, BIAS_GYR, N_STATE
+
+
+@dataclass(frozen=True, slots=True)
+class StateEstimate:
+    """The filter's estimate at time t: x (15,) and P (15, 15). The arrays are read-only."""
+
+    t: float
+    x: np.ndarray
+    P: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class Event:
+    """Something a user should be told about (a reset, an initialisation), at stamp t."""
+
+    t: float
+    kind: str
+    message: str
+
+
+def interpolate_imu(a: ImuSample, b: ImuSample, t: float) -> ImuSample:
+    """The reading at ``a.t <= t <= b.t`` under the filter's first-order hold."""
+    w = (t - a.t) / (b.t - a.t)
+    return ImuSample(t, a.accel + w * (np.asarray(b.accel) - a.accel),
+                     a.gyro + w * (np.asarray(b.gyro) - a.gyro))
+
+
+class FusionEstimator:
+    """Feeds an :class:`~.ekf.Ekf` in stamp order; see the module docstring."""
+
+    def __init__(self, config: EstimatorConfig | None = None, *, history_s: float = 1.0,
+                 init_min_markers: int = 3, max_backward_jump_s: float = 1.0,
+                 max_imu_gap_s: float = 1.0):
+        self.config = config or EstimatorConfig.default()
+        self.ekf = Ekf(self.config)
+        self.history_s = float(history_s)
+        self.init_min_markers = int(init_min_markers)
+        self.max_backward_jump_s = float(max_backward_jump_s)
+        self.max_imu_gap_s = float(max_imu_gap_s)
+        self.counters: Counter[str] = Counter()
+        self.events: Deque[Event] = deque(maxlen=200)
+        self._imu: list[ImuSample] = []          # raw samples, stamp order, within the history
+        self._imu_t: list[float] = []
+        self._snaps: list[EkfSnapshot] = []      # filter state after each step, stamp order
+        self._snap_t: list[float] = []
+        self._pending: list[MarkerFrame] = []    # frames newer than the last IMU sample
+        self.last_frame_update: FrameUpdate | None = None
+        self.last_marker_update_t: float | None = None
+        self.last_pose_fix: PoseFix | None = None
+        self.replayed_steps = 0                  # IMU steps re-run after delayed frames
+        #: called with every applied FrameUpdate (diagnostics and tests read NIS from it)
+        self.on_frame_update: Callable[[FrameUpdate], None] | None = None
+
+    # ---- state ----------------------------------------------------------------------------
+    @property
+    def initialized(self) -> bool:
+        return self.ekf.initialized
+
+    @property
+    def t(self) -> float | None:
+        """Stamp of the latest IMU sample received (None before the first)."""
+        return self._imu_t[-1] if self._imu_t else None
+
+    def estimate(self) -> StateEstimate | None:
+        if not self.ekf.initialized:
+            return None
+        return StateEstimate(self.ekf.t, _frozen(self.ekf.x), _frozen(self.ekf.P))
+
+    def all_counters(self) -> Counter[str]:
+        """Fusion-level and filter-level rejection/event counts by reason."""
+        out = Counter(self.counters)
+        out.update(self.ekf.counters)
+        return out
+
+    def _event(self, t: float, kind: str, message: str) -> None:
+        self.events.append(Event(t, kind, message))
+
+    def reset(self, reason: str = "reset requested", t: float | None = None) -> None:
+        """Forget everything but the counters; the next good marker frame re-initialises."""
+        self.ekf.reset()
+        self._imu.clear()
+        self._imu_t.clear()
+        self._snaps.clear()
+        self._snap_t.clear()
+        self._pending.clear()
+        self.last_frame_update = None
+        self.last_marker_update_t = None
+        self.counters["resets"] += 1
+        self._event(math.nan if t is None else t, "reset", reason)
+
+    # ---- IMU ------------------------------------------------------------------------------
+    def add_imu(self, sample: ImuSample) -> StateEstimate | None:
+        """Feed one IMU sample; returns the estimate at its stamp (None until initialised or when
+        the sample is rejected)."""
+        reason = self.ekf.check_imu(sample)
+        if reason is not None:
+            self.counters[reason] += 1
+            return None
+        last = self.t
+        if last is not None:
+            dt = sample.t - last
+            if dt < -self.max_backward_jump_s:
+                self.reset(f"time jumped back by {-dt:.3f} s (bag restarted?): estimator reset",
+                           sample.t)
+            elif dt <= 0.0:
+                self.counters["imu_duplicate_stamp" if dt == 0.0 else "imu_out_of_order"] += 1
+                return None
+            elif dt > self.max_imu_gap_s:
+                self.reset(f"no IMU data for {dt:.3f} s: estimator reset", sample.t)
+        self._imu.append(sample)
+        self._imu_t.append(sample.t)
+        self._trim(sample.t)
+        if not self.ekf.initialized:
+            return None
+        res = self.ekf.predict(sample)
+        if not res.accepted:        # cannot happen after the checks above; keep history consistent
+            self._imu.pop()
+            self._imu_t.pop()
+            return None
+        self._push_snapshot()
+        while self._pending and self._pending[0].t <= sample.t:
+            self._apply_frame(self._pending.pop(0))
+        return self.estimate()
+
+    def _push_snapshot(self) -> None:
+        snap = self.ekf.snapshot()
+        self._snaps.append(snap)
+        self._snap_t.append(snap.t)
+
+    def _trim(self, t_now: float) -> None:
+        horizon = t_now - self.history_s
+        # keep one sample at or before the horizon so that frames at the horizon interpolate
+        k = bisect.bisect_right(self._imu_t, horizon) - 1
+        if k > 64:
+            del self._imu[:k], self._imu_t[:k]
+        j = bisect.bisect_right(self._snap_t, horizon) - 1
+        if j > 64:
+            del self._snaps[:j], self._snap_t[:j]
+
+    # ---- marker frames --------------------------------------------------------------------
+    def add_markers(self, frame: MarkerFrame) -> FrameUpdate | None:
+        """Feed one image's markers. Returns the update result when applied now, None when the
+        frame waits for the IMU, initialised the filter, or was rejected (see counters)."""
+        if not math.isfinite(frame.t):
+            self.counters["frame_non_finite_stamp"] += 1
+            return None
+        if not self.ekf.initialized:
+            self._try_initialize(frame)
+            return None
+        if frame.t > self.ekf.t:
+            bisect.insort(self._pending, frame, key=lambda f: f.t)
+            return None
+        return self._apply_frame(frame)
+
+    def _apply_frame(self, frame: MarkerFrame) -> FrameUpdate | None:
+        k = bisect.bisect_right(self._snap_t, frame.t) - 1
+        if k < 0:
+            self.counters["frame_older_than_history"] += 1
+            return None
+        latest = self._snaps[-1]
+        self.ekf.restore(self._snaps[k])
+        if frame.t > self._snap_t[k]:
+            i = bisect.bisect_right(self._imu_t, frame.t)      # first raw sample after frame.t
+            self.ekf.predict(interpolate_imu(self._imu[i - 1], self._imu[i], frame.t))
+        fu = self.ekf.update(frame)
+        if fu.n_accepted == 0:      # nothing changed: leave the timeline as it was
+            self.ekf.restore(latest)
+        else:
+            del self._snaps[k + 1:], self._snap_t[k + 1:]
+            self._push_snapshot()
+            self._replay_after(frame.t)
+        self.last_frame_update = fu
+        if self.on_frame_update is not None:
+            self.on_frame_update(fu)
+        if fu.n_accepted:
+            self.last_marker_update_t = frame.t
+        return fu
+
+    def _replay_after(self, t: float) -> None:
+        for j in range(bisect.bisect_right(self._imu_t, t), len(self._imu)):
+            self.ekf.predict(self._imu[j])
+            self._push_snapshot()
+            self.replayed_steps += 1
+
+    def _try_initialize(self, frame: MarkerFrame) -> None:
+        fix = pose_from_markers(frame, self.config, self.init_min_markers)
+        if fix is None:
+            self.counters["init_waiting_for_markers"] += 1
+            return
+        x0, P0 = initial_state(fix, self.config)
+        self.start(frame.t, x0, P0)
+        self.last_pose_fix = fix
+        self.last_marker_update_t = frame.t
+        self._event(frame.t, "initialized",
+                    f"initialised from {fix.n_markers} markers (rms residual "
+                    f"{1000 * fix.rms_residual:.1f} mm, position sigma "
+                    f"{1000 * math.sqrt(max(fix.cov[0, 0], fix.cov[1, 1], fix.cov[2, 2])):.1f} mm)")
+
+    def set_pose(self, t: float, r_G_BG: np.ndarray, alpha: np.ndarray, cov_pose: np.ndarray) -> None:
+        """(Re)start at a given pose: ``cov_pose`` (6, 6) is the covariance of [r_G, alpha].
+        Velocity restarts at 0; bias estimates are kept if the filter was running."""
+        x0 = np.zeros(N_STATE)
+        P0 = self.config.initial_covariance()
+        if self.ekf.initialized:
+            x0[BIAS_ACC], x0[BIAS_GYR] = self.ekf.x[BIAS_ACC], self.ekf.x[BIAS_GYR]
+            b = np.r_[9:15]
+            P0[np.ix_(b, b)] = self.ekf.P[np.ix_(b, b)]
+        x0[0:3], x0[6:9] = r_G_BG, alpha
+        pose = np.r_[0:3, 6:9]
+        P0[np.ix_(pose, pose)] = np.asarray(cov_pose, float)
+        self.start(t, x0, P0)
+        self._event(t, "set_pose", "pose set externally")
+
+    def start(self, t: float, x0: np.ndarray, P0: np.ndarray) -> None:
+        """Start the filter at stamp ``t`` from ``x0`` (15,), ``P0`` (15, 15); buffered IMU samples
+        after ``t`` are replayed."""
+        i = bisect.bisect_right(self._imu_t, t)
+        held = None
+        if 0 < i < len(self._imu):
+            held = interpolate_imu(self._imu[i - 1], self._imu[i], t)
+        elif i > 0 and self._imu_t[i - 1] == t:
+            held = self._imu[i - 1]
+        self.ekf.initialize(t, x0, P0, held)
+        self._snaps.clear()
+        self._snap_t.clear()
+        self._push_snapshot()
+        self._pending = [f for f in self._pending if f.t > t]
+        self._replay_after(t)
+
+    # ---- reporting ------------------------------------------------------------------------
+    def time_since_marker_update(self, now: float | None = None) -> float:
+        """Seconds from the last accepted marker update to ``now`` (default: the latest IMU)."""
+        now = self.t if now is None else now
+        if self.last_marker_update_t is None or now is None:
+            return math.inf
+        return max(0.0, now - self.last_marker_update_t)
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    """A read-only view: estimates share the filter's arrays, which it replaces, never edits."""
+    v = a.view()
+    v.flags.writeable = False
+    return v

@@ -1,0 +1,105 @@
+"""Position and attitude from one image's marker observations, with an honest covariance.
+
+1. Kabsch/Horn: the rotation and translation that best map the mapped marker positions
+   r_G^{i/G} onto the measured r_C^{i/C} (needs >= 3 markers not on one line).
+2. Gauss-Newton on seed (9) over the pose (r_G^{B/G}, alpha), weighted by each marker's R:
+   a few iterations from the Kabsch solution give the maximum-likelihood pose.
+3. Covariance: the inverse of the Fisher information ``sum_i H_i^T R_i^-1 H_i`` (pose block
+   of seed (9)'s Jacobian), so that few, distant or nearly collinear markers give a large,
+   correctly shaped uncertainty.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import EstimatorConfig
+from .measurements import MarkerFrame
+from .model import H_markers, h_markers
+from .rotations import D_to_euler, euler_to_D
+from .state import ATT, N_STATE, POS
+
+
+@dataclass(frozen=True)
+class PoseFix:
+    """A pose solved from markers: r_G^{B/G} (3,), alpha (3,), covariance of [r, alpha] (6, 6),
+    the number of markers used and the RMS residual [m]."""
+
+    t: float
+    r_G_BG: np.ndarray
+    alpha: np.ndarray
+    cov: np.ndarray
+    n_markers: int
+    rms_residual: float
+
+
+def kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation R (3, 3) and translation t (3,) minimising ``sum |R p_i + t - q_i|^2``."""
+    p0, q0 = P.mean(axis=0), Q.mean(axis=0)
+    Hm = (P - p0).T @ (Q - q0)
+    U, _, Vt = np.linalg.svd(Hm)
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    return R, q0 - R @ p0
+
+
+def pose_from_markers(frame: MarkerFrame, config: EstimatorConfig, min_markers: int = 3,
+                      max_condition: float = 1e8, iterations: int = 5) -> PoseFix | None:
+    """The body pose at ``frame.t`` from its markers, or None if they do not determine it
+    (fewer than ``min_markers``, or collinear: information matrix condition > max_condition)."""
+    obs = [o for o in frame.observations
+           if np.all(np.isfinite(o.r_C_iC)) and np.all(np.isfinite(o.r_G_iG))]
+    if len(obs) < max(3, min_markers):
+        return None
+    r_G = np.array([o.r_G_iG for o in obs])
+    y = np.array([o.r_C_iC for o in obs])
+    spread = np.linalg.svd(r_G - r_G.mean(axis=0), compute_uv=False)
+    if spread[1] < 1e-3:            # all on one line: attitude about it undetermined
+        return None
+    # (1) r_C = D_CG (r_G_i - r_G_CG) = D_CG r_G_i + t  ->  Kabsch
+    D_CG, t = kabsch(r_G, y)
+    D_BG = config.D_CB.T @ D_CG
+    r_G_CG = -D_CG.T @ t
+    r_G_BG = r_G_CG - D_BG.T @ config.r_B_CB
+    x = np.zeros(N_STATE)
+    x[POS] = r_G_BG
+    x[ATT] = D_to_euler(D_BG)
+    W = np.zeros((3 * len(obs), 3 * len(obs)))
+    for i, o in enumerate(obs):
+        W[3 * i:3 * i + 3, 3 * i:3 * i + 3] = np.linalg.inv(o.R_C)
+    pose = np.r_[0:3, 6:9]
+    # (2) Gauss-Newton on the pose
+    for _ in range(iterations):
+        H = H_markers(x, r_G, config.D_CB)[:, pose]
+        res = (y - h_markers(x, r_G, config.D_CB, config.r_B_CB)).ravel()
+        info = H.T @ W @ H
+        try:
+            step = np.linalg.solve(info, H.T @ W @ res)
+        except np.linalg.LinAlgError:
+            return None
+        x[pose] += step
+        if np.linalg.norm(step) < 1e-10:
+            break
+    H = H_markers(x, r_G, config.D_CB)[:, pose]
+    info = H.T @ W @ H
+    if not np.all(np.isfinite(info)) or np.linalg.cond(info) > max_condition:
+        return None
+    res = y - h_markers(x, r_G, config.D_CB, config.r_B_CB)
+    cov = np.linalg.inv(info)
+    cov = 0.5 * (cov + cov.T)                                     # (3)
+    x[ATT] = D_to_euler(euler_to_D(x[ATT]))                    # wrap into the principal range
+    return PoseFix(frame.t, x[POS].copy(), x[ATT].copy(), cov, len(obs),
+                   float(np.sqrt(np.mean(np.sum(res ** 2, axis=1)))))
+
+
+def initial_state(fix: PoseFix, config: EstimatorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """x0 (15,) and P0 (15, 15) from a pose fix: velocity 0 and biases 0 with their configured
+    sigmas, the pose block from the fix."""
+    x0 = np.zeros(N_STATE)
+    x0[POS] = fix.r_G_BG
+    x0[ATT] = fix.alpha
+    P0 = config.initial_covariance()
+    pose = np.r_[0:3, 6:9]
+    P0[np.ix_(pose, pose)] = fix.cov
+    return x0, P0

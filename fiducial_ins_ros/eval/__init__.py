@@ -1,0 +1,1 @@
+"""Evaluation: consistency statistics (NEES, NIS), trajectory errors, Monte-Carlo studies."""

@@ -1,0 +1,148 @@
+"""A complete signal-level scenario: trajectory, IMU stream and marker frames, in stamp order.
+
+``simulate(ScenarioConfig(...))`` returns a :class:`SignalRun` whose :meth:`events` yields
+``ImuSample`` and ``MarkerFrame`` objects in time order: exactly what the estimator receives from
+live topics or a bag. :func:`run_filter` feeds them to a :class:`FusionEstimator` and records
+the estimates against the truth (the Monte-Carlo tests and the accuracy benchmark use it).
+"""
+from __future__ import annotations
+
+import heapq
+import math
+from dataclasses import dataclass, field
+from typing import Iterator
+
+import numpy as np
+
+from ..core.config import EstimatorConfig
+from ..core.fusion import FusionEstimator
+from ..core.measurements import ImuSample, MarkerFrame
+from ..core.state import ATT, N_STATE
+from ..vision.camera import CameraModel
+from ..vision.markers import MarkerMap
+from .fiducials import MarkerNoiseModel, MarkerSimulator
+from .imu import ImuNoiseModel, ImuStream, simulate_imu
+from .trajectory import Trajectory, make_trajectory
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """What to simulate. Mountings come from ``estimator`` so that sim and filter agree."""
+
+    trajectory: str = "figure8"
+    duration: float = 60.0
+    imu_rate: float = 200.0
+    camera_rate: float = 30.0
+    seed: int = 0
+    imu_noise: ImuNoiseModel = field(default_factory=ImuNoiseModel)
+    marker_noise: MarkerNoiseModel = field(default_factory=MarkerNoiseModel)
+    marker_map: MarkerMap | None = None        # default: MarkerMap.grid()
+    camera: CameraModel | None = None          # default: 640x480, 90 deg horizontal FOV
+    estimator: EstimatorConfig | None = None   # default: EstimatorConfig.default()
+    camera_outages: tuple[tuple[float, float], ...] = ()   # [start, end) with no markers
+
+
+@dataclass(frozen=True)
+class SignalRun:
+    """The simulated record: ``imu`` stream, marker ``frames`` and the trajectory (truth)."""
+
+    config: ScenarioConfig
+    trajectory: Trajectory
+    imu: ImuStream
+    frames: tuple[MarkerFrame, ...]
+
+    def events(self) -> Iterator[ImuSample | MarkerFrame]:
+        """IMU samples and marker frames merged by stamp (a frame after an IMU sample of the
+        same stamp)."""
+        imu = ((s.t, 0, k, s) for k, s in enumerate(self.imu.samples()))
+        cam = ((f.t, 1, k, f) for k, f in enumerate(self.frames))
+        for _, _, _, item in heapq.merge(imu, cam):
+            yield item
+
+    def true_state(self, k: int) -> np.ndarray:
+        return self.imu.true_state(k)
+
+
+def default_setup(cfg: ScenarioConfig) -> tuple[MarkerMap, CameraModel, EstimatorConfig]:
+    return (cfg.marker_map or MarkerMap.grid(), cfg.camera or CameraModel.from_fov(),
+            cfg.estimator or EstimatorConfig.default())
+
+
+def simulate(cfg: ScenarioConfig) -> SignalRun:
+    """Generate the scenario; deterministic for ``cfg.seed``."""
+    traj = make_trajectory(cfg.trajectory)
+    marker_map, camera, est = default_setup(cfg)
+    imu = simulate_imu(traj, cfg.duration, cfg.imu_rate, cfg.imu_noise, seed=cfg.seed,
+                       D_BI=est.D_BI)
+    sim = MarkerSimulator(marker_map, camera, est.D_CB, est.r_B_CB, cfg.marker_noise,
+                          seed=cfg.seed + 1_000_003)
+    n = int(math.floor(cfg.duration * cfg.camera_rate)) + 1
+    t_cam = [j / cfg.camera_rate for j in range(n)]
+    t_cam = [t for t in t_cam if not any(a <= t < b for a, b in cfg.camera_outages)]
+    frames = [sim.measure(s.t, s.r_G, s.alpha) for s in traj.sample_many(np.array(t_cam))]
+    return SignalRun(cfg, traj, imu, tuple(frames))
+
+
+def state_error(x_hat: np.ndarray, x_true: np.ndarray) -> np.ndarray:
+    """``x_hat - x_true`` (15,) with the Euler-angle differences wrapped to [-pi, pi)."""
+    e = np.asarray(x_hat, float) - x_true
+    e[ATT] = (e[ATT] + np.pi) % (2 * np.pi) - np.pi
+    return e
+
+
+@dataclass
+class FilterRecord:
+    """Estimates at every IMU sample after initialisation, with the truth there."""
+
+    t: np.ndarray
+    x: np.ndarray          # (n, 15)
+    P: np.ndarray          # (n, 15, 15)
+    x_true: np.ndarray     # (n, 15)
+    nis: list[tuple[float, float, int]]   # (t, summed NIS, dof) per applied frame
+    estimator: FusionEstimator
+
+    @property
+    def error(self) -> np.ndarray:
+        e = self.x - self.x_true
+        e[:, ATT] = (e[:, ATT] + np.pi) % (2 * np.pi) - np.pi
+        return e
+
+    def nees(self) -> np.ndarray:
+        e = self.error
+        return np.einsum("ni,ni->n", e, np.linalg.solve(self.P, e[:, :, None])[:, :, 0])
+
+
+def run_filter(run: SignalRun, estimator: FusionEstimator | None = None,
+               x0: np.ndarray | None = None, P0: np.ndarray | None = None) -> FilterRecord:
+    """Feed the run to ``estimator`` (default: a new one with the scenario's config).
+
+    With ``x0``/``P0`` the filter starts at the first IMU sample from that state (Monte-Carlo
+    runs draw ``x0`` from ``N(x_true, P0)``); otherwise it initialises itself from markers.
+    """
+    _, _, est_cfg = default_setup(run.config)
+    est = estimator or FusionEstimator(est_cfg)
+    if x0 is not None:
+        first = run.imu.sample(0)
+        est.add_imu(first)
+        est.start(first.t, x0, P0 if P0 is not None else est_cfg.initial_covariance())
+    index = {float(t): k for k, t in enumerate(run.imu.t)}
+    ts, xs, Ps, truth = [], [], [], []
+    nis: list[tuple[float, float, int]] = []
+    est.on_frame_update = lambda fu: nis.append((fu.t, fu.nis_accepted, 3 * fu.n_accepted)) \
+        if fu.n_accepted else None
+    for item in run.events():
+        if isinstance(item, ImuSample):
+            if x0 is not None and item.t == run.imu.t[0]:
+                continue
+            out = est.add_imu(item)
+            if out is not None:
+                ts.append(out.t)
+                xs.append(out.x)
+                Ps.append(out.P)
+                truth.append(run.true_state(index[item.t]))
+        else:
+            est.add_markers(item)
+    if not ts:
+        empty = np.zeros((0, N_STATE))
+        return FilterRecord(np.zeros(0), empty, np.zeros((0, N_STATE, N_STATE)), empty, nis, est)
+    return FilterRecord(np.array(ts), np.array(xs), np.array(Ps), np.array(truth), nis, est)
