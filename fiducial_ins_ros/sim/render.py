@@ -38,7 +38,8 @@ from ..vision.camera import CameraModel
 from ..vision.detector import aruco_dictionary
 from ..vision.markers import MarkerMap
 
-__all__ = ["FloorRenderer", "Motion", "camera_pose_from_body", "true_corners_px"]
+__all__ = ["FloorRenderer", "Motion", "camera_pose_from_body", "true_corners_px",
+           "random_downward_poses", "markers_fully_in_view"]
 
 D_CB_DOWN = np.diag([1.0, -1.0, -1.0])
 """Default mounting: camera x = body x, y = -body y, z = -body z (looking down), MODEL.md (9)."""
@@ -289,7 +290,7 @@ def _undistort_normalized(cam: CameraModel, u: np.ndarray, v: np.ndarray
     if cam.distortion_model == "equidistant":
         und = cv2.fisheye.undistortPoints(pts, cam.K, cam.D, criteria=crit)
     else:
-        und = cv2.undistortPointsIter(pts, cam.K, cam.D, None, None, crit)
+        und = cv2.undistortPoints(pts, cam.K, cam.D, criteria=crit)
     x, y = und[:, 0, 0].copy(), und[:, 0, 1].copy()
     # target in normalised distorted coordinates
     yd_t = (v - cam.cy) / cam.fy
@@ -312,3 +313,32 @@ def _undistort_normalized(cam: CameraModel, u: np.ndarray, v: np.ndarray
     x[bad] = np.nan
     y[bad] = np.nan
     return x, y
+
+
+def random_downward_poses(n: int, seed: int = 0, height: tuple[float, float] = (0.5, 4.0),
+                          xy_half_range: float = 2.0, tilt_sigma_rad: float = 0.25
+                          ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``n`` random camera poses ``(D_CG, r_G_CG)`` looking roughly down (D_CB = diag(1,-1,-1)
+    composed with a random rotation of about ``tilt_sigma_rad`` per axis), for tests and bench."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        h = rng.uniform(*height)
+        D_CG = _rotation_exp(rng.normal(0.0, tilt_sigma_rad, 3)) @ D_CB_DOWN
+        r = np.array([rng.uniform(-xy_half_range, xy_half_range),
+                      rng.uniform(-xy_half_range, xy_half_range), h])
+        out.append((D_CG, r))
+    return out
+
+
+def markers_fully_in_view(marker_map: MarkerMap, camera: CameraModel, D_CG: np.ndarray,
+                          r_G_CG: np.ndarray, min_edge_px: float = 20.0, margin_px: float = 3.0
+                          ) -> dict[int, np.ndarray]:
+    """Ground truth of the markers a detector must find: id -> true corners (4, 2) [px] for the
+    markers whose four corners are at least ``margin_px`` inside the image and whose shortest
+    edge is at least ``min_edge_px``."""
+    ids, uv, r_C = true_corners_px(marker_map, camera, D_CG, r_G_CG)
+    edge = np.linalg.norm(uv - np.roll(uv, 1, axis=1), axis=2).min(axis=1)
+    inside = camera.in_image(uv.reshape(-1, 2), margin=margin_px).reshape(-1, 4).all(axis=1)
+    full = np.all(np.isfinite(uv), axis=(1, 2)) & inside & (edge >= min_edge_px) & (r_C[:, 2] > 0)
+    return {int(i): uv[j] for j, i in enumerate(ids) if full[j]}

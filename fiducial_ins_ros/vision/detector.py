@@ -67,7 +67,7 @@ def undistort_pixels(camera: CameraModel, uv: np.ndarray) -> np.ndarray:
     if camera.distortion_model == "equidistant":
         out = cv2.fisheye.undistortPoints(uv, camera.K, camera.D, P=camera.K, criteria=crit)
     else:
-        out = cv2.undistortPointsIter(uv, camera.K, camera.D, None, camera.K, crit)
+        out = cv2.undistortPoints(uv, camera.K, camera.D, P=camera.K, criteria=crit)
     return out.reshape(-1, 2)
 
 
@@ -211,8 +211,11 @@ def refine_edges(image_f32: np.ndarray, quads: np.ndarray, cells: int, camera: C
         centre = cur.mean(axis=1, keepdims=True)
         outward = np.sign(((0.5 * (a + b) - centre) * nrm).sum(-1, keepdims=True))
         nrm = nrm * np.where(outward == 0, 1.0, outward)
-        # half-window: under one code cell (data bits and floor stay out), wider at first
-        half = np.clip((0.9 if it == 0 else 0.7) * L / cells, 1.0, 5.0)           # (n, 4, 1)
+        # half-window: under one code cell across this edge (data bits and floor stay out),
+        # wider at first; the cell across is the quad's width normal to the edge over cells
+        mid = 0.5 * (a + b)
+        width = np.abs(((np.roll(mid, -2, axis=1) - mid) * nrm).sum(-1, keepdims=True))
+        half = np.clip((0.9 if it == 0 else 0.7) * width / cells, 1.0, 5.0)       # (n, 4, 1)
         a32, ab32 = a.astype(np.float32), (b - a).astype(np.float32)
         base = a32[:, :, None, :] + t[None, None, :, None] * ab32[:, :, None, :]   # (n,4,M,2)
         across = (half * nrm).astype(np.float32)[:, :, None, None, :] * steps[:, None]

@@ -1,0 +1,81 @@
+"""Detection on rendered frames against the true corners: recall, corner error, bias, bad input."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fiducial_ins_ros.errors import InputRejected
+from fiducial_ins_ros.sim.render import FloorRenderer, markers_fully_in_view, random_downward_poses
+from fiducial_ins_ros.vision.camera import CameraModel
+from fiducial_ins_ros.vision.detector import Detections, MarkerDetector
+from fiducial_ins_ros.vision.markers import MarkerMap
+
+
+def _score(detector, frames, marker_map, camera):
+    n_truth = n_found = 0
+    errors = []
+    for image, D_CG, r in frames:
+        truth = markers_fully_in_view(marker_map, camera, D_CG, r, min_edge_px=20.0)
+        det = detector.detect(image)
+        got = {int(i): c for i, c in zip(det.ids, det.corners)}
+        n_truth += len(truth)
+        for mid, corners in truth.items():
+            if mid in got:
+                n_found += 1
+                errors.append(got[mid] - corners)
+    return n_truth, n_found, np.array(errors).reshape(-1, 2)
+
+
+def test_recall_and_corner_error(dense_map, camera, rendered_frames):
+    n_truth, n_found, err = _score(MarkerDetector(dense_map, camera), rendered_frames,
+                                   dense_map, camera)
+    assert n_truth > 1000
+    recall = n_found / n_truth
+    dist = np.linalg.norm(err, axis=1)
+    print(f"recall {recall:.4f} of {n_truth}; corner error median {np.median(dist):.3f} px, "
+          f"p95 {np.percentile(dist, 95):.3f} px, mean {err.mean(0)} px")
+    assert recall >= 0.99
+    assert np.median(dist) <= 0.3
+    assert np.all(np.abs(err.mean(0)) < 0.02)      # no systematic corner bias
+
+
+def test_distorted_camera_detection():
+    """plumb_bob and equidistant: lines are fitted in undistorted pixels, corners distorted back."""
+    mm = MarkerMap.grid(11, 11, 0.5, 0.2)
+    for cam in (CameraModel.from_fov(D=[-0.25, 0.07, 0.001, -0.0005, 0.0]),
+                CameraModel.from_fov(D=[0.05, -0.02, 0.003, -0.001], distortion_model="equidistant")):
+        renderer = FloorRenderer(mm, cam, seed=2)
+        frames = [(renderer.render(D, r), D, r) for D, r in
+                  random_downward_poses(12, seed=3, height=(0.8, 2.5), xy_half_range=1.0)]
+        n_truth, n_found, err = _score(MarkerDetector(mm, cam), frames, mm, cam)
+        assert n_truth > 50
+        assert n_found / n_truth >= 0.98, cam.distortion_model
+        assert np.median(np.linalg.norm(err, axis=1)) <= 0.3, cam.distortion_model
+
+
+def test_unmapped_ids_are_ignored_and_counted(dense_map, camera, rendered_frames):
+    half = MarkerMap(dense_map.dictionary, dense_map.default_size,
+                     {i: m for i, m in dense_map.markers.items() if i % 2 == 0})
+    image = rendered_frames[0][0]
+    full = MarkerDetector(dense_map, camera).detect(image)
+    det = MarkerDetector(half, camera).detect(image)
+    assert set(det.ids.tolist()) == {i for i in full.ids.tolist() if i % 2 == 0}
+    assert sorted(det.unmapped_ids) == sorted(i for i in full.ids.tolist() if i % 2 == 1)
+    assert len(det.unmapped_ids) > 0
+
+
+def test_duplicate_ids_reported():
+    d = Detections(np.array([3, 5, 3]), np.zeros((3, 4, 2)), np.ones(3, bool))
+    assert d.duplicate_ids == (3,)
+
+
+@pytest.mark.parametrize("image", [np.zeros((480, 640), np.float32), np.zeros((480, 640, 3), np.uint8),
+                                   np.zeros((0, 0), np.uint8), "not an image", np.zeros(5, np.uint8)])
+def test_bad_images_are_rejected_clearly(dense_map, camera, image):
+    with pytest.raises(InputRejected):
+        MarkerDetector(dense_map, camera).detect(image)
+
+
+def test_blank_image_has_no_detections(dense_map, camera):
+    det = MarkerDetector(dense_map, camera).detect(np.full((480, 640), 128, np.uint8))
+    assert len(det) == 0 and det.corners.shape == (0, 4, 2)

@@ -1,0 +1,120 @@
+"""Measurement (7): PnP accuracy, the covariance's consistency (NEES) and the rejections."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fiducial_ins_ros.sim.render import true_corners_px
+from fiducial_ins_ros.vision.camera import CameraModel
+from fiducial_ins_ros.vision.detector import Detections
+from fiducial_ins_ros.vision.markers import MarkerMap
+from fiducial_ins_ros.vision.measurement import (MarkerMeasurer, MeasurementConfig,
+                                                 solve_marker_positions)
+
+DOWN = np.diag([1.0, -1.0, -1.0])
+
+
+def test_nees_on_rendered_frames(dense_map, camera, rendered_frames):
+    """Normalised squared error of r_C_iC against the truth: chi-square with 3 dof, mean 3."""
+    measurer = MarkerMeasurer(dense_map, camera)
+    nees = []
+    for image, D_CG, r in rendered_frames:
+        ids, _, r_C_true = true_corners_px(dense_map, camera, D_CG, r)
+        index = {int(i): k for k, i in enumerate(ids)}
+        frame, report = measurer.process(0.0, image)
+        assert report.n_accepted == len(frame.observations)
+        for obs in frame.observations:
+            e = obs.r_C_iC - r_C_true[index[obs.marker_id]]
+            nees.append(float(e @ np.linalg.solve(obs.R_C, e)))
+    nees = np.array(nees)
+    print(f"NEES mean {nees.mean():.3f} median {np.median(nees):.3f} over {nees.size}; "
+          f"> 7.81 (chi2 95%): {np.mean(nees > 7.81):.3f}")
+    assert nees.size >= 500
+    assert 2.5 <= nees.mean() <= 3.5
+
+
+@pytest.mark.parametrize("cam", [
+    CameraModel.from_fov(),
+    CameraModel.from_fov(D=[-0.25, 0.07, 0.001, -0.0005, 0.0]),
+    CameraModel.from_fov(D=[0.05, -0.02, 0.003, -0.001], distortion_model="equidistant"),
+], ids=["pinhole", "plumb_bob", "equidistant"])
+def test_exact_corners_give_exact_position_and_covariance_matches_monte_carlo(cam):
+    mm = MarkerMap.grid(3, 3, 0.5, 0.2)
+    D_CG = np.array([[0.99, 0.1, 0.0], [0.1, -0.99, 0.0], [0.0, 0.0, -1.0]])
+    D_CG, _ = np.linalg.qr(D_CG)
+    D_CG *= np.sign(np.diag(D_CG))[None, :] * np.array([1, -1, -1])  # keep it looking down
+    D_CG = D_CG if np.linalg.det(D_CG) > 0 else D_CG @ np.diag([1, 1, -1])
+    r = np.array([0.1, -0.05, 1.6])
+    ids, uv, r_C = true_corners_px(mm, cam, D_CG, r)
+    sizes = np.full(len(ids), 0.2)
+    est, cov, _, ok = solve_marker_positions(cam, uv, sizes, 0.1)
+    assert ok.all()
+    np.testing.assert_allclose(est, r_C, atol=1e-6)
+    # Monte Carlo of the centre marker with independent corner noise of 0.1 px
+    k = int(np.argmin(np.linalg.norm(r_C[:, :2], axis=1)))
+    rng = np.random.default_rng(0)
+    noisy = uv[k] + rng.normal(0.0, 0.1, (2000, 4, 2))
+    samples, _, _, ok_mc = solve_marker_positions(cam, noisy, np.full(2000, 0.2), 0.1)
+    emp = np.cov((samples[ok_mc] - r_C[k]).T)
+    # each diagonal within 25 %: the sampling error of a variance is ~3 % here, the rest is the
+    # planar pose ambiguity of a nearly fronto-parallel marker (a second, tilted minimum that some
+    # samples fall into), which the linearised covariance does not see: measured +18 % on the
+    # lateral variance across the marker's x, within 7 % on the others
+    np.testing.assert_allclose(np.diag(emp), np.diag(cov[k]), rtol=0.25)
+
+
+def _measurer(config: MeasurementConfig | None = None) -> tuple[MarkerMeasurer, MarkerMap, CameraModel]:
+    mm = MarkerMap.grid(5, 5, 0.5, 0.2)
+    cam = CameraModel.from_fov()
+    return MarkerMeasurer(mm, cam, config), mm, cam
+
+
+def _detections(mm, cam, D_CG, r, ids):
+    ids = np.asarray(ids)
+    _, uv, _ = true_corners_px(mm, cam, D_CG, r, ids=ids)
+    return Detections(ids, uv, np.ones(len(ids), bool), unmapped_ids=(999,))
+
+
+def test_rejections_are_counted_by_reason():
+    m, mm, cam = _measurer(MeasurementConfig(max_range_m=2.0))
+    # the same id twice: both rejected; an unmapped id counted
+    det = _detections(mm, cam, DOWN, np.array([0.0, 0.0, 1.5]), [12, 12, 13])
+    frame, rep = m.measure(1.0, det)
+    assert [o.marker_id for o in frame.observations] == [13]
+    assert rep.rejections == {"duplicate": 2, "unmapped": 1}
+    # too far
+    frame, rep = m.measure(2.0, _detections(mm, cam, DOWN, np.array([0.0, 0.0, 2.5]), [12]))
+    assert frame.observations == () and rep.rejections["too_far"] == 1
+    # too small (min edge 12 px): at 8 m a 0.2 m marker spans 8 px
+    m2, _, _ = _measurer(MeasurementConfig(max_range_m=50.0))
+    frame, rep = m2.measure(0.0, _detections(mm, cam, DOWN, np.array([0.0, 0.0, 8.0]), [12]))
+    assert rep.rejections == {"too_small": 1, "unmapped": 1}
+
+
+def test_oblique_marker_rejected():
+    m, mm, cam = _measurer(MeasurementConfig(max_view_angle_deg=60.0))
+    # camera 0.5 m up, 1.2 m to the side, tilted to look at marker 12 (at the origin)
+    r = np.array([-1.2, 0.0, 0.5])
+    z = -r / np.linalg.norm(r)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    D_CG = np.vstack((x, np.cross(z, x), z))
+    frame, rep = m.measure(0.0, _detections(mm, cam, D_CG, r, [12]))
+    assert rep.rejections.get("too_oblique") == 1 and not frame.observations
+
+
+def test_frame_output_feeds_the_filter():
+    m, mm, cam = _measurer()
+    frame, rep = m.measure(3.5, _detections(mm, cam, DOWN, np.array([0.1, 0.0, 1.2]), [12, 7]))
+    assert frame.t == 3.5 and len(frame.observations) == 2
+    for obs in frame.observations:
+        assert obs.r_C_iC.shape == (3,) and obs.R_C.shape == (3, 3)
+        assert np.all(np.linalg.eigvalsh(obs.R_C) > 0)
+        np.testing.assert_array_equal(obs.r_G_iG, mm.markers[obs.marker_id].r_G_iG)
+
+
+@pytest.mark.parametrize("image", [np.zeros((480, 640), np.int16), None, np.zeros((3, 3), np.uint8)])
+def test_bad_image_is_a_counted_rejection(image):
+    m, _, _ = _measurer()
+    frame, rep = m.process(0.0, image)
+    assert frame.observations == () and rep.rejections == {"bad_image": 1} and rep.error
