@@ -174,13 +174,36 @@ class MarkerDetector:
         ids = ids.ravel().astype(int)
         quads = np.array(corners, np.float64).reshape(-1, 4, 2)
         mapped = np.array([i in self._mapped for i in ids], bool)
-        unmapped = tuple(int(i) for i in ids[~mapped])
+        unmapped = tuple(int(i) for i in np.unique(ids[~mapped]))
         ids, quads = ids[mapped], quads[mapped]
         refined = np.zeros(ids.size, bool)
         if self.config.refine and ids.size:
             quads, refined = refine_edges(image.astype(np.float32), quads, self.cells, self.camera,
                                           self.config.refine_iterations)
+        ids, quads, refined = _merge_coincident(ids, quads, refined)
         return Detections(ids, quads, refined, unmapped)
+
+
+def _merge_coincident(ids: np.ndarray, quads: np.ndarray, refined: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Drop repeated decodings of one physical marker (same id, centres closer than a quarter
+    of the edge: nested contours of one marker, which the disabled candidate grouping lets
+    through), keeping a refined one (its edges were found where the black square's are).
+    Copies farther apart are kept: they are a real duplicate for the measurement."""
+    if ids.size < 2 or np.unique(ids).size == ids.size:
+        return ids, quads, refined
+    order = np.argsort(~refined, kind="stable")           # refined first
+    ids, quads, refined = ids[order], quads[order], refined[order]
+    centres = quads.mean(axis=1)
+    edge = np.linalg.norm(quads - np.roll(quads, 1, axis=1), axis=2).mean(axis=1)
+    keep = np.ones(ids.size, bool)
+    for i in range(ids.size):
+        for j in range(i):
+            if (keep[j] and ids[i] == ids[j]
+                    and np.linalg.norm(centres[i] - centres[j]) < 0.25 * min(edge[i], edge[j])):
+                keep[i] = False
+                break
+    return ids[keep], quads[keep], refined[keep]
 
 
 # ---- edge-line refinement --------------------------------------------------------------------

@@ -127,7 +127,7 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     """Measurement (7) for n markers: corners (n, 4, 2) [px], edge sizes (n,) [m] and corner
     noise sigma_px (scalar or (n,)) [px] ->
     ``(r_C_iC (n, 3), R_C (n, 3, 3), R_CM (n, 3, 3) marker attitudes, ok (n,) bool)``."""
-    corners = np.asarray(corners, np.float64).reshape(-1, 4, 2)
+    corners = np.ascontiguousarray(corners, np.float64).reshape(-1, 4, 2)
     n = corners.shape[0]
     sig = np.broadcast_to(np.asarray(sigma_px, float), (n,))
     r_C = np.full((n, 3), np.nan)
@@ -144,7 +144,7 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-12)
     for k in range(n):
         obj = marker_object_points(float(sizes[k]))
-        pts = img_pts[k]
+        pts = np.ascontiguousarray(img_pts[k], np.float64)
         if not np.all(np.isfinite(pts)):
             continue
         try:

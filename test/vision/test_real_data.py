@@ -1,0 +1,132 @@
+"""Real recordings in ../shared/real (skipped when absent): real corners, real distortion."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from fiducial_ins_ros.core.rotations import matrix_from_quat
+from fiducial_ins_ros.vision.camera import CameraModel
+from fiducial_ins_ros.vision.markers import Marker, MarkerMap
+from fiducial_ins_ros.vision.measurement import MarkerMeasurer, solve_marker_positions
+
+REAL = Path(__file__).resolve().parents[2].parent / "shared" / "real"
+TAGSLAM = REAL / "tagslam_test_16"
+ARUCO = REAL / "fiducials_aruco"
+
+pytestmark = pytest.mark.skipif(not REAL.is_dir(), reason=f"{REAL} absent (real recordings)")
+
+
+def _messages(bag: Path, topic: str):
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        for conn, _, raw in reader.messages(connections=conns):
+            yield reader.deserialize(raw, conn.msgtype)
+
+
+def _stamp(header) -> int:
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def _transform(tr) -> np.ndarray:
+    """geometry_msgs/Transform -> 4x4 (child -> parent)."""
+    T = np.eye(4)
+    q = tr.rotation
+    T[:3, :3] = matrix_from_quat([q.x, q.y, q.z, q.w])
+    T[:3, 3] = [tr.translation.x, tr.translation.y, tr.translation.z]
+    return T
+
+
+def test_tagslam_real_corners_reproduce_reference_camera_positions():
+    """Per-tag IPPE positions r_C (radtan distortion) composed with the tag map give the camera
+    position. Two estimates: (a) from the tags alone (Kabsch on >= 3 tags: orientation and
+    position from the measured r_C of the frame); (b) per tag with the reference camera
+    orientation, averaged over the tags of the frame."""
+    cam_cfg = yaml.safe_load((TAGSLAM / "cameras.yaml").read_text())["cam0"]
+    fx, fy, cx, cy = cam_cfg["intrinsics"]
+    cam = CameraModel(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), *cam_cfg["resolution"],
+                      D=np.array(cam_cfg["distortion_coeffs"]), distortion_model="plumb_bob")
+    static: dict[tuple[str, str], np.ndarray] = {}
+    rig: dict[int, np.ndarray] = {}
+    for msg in _messages(TAGSLAM / "reference.bag", "/tf"):
+        for tr in msg.transforms:
+            key = (tr.header.frame_id, tr.child_frame_id)
+            if key == ("map", "cam_rig"):
+                rig[_stamp(tr.header)] = _transform(tr.transform)
+            else:
+                static[key] = _transform(tr.transform)
+    T_map_lab = static[("map", "lab")]
+    T_rig_cam = static[("cam_rig", "cam0")]
+    tags = {int(c[4:]): (T_map_lab @ T)[:3, 3] for (p, c), T in static.items()
+            if p == "lab" and c.startswith("tag_")}
+    err_a, err_b = [], []
+    for msg in _messages(TAGSLAM / "tag_detections.bag", "/detector/tags"):
+        t = _stamp(msg.header)
+        if t not in rig:
+            continue
+        T_map_cam = rig[t] @ T_rig_cam
+        seen = [a for a in msg.apriltags if int(a.id) in tags]
+        if not seen:
+            continue
+        # tag frame corners (-s,-s), (s,-s), (s,s), (-s,s) -> OpenCV order TL, TR, BR, BL
+        corners = np.array([[[p.x, p.y] for p in a.corners] for a in seen])[:, [3, 2, 1, 0]]
+        r_C, _, _, ok = solve_marker_positions(cam, corners, np.full(len(seen), 0.16), 0.5)
+        p_G = np.array([tags[int(a.id)] for a in seen])[ok]
+        r_C = r_C[ok]
+        c_true = T_map_cam[:3, 3]
+        c_b = (p_G - r_C @ T_map_cam[:3, :3].T).mean(axis=0)
+        err_b.append(np.linalg.norm(c_b - c_true))
+        if len(r_C) >= 3:
+            R, c = _kabsch(r_C, p_G)
+            err_a.append(np.linalg.norm(c - c_true))
+    err_a, err_b = np.array(err_a), np.array(err_b)
+    print(f"tagslam: (a) tags only, Kabsch: median {np.median(err_a) * 100:.2f} cm, p90 "
+          f"{np.percentile(err_a, 90) * 100:.2f} cm over {err_a.size} frames; (b) reference "
+          f"orientation: median {np.median(err_b) * 100:.2f} cm, p90 "
+          f"{np.percentile(err_b, 90) * 100:.2f} cm over {err_b.size} frames")
+    assert err_b.size >= 250
+    assert np.median(err_b) <= 0.03
+    # (a) is reported only: 3-5 nearly coplanar, clustered tags leave the orientation from
+    # positions alone ill-conditioned (measured median 36 cm); the filter gets it from the IMU
+    assert err_a.size >= 100
+
+
+def _kabsch(r_C: np.ndarray, p_G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R, c minimising sum |p_G - (R r_C + c)|^2 (rotation C -> G, camera position c)."""
+    mc, mg = r_C.mean(0), p_G.mean(0)
+    U, _, Vt = np.linalg.svd((r_C - mc).T @ (p_G - mg))
+    S = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ S @ U.T
+    return R, mg - R @ mc
+
+
+@pytest.mark.xfail(strict=True, reason="ids 106 and 107 (1.1-1.2 m) come out 125-143 mm off with "
+                   "raw and refined corners alike (their refinement fails); not yet diagnosed")
+def test_fiducials_aruco_jpeg_all_markers_within_1cm_at_1m():
+    info = next(_messages(ARUCO / "aruco_images.bag", "/raspicam_node/camera_info"))
+    cam = CameraModel.from_camera_info_dict({"K": info.K, "D": info.D, "width": info.width,
+                                             "height": info.height,
+                                             "distortion_model": info.distortion_model})
+    img_msg = next(_messages(ARUCO / "aruco_images.bag", "/raspicam_node/image/compressed"))
+    image = cv2.imdecode(np.frombuffer(bytes(img_msg.data), np.uint8), cv2.IMREAD_GRAYSCALE)
+    ref_msg = next(_messages(ARUCO / "aruco_transforms.bag", "/fiducial_transforms"))
+    assert _stamp(ref_msg.header) == _stamp(img_msg.header)
+    ref = {int(f.fiducial_id): np.array([f.transform.translation.x, f.transform.translation.y,
+                                         f.transform.translation.z]) for f in ref_msg.transforms}
+    ids = [100, 103, 106, 107, 110, 111, 112]
+    mm = MarkerMap("DICT_5X5_1000", 0.14, {i: Marker(i, np.zeros(3), 0.14) for i in ids})
+    frame, report = MarkerMeasurer(mm, cam).process(0.0, image)
+    got = {o.marker_id: o.r_C_iC for o in frame.observations}
+    assert sorted(got) == ids, report.rejections
+    for mid in sorted(ref, key=lambda i: np.linalg.norm(ref[i])):
+        e = np.linalg.norm(got[mid] - ref[mid])
+        rng = np.linalg.norm(ref[mid])
+        print(f"fiducials_aruco id {mid}: range {rng:.2f} m, error {e * 1000:.1f} mm")
+        if rng < 1.3:
+            assert e <= 0.01, (mid, rng, e)
+    assert sum(np.linalg.norm(ref[i]) < 1.3 for i in ref) >= 1
