@@ -1,0 +1,64 @@
+"""Configuration: one typed object, validated with errors that name the key."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fiducial_ins_ros.core.config import ESTIMATOR_PARAMS, EstimatorConfig, load_yaml
+from fiducial_ins_ros.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_defaults_file_documents_every_core_key_with_its_default():
+    values = load_yaml(ROOT / "config" / "estimator.yaml")
+    text = (ROOT / "config" / "estimator.yaml").read_text()
+    for spec in ESTIMATOR_PARAMS:
+        assert spec.name in values, f"{spec.name} missing from config/estimator.yaml"
+        default = spec.validate(spec.default)
+        assert spec.validate(values[spec.name]) == default, spec.name
+        leaf = spec.name.split(".")[-1]
+        # the key is preceded by a comment line
+        lines = text.splitlines()
+        idx = next(i for i, l in enumerate(lines) if l.strip().startswith(leaf + ":"))
+        assert lines[idx - 1].strip().startswith("#"), f"{spec.name} has no comment"
+    EstimatorConfig.from_yaml(ROOT / "config" / "estimator.yaml", ignore_prefixes=())
+
+
+def test_default_mounting_looks_down():
+    cfg = EstimatorConfig.default()
+    np.testing.assert_allclose(cfg.D_CB, np.diag([1.0, -1.0, -1.0]), atol=1e-12)
+    np.testing.assert_allclose(cfg.D_BI, np.eye(3))
+
+
+@pytest.mark.parametrize("key,value,words", [
+    ("imu.gyro_noise_density", -1.0, ["imu.gyro_noise_density", ">="]),
+    ("imu.gyro_noise_density", "x", ["imu.gyro_noise_density", "number"]),
+    ("gate.probability", 1.5, ["gate.probability", "<="]),
+    ("update.mode", "batch", ["update.mode", "stacked"]),
+    ("camera.position_in_body", [0, 0], ["camera.position_in_body", "3 elements"]),
+    ("imu.orientation_in_body_xyzw", [0, 0, 0, 0], ["imu.orientation_in_body_xyzw", "zero"]),
+    ("imu.gyro_nosie_density", 1e-4, ["unknown", "imu.gyro_nosie_density"]),
+    ("update.max_iterations", 2.5, ["update.max_iterations", "whole"]),
+])
+def test_invalid_values_name_the_key_and_the_reason(key, value, words):
+    with pytest.raises(ConfigError) as e:
+        EstimatorConfig.from_params({key: value})
+    for w in words:
+        assert w in str(e.value)
+
+
+def test_nested_and_ros_wrapped_dicts_are_accepted():
+    cfg = EstimatorConfig.from_params({"imu": {"gyro_noise_density": 2e-4}})
+    assert cfg.gyro_noise_density == 2e-4
+    from fiducial_ins_ros.core.config import flatten
+    assert flatten({"node": {"ros__parameters": {"a": {"b": 1}}}}) == {"a.b": 1}
+
+
+def test_malformed_yaml_file_is_a_config_error(tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text("imu: [unclosed\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_yaml(p)
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_yaml(tmp_path / "missing.yaml")
