@@ -6,12 +6,16 @@ blurred corner and CORNER_REFINE_APRILTAG is slow). Each quad's corners are then
 fitting straight lines to its four outer edges:
 
 1. along each edge, between 12 % and 88 % of its length (away from the rounded corners), the
-   intensity profile across the edge is sampled (bilinear, 0.5 px steps) within a window
-   narrower than one code cell, so that neither the data bits inside nor the floor outside the
-   quiet zone enter it;
+   intensity profile across the edge is sampled (bilinear, 11 samples);
 2. the edge point on each profile is the centroid of the positive intensity derivative (dark
-   inside to bright outside), which for a symmetric blur is the edge position; the window is
-   re-centred on the previous estimate and the fit repeated, which removes the truncation bias;
+   inside to bright outside), which for a symmetric blur is the edge position. A coarse pass
+   first searches from 0.3 cell inside to 1.1 cells outside the contour: when a code cell is
+   wider than the adaptive-threshold window, the black border thresholds as a ring and the
+   candidate can be the ring's *inner* boundary, up to about half a cell inside the true edge
+   (this cost 12-14 cm at 1.2 m on the real fiducials_aruco image). Only rising steps count,
+   and going outward the bits' edges and the quiet zone's outer edge fall, so the wide window
+   is safe. Then ``refine_iterations`` fine passes re-centre a window narrower than one code
+   cell on the previous estimate, which removes the coarse pass's sampling error;
 3. the edge points are undistorted (so that lines are straight even with plumb_bob or
    equidistant distortion), a total-least-squares line is fitted per edge with one pass of
    outlier rejection, and adjacent lines are intersected; the corners are distorted back.
@@ -94,7 +98,8 @@ class DetectorConfig:
     slightly larger square of its white quiet zone (a 1-cell zone on a darker floor), the
     larger one is kept, fails to decode and about 4 % of the markers are lost;
     refine: edge-line refinement on (off: the raw ArucoDetector contour corners);
-    refine_iterations: re-centred refinement passes; use_aruco3: ArucoDetector's faster
+    refine_iterations: re-centred fine passes after the coarse one (one is enough: a second
+    changed the median corner error by < 0.001 px on the rendered frames); use_aruco3: ArucoDetector's faster
     pyramid search (misses small markers; off by default).
     """
 
@@ -109,7 +114,7 @@ class DetectorConfig:
     min_marker_distance_rate: float = 0.0
     min_group_distance: float = 0.0
     refine: bool = True
-    refine_iterations: int = 2
+    refine_iterations: int = 1
     use_aruco3: bool = False
 
     def aruco_parameters(self) -> cv2.aruco.DetectorParameters:
@@ -210,39 +215,56 @@ def _merge_coincident(ids: np.ndarray, quads: np.ndarray, refined: np.ndarray
 _N_ALONG = 12          # profile positions per edge
 _N_ACROSS = 11         # samples across the edge per profile
 _T_LO, _T_HI = 0.12, 0.88
+_COARSE_IN, _COARSE_OUT = 0.3, 1.1     # coarse search window, in cells inward / outward
 
 
 def refine_edges(image_f32: np.ndarray, quads: np.ndarray, cells: int, camera: CameraModel,
                  iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Refine quads (n, 4, 2) by edge-line fitting (module docstring). ``cells``: code cells
-    across the black square (bits + 2). Returns (corners (n, 4, 2), ok (n,) bool); a quad whose
-    refinement fails or moves implausibly keeps its input corners with ok False."""
+    across the black square (bits + 2); ``iterations``: fine passes after the coarse one.
+    Returns (corners (n, 4, 2), ok (n,) bool); a quad whose refinement fails or moves
+    implausibly keeps its input corners with ok False."""
     quads = np.asarray(quads, np.float64).reshape(-1, 4, 2)
     n = quads.shape[0]
     cur = quads.copy()
     ok = np.ones(n, bool)
+    if n == 0:
+        return cur, ok
     t = np.linspace(_T_LO, _T_HI, _N_ALONG, dtype=np.float32)
     steps = np.linspace(-1.0, 1.0, _N_ACROSS, dtype=np.float32)
     s_mid = 0.5 * (steps[1:] + steps[:-1])
-    for it in range(max(1, iterations)):
+    edge_len0 = np.linalg.norm(quads - np.roll(quads, -1, axis=1), axis=2).min(1)
+    max_move = np.maximum(2.5, 0.2 * edge_len0)
+    for it in range(1 + max(1, iterations)):
         a = cur                                   # (n, 4, 2) edge k from corner k to k+1
         b = np.roll(cur, -1, axis=1)
         d = b - a
         L = np.linalg.norm(d, axis=2, keepdims=True)
         d = d / np.maximum(L, 1e-9)
         nrm = np.stack((d[..., 1], -d[..., 0]), axis=-1)        # right-hand normal
-        centre = cur.mean(axis=1, keepdims=True)
-        outward = np.sign(((0.5 * (a + b) - centre) * nrm).sum(-1, keepdims=True))
-        nrm = nrm * np.where(outward == 0, 1.0, outward)
-        # half-window: under one code cell across this edge (data bits and floor stay out),
-        # wider at first; the cell across is the quad's width normal to the edge over cells
         mid = 0.5 * (a + b)
-        width = np.abs(((np.roll(mid, -2, axis=1) - mid) * nrm).sum(-1, keepdims=True))
-        half = np.clip((0.9 if it == 0 else 0.7) * width / cells, 1.0, 5.0)       # (n, 4, 1)
-        a32, ab32 = a.astype(np.float32), (b - a).astype(np.float32)
-        base = a32[:, :, None, :] + t[None, None, :, None] * ab32[:, :, None, :]   # (n,4,M,2)
-        across = (half * nrm).astype(np.float32)[:, :, None, None, :] * steps[:, None]
-        pts = base[:, :, :, None, :] + across                                     # (n,4,M,S,2)
+        centre = cur.mean(axis=1, keepdims=True)
+        outward = np.sign(((mid - centre) * nrm).sum(-1, keepdims=True))
+        nrm = nrm * np.where(outward == 0, 1.0, outward)
+        # one code cell across this edge [px]: the quad's width normal to the edge over cells
+        cell = np.abs(((np.roll(mid, -2, axis=1) - mid) * nrm).sum(-1, keepdims=True)) / cells
+        if it == 0:
+            # coarse: the contour lies on or inside the black square's edge (by up to about
+            # half the adaptive-threshold window when the dark border is thresholded as a
+            # ring and the ring's inner boundary is the candidate), so search mostly outward;
+            # only rising (dark to bright) steps count, the bits' edges and the quiet zone's
+            # outer edge fall, so a window over a cell wide is safe
+            lo = -np.maximum(_COARSE_IN * cell, np.minimum(1.5, 0.6 * cell))
+            hi = np.maximum(_COARSE_OUT * cell, 2.0)
+            off, half = 0.5 * (hi + lo), 0.5 * (hi - lo)
+        else:
+            # fine: symmetric, under one code cell (data bits and floor stay out)
+            off, half = np.zeros_like(cell), np.clip(0.7 * cell, 1.0, 5.0)
+        base = (mid[:, :, None, :] - 0.5 * (b - a)[:, :, None, :]
+                + t[None, None, :, None] * (b - a)[:, :, None, :])             # (n,4,M,2)
+        base = base + (off * nrm)[:, :, None, :]
+        across = (half * nrm)[:, :, None, None, :] * steps[:, None]
+        pts = (base[:, :, :, None, :] + across).astype(np.float32)         # (n,4,M,S,2)
         flat = pts.reshape(-1, steps.size, 2)                  # rows stay below SHRT_MAX
         prof = cv2.remap(image_f32, np.ascontiguousarray(flat[..., 0]),
                          np.ascontiguousarray(flat[..., 1]), cv2.INTER_LINEAR,
@@ -262,8 +284,7 @@ def refine_edges(image_f32: np.ndarray, quads: np.ndarray, cells: int, camera: C
         corners_und = P[..., :2] / np.where(good, P[..., 2], 1.0)[..., None]
         new = _distort_pixels(camera, corners_und.reshape(-1, 2)).reshape(n, 4, 2)
         step_ok = (line_ok.all(1) & good.all(1) & np.all(np.isfinite(new), axis=(1, 2))
-                   & (np.linalg.norm(new - quads, axis=2).max(1)
-                      < np.maximum(2.5, 0.15 * L[..., 0].min(1))))
+                   & (np.linalg.norm(new - quads, axis=2).max(1) < max_move))
         ok &= step_ok
         cur = np.where(ok[:, None, None], new, quads)
     return cur, ok

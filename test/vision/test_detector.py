@@ -79,3 +79,30 @@ def test_bad_images_are_rejected_clearly(dense_map, camera, image):
 def test_blank_image_has_no_detections(dense_map, camera):
     det = MarkerDetector(dense_map, camera).detect(np.full((480, 640), 128, np.uint8))
     assert len(det) == 0 and det.corners.shape == (0, 4, 2)
+
+
+def test_close_up_markers_refined_when_the_contour_is_inside_the_edge():
+    """Close up, a code cell (16-25 px) is wider than the 15 px adaptive-threshold window: the
+    black border thresholds as a ring and ArucoDetector may return the ring's inner boundary,
+    up to about half a cell inside the true edge. The coarse outward search must still find the
+    edge (before it, 11 of these 50 markers kept 12 px corner errors, unrefined)."""
+    mm = MarkerMap.grid(5, 5, 0.5, 0.2)
+    cam = CameraModel.from_fov()
+    renderer = FloorRenderer(mm, cam, seed=4)
+    detector = MarkerDetector(mm, cam)
+    worst, n = [], 0
+    for D, r in random_downward_poses(30, seed=7, height=(0.3, 0.6), xy_half_range=0.6,
+                                      tilt_sigma_rad=0.15):
+        truth = markers_fully_in_view(mm, cam, D, r)
+        det = detector.detect(renderer.render(D, r))
+        got = {int(i): (c, ok) for i, c, ok in zip(det.ids, det.corners, det.refined)}
+        for mid, corners in truth.items():
+            n += 1
+            assert mid in got
+            c, ok = got[mid]
+            assert ok, mid
+            worst.append(np.linalg.norm(c - corners, axis=1).max())
+    print(f"close-up: {n} markers, worst-corner error median {np.median(worst):.3f} px, "
+          f"max {np.max(worst):.3f} px")
+    assert n >= 40
+    assert np.max(worst) < 0.5

@@ -10,6 +10,7 @@ import yaml
 
 from fiducial_ins_ros.core.rotations import matrix_from_quat
 from fiducial_ins_ros.vision.camera import CameraModel
+from fiducial_ins_ros.vision.detector import MarkerDetector
 from fiducial_ins_ros.vision.markers import Marker, MarkerMap
 from fiducial_ins_ros.vision.measurement import MarkerMeasurer, solve_marker_positions
 
@@ -105,9 +106,13 @@ def _kabsch(r_C: np.ndarray, p_G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R, mg - R @ mc
 
 
-@pytest.mark.xfail(strict=True, reason="ids 106 and 107 (1.1-1.2 m) come out 125-143 mm off with "
-                   "raw and refined corners alike (their refinement fails); not yet diagnosed")
 def test_fiducials_aruco_jpeg_all_markers_within_1cm_at_1m():
+    """All 7 markers of the real JPEG detected and refined; positions within 1 cm of the
+    reference at about 1 m (ranges 1.0-1.31 m: ids 106, 107, 110, 111, 112); the error at every
+    range is printed. Ids 106 and 107 were once 125-143 mm off: their cells (17 px) are wider
+    than the adaptive-threshold window, the dark border thresholds as a ring and ArucoDetector
+    returns the ring's inner boundary, about 0.5 cell inside the true edge, which the fine
+    refinement window could not reach; the coarse outward search fixes it."""
     info = next(_messages(ARUCO / "aruco_images.bag", "/raspicam_node/camera_info"))
     cam = CameraModel.from_camera_info_dict({"K": info.K, "D": info.D, "width": info.width,
                                              "height": info.height,
@@ -123,10 +128,17 @@ def test_fiducials_aruco_jpeg_all_markers_within_1cm_at_1m():
     frame, report = MarkerMeasurer(mm, cam).process(0.0, image)
     got = {o.marker_id: o.r_C_iC for o in frame.observations}
     assert sorted(got) == ids, report.rejections
+    assert sorted(ref) == ids
+    assert all(r.status == "ok" for r in report.results)
+    assert MarkerDetector(mm, cam).detect(image).refined.all()
+    near = []
     for mid in sorted(ref, key=lambda i: np.linalg.norm(ref[i])):
         e = np.linalg.norm(got[mid] - ref[mid])
         rng = np.linalg.norm(ref[mid])
         print(f"fiducials_aruco id {mid}: range {rng:.2f} m, error {e * 1000:.1f} mm")
-        if rng < 1.3:
+        if rng < 1.4:
+            near.append(mid)
             assert e <= 0.01, (mid, rng, e)
-    assert sum(np.linalg.norm(ref[i]) < 1.3 for i in ref) >= 1
+        else:                       # 2.8-3.4 m: reported; bounded loosely (about 1 % of range)
+            assert e <= 0.015 * rng, (mid, rng, e)
+    assert len(near) == 5
