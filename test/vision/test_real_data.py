@@ -44,10 +44,12 @@ def _transform(tr) -> np.ndarray:
 
 
 def test_tagslam_real_corners_reproduce_reference_camera_positions():
-    """Per-tag IPPE positions r_C (radtan distortion) composed with the tag map give the camera
-    position. Two estimates: (a) from the tags alone (Kabsch on >= 3 tags: orientation and
-    position from the measured r_C of the frame); (b) per tag with the reference camera
-    orientation, averaged over the tags of the frame."""
+    """Per-tag IPPE poses (radtan distortion) composed with the tag map give the camera
+    position. Three estimates: (a) from the tag positions alone (Kabsch on >= 3 tags:
+    orientation and position from the measured r_C of the frame); (b) per tag r_C with the
+    reference camera orientation, averaged over the tags of the frame; (c) the full single-tag
+    pose (IPPE rotation and translation) composed with that tag's map pose, median over the
+    tags of the frame: the camera position from the measurement alone, what the issue asks."""
     cam_cfg = yaml.safe_load((TAGSLAM / "cameras.yaml").read_text())["cam0"]
     fx, fy, cx, cy = cam_cfg["intrinsics"]
     cam = CameraModel(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), *cam_cfg["resolution"],
@@ -63,9 +65,10 @@ def test_tagslam_real_corners_reproduce_reference_camera_positions():
                 static[key] = _transform(tr.transform)
     T_map_lab = static[("map", "lab")]
     T_rig_cam = static[("cam_rig", "cam0")]
-    tags = {int(c[4:]): (T_map_lab @ T)[:3, 3] for (p, c), T in static.items()
-            if p == "lab" and c.startswith("tag_")}
-    err_a, err_b = [], []
+    tag_poses = {int(c[4:]): T_map_lab @ T for (p, c), T in static.items()
+                 if p == "lab" and c.startswith("tag_")}
+    tags = {i: T[:3, 3] for i, T in tag_poses.items()}
+    err_a, err_b, err_c = [], [], []
     for msg in _messages(TAGSLAM / "tag_detections.bag", "/detector/tags"):
         t = _stamp(msg.header)
         if t not in rig:
@@ -76,22 +79,30 @@ def test_tagslam_real_corners_reproduce_reference_camera_positions():
             continue
         # tag frame corners (-s,-s), (s,-s), (s,s), (-s,s) -> OpenCV order TL, TR, BR, BL
         corners = np.array([[[p.x, p.y] for p in a.corners] for a in seen])[:, [3, 2, 1, 0]]
-        r_C, _, _, ok = solve_marker_positions(cam, corners, np.full(len(seen), 0.16), 0.5)
-        p_G = np.array([tags[int(a.id)] for a in seen])[ok]
-        r_C = r_C[ok]
+        r_C, _, R_CM, ok = solve_marker_positions(cam, corners, np.full(len(seen), 0.16), 0.5)
+        T_tags = np.array([tag_poses[int(a.id)] for a in seen])[ok]
+        p_G = T_tags[:, :3, 3]
+        r_C, R_CM = r_C[ok], R_CM[ok]
         c_true = T_map_cam[:3, 3]
+        # (c) camera = T_map_tag inv(T_cam_tag): p_tag - R_map_tag R_CM^T r_C, per tag
+        c_c = p_G - np.einsum("kij,kjl,kl->ki", T_tags[:, :3, :3],
+                              np.swapaxes(R_CM, 1, 2), r_C)
+        err_c.append(np.linalg.norm(np.median(c_c, axis=0) - c_true))
         c_b = (p_G - r_C @ T_map_cam[:3, :3].T).mean(axis=0)
         err_b.append(np.linalg.norm(c_b - c_true))
         if len(r_C) >= 3:
             R, c = _kabsch(r_C, p_G)
             err_a.append(np.linalg.norm(c - c_true))
-    err_a, err_b = np.array(err_a), np.array(err_b)
+    err_a, err_b, err_c = np.array(err_a), np.array(err_b), np.array(err_c)
     print(f"tagslam: (a) tags only, Kabsch: median {np.median(err_a) * 100:.2f} cm, p90 "
           f"{np.percentile(err_a, 90) * 100:.2f} cm over {err_a.size} frames; (b) reference "
           f"orientation: median {np.median(err_b) * 100:.2f} cm, p90 "
-          f"{np.percentile(err_b, 90) * 100:.2f} cm over {err_b.size} frames")
-    assert err_b.size >= 250
+          f"{np.percentile(err_b, 90) * 100:.2f} cm over {err_b.size} frames; (c) single-tag "
+          f"poses with the tag map: median {np.median(err_c) * 100:.2f} cm, p90 "
+          f"{np.percentile(err_c, 90) * 100:.2f} cm over {err_c.size} frames")
+    assert err_b.size >= 250 and err_c.size == err_b.size
     assert np.median(err_b) <= 0.03
+    assert np.median(err_c) <= 0.03
     # (a) is reported only: 3-5 nearly coplanar, clustered tags leave the orientation from
     # positions alone ill-conditioned (measured median 36 cm); the filter gets it from the IMU
     assert err_a.size >= 100
