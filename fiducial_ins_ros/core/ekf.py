@@ -324,7 +324,6 @@ class Ekf:
         """Gate and apply the usable observations ``valid``; Y, Rm, r_G stacked in that order."""
         x, P = self.x, self.P
         m = len(valid)
-        Rm = 0.5 * (Rm + Rm.transpose(0, 2, 1))
         M = _marker_geometry(x, self._D_CB)
         H = H_markers(x, r_G, self._D_CB, M)                                        # (3q, 15)
         nu = Y - h_markers(x, r_G, self._D_CB, self._r_B_CB, M)                      # (3)
@@ -334,9 +333,12 @@ class Ekf:
         S += Rb
         S_rows = S.tolist()
         keep = []
-        for j, (i, nuj) in enumerate(zip(valid, nu.tolist())):
+        d2_max = 0.0
+        for j, (i, nuj, yj) in enumerate(zip(valid, nu.tolist(), Y.tolist())):
             k = 3 * j
-            nis = _nis3([row[k:k + 3] for row in S_rows[k:k + 3]], nuj)              # (4)
+            r0, r1, r2 = S_rows[k], S_rows[k + 1], S_rows[k + 2]
+            nis = _nis3(r0[k], r0[k + 1], r0[k + 2], r1[k + 1], r1[k + 2], r2[k + 2], nuj)  # (4)
+            d2_max = max(d2_max, yj[0] * yj[0] + yj[1] * yj[1] + yj[2] * yj[2])
             ok = nis <= self._gate                                                    # NaN fails
             keep.append(ok)
             if not ok:
@@ -360,8 +362,8 @@ class Ekf:
             # linearisation; after a large correction (initialisation, outage) it matters.
             iterations = 1
             if self._max_iterations > 1:
-                d_max = float(np.sqrt((Y * Y).sum(axis=1).max()))
-                tol = 0.1 * math.sqrt(float(Rm[:, [0, 1, 2], [0, 1, 2]].min()))
+                d_max = math.sqrt(d2_max)
+                tol = 0.1 * math.sqrt(float(Rb.diagonal().min()))
                 x_lin = x
                 while iterations < self._max_iterations and \
                         _second_order_error(x_new - x_lin, d_max) > tol:
@@ -394,20 +396,20 @@ class Ekf:
 def _stack_observations(obs) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """(Y (q, 3), R (q, 3, 3), r_G (q, 3)) of the observations, or None if a shape is wrong."""
     try:
-        Y = np.array([o.r_C_iC for o in obs], dtype=float)
+        YG = np.array([(o.r_C_iC, o.r_G_iG) for o in obs], dtype=float)
         R = np.array([o.R_C for o in obs], dtype=float)
-        G = np.array([o.r_G_iG for o in obs], dtype=float)
     except (ValueError, TypeError):
         return None
     q = len(obs)
-    if Y.shape != (q, 3) or R.shape != (q, 3, 3) or G.shape != (q, 3):
+    if YG.shape != (q, 2, 3) or R.shape != (q, 3, 3):
         return None
-    return Y, R, G
+    return YG[:, 0], R, YG[:, 1]
 
 
 def _all_usable(Y: np.ndarray, R: np.ndarray, G: np.ndarray) -> bool:
     """True when every observation is finite with a positive definite covariance."""
-    if not math.isfinite(float(Y.sum() + R.sum() + G.sum())):
+    if not (math.isfinite(float(Y.sum())) and math.isfinite(float(G.sum()))
+            and math.isfinite(float(R.sum()))):
         return False
     for (a, b, c), (b2, d, e), (c2, e2, f) in R.tolist():
         b, c, e = (b + b2) * 0.5, (c + c2) * 0.5, (e + e2) * 0.5
@@ -418,9 +420,9 @@ def _all_usable(Y: np.ndarray, R: np.ndarray, G: np.ndarray) -> bool:
     return True
 
 
-def _nis3(S: list, nu: list) -> float:
-    """``nu^T S^-1 nu`` for one 3x3 symmetric S (nested lists), by the adjugate; inf if singular."""
-    (a, b, c), (_, d, e), (_, _, f) = S
+def _nis3(a: float, b: float, c: float, d: float, e: float, f: float, nu: list) -> float:
+    """``nu^T S^-1 nu`` for the symmetric S = [[a, b, c], [b, d, e], [c, e, f]], by the adjugate;
+    inf if S is not positive definite."""
     x, y, z = nu
     A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
     det = a * A + b * B + c * C
@@ -437,17 +439,21 @@ def _rejected(marker_id: int, reason: str) -> UpdateResult:
 def _block_diag(Rm: np.ndarray) -> np.ndarray:
     m = Rm.shape[0]
     out = np.zeros((3 * m, 3 * m))
-    ar = np.arange(m)
-    out.reshape(m, 3, m, 3)[ar, :, ar, :] = Rm
+    for j in range(m):
+        out[3 * j:3 * j + 3, 3 * j:3 * j + 3] = Rm[j]
     return out
 
 
-def _joseph(P: np.ndarray, K: np.ndarray, H: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """(6) ``(I - K H) P (I - K H)^T + K R K^T``, symmetrised."""
-    IKH = -(K @ H)
-    IKH.flat[::IKH.shape[0] + 1] += 1.0
-    P_new = IKH @ P @ IKH.T
-    P_new += K @ R @ K.T
+def _joseph(P: np.ndarray, K: np.ndarray, H: np.ndarray, R: np.ndarray,
+            HP: np.ndarray | None = None) -> np.ndarray:
+    """(6) ``(I - K H) P (I - K H)^T + K R K^T``, symmetrised.
+
+    Evaluated as ``A + (K R - A H^T) K^T`` with ``A = (I - K H) P = P - K (H P)``: the same
+    expression re-associated so that every product is 15 x 3q rather than 15 x 15 (valid for any
+    gain K, like the textbook form).
+    """
+    A = P - K @ (H @ P if HP is None else HP)
+    P_new = A + (K @ R - A @ H.T) @ K.T
     P_new += P_new.T
     P_new *= 0.5
     return P_new
@@ -478,7 +484,7 @@ def _linearized_update(x, P, H, HP, S, nu, Rm, Rb, sequential: bool):
 def _stacked_update(x, P, H, HP, S, nu, R):
     """All accepted markers in one update: H (3q, 15), S and R (3q, 3q), nu (q, 3)."""
     K = _gain(S, HP)                                                                  # (5)
-    return x + K @ nu.ravel(), _joseph(P, K, H, R)                                     # (6)
+    return x + K @ nu.ravel(), _joseph(P, K, H, R, HP)                                 # (6)
 
 
 def _sequential_update(x, P, H, nu, Rm):
@@ -490,7 +496,7 @@ def _sequential_update(x, P, H, nu, Rm):
         HP = Hi @ P
         K = _gain(HP @ Hi.T + Rm[i], HP)                                              # (5)
         x = x + K @ nu_i
-        P = _joseph(P, K, Hi, Rm[i])                                                  # (6)
+        P = _joseph(P, K, Hi, Rm[i], HP)                                              # (6)
     return x, P
 
 

@@ -11,6 +11,12 @@ reading interpolated there, update, then replay the newer IMU samples. A frame n
 IMU sample waits until the IMU passes its stamp. Frames older than the history are rejected
 (counted as ``frame_older_than_history``).
 
+Initialisation. Two frames with >= ``init_min_markers`` markers each, at most
+``init_max_pair_s`` apart, give two pose fixes; the filter starts at the second, with the
+velocity from their difference corrected by the IMU's acceleration (so it need not start at rest).
+Until then :meth:`add_imu` returns None and ``counters["init_waiting_for_markers"]`` counts the
+frames that could not give a fix.
+
 Time jumps. An IMU stamp more than ``max_backward_jump_s`` before the last one (a bag restarted)
 or after more than ``max_imu_gap_s`` of silence resets the estimator (logged in ``events``);
 smaller backward steps and duplicates are rejected and counted, and short gaps are bridged by
@@ -30,6 +36,8 @@ from .config import EstimatorConfig
 from .ekf import Ekf, EkfSnapshot, FrameUpdate
 from .initialization import PoseFix, initial_state, pose_from_markers
 from .measurements import ImuSample, MarkerFrame
+from .model import gravity_G
+from .rotations import euler_to_D
 from .state import BIAS_ACC, BIAS_GYR, N_STATE
 
 
@@ -80,6 +88,9 @@ class FusionEstimator:
         self.last_frame_update: FrameUpdate | None = None
         self.last_marker_update_t: float | None = None
         self.last_pose_fix: PoseFix | None = None
+        self.init_max_pair_s = 0.5               # two fixes at most this far apart start the filter
+        self._init_fix: PoseFix | None = None
+        self._init_pair: tuple[PoseFix, PoseFix] | None = None
         self.replayed_steps = 0                  # IMU steps re-run after delayed frames
         #: called with every applied FrameUpdate (diagnostics and tests read NIS from it)
         self.on_frame_update: Callable[[FrameUpdate], None] | None = None
@@ -118,6 +129,8 @@ class FusionEstimator:
         self._pending.clear()
         self.last_frame_update = None
         self.last_marker_update_t = None
+        self._init_fix = None
+        self._init_pair = None
         self.counters["resets"] += 1
         self._event(math.nan if t is None else t, "reset", reason)
 
@@ -144,7 +157,8 @@ class FusionEstimator:
         self._imu_t.append(sample.t)
         self._trim(sample.t)
         if not self.ekf.initialized:
-            return None
+            self._maybe_start()
+            return self.estimate()
         res = self.ekf.predict(sample)
         if not res.accepted:        # cannot happen after the checks above; keep history consistent
             self._imu.pop()
@@ -216,18 +230,48 @@ class FusionEstimator:
             self.replayed_steps += 1
 
     def _try_initialize(self, frame: MarkerFrame) -> None:
+        """Two pose fixes from frames at most ``init_max_pair_s`` apart start the filter at the
+        second, with the velocity from their difference (see :func:`.initialization.initial_state`)."""
         fix = pose_from_markers(frame, self.config, self.init_min_markers)
         if fix is None:
             self.counters["init_waiting_for_markers"] += 1
             return
-        x0, P0 = initial_state(fix, self.config)
-        self.start(frame.t, x0, P0)
+        prev = self._init_fix
+        if prev is None or not (0.0 < fix.t - prev.t <= self.init_max_pair_s):
+            self._init_fix = fix                       # wait for a second fix
+            return
+        self._init_pair = (prev, fix)
+        self._init_fix = None
+        self._maybe_start()
+
+    def _maybe_start(self) -> None:
+        """Start from the pending pair of fixes once the IMU has passed the second one (so the
+        start does not depend on whether the frame or the IMU arrived first)."""
+        if self._init_pair is None or self.t is None or self.t < self._init_pair[1].t:
+            return
+        prev, fix = self._init_pair
+        self._init_pair = None
+        x0, P0 = initial_state(fix, self.config, prev, self._accel_G(fix))
+        self.start(fix.t, x0, P0)
         self.last_pose_fix = fix
-        self.last_marker_update_t = frame.t
-        self._event(frame.t, "initialized",
-                    f"initialised from {fix.n_markers} markers (rms residual "
+        self.last_marker_update_t = fix.t
+        self._event(fix.t, "initialized",
+                    f"initialised from {prev.n_markers} and {fix.n_markers} markers in two frames "
+                    f"{1000 * (fix.t - prev.t):.0f} ms apart (rms residual "
                     f"{1000 * fix.rms_residual:.1f} mm, position sigma "
                     f"{1000 * math.sqrt(max(fix.cov[0, 0], fix.cov[1, 1], fix.cov[2, 2])):.1f} mm)")
+
+    def _accel_G(self, fix: PoseFix) -> np.ndarray | None:
+        """Acceleration in G at the fix from the buffered IMU (biases taken as 0), if it covers it."""
+        i = bisect.bisect_right(self._imu_t, fix.t)
+        if i == 0:
+            return None
+        s = self._imu[i - 1] if i == len(self._imu) else interpolate_imu(self._imu[i - 1],
+                                                                          self._imu[i], fix.t)
+        if abs(s.t - fix.t) > 0.05:
+            return None
+        D_BG = euler_to_D(fix.alpha)
+        return D_BG.T @ (self.config.D_BI @ np.asarray(s.accel, float)) + gravity_G(self.config.gravity)
 
     def set_pose(self, t: float, r_G_BG: np.ndarray, alpha: np.ndarray, cov_pose: np.ndarray) -> None:
         """(Re)start at a given pose: ``cov_pose`` (6, 6) is the covariance of [r_G, alpha].
@@ -254,6 +298,8 @@ class FusionEstimator:
         elif i > 0 and self._imu_t[i - 1] == t:
             held = self._imu[i - 1]
         self.ekf.initialize(t, x0, P0, held)
+        self._init_fix = None
+        self._init_pair = None
         self._snaps.clear()
         self._snap_t.clear()
         self._push_snapshot()

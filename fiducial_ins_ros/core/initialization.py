@@ -18,7 +18,7 @@ from .config import EstimatorConfig
 from .measurements import MarkerFrame
 from .model import H_markers, h_markers
 from .rotations import D_to_euler, euler_to_D
-from .state import ATT, N_STATE, POS
+from .state import ATT, N_STATE, POS, VEL
 
 
 @dataclass(frozen=True)
@@ -93,13 +93,37 @@ def pose_from_markers(frame: MarkerFrame, config: EstimatorConfig, min_markers: 
                    float(np.sqrt(np.mean(np.sum(res ** 2, axis=1)))))
 
 
-def initial_state(fix: PoseFix, config: EstimatorConfig) -> tuple[np.ndarray, np.ndarray]:
-    """x0 (15,) and P0 (15, 15) from a pose fix: velocity 0 and biases 0 with their configured
-    sigmas, the pose block from the fix."""
+def initial_state(fix: PoseFix, config: EstimatorConfig, previous: PoseFix | None = None,
+                  a_G: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """x0 (15,) and P0 (15, 15) at ``fix.t``: the pose block from the fix, biases 0 with their
+    configured sigmas.
+
+    Velocity: with an earlier fix ``previous`` (a few frames before), the finite difference
+    ``(r2 - r1) / dt`` is the mean velocity over the interval; adding ``a_G dt / 2`` (the IMU's
+    acceleration in G, if given) moves it to ``fix.t``. Its covariance ``(P1 + P2) / dt^2`` and
+    its correlation with r2 are carried into P0, plus the accelerometer-bias share and, without
+    ``a_G``, an unknown acceleration of up to 2 m/s^2. Without ``previous``: at rest, with
+    ``initial.velocity_sigma``.
+    """
     x0 = np.zeros(N_STATE)
     x0[POS] = fix.r_G_BG
     x0[ATT] = fix.alpha
     P0 = config.initial_covariance()
     pose = np.r_[0:3, 6:9]
     P0[np.ix_(pose, pose)] = fix.cov
+    if previous is not None and fix.t > previous.t:
+        dt = fix.t - previous.t
+        v = (fix.r_G_BG - previous.r_G_BG) / dt
+        half = 0.5 * dt
+        if a_G is not None:
+            v = v + np.asarray(a_G, float) * half
+            extra = (config.initial_sigmas[9] * half) ** 2           # accel bias
+        else:
+            extra = (2.0 * half) ** 2
+        x0[VEL] = v
+        P_vv = (previous.cov[:3, :3] + fix.cov[:3, :3]) / dt ** 2 + np.eye(3) * extra
+        P0[VEL, VEL] = P_vv
+        cross = fix.cov[:, :3] / dt                 # cov([r2, alpha2], v)
+        P0[pose, 3:6] = cross
+        P0[3:6, pose] = cross.T
     return x0, P0
