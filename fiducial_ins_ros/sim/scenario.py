@@ -146,3 +146,34 @@ def run_filter(run: SignalRun, estimator: FusionEstimator | None = None,
         empty = np.zeros((0, N_STATE))
         return FilterRecord(np.zeros(0), empty, np.zeros((0, N_STATE, N_STATE)), empty, nis, est)
     return FilterRecord(np.array(ts), np.array(xs), np.array(Ps), np.array(truth), nis, est)
+
+
+def with_rendered_frames(run: SignalRun, *, noise_sigma: float = 2.0, exposure_s: float = 0.002,
+                         seed: int | None = None):
+    """The same run with its marker frames replaced by the full camera chain: images rendered
+    from the true pose (with motion blur over ``exposure_s``), detected and measured by
+    :class:`~fiducial_ins_ros.vision.measurement.MarkerMeasurer`. Returns (run, reports)."""
+    from dataclasses import replace
+
+    from ..core.rotations import euler_to_D
+    from ..vision.measurement import MarkerMeasurer
+    from .render import FloorRenderer, Motion, camera_pose_from_body
+
+    marker_map, camera, est = default_setup(run.config)
+    renderer = FloorRenderer(marker_map, camera, noise_sigma=noise_sigma,
+                             seed=run.config.seed if seed is None else seed)
+    measurer = MarkerMeasurer(marker_map, camera)
+    frames, reports = [], []
+    for f in run.frames:
+        s = run.trajectory.sample(f.t)
+        D_BG = euler_to_D(s.alpha)
+        D_CG, r_G_CG = camera_pose_from_body(D_BG, s.r_G, est.D_CB, est.r_B_CB)
+        # camera motion in C: omega_C = D_CB omega_B; v_C = D_CG v_G (+ lever arm omega x r)
+        omega_C = est.D_CB @ s.omega_B
+        v_C = D_CG @ s.v_G + est.D_CB @ np.cross(s.omega_B, est.r_B_CB)
+        image = renderer.render(D_CG, r_G_CG, motion=Motion(omega_C, v_C, exposure_s)
+                                if exposure_s > 0 else None)
+        frame, report = measurer.process(f.t, image)
+        frames.append(frame)
+        reports.append(report)
+    return replace(run, frames=tuple(frames)), reports
