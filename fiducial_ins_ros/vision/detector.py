@@ -212,14 +212,19 @@ def _merge_coincident(ids: np.ndarray, quads: np.ndarray, refined: np.ndarray
 
 
 # ---- edge-line refinement --------------------------------------------------------------------
-_N_ALONG = 12          # profile positions per edge
+_N_ALONG = 12          # profile positions per edge in the fine passes
+_N_ALONG_COARSE = 6    # and in the coarse pass (it only has to land within the fine window)
 _N_ACROSS = 11         # samples across the edge per profile
 _T_LO, _T_HI = 0.12, 0.88
 _COARSE_IN, _COARSE_OUT = 0.3, 1.1     # coarse search window, in cells inward / outward
+_STEPS = np.linspace(-1.0, 1.0, _N_ACROSS, dtype=np.float32)
+_MOMENTS = np.stack((np.ones(_N_ACROSS - 1), 0.5 * (_STEPS[1:] + _STEPS[:-1])), 1).astype(np.float32)
+_CONTRAST = np.zeros(_N_ACROSS, np.float32)
+_CONTRAST[:2], _CONTRAST[-2:] = -1.0, 1.0
 
 
 def refine_edges(image_f32: np.ndarray, quads: np.ndarray, cells: int, camera: CameraModel,
-                 iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
+                 iterations: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Refine quads (n, 4, 2) by edge-line fitting (module docstring). ``cells``: code cells
     across the black square (bits + 2); ``iterations``: fine passes after the coarse one.
     Returns (corners (n, 4, 2), ok (n,) bool); a quad whose refinement fails or moves
@@ -230,24 +235,22 @@ def refine_edges(image_f32: np.ndarray, quads: np.ndarray, cells: int, camera: C
     ok = np.ones(n, bool)
     if n == 0:
         return cur, ok
-    t = np.linspace(_T_LO, _T_HI, _N_ALONG, dtype=np.float32)
-    steps = np.linspace(-1.0, 1.0, _N_ACROSS, dtype=np.float32)
-    s_mid = 0.5 * (steps[1:] + steps[:-1])
-    edge_len0 = np.linalg.norm(quads - np.roll(quads, -1, axis=1), axis=2).min(1)
+    edge_len0 = np.linalg.norm(quads - quads[:, [1, 2, 3, 0]], axis=2).min(1)
     max_move = np.maximum(2.5, 0.2 * edge_len0)
     for it in range(1 + max(1, iterations)):
+        m_along = _N_ALONG_COARSE if it == 0 else _N_ALONG
+        t = np.linspace(_T_LO, _T_HI, m_along)
         a = cur                                   # (n, 4, 2) edge k from corner k to k+1
-        b = np.roll(cur, -1, axis=1)
-        d = b - a
-        L = np.linalg.norm(d, axis=2, keepdims=True)
-        d = d / np.maximum(L, 1e-9)
-        nrm = np.stack((d[..., 1], -d[..., 0]), axis=-1)        # right-hand normal
-        mid = 0.5 * (a + b)
-        centre = cur.mean(axis=1, keepdims=True)
-        outward = np.sign(((mid - centre) * nrm).sum(-1, keepdims=True))
-        nrm = nrm * np.where(outward == 0, 1.0, outward)
+        ab = cur[:, [1, 2, 3, 0]] - a
+        L = np.sqrt((ab * ab).sum(-1, keepdims=True))
+        nrm = np.stack((ab[..., 1], -ab[..., 0]), axis=-1) / np.maximum(L, 1e-9)  # right normal
+        mid = a + 0.5 * ab
+        rel = mid - 0.25 * (cur[:, 0] + cur[:, 1] + cur[:, 2] + cur[:, 3])[:, None, :]
+        outward = rel[..., 0] * nrm[..., 0] + rel[..., 1] * nrm[..., 1]
+        nrm = np.where(outward[..., None] < 0, -nrm, nrm)
         # one code cell across this edge [px]: the quad's width normal to the edge over cells
-        cell = np.abs(((np.roll(mid, -2, axis=1) - mid) * nrm).sum(-1, keepdims=True)) / cells
+        opp = mid[:, [2, 3, 0, 1]] - mid
+        cell = np.abs(opp[..., 0] * nrm[..., 0] + opp[..., 1] * nrm[..., 1])[..., None] / cells
         if it == 0:
             # coarse: the contour lies on or inside the black square's edge (by up to about
             # half the adaptive-threshold window when the dark border is thresholded as a
@@ -259,32 +262,32 @@ def refine_edges(image_f32: np.ndarray, quads: np.ndarray, cells: int, camera: C
             off, half = 0.5 * (hi + lo), 0.5 * (hi - lo)
         else:
             # fine: symmetric, under one code cell (data bits and floor stay out)
-            off, half = np.zeros_like(cell), np.clip(0.7 * cell, 1.0, 5.0)
-        base = (mid[:, :, None, :] - 0.5 * (b - a)[:, :, None, :]
-                + t[None, None, :, None] * (b - a)[:, :, None, :])             # (n,4,M,2)
-        base = base + (off * nrm)[:, :, None, :]
-        across = (half * nrm)[:, :, None, None, :] * steps[:, None]
-        pts = (base[:, :, :, None, :] + across).astype(np.float32)         # (n,4,M,S,2)
-        flat = pts.reshape(-1, steps.size, 2)                  # rows stay below SHRT_MAX
-        prof = cv2.remap(image_f32, np.ascontiguousarray(flat[..., 0]),
-                         np.ascontiguousarray(flat[..., 1]), cv2.INTER_LINEAR,
+            off, half = 0.0, np.clip(0.7 * cell, 1.0, 5.0)
+        # profile centres (n, 4, M, 2) and the sample positions around them, float32
+        centres = (a + off * nrm)[:, :, None, :] + t[None, None, :, None] * ab[:, :, None, :]
+        across = ((half * nrm)[:, :, None, :] * _STEPS[:, None]).astype(np.float32)   # (n,4,S,2)
+        pts = centres.astype(np.float32)[:, :, :, None, :] + across[:, :, None, :, :]
+        prof = cv2.remap(image_f32, pts.reshape(-1, _N_ACROSS, 2), None, cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_REPLICATE)                          # (rows, S)
         grad = prof[:, 1:] - prof[:, :-1]
         w = np.maximum(grad - 0.2 * grad.max(axis=1, keepdims=True), 0.0)
-        wsum = w.sum(1)
-        s_hat = (w @ s_mid) / np.maximum(wsum, 1e-9)
-        contrast = prof[:, -2:].sum(1) - prof[:, :2].sum(1)         # 2 x (bright out - dark in)
-        s_hat = s_hat.reshape(n, 4, -1) * half
-        valid = ((wsum > 0) & (contrast > 30.0)).reshape(n, 4, -1) & (np.abs(s_hat) < 0.95 * half)
-        edge_pts = base + s_hat[..., None] * nrm[:, :, None, :]            # (n,4,M,2) float64
-        und = undistort_pixels(camera, edge_pts.reshape(-1, 2)).reshape(edge_pts.shape)
-        lines, line_ok = _fit_lines(und, valid)                           # (n,4,3), (n,4)
-        P = np.cross(np.roll(lines, 1, axis=1), lines)       # corner k: edges k-1 and k meet
+        moments = w @ _MOMENTS                                       # (rows, 2): sum, first
+        wsum = moments[:, 0]
+        s_hat = moments[:, 1] / np.maximum(wsum, 1e-9)
+        contrast = prof @ _CONTRAST                                  # 2 x (bright out - dark in)
+        s_hat = s_hat.reshape(n, 4, m_along, 1) * half[:, :, None, :]
+        valid = (((wsum > 0) & (contrast > 30.0)).reshape(n, 4, m_along)
+                 & (np.abs(s_hat[..., 0]) < 0.95 * half))
+        edge_pts = centres + s_hat * nrm[:, :, None, :]                    # (n,4,M,2) float64
+        if camera.is_distorted:
+            edge_pts = undistort_pixels(camera, edge_pts.reshape(-1, 2)).reshape(edge_pts.shape)
+        lines, line_ok = _fit_lines(edge_pts, valid)                      # (n,4,3), (n,4)
+        P = np.cross(lines[:, [3, 0, 1, 2]], lines)          # corner k: edges k-1 and k meet
         good = np.abs(P[..., 2]) > 1e-9
         corners_und = P[..., :2] / np.where(good, P[..., 2], 1.0)[..., None]
         new = _distort_pixels(camera, corners_und.reshape(-1, 2)).reshape(n, 4, 2)
-        step_ok = (line_ok.all(1) & good.all(1) & np.all(np.isfinite(new), axis=(1, 2))
-                   & (np.linalg.norm(new - quads, axis=2).max(1) < max_move))
+        step_ok = (line_ok.all(1) & good.all(1) & np.isfinite(new).all(axis=(1, 2))
+                   & (np.hypot(*np.moveaxis(new - quads, -1, 0)).max(1) < max_move))
         ok &= step_ok
         cur = np.where(ok[:, None, None], new, quads)
     return cur, ok
@@ -292,21 +295,23 @@ def refine_edges(image_f32: np.ndarray, quads: np.ndarray, cells: int, camera: C
 
 def _fit_lines(pts: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Total-least-squares lines (a, b, c) with a x + b y + c = 0, |(a, b)| = 1, through the valid
-    points of each edge (pts (n, 4, M, 2)), refitted once without points beyond 3 sigmas of the residual."""
+    points of each edge (pts (n, 4, M, 2)), refitted once without points beyond 3 sigmas of the
+    residual. Moments are taken about each edge's first point (no cancellation)."""
+    x0, y0 = pts[:, :, :1, 0], pts[:, :, :1, 1]
+    dx, dy = pts[..., 0] - x0, pts[..., 1] - y0                           # (n, 4, M)
     w = valid.astype(np.float64)
     for _ in range(2):
-        ws = np.maximum(w.sum(-1, keepdims=True), 1e-9)
-        c = (pts * w[..., None]).sum(-2) / ws                             # (n,4,2)
-        q = (pts - c[..., None, :]) * np.sqrt(w)[..., None]
-        sxx = (q[..., 0] * q[..., 0]).sum(-1)
-        syy = (q[..., 1] * q[..., 1]).sum(-1)
-        sxy = (q[..., 0] * q[..., 1]).sum(-1)
+        S = np.stack((w, w * dx, w * dy, w * dx * dx, w * dy * dy, w * dx * dy)).sum(-1)
+        sw = np.maximum(S[0], 1e-9)
+        cx, cy = S[1] / sw, S[2] / sw
+        sxx, syy, sxy = S[3] - sw * cx * cx, S[4] - sw * cy * cy, S[5] - sw * cx * cy
         phi = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)                      # principal direction
-        normal = np.stack((-np.sin(phi), np.cos(phi)), axis=-1)           # (n, 4, 2)
-        cst = -(normal * c).sum(-1)
-        res = (pts * normal[..., None, :]).sum(-1) + cst[..., None]       # (n,4,M)
-        ss = (w * res * res).sum(-1, keepdims=True) / np.maximum(w.sum(-1, keepdims=True), 1e-9)
-        thr = np.maximum(3.0 * np.sqrt(ss), 0.25)
-        w = w * (np.abs(res) <= thr)
+        nx, ny = -np.sin(phi), np.cos(phi)
+        cst = -(nx * cx + ny * cy)
+        res = dx * nx[..., None] + dy * ny[..., None] + cst[..., None]    # (n, 4, M)
+        wr = w * res * res
+        thr = np.maximum(3.0 * np.sqrt(wr.sum(-1) / sw), 0.25)
+        w = w * (np.abs(res) <= thr[..., None])
     ok = w.sum(-1) >= 4
-    return np.concatenate((normal, cst[..., None]), axis=-1), ok
+    c_abs = cst - (nx * x0[..., 0] + ny * y0[..., 0])
+    return np.stack((nx, ny, c_abs), axis=-1), ok

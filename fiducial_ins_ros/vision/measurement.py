@@ -3,10 +3,12 @@
 For each detected, mapped marker i the four corner pixels are turned into the position of the
 marker's centre relative to the camera, in camera (optical) coordinates, ``r_C_iC`` (the
 translation vector of the marker pose), with ``cv2.solvePnP(SOLVEPNP_IPPE_SQUARE)`` followed by
-a Levenberg-Marquardt refinement (``solvePnPRefineLM``, the maximum-likelihood pose for
-isotropic Gaussian corner noise), using the marker's own size from the map and the camera's
-distortion: plumb_bob / rational_polynomial go to OpenCV directly; for equidistant the corners are
-undistorted with ``cv2.fisheye.undistortPoints`` first and PnP runs with zero distortion.
+Gauss-Newton steps on the reprojection error in the raw pixels (the maximum-likelihood pose for
+isotropic Gaussian corner noise; vectorised over the markers of a frame, which is 5x cheaper
+than one ``solvePnPRefineLM`` call per marker), using the marker's own size from the map and the
+camera's distortion: plumb_bob / rational_polynomial go to OpenCV directly; for equidistant the
+corners are undistorted with ``cv2.fisheye.undistortPoints`` for the IPPE start and the
+Gauss-Newton steps use the full model.
 
 Covariance (the R of (7)): the corner pixels are modelled as independent with standard
 deviation ``sigma(e) = sqrt(sigma_px^2 + (sigma_edge_px / e)^2)`` per coordinate, e the marker's
@@ -122,12 +124,21 @@ def marker_object_points(size: float) -> np.ndarray:
 
 
 def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.ndarray,
-                           sigma_px: float | np.ndarray
+                           sigma_px: float | np.ndarray, iterations: int = 5
                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Measurement (7) for n markers: corners (n, 4, 2) [px], edge sizes (n,) [m] and corner
     noise sigma_px (scalar or (n,)) [px] ->
-    ``(r_C_iC (n, 3), R_C (n, 3, 3), R_CM (n, 3, 3) marker attitudes, ok (n,) bool)``."""
+    ``(r_C_iC (n, 3), R_C (n, 3, 3), R_CM (n, 3, 3) marker attitudes, ok (n,) bool)``.
+
+    IPPE_SQUARE per marker (the better of its two planar solutions), then up to ``iterations``
+    (on 1020 rendered detections one step brings the median difference to a converged
+    solvePnPRefineLM to 1 um; markers stop iterating once a step moves their corners by
+    under 1e-4 px, so nearly all stop after one or two)
+    Gauss-Newton steps on the reprojection error in the *raw* (distorted) pixels through
+    :meth:`CameraModel.project`, for all markers at once (a step that does not lower a marker's
+    error is not taken); the Jacobian at the solution gives the covariance."""
     corners = np.ascontiguousarray(corners, np.float64).reshape(-1, 4, 2)
+    sizes = np.asarray(sizes, float).reshape(-1)
     n = corners.shape[0]
     sig = np.broadcast_to(np.asarray(sigma_px, float), (n,))
     r_C = np.full((n, 3), np.nan)
@@ -141,58 +152,115 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
         D = np.zeros(5)
     else:
         img_pts, D = corners, camera.D
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-12)
-    for k in range(n):
-        obj = marker_object_points(float(sizes[k]))
-        pts = np.ascontiguousarray(img_pts[k], np.float64)
-        if not np.all(np.isfinite(pts)):
-            continue
+    finite = np.all(np.isfinite(img_pts), axis=(1, 2)) & np.all(np.isfinite(corners), axis=(1, 2))
+    objects: dict[float, np.ndarray] = {}
+    for k in np.nonzero(finite)[0]:
+        size = float(sizes[k])
+        obj = objects.get(size)
+        if obj is None:
+            obj = objects[size] = marker_object_points(size)
         try:
-            good, rvec, tvec = cv2.solvePnP(obj, pts, camera.K, D, flags=cv2.SOLVEPNP_IPPE_SQUARE)
-            if good:
-                rvec, tvec = cv2.solvePnPRefineLM(obj, pts, camera.K, D, rvec, tvec, crit)
+            good, rvec, tvec = cv2.solvePnP(obj, img_pts[k], camera.K, D,
+                                            flags=cv2.SOLVEPNP_IPPE_SQUARE)
         except cv2.error:
             continue
-        if not good or not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
-            continue
-        r_C[k] = tvec.ravel()
-        R_CM[k] = cv2.Rodrigues(rvec)[0]
-        ok[k] = True
-    if np.any(ok):
-        idx = np.nonzero(ok)[0]
-        J = _pose_jacobians(camera, R_CM[idx], r_C[idx], sizes[idx])          # (m, 8, 6)
-        JtJ = np.einsum("mki,mkj->mij", J, J)
-        good_j = np.linalg.cond(JtJ) < 1e12
-        for j, k in enumerate(idx):
-            if good_j[j]:
-                cov[k] = sig[k] ** 2 * np.linalg.inv(JtJ[j])[3:, 3:]
-            else:
-                ok[k] = False
-        cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+        if good:
+            r_C[k] = tvec.ravel()
+            R_CM[k] = cv2.Rodrigues(rvec)[0]
+            ok[k] = True
+    ok &= np.isfinite(r_C).all(1) & np.isfinite(R_CM).all(axis=(1, 2))
+    idx = np.nonzero(ok)[0]
+    if idx.size == 0:
+        return r_C, cov, R_CM, ok
+    X = _object_points(sizes[idx])                                            # (m, 4, 3)
+    obs = corners[idx].reshape(-1, 8)
+    R, t = R_CM[idx], r_C[idx]
+    uv, J = _project_with_jacobian(camera, R, t, X)
+    err = _sq_error(obs, uv)
+    act = np.arange(idx.size)                 # markers still moving
+    for _ in range(max(0, iterations)):
+        Ja = J[act]
+        JtJ = np.einsum("mki,mkj->mij", Ja, Ja)
+        Jtr = np.einsum("mki,mk->mi", Ja, obs[act] - uv[act].reshape(-1, 8))
+        # a whisker of Levenberg damping keeps every system solvable; a step that does not
+        # lower the error (or is not finite) is dropped below
+        diag = np.einsum("mii->mi", JtJ)
+        good = np.isfinite(JtJ).all(axis=(1, 2)) & np.isfinite(Jtr).all(1) & (diag.min(1) > 0)
+        delta = np.zeros((act.size, 6))
+        if np.any(good):
+            A = JtJ[good] + 1e-9 * (diag[good][:, :, None] * np.eye(6))
+            delta[good] = np.linalg.solve(A, Jtr[good][..., None])[..., 0]
+        good &= np.isfinite(delta).all(1)
+        R_new = _exp_so3(delta[:, :3]) @ R[act]
+        t_new = t[act] + delta[:, 3:]
+        uv_new, J_new = _project_with_jacobian(camera, R_new, t_new, X[act])
+        err_new = _sq_error(obs[act], uv_new)
+        take = good & (err_new <= err[act])
+        k = act[take]
+        R[k], t[k], uv[k], J[k], err[k] = (R_new[take], t_new[take], uv_new[take],
+                                           J_new[take], err_new[take])
+        # converged: the step moved the corners by under 1e-4 px (or was not taken)
+        moved = np.abs(np.einsum("mki,mi->mk", Ja, delta)).max(1) > 1e-4
+        act = act[take & moved]
+        if act.size == 0:
+            break
+    R_CM[idx], r_C[idx] = R, t
+    JtJ = np.einsum("mki,mkj->mij", J, J)
+    good = np.all(np.isfinite(JtJ), axis=(1, 2))
+    good[good] = np.linalg.cond(JtJ[good]) < 1e12
+    cov_t = np.full((idx.size, 3, 3), np.nan)
+    if np.any(good):
+        cov_t[good] = np.linalg.inv(JtJ[good])[:, 3:, 3:] * (sig[idx[good]] ** 2)[:, None, None]
+    cov[idx] = 0.5 * (cov_t + np.swapaxes(cov_t, 1, 2))
+    ok[idx[~good]] = False
     return r_C, cov, R_CM, ok
 
 
-def _pose_jacobians(camera: CameraModel, R_CM: np.ndarray, t_C: np.ndarray, sizes: np.ndarray,
-                    h: float = 1e-6) -> np.ndarray:
-    """d(pixels of the 4 corners)/d(dtheta, t), (m, 8, 6), for poses ``p = exp(dtheta) R X + t``,
-    by central differences through the full camera model (all markers in one project call)."""
+def _object_points(sizes: np.ndarray) -> np.ndarray:
+    """Marker-frame corners (m, 4, 3) for edge sizes (m,), as :func:`marker_object_points`."""
+    unit = marker_object_points(1.0)
+    return np.asarray(sizes, float)[:, None, None] * unit[None]
+
+
+def _sq_error(obs: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Sum of squared reprojection errors per marker (NaN counts as infinite)."""
+    e = ((obs - uv.reshape(obs.shape)) ** 2).sum(1)
+    return np.where(np.isfinite(e), e, np.inf)
+
+
+def _exp_so3(phi: np.ndarray) -> np.ndarray:
+    """Rotation matrices exp([phi x]) (m, 3, 3) for rotation vectors phi (m, 3) (Rodrigues)."""
+    th = np.linalg.norm(phi, axis=1)
+    K = np.zeros((phi.shape[0], 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -phi[:, 2], phi[:, 1], -phi[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = phi[:, 2], -phi[:, 1], phi[:, 0]
+    small = th < 1e-8
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 1.0, np.sin(ths) / ths)
+    b = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths ** 2)
+    return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
+
+
+def _project_with_jacobian(camera: CameraModel, R_CM: np.ndarray, t_C: np.ndarray,
+                           X: np.ndarray, h: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (m, 4, 2) of the corners X (m, 4, 3) at poses ``(R_CM, t_C)`` and their Jacobian
+    d(pixels)/d(dtheta, t) (m, 8, 6) for poses ``p = exp(dtheta) R X + t``, by central
+    differences through the full camera model (all markers in one project call)."""
     m = R_CM.shape[0]
-    X = np.stack([marker_object_points(float(s)) for s in sizes])             # (m, 4, 3)
-    P = np.einsum("mij,mkj->mki", R_CM, X) + t_C[:, None, :]                  # (m, 4, 3)
-    RX = P - t_C[:, None, :]
-    E = np.eye(3)
+    RX = np.einsum("mij,mkj->mki", R_CM, X)                                    # (m, 4, 3)
+    P = RX + t_C[:, None, :]
     # dP/dparam (m, 4, 3, 6): rotation columns e_k x RX, translation columns identity
-    dP = np.empty((m, 4, 3, 6))
-    for k in range(3):
-        dP[..., k] = np.cross(E[k], RX)
-    dP[..., 3:] = E
-    # d pixel / dP by central differences on the projection
-    offs = np.concatenate((np.eye(3) * h, -np.eye(3) * h))                    # (6, 3)
-    Pp = (P[:, :, None, :] + offs).reshape(-1, 3)
-    uv = camera.project(Pp).reshape(m, 4, 2, 3, 2)                             # +/-, axis, uv
-    dpix = (uv[:, :, 0] - uv[:, :, 1]) / (2 * h)                               # (m, 4, 3, 2)
+    dP = np.zeros((m, 4, 3, 6))
+    dP[..., 0, 1], dP[..., 0, 2] = RX[..., 2], -RX[..., 1]
+    dP[..., 1, 0], dP[..., 1, 2] = -RX[..., 2], RX[..., 0]
+    dP[..., 2, 0], dP[..., 2, 1] = RX[..., 1], -RX[..., 0]
+    dP[..., 0, 3] = dP[..., 1, 4] = dP[..., 2, 5] = 1.0
+    # the point itself and +/- h along each axis, in one projection
+    offs = np.concatenate((np.zeros((1, 3)), np.eye(3) * h, -np.eye(3) * h))     # (7, 3)
+    uv = camera.project((P[:, :, None, :] + offs).reshape(-1, 3)).reshape(m, 4, 7, 2)
+    dpix = (uv[:, :, 1:4] - uv[:, :, 4:7]) / (2 * h)                           # (m, 4, 3, 2)
     J = np.einsum("mkai,mkap->mkip", dpix, dP)                                # (m, 4, 2, 6)
-    return J.reshape(m, 8, 6)
+    return uv[:, :, 0], J.reshape(m, 8, 6)
 
 
 class MarkerMeasurer:
@@ -235,55 +303,48 @@ class MarkerMeasurer:
             rej["unmapped"] += len(detections.unmapped_ids)
         ids = np.asarray(detections.ids, int).ravel()
         corners = np.asarray(detections.corners, float).reshape(-1, 4, 2)
-        status = ["ok"] * ids.size
-        dup = set(detections.duplicate_ids)
-        edges = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).min(axis=1) \
-            if ids.size else np.zeros(0)
-        for k, mid in enumerate(ids):
-            if int(mid) not in self.marker_map:
-                status[k] = "unmapped"
-            elif int(mid) in dup:
-                status[k] = "duplicate"
-            elif not np.all(np.isfinite(corners[k])) or not edges[k] >= cfg.min_edge_px:
-                status[k] = "too_small"
-        todo = [k for k in range(ids.size) if status[k] == "ok"]
-        sizes = np.array([self.marker_map.markers[int(ids[k])].size for k in todo])
-        mean_edge = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).mean(axis=1)
-        sigma = cfg.corner_sigma(mean_edge)
+        n = ids.size
+        markers = self.marker_map.markers
+        mapped = np.fromiter((int(i) in markers for i in ids), bool, n)
+        dup = np.isin(ids, np.asarray(detections.duplicate_ids, int))
+        sides = corners - corners[:, [1, 2, 3, 0]]
+        edge_len = np.hypot(sides[..., 0], sides[..., 1])                       # (n, 4)
+        small = ~(np.isfinite(corners).all(axis=(1, 2)) & (edge_len.min(1) >= cfg.min_edge_px)
+                  if n else np.zeros(0, bool))
+        status = np.where(~mapped, "unmapped", np.where(dup, "duplicate",
+                          np.where(small, "too_small", "ok"))).astype(object)
+        todo = np.nonzero(status == "ok")[0]
+        sizes = np.array([markers[int(ids[k])].size for k in todo], float)
+        sigma = cfg.corner_sigma(edge_len.mean(1))
         refined = np.asarray(detections.refined, bool).ravel()
-        if refined.size == ids.size:
+        if refined.size == n:
             sigma = np.where(refined, sigma, cfg.sigma_unrefined_px)
         r_C, R_C, R_CM, ok = solve_marker_positions(self.camera, corners[todo], sizes,
                                                     sigma[todo])
-        if self._scale_los and len(todo):
-            los = r_C / np.linalg.norm(r_C, axis=1, keepdims=True)
-            P = los[:, :, None] * los[:, None, :]
-            S = cfg.k_los * P + cfg.k_lat * (np.eye(3) - P)
-            R_C = S @ R_C @ S
+        if todo.size:
+            rng = np.linalg.norm(r_C, axis=1)
+            if self._scale_los:
+                los = r_C / np.where(ok, rng, 1.0)[:, None]
+                P = los[:, :, None] * los[:, None, :]
+                S = cfg.k_los * P + cfg.k_lat * (np.eye(3) - P)
+                R_C = S @ R_C @ S
+            with np.errstate(invalid="ignore"):
+                far = ~((r_C[:, 2] > 0) & (rng <= cfg.max_range_m))
+                oblique = np.einsum("ki,ki->k", -R_CM[:, :, 2], r_C) / rng < self._cos_max
+            status[todo] = np.where(~ok, "pnp_failed", np.where(far, "too_far",
+                                    np.where(oblique, "too_oblique", "ok")))
+        sol = np.full(n, -1)
+        sol[todo] = np.arange(todo.size)
         results: list[MarkerResult] = []
         obs: list[MarkerObservation] = []
-        sol = {k: j for j, k in enumerate(todo)}
-        for k, mid in enumerate(ids):
-            j = sol.get(k)
-            st = status[k]
-            if j is not None:
-                rng = float(np.linalg.norm(r_C[j])) if ok[j] else math.nan
-                if not ok[j]:
-                    st = "pnp_failed"
-                elif not (r_C[j, 2] > 0 and rng <= cfg.max_range_m):
-                    st = "too_far"
-                elif float(-R_CM[j][:, 2] @ r_C[j]) / rng < self._cos_max:
-                    st = "too_oblique"
+        for k in range(n):
+            mid, st, j = int(ids[k]), str(status[k]), int(sol[k])
+            has = j >= 0 and bool(ok[j])
+            r, cov = (r_C[j].copy(), R_C[j].copy()) if has else (None, None)
+            results.append(MarkerResult(mid, corners[k].copy(), st, r, cov))
             if st != "ok":
                 rej[st] += 1
-                results.append(MarkerResult(int(mid), corners[k].copy(), st,
-                                            None if j is None or not ok[j] else r_C[j].copy(),
-                                            None if j is None or not ok[j] else R_C[j].copy()))
                 continue
-            marker = self.marker_map.markers[int(mid)]
-            results.append(MarkerResult(int(mid), corners[k].copy(), "ok", r_C[j].copy(),
-                                        R_C[j].copy()))
-            obs.append(MarkerObservation(int(mid), r_C[j].copy(), R_C[j].copy(),
-                                         np.asarray(marker.r_G_iG, float).copy()))
+            obs.append(MarkerObservation(mid, r, cov, np.array(markers[mid].r_G_iG, float)))
         return (MarkerFrame(float(t), tuple(obs)),
                 FrameReport(float(t), tuple(results), dict(rej), tuple(detections.unmapped_ids)))
