@@ -1,0 +1,153 @@
+"""Vision benchmark: detection + measurement vs AprilTag 3 (pupil-apriltags), and rendering.
+
+``main() -> str`` returns a markdown report (printed when run as a script): for 640x480 frames
+with about 5, 20 and 50 markers in view (100 frames each, random poses around a height chosen
+for that count, tilts of about 6 deg), the median milliseconds per frame of
+
+* ours: ``MarkerMeasurer.process`` (cv2 ArucoDetector + edge-line refinement + IPPE/Gauss-Newton
+  measurement (7) with covariance), and
+* AprilTag 3: ``pupil_apriltags.Detector(quad_decimate=2, nthreads=1).detect`` (detection only;
+  corners converted to OpenCV order, minus 0.5 px for its pixel-corner convention),
+
+both timed on the same frames, interleaved frame by frame, on one thread each
+(``cv2.setNumThreads(1)``); recall of the markers fully in view with >= 20 px edges and the
+median corner error against the rendered truth for both; the ratio of the median times; and the
+renderer's ms per frame with and without motion blur. Numbers come from a single run on a
+machine that may be shared: read the ratios, not the absolute times, and expect +-20 %.
+
+Run: ``.venv/bin/python bench/bench_vision.py`` (about half a minute).
+"""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from fiducial_ins_ros.sim.render import (FloorRenderer, Motion, markers_fully_in_view,  # noqa: E402
+                                         random_downward_poses)
+from fiducial_ins_ros.vision.camera import CameraModel  # noqa: E402
+from fiducial_ins_ros.vision.markers import MarkerMap  # noqa: E402
+from fiducial_ins_ros.vision.measurement import MarkerMeasurer  # noqa: E402
+
+# (label, camera height [m]) over a 0.5 m grid of 0.2 m tags: about 12 h^2 markers in view
+SCENARIOS = (("~5", 0.8), ("~20", 1.35), ("~50", 2.15))
+FRAMES = 100
+APRILTAG_TO_OPENCV = [1, 0, 3, 2]     # pupil-apriltags corner order -> TL, TR, BR, BL
+
+
+def _apriltag_detector():
+    try:
+        import pupil_apriltags
+    except ImportError:
+        return None
+    return pupil_apriltags.Detector(families="tag36h11", nthreads=1, quad_decimate=2.0)
+
+
+def _score(found: dict[int, np.ndarray], truth: dict[int, np.ndarray]) -> tuple[int, list]:
+    hits, errs = 0, []
+    for mid, corners in truth.items():
+        if mid in found:
+            hits += 1
+            errs.extend(np.linalg.norm(found[mid] - corners, axis=1))
+    return hits, errs
+
+
+def bench_detection(marker_map: MarkerMap, camera: CameraModel, apriltag) -> list[dict]:
+    renderer = FloorRenderer(marker_map, camera, seed=21)
+    measurer = MarkerMeasurer(marker_map, camera)
+    rows = []
+    for k, (label, h) in enumerate(SCENARIOS):
+        poses = random_downward_poses(FRAMES, seed=100 + k, height=(0.9 * h, 1.1 * h),
+                                      xy_half_range=2.0, tilt_sigma_rad=0.1)
+        t_ours, t_at, n_view = [], [], []
+        n_truth = hits_ours = hits_at = 0
+        err_ours: list = []
+        err_at: list = []
+        for j, (D, r) in enumerate(poses):
+            image = renderer.render(D, r, frame=j)
+            truth = markers_fully_in_view(marker_map, camera, D, r, min_edge_px=20.0)
+            n_view.append(len(truth))
+            n_truth += len(truth)
+            t0 = time.perf_counter()
+            _, report = measurer.process(float(j), image)
+            t1 = time.perf_counter()
+            t_ours.append(t1 - t0)
+            ours = {r_.marker_id: r_.corners for r_ in report.results}
+            h_, e_ = _score(ours, truth)
+            hits_ours += h_
+            err_ours += e_
+            if apriltag is not None:
+                t0 = time.perf_counter()
+                dets = apriltag.detect(image)
+                t_at.append(time.perf_counter() - t0)
+                at = {int(d.tag_id): np.asarray(d.corners, float)[APRILTAG_TO_OPENCV] - 0.5
+                      for d in dets}
+                h_, e_ = _score(at, truth)
+                hits_at += h_
+                err_at += e_
+        row = {"label": label, "in_view": float(np.median(n_view)), "frames": FRAMES,
+               "ours_ms": 1e3 * float(np.median(t_ours)), "ours_recall": hits_ours / n_truth,
+               "ours_err": float(np.median(err_ours))}
+        if apriltag is not None:
+            row.update(at_ms=1e3 * float(np.median(t_at)), at_recall=hits_at / n_truth,
+                       at_err=float(np.median(err_at)))
+        rows.append(row)
+    return rows
+
+
+def bench_render(marker_map: MarkerMap, camera: CameraModel, n: int = 60) -> dict[str, float]:
+    renderer = FloorRenderer(marker_map, camera, seed=3)
+    poses = random_downward_poses(n, seed=7, height=(0.8, 2.5), xy_half_range=2.0)
+    motion = Motion(omega_C=np.array([0.6, -0.4, 0.3]), v_C=np.array([0.8, 0.3, 0.0]),
+                    exposure_s=0.005)
+    out = {}
+    for name, mot in (("no blur", None), ("motion blur (5 ms, 0.8 rad/s, 0.85 m/s)", motion)):
+        ts = []
+        for j, (D, r) in enumerate(poses):
+            t0 = time.perf_counter()
+            renderer.render(D, r, motion=mot, frame=j)
+            ts.append(time.perf_counter() - t0)
+        out[name] = 1e3 * float(np.median(ts))
+    return out
+
+
+def main() -> str:
+    cv2.setNumThreads(1)
+    marker_map = MarkerMap.grid(21, 21, 0.5, 0.2)
+    camera = CameraModel.from_fov(640, 480, 90.0)
+    apriltag = _apriltag_detector()
+    t_start = time.perf_counter()
+    rows = bench_detection(marker_map, camera, apriltag)
+    render = bench_render(marker_map, camera)
+    lines = ["## Vision benchmark (640x480, AprilTag 36h11 0.2 m tags, one thread)", "",
+             "| markers in view (median) | frames | ours ms | ours recall | ours corner err px "
+             "| AprilTag 3 ms | AprilTag 3 recall | AprilTag 3 corner err px | time ratio ours/AT3 |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        at = (f"{r['at_ms']:.2f} | {r['at_recall']:.4f} | {r['at_err']:.3f} | "
+              f"{r['ours_ms'] / r['at_ms']:.2f}") if "at_ms" in r else "n/a | n/a | n/a | n/a"
+        lines.append(f"| {r['label']} ({r['in_view']:.0f}) | {r['frames']} | {r['ours_ms']:.2f} | "
+                     f"{r['ours_recall']:.4f} | {r['ours_err']:.3f} | {at} |")
+    lines += ["", "ours = MarkerMeasurer.process: detection + refinement + measurement (7) with "
+              "covariance; AprilTag 3 = pupil-apriltags detect only (quad_decimate 2). Recall over "
+              "markers fully in view with >= 20 px edges; corner error = median distance to the "
+              "true corner.", "",
+              "| render | ms per frame |", "|---|---|"]
+    lines += [f"| {k} | {v:.2f} |" for k, v in render.items()]
+    lines += ["", f"Medians and ratios from one run ({time.perf_counter() - t_start:.0f} s); the "
+              "machine may be shared with other jobs, so absolute times move by +-20 % between "
+              "runs; the two detectors were interleaved frame by frame so the ratio is the "
+              "steadier figure."]
+    if apriltag is None:
+        lines.append("pupil-apriltags is not installed (pip install -e '.[bench]'): no comparison.")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(main())
+    sys.stdout.flush()
