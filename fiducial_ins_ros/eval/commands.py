@@ -1,0 +1,86 @@
+"""The work behind ``fiducial_ins eval`` and ``fiducial_ins study`` (cli.py registers them).
+
+Errors are :class:`~fiducial_ins_ros.errors.FiducialInsError` subclasses, printed by the CLI as
+one line.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+__all__ = ["add_eval_arguments", "run_eval", "add_study_arguments", "run_study_command"]
+
+
+def add_eval_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("bag", help="bag with /fiducial_ins/odom (as `fiducial_ins run` writes it)")
+    p.add_argument("--gt", help="bag with /ground_truth/odom (default: the same bag)")
+    p.add_argument("--png", help="report figure (default: BAG_STEM_eval.png beside the bag)")
+    p.add_argument("--tum", help="estimate as a TUM file (default: BAG_STEM.tum); the truth, "
+                                 "interpolated onto the same stamps, goes to ..._gt.tum")
+    p.add_argument("--max-gap", type=float, default=0.05,
+                   help="largest truth gap [s] to interpolate across (default 0.05)")
+
+
+def _default(bag: Path, suffix: str) -> Path:
+    stem = bag.stem if bag.suffix == ".mcap" else bag.name
+    return bag.parent / f"{stem}{suffix}"
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from .report import evaluate_bag, metrics_table, write_outputs
+
+    bag = Path(args.bag)
+    ev = evaluate_bag(bag, args.gt, args.max_gap)
+    png = Path(args.png) if args.png else _default(bag, "_eval.png")
+    tum = Path(args.tum) if args.tum else _default(bag, ".tum")
+    tum_gt = tum.with_name(tum.stem + "_gt" + tum.suffix)
+    print(metrics_table(ev))
+    if not ev.has_biases:
+        print("bias panel skipped: the bag has no bias topics (nav_msgs/Odometry carries none)")
+    for p in write_outputs(ev, png, tum, tum_gt):
+        print(f"wrote {p}")
+    return 0
+
+
+def add_study_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--runs", type=int, default=20, help="seeded runs per case (default 20)")
+    p.add_argument("--duration", type=float, default=30.0, help="seconds per run (default 30)")
+    p.add_argument("--settle", type=float, default=1.0,
+                   help="seconds after the start not scored, for every estimator (default 1)")
+    p.add_argument("--cases", nargs="*", default=None,
+                   help="subset as TRAJECTORY:RATE:MAP, e.g. figure8:30:dense (default: all 12)")
+    p.add_argument("--no-smoother", action="store_true", help="skip the RTS smoother")
+    p.add_argument("--workers", type=int, default=1, help="processes (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+
+
+def parse_case(text: str):
+    from ..errors import ConfigError
+    from .study import MAPS, StudyCase
+
+    try:
+        tr, rate, m = text.split(":")
+        case = StudyCase(tr, float(rate), m)
+    except ValueError:
+        raise ConfigError(f"case {text!r} must be TRAJECTORY:RATE:MAP, e.g. figure8:30:dense") from None
+    if m not in MAPS:
+        raise ConfigError(f"map {m!r} in case {text!r} must be one of {sorted(MAPS)}")
+    from ..sim.trajectory import TRAJECTORIES
+
+    if tr not in TRAJECTORIES:
+        raise ConfigError(f"trajectory {tr!r} in case {text!r} must be one of {sorted(TRAJECTORIES)}")
+    return case
+
+
+def run_study_command(args: argparse.Namespace) -> int:
+    from .study import baselines_table, run_study, study_table
+
+    cases = [parse_case(c) for c in args.cases] if args.cases else None
+    summaries, wall = run_study(cases, args.runs, args.duration, args.settle,
+                                not args.no_smoother, args.workers, args.seed)
+    print(f"{args.runs} runs of {args.duration:g} s per case, scored after {args.settle:g} s; "
+          f"{wall:.0f} s wall time\n")
+    print(study_table(summaries))
+    print()
+    print(baselines_table(summaries))
+    return 0
