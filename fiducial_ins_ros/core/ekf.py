@@ -30,11 +30,10 @@ from scipy.stats import chi2
 
 from .config import EstimatorConfig
 from .measurements import ImuSample, MarkerFrame, MarkerObservation
-from .model import F_matrix, H_markers, _marker_geometry, h_markers, propagate_mean, transition_matrix
+from .model import (SINGULARITY_COS, F_matrix, H_markers, clamped_cos, h_markers, marker_geometry,
+                    propagate_mean, transition_matrix)
 from .state import BIAS_ACC, BIAS_GYR, N_STATE, VEL
 
-#: |cos(theta)| below this: A(alpha) of seed (1) is near-singular (theta within ~2.6 deg of 90).
-SINGULARITY_COS = 0.045
 
 
 class PredictResult(NamedTuple):
@@ -264,7 +263,7 @@ class Ekf:
         """
         Qh = self._Qc_const * (0.5 * dt)
         theta = x[7]
-        ict = 1.0 / math.cos(theta)
+        ict = 1.0 / clamped_cos(theta)
         tt = math.sin(theta) * ict
         k = self._q_gyr * 0.5 * dt
         # A A^T for A of seed (1): [[1/ct^2, 0, -tt/ct], [0, 1, 0], [-tt/ct, 0, 1 + tt^2]]
@@ -324,7 +323,7 @@ class Ekf:
         """Gate and apply the usable observations ``valid``; Y, Rm, r_G stacked in that order."""
         x, P = self.x, self.P
         m = len(valid)
-        M = _marker_geometry(x, self._D_CB)
+        M = marker_geometry(x, self._D_CB)
         H = H_markers(x, r_G, self._D_CB, M)                                        # (3q, 15)
         nu = Y - h_markers(x, r_G, self._D_CB, self._r_B_CB, M)                      # (3)
         Rb = _block_diag(Rm)
@@ -368,7 +367,7 @@ class Ekf:
                 while iterations < self._max_iterations and \
                         _second_order_error(x_new - x_lin, d_max) > tol:
                     x_lin = x_new
-                    M = _marker_geometry(x_lin, self._D_CB)
+                    M = marker_geometry(x_lin, self._D_CB)
                     H = H_markers(x_lin, r_G, self._D_CB, M)
                     nu = (Y - h_markers(x_lin, r_G, self._D_CB, self._r_B_CB, M)
                           - (H @ (x - x_lin)).reshape(-1, 3))     # innovation about the prior

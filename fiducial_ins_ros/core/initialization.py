@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.stats import chi2
 
 from .config import EstimatorConfig
 from .measurements import MarkerFrame
@@ -24,7 +25,7 @@ from .state import ATT, N_STATE, POS, VEL
 @dataclass(frozen=True)
 class PoseFix:
     """A pose solved from markers: r_G^{B/G} (3,), alpha (3,), covariance of [r, alpha] (6, 6),
-    the number of markers used and the RMS residual [m]."""
+    the number of markers used, the RMS residual [m] and the ids dropped as outliers."""
 
     t: float
     r_G_BG: np.ndarray
@@ -32,6 +33,7 @@ class PoseFix:
     cov: np.ndarray
     n_markers: int
     rms_residual: float
+    rejected_ids: tuple[int, ...] = ()
 
 
 def kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -47,11 +49,36 @@ def kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def pose_from_markers(frame: MarkerFrame, config: EstimatorConfig, min_markers: int = 3,
                       max_condition: float = 1e8, iterations: int = 5) -> PoseFix | None:
     """The body pose at ``frame.t`` from its markers, or None if they do not determine it
-    (fewer than ``min_markers``, or collinear: information matrix condition > max_condition)."""
+    (fewer than ``min_markers``, or collinear: information matrix condition > max_condition).
+
+    Outliers (a wrong map entry, a misdetection) are removed one at a time: while the worst
+    marker's normalised residual exceeds the filter's chi-square gate (3 dof), it is dropped and
+    the pose solved again, as long as ``min_markers`` remain. Their ids are in ``rejected_ids``.
+    """
     obs = [o for o in frame.observations
            if np.all(np.isfinite(o.r_C_iC)) and np.all(np.isfinite(o.r_G_iG))]
-    if len(obs) < max(3, min_markers):
-        return None
+    gate = float(chi2.ppf(config.gate_probability, 3))
+    rejected: list[int] = []
+    while len(obs) >= max(3, min_markers):
+        sol = _solve_pose(obs, config, max_condition, iterations)
+        if sol is None:
+            return None
+        x, cov, res = sol
+        nis = np.array([r @ np.linalg.solve(o.R_C, r) for r, o in zip(res, obs)])
+        worst = int(np.argmax(nis))
+        if nis[worst] > gate and len(obs) > max(3, min_markers):
+            rejected.append(obs[worst].marker_id)
+            del obs[worst]
+            continue
+        if nis[worst] > gate:
+            return None              # cannot tell which marker is wrong
+        return PoseFix(frame.t, x[POS].copy(), x[ATT].copy(), cov, len(obs),
+                       float(np.sqrt(np.mean(np.sum(res ** 2, axis=1)))), tuple(rejected))
+    return None
+
+
+def _solve_pose(obs, config: EstimatorConfig, max_condition: float, iterations: int):
+    """(x with the pose filled in, pose covariance (6, 6), residuals (q, 3)) or None."""
     r_G = np.array([o.r_G_iG for o in obs])
     y = np.array([o.r_C_iC for o in obs])
     spread = np.linalg.svd(r_G - r_G.mean(axis=0), compute_uv=False)
@@ -61,9 +88,8 @@ def pose_from_markers(frame: MarkerFrame, config: EstimatorConfig, min_markers: 
     D_CG, t = kabsch(r_G, y)
     D_BG = config.D_CB.T @ D_CG
     r_G_CG = -D_CG.T @ t
-    r_G_BG = r_G_CG - D_BG.T @ config.r_B_CB
     x = np.zeros(N_STATE)
-    x[POS] = r_G_BG
+    x[POS] = r_G_CG - D_BG.T @ config.r_B_CB
     x[ATT] = D_to_euler(D_BG)
     W = np.zeros((3 * len(obs), 3 * len(obs)))
     for i, o in enumerate(obs):
@@ -85,12 +111,9 @@ def pose_from_markers(frame: MarkerFrame, config: EstimatorConfig, min_markers: 
     info = H.T @ W @ H
     if not np.all(np.isfinite(info)) or np.linalg.cond(info) > max_condition:
         return None
-    res = y - h_markers(x, r_G, config.D_CB, config.r_B_CB)
-    cov = np.linalg.inv(info)
-    cov = 0.5 * (cov + cov.T)                                     # (3)
-    x[ATT] = D_to_euler(euler_to_D(x[ATT]))                    # wrap into the principal range
-    return PoseFix(frame.t, x[POS].copy(), x[ATT].copy(), cov, len(obs),
-                   float(np.sqrt(np.mean(np.sum(res ** 2, axis=1)))))
+    cov = np.linalg.inv(info)                                      # (3)
+    x[ATT] = D_to_euler(euler_to_D(x[ATT]))                        # principal range
+    return x, 0.5 * (cov + cov.T), y - h_markers(x, r_G, config.D_CB, config.r_B_CB)
 
 
 def initial_state(fix: PoseFix, config: EstimatorConfig, previous: PoseFix | None = None,

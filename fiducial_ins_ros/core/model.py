@@ -52,6 +52,17 @@ def G_matrix(x: np.ndarray) -> np.ndarray:
     return Gm
 
 
+#: Near theta = +-90 deg, A(alpha) of seed (1) grows as 1/cos(theta). The covariance propagation
+#: (F, Qc) uses cos(theta) clamped to at least this magnitude (theta within 2.6 deg of 90), so P
+#: stays finite and large there instead of overflowing; the mean never uses A (see above).
+SINGULARITY_COS = 0.045
+
+
+def clamped_cos(theta: float) -> float:
+    c = math.cos(theta)
+    return c if abs(c) >= SINGULARITY_COS else math.copysign(SINGULARITY_COS, c)
+
+
 # F's constant part (dr/dv = I) and the flat indices of its state-dependent entries, in the
 # order F_matrix computes them: dv/dalpha (rows 3-5, cols 6-8), dv/dbeta_a (cols 9-11),
 # dalpha/d(theta, psi) (rows 6-8, cols 7-8), dalpha/dbeta_g (rows 6-8, cols 12-14).
@@ -96,7 +107,7 @@ def F_matrix(x: np.ndarray, u: np.ndarray) -> np.ndarray:
                t02 * ax + t12 * ay + t22 * az)
     # dD/dpsi = [row1; -row0; 0] of D
     c_psi = (d10 * ax - d00 * ay, d11 * ax - d01 * ay, d12 * ax - d02 * ay)
-    ict = 1.0 / ct
+    ict = 1.0 / clamped_cos(theta)
     tt = st * ict
     ict2 = ict * ict
     # A(alpha) of seed (1) and its partials applied to w
@@ -227,7 +238,7 @@ def transition_matrix(F: np.ndarray, dt: float) -> np.ndarray:
     return Phi
 
 
-def _marker_geometry(x: np.ndarray, D_CB: np.ndarray) -> np.ndarray:
+def marker_geometry(x: np.ndarray, D_CB: np.ndarray) -> np.ndarray:
     """``D^{C/B} [D, dD/dphi, dD/dtheta, dD/dpsi]`` (3, 12), shared by all markers of an image.
 
     The same entries as :func:`.rotations.euler_to_D` and :func:`.rotations.euler_partials`,
@@ -251,7 +262,7 @@ def h_markers(x: np.ndarray, r_G_iG: np.ndarray, D_CB: np.ndarray, r_B_CB: np.nd
               M: np.ndarray | None = None) -> np.ndarray:
     """Seed (9) for q markers at once: ``r_G_iG`` (q, 3) -> predicted ``r_C^{i/C}`` (q, 3)."""
     if M is None:
-        M = _marker_geometry(x, D_CB)
+        M = marker_geometry(x, D_CB)
     d = np.asarray(r_G_iG, dtype=float).reshape(-1, 3) - x[POS]
     return d @ M[:, 0:3].T - D_CB @ r_B_CB
 
@@ -264,7 +275,7 @@ def H_markers(x: np.ndarray, r_G_iG: np.ndarray, D_CB: np.ndarray,
     (r_G^{i/G} - r_G^{B/G})`` in column k of the attitude block; zero elsewhere.
     """
     if M is None:
-        M = _marker_geometry(x, D_CB)
+        M = marker_geometry(x, D_CB)
     d = np.asarray(r_G_iG, dtype=float).reshape(-1, 3) - x[POS]
     q = d.shape[0]
     H = np.zeros((q, 3, N_STATE))

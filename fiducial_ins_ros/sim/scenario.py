@@ -128,8 +128,14 @@ def run_filter(run: SignalRun, estimator: FusionEstimator | None = None,
     index = {float(t): k for k, t in enumerate(run.imu.t)}
     ts, xs, Ps, truth = [], [], [], []
     nis: list[tuple[float, float, int]] = []
-    est.on_frame_update = lambda fu: nis.append((fu.t, fu.nis_accepted, 3 * fu.n_accepted)) \
-        if fu.n_accepted else None
+    previous = est.on_frame_update
+
+    def record(fu):
+        if fu.n_accepted:
+            nis.append((fu.t, fu.nis_accepted, 3 * fu.n_accepted))
+        if previous is not None:
+            previous(fu)
+    est.on_frame_update = record
     for item in run.events():
         if isinstance(item, ImuSample):
             if x0 is not None and item.t == run.imu.t[0]:

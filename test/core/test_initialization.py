@@ -71,3 +71,16 @@ def test_initial_state_takes_the_pose_block_from_the_fix():
     np.testing.assert_allclose(P0[np.ix_(pose, pose)], fix.cov)
     assert x0[3:6] == pytest.approx(np.zeros(3))
     np.testing.assert_allclose(np.diag(P0)[9:15], CFG.initial_sigmas[9:15] ** 2)
+
+
+def test_a_wrong_map_entry_is_dropped_from_the_fix():
+    rng = np.random.default_rng(9)
+    x = truth(rng)
+    r_G = np.c_[x[0:2] + rng.uniform(-1.2, 1.2, (7, 2)), np.zeros(7)]
+    f = frame(x, r_G, rng)
+    obs = list(f.observations)
+    o = obs[3]
+    obs[3] = MarkerObservation(o.marker_id, o.r_C_iC, o.R_C, o.r_G_iG + [0.5, 0.0, 0.0])
+    fix = pose_from_markers(MarkerFrame(0.0, tuple(obs)), CFG)
+    assert fix is not None and fix.rejected_ids == (3,) and fix.n_markers == 6
+    assert np.linalg.norm(fix.r_G_BG - x[0:3]) < 0.01
