@@ -332,12 +332,14 @@ class Ekf:
         S += Rb
         S_rows = S.tolist()
         keep = []
-        d2_max = 0.0
-        for j, (i, nuj, yj) in enumerate(zip(valid, nu.tolist(), Y.tolist())):
+        d2_max = 0.0                     # largest squared range and smallest variance: for (7)
+        var_min = math.inf
+        for j, (i, nuj, yj, Rj) in enumerate(zip(valid, nu.tolist(), Y.tolist(), Rm.tolist())):
             k = 3 * j
             r0, r1, r2 = S_rows[k], S_rows[k + 1], S_rows[k + 2]
             nis = _nis3(r0[k], r0[k + 1], r0[k + 2], r1[k + 1], r1[k + 2], r2[k + 2], nuj)  # (4)
             d2_max = max(d2_max, yj[0] * yj[0] + yj[1] * yj[1] + yj[2] * yj[2])
+            var_min = min(var_min, Rj[0][0], Rj[1][1], Rj[2][2])
             ok = nis <= self._gate                                                    # NaN fails
             keep.append(ok)
             if not ok:
@@ -362,10 +364,10 @@ class Ekf:
             iterations = 1
             if self._max_iterations > 1:
                 d_max = math.sqrt(d2_max)
-                tol = 0.1 * math.sqrt(float(Rb.diagonal().min()))
+                tol = 0.1 * math.sqrt(var_min)
                 x_lin = x
                 while iterations < self._max_iterations and \
-                        _second_order_error(x_new - x_lin, d_max) > tol:
+                        _second_order_error(x_new, x_lin, d_max) > tol:
                     x_lin = x_new
                     M = marker_geometry(x_lin, self._D_CB)
                     H = H_markers(x_lin, r_G, self._D_CB, M)
@@ -466,12 +468,13 @@ def _gain(S: np.ndarray, HP: np.ndarray) -> np.ndarray:
     return KT.T
 
 
-def _second_order_error(dx: np.ndarray, d_max: float) -> float:
-    """Bound on the neglected second-order terms of (9) for a state change dx: attitude times
-    (position + range times attitude) [m]."""
-    da = max(abs(dx[6]), abs(dx[7]), abs(dx[8]))
-    dr = max(abs(dx[0]), abs(dx[1]), abs(dx[2]))
-    return float(da * (dr + d_max * da))
+def _second_order_error(x_new: np.ndarray, x_lin: np.ndarray, d_max: float) -> float:
+    """Bound on the neglected second-order terms of (9) for the change x_lin -> x_new: attitude
+    times (position + range times attitude) [m]."""
+    a, b = x_new[0:9].tolist(), x_lin[0:9].tolist()
+    da = max(abs(a[6] - b[6]), abs(a[7] - b[7]), abs(a[8] - b[8]))
+    dr = max(abs(a[0] - b[0]), abs(a[1] - b[1]), abs(a[2] - b[2]))
+    return da * (dr + d_max * da)
 
 
 def _linearized_update(x, P, H, HP, S, nu, Rm, Rb, sequential: bool):
