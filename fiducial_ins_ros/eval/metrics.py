@@ -230,11 +230,15 @@ def rpe(pair: AssociatedTrajectories, delta: float, tolerance: float | None = No
     """Relative pose error over ``delta`` seconds (module docstring).
 
     For each sample i, j is the sample whose stamp is nearest ``t_i + delta``; the pair is used
-    if ``|t_j - t_i - delta| <= tolerance`` (default: a tenth of delta). EvaluationError when the
+    if ``|t_j - t_i - delta| <= tolerance`` [s] (default: half the median sample interval, so
+    that on a regular grid only pairs exactly delta apart count). EvaluationError when the
     trajectory is shorter than delta.
     """
     t = pair.estimate.t
-    tol = 0.1 * delta if tolerance is None else tolerance
+    if tolerance is not None:
+        tol = tolerance
+    else:
+        tol = 0.5 * float(np.median(np.diff(t))) if len(t) > 1 else 0.0
     j = np.searchsorted(t, t + delta)
     j = np.clip(j, 0, len(t) - 1)
     jm = np.clip(j - 1, 0, len(t) - 1)
