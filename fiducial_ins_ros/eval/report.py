@@ -149,6 +149,7 @@ def write_png(path: str | Path, ev: Evaluation) -> Path:
             a.text(0.5, 0.5, "no bias topics in the bag:\nnav_msgs/Odometry carries no biases",
                    ha="center", va="center", transform=a.transAxes)
             a.set_title(f"{label} bias: skipped")
+            a.set_xticks([]), a.set_yticks([])
         a.set_xlabel("t [s]")
     fig.suptitle(f"{pair.estimate.name} vs {pair.truth.name}: ATE {1e3 * ev.metrics.ate:.2f} mm")
     fig.tight_layout()
