@@ -2,13 +2,15 @@
 
 For each detected, mapped marker i the four corner pixels are turned into the position of the
 marker's centre relative to the camera, in camera (optical) coordinates, ``r_C_iC`` (the
-translation vector of the marker pose), with ``cv2.solvePnP(SOLVEPNP_IPPE_SQUARE)`` followed by
+translation vector of the marker pose), with IPPE for a square (the algorithm of
+``cv2.solvePnP(SOLVEPNP_IPPE_SQUARE)``, closed form, here vectorised over the markers of a frame:
+one solvePnP call per marker cost more than the rest of the measurement) followed by
 Gauss-Newton steps on the reprojection error in the raw pixels (the maximum-likelihood pose for
 isotropic Gaussian corner noise; vectorised over the markers of a frame, which is 5x cheaper
 than one ``solvePnPRefineLM`` call per marker), using the marker's own size from the map and the
-camera's distortion: plumb_bob / rational_polynomial go to OpenCV directly; for equidistant the
-corners are undistorted with ``cv2.fisheye.undistortPoints`` for the IPPE start and the
-Gauss-Newton steps use the full model.
+camera's distortion: the corners are undistorted (``cv2.undistortPoints``, or
+``cv2.fisheye.undistortPoints`` for equidistant) for the IPPE start and the Gauss-Newton steps
+use the full model.
 
 Covariance (the R of (7)): the corner pixels are modelled as independent with standard
 deviation ``sigma(e) = sqrt(sigma_px^2 + (sigma_edge_px / e)^2)`` per coordinate, e the marker's
@@ -40,7 +42,6 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from ..core.measurements import MarkerFrame, MarkerObservation
@@ -130,7 +131,8 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     noise sigma_px (scalar or (n,)) [px] ->
     ``(r_C_iC (n, 3), R_C (n, 3, 3), R_CM (n, 3, 3) marker attitudes, ok (n,) bool)``.
 
-    IPPE_SQUARE per marker (the better of its two planar solutions), then up to ``iterations``
+    IPPE_SQUARE (:func:`ippe_square`, all markers at once, the better of the two planar
+    solutions) on the undistorted corners, then up to ``iterations``
     (on 1020 rendered detections one step brings the median difference to a converged
     solvePnPRefineLM to 1 um; markers stop iterating once a step moves their corners by
     under 1e-4 px, so nearly all stop after one or two)
@@ -147,27 +149,10 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     ok = np.zeros(n, bool)
     if n == 0:
         return r_C, cov, R_CM, ok
-    if camera.distortion_model == "equidistant" and camera.is_distorted:
-        img_pts = undistort_pixels(camera, corners.reshape(-1, 2)).reshape(n, 4, 2)
-        D = np.zeros(5)
-    else:
-        img_pts, D = corners, camera.D
-    finite = np.all(np.isfinite(img_pts), axis=(1, 2)) & np.all(np.isfinite(corners), axis=(1, 2))
-    objects: dict[float, np.ndarray] = {}
-    for k in np.nonzero(finite)[0]:
-        size = float(sizes[k])
-        obj = objects.get(size)
-        if obj is None:
-            obj = objects[size] = marker_object_points(size)
-        try:
-            good, rvec, tvec = cv2.solvePnP(obj, img_pts[k], camera.K, D,
-                                            flags=cv2.SOLVEPNP_IPPE_SQUARE)
-        except cv2.error:
-            continue
-        if good:
-            r_C[k] = tvec.ravel()
-            R_CM[k] = cv2.Rodrigues(rvec)[0]
-            ok[k] = True
+    finite = np.all(np.isfinite(corners), axis=(1, 2)) & np.isfinite(sizes) & (sizes > 0)
+    if np.any(finite):
+        k = np.nonzero(finite)[0]
+        R_CM[k], r_C[k], ok[k] = ippe_square(normalized_points(camera, corners[k]), sizes[k])
     ok &= np.isfinite(r_C).all(1) & np.isfinite(R_CM).all(axis=(1, 2))
     idx = np.nonzero(ok)[0]
     if idx.size == 0:
@@ -180,8 +165,9 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     act = np.arange(idx.size)                 # markers still moving
     for _ in range(max(0, iterations)):
         Ja = J[act]
-        JtJ = np.einsum("mki,mkj->mij", Ja, Ja)
-        Jtr = np.einsum("mki,mk->mi", Ja, obs[act] - uv[act].reshape(-1, 8))
+        JaT = np.swapaxes(Ja, 1, 2)
+        JtJ = JaT @ Ja
+        Jtr = (JaT @ (obs[act] - uv[act].reshape(-1, 8))[..., None])[..., 0]
         # a whisker of Levenberg damping keeps every system solvable; a step that does not
         # lower the error (or is not finite) is dropped below
         diag = np.einsum("mii->mi", JtJ)
@@ -200,12 +186,12 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
         R[k], t[k], uv[k], J[k], err[k] = (R_new[take], t_new[take], uv_new[take],
                                            J_new[take], err_new[take])
         # converged: the step moved the corners by under 1e-4 px (or was not taken)
-        moved = np.abs(np.einsum("mki,mi->mk", Ja, delta)).max(1) > 1e-4
+        moved = np.abs(Ja @ delta[..., None]).max(axis=(1, 2)) > 1e-4
         act = act[take & moved]
         if act.size == 0:
             break
     R_CM[idx], r_C[idx] = R, t
-    JtJ = np.einsum("mki,mkj->mij", J, J)
+    JtJ = np.swapaxes(J, 1, 2) @ J
     good = np.all(np.isfinite(JtJ), axis=(1, 2))
     good[good] = np.linalg.cond(JtJ[good]) < 1e12
     cov_t = np.full((idx.size, 3, 3), np.nan)
@@ -214,6 +200,101 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     cov[idx] = 0.5 * (cov_t + np.swapaxes(cov_t, 1, 2))
     ok[idx[~good]] = False
     return r_C, cov, R_CM, ok
+
+
+_UNIT_SQUARE = np.array([[-1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])
+
+
+def normalized_points(camera: CameraModel, corners: np.ndarray) -> np.ndarray:
+    """Raw corner pixels (n, 4, 2) -> undistorted normalised image coordinates (n, 4, 2)."""
+    uv = undistort_pixels(camera, corners.reshape(-1, 2)).reshape(-1, 4, 2)
+    y = (uv[..., 1] - camera.cy) / camera.fy
+    x = (uv[..., 0] - camera.cx - camera.K[0, 1] * y) / camera.fx
+    return np.stack((x, y), axis=-1)
+
+
+def ippe_square(xn: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Infinitesimal plane-based pose (Collins & Bartoli 2014, the algorithm behind
+    SOLVEPNP_IPPE_SQUARE) for n squares at once: normalised corners xn (n, 4, 2) in the order of
+    :func:`marker_object_points`, edge sizes (n,) [m] -> ``(R_CM (n, 3, 3), t (n, 3), ok (n,))``.
+
+    The homography H from the square to the image is exact for four points (8 x 8 solve per
+    marker); the rotation follows in closed form from H's Jacobian at the square's centre
+    (two solutions, mirror images about the line of sight), the translation of each by linear
+    least squares, and the solution with the smaller reprojection error is kept. Same numbers
+    as ``cv2.solvePnP(..., SOLVEPNP_IPPE_SQUARE)`` (to 1e-13 m on random poses), without the
+    per-marker call."""
+    n = xn.shape[0]
+    X = _UNIT_SQUARE
+    finite = np.isfinite(xn).all(axis=(1, 2))
+    xn = np.where(finite[:, None, None], xn, 0.1 * X)          # placeholder, reported not ok
+    u, v = xn[..., 0], xn[..., 1]
+    # H (h33 = 1) from the unit square (+-1, +-1) to xn
+    A = np.zeros((n, 8, 8))
+    A[:, 0::2, 0], A[:, 0::2, 1], A[:, 0::2, 2] = X[:, 0], X[:, 1], 1.0
+    A[:, 1::2, 3], A[:, 1::2, 4], A[:, 1::2, 5] = X[:, 0], X[:, 1], 1.0
+    A[:, 0::2, 6], A[:, 0::2, 7] = -u * X[:, 0], -u * X[:, 1]
+    A[:, 1::2, 6], A[:, 1::2, 7] = -v * X[:, 0], -v * X[:, 1]
+    solvable = finite & (np.abs(np.linalg.det(A)) > 1e-300)
+    A[~solvable] = np.eye(8)
+    h = np.linalg.solve(A, xn.reshape(n, 8, 1))[..., 0]
+    p, q = h[:, 2], h[:, 5]                               # the centre's image
+    j00, j01 = h[:, 0] - h[:, 6] * p, h[:, 1] - h[:, 7] * p   # Jacobian of H at the centre
+    j10, j11 = h[:, 3] - h[:, 6] * q, h[:, 4] - h[:, 7] * q
+    # Rv: rotation taking the z axis to the centre's line of sight
+    nrm = np.sqrt(p * p + q * q + 1.0)
+    ax, ay, az = p / nrm, q / nrm, 1.0 / nrm
+    d = 1.0 / (1.0 + az)
+    Rv = np.empty((n, 3, 3))
+    Rv[:, 0, 0], Rv[:, 1, 0], Rv[:, 2, 0] = 1.0 - ax * ax * d, -ax * ay * d, -ax
+    Rv[:, 0, 1], Rv[:, 1, 1], Rv[:, 2, 1] = -ax * ay * d, 1.0 - ay * ay * d, -ay
+    Rv[:, 0, 2], Rv[:, 1, 2], Rv[:, 2, 2] = ax, ay, 1.0 - (ax * ax + ay * ay) * d
+    b00, b01 = Rv[:, 0, 0] - p * Rv[:, 2, 0], Rv[:, 0, 1] - p * Rv[:, 2, 1]
+    b10, b11 = Rv[:, 1, 0] - q * Rv[:, 2, 0], Rv[:, 1, 1] - q * Rv[:, 2, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        det = b00 * b11 - b01 * b10
+        a00, a01 = (b11 * j00 - b01 * j10) / det, (b11 * j01 - b01 * j11) / det
+        a10, a11 = (b00 * j10 - b10 * j00) / det, (b00 * j11 - b10 * j01) / det
+        s00, s01, s11 = a00 * a00 + a01 * a01, a00 * a10 + a01 * a11, a10 * a10 + a11 * a11
+        gamma = np.sqrt(0.5 * (s00 + s11 + np.sqrt((s00 - s11) ** 2 + 4.0 * s01 * s01)))
+        r00, r01, r10, r11 = a00 / gamma, a01 / gamma, a10 / gamma, a11 / gamma
+    b0 = np.sqrt(np.maximum(1.0 - r00 * r00 - r10 * r10, 0.0))
+    b1 = np.sqrt(np.maximum(1.0 - r01 * r01 - r11 * r11, 0.0))
+    b1 = np.where(r00 * r01 + r10 * r11 > 0, -b1, b1)     # orthogonal columns
+    obj = X[None] * (0.5 * np.asarray(sizes, float))[:, None, None]       # (n, 4, 2)
+    # translation: (R X + t)_xy - x (R X + t)_z = 0, linear least squares (3 x 3 normal eqs)
+    Am = np.zeros((n, 8, 3))
+    Am[:, 0::2, 0] = Am[:, 1::2, 1] = 1.0
+    Am[:, 0::2, 2], Am[:, 1::2, 2] = -u, -v
+    AmT = np.swapaxes(Am, 1, 2)
+    AtA = AmT @ Am
+    solvable &= np.abs(np.linalg.det(AtA)) > 1e-300
+    AtA[~solvable] = np.eye(3)
+    best = None
+    for sgn in (1.0, -1.0):
+        c0 = np.stack((r00, r10, sgn * b0), -1)
+        c1 = np.stack((r01, r11, sgn * b1), -1)
+        R = Rv @ np.stack((c0, c1, np.cross(c0, c1)), -1)
+        RX = obj @ np.swapaxes(R[:, :, :2], 1, 2)                               # (n, 4, 3)
+        rhs = np.empty((n, 8, 1))
+        rhs[:, 0::2, 0] = u * RX[..., 2] - RX[..., 0]
+        rhs[:, 1::2, 0] = v * RX[..., 2] - RX[..., 1]
+        rhs[~np.isfinite(rhs)] = 0.0
+        t = np.linalg.solve(AtA, AmT @ rhs)[..., 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            P = RX + t[:, None, :]
+            e = ((P[..., :2] / P[..., 2:3] - xn) ** 2).sum(axis=(1, 2))
+        e = np.where(np.isfinite(e), e, np.inf)
+        if best is None:
+            best = (R, t, e)
+        else:
+            pick = e < best[2]
+            best = (np.where(pick[:, None, None], R, best[0]), np.where(pick[:, None], t, best[1]),
+                    np.minimum(e, best[2]))
+    R, t, e = best
+    ok = (solvable & np.isfinite(e) & np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(1)
+          & (t[:, 2] > 0))
+    return R, t, ok
 
 
 def _object_points(sizes: np.ndarray) -> np.ndarray:
@@ -259,7 +340,7 @@ def _project_with_jacobian(camera: CameraModel, R_CM: np.ndarray, t_C: np.ndarra
     offs = np.concatenate((np.zeros((1, 3)), np.eye(3) * h, -np.eye(3) * h))     # (7, 3)
     uv = camera.project((P[:, :, None, :] + offs).reshape(-1, 3)).reshape(m, 4, 7, 2)
     dpix = (uv[:, :, 1:4] - uv[:, :, 4:7]) / (2 * h)                           # (m, 4, 3, 2)
-    J = np.einsum("mkai,mkap->mkip", dpix, dP)                                # (m, 4, 2, 6)
+    J = np.swapaxes(dpix, 2, 3) @ dP                                          # (m, 4, 2, 6)
     return uv[:, :, 0], J.reshape(m, 8, 6)
 
 

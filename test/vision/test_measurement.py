@@ -118,3 +118,37 @@ def test_bad_image_is_a_counted_rejection(image):
     m, _, _ = _measurer()
     frame, rep = m.process(0.0, image)
     assert frame.observations == () and rep.rejections == {"bad_image": 1} and rep.error
+
+
+def test_batched_ippe_matches_opencv_ippe_square():
+    """ippe_square (all markers at once) gives cv2.solvePnP(SOLVEPNP_IPPE_SQUARE)'s pose,
+    including which of the two planar solutions is kept, on noisy corners of random poses."""
+    import cv2
+
+    from fiducial_ins_ros.vision.measurement import ippe_square, marker_object_points
+
+    rng = np.random.default_rng(3)
+    K = np.array([[320.0, 0.0, 319.5], [0.0, 320.0, 239.5], [0.0, 0.0, 1.0]])
+    n = 300
+    sizes = rng.uniform(0.05, 0.4, n)
+    corners = np.empty((n, 4, 2))
+    for k in range(n):
+        rvec = rng.normal(0.0, 0.6, 3) + np.array([np.pi, 0.0, 0.0])
+        tvec = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0.5, 4.0)])
+        uv, _ = cv2.projectPoints(marker_object_points(sizes[k]), rvec, tvec, K, None)
+        corners[k] = uv.reshape(4, 2) + rng.normal(0.0, 0.3, (4, 2))
+    xn = (corners - K[:2, 2]) / 320.0
+    R, t, ok = ippe_square(xn, sizes)
+    assert ok.all()
+    for k in range(n):
+        good, rvec, tvec = cv2.solvePnP(marker_object_points(sizes[k]), corners[k], K, None,
+                                        flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        assert good
+        np.testing.assert_allclose(t[k], tvec.ravel(), atol=1e-9)
+        np.testing.assert_allclose(R[k], cv2.Rodrigues(rvec)[0], atol=1e-9)
+    # degenerate input is reported, not raised
+    bad = xn[:3].copy()
+    bad[0] = 0.0                      # all four corners on one point
+    bad[1, 0, 0] = np.nan
+    _, _, ok_bad = ippe_square(bad, sizes[:3])
+    assert ok_bad.tolist() == [False, False, True]
