@@ -17,8 +17,12 @@ fitting straight lines to its four outer edges:
    is safe. Then ``refine_iterations`` fine passes re-centre a window narrower than one code
    cell on the previous estimate, which removes the coarse pass's sampling error;
 3. the edge points are undistorted (so that lines are straight even with plumb_bob or
-   equidistant distortion), a total-least-squares line is fitted per edge with one pass of
-   outlier rejection, and adjacent lines are intersected; the corners are distorted back.
+   equidistant distortion), a line is fitted per edge by weighted least squares of the offset
+   across the edge on the position along it (the profiles run across the edge, so that is
+   where the noise is) with one pass of outlier rejection, and adjacent lines are
+   intersected; the corners are distorted back. Everything is vectorised over the quads of a
+   frame: the samples are one ``cv2.remap`` call per pass, laid out so that the per-profile
+   reductions run across contiguous rows.
 
 Corners are in OpenCV's ArUco order (top-left, top-right, bottom-right, bottom-left of the
 printed marker) and pixel-centre convention (integer coordinates are pixel centres). No rclpy.
@@ -218,9 +222,24 @@ _N_ACROSS = 11         # samples across the edge per profile
 _T_LO, _T_HI = 0.12, 0.88
 _COARSE_IN, _COARSE_OUT = 0.3, 1.1     # coarse search window, in cells inward / outward
 _STEPS = np.linspace(-1.0, 1.0, _N_ACROSS, dtype=np.float32)
-_MOMENTS = np.stack((np.ones(_N_ACROSS - 1), 0.5 * (_STEPS[1:] + _STEPS[:-1])), 1).astype(np.float32)
+_MOMENTS_T = np.stack((np.ones(_N_ACROSS - 1), 0.5 * (_STEPS[1:] + _STEPS[:-1]))).astype(np.float32)
 _CONTRAST = np.zeros(_N_ACROSS, np.float32)
 _CONTRAST[:2], _CONTRAST[-2:] = -1.0, 1.0
+
+
+_BASIS_CACHE: dict[int, np.ndarray] = {}
+
+
+def _sample_basis(m_along: int) -> np.ndarray:
+    """(S, 3, M) float32 coefficients (1, t_j, s_k) of the profile samples along and across an
+    edge: t_j from _T_LO to _T_HI (M values), s_k = _STEPS (S values)."""
+    coef = _BASIS_CACHE.get(m_along)
+    if coef is None:
+        t = np.linspace(_T_LO, _T_HI, m_along)
+        coef = np.empty((_N_ACROSS, 3, m_along), np.float32)
+        coef[:, 0], coef[:, 1], coef[:, 2] = 1.0, t, _STEPS[:, None]
+        _BASIS_CACHE[m_along] = coef
+    return coef
 
 
 def refine_edges(image_f32: np.ndarray, quads: np.ndarray, cells: int, camera: CameraModel,
@@ -239,15 +258,11 @@ def refine_edges(image_f32: np.ndarray, quads: np.ndarray, cells: int, camera: C
     max_move = np.maximum(2.5, 0.2 * edge_len0)
     for it in range(1 + max(1, iterations)):
         m_along = _N_ALONG_COARSE if it == 0 else _N_ALONG
-        t = np.linspace(_T_LO, _T_HI, m_along)
-        a = cur                                   # (n, 4, 2) edge k from corner k to k+1
+        t = _sample_basis(m_along)[0, 1].astype(np.float64)          # along-edge fractions
+        a, _, nrm = _edge_frames(cur)            # edge k from corner k to k+1, outward normal
         ab = cur[:, [1, 2, 3, 0]] - a
         L = np.sqrt((ab * ab).sum(-1, keepdims=True))
-        nrm = np.stack((ab[..., 1], -ab[..., 0]), axis=-1) / np.maximum(L, 1e-9)  # right normal
         mid = a + 0.5 * ab
-        rel = mid - 0.25 * (cur[:, 0] + cur[:, 1] + cur[:, 2] + cur[:, 3])[:, None, :]
-        outward = rel[..., 0] * nrm[..., 0] + rel[..., 1] * nrm[..., 1]
-        nrm = np.where(outward[..., None] < 0, -nrm, nrm)
         # one code cell across this edge [px]: the quad's width normal to the edge over cells
         opp = mid[:, [2, 3, 0, 1]] - mid
         cell = np.abs(opp[..., 0] * nrm[..., 0] + opp[..., 1] * nrm[..., 1])[..., None] / cells
@@ -263,55 +278,91 @@ def refine_edges(image_f32: np.ndarray, quads: np.ndarray, cells: int, camera: C
         else:
             # fine: symmetric, under one code cell (data bits and floor stay out)
             off, half = 0.0, np.clip(0.7 * cell, 1.0, 5.0)
-        # profile centres (n, 4, M, 2) and the sample positions around them, float32
-        centres = (a + off * nrm)[:, :, None, :] + t[None, None, :, None] * ab[:, :, None, :]
-        across = ((half * nrm)[:, :, None, :] * _STEPS[:, None]).astype(np.float32)   # (n,4,S,2)
-        pts = centres.astype(np.float32)[:, :, :, None, :] + across[:, :, None, :, :]
-        prof = cv2.remap(image_f32, pts.reshape(-1, _N_ACROSS, 2), None, cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REPLICATE)                          # (rows, S)
-        grad = prof[:, 1:] - prof[:, :-1]
-        w = np.maximum(grad - 0.2 * grad.max(axis=1, keepdims=True), 0.0)
-        moments = w @ _MOMENTS                                       # (rows, 2): sum, first
-        wsum = moments[:, 0]
-        s_hat = moments[:, 1] / np.maximum(wsum, 1e-9)
-        contrast = prof @ _CONTRAST                                  # 2 x (bright out - dark in)
+        # sample positions base + t_j ab + s_k half nrm for the M profiles x S samples of each
+        # edge, laid out (S, n*4*M): sample k of every profile in one row, so the per-profile
+        # reductions below run across rows (contiguous, vectorised); remap takes x and y maps
+        base = a + off * nrm
+        basis = np.stack((base, ab, half * nrm), axis=2).reshape(n * 4, 3, 2).astype(np.float32)
+        coef = _sample_basis(m_along)                                           # (S, 3, M)
+        mx = (basis[None, :, :, 0] @ coef).reshape(_N_ACROSS, -1)
+        my = (basis[None, :, :, 1] @ coef).reshape(_N_ACROSS, -1)
+        prof = cv2.remap(image_f32, mx, my, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)                          # (S, rows)
+        grad = prof[1:] - prof[:-1]
+        grad -= 0.2 * grad.max(axis=0)
+        np.maximum(grad, 0.0, out=grad)
+        wsum, first = _MOMENTS_T @ grad                              # per profile: sum, first
+        s_hat = first / np.maximum(wsum, 1e-9)
+        contrast = _CONTRAST @ prof                                  # 2 x (bright out - dark in)
         s_hat = s_hat.reshape(n, 4, m_along, 1) * half[:, :, None, :]
         valid = (((wsum > 0) & (contrast > 30.0)).reshape(n, 4, m_along)
                  & (np.abs(s_hat[..., 0]) < 0.95 * half))
-        edge_pts = centres + s_hat * nrm[:, :, None, :]                    # (n,4,M,2) float64
+        # edge points in each edge's frame: tau along the edge from its start corner, d across
+        # it (outward). The profiles run along the normal, so the noise is in d only and the
+        # line is fitted by weighted least squares of d on tau
         if camera.is_distorted:
-            edge_pts = undistort_pixels(camera, edge_pts.reshape(-1, 2)).reshape(edge_pts.shape)
-        lines, line_ok = _fit_lines(edge_pts, valid)                      # (n,4,3), (n,4)
-        P = np.cross(lines[:, [3, 0, 1, 2]], lines)          # corner k: edges k-1 and k meet
-        good = np.abs(P[..., 2]) > 1e-9
+            # straight lines live in the undistorted image: same frames there
+            pts = (base[:, :, None, :] + t[None, None, :, None] * ab[:, :, None, :]
+                   + s_hat * nrm[:, :, None, :])
+            pts = undistort_pixels(camera, pts.reshape(-1, 2)).reshape(n, 4, m_along, 2)
+            o, e_dir, nrm_u = _edge_frames(undistort_pixels(camera, cur.reshape(-1, 2)
+                                                            ).reshape(n, 4, 2))
+            rel = pts - o[:, :, None, :]
+            tau = (rel * e_dir[:, :, None, :]).sum(-1)
+            dist = (rel * nrm_u[:, :, None, :]).sum(-1)
+        else:
+            o, e_dir, nrm_u = a, ab / np.maximum(L, 1e-9), nrm
+            tau = t * L                                                   # (n, 4, M)
+            dist = s_hat[..., 0] + off
+        alpha, beta, line_ok = _fit_lines(tau, dist, valid)              # (n, 4) each
+        # line d = alpha + beta tau  <=>  (n - beta e) . (p - o) = alpha
+        ln = nrm_u - beta[..., None] * e_dir
+        lines = np.concatenate((ln, -(ln * o).sum(-1, keepdims=True) - alpha[..., None]), -1)
+        P = _cross(lines[:, [3, 0, 1, 2]], lines)            # corner k: edges k-1 and k meet
+        good = np.abs(P[..., 2]) > 1e-12 * np.abs(P[..., :2]).max(-1)
         corners_und = P[..., :2] / np.where(good, P[..., 2], 1.0)[..., None]
         new = _distort_pixels(camera, corners_und.reshape(-1, 2)).reshape(n, 4, 2)
-        step_ok = (line_ok.all(1) & good.all(1) & np.isfinite(new).all(axis=(1, 2))
-                   & (np.hypot(*np.moveaxis(new - quads, -1, 0)).max(1) < max_move))
+        moved = ((new - quads) ** 2).sum(-1).max(1)
+        step_ok = line_ok.all(1) & good.all(1) & (moved < max_move ** 2)     # NaN fails too
         ok &= step_ok
         cur = np.where(ok[:, None, None], new, quads)
     return cur, ok
 
 
-def _fit_lines(pts: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Total-least-squares lines (a, b, c) with a x + b y + c = 0, |(a, b)| = 1, through the valid
-    points of each edge (pts (n, 4, M, 2)), refitted once without points beyond 3 sigmas of the
-    residual. Moments are taken about each edge's first point (no cancellation)."""
-    x0, y0 = pts[:, :, :1, 0], pts[:, :, :1, 1]
-    dx, dy = pts[..., 0] - x0, pts[..., 1] - y0                           # (n, 4, M)
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross products along the last axis (length 3), cheaper than np.cross for small arrays."""
+    return np.stack((a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]), axis=-1)
+
+
+def _edge_frames(quads: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For quads (n, 4, 2): each edge's start corner (edge k runs from corner k to k+1), unit
+    direction and unit outward normal (away from the quad's centre), each (n, 4, 2)."""
+    ab = quads[:, [1, 2, 3, 0]] - quads
+    e = ab / np.maximum(np.sqrt((ab * ab).sum(-1, keepdims=True)), 1e-9)
+    nrm = np.stack((e[..., 1], -e[..., 0]), axis=-1)                          # right normal
+    rel = quads + 0.5 * ab - quads.mean(axis=1, keepdims=True)
+    return quads, e, np.where(((rel * nrm).sum(-1) < 0)[..., None], -nrm, nrm)
+
+
+def _fit_lines(tau: np.ndarray, d: np.ndarray, valid: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted least-squares lines ``d = alpha + beta tau`` through the valid points of each
+    edge (tau, d, valid (n, 4, M)), refitted once without points beyond 3 sigmas of the
+    residual (at least 0.25 px). Returns alpha, beta and ok (>= 4 points left), each (n, 4)."""
+    ones = np.ones(tau.shape[-1])
+    feats = np.stack((ones * np.ones_like(tau), tau, d, tau * tau, tau * d))   # (5, n, 4, M)
     w = valid.astype(np.float64)
     for _ in range(2):
-        S = np.stack((w, w * dx, w * dy, w * dx * dx, w * dy * dy, w * dx * dy)).sum(-1)
-        sw = np.maximum(S[0], 1e-9)
-        cx, cy = S[1] / sw, S[2] / sw
-        sxx, syy, sxy = S[3] - sw * cx * cx, S[4] - sw * cy * cy, S[5] - sw * cx * cy
-        phi = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)                      # principal direction
-        nx, ny = -np.sin(phi), np.cos(phi)
-        cst = -(nx * cx + ny * cy)
-        res = dx * nx[..., None] + dy * ny[..., None] + cst[..., None]    # (n, 4, M)
-        wr = w * res * res
-        thr = np.maximum(3.0 * np.sqrt(wr.sum(-1) / sw), 0.25)
+        sw, st, sd, stt, std = (feats * w) @ ones                         # (n, 4) sums each
+        sw = np.maximum(sw, 1e-9)
+        det = sw * stt - st * st
+        with np.errstate(divide="ignore", invalid="ignore"):
+            beta = np.where(det > 0, (sw * std - st * sd) / det, np.nan)
+        alpha = (sd - beta * st) / sw
+        res = d - alpha[..., None] - beta[..., None] * tau
+        thr = np.maximum(3.0 * np.sqrt(((w * res * res) @ ones) / sw), 0.25)
         w = w * (np.abs(res) <= thr[..., None])
-    ok = w.sum(-1) >= 4
-    c_abs = cst - (nx * x0[..., 0] + ny * y0[..., 0])
-    return np.stack((nx, ny, c_abs), axis=-1), ok
+    ok = (w @ ones >= 4) & np.isfinite(alpha) & np.isfinite(beta)
+    return alpha, beta, ok
