@@ -1,0 +1,1 @@
+"""Bag input and output (rosbags / mcap)."""

@@ -1,0 +1,289 @@
+"""rosbag2 (mcap storage) writing and reading with rosbags; messages are rclpy message objects.
+
+Writing: :class:`BagWriter` serialises rclpy messages to CDR (``rclpy.serialization``, C code, no
+DDS) and stores them with ``rosbags.rosbag2.Writer`` (storage ``mcap``, rosbag2 metadata version
+9 for Jazzy, 8 for Humble), registering each topic with the message definition of the chosen
+rosbags typestore. A path ending in ``.mcap`` gives one self-contained mcap file (rosbags writes
+a rosbag2 directory; the mcap inside it already holds the rosbag2 metadata record, so the file is
+moved out and the directory removed); any other path gives a rosbag2 directory. The writer is
+always closed, also when the caller fails half-way (``with`` block): what was written so far is
+then a complete, valid bag.
+
+Reading: :class:`BagReader` opens a rosbag2 directory or a single ``.mcap`` with rosbags. A file
+whose summary or footer is missing (a recording that was cut off) is read record by record with
+the ``mcap`` library's streaming reader instead, up to the first damaged record; the damage is
+then raised as :class:`BagError` with the count of messages read, after those messages were
+yielded. Every failure is a :class:`BagError` with a message for a user, never a bare traceback.
+"""
+from __future__ import annotations
+
+import importlib
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Iterator
+
+from ..errors import BagError
+
+__all__ = ["BagWriter", "BagReader", "BagMessage", "msgtype_of", "message_class", "TOPIC_TYPES"]
+
+#: The topics the simulator writes and the estimator reads or writes, with their types.
+TOPIC_TYPES = {
+    "/imu/data": "sensor_msgs/msg/Imu",
+    "/camera/image_raw": "sensor_msgs/msg/Image",
+    "/camera/image_raw/compressed": "sensor_msgs/msg/CompressedImage",
+    "/camera/camera_info": "sensor_msgs/msg/CameraInfo",
+    "/ground_truth/odom": "nav_msgs/msg/Odometry",
+    "/fiducial_ins/odom": "nav_msgs/msg/Odometry",
+}
+
+_DISTROS = {"jazzy": 9, "humble": 8}
+
+
+def msgtype_of(msg: Any) -> str:
+    """``sensor_msgs/msg/Imu`` for an rclpy ``sensor_msgs.msg.Imu`` instance (or class)."""
+    cls = msg if isinstance(msg, type) else type(msg)
+    return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
+
+
+_CLASSES: dict[str, type] = {}
+
+
+def message_class(msgtype: str) -> type:
+    """The rclpy message class of ``pkg/msg/Name``; BagError if that package is not installed."""
+    cls = _CLASSES.get(msgtype)
+    if cls is None:
+        try:
+            pkg, kind, name = msgtype.split("/")
+            cls = getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+        except (ValueError, ImportError, AttributeError):
+            raise BagError(f"message type {msgtype!r} is not available in this Python "
+                           "environment") from None
+        _CLASSES[msgtype] = cls
+    return cls
+
+
+def _typestore(distro: str):
+    from rosbags.typesys import Stores, get_typestore
+
+    if distro not in _DISTROS:
+        raise BagError(f"unknown ROS distro {distro!r} for the bag; use one of {sorted(_DISTROS)}")
+    return get_typestore(Stores.ROS2_JAZZY if distro == "jazzy" else Stores.ROS2_HUMBLE)
+
+
+class BagWriter:
+    """Write rclpy messages to a rosbag2 mcap. Use as a context manager.
+
+    ``path``: ``NAME.mcap`` (one file) or a directory name (rosbag2 directory); must not exist.
+    ``distro``: ``jazzy`` (metadata version 9) or ``humble`` (version 8).
+    """
+
+    def __init__(self, path: str | Path, distro: str = "jazzy") -> None:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        self.path = Path(path)
+        if self.path.exists():
+            raise BagError(f"output bag {self.path} exists already; remove it or choose another name")
+        if not self.path.parent.is_dir():
+            raise BagError(f"output folder {self.path.parent} does not exist")
+        self._typestore = _typestore(distro)
+        self._single_file = self.path.suffix == ".mcap"
+        if self._single_file:
+            self._tmp = Path(tempfile.mkdtemp(prefix=".bag-", dir=self.path.parent))
+            self._dir = self._tmp / self.path.stem
+        else:
+            self._tmp = None
+            self._dir = self.path
+        self._writer = Writer(self._dir, version=_DISTROS[distro], storage_plugin=StoragePlugin.MCAP)
+        self._connections: dict[str, Any] = {}
+        self._open = False
+        self.count = 0
+
+    def __enter__(self) -> "BagWriter":
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def open(self) -> None:
+        self._writer.open()
+        self._open = True
+
+    def _connection(self, topic: str, msgtype: str) -> Any:
+        conn = self._connections.get(topic)
+        if conn is None:
+            try:
+                conn = self._writer.add_connection(topic, msgtype, typestore=self._typestore)
+            except Exception as e:  # rosbags raises several types for an unknown msgtype
+                raise BagError(f"cannot add topic {topic} of type {msgtype}: {e}") from None
+            self._connections[topic] = conn
+        elif conn.msgtype != msgtype:
+            raise BagError(f"topic {topic} was written as {conn.msgtype}, now {msgtype}")
+        return conn
+
+    def write(self, topic: str, msg: Any, stamp_ns: int) -> None:
+        """Serialise ``msg`` (rclpy) and store it at log time ``stamp_ns`` [ns]."""
+        from rclpy.serialization import serialize_message
+
+        self.write_raw(topic, msgtype_of(msg), serialize_message(msg), stamp_ns)
+
+    def write_raw(self, topic: str, msgtype: str, data: bytes, stamp_ns: int) -> None:
+        """Store already serialised CDR ``data``."""
+        self._writer.write(self._connection(topic, msgtype), int(stamp_ns), data)
+        self.count += 1
+
+    def close(self) -> None:
+        """Finish the bag (index, summary, metadata). Safe to call twice."""
+        if not self._open:
+            return
+        self._open = False
+        self._writer.close()
+        if self._single_file:
+            inner = self._dir / f"{self._dir.name}.mcap"
+            inner.replace(self.path)
+            shutil.rmtree(self._tmp, ignore_errors=True)
+
+
+@dataclass(frozen=True, slots=True)
+class BagMessage:
+    """One stored message: topic, type (``pkg/msg/Name``), log time [ns], CDR bytes."""
+
+    topic: str
+    msgtype: str
+    log_time_ns: int
+    data: bytes
+
+    def decode(self) -> Any:
+        """The rclpy message (BagError if the bytes do not decode as its type)."""
+        from rclpy.serialization import deserialize_message
+
+        try:
+            return deserialize_message(self.data, message_class(self.msgtype))
+        except BagError:
+            raise
+        except Exception as e:
+            raise BagError(f"a {self.msgtype} message on {self.topic} at {self.log_time_ns} ns "
+                           f"does not decode: {e}") from None
+
+
+class BagReader:
+    """Read a rosbag2 directory or a single ``.mcap`` file, in log-time order.
+
+    ``topics()`` maps topic -> type; ``messages(topics)`` yields :class:`BagMessage`. Damage is
+    raised as BagError after the messages before it were yielded (module docstring).
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        if not self.path.exists():
+            raise BagError(f"bag {self.path} does not exist")
+        self._reader = None
+        self._stream_topics: dict[str, str] | None = None
+        self.truncated = False
+        self.start_ns: int | None = None
+        self.end_ns: int | None = None
+        from rosbags.rosbag2 import Reader
+
+        try:
+            reader = Reader(self.path)
+            reader.open()
+        except Exception as e:  # ReaderError, FileNotFoundError, YAML errors...
+            if self.path.suffix != ".mcap" or not self.path.is_file():
+                raise BagError(f"cannot open bag {self.path}: {e}") from None
+            self._open_stream(e)
+        else:
+            self._reader = reader
+            self.start_ns, self.end_ns = reader.start_time, reader.end_time
+
+    def _open_stream(self, cause: Exception) -> None:
+        """Fall back to reading a file without a usable summary record by record.
+
+        The topics are those declared within the first 1000 messages (writers declare channels
+        before a topic's first message); a file whose start does not even parse is a BagError.
+        """
+        topics: dict[str, str] = {}
+        try:
+            for k, _ in enumerate(self._stream_messages(None, topics)):
+                if k >= 1000:
+                    break
+        except BagError as e:
+            if not topics:
+                raise BagError(f"cannot open bag {self.path}: {cause}; reading it record by "
+                               f"record failed too: {e}") from None
+        self._stream_topics = topics
+        self.truncated = True
+
+    def close(self) -> None:
+        if self._reader is not None:
+            self._reader.close()
+            self._reader = None
+
+    def __enter__(self) -> "BagReader":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def topics(self) -> dict[str, str]:
+        """topic -> message type (``pkg/msg/Name``)."""
+        if self._reader is not None:
+            return {c.topic: c.msgtype for c in self._reader.connections}
+        return dict(self._stream_topics or {})
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
+        """Messages of ``topics`` (all when None) in log-time order."""
+        wanted = None if topics is None else set(topics)
+        if self._reader is not None:
+            conns = [c for c in self._reader.connections if wanted is None or c.topic in wanted]
+            if not conns:
+                return
+            n = 0
+            try:
+                for conn, t, data in self._reader.messages(connections=conns):
+                    n += 1
+                    yield BagMessage(conn.topic, conn.msgtype, int(t), bytes(data))
+            except BagError:
+                raise
+            except Exception as e:
+                raise BagError(f"bag {self.path} is damaged after {n} messages: {e}") from None
+            return
+        yield from self._stream_messages(wanted)
+
+    def _stream_messages(self, wanted: set[str] | None,
+                         topics_out: dict[str, str] | None = None) -> Iterator[BagMessage]:
+        from mcap.records import Channel, Chunk, Message, Schema
+        from mcap.stream_reader import StreamReader, breakup_chunk
+
+        schemas: dict[int, str] = {}
+        channels: dict[int, tuple[str, str]] = {}
+        n = 0
+
+        def handle(rec: Any) -> Iterator[BagMessage]:
+            nonlocal n
+            if isinstance(rec, Schema):
+                schemas[rec.id] = rec.name
+            elif isinstance(rec, Channel):
+                channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ""))
+                if topics_out is not None:
+                    topics_out[rec.topic] = channels[rec.id][1]
+            elif isinstance(rec, Message) and rec.channel_id in channels:
+                topic, msgtype = channels[rec.channel_id]
+                if wanted is None or topic in wanted:
+                    n += 1
+                    yield BagMessage(topic, msgtype, int(rec.log_time), bytes(rec.data))
+
+        try:
+            with self.path.open("rb") as f:
+                for rec in StreamReader(f, skip_magic=False).records:
+                    if isinstance(rec, Chunk):
+                        for sub in breakup_chunk(rec, validate_crc=True):
+                            yield from handle(sub)
+                    else:
+                        yield from handle(rec)
+        except Exception as e:
+            raise BagError(f"bag {self.path} is truncated or damaged after {n} messages "
+                           f"({type(e).__name__}: {e})") from None
+        raise BagError(f"bag {self.path} has no summary (the recording was cut off); "
+                       f"{n} messages were read")

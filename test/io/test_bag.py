@@ -1,0 +1,120 @@
+"""rosbag2 mcap writing and reading: round trips, third-party readers, damage handling."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fiducial_ins_ros.errors import BagError
+from fiducial_ins_ros.io.bag import BagReader, BagWriter, msgtype_of
+from fiducial_ins_ros.ros import conversions as cv
+
+N_IMU = 600
+
+
+def _write(path, distro="jazzy") -> None:
+    with BagWriter(path, distro=distro) as w:
+        for k in range(N_IMU):
+            ns = 1_000_000_000 + k * 5_000_000
+            w.write("/imu/data", cv.sample_to_imu([0.0, 0.1 * k, 9.8], [0.0, 0.0, 0.001 * k], ns,
+                                                  "imu"), ns)
+            if k % 10 == 0:
+                w.write("/camera/image_raw", cv.mono_to_image(np.full((480, 640), k % 256, np.uint8),
+                                                              ns, "cam"), ns)
+
+
+@pytest.fixture(scope="module")
+def bag_file(tmp_path_factory):
+    p = tmp_path_factory.mktemp("bag") / "b.mcap"
+    _write(p)
+    return p
+
+
+def test_msgtype_of():
+    from sensor_msgs.msg import Imu
+
+    assert msgtype_of(Imu()) == "sensor_msgs/msg/Imu" and msgtype_of(Imu) == "sensor_msgs/msg/Imu"
+
+
+def test_round_trip_single_file(bag_file):
+    assert bag_file.is_file() and not any(p.name.startswith(".bag-") for p in bag_file.parent.iterdir())
+    with BagReader(bag_file) as r:
+        assert r.topics() == {"/imu/data": "sensor_msgs/msg/Imu",
+                              "/camera/image_raw": "sensor_msgs/msg/Image"}
+        msgs = list(r.messages(["/imu/data"]))
+    assert len(msgs) == N_IMU
+    last = msgs[-1].decode()
+    assert last.linear_acceleration.y == pytest.approx(0.1 * (N_IMU - 1))
+    assert msgs[-1].log_time_ns == cv.stamp_to_ns(last.header.stamp)
+    times = [m.log_time_ns for m in msgs]
+    assert times == sorted(times)
+
+
+def test_rosbags_reader_opens_it(bag_file):
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    with Reader(bag_file) as r:
+        counts = {c.topic: c.msgcount for c in r.connections}
+        img = next(ts.deserialize_cdr(raw, c.msgtype) for c, _, raw in r.messages()
+                   if c.topic == "/camera/image_raw")
+    assert counts == {"/imu/data": N_IMU, "/camera/image_raw": N_IMU // 10}
+    assert (img.width, img.height, img.encoding) == (640, 480, "mono8")
+
+
+def test_mcap_ros2_reader_opens_it(bag_file):
+    from mcap_ros2.reader import read_ros2_messages
+
+    imu = [m for m in read_ros2_messages(str(bag_file), topics=["/imu/data"])]
+    assert len(imu) == N_IMU
+    assert imu[3].ros_msg.angular_velocity.z == pytest.approx(0.003)
+    assert imu[3].schema.name == "sensor_msgs/msg/Imu"
+
+
+def test_directory_bag_and_humble(tmp_path):
+    d = tmp_path / "bagdir"
+    _write(d, distro="humble")
+    assert (d / "metadata.yaml").exists()
+    assert "version: 8" in (d / "metadata.yaml").read_text()
+    with BagReader(d) as r:
+        assert sum(1 for _ in r.messages()) == N_IMU + N_IMU // 10
+
+
+def test_output_exists_is_an_error(bag_file):
+    with pytest.raises(BagError, match="exists already"):
+        BagWriter(bag_file)
+
+
+def test_truncated_bag_yields_what_is_there_then_a_clear_error(bag_file, tmp_path):
+    data = bag_file.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    r = BagReader(cut)
+    assert r.truncated
+    got = []
+    with pytest.raises(BagError, match="truncated or damaged after") as e:
+        for m in r.messages():
+            got.append(m)
+    assert 0 < len(got) < N_IMU + N_IMU // 10
+    assert "Traceback" not in str(e.value)
+    assert got[-1].decode() is not None        # every yielded message is whole
+
+
+def test_garbage_and_missing_files(tmp_path):
+    g = tmp_path / "g.mcap"
+    g.write_bytes(b"not a bag at all" * 4)
+    with pytest.raises(BagError, match="cannot open bag"):
+        BagReader(g)
+    with pytest.raises(BagError, match="does not exist"):
+        BagReader(tmp_path / "none.mcap")
+
+
+def test_writer_closed_on_error_leaves_a_valid_bag(tmp_path):
+    p = tmp_path / "partial.mcap"
+    with pytest.raises(RuntimeError):
+        with BagWriter(p) as w:
+            for k in range(50):
+                w.write("/imu/data", cv.sample_to_imu([0, 0, 9.8], [0, 0, 0], k * 1000, "imu"), k * 1000)
+            raise RuntimeError("input failed half-way")
+    with BagReader(p) as r:
+        assert not r.truncated and sum(1 for _ in r.messages()) == 50
