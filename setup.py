@@ -42,6 +42,8 @@ setup(
     entry_points={
         "console_scripts": [
             "fiducial_ins = fiducial_ins_ros.cli:main",
+            "estimator_node = fiducial_ins_ros.ros.estimator_node:main",
+            "sim_node = fiducial_ins_ros.ros.sim_node:main",
         ],
     },
 )

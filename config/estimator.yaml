@@ -62,3 +62,108 @@ fiducial_ins:
       accel_bias_sigma: 0.05
       # 1-sigma of each gyro bias axis at start [rad/s]. Default 5.0e-3.
       gyro_bias_sigma: 5.0e-3
+
+    # ==== node (estimator_node; fiducial_ins_ros/ros/node_params.py) ====
+
+    frames:
+      # World frame G: header.frame_id of odometry, path, markers and the TF parent. Default "map".
+      world: "map"
+      # Body frame B: child_frame_id of odometry (its twist is in this frame) and the TF child.
+      # Default "base_link".
+      body: "base_link"
+    # Broadcast world -> body on /tf (needs tf2_ros; without it the node says once that TF is
+    # off). Default true.
+    publish_tf: true
+    # Marker map YAML file; empty: the package's config/markers.yaml. Default "".
+    marker_map: ""
+    # Camera intrinsics YAML (camera_calibration layout or CameraInfo fields) used until
+    # /camera/camera_info arrives; empty: wait for the topic. Default "".
+    camera_info_file: ""
+    # Rclpy executor for the IMU path: single (SingleThreadedExecutor), multi, or events
+    # (rclpy.experimental.EventsExecutor: less CPU per message, but in this rclpy build its
+    # steady-clock timers spin and it ignores SIGINT); detection always runs in its own thread.
+    # One of: single, multi, events. Default "single".
+    executor: "single"
+    # Subscription depth of /imu/data (best effort, volatile: sensor-data QoS with a deeper queue,
+    # so that a 1 kHz burst is not dropped). Range [1, 10000]. Default 200.
+    imu_queue_depth: 200
+
+    vision:
+      # Corner noise floor per pixel coordinate of the measurement covariance R of seed (7) (real
+      # cameras: about 0.3) [px]. Range [0.0001, 10.0]. Default 0.045.
+      sigma_px: 0.045
+      # Corner noise that falls with the marker's edge e: sigma = sqrt(sigma_px^2 + (sigma_edge_px /
+      # e)^2) [px]. Range [0.0, 100.0]. Default 1.43.
+      sigma_edge_px: 1.43
+      # Markers farther from the camera are rejected (too_far) [m]. Range [0.01, 1000.0]. Default
+      # 15.0.
+      max_range: 15.0
+      # Markers with a shorter edge in the image are rejected (too_small) [px]. Range [0.0,
+      # 10000.0]. Default 12.0.
+      min_edge_px: 12.0
+      # Markers seen more obliquely are rejected (too_oblique) [deg]. Range [1.0, 90.0]. Default
+      # 75.0.
+      max_view_angle: 75.0
+
+    image:
+      # Subscribe /camera/image_raw/compressed (sensor_msgs/CompressedImage, jpeg or png) instead of
+      # /camera/image_raw. Default false.
+      compressed: false
+      # Images waiting for detection; when the detector falls behind the oldest waiting image is
+      # dropped and counted (image_dropped_busy). Range [1, 100]. Default 2.
+      queue_size: 2
+      # 0: the IMU path never waits (default). > 0: an IMU sample newer than an image still in
+      # detection waits up to this long for it, so that the published odometry is exactly that of
+      # the offline 'fiducial_ins run' (reproducible replays) [s]. Range [0.0, 5.0]. Default 0.0.
+      max_wait_for_detection: 0.0
+
+    history:
+      # How far back a late image can still be applied at its own stamp (IMU samples and states kept
+      # for roll-back and replay) [s]. Range [0.05, 30.0]. Default 1.0.
+      seconds: 1.0
+
+    init:
+      # Markers needed in one image to initialise automatically from it. Range [3, 100]. Default 3.
+      min_markers: 3
+      # Start from init.position / init.orientation_xyzw at the first IMU sample instead of waiting
+      # for markers (sigmas: initial.*). Default false.
+      use_given_pose: false
+      # The given initial position of B in G [m]. Range [-1000000.0, 1000000.0]. Default [0.0, 0.0,
+      # 0.0].
+      position: [0.0, 0.0, 0.0]
+      # The given initial attitude (quaternion rotating body vectors into G). Range [-1.0, 1.0].
+      # Default [0.0, 0.0, 0.0, 1.0].
+      orientation_xyzw: [0.0, 0.0, 0.0, 1.0]
+
+    time:
+      # An IMU stamp this much older than the last one (a bag restarted) resets the filter; smaller
+      # steps back are dropped and counted [s]. Range [0.0, 3600.0]. Default 1.0.
+      max_backward_jump: 1.0
+      # No IMU sample for this long resets the filter [s]. Range [0.01, 3600.0]. Default 1.0.
+      max_imu_gap: 1.0
+
+    diagnostics:
+      # Period of /diagnostics (wall clock) [s]. Range [0.05, 60.0]. Default 1.0.
+      period: 1.0
+      # Loss-of-markers policy: WARN when no marker update was accepted for this long [s]. Range
+      # [0.0, 3600.0]. Default 0.5.
+      warn_after: 0.5
+      # Loss-of-markers policy: ERROR when no marker update was accepted for this long [s]. Range
+      # [0.0, 3600.0]. Default 2.0.
+      error_after: 2.0
+      # ERROR when the largest position 1-sigma exceeds this [m]. Range [0.0001, 1000.0]. Default
+      # 0.5.
+      max_position_sigma: 0.5
+
+    path:
+      # Stamp interval between poses kept in /fiducial_ins/path [s]. Range [0.0, 60.0]. Default 0.1.
+      period: 0.1
+      # Poses kept in /fiducial_ins/path (oldest dropped). Range [1, 100000]. Default 1000.
+      max_length: 1000
+      # Period of /fiducial_ins/path (wall clock) [s]. Range [0.05, 60.0]. Default 0.5.
+      publish_period: 0.5
+
+    markers:
+      # The whole map is included in /fiducial_ins/markers at most this often (seen and used markers
+      # after every image) [s]. Range [0.1, 3600.0]. Default 2.0.
+      map_period: 2.0

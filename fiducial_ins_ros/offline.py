@@ -1,0 +1,191 @@
+"""Offline, no DDS: write a simulated bag, and run the estimator over a bag as fast as it goes.
+
+``run_bag`` feeds the :class:`~fiducial_ins_ros.pipeline.Pipeline` exactly as the node does (same
+conversions, same calls, in the bag's order), so that its /fiducial_ins/odom equals what the node
+publishes for the same bag (test/test_pipeline.py and the end-to-end test check this). Detection
+of the next images runs ahead in a small thread pool (cv2 releases the GIL); results are applied
+in bag order, so the output does not depend on the pool.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+from .core.config import load_yaml, validate_params
+from .errors import BagError, InputRejected
+from .io.bag import BagReader, BagWriter
+from .pipeline import pipeline_from_params
+
+__all__ = ["load_params_file", "simulate_bag", "run_bag", "RunSummary"]
+
+
+def load_params_file(path: str | Path | None) -> dict[str, Any]:
+    """Validated dotted estimator-node parameters from a ROS params file (or the defaults)."""
+    from .ros.node_params import ALL_ESTIMATOR_NODE_PARAMS, check_policy
+
+    raw = {} if path is None else load_yaml(path)
+    raw.pop("use_sim_time", None)
+    values = validate_params(raw, ALL_ESTIMATOR_NODE_PARAMS)
+    check_policy(values)
+    return values
+
+
+def simulate_bag(out: str | Path, settings: Any, progress: bool = True) -> int:
+    """Write :func:`~fiducial_ins_ros.ros.sim_source.sim_messages` to a bag; returns the count."""
+    from .ros.sim_source import sim_messages
+
+    bar = _Progress(settings.duration_s, "simulate") if progress else None
+    t_start = None
+    with BagWriter(out) as w:
+        for ns, topic, msg in sim_messages(settings):
+            w.write(topic, msg, ns)
+            if bar is not None:
+                t_start = ns if t_start is None else t_start
+                bar.update((ns - t_start) * 1e-9)
+    if bar is not None:
+        bar.done()
+    return w.count
+
+
+@dataclass
+class RunSummary:
+    """What ``run_bag`` did: counts, the bag's duration [s], wall time [s], speed (x real time)."""
+
+    imu: int = 0
+    images: int = 0
+    odom: int = 0
+    truth: int = 0
+    rejected_images: int = 0
+    bag_duration_s: float = 0.0
+    wall_s: float = 0.0
+    error: str = ""
+    detector_errors: list = field(default_factory=list)
+
+    @property
+    def speed(self) -> float:
+        return self.bag_duration_s / self.wall_s if self.wall_s > 0 else 0.0
+
+
+class _Progress:
+    """A one-line progress bar on stderr, redrawn at most 4 times a second."""
+
+    def __init__(self, total_s: float, label: str) -> None:
+        self.total = max(total_s, 1e-9)
+        self.label = label
+        self.t0 = time.perf_counter()
+        self.last = 0.0
+
+    def update(self, done_s: float) -> None:
+        now = time.perf_counter()
+        if now - self.last < 0.25:
+            return
+        self.last = now
+        frac = min(1.0, max(0.0, done_s / self.total))
+        wall = now - self.t0
+        bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
+        sys.stderr.write(f"\r{self.label} [{bar}] {100 * frac:5.1f}%  {done_s:7.1f} s of "
+                         f"{self.total:.1f} s  {done_s / wall if wall > 0 else 0:5.1f}x real time")
+        sys.stderr.flush()
+
+    def done(self) -> None:
+        self.last = 0.0
+        self.update(self.total)
+        sys.stderr.write("\n")
+
+
+def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] | None = None,
+            progress: bool = True, workers: int = 2,
+            on_output: Callable[[Any], None] | None = None) -> RunSummary:
+    """The estimator over ``bag_in``; writes /fiducial_ins/odom (and /ground_truth/odom when the
+    input has it) to ``bag_out``. A damaged input stops the run with ``summary.error`` set after
+    the output (everything up to the damage) was closed as a valid bag."""
+    from .ros import feed
+
+    values = dict(params) if params is not None else load_params_file(None)
+    pipe = pipeline_from_params(values)
+    world, body = values["frames.world"], values["frames.body"]
+    compressed = bool(values["image.compressed"])
+    image_topic = "/camera/image_raw/compressed" if compressed else "/camera/image_raw"
+    summary = RunSummary()
+    t_wall = time.perf_counter()
+    reader = BagReader(bag_in)
+    topics = reader.topics()
+    if "/imu/data" not in topics:
+        reader.close()
+        raise BagError(f"bag {bag_in} has no /imu/data topic (topics: {sorted(topics)})")
+    wanted = [t for t in ("/imu/data", image_topic, "/camera/camera_info", "/ground_truth/odom")
+              if t in topics] if not reader.truncated else None
+    start, end = reader.start_ns, reader.end_ns
+    bar = _Progress((end - start) * 1e-9 if start is not None and end else 0.0, "run") \
+        if progress else None
+    pending: deque[tuple[str, Any]] = deque()
+    n_images_in_flight = 0
+
+    def apply(kind: str, item: Any) -> None:
+        if kind == "imu":
+            out = pipe.add_imu(item)
+            if out is None:
+                return
+            msg = feed.odometry(pipe, out, world, body)
+            if msg is not None:
+                w.write("/fiducial_ins/odom", msg, out.stamp_ns)
+                summary.odom += 1
+                if on_output is not None:
+                    on_output(msg)
+        else:
+            try:
+                frame, report = item.result()
+            except InputRejected:
+                return                          # counted by Pipeline.measure
+            except Exception as e:              # a detector fault must not end the run
+                pipe.count_rejection("image_detector_error")
+                summary.detector_errors.append(f"{type(e).__name__}: {e}")
+                return
+            pipe.add_frame(frame, report)
+
+    first_ns = None
+    try:
+        with BagWriter(bag_out) as w, ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+            try:
+                for m in reader.messages(wanted):
+                    first_ns = m.log_time_ns if first_ns is None else first_ns
+                    if bar is not None:
+                        bar.update((m.log_time_ns - first_ns) * 1e-9)
+                    if m.topic == "/ground_truth/odom":
+                        w.write_raw(m.topic, m.msgtype, m.data, m.log_time_ns)
+                        summary.truth += 1
+                    elif m.topic == "/imu/data":
+                        summary.imu += 1
+                        pending.append(("imu", feed.imu_sample(pipe, m.decode())))
+                    elif m.topic == "/camera/camera_info":
+                        feed.camera_info(pipe, m.decode())
+                    elif m.topic == image_topic:
+                        summary.images += 1
+                        got = feed.image_mono(pipe, m.decode(), compressed)
+                        if got is None:
+                            summary.rejected_images += 1
+                        else:
+                            pending.append(("image", pool.submit(pipe.measure, *got)))
+                            n_images_in_flight += 1
+                    # detection runs ahead by up to 2 * workers images; all is applied in bag order
+                    while pending and (pending[0][0] == "imu" or n_images_in_flight > 2 * workers):
+                        kind, item = pending.popleft()
+                        n_images_in_flight -= kind == "image"
+                        apply(kind, item)
+            except BagError as e:
+                summary.error = str(e)
+            while pending:
+                apply(*pending.popleft())
+    finally:
+        reader.close()
+        if bar is not None:
+            bar.done()
+    summary.wall_s = time.perf_counter() - t_wall
+    if start is not None and end:
+        summary.bag_duration_s = (end - start) * 1e-9
+    return summary

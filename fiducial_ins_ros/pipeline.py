@@ -1,0 +1,397 @@
+"""The one object the estimator node, ``fiducial_ins run`` and the tests share: images and IMU
+samples in, states out.
+
+:class:`Pipeline` holds the vision front end (:class:`~.vision.measurement.MarkerMeasurer`: marker
+detection and measurement (7)) and the fusion (:class:`~.core.fusion.FusionEstimator`: the EKF of
+(8)-(9) with its history for late frames). The node and the offline run feed it the same plain
+samples through the same calls, so that for the same input order their outputs are equal:
+
+* :meth:`add_imu` for every IMU message -> an :class:`OdometryOutput` to publish (or None);
+* :meth:`measure` for every image (no lock needed: the node runs it in its detection thread),
+  then :meth:`add_frame` with the result (applied at the image's own stamp, by roll-back and IMU
+  replay inside the fusion when IMU samples newer than it were already processed).
+
+Times: message stamps are integer nanoseconds; the core works in float seconds from an epoch
+(:class:`TimeBase`). Nothing here imports rclpy.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+from .core.config import ESTIMATOR_PARAMS, EstimatorConfig
+from .core.ekf import SINGULARITY_COS, FrameUpdate
+from .core.fusion import Event, FusionEstimator
+from .core.measurements import ImuSample, MarkerFrame
+from .core.rotations import quat_xyzw_to_euler
+from .core.state import ATT, BIAS_GYR, POS
+from .errors import InputRejected
+from .vision.camera import CameraModel
+from .vision.markers import MarkerMap
+from .vision.measurement import FrameReport, MarkerMeasurer, MeasurementConfig
+
+__all__ = ["TimeBase", "PipelineOptions", "OdometryOutput", "Pipeline", "OK", "WARN", "ERROR"]
+
+OK, WARN, ERROR = 0, 1, 2
+LEVEL_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR"}
+
+
+class TimeBase:
+    """Stamps [ns] <-> filter seconds. The epoch is the first stamp rounded down to a multiple of
+    1000 s: filter times stay small (double resolution ~1e-13 s) and two consumers of the same
+    stream (node and offline run) pick the same epoch even if one missed the first messages."""
+
+    STEP_NS = 1_000 * 1_000_000_000
+
+    def __init__(self, epoch_ns: int | None = None) -> None:
+        self.epoch_ns = epoch_ns
+
+    def seconds(self, stamp_ns: int) -> float:
+        if self.epoch_ns is None:
+            self.epoch_ns = (int(stamp_ns) // self.STEP_NS) * self.STEP_NS
+        return (int(stamp_ns) - self.epoch_ns) * 1e-9
+
+    def ns(self, t: float) -> int:
+        return int(self.epoch_ns or 0) + int(round(t * 1e9))
+
+
+@dataclass(frozen=True)
+class PipelineOptions:
+    """Node-level settings the pipeline needs (see ros/node_params.py for units and meaning)."""
+
+    history_s: float = 1.0
+    init_min_markers: int = 3
+    max_backward_jump_s: float = 1.0
+    max_imu_gap_s: float = 1.0
+    given_pose: tuple[tuple[float, float, float], tuple[float, float, float, float]] | None = None
+    measurement: MeasurementConfig = field(default_factory=MeasurementConfig)
+    warn_after_s: float = 0.5
+    error_after_s: float = 2.0
+    max_position_sigma_m: float = 0.5
+
+    @staticmethod
+    def from_params(p: Mapping[str, Any]) -> "PipelineOptions":
+        """From the validated dotted node parameters (missing keys take their defaults)."""
+        d = PipelineOptions()
+        g = lambda k, v: p.get(k, v)  # noqa: E731
+        given = None
+        if g("init.use_given_pose", False):
+            given = (tuple(g("init.position", [0.0, 0.0, 0.0])),
+                     tuple(g("init.orientation_xyzw", [0.0, 0.0, 0.0, 1.0])))
+        m = MeasurementConfig(sigma_px=g("vision.sigma_px", d.measurement.sigma_px),
+                              sigma_edge_px=g("vision.sigma_edge_px", d.measurement.sigma_edge_px),
+                              max_range_m=g("vision.max_range", d.measurement.max_range_m),
+                              min_edge_px=g("vision.min_edge_px", d.measurement.min_edge_px),
+                              max_view_angle_deg=g("vision.max_view_angle",
+                                                   d.measurement.max_view_angle_deg))
+        return PipelineOptions(
+            history_s=g("history.seconds", d.history_s), init_min_markers=g("init.min_markers", 3),
+            max_backward_jump_s=g("time.max_backward_jump", d.max_backward_jump_s),
+            max_imu_gap_s=g("time.max_imu_gap", d.max_imu_gap_s), given_pose=given, measurement=m,
+            warn_after_s=g("diagnostics.warn_after", d.warn_after_s),
+            error_after_s=g("diagnostics.error_after", d.error_after_s),
+            max_position_sigma_m=g("diagnostics.max_position_sigma", d.max_position_sigma_m))
+
+
+@dataclass(frozen=True, slots=True)
+class OdometryOutput:
+    """One state to publish: stamp [ns], x (15,), P (15, 15), body rate omega_B (3,) [rad/s]
+    (bias-corrected gyro in body axes) and the white gyro noise variance of one reading."""
+
+    stamp_ns: int
+    x: np.ndarray
+    P: np.ndarray
+    omega_B: np.ndarray
+    gyro_var: float
+
+
+def estimator_config_from_params(p: Mapping[str, Any]) -> EstimatorConfig:
+    """The core's config from the dotted values of its own keys (others ignored)."""
+    names = {s.name for s in ESTIMATOR_PARAMS}
+    return EstimatorConfig.from_params({k: v for k, v in p.items() if k in names})
+
+
+class Pipeline:
+    """Vision + fusion, fed in stamp order (module docstring).
+
+    Thread use (the node): :meth:`measure` may run in another thread than the rest; every other
+    call holds :attr:`lock` (an RLock) itself, so they may be called from any thread.
+    """
+
+    def __init__(self, config: EstimatorConfig, marker_map: MarkerMap,
+                 options: PipelineOptions | None = None, camera: CameraModel | None = None) -> None:
+        self.config = config
+        self.marker_map = marker_map
+        self.options = options or PipelineOptions()
+        o = self.options
+        self.fusion = FusionEstimator(config, history_s=o.history_s,
+                                      init_min_markers=o.init_min_markers,
+                                      max_backward_jump_s=o.max_backward_jump_s,
+                                      max_imu_gap_s=o.max_imu_gap_s)
+        self.fusion.on_frame_update = self._record_update   # also frames applied later
+        self.time = TimeBase()
+        self.lock = threading.RLock()
+        self.camera: CameraModel | None = None
+        self._local = threading.local()     # one MarkerMeasurer per thread and camera
+        self.counters: Counter[str] = Counter()      # inputs and outputs, rejections by reason
+        self.marker_rejections: Counter[str] = Counter()
+        self._last_imu_t: float | None = None
+        self._last_dt = 0.005
+        self._gyro_psd = config.gyro_noise_density ** 2
+        self._given_pose_pending = o.given_pose is not None
+        self.rollback_ms: deque[float] = deque(maxlen=2000)   # add_frame wall time when it replayed
+        self.update_ms: deque[float] = deque(maxlen=2000)     # add_frame wall time otherwise
+        self.detect_ms: deque[float] = deque(maxlen=2000)
+        self.last_report: FrameReport | None = None
+        self.last_update: FrameUpdate | None = None
+        self.last_seen_ids: tuple[int, ...] = ()
+        self.last_used_ids: tuple[int, ...] = ()
+        self._last_event: Event | None = None
+        if camera is not None:
+            self.set_camera(camera)
+
+    # ---- camera ------------------------------------------------------------------------------
+    def set_camera(self, camera: CameraModel) -> bool:
+        """Use ``camera`` for the following images; True when it differs from the current one."""
+        with self.lock:
+            cur = self.camera
+            if cur is not None and cur.width == camera.width and cur.height == camera.height \
+                    and cur.distortion_model == camera.distortion_model \
+                    and np.array_equal(cur.K, camera.K) and np.array_equal(cur.D, camera.D):
+                return False
+            self.camera = camera
+            self.counters["camera_info_changes" if cur is not None else "camera_info_set"] += 1
+            return True
+
+    # ---- images ------------------------------------------------------------------------------
+    def measure(self, t: float, image: np.ndarray, camera: CameraModel | None = None
+                ) -> tuple[MarkerFrame, FrameReport]:
+        """Detect and measure the markers in ``image`` (H, W) uint8 stamped ``t`` [s] with
+        ``camera`` (default: the current one; pass the one current when the image arrived).
+
+        Raises InputRejected (and counts it) when there is no camera model yet or the image size
+        disagrees with it. Thread-safe without the lock: each thread has its own detector.
+        """
+        camera = camera or self.camera
+        if camera is None:
+            self.count_rejection("image_no_camera_info")
+            raise InputRejected("image_no_camera_info: no camera_info received yet (and no "
+                                "camera_info_file)")
+        if image.shape[:2] != (camera.height, camera.width):
+            self.count_rejection("image_size_mismatch")
+            raise InputRejected(f"image_size_mismatch: image is {image.shape[1]}x{image.shape[0]}, "
+                                f"camera_info says {camera.width}x{camera.height}")
+        measurer = getattr(self._local, "measurer", None)
+        if measurer is None or measurer.camera is not camera:
+            measurer = MarkerMeasurer(self.marker_map, camera, self.options.measurement)
+            self._local.measurer = measurer
+        return measurer.process(t, image)
+
+    def add_frame(self, frame: MarkerFrame, report: FrameReport | None = None) -> FrameUpdate | None:
+        """Apply one image's markers at its stamp (see FusionEstimator.add_markers)."""
+        with self.lock:
+            self.counters["images_processed"] += 1
+            if report is not None:
+                self.last_report = report
+                self.detect_ms.append(report.detect_ms + report.measure_ms)
+                self.counters["markers_seen"] += len(report.results) + len(report.unmapped_ids)
+                for reason, n in report.rejections.items():
+                    self.marker_rejections[reason] += n
+                if report.error:
+                    self.counters["images_unusable"] += 1
+            self.counters["markers_measured"] += len(frame.observations)
+            self.last_seen_ids = tuple(o.marker_id for o in frame.observations)
+            replayed0 = self.fusion.replayed_steps
+            t0 = time.perf_counter()
+            fu = self.fusion.add_markers(frame)
+            ms = (time.perf_counter() - t0) * 1e3
+            if self.fusion.replayed_steps > replayed0:
+                self.rollback_ms.append(ms)
+                self.counters["frames_rolled_back"] += 1
+            elif fu is not None:
+                self.update_ms.append(ms)
+            return fu
+
+    def _record_update(self, fu: FrameUpdate) -> None:
+        self.last_update = fu
+        self.last_used_ids = tuple(r.marker_id for r in fu.results if r.accepted)
+        self.counters["markers_accepted"] += fu.n_accepted
+        for r in fu.results:
+            if not r.accepted:
+                self.marker_rejections[r.reason or "rejected"] += 1
+
+    def process_image(self, t: float, image: np.ndarray) -> FrameUpdate | None:
+        """:meth:`measure` then :meth:`add_frame` (the offline run); rejections are counted."""
+        try:
+            frame, report = self.measure(t, image)
+        except InputRejected:
+            return None
+        return self.add_frame(frame, report)
+
+    def count_rejection(self, reason: str) -> None:
+        with self.lock:
+            self.counters[reason] += 1
+
+    # ---- IMU ---------------------------------------------------------------------------------
+    def add_imu(self, sample: ImuSample) -> OdometryOutput | None:
+        """Feed one IMU sample (time in filter seconds, :attr:`time`); the state to publish, or
+        None (not initialised, sample rejected, or a non-finite state, which is counted)."""
+        with self.lock:
+            self.counters["imu_received"] += 1
+            if self._last_imu_t is not None and sample.t > self._last_imu_t:
+                self._last_dt = min(sample.t - self._last_imu_t, 1.0)
+            est = self.fusion.add_imu(sample)
+            if self._last_imu_t is None or sample.t > self._last_imu_t \
+                    or sample.t < self._last_imu_t - self.options.max_backward_jump_s:
+                self._last_imu_t = sample.t
+            if est is None and self._given_pose_pending and self.fusion.t == sample.t:
+                self._start_from_given_pose(sample.t)
+                est = self.fusion.estimate()
+            if est is None:
+                return None
+            x, P = est.x, est.P
+            g = sample.gyro
+            if not np.allclose(self.config.D_BI, np.eye(3)):
+                g = self.config.D_BI @ np.asarray(g, float)
+            omega_B = np.asarray(g, float) - x[BIAS_GYR]
+            if not math.isfinite(float(x.sum() + P.sum() + omega_B.sum())):
+                self.counters["output_non_finite"] += 1
+                return None
+            self.counters["states_out"] += 1
+            return OdometryOutput(self.time.ns(est.t), x, P, omega_B, self._gyro_psd / self._last_dt)
+
+    def _start_from_given_pose(self, t: float) -> None:
+        (r, q) = self.options.given_pose  # type: ignore[misc]
+        sig = self.config.initial_sigmas
+        cov = np.diag(np.r_[sig[POS], sig[ATT]] ** 2)
+        self.fusion.set_pose(t, np.asarray(r, float), quat_xyzw_to_euler(q), cov)
+        self._given_pose_pending = False
+
+    # ---- commands ----------------------------------------------------------------------------
+    def reset(self, reason: str) -> None:
+        with self.lock:
+            self.fusion.reset(reason, self.fusion.t)
+            self._given_pose_pending = self.options.given_pose is not None
+
+    def set_pose(self, t: float, r_G: np.ndarray, alpha: np.ndarray, cov_r_alpha: np.ndarray) -> None:
+        """Restart at a pose: ``cov_r_alpha`` (6, 6) over [r_G, alpha] (Euler 1-2-3)."""
+        with self.lock:
+            self.fusion.set_pose(t, r_G, alpha, cov_r_alpha)
+
+    def new_events(self) -> list[Event]:
+        """Fusion events (resets, initialisation) not returned before, oldest first."""
+        with self.lock:
+            evs = list(self.fusion.events)
+            k = 0
+            if self._last_event is not None:
+                for i in range(len(evs) - 1, -1, -1):
+                    if evs[i] is self._last_event:
+                        k = i + 1
+                        break
+            if evs:
+                self._last_event = evs[-1]
+            return evs[k:]
+
+    # ---- status ------------------------------------------------------------------------------
+    def waiting_reason(self) -> str:
+        """Why the filter is not initialised yet (empty when it is)."""
+        if self.fusion.initialized:
+            return ""
+        if self.counters["imu_received"] == 0:
+            return "waiting for IMU data on /imu/data"
+        if self.camera is None:
+            return "waiting for /camera/camera_info"
+        if self.counters["images_processed"] == 0:
+            return "waiting for images"
+        n = len(self.last_seen_ids)
+        return (f"waiting for an image with >= {self.options.init_min_markers} usable markers "
+                f"(last image: {n})")
+
+    def status(self) -> tuple[int, str, dict[str, Any]]:
+        """``(level, message, values)`` for /diagnostics, per the loss-of-markers policy:
+        ERROR when no marker update for ``error_after_s`` or the position sigma is too large;
+        WARN after ``warn_after_s``, before initialisation, or near the Euler singularity."""
+        with self.lock:
+            o = self.options
+            f = self.fusion
+            values: dict[str, Any] = {"initialized": f.initialized}
+            values.update({k: v for k, v in sorted(self.counters.items())})
+            for reason, n in sorted(f.all_counters().items()):
+                values[f"filter.{reason}"] = n
+            for reason, n in sorted(self.marker_rejections.items()):
+                values[f"markers_rejected.{reason}"] = n
+            values["replayed_imu_steps"] = f.replayed_steps
+            for name, q in (("rollback_ms", self.rollback_ms), ("update_ms", self.update_ms),
+                            ("detect_ms", self.detect_ms)):
+                if q:
+                    a = np.fromiter(q, float)
+                    values[f"{name}.mean"] = float(a.mean())
+                    values[f"{name}.p99"] = float(np.percentile(a, 99))
+            if self.last_update is not None and self.last_update.n_accepted:
+                fu = self.last_update
+                values["last_nis"] = fu.nis_accepted
+                values["last_nis_dof"] = 3 * fu.n_accepted
+            values["markers_used_last_image"] = len(self.last_used_ids)
+            if not f.initialized:
+                return WARN, self.waiting_reason(), values
+            tsm = f.time_since_marker_update()
+            values["time_since_marker_update"] = tsm
+            P = f.ekf.P
+            sigma = float(np.sqrt(max(P[0, 0], P[1, 1], P[2, 2])))
+            values["position_sigma_max"] = sigma
+            theta = float(f.ekf.x[ATT][1])
+            values["theta_deg"] = math.degrees(theta)
+            if tsm > o.error_after_s:
+                return ERROR, f"no marker update for {tsm:.2f} s (> {o.error_after_s} s)", values
+            if sigma > o.max_position_sigma_m:
+                return ERROR, f"position sigma {sigma:.3f} m > {o.max_position_sigma_m} m", values
+            if tsm > o.warn_after_s:
+                return WARN, f"no marker update for {tsm:.2f} s (> {o.warn_after_s} s)", values
+            if abs(math.cos(theta)) < SINGULARITY_COS:
+                return WARN, (f"attitude near the Euler singularity (theta {math.degrees(theta):.1f}"
+                              " deg): attitude covariance unreliable"), values
+            return OK, "tracking", values
+
+
+# ---- building from parameters (node and offline run alike) --------------------------------------
+def package_config_file(name: str) -> "Path":
+    """``config/<name>`` of this package: the source tree's, else the installed share directory."""
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parent.parent / "config" / name
+    if here.exists():
+        return here
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        return Path(get_package_share_directory("fiducial_ins_ros")) / "config" / name
+    except Exception:
+        return here
+
+
+def load_camera_file(path: str) -> CameraModel:
+    """The ``camera_info_file`` parameter's camera (vision's loader); ConfigError naming the key."""
+    from .errors import ConfigError
+    from .vision.cli_detect import load_camera_info
+
+    try:
+        return load_camera_info(path)
+    except ConfigError as e:
+        raise ConfigError(f"parameter 'camera_info_file': {e}") from None
+
+
+def pipeline_from_params(values: Mapping[str, Any]) -> Pipeline:
+    """The pipeline for validated dotted parameters (estimator + node keys); ConfigError or
+    MarkerMapError naming the key or file and the reason."""
+    config = estimator_config_from_params(values)
+    map_path = values.get("marker_map") or str(package_config_file("markers.yaml"))
+    marker_map = MarkerMap.load(map_path)
+    cam_file = values.get("camera_info_file") or ""
+    camera = load_camera_file(cam_file) if cam_file else None
+    return Pipeline(config, marker_map, PipelineOptions.from_params(values), camera)

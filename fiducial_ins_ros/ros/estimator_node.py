@@ -1,0 +1,351 @@
+"""``estimator_node`` (node name ``fiducial_ins``): IMU + downward camera over mapped markers.
+
+Subscribes ``/imu/data`` (sensor_msgs/Imu), ``/camera/image_raw`` (sensor_msgs/Image mono8, bgr8,
+rgb8) or, with ``image.compressed``, ``/camera/image_raw/compressed``, and ``/camera/camera_info``,
+all with sensor-data QoS (best effort, volatile); ``~/set_pose``
+(geometry_msgs/PoseWithCovarianceStamped). Publishes ``/fiducial_ins/odom`` at every IMU sample
+once initialised, ``/fiducial_ins/path``, ``/fiducial_ins/markers``, ``/diagnostics`` and TF
+world -> body when tf2_ros is importable. Service ``~/reset`` (std_srvs/Trigger).
+
+Threads: the executor thread runs the IMU callback (convert, predict, publish), camera_info,
+the services and the timers. Images are handed to one detection thread, which detects outside
+the pipeline's lock and then applies the markers at the image's own stamp (roll-back and IMU
+replay in the fusion), so the IMU path never waits for detection (unless
+``image.max_wait_for_detection`` > 0 asks for reproducible replays). Every callback only converts
+the message (:mod:`.feed`, :mod:`.conversions`) and feeds the shared
+:class:`~fiducial_ins_ros.pipeline.Pipeline`.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from collections import deque
+from typing import Any
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from nav_msgs.msg import Odometry, Path
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
+                       qos_profile_sensor_data)
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
+
+from ..core.rotations import euler_to_quat_xyzw, quat_xyzw_to_euler
+from ..core.state import ATT, POS
+from ..errors import FiducialInsError, InputRejected
+from ..pipeline import LEVEL_NAMES, Pipeline, pipeline_from_params
+from . import conversions as cv
+from . import feed
+from .node_params import ALL_ESTIMATOR_NODE_PARAMS, check_policy, declare_and_read
+
+__all__ = ["EstimatorNode", "main"]
+
+NODE_NAME = "fiducial_ins"
+
+
+class EstimatorNode(Node):
+    """The estimator node. ``kwargs`` go to rclpy's Node (e.g. ``parameter_overrides``).
+
+    Raises ConfigError / MarkerMapError (from the constructor) for an invalid configuration.
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        values = declare_and_read(self, ALL_ESTIMATOR_NODE_PARAMS)
+        check_policy(values)
+        self.values = values
+        self.pipe: Pipeline = pipeline_from_params(values)
+        self.world = values["frames.world"]
+        self.body = values["frames.body"]
+        self._log_config(values)
+        log = self.get_logger()
+        # ---- I/O ------------------------------------------------------------------------------
+        imu_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=values["imu_queue_depth"],
+                             reliability=ReliabilityPolicy.BEST_EFFORT,
+                             durability=DurabilityPolicy.VOLATILE)
+        out_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
+        self.pub_odom = self.create_publisher(Odometry, "/fiducial_ins/odom", out_qos)
+        self.pub_path = self.create_publisher(Path, "/fiducial_ins/path", 5)
+        self.pub_markers = self.create_publisher(MarkerArray, "/fiducial_ins/markers", 5)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.compressed = bool(values["image.compressed"])
+        self.create_subscription(Imu, "/imu/data", self._on_imu, imu_qos)
+        if self.compressed:
+            self.create_subscription(CompressedImage, "/camera/image_raw/compressed",
+                                     self._on_image, qos_profile_sensor_data)
+        else:
+            self.create_subscription(Image, "/camera/image_raw", self._on_image,
+                                     qos_profile_sensor_data)
+        self.create_subscription(CameraInfo, "/camera/camera_info", self._on_camera_info,
+                                 qos_profile_sensor_data)
+        self.create_subscription(PoseWithCovarianceStamped, "~/set_pose", self._on_set_pose, 10)
+        self.create_service(Trigger, "~/reset", self._on_reset)
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(values["diagnostics.period"], self._publish_diagnostics, clock=steady)
+        self.create_timer(values["path.publish_period"], self._publish_path, clock=steady)
+        self._tf = None
+        if values["publish_tf"]:
+            try:
+                from tf2_ros import TransformBroadcaster
+
+                self._tf = TransformBroadcaster(self)
+            except ImportError:
+                log.warning("TF is off: tf2_ros is not importable here; world -> body is still "
+                            "published as /fiducial_ins/odom")
+        # ---- detection thread -----------------------------------------------------------------
+        self._cond = threading.Condition()
+        self._queue: deque[tuple[float, Any]] = deque()
+        self._in_detection: list[float] = []          # stamps queued or being detected
+        self._queue_size = int(values["image.queue_size"])
+        self._max_wait = float(values["image.max_wait_for_detection"])
+        self._stop = False
+        self._worker = threading.Thread(target=self._detection_loop, name="detection", daemon=True)
+        self._worker.start()
+        # ---- state for outputs ----------------------------------------------------------------
+        self._path: deque = deque(maxlen=int(values["path.max_length"]))
+        self._path_period_ns = int(values["path.period"] * 1e9)
+        self._last_path_ns: int | None = None
+        self._map_positions = {int(i): m.r_G_iG for i, m in self.pipe.marker_map.markers.items()}
+        self._map_period = float(values["markers.map_period"])
+        self._last_map_wall = -math.inf
+        self._callback_us: deque[float] = deque(maxlen=5000)
+        self._stamp_latency_ms: deque[float] = deque(maxlen=5000)
+        self._rate_ref: tuple[float, dict[str, int]] = (time.monotonic(), {})
+        self._was_initialized = False
+        self._nan_logged = False
+        log.info(f"waiting for data: {self.pipe.waiting_reason()}")
+
+    # ---- start-up --------------------------------------------------------------------------------
+    def _log_config(self, values: dict[str, Any]) -> None:
+        lines = [f"  {k} = {v}" for k, v in sorted(values.items())]
+        self.get_logger().info("configuration:\n" + "\n".join(lines))
+
+    # ---- callbacks: convert and feed -----------------------------------------------------------
+    def _on_imu(self, msg: Imu) -> None:
+        t_cb = time.perf_counter()
+        sample = feed.imu_sample(self.pipe, msg)
+        if self._max_wait > 0.0:
+            self._wait_for_detection(sample.t)
+        out = self.pipe.add_imu(sample)
+        self._log_events()
+        if out is None:
+            return
+        odom = feed.odometry(self.pipe, out, self.world, self.body)
+        if odom is None:
+            if not self._nan_logged:
+                self.get_logger().error("a non-finite state was not published (counted as "
+                                        "odom_non_finite in /diagnostics)")
+                self._nan_logged = True
+            return
+        self.pub_odom.publish(odom)
+        self._callback_us.append((time.perf_counter() - t_cb) * 1e6)
+        self._stamp_latency_ms.append((time.time_ns() - out.stamp_ns) * 1e-6)
+        p = odom.pose.pose
+        if self._tf is not None:
+            o = p.orientation
+            self._tf.sendTransform(cv.transform_stamped(
+                out.stamp_ns, (p.position.x, p.position.y, p.position.z), (o.x, o.y, o.z, o.w),
+                self.world, self.body))
+        if self._last_path_ns is None or out.stamp_ns - self._last_path_ns >= self._path_period_ns \
+                or out.stamp_ns < self._last_path_ns:
+            self._last_path_ns = out.stamp_ns
+            self._path.append(cv.pose_stamped(out.stamp_ns, out.x[POS], euler_to_quat_xyzw(out.x[ATT]),
+                                              self.world))
+
+    def _wait_for_detection(self, t: float) -> None:
+        """Reproducible mode: hold this IMU sample until older images are applied (bounded)."""
+        deadline = time.monotonic() + self._max_wait
+        with self._cond:
+            while self._in_detection and min(self._in_detection) <= t:
+                left = deadline - time.monotonic()
+                if left <= 0.0:
+                    self.pipe.count_rejection("imu_wait_for_detection_timeout")
+                    return
+                self._cond.wait(left)
+
+    def _on_image(self, msg: Any) -> None:
+        t = self.pipe.time.seconds(cv.stamp_to_ns(msg.header.stamp))
+        with self._cond:
+            if len(self._queue) >= self._queue_size:
+                t_old, _ = self._queue.popleft()
+                self._in_detection.remove(t_old)
+                self.pipe.count_rejection("image_dropped_busy")
+            self._queue.append((t, msg))
+            self._in_detection.append(t)
+            self._cond.notify_all()
+
+    def _detection_loop(self) -> None:
+        while True:
+            with self._cond:
+                while not self._queue and not self._stop:
+                    self._cond.wait()
+                if self._stop:
+                    return
+                t, msg = self._queue.popleft()
+            try:
+                self._process_image(msg)
+            except Exception as e:       # a detector fault must not stop the node
+                self.pipe.count_rejection("image_detector_error")
+                self.get_logger().error(f"image at {t:.3f} s: detection failed: "
+                                        f"{type(e).__name__}: {e}", throttle_duration_sec=5.0)
+            finally:
+                with self._cond:
+                    self._in_detection.remove(t)
+                    self._cond.notify_all()
+
+    def _process_image(self, msg: Any) -> None:
+        got = feed.image_mono(self.pipe, msg, self.compressed)
+        if got is None:
+            return
+        try:
+            frame, report = self.pipe.measure(*got)         # outside the lock
+        except InputRejected as e:
+            self.get_logger().warning(f"image rejected: {e}", throttle_duration_sec=5.0)
+            return
+        self.pipe.add_frame(frame, report)
+        self._log_events()
+        self._publish_markers(cv.stamp_to_ns(msg.header.stamp))
+
+    def _on_camera_info(self, msg: CameraInfo) -> None:
+        changed = feed.camera_info(self.pipe, msg)
+        if changed:
+            c = self.pipe.camera
+            self.get_logger().info(f"camera: {c.width}x{c.height}, fx {c.fx:.1f}, fy {c.fy:.1f}, "
+                                   f"{c.distortion_model} {np.round(c.D, 5).tolist()}")
+        elif changed is None:
+            self.get_logger().warning("camera_info rejected (see /diagnostics)",
+                                      throttle_duration_sec=5.0)
+
+    def _on_set_pose(self, msg: PoseWithCovarianceStamped) -> None:
+        try:
+            stamp_ns = cv.stamp_to_ns(msg.header.stamp)
+            self.pipe.time.seconds(stamp_ns)
+            t, r, q, cov = cv.pose_with_covariance_to_plain(msg, int(self.pipe.time.epoch_ns))
+            alpha = quat_xyzw_to_euler(q)
+            cov_e = cv.pose_covariance_to_euler(alpha, cov)
+            cov_e += np.eye(6) * 1e-12
+            self.pipe.set_pose(t, r, alpha, cov_e)
+        except (InputRejected, ValueError) as e:
+            self.pipe.count_rejection("set_pose_rejected")
+            self.get_logger().warning(f"~/set_pose rejected: {e}")
+            return
+        self.get_logger().info(f"pose set by ~/set_pose: position {np.round(r, 3).tolist()}")
+        self._log_events()
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        self.pipe.reset("reset by the ~/reset service")
+        self._path.clear()
+        self._log_events()
+        response.success = True
+        response.message = "estimator reset; it re-initialises from the next image with enough markers"
+        return response
+
+    # ---- outputs ---------------------------------------------------------------------------------
+    def _log_events(self) -> None:
+        for e in self.pipe.new_events():
+            text = f"{e.kind}: {e.message}"
+            if e.kind == "reset":
+                self.get_logger().warning(text)
+            else:
+                self.get_logger().info(text)
+
+    def _publish_markers(self, stamp_ns: int) -> None:
+        now = time.monotonic()
+        include_map = now - self._last_map_wall >= self._map_period
+        if include_map:
+            self._last_map_wall = now
+        self.pub_markers.publish(cv.marker_array(
+            stamp_ns, self.world, self._map_positions, self.pipe.marker_map.default_size,
+            self.pipe.last_seen_ids, self.pipe.last_used_ids, include_map))
+
+    def _publish_path(self) -> None:
+        if self._path:
+            self.pub_path.publish(cv.path_message(self._last_path_ns or 0, self.world,
+                                                  list(self._path)))
+
+    def _publish_diagnostics(self) -> None:
+        level, message, values = self.pipe.status()
+        now = time.monotonic()
+        t_ref, ref = self._rate_ref
+        counts = {k: int(values.get(k, 0)) for k in ("imu_received", "images_received",
+                                                      "states_out", "images_processed")}
+        dt = now - t_ref
+        if dt > 0 and ref:
+            for k, n in counts.items():
+                values[f"rate.{k}_hz"] = (n - ref.get(k, 0)) / dt
+        self._rate_ref = (now, counts)
+        with self._cond:
+            values["images_waiting"] = len(self._queue)
+        for name, q in (("imu_callback_us", self._callback_us),
+                        ("stamp_to_publish_ms", self._stamp_latency_ms)):
+            if q:
+                a = np.fromiter(q, float)
+                values[f"{name}.p50"] = float(np.percentile(a, 50))
+                values[f"{name}.p99"] = float(np.percentile(a, 99))
+        values["level"] = LEVEL_NAMES[level]
+        self.pub_diag.publish(cv.diagnostic_array(
+            self.get_clock().now().nanoseconds, f"{NODE_NAME}: estimator", NODE_NAME, level,
+            message, values))
+        init = bool(values["initialized"])
+        if init != self._was_initialized:
+            self._was_initialized = init
+
+    # ---- shutdown --------------------------------------------------------------------------------
+    def stop(self) -> None:
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        self._worker.join(timeout=2.0)
+
+
+def make_executor(kind: str) -> Any:
+    """The rclpy executor named by the ``executor`` parameter."""
+    if kind == "events":
+        from rclpy.experimental import EventsExecutor
+
+        return EventsExecutor()
+    if kind == "multi":
+        from rclpy.executors import MultiThreadedExecutor
+
+        return MultiThreadedExecutor(num_threads=2)
+    from rclpy.executors import SingleThreadedExecutor
+
+    return SingleThreadedExecutor()
+
+
+def main(args: list[str] | None = None) -> int:
+    """``estimator_node [--ros-args ...]``: exit status 2 for an invalid configuration."""
+    from rclpy.executors import ExternalShutdownException
+
+    rclpy.init(args=args)
+    try:
+        node = EstimatorNode()
+    except FiducialInsError as e:
+        rclpy.logging.get_logger(NODE_NAME).fatal(f"invalid configuration: {e}")
+        rclpy.try_shutdown()
+        return 2
+    executor = make_executor(node.values["executor"])
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.stop()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

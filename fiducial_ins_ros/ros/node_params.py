@@ -1,0 +1,194 @@
+"""The nodes' own parameters, as :class:`~fiducial_ins_ros.core.config.ParamSpec` tables, and the
+helpers that declare them as ROS parameters (description, range, read-only) and read them back.
+
+``estimator_node`` declares :data:`ESTIMATOR_PARAMS` (the filter core's keys) plus
+:data:`NODE_PARAMS`; ``sim_node`` declares :data:`SIM_PARAMS`. ``config/estimator.yaml`` documents
+every estimator key with its unit and default; a test checks that file against these tables.
+
+A value that is wrong (type, range, unknown key in a params file) is reported as a
+:class:`~fiducial_ins_ros.errors.ConfigError` naming the key and the reason; the nodes log it and
+exit non-zero.
+"""
+from __future__ import annotations
+
+from typing import Any, Iterable, Mapping
+
+from ..core.config import ESTIMATOR_PARAMS, ParamSpec, validate_params
+from ..errors import ConfigError
+
+__all__ = ["NODE_PARAMS", "SIM_PARAMS", "ALL_ESTIMATOR_NODE_PARAMS", "declare_and_read",
+           "descriptor_for"]
+
+#: estimator_node parameters beyond the filter core's.
+NODE_PARAMS: tuple[ParamSpec, ...] = (
+    ParamSpec("frames.world", "map", "world frame G: header.frame_id of odometry, path, markers "
+              "and the TF parent"),
+    ParamSpec("frames.body", "base_link", "body frame B: child_frame_id of odometry (its twist is "
+              "in this frame) and the TF child"),
+    ParamSpec("publish_tf", True, "broadcast world -> body on /tf (needs tf2_ros; without it the "
+              "node says once that TF is off)"),
+    ParamSpec("marker_map", "", "marker map YAML file; empty: the package's config/markers.yaml"),
+    ParamSpec("camera_info_file", "", "camera intrinsics YAML (camera_calibration layout or "
+              "CameraInfo fields) used until /camera/camera_info arrives; empty: wait for the topic"),
+    ParamSpec("vision.sigma_px", 0.045, "corner noise floor per pixel coordinate of the "
+              "measurement covariance R of seed (7) (real cameras: about 0.3)", "px", 1e-4, 10.0),
+    ParamSpec("vision.sigma_edge_px", 1.43, "corner noise that falls with the marker's edge e: "
+              "sigma = sqrt(sigma_px^2 + (sigma_edge_px / e)^2)", "px", 0.0, 100.0),
+    ParamSpec("vision.max_range", 15.0, "markers farther from the camera are rejected (too_far)",
+              "m", 0.01, 1000.0),
+    ParamSpec("vision.min_edge_px", 12.0, "markers with a shorter edge in the image are rejected "
+              "(too_small)", "px", 0.0, 10000.0),
+    ParamSpec("vision.max_view_angle", 75.0, "markers seen more obliquely are rejected "
+              "(too_oblique)", "deg", 1.0, 90.0),
+    ParamSpec("image.compressed", False, "subscribe /camera/image_raw/compressed "
+              "(sensor_msgs/CompressedImage, jpeg or png) instead of /camera/image_raw"),
+    ParamSpec("image.queue_size", 2, "images waiting for detection; when the detector falls "
+              "behind the oldest waiting image is dropped and counted (image_dropped_busy)", "",
+              1, 100),
+    ParamSpec("image.max_wait_for_detection", 0.0,
+              "0: the IMU path never waits (default). > 0: an IMU sample newer than an image still "
+              "in detection waits up to this long for it, so that the published odometry is exactly "
+              "that of the offline 'fiducial_ins run' (reproducible replays)", "s", 0.0, 5.0),
+    ParamSpec("history.seconds", 1.0, "how far back a late image can still be applied at its own "
+              "stamp (IMU samples and states kept for roll-back and replay)", "s", 0.05, 30.0),
+    ParamSpec("init.min_markers", 3, "markers needed in one image to initialise automatically "
+              "from it", "", 3, 100),
+    ParamSpec("init.use_given_pose", False, "start from init.position / init.orientation_xyzw at "
+              "the first IMU sample instead of waiting for markers (sigmas: initial.*)"),
+    ParamSpec("init.position", [0.0, 0.0, 0.0], "the given initial position of B in G", "m",
+              -1e6, 1e6, length=3),
+    ParamSpec("init.orientation_xyzw", [0.0, 0.0, 0.0, 1.0], "the given initial attitude "
+              "(quaternion rotating body vectors into G)", "", -1.0, 1.0, length=4),
+    ParamSpec("time.max_backward_jump", 1.0, "an IMU stamp this much older than the last one (a bag "
+              "restarted) resets the filter; smaller steps back are dropped and counted", "s",
+              0.0, 3600.0),
+    ParamSpec("time.max_imu_gap", 1.0, "no IMU sample for this long resets the filter", "s",
+              0.01, 3600.0),
+    ParamSpec("diagnostics.period", 1.0, "period of /diagnostics (wall clock)", "s", 0.05, 60.0),
+    ParamSpec("diagnostics.warn_after", 0.5, "loss-of-markers policy: WARN when no marker update "
+              "was accepted for this long", "s", 0.0, 3600.0),
+    ParamSpec("diagnostics.error_after", 2.0, "loss-of-markers policy: ERROR when no marker update "
+              "was accepted for this long", "s", 0.0, 3600.0),
+    ParamSpec("diagnostics.max_position_sigma", 0.5, "ERROR when the largest position 1-sigma "
+              "exceeds this", "m", 1e-4, 1e3),
+    ParamSpec("path.period", 0.1, "stamp interval between poses kept in /fiducial_ins/path", "s",
+              0.0, 60.0),
+    ParamSpec("path.max_length", 1000, "poses kept in /fiducial_ins/path (oldest dropped)", "",
+              1, 100000),
+    ParamSpec("path.publish_period", 0.5, "period of /fiducial_ins/path (wall clock)", "s", 0.05, 60.0),
+    ParamSpec("markers.map_period", 2.0, "the whole map is included in /fiducial_ins/markers at "
+              "most this often (seen and used markers after every image)", "s", 0.1, 3600.0),
+    ParamSpec("executor", "single", "rclpy executor for the IMU path: single "
+              "(SingleThreadedExecutor), multi, or events (rclpy.experimental.EventsExecutor: "
+              "less CPU per message, but in this rclpy build its steady-clock timers spin and it "
+              "ignores SIGINT); detection always runs in its own thread",
+              choices=("single", "multi", "events")),
+    ParamSpec("imu_queue_depth", 200, "subscription depth of /imu/data (best effort, volatile: "
+              "sensor-data QoS with a deeper queue, so that a 1 kHz burst is not dropped)", "",
+              1, 10000),
+)
+
+ALL_ESTIMATOR_NODE_PARAMS: tuple[ParamSpec, ...] = ESTIMATOR_PARAMS + NODE_PARAMS
+
+#: sim_node parameters.
+SIM_PARAMS: tuple[ParamSpec, ...] = (
+    ParamSpec("mode", "synthetic", "synthetic: simulate; replay: play the rosbag2 'bag'",
+              choices=("synthetic", "replay")),
+    ParamSpec("bag", "", "replay mode: the rosbag2 mcap (file or directory) to play"),
+    ParamSpec("rate", 1.0, "playback speed as a multiple of real time", "", 0.01, 1000.0),
+    ParamSpec("scenario", "figure8", "synthetic: trajectory name (hover, figure8, aggressive)"),
+    ParamSpec("duration", 60.0, "synthetic: simulated duration", "s", 0.1, 86400.0),
+    ParamSpec("imu_rate", 200.0, "synthetic: IMU sample rate", "Hz", 1.0, 10000.0),
+    ParamSpec("camera_rate", 30.0, "synthetic: image rate", "Hz", 0.1, 1000.0),
+    ParamSpec("seed", 0, "synthetic: noise seed", "", 0, 2 ** 31 - 1),
+    ParamSpec("start_time", 100.0, "synthetic: stamp of the first sample (ROS time)", "s",
+              0.0, 4e9),
+    ParamSpec("marker_map", "", "synthetic: marker map YAML; empty: the package's config/markers.yaml"),
+    ParamSpec("compressed", False, "synthetic: also publish /camera/image_raw/compressed (png)"),
+    ParamSpec("publish_clock", True, "publish /clock (rosgraph_msgs/Clock) from the stamps"),
+    ParamSpec("exit_when_done", True, "exit after the last message (else stay up idle)"),
+    ParamSpec("start_delay", 0.5, "wall time to wait before the first message, for subscribers "
+              "to match", "s", 0.0, 60.0),
+)
+
+
+def descriptor_for(spec: ParamSpec, read_only: bool = True):
+    """rcl_interfaces/ParameterDescriptor for ``spec``: description with unit and choices, range."""
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+
+    text = spec.description
+    if spec.unit:
+        text += f" [{spec.unit}]"
+    if spec.choices:
+        text += f"; one of {', '.join(spec.choices)}"
+    d = ParameterDescriptor(description=text, read_only=read_only)
+    kind = spec.kind
+    if kind is float and (spec.min is not None or spec.max is not None):
+        d.floating_point_range = [FloatingPointRange(
+            from_value=float(spec.min if spec.min is not None else -1e308),
+            to_value=float(spec.max if spec.max is not None else 1e308), step=0.0)]
+    elif kind is int and (spec.min is not None or spec.max is not None):
+        d.integer_range = [IntegerRange(from_value=int(spec.min if spec.min is not None else -2 ** 63),
+                                        to_value=int(spec.max if spec.max is not None else 2 ** 63 - 1),
+                                        step=1)]
+    else:
+        lo, hi = spec.min, spec.max
+        if kind is list and (lo is not None or hi is not None):
+            d.additional_constraints = f"each element in [{lo}, {hi}]"
+    return d
+
+
+def _default_for_ros(spec: ParamSpec) -> Any:
+    if spec.kind is list:
+        return [float(v) for v in spec.default]
+    return spec.default
+
+
+def declare_and_read(node: Any, specs: Iterable[ParamSpec],
+                     allowed_extra: Iterable[str] = ("use_sim_time",)) -> dict[str, Any]:
+    """Declare every spec on ``node`` (rclpy Node) and return the validated dotted values.
+
+    Raises ConfigError naming the key and the reason for: a value of the wrong type or out of
+    range, and a key given in a params file or on the command line that no spec declares.
+    """
+    from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
+                                  ParameterException)
+
+    specs = tuple(specs)
+    raw: dict[str, Any] = {}
+    for spec in specs:
+        try:
+            p = node.declare_parameter(spec.name, _default_for_ros(spec), descriptor_for(spec))
+        except InvalidParameterTypeException as e:
+            raise ConfigError(f"parameter '{spec.name}' has the wrong type: {e}; expected "
+                              f"{spec.kind.__name__} like {spec.default!r}") from None
+        except InvalidParameterValueException as e:
+            raise ConfigError(f"parameter '{spec.name}' is out of range: {e}") from None
+        except ParameterException as e:
+            raise ConfigError(f"parameter '{spec.name}': {e}") from None
+        raw[spec.name] = p.value if spec.kind is not list else list(p.value)
+    names = {s.name for s in specs} | set(allowed_extra)
+    overrides: Mapping[str, Any] = getattr(node, "_parameter_overrides", {}) or {}
+    unknown = sorted(k for k in overrides if k not in names and not k.startswith("qos_overrides."))
+    if unknown:
+        raise ConfigError(f"unknown parameter(s) {unknown} for node '{node.get_name()}'; "
+                          f"known: {sorted(names)}")
+    return validate_params(raw, specs)
+
+
+def spec_table_markdown(specs: Iterable[ParamSpec]) -> str:
+    """A markdown table of the specs (for the README)."""
+    rows = ["| key | default | unit | range | description |", "| --- | --- | --- | --- | --- |"]
+    for s in specs:
+        rng = "" if s.min is None and s.max is None else f"[{s.min}, {s.max}]"
+        if s.choices:
+            rng = ", ".join(s.choices)
+        rows.append(f"| `{s.name}` | `{s.default}` | {s.unit} | {rng} | {s.description} |")
+    return "\n".join(rows)
+
+
+def check_policy(values: Mapping[str, Any]) -> None:
+    """Cross-key checks the per-key ranges cannot express."""
+    if values["diagnostics.error_after"] < values["diagnostics.warn_after"]:
+        raise ConfigError("parameter 'diagnostics.error_after' must be >= 'diagnostics.warn_after' "
+                          f"({values['diagnostics.error_after']} < {values['diagnostics.warn_after']})")

@@ -1,0 +1,116 @@
+"""The synthetic sensor stream as ROS messages, in stamp order: what ``sim_node`` publishes and
+``fiducial_ins simulate`` writes to a bag (so that the two cannot differ).
+
+Topics: ``/imu/data`` (sensor_msgs/Imu, IMU frame), ``/ground_truth/odom`` (nav_msgs/Odometry of
+the true state, zero covariance, at every IMU sample), ``/camera/camera_info`` and
+``/camera/image_raw`` (mono8; optionally ``/camera/image_raw/compressed`` as png) rendered from the
+true camera pose with :class:`~fiducial_ins_ros.sim.render.FloorRenderer`.
+
+The signals come from the core simulator (:mod:`fiducial_ins_ros.sim`): the trajectory, the IMU
+per seed (3)-(6) with the estimator's mounting, and the camera pose from the estimator's camera
+mounting (seed (9)). Camera stamps are offset by half an IMU period from the IMU stamps by
+default, as an unsynchronised camera would be; this also avoids ties between the two streams,
+whose relative order would otherwise depend on the transport.
+"""
+from __future__ import annotations
+
+import heapq
+import math
+from dataclasses import dataclass
+from typing import Any, Iterator
+
+import numpy as np
+
+from ..core.config import EstimatorConfig
+from ..core.rotations import euler_to_D
+from ..sim.imu import ImuNoiseModel, simulate_imu
+from ..sim.render import FloorRenderer, camera_pose_from_body
+from ..sim.trajectory import make_trajectory
+from ..vision.camera import CameraModel
+from ..vision.markers import MarkerMap
+from .conversions import (camera_model_to_info, mono_to_compressed, mono_to_image, sample_to_imu,
+                          state_to_odometry)
+
+__all__ = ["SimSettings", "sim_messages", "SIM_TOPICS"]
+
+SIM_TOPICS = {
+    "/imu/data": "sensor_msgs/msg/Imu",
+    "/ground_truth/odom": "nav_msgs/msg/Odometry",
+    "/camera/camera_info": "sensor_msgs/msg/CameraInfo",
+    "/camera/image_raw": "sensor_msgs/msg/Image",
+    "/camera/image_raw/compressed": "sensor_msgs/msg/CompressedImage",
+}
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    """What to simulate. ``estimator`` supplies the mountings (default: EstimatorConfig.default());
+    ``camera_time_offset_s`` None: half an IMU period."""
+
+    scenario: str = "figure8"
+    duration_s: float = 60.0
+    imu_rate_hz: float = 200.0
+    camera_rate_hz: float = 30.0
+    seed: int = 0
+    start_ns: int = 100_000_000_000
+    marker_map: MarkerMap | None = None
+    camera: CameraModel | None = None
+    estimator: EstimatorConfig | None = None
+    compressed: bool = False
+    raw_images: bool = True
+    camera_time_offset_s: float | None = None
+    world_frame: str = "map"
+    body_frame: str = "base_link"
+    imu_frame: str = "imu_link"
+    camera_frame: str = "camera_optical"
+
+
+def sim_messages(s: SimSettings) -> Iterator[tuple[int, str, Any]]:
+    """``(stamp_ns, topic, rclpy message)`` in stamp order (IMU and truth before camera messages
+    of the same stamp). Images are rendered lazily, one per camera stamp."""
+    traj = make_trajectory(s.scenario)
+    est = s.estimator or EstimatorConfig.default()
+    marker_map = s.marker_map or MarkerMap.grid()
+    camera = s.camera or CameraModel.from_fov()
+    noise = ImuNoiseModel(gyro_noise_density=est.gyro_noise_density,
+                          gyro_bias_random_walk=est.gyro_bias_random_walk,
+                          accel_noise_density=est.accel_noise_density,
+                          accel_bias_random_walk=est.accel_bias_random_walk)
+    imu = simulate_imu(traj, s.duration_s, s.imu_rate_hz, noise, seed=s.seed, D_BI=est.D_BI)
+    renderer = FloorRenderer(marker_map, camera, seed=s.seed + 7)
+    accel_var = (est.accel_noise_density ** 2) * s.imu_rate_hz
+    gyro_var = (est.gyro_noise_density ** 2) * s.imu_rate_hz
+    offset = 0.5 / s.imu_rate_hz if s.camera_time_offset_s is None else s.camera_time_offset_s
+    n_cam = int(math.floor((s.duration_s - offset) * s.camera_rate_hz)) + 1
+    t_cam = offset + np.arange(max(n_cam, 0)) / s.camera_rate_hz
+    to_ns = lambda t: s.start_ns + int(round(float(t) * 1e9))  # noqa: E731
+
+    def imu_items() -> Iterator[tuple[int, int, int, Any]]:
+        chunk = 2000
+        for k0 in range(0, len(imu), chunk):
+            truths = traj.sample_many(imu.t[k0:k0 + chunk])
+            for j, tr in enumerate(truths):
+                k = k0 + j
+                ns = to_ns(imu.t[k])
+                yield ns, 0, k, ("imu", k, tr)
+
+    def cam_items() -> Iterator[tuple[int, int, int, Any]]:
+        for j, t in enumerate(t_cam):
+            yield to_ns(t), 1, j, ("cam", j, float(t))
+
+    for ns, _, _, (kind, k, payload) in heapq.merge(imu_items(), cam_items()):
+        if kind == "imu":
+            yield ns, "/imu/data", sample_to_imu(imu.accel[k], imu.gyro[k], ns, s.imu_frame,
+                                                 accel_var, gyro_var)
+            x = np.concatenate((imu.truth_nav[k], imu.accel_bias[k], imu.gyro_bias[k]))
+            yield ns, "/ground_truth/odom", state_to_odometry(ns, x, None, payload.omega_B,
+                                                               s.world_frame, s.body_frame)
+        else:
+            tr = traj.sample(payload)
+            D_CG, r_G_CG = camera_pose_from_body(euler_to_D(tr.alpha), tr.r_G, est.D_CB, est.r_B_CB)
+            img = renderer.render(D_CG, r_G_CG, frame=k)
+            yield ns, "/camera/camera_info", camera_model_to_info(camera, ns, s.camera_frame)
+            if s.raw_images:
+                yield ns, "/camera/image_raw", mono_to_image(img, ns, s.camera_frame)
+            if s.compressed:
+                yield ns, "/camera/image_raw/compressed", mono_to_compressed(img, ns, s.camera_frame)

@@ -1,0 +1,22 @@
+"""Fixtures for tests that start nodes (helpers in ros_test_helpers.py)."""
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from ros_test_helpers import next_domain_id
+
+
+@pytest.fixture
+def domain_id() -> int:
+    """A fresh domain id for this test; also set in this process for in-process nodes."""
+    d = next_domain_id()
+    old = os.environ.get("ROS_DOMAIN_ID")
+    os.environ["ROS_DOMAIN_ID"] = str(d)
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    yield d
+    if old is not None:
+        os.environ["ROS_DOMAIN_ID"] = old
+
+
