@@ -22,7 +22,8 @@ def test_defaults_file_documents_every_core_key_with_its_default():
         lines = text.splitlines()
         idx = next(i for i, l in enumerate(lines) if l.strip().startswith(leaf + ":"))
         assert lines[idx - 1].strip().startswith("#"), f"{spec.name} has no comment"
-    EstimatorConfig.from_yaml(ROOT / "config" / "estimator.yaml", ignore_prefixes=())
+    core = {s.name for s in ESTIMATOR_PARAMS}        # the node's own keys are checked in test/ros
+    EstimatorConfig.from_params({k: v for k, v in values.items() if k in core})
 
 
 def test_default_mounting_looks_down():
