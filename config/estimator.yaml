@@ -116,6 +116,11 @@ fiducial_ins:
       # detection waits up to this long for it, so that the published odometry is exactly that of
       # the offline 'fiducial_ins run' (reproducible replays) [s]. Range [0.0, 5.0]. Default 0.0.
       max_wait_for_detection: 0.0
+      # With image.max_wait_for_detection > 0: an IMU sample is processed only after this many newer
+      # ones arrived, so that an image sent before it but delivered after it (large messages travel
+      # slower) is still applied in stamp order; the lag is flushed when the IMU stops. Range [0,
+      # 1000]. Default 5.
+      imu_lag_samples: 5
 
     history:
       # How far back a late image can still be applied at its own stamp (IMU samples and states kept

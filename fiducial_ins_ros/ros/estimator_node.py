@@ -11,7 +11,9 @@ Threads: the executor thread runs the IMU callback (convert, predict, publish), 
 the services and the timers. Images are handed to one detection thread, which detects outside
 the pipeline's lock and then applies the markers at the image's own stamp (roll-back and IMU
 replay in the fusion), so the IMU path never waits for detection (unless
-``image.max_wait_for_detection`` > 0 asks for reproducible replays). Every callback only converts
+``image.max_wait_for_detection`` > 0 asks for reproducible replays: then each IMU sample is
+processed once ``image.imu_lag_samples`` newer ones have arrived, and waits for the images older
+than it that are still in detection, so that the published odometry is that of the offline run). Every callback only converts
 the message (:mod:`.feed`, :mod:`.conversions`) and feeds the shared
 :class:`~fiducial_ins_ros.pipeline.Pipeline`.
 """
@@ -107,6 +109,11 @@ class EstimatorNode(Node):
         self._in_detection: list[float] = []          # stamps queued or being detected
         self._queue_size = int(values["image.queue_size"])
         self._max_wait = float(values["image.max_wait_for_detection"])
+        self._imu_lag: deque[Imu] = deque()
+        self._imu_lag_n = int(values["image.imu_lag_samples"])
+        self._last_imu_wall = time.monotonic()
+        if self._max_wait > 0.0:
+            self.create_timer(0.1, self._flush_imu_lag, clock=steady)
         self._stop = False
         self._worker = threading.Thread(target=self._detection_loop, name="detection", daemon=True)
         self._worker.start()
@@ -131,7 +138,21 @@ class EstimatorNode(Node):
 
     # ---- callbacks: convert and feed -----------------------------------------------------------
     def _on_imu(self, msg: Imu) -> None:
-        t_cb = time.perf_counter()
+        if self._max_wait <= 0.0:
+            self._process_imu(msg, time.perf_counter())
+            return
+        self._imu_lag.append(msg)                  # reproducible mode (module docstring)
+        self._last_imu_wall = time.monotonic()
+        while len(self._imu_lag) > self._imu_lag_n:
+            self._process_imu(self._imu_lag.popleft(), time.perf_counter())
+
+    def _flush_imu_lag(self) -> None:
+        """Reproducible mode: the IMU stopped (end of a replay): process what the lag holds."""
+        if self._imu_lag and time.monotonic() - self._last_imu_wall > 0.3:
+            while self._imu_lag:
+                self._process_imu(self._imu_lag.popleft(), time.perf_counter())
+
+    def _process_imu(self, msg: Imu, t_cb: float) -> None:
         sample = feed.imu_sample(self.pipe, msg)
         if self._max_wait > 0.0:
             self._wait_for_detection(sample.t)

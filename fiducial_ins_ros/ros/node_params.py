@@ -49,6 +49,10 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
               "0: the IMU path never waits (default). > 0: an IMU sample newer than an image still "
               "in detection waits up to this long for it, so that the published odometry is exactly "
               "that of the offline 'fiducial_ins run' (reproducible replays)", "s", 0.0, 5.0),
+    ParamSpec("image.imu_lag_samples", 5, "with image.max_wait_for_detection > 0: an IMU sample is "
+              "processed only after this many newer ones arrived, so that an image sent before it "
+              "but delivered after it (large messages travel slower) is still applied in stamp "
+              "order; the lag is flushed when the IMU stops", "", 0, 1000),
     ParamSpec("history.seconds", 1.0, "how far back a late image can still be applied at its own "
               "stamp (IMU samples and states kept for roll-back and replay)", "s", 0.05, 30.0),
     ParamSpec("init.min_markers", 3, "markers needed in one image to initialise automatically "
@@ -107,6 +111,8 @@ SIM_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("compressed", False, "synthetic: also publish /camera/image_raw/compressed (png)"),
     ParamSpec("publish_clock", True, "publish /clock (rosgraph_msgs/Clock) from the stamps"),
     ParamSpec("exit_when_done", True, "exit after the last message (else stay up idle)"),
+    ParamSpec("wait_for_subscribers", 0, "before the first message, wait (up to 30 s) until "
+              "/imu/data and the image topic each have this many matched subscribers", "", 0, 100),
     ParamSpec("start_delay", 0.5, "wall time to wait before the first message, for subscribers "
               "to match", "s", 0.0, 60.0),
 )

@@ -95,6 +95,7 @@ class SimNode(Node):
     def _run(self) -> None:
         v = self.values
         rate = float(v["rate"])
+        self._wait_for_subscribers(int(v["wait_for_subscribers"]))
         time.sleep(float(v["start_delay"]))
         t0_wall = None
         t0_ns = None
@@ -125,6 +126,15 @@ class SimNode(Node):
             self.exit_code = 1
         finally:
             self.done.set()
+
+    def _wait_for_subscribers(self, n: int, timeout: float = 30.0) -> None:
+        pubs = [p for t, p in self._topic_pubs.items() if t in ("/imu/data", "/camera/image_raw",
+                                                                "/camera/image_raw/compressed")]
+        t_end = time.monotonic() + timeout
+        while n > 0 and any(p.get_subscription_count() < n for p in pubs):
+            if time.monotonic() > t_end or self._stop.wait(0.05):
+                self.get_logger().warning(f"starting without {n} subscriber(s) on every sensor topic")
+                return
 
     def stop(self) -> None:
         self._stop.set()

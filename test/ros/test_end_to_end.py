@@ -1,0 +1,231 @@
+"""End to end over DDS: sim_node and estimator_node in their own processes, on localhost, each
+test in a domain of its own; a probe node in this process listens.
+
+1. synthetic sim (faster than real time) -> odometry at the IMU rate, converged to the ground
+   truth, diagnostics OK; the ~/reset service; the sim restarted under the running estimator
+   (time jumps back: the estimator resets, says so, and continues).
+2. replay of a recorded bag -> the published odometry equals ``fiducial_ins run`` on that bag.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fiducial_ins_ros.cli import main as cli_main
+from fiducial_ins_ros.offline import run_bag
+from fiducial_ins_ros.ros.conversions import odometry_to_record
+from ros_test_helpers import start_node, stop_node
+
+pytestmark = pytest.mark.timeout(240)
+
+EST = "fiducial_ins_ros.ros.estimator_node"
+SIM = "fiducial_ins_ros.ros.sim_node"
+
+
+class Probe:
+    """An in-process node recording odometry, ground truth, diagnostics and /clock."""
+
+    def __init__(self) -> None:
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from nav_msgs.msg import Odometry
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from rosgraph_msgs.msg import Clock
+
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx)
+        self.node = rclpy.create_node("probe", context=self.ctx)
+        self.odom: list = []
+        self.truth: list = []
+        self.diag: list = []
+        self.clock = 0
+        self.lock = threading.Lock()
+        q = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE)
+        self.node.create_subscription(Odometry, "/fiducial_ins/odom", self._on(self.odom), q)
+        self.node.create_subscription(Odometry, "/ground_truth/odom", self._on(self.truth), q)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics",
+                                      lambda m: self.diag.append(m.status[0]), 10)
+        self.node.create_subscription(Clock, "/clock", self._on_clock, 10)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        self._stop = False
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _on(self, store: list):
+        def cb(msg) -> None:
+            rec = odometry_to_record(msg)
+            with self.lock:
+                store.append(rec)
+        return cb
+
+    def _on_clock(self, msg) -> None:
+        self.clock += 1
+
+    def _spin(self) -> None:
+        while not self._stop:
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def call_reset(self, timeout: float = 10.0) -> object:
+        from std_srvs.srv import Trigger
+
+        cli = self.node.create_client(Trigger, "/fiducial_ins/reset")
+        assert cli.wait_for_service(timeout_sec=timeout), "~/reset not available"
+        fut = cli.call_async(Trigger.Request())
+        t_end = time.monotonic() + timeout
+        while not fut.done() and time.monotonic() < t_end:
+            time.sleep(0.05)
+        assert fut.done(), "~/reset did not answer"
+        return fut.result()
+
+    def wait_for_publisher(self, topic: str, timeout: float = 20.0) -> None:
+        """Until the graph shows a publisher of ``topic``, plus a second for the other side of
+        the discovery (the publisher matching this subscriber)."""
+        t_end = time.monotonic() + timeout
+        while self.node.count_publishers(topic) == 0:
+            assert time.monotonic() < t_end, f"no publisher of {topic} after {timeout} s"
+            time.sleep(0.1)
+        time.sleep(1.0)
+
+    def close(self) -> None:
+        import rclpy
+
+        self._stop = True
+        self.thread.join(2.0)
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+
+
+def wait_for_log(path: Path, text: str, timeout: float = 30.0) -> None:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if path.exists() and text in path.read_text(errors="replace"):
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"'{text}' not in {path.name} after {timeout} s:\n" + path.read_text()[-3000:])
+
+
+def values_of(status) -> dict[str, str]:
+    return {kv.key: kv.value for kv in status.values}
+
+
+@pytest.fixture
+def probe(domain_id):
+    p = Probe()
+    yield p
+    p.close()
+
+
+def test_synthetic_rate_convergence_diagnostics_reset_and_sim_restart(tmp_path, domain_id, probe):
+    est_log = tmp_path / "est.log"
+    est = start_node(EST, ["-p", "use_sim_time:=true", "-p", "diagnostics.period:=0.5"],
+                     domain_id, est_log)
+    try:
+        wait_for_log(est_log, "waiting for data")
+        probe.wait_for_publisher("/fiducial_ins/odom")
+        sim_args = ["-p", "duration:=5.0", "-p", "rate:=2.0", "-p", "wait_for_subscribers:=1",
+                    "-p", "start_delay:=0.5"]
+        sim = start_node(SIM, sim_args, domain_id, tmp_path / "sim1.log")
+        wait_for_log(est_log, "initialized:")
+        time.sleep(0.5)                         # 1 s of sim time tracking, then reset
+        reply = probe.call_reset()
+        assert reply.success and "reset" in reply.message
+        assert sim.wait(30) == 0, (tmp_path / "sim1.log").read_text()[-2000:]
+        time.sleep(0.5)
+        with probe.lock:
+            odom1, truth1 = list(probe.odom), list(probe.truth)
+        assert len(truth1) == 1001
+        # odometry at the IMU rate: one per IMU stamp once initialised (the reset costs a few)
+        stamps = np.array([r.stamp_ns for r in odom1])
+        assert len(odom1) > 0.85 * len(truth1)
+        assert np.median(np.diff(stamps)) == 5_000_000
+        truth_by_stamp = {r.stamp_ns: r for r in truth1}
+        assert set(stamps) <= set(truth_by_stamp)
+        last = [r for r in odom1 if r.stamp_ns >= stamps[-1] - 1_000_000_000]
+        err = np.array([r.r_G - truth_by_stamp[r.stamp_ns].r_G for r in last])
+        assert np.sqrt((err ** 2).sum(1).mean()) < 0.05, err[-5:]
+        assert probe.clock > 900
+        with probe.lock:
+            diag = list(probe.diag)
+        assert diag, "no /diagnostics"
+        ok = [d for d in diag if d.level == b"\x00"]
+        assert ok and ok[-1].message == "tracking"
+        v = values_of(diag[-1])
+        assert int(v["filter.resets"]) >= 1 and int(v["markers_accepted"]) > 100
+        rates = [float(values_of(d).get("rate.imu_received_hz", 0.0)) for d in diag]
+        assert max(rates) > 300.0                # 200 Hz sim at rate 2
+        text = est_log.read_text()
+        assert "reset by the ~/reset service" in text and text.count("initialized:") >= 2
+        # the sim restarted: its stamps start again from the beginning (a jump back of 5 s)
+        n1 = len(odom1)
+        sim2 = start_node(SIM, sim_args, domain_id, tmp_path / "sim2.log")
+        assert sim2.wait(30) == 0
+        time.sleep(0.5)
+        wait_for_log(est_log, "time jumped back")
+        with probe.lock:
+            odom2 = probe.odom[n1:]
+        assert len(odom2) > 0.85 * 1001, len(odom2)
+        late = [r for r in odom2 if r.stamp_ns >= odom2[-1].stamp_ns - 1_000_000_000]
+        err = np.array([r.r_G - truth_by_stamp[r.stamp_ns].r_G for r in late])
+        assert np.sqrt((err ** 2).sum(1).mean()) < 0.05
+        assert est.poll() is None, "the estimator died"
+    finally:
+        code = stop_node(est)
+    assert code == 0, est_log.read_text()[-3000:]
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    d = tmp_path_factory.mktemp("e2e")
+    bag = d / "rec.mcap"
+    assert cli_main(["simulate", "--duration", "3.0", "--out", str(bag), "--quiet"]) == 0
+    out = d / "run.mcap"
+    recs = []
+    s = run_bag(bag, out, progress=False, on_output=lambda m: recs.append(odometry_to_record(m)))
+    assert s.error == "" and s.odom == len(recs) > 500
+    return bag, recs
+
+
+def test_replay_of_a_bag_equals_the_offline_run(tmp_path, domain_id, probe, recorded):
+    bag, offline = recorded
+    est_log = tmp_path / "est.log"
+    est = start_node(EST, ["-p", "use_sim_time:=true", "-p", "image.max_wait_for_detection:=1.0"],
+                     domain_id, est_log)
+    try:
+        wait_for_log(est_log, "waiting for data")
+        probe.wait_for_publisher("/fiducial_ins/odom")
+        sim = start_node(SIM, ["-p", "mode:=replay", "-p", f"bag:={bag}", "-p", "rate:=0.5",
+                               "-p", "wait_for_subscribers:=1", "-p", "start_delay:=0.5"],
+                         domain_id, tmp_path / "sim.log")
+        assert sim.wait(60) == 0, (tmp_path / "sim.log").read_text()[-2000:]
+        time.sleep(1.0)
+    finally:
+        code = stop_node(est)
+    assert code == 0, est_log.read_text()[-3000:]
+    with probe.lock:
+        live = list(probe.odom)
+    assert probe.clock > 500
+    by_stamp = {r.stamp_ns: r for r in live}
+    assert len(by_stamp) == len(live) == len(offline), (len(live), len(offline),
+                                                         live[0].stamp_ns, offline[0].stamp_ns)
+    diffs = [np.max(np.abs(by_stamp[r.stamp_ns].as_vector() - r.as_vector())) for r in offline]
+    assert max(diffs) <= 1e-9, f"{sum(d > 1e-9 for d in diffs)} of {len(diffs)} states differ"
+
+
+def test_replay_of_a_damaged_bag_stops_with_a_clear_error(tmp_path, domain_id, recorded):
+    bag, _ = recorded
+    cut = tmp_path / "cut.mcap"
+    data = bag.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    log = tmp_path / "sim.log"
+    sim = start_node(SIM, ["-p", "mode:=replay", "-p", f"bag:={cut}", "-p", "rate:=20.0",
+                           "-p", "start_delay:=0.0"], domain_id, log)
+    assert sim.wait(60) == 1
+    text = log.read_text()
+    assert "truncated or damaged" in text and "Traceback" not in text

@@ -1,0 +1,168 @@
+"""The shared pipeline and the offline commands: a simulated bag in, odometry out.
+
+The bag is rendered images + IMU from the simulator (4 s of figure8), written once per module.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fiducial_ins_ros.cli import main as cli_main
+from fiducial_ins_ros.core.rotations import quat_xyzw_to_euler
+from fiducial_ins_ros.errors import BagError
+from fiducial_ins_ros.io.bag import BagReader
+from fiducial_ins_ros.offline import load_params_file, run_bag
+from fiducial_ins_ros.pipeline import OK, TimeBase
+from fiducial_ins_ros.ros.conversions import odometry_to_record
+
+DURATION = 4.0
+
+
+def read_odometry(path) -> tuple[dict[int, object], dict[int, object]]:
+    """(estimates, truth) by stamp [ns] from an output bag."""
+    est, truth = {}, {}
+    with BagReader(path) as r:
+        for m in r.messages():
+            rec = odometry_to_record(m.decode())
+            (est if m.topic == "/fiducial_ins/odom" else truth)[rec.stamp_ns] = rec
+    return est, truth
+
+
+@pytest.fixture(scope="module")
+def sim_bag(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "sim.mcap"
+    assert cli_main(["simulate", "--scenario", "figure8", "--duration", str(DURATION),
+                     "--out", str(out), "--quiet"]) == 0
+    return out
+
+
+def test_simulated_bag_has_the_sim_topics(sim_bag):
+    with BagReader(sim_bag) as r:
+        topics = r.topics()
+        counts: dict[str, int] = {}
+        for m in r.messages():
+            counts[m.topic] = counts.get(m.topic, 0) + 1
+    assert topics == {"/imu/data": "sensor_msgs/msg/Imu", "/ground_truth/odom": "nav_msgs/msg/Odometry",
+                      "/camera/camera_info": "sensor_msgs/msg/CameraInfo",
+                      "/camera/image_raw": "sensor_msgs/msg/Image"}
+    assert counts["/imu/data"] == counts["/ground_truth/odom"] == int(DURATION * 200) + 1
+    assert counts["/camera/image_raw"] == counts["/camera/camera_info"] == int(DURATION * 30)
+
+
+def test_run_converges_to_ground_truth(sim_bag, tmp_path):
+    out = tmp_path / "out.mcap"
+    s = run_bag(sim_bag, out, progress=False)
+    assert s.error == "" and s.imu == int(DURATION * 200) + 1 and s.rejected_images == 0
+    est, truth = read_odometry(out)
+    assert len(est) == s.odom and len(truth) == s.truth == s.imu
+    assert len(est) > 0.95 * s.imu                 # initialised within the first images
+    common = sorted(set(est) & set(truth))
+    assert len(common) == len(est)                 # one estimate per IMU stamp
+    late = common[len(common) // 2:]
+    pos = np.array([est[k].r_G - truth[k].r_G for k in late])
+    att = np.array([quat_xyzw_to_euler(est[k].quat_xyzw) - quat_xyzw_to_euler(truth[k].quat_xyzw)
+                    for k in late])
+    att = (att + np.pi) % (2 * np.pi) - np.pi
+    assert np.sqrt((pos ** 2).sum(1).mean()) < 0.02          # [m]
+    assert np.degrees(np.sqrt((att ** 2).sum(1).mean())) < 1.0
+    # the published covariance is consistent with the error (3 sigma per axis, almost always)
+    sig = np.array([np.sqrt(np.diag(est[k].pose_cov)[:3]) for k in late])
+    assert np.mean(np.abs(pos) < 3 * sig) > 0.95
+
+
+def test_run_is_deterministic_whatever_the_detection_threads(sim_bag, tmp_path):
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    run_bag(sim_bag, a, progress=False, workers=1)
+    run_bag(sim_bag, b, progress=False, workers=3)
+    ea, _ = read_odometry(a)
+    eb, _ = read_odometry(b)
+    assert ea.keys() == eb.keys()
+    assert all(np.array_equal(ea[k].as_vector(), eb[k].as_vector()) for k in ea)
+
+
+def test_truncated_input_gives_a_clear_error_and_a_valid_output(sim_bag, tmp_path, capsys):
+    cut = tmp_path / "cut.mcap"
+    data = sim_bag.read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    out = tmp_path / "out.mcap"
+    code = cli_main(["run", str(cut), "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 1
+    assert "truncated or damaged" in err and "Traceback" not in err
+    est, truth = read_odometry(out)                # a complete, readable bag
+    assert 0 < len(est) < int(DURATION * 200) and len(truth) > len(est)
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    assert cli_main(["run", str(tmp_path / "none.mcap"), "--out", str(tmp_path / "o.mcap"),
+                     "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "does not exist" in err and "Traceback" not in err
+    bad = tmp_path / "p.yaml"
+    bad.write_text("fiducial_ins:\n  ros__parameters:\n    gate:\n      probability: 2.0\n")
+    assert cli_main(["run", "x.mcap", "--out", "o.mcap", "--params", str(bad)]) == 1
+    assert "gate.probability" in capsys.readouterr().err
+    assert cli_main(["simulate", "--scenario", "loop", "--out", str(tmp_path / "s.mcap")]) == 1
+    assert "unknown scenario" in capsys.readouterr().err
+
+
+def test_time_base_is_exact_and_shared():
+    a, b = TimeBase(), TimeBase()
+    t = a.seconds(1_797_176_837_373_998_606)
+    assert b.seconds(1_797_176_837_500_000_000) > 0 and a.epoch_ns == b.epoch_ns
+    assert a.ns(t) == 1_797_176_837_373_998_606
+    assert abs(t) < 1000.0
+
+
+def test_pipeline_status_policy_and_bad_images(sim_bag):
+    """Feed the bag by hand: diagnostics say why before initialisation, then OK; then an outage
+    of markers turns WARN then ERROR per the policy; bad images are counted by reason."""
+    from fiducial_ins_ros.pipeline import ERROR, WARN, pipeline_from_params
+    from fiducial_ins_ros.ros import feed
+
+    values = load_params_file(None)
+    pipe = pipeline_from_params(values)
+    level, message, _ = pipe.status()
+    assert level == WARN and "IMU" in message
+    msgs = []
+    with BagReader(sim_bag) as r:
+        for m in r.messages(["/imu/data", "/camera/image_raw", "/camera/camera_info"]):
+            msgs.append((m.topic, m.decode()))
+    outage_from = 1.5        # [s] after the first IMU sample: no markers from then on
+    t_first = None
+    ok_seen = False
+    for topic, msg in msgs:
+        if topic == "/imu/data":
+            sample = feed.imu_sample(pipe, msg)
+            t_first = sample.t if t_first is None else t_first
+            pipe.add_imu(sample)
+        elif topic == "/camera/camera_info":
+            feed.camera_info(pipe, msg)
+        elif t_first is not None:
+            t, img, _ = feed.image_mono(pipe, msg, False)
+            if t - t_first < outage_from:
+                pipe.process_image(t, img)
+                level, message, _ = pipe.status()
+                ok_seen |= level == OK
+    assert ok_seen
+    level, message, values_ = pipe.status()
+    tsm = values_["time_since_marker_update"]
+    assert tsm > values["diagnostics.error_after"] - 0.1
+    assert level in (WARN, ERROR) and "no marker update" in message
+    # a wrong encoding and a size mismatch are rejected with their reasons
+    topic, img_msg = next(x for x in msgs if x[0] == "/camera/image_raw")
+    img_msg.encoding = "yuv422"
+    assert feed.image_mono(pipe, img_msg, False) is None
+    assert pipe.counters["image_bad_encoding"] == 1
+    with pytest.raises(Exception, match="image_size_mismatch"):
+        pipe.measure(0.0, np.zeros((10, 10), np.uint8))
+    assert pipe.counters["image_size_mismatch"] == 1
+
+
+def test_load_params_rejects_unknown_keys(tmp_path):
+    p = tmp_path / "p.yaml"
+    p.write_text("fiducial_ins:\n  ros__parameters:\n    no_such_key: 1\n")
+    with pytest.raises(Exception, match="no_such_key"):
+        load_params_file(p)
+    with pytest.raises(BagError):
+        run_bag(tmp_path / "missing.mcap", tmp_path / "o.mcap", progress=False)
