@@ -101,6 +101,9 @@ class DetectorConfig:
     both 0, because with the default values a marker's black square is merged with the
     slightly larger square of its white quiet zone (a 1-cell zone on a darker floor), the
     larger one is kept, fails to decode and about 4 % of the markers are lost;
+    polygonal_approx_accuracy_rate: approxPolyDP tolerance as a fraction of the contour's
+    perimeter (0.03 rather than OpenCV's 0.03-0.05: ArucoDetector is about 10 % faster, with
+    the same recall on pinhole, plumb_bob and equidistant frames; 0.02 starts losing markers);
     refine: edge-line refinement on (off: the raw ArucoDetector contour corners);
     refine_iterations: re-centred fine passes after the coarse one (one is enough: a second
     changed the median corner error by < 0.001 px on the rendered frames); use_aruco3: ArucoDetector's faster
@@ -112,7 +115,7 @@ class DetectorConfig:
     adaptive_win_step: int = 10
     adaptive_thresh_constant: float = 7.0
     min_perimeter_rate: float = 0.08
-    polygonal_approx_accuracy_rate: float = 0.05
+    polygonal_approx_accuracy_rate: float = 0.03
     min_distance_to_border: int = 2
     error_correction_rate: float = 0.6
     min_marker_distance_rate: float = 0.0
@@ -280,13 +283,15 @@ def refine_edges(image_f32: np.ndarray, quads: np.ndarray, cells: int, camera: C
             off, half = 0.0, np.clip(0.7 * cell, 1.0, 5.0)
         # sample positions base + t_j ab + s_k half nrm for the M profiles x S samples of each
         # edge, laid out (S, n*4*M): sample k of every profile in one row, so the per-profile
-        # reductions below run across rows (contiguous, vectorised); remap takes x and y maps
+        # reductions below run across rows (contiguous, vectorised). One interleaved (x, y)
+        # map: with separate float x and y maps this remap corrupted the heap in cv2 5.1 (a
+        # crash later, in unrelated frees, after a few thousand frames)
         base = a + off * nrm
         basis = np.stack((base, ab, half * nrm), axis=2).reshape(n * 4, 3, 2).astype(np.float32)
         coef = _sample_basis(m_along)                                           # (S, 3, M)
         mx = (basis[None, :, :, 0] @ coef).reshape(_N_ACROSS, -1)
         my = (basis[None, :, :, 1] @ coef).reshape(_N_ACROSS, -1)
-        prof = cv2.remap(image_f32, mx, my, cv2.INTER_LINEAR,
+        prof = cv2.remap(image_f32, np.dstack((mx, my)), None, cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_REPLICATE)                          # (S, rows)
         grad = prof[1:] - prof[:-1]
         grad -= 0.2 * grad.max(axis=0)
@@ -308,13 +313,14 @@ def refine_edges(image_f32: np.ndarray, quads: np.ndarray, cells: int, camera: C
             o, e_dir, nrm_u = _edge_frames(undistort_pixels(camera, cur.reshape(-1, 2)
                                                             ).reshape(n, 4, 2))
             rel = pts - o[:, :, None, :]
-            tau = (rel * e_dir[:, :, None, :]).sum(-1)
+            tau = (rel * e_dir[:, :, None, :]).sum(-1)                    # (n, 4, M)
             dist = (rel * nrm_u[:, :, None, :]).sum(-1)
+            alpha, beta, line_ok = _fit_lines(tau, dist, valid)          # (n, 4) each
         else:
             o, e_dir, nrm_u = a, ab / np.maximum(L, 1e-9), nrm
-            tau = t * L                                                   # (n, 4, M)
             dist = s_hat[..., 0] + off
-        alpha, beta, line_ok = _fit_lines(tau, dist, valid)              # (n, 4) each
+            alpha, beta, line_ok = _fit_lines(t, dist, valid)            # tau = t L
+            beta = beta / np.maximum(L[..., 0], 1e-9)
         # line d = alpha + beta tau  <=>  (n - beta e) . (p - o) = alpha
         ln = nrm_u - beta[..., None] * e_dir
         lines = np.concatenate((ln, -(ln * o).sum(-1, keepdims=True) - alpha[..., None]), -1)
@@ -346,22 +352,33 @@ def _edge_frames(quads: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return quads, e, np.where(((rel * nrm).sum(-1) < 0)[..., None], -nrm, nrm)
 
 
-def _fit_lines(tau: np.ndarray, d: np.ndarray, valid: np.ndarray
+def _fit_lines(t: np.ndarray, d: np.ndarray, valid: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Weighted least-squares lines ``d = alpha + beta tau`` through the valid points of each
-    edge (tau, d, valid (n, 4, M)), refitted once without points beyond 3 sigmas of the
-    residual (at least 0.25 px). Returns alpha, beta and ok (>= 4 points left), each (n, 4)."""
-    ones = np.ones(tau.shape[-1])
-    feats = np.stack((ones * np.ones_like(tau), tau, d, tau * tau, tau * d))   # (5, n, 4, M)
+    """Weighted least-squares lines ``d = alpha + beta t`` through the valid points of each
+    edge (d, valid (n, 4, M); t the along-edge positions, either (M,) shared by all edges or
+    (n, 4, M)), refitted once without points beyond 3 sigmas of the residual (at least
+    0.25 px). Returns alpha, beta and ok (>= 4 points left), each (n, 4)."""
     w = valid.astype(np.float64)
+    shared = t.ndim == 1
+    if shared:
+        powers = np.stack((np.ones_like(t), t, t * t), axis=1)            # (M, 3)
+    else:
+        feats = np.stack((np.ones_like(t), t, t * t))                     # (3, n, 4, M)
+    ones = np.ones(d.shape[-1])
     for _ in range(2):
-        sw, st, sd, stt, std = (feats * w) @ ones                         # (n, 4) sums each
+        wd = w * d
+        if shared:
+            sw, st, stt = np.moveaxis(w @ powers, -1, 0)
+            sd, std = np.moveaxis(wd @ powers[:, :2], -1, 0)
+        else:
+            sw, st, stt = (feats * w) @ ones
+            sd, std = wd @ ones, (wd * t) @ ones
         sw = np.maximum(sw, 1e-9)
         det = sw * stt - st * st
         with np.errstate(divide="ignore", invalid="ignore"):
             beta = np.where(det > 0, (sw * std - st * sd) / det, np.nan)
         alpha = (sd - beta * st) / sw
-        res = d - alpha[..., None] - beta[..., None] * tau
+        res = d - alpha[..., None] - beta[..., None] * t
         thr = np.maximum(3.0 * np.sqrt(((w * res * res) @ ones) / sw), 0.25)
         w = w * (np.abs(res) <= thr[..., None])
     ok = (w @ ones >= 4) & np.isfinite(alpha) & np.isfinite(beta)

@@ -124,6 +124,10 @@ def marker_object_points(size: float) -> np.ndarray:
     return np.array([[-s, s, 0.0], [s, s, 0.0], [s, -s, 0.0], [-s, -s, 0.0]])
 
 
+_GN_TOL_PX = 1e-2
+"""Gauss-Newton stops for a marker once a step moved its corners by less than this [px]."""
+
+
 def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.ndarray,
                            sigma_px: float | np.ndarray, iterations: int = 5
                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -135,7 +139,7 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     solutions) on the undistorted corners, then up to ``iterations``
     (on 1020 rendered detections one step brings the median difference to a converged
     solvePnPRefineLM to 1 um; markers stop iterating once a step moves their corners by
-    under 1e-4 px, so nearly all stop after one or two)
+    under 1e-3 px, so nearly all stop after two)
     Gauss-Newton steps on the reprojection error in the *raw* (distorted) pixels through
     :meth:`CameraModel.project`, for all markers at once (a step that does not lower a marker's
     error is not taken); the Jacobian at the solution gives the covariance."""
@@ -185,18 +189,27 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
         k = act[take]
         R[k], t[k], uv[k], J[k], err[k] = (R_new[take], t_new[take], uv_new[take],
                                            J_new[take], err_new[take])
-        # converged: the step moved the corners by under 1e-4 px (or was not taken)
-        moved = np.abs(Ja @ delta[..., None]).max(axis=(1, 2)) > 1e-4
+        # converged: the step moved the corners by under 1e-3 px (or was not taken)
+        moved = np.abs(Ja @ delta[..., None]).max(axis=(1, 2)) > _GN_TOL_PX
         act = act[take & moved]
         if act.size == 0:
             break
     R_CM[idx], r_C[idx] = R, t
     JtJ = np.swapaxes(J, 1, 2) @ J
     good = np.all(np.isfinite(JtJ), axis=(1, 2))
-    good[good] = np.linalg.cond(JtJ[good]) < 1e12
     cov_t = np.full((idx.size, 3, 3), np.nan)
     if np.any(good):
-        cov_t[good] = np.linalg.inv(JtJ[good])[:, 3:, 3:] * (sig[idx[good]] ** 2)[:, None, None]
+        A = JtJ[good]
+        try:
+            A_inv = np.linalg.inv(A)
+        except np.linalg.LinAlgError:                  # an exactly singular one: one by one
+            A_inv = np.array([np.linalg.pinv(a) if np.linalg.cond(a) >= 1e12 else np.linalg.inv(a)
+                              for a in A])
+        # condition number in the 1-norm from the inverse (no SVD): singular or nearly so fails
+        cond1 = np.abs(A).sum(1).max(1) * np.abs(A_inv).sum(1).max(1)
+        well = np.isfinite(cond1) & (cond1 < 1e12)
+        good[good] = well
+        cov_t[good] = A_inv[well][:, 3:, 3:] * (sig[idx[good]] ** 2)[:, None, None]
     cov[idx] = 0.5 * (cov_t + np.swapaxes(cov_t, 1, 2))
     ok[idx[~good]] = False
     return r_C, cov, R_CM, ok
@@ -218,29 +231,36 @@ def ippe_square(xn: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarr
     SOLVEPNP_IPPE_SQUARE) for n squares at once: normalised corners xn (n, 4, 2) in the order of
     :func:`marker_object_points`, edge sizes (n,) [m] -> ``(R_CM (n, 3, 3), t (n, 3), ok (n,))``.
 
-    The homography H from the square to the image is exact for four points (8 x 8 solve per
-    marker); the rotation follows in closed form from H's Jacobian at the square's centre
+    The homography H from the square to the image is exact for four points (closed form);
+    the rotation follows in closed form from H's Jacobian at the square's centre
     (two solutions, mirror images about the line of sight), the translation of each by linear
     least squares, and the solution with the smaller reprojection error is kept. Same numbers
     as ``cv2.solvePnP(..., SOLVEPNP_IPPE_SQUARE)`` (to 1e-13 m on random poses), without the
     per-marker call."""
     n = xn.shape[0]
-    X = _UNIT_SQUARE
     finite = np.isfinite(xn).all(axis=(1, 2))
-    xn = np.where(finite[:, None, None], xn, 0.1 * X)          # placeholder, reported not ok
+    xn = np.where(finite[:, None, None], xn, 0.1 * _UNIT_SQUARE)  # placeholder, reported not ok
     u, v = xn[..., 0], xn[..., 1]
-    # H (h33 = 1) from the unit square (+-1, +-1) to xn
-    A = np.zeros((n, 8, 8))
-    A[:, 0::2, 0], A[:, 0::2, 1], A[:, 0::2, 2] = X[:, 0], X[:, 1], 1.0
-    A[:, 1::2, 3], A[:, 1::2, 4], A[:, 1::2, 5] = X[:, 0], X[:, 1], 1.0
-    A[:, 0::2, 6], A[:, 0::2, 7] = -u * X[:, 0], -u * X[:, 1]
-    A[:, 1::2, 6], A[:, 1::2, 7] = -v * X[:, 0], -v * X[:, 1]
-    solvable = finite & (np.abs(np.linalg.det(A)) > 1e-300)
-    A[~solvable] = np.eye(8)
-    h = np.linalg.solve(A, xn.reshape(n, 8, 1))[..., 0]
-    p, q = h[:, 2], h[:, 5]                               # the centre's image
-    j00, j01 = h[:, 0] - h[:, 6] * p, h[:, 1] - h[:, 7] * p   # Jacobian of H at the centre
-    j10, j11 = h[:, 3] - h[:, 6] * q, h[:, 4] - h[:, 7] * q
+    # H from the unit square (s, t) in [0, 1]^2 to the four points, in closed form (Heckbert's
+    # square-to-quad), then composed with (x, y) = (2 s - 1, 1 - 2 t) for the +-1 square
+    dx1, dx2, dx3 = u[:, 1] - u[:, 2], u[:, 3] - u[:, 2], u[:, 0] - u[:, 1] + u[:, 2] - u[:, 3]
+    dy1, dy2, dy3 = v[:, 1] - v[:, 2], v[:, 3] - v[:, 2], v[:, 0] - v[:, 1] + v[:, 2] - v[:, 3]
+    den = dx1 * dy2 - dx2 * dy1
+    solvable = finite & (np.abs(den) > 1e-12 * (np.abs(dx1 * dy2) + np.abs(dx2 * dy1) + 1e-300))
+    den = np.where(solvable, den, 1.0)
+    g, h = (dx3 * dy2 - dx2 * dy3) / den, (dx1 * dy3 - dx3 * dy1) / den
+    h00, h01 = u[:, 1] - u[:, 0] + g * u[:, 1], u[:, 3] - u[:, 0] + h * u[:, 3]
+    h10, h11 = v[:, 1] - v[:, 0] + g * v[:, 1], v[:, 3] - v[:, 0] + h * v[:, 3]
+    # H_sq @ [[1/2, 0, 1/2], [0, -1/2, 1/2], [0, 0, 1]], scaled to H[2, 2] = 1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = 1.0 / (0.5 * (g + h) + 1.0)
+        p = (0.5 * (h00 + h01) + u[:, 0]) * k          # the centre's image
+        q = (0.5 * (h10 + h11) + v[:, 0]) * k
+        H00, H01, H10, H11 = 0.5 * h00 * k, -0.5 * h01 * k, 0.5 * h10 * k, -0.5 * h11 * k
+        H20, H21 = 0.5 * g * k, -0.5 * h * k
+    solvable &= np.isfinite(k)
+    j00, j01 = H00 - H20 * p, H01 - H21 * p            # Jacobian of H at the centre
+    j10, j11 = H10 - H20 * q, H11 - H21 * q
     # Rv: rotation taking the z axis to the centre's line of sight
     nrm = np.sqrt(p * p + q * q + 1.0)
     ax, ay, az = p / nrm, q / nrm, 1.0 / nrm
@@ -261,26 +281,22 @@ def ippe_square(xn: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarr
     b0 = np.sqrt(np.maximum(1.0 - r00 * r00 - r10 * r10, 0.0))
     b1 = np.sqrt(np.maximum(1.0 - r01 * r01 - r11 * r11, 0.0))
     b1 = np.where(r00 * r01 + r10 * r11 > 0, -b1, b1)     # orthogonal columns
-    obj = X[None] * (0.5 * np.asarray(sizes, float))[:, None, None]       # (n, 4, 2)
-    # translation: (R X + t)_xy - x (R X + t)_z = 0, linear least squares (3 x 3 normal eqs)
-    Am = np.zeros((n, 8, 3))
-    Am[:, 0::2, 0] = Am[:, 1::2, 1] = 1.0
-    Am[:, 0::2, 2], Am[:, 1::2, 2] = -u, -v
-    AmT = np.swapaxes(Am, 1, 2)
-    AtA = AmT @ Am
-    solvable &= np.abs(np.linalg.det(AtA)) > 1e-300
-    AtA[~solvable] = np.eye(3)
+    obj = _UNIT_SQUARE[None] * (0.5 * np.asarray(sizes, float))[:, None, None]   # (n, 4, 2)
+    # translation: (R X + t)_xy - x (R X + t)_z = 0 in the least-squares sense, in closed form
+    # (eliminating t_x, t_y leaves one equation in t_z)
+    du, dv = u - u.mean(1, keepdims=True), v - v.mean(1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_spread = 1.0 / (du * du + dv * dv).sum(1)
+    solvable &= np.isfinite(inv_spread)
     best = None
     for sgn in (1.0, -1.0):
         c0 = np.stack((r00, r10, sgn * b0), -1)
         c1 = np.stack((r01, r11, sgn * b1), -1)
-        R = Rv @ np.stack((c0, c1, np.cross(c0, c1)), -1)
+        R = Rv @ np.stack((c0, c1, _cross3(c0, c1)), -1)
         RX = obj @ np.swapaxes(R[:, :, :2], 1, 2)                               # (n, 4, 3)
-        rhs = np.empty((n, 8, 1))
-        rhs[:, 0::2, 0] = u * RX[..., 2] - RX[..., 0]
-        rhs[:, 1::2, 0] = v * RX[..., 2] - RX[..., 1]
-        rhs[~np.isfinite(rhs)] = 0.0
-        t = np.linalg.solve(AtA, AmT @ rhs)[..., 0]
+        bx, by = u * RX[..., 2] - RX[..., 0], v * RX[..., 2] - RX[..., 1]
+        tz = -((du * bx + dv * by).sum(1)) * inv_spread
+        t = np.stack(((bx + u * tz[:, None]).mean(1), (by + v * tz[:, None]).mean(1), tz), -1)
         with np.errstate(divide="ignore", invalid="ignore"):
             P = RX + t[:, None, :]
             e = ((P[..., :2] / P[..., 2:3] - xn) ** 2).sum(axis=(1, 2))
@@ -295,6 +311,12 @@ def ippe_square(xn: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarr
     ok = (solvable & np.isfinite(e) & np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(1)
           & (t[:, 2] > 0))
     return R, t, ok
+
+
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross products of (n, 3) arrays (np.cross costs more for small n)."""
+    return np.stack((a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), -1)
 
 
 def _object_points(sizes: np.ndarray) -> np.ndarray:
@@ -328,8 +350,10 @@ def _project_with_jacobian(camera: CameraModel, R_CM: np.ndarray, t_C: np.ndarra
     d(pixels)/d(dtheta, t) (m, 8, 6) for poses ``p = exp(dtheta) R X + t``, by central
     differences through the full camera model (all markers in one project call)."""
     m = R_CM.shape[0]
-    RX = np.einsum("mij,mkj->mki", R_CM, X)                                    # (m, 4, 3)
+    RX = X @ np.swapaxes(R_CM, 1, 2)                                           # (m, 4, 3)
     P = RX + t_C[:, None, :]
+    if not camera.is_distorted:
+        return _pinhole_with_jacobian(camera, RX, P)
     # dP/dparam (m, 4, 3, 6): rotation columns e_k x RX, translation columns identity
     dP = np.zeros((m, 4, 3, 6))
     dP[..., 0, 1], dP[..., 0, 2] = RX[..., 2], -RX[..., 1]
@@ -342,6 +366,32 @@ def _project_with_jacobian(camera: CameraModel, R_CM: np.ndarray, t_C: np.ndarra
     dpix = (uv[:, :, 1:4] - uv[:, :, 4:7]) / (2 * h)                           # (m, 4, 3, 2)
     J = np.swapaxes(dpix, 2, 3) @ dP                                          # (m, 4, 2, 6)
     return uv[:, :, 0], J.reshape(m, 8, 6)
+
+
+def _pinhole_with_jacobian(camera: CameraModel, RX: np.ndarray, P: np.ndarray
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_project_with_jacobian` for an undistorted camera, analytically: with a the
+    gradient of one pixel coordinate with respect to the point P, the row is
+    (RX x a, a) (a rotation exp(dtheta) moves P by dtheta x RX)."""
+    m = P.shape[0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        iz = np.where(P[..., 2] > 1e-9, 1.0 / P[..., 2], np.nan)              # (m, 4)
+    x, y = P[..., 0] * iz, P[..., 1] * iz
+    fx, fy, sk = camera.fx, camera.fy, float(camera.K[0, 1])
+    uv = np.stack((fx * x + sk * y + camera.cx, fy * y + camera.cy), axis=-1)
+    a = np.zeros((m, 4, 2, 3))
+    a[:, :, 0, 0] = fx * iz
+    a[:, :, 0, 1] = sk * iz
+    a[:, :, 0, 2] = -(fx * x + sk * y) * iz
+    a[:, :, 1, 1] = fy * iz
+    a[:, :, 1, 2] = -fy * y * iz
+    w = RX[:, :, None, :]
+    J = np.empty((m, 4, 2, 6))
+    J[..., 0] = w[..., 1] * a[..., 2] - w[..., 2] * a[..., 1]
+    J[..., 1] = w[..., 2] * a[..., 0] - w[..., 0] * a[..., 2]
+    J[..., 2] = w[..., 0] * a[..., 1] - w[..., 1] * a[..., 0]
+    J[..., 3:] = a
+    return uv, J.reshape(m, 8, 6)
 
 
 class MarkerMeasurer:
@@ -418,14 +468,19 @@ class MarkerMeasurer:
         sol[todo] = np.arange(todo.size)
         results: list[MarkerResult] = []
         obs: list[MarkerObservation] = []
+        # one copy of each per-frame array; each result and observation gets its own rows
+        corners_out = corners.copy()
+        accepted = status == "ok"
+        r_G = np.array([markers[int(i)].r_G_iG if a else (0.0, 0.0, 0.0)
+                        for i, a in zip(ids, accepted)], float).reshape(n, 3)
         for k in range(n):
             mid, st, j = int(ids[k]), str(status[k]), int(sol[k])
             has = j >= 0 and bool(ok[j])
-            r, cov = (r_C[j].copy(), R_C[j].copy()) if has else (None, None)
-            results.append(MarkerResult(mid, corners[k].copy(), st, r, cov))
+            r, cov = (r_C[j], R_C[j]) if has else (None, None)
+            results.append(MarkerResult(mid, corners_out[k], st, r, cov))
             if st != "ok":
                 rej[st] += 1
                 continue
-            obs.append(MarkerObservation(mid, r, cov, np.array(markers[mid].r_G_iG, float)))
+            obs.append(MarkerObservation(mid, r, cov, r_G[k]))
         return (MarkerFrame(float(t), tuple(obs)),
                 FrameReport(float(t), tuple(results), dict(rej), tuple(detections.unmapped_ids)))

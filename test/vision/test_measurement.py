@@ -152,3 +152,22 @@ def test_batched_ippe_matches_opencv_ippe_square():
     bad[1, 0, 0] = np.nan
     _, _, ok_bad = ippe_square(bad, sizes[:3])
     assert ok_bad.tolist() == [False, False, True]
+
+
+def test_pinhole_jacobian_matches_finite_differences():
+    """The analytic Jacobian of the undistorted camera equals the finite-difference one that
+    every distortion model uses (a camera with a negligible distortion takes that path)."""
+    from fiducial_ins_ros.vision import measurement as m
+
+    K = np.array([[320.0, 2.0, 319.5], [0.0, 310.0, 239.5], [0.0, 0.0, 1.0]])
+    pinhole = CameraModel(K, 640, 480)
+    nearly = CameraModel(K, 640, 480, D=np.array([1e-300, 0.0, 0.0, 0.0, 0.0]))
+    assert not pinhole.is_distorted and nearly.is_distorted
+    rng = np.random.default_rng(1)
+    R = m._exp_so3(rng.normal(0.0, 1.0, (6, 3)))
+    t = rng.uniform(-1.0, 1.0, (6, 3)) + np.array([0.0, 0.0, 3.0])
+    X = m._object_points(rng.uniform(0.1, 0.4, 6))
+    uv_a, J_a = m._project_with_jacobian(pinhole, R, t, X)
+    uv_f, J_f = m._project_with_jacobian(nearly, R, t, X)
+    np.testing.assert_allclose(uv_a, uv_f, atol=1e-9)
+    np.testing.assert_allclose(J_a, J_f, atol=1e-6 * np.abs(J_f).max())
