@@ -209,6 +209,8 @@ def attitude_rotvec_jacobian(alpha: Sequence[float]) -> np.ndarray:
 
 _POSE_IDX = np.r_[np.arange(N_STATE)[POS], np.arange(N_STATE)[ATT]]
 _TWIST_IDX = np.r_[np.arange(N_STATE)[VEL], np.arange(N_STATE)[ATT], np.arange(N_STATE)[BIAS_GYR]]
+_POSE_IX = np.ix_(_POSE_IDX, _POSE_IDX)
+_TWIST_IX = np.ix_(_TWIST_IDX, _TWIST_IDX)
 
 
 def odometry_covariances(x: np.ndarray, P: np.ndarray, gyro_var: float = 0.0
@@ -223,18 +225,17 @@ def odometry_covariances(x: np.ndarray, P: np.ndarray, gyro_var: float = 0.0
     alpha = x[ATT]
     v_G = x[VEL]
     D = euler_to_D(alpha)
-    dDs = euler_partials(alpha)
-    J_att = np.column_stack([_vee(dD.T @ D) for dD in dDs])
-    Pp = P[np.ix_(_POSE_IDX, _POSE_IDX)]
+    dDs = np.array(euler_partials(alpha))                   # (3, 3, 3): dD/dalpha_i
+    M = np.einsum("kji,jl->kil", dDs, D)                    # (dD_k)^T D
+    J_att = np.array((M[:, 2, 1], M[:, 0, 2], M[:, 1, 0]))   # column k = vee(M_k)
     Jp = np.eye(6)
     Jp[3:, 3:] = J_att
-    pose_cov = Jp @ Pp @ Jp.T
-    Pt = P[np.ix_(_TWIST_IDX, _TWIST_IDX)]
+    pose_cov = Jp @ P[_POSE_IX] @ Jp.T
     Jt = np.zeros((6, 9))
     Jt[:3, :3] = D
-    Jt[:3, 3:6] = np.column_stack([dD @ v_G for dD in dDs])
+    Jt[:3, 3:6] = (dDs @ v_G).T
     Jt[3:, 6:] = -np.eye(3)
-    twist_cov = Jt @ Pt @ Jt.T
+    twist_cov = Jt @ P[_TWIST_IX] @ Jt.T
     twist_cov[3, 3] += gyro_var
     twist_cov[4, 4] += gyro_var
     twist_cov[5, 5] += gyro_var
@@ -242,13 +243,20 @@ def odometry_covariances(x: np.ndarray, P: np.ndarray, gyro_var: float = 0.0
 
 
 def state_to_odometry(stamp_ns: int, x: np.ndarray, P: np.ndarray | None, omega_B: Sequence[float],
-                      frame_id: str, child_frame_id: str, gyro_var: float = 0.0) -> Odometry:
+                      frame_id: str, child_frame_id: str, gyro_var: float = 0.0,
+                      reuse: Odometry | None = None) -> Odometry:
     """A filter state (seed (8) layout) -> nav_msgs/Odometry (module docstring for conventions).
 
     ``omega_B``: body rate [rad/s] (bias-corrected gyro). ``P`` None: zero covariances (ground
-    truth). The caller checks finiteness first (:func:`numbers_finite`).
+    truth). ``reuse``: a message to overwrite instead of building one (building an Odometry
+    costs ~60 us; publishing serialises at once, so the publisher can reuse its message).
     """
-    msg = Odometry(header=_header(stamp_ns, frame_id), child_frame_id=child_frame_id)
+    if reuse is None:
+        msg = Odometry(header=_header(stamp_ns, frame_id), child_frame_id=child_frame_id)
+    else:
+        msg = reuse
+        msg.header.stamp = ns_to_stamp(stamp_ns)
+        msg.header.frame_id, msg.child_frame_id = frame_id, child_frame_id
     q = euler_to_quat_xyzw(x[ATT])
     pose = msg.pose.pose
     pose.position.x, pose.position.y, pose.position.z = (float(v) for v in x[POS])
@@ -395,11 +403,12 @@ def numbers_finite(*arrays: np.ndarray) -> bool:
     return all(math.isfinite(float(np.sum(a))) for a in arrays)
 
 
-def output_to_odometry(out: Any, frame_id: str, child_frame_id: str) -> Odometry | None:
+def output_to_odometry(out: Any, frame_id: str, child_frame_id: str,
+                       reuse: Odometry | None = None) -> Odometry | None:
     """A pipeline OdometryOutput -> nav_msgs/Odometry, or None when any number of it (state,
     covariances, rates) is not finite: the one gate before publishing or writing odometry."""
     msg = state_to_odometry(out.stamp_ns, out.x, out.P, out.omega_B, frame_id, child_frame_id,
-                            out.gyro_var)
+                            out.gyro_var, reuse)
     if not numbers_finite(msg.pose.covariance, msg.twist.covariance, out.x, out.omega_B):
         return None
     return msg

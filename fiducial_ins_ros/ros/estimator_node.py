@@ -127,7 +127,7 @@ class EstimatorNode(Node):
         self._callback_us: deque[float] = deque(maxlen=5000)
         self._stamp_latency_ms: deque[float] = deque(maxlen=5000)
         self._rate_ref: tuple[float, dict[str, int]] = (time.monotonic(), {})
-        self._was_initialized = False
+        self._odom_msg = Odometry()          # overwritten and published at every IMU sample
         self._nan_logged = False
         log.info(f"waiting for data: {self.pipe.waiting_reason()}")
 
@@ -160,7 +160,7 @@ class EstimatorNode(Node):
         self._log_events()
         if out is None:
             return
-        odom = feed.odometry(self.pipe, out, self.world, self.body)
+        odom = feed.odometry(self.pipe, out, self.world, self.body, self._odom_msg)
         if odom is None:
             if not self._nan_logged:
                 self.get_logger().error("a non-finite state was not published (counted as "
@@ -316,9 +316,6 @@ class EstimatorNode(Node):
         self.pub_diag.publish(cv.diagnostic_array(
             self.get_clock().now().nanoseconds, f"{NODE_NAME}: estimator", NODE_NAME, level,
             message, values))
-        init = bool(values["initialized"])
-        if init != self._was_initialized:
-            self._was_initialized = init
 
     # ---- shutdown --------------------------------------------------------------------------------
     def stop(self) -> None:

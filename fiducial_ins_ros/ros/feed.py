@@ -50,9 +50,11 @@ def camera_info(pipe: Pipeline, msg: Any) -> bool | None:
         return None
 
 
-def odometry(pipe: Pipeline, out: OdometryOutput, world: str, body: str) -> Any | None:
-    """The Odometry to publish for ``out``, or None (counted) if any number is not finite."""
-    msg = cv.output_to_odometry(out, world, body)
+def odometry(pipe: Pipeline, out: OdometryOutput, world: str, body: str,
+             reuse: Any | None = None) -> Any | None:
+    """The Odometry to publish for ``out``, or None (counted) if any number is not finite.
+    ``reuse``: a message to overwrite (see conversions.state_to_odometry)."""
+    msg = cv.output_to_odometry(out, world, body, reuse)
     if msg is None:
         pipe.count_rejection("odom_non_finite")
     return msg

@@ -1,0 +1,240 @@
+"""The estimator node over DDS at 1 kHz IMU + 30 Hz 640x480 images, and ``fiducial_ins run`` speed.
+
+DDS part: a publisher process (this file with ``--publish``) sends a simulated figure8 stream,
+IMU at 1 kHz and rendered mono8 images with camera_info at 30 Hz, stamped with the wall clock
+(CLOCK_REALTIME) as a driver would. estimator_node runs in its own process (executor as given).
+This process subscribes /fiducial_ins/odom and /diagnostics and measures:
+
+* IMU messages dropped: IMU stamps sent after the estimator's first odometry that never came
+  back as an odometry stamp (target 0);
+* latency IMU stamp -> odometry received here, p50 / p99 (targets < 1 ms / < 5 ms): this is
+  publisher -> node -> this process, two DDS hops plus the node's work, so an upper bound of
+  "stamp to publish"; the node's own callback time (receive -> publish) is reported too;
+* CPU share of the estimator process over the window (/proc/PID/stat), in % of one core;
+* the cost of applying images at their own stamp: roll-back + IMU replay, from its diagnostics.
+
+Offline part: ``fiducial_ins run`` over a simulated bag (figure8, 200 Hz IMU, 30 Hz images),
+as a multiple of real time (target >= 20x).
+
+DDS stays on localhost with a domain id of its own (ROS_DOMAIN_ID from the caller, else drawn).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import random
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+IMU_RATE = 1000.0
+CAM_RATE = 30.0
+
+
+def _env(domain: int) -> dict[str, str]:
+    env = dict(os.environ)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["ROS_DOMAIN_ID"] = str(domain)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+# ---- the publisher process ------------------------------------------------------------------------
+def publish(duration: float, stamps_file: str) -> None:
+    """Publish IMU (1 kHz) + images (30 Hz) stamped with the wall clock; write the IMU stamps."""
+    import rclpy
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import CameraInfo, Image, Imu
+
+    from fiducial_ins_ros.core.config import EstimatorConfig
+    from fiducial_ins_ros.core.rotations import euler_to_D
+    from fiducial_ins_ros.pipeline import package_config_file
+    from fiducial_ins_ros.ros import conversions as cv
+    from fiducial_ins_ros.sim.imu import simulate_imu
+    from fiducial_ins_ros.sim.render import FloorRenderer, camera_pose_from_body
+    from fiducial_ins_ros.sim.trajectory import make_trajectory
+    from fiducial_ins_ros.vision.camera import CameraModel
+    from fiducial_ins_ros.vision.markers import MarkerMap
+
+    est = EstimatorConfig.default()
+    traj = make_trajectory("figure8")
+    imu = simulate_imu(traj, duration, IMU_RATE, seed=3, D_BI=est.D_BI)
+    cam = CameraModel.from_fov()
+    renderer = FloorRenderer(MarkerMap.load(package_config_file("markers.yaml")), cam, seed=5)
+    t_cam = 0.25e-3 + np.arange(int(duration * CAM_RATE)) / CAM_RATE
+    images = []
+    for k, tr in enumerate(traj.sample_many(t_cam)):
+        D_CG, r = camera_pose_from_body(euler_to_D(tr.alpha), tr.r_G, est.D_CB, est.r_B_CB)
+        images.append(renderer.render(D_CG, r, frame=k))
+    rclpy.init()
+    node = rclpy.create_node("bench_publisher")
+    q = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    p_imu = node.create_publisher(Imu, "/imu/data", q)
+    p_img = node.create_publisher(Image, "/camera/image_raw", QoSProfile(depth=5))
+    p_info = node.create_publisher(CameraInfo, "/camera/camera_info", QoSProfile(depth=5))
+    t_end = time.monotonic() + 30
+    while (p_imu.get_subscription_count() == 0 or p_img.get_subscription_count() == 0) \
+            and time.monotonic() < t_end:
+        time.sleep(0.05)
+    time.sleep(1.0)
+    sent = []
+    t0_wall_ns = time.time_ns()
+    t0 = time.monotonic()
+    j = 0
+    for k in range(len(imu)):
+        t = float(imu.t[k])
+        while j < len(t_cam) and t_cam[j] <= t:
+            due = t0 + t_cam[j]
+            while time.monotonic() < due:
+                time.sleep(max(0.0, min(due - time.monotonic(), 5e-4)))
+            ns = time.time_ns()
+            p_info.publish(cv.camera_model_to_info(cam, ns, "camera_optical"))
+            p_img.publish(cv.mono_to_image(images[j], ns, "camera_optical"))
+            j += 1
+        due = t0 + t
+        while time.monotonic() < due:
+            time.sleep(max(0.0, min(due - time.monotonic(), 5e-4)))
+        ns = time.time_ns()
+        p_imu.publish(cv.sample_to_imu(imu.accel[k], imu.gyro[k], ns, "imu_link"))
+        sent.append(ns)
+    Path(stamps_file).write_text("\n".join(map(str, sent)))
+    _ = t0_wall_ns
+    time.sleep(0.5)
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+# ---- measurement ---------------------------------------------------------------------------------
+def _cpu_seconds(pid: int) -> float:
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def bench_dds(duration: float = 15.0, executor: str = "single") -> dict[str, float]:
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from nav_msgs.msg import Odometry
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    domain = int(os.environ.get("ROS_DOMAIN_ID") or random.randrange(10, 90))
+    env = _env(domain)
+    os.environ.update({"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": str(domain)})
+    tmp = Path(tempfile.mkdtemp(prefix="bench_node_"))
+    rclpy.init()
+    node = rclpy.create_node("bench_listener")
+    got: list[tuple[int, int]] = []
+    diag: list = []
+    node.create_subscription(Odometry, "/fiducial_ins/odom",
+                             lambda m: got.append((m.header.stamp.sec * 1_000_000_000 +
+                                                   m.header.stamp.nanosec, time.time_ns())),
+                             QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE))
+    node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: diag.append(m.status[0]), 10)
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    stop = threading.Event()
+    th = threading.Thread(target=lambda: [ex.spin_once(timeout_sec=0.05) for _ in iter(stop.is_set, True)],
+                          daemon=True)
+    th.start()
+    est = subprocess.Popen([sys.executable, "-m", "fiducial_ins_ros.ros.estimator_node", "--ros-args",
+                            "-p", f"executor:={executor}", "-p", "diagnostics.period:=1.0"],
+                           env=env, stdout=open(tmp / "est.log", "wb"), stderr=subprocess.STDOUT)
+    try:
+        t_end = time.monotonic() + 30
+        while node.count_publishers("/fiducial_ins/odom") == 0 and time.monotonic() < t_end:
+            time.sleep(0.1)
+        stamps_file = tmp / "sent.txt"
+        pub = subprocess.Popen([sys.executable, __file__, "--publish", str(duration), str(stamps_file)],
+                               env=env, stdout=open(tmp / "pub.log", "wb"), stderr=subprocess.STDOUT)
+        # CPU over the steady part of the stream: from the first odometry to the end
+        while not got and pub.poll() is None:
+            time.sleep(0.01)
+        cpu0, w0 = _cpu_seconds(est.pid), time.monotonic()
+        pub.wait(duration + 120)
+        cpu1, w1 = _cpu_seconds(est.pid), time.monotonic()
+        time.sleep(1.5)
+    finally:
+        est.send_signal(2)
+        try:
+            est.wait(10)
+        except subprocess.TimeoutExpired:
+            est.kill()
+        stop.set()
+        th.join(2)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    sent = np.array([int(x) for x in stamps_file.read_text().split()]) if stamps_file.exists() \
+        else np.zeros(0, int)
+    odom = dict(got)
+    if not odom:
+        raise RuntimeError(f"no odometry received; see {tmp}/est.log")
+    first = min(odom)
+    expected = sent[sent >= first]
+    dropped = int(sum(1 for s in expected if s not in odom))
+    lat = np.array([(odom[s] - s) * 1e-6 for s in expected if s in odom])
+    d = {kv.key: kv.value for kv in diag[-1].values} if diag else {}
+    f = lambda k: float(d.get(k, "nan"))  # noqa: E731
+    return {"imu_sent": float(len(expected)), "dropped": float(dropped),
+            "lat_p50_ms": float(np.percentile(lat, 50)), "lat_p99_ms": float(np.percentile(lat, 99)),
+            "lat_max_ms": float(lat.max()),
+            "cb_p50_us": f("imu_callback_us.p50"), "cb_p99_us": f("imu_callback_us.p99"),
+            "cpu_pct": 100.0 * (cpu1 - cpu0) / max(w1 - w0, 1e-9),
+            "rollback_mean_ms": f("rollback_ms.mean"), "rollback_p99_ms": f("rollback_ms.p99"),
+            "update_mean_ms": f("update_ms.mean"), "frames_rolled_back": f("frames_rolled_back"),
+            "images_processed": f("images_processed"), "image_dropped_busy": f("image_dropped_busy"),
+            "detect_mean_ms": f("detect_ms.mean"), "replayed": f("replayed_imu_steps")}
+
+
+def bench_run(duration: float = 20.0) -> dict[str, float]:
+    from fiducial_ins_ros.cli import main as cli
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench_run_"))
+    bag, out = tmp / "sim.mcap", tmp / "out.mcap"
+    cli(["simulate", "--duration", str(duration), "--out", str(bag), "--quiet"])
+    from fiducial_ins_ros.offline import run_bag
+
+    s = run_bag(bag, out, progress=False)
+    return {"duration_s": s.bag_duration_s, "wall_s": s.wall_s, "speed": s.speed,
+            "bag_mb": bag.stat().st_size / 1e6}
+
+
+def main(duration: float = 15.0, run_duration: float = 20.0) -> str:
+    r = bench_dds(duration)
+    o = bench_run(run_duration)
+    rows = [
+        "| measure | value | target |", "| --- | --- | --- |",
+        f"| IMU messages dropped (of {r['imu_sent']:.0f} at 1 kHz) | {r['dropped']:.0f} | 0 |",
+        f"| latency IMU stamp -> odometry received, p50 | {r['lat_p50_ms']:.2f} ms | < 1 ms |",
+        f"| latency IMU stamp -> odometry received, p99 | {r['lat_p99_ms']:.2f} ms | < 5 ms |",
+        f"| latency max | {r['lat_max_ms']:.1f} ms | |",
+        f"| node IMU callback (receive -> publish) p50 / p99 | {r['cb_p50_us']:.0f} / {r['cb_p99_us']:.0f} us | |",
+        f"| estimator CPU (one core = 100 %) | {r['cpu_pct']:.0f} % | |",
+        f"| images processed / dropped (detector busy) | {r['images_processed']:.0f} / {r['image_dropped_busy']:.0f} | |",
+        f"| detection + measurement per image, mean | {r['detect_mean_ms']:.1f} ms | |",
+        f"| image applied at its stamp: roll-back + replay, mean / p99 | {r['rollback_mean_ms']:.2f} / {r['rollback_p99_ms']:.2f} ms | |",
+        f"| image applied without roll-back, mean | {r['update_mean_ms']:.2f} ms | |",
+        f"| frames rolled back / IMU steps replayed | {r['frames_rolled_back']:.0f} / {r['replayed']:.0f} | |",
+        f"| `fiducial_ins run` over {o['duration_s']:.0f} s (200 Hz IMU, 30 Hz 640x480, {o['bag_mb']:.0f} MB) | {o['speed']:.1f}x real time ({o['wall_s']:.1f} s) | >= 20x |",
+    ]
+    return "\n".join(rows)
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--publish", nargs=2, metavar=("DURATION", "STAMPS_FILE"))
+    ap.add_argument("--duration", type=float, default=15.0)
+    ap.add_argument("--executor", default="single")
+    a = ap.parse_args()
+    if a.publish:
+        publish(float(a.publish[0]), a.publish[1])
+    else:
+        print(main(a.duration))
