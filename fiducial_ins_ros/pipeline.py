@@ -367,6 +367,10 @@ def package_config_file(name: str) -> "Path":
     here = Path(__file__).resolve().parent.parent / "config" / name
     if here.exists():
         return here
+    # a colcon install: <prefix>/lib/pythonX.Y/site-packages/fiducial_ins_ros/pipeline.py
+    installed = Path(__file__).resolve().parents[4] / "share" / "fiducial_ins_ros" / "config" / name
+    if installed.exists():
+        return installed
     try:
         from ament_index_python.packages import get_package_share_directory
 
