@@ -5,10 +5,17 @@ Each marker is an OpenCV ArUco / AprilTag texture (black border, data bits, a wh
 every marker in view the homography from its texture to the image is built from the projected
 corners of its quiet-zone square and the texture is warped into a region of interest only.
 
-Anti-aliasing: each marker's texture is kept as a pyramid (box-filtered with ``INTER_AREA``, levels
-a factor 1.25 apart); the level whose texel is about one image pixel is warped with bilinear
-interpolation, i.e. the image is the scene convolved with a small symmetric kernel, which leaves
-edge positions unbiased. Optional optics blur is a Gaussian of ``blur_sigma_px``.
+Anti-aliasing: each marker's texture is kept as a pyramid of crisp levels with a whole number of
+texels per code cell (24, 19, 15, 12, 10, 8, 6, 5, 4, 3, 2, 1: about a factor 1.25 apart); the
+coarsest level whose texel is still no larger than one image pixel is warped with bilinear
+interpolation. Every cell boundary, the black square's edges included, then lies on a texel
+boundary, where bilinear interpolation is a ramp symmetric about the edge (a box of one texel,
+close to a pixel's own integration), so edge positions are unbiased. (Box-filtered levels of
+arbitrary size, as before, put the edges at a fixed fraction of a texel per level; the
+interpolated ramp is then lopsided the same way on all four sides and the rendered black square
+came out larger or smaller by up to 0.1 px depending on the marker's size in the image: on
+average corners sat 0.02 px outward, a 64 px marker 0.14 % too large.) Optional optics blur is a
+Gaussian of ``blur_sigma_px``.
 
 Distortion (plumb_bob, rational_polynomial, equidistant): the scene is rendered into an ideal
 pinhole canvas large enough to cover the distorted field of view, then resampled with a map
@@ -154,23 +161,24 @@ class FloorRenderer:
         map_y[bad] = -10.0
         self._maps = cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
 
-    def _pyramid(self, marker_id: int) -> list[np.ndarray]:
-        """Texture levels of one marker (finest first), float32, padded by one floor texel."""
+    def _pyramid(self, marker_id: int) -> list[tuple[np.ndarray, int, int]]:
+        """Texture levels of one marker, finest first: (texture float32 padded by one floor
+        texel, texels per code cell k, white margin q in texels). Each level is drawn crisp at
+        k texels per cell (no resampling), so every cell boundary is a texel boundary."""
         pyr = self._pyramids.get(marker_id)
         if pyr is not None:
             return pyr
-        ppc = int(self._MAX_PPC)
-        q = int(round(self.quiet_zone_cells * ppc))
-        code = cv2.aruco.generateImageMarker(self._dictionary, int(marker_id), self._cells * ppc,
-                                             borderBits=1)
-        tex = np.where(code > 127, self.white, self.black).astype(np.float32)
-        tex = cv2.copyMakeBorder(tex, q, q, q, q, cv2.BORDER_CONSTANT, value=self.white)
         pyr = []
-        n = tex.shape[0]
-        while n >= 4:
-            level = tex if n == tex.shape[0] else cv2.resize(tex, (n, n), interpolation=cv2.INTER_AREA)
-            pyr.append(cv2.copyMakeBorder(level, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=self.floor))
-            n = int(round(n / self._LEVEL_RATIO))
+        k = int(self._MAX_PPC)
+        while k >= 1:
+            q = int(math.ceil(self.quiet_zone_cells * k - 1e-9))
+            code = cv2.aruco.generateImageMarker(self._dictionary, int(marker_id), self._cells * k,
+                                                 borderBits=1)
+            tex = np.where(code > 127, self.white, self.black).astype(np.float32)
+            tex = cv2.copyMakeBorder(tex, q, q, q, q, cv2.BORDER_CONSTANT, value=self.white)
+            pyr.append((cv2.copyMakeBorder(tex, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=self.floor),
+                        k, q))
+            k = min(k - 1, int(round(k / self._LEVEL_RATIO)))
         self._pyramids[marker_id] = pyr
         return pyr
 
@@ -263,16 +271,19 @@ class FloorRenderer:
         edge = max(float(np.linalg.norm(uv[(k + 1) % 4] - uv[k])) for k in range(4))
         pyr = self._pyramid(marker_id)
         # the coarsest level whose texels are still no larger than one pixel
-        level = pyr[0]
+        span = self._cells + 2.0 * self.quiet_zone_cells       # cells across the quiet-zone square
+        level, k, q = pyr[0]
         for cand in pyr:
-            if cand.shape[0] - 2 >= edge:
-                level = cand
+            if span * cand[1] >= edge:
+                level, k, q = cand
             else:
                 break
-        n = level.shape[0] - 2          # texels across the quiet-zone square
-        # texture pixel centres are integers; the square spans [0.5, n + 0.5] in the padded level
-        src = np.array([[0.5, 0.5], [n + 0.5, 0.5], [n + 0.5, n + 0.5], [0.5, n + 0.5]],
-                       np.float32)
+        # texel centres are integers, the padded level's first texture texel is at 1; the black
+        # square starts at the texel boundary 1 + q - 0.5 and the quiet-zone square (whose
+        # projected corners are uv) qz * k texels further out
+        a = q + 0.5 - self.quiet_zone_cells * k
+        b = a + span * k
+        src = np.array([[a, a], [b, a], [b, b], [a, b]], np.float32)
         dst = (uv - np.array([x0, y0])).astype(np.float32)
         Hm = cv2.getPerspectiveTransform(src, dst)
         roi = canvas[y0:y1, x0:x1].copy()

@@ -20,8 +20,9 @@ noise falls with size down to a floor. With J the 8 x 6 Jacobian of the four rep
 covariance of the pose is ``sigma^2 (J^T J)^-1``; its translation block is then rescaled along
 and across the line of sight, ``R_C = S C S`` with ``S = k_los P + k_lat (I - P)``, P the
 projector on the line of sight. The two factors are calibrated, because the corner errors of an
-edge-line fit are correlated (two corners share each line): the quad's centre is better known
-than independent corners imply (k_lat < 1) and its size a little worse (k_los > 1). J is computed
+edge-line fit are correlated (two corners share each line, and an edge's error is largely
+common to all its profiles): both the quad's centre (k_lat < 1) and its size (k_los < 1) are
+better known than independent corners imply. J is computed
 by central differences through :meth:`CameraModel.project`, for all markers of a frame at once,
 so every distortion model is handled the same way. ``sigma_px`` was calibrated on rendered
 images against the true corners: RMS corner error 0.10 px at 12-20 px edges, 0.071 at 20-30,
@@ -62,16 +63,19 @@ class MeasurementConfig:
     """sigma_px, sigma_edge_px: corner noise model ``sqrt(sigma_px^2 + (sigma_edge_px / e)^2)``
     per pixel coordinate [px], e the mean edge [px] (calibrated on rendered 640x480 images with
     2 DN noise and 0.5 px blur; real cameras need more, e.g. sigma_px 0.3); k_los, k_lat: scale
-    of the standard deviation along and across the line of sight (calibrated: 1.04-1.2 and
-    0.46-0.48 on two sets of 100 rendered frames, other than the test's); sigma_unrefined_px:
+    of the standard deviation along and across the line of sight (calibrated: 0.73-0.77 and
+    0.56-0.62 on two sets of 100 rendered frames other than the test's, after the renderer's
+    texture levels were made edge-aligned; a third set gives NEES mean 3.18. The NEES is
+    heavier-tailed than chi-square: median about 0.55 against 2.37, i.e. most markers are
+    better than R says and a few, mostly axis-aligned small ones, worse); sigma_unrefined_px:
     corner noise of a marker whose edge refinement failed (raw contour corners); max_range_m: reject
     markers farther than this [m]; min_edge_px: reject markers whose shortest edge is shorter
     [px]; max_view_angle_deg: reject markers seen more obliquely [deg]."""
 
     sigma_px: float = 0.045
     sigma_edge_px: float = 1.43
-    k_los: float = 0.9
-    k_lat: float = 0.43
+    k_los: float = 0.75
+    k_lat: float = 0.59
     sigma_unrefined_px: float = 1.0
     max_range_m: float = 15.0
     min_edge_px: float = 12.0

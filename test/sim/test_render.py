@@ -144,3 +144,31 @@ def test_bad_input_errors():
     # looking up at the sky: nothing in view, just floor-free grey (no crash)
     up = r.render(np.eye(3), np.array([0.0, 0.0, 1.0]))
     assert up.shape == (480, 640) and up.dtype == np.uint8
+
+
+def test_rendered_marker_size_is_unbiased_at_every_scale():
+    """Edges on texel boundaries: the rendered black square is neither larger nor smaller than
+    the true one, whichever texture level its size selects. Markers straight below a slightly
+    tilted camera at heights giving 20 to 60 px edges; the signed radial corner error (the
+    scale of the marker) is averaged per height band. Box-filtered levels of arbitrary size
+    (the old renderer) gave -0.09 to +0.10 px depending on the size."""
+    cam = CameraModel.from_fov()
+    renderer = FloorRenderer(MAP, cam, seed=5, noise_sigma=0.0)
+    detector = MarkerDetector(MAP, cam)
+    for band, heights in (("20-30 px", (2.2, 3.2)), ("30-45 px", (1.45, 2.1)),
+                          ("45-60 px", (1.1, 1.4))):
+        rad = []
+        for D, r in random_downward_poses(12, seed=9, height=heights, xy_half_range=0.6,
+                                          tilt_sigma_rad=0.1):
+            truth = markers_fully_in_view(MAP, cam, D, r)
+            det = detector.detect(renderer.render(D, r))
+            got = {int(i): c for i, c in zip(det.ids, det.corners)}
+            for mid, c in truth.items():
+                if mid in got:
+                    u = c - c.mean(axis=0)
+                    u /= np.linalg.norm(u, axis=1, keepdims=True)
+                    rad.extend(((got[mid] - c) * u).sum(axis=1))
+        rad = np.array(rad)
+        print(f"{band}: radial corner error {rad.mean():+.4f} px over {rad.size} corners")
+        assert rad.size >= 100, band
+        assert abs(rad.mean()) < 0.015, band

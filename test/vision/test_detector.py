@@ -39,6 +39,35 @@ def test_recall_and_corner_error(dense_map, camera, rendered_frames):
     assert np.all(np.abs(err.mean(0)) < 0.02)      # no systematic corner bias
 
 
+def _radial_errors(detector, frames, marker_map, camera):
+    """Corner errors projected on the unit vector from the true marker centre to the true
+    corner: positive = the detected marker is larger than the true one."""
+    out = []
+    for image, D_CG, r in frames:
+        truth = markers_fully_in_view(marker_map, camera, D_CG, r, min_edge_px=20.0)
+        det = detector.detect(image)
+        got = {int(i): c for i, c in zip(det.ids, det.corners)}
+        for mid, corners in truth.items():
+            if mid in got:
+                u = corners - corners.mean(axis=0)
+                u /= np.linalg.norm(u, axis=1, keepdims=True)
+                out.extend(((got[mid] - corners) * u).sum(axis=1))
+    return np.array(out)
+
+
+def test_no_radial_corner_bias(dense_map, camera, rendered_frames):
+    """Corners must not sit systematically outward or inward: that is a scale error of every
+    marker (0.024 px outward on a 64 px marker was 0.14 % of the range, 1.4 mm at 1 m). The
+    mean over the corners would hide it (it cancels between opposite corners); the signed
+    radial component does not. Standard error here about 0.0008 px; the renderer's old
+    box-filtered texture levels gave +0.021 px."""
+    rad = _radial_errors(MarkerDetector(dense_map, camera), rendered_frames, dense_map, camera)
+    se = rad.std() / np.sqrt(rad.size)
+    print(f"radial corner error mean {rad.mean():+.4f} px (se {se:.4f}) over {rad.size} corners")
+    assert rad.size > 4000
+    assert abs(rad.mean()) < 0.006
+
+
 def test_distorted_camera_detection():
     """plumb_bob and equidistant: lines are fitted in undistorted pixels, corners distorted back."""
     mm = MarkerMap.grid(11, 11, 0.5, 0.2)
