@@ -46,7 +46,7 @@ from ..vision.detector import aruco_dictionary
 from ..vision.markers import MarkerMap
 
 __all__ = ["FloorRenderer", "Motion", "camera_pose_from_body", "true_corners_px",
-           "random_downward_poses", "markers_fully_in_view"]
+           "random_downward_poses", "markers_fully_in_view", "radial_corner_errors"]
 
 D_CB_DOWN = np.diag([1.0, -1.0, -1.0])
 """Default mounting: camera x = body x, y = -body y, z = -body z (looking down), MODEL.md (9)."""
@@ -353,3 +353,14 @@ def markers_fully_in_view(marker_map: MarkerMap, camera: CameraModel, D_CG: np.n
     inside = camera.in_image(uv.reshape(-1, 2), margin=margin_px).reshape(-1, 4).all(axis=1)
     full = np.all(np.isfinite(uv), axis=(1, 2)) & inside & (edge >= min_edge_px) & (r_C[:, 2] > 0)
     return {int(i): uv[j] for j, i in enumerate(ids) if full[j]}
+
+
+def radial_corner_errors(corners: np.ndarray, true_corners: np.ndarray) -> np.ndarray:
+    """Signed radial corner errors (n*4,) [px] of detected corners (n, 4, 2) against the true
+    ones (n, 4, 2): the error projected on the unit vector from the true marker centre to the
+    true corner, positive when the detected marker is larger. Its mean is a scale error of the
+    markers (range bias), which the plain mean of the corner errors cancels out."""
+    c = np.asarray(true_corners, float).reshape(-1, 4, 2)
+    u = c - c.mean(axis=1, keepdims=True)
+    u /= np.linalg.norm(u, axis=2, keepdims=True)
+    return ((np.asarray(corners, float).reshape(-1, 4, 2) - c) * u).sum(axis=2).ravel()

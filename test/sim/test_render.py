@@ -6,7 +6,8 @@ import pytest
 
 from fiducial_ins_ros.errors import ConfigError
 from fiducial_ins_ros.sim.render import (FloorRenderer, Motion, camera_pose_from_body,
-                                         markers_fully_in_view, random_downward_poses)
+                                         markers_fully_in_view, radial_corner_errors,
+                                         random_downward_poses)
 from fiducial_ins_ros.vision.camera import CameraModel
 from fiducial_ins_ros.vision.detector import MarkerDetector
 from fiducial_ins_ros.vision.markers import MarkerMap
@@ -162,13 +163,20 @@ def test_rendered_marker_size_is_unbiased_at_every_scale():
                                           tilt_sigma_rad=0.1):
             truth = markers_fully_in_view(MAP, cam, D, r)
             det = detector.detect(renderer.render(D, r))
+            seen = [m for m in truth if m in set(det.ids.tolist())]
             got = {int(i): c for i, c in zip(det.ids, det.corners)}
-            for mid, c in truth.items():
-                if mid in got:
-                    u = c - c.mean(axis=0)
-                    u /= np.linalg.norm(u, axis=1, keepdims=True)
-                    rad.extend(((got[mid] - c) * u).sum(axis=1))
+            rad.extend(radial_corner_errors(np.array([got[m] for m in seen]).reshape(-1, 4, 2),
+                                            np.array([truth[m] for m in seen]).reshape(-1, 4, 2)))
         rad = np.array(rad)
         print(f"{band}: radial corner error {rad.mean():+.4f} px over {rad.size} corners")
         assert rad.size >= 100, band
         assert abs(rad.mean()) < 0.015, band
+
+
+def test_radial_corner_errors_sign_and_size():
+    """A square scaled up by 1 % about its centre: every corner 1 % of its centre distance
+    outward (positive); a shift moves corners but has zero radial mean."""
+    true = np.array([[[10.0, 10.0], [30.0, 10.0], [30.0, 30.0], [10.0, 30.0]]])
+    big = 20.0 + 1.01 * (true - 20.0)
+    np.testing.assert_allclose(radial_corner_errors(big, true), 0.01 * np.sqrt(200.0))
+    assert abs(radial_corner_errors(true + [0.3, -0.2], true).mean()) < 1e-12

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from fiducial_ins_ros.errors import InputRejected
-from fiducial_ins_ros.sim.render import FloorRenderer, markers_fully_in_view, random_downward_poses
+from fiducial_ins_ros.sim.render import (FloorRenderer, markers_fully_in_view, radial_corner_errors,
+                                         random_downward_poses)
 from fiducial_ins_ros.vision.camera import CameraModel
 from fiducial_ins_ros.vision.detector import Detections, MarkerDetector
 from fiducial_ins_ros.vision.markers import MarkerMap
@@ -40,19 +41,15 @@ def test_recall_and_corner_error(dense_map, camera, rendered_frames):
 
 
 def _radial_errors(detector, frames, marker_map, camera):
-    """Corner errors projected on the unit vector from the true marker centre to the true
-    corner: positive = the detected marker is larger than the true one."""
-    out = []
+    """Signed radial corner errors (positive = detected marker larger) over the frames."""
+    found, true = [], []
     for image, D_CG, r in frames:
         truth = markers_fully_in_view(marker_map, camera, D_CG, r, min_edge_px=20.0)
         det = detector.detect(image)
         got = {int(i): c for i, c in zip(det.ids, det.corners)}
-        for mid, corners in truth.items():
-            if mid in got:
-                u = corners - corners.mean(axis=0)
-                u /= np.linalg.norm(u, axis=1, keepdims=True)
-                out.extend(((got[mid] - corners) * u).sum(axis=1))
-    return np.array(out)
+        found += [got[m] for m in truth if m in got]
+        true += [c for m, c in truth.items() if m in got]
+    return radial_corner_errors(np.array(found), np.array(true))
 
 
 def test_no_radial_corner_bias(dense_map, camera, rendered_frames):
