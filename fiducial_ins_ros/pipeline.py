@@ -40,6 +40,8 @@ __all__ = ["TimeBase", "PipelineOptions", "OdometryOutput", "Pipeline", "OK", "W
 
 OK, WARN, ERROR = 0, 1, 2
 LEVEL_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR"}
+_REJECTION_PREFIXES = ("image_", "camera_info_", "imu_", "odom_", "output_", "set_pose_")
+_NOT_REJECTIONS = {"imu_received", "camera_info_set", "camera_info_changes"}
 
 
 class TimeBase:
@@ -299,6 +301,18 @@ class Pipeline:
             return evs[k:]
 
     # ---- status ------------------------------------------------------------------------------
+    def rejection_counts(self) -> dict[str, int]:
+        """Every input rejected so far, by reason (the node logs what is new in each period):
+        IMU samples and frames (filter), images and camera_info (conversion, camera model) and
+        markers (vision and gate), plus outputs held back as non-finite."""
+        with self.lock:
+            out = {k: n for k, n in self.counters.items()
+                   if k.startswith(_REJECTION_PREFIXES) and k not in _NOT_REJECTIONS}
+            out.update({f"filter.{k}": n for k, n in self.fusion.all_counters().items()
+                        if k.startswith(("imu_", "frame_", "predict_")) and k != "imu_gap"})
+            out.update({f"markers_rejected.{k}": n for k, n in self.marker_rejections.items()})
+            return out
+
     def waiting_reason(self) -> str:
         """Why the filter is not initialised yet (empty when it is)."""
         if self.fusion.initialized:
@@ -347,6 +361,8 @@ class Pipeline:
             values["position_sigma_max"] = sigma
             theta = float(f.ekf.x[ATT][1])
             values["theta_deg"] = math.degrees(theta)
+            if f.last_marker_update_t is None:
+                return ERROR, "no marker update yet (started from the given pose)", values
             if tsm > o.error_after_s:
                 return ERROR, f"no marker update for {tsm:.2f} s (> {o.error_after_s} s)", values
             if sigma > o.max_position_sigma_m:

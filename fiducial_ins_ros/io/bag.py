@@ -13,7 +13,8 @@ Reading: :class:`BagReader` opens a rosbag2 directory or a single ``.mcap`` with
 whose summary or footer is missing (a recording that was cut off) is read record by record with
 the ``mcap`` library's streaming reader instead, up to the first damaged record; the damage is
 then raised as :class:`BagError` with the count of messages read, after those messages were
-yielded. Every failure is a :class:`BagError` with a message for a user, never a bare traceback.
+yielded. A file with a summary whose chunks are damaged (fewer messages readable than its index
+lists) is a BagError too, after the readable messages. Every failure is a :class:`BagError` with a message for a user, never a bare traceback.
 """
 from __future__ import annotations
 
@@ -248,6 +249,10 @@ class BagReader:
                 raise
             except Exception as e:
                 raise BagError(f"bag {self.path} is damaged after {n} messages: {e}") from None
+            expected = sum(c.msgcount for c in conns)
+            if n < expected:        # a damaged chunk is skipped silently by the reader
+                raise BagError(f"bag {self.path} is damaged: its index lists {expected} messages "
+                               f"on the topics read, only {n} could be read")
             return
         yield from self._stream_messages(wanted)
 

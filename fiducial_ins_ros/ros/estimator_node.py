@@ -45,7 +45,7 @@ from ..errors import FiducialInsError, InputRejected
 from ..pipeline import LEVEL_NAMES, Pipeline, pipeline_from_params
 from . import conversions as cv
 from . import feed
-from .node_params import ALL_ESTIMATOR_NODE_PARAMS, check_policy, declare_and_read
+from .node_params import ALL_ESTIMATOR_NODE_PARAMS, check_policy, declare_and_read, init_rclpy
 
 __all__ = ["EstimatorNode", "main"]
 
@@ -129,6 +129,7 @@ class EstimatorNode(Node):
         self._rate_ref: tuple[float, dict[str, int]] = (time.monotonic(), {})
         self._odom_msg = Odometry()          # overwritten and published at every IMU sample
         self._nan_logged = False
+        self._rejections_logged: dict[str, int] = {}
         log.info(f"waiting for data: {self.pipe.waiting_reason()}")
 
     # ---- start-up --------------------------------------------------------------------------------
@@ -313,9 +314,20 @@ class EstimatorNode(Node):
                 values[f"{name}.p50"] = float(np.percentile(a, 50))
                 values[f"{name}.p99"] = float(np.percentile(a, 99))
         values["level"] = LEVEL_NAMES[level]
+        self._log_new_rejections()
         self.pub_diag.publish(cv.diagnostic_array(
             self.get_clock().now().nanoseconds, f"{NODE_NAME}: estimator", NODE_NAME, level,
             message, values))
+
+    def _log_new_rejections(self) -> None:
+        """One warning per diagnostics period listing the inputs rejected since the last one."""
+        now = self.pipe.rejection_counts()
+        new = {k: n - self._rejections_logged.get(k, 0) for k, n in sorted(now.items())
+               if n > self._rejections_logged.get(k, 0)}
+        self._rejections_logged = now
+        if new:
+            self.get_logger().warning("rejected since the last report: " +
+                                      ", ".join(f"{n} {k}" for k, n in new.items()))
 
     # ---- shutdown --------------------------------------------------------------------------------
     def stop(self) -> None:
@@ -344,7 +356,8 @@ def main(args: list[str] | None = None) -> int:
     """``estimator_node [--ros-args ...]``: exit status 2 for an invalid configuration."""
     from rclpy.executors import ExternalShutdownException
 
-    rclpy.init(args=args)
+    if not init_rclpy(args, NODE_NAME):
+        return 2
     try:
         node = EstimatorNode()
     except FiducialInsError as e:

@@ -17,7 +17,7 @@ from ..core.config import ESTIMATOR_PARAMS, ParamSpec, validate_params
 from ..errors import ConfigError
 
 __all__ = ["NODE_PARAMS", "SIM_PARAMS", "ALL_ESTIMATOR_NODE_PARAMS", "declare_and_read",
-           "descriptor_for"]
+           "descriptor_for", "check_params_files", "init_rclpy"]
 
 #: estimator_node parameters beyond the filter core's.
 NODE_PARAMS: tuple[ParamSpec, ...] = (
@@ -198,3 +198,38 @@ def check_policy(values: Mapping[str, Any]) -> None:
     if values["diagnostics.error_after"] < values["diagnostics.warn_after"]:
         raise ConfigError("parameter 'diagnostics.error_after' must be >= 'diagnostics.warn_after' "
                           f"({values['diagnostics.error_after']} < {values['diagnostics.warn_after']})")
+
+
+def check_params_files(argv: Iterable[str]) -> None:
+    """Read every ``--params-file FILE`` of ``argv`` before rclpy does: a file that is missing or
+    not valid YAML is a ConfigError naming the file, the line and the reason (rcl would only
+    raise a bare RCLError from ``rclpy.init``)."""
+    from ..core.config import load_yaml
+
+    args = list(argv)
+    for flag, path in zip(args, args[1:]):
+        if flag == "--params-file":
+            load_yaml(path)
+
+
+def init_rclpy(args: list[str] | None, logger_name: str) -> bool:
+    """``rclpy.init(args)`` for a node's ``main``; False (after a fatal log line naming the file
+    and the reason, no traceback) when a params file or the ROS arguments are malformed."""
+    import sys
+
+    import rclpy
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+    RCLError = _rclpy.RCLError
+
+    log = rclpy.logging.get_logger(logger_name)
+    try:
+        check_params_files(sys.argv if args is None else args)
+        rclpy.init(args=args)
+    except ConfigError as e:
+        log.fatal(f"invalid configuration: {e}")
+        return False
+    except RCLError as e:
+        log.fatal(f"invalid ROS arguments: {e}")
+        return False
+    return True

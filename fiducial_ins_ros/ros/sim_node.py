@@ -25,7 +25,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 
 from ..errors import BagError, FiducialInsError
 from .conversions import ns_to_stamp
-from .node_params import SIM_PARAMS, declare_and_read
+from .node_params import SIM_PARAMS, declare_and_read, init_rclpy
 
 __all__ = ["SimNode", "main"]
 
@@ -145,7 +145,8 @@ def main(args: list[str] | None = None) -> int:
     """``sim_node [--ros-args -p mode:=synthetic|replay -p bag:=FILE.mcap -p rate:=1.0 ...]``."""
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
-    rclpy.init(args=args)
+    if not init_rclpy(args, "sim_node"):
+        return 2
     try:
         node = SimNode()
     except FiducialInsError as e:

@@ -118,3 +118,21 @@ def test_writer_closed_on_error_leaves_a_valid_bag(tmp_path):
             raise RuntimeError("input failed half-way")
     with BagReader(p) as r:
         assert not r.truncated and sum(1 for _ in r.messages()) == 50
+
+
+def test_damaged_chunk_in_an_indexed_bag_is_an_error_after_the_readable_messages(bag_file, tmp_path):
+    """A bag whose summary is intact but one chunk is zeroed: the reader would skip the chunk
+    silently; the count against the index turns it into a BagError."""
+    data = bytearray(bag_file.read_bytes())
+    n = len(data)
+    data[n // 3: n // 3 + n // 10] = bytes(n // 10)
+    bad = tmp_path / "zeroed.mcap"
+    bad.write_bytes(bytes(data))
+    r = BagReader(bad)
+    assert not r.truncated                       # the summary still opens
+    got = []
+    with pytest.raises(BagError, match="is damaged: its index lists 660 messages") as e:
+        for m in r.messages():
+            got.append(m)
+    assert 0 < len(got) < N_IMU + N_IMU // 10 and f"only {len(got)} could be read" in str(e.value)
+    r.close()

@@ -133,3 +133,22 @@ def test_node_exits_nonzero_on_wrong_type(tmp_path, domain_id):
                   "fiducial_ins:\n  ros__parameters:\n    diagnostics:\n      warn_after: fast\n")
     assert r.returncode == 2, r.stderr
     assert "diagnostics.warn_after" in r.stderr
+
+
+@pytest.mark.parametrize("text, match", [
+    ("fiducial_ins:\n  ros__parameters:\n    imu: [unclosed\n", "is not valid YAML"),
+    (None, "cannot read parameters file"),
+])
+def test_node_exits_nonzero_on_a_params_file_it_cannot_parse(tmp_path, domain_id, text, match):
+    """Malformed YAML or a missing file: named, with the line, without a traceback (rcl alone
+    would raise a bare RCLError out of rclpy.init)."""
+    params = tmp_path / "p.yaml"
+    if text is not None:
+        params.write_text(text)
+    r = subprocess.run([sys.executable, "-m", "fiducial_ins_ros.ros.estimator_node",
+                        "--ros-args", "--params-file", str(params)],
+                       env=node_env(domain_id), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert match in r.stderr and str(params) in r.stderr and "Traceback" not in r.stderr
+    if text is not None:
+        assert "line 3" in r.stderr
