@@ -48,6 +48,14 @@ def _apriltag_detector():
     return pupil_apriltags.Detector(families="tag36h11", nthreads=1, quad_decimate=2.0)
 
 
+def _release_apriltag(detector) -> None:
+    """pupil-apriltags' ``Detector.__del__`` frees the tag families before the detector, whose
+    destroy then walks the freed families: an intermittent segfault when the detector is
+    collected (1 in 2 to 3 runs here, at exit). Detaching the families first avoids it."""
+    if detector is not None:
+        detector.libc.apriltag_detector_clear_families(detector.tag_detector_ptr)
+
+
 def _score(found: dict[int, np.ndarray], truth: dict[int, np.ndarray]) -> tuple[int, list]:
     hits, errs = 0, []
     for mid, corners in truth.items():
@@ -122,7 +130,10 @@ def main() -> str:
     camera = CameraModel.from_fov(640, 480, 90.0)
     apriltag = _apriltag_detector()
     t_start = time.perf_counter()
-    rows = bench_detection(marker_map, camera, apriltag)
+    try:
+        rows = bench_detection(marker_map, camera, apriltag)
+    finally:
+        _release_apriltag(apriltag)
     render = bench_render(marker_map, camera)
     lines = ["## Vision benchmark (640x480, AprilTag 36h11 0.2 m tags, one thread)", "",
              "| markers in view (median) | frames | ours ms | ours recall | ours corner err px "
