@@ -13,7 +13,7 @@ export PYTHONDONTWRITEBYTECODE := 1
 $(VENV)/.installed: setup.py package.xml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[ros,test,bench,eval]'
+	$(PY) -m pip install --quiet -e '.[ros,test,bench,eval,build]'
 	touch $@
 
 venv: $(VENV)/.installed

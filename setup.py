@@ -33,6 +33,9 @@ setup(
         "test": ["pytest>=7", "hypothesis>=6", "pytest-timeout>=2"],
         "bench": ["filterpy>=1.4", "pupil-apriltags>=1.0"],
         "eval": ["evo>=1.20"],
+        # what `colcon build` of this package needs when no system ROS provides it (the test
+        # that builds the package with colcon uses these)
+        "build": ["colcon-common-extensions>=0.3", "ros-jazzy-ament-package"],
     },
     zip_safe=True,
     maintainer="fiducial_ins_ros maintainers",
