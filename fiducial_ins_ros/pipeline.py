@@ -146,7 +146,6 @@ class Pipeline:
         self._last_imu_t: float | None = None
         self._last_dt = 0.005
         self._gyro_psd = config.gyro_noise_density ** 2
-        self._given_pose_pending = o.given_pose is not None
         self.rollback_ms: deque[float] = deque(maxlen=2000)   # add_frame wall time when it replayed
         self.update_ms: deque[float] = deque(maxlen=2000)     # add_frame wall time otherwise
         self.detect_ms: deque[float] = deque(maxlen=2000)
@@ -252,7 +251,10 @@ class Pipeline:
             if self._last_imu_t is None or sample.t > self._last_imu_t \
                     or sample.t < self._last_imu_t - self.options.max_backward_jump_s:
                 self._last_imu_t = sample.t
-            if est is None and self._given_pose_pending and self.fusion.t == sample.t:
+            # a given pose (init.use_given_pose) starts the filter whenever it is not running:
+            # at the first sample and after every reset (service, time jump, IMU gap)
+            if est is None and self.options.given_pose is not None \
+                    and not self.fusion.initialized and self.fusion.t == sample.t:
                 self._start_from_given_pose(sample.t)
                 est = self.fusion.estimate()
             if est is None:
@@ -273,13 +275,11 @@ class Pipeline:
         sig = self.config.initial_sigmas
         cov = np.diag(np.r_[sig[POS], sig[ATT]] ** 2)
         self.fusion.set_pose(t, np.asarray(r, float), quat_xyzw_to_euler(q), cov)
-        self._given_pose_pending = False
 
     # ---- commands ----------------------------------------------------------------------------
     def reset(self, reason: str) -> None:
         with self.lock:
             self.fusion.reset(reason, self.fusion.t)
-            self._given_pose_pending = self.options.given_pose is not None
 
     def set_pose(self, t: float, r_G: np.ndarray, alpha: np.ndarray, cov_r_alpha: np.ndarray) -> None:
         """Restart at a pose: ``cov_r_alpha`` (6, 6) over [r_G, alpha] (Euler 1-2-3)."""
