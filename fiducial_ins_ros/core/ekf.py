@@ -322,7 +322,6 @@ class Ekf:
                       r_G: np.ndarray) -> None:
         """Gate and apply the usable observations ``valid``; Y, Rm, r_G stacked in that order."""
         x, P = self.x, self.P
-        m = len(valid)
         M = marker_geometry(x, self._D_CB)
         H = H_markers(x, r_G, self._D_CB, M)                                        # (3q, 15)
         nu = Y - h_markers(x, r_G, self._D_CB, self._r_B_CB, M)                      # (3)

@@ -21,8 +21,8 @@ import math
 
 import numpy as np
 
-from .rotations import (A_matrix, A_partials, D_to_euler, euler_partials, euler_to_D,
-                        rotvec_to_frame_rotation)
+from .rotations import (A_matrix, euler_entries, euler_to_D,
+                        frame_rotation_entries)
 from .state import ATT, BIAS_ACC, BIAS_GYR, N_NOISE, N_STATE, POS, VEL, W_ACC, W_BIAS_ACC, \
     W_BIAS_GYR, W_GYR
 
@@ -125,14 +125,6 @@ def F_matrix(x: np.ndarray, u: np.ndarray) -> np.ndarray:
     return F
 
 
-def _euler_D(phi: float, theta: float, psi: float) -> tuple[float, ...]:
-    cf, sf, ct, st = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta)
-    cp, sp = math.cos(psi), math.sin(psi)
-    return (cp * ct, cp * st * sf + sp * cf, -cp * st * cf + sp * sf,
-            -sp * ct, -sp * st * sf + cp * cf, sp * st * cf + cp * sf,
-            st, -ct * sf, ct * cf)
-
-
 def _mul(E: tuple[float, ...], D: tuple[float, ...]) -> tuple[float, ...]:
     """Product of two 3x3 matrices stored row-major as 9-tuples."""
     e0, e1, e2, e3, e4, e5, e6, e7, e8 = E
@@ -140,22 +132,6 @@ def _mul(E: tuple[float, ...], D: tuple[float, ...]) -> tuple[float, ...]:
     return (e0 * d0 + e1 * d3 + e2 * d6, e0 * d1 + e1 * d4 + e2 * d7, e0 * d2 + e1 * d5 + e2 * d8,
             e3 * d0 + e4 * d3 + e5 * d6, e3 * d1 + e4 * d4 + e5 * d7, e3 * d2 + e4 * d5 + e5 * d8,
             e6 * d0 + e7 * d3 + e8 * d6, e6 * d1 + e7 * d4 + e8 * d7, e6 * d2 + e7 * d5 + e8 * d8)
-
-
-def _frame_rotation(px: float, py: float, pz: float) -> tuple[float, ...]:
-    """``exp(-[p x])`` as a 9-tuple (see :func:`.rotations.rotvec_to_frame_rotation`)."""
-    th2 = px * px + py * py + pz * pz
-    if th2 < 1e-10:
-        a = 1.0 - th2 / 6.0
-        b = 0.5 - th2 / 24.0
-    else:
-        th = math.sqrt(th2)
-        a = math.sin(th) / th
-        b = (1.0 - math.cos(th)) / th2
-    xx, yy, zz, xy, xz, yz = px * px, py * py, pz * pz, px * py, px * pz, py * pz
-    return (1.0 - b * (yy + zz), a * pz + b * xy, -a * py + b * xz,
-            -a * pz + b * xy, 1.0 - b * (xx + zz), a * px + b * yz,
-            a * py + b * xz, -a * px + b * yz, 1.0 - b * (xx + yy))
 
 
 def _DT_times(D: tuple[float, ...], x: float, y: float, z: float) -> tuple[float, float, float]:
@@ -180,8 +156,8 @@ def propagate_mean(x: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float, g: 
     wy = (u0[4] + u1[4]) * 0.5 - xs[13]
     wz = (u0[5] + u1[5]) * 0.5 - xs[14]
     phi0, psi0 = xs[6], xs[8]
-    D0 = _euler_D(phi0, xs[7], psi0)
-    E = _frame_rotation(wx * h, wy * h, wz * h)
+    D0 = euler_entries(phi0, xs[7], psi0)
+    E = frame_rotation_entries(wx * h, wy * h, wz * h)
     D_mid = _mul(E, D0)
     D1 = _mul(E, D_mid)
     # Simpson's rule on D^T a (the rotations are exact for the midpoint rate).

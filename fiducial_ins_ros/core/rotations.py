@@ -20,7 +20,7 @@ import math
 import numpy as np
 
 __all__ = [
-    "D1", "D2", "D3", "euler_to_D", "euler_partials", "A_matrix", "A_partials",
+    "D1", "D2", "D3", "euler_entries", "frame_rotation_entries", "euler_to_D", "euler_partials", "A_matrix", "A_partials",
     "D_to_euler", "skew", "rotvec_to_frame_rotation", "quat_from_matrix", "matrix_from_quat",
     "wrap_angle", "euler_to_quat_xyzw", "quat_xyzw_to_euler", "rotvec_G_from_euler_jacobian",
     "euler_from_rotvec_G_jacobian",
@@ -51,14 +51,18 @@ def _trig(alpha) -> tuple[float, float, float, float, float, float]:
             math.cos(psi), math.sin(psi))
 
 
+def euler_entries(phi: float, theta: float, psi: float) -> tuple[float, ...]:
+    """The 9 entries of ``D(alpha) = D3(psi) D2(theta) D1(phi)``, row-major."""
+    cf, sf, ct, st = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    return (cp * ct, cp * st * sf + sp * cf, -cp * st * cf + sp * sf,
+            -sp * ct, -sp * st * sf + cp * cf, sp * st * cf + cp * sf,
+            st, -ct * sf, ct * cf)
+
+
 def euler_to_D(alpha) -> np.ndarray:
     """``D(alpha) = D3(psi) D2(theta) D1(phi)``, shape (3, 3): maps G to B coordinates."""
-    cf, sf, ct, st, cp, sp = _trig(alpha)
-    return np.array([
-        [cp * ct, cp * st * sf + sp * cf, -cp * st * cf + sp * sf],
-        [-sp * ct, -sp * st * sf + cp * cf, sp * st * cf + cp * sf],
-        [st, -ct * sf, ct * cf],
-    ])
+    return np.array(euler_entries(float(alpha[0]), float(alpha[1]), float(alpha[2]))).reshape(3, 3)
 
 
 def euler_partials(alpha) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -138,8 +142,9 @@ def skew(v) -> np.ndarray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
-def rotvec_to_frame_rotation(phi_x: float, phi_y: float, phi_z: float) -> np.ndarray:
-    """``exp(-[phi x])``: the frame rotation after turning by rotation vector ``phi`` [rad].
+def frame_rotation_entries(phi_x: float, phi_y: float, phi_z: float) -> tuple[float, ...]:
+    """``exp(-[phi x])`` as 9 floats, row-major: the frame rotation after turning by the rotation
+    vector ``phi`` [rad].
 
     From ``d/dt D = -[omega x] D``: for a constant body rate over ``dt``,
     ``D(t + dt) = exp(-[omega dt x]) D(t)``. Rodrigues' formula, with its series near zero.
@@ -155,11 +160,14 @@ def rotvec_to_frame_rotation(phi_x: float, phi_y: float, phi_z: float) -> np.nda
     # exp(-K) = I - a K + b K^2 with K = [phi x]
     xx, yy, zz = phi_x * phi_x, phi_y * phi_y, phi_z * phi_z
     xy, xz, yz = phi_x * phi_y, phi_x * phi_z, phi_y * phi_z
-    return np.array([
-        [1.0 - b * (yy + zz), a * phi_z + b * xy, -a * phi_y + b * xz],
-        [-a * phi_z + b * xy, 1.0 - b * (xx + zz), a * phi_x + b * yz],
-        [a * phi_y + b * xz, -a * phi_x + b * yz, 1.0 - b * (xx + yy)],
-    ])
+    return (1.0 - b * (yy + zz), a * phi_z + b * xy, -a * phi_y + b * xz,
+            -a * phi_z + b * xy, 1.0 - b * (xx + zz), a * phi_x + b * yz,
+            a * phi_y + b * xz, -a * phi_x + b * yz, 1.0 - b * (xx + yy))
+
+
+def rotvec_to_frame_rotation(phi_x: float, phi_y: float, phi_z: float) -> np.ndarray:
+    """:func:`frame_rotation_entries` as a (3, 3) array."""
+    return np.array(frame_rotation_entries(phi_x, phi_y, phi_z)).reshape(3, 3)
 
 
 def quat_from_matrix(R) -> np.ndarray:
