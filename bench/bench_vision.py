@@ -9,8 +9,10 @@ for that count, tilts of about 6 deg), the median milliseconds per frame of
 * AprilTag 3: ``pupil_apriltags.Detector(quad_decimate=2, nthreads=1).detect`` (detection only;
   corners converted to OpenCV order, minus 0.5 px for its pixel-corner convention),
 
-both timed on the same frames, interleaved frame by frame, on one thread each
-(``cv2.setNumThreads(1)``); recall of the markers fully in view with >= 20 px edges and the
+both timed on the same frames, on one thread each (``cv2.setNumThreads(1)``): per frame
+``REPEATS`` runs of each, alternating ours / AprilTag 3, and the fastest run of each is its time
+for that frame (a shared machine adds other jobs' time slices to some runs; the minimum is the
+CPU cost, and alternating leaves both with the same cache state); recall of the markers fully in view with >= 20 px edges and the
 median corner error against the rendered truth for both; the ratio of the median times; and the
 renderer's ms per frame with and without motion blur. Numbers come from a single run on a
 machine that may be shared: read the ratios, not the absolute times, and expect +-20 %.
@@ -19,6 +21,7 @@ Run: ``.venv/bin/python bench/bench_vision.py`` (about half a minute).
 """
 from __future__ import annotations
 
+import math
 import sys
 import time
 from pathlib import Path
@@ -37,6 +40,7 @@ from fiducial_ins_ros.vision.measurement import MarkerMeasurer  # noqa: E402
 # (label, camera height [m]) over a 0.5 m grid of 0.2 m tags: about 12 h^2 markers in view
 SCENARIOS = (("~5", 0.8), ("~20", 1.35), ("~50", 2.15))
 FRAMES = 100
+REPEATS = 3           # timed runs per frame and detector, alternating; the fastest counts
 APRILTAG_TO_OPENCV = [1, 0, 3, 2]     # pupil-apriltags corner order -> TL, TR, BR, BL
 
 
@@ -81,18 +85,25 @@ def bench_detection(marker_map: MarkerMap, camera: CameraModel, apriltag) -> lis
             truth = markers_fully_in_view(marker_map, camera, D, r, min_edge_px=20.0)
             n_view.append(len(truth))
             n_truth += len(truth)
-            t0 = time.perf_counter()
-            _, report = measurer.process(float(j), image)
-            t1 = time.perf_counter()
-            t_ours.append(t1 - t0)
+            # REPEATS alternating runs of the two detectors on this frame, the fastest of each
+            # kept (as timeit does: on a shared machine a run's time is its CPU cost plus
+            # whatever else was scheduled; alternating keeps the cache state alike for both)
+            best_ours = best_at = math.inf
+            for _ in range(REPEATS):
+                t0 = time.perf_counter()
+                _, report = measurer.process(float(j), image)
+                best_ours = min(best_ours, time.perf_counter() - t0)
+                if apriltag is not None:
+                    t0 = time.perf_counter()
+                    dets = apriltag.detect(image)
+                    best_at = min(best_at, time.perf_counter() - t0)
+            t_ours.append(best_ours)
             ours = {r_.marker_id: r_.corners for r_ in report.results}
             h_, e_ = _score(ours, truth)
             hits_ours += h_
             err_ours += e_
             if apriltag is not None:
-                t0 = time.perf_counter()
-                dets = apriltag.detect(image)
-                t_at.append(time.perf_counter() - t0)
+                t_at.append(best_at)
                 at = {int(d.tag_id): np.asarray(d.corners, float)[APRILTAG_TO_OPENCV] - 0.5
                       for d in dets}
                 h_, e_ = _score(at, truth)
