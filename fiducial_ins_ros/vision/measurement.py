@@ -437,19 +437,24 @@ class MarkerMeasurer:
         if detections.unmapped_ids:
             rej["unmapped"] += len(detections.unmapped_ids)
         ids = np.asarray(detections.ids, int).ravel()
-        corners = np.asarray(detections.corners, float).reshape(-1, 4, 2)
+        # one copy of the corners per frame: each result gets its own row of it
+        corners = np.array(detections.corners, float).reshape(-1, 4, 2)
         n = ids.size
-        markers = self.marker_map.markers
-        mapped = np.fromiter((int(i) in markers for i in ids), bool, n)
-        dup = np.isin(ids, np.asarray(detections.duplicate_ids, int))
+        id_list = ids.tolist()
+        lookup = self.marker_map.markers.get
+        found = [lookup(i) for i in id_list]
+        mapped = np.array([m is not None for m in found], bool)
+        dup_ids = detections.duplicate_ids
+        dup = np.isin(ids, np.asarray(dup_ids, int)) if dup_ids else np.zeros(n, bool)
         sides = corners - corners[:, [1, 2, 3, 0]]
-        edge_len = np.hypot(sides[..., 0], sides[..., 1])                       # (n, 4)
+        edge_len = np.sqrt((sides * sides).sum(-1))                              # (n, 4)
         small = ~(np.isfinite(corners).all(axis=(1, 2)) & (edge_len.min(1) >= cfg.min_edge_px)
                   if n else np.zeros(0, bool))
         status = np.where(~mapped, "unmapped", np.where(dup, "duplicate",
                           np.where(small, "too_small", "ok"))).astype(object)
         todo = np.nonzero(status == "ok")[0]
-        sizes = np.array([markers[int(ids[k])].size for k in todo], float)
+        todo_list = todo.tolist()
+        sizes = np.array([found[k].size for k in todo_list], float)
         sigma = cfg.corner_sigma(edge_len.mean(1))
         refined = np.asarray(detections.refined, bool).ravel()
         if refined.size == n:
@@ -457,7 +462,7 @@ class MarkerMeasurer:
         r_C, R_C, R_CM, ok = solve_marker_positions(self.camera, corners[todo], sizes,
                                                     sigma[todo])
         if todo.size:
-            rng = np.linalg.norm(r_C, axis=1)
+            rng = np.sqrt((r_C * r_C).sum(1))
             if self._scale_los:
                 los = r_C / np.where(ok, rng, 1.0)[:, None]
                 P = los[:, :, None] * los[:, None, :]
@@ -465,26 +470,23 @@ class MarkerMeasurer:
                 R_C = S @ R_C @ S
             with np.errstate(invalid="ignore"):
                 far = ~((r_C[:, 2] > 0) & (rng <= cfg.max_range_m))
-                oblique = np.einsum("ki,ki->k", -R_CM[:, :, 2], r_C) / rng < self._cos_max
+                oblique = -(R_CM[:, :, 2] * r_C).sum(1) / rng < self._cos_max
             status[todo] = np.where(~ok, "pnp_failed", np.where(far, "too_far",
                                     np.where(oblique, "too_oblique", "ok")))
-        sol = np.full(n, -1)
-        sol[todo] = np.arange(todo.size)
+        sol = [-1] * n
+        for j, k in enumerate(todo_list):
+            sol[k] = j
+        ok_list = ok.tolist()
         results: list[MarkerResult] = []
         obs: list[MarkerObservation] = []
-        # one copy of each per-frame array; each result and observation gets its own rows
-        corners_out = corners.copy()
-        accepted = status == "ok"
-        r_G = np.array([markers[int(i)].r_G_iG if a else (0.0, 0.0, 0.0)
-                        for i, a in zip(ids, accepted)], float).reshape(n, 3)
-        for k in range(n):
-            mid, st, j = int(ids[k]), str(status[k]), int(sol[k])
-            has = j >= 0 and bool(ok[j])
+        for k, (mid, st) in enumerate(zip(id_list, status.tolist())):
+            j = sol[k]
+            has = j >= 0 and ok_list[j]
             r, cov = (r_C[j], R_C[j]) if has else (None, None)
-            results.append(MarkerResult(mid, corners_out[k], st, r, cov))
+            results.append(MarkerResult(mid, corners[k], st, r, cov))
             if st != "ok":
                 rej[st] += 1
                 continue
-            obs.append(MarkerObservation(mid, r, cov, r_G[k]))
+            obs.append(MarkerObservation(mid, r, cov, np.array(found[k].r_G_iG, float)))
         return (MarkerFrame(float(t), tuple(obs)),
                 FrameReport(float(t), tuple(results), dict(rej), tuple(detections.unmapped_ids)))
