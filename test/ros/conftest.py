@@ -5,7 +5,7 @@ import os
 
 import pytest
 
-from ros_test_helpers import next_domain_id
+from ros_test_helpers import Probe, next_domain_id
 
 
 @pytest.fixture
@@ -20,3 +20,9 @@ def domain_id() -> int:
         os.environ["ROS_DOMAIN_ID"] = old
 
 
+@pytest.fixture
+def probe(domain_id):
+    """An in-process node in the test's domain recording odometry, truth, diagnostics, /clock."""
+    p = Probe()
+    yield p
+    p.close()

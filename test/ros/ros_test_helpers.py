@@ -1,4 +1,5 @@
-"""Helpers for tests that start nodes: a domain id of its own per test, localhost discovery.
+"""Helpers for tests that start nodes: a domain id of its own per test, localhost discovery, and
+an in-process probe node that records what the nodes publish.
 
 Ids come from a per-session random base plus a counter, within 10..89 (above ~101 Fast DDS ports
 reach the ephemeral range). Subprocess environments are set explicitly, never inherited by chance.
@@ -10,6 +11,8 @@ import os
 import random
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
@@ -50,3 +53,94 @@ def stop_node(p: subprocess.Popen, timeout: float = 10.0) -> int:
             p.kill()
             return p.wait(5)
     return p.returncode
+
+
+class Probe:
+    """An in-process node recording odometry, ground truth, diagnostics and /clock."""
+
+    def __init__(self) -> None:
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from nav_msgs.msg import Odometry
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from rosgraph_msgs.msg import Clock
+
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx)
+        self.node = rclpy.create_node("probe", context=self.ctx)
+        self.odom: list = []
+        self.truth: list = []
+        self.diag: list = []
+        self.clock = 0
+        self.lock = threading.Lock()
+        q = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE)
+        self.node.create_subscription(Odometry, "/fiducial_ins/odom", self._on(self.odom), q)
+        self.node.create_subscription(Odometry, "/ground_truth/odom", self._on(self.truth), q)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics",
+                                      lambda m: self.diag.append(m.status[0]), 10)
+        self.node.create_subscription(Clock, "/clock", self._on_clock, 10)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        self._stop = False
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _on(self, store: list):
+        from fiducial_ins_ros.ros.conversions import odometry_to_record
+
+        def cb(msg) -> None:
+            rec = odometry_to_record(msg)
+            with self.lock:
+                store.append(rec)
+        return cb
+
+    def _on_clock(self, msg) -> None:
+        self.clock += 1
+
+    def _spin(self) -> None:
+        while not self._stop:
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def call_reset(self, timeout: float = 10.0) -> object:
+        from std_srvs.srv import Trigger
+
+        cli = self.node.create_client(Trigger, "/fiducial_ins/reset")
+        assert cli.wait_for_service(timeout_sec=timeout), "~/reset not available"
+        fut = cli.call_async(Trigger.Request())
+        t_end = time.monotonic() + timeout
+        while not fut.done() and time.monotonic() < t_end:
+            time.sleep(0.05)
+        assert fut.done(), "~/reset did not answer"
+        return fut.result()
+
+    def wait_for_publisher(self, topic: str, timeout: float = 20.0) -> None:
+        """Until the graph shows a publisher of ``topic``, plus a second for the other side of
+        the discovery (the publisher matching this subscriber)."""
+        t_end = time.monotonic() + timeout
+        while self.node.count_publishers(topic) == 0:
+            assert time.monotonic() < t_end, f"no publisher of {topic} after {timeout} s"
+            time.sleep(0.1)
+        time.sleep(1.0)
+
+    def close(self) -> None:
+        import rclpy
+
+        self._stop = True
+        self.thread.join(2.0)
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+
+
+def wait_for_log(path: Path, text: str, timeout: float = 30.0) -> None:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if path.exists() and text in path.read_text(errors="replace"):
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"'{text}' not in {path.name} after {timeout} s:\n" + path.read_text()[-3000:])
+
+
+def values_of(status) -> dict[str, str]:
+    return {kv.key: kv.value for kv in status.values}
