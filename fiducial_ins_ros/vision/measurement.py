@@ -143,7 +143,8 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     solutions) on the undistorted corners, then up to ``iterations``
     (on 1020 rendered detections one step brings the median difference to a converged
     solvePnPRefineLM to 1 um; markers stop iterating once a step moves their corners by
-    under 1e-3 px, so nearly all stop after two)
+    under ``_GN_TOL_PX`` = 0.01 px, so nearly all stop after two; the positions are then within
+    0.03 um (median; 40 um at most over 2,000 detections) of fully converged ones)
     Gauss-Newton steps on the reprojection error in the *raw* (distorted) pixels through
     :meth:`CameraModel.project`, for all markers at once (a step that does not lower a marker's
     error is not taken); the Jacobian at the solution gives the covariance."""
@@ -170,30 +171,37 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     R, t = R_CM[idx], r_C[idx]
     uv, J = _project_with_jacobian(camera, R, t, X)
     err = _sq_error(obs, uv)
-    act = np.arange(idx.size)                 # markers still moving
+    m = idx.size
+    act = np.arange(m)                        # markers still moving
+    eye6 = 1e-9 * np.eye(6)
     for _ in range(max(0, iterations)):
-        Ja = J[act]
+        sel = slice(None) if act.size == m else act      # views while all are moving
+        Ja = J[sel]
         JaT = np.swapaxes(Ja, 1, 2)
         JtJ = JaT @ Ja
-        Jtr = (JaT @ (obs[act] - uv[act].reshape(-1, 8))[..., None])[..., 0]
+        Jtr = JaT @ (obs[sel] - uv[sel].reshape(-1, 8))[..., None]            # (a, 6, 1)
         # a whisker of Levenberg damping keeps every system solvable; a step that does not
         # lower the error (or is not finite) is dropped below
         diag = np.einsum("mii->mi", JtJ)
-        good = np.isfinite(JtJ).all(axis=(1, 2)) & np.isfinite(Jtr).all(1) & (diag.min(1) > 0)
-        delta = np.zeros((act.size, 6))
-        if np.any(good):
-            A = JtJ[good] + 1e-9 * (diag[good][:, :, None] * np.eye(6))
-            delta[good] = np.linalg.solve(A, Jtr[good][..., None])[..., 0]
+        good = np.isfinite(JtJ).all(axis=(1, 2)) & np.isfinite(Jtr).all(axis=(1, 2)) \
+            & (diag.min(1) > 0)
+        if good.all():
+            delta = np.linalg.solve(JtJ + diag[:, :, None] * eye6, Jtr)[..., 0]
+        else:
+            delta = np.zeros((act.size, 6))
+            if np.any(good):
+                delta[good] = np.linalg.solve(JtJ[good] + diag[good][:, :, None] * eye6,
+                                              Jtr[good])[..., 0]
         good &= np.isfinite(delta).all(1)
-        R_new = _exp_so3(delta[:, :3]) @ R[act]
-        t_new = t[act] + delta[:, 3:]
-        uv_new, J_new = _project_with_jacobian(camera, R_new, t_new, X[act])
-        err_new = _sq_error(obs[act], uv_new)
-        take = good & (err_new <= err[act])
+        R_new = _exp_so3(delta[:, :3]) @ R[sel]
+        t_new = t[sel] + delta[:, 3:]
+        uv_new, J_new = _project_with_jacobian(camera, R_new, t_new, X[sel])
+        err_new = _sq_error(obs[sel], uv_new)
+        take = good & (err_new <= err[sel])
         k = act[take]
         R[k], t[k], uv[k], J[k], err[k] = (R_new[take], t_new[take], uv_new[take],
                                            J_new[take], err_new[take])
-        # converged: the step moved the corners by under 1e-3 px (or was not taken)
+        # converged: the step moved the corners by under _GN_TOL_PX (or was not taken)
         moved = np.abs(Ja @ delta[..., None]).max(axis=(1, 2)) > _GN_TOL_PX
         act = act[take & moved]
         if act.size == 0:
