@@ -37,6 +37,7 @@ sys.path.insert(0, str(ROOT))
 
 IMU_RATE = 1000.0
 CAM_RATE = 30.0
+FIGURE8_PERIOD_S = 16.0
 
 
 def _env(domain: int) -> dict[str, str]:
@@ -72,7 +73,8 @@ def publish(duration: float, stamps_file: str) -> None:
     renderer = FloorRenderer(MarkerMap.load(package_config_file("markers.yaml")), cam, seed=5)
     t_cam = 0.25e-3 + np.arange(int(duration * CAM_RATE)) / CAM_RATE
     images = []
-    for k, tr in enumerate(traj.sample_many(t_cam)):
+    # the figure8 repeats every 16 s (480 frames): longer runs (the soak) reuse those images
+    for k, tr in enumerate(traj.sample_many(t_cam[:int(FIGURE8_PERIOD_S * CAM_RATE)])):
         D_CG, r = camera_pose_from_body(euler_to_D(tr.alpha), tr.r_G, est.D_CB, est.r_B_CB)
         images.append(renderer.render(D_CG, r, frame=k))
     rclpy.init()
@@ -98,7 +100,7 @@ def publish(duration: float, stamps_file: str) -> None:
                 time.sleep(max(0.0, min(due - time.monotonic(), 5e-4)))
             ns = time.time_ns()
             p_info.publish(cv.camera_model_to_info(cam, ns, "camera_optical"))
-            p_img.publish(cv.mono_to_image(images[j], ns, "camera_optical"))
+            p_img.publish(cv.mono_to_image(images[j % len(images)], ns, "camera_optical"))
             j += 1
         due = t0 + t
         while time.monotonic() < due:
@@ -119,7 +121,11 @@ def _cpu_seconds(pid: int) -> float:
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def bench_dds(duration: float = 15.0, executor: str = "single") -> dict[str, float]:
+def bench_dds(duration: float = 15.0, executor: str = "single", monitor=None,
+              raw: dict | None = None) -> dict[str, float]:
+    """The DDS run (module docstring). ``monitor(pid)`` is called about once a second while the
+    stream runs (the soak samples the estimator's memory); ``raw`` receives the IMU stamps sent
+    (``sent``, ns) and the odometry received (``odom``: stamp ns -> receive wall time ns)."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from nav_msgs.msg import Odometry
@@ -159,7 +165,11 @@ def bench_dds(duration: float = 15.0, executor: str = "single") -> dict[str, flo
         while not got and pub.poll() is None:
             time.sleep(0.01)
         cpu0, w0 = _cpu_seconds(est.pid), time.monotonic()
-        pub.wait(duration + 120)
+        t_end = time.monotonic() + duration + 120
+        while pub.poll() is None and time.monotonic() < t_end:
+            if monitor is not None:
+                monitor(est.pid)
+            time.sleep(1.0)
         cpu1, w1 = _cpu_seconds(est.pid), time.monotonic()
         time.sleep(1.5)
     finally:
@@ -175,6 +185,8 @@ def bench_dds(duration: float = 15.0, executor: str = "single") -> dict[str, flo
     sent = np.array([int(x) for x in stamps_file.read_text().split()]) if stamps_file.exists() \
         else np.zeros(0, int)
     odom = dict(got)
+    if raw is not None:
+        raw.update(sent=sent, odom=odom)
     if not odom:
         raise RuntimeError(f"no odometry received; see {tmp}/est.log")
     first = min(odom)
