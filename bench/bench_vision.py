@@ -17,7 +17,7 @@ median corner error against the rendered truth for both; the ratio of the median
 renderer's ms per frame with and without motion blur. Numbers come from a single run on a
 machine that may be shared: read the ratios, not the absolute times, and expect +-20 %.
 
-Run: ``.venv/bin/python bench/bench_vision.py`` (about half a minute).
+Run: ``.venv/bin/python bench/bench_vision.py`` (about half a minute to a minute).
 """
 from __future__ import annotations
 
@@ -77,6 +77,7 @@ def bench_detection(marker_map: MarkerMap, camera: CameraModel, apriltag) -> lis
         poses = random_downward_poses(FRAMES, seed=100 + k, height=(0.9 * h, 1.1 * h),
                                       xy_half_range=2.0, tilt_sigma_rad=0.1)
         t_ours, t_at, n_view = [], [], []
+        parts: dict[str, list[float]] = {"aruco": [], "detect": [], "measure": []}
         n_truth = hits_ours = hits_at = 0
         err_ours: list = []
         err_at: list = []
@@ -88,15 +89,26 @@ def bench_detection(marker_map: MarkerMap, camera: CameraModel, apriltag) -> lis
             # REPEATS alternating runs of the two detectors on this frame, the fastest of each
             # kept (as timeit does: on a shared machine a run's time is its CPU cost plus
             # whatever else was scheduled; alternating keeps the cache state alike for both)
-            best_ours = best_at = math.inf
+            best_ours = best_at = best_aruco = math.inf
             for _ in range(REPEATS):
                 t0 = time.perf_counter()
-                _, report = measurer.process(float(j), image)
-                best_ours = min(best_ours, time.perf_counter() - t0)
+                _, rep = measurer.process(float(j), image)
+                dt = time.perf_counter() - t0
+                if dt < best_ours:
+                    best_ours, report = dt, rep
                 if apriltag is not None:
                     t0 = time.perf_counter()
                     dets = apriltag.detect(image)
                     best_at = min(best_at, time.perf_counter() - t0)
+            # where our time goes: ArucoDetector alone (same parameters), and the detector /
+            # measurement split of the fastest process() run
+            for _ in range(REPEATS):
+                t0 = time.perf_counter()
+                measurer.detector._detector.detectMarkers(image)
+                best_aruco = min(best_aruco, time.perf_counter() - t0)
+            parts["aruco"].append(1e3 * best_aruco)
+            parts["detect"].append(report.detect_ms)
+            parts["measure"].append(report.measure_ms)
             t_ours.append(best_ours)
             ours = {r_.marker_id: r_.corners for r_ in report.results}
             h_, e_ = _score(ours, truth)
@@ -111,12 +123,44 @@ def bench_detection(marker_map: MarkerMap, camera: CameraModel, apriltag) -> lis
                 err_at += e_
         row = {"label": label, "in_view": float(np.median(n_view)), "frames": FRAMES,
                "ours_ms": 1e3 * float(np.median(t_ours)), "ours_recall": hits_ours / n_truth,
-               "ours_err": float(np.median(err_ours))}
+               "ours_err": float(np.median(err_ours)),
+               **{f"{k}_ms": float(np.median(v)) for k, v in parts.items()}}
         if apriltag is not None:
             row.update(at_ms=1e3 * float(np.median(t_at)), at_recall=hits_at / n_truth,
                        at_err=float(np.median(err_at)))
         rows.append(row)
     return rows
+
+
+def _beat_text(rows: list[dict]) -> str:
+    """The 'what it would take' paragraph, with this run's figures."""
+    lo, hi = rows[0], rows[-1]
+    ours_py = [r["detect_ms"] - r["aruco_ms"] + r["measure_ms"] for r in (lo, hi)]
+    per_marker = (ours_py[1] - ours_py[0]) / max(hi["in_view"] - lo["in_view"], 1.0)
+    share = (f"{hi['aruco_ms'] / hi['at_ms']:.2f} of AprilTag 3's time" if "at_ms" in hi
+             else f"{hi['aruco_ms']:.2f} ms")
+    tracked = (f"{ours_py[1] / hi['at_ms']:.2f} of AprilTag 3's time" if "at_ms" in hi
+               else f"{ours_py[1]:.1f} ms")
+    return (f"What it would take to beat AprilTag 3 (read with the split above): at "
+            f"{hi['label']} markers cv2's ArucoDetector alone costs {share} (contours of the "
+            "whole frame, then a perspective warp and decode of about three candidates per "
+            "marker: the black square, its white quiet-zone square, nested contours), and our "
+            f"numpy edge refinement and measurement add {ours_py[1]:.1f} ms (about "
+            f"{ours_py[0] - per_marker * lo['in_view']:.1f} ms of fixed per-call overhead plus "
+            f"{1e3 * per_marker:.0f} us per marker in this run). Tuning ArucoDetector further "
+            "(thresholds, window sizes, candidate distances, perspective sampling, the aruco3 "
+            "pyramid) bought 10 % at most or lost recall, and cv2 does not expose the candidate "
+            "stage to drop the quiet-zone squares before decoding. What would win: (1) the "
+            "filter's prediction: in tracking, project each mapped marker's corners from the "
+            "predicted pose and run only the edge refinement and measurement on those quads "
+            "(they need a start within about a code cell; the ids are known, nothing to "
+            "decode), with a full-frame detection every few frames or when the predicted "
+            "corner uncertainty grows past a cell; the cost is then the 'detect minus "
+            f"ArucoDetector' and measurement columns, {tracked} at {hi['label']} markers; (2) "
+            "detecting only in the predicted regions of interest (ArucoDetector on crops around "
+            "the predicted quads) when a full decode is wanted; (3) the refinement and "
+            "measurement in compiled code (numba or C++), which removes most of their fixed "
+            "overhead.")
 
 
 def bench_render(marker_map: MarkerMap, camera: CameraModel, n: int = 60) -> dict[str, float]:
@@ -159,12 +203,19 @@ def main() -> str:
               "covariance; AprilTag 3 = pupil-apriltags detect only (quad_decimate 2). Recall over "
               "markers fully in view with >= 20 px edges; corner error = median distance to the "
               "true corner.", "",
-              "| render | ms per frame |", "|---|---|"]
+              "| markers in view | ArucoDetector alone ms | detect (Aruco + edge refinement) ms "
+              "| measurement (7) ms | ArucoDetector / AprilTag 3 |", "|---|---|---|---|---|"]
+    for r in rows:
+        share = f"{r['aruco_ms'] / r['at_ms']:.2f}" if "at_ms" in r else "n/a"
+        lines.append(f"| {r['label']} | {r['aruco_ms']:.2f} | {r['detect_ms']:.2f} | "
+                     f"{r['measure_ms']:.2f} | {share} |")
+    lines += ["", "| render | ms per frame |", "|---|---|"]
     lines += [f"| {k} | {v:.2f} |" for k, v in render.items()]
-    lines += ["", f"Medians and ratios from one run ({time.perf_counter() - t_start:.0f} s); the "
-              "machine may be shared with other jobs, so absolute times move by +-20 % between "
-              "runs; the two detectors were interleaved frame by frame so the ratio is the "
-              "steadier figure."]
+    lines += ["", f"Medians and ratios from one run ({time.perf_counter() - t_start:.0f} s). Each "
+              f"frame's time is the fastest of {REPEATS} alternating runs per detector; the "
+              "machine may be shared, so absolute times still move by +-20 % between runs and "
+              "the ratio is the steadier figure.", "",
+              _beat_text(rows)]
     if apriltag is None:
         lines.append("pupil-apriltags is not installed (pip install -e '.[bench]'): no comparison.")
     return "\n".join(lines)
