@@ -157,7 +157,10 @@ class Detections:
 
     @property
     def duplicate_ids(self) -> tuple[int, ...]:
-        vals, counts = np.unique(self.ids, return_counts=True)
+        ids = np.asarray(self.ids).ravel().tolist()
+        if len(set(ids)) == len(ids):
+            return ()
+        vals, counts = np.unique(ids, return_counts=True)
         return tuple(int(v) for v in vals[counts > 1])
 
     def __len__(self) -> int:

@@ -300,35 +300,29 @@ def ippe_square(xn: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarr
     with np.errstate(divide="ignore", invalid="ignore"):
         inv_spread = 1.0 / (du * du + dv * dv).sum(1)
     solvable &= np.isfinite(inv_spread)
-    best = None
-    for sgn in (1.0, -1.0):
-        c0 = np.stack((r00, r10, sgn * b0), -1)
-        c1 = np.stack((r01, r11, sgn * b1), -1)
-        R = Rv @ np.stack((c0, c1, _cross3(c0, c1)), -1)
-        RX = obj @ np.swapaxes(R[:, :, :2], 1, 2)                               # (n, 4, 3)
-        bx, by = u * RX[..., 2] - RX[..., 0], v * RX[..., 2] - RX[..., 1]
-        tz = -((du * bx + dv * by).sum(1)) * inv_spread
-        t = np.stack(((bx + u * tz[:, None]).mean(1), (by + v * tz[:, None]).mean(1), tz), -1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            P = RX + t[:, None, :]
-            e = ((P[..., :2] / P[..., 2:3] - xn) ** 2).sum(axis=(1, 2))
-        e = np.where(np.isfinite(e), e, np.inf)
-        if best is None:
-            best = (R, t, e)
-        else:
-            pick = e < best[2]
-            best = (np.where(pick[:, None, None], R, best[0]), np.where(pick[:, None], t, best[1]),
-                    np.minimum(e, best[2]))
+    # both solutions at once, stacked along a leading axis of 2 (b -> -b)
+    sg = np.array([1.0, -1.0])[:, None]
+    c0 = np.stack(np.broadcast_arrays(r00, r10, sg * b0), -1)                  # (2, n, 3)
+    c1 = np.stack(np.broadcast_arrays(r01, r11, sg * b1), -1)
+    c2 = np.stack((c0[..., 1] * c1[..., 2] - c0[..., 2] * c1[..., 1],
+                   c0[..., 2] * c1[..., 0] - c0[..., 0] * c1[..., 2],
+                   c0[..., 0] * c1[..., 1] - c0[..., 1] * c1[..., 0]), -1)
+    R2 = Rv @ np.stack((c0, c1, c2), -1)                                       # (2, n, 3, 3)
+    RX = obj @ np.swapaxes(R2[..., :2], -1, -2)                                 # (2, n, 4, 3)
+    bx, by = u * RX[..., 2] - RX[..., 0], v * RX[..., 2] - RX[..., 1]
+    tz = -((du * bx + dv * by).sum(-1)) * inv_spread
+    t2 = np.stack(((bx + u * tz[..., None]).mean(-1), (by + v * tz[..., None]).mean(-1), tz), -1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        P = RX + t2[..., None, :]
+        e2 = ((P[..., :2] / P[..., 2:3] - xn) ** 2).sum(axis=(-2, -1))            # (2, n)
+    e2 = np.where(np.isfinite(e2), e2, np.inf)
+    pick = e2[1] < e2[0]
+    best = (np.where(pick[:, None, None], R2[1], R2[0]), np.where(pick[:, None], t2[1], t2[0]),
+            np.minimum(e2[0], e2[1]))
     R, t, e = best
     ok = (solvable & np.isfinite(e) & np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(1)
           & (t[:, 2] > 0))
     return R, t, ok
-
-
-def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross products of (n, 3) arrays (np.cross costs more for small n)."""
-    return np.stack((a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), -1)
 
 
 def _object_points(sizes: np.ndarray) -> np.ndarray:
