@@ -263,6 +263,7 @@ def refine_edges(image: np.ndarray, quads: np.ndarray, cells: int, camera: Camer
     ok = np.ones(n, bool)
     if n == 0:
         return cur, ok
+    distorted = camera.is_distorted
     edge_len0 = np.linalg.norm(quads - quads[:, [1, 2, 3, 0]], axis=2).min(1)
     max_move = np.maximum(2.5, 0.2 * edge_len0)
     for it in range(1 + max(1, iterations)):
@@ -311,7 +312,7 @@ def refine_edges(image: np.ndarray, quads: np.ndarray, cells: int, camera: Camer
         # edge points in each edge's frame: tau along the edge from its start corner, d across
         # it (outward). The profiles run along the normal, so the noise is in d only and the
         # line is fitted by weighted least squares of d on tau
-        if camera.is_distorted:
+        if distorted:
             # straight lines live in the undistorted image: same frames there
             pts = (base[:, :, None, :] + t[None, None, :, None] * ab[:, :, None, :]
                    + s_hat * nrm[:, :, None, :])
@@ -374,8 +375,9 @@ def _fit_lines(t: np.ndarray, d: np.ndarray, valid: np.ndarray
     for _ in range(2):
         wd = w * d
         if shared:
-            sw, st, stt = np.moveaxis(w @ powers, -1, 0)
-            sd, std = np.moveaxis(wd @ powers[:, :2], -1, 0)
+            sums, sums_d = w @ powers, wd @ powers[:, :2]                   # (n, 4, 3), (n, 4, 2)
+            sw, st, stt = sums[..., 0], sums[..., 1], sums[..., 2]
+            sd, std = sums_d[..., 0], sums_d[..., 1]
         else:
             sw, st, stt = (feats * w) @ ones
             sd, std = wd @ ones, (wd * t) @ ones
