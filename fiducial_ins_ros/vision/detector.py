@@ -290,9 +290,7 @@ def refine_edges(image: np.ndarray, quads: np.ndarray, cells: int, camera: Camer
             off, half = 0.0, np.clip(0.7 * cell, 1.0, 5.0)
         # sample positions base + t_j ab + s_k half nrm for the M profiles x S samples of each
         # edge, laid out (S, n*4*M): sample k of every profile in one row, so the per-profile
-        # reductions below run across rows (contiguous, vectorised). One interleaved (x, y)
-        # map: with separate float x and y maps this remap corrupted the heap in cv2 5.1 (a
-        # crash later, in unrelated frees, after a few thousand frames)
+        # reductions below run across rows (contiguous, vectorised); one interleaved (x, y) map
         base = a + off * nrm
         basis = np.stack((base, ab, half * nrm), axis=2).reshape(n * 4, 3, 2).astype(np.float32)
         coef = _sample_basis(m_along)                                           # (S, 3, M)
