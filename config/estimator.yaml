@@ -81,9 +81,13 @@ fiducial_ins:
     camera_info_file: ""
     # Rclpy executor for the IMU path: single (SingleThreadedExecutor), multi, or events
     # (rclpy.experimental.EventsExecutor: less CPU per message, but in this rclpy build its
-    # steady-clock timers spin and it ignores SIGINT); detection always runs in its own thread.
+    # steady-clock timers spin and it ignores SIGINT); detection always runs in a worker process.
     # One of: single, multi, events. Default "single".
     executor: "single"
+    # Who serves /imu/data: thread (a thread of its own waiting on that subscription alone: no
+    # executor round per message, the lowest latency) or executor (a callback of the executor,
+    # like the other inputs). One of: thread, executor. Default "thread".
+    imu_reader: "thread"
     # Subscription depth of /imu/data (best effort, volatile: sensor-data QoS with a deeper queue,
     # so that a 1 kHz burst is not dropped). Range [1, 10000]. Default 200.
     imu_queue_depth: 200

@@ -146,6 +146,7 @@ class Pipeline:
         self._last_imu_t: float | None = None
         self._last_dt = 0.005
         self._gyro_psd = config.gyro_noise_density ** 2
+        self._D_BI = None if np.allclose(config.D_BI, np.eye(3)) else np.asarray(config.D_BI, float)
         self.rollback_ms: deque[float] = deque(maxlen=2000)   # add_frame wall time when it replayed
         self.update_ms: deque[float] = deque(maxlen=2000)     # add_frame wall time otherwise
         self.detect_ms: deque[float] = deque(maxlen=2000)
@@ -179,6 +180,17 @@ class Pipeline:
         Raises InputRejected (and counts it) when there is no camera model yet or the image size
         disagrees with it. Thread-safe without the lock: each thread has its own detector.
         """
+        camera = self.check_image(image, camera)
+        measurer = getattr(self._local, "measurer", None)
+        if measurer is None or measurer.camera is not camera:
+            measurer = MarkerMeasurer(self.marker_map, camera, self.options.measurement)
+            self._local.measurer = measurer
+        return measurer.process(t, image)
+
+    def check_image(self, image: np.ndarray, camera: CameraModel | None = None) -> CameraModel:
+        """The camera model to measure ``image`` with (default: the current one). Raises
+        InputRejected (and counts it) when there is none yet or the image size disagrees with it
+        (the node checks this before it hands the image to the detection worker)."""
         camera = camera or self.camera
         if camera is None:
             self.count_rejection("image_no_camera_info")
@@ -188,11 +200,7 @@ class Pipeline:
             self.count_rejection("image_size_mismatch")
             raise InputRejected(f"image_size_mismatch: image is {image.shape[1]}x{image.shape[0]}, "
                                 f"camera_info says {camera.width}x{camera.height}")
-        measurer = getattr(self._local, "measurer", None)
-        if measurer is None or measurer.camera is not camera:
-            measurer = MarkerMeasurer(self.marker_map, camera, self.options.measurement)
-            self._local.measurer = measurer
-        return measurer.process(t, image)
+        return camera
 
     def add_frame(self, frame: MarkerFrame, report: FrameReport | None = None) -> FrameUpdate | None:
         """Apply one image's markers at its stamp (see FusionEstimator.add_markers)."""
@@ -260,11 +268,9 @@ class Pipeline:
             if est is None:
                 return None
             x, P = est.x, est.P
-            g = sample.gyro
-            if not np.allclose(self.config.D_BI, np.eye(3)):
-                g = self.config.D_BI @ np.asarray(g, float)
-            omega_B = np.asarray(g, float) - x[BIAS_GYR]
-            if not math.isfinite(float(x.sum() + P.sum() + omega_B.sum())):
+            g = sample.gyro if self._D_BI is None else self._D_BI @ sample.gyro
+            omega_B = g - x[BIAS_GYR]
+            if not math.isfinite(x.sum() + P.sum() + omega_B.sum()):
                 self.counters["output_non_finite"] += 1
                 return None
             self.counters["states_out"] += 1
@@ -289,7 +295,10 @@ class Pipeline:
     def new_events(self) -> list[Event]:
         """Fusion events (resets, initialisation) not returned before, oldest first."""
         with self.lock:
-            evs = list(self.fusion.events)
+            evs = self.fusion.events
+            if not evs or evs[-1] is self._last_event:      # the common case: nothing new
+                return []
+            evs = list(evs)
             k = 0
             if self._last_event is not None:
                 for i in range(len(evs) - 1, -1, -1):

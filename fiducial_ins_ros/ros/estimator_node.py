@@ -7,10 +7,16 @@ all with sensor-data QoS (best effort, volatile); ``~/set_pose``
 once initialised, ``/fiducial_ins/path``, ``/fiducial_ins/markers``, ``/diagnostics`` and TF
 world -> body when tf2_ros is importable. Service ``~/reset`` (std_srvs/Trigger).
 
-Threads: the executor thread runs the IMU callback (convert, predict, publish), camera_info,
-the services and the timers. Images are handed to one detection thread, which detects outside
-the pipeline's lock and then applies the markers at the image's own stamp (roll-back and IMU
-replay in the fusion), so the IMU path never waits for detection (unless
+Threads and processes: with ``imu_reader:=thread`` (default) the IMU subscription is served by a
+thread of its own that waits on it alone (an rclpy wait set with one subscription: no executor
+round per message) and runs convert, predict, publish; with ``imu_reader:=executor`` the
+executor runs it like any callback. The executor thread runs camera_info, the image callback
+(convert, check, hand over), the services and the timers. Detection runs in a worker process
+(:class:`~fiducial_ins_ros.detect_worker.DetectorProcess`: images through shared memory, no
+rclpy there), so it never holds this process's GIL; a result thread applies its results at the
+image's own stamp (roll-back and IMU replay in the fusion) under the pipeline's lock. A worker
+that dies is restarted and counted (``detector_worker_restarts`` in /diagnostics). The IMU path
+never waits for detection (unless
 ``image.max_wait_for_detection`` > 0 asks for reproducible replays: then each IMU sample is
 processed once ``image.imu_lag_samples`` newer ones have arrived, and waits for the images older
 than it that are still in detection, so that the published odometry is that of the offline run). Every callback only converts
@@ -41,6 +47,7 @@ from visualization_msgs.msg import MarkerArray
 
 from ..core.rotations import euler_to_quat_xyzw, quat_xyzw_to_euler
 from ..core.state import ATT, POS
+from ..detect_worker import DetectorProcess, WorkerDied
 from ..errors import FiducialInsError, InputRejected
 from ..pipeline import LEVEL_NAMES, Pipeline, pipeline_from_params
 from . import conversions as cv
@@ -80,15 +87,31 @@ class EstimatorNode(Node):
         self.pub_markers = self.create_publisher(MarkerArray, "/fiducial_ins/markers", 5)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.compressed = bool(values["image.compressed"])
-        self.create_subscription(Imu, "/imu/data", self._on_imu, imu_qos)
+        # camera_info first: when both are ready in one executor round, it is taken first
+        self.create_subscription(CameraInfo, "/camera/camera_info", self._on_camera_info,
+                                 qos_profile_sensor_data)
+        self._imu_reader = values["imu_reader"]
+        self._imu_handle = None
+        if self._imu_reader == "thread":
+            # the subscription belongs to this node (remapped the usual way, seen in the graph)
+            # but is not given to the executor: the IMU thread waits on it alone
+            from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+            from rclpy.type_support import check_is_valid_msg_type
+
+            check_is_valid_msg_type(Imu)            # loads the type support (as rclpy does)
+            self._rclpy = _rclpy
+            with self.handle:
+                self._imu_handle = _rclpy.Subscription(self.handle, Imu, "/imu/data",
+                                                       imu_qos.get_c_qos_profile())
+            self._imu_wake = _rclpy.GuardCondition(self.context.handle)
+        else:
+            self.create_subscription(Imu, "/imu/data", self._on_imu, imu_qos)
         if self.compressed:
             self.create_subscription(CompressedImage, "/camera/image_raw/compressed",
                                      self._on_image, qos_profile_sensor_data)
         else:
             self.create_subscription(Image, "/camera/image_raw", self._on_image,
                                      qos_profile_sensor_data)
-        self.create_subscription(CameraInfo, "/camera/camera_info", self._on_camera_info,
-                                 qos_profile_sensor_data)
         self.create_subscription(PoseWithCovarianceStamped, "~/set_pose", self._on_set_pose, 10)
         self.create_service(Trigger, "~/reset", self._on_reset)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -103,20 +126,31 @@ class EstimatorNode(Node):
             except ImportError:
                 log.warning("TF is off: tf2_ros is not importable here; world -> body is still "
                             "published as /fiducial_ins/odom")
-        # ---- detection thread -----------------------------------------------------------------
+        # ---- detection worker process and its result thread -----------------------------------
         self._cond = threading.Condition()
-        self._queue: deque[tuple[float, Any]] = deque()
+        self._queue: deque[tuple[int, float, np.ndarray, Any, int]] = deque()  # waiting images
+        self._jobs: dict[int, tuple[float, int]] = {}      # sent to the worker: job -> (t, ns)
+        self._job_ids = iter(range(1, 1 << 62))
         self._in_detection: list[float] = []          # stamps queued or being detected
         self._queue_size = int(values["image.queue_size"])
         self._max_wait = float(values["image.max_wait_for_detection"])
         self._imu_lag: deque[Imu] = deque()
         self._imu_lag_n = int(values["image.imu_lag_samples"])
         self._last_imu_wall = time.monotonic()
-        if self._max_wait > 0.0:
+        if self._max_wait > 0.0 and self._imu_reader != "thread":
             self.create_timer(0.1, self._flush_imu_lag, clock=steady)
         self._stop = False
-        self._worker = threading.Thread(target=self._detection_loop, name="detection", daemon=True)
+        self._restart_walls: deque[float] = deque(maxlen=5)
+        self._detector = DetectorProcess(self.pipe.marker_map, self.pipe.options.measurement,
+                                         slots=2)
+        log.info(f"detection worker process {self._detector.pid} started")
+        self._worker = threading.Thread(target=self._result_loop, name="detection-results",
+                                        daemon=True)
         self._worker.start()
+        self._imu_thread = None
+        if self._imu_handle is not None:
+            self._imu_thread = threading.Thread(target=self._imu_loop, name="imu", daemon=True)
+            self._imu_thread.start()
         # ---- state for outputs ----------------------------------------------------------------
         self._path: deque = deque(maxlen=int(values["path.max_length"]))
         self._path_period_ns = int(values["path.period"] * 1e9)
@@ -138,6 +172,34 @@ class EstimatorNode(Node):
         self.get_logger().info("configuration:\n" + "\n".join(lines))
 
     # ---- callbacks: convert and feed -----------------------------------------------------------
+    def _imu_loop(self) -> None:
+        """``imu_reader:=thread``: wait on the IMU subscription alone, take every message there
+        is, process each (module docstring). Also flushes the reproducible mode's lag."""
+        _rclpy = self._rclpy
+        ws = _rclpy.WaitSet(1, 1, 0, 0, 0, 0, self.context.handle)
+        h = self._imu_handle
+        while not self._stop:
+            try:
+                ws.clear_entities()
+                ws.add_subscription(h)
+                ws.add_guard_condition(self._imu_wake)
+                ws.wait(100_000_000)                # 0.1 s: also the lag flush period
+                while not self._stop:
+                    with h:
+                        got = h.take_message(Imu, False)
+                    if got is None:
+                        break
+                    self._on_imu(got[0])
+            except Exception as e:          # context shut down under us (SIGINT), or a bug
+                if self._stop or not self.context.ok():
+                    return
+                self.get_logger().error(f"IMU thread: {type(e).__name__}: {e}",
+                                        throttle_duration_sec=5.0)
+                time.sleep(0.01)
+                continue
+            if self._max_wait > 0.0:
+                self._flush_imu_lag()
+
     def _on_imu(self, msg: Imu) -> None:
         if self._max_wait <= 0.0:
             self._process_imu(msg, time.perf_counter())
@@ -195,47 +257,101 @@ class EstimatorNode(Node):
                 self._cond.wait(left)
 
     def _on_image(self, msg: Any) -> None:
-        t = self.pipe.time.seconds(cv.stamp_to_ns(msg.header.stamp))
-        with self._cond:
-            if len(self._queue) >= self._queue_size:
-                t_old, _ = self._queue.popleft()
-                self._in_detection.remove(t_old)
-                self.pipe.count_rejection("image_dropped_busy")
-            self._queue.append((t, msg))
-            self._in_detection.append(t)
-            self._cond.notify_all()
-
-    def _detection_loop(self) -> None:
-        while True:
-            with self._cond:
-                while not self._queue and not self._stop:
-                    self._cond.wait()
-                if self._stop:
-                    return
-                t, msg = self._queue.popleft()
-            try:
-                self._process_image(msg)
-            except Exception as e:       # a detector fault must not stop the node
-                self.pipe.count_rejection("image_detector_error")
-                self.get_logger().error(f"image at {t:.3f} s: detection failed: "
-                                        f"{type(e).__name__}: {e}", throttle_duration_sec=5.0)
-            finally:
-                with self._cond:
-                    self._in_detection.remove(t)
-                    self._cond.notify_all()
-
-    def _process_image(self, msg: Any) -> None:
+        """Convert and check (executor thread), then queue for the worker; when the worker falls
+        behind, the oldest waiting image is dropped and counted (image_dropped_busy)."""
         got = feed.image_mono(self.pipe, msg, self.compressed)
         if got is None:
             return
-        try:
-            frame, report = self.pipe.measure(*got)         # outside the lock
-        except InputRejected as e:
-            self.get_logger().warning(f"image rejected: {e}", throttle_duration_sec=5.0)
-            return
-        self.pipe.add_frame(frame, report)
-        self._log_events()
-        self._publish_markers(cv.stamp_to_ns(msg.header.stamp))
+        t, img, camera = got
+        stamp_ns = cv.stamp_to_ns(msg.header.stamp)
+        with self._cond:
+            if len(self._queue) >= self._queue_size:
+                _, t_old, _, _, _ = self._queue.popleft()
+                self._in_detection.remove(t_old)
+                self.pipe.count_rejection("image_dropped_busy")
+            self._queue.append((next(self._job_ids), t, img, camera, stamp_ns))
+            self._in_detection.append(t)
+            self._dispatch()
+            self._cond.notify_all()
+
+    def _dispatch(self) -> None:
+        """Send waiting images to the worker while it has a free slot (``self._cond`` held).
+        One image at a time in the worker: those waiting here can still be dropped for newer."""
+        while self._queue and not self._jobs:
+            job, t, img, camera, stamp_ns = self._queue[0]
+            try:     # checked now, not on arrival: camera_info may come just after its image
+                camera = self.pipe.check_image(img, camera)
+            except InputRejected as e:
+                self._queue.popleft()
+                self._in_detection.remove(t)
+                self.get_logger().warning(f"image rejected: {e}", throttle_duration_sec=5.0)
+                continue
+            try:
+                if not self._detector.submit(job, t, img, camera):
+                    return
+            except WorkerDied:
+                return                          # the result thread restarts it
+            self._queue.popleft()
+            self._jobs[job] = (t, stamp_ns)
+
+    def _result_loop(self) -> None:
+        """Results of the worker, applied at their stamps; a dead worker is restarted."""
+        while not self._stop:
+            det = self._detector
+            try:
+                if not det.poll(0.2):
+                    continue
+                with self._cond:
+                    res = det.recv()
+            except WorkerDied as e:
+                if self._stop:
+                    return
+                self._restart_detector(str(e))
+                continue
+            except (OSError, ValueError):       # closed by stop()
+                return
+            kind, job = res[0], res[1]
+            with self._cond:
+                t, stamp_ns = self._jobs.pop(job, (math.nan, 0))
+            try:
+                if kind == "ok":
+                    self.pipe.add_frame(res[2], res[3])
+                    self._log_events()
+                    self._publish_markers(stamp_ns)
+                else:
+                    self.pipe.count_rejection("image_detector_error")
+                    self.get_logger().error(f"image at {t:.3f} s: detection failed: {res[2]}",
+                                            throttle_duration_sec=5.0)
+            except Exception as e:       # a fault here must not stop the node
+                self.pipe.count_rejection("image_apply_error")
+                self.get_logger().error(f"image at {t:.3f} s: applying it failed: "
+                                        f"{type(e).__name__}: {e}", throttle_duration_sec=5.0)
+            finally:
+                with self._cond:
+                    if t in self._in_detection:
+                        self._in_detection.remove(t)
+                    self._dispatch()
+                    self._cond.notify_all()
+
+    def _restart_detector(self, why: str) -> None:
+        """The worker died: count it, drop what it had, start a new one (at most 5 per 10 s)."""
+        self.pipe.count_rejection("detector_worker_restarts")
+        now = time.monotonic()
+        if len(self._restart_walls) == self._restart_walls.maxlen and \
+                now - self._restart_walls[0] < 10.0:
+            time.sleep(1.0)                     # dying at once again and again: slow down
+        self._restart_walls.append(time.monotonic())
+        with self._cond:
+            lost = self._detector.restart()
+            for job in lost:
+                t, _ = self._jobs.pop(job, (None, 0))
+                if t is not None and t in self._in_detection:
+                    self._in_detection.remove(t)
+                self.pipe.count_rejection("image_detector_error")
+            self._dispatch()
+            self._cond.notify_all()
+        self.get_logger().error(f"{why}; {len(lost)} image(s) lost; restarted as process "
+                                f"{self._detector.pid}")
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         changed = feed.camera_info(self.pipe, msg)
@@ -307,6 +423,9 @@ class EstimatorNode(Node):
         self._rate_ref = (now, counts)
         with self._cond:
             values["images_waiting"] = len(self._queue)
+            values["images_in_detection"] = len(self._jobs)
+            values["detector_worker_pid"] = self._detector.pid
+            values["detector_worker_alive"] = self._detector.alive()
         for name, q in (("imu_callback_us", self._callback_us),
                         ("stamp_to_publish_ms", self._stamp_latency_ms)):
             if q:
@@ -331,10 +450,22 @@ class EstimatorNode(Node):
 
     # ---- shutdown --------------------------------------------------------------------------------
     def stop(self) -> None:
+        """End the IMU and result threads and the detection worker (also after SIGINT)."""
         with self._cond:
             self._stop = True
             self._cond.notify_all()
+        if self._imu_thread is not None:
+            try:
+                self._imu_wake.trigger_guard_condition()
+            except Exception:
+                pass
+            self._imu_thread.join(timeout=2.0)
         self._worker.join(timeout=2.0)
+        self._detector.close()
+        if self._imu_handle is not None and not self._imu_thread.is_alive():
+            self._imu_handle.destroy_when_not_in_use()
+            self._imu_wake.destroy_when_not_in_use()
+            self._imu_handle = None
 
 
 def make_executor(kind: str) -> Any:

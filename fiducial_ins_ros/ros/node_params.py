@@ -85,8 +85,12 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("executor", "single", "rclpy executor for the IMU path: single "
               "(SingleThreadedExecutor), multi, or events (rclpy.experimental.EventsExecutor: "
               "less CPU per message, but in this rclpy build its steady-clock timers spin and it "
-              "ignores SIGINT); detection always runs in its own thread",
+              "ignores SIGINT); detection always runs in a worker process",
               choices=("single", "multi", "events")),
+    ParamSpec("imu_reader", "thread", "who serves /imu/data: thread (a thread of its own waiting "
+              "on that subscription alone: no executor round per message, the lowest latency) or "
+              "executor (a callback of the executor, like the other inputs)",
+              choices=("thread", "executor")),
     ParamSpec("imu_queue_depth", 200, "subscription depth of /imu/data (best effort, volatile: "
               "sensor-data QoS with a deeper queue, so that a 1 kHz burst is not dropped)", "",
               1, 10000),

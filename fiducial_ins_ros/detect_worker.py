@@ -1,0 +1,256 @@
+"""Marker detection in worker processes, so that it never holds the GIL of the process that runs
+the IMU path (the estimator node) and runs on several cores (the offline run).
+
+A :class:`DetectorProcess` is one worker: a plain ``python -m fiducial_ins_ros.detect_worker``
+child (no rclpy is imported there; not a multiprocessing child either, because spawn and
+forkserver children re-import the parent's main module, which imports rclpy in the node) that
+owns a :class:`~.vision.measurement.MarkerMeasurer`. Images travel through a ring of
+``slots`` shared-memory buffers (one copy, no pickling); the job, the camera model when it
+changed, and the result (:class:`MarkerFrame`, :class:`FrameReport`) travel pickled over a
+private socket pair (:mod:`multiprocessing.connection`). A slot is reused only after the result
+of its image came back, so the worker never sees an image change under it.
+
+Lifetime: the worker ignores SIGINT (a Ctrl-C in the terminal reaches the whole process group;
+the parent decides when it ends), exits on ``stop`` or when its socket closes (the parent ended,
+also by SIGKILL). :meth:`DetectorProcess.close` asks it to stop, then terminates / kills it.
+A worker that died is seen as EOF on the socket (:class:`WorkerDied`);
+:meth:`DetectorProcess.restart` starts a new one and returns the jobs that were lost.
+
+Results are those of an in-process ``MarkerMeasurer.process`` on the same image: same code and
+same numbers (tested), so the node and ``fiducial_ins run`` stay equal whatever runs where.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from multiprocessing import shared_memory
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["DetectorProcess", "WorkerDied", "serve"]
+
+SLOT_BYTES = 640 * 480
+
+
+class WorkerDied(RuntimeError):
+    """The worker process ended without being asked to (its socket closed)."""
+
+
+class DetectorProcess:
+    """One detection worker process (module docstring).
+
+    ``submit(job, t, image, camera)`` copies ``image`` ((H, W) uint8) into a free slot and sends
+    the job; False when all slots are in use. ``recv()`` returns ``("ok", job, frame, report)``
+    or ``("error", job, text)``, or raises WorkerDied. ``conn`` can be waited on with
+    :func:`multiprocessing.connection.wait`. Not thread-safe: one thread submits and receives,
+    or the caller holds a lock around both.
+    """
+
+    def __init__(self, marker_map: Any, config: Any, slots: int = 3,
+                 slot_bytes: int = SLOT_BYTES, cv_threads: int = 1) -> None:
+        self.marker_map = marker_map
+        self.config = config
+        self.n_slots = max(1, int(slots))
+        self.slot_bytes = int(slot_bytes)
+        self.cv_threads = int(cv_threads)
+        self.shm = shared_memory.SharedMemory(create=True, size=self.n_slots * self.slot_bytes)
+        self._buf = np.ndarray((self.n_slots, self.slot_bytes), np.uint8, self.shm.buf)
+        self.restarts = 0
+        self.in_flight: dict[int, int] = {}          # job -> slot (-1: image sent inline)
+        self._free = list(range(self.n_slots))
+        self._camera_sent: Any = None
+        self.proc: subprocess.Popen | None = None
+        self.conn: Connection | None = None
+        self._start()
+
+    # ---- process -------------------------------------------------------------------------------
+    def _start(self) -> None:
+        a, b = socket.socketpair()
+        env = dict(os.environ)
+        pkg_root = str(Path(__file__).resolve().parent.parent)
+        env["PYTHONPATH"] = pkg_root + os.pathsep + env.get("PYTHONPATH", "")
+        for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            env[k] = "1"
+        try:
+            self.proc = subprocess.Popen([sys.executable, "-m", "fiducial_ins_ros.detect_worker",
+                                          str(b.fileno())], pass_fds=[b.fileno()], env=env,
+                                         stdin=subprocess.DEVNULL)
+        finally:
+            b.close()
+        self.conn = Connection(a.detach())
+        self.conn.send(("init", self.marker_map, self.config, self.shm.name, self.slot_bytes,
+                        self.n_slots, self.cv_threads))
+        self._camera_sent = None
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid if self.proc is not None else -1
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def restart(self) -> list[int]:
+        """Start a new worker after this one died; returns the jobs it had (now lost)."""
+        lost = sorted(self.in_flight)
+        self._kill()
+        self.in_flight.clear()
+        self._free = list(range(self.n_slots))
+        self.restarts += 1
+        self._start()
+        return lost
+
+    def _kill(self) -> None:
+        if self.conn is not None:
+            self.conn.close()
+            self.conn = None
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+        if self.proc is not None:
+            try:
+                self.proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                pass
+
+    def close(self, timeout: float = 2.0) -> None:
+        """Ask the worker to stop, then terminate / kill it; free the shared memory."""
+        if self.conn is not None:
+            try:
+                self.conn.send(("stop",))
+            except (OSError, ValueError):
+                pass
+        if self.proc is not None:
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.terminate()
+                try:
+                    self.proc.wait(timeout)
+                except subprocess.TimeoutExpired:
+                    self.proc.kill()
+                    self.proc.wait(5.0)
+        if self.conn is not None:
+            self.conn.close()
+            self.conn = None
+        self._buf = None  # type: ignore[assignment]
+        try:
+            self.shm.close()
+            self.shm.unlink()
+        except (FileNotFoundError, BufferError):
+            pass
+
+    # ---- jobs ----------------------------------------------------------------------------------
+    @property
+    def busy(self) -> int:
+        return len(self.in_flight)
+
+    def has_free_slot(self) -> bool:
+        return bool(self._free)
+
+    def submit(self, job: int, t: float, image: np.ndarray, camera: Any) -> bool:
+        """Send one image; False (nothing sent) when every slot is in use. WorkerDied if the
+        worker is gone."""
+        if not self._free:
+            return False
+        h, w = image.shape[:2]
+        n = h * w
+        try:
+            if camera is not self._camera_sent:
+                self.conn.send(("camera", camera))
+                self._camera_sent = camera
+            if n <= self.slot_bytes:
+                slot = self._free.pop()
+                np.copyto(self._buf[slot, :n].reshape(h, w), image)
+                self.conn.send(("job", job, t, slot, h, w, None))
+            else:                                   # larger than a slot: inline bytes
+                slot = -1
+                self.conn.send(("job", job, t, -1, h, w, np.ascontiguousarray(image).tobytes()))
+        except (OSError, EOFError, ValueError, AttributeError) as e:
+            raise WorkerDied(f"detection worker {self.pid} is gone ({e})") from None
+        self.in_flight[job] = slot
+        return True
+
+    def recv(self) -> tuple:
+        """The next result (blocks); frees the job's slot. WorkerDied when the worker ended."""
+        try:
+            res = self.conn.recv()
+        except (EOFError, OSError, AttributeError) as e:
+            raise WorkerDied(f"detection worker {self.pid} died (exit status "
+                             f"{self.proc.poll() if self.proc else None}; {type(e).__name__})"
+                             ) from None
+        slot = self.in_flight.pop(res[1], -1)
+        if slot >= 0:
+            self._free.append(slot)
+        return res
+
+    def poll(self, timeout: float = 0.0) -> bool:
+        try:
+            return self.conn is not None and self.conn.poll(timeout)
+        except (EOFError, OSError):
+            return True                             # recv() will raise WorkerDied
+
+
+# ---- the worker side ------------------------------------------------------------------------------
+def serve(fd: int) -> int:
+    """The worker's loop (module docstring); returns its exit status."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    conn = Connection(fd)
+    try:
+        init = conn.recv()
+    except EOFError:
+        return 0
+    _, marker_map, config, shm_name, slot_bytes, n_slots, cv_threads = init
+    import cv2
+
+    from .vision.measurement import MarkerMeasurer
+
+    if cv_threads > 0:
+        cv2.setNumThreads(cv_threads)
+    shm = shared_memory.SharedMemory(name=shm_name)
+    try:   # the parent owns the segment: keep this process's tracker from unlinking it at exit
+        from multiprocessing import resource_tracker
+
+        resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
+    except Exception:
+        pass
+    buf = np.ndarray((n_slots, slot_bytes), np.uint8, shm.buf)
+    camera = None
+    measurer = None
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            break                                   # the parent ended
+        kind = msg[0]
+        if kind == "stop":
+            break
+        if kind == "camera":
+            camera, measurer = msg[1], None
+            continue
+        _, job, t, slot, h, w, data = msg
+        try:
+            img = buf[slot, :h * w].reshape(h, w) if data is None else \
+                np.frombuffer(data, np.uint8).reshape(h, w)
+            if measurer is None:
+                measurer = MarkerMeasurer(marker_map, camera, config)
+            frame, report = measurer.process(t, img)
+            out = ("ok", job, frame, report)
+        except Exception as e:                      # reported, the worker goes on
+            out = ("error", job, f"{type(e).__name__}: {e}")
+        try:
+            conn.send(out)
+        except (OSError, ValueError):
+            break
+    del buf
+    shm.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(serve(int(sys.argv[1])))
