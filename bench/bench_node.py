@@ -10,11 +10,18 @@ This process subscribes /fiducial_ins/odom and /diagnostics and measures:
 * latency IMU stamp -> odometry received here, p50 / p99 (targets < 1 ms / < 5 ms): this is
   publisher -> node -> this process, two DDS hops plus the node's work, so an upper bound of
   "stamp to publish"; the node's own callback time (receive -> publish) is reported too;
-* CPU share of the estimator process over the window (/proc/PID/stat), in % of one core;
-* the cost of applying images at their own stamp: roll-back + IMU replay, from its diagnostics.
+* CPU share of the estimator process and of its detection worker process over the window
+  (/proc/PID/stat), in % of one core;
+* the cost of applying images at their own stamp: roll-back + IMU replay, from its diagnostics,
+  and its share of one core (30 images a second).
+
+This process receives odometry in a thread of its own that waits on that subscription alone and
+stamps each message as it is taken (as the estimator's IMU thread does), so that its own executor
+adds nothing to the measured latency.
 
 Offline part: ``fiducial_ins run`` over a simulated bag (figure8, 200 Hz IMU, 30 Hz images),
-as a multiple of real time (target >= 20x).
+as a multiple of real time (target >= 20x), with the CPU seconds of the main process (bag
+read and decode, filter, odometry, bag write) and of the detection workers per second of bag.
 
 DDS stays on localhost with a domain id of its own (ROS_DOMAIN_ID from the caller, else drawn).
 """
@@ -121,6 +128,61 @@ def _cpu_seconds(pid: int) -> float:
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    out.append(int(d.name))
+            except (OSError, ValueError, IndexError):
+                pass
+    return out
+
+
+def _cpu_tree(pid: int) -> dict[int, float]:
+    """CPU seconds of ``pid`` and of each of its children (the detection worker)."""
+    out = {}
+    for p in [pid, *_children(pid)]:
+        try:
+            out[p] = _cpu_seconds(p)
+        except OSError:
+            pass
+    return out
+
+
+def _odom_reader(node, got: list, stop: threading.Event) -> threading.Thread:
+    """Take /fiducial_ins/odom in a thread waiting on it alone; (stamp, receipt time) each."""
+    from nav_msgs.msg import Odometry
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rclpy.type_support import check_is_valid_msg_type
+
+    check_is_valid_msg_type(Odometry)
+    q = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE)
+    with node.handle:
+        h = _rclpy.Subscription(node.handle, Odometry, "/fiducial_ins/odom", q.get_c_qos_profile())
+
+    def loop() -> None:
+        ws = _rclpy.WaitSet(1, 0, 0, 0, 0, 0, node.context.handle)
+        while not stop.is_set():
+            ws.clear_entities()
+            ws.add_subscription(h)
+            ws.wait(50_000_000)
+            while True:
+                r = h.take_message(Odometry, False)
+                if r is None:
+                    break
+                now = time.time_ns()
+                st = r[0].header.stamp
+                got.append((st.sec * 1_000_000_000 + st.nanosec, now))
+        h.destroy_when_not_in_use()
+
+    th = threading.Thread(target=loop, daemon=True)
+    th.start()
+    return th
+
+
 def bench_dds(duration: float = 15.0, executor: str = "single", monitor=None,
               raw: dict | None = None) -> dict[str, float]:
     """The DDS run (module docstring). ``monitor(pid)`` is called about once a second while the
@@ -128,9 +190,7 @@ def bench_dds(duration: float = 15.0, executor: str = "single", monitor=None,
     (``sent``, ns) and the odometry received (``odom``: stamp ns -> receive wall time ns)."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
-    from nav_msgs.msg import Odometry
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
 
     domain = int(os.environ.get("ROS_DOMAIN_ID") or random.randrange(10, 90))
     env = _env(domain)
@@ -140,14 +200,11 @@ def bench_dds(duration: float = 15.0, executor: str = "single", monitor=None,
     node = rclpy.create_node("bench_listener")
     got: list[tuple[int, int]] = []
     diag: list = []
-    node.create_subscription(Odometry, "/fiducial_ins/odom",
-                             lambda m: got.append((m.header.stamp.sec * 1_000_000_000 +
-                                                   m.header.stamp.nanosec, time.time_ns())),
-                             QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE))
+    stop = threading.Event()
+    reader = _odom_reader(node, got, stop)
     node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: diag.append(m.status[0]), 10)
     ex = SingleThreadedExecutor()
     ex.add_node(node)
-    stop = threading.Event()
     th = threading.Thread(target=lambda: [ex.spin_once(timeout_sec=0.05) for _ in iter(stop.is_set, True)],
                           daemon=True)
     th.start()
@@ -164,13 +221,13 @@ def bench_dds(duration: float = 15.0, executor: str = "single", monitor=None,
         # CPU over the steady part of the stream: from the first odometry to the end
         while not got and pub.poll() is None:
             time.sleep(0.01)
-        cpu0, w0 = _cpu_seconds(est.pid), time.monotonic()
+        cpu0, w0 = _cpu_tree(est.pid), time.monotonic()
         t_end = time.monotonic() + duration + 120
         while pub.poll() is None and time.monotonic() < t_end:
             if monitor is not None:
                 monitor(est.pid)
             time.sleep(1.0)
-        cpu1, w1 = _cpu_seconds(est.pid), time.monotonic()
+        cpu1, w1 = _cpu_tree(est.pid), time.monotonic()
         time.sleep(1.5)
     finally:
         est.send_signal(2)
@@ -180,6 +237,7 @@ def bench_dds(duration: float = 15.0, executor: str = "single", monitor=None,
             est.kill()
         stop.set()
         th.join(2)
+        reader.join(2)
         node.destroy_node()
         rclpy.try_shutdown()
     sent = np.array([int(x) for x in stamps_file.read_text().split()]) if stamps_file.exists() \
@@ -195,14 +253,20 @@ def bench_dds(duration: float = 15.0, executor: str = "single", monitor=None,
     lat = np.array([(odom[s] - s) * 1e-6 for s in expected if s in odom])
     d = {kv.key: kv.value for kv in diag[-1].values} if diag else {}
     f = lambda k: float(d.get(k, "nan"))  # noqa: E731
+    span = max(w1 - w0, 1e-9)
+    node_cpu = 100.0 * (cpu1.get(est.pid, 0.0) - cpu0.get(est.pid, 0.0)) / span
+    worker_cpu = 100.0 * sum(c - cpu0.get(p, 0.0) for p, c in cpu1.items() if p != est.pid) / span
     return {"imu_sent": float(len(expected)), "dropped": float(dropped),
             "lat_p50_ms": float(np.percentile(lat, 50)), "lat_p99_ms": float(np.percentile(lat, 99)),
             "lat_max_ms": float(lat.max()),
             "cb_p50_us": f("imu_callback_us.p50"), "cb_p99_us": f("imu_callback_us.p99"),
-            "cpu_pct": 100.0 * (cpu1 - cpu0) / max(w1 - w0, 1e-9),
+            "cpu_pct": node_cpu, "worker_cpu_pct": worker_cpu,
+            "image_dropped_busy": f("image_dropped_busy") if "image_dropped_busy" in d else 0.0,
+            "detector_restarts": f("detector_worker_restarts") if "detector_worker_restarts" in d
+            else 0.0,
             "rollback_mean_ms": f("rollback_ms.mean"), "rollback_p99_ms": f("rollback_ms.p99"),
             "update_mean_ms": f("update_ms.mean"), "frames_rolled_back": f("frames_rolled_back"),
-            "images_processed": f("images_processed"), "image_dropped_busy": f("image_dropped_busy"),
+            "images_processed": f("images_processed"),
             "detect_mean_ms": f("detect_ms.mean"), "replayed": f("replayed_imu_steps")}
 
 
@@ -214,13 +278,24 @@ def bench_run(duration: float = 20.0) -> dict[str, float]:
     cli(["simulate", "--duration", str(duration), "--out", str(bag), "--quiet"])
     from fiducial_ins_ros.offline import run_bag
 
+    import resource
+
+    c0 = resource.getrusage(resource.RUSAGE_SELF)
+    k0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     s = run_bag(bag, out, progress=False)
+    c1 = resource.getrusage(resource.RUSAGE_SELF)
+    k1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    main_cpu = c1.ru_utime + c1.ru_stime - c0.ru_utime - c0.ru_stime
+    worker_cpu = k1.ru_utime + k1.ru_stime - k0.ru_utime - k0.ru_stime
     return {"duration_s": s.bag_duration_s, "wall_s": s.wall_s, "speed": s.speed,
-            "bag_mb": bag.stat().st_size / 1e6}
+            "bag_mb": bag.stat().st_size / 1e6, "images": float(s.images),
+            "main_cpu_per_s": main_cpu / s.bag_duration_s,
+            "worker_cpu_per_s": worker_cpu / s.bag_duration_s,
+            "worker_ms_per_image": 1e3 * worker_cpu / max(s.images, 1)}
 
 
-def main(duration: float = 15.0, run_duration: float = 20.0) -> str:
-    r = bench_dds(duration)
+def main(duration: float = 15.0, run_duration: float = 20.0, executor: str = "single") -> str:
+    r = bench_dds(duration, executor)
     o = bench_run(run_duration)
     rows = [
         "| measure | value | target |", "| --- | --- | --- |",
@@ -229,13 +304,18 @@ def main(duration: float = 15.0, run_duration: float = 20.0) -> str:
         f"| latency IMU stamp -> odometry received, p99 | {r['lat_p99_ms']:.2f} ms | < 5 ms |",
         f"| latency max | {r['lat_max_ms']:.1f} ms | |",
         f"| node IMU callback (receive -> publish) p50 / p99 | {r['cb_p50_us']:.0f} / {r['cb_p99_us']:.0f} us | |",
-        f"| estimator CPU (one core = 100 %) | {r['cpu_pct']:.0f} % | |",
+        f"| estimator CPU: node process + detection worker (one core = 100 %) | {r['cpu_pct']:.0f} % + {r['worker_cpu_pct']:.0f} % | |",
         f"| images processed / dropped (detector busy) | {r['images_processed']:.0f} / {r['image_dropped_busy']:.0f} | |",
         f"| detection + measurement per image, mean | {r['detect_mean_ms']:.1f} ms | |",
         f"| image applied at its stamp: roll-back + replay, mean / p99 | {r['rollback_mean_ms']:.2f} / {r['rollback_p99_ms']:.2f} ms | |",
+        f"| roll-back + replay CPU share (30 images/s x mean) | {3.0 * r['rollback_mean_ms']:.1f} % | |",
+        f"| detection worker restarts | {r['detector_restarts']:.0f} | 0 |",
         f"| image applied without roll-back, mean | {r['update_mean_ms']:.2f} ms | |",
         f"| frames rolled back / IMU steps replayed | {r['frames_rolled_back']:.0f} / {r['replayed']:.0f} | |",
         f"| `fiducial_ins run` over {o['duration_s']:.0f} s (200 Hz IMU, 30 Hz 640x480, {o['bag_mb']:.0f} MB) | {o['speed']:.1f}x real time ({o['wall_s']:.1f} s) | >= 20x |",
+        f"| run: CPU per second of bag, main process (read, decode, filter, write) | {1e3 * o['main_cpu_per_s']:.0f} ms | |",
+        f"| run: CPU per second of bag, detection workers ({o['worker_ms_per_image']:.1f} ms per image) | {1e3 * o['worker_cpu_per_s']:.0f} ms | |",
+        f"| run: bound on {os.cpu_count()} cores from that CPU alone | {os.cpu_count() / (o['main_cpu_per_s'] + o['worker_cpu_per_s']):.1f}x | |",
     ]
     return "\n".join(rows)
 
@@ -249,4 +329,4 @@ if __name__ == "__main__":
     if a.publish:
         publish(float(a.publish[0]), a.publish[1])
     else:
-        print(main(a.duration))
+        print(main(a.duration, executor=a.executor))

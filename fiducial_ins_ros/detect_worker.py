@@ -26,7 +26,6 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from multiprocessing import shared_memory
 from multiprocessing.connection import Connection
 from pathlib import Path

@@ -3,20 +3,22 @@
 ``run_bag`` feeds the :class:`~fiducial_ins_ros.pipeline.Pipeline` exactly as the node does (same
 conversions, same calls, in the bag's order), so that its /fiducial_ins/odom equals what the node
 publishes for the same bag (test/test_pipeline.py and the end-to-end test check this). Detection
-of the next images runs ahead in a small thread pool (cv2 releases the GIL); results are applied
-in bag order, so the output does not depend on the pool.
+of the next images runs ahead in ``workers`` detection processes
+(:class:`~fiducial_ins_ros.detect_worker.DetectorProcess`, one core each; 0: in this process);
+results are applied in bag order, so the output does not depend on how many there are.
 """
 from __future__ import annotations
 
 import sys
 import time
 from collections import deque
-from concurrent.futures import ThreadPoolExecutor
+from multiprocessing.connection import wait as wait_any
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from .core.config import load_yaml, validate_params
+from .detect_worker import DetectorProcess, WorkerDied
 from .errors import BagError, InputRejected
 from .io.bag import BagReader, BagWriter
 from .pipeline import pipeline_from_params
@@ -65,6 +67,7 @@ class RunSummary:
     wall_s: float = 0.0
     error: str = ""
     detector_errors: list = field(default_factory=list)
+    detector_restarts: int = 0
 
     @property
     def speed(self) -> float:
@@ -103,7 +106,9 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
             on_output: Callable[[Any], None] | None = None) -> RunSummary:
     """The estimator over ``bag_in``; writes /fiducial_ins/odom (and /ground_truth/odom when the
     input has it) to ``bag_out``. A damaged input stops the run with ``summary.error`` set after
-    the output (everything up to the damage) was closed as a valid bag."""
+    the output (everything up to the damage) was closed as a valid bag. ``workers``: detection
+    processes (0: detect in this process). ``on_output`` gets each odometry message written; the
+    message object is reused for the next one, so copy what you keep."""
     from .ros import feed
 
     values = dict(params) if params is not None else load_params_file(None)
@@ -123,34 +128,85 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
     start, end = reader.start_ns, reader.end_ns
     bar = _Progress((end - start) * 1e-9 if start is not None and end else 0.0, "run") \
         if progress else None
-    pending: deque[tuple[str, Any]] = deque()
-    n_images_in_flight = 0
+    pending: deque[tuple[str, Any]] = deque()     # ("imu", sample) / ("image", job), bag order
+    dets: list[DetectorProcess] = []
+    results: dict[int, tuple] = {}                  # job -> the worker's answer
+    owner: dict[int, DetectorProcess] = {}
+
+    def collect(block: bool) -> None:
+        """Move the workers' answers into ``results`` (wait for one when ``block``)."""
+        busy = [d for d in dets if d.busy]
+        if not busy:
+            return
+        ready = wait_any([d.conn for d in busy], None if block else 0.0)
+        for d in busy:
+            if d.conn not in ready:
+                continue
+            try:
+                res = d.recv()
+            except WorkerDied as e:
+                for job in d.restart():
+                    results[job] = ("error", job, str(e))
+                summary.detector_restarts += 1
+                continue
+            results[res[1]] = res
+
+    def submit(job: int, got: tuple) -> None:
+        t, img, camera = got
+        try:
+            camera = pipe.check_image(img, camera)
+        except InputRejected:
+            results[job] = ("rejected", job)
+            return
+        if not dets:                                # workers=0: detect here
+            results[job] = ("ok", job, *pipe.measure(t, img, camera))
+            return
+        while True:
+            free = [d for d in dets if d.has_free_slot()]
+            if free:
+                d = min(free, key=lambda x: x.busy)
+                try:
+                    if d.submit(job, t, img, camera):
+                        owner[job] = d
+                        return
+                except WorkerDied:
+                    d.restart()
+                    summary.detector_restarts += 1
+                    continue
+            collect(block=True)
 
     def apply(kind: str, item: Any) -> None:
         if kind == "imu":
             out = pipe.add_imu(item)
             if out is None:
                 return
-            msg = feed.odometry(pipe, out, world, body)
+            msg = feed.odometry(pipe, out, world, body, odom_msg)
             if msg is not None:
                 w.write("/fiducial_ins/odom", msg, out.stamp_ns)
                 summary.odom += 1
                 if on_output is not None:
                     on_output(msg)
-        else:
-            try:
-                frame, report = item.result()
-            except InputRejected:
-                return                          # counted by Pipeline.measure
-            except Exception as e:              # a detector fault must not end the run
-                pipe.count_rejection("image_detector_error")
-                summary.detector_errors.append(f"{type(e).__name__}: {e}")
-                return
-            pipe.add_frame(frame, report)
+            return
+        while item not in results:
+            collect(block=True)
+        res = results.pop(item)
+        owner.pop(item, None)
+        if res[0] == "ok":
+            pipe.add_frame(res[2], res[3])
+        elif res[0] == "error":                     # a detector fault must not end the run
+            pipe.count_rejection("image_detector_error")
+            summary.detector_errors.append(res[2])
 
+    from nav_msgs.msg import Odometry
+
+    odom_msg = Odometry()        # serialised at once by the writer: one message reused
     first_ns = None
+    n_jobs = 0
     try:
-        with BagWriter(bag_out) as w, ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        with BagWriter(bag_out) as w:
+            dets.extend(DetectorProcess(pipe.marker_map, pipe.options.measurement, slots=3)
+                        for _ in range(max(0, workers)))
+            ahead = 3 * max(1, workers)
             try:
                 for m in reader.messages(wanted):
                     first_ns = m.log_time_ns if first_ns is None else first_ns
@@ -170,18 +226,22 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
                         if got is None:
                             summary.rejected_images += 1
                         else:
-                            pending.append(("image", pool.submit(pipe.measure, *got)))
-                            n_images_in_flight += 1
-                    # detection runs ahead by up to 2 * workers images; all is applied in bag order
-                    while pending and (pending[0][0] == "imu" or n_images_in_flight > 2 * workers):
-                        kind, item = pending.popleft()
-                        n_images_in_flight -= kind == "image"
-                        apply(kind, item)
+                            n_jobs += 1
+                            submit(n_jobs, got)
+                            pending.append(("image", n_jobs))
+                    # detection runs ahead by up to 3 images per worker; all is applied in bag
+                    # order (an image waits for its result)
+                    collect(block=False)
+                    while pending and (pending[0][0] == "imu" or pending[0][1] in results
+                                       or len(owner) >= ahead):
+                        apply(*pending.popleft())
             except BagError as e:
                 summary.error = str(e)
             while pending:
                 apply(*pending.popleft())
     finally:
+        for d in dets:
+            d.close()
         reader.close()
         if bar is not None:
             bar.done()
