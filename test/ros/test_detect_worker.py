@@ -1,0 +1,165 @@
+"""Detection in a worker process (fiducial_ins_ros/detect_worker.py) and how the estimator node
+uses it: same results as in-process detection, no rclpy in the worker, a killed worker is seen,
+restarted and counted, and the worker ends with the node (SIGTERM)."""
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fiducial_ins_ros.core.config import EstimatorConfig
+from fiducial_ins_ros.core.rotations import euler_to_D
+from fiducial_ins_ros.detect_worker import DetectorProcess, WorkerDied
+from fiducial_ins_ros.pipeline import package_config_file
+from fiducial_ins_ros.sim.render import FloorRenderer, camera_pose_from_body
+from fiducial_ins_ros.vision.camera import CameraModel
+from fiducial_ins_ros.vision.markers import MarkerMap
+from fiducial_ins_ros.vision.measurement import MarkerMeasurer, MeasurementConfig
+from ros_test_helpers import start_node, stop_node
+
+pytestmark = pytest.mark.timeout(120)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    est = EstimatorConfig.default()
+    cam = CameraModel.from_fov()
+    mm = MarkerMap.load(package_config_file("markers.yaml"))
+    r = FloorRenderer(mm, cam, seed=5)
+    images = []
+    for k, (x, y, yaw) in enumerate([(0.0, 0.0, 0.0), (0.3, -0.2, 0.4), (-0.4, 0.5, -0.9)]):
+        D_CG, r_G = camera_pose_from_body(euler_to_D([0.05, -0.03, yaw]), np.array([x, y, 1.6]),
+                                          est.D_CB, est.r_B_CB)
+        images.append(r.render(D_CG, r_G, frame=k))
+    return mm, cam, images
+
+
+def _wait_gone(pid: int, timeout: float = 5.0) -> bool:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        st = Path(f"/proc/{pid}/stat")
+        if st.exists() and st.read_text().rsplit(")", 1)[1].split()[0] == "Z":
+            return True                             # exited, not yet reaped by its parent
+        time.sleep(0.05)
+    return False
+
+
+def test_worker_results_equal_in_process_detection_and_no_rclpy_there(scene):
+    mm, cam, images = scene
+    cfg = MeasurementConfig()
+    ref = MarkerMeasurer(mm, cam, cfg)
+    w = DetectorProcess(mm, cfg, slots=2)
+    try:
+        got = {}
+        k = 0
+        while len(got) < len(images):
+            while k < len(images) and w.submit(k, 0.1 * k, images[k], cam):
+                k += 1
+            assert w.busy <= 2                       # never more than the slots
+            res = w.recv()
+            got[res[1]] = res
+        for i, img in enumerate(images):
+            kind, job, frame, report = got[i]
+            f0, r0 = ref.process(0.1 * i, img)
+            assert kind == "ok" and frame.t == pytest.approx(0.1 * i)
+            assert len(frame.observations) == len(f0.observations) >= 3
+            for a, b in zip(frame.observations, f0.observations):
+                assert a.marker_id == b.marker_id
+                assert np.array_equal(a.r_C_iC, b.r_C_iC) and np.array_equal(a.R_C, b.R_C)
+            assert report.rejections == r0.rejections
+        maps = Path(f"/proc/{w.pid}/maps").read_text()
+        assert "cv2" in maps and "rclpy" not in maps
+    finally:
+        pid = w.pid
+        w.close()
+    assert _wait_gone(pid)
+    assert not Path("/dev/shm", w.shm.name.lstrip("/")).exists()
+
+
+def test_a_killed_worker_is_seen_and_restarted(scene):
+    mm, cam, images = scene
+    w = DetectorProcess(mm, MeasurementConfig(), slots=2)
+    try:
+        assert w.submit(7, 0.0, images[0], cam)
+        os.kill(w.pid, signal.SIGKILL)
+        with pytest.raises(WorkerDied):
+            while True:                   # the result may have been sent before the kill
+                w.recv()
+        old = w.pid
+        assert w.restart() in ([7], [])
+        assert w.restarts == 1 and w.pid != old and w.alive()
+        assert w.submit(8, 0.5, images[1], cam)
+        kind, job, frame, _ = w.recv()
+        assert (kind, job) == ("ok", 8) and len(frame.observations) >= 3
+    finally:
+        w.close()
+
+
+def test_node_restarts_a_dead_worker_and_counts_it(domain_id, scene):
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from fiducial_ins_ros.ros import conversions as cv
+    from fiducial_ins_ros.ros.estimator_node import EstimatorNode
+
+    mm, cam, images = scene
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = EstimatorNode(context=ctx, parameter_overrides=[Parameter("publish_tf", value=False)])
+    try:
+        node._on_camera_info(cv.camera_model_to_info(cam, 100_000_000_000, "cam"))
+
+        def feed(k: int) -> None:
+            node._on_image(cv.mono_to_image(images[k % 3], 100_000_000_000 + k * 33_000_000,
+                                            "cam"))
+
+        def wait_for(cond, timeout: float = 20.0) -> None:
+            t_end = time.monotonic() + timeout
+            while not cond():
+                assert time.monotonic() < t_end, dict(node.pipe.counters)
+                time.sleep(0.02)
+
+        feed(0)
+        wait_for(lambda: node.pipe.counters["images_processed"] == 1)
+        old = node._detector.pid
+        os.kill(old, signal.SIGKILL)
+        wait_for(lambda: node.pipe.counters["detector_worker_restarts"] == 1)
+        assert node._detector.pid != old and node._detector.alive()
+        for k in range(1, 4):
+            feed(k)
+            wait_for(lambda: node.pipe.counters["images_processed"] == k + 1)
+        assert node.pipe.counters["markers_measured"] >= 4 * 3
+    finally:
+        pid = node._detector.pid
+        node.stop()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    assert _wait_gone(pid)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_the_worker_ends_with_the_node(tmp_path, domain_id, sig):
+    log = tmp_path / "est.log"
+    est = start_node("fiducial_ins_ros.ros.estimator_node", [], domain_id, log)
+    try:
+        t_end = time.monotonic() + 30
+        while "waiting for data" not in (log.read_text() if log.exists() else ""):
+            assert est.poll() is None and time.monotonic() < t_end, log.read_text()[-2000:]
+            time.sleep(0.1)
+        text = log.read_text()
+        pid = int(text.split("detection worker process ")[1].split()[0])
+        assert _wait_gone(pid, 0.2) is False                 # running
+        est.send_signal(sig)
+        assert est.wait(10) == 0, log.read_text()[-2000:]
+    finally:
+        stop_node(est)
+    assert _wait_gone(pid)
+    assert "Traceback" not in log.read_text()
