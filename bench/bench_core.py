@@ -17,8 +17,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from fiducial_ins_ros.core.config import EstimatorConfig  # noqa: E402
 from fiducial_ins_ros.core.ekf import Ekf  # noqa: E402
 from fiducial_ins_ros.core.measurements import ImuSample, MarkerFrame, MarkerObservation  # noqa: E402
-from fiducial_ins_ros.core.model import (F_matrix, H_markers, discretize, h_markers,  # noqa: E402
-                                         process_noise_c, propagate_mean)
+from fiducial_ins_ros.core.model import (F_matrix, discretize, h_markers,  # noqa: E402
+                                         linearize_markers, process_noise_c, propagate_mean)
 from fiducial_ins_ros.sim.scenario import ScenarioConfig, run_filter, simulate  # noqa: E402
 
 
@@ -114,8 +114,12 @@ def timing_table(n: int = 20000) -> str:
         R = np.zeros((12, 12))
         for j, o in enumerate(f.observations):
             R[3 * j:3 * j + 3, 3 * j:3 * j + 3] = o.R_C
-        fp.update(z, lambda x: H_markers(x, r_G, cfg.D_CB),
-                  lambda x: h_markers(x, r_G, cfg.D_CB, cfg.r_B_CB).ravel(), R)
+        lin = {}
+
+        def jacobian(x):          # one linearisation serves both of filterpy's callbacks
+            lin["h"], H = linearize_markers(x, r_G, cfg.D_CB, cfg.r_B_CB)
+            return H
+        fp.update(z, jacobian, lambda x: lin["h"].ravel(), R)
 
     t_fp_upd = _median_us(fp_update, 5000, setup=fp_setup)
     rows += [("update, 1 marker", upd[1], None), ("update, 4 markers", upd[4], t_fp_upd),
@@ -130,8 +134,9 @@ def timing_table(n: int = 20000) -> str:
         out.append(f"| {name} | {ours_us:.1f} | {fps} | {ratio} | {tgt} |")
     out.append("")
     out.append(f"Medians of {n} predicts and 5000 updates (each from the same steady-state prior). "
-               "filterpy runs the same Phi, Qd, H, h(x) "
-               "and R, computed by this package's model functions, and the same mean integrator; "
+               "filterpy runs the same Phi, Qd, H, h(x) and R, computed by this package's model "
+               "functions (one linearisation per update serving both its HJacobian and Hx), and the "
+               "same mean integrator; "
                "ours also gates every marker and builds its per-marker results.")
     return "\n".join(out)
 

@@ -30,8 +30,8 @@ from scipy.stats import chi2
 
 from .config import EstimatorConfig
 from .measurements import ImuSample, MarkerFrame, MarkerObservation
-from .model import (SINGULARITY_COS, F_matrix, H_markers, clamped_cos, h_markers, marker_geometry,
-                    propagate_mean, transition_matrix)
+from .model import (SINGULARITY_COS, F_matrix, clamped_cos, linearize_markers, propagate_mean,
+                    transition_matrix)
 from .state import BIAS_ACC, BIAS_GYR, N_STATE, VEL
 
 
@@ -116,6 +116,7 @@ class Ekf:
         self._max_iterations = c.update_max_iterations
         self._D_CB = c.D_CB
         self._r_B_CB = c.r_B_CB
+        self._c_C = c.D_CB @ c.r_B_CB
         Qc = np.zeros((N_STATE, N_STATE))
         Qc[VEL, VEL] = np.eye(3) * self._q_acc
         Qc[BIAS_ACC, BIAS_ACC] = np.eye(3) * self._q_ba
@@ -322,9 +323,8 @@ class Ekf:
                       r_G: np.ndarray) -> None:
         """Gate and apply the usable observations ``valid``; Y, Rm, r_G stacked in that order."""
         x, P = self.x, self.P
-        M = marker_geometry(x, self._D_CB)
-        H = H_markers(x, r_G, self._D_CB, M)                                        # (3q, 15)
-        nu = Y - h_markers(x, r_G, self._D_CB, self._r_B_CB, M)                      # (3)
+        h, H = linearize_markers(x, r_G, self._D_CB, self._r_B_CB, self._c_C)        # (9)
+        nu = Y - h                                                                    # (3)
         Rb = _block_diag(Rm)
         HP = H @ P
         S = HP @ H.T
@@ -368,10 +368,8 @@ class Ekf:
                 while iterations < self._max_iterations and \
                         _second_order_error(x_new, x_lin, d_max) > tol:
                     x_lin = x_new
-                    M = marker_geometry(x_lin, self._D_CB)
-                    H = H_markers(x_lin, r_G, self._D_CB, M)
-                    nu = (Y - h_markers(x_lin, r_G, self._D_CB, self._r_B_CB, M)
-                          - (H @ (x - x_lin)).reshape(-1, 3))     # innovation about the prior
+                    h, H = linearize_markers(x_lin, r_G, self._D_CB, self._r_B_CB, self._c_C)
+                    nu = Y - h - (H @ (x - x_lin)).reshape(-1, 3)  # innovation about the prior
                     HP = H @ P
                     S = HP @ H.T
                     S += Rb

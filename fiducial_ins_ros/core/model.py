@@ -234,32 +234,35 @@ def marker_geometry(x: np.ndarray, D_CB: np.ndarray) -> np.ndarray:
     return D_CB @ B
 
 
-def h_markers(x: np.ndarray, r_G_iG: np.ndarray, D_CB: np.ndarray, r_B_CB: np.ndarray,
-              M: np.ndarray | None = None) -> np.ndarray:
-    """Seed (9) for q markers at once: ``r_G_iG`` (q, 3) -> predicted ``r_C^{i/C}`` (q, 3)."""
-    if M is None:
-        M = marker_geometry(x, D_CB)
-    d = np.asarray(r_G_iG, dtype=float).reshape(-1, 3) - x[POS]
-    return d @ M[:, 0:3].T - D_CB @ r_B_CB
+def linearize_markers(x: np.ndarray, r_G_iG: np.ndarray, D_CB: np.ndarray, r_B_CB: np.ndarray,
+                      c_C: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Seed (9) and its Jacobian for q markers at once: ``(h (q, 3), H (3q, 15))``.
 
-
-def H_markers(x: np.ndarray, r_G_iG: np.ndarray, D_CB: np.ndarray,
-              M: np.ndarray | None = None) -> np.ndarray:
-    """Stacked ``H = [H^1; ...; H^q]`` of seed (9), shape (3q, 15).
-
-    ``H^i = dh^i/dx``: ``-D^{C/B} D`` in the position block and ``D^{C/B} (dD/d alpha_k)
-    (r_G^{i/G} - r_G^{B/G})`` in column k of the attitude block; zero elsewhere.
+    ``h^i = D^{C/B} (D (r_G^{i/G} - r_G^{B/G}) - r_B^{C/B})``; ``H^i = dh^i/dx`` is
+    ``-D^{C/B} D`` in the position block and ``D^{C/B} (dD/d alpha_k) (r_G^{i/G} - r_G^{B/G})`` in
+    column k of the attitude block, zero elsewhere. ``c_C = D^{C/B} r_B^{C/B}`` may be passed
+    precomputed. All four products ``M_k d_i`` come from one matrix product.
     """
-    if M is None:
-        M = marker_geometry(x, D_CB)
-    d = np.asarray(r_G_iG, dtype=float).reshape(-1, 3) - x[POS]
+    M = marker_geometry(x, D_CB)                                    # [M_0 .. M_3], (3, 12)
+    d = np.asarray(r_G_iG, dtype=float).reshape(-1, 3) - x[POS]      # (q, 3)
     q = d.shape[0]
+    # T[i, 3k + r] = (M_k d_i)[r]
+    T = d @ M.reshape(3, 4, 3).transpose(2, 1, 0).reshape(3, 12)
+    h = T[:, 0:3] - (D_CB @ r_B_CB if c_C is None else c_C)
     H = np.zeros((q, 3, N_STATE))
     H[:, :, POS] = -M[:, 0:3]
-    # T[i, 3k + r] = (M_k d_i)[r] with M_k = D_CB dD/d alpha_k = M[:, 3 + 3k: 6 + 3k]
-    W = M[:, 3:12].reshape(3, 3, 3).transpose(2, 1, 0).reshape(3, 9)
-    H[:, :, ATT] = (d @ W).reshape(q, 3, 3).transpose(0, 2, 1)
-    return H.reshape(3 * q, N_STATE)
+    H[:, :, ATT] = T[:, 3:12].reshape(q, 3, 3).transpose(0, 2, 1)
+    return h, H.reshape(3 * q, N_STATE)
+
+
+def h_markers(x: np.ndarray, r_G_iG: np.ndarray, D_CB: np.ndarray, r_B_CB: np.ndarray) -> np.ndarray:
+    """Seed (9) for q markers at once: ``r_G_iG`` (q, 3) -> predicted ``r_C^{i/C}`` (q, 3)."""
+    return linearize_markers(x, r_G_iG, D_CB, r_B_CB)[0]
+
+
+def H_markers(x: np.ndarray, r_G_iG: np.ndarray, D_CB: np.ndarray) -> np.ndarray:
+    """Stacked ``H = [H^1; ...; H^q]`` of seed (9), shape (3q, 15) (see :func:`linearize_markers`)."""
+    return linearize_markers(x, r_G_iG, D_CB, np.zeros(3))[1]
 
 
 def h_marker(x: np.ndarray, r_G_iG: np.ndarray, D_CB: np.ndarray, r_B_CB: np.ndarray) -> np.ndarray:
