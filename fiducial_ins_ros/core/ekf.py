@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -59,8 +58,7 @@ class UpdateResult(NamedTuple):
     reason: str | None = None
 
 
-@dataclass(frozen=True, slots=True)
-class FrameUpdate:
+class FrameUpdate(NamedTuple):
     """One image's update: per-marker results, in input order."""
 
     t: float
@@ -80,8 +78,7 @@ class FrameUpdate:
         return float(sum(r.nis for r in self.results if r.accepted))
 
 
-@dataclass(frozen=True, slots=True)
-class EkfSnapshot:
+class EkfSnapshot(NamedTuple):
     """A frozen copy of everything the filter carries from one step to the next."""
 
     t: float

@@ -116,7 +116,8 @@ SIM_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("publish_clock", True, "publish /clock (rosgraph_msgs/Clock) from the stamps"),
     ParamSpec("exit_when_done", True, "exit after the last message (else stay up idle)"),
     ParamSpec("wait_for_subscribers", 0, "before the first message, wait (up to 30 s) until "
-              "/imu/data and the image topic each have this many matched subscribers", "", 0, 100),
+              "/imu/data, the image topic and /ground_truth/odom each have this many matched "
+              "subscribers", "", 0, 100),
     ParamSpec("start_delay", 0.5, "wall time to wait before the first message, for subscribers "
               "to match", "s", 0.0, 60.0),
 )

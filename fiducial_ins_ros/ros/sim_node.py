@@ -128,12 +128,16 @@ class SimNode(Node):
             self.done.set()
 
     def _wait_for_subscribers(self, n: int, timeout: float = 30.0) -> None:
+        # the sensor topics and the ground truth: a recorder or evaluator of the truth (the demo,
+        # the tests) must not miss its first messages any more than the estimator its first IMU
         pubs = [p for t, p in self._topic_pubs.items() if t in ("/imu/data", "/camera/image_raw",
-                                                                "/camera/image_raw/compressed")]
+                                                                "/camera/image_raw/compressed",
+                                                                "/ground_truth/odom")]
         t_end = time.monotonic() + timeout
         while n > 0 and any(p.get_subscription_count() < n for p in pubs):
             if time.monotonic() > t_end or self._stop.wait(0.05):
-                self.get_logger().warning(f"starting without {n} subscriber(s) on every sensor topic")
+                self.get_logger().warning(f"starting without {n} subscriber(s) on every sensor "
+                                          "and ground-truth topic")
                 return
 
     def stop(self) -> None:
