@@ -163,17 +163,24 @@ def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def load_yaml(path: str | Path) -> dict[str, Any]:
-    """Read a YAML parameters file into dotted keys; ConfigError naming the file if it is malformed."""
+def read_yaml_file(path: str | Path, what: str, error: type[ConfigError] = ConfigError) -> Any:
+    """The parsed content of a YAML file; ``error`` naming ``what`` and the file if it cannot be
+    read or is not valid YAML (the one reader for parameters, marker maps and camera infos)."""
     import yaml
 
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text())
+        return yaml.safe_load(path.read_text())
     except OSError as e:
-        raise ConfigError(f"cannot read parameters file {path}: {e.strerror}") from None
+        raise error(f"cannot read {what} {path}: {e.strerror}") from None
     except yaml.YAMLError as e:
-        raise ConfigError(f"parameters file {path} is not valid YAML: {e}") from None
+        raise error(f"{what} {path} is not valid YAML: {e}") from None
+
+
+def load_yaml(path: str | Path) -> dict[str, Any]:
+    """Read a YAML parameters file into dotted keys; ConfigError naming the file if it is malformed."""
+    path = Path(path)
+    data = read_yaml_file(path, "parameters file")
     if data is None:
         return {}
     if not isinstance(data, Mapping):

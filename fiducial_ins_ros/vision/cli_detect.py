@@ -42,17 +42,11 @@ def add_detect(sub: argparse._SubParsersAction) -> None:
 
 def load_camera_info(path: str | Path):
     """The CameraModel described by a YAML file (either layout of ``add_detect``'s help)."""
-    import yaml
-
+    from ..core.config import read_yaml_file
     from .camera import CameraModel
 
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except OSError as e:
-        raise ConfigError(f"cannot read camera info {path}: {e.strerror}") from None
-    except yaml.YAMLError as e:
-        raise ConfigError(f"camera info {path} is not valid YAML: {e}") from None
+    data = read_yaml_file(path, "camera info")
     if not isinstance(data, dict):
         raise ConfigError(f"camera info {path}: top level must be a mapping")
     try:

@@ -137,15 +137,9 @@ class MarkerMap:
 
     @staticmethod
     def load(path: str | Path) -> "MarkerMap":
-        import yaml
+        from ..core.config import read_yaml_file
 
-        path = Path(path)
-        try:
-            data = yaml.safe_load(path.read_text())
-        except OSError as e:
-            raise MarkerMapError(f"cannot read marker map {path}: {e.strerror}") from None
-        except yaml.YAMLError as e:
-            raise MarkerMapError(f"marker map {path} is not valid YAML: {e}") from None
+        data = read_yaml_file(path, "marker map", MarkerMapError)
         return MarkerMap.from_dict(data, source=str(path))
 
     def to_dict(self) -> dict[str, Any]:

@@ -1,7 +1,6 @@
 """Metrics against hand-computed cases, TUM round trips, association and invalid data."""
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest

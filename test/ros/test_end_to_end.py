@@ -9,7 +9,6 @@ test in a domain of its own; a probe node in this process listens.
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
