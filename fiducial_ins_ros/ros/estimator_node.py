@@ -25,6 +25,7 @@ the message (:mod:`.feed`, :mod:`.conversions`) and feeds the shared
 """
 from __future__ import annotations
 
+import gc
 import math
 import sys
 import threading
@@ -497,6 +498,11 @@ def main(args: list[str] | None = None) -> int:
         return 2
     executor = make_executor(node.values["executor"])
     executor.add_node(node)
+    # Everything built so far (rclpy, numpy, cv2, the map, the pipeline) lives as long as the
+    # node: move it out of the cyclic collector's view, so that full collections, which pause
+    # every thread, only walk what the running node allocates.
+    gc.collect()
+    gc.freeze()
     try:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
