@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import importlib
 import os
 import platform
+import subprocess
 import sys
+import tempfile
 import time
-import traceback
 from importlib import metadata
 from pathlib import Path
 
@@ -52,6 +52,20 @@ def machine() -> str:
             f"- Python {platform.python_version()}; {', '.join(libs)}\n")
 
 
+def run_isolated(module: str) -> tuple[str, bool]:
+    """``module.main()`` in a fresh interpreter: one benchmark's heap, threads and GC pauses must
+    not leak into the next one's timings (the DDS benchmarks' listener runs in that process)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "table.md"
+        code = (f"import sys; sys.path[:0] = [{str(HERE)!r}, {str(ROOT)!r}]; "
+                f"import {module}; open({str(out)!r}, 'w').write({module}.main())")
+        r = subprocess.run([sys.executable, "-c", code], cwd=ROOT)
+        if r.returncode == 0 and out.exists():
+            return out.read_text(), True
+        # one broken benchmark must not hide the others' tables
+        return f"**failed** (exit status {r.returncode}; its output is above in the log)", False
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--only", help="comma-separated subset of: " + ", ".join(k for k, _, _ in BENCHES))
@@ -68,11 +82,8 @@ def main(argv=None) -> int:
             continue
         print(f"== {title} ({module}) ...", flush=True)
         t0 = time.perf_counter()
-        try:
-            text = importlib.import_module(module).main()
-        except Exception:          # one broken benchmark must not hide the others' tables
-            failed += 1
-            text = "**failed:**\n\n```\n" + traceback.format_exc() + "```"
+        text, ok = run_isolated(module)
+        failed += not ok
         took = time.perf_counter() - t0
         section = f"## {title}\n\n{text}\n\n_({module}: {took:.0f} s)_\n"
         print(section, flush=True)
