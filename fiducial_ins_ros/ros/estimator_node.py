@@ -498,12 +498,13 @@ def main(args: list[str] | None = None) -> int:
         return 2
     executor = make_executor(node.values["executor"])
     executor.add_node(node)
-    # Everything built so far (rclpy, numpy, cv2, the map, the pipeline) lives as long as the
-    # node: move it out of the cyclic collector's view, so that full collections, which pause
-    # every thread, only walk what the running node allocates.
-    gc.collect()
-    gc.freeze()
     try:
+        # Everything built so far (rclpy, numpy, cv2, the map, the pipeline) lives as long as the
+        # node: move it out of the cyclic collector's view, so that full collections, which pause
+        # every thread, only walk what the running node allocates. (Inside the try: a SIGINT
+        # during the collection must shut down like one during spin.)
+        gc.collect()
+        gc.freeze()
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
