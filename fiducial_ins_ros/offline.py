@@ -9,6 +9,7 @@ results are applied in bag order, so the output does not depend on how many ther
 """
 from __future__ import annotations
 
+import select
 import sys
 import time
 from collections import deque
@@ -108,7 +109,12 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
     input has it) to ``bag_out``. A damaged input stops the run with ``summary.error`` set after
     the output (everything up to the damage) was closed as a valid bag. ``workers``: detection
     processes (0: detect in this process). ``on_output`` gets each odometry message written; the
-    message object is reused for the next one, so copy what you keep."""
+    message object is reused for the next one, so copy what you keep.
+
+    The hot messages are handled as CDR bytes (:mod:`.io.cdr`): IMU and raw images are read from
+    the bag's bytes and odometry is written as bytes, the same numbers the node publishes."""
+    from .io.cdr import OdometryEncoder
+    from .ros import conversions as cv
     from .ros import feed
 
     values = dict(params) if params is not None else load_params_file(None)
@@ -133,15 +139,31 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
     results: dict[int, tuple] = {}                  # job -> the worker's answer
     owner: dict[int, DetectorProcess] = {}
 
+    poller: list = [None, ()]                     # a select.poll over the workers' pipes, their fds
+
+    def ready_now(busy: list[DetectorProcess]) -> list[DetectorProcess]:
+        """The busy workers with an answer waiting, without blocking: one poll(0) on a poller
+        kept across calls (multiprocessing's wait builds a selector per call, which cost more
+        than the rest of this loop)."""
+        fds = tuple(d.conn.fileno() for d in dets if d.conn is not None)
+        if poller[1] != fds:
+            poller[0], poller[1] = select.poll(), fds
+            for fd in fds:
+                poller[0].register(fd, select.POLLIN | select.POLLHUP | select.POLLERR)
+        hot = {fd for fd, _ in poller[0].poll(0)}
+        return [d for d in busy if d.conn is None or d.conn.fileno() in hot]
+
     def collect(block: bool) -> None:
         """Move the workers' answers into ``results`` (wait for one when ``block``)."""
         busy = [d for d in dets if d.busy]
         if not busy:
             return
-        ready = wait_any([d.conn for d in busy], None if block else 0.0)
+        if block:
+            ready = wait_any([d.conn for d in busy], None)
+            busy = [d for d in busy if d.conn in ready]
+        else:
+            busy = ready_now(busy)
         for d in busy:
-            if d.conn not in ready:
-                continue
             try:
                 res = d.recv()
             except WorkerDied as e:
@@ -180,12 +202,13 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
             out = pipe.add_imu(item)
             if out is None:
                 return
-            msg = feed.odometry(pipe, out, world, body, odom_msg)
-            if msg is not None:
-                w.write("/fiducial_ins/odom", msg, out.stamp_ns)
+            v = feed.odometry_values(pipe, out)
+            if v is not None:
+                w.write_raw("/fiducial_ins/odom", "nav_msgs/msg/Odometry",
+                            odom_enc.encode(out.stamp_ns, v), out.stamp_ns)
                 summary.odom += 1
                 if on_output is not None:
-                    on_output(msg)
+                    on_output(cv.values_to_odometry(out.stamp_ns, v, world, body, odom_msg))
             return
         while item not in results:
             collect(block=True)
@@ -199,8 +222,10 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
 
     from nav_msgs.msg import Odometry
 
-    odom_msg = Odometry()        # serialised at once by the writer: one message reused
+    odom_msg = Odometry()        # for on_output: one message reused
+    odom_enc = OdometryEncoder(world, body)
     first_ns = None
+    last_info = None
     n_jobs = 0
     try:
         with BagWriter(bag_out) as w:
@@ -217,12 +242,17 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
                         summary.truth += 1
                     elif m.topic == "/imu/data":
                         summary.imu += 1
-                        pending.append(("imu", feed.imu_sample(pipe, m.decode())))
+                        pending.append(("imu", _raw_or_decoded(feed.imu_sample, pipe, m)))
                     elif m.topic == "/camera/camera_info":
-                        feed.camera_info(pipe, m.decode())
+                        # the same bytes again change nothing (set_camera would say so): skip
+                        # decoding them (only after they were accepted, so rejections count)
+                        if m.data != last_info:
+                            ok = feed.camera_info(pipe, m.decode())
+                            last_info = m.data if ok is not None else None
                     elif m.topic == image_topic:
                         summary.images += 1
-                        got = feed.image_mono(pipe, m.decode(), compressed)
+                        got = (feed.image_mono(pipe, m.decode(), True) if compressed else
+                               _raw_or_decoded(lambda p, d: feed.image_mono(p, d, False), pipe, m))
                         if got is None:
                             summary.rejected_images += 1
                         else:
@@ -249,3 +279,15 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
     if start is not None and end:
         summary.bag_duration_s = (end - start) * 1e-9
     return summary
+
+
+def _raw_or_decoded(convert: Callable[[Any, Any], Any], pipe: Any, m: Any) -> Any:
+    """``convert(pipe, bytes)``; bytes that do not deserialise are a damaged bag (BagError, as
+    ``m.decode()`` says it)."""
+    try:
+        return convert(pipe, m.data)
+    except BagError:
+        raise
+    except Exception:
+        m.decode()                                  # raises BagError naming the message
+        raise

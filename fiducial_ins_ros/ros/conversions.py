@@ -30,25 +30,27 @@ import cv2
 import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import (Point, PoseStamped, PoseWithCovarianceStamped, TransformStamped,
+from geometry_msgs.msg import (Point, PoseWithCovarianceStamped, TransformStamped,
                                Vector3)
-from nav_msgs.msg import Odometry, Path
+from nav_msgs.msg import Odometry
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 from ..core.measurements import ImuSample
-from ..core.rotations import euler_partials, euler_to_D, euler_to_quat_xyzw, matrix_from_quat
-from ..core.state import ATT, BIAS_GYR, N_STATE, POS, VEL
+from ..core.rotations import (euler_partials, euler_to_D, matrix_from_quat,
+                              quat_from_matrix)
+from ..core.state import BIAS_GYR, N_STATE, POS
 from ..errors import ConfigError, InputRejected
 from ..vision.camera import CameraModel
 
 __all__ = [
-    "stamp_to_ns", "ns_to_stamp", "imu_to_sample", "sample_to_imu", "image_to_mono",
+    "stamp_to_ns", "ns_to_stamp", "imu_to_sample", "sample_to_imu", "image_to_mono", "mono_from_fields",
     "compressed_to_mono", "mono_to_image", "mono_to_compressed", "camera_info_to_model",
     "camera_model_to_info", "attitude_rotvec_jacobian",
-    "odometry_covariances", "state_to_odometry", "OdometryRecord", "odometry_to_record",
-    "transform_stamped", "pose_stamped", "path_message", "marker_array", "diagnostic_array",
+    "odometry_covariances", "odometry_values", "output_values", "state_to_odometry",
+    "values_to_odometry", "OdometryRecord", "odometry_to_record",
+    "transform_stamped", "marker_array", "diagnostic_array",
     "pose_with_covariance_to_plain", "numbers_finite", "output_to_odometry", "pose_covariance_to_euler",
     "IMAGE_ENCODINGS",
 ]
@@ -104,22 +106,27 @@ def sample_to_imu(accel: Sequence[float], gyro: Sequence[float], stamp_ns: int, 
 
 # ---- images --------------------------------------------------------------------------------------
 def image_to_mono(msg: Image) -> np.ndarray:
-    """sensor_msgs/Image (mono8, bgr8, rgb8, bgra8, rgba8) -> (H, W) uint8.
+    """sensor_msgs/Image (mono8, bgr8, rgb8, bgra8, rgba8) -> (H, W) uint8 (:func:`mono_from_fields`)."""
+    return mono_from_fields(msg.encoding, msg.height, msg.width, msg.step, msg.data)
+
+
+def mono_from_fields(encoding: str, height: int, width: int, step: int, data: Any) -> np.ndarray:
+    """An Image's fields -> (H, W) uint8 (a view of ``data`` when it is mono8 without padding).
 
     Raises InputRejected naming the problem: an unsupported encoding, a zero size, a ``step``
     shorter than a row, or a data length that disagrees with ``step * height``.
     """
-    enc = msg.encoding
+    enc = encoding
     channels = IMAGE_ENCODINGS.get(enc)
     if channels is None:
         raise InputRejected(f"image_bad_encoding: encoding {enc!r} is not one of "
                             f"{sorted(IMAGE_ENCODINGS)}")
-    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    h, w, step = int(height), int(width), int(step)
     if h == 0 or w == 0:
         raise InputRejected(f"image_zero_size: image is {w}x{h}")
     if step < w * channels:
         raise InputRejected(f"image_bad_step: step {step} < width {w} x {channels} bytes")
-    buf = np.frombuffer(msg.data, dtype=np.uint8)
+    buf = np.frombuffer(data, dtype=np.uint8)
     if buf.size != step * h:
         raise InputRejected(f"image_bad_size: {buf.size} bytes of data, step x height = {step * h}")
     rows = buf.reshape(h, step)[:, :w * channels]
@@ -207,39 +214,82 @@ def attitude_rotvec_jacobian(alpha: Sequence[float]) -> np.ndarray:
     return np.column_stack([_vee(dD.T @ D) for dD in euler_partials(alpha)])
 
 
-_POSE_IDX = np.r_[np.arange(N_STATE)[POS], np.arange(N_STATE)[ATT]]
-_TWIST_IDX = np.r_[np.arange(N_STATE)[VEL], np.arange(N_STATE)[ATT], np.arange(N_STATE)[BIAS_GYR]]
-_POSE_IX = np.ix_(_POSE_IDX, _POSE_IDX)
-_TWIST_IX = np.ix_(_TWIST_IDX, _TWIST_IDX)
+
+
+def odometry_values(x: np.ndarray, P: np.ndarray | None, omega_B: Sequence[float],
+                    gyro_var: float = 0.0) -> np.ndarray:
+    """The 85 numbers of the Odometry of state ``x`` (15,), ``P`` (15, 15) (None: zero
+    covariances, for ground truth), in wire order (:data:`..io.cdr.ODOMETRY_VALUES`): position,
+    orientation xyzw, pose covariance, v_B, omega_B, twist covariance.
+
+    pose: ``[r_G, theta_G]`` with ``J = blockdiag(I, J_att)``, ``J_att = d theta_G / d alpha``
+    (:func:`attitude_rotvec_jacobian`; for 1-2-3 angles its columns are ``e_1``, ``D1^T e_2`` and
+    ``(D2 D1)^T e_3``). twist: ``[v_B, omega_B]`` with ``v_B = D(alpha) v_G`` and
+    ``omega_B = omega_meas - beta_g``: ``J = [[D, [dD/dalpha_i v_G]_i, 0], [0, 0, -I]]`` over
+    ``[v_G, alpha, beta_g]``, plus ``gyro_var`` (the white gyro noise variance of one reading,
+    [rad^2/s^2]) on omega. Both through one (12, 15) Jacobian of the whole state (this runs at
+    the IMU rate).
+    """
+    x = np.asarray(x, float)
+    (d00, d01, d02, d10, d11, d12, d20, d21, d22), (dphi, dtheta, dpsi) = _euler_and_partials(x)
+    vx, vy, vz = float(x[3]), float(x[4]), float(x[5])
+    out = np.empty(85)
+    out[0:3] = x[POS]
+    out[3:7] = quat_from_matrix(((d00, d10, d20), (d01, d11, d21), (d02, d12, d22)))
+    out[43:46] = (d00 * vx + d01 * vy + d02 * vz, d10 * vx + d11 * vy + d12 * vz,
+                  d20 * vx + d21 * vy + d22 * vz)
+    out[46:49] = omega_B
+    if P is None:
+        out[7:43] = 0.0
+        out[49:85] = 0.0
+        return out
+    cf, sf = math.cos(x[6]), math.sin(x[6])
+    # dD/dalpha_k v_G for k = phi, theta, psi (column k of the twist's attitude block)
+    a = [tuple(r[0] * vx + r[1] * vy + r[2] * vz for r in dk) for dk in (dphi, dtheta, dpsi)]
+    J = _ODOM_J.copy()
+    J[3:9, 3:9] = ((0.0, 0.0, 0.0, 1.0, 0.0, d20),
+                   (0.0, 0.0, 0.0, 0.0, cf, d21),
+                   (0.0, 0.0, 0.0, 0.0, sf, d22),
+                   (d00, d01, d02, a[0][0], a[1][0], a[2][0]),
+                   (d10, d11, d12, a[0][1], a[1][1], a[2][1]),
+                   (d20, d21, d22, a[0][2], a[1][2], a[2][2]))
+    C = J @ P @ J.T
+    C += C.T
+    C *= 0.5
+    C.ravel()[_GYRO_DIAG] += gyro_var
+    out[7:43] = C[0:6, 0:6].ravel()
+    out[49:85] = C[6:12, 6:12].ravel()
+    return out
+
+
+def _euler_and_partials(x: np.ndarray):
+    """D(alpha) entries (9, row major) and dD/dphi, dD/dtheta, dD/dpsi (each 3 rows of 3)."""
+    cf, sf = math.cos(x[6]), math.sin(x[6])
+    ct, st = math.cos(x[7]), math.sin(x[7])
+    cp, sp = math.cos(x[8]), math.sin(x[8])
+    d00, d01, d02 = cp * ct, cp * st * sf + sp * cf, -cp * st * cf + sp * sf
+    d10, d11, d12 = -sp * ct, -sp * st * sf + cp * cf, sp * st * cf + cp * sf
+    d20, d21, d22 = st, -ct * sf, ct * cf
+    # the same partials as rotations.euler_partials: dD/dphi = [0, -D col 2, D col 1],
+    # dD/dpsi = [D row 1; -D row 0; 0]
+    dphi = ((0.0, -d02, d01), (0.0, -d12, d11), (0.0, -d22, d21))
+    dtheta = ((-cp * st, cp * ct * sf, -cp * ct * cf), (sp * st, -sp * ct * sf, sp * ct * cf),
+              (ct, st * sf, -st * cf))
+    dpsi = ((d10, d11, d12), (-d00, -d01, -d02), (0.0, 0.0, 0.0))
+    return (d00, d01, d02, d10, d11, d12, d20, d21, d22), (dphi, dtheta, dpsi)
+
+
+_ODOM_J = np.zeros((12, N_STATE))            # rows: pose [r, theta_G], twist [v_B, omega_B]
+_ODOM_J[0:3, POS] = np.eye(3)
+_ODOM_J[9:12, BIAS_GYR] = -np.eye(3)
+_GYRO_DIAG = np.array([9 * 13, 10 * 13, 11 * 13])
 
 
 def odometry_covariances(x: np.ndarray, P: np.ndarray, gyro_var: float = 0.0
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(pose_cov (6, 6), twist_cov (6, 6), v_B (3,))`` of the state ``x`` (15,), ``P`` (15, 15).
-
-    pose: ``[r_G, theta_G]`` with ``J = blockdiag(I, J_att)``. twist: ``[v_B, omega_B]`` with
-    ``v_B = D(alpha) v_G`` and ``omega_B = omega_meas - beta_g``:
-    ``J = [[D, [dD/dalpha_i v_G]_i, 0], [0, 0, -I]]`` over ``[v_G, alpha, beta_g]``, plus
-    ``gyro_var`` (the white gyro noise variance of one reading, [rad^2/s^2]) on omega.
-    """
-    alpha = x[ATT]
-    v_G = x[VEL]
-    D = euler_to_D(alpha)
-    dDs = np.array(euler_partials(alpha))                   # (3, 3, 3): dD/dalpha_i
-    M = np.einsum("kji,jl->kil", dDs, D)                    # (dD_k)^T D
-    J_att = np.array((M[:, 2, 1], M[:, 0, 2], M[:, 1, 0]))   # column k = vee(M_k)
-    Jp = np.eye(6)
-    Jp[3:, 3:] = J_att
-    pose_cov = Jp @ P[_POSE_IX] @ Jp.T
-    Jt = np.zeros((6, 9))
-    Jt[:3, :3] = D
-    Jt[:3, 3:6] = (dDs @ v_G).T
-    Jt[3:, 6:] = -np.eye(3)
-    twist_cov = Jt @ P[_TWIST_IX] @ Jt.T
-    twist_cov[3, 3] += gyro_var
-    twist_cov[4, 4] += gyro_var
-    twist_cov[5, 5] += gyro_var
-    return 0.5 * (pose_cov + pose_cov.T), 0.5 * (twist_cov + twist_cov.T), D @ v_G
+    """``(pose_cov (6, 6), twist_cov (6, 6), v_B (3,))`` of :func:`odometry_values`."""
+    v = odometry_values(x, P, np.zeros(3), gyro_var)
+    return v[7:43].reshape(6, 6), v[49:85].reshape(6, 6), v[43:46].copy()
 
 
 def state_to_odometry(stamp_ns: int, x: np.ndarray, P: np.ndarray | None, omega_B: Sequence[float],
@@ -251,26 +301,28 @@ def state_to_odometry(stamp_ns: int, x: np.ndarray, P: np.ndarray | None, omega_
     truth). ``reuse``: a message to overwrite instead of building one (building an Odometry
     costs ~60 us; publishing serialises at once, so the publisher can reuse its message).
     """
+    return values_to_odometry(stamp_ns, odometry_values(x, P, omega_B, gyro_var), frame_id,
+                              child_frame_id, reuse)
+
+
+def values_to_odometry(stamp_ns: int, v: np.ndarray, frame_id: str, child_frame_id: str,
+                       reuse: Odometry | None = None) -> Odometry:
+    """The 85 numbers of :func:`odometry_values` -> nav_msgs/Odometry."""
     if reuse is None:
         msg = Odometry(header=_header(stamp_ns, frame_id), child_frame_id=child_frame_id)
     else:
         msg = reuse
         msg.header.stamp = ns_to_stamp(stamp_ns)
         msg.header.frame_id, msg.child_frame_id = frame_id, child_frame_id
-    q = euler_to_quat_xyzw(x[ATT])
+    f = v.tolist()
     pose = msg.pose.pose
-    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in x[POS])
-    pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (
-        float(v) for v in q)
-    if P is None:
-        v_B = euler_to_D(x[ATT]) @ x[VEL]
-    else:
-        pose_cov, twist_cov, v_B = odometry_covariances(x, P, gyro_var)
-        msg.pose.covariance = pose_cov.ravel()
-        msg.twist.covariance = twist_cov.ravel()
+    pose.position.x, pose.position.y, pose.position.z = f[0:3]
+    pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = f[3:7]
+    msg.pose.covariance = v[7:43]
     tw = msg.twist.twist
-    tw.linear.x, tw.linear.y, tw.linear.z = (float(v) for v in v_B)
-    tw.angular.x, tw.angular.y, tw.angular.z = (float(v) for v in omega_B)
+    tw.linear.x, tw.linear.y, tw.linear.z = f[43:46]
+    tw.angular.x, tw.angular.y, tw.angular.z = f[46:49]
+    msg.twist.covariance = v[49:85]
     return msg
 
 
@@ -316,20 +368,6 @@ def transform_stamped(stamp_ns: int, r_G: Sequence[float], quat_xyzw: Sequence[f
     t.x, t.y, t.z = (float(v) for v in r_G)
     r.x, r.y, r.z, r.w = (float(v) for v in quat_xyzw)
     return msg
-
-
-def pose_stamped(stamp_ns: int, r_G: Sequence[float], quat_xyzw: Sequence[float],
-                 frame_id: str) -> PoseStamped:
-    msg = PoseStamped(header=_header(stamp_ns, frame_id))
-    msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in r_G)
-    o = msg.pose.orientation
-    o.x, o.y, o.z, o.w = (float(v) for v in quat_xyzw)
-    return msg
-
-
-def path_message(stamp_ns: int, frame_id: str, poses: Iterable[PoseStamped]) -> Path:
-    """nav_msgs/Path of already built poses (the node keeps a decimated, bounded deque)."""
-    return Path(header=_header(stamp_ns, frame_id), poses=list(poses))
 
 
 _GREY = ColorRGBA(r=0.6, g=0.6, b=0.6, a=0.8)
@@ -407,11 +445,18 @@ def output_to_odometry(out: Any, frame_id: str, child_frame_id: str,
                        reuse: Odometry | None = None) -> Odometry | None:
     """A pipeline OdometryOutput -> nav_msgs/Odometry, or None when any number of it (state,
     covariances, rates) is not finite: the one gate before publishing or writing odometry."""
-    msg = state_to_odometry(out.stamp_ns, out.x, out.P, out.omega_B, frame_id, child_frame_id,
-                            out.gyro_var, reuse)
-    if not numbers_finite(msg.pose.covariance, msg.twist.covariance, out.x, out.omega_B):
+    v = output_values(out)
+    return None if v is None else values_to_odometry(out.stamp_ns, v, frame_id, child_frame_id,
+                                                      reuse)
+
+
+def output_values(out: Any) -> np.ndarray | None:
+    """The 85 Odometry numbers of a pipeline OdometryOutput (:func:`odometry_values`), or None
+    when any of them, or of the state, is not finite: the one gate before odometry leaves."""
+    v = odometry_values(out.x, out.P, out.omega_B, out.gyro_var)
+    if not math.isfinite(float(v.sum()) + float(out.x.sum())):
         return None
-    return msg
+    return v
 
 
 def pose_covariance_to_euler(alpha: Sequence[float], cov6: np.ndarray) -> np.ndarray:

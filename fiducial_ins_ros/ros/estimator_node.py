@@ -46,10 +46,10 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-from ..core.rotations import euler_to_quat_xyzw, quat_xyzw_to_euler
-from ..core.state import ATT, POS
+from ..core.rotations import quat_xyzw_to_euler
 from ..detect_worker import DetectorProcess, WorkerDied
 from ..errors import FiducialInsError, InputRejected
+from ..io.cdr import OdometryEncoder, PathEncoder
 from ..pipeline import LEVEL_NAMES, Pipeline, pipeline_from_params
 from . import conversions as cv
 from . import feed
@@ -58,6 +58,7 @@ from .node_params import ALL_ESTIMATOR_NODE_PARAMS, check_policy, declare_and_re
 __all__ = ["EstimatorNode", "main"]
 
 NODE_NAME = "fiducial_ins"
+GIL_SWITCH_INTERVAL_S = 0.0005     # see main()
 
 
 class EstimatorNode(Node):
@@ -135,7 +136,7 @@ class EstimatorNode(Node):
         self._in_detection: list[float] = []          # stamps queued or being detected
         self._queue_size = int(values["image.queue_size"])
         self._max_wait = float(values["image.max_wait_for_detection"])
-        self._imu_lag: deque[Imu] = deque()
+        self._imu_lag: deque[Any] = deque()
         self._imu_lag_n = int(values["image.imu_lag_samples"])
         self._last_imu_wall = time.monotonic()
         if self._max_wait > 0.0 and self._imu_reader != "thread":
@@ -162,7 +163,9 @@ class EstimatorNode(Node):
         self._callback_us: deque[float] = deque(maxlen=5000)
         self._stamp_latency_ms: deque[float] = deque(maxlen=5000)
         self._rate_ref: tuple[float, dict[str, int]] = (time.monotonic(), {})
-        self._odom_msg = Odometry()          # overwritten and published at every IMU sample
+        # odometry and path leave as CDR bytes (io.cdr): no Python message to build and convert
+        self._odom_enc = OdometryEncoder(self.world, self.body)
+        self._path_enc = PathEncoder(self.world)
         self._nan_logged = False
         self._rejections_logged: dict[str, int] = {}
         log.info(f"waiting for data: {self.pipe.waiting_reason()}")
@@ -187,7 +190,7 @@ class EstimatorNode(Node):
                 ws.wait(100_000_000)                # 0.1 s: also the lag flush period
                 while not self._stop:
                     with h:
-                        got = h.take_message(Imu, False)
+                        got = h.take_message(Imu, True)      # CDR bytes: io.cdr reads them
                     if got is None:
                         break
                     self._on_imu(got[0])
@@ -224,27 +227,23 @@ class EstimatorNode(Node):
         self._log_events()
         if out is None:
             return
-        odom = feed.odometry(self.pipe, out, self.world, self.body, self._odom_msg)
-        if odom is None:
+        v = feed.odometry_values(self.pipe, out)
+        if v is None:
             if not self._nan_logged:
                 self.get_logger().error("a non-finite state was not published (counted as "
                                         "odom_non_finite in /diagnostics)")
                 self._nan_logged = True
             return
-        self.pub_odom.publish(odom)
+        self.pub_odom.publish(self._odom_enc.encode(out.stamp_ns, v))
         self._callback_us.append((time.perf_counter() - t_cb) * 1e6)
         self._stamp_latency_ms.append((time.time_ns() - out.stamp_ns) * 1e-6)
-        p = odom.pose.pose
         if self._tf is not None:
-            o = p.orientation
-            self._tf.sendTransform(cv.transform_stamped(
-                out.stamp_ns, (p.position.x, p.position.y, p.position.z), (o.x, o.y, o.z, o.w),
-                self.world, self.body))
+            self._tf.sendTransform(cv.transform_stamped(out.stamp_ns, v[0:3], v[3:7], self.world,
+                                                        self.body))
         if self._last_path_ns is None or out.stamp_ns - self._last_path_ns >= self._path_period_ns \
                 or out.stamp_ns < self._last_path_ns:
             self._last_path_ns = out.stamp_ns
-            self._path.append(cv.pose_stamped(out.stamp_ns, out.x[POS], euler_to_quat_xyzw(out.x[ATT]),
-                                              self.world))
+            self._path.append((out.stamp_ns, v[0:7].tolist()))
 
     def _wait_for_detection(self, t: float) -> None:
         """Reproducible mode: hold this IMU sample until older images are applied (bounded)."""
@@ -408,8 +407,8 @@ class EstimatorNode(Node):
 
     def _publish_path(self) -> None:
         if self._path:
-            self.pub_path.publish(cv.path_message(self._last_path_ns or 0, self.world,
-                                                  list(self._path)))
+            stamps, poses = zip(*list(self._path))  # list(): one atomic copy (GIL held)
+            self.pub_path.publish(self._path_enc.encode(self._last_path_ns or 0, stamps, poses))
 
     def _publish_diagnostics(self) -> None:
         level, message, values = self.pipe.status()
@@ -505,6 +504,11 @@ def main(args: list[str] | None = None) -> int:
         # during the collection must shut down like one during spin.)
         gc.collect()
         gc.freeze()
+        # The IMU thread wakes from a wait that released the GIL and then needs it back; a
+        # thread running Python (the executor's image, path or diagnostics callbacks, the
+        # roll-back in the result thread) only hands it over at the switch interval, 5 ms by
+        # default: that was the tail of the IMU-to-odometry latency. 0.5 ms bounds the wait.
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

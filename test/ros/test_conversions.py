@@ -194,13 +194,10 @@ def test_output_to_odometry_refuses_non_finite():
     assert cv.output_to_odometry(inf, "map", "base_link") is None
 
 
-def test_transform_path_markers_diagnostics_builders():
+def test_transform_markers_diagnostics_builders():
     tf = cv.transform_stamped(5, [1, 2, 3], [0, 0, 0, 1], "map", "base_link")
     assert (tf.header.frame_id, tf.child_frame_id, tf.transform.translation.z) == ("map", "base_link", 3.0)
     assert tf.transform.rotation.w == 1.0
-    poses = [cv.pose_stamped(k, [k, 0, 0], [0, 0, 0, 1], "map") for k in range(3)]
-    path = cv.path_message(9, "map", poses)
-    assert len(path.poses) == 3 and path.poses[2].pose.position.x == 2.0
     positions = {0: [0.0, 0.0, 0.0], 1: [1.0, 0.0, 0.0], 2: [2.0, 0.0, 0.0]}
     ma = cv.marker_array(5, "map", positions, 0.2, seen_ids=[0, 1, 7], used_ids=[1])
     by_ns = {m.ns: m for m in ma.markers}
