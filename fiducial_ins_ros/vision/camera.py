@@ -36,6 +36,20 @@ class CameraModel:
         problems = self.check()
         if problems:
             raise ConfigError("invalid camera model: " + "; ".join(problems))
+        self._derive()
+
+    def _derive(self) -> None:
+        """Derived constants, read per image by the detector and the measurement (the model is
+        frozen; ``is_distorted`` alone was a few microseconds of np.any per call)."""
+        K = self.K
+        object.__setattr__(self, "_distorted", bool(np.any(self.D != 0.0)))
+        object.__setattr__(self, "_intrinsics", (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
+                                                 float(K[1, 2]), float(K[0, 1])))
+
+    def __setstate__(self, state: dict) -> None:
+        # unpickling (also of a model pickled before the derived constants existed)
+        self.__dict__.update(state)
+        self._derive()
 
     def check(self) -> list[str]:
         """Reasons why this model is unusable (empty when it is fine)."""
@@ -57,23 +71,33 @@ class CameraModel:
 
     @property
     def fx(self) -> float:
-        return float(self.K[0, 0])
+        return self._intrinsics[0]
 
     @property
     def fy(self) -> float:
-        return float(self.K[1, 1])
+        return self._intrinsics[1]
 
     @property
     def cx(self) -> float:
-        return float(self.K[0, 2])
+        return self._intrinsics[2]
 
     @property
     def cy(self) -> float:
-        return float(self.K[1, 2])
+        return self._intrinsics[3]
+
+    @property
+    def skew(self) -> float:
+        """K[0, 1]."""
+        return self._intrinsics[4]
+
+    @property
+    def intrinsics(self) -> tuple[float, float, float, float, float]:
+        """``(fx, fy, cx, cy, skew)`` as floats."""
+        return self._intrinsics
 
     @property
     def is_distorted(self) -> bool:
-        return bool(np.any(self.D != 0.0))
+        return self._distorted
 
     @staticmethod
     def from_fov(width: int = 640, height: int = 480, hfov_deg: float = 90.0,

@@ -233,19 +233,30 @@ _CONTRAST = np.zeros(_N_ACROSS, np.float32)
 _CONTRAST[:2], _CONTRAST[-2:] = -1.0, 1.0
 
 
-_BASIS_CACHE: dict[int, np.ndarray] = {}
+_NEXT = np.array([1, 2, 3, 0])         # corner k+1 (the end of edge k)
+_PREV = np.array([3, 0, 1, 2])         # edge k-1 (corner k is where edges k-1 and k meet)
+_OPP = np.array([2, 3, 0, 1])          # the opposite edge
+_RIGHT = np.array([1.0, -1.0])         # e[..., ::-1] * _RIGHT = (e_y, -e_x), the right normal
+_CROSS_A = np.array([1, 2, 0])         # a x b = a[_CROSS_A] b[_CROSS_B] - a[_CROSS_B] b[_CROSS_A]
+_CROSS_B = np.array([2, 0, 1])
+_PASS_CACHE: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
 
 
-def _sample_basis(m_along: int) -> np.ndarray:
-    """(S, 3, M) float32 coefficients (1, t_j, s_k) of the profile samples along and across an
-    edge: t_j from _T_LO to _T_HI (M values), s_k = _STEPS (S values)."""
-    coef = _BASIS_CACHE.get(m_along)
-    if coef is None:
-        t = np.linspace(_T_LO, _T_HI, m_along)
-        coef = np.empty((_N_ACROSS, 3, m_along), np.float32)
-        coef[:, 0], coef[:, 1], coef[:, 2] = 1.0, t, _STEPS[:, None]
-        _BASIS_CACHE[m_along] = coef
-    return coef
+def _pass_constants(m_along: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """For ``m_along`` profiles per edge at fractions t_j from _T_LO to _T_HI: the sample
+    coefficients (S*M, 3) float32, rows ``(1, t_j, s_k)`` (s_k = _STEPS), so that
+    ``coef @ basis`` with a (3, 2E) basis (rows: edge start, edge vector, half-window normal,
+    each (x, y) of the E edges) is the (S, M, E, 2) sample map in one matmul; t_j (M,) and
+    (M, 1) as float64 (the float32 values) and the fit's powers (3, M) (rows 1, t_j, t_j^2)."""
+    c = _PASS_CACHE.get(m_along)
+    if c is None:
+        t32 = np.linspace(_T_LO, _T_HI, m_along).astype(np.float32)
+        coef = np.empty((_N_ACROSS, m_along, 3), np.float32)
+        coef[..., 0], coef[..., 1], coef[..., 2] = 1.0, t32, _STEPS[:, None]
+        t = t32.astype(np.float64)
+        c = _PASS_CACHE[m_along] = (coef.reshape(-1, 3), t, t[:, None],
+                                    np.stack((np.ones_like(t), t, t * t)))
+    return c
 
 
 def refine_edges(image: np.ndarray, quads: np.ndarray, cells: int, camera: CameraModel,
@@ -256,27 +267,38 @@ def refine_edges(image: np.ndarray, quads: np.ndarray, cells: int, camera: Camer
     image). ``cells``: code cells
     across the black square (bits + 2); ``iterations``: fine passes after the coarse one.
     Returns (corners (n, 4, 2), ok (n,) bool); a quad whose refinement fails or moves
-    implausibly keeps its input corners with ok False."""
+    implausibly keeps its input corners with ok False.
+
+    A pass is about a hundred small numpy operations whatever the number of quads (which is
+    what it costs at 5-50 markers), so their count is kept down: the 4n edges are one axis E,
+    the profiles are laid out (M, E) (one matmul per weighted sum of the line fits),
+    permutations are ``take`` (not fancy indexing) and an undistorted camera skips the
+    undistortion."""
     quads = np.asarray(quads, np.float64).reshape(-1, 4, 2)
     n = quads.shape[0]
     cur = quads.copy()
     ok = np.ones(n, bool)
     if n == 0:
         return cur, ok
+    E = 4 * n
     distorted = camera.is_distorted
-    edge_len0 = np.linalg.norm(quads - quads[:, [1, 2, 3, 0]], axis=2).min(1)
-    max_move = np.maximum(2.5, 0.2 * edge_len0)
+    d0 = quads.take(_NEXT, axis=1) - quads
+    max_move2 = np.maximum(2.5, 0.2 * np.sqrt((d0 * d0).sum(-1)).min(1)) ** 2
     for it in range(1 + max(1, iterations)):
-        m_along = _N_ALONG_COARSE if it == 0 else _N_ALONG
-        t = _sample_basis(m_along)[0, 1].astype(np.float64)          # along-edge fractions
-        a, _, nrm = _edge_frames(cur)            # edge k from corner k to k+1, outward normal
-        ab = cur[:, [1, 2, 3, 0]] - a
-        L = np.sqrt((ab * ab).sum(-1, keepdims=True))
-        mid = a + 0.5 * ab
+        coarse = it == 0
+        coef, t, t_col, powers = _pass_constants(_N_ALONG_COARSE if coarse else _N_ALONG)
+        m_along = t.size
+        # edge k from corner k to k+1: vector ab, length L, unit direction e, outward normal
+        ab = cur.take(_NEXT, axis=1) - cur                                     # (n, 4, 2)
+        L = np.sqrt((ab * ab).sum(-1))                                         # (n, 4)
+        e = ab / np.maximum(L, 1e-9)[..., None]
+        nrm = e[..., ::-1] * _RIGHT
+        mid = cur + 0.5 * ab
+        inward = ((mid - 0.25 * cur.sum(1, keepdims=True)) * nrm).sum(-1) < 0
+        nrm = np.where(inward[..., None], -nrm, nrm)
         # one code cell across this edge [px]: the quad's width normal to the edge over cells
-        opp = mid[:, [2, 3, 0, 1]] - mid
-        cell = np.abs(opp[..., 0] * nrm[..., 0] + opp[..., 1] * nrm[..., 1])[..., None] / cells
-        if it == 0:
+        cell = np.abs(((mid.take(_OPP, axis=1) - mid) * nrm).sum(-1)) / cells   # (n, 4)
+        if coarse:
             # coarse: the contour lies on or inside the black square's edge (by up to about
             # half the adaptive-threshold window when the dark border is thresholded as a
             # ring and the ring's inner boundary is the candidate), so search mostly outward;
@@ -285,107 +307,106 @@ def refine_edges(image: np.ndarray, quads: np.ndarray, cells: int, camera: Camer
             lo = -np.maximum(_COARSE_IN * cell, np.minimum(1.5, 0.6 * cell))
             hi = np.maximum(_COARSE_OUT * cell, 2.0)
             off, half = 0.5 * (hi + lo), 0.5 * (hi - lo)
+            base = cur + off[..., None] * nrm
+            off = off.reshape(E)
         else:
             # fine: symmetric, under one code cell (data bits and floor stay out)
-            off, half = 0.0, np.clip(0.7 * cell, 1.0, 5.0)
-        # sample positions base + t_j ab + s_k half nrm for the M profiles x S samples of each
-        # edge, laid out (S, n*4*M): sample k of every profile in one row, so the per-profile
-        # reductions below run across rows (contiguous, vectorised); one interleaved (x, y) map
-        base = a + off * nrm
-        basis = np.stack((base, ab, half * nrm), axis=2).reshape(n * 4, 3, 2).astype(np.float32)
-        coef = _sample_basis(m_along)                                           # (S, 3, M)
-        mx = (basis[None, :, :, 0] @ coef).reshape(_N_ACROSS, -1)
-        my = (basis[None, :, :, 1] @ coef).reshape(_N_ACROSS, -1)
-        prof = cv2.remap(image, np.dstack((mx, my)), None, cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REPLICATE).astype(np.float32)       # (S, rows)
+            off, half = 0.0, np.minimum(np.maximum(0.7 * cell, 1.0), 5.0)
+            base = cur
+        # sample positions base + t_j ab + s_k half nrm (float32) for the M profiles x S
+        # samples of each edge, laid out (S, M*E): sample k of every profile in one row, so
+        # the per-profile reductions below run across rows; one interleaved (x, y) map
+        basis = np.stack((base, ab, half[..., None] * nrm)).astype(np.float32).reshape(3, 2 * E)
+        maps = (coef @ basis).reshape(_N_ACROSS, -1, 2)
+        prof = cv2.remap(image, maps, None, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE).astype(np.float32)    # (S, M*E)
         grad = prof[1:] - prof[:-1]
         grad -= 0.2 * grad.max(axis=0)
         np.maximum(grad, 0.0, out=grad)
         wsum, first = _MOMENTS_T @ grad                              # per profile: sum, first
-        s_hat = first / np.maximum(wsum, 1e-9)
         contrast = _CONTRAST @ prof                                  # 2 x (bright out - dark in)
-        s_hat = s_hat.reshape(n, 4, m_along, 1) * half[:, :, None, :]
-        valid = (((wsum > 0) & (contrast > 30.0)).reshape(n, 4, m_along)
-                 & (np.abs(s_hat[..., 0]) < 0.95 * half))
+        half = half.reshape(E)
+        s_hat = (first / np.maximum(wsum, 1e-9)).reshape(m_along, E) * half      # (M, E)
+        valid = (((wsum > 0) & (contrast > 30.0)).reshape(m_along, E)
+                 & (np.abs(s_hat) < 0.95 * half))
         # edge points in each edge's frame: tau along the edge from its start corner, d across
         # it (outward). The profiles run along the normal, so the noise is in d only and the
         # line is fitted by weighted least squares of d on tau
         if distorted:
-            # straight lines live in the undistorted image: same frames there
-            pts = (base[:, :, None, :] + t[None, None, :, None] * ab[:, :, None, :]
-                   + s_hat * nrm[:, :, None, :])
-            pts = undistort_pixels(camera, pts.reshape(-1, 2)).reshape(n, 4, m_along, 2)
-            o, e_dir, nrm_u = _edge_frames(undistort_pixels(camera, cur.reshape(-1, 2)
-                                                            ).reshape(n, 4, 2))
-            rel = pts - o[:, :, None, :]
-            tau = (rel * e_dir[:, :, None, :]).sum(-1)                    # (n, 4, M)
-            dist = (rel * nrm_u[:, :, None, :]).sum(-1)
-            alpha, beta, line_ok = _fit_lines(tau, dist, valid)          # (n, 4) each
+            # straight lines live in the undistorted image: same frames there (one
+            # undistortion call for the edge points and the corners)
+            pts = (base.reshape(E, 2) + t[:, None, None] * ab.reshape(E, 2)
+                   + s_hat[..., None] * nrm.reshape(E, 2))                     # (M, E, 2)
+            und = undistort_pixels(camera, np.concatenate((pts.reshape(-1, 2),
+                                                           cur.reshape(-1, 2))))
+            pts = und[:m_along * E].reshape(m_along, E, 2)
+            o, e_dir, nrm_u = (x.reshape(E, 2) for x in _edge_frames(und[m_along * E:]
+                                                                        .reshape(n, 4, 2)))
+            rel = pts - o
+            alpha, beta, line_ok = _fit_lines((rel * e_dir).sum(-1), (rel * nrm_u).sum(-1),
+                                              valid)                     # (E,) each
         else:
-            o, e_dir, nrm_u = a, ab / np.maximum(L, 1e-9), nrm
-            dist = s_hat[..., 0] + off
-            alpha, beta, line_ok = _fit_lines(t, dist, valid)            # tau = t L
-            beta = beta / np.maximum(L[..., 0], 1e-9)
-        # line d = alpha + beta tau  <=>  (n - beta e) . (p - o) = alpha
-        ln = nrm_u - beta[..., None] * e_dir
-        lines = np.concatenate((ln, -(ln * o).sum(-1, keepdims=True) - alpha[..., None]), -1)
-        P = _cross(lines[:, [3, 0, 1, 2]], lines)            # corner k: edges k-1 and k meet
+            o, e_dir, nrm_u = cur.reshape(E, 2), e.reshape(E, 2), nrm.reshape(E, 2)
+            alpha, beta, line_ok = _fit_lines(t_col, s_hat + off, valid, powers)  # tau = t L
+            beta = beta / np.maximum(L.reshape(E), 1e-9)
+        # line d = alpha + beta tau  <=>  (n - beta e) . (p - o) = alpha: homogeneous lines
+        # (l_x, l_y, -(l . o) - alpha); corner k where edges k-1 and k meet: their cross product
+        lines = np.empty((E, 3))
+        lines[:, :2] = nrm_u - beta[:, None] * e_dir
+        lines[:, 2] = -(lines[:, :2] * o).sum(-1) - alpha
+        lines = lines.reshape(n, 4, 3)
+        lp = lines.take(_PREV, axis=1)
+        P = (lp.take(_CROSS_A, axis=2) * lines.take(_CROSS_B, axis=2)
+             - lp.take(_CROSS_B, axis=2) * lines.take(_CROSS_A, axis=2))         # (n, 4, 3)
         good = np.abs(P[..., 2]) > 1e-12 * np.abs(P[..., :2]).max(-1)
-        corners_und = P[..., :2] / np.where(good, P[..., 2], 1.0)[..., None]
-        new = _distort_pixels(camera, corners_und.reshape(-1, 2)).reshape(n, 4, 2)
+        new = P[..., :2] / np.where(good, P[..., 2], 1.0)[..., None]
+        if distorted:
+            new = _distort_pixels(camera, new.reshape(-1, 2)).reshape(n, 4, 2)
         moved = ((new - quads) ** 2).sum(-1).max(1)
-        step_ok = line_ok.all(1) & good.all(1) & (moved < max_move ** 2)     # NaN fails too
+        step_ok = (line_ok.reshape(n, 4).all(1) & good.all(1)
+                   & (moved < max_move2))                                # NaN fails too
         ok &= step_ok
         cur = np.where(ok[:, None, None], new, quads)
     return cur, ok
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross products along the last axis (length 3), cheaper than np.cross for small arrays."""
-    return np.stack((a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]), axis=-1)
-
-
 def _edge_frames(quads: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For quads (n, 4, 2): each edge's start corner (edge k runs from corner k to k+1), unit
     direction and unit outward normal (away from the quad's centre), each (n, 4, 2)."""
-    ab = quads[:, [1, 2, 3, 0]] - quads
+    ab = quads.take(_NEXT, axis=1) - quads
     e = ab / np.maximum(np.sqrt((ab * ab).sum(-1, keepdims=True)), 1e-9)
-    nrm = np.stack((e[..., 1], -e[..., 0]), axis=-1)                          # right normal
-    rel = quads + 0.5 * ab - quads.mean(axis=1, keepdims=True)
+    nrm = e[..., ::-1] * _RIGHT                                                 # right normal
+    rel = quads + 0.5 * ab - 0.25 * quads.sum(1, keepdims=True)
     return quads, e, np.where(((rel * nrm).sum(-1) < 0)[..., None], -nrm, nrm)
 
 
-def _fit_lines(t: np.ndarray, d: np.ndarray, valid: np.ndarray
+def _fit_lines(t: np.ndarray, d: np.ndarray, valid: np.ndarray, powers: np.ndarray | None = None
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Weighted least-squares lines ``d = alpha + beta t`` through the valid points of each
-    edge (d, valid (n, 4, M); t the along-edge positions, either (M,) shared by all edges or
-    (n, 4, M)), refitted once without points beyond 3 sigmas of the residual (at least
-    0.25 px). Returns alpha, beta and ok (>= 4 points left), each (n, 4)."""
+    edge (d, valid (M, E): M points on each of E edges; t the along-edge positions, either
+    (M, 1) shared by all edges or (M, E)), refitted once without points beyond 3 sigmas of
+    the residual (at least 0.25 px). ``powers``: (3, M) rows 1, t, t^2 for a shared t
+    (computed when not given). Returns alpha, beta and ok (>= 4 points left), each (E,)."""
     w = valid.astype(np.float64)
-    shared = t.ndim == 1
-    if shared:
-        powers = np.stack((np.ones_like(t), t, t * t), axis=1)            # (M, 3)
-    else:
-        feats = np.stack((np.ones_like(t), t, t * t))                     # (3, n, 4, M)
-    ones = np.ones(d.shape[-1])
+    shared = t.shape[1] == 1
+    if shared and powers is None:
+        powers = np.stack((np.ones(t.shape[0]), t[:, 0], t[:, 0] ** 2))       # (3, M)
     for _ in range(2):
         wd = w * d
         if shared:
-            sums, sums_d = w @ powers, wd @ powers[:, :2]                   # (n, 4, 3), (n, 4, 2)
-            sw, st, stt = sums[..., 0], sums[..., 1], sums[..., 2]
-            sd, std = sums_d[..., 0], sums_d[..., 1]
+            sums = powers @ w                                                 # (3, E)
+            sums_d = powers[:2] @ wd                                          # (2, E)
+            sw, st, stt = sums
+            sd, std = sums_d
         else:
-            sw, st, stt = (feats * w) @ ones
-            sd, std = wd @ ones, (wd * t) @ ones
+            sw, st, stt = w.sum(0), (w * t).sum(0), (w * t * t).sum(0)
+            sd, std = wd.sum(0), (wd * t).sum(0)
         sw = np.maximum(sw, 1e-9)
         det = sw * stt - st * st
-        with np.errstate(divide="ignore", invalid="ignore"):
-            beta = np.where(det > 0, (sw * std - st * sd) / det, np.nan)
+        beta = np.divide(sw * std - st * sd, det, out=np.full(det.shape, np.nan), where=det > 0)
         alpha = (sd - beta * st) / sw
-        res = d - alpha[..., None] - beta[..., None] * t
-        thr = np.maximum(3.0 * np.sqrt(((w * res * res) @ ones) / sw), 0.25)
-        w = w * (np.abs(res) <= thr[..., None])
-    ok = (w @ ones >= 4) & np.isfinite(alpha) & np.isfinite(beta)
+        res = d - alpha - beta * t
+        thr = np.maximum(3.0 * np.sqrt((w * res * res).sum(0) / sw), 0.25)
+        w = w * (np.abs(res) <= thr)
+    ok = (w.sum(0) >= 4) & np.isfinite(alpha) & np.isfinite(beta)
     return alpha, beta, ok

@@ -147,71 +147,94 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     0.03 um (median; 40 um at most over 2,000 detections) of fully converged ones)
     Gauss-Newton steps on the reprojection error in the *raw* (distorted) pixels through
     :meth:`CameraModel.project`, for all markers at once (a step that does not lower a marker's
-    error is not taken); the Jacobian at the solution gives the covariance."""
+    error is not taken); the Jacobian at the solution gives the covariance.
+
+    The work is a fixed number of small numpy operations per call (whatever n), so the common
+    case (every marker solvable, every step taken) skips the index bookkeeping."""
     corners = np.ascontiguousarray(corners, np.float64).reshape(-1, 4, 2)
     sizes = np.asarray(sizes, float).reshape(-1)
     n = corners.shape[0]
-    sig = np.broadcast_to(np.asarray(sigma_px, float), (n,))
+    sig = np.asarray(sigma_px, float)
+    if sig.shape != (n,):
+        sig = np.broadcast_to(sig, (n,))
     r_C = np.full((n, 3), np.nan)
     R_CM = np.full((n, 3, 3), np.nan)
     cov = np.full((n, 3, 3), np.nan)
     ok = np.zeros(n, bool)
     if n == 0:
         return r_C, cov, R_CM, ok
-    finite = np.all(np.isfinite(corners), axis=(1, 2)) & np.isfinite(sizes) & (sizes > 0)
-    if np.any(finite):
+    finite = np.isfinite(corners).reshape(n, 8).all(1) & np.isfinite(sizes) & (sizes > 0)
+    if finite.all():
+        R_CM[:], r_C[:], ok[:] = ippe_square(normalized_points(camera, corners), sizes)
+    elif finite.any():
         k = np.nonzero(finite)[0]
         R_CM[k], r_C[k], ok[k] = ippe_square(normalized_points(camera, corners[k]), sizes[k])
-    ok &= np.isfinite(r_C).all(1) & np.isfinite(R_CM).all(axis=(1, 2))
+    # (ippe_square's ok includes a finite R and t)
     idx = np.nonzero(ok)[0]
-    if idx.size == 0:
+    m = idx.size
+    if m == 0:
         return r_C, cov, R_CM, ok
-    X = _object_points(sizes[idx])                                            # (m, 4, 3)
-    obs = corners[idx].reshape(-1, 8)
-    R, t = R_CM[idx], r_C[idx]
+    every = m == n
+    X = _object_points(sizes if every else sizes[idx])                       # (m, 4, 3)
+    obs = (corners if every else corners[idx]).reshape(-1, 8)
+    R, t = (R_CM.copy(), r_C.copy()) if every else (R_CM[idx], r_C[idx])
     uv, J = _project_with_jacobian(camera, R, t, X)
     err = _sq_error(obs, uv)
-    m = idx.size
-    act = np.arange(m)                        # markers still moving
-    eye6 = 1e-9 * np.eye(6)
+    act = None                                # markers still moving (None: all of them)
     for _ in range(max(0, iterations)):
-        sel = slice(None) if act.size == m else act      # views while all are moving
-        Ja = J[sel]
-        JaT = np.swapaxes(Ja, 1, 2)
-        JtJ = JaT @ Ja
-        Jtr = JaT @ (obs[sel] - uv[sel].reshape(-1, 8))[..., None]            # (a, 6, 1)
-        # a whisker of Levenberg damping keeps every system solvable; a step that does not
-        # lower the error (or is not finite) is dropped below
-        diag = np.einsum("mii->mi", JtJ)
-        good = np.isfinite(JtJ).all(axis=(1, 2)) & np.isfinite(Jtr).all(axis=(1, 2)) \
-            & (diag.min(1) > 0)
-        if good.all():
-            delta = np.linalg.solve(JtJ + diag[:, :, None] * eye6, Jtr)[..., 0]
+        if act is None:
+            Ja, obs_a, uv_a, R_a, t_a, X_a, err_a = J, obs, uv, R, t, X, err
         else:
-            delta = np.zeros((act.size, 6))
+            Ja, obs_a, uv_a, R_a, t_a, X_a, err_a = (J[act], obs[act], uv[act], R[act], t[act],
+                                                     X[act], err[act])
+        JaT = Ja.transpose(0, 2, 1)
+        JtJ = JaT @ Ja
+        Jtr = JaT @ (obs_a - uv_a.reshape(-1, 8))[..., None]                  # (a, 6, 1)
+        # a whisker of Levenberg damping keeps every system solvable; a step that does not
+        # lower the error (or is not finite) is dropped below (a non-finite J gives a
+        # non-finite JtJ, a non-finite residual a non-finite step)
+        diag = JtJ.reshape(-1, 36)[:, ::7]                                   # (a, 6)
+        good = np.isfinite(JtJ).reshape(-1, 36).all(1) & (diag.min(1) > 0)
+        A = JtJ + diag[:, :, None] * _EYE6_DAMP
+        if good.all():
+            delta = np.linalg.solve(A, Jtr)[..., 0]
+        else:
+            delta = np.zeros((good.size, 6))
             if np.any(good):
-                delta[good] = np.linalg.solve(JtJ[good] + diag[good][:, :, None] * eye6,
-                                              Jtr[good])[..., 0]
+                delta[good] = np.linalg.solve(A[good], Jtr[good])[..., 0]
         good &= np.isfinite(delta).all(1)
-        R_new = _exp_so3(delta[:, :3]) @ R[sel]
-        t_new = t[sel] + delta[:, 3:]
-        uv_new, J_new = _project_with_jacobian(camera, R_new, t_new, X[sel])
-        err_new = _sq_error(obs[sel], uv_new)
-        take = good & (err_new <= err[sel])
-        k = act[take]
-        R[k], t[k], uv[k], J[k], err[k] = (R_new[take], t_new[take], uv_new[take],
-                                           J_new[take], err_new[take])
+        R_new = _exp_so3(delta[:, :3]) @ R_a
+        t_new = t_a + delta[:, 3:]
+        uv_new, J_new = _project_with_jacobian(camera, R_new, t_new, X_a)
+        err_new = _sq_error(obs_a, uv_new)
+        take = good & (err_new <= err_a)
         # converged: the step moved the corners by under _GN_TOL_PX (or was not taken)
-        moved = np.abs(Ja @ delta[..., None]).max(axis=(1, 2)) > _GN_TOL_PX
-        act = act[take & moved]
+        moving = take & (np.abs(Ja @ delta[..., None]).reshape(-1, 8).max(1) > _GN_TOL_PX)
+        if act is None and take.all():
+            R, t, uv, J, err = R_new, t_new, uv_new, J_new, err_new
+        else:
+            k = (np.arange(m) if act is None else act)
+            kt = k[take]
+            R[kt], t[kt], uv[kt], J[kt], err[kt] = (R_new[take], t_new[take], uv_new[take],
+                                                    J_new[take], err_new[take])
+            act = k
+        if moving.all():
+            continue
+        act = (np.arange(m) if act is None else act)[moving]
         if act.size == 0:
             break
-    R_CM[idx], r_C[idx] = R, t
-    JtJ = np.swapaxes(J, 1, 2) @ J
-    good = np.all(np.isfinite(JtJ), axis=(1, 2))
-    cov_t = np.full((idx.size, 3, 3), np.nan)
-    if np.any(good):
+    if every:
+        R_CM, r_C = R, t
+    else:
+        R_CM[idx], r_C[idx] = R, t
+    JtJ = J.transpose(0, 2, 1) @ J
+    good = np.isfinite(JtJ).reshape(-1, 36).all(1)
+    cov_t = np.full((m, 3, 3), np.nan)
+    if good.all():
+        A = JtJ
+    else:
         A = JtJ[good]
+    if A.shape[0]:
         try:
             A_inv = np.linalg.inv(A)
         except np.linalg.LinAlgError:                  # an exactly singular one: one by one
@@ -221,21 +244,40 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
         cond1 = np.abs(A).sum(1).max(1) * np.abs(A_inv).sum(1).max(1)
         well = np.isfinite(cond1) & (cond1 < 1e12)
         good[good] = well
-        cov_t[good] = A_inv[well][:, 3:, 3:] * (sig[idx[good]] ** 2)[:, None, None]
-    cov[idx] = 0.5 * (cov_t + np.swapaxes(cov_t, 1, 2))
-    ok[idx[~good]] = False
+        s2 = (sig if every else sig[idx]) ** 2
+        if well.all() and A.shape[0] == m:
+            cov_t = A_inv[:, 3:, 3:] * s2[:, None, None]
+        else:
+            cov_t[good] = A_inv[well][:, 3:, 3:] * s2[good][:, None, None]
+    cov_t = 0.5 * (cov_t + cov_t.transpose(0, 2, 1))
+    if every:
+        cov = cov_t
+        ok = good
+    else:
+        cov[idx] = cov_t
+        ok[idx[~good]] = False
     return r_C, cov, R_CM, ok
 
 
+_EYE6_DAMP = 1e-9 * np.eye(6)
 _UNIT_SQUARE = np.array([[-1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])
+_UNIT_OBJECT = np.array([[-0.5, 0.5, 0.0], [0.5, 0.5, 0.0], [0.5, -0.5, 0.0], [-0.5, -0.5, 0.0]])
+# phi (m, 3) @ _SKEW_MAP -> [phi x] (m, 9), row-major
+_SKEW_MAP = np.zeros((3, 9))
+_SKEW_MAP[2, 1], _SKEW_MAP[1, 2], _SKEW_MAP[0, 5] = -1.0, 1.0, -1.0
+_SKEW_MAP[2, 3], _SKEW_MAP[1, 6], _SKEW_MAP[0, 7] = 1.0, -1.0, 1.0
 
 
 def normalized_points(camera: CameraModel, corners: np.ndarray) -> np.ndarray:
     """Raw corner pixels (n, 4, 2) -> undistorted normalised image coordinates (n, 4, 2)."""
-    uv = undistort_pixels(camera, corners.reshape(-1, 2)).reshape(-1, 4, 2)
-    y = (uv[..., 1] - camera.cy) / camera.fy
-    x = (uv[..., 0] - camera.cx - camera.K[0, 1] * y) / camera.fx
-    return np.stack((x, y), axis=-1)
+    fx, fy, cx, cy, sk = camera.intrinsics
+    uv = undistort_pixels(camera, corners.reshape(-1, 2)).reshape(-1, 4, 2) \
+        if camera.is_distorted else corners
+    out = np.empty(uv.shape)
+    y = out[..., 1]
+    np.divide(uv[..., 1] - cy, fy, out=y)
+    out[..., 0] = ((uv[..., 0] - cx - sk * y) if sk else (uv[..., 0] - cx)) / fx
+    return out
 
 
 def ippe_square(xn: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -248,87 +290,90 @@ def ippe_square(xn: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarr
     (two solutions, mirror images about the line of sight), the translation of each by linear
     least squares, and the solution with the smaller reprojection error is kept. Same numbers
     as ``cv2.solvePnP(..., SOLVEPNP_IPPE_SQUARE)`` (to 1e-13 m on random poses), without the
-    per-marker call."""
+    per-marker call. ``ok`` includes a finite R and t in front of the camera."""
+    xn = np.asarray(xn, float)
     n = xn.shape[0]
-    finite = np.isfinite(xn).all(axis=(1, 2))
-    xn = np.where(finite[:, None, None], xn, 0.1 * _UNIT_SQUARE)  # placeholder, reported not ok
+    finite = np.isfinite(xn).reshape(n, 8).all(1)
+    if not finite.all():
+        xn = np.where(finite[:, None, None], xn, 0.1 * _UNIT_SQUARE)  # placeholder, not ok
     u, v = xn[..., 0], xn[..., 1]
+    u0, u1, u2, u3 = u.T
+    v0, v1, v2, v3 = v.T
     # H from the unit square (s, t) in [0, 1]^2 to the four points, in closed form (Heckbert's
     # square-to-quad), then composed with (x, y) = (2 s - 1, 1 - 2 t) for the +-1 square
-    dx1, dx2, dx3 = u[:, 1] - u[:, 2], u[:, 3] - u[:, 2], u[:, 0] - u[:, 1] + u[:, 2] - u[:, 3]
-    dy1, dy2, dy3 = v[:, 1] - v[:, 2], v[:, 3] - v[:, 2], v[:, 0] - v[:, 1] + v[:, 2] - v[:, 3]
+    dx1, dx2, dx3 = u1 - u2, u3 - u2, u0 - u1 + u2 - u3
+    dy1, dy2, dy3 = v1 - v2, v3 - v2, v0 - v1 + v2 - v3
     den = dx1 * dy2 - dx2 * dy1
     solvable = finite & (np.abs(den) > 1e-12 * (np.abs(dx1 * dy2) + np.abs(dx2 * dy1) + 1e-300))
     den = np.where(solvable, den, 1.0)
-    g, h = (dx3 * dy2 - dx2 * dy3) / den, (dx1 * dy3 - dx3 * dy1) / den
-    h00, h01 = u[:, 1] - u[:, 0] + g * u[:, 1], u[:, 3] - u[:, 0] + h * u[:, 3]
-    h10, h11 = v[:, 1] - v[:, 0] + g * v[:, 1], v[:, 3] - v[:, 0] + h * v[:, 3]
-    # H_sq @ [[1/2, 0, 1/2], [0, -1/2, 1/2], [0, 0, 1]], scaled to H[2, 2] = 1
     with np.errstate(divide="ignore", invalid="ignore"):
+        g, h = (dx3 * dy2 - dx2 * dy3) / den, (dx1 * dy3 - dx3 * dy1) / den
+        h00, h01 = u1 - u0 + g * u1, u3 - u0 + h * u3
+        h10, h11 = v1 - v0 + g * v1, v3 - v0 + h * v3
+        # H_sq @ [[1/2, 0, 1/2], [0, -1/2, 1/2], [0, 0, 1]], scaled to H[2, 2] = 1
         k = 1.0 / (0.5 * (g + h) + 1.0)
-        p = (0.5 * (h00 + h01) + u[:, 0]) * k          # the centre's image
-        q = (0.5 * (h10 + h11) + v[:, 0]) * k
+        p = (0.5 * (h00 + h01) + u0) * k          # the centre's image
+        q = (0.5 * (h10 + h11) + v0) * k
         H00, H01, H10, H11 = 0.5 * h00 * k, -0.5 * h01 * k, 0.5 * h10 * k, -0.5 * h11 * k
         H20, H21 = 0.5 * g * k, -0.5 * h * k
-    solvable &= np.isfinite(k)
-    j00, j01 = H00 - H20 * p, H01 - H21 * p            # Jacobian of H at the centre
-    j10, j11 = H10 - H20 * q, H11 - H21 * q
-    # Rv: rotation taking the z axis to the centre's line of sight
-    nrm = np.sqrt(p * p + q * q + 1.0)
-    ax, ay, az = p / nrm, q / nrm, 1.0 / nrm
-    d = 1.0 / (1.0 + az)
-    Rv = np.empty((n, 3, 3))
-    Rv[:, 0, 0], Rv[:, 1, 0], Rv[:, 2, 0] = 1.0 - ax * ax * d, -ax * ay * d, -ax
-    Rv[:, 0, 1], Rv[:, 1, 1], Rv[:, 2, 1] = -ax * ay * d, 1.0 - ay * ay * d, -ay
-    Rv[:, 0, 2], Rv[:, 1, 2], Rv[:, 2, 2] = ax, ay, 1.0 - (ax * ax + ay * ay) * d
-    b00, b01 = Rv[:, 0, 0] - p * Rv[:, 2, 0], Rv[:, 0, 1] - p * Rv[:, 2, 1]
-    b10, b11 = Rv[:, 1, 0] - q * Rv[:, 2, 0], Rv[:, 1, 1] - q * Rv[:, 2, 1]
-    with np.errstate(divide="ignore", invalid="ignore"):
+        solvable &= np.isfinite(k)
+        j00, j01 = H00 - H20 * p, H01 - H21 * p            # Jacobian of H at the centre
+        j10, j11 = H10 - H20 * q, H11 - H21 * q
+        # Rv: rotation taking the z axis to the centre's line of sight
+        nrm = np.sqrt(p * p + q * q + 1.0)
+        ax, ay, az = p / nrm, q / nrm, 1.0 / nrm
+        d = 1.0 / (1.0 + az)
+        Rv = np.empty((n, 3, 3))
+        Rv[:, 0, 0], Rv[:, 1, 0], Rv[:, 2, 0] = 1.0 - ax * ax * d, -ax * ay * d, -ax
+        Rv[:, 0, 1], Rv[:, 1, 1], Rv[:, 2, 1] = -ax * ay * d, 1.0 - ay * ay * d, -ay
+        Rv[:, 0, 2], Rv[:, 1, 2], Rv[:, 2, 2] = ax, ay, 1.0 - (ax * ax + ay * ay) * d
+        b00, b01 = Rv[:, 0, 0] - p * Rv[:, 2, 0], Rv[:, 0, 1] - p * Rv[:, 2, 1]
+        b10, b11 = Rv[:, 1, 0] - q * Rv[:, 2, 0], Rv[:, 1, 1] - q * Rv[:, 2, 1]
         det = b00 * b11 - b01 * b10
         a00, a01 = (b11 * j00 - b01 * j10) / det, (b11 * j01 - b01 * j11) / det
         a10, a11 = (b00 * j10 - b10 * j00) / det, (b00 * j11 - b10 * j01) / det
         s00, s01, s11 = a00 * a00 + a01 * a01, a00 * a10 + a01 * a11, a10 * a10 + a11 * a11
         gamma = np.sqrt(0.5 * (s00 + s11 + np.sqrt((s00 - s11) ** 2 + 4.0 * s01 * s01)))
         r00, r01, r10, r11 = a00 / gamma, a01 / gamma, a10 / gamma, a11 / gamma
-    b0 = np.sqrt(np.maximum(1.0 - r00 * r00 - r10 * r10, 0.0))
-    b1 = np.sqrt(np.maximum(1.0 - r01 * r01 - r11 * r11, 0.0))
-    b1 = np.where(r00 * r01 + r10 * r11 > 0, -b1, b1)     # orthogonal columns
-    obj = _UNIT_SQUARE[None] * (0.5 * np.asarray(sizes, float))[:, None, None]   # (n, 4, 2)
-    # translation: (R X + t)_xy - x (R X + t)_z = 0 in the least-squares sense, in closed form
-    # (eliminating t_x, t_y leaves one equation in t_z)
-    du, dv = u - u.mean(1, keepdims=True), v - v.mean(1, keepdims=True)
-    with np.errstate(divide="ignore", invalid="ignore"):
+        b0 = np.sqrt(np.maximum(1.0 - r00 * r00 - r10 * r10, 0.0))
+        b1 = np.sqrt(np.maximum(1.0 - r01 * r01 - r11 * r11, 0.0))
+        b1 = np.where(r00 * r01 + r10 * r11 > 0, -b1, b1)     # orthogonal columns
+        # both solutions at once along a leading axis of 2 (b -> -b): columns c0 = (r00, r10,
+        # +-b0), c1 = (r01, r11, +-b1) and c2 = c0 x c1 of the rotation in Rv's frame
+        C = np.empty((2, n, 3, 3))
+        C[:, :, 0, 0], C[:, :, 1, 0], C[0, :, 2, 0], C[1, :, 2, 0] = r00, r10, b0, -b0
+        C[:, :, 0, 1], C[:, :, 1, 1], C[0, :, 2, 1], C[1, :, 2, 1] = r01, r11, b1, -b1
+        cx, cy = r10 * b1 - b0 * r11, b0 * r01 - r00 * b1
+        C[0, :, 0, 2], C[1, :, 0, 2], C[0, :, 1, 2], C[1, :, 1, 2] = cx, -cx, cy, -cy
+        C[:, :, 2, 2] = r00 * r11 - r10 * r01
+        R2 = Rv @ C                                                            # (2, n, 3, 3)
+        obj = _UNIT_SQUARE[None] * (0.5 * np.asarray(sizes, float))[:, None, None]  # (n, 4, 2)
+        RX = obj @ R2[..., :2].transpose(0, 1, 3, 2)                          # (2, n, 4, 3)
+        # translation: (R X + t)_xy - x (R X + t)_z = 0 in the least-squares sense, in closed
+        # form (eliminating t_x, t_y leaves one equation in t_z)
+        du, dv = u - 0.25 * u.sum(1, keepdims=True), v - 0.25 * v.sum(1, keepdims=True)
         inv_spread = 1.0 / (du * du + dv * dv).sum(1)
-    solvable &= np.isfinite(inv_spread)
-    # both solutions at once, stacked along a leading axis of 2 (b -> -b)
-    sg = np.array([1.0, -1.0])[:, None]
-    c0 = np.stack(np.broadcast_arrays(r00, r10, sg * b0), -1)                  # (2, n, 3)
-    c1 = np.stack(np.broadcast_arrays(r01, r11, sg * b1), -1)
-    c2 = np.stack((c0[..., 1] * c1[..., 2] - c0[..., 2] * c1[..., 1],
-                   c0[..., 2] * c1[..., 0] - c0[..., 0] * c1[..., 2],
-                   c0[..., 0] * c1[..., 1] - c0[..., 1] * c1[..., 0]), -1)
-    R2 = Rv @ np.stack((c0, c1, c2), -1)                                       # (2, n, 3, 3)
-    RX = obj @ np.swapaxes(R2[..., :2], -1, -2)                                 # (2, n, 4, 3)
-    bx, by = u * RX[..., 2] - RX[..., 0], v * RX[..., 2] - RX[..., 1]
-    tz = -((du * bx + dv * by).sum(-1)) * inv_spread
-    t2 = np.stack(((bx + u * tz[..., None]).mean(-1), (by + v * tz[..., None]).mean(-1), tz), -1)
-    with np.errstate(divide="ignore", invalid="ignore"):
+        solvable &= np.isfinite(inv_spread)
+        bx, by = u * RX[..., 2] - RX[..., 0], v * RX[..., 2] - RX[..., 1]
+        tz = -((du * bx + dv * by).sum(-1)) * inv_spread                      # (2, n)
+        t2 = np.empty((2, n, 3))
+        t2[..., 0] = 0.25 * (bx + u * tz[..., None]).sum(-1)
+        t2[..., 1] = 0.25 * (by + v * tz[..., None]).sum(-1)
+        t2[..., 2] = tz
         P = RX + t2[..., None, :]
         e2 = ((P[..., :2] / P[..., 2:3] - xn) ** 2).sum(axis=(-2, -1))            # (2, n)
     e2 = np.where(np.isfinite(e2), e2, np.inf)
     pick = e2[1] < e2[0]
-    best = (np.where(pick[:, None, None], R2[1], R2[0]), np.where(pick[:, None], t2[1], t2[0]),
-            np.minimum(e2[0], e2[1]))
-    R, t, e = best
-    ok = (solvable & np.isfinite(e) & np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(1)
-          & (t[:, 2] > 0))
+    R = np.where(pick[:, None, None], R2[1], R2[0])
+    t = np.where(pick[:, None], t2[1], t2[0])
+    ok = (solvable & np.isfinite(np.minimum(e2[0], e2[1])) & np.isfinite(R).reshape(n, 9).all(1)
+          & np.isfinite(t).all(1) & (t[:, 2] > 0))
     return R, t, ok
 
 
 def _object_points(sizes: np.ndarray) -> np.ndarray:
     """Marker-frame corners (m, 4, 3) for edge sizes (m,), as :func:`marker_object_points`."""
-    unit = marker_object_points(1.0)
-    return np.asarray(sizes, float)[:, None, None] * unit[None]
+    return np.asarray(sizes, float)[:, None, None] * _UNIT_OBJECT
 
 
 def _sq_error(obs: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -337,26 +382,28 @@ def _sq_error(obs: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(e), e, np.inf)
 
 
+_EYE3 = np.eye(3)
+
+
 def _exp_so3(phi: np.ndarray) -> np.ndarray:
     """Rotation matrices exp([phi x]) (m, 3, 3) for rotation vectors phi (m, 3) (Rodrigues)."""
-    th = np.linalg.norm(phi, axis=1)
-    K = np.zeros((phi.shape[0], 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -phi[:, 2], phi[:, 1], -phi[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = phi[:, 2], -phi[:, 1], phi[:, 0]
+    th = np.sqrt((phi * phi).sum(1))
+    K = (phi @ _SKEW_MAP).reshape(-1, 3, 3)
     small = th < 1e-8
     ths = np.where(small, 1.0, th)
     a = np.where(small, 1.0, np.sin(ths) / ths)
     b = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths ** 2)
-    return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
+    return _EYE3 + a[:, None, None] * K + b[:, None, None] * (K @ K)
 
 
 def _project_with_jacobian(camera: CameraModel, R_CM: np.ndarray, t_C: np.ndarray,
                            X: np.ndarray, h: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (m, 4, 2) of the corners X (m, 4, 3) at poses ``(R_CM, t_C)`` and their Jacobian
-    d(pixels)/d(dtheta, t) (m, 8, 6) for poses ``p = exp(dtheta) R X + t``, by central
-    differences through the full camera model (all markers in one project call)."""
+    d(pixels)/d(dtheta, t) (m, 8, 6) for poses ``p = exp(dtheta) R X + t``: analytic for an
+    undistorted camera, else by central differences through the full camera model (all
+    markers in one project call)."""
     m = R_CM.shape[0]
-    RX = X @ np.swapaxes(R_CM, 1, 2)                                           # (m, 4, 3)
+    RX = X @ R_CM.transpose(0, 2, 1)                                          # (m, 4, 3)
     P = RX + t_C[:, None, :]
     if not camera.is_distorted:
         return _pinhole_with_jacobian(camera, RX, P)
@@ -380,23 +427,26 @@ def _pinhole_with_jacobian(camera: CameraModel, RX: np.ndarray, P: np.ndarray
     gradient of one pixel coordinate with respect to the point P, the row is
     (RX x a, a) (a rotation exp(dtheta) moves P by dtheta x RX)."""
     m = P.shape[0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        iz = np.where(P[..., 2] > 1e-9, 1.0 / P[..., 2], np.nan)              # (m, 4)
+    z = P[..., 2]
+    iz = np.divide(1.0, z, out=np.full(z.shape, np.nan), where=z > 1e-9)    # (m, 4)
     x, y = P[..., 0] * iz, P[..., 1] * iz
-    fx, fy, sk = camera.fx, camera.fy, float(camera.K[0, 1])
-    uv = np.stack((fx * x + sk * y + camera.cx, fy * y + camera.cy), axis=-1)
-    a = np.zeros((m, 4, 2, 3))
+    fx, fy, cx, cy, sk = camera.intrinsics
+    J = np.zeros((m, 4, 2, 6))
+    a = J[..., 3:]                          # the translation columns: d(pixel)/dP
+    u = fx * x + sk * y if sk else fx * x
+    uv = np.empty((m, 4, 2))
+    uv[..., 0] = u + cx
+    uv[..., 1] = fy * y + cy
     a[:, :, 0, 0] = fx * iz
-    a[:, :, 0, 1] = sk * iz
-    a[:, :, 0, 2] = -(fx * x + sk * y) * iz
+    if sk:
+        a[:, :, 0, 1] = sk * iz
+    a[:, :, 0, 2] = -u * iz
     a[:, :, 1, 1] = fy * iz
     a[:, :, 1, 2] = -fy * y * iz
     w = RX[:, :, None, :]
-    J = np.empty((m, 4, 2, 6))
     J[..., 0] = w[..., 1] * a[..., 2] - w[..., 2] * a[..., 1]
     J[..., 1] = w[..., 2] * a[..., 0] - w[..., 0] * a[..., 2]
     J[..., 2] = w[..., 0] * a[..., 1] - w[..., 1] * a[..., 0]
-    J[..., 3:] = a
     return uv, J.reshape(m, 8, 6)
 
 
