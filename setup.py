@@ -27,7 +27,10 @@ setup(
     python_requires=">=3.10",
     install_requires=["setuptools", "numpy>=1.24", "scipy>=1.10", "pyyaml>=6",
                       "opencv-python-headless>=4.8", "rosbags>=0.10", "mcap>=1.1",
-                      "mcap-ros2-support>=0.5", "matplotlib>=3.6"],
+                      "mcap-ros2-support>=0.5", "matplotlib>=3.6",
+                      # compiles the marker update (core/update_kernel.py); optional: without
+                      # it the same steps run in numpy, slower
+                      "numba>=0.58"],
     extras_require={
         "ros": ROS_WHEELS,
         "test": ["pytest>=7", "hypothesis>=6", "pytest-timeout>=2"],

@@ -122,9 +122,28 @@ def timing_table(n: int = 20000) -> str:
         fp.update(z, jacobian, lambda x: lin["h"].ravel(), R)
 
     t_fp_upd = _median_us(fp_update, 5000, setup=fp_setup)
+
+    # the same, with H and h(x) computed before the clock starts: filterpy's update alone
+    pre = {}
+    for i in range(200):
+        f = frames[i]
+        r_G = np.array([o.r_C_iC for o in f.observations]), np.array([o.r_G_iG for o in f.observations])
+        h, H = linearize_markers(x0, r_G[1], cfg.D_CB, cfg.r_B_CB)
+        R = np.zeros((12, 12))
+        for j, o in enumerate(f.observations):
+            R[3 * j:3 * j + 3, 3 * j:3 * j + 3] = o.R_C
+        pre[i] = (r_G[0].ravel(), H, h.ravel(), R)
+
+    def fp_update_pre(i):
+        z, H, h, R = pre[i % 200]
+        fp.update(z, lambda x: H, lambda x: h, R)
+
+    t_fp_pre = _median_us(fp_update_pre, 5000, setup=fp_setup)
     rows += [("update, 1 marker", upd[1], None), ("update, 4 markers", upd[4], t_fp_upd),
+             ("update, 4 markers; filterpy given H, h(x) precomputed", upd[4], t_fp_pre),
              ("update, 16 markers", upd[16], None)]
     targets = {"predict (one IMU sample)": 30.0, "update, 4 markers": 60.0}
+    from fiducial_ins_ros.core import update_kernel
     out = ["| step | fiducial_ins [us] | filterpy EKF [us] | filterpy / ours | target [us] |",
            "|---|---:|---:|---:|---:|"]
     for name, ours_us, fp_us in rows:
@@ -137,7 +156,14 @@ def timing_table(n: int = 20000) -> str:
                "filterpy runs the same Phi, Qd, H, h(x) and R, computed by this package's model "
                "functions (one linearisation per update serving both its HJacobian and Hx), and the "
                "same mean integrator; "
-               "ours also gates every marker and builds its per-marker results.")
+               "ours also checks and gates every marker, builds its per-marker results and runs "
+               "the iterated-EKF test. "
+               + ("Ours runs its update compiled (numba: core/update_kernel.py, linearisation "
+                  "included); filterpy's callbacks are this package's numpy model functions, so "
+                  "the third row gives filterpy H and h(x) for free to compare the update steps "
+                  "alone."
+                  if update_kernel.AVAILABLE else
+                  "numba is not installed here: ours runs its numpy update steps."))
     return "\n".join(out)
 
 

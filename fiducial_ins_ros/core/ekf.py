@@ -32,6 +32,8 @@ from .measurements import ImuSample, MarkerFrame, MarkerObservation
 from .model import (SINGULARITY_COS, F_matrix, clamped_cos, linearize_markers, propagate_mean,
                     transition_matrix)
 from .state import BIAS_ACC, BIAS_GYR, N_STATE, VEL
+from .update_kernel import frame_update as _KERNEL
+from .update_kernel import warm_up
 
 
 
@@ -111,6 +113,9 @@ class Ekf:
         self._imu_is_body = bool(np.allclose(c.D_BI, np.eye(3)))
         self._gate = float(chi2.ppf(c.gate_probability, 3))
         self._max_iterations = c.update_max_iterations
+        self._use_kernel = _KERNEL is not None and c.update_mode == "stacked"
+        if self._use_kernel:
+            warm_up()          # compile, or load numba's cache, now rather than at the first image
         self._D_CB = c.D_CB
         self._r_B_CB = c.r_B_CB
         self._c_C = c.D_CB @ c.r_B_CB
@@ -275,7 +280,8 @@ class Ekf:
 
         Each marker is gated on its own NIS against the prior (3 dof, ``gate.probability``);
         the accepted ones are then applied together, stacked or sequentially per
-        ``update.mode`` (identical results: both linearise once at the prior).
+        ``update.mode`` (identical results: both linearise once at the prior). Stacked, with
+        numba installed, the steps run compiled (:mod:`.update_kernel`; same results).
         """
         obs = frame.observations
         if not obs:
@@ -284,9 +290,14 @@ class Ekf:
             self.counters["not_initialized"] += len(obs)
             return FrameUpdate(frame.t, tuple(_rejected(o.marker_id, "not_initialized") for o in obs))
         arrays = _stack_observations(obs)
+        results: list[UpdateResult | None] = [None] * len(obs)
+        if arrays is not None and self._use_kernel:
+            out = self._kernel(*arrays)
+            if out[0] != -2:                        # -2: some observation is unusable
+                self._apply_kernel(obs, range(len(obs)), results, out)
+                return FrameUpdate(frame.t, tuple(results))  # type: ignore[arg-type]
         if arrays is not None and _all_usable(*arrays):
             valid = list(range(len(obs)))          # the usual case: one vectorised check
-            results: list[UpdateResult | None] = [None] * len(obs)
         else:
             arrays = None
             reasons = [self.check_observation(o) for o in obs]
@@ -299,8 +310,44 @@ class Ekf:
         if valid:
             if arrays is None:
                 arrays = _stack_observations([obs[i] for i in valid])
-            self._update_valid(obs, valid, results, *arrays)
+            if self._use_kernel:
+                self._apply_kernel(obs, valid, results, self._kernel(*arrays))
+            else:
+                self._update_valid(obs, valid, results, *arrays)
         return FrameUpdate(frame.t, tuple(results))  # type: ignore[arg-type]
+
+    def _kernel(self, Y: np.ndarray, Rm: np.ndarray, r_G: np.ndarray) -> tuple:
+        return _KERNEL(self.x, self.P, Y, r_G, Rm, self._D_CB, self._c_C, self._gate,
+                       self._max_iterations)
+
+    def _apply_kernel(self, obs, valid, results: list, out: tuple) -> None:
+        """Results and new state from :func:`.update_kernel.frame_update`'s answer."""
+        status, x_new, P_new, nu, S, nis, keep, iterations = out
+        nis_l, keep_l = nis.tolist(), keep.tolist()
+        for j, i in enumerate(valid):
+            ok = keep_l[j]
+            if not ok:
+                self.counters["marker_gated"] += 1
+            k = 3 * j
+            results[i] = UpdateResult(obs[i].marker_id, nu[j], S[k:k + 3, k:k + 3], nis_l[j], ok,
+                                      None if ok else "marker_gated")
+        if status == 0:
+            return
+        if iterations > 1:
+            self.counters["update_iterated"] += 1
+        self._accept(x_new, P_new, status == 1, valid, results)
+
+    def _accept(self, x_new: np.ndarray, P_new: np.ndarray, ok: bool, valid, results: list) -> None:
+        """Take the updated state if it is finite; otherwise keep the prior and say why."""
+        if ok and math.isfinite(float(x_new.sum())) and math.isfinite(float(P_new.trace())):
+            self.x, self.P = _normalize_angles(x_new), P_new
+            return
+        self.counters["update_non_finite"] += 1
+        for i in valid:
+            r = results[i]
+            if r.accepted:
+                results[i] = UpdateResult(r.marker_id, r.innovation, r.S, r.nis, False,
+                                          "update_non_finite")
 
     def check_observation(self, obs: MarkerObservation) -> str | None:
         """Why one observation cannot be used, or None."""
@@ -318,7 +365,8 @@ class Ekf:
 
     def _update_valid(self, obs, valid: list[int], results: list, Y: np.ndarray, Rm: np.ndarray,
                       r_G: np.ndarray) -> None:
-        """Gate and apply the usable observations ``valid``; Y, Rm, r_G stacked in that order."""
+        """Gate and apply the usable observations ``valid``; Y, Rm, r_G stacked in that order.
+        The numpy steps: the reference for :mod:`.update_kernel`, and the sequential mode."""
         x, P = self.x, self.P
         h, H = linearize_markers(x, r_G, self._D_CB, self._r_B_CB, self._c_C)        # (9)
         nu = Y - h                                                                    # (3)
@@ -328,14 +376,10 @@ class Ekf:
         S += Rb
         S_rows = S.tolist()
         keep = []
-        d2_max = 0.0                     # largest squared range and smallest variance: for (7)
-        var_min = math.inf
-        for j, (i, nuj, yj, Rj) in enumerate(zip(valid, nu.tolist(), Y.tolist(), Rm.tolist())):
+        for j, (i, nuj) in enumerate(zip(valid, nu.tolist())):
             k = 3 * j
             r0, r1, r2 = S_rows[k], S_rows[k + 1], S_rows[k + 2]
             nis = _nis3(r0[k], r0[k + 1], r0[k + 2], r1[k + 1], r1[k + 2], r2[k + 2], nuj)  # (4)
-            d2_max = max(d2_max, yj[0] * yj[0] + yj[1] * yj[1] + yj[2] * yj[2])
-            var_min = min(var_min, Rj[0][0], Rj[1][1], Rj[2][2])
             ok = nis <= self._gate                                                    # NaN fails
             keep.append(ok)
             if not ok:
@@ -344,6 +388,9 @@ class Ekf:
                                       None if ok else "marker_gated")
         if not any(keep):
             return
+        # for (7): the largest squared range and the smallest variance of the usable markers
+        d_max = math.sqrt(float(np.max(np.sum(Y * Y, axis=1))))
+        tol = 0.1 * math.sqrt(float(np.min(np.diagonal(Rm, axis1=1, axis2=2))))
         if not all(keep):
             sel = np.flatnonzero(keep)
             rows = (sel[:, None] * 3 + np.arange(3)).ravel()
@@ -358,34 +405,24 @@ class Ekf:
             # measurement sigma. After convergence this never triggers, so the cost stays one
             # linearisation; after a large correction (initialisation, outage) it matters.
             iterations = 1
-            if self._max_iterations > 1:
-                d_max = math.sqrt(d2_max)
-                tol = 0.1 * math.sqrt(var_min)
-                x_lin = x
-                while iterations < self._max_iterations and \
-                        _second_order_error(x_new, x_lin, d_max) > tol:
-                    x_lin = x_new
-                    h, H = linearize_markers(x_lin, r_G, self._D_CB, self._r_B_CB, self._c_C)
-                    nu = Y - h - (H @ (x - x_lin)).reshape(-1, 3)  # innovation about the prior
-                    HP = H @ P
-                    S = HP @ H.T
-                    S += Rb
-                    x_new, P_new = _linearized_update(x, P, H, HP, S, nu, Rm, Rb, sequential)
-                    iterations += 1
-                if iterations > 1:
-                    self.counters["update_iterated"] += 1
+            x_lin = x
+            while iterations < self._max_iterations and \
+                    _second_order_error(x_new, x_lin, d_max) > tol:
+                x_lin = x_new
+                h, H = linearize_markers(x_lin, r_G, self._D_CB, self._r_B_CB, self._c_C)
+                nu = Y - h - (H @ (x - x_lin)).reshape(-1, 3)      # innovation about the prior
+                HP = H @ P
+                S = HP @ H.T
+                S += Rb
+                x_new, P_new = _linearized_update(x, P, H, HP, S, nu, Rm, Rb, sequential)
+                iterations += 1
+            if iterations > 1:
+                self.counters["update_iterated"] += 1
         except np.linalg.LinAlgError:
-            x_new = np.full(N_STATE, np.nan)
-            P_new = P
-        if math.isfinite(float(x_new.sum())) and math.isfinite(float(P_new.trace())):
-            self.x, self.P = _normalize_angles(x_new), P_new
-        else:
-            self.counters["update_non_finite"] += 1
-            for j, i in enumerate(valid):
-                r = results[i]
-                if r.accepted:
-                    results[i] = UpdateResult(r.marker_id, r.innovation, r.S, r.nis, False,
-                                              "update_non_finite")
+            x_new, P_new = x, P
+            self._accept(x_new, P_new, False, valid, results)
+            return
+        self._accept(x_new, P_new, True, valid, results)
 
 
 def _stack_observations(obs) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
