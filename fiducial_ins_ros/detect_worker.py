@@ -6,9 +6,14 @@ child (no rclpy is imported there; not a multiprocessing child either, because s
 forkserver children re-import the parent's main module, which imports rclpy in the node) that
 owns a :class:`~.vision.measurement.MarkerMeasurer`. Images travel through a ring of
 ``slots`` shared-memory buffers (one copy, no pickling); the job, the camera model when it
-changed, and the result (:class:`MarkerFrame`, :class:`FrameReport`) travel pickled over a
-private socket pair (:mod:`multiprocessing.connection`). A slot is reused only after the result
-of its image came back, so the worker never sees an image change under it.
+changed, and the result travel pickled over a private socket pair
+(:mod:`multiprocessing.connection`). The result goes as a
+:class:`~.vision.measurement.PackedFrame` (two arrays and a few lists: a small pickle, where
+the :class:`MarkerFrame` and :class:`FrameReport` took a dataclass and three arrays per marker:
+at 9 markers 0.13 ms to pickle in the worker and 60 us to unpickle here, now 0.04 ms and 30 us
+with the unpacking) and :meth:`recv` makes the two objects of it with
+:func:`~.vision.measurement.unpack_frame`, as ``MarkerMeasurer.process`` does in-process. A slot is reused only after the result of its image came back, so the worker
+never sees an image change under it.
 
 Lifetime: the worker ignores SIGINT (a Ctrl-C in the terminal reaches the whole process group;
 the parent decides when it ends), exits on ``stop`` or when its socket closes (the parent ended,
@@ -65,6 +70,8 @@ class DetectorProcess:
         self.in_flight: dict[int, int] = {}          # job -> slot (-1: image sent inline)
         self._free = list(range(self.n_slots))
         self._camera_sent: Any = None
+        from .vision.measurement import unpack_frame    # here: the worker imports it after init
+        self._unpack = unpack_frame
         self.proc: subprocess.Popen | None = None
         self.conn: Connection | None = None
         self._start()
@@ -186,6 +193,8 @@ class DetectorProcess:
         slot = self.in_flight.pop(res[1], -1)
         if slot >= 0:
             self._free.append(slot)
+        if res[0] == "ok":
+            return ("ok", res[1], *self._unpack(res[2]))
         return res
 
     def poll(self, timeout: float = 0.0) -> bool:
@@ -238,8 +247,7 @@ def serve(fd: int) -> int:
                 np.frombuffer(data, np.uint8).reshape(h, w)
             if measurer is None:
                 measurer = MarkerMeasurer(marker_map, camera, config)
-            frame, report = measurer.process(t, img)
-            out = ("ok", job, frame, report)
+            out = ("ok", job, measurer.process_packed(t, img))
         except Exception as e:                      # reported, the worker goes on
             out = ("error", job, f"{type(e).__name__}: {e}")
         try:

@@ -40,8 +40,8 @@ from __future__ import annotations
 
 import math
 import time
-from collections import Counter
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -51,8 +51,8 @@ from .camera import CameraModel
 from .detector import Detections, DetectorConfig, MarkerDetector, undistort_pixels
 from .markers import MarkerMap
 
-__all__ = ["MeasurementConfig", "MarkerResult", "FrameReport", "MarkerMeasurer",
-           "REJECTION_REASONS", "marker_object_points", "solve_marker_positions"]
+__all__ = ["MeasurementConfig", "MarkerResult", "FrameReport", "MarkerMeasurer", "PackedFrame",
+           "REJECTION_REASONS", "marker_object_points", "solve_marker_positions", "unpack_frame"]
 
 REJECTION_REASONS = ("bad_image", "unmapped", "duplicate", "too_small", "too_far",
                      "too_oblique", "pnp_failed")
@@ -450,11 +450,54 @@ def _pinhole_with_jacobian(camera: CameraModel, RX: np.ndarray, P: np.ndarray
     return uv, J.reshape(m, 8, 6)
 
 
+class PackedFrame(NamedTuple):
+    """One image's :class:`MarkerFrame` and :class:`FrameReport` as a few arrays and lists
+    (what the detection worker sends back: one small pickle instead of a dataclass and three
+    arrays per marker); :func:`unpack_frame` builds the two objects.
+
+    ids, status: per detection; corners (n, 4, 2) [px]; sol (n, 15): r_C_iC (3), R_C (9,
+    row-major) and r_G_iG (3) of each detection with a solution (``has``), NaN otherwise."""
+
+    t: float
+    ids: list
+    status: list
+    corners: np.ndarray
+    sol: np.ndarray
+    has: list
+    rejections: dict
+    unmapped_ids: tuple
+    error: str = ""
+    detect_ms: float = 0.0
+    measure_ms: float = 0.0
+
+
+def unpack_frame(p: PackedFrame) -> tuple[MarkerFrame, FrameReport]:
+    """The :class:`MarkerFrame` and :class:`FrameReport` of a :class:`PackedFrame` (each
+    result's arrays are views of the packed rows)."""
+    results: list[MarkerResult] = []
+    obs: list[MarkerObservation] = []
+    corners, sol, has = p.corners, p.sol, p.has
+    for k, (mid, st) in enumerate(zip(p.ids, p.status)):
+        if has[k]:
+            row = sol[k]
+            r, cov = row[:3], row[3:12].reshape(3, 3)
+        else:
+            r = cov = None
+        results.append(MarkerResult(mid, corners[k], st, r, cov))
+        if st == "ok":
+            obs.append(MarkerObservation(mid, r, cov, row[12:]))
+    t = p.t
+    return (MarkerFrame(t, tuple(obs)),
+            FrameReport(t, tuple(results), p.rejections, p.unmapped_ids, p.error, p.detect_ms,
+                        p.measure_ms))
+
+
 class MarkerMeasurer:
     """Detector + measurement (7): the one entry point the nodes and the CLI call.
 
     ``process(t, image)`` returns the :class:`MarkerFrame` for the filter and a
-    :class:`FrameReport` with every detection's fate.
+    :class:`FrameReport` with every detection's fate; ``process_packed`` the same as a
+    :class:`PackedFrame` (:func:`unpack_frame` makes the two objects of it).
     """
 
     def __init__(self, marker_map: MarkerMap, camera: CameraModel,
@@ -466,79 +509,94 @@ class MarkerMeasurer:
         self.detector = MarkerDetector(marker_map, camera, detector_config)
         self._cos_max = math.cos(math.radians(self.config.max_view_angle_deg))
         self._scale_los = self.config.k_los != 1.0 or self.config.k_lat != 1.0
+        # per mapped id: (edge size [m], mapped position (3,) [m])
+        self._mapped = {int(i): (float(m.size), np.array(m.r_G_iG, float).reshape(3))
+                        for i, m in marker_map.markers.items()}
 
     def process(self, t: float, image: np.ndarray) -> tuple[MarkerFrame, FrameReport]:
         """Detect and measure in one 8-bit mono image stamped ``t`` [s]. An unusable image gives
         an empty frame with a ``bad_image`` rejection and the reason in ``report.error``."""
+        return unpack_frame(self.process_packed(t, image))
+
+    def process_packed(self, t: float, image: np.ndarray) -> PackedFrame:
+        """:meth:`process` as a :class:`PackedFrame`."""
         t0 = time.perf_counter()
         try:
             detections = self.detector.detect(image)
         except InputRejected as e:
-            return (MarkerFrame(float(t), ()),
-                    FrameReport(float(t), (), {"bad_image": 1}, error=str(e)))
+            return PackedFrame(float(t), [], [], _NO_CORNERS, _NO_SOLUTIONS, [],
+                               {"bad_image": 1}, (), str(e))
         t1 = time.perf_counter()
-        frame, report = self.measure(t, detections)
+        p = self.measure_packed(t, detections)
         t2 = time.perf_counter()
-        return frame, FrameReport(report.t, report.results, report.rejections,
-                                  report.unmapped_ids, "", (t1 - t0) * 1e3, (t2 - t1) * 1e3)
+        return p._replace(detect_ms=(t1 - t0) * 1e3, measure_ms=(t2 - t1) * 1e3)
 
     def measure(self, t: float, detections: Detections) -> tuple[MarkerFrame, FrameReport]:
         """Measurement (7) for already detected markers (e.g. corners from another detector)."""
+        return unpack_frame(self.measure_packed(t, detections))
+
+    def measure_packed(self, t: float, detections: Detections) -> PackedFrame:
+        """:meth:`measure` as a :class:`PackedFrame`."""
         cfg = self.config
-        rej: Counter[str] = Counter()
-        if detections.unmapped_ids:
-            rej["unmapped"] += len(detections.unmapped_ids)
-        ids = np.asarray(detections.ids, int).ravel()
+        rej: dict[str, int] = {}
+        unmapped_ids = tuple(detections.unmapped_ids)
+        if unmapped_ids:
+            rej["unmapped"] = len(unmapped_ids)
+        id_list = np.asarray(detections.ids, int).ravel().tolist()
         # one copy of the corners per frame: each result gets its own row of it
         corners = np.array(detections.corners, float).reshape(-1, 4, 2)
-        n = ids.size
-        id_list = ids.tolist()
-        lookup = self.marker_map.markers.get
-        found = [lookup(i) for i in id_list]
-        mapped = np.array([m is not None for m in found], bool)
-        dup_ids = detections.duplicate_ids
-        dup = np.isin(ids, np.asarray(dup_ids, int)) if dup_ids else np.zeros(n, bool)
-        sides = corners - corners[:, [1, 2, 3, 0]]
+        n = len(id_list)
+        sol = np.full((n, 15), np.nan)
+        if n == 0:
+            return PackedFrame(float(t), [], [], corners, sol, [], rej, unmapped_ids)
+        found = [self._mapped.get(i) for i in id_list]
+        dup = set(detections.duplicate_ids)
+        sides = corners - corners.take(_NEXT_CORNER, axis=1)
         edge_len = np.sqrt((sides * sides).sum(-1))                              # (n, 4)
-        small = ~(np.isfinite(corners).all(axis=(1, 2)) & (edge_len.min(1) >= cfg.min_edge_px)
-                  if n else np.zeros(0, bool))
-        status = np.where(~mapped, "unmapped", np.where(dup, "duplicate",
-                          np.where(small, "too_small", "ok"))).astype(object)
-        todo = np.nonzero(status == "ok")[0]
-        todo_list = todo.tolist()
-        sizes = np.array([found[k].size for k in todo_list], float)
-        sigma = cfg.corner_sigma(edge_len.mean(1))
-        refined = np.asarray(detections.refined, bool).ravel()
-        if refined.size == n:
-            sigma = np.where(refined, sigma, cfg.sigma_unrefined_px)
-        r_C, R_C, R_CM, ok = solve_marker_positions(self.camera, corners[todo], sizes,
-                                                    sigma[todo])
-        if todo.size:
+        small = (~(np.isfinite(corners).reshape(n, 8).all(1)
+                   & (edge_len.min(1) >= cfg.min_edge_px))).tolist()
+        status = ["unmapped" if f is None else "duplicate" if i in dup else
+                  "too_small" if s else "ok" for i, f, s in zip(id_list, found, small)]
+        todo = [k for k, st in enumerate(status) if st == "ok"]
+        has = [False] * n
+        if todo:
+            every = len(todo) == n
+            sizes = np.array([found[k][0] for k in todo], float)
+            sigma = cfg.corner_sigma(0.25 * edge_len.sum(1))
+            refined = np.asarray(detections.refined, bool).ravel()
+            if refined.size == n:
+                sigma = np.where(refined, sigma, cfg.sigma_unrefined_px)
+            r_C, R_C, R_CM, ok = solve_marker_positions(
+                self.camera, corners if every else corners[todo], sizes,
+                sigma if every else sigma[todo])
             rng = np.sqrt((r_C * r_C).sum(1))
             if self._scale_los:
                 los = r_C / np.where(ok, rng, 1.0)[:, None]
                 P = los[:, :, None] * los[:, None, :]
-                S = cfg.k_los * P + cfg.k_lat * (np.eye(3) - P)
+                S = cfg.k_los * P + cfg.k_lat * (_EYE3 - P)
                 R_C = S @ R_C @ S
             with np.errstate(invalid="ignore"):
                 far = ~((r_C[:, 2] > 0) & (rng <= cfg.max_range_m))
                 oblique = -(R_CM[:, :, 2] * r_C).sum(1) / rng < self._cos_max
-            status[todo] = np.where(~ok, "pnp_failed", np.where(far, "too_far",
-                                    np.where(oblique, "too_oblique", "ok")))
-        sol = [-1] * n
-        for j, k in enumerate(todo_list):
-            sol[k] = j
-        ok_list = ok.tolist()
-        results: list[MarkerResult] = []
-        obs: list[MarkerObservation] = []
-        for k, (mid, st) in enumerate(zip(id_list, status.tolist())):
-            j = sol[k]
-            has = j >= 0 and ok_list[j]
-            r, cov = (r_C[j], R_C[j]) if has else (None, None)
-            results.append(MarkerResult(mid, corners[k], st, r, cov))
+            rows = sol if every else sol[todo]
+            rows[:, :3] = r_C
+            rows[:, 3:12] = R_C.reshape(-1, 9)
+            for j, (k, g, f, o) in enumerate(zip(todo, ok.tolist(), far.tolist(),
+                                                 oblique.tolist())):
+                has[k] = g
+                status[k] = "pnp_failed" if not g else "too_far" if f else \
+                    "too_oblique" if o else "ok"
+                if status[k] == "ok":
+                    rows[j, 12:] = found[k][1]
+            if not every:
+                sol[todo] = rows
+            sol[~np.array(has)] = np.nan
+        for st in status:
             if st != "ok":
-                rej[st] += 1
-                continue
-            obs.append(MarkerObservation(mid, r, cov, np.array(found[k].r_G_iG, float)))
-        return (MarkerFrame(float(t), tuple(obs)),
-                FrameReport(float(t), tuple(results), dict(rej), tuple(detections.unmapped_ids)))
+                rej[st] = rej.get(st, 0) + 1
+        return PackedFrame(float(t), id_list, status, corners, sol, has, rej, unmapped_ids)
+
+
+_NO_CORNERS = np.zeros((0, 4, 2))
+_NO_SOLUTIONS = np.zeros((0, 15))
+_NEXT_CORNER = np.array([1, 2, 3, 0])
