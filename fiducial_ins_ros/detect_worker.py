@@ -84,6 +84,12 @@ class DetectorProcess:
         env["PYTHONPATH"] = pkg_root + os.pathsep + env.get("PYTHONPATH", "")
         for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             env[k] = "1"
+        # glibc malloc: keep freed memory (up to 64 MB) instead of returning it to the system,
+        # and serve blocks up to 64 MB from the heap rather than fresh mmaps: each image's
+        # frame-sized buffers (ArucoDetector's thresholded image, contours) otherwise cost
+        # about 120 page faults, 0.1-0.2 ms of system time per image
+        for k in ("MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_"):
+            env.setdefault(k, str(64 << 20))
         try:
             self.proc = subprocess.Popen([sys.executable, "-m", "fiducial_ins_ros.detect_worker",
                                           str(b.fileno())], pass_fds=[b.fileno()], env=env,
