@@ -12,8 +12,10 @@ changed, and the result travel pickled over a private socket pair
 the :class:`MarkerFrame` and :class:`FrameReport` took a dataclass and three arrays per marker:
 at 9 markers 0.13 ms to pickle in the worker and 60 us to unpickle here, now 0.04 ms and 30 us
 with the unpacking) and :meth:`recv` makes the two objects of it with
-:func:`~.vision.measurement.unpack_frame`, as ``MarkerMeasurer.process`` does in-process. A slot is reused only after the result of its image came back, so the worker
-never sees an image change under it.
+:func:`~.vision.measurement.unpack_frame`, as ``MarkerMeasurer.process`` does in-process.
+Jobs that are already waiting when the worker takes one (up to ``batch``) are measured
+together, each still answered on its own. A slot is reused only after the result of its image
+came back, so the worker never sees an image change under it.
 
 Lifetime: the worker ignores SIGINT (a Ctrl-C in the terminal reaches the whole process group;
 the parent decides when it ends), exits on ``stop`` or when its socket closes (the parent ended,
@@ -54,14 +56,20 @@ class DetectorProcess:
     the job; False when all slots are in use. ``recv()`` returns ``("ok", job, frame, report)``
     or ``("error", job, text)``, or raises WorkerDied. ``conn`` can be waited on with
     :func:`multiprocessing.connection.wait`. Not thread-safe: one thread submits and receives,
-    or the caller holds a lock around both.
+    or the caller holds a lock around both. ``batch`` (default: ``slots``): how many waiting
+    jobs the worker measures together (``MarkerMeasurer.process_many_packed``: the same
+    results; the refinement's and measurement's numpy steps cost about as much for one
+    image's markers as for three images', 2.0 ms per image alone, 1.4 ms in threes on the
+    default bag's frames); it never waits for a batch to fill.
     """
 
     def __init__(self, marker_map: Any, config: Any, slots: int = 3,
-                 slot_bytes: int = SLOT_BYTES, cv_threads: int = 1) -> None:
+                 slot_bytes: int = SLOT_BYTES, cv_threads: int = 1, batch: int | None = None
+                 ) -> None:
         self.marker_map = marker_map
         self.config = config
         self.n_slots = max(1, int(slots))
+        self.batch = self.n_slots if batch is None else max(1, int(batch))
         self.slot_bytes = int(slot_bytes)
         self.cv_threads = int(cv_threads)
         self.shm = shared_memory.SharedMemory(create=True, size=self.n_slots * self.slot_bytes)
@@ -98,7 +106,7 @@ class DetectorProcess:
             b.close()
         self.conn = Connection(a.detach())
         self.conn.send(("init", self.marker_map, self.config, self.shm.name, self.slot_bytes,
-                        self.n_slots, self.cv_threads))
+                        self.n_slots, self.cv_threads, self.batch))
         self._camera_sent = None
 
     @property
@@ -219,7 +227,7 @@ def serve(fd: int) -> int:
         init = conn.recv()
     except EOFError:
         return 0
-    _, marker_map, config, shm_name, slot_bytes, n_slots, cv_threads = init
+    _, marker_map, config, shm_name, slot_bytes, n_slots, cv_threads, batch = init
     import cv2
 
     from .vision.measurement import MarkerMeasurer
@@ -236,33 +244,69 @@ def serve(fd: int) -> int:
     buf = np.ndarray((n_slots, slot_bytes), np.uint8, shm.buf)
     camera = None
     measurer = None
+    pending = None                                  # a message read while collecting jobs
     while True:
-        try:
-            msg = conn.recv()
-        except (EOFError, OSError):
-            break                                   # the parent ended
+        if pending is None:
+            try:
+                msg = conn.recv()
+            except (EOFError, OSError):
+                break                               # the parent ended
+        else:
+            msg, pending = pending, None
         kind = msg[0]
         if kind == "stop":
             break
         if kind == "camera":
             camera, measurer = msg[1], None
             continue
-        _, job, t, slot, h, w, data = msg
+        # the jobs already waiting (up to ``batch``) are measured together
+        jobs = [msg]
         try:
-            img = buf[slot, :h * w].reshape(h, w) if data is None else \
-                np.frombuffer(data, np.uint8).reshape(h, w)
+            while len(jobs) < batch and conn.poll():
+                nxt = conn.recv()
+                if nxt[0] != "job":
+                    pending = nxt
+                    break
+                jobs.append(nxt)
+        except (EOFError, OSError):
+            break
+        try:
             if measurer is None:
                 measurer = MarkerMeasurer(marker_map, camera, config)
-            out = ("ok", job, measurer.process_packed(t, img))
+            outs = _measure_jobs(measurer, buf, jobs)
         except Exception as e:                      # reported, the worker goes on
-            out = ("error", job, f"{type(e).__name__}: {e}")
+            outs = [("error", job[1], f"{type(e).__name__}: {e}") for job in jobs]
         try:
-            conn.send(out)
+            for out in outs:
+                conn.send(out)
         except (OSError, ValueError):
             break
     del buf
     shm.close()
     return 0
+
+
+def _measure_jobs(measurer: Any, buf: np.ndarray, jobs: list[tuple]) -> list[tuple]:
+    """The answers to ``jobs`` (``("job", job, t, slot, h, w, data)``), measured in one batch;
+    if the batch fails, one by one, so that only the image at fault reports the error."""
+    def image(msg: tuple) -> np.ndarray:
+        _, _, _, slot, h, w, data = msg
+        return buf[slot, :h * w].reshape(h, w) if data is None else \
+            np.frombuffer(data, np.uint8).reshape(h, w)
+
+    if len(jobs) > 1:
+        try:
+            packed = measurer.process_many_packed([(m[2], image(m)) for m in jobs])
+            return [("ok", m[1], p) for m, p in zip(jobs, packed)]
+        except Exception:
+            pass
+    outs = []
+    for m in jobs:
+        try:
+            outs.append(("ok", m[1], measurer.process_packed(m[2], image(m))))
+        except Exception as e:                      # reported, the worker goes on
+            outs.append(("error", m[1], f"{type(e).__name__}: {e}"))
+    return outs
 
 
 if __name__ == "__main__":

@@ -30,6 +30,7 @@ printed marker) and pixel-centre convention (integer coordinates are pixel centr
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import cv2
 import numpy as np
@@ -182,21 +183,51 @@ class MarkerDetector:
 
     def detect(self, image: np.ndarray) -> Detections:
         """Detect, decode and refine. Raises InputRejected for an unusable image."""
-        image = check_mono_image(image)
-        corners, ids, _ = self._detector.detectMarkers(image)
-        if ids is None or len(ids) == 0:
-            return Detections(np.zeros(0, int), np.zeros((0, 4, 2)), np.zeros(0, bool))
-        ids = ids.ravel().astype(int)
-        quads = np.array(corners, np.float64).reshape(-1, 4, 2)
-        mapped = np.array([i in self._mapped for i in ids], bool)
-        unmapped = tuple(int(i) for i in np.unique(ids[~mapped]))
-        ids, quads = ids[mapped], quads[mapped]
-        refined = np.zeros(ids.size, bool)
-        if self.config.refine and ids.size:
-            quads, refined = refine_edges(image, quads, self.cells, self.camera,
-                                          self.config.refine_iterations)
-        ids, quads, refined = _merge_coincident(ids, quads, refined)
-        return Detections(ids, quads, refined, unmapped)
+        det = self.detect_many([image])[0]
+        if isinstance(det, InputRejected):
+            raise det
+        return det
+
+    def detect_many(self, images: Sequence[np.ndarray]) -> list[Detections | InputRejected]:
+        """:meth:`detect` for several images: the same results, with the edge refinement of
+        all their quads in one batch (its numpy steps cost the same for one quad or a hundred,
+        so two images cost little more than one). An unusable image gives the InputRejected
+        saying why in its place (not raised)."""
+        out: list[Detections | InputRejected | None] = [None] * len(images)
+        found = []                                 # (index, image, ids, quads, unmapped)
+        for k, image in enumerate(images):
+            try:
+                image = check_mono_image(image)
+            except InputRejected as e:
+                out[k] = e
+                continue
+            corners, ids, _ = self._detector.detectMarkers(image)
+            if ids is None or len(ids) == 0:
+                out[k] = Detections(np.zeros(0, int), np.zeros((0, 4, 2)), np.zeros(0, bool))
+                continue
+            id_list = ids.ravel().tolist()
+            quads = np.array(corners, np.float64).reshape(-1, 4, 2)
+            mapped = [i in self._mapped for i in id_list]
+            unmapped: tuple[int, ...] = ()
+            if not all(mapped):
+                unmapped = tuple(sorted({i for i, m in zip(id_list, mapped) if not m}))
+                quads = quads[np.array(mapped, bool)]
+                id_list = [i for i, m in zip(id_list, mapped) if m]
+            found.append((k, image, id_list, quads, unmapped))
+        counts = [len(f[2]) for f in found]
+        if found:
+            quads = np.concatenate([f[3] for f in found]) if len(found) > 1 else found[0][3]
+            refined = np.zeros(quads.shape[0], bool)
+            if self.config.refine and quads.shape[0]:
+                quads, refined = _refine_edges([f[1] for f in found], counts, quads, self.cells,
+                                               self.camera, self.config.refine_iterations)
+            start = 0
+            for (k, _, id_list, _, unmapped), c in zip(found, counts):
+                ids, q, ok = _merge_coincident(np.array(id_list, int), quads[start:start + c],
+                                               refined[start:start + c])
+                out[k] = Detections(ids, q, ok, unmapped)
+                start += c
+        return out  # type: ignore[return-value]
 
 
 def _merge_coincident(ids: np.ndarray, quads: np.ndarray, refined: np.ndarray
@@ -205,7 +236,7 @@ def _merge_coincident(ids: np.ndarray, quads: np.ndarray, refined: np.ndarray
     of the edge: nested contours of one marker, which the disabled candidate grouping lets
     through), keeping a refined one (its edges were found where the black square's are).
     Copies farther apart are kept: they are a real duplicate for the measurement."""
-    if ids.size < 2 or np.unique(ids).size == ids.size:
+    if ids.size < 2 or len(set(ids.tolist())) == ids.size:
         return ids, quads, refined
     order = np.argsort(~refined, kind="stable")           # refined first
     ids, quads, refined = ids[order], quads[order], refined[order]
@@ -264,10 +295,19 @@ def refine_edges(image: np.ndarray, quads: np.ndarray, cells: int, camera: Camer
     """Refine quads (n, 4, 2) by edge-line fitting (module docstring) in ``image`` (2-D uint8
     or float32; for uint8 the interpolated samples are whole grey levels, which changed the
     median corner error on the rendered frames by < 0.001 px and saves converting the whole
-    image). ``cells``: code cells
-    across the black square (bits + 2); ``iterations``: fine passes after the coarse one.
-    Returns (corners (n, 4, 2), ok (n,) bool); a quad whose refinement fails or moves
-    implausibly keeps its input corners with ok False.
+    image). ``cells``: code cells across the black square (bits + 2); ``iterations``: fine
+    passes after the coarse one. Returns (corners (n, 4, 2), ok (n,) bool); a quad whose
+    refinement fails or moves implausibly keeps its input corners with ok False."""
+    quads = np.asarray(quads, np.float64).reshape(-1, 4, 2)
+    return _refine_edges([image], [quads.shape[0]], quads, cells, camera, iterations)
+
+
+def _refine_edges(images: Sequence[np.ndarray], counts: Sequence[int], quads: np.ndarray,
+                  cells: int, camera: CameraModel, iterations: int = 1
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`refine_edges` of the quads of several images at once: ``quads`` (n, 4, 2) holds
+    ``counts[k]`` quads of ``images[k]`` after one another; each image is sampled by its own
+    remap call, everything else is one batch (the same numbers as one call per image).
 
     A pass is about a hundred small numpy operations whatever the number of quads (which is
     what it costs at 5-50 markers), so their count is kept down: the 4n edges are one axis E,
@@ -317,9 +357,22 @@ def refine_edges(image: np.ndarray, quads: np.ndarray, cells: int, camera: Camer
         # samples of each edge, laid out (S, M*E): sample k of every profile in one row, so
         # the per-profile reductions below run across rows; one interleaved (x, y) map
         basis = np.stack((base, ab, half[..., None] * nrm)).astype(np.float32).reshape(3, 2 * E)
-        maps = (coef @ basis).reshape(_N_ACROSS, -1, 2)
-        prof = cv2.remap(image, maps, None, cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REPLICATE).astype(np.float32)    # (S, M*E)
+        maps = coef @ basis                                            # (S*M, 2E): (S, M, E, 2)
+        if len(images) == 1:
+            prof = cv2.remap(images[0], maps.reshape(_N_ACROSS, -1, 2), None, cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_REPLICATE)
+        else:                          # each image's edges: a range of E in every profile row
+            maps = maps.reshape(_N_ACROSS, m_along, E, 2)
+            parts, e0 = [], 0
+            for image, c in zip(images, counts):
+                if c:
+                    part = np.ascontiguousarray(maps[:, :, e0:e0 + 4 * c])
+                    parts.append(cv2.remap(image, part.reshape(_N_ACROSS, -1, 2), None,
+                                           cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+                                           ).reshape(_N_ACROSS, m_along, -1))
+                    e0 += 4 * c
+            prof = np.concatenate(parts, axis=2).reshape(_N_ACROSS, -1)
+        prof = prof.astype(np.float32)                                          # (S, M*E)
         grad = prof[1:] - prof[:-1]
         grad -= 0.2 * grad.max(axis=0)
         np.maximum(grad, 0.0, out=grad)

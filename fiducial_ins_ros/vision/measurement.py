@@ -41,7 +41,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
@@ -497,7 +497,10 @@ class MarkerMeasurer:
 
     ``process(t, image)`` returns the :class:`MarkerFrame` for the filter and a
     :class:`FrameReport` with every detection's fate; ``process_packed`` the same as a
-    :class:`PackedFrame` (:func:`unpack_frame` makes the two objects of it).
+    :class:`PackedFrame` (:func:`unpack_frame` makes the two objects of it), and
+    ``process_many_packed`` for several images at once (the same results; the numpy steps of
+    the refinement and the measurement cost about the same for one image's markers as for
+    several images', so a batch of two costs about 0.3 ms less per image).
     """
 
     def __init__(self, marker_map: MarkerMap, camera: CameraModel,
@@ -516,56 +519,85 @@ class MarkerMeasurer:
     def process(self, t: float, image: np.ndarray) -> tuple[MarkerFrame, FrameReport]:
         """Detect and measure in one 8-bit mono image stamped ``t`` [s]. An unusable image gives
         an empty frame with a ``bad_image`` rejection and the reason in ``report.error``."""
-        return unpack_frame(self.process_packed(t, image))
+        return unpack_frame(self.process_many_packed([(t, image)])[0])
 
     def process_packed(self, t: float, image: np.ndarray) -> PackedFrame:
         """:meth:`process` as a :class:`PackedFrame`."""
+        return self.process_many_packed([(t, image)])[0]
+
+    def process_many_packed(self, items: Sequence[tuple[float, np.ndarray]]
+                            ) -> list[PackedFrame]:
+        """:meth:`process_packed` of several ``(t, image)`` at once, in their order. Each
+        frame's detect_ms and measure_ms are the batch's times shared out equally."""
         t0 = time.perf_counter()
-        try:
-            detections = self.detector.detect(image)
-        except InputRejected as e:
-            return PackedFrame(float(t), [], [], _NO_CORNERS, _NO_SOLUTIONS, [],
-                               {"bad_image": 1}, (), str(e))
+        dets = self.detector.detect_many([image for _, image in items])
         t1 = time.perf_counter()
-        p = self.measure_packed(t, detections)
+        good = [k for k, d in enumerate(dets) if not isinstance(d, InputRejected)]
+        measured = self.measure_many_packed([items[k][0] for k in good],
+                                            [dets[k] for k in good])  # type: ignore[misc]
         t2 = time.perf_counter()
-        return p._replace(detect_ms=(t1 - t0) * 1e3, measure_ms=(t2 - t1) * 1e3)
+        detect_ms, measure_ms = (t1 - t0) * 1e3 / len(items), (t2 - t1) * 1e3 / max(len(good), 1)
+        out: list[PackedFrame] = []
+        it = iter(measured)
+        for (t, _), d in zip(items, dets):
+            if isinstance(d, InputRejected):
+                out.append(PackedFrame(float(t), [], [], _NO_CORNERS, _NO_SOLUTIONS, [],
+                                       {"bad_image": 1}, (), str(d)))
+            else:
+                out.append(next(it)._replace(detect_ms=detect_ms, measure_ms=measure_ms))
+        return out
 
     def measure(self, t: float, detections: Detections) -> tuple[MarkerFrame, FrameReport]:
         """Measurement (7) for already detected markers (e.g. corners from another detector)."""
-        return unpack_frame(self.measure_packed(t, detections))
+        return unpack_frame(self.measure_many_packed([t], [detections])[0])
 
     def measure_packed(self, t: float, detections: Detections) -> PackedFrame:
         """:meth:`measure` as a :class:`PackedFrame`."""
+        return self.measure_many_packed([t], [detections])[0]
+
+    def measure_many_packed(self, ts: Sequence[float], detections: Sequence[Detections]
+                            ) -> list[PackedFrame]:
+        """:meth:`measure_packed` of several frames, their markers solved in one batch."""
         cfg = self.config
-        rej: dict[str, int] = {}
-        unmapped_ids = tuple(detections.unmapped_ids)
-        if unmapped_ids:
-            rej["unmapped"] = len(unmapped_ids)
-        id_list = np.asarray(detections.ids, int).ravel().tolist()
-        # one copy of the corners per frame: each result gets its own row of it
-        corners = np.array(detections.corners, float).reshape(-1, 4, 2)
-        n = len(id_list)
-        sol = np.full((n, 15), np.nan)
-        if n == 0:
-            return PackedFrame(float(t), [], [], corners, sol, [], rej, unmapped_ids)
-        found = [self._mapped.get(i) for i in id_list]
-        dup = set(detections.duplicate_ids)
-        sides = corners - corners.take(_NEXT_CORNER, axis=1)
-        edge_len = np.sqrt((sides * sides).sum(-1))                              # (n, 4)
-        small = (~(np.isfinite(corners).reshape(n, 8).all(1)
-                   & (edge_len.min(1) >= cfg.min_edge_px))).tolist()
-        status = ["unmapped" if f is None else "duplicate" if i in dup else
-                  "too_small" if s else "ok" for i, f, s in zip(id_list, found, small)]
-        todo = [k for k, st in enumerate(status) if st == "ok"]
-        has = [False] * n
+        frames = []                   # per frame: id list, found, statuses, rows of the batch
+        corner_list, unrefined = [], []
+        start = 0
+        for d in detections:
+            id_list = np.asarray(d.ids, int).ravel().tolist()
+            n = len(id_list)
+            corners = np.asarray(d.corners, float).reshape(-1, 4, 2)
+            corner_list.append(corners)
+            refined = np.asarray(d.refined, bool).ravel()
+            unrefined.append(~refined if refined.size == n else np.zeros(n, bool))
+            frames.append((id_list, [self._mapped.get(i) for i in id_list],
+                           set(d.duplicate_ids), start, n))
+            start += n
+        N = start
+        # one copy of all the corners: each frame and result gets its own rows of it
+        corners = (np.concatenate(corner_list) if len(corner_list) > 1
+                   else np.array(corner_list[0], float)) if corner_list else _NO_CORNERS
+        sol = np.full((N, 15), np.nan)
+        status: list[str] = []
+        todo: list[int] = []
+        has = [False] * N
+        if N:
+            sides = corners - corners.take(_NEXT_CORNER, axis=1)
+            edge_len = np.sqrt((sides * sides).sum(-1))                          # (N, 4)
+            small = (~(np.isfinite(corners).reshape(N, 8).all(1)
+                       & (edge_len.min(1) >= cfg.min_edge_px))).tolist()
+            for id_list, found, dup, s0, n in frames:
+                status += ["unmapped" if f is None else "duplicate" if i in dup else
+                           "too_small" if s else "ok"
+                           for i, f, s in zip(id_list, found, small[s0:s0 + n])]
+            found_all = [f for fr in frames for f in fr[1]]
+            todo = [k for k, st in enumerate(status) if st == "ok"]
         if todo:
-            every = len(todo) == n
-            sizes = np.array([found[k][0] for k in todo], float)
+            every = len(todo) == N
+            sizes = np.array([found_all[k][0] for k in todo], float)
             sigma = cfg.corner_sigma(0.25 * edge_len.sum(1))
-            refined = np.asarray(detections.refined, bool).ravel()
-            if refined.size == n:
-                sigma = np.where(refined, sigma, cfg.sigma_unrefined_px)
+            unref = np.concatenate(unrefined) if len(unrefined) > 1 else unrefined[0]
+            if unref.any():
+                sigma = np.where(unref, cfg.sigma_unrefined_px, sigma)
             r_C, R_C, R_CM, ok = solve_marker_positions(
                 self.camera, corners if every else corners[todo], sizes,
                 sigma if every else sigma[todo])
@@ -587,14 +619,22 @@ class MarkerMeasurer:
                 status[k] = "pnp_failed" if not g else "too_far" if f else \
                     "too_oblique" if o else "ok"
                 if status[k] == "ok":
-                    rows[j, 12:] = found[k][1]
+                    rows[j, 12:] = found_all[k][1]
             if not every:
                 sol[todo] = rows
             sol[~np.array(has)] = np.nan
-        for st in status:
-            if st != "ok":
-                rej[st] = rej.get(st, 0) + 1
-        return PackedFrame(float(t), id_list, status, corners, sol, has, rej, unmapped_ids)
+        out = []
+        for t, d, (id_list, _, _, s0, n) in zip(ts, detections, frames):
+            rej: dict[str, int] = {}
+            unmapped_ids = tuple(d.unmapped_ids)
+            if unmapped_ids:
+                rej["unmapped"] = len(unmapped_ids)
+            for st in status[s0:s0 + n]:
+                if st != "ok":
+                    rej[st] = rej.get(st, 0) + 1
+            out.append(PackedFrame(float(t), id_list, status[s0:s0 + n], corners[s0:s0 + n],
+                                   sol[s0:s0 + n], has[s0:s0 + n], rej, unmapped_ids))
+        return out
 
 
 _NO_CORNERS = np.zeros((0, 4, 2))
