@@ -2,14 +2,17 @@
 
 DDS part: a publisher process (this file with ``--publish``) sends a simulated figure8 stream,
 IMU at 1 kHz and rendered mono8 images with camera_info at 30 Hz, stamped with the wall clock
-(CLOCK_REALTIME) as a driver would. estimator_node runs in its own process (executor as given).
+(CLOCK_REALTIME) as a driver would, from two DDS participants (an IMU driver and a camera
+driver; see :func:`publish` for why that matters). estimator_node runs in its own process (executor as given).
 This process subscribes /fiducial_ins/odom and /diagnostics and measures:
 
 * IMU messages dropped: IMU stamps sent after the estimator's first odometry that never came
   back as an odometry stamp (target 0);
-* latency IMU stamp -> odometry received here, p50 / p99 (targets < 1 ms / < 5 ms): this is
-  publisher -> node -> this process, two DDS hops plus the node's work, so an upper bound of
-  "stamp to publish"; the node's own callback time (receive -> publish) is reported too;
+* latency IMU stamp -> odometry publish, p50 / p99 (targets < 1 ms / < 5 ms), as the node
+  measures it over every sample (its /diagnostics ``stamp_to_publish_ms.run_*``: a histogram
+  since start; both clocks are this machine's CLOCK_REALTIME); and, as an upper bound,
+  IMU stamp -> odometry received here, in another process (two DDS hops plus this process'
+  scheduling); the node's split of the first (transport, wake-up, callback) is reported too;
 * CPU share of the estimator process and of its detection worker process over the window
   (/proc/PID/stat), in % of one core;
 * the cost of applying images at their own stamp: roll-back + IMU replay, from its diagnostics,
@@ -19,7 +22,9 @@ This process receives odometry in a thread of its own that waits on that subscri
 stamps each message as it is taken (as the estimator's IMU thread does), so that its own executor
 adds nothing to the measured latency.
 
-Offline part: ``fiducial_ins run`` over a simulated bag (figure8, 200 Hz IMU, 30 Hz images),
+Offline part: ``fiducial_ins run`` over the default simulated bag (``fiducial_ins simulate``:
+figure8, 60 s, 200 Hz IMU, 30 Hz rendered 640x480 images; the wall time includes starting the
+detection workers),
 as a multiple of real time (target >= 20x), with the CPU seconds of the main process (bag
 read and decode, filter, odometry, bag write) and of the detection workers per second of bag.
 
@@ -84,12 +89,20 @@ def publish(duration: float, stamps_file: str) -> None:
     for k, tr in enumerate(traj.sample_many(t_cam[:int(FIGURE8_PERIOD_S * CAM_RATE)])):
         D_CG, r = camera_pose_from_body(euler_to_D(tr.alpha), tr.r_G, est.D_CB, est.r_B_CB)
         images.append(renderer.render(D_CG, r, frame=k))
+    # Two DDS participants, as an IMU driver and a camera driver would be: Fast DDS gives each
+    # participant one shared-memory segment (512 KB by default) for everything it sends, and a
+    # 307 KB image still held by a slow reader leaves too little room for the IMU samples sent
+    # meanwhile, which are then lost before they leave the publisher (bursts of ~20 in a
+    # 10-minute soak with one participant; none with an 8 MB segment or with two participants).
     rclpy.init()
-    node = rclpy.create_node("bench_publisher")
+    cam_ctx = rclpy.Context()
+    rclpy.init(context=cam_ctx)
+    node = rclpy.create_node("bench_imu_driver")
+    cam_node = rclpy.create_node("bench_camera_driver", context=cam_ctx)
     q = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
     p_imu = node.create_publisher(Imu, "/imu/data", q)
-    p_img = node.create_publisher(Image, "/camera/image_raw", QoSProfile(depth=5))
-    p_info = node.create_publisher(CameraInfo, "/camera/camera_info", QoSProfile(depth=5))
+    p_img = cam_node.create_publisher(Image, "/camera/image_raw", QoSProfile(depth=5))
+    p_info = cam_node.create_publisher(CameraInfo, "/camera/camera_info", QoSProfile(depth=5))
     t_end = time.monotonic() + 30
     while (p_imu.get_subscription_count() == 0 or p_img.get_subscription_count() == 0) \
             and time.monotonic() < t_end:
@@ -119,7 +132,9 @@ def publish(duration: float, stamps_file: str) -> None:
     _ = t0_wall_ns
     time.sleep(0.5)
     node.destroy_node()
+    cam_node.destroy_node()
     rclpy.try_shutdown()
+    rclpy.try_shutdown(context=cam_ctx)
 
 
 # ---- measurement ---------------------------------------------------------------------------------
@@ -260,6 +275,10 @@ def bench_dds(duration: float = 15.0, executor: str = "single", monitor=None,
             "lat_p50_ms": float(np.percentile(lat, 50)), "lat_p99_ms": float(np.percentile(lat, 99)),
             "lat_max_ms": float(lat.max()),
             "cb_p50_us": f("imu_callback_us.p50"), "cb_p99_us": f("imu_callback_us.p99"),
+            "pub_p50_ms": f("stamp_to_publish_ms.run_p50"), "pub_p99_ms": f("stamp_to_publish_ms.run_p99"),
+            "pub_count": f("stamp_to_publish_ms.run_count"),
+            "transport_p99_ms": f("imu_transport_ms.p99"), "wakeup_p99_ms": f("imu_wakeup_ms.p99"),
+            "lost_before_take": f("imu_lost_before_take") if "imu_lost_before_take" in d else 0.0,
             "cpu_pct": node_cpu, "worker_cpu_pct": worker_cpu,
             "image_dropped_busy": f("image_dropped_busy") if "image_dropped_busy" in d else 0.0,
             "detector_restarts": f("detector_worker_restarts") if "detector_worker_restarts" in d
@@ -267,10 +286,13 @@ def bench_dds(duration: float = 15.0, executor: str = "single", monitor=None,
             "rollback_mean_ms": f("rollback_ms.mean"), "rollback_p99_ms": f("rollback_ms.p99"),
             "update_mean_ms": f("update_ms.mean"), "frames_rolled_back": f("frames_rolled_back"),
             "images_processed": f("images_processed"),
+            "node_imu_received": f("imu_received"), "node_states_out": f("states_out"),
+            "all_sent": float(len(sent)), "odom_received": float(len(odom)),
             "detect_mean_ms": f("detect_ms.mean"), "replayed": f("replayed_imu_steps")}
 
 
-def bench_run(duration: float = 20.0) -> dict[str, float]:
+def bench_run(duration: float = 60.0) -> dict[str, float]:
+    """``fiducial_ins run`` over the default bag (``fiducial_ins simulate``: figure8, 60 s)."""
     from fiducial_ins_ros.cli import main as cli
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_run_"))
@@ -294,16 +316,18 @@ def bench_run(duration: float = 20.0) -> dict[str, float]:
             "worker_ms_per_image": 1e3 * worker_cpu / max(s.images, 1)}
 
 
-def main(duration: float = 15.0, run_duration: float = 20.0, executor: str = "single") -> str:
+def main(duration: float = 15.0, run_duration: float = 60.0, executor: str = "single") -> str:
     r = bench_dds(duration, executor)
     o = bench_run(run_duration)
     rows = [
         "| measure | value | target |", "| --- | --- | --- |",
         f"| IMU messages dropped (of {r['imu_sent']:.0f} at 1 kHz) | {r['dropped']:.0f} | 0 |",
-        f"| latency IMU stamp -> odometry received, p50 | {r['lat_p50_ms']:.2f} ms | < 1 ms |",
-        f"| latency IMU stamp -> odometry received, p99 | {r['lat_p99_ms']:.2f} ms | < 5 ms |",
-        f"| latency max | {r['lat_max_ms']:.1f} ms | |",
-        f"| node IMU callback (receive -> publish) p50 / p99 | {r['cb_p50_us']:.0f} / {r['cb_p99_us']:.0f} us | |",
+        f"| latency IMU stamp -> odometry publish (in the node, all {r['pub_count']:.0f} samples), p50 | {r['pub_p50_ms']:.2f} ms | < 1 ms |",
+        f"| latency IMU stamp -> odometry publish (in the node), p99 | {r['pub_p99_ms']:.2f} ms | < 5 ms |",
+        f"| latency IMU stamp -> odometry received by a subscriber in another process, p50 / p99 / max | {r['lat_p50_ms']:.2f} / {r['lat_p99_ms']:.2f} / {r['lat_max_ms']:.1f} ms | |",
+        f"| of which publisher -> node transport / IMU thread wake-up / node callback, p99 (last 5000) | {r['transport_p99_ms']:.2f} / {r['wakeup_p99_ms']:.2f} ms / {r['cb_p99_us']:.0f} us | |",
+        f"| node IMU callback (receive -> publish) p50 | {r['cb_p50_us']:.0f} us | |",
+        f"| IMU messages lost before the node took them (gaps in publication sequence numbers, node's count) | {r['lost_before_take']:.0f} | 0 |",
         f"| estimator CPU: node process + detection worker (one core = 100 %) | {r['cpu_pct']:.0f} % + {r['worker_cpu_pct']:.0f} % | |",
         f"| images processed / dropped (detector busy) | {r['images_processed']:.0f} / {r['image_dropped_busy']:.0f} | |",
         f"| detection + measurement per image, mean | {r['detect_mean_ms']:.1f} ms | |",

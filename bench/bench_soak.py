@@ -65,6 +65,13 @@ def soak(minutes: float = 10.0) -> dict[str, float]:
     ok = np.isfinite(mb) & (t >= first)
     t, mb = t[ok], mb[ok]
     after_window = mb[t >= first + window_ns]
+    # where the drops happened, and when: per-minute p99 and drop counts over the whole run
+    minute = (sent - sent[0]) // int(60e9)
+    per_min = [(int(m), p99(minute == m), int(np.sum(~np.isfinite(lat[minute == m]))))
+               for m in np.unique(minute)]
+    lost = sent[~np.isfinite(lat)]
+    gaps = np.diff(lost) if lost.size > 1 else np.zeros(0)
+    bursts = 1 + int(np.sum(gaps > 5e6)) if lost.size else 0
     return {"minutes": minutes, "window_s": window_ns * 1e-9, "imu_sent": r["imu_sent"],
             "dropped": r["dropped"], "p99_first": p99(early), "p99_last": p99(late),
             "p50_first": float(np.nanpercentile(lat[early], 50)),
@@ -72,7 +79,14 @@ def soak(minutes: float = 10.0) -> dict[str, float]:
             "rss_start": float(mb[0]), "rss_end": float(mb[-1]), "rss_max": float(mb.max()),
             "rss_growth_steady": float(mb[-1] - after_window[0]) if after_window.size else float("nan"),
             "rss_growth_total": float(mb[-1] - mb[0]), "cpu_pct": r["cpu_pct"],
-            "images_processed": r["images_processed"], "image_dropped_busy": r["image_dropped_busy"]}
+            "images_processed": r["images_processed"], "image_dropped_busy": r["image_dropped_busy"],
+            # all IMU sent (from the start) minus what the node counted as received: lost on the
+            # way in; the node's published states minus odometry received here: lost on the way out
+            "lost_in": r["all_sent"] - r["node_imu_received"],
+            "lost_out": r["node_states_out"] - r["odom_received"],
+            "lost_before_take": r["lost_before_take"],
+            "node_p99_run": r["pub_p99_ms"], "node_p50_run": r["pub_p50_ms"],
+            "bursts": bursts, "per_minute": per_min}
 
 
 def table(s: dict[str, float]) -> str:
@@ -92,6 +106,15 @@ def table(s: dict[str, float]) -> str:
         f"| estimator CPU (one core = 100 %) | {s['cpu_pct']:.0f} % | |",
         f"| images processed / dropped (detector busy) | {s['images_processed']:.0f} / "
         f"{s['image_dropped_busy']:.0f} | |",
+        f"| drops: publisher -> node (sent - node's imu_received) / node -> listener "
+        f"(node's states_out - odometry received) | {s['lost_in']:.0f} / {s['lost_out']:.0f} | |",
+        f"| ... of which the node saw as gaps in the publication sequence numbers | "
+        f"{s['lost_before_take']:.0f} | |",
+        f"| drops in bursts (runs of lost stamps closer than 5 ms) | {s['bursts']} | |",
+        f"| IMU stamp -> odometry publish in the node over the whole run, p50 / p99 | "
+        f"{s['node_p50_run']:.2f} / {s['node_p99_run']:.2f} ms | |",
+        "", "| minute | latency p99 [ms] | dropped |", "| ---: | ---: | ---: |",
+        *[f"| {m + 1} | {v:.2f} | {n} |" for m, v, n in s["per_minute"]],
     ]
     return "\n".join(rows)
 

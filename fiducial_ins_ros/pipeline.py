@@ -243,9 +243,9 @@ class Pipeline:
             return None
         return self.add_frame(frame, report)
 
-    def count_rejection(self, reason: str) -> None:
+    def count_rejection(self, reason: str, n: int = 1) -> None:
         with self.lock:
-            self.counters[reason] += 1
+            self.counters[reason] += n
 
     # ---- IMU ---------------------------------------------------------------------------------
     def add_imu(self, sample: ImuSample) -> OdometryOutput | None:

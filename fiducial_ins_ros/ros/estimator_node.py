@@ -53,6 +53,7 @@ from ..io.cdr import OdometryEncoder, PathEncoder
 from ..pipeline import LEVEL_NAMES, Pipeline, pipeline_from_params
 from . import conversions as cv
 from . import feed
+from .node_stats import LatencyHistogram, SequenceGaps
 from .node_params import ALL_ESTIMATOR_NODE_PARAMS, check_policy, declare_and_read, init_rclpy
 
 __all__ = ["EstimatorNode", "main"]
@@ -162,6 +163,10 @@ class EstimatorNode(Node):
         self._last_map_wall = -math.inf
         self._callback_us: deque[float] = deque(maxlen=5000)
         self._stamp_latency_ms: deque[float] = deque(maxlen=5000)
+        self._imu_transport_ms: deque[float] = deque(maxlen=5000)
+        self._imu_wakeup_ms: deque[float] = deque(maxlen=5000)
+        self._imu_seq = SequenceGaps()
+        self._latency_hist = LatencyHistogram()
         self._rate_ref: tuple[float, dict[str, int]] = (time.monotonic(), {})
         # odometry and path leave as CDR bytes (io.cdr): no Python message to build and convert
         self._odom_enc = OdometryEncoder(self.world, self.body)
@@ -193,6 +198,7 @@ class EstimatorNode(Node):
                         got = h.take_message(Imu, True)      # CDR bytes: io.cdr reads them
                     if got is None:
                         break
+                    self._imu_arrival(got[1])
                     self._on_imu(got[0])
             except Exception as e:          # context shut down under us (SIGINT), or a bug
                 if self._stop or not self.context.ok():
@@ -203,6 +209,23 @@ class EstimatorNode(Node):
                 continue
             if self._max_wait > 0.0:
                 self._flush_imu_lag()
+
+    def _imu_arrival(self, info: dict) -> None:
+        """Transport figures of one IMU message from its rmw message info: publish -> received
+        by the middleware (``imu_transport_ms``), received -> taken here (``imu_wakeup_ms``: the
+        thread's wake-up, GIL included), and messages lost between the publisher and this
+        thread, counted from gaps in the publication sequence numbers (``imu_lost_before_take``:
+        lost in transport, or overwritten in the subscription queue (``imu_queue_depth``) while
+        this thread did not run; a number that goes back is a restarted publisher; with two
+        publishers on the topic the count is meaningless)."""
+        now = time.time_ns()
+        src, rcv = info.get("source_timestamp"), info.get("received_timestamp")
+        if src and rcv:
+            self._imu_transport_ms.append((rcv - src) * 1e-6)
+            self._imu_wakeup_ms.append((now - rcv) * 1e-6)
+        lost = self._imu_seq.feed(info.get("publication_sequence_number"))
+        if lost:
+            self.pipe.count_rejection("imu_lost_before_take", lost)
 
     def _on_imu(self, msg: Imu) -> None:
         if self._max_wait <= 0.0:
@@ -236,7 +259,9 @@ class EstimatorNode(Node):
             return
         self.pub_odom.publish(self._odom_enc.encode(out.stamp_ns, v))
         self._callback_us.append((time.perf_counter() - t_cb) * 1e6)
-        self._stamp_latency_ms.append((time.time_ns() - out.stamp_ns) * 1e-6)
+        lat_ms = (time.time_ns() - out.stamp_ns) * 1e-6
+        self._stamp_latency_ms.append(lat_ms)
+        self._latency_hist.add(lat_ms)
         if self._tf is not None:
             self._tf.sendTransform(cv.transform_stamped(out.stamp_ns, v[0:3], v[3:7], self.world,
                                                         self.body))
@@ -427,11 +452,17 @@ class EstimatorNode(Node):
             values["detector_worker_pid"] = self._detector.pid
             values["detector_worker_alive"] = self._detector.alive()
         for name, q in (("imu_callback_us", self._callback_us),
-                        ("stamp_to_publish_ms", self._stamp_latency_ms)):
+                        ("stamp_to_publish_ms", self._stamp_latency_ms),
+                        ("imu_transport_ms", self._imu_transport_ms),
+                        ("imu_wakeup_ms", self._imu_wakeup_ms)):
             if q:
                 a = np.fromiter(q, float)
                 values[f"{name}.p50"] = float(np.percentile(a, 50))
                 values[f"{name}.p99"] = float(np.percentile(a, 99))
+        if self._latency_hist.n:
+            values["stamp_to_publish_ms.run_p50"] = self._latency_hist.quantile(0.50)
+            values["stamp_to_publish_ms.run_p99"] = self._latency_hist.quantile(0.99)
+            values["stamp_to_publish_ms.run_count"] = self._latency_hist.n
         values["level"] = LEVEL_NAMES[level]
         self._log_new_rejections()
         self.pub_diag.publish(cv.diagnostic_array(
