@@ -29,8 +29,10 @@ from scipy.stats import chi2
 
 from .config import EstimatorConfig
 from .measurements import ImuSample, MarkerFrame, MarkerObservation
-from .model import (SINGULARITY_COS, F_matrix, clamped_cos, linearize_markers, propagate_mean,
-                    transition_matrix)
+from .model import (_F_CONST, _F_IDX, SINGULARITY_COS, F_matrix, attitude_noise_entries,
+                    linearize_markers, propagate_mean, transition_matrix)
+from .predict_kernel import predict_step as _PREDICT
+from .predict_kernel import warm_up as predict_warm_up
 from .state import BIAS_ACC, BIAS_GYR, N_STATE, VEL
 from .update_kernel import frame_update as _KERNEL
 from .update_kernel import warm_up
@@ -116,6 +118,8 @@ class Ekf:
         self._use_kernel = _KERNEL is not None and c.update_mode == "stacked"
         if self._use_kernel:
             warm_up()          # compile, or load numba's cache, now rather than at the first image
+        if _PREDICT is not None:
+            predict_warm_up()
         self._D_CB = c.D_CB
         self._r_B_CB = c.r_B_CB
         self._c_C = c.D_CB @ c.r_B_CB
@@ -241,6 +245,18 @@ class Ekf:
         return _OK if dt <= max_dt else PredictResult(True, "imu_gap", dt)
 
     def _step(self, u0: tuple[float, ...], u1: tuple[float, ...], dt: float) -> None:
+        if _PREDICT is not None:                   # compiled (predict_kernel), same steps
+            ok, x_new, P_new = _PREDICT(self.x, self.P, u0, u1, dt, self._g, self._Qc_const,
+                                        _F_CONST, _F_IDX, _ATT_IDX, self._q_gyr)
+            if ok:
+                self.x, self.P = x_new, P_new
+            else:
+                self.counters["predict_non_finite"] += 1
+            return
+        self._step_numpy(u0, u1, dt)
+
+    def _step_numpy(self, u0: tuple[float, ...], u1: tuple[float, ...], dt: float) -> None:
+        """One interval in numpy: the reference for :mod:`.predict_kernel`."""
         x = self.x
         F = F_matrix(x, [(a + b) * 0.5 for a, b in zip(u0, u1)])
         Phi = transition_matrix(F, dt)
@@ -265,13 +281,7 @@ class Ekf:
         ``q_a D^T D = q_a I``, the attitude block ``q_g A A^T``, the biases ``q I``.
         """
         Qh = self._Qc_const * (0.5 * dt)
-        theta = x[7]
-        ict = 1.0 / clamped_cos(theta)
-        tt = math.sin(theta) * ict
-        k = self._q_gyr * 0.5 * dt
-        # A A^T for A of seed (1): [[1/ct^2, 0, -tt/ct], [0, 1, 0], [-tt/ct, 0, 1 + tt^2]]
-        a02 = -tt * ict * k
-        Qh.put(_ATT_IDX, (ict * ict * k, 0.0, a02, 0.0, k, 0.0, a02, 0.0, (tt * tt + 1.0) * k))
+        Qh.put(_ATT_IDX, attitude_noise_entries(float(x[7]), self._q_gyr * 0.5 * dt))
         return Qh
 
     # ---- update ---------------------------------------------------------------------------

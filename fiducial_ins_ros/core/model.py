@@ -85,6 +85,14 @@ def F_matrix(x: np.ndarray, u: np.ndarray) -> np.ndarray:
     """
     xs = x.tolist() if isinstance(x, np.ndarray) else x
     us = u.tolist() if isinstance(u, np.ndarray) else u
+    F = _F_CONST.copy()
+    F.put(_F_IDX, _f_entries(xs, us))
+    return F
+
+
+def _f_entries(xs, us) -> tuple[float, ...]:
+    """The 33 state-dependent entries of F in ``_F_IDX`` order (plain scalars: also compiled
+    by :mod:`.predict_kernel`)."""
     phi, theta, psi = xs[6], xs[7], xs[8]
     cf, sf, ct, st = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta)
     cp, sp = math.cos(psi), math.sin(psi)
@@ -115,14 +123,12 @@ def F_matrix(x: np.ndarray, u: np.ndarray) -> np.ndarray:
     a20, a21 = -cp * tt, sp * tt
     dth = ((cp * wx - sp * wy) * st * ict2, 0.0, (-cp * wx + sp * wy) * ict2)
     dps = ((-sp * wx - cp * wy) * ict, cp * wx - sp * wy, (sp * wx + cp * wy) * tt)
-    F = _F_CONST.copy()
-    F.put(_F_IDX, (
+    return (
         c_phi[0], c_theta[0], c_psi[0], c_phi[1], c_theta[1], c_psi[1], c_phi[2], c_theta[2], c_psi[2],
         -d00, -d10, -d20, -d01, -d11, -d21, -d02, -d12, -d22,
         dth[0], dps[0], dth[1], dps[1], dth[2], dps[2],
         -a00, -a01, -0.0, -sp, -cp, -0.0, -a20, -a21, -1.0,
-    ))
-    return F
+    )
 
 
 def _mul(E: tuple[float, ...], D: tuple[float, ...]) -> tuple[float, ...]:
@@ -148,6 +154,13 @@ def propagate_mean(x: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float, g: 
     xs = x.tolist()
     u0 = u0.tolist() if isinstance(u0, np.ndarray) else u0
     u1 = u1.tolist() if isinstance(u1, np.ndarray) else u1
+    xs[0:9] = _propagate(xs, u0, u1, dt, g)
+    return np.array(xs)
+
+
+def _propagate(xs, u0, u1, dt: float, g: float) -> tuple[float, ...]:
+    """Position, velocity and Euler angles (9 floats) after one interval: the body of
+    :func:`propagate_mean` (plain scalars: also compiled by :mod:`.predict_kernel`)."""
     bax, bay, baz = xs[9], xs[10], xs[11]
     a0x, a0y, a0z = u0[0] - bax, u0[1] - bay, u0[2] - baz
     a1x, a1y, a1z = u1[0] - bax, u1[1] - bay, u1[2] - baz
@@ -185,9 +198,17 @@ def propagate_mean(x: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float, g: 
         psi -= 2.0 * math.pi
     elif psi - psi0 < -math.pi:
         psi += 2.0 * math.pi
-    xs[0:9] = (xs[0] + (vx0 + vx1) * h, xs[1] + (vy0 + vy1) * h, xs[2] + (vz0 + vz1) * h,
-               vx1, vy1, vz1, phi, theta, psi)
-    return np.array(xs)
+    return (xs[0] + (vx0 + vx1) * h, xs[1] + (vy0 + vy1) * h, xs[2] + (vz0 + vz1) * h,
+            vx1, vy1, vz1, phi, theta, psi)
+
+
+def attitude_noise_entries(theta: float, k: float) -> tuple[float, ...]:
+    """``k A A^T`` (9 floats, row major) for A of seed (1) at pitch ``theta``:
+    ``[[1/ct^2, 0, -tt/ct], [0, 1, 0], [-tt/ct, 0, 1 + tt^2]]`` (ct clamped at the singularity)."""
+    ict = 1.0 / clamped_cos(theta)
+    tt = math.sin(theta) * ict
+    a02 = -tt * ict * k
+    return (ict * ict * k, 0.0, a02, 0.0, k, 0.0, a02, 0.0, (tt * tt + 1.0) * k)
 
 
 def process_noise_c(x: np.ndarray, Q: np.ndarray) -> np.ndarray:
