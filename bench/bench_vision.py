@@ -13,8 +13,10 @@ both timed on the same frames, on one thread each (``cv2.setNumThreads(1)``): pe
 ``REPEATS`` runs of each, alternating ours / AprilTag 3, and the fastest run of each is its time
 for that frame (a shared machine adds other jobs' time slices to some runs; the minimum is the
 CPU cost, and alternating leaves both with the same cache state); recall of the markers fully in view with >= 20 px edges and the
-median corner error against the rendered truth for both; the ratio of the median times; and the
-renderer's ms per frame with and without motion blur. Numbers come from a single run on a
+median corner error against the rendered truth for both; the ratio of the median times; the CPU
+a detection worker process spends per image of the ~20 scenario (fed one image at a time, and
+with three jobs in flight, which it measures together); and the renderer's ms per frame with
+and without motion blur. Numbers come from a single run on a
 machine that may be shared: read the ratios, not the absolute times, and expect +-20 %.
 
 Run: ``.venv/bin/python bench/bench_vision.py`` (about half a minute to a minute).
@@ -22,6 +24,7 @@ Run: ``.venv/bin/python bench/bench_vision.py`` (about half a minute to a minute
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -69,13 +72,17 @@ def _score(found: dict[int, np.ndarray], truth: dict[int, np.ndarray]) -> tuple[
     return hits, errs
 
 
+def _scenario_poses(k: int, h: float) -> list:
+    return random_downward_poses(FRAMES, seed=100 + k, height=(0.9 * h, 1.1 * h),
+                                 xy_half_range=2.0, tilt_sigma_rad=0.1)
+
+
 def bench_detection(marker_map: MarkerMap, camera: CameraModel, apriltag) -> list[dict]:
     renderer = FloorRenderer(marker_map, camera, seed=21)
     measurer = MarkerMeasurer(marker_map, camera)
     rows = []
     for k, (label, h) in enumerate(SCENARIOS):
-        poses = random_downward_poses(FRAMES, seed=100 + k, height=(0.9 * h, 1.1 * h),
-                                      xy_half_range=2.0, tilt_sigma_rad=0.1)
+        poses = _scenario_poses(k, h)
         t_ours, t_at, n_view = [], [], []
         parts: dict[str, list[float]] = {"aruco": [], "detect": [], "measure": []}
         n_truth = hits_ours = hits_at = 0
@@ -163,6 +170,49 @@ def _beat_text(rows: list[dict]) -> str:
             "overhead.")
 
 
+def bench_worker(marker_map: MarkerMap, camera: CameraModel, scenario: int = 1,
+                 passes: int = 3) -> dict[str, float]:
+    """CPU of a detection worker (:class:`DetectorProcess`, the process ``fiducial_ins run`` and
+    the node detect in) per image, over the frames of SCENARIOS[scenario] (``passes`` times):
+    fed one image at a time (each job answered before the next is sent: the node at 30 Hz),
+    and with three jobs in flight (the worker measures the jobs waiting together). Start-up
+    excluded (the first answer comes before the clock starts); from /proc, so Linux only."""
+    from fiducial_ins_ros.detect_worker import DetectorProcess
+    from fiducial_ins_ros.vision.measurement import MeasurementConfig
+
+    label, h = SCENARIOS[scenario]
+    renderer = FloorRenderer(marker_map, camera, seed=21)
+    images = [renderer.render(D, r, frame=j)
+              for j, (D, r) in enumerate(_scenario_poses(scenario, h))]
+    tick = os.sysconf("SC_CLK_TCK")
+
+    def cpu(pid: int) -> float:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / tick
+
+    w = DetectorProcess(marker_map, MeasurementConfig(), slots=3)
+    try:
+        w.submit(0, 0.0, images[0], camera)
+        w.recv()
+        jobs = images * passes
+        c0 = cpu(w.pid)
+        for k, image in enumerate(jobs):
+            w.submit(k, 0.0, image, camera)
+            w.recv()
+        c1 = cpu(w.pid)
+        k = done = 0
+        while done < len(jobs):
+            while k < len(jobs) and w.submit(k, 0.0, jobs[k], camera):
+                k += 1
+            w.recv()
+            done += 1
+        c2 = cpu(w.pid)
+    finally:
+        w.close()
+    return {"label": label, "images": len(jobs), "one_ms": 1e3 * (c1 - c0) / len(jobs),
+            "three_ms": 1e3 * (c2 - c1) / len(jobs)}
+
+
 def bench_render(marker_map: MarkerMap, camera: CameraModel, n: int = 60) -> dict[str, float]:
     renderer = FloorRenderer(marker_map, camera, seed=3)
     poses = random_downward_poses(n, seed=7, height=(0.8, 2.5), xy_half_range=2.0)
@@ -189,6 +239,7 @@ def main() -> str:
         rows = bench_detection(marker_map, camera, apriltag)
     finally:
         _release_apriltag(apriltag)
+    worker = bench_worker(marker_map, camera) if sys.platform.startswith("linux") else None
     render = bench_render(marker_map, camera)
     lines = ["## Vision benchmark (640x480, AprilTag 36h11 0.2 m tags, one thread)", "",
              "| markers in view (median) | frames | ours ms | ours recall | ours corner err px "
@@ -209,6 +260,12 @@ def main() -> str:
         share = f"{r['aruco_ms'] / r['at_ms']:.2f}" if "at_ms" in r else "n/a"
         lines.append(f"| {r['label']} | {r['aruco_ms']:.2f} | {r['detect_ms']:.2f} | "
                      f"{r['measure_ms']:.2f} | {share} |")
+    if worker is not None:
+        lines += ["", f"| detection worker CPU per image ({worker['label']} markers, "
+                  f"{worker['images']} images) | ms |", "|---|---|",
+                  f"| fed one image at a time (the node) | {worker['one_ms']:.2f} |",
+                  f"| three jobs in flight, measured together (fiducial_ins run) | "
+                  f"{worker['three_ms']:.2f} |"]
     lines += ["", "| render | ms per frame |", "|---|---|"]
     lines += [f"| {k} | {v:.2f} |" for k, v in render.items()]
     lines += ["", f"Medians and ratios from one run ({time.perf_counter() - t_start:.0f} s). Each "

@@ -22,9 +22,10 @@ and across the line of sight, ``R_C = S C S`` with ``S = k_los P + k_lat (I - P)
 projector on the line of sight. The two factors are calibrated, because the corner errors of an
 edge-line fit are correlated (two corners share each line, and an edge's error is largely
 common to all its profiles): both the quad's centre (k_lat < 1) and its size (k_los < 1) are
-better known than independent corners imply. J is computed
-by central differences through :meth:`CameraModel.project`, for all markers of a frame at once,
-so every distortion model is handled the same way. ``sigma_px`` was calibrated on rendered
+better known than independent corners imply. J is analytic for an undistorted camera and
+otherwise computed by central differences through :meth:`CameraModel.project` (so every
+distortion model is handled the same way), for all markers of a frame (or of a batch of frames,
+:meth:`MarkerMeasurer.process_many_packed`) at once. ``sigma_px`` was calibrated on rendered
 images against the true corners: RMS corner error 0.10 px at 12-20 px edges, 0.071 at 20-30,
 0.051 at 30-50, 0.048 above 50 (test/vision/test_measurement.py checks the resulting NEES).
 
