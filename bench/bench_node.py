@@ -259,7 +259,8 @@ def bench_dds(duration: float = 15.0, executor: str = "single", monitor=None,
         else np.zeros(0, int)
     odom = dict(got)
     if raw is not None:
-        raw.update(sent=sent, odom=odom)
+        raw.update(sent=sent, odom=odom,
+                   diag=[{kv.key: kv.value for kv in st.values} for st in diag])
     if not odom:
         raise RuntimeError(f"no odometry received; see {tmp}/est.log")
     first = min(odom)

@@ -9,8 +9,10 @@ renders one period of images and cycles them. Reported (issue 6 targets):
 * resident memory (VmRSS) of the estimator process, sampled once a second: growth from the end
   of the first minute (or window, see below) to the end (target < 20 MB), and from the first
   odometry (includes warm-up: caches, deques filling);
-* latency IMU stamp -> odometry received, p99 in the first and in the last minute (target:
-  unchanged).
+* latency IMU stamp -> odometry publish, p99, as the node measures it per minute of its wall
+  clock (its /diagnostics ``stamp_to_publish_ms.minute_*``): its second minute (the first holds
+  its start-up) against its last complete one (target: unchanged); and, as an upper bound,
+  IMU stamp -> odometry received here, p99 in the first and the last minute of the stream.
 
 ``--minutes`` gives shorter runs; the first/last windows are then min(1 min, a third of the run).
 DDS stays on localhost with a domain id of its own (bench_node's environment).
@@ -65,6 +67,14 @@ def soak(minutes: float = 10.0) -> dict[str, float]:
     ok = np.isfinite(mb) & (t >= first)
     t, mb = t[ok], mb[ok]
     after_window = mb[t >= first + window_ns]
+    # the node's own IMU stamp -> publish p99 per minute since it started (its diagnostics)
+    node_min: dict[int, tuple[float, float]] = {}
+    for d in raw.get("diag", []):
+        if "stamp_to_publish_ms.minute_index" in d:
+            node_min[int(float(d["stamp_to_publish_ms.minute_index"]))] = (
+                float(d["stamp_to_publish_ms.minute_p99"]), float(d["stamp_to_publish_ms.minute_p50"]))
+    node_first = node_min.get(2, (float("nan"),) * 2)    # minute 1 holds the start-up
+    node_last = node_min[max(node_min)] if node_min else (float("nan"),) * 2
     # where the drops happened, and when: per-minute p99 and drop counts over the whole run
     minute = (sent - sent[0]) // int(60e9)
     per_min = [(int(m), p99(minute == m), int(np.sum(~np.isfinite(lat[minute == m]))))
@@ -86,7 +96,8 @@ def soak(minutes: float = 10.0) -> dict[str, float]:
             "lost_out": r["node_states_out"] - r["odom_received"],
             "lost_before_take": r["lost_before_take"],
             "node_p99_run": r["pub_p99_ms"], "node_p50_run": r["pub_p50_ms"],
-            "bursts": bursts, "per_minute": per_min}
+            "bursts": bursts, "per_minute": per_min,
+            "node_minutes": node_min, "node_first": node_first, "node_last": node_last}
 
 
 def table(s: dict[str, float]) -> str:
@@ -100,8 +111,13 @@ def table(s: dict[str, float]) -> str:
         f"{s['rss_growth_steady']:+.1f} MB | < 20 MB |",
         f"| ... from the first odometry (incl. warm-up): {s['rss_start']:.0f} -> {s['rss_end']:.0f} MB "
         f"(max {s['rss_max']:.0f}) | {s['rss_growth_total']:+.1f} MB | |",
-        f"| latency IMU stamp -> odometry received, p99, first {w} | {s['p99_first']:.2f} ms | |",
-        f"| latency p99, last {w} | {s['p99_last']:.2f} ms | unchanged |",
+        f"| latency IMU stamp -> odometry publish in the node, p99, minute 2 of the node "
+        f"(minute 1 holds its start) | {s['node_first'][0]:.2f} ms | |",
+        f"| ... p99, last complete minute ({max(s['node_minutes']) if s['node_minutes'] else 0}) | "
+        f"{s['node_last'][0]:.2f} ms | unchanged |",
+        f"| latency IMU stamp -> odometry received by a subscriber in another process, p99, "
+        f"first {w} | {s['p99_first']:.2f} ms | |",
+        f"| ... p99, last {w} | {s['p99_last']:.2f} ms | |",
         f"| latency p50, first / last {w} | {s['p50_first']:.2f} / {s['p50_last']:.2f} ms | |",
         f"| estimator CPU (one core = 100 %) | {s['cpu_pct']:.0f} % | |",
         f"| images processed / dropped (detector busy) | {s['images_processed']:.0f} / "
@@ -113,8 +129,10 @@ def table(s: dict[str, float]) -> str:
         f"| drops in bursts (runs of lost stamps closer than 5 ms) | {s['bursts']} | |",
         f"| IMU stamp -> odometry publish in the node over the whole run, p50 / p99 | "
         f"{s['node_p50_run']:.2f} / {s['node_p99_run']:.2f} ms | |",
-        "", "| minute | latency p99 [ms] | dropped |", "| ---: | ---: | ---: |",
-        *[f"| {m + 1} | {v:.2f} | {n} |" for m, v, n in s["per_minute"]],
+        "", "| minute of the stream | latency p99, received by the subscriber [ms] | node's stamp -> "
+        "publish p99 in its minute [ms] | dropped |", "| ---: | ---: | ---: | ---: |",
+        *[f"| {m + 1} | {v:.2f} | {s['node_minutes'].get(m + 1, (float('nan'),))[0]:.2f} | {n} |"
+          for m, v, n in s["per_minute"]],
     ]
     return "\n".join(rows)
 

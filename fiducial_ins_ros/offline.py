@@ -244,11 +244,12 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
                         summary.imu += 1
                         pending.append(("imu", _raw_or_decoded(feed.imu_sample, pipe, m)))
                     elif m.topic == "/camera/camera_info":
-                        # the same bytes again change nothing (set_camera would say so): skip
-                        # decoding them (only after they were accepted, so rejections count)
-                        if m.data != last_info:
+                        # the same calibration again changes nothing (set_camera would say
+                        # so): skip decoding it. The bytes after the stamp (CDR offset 12) are
+                        # compared, and only once they were accepted, so rejections still count
+                        if last_info is None or m.data[12:] != last_info:
                             ok = feed.camera_info(pipe, m.decode())
-                            last_info = m.data if ok is not None else None
+                            last_info = m.data[12:] if ok is not None else None
                     elif m.topic == image_topic:
                         summary.images += 1
                         got = (feed.image_mono(pipe, m.decode(), True) if compressed else

@@ -167,6 +167,10 @@ class EstimatorNode(Node):
         self._imu_wakeup_ms: deque[float] = deque(maxlen=5000)
         self._imu_seq = SequenceGaps()
         self._latency_hist = LatencyHistogram()
+        self._minute_hist = LatencyHistogram()       # the current wall-clock minute
+        self._minute_start = time.monotonic()
+        self._minute_stats: tuple[int, float, float, int] | None = None  # index, p50, p99, n
+        self._minute_index = 0
         self._rate_ref: tuple[float, dict[str, int]] = (time.monotonic(), {})
         # odometry and path leave as CDR bytes (io.cdr): no Python message to build and convert
         self._odom_enc = OdometryEncoder(self.world, self.body)
@@ -262,6 +266,7 @@ class EstimatorNode(Node):
         lat_ms = (time.time_ns() - out.stamp_ns) * 1e-6
         self._stamp_latency_ms.append(lat_ms)
         self._latency_hist.add(lat_ms)
+        self._minute_hist.add(lat_ms)
         if self._tf is not None:
             self._tf.sendTransform(cv.transform_stamped(out.stamp_ns, v[0:3], v[3:7], self.world,
                                                         self.body))
@@ -459,6 +464,19 @@ class EstimatorNode(Node):
                 a = np.fromiter(q, float)
                 values[f"{name}.p50"] = float(np.percentile(a, 50))
                 values[f"{name}.p99"] = float(np.percentile(a, 99))
+        if now - self._minute_start >= 60.0:      # close the minute (wall clock since start)
+            h = self._minute_hist
+            self._minute_index += 1
+            if h.n:
+                self._minute_stats = (self._minute_index, h.quantile(0.5), h.quantile(0.99), h.n)
+            self._minute_hist = LatencyHistogram()
+            self._minute_start = now
+        if self._minute_stats is not None:
+            k, p50, p99, n = self._minute_stats
+            values["stamp_to_publish_ms.minute_index"] = k
+            values["stamp_to_publish_ms.minute_p50"] = p50
+            values["stamp_to_publish_ms.minute_p99"] = p99
+            values["stamp_to_publish_ms.minute_count"] = n
         if self._latency_hist.n:
             values["stamp_to_publish_ms.run_p50"] = self._latency_hist.quantile(0.50)
             values["stamp_to_publish_ms.run_p99"] = self._latency_hist.quantile(0.99)
