@@ -261,8 +261,9 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
                             submit(n_jobs, got)
                             pending.append(("image", n_jobs))
                     # detection runs ahead by up to 3 images per worker; all is applied in bag
-                    # order (an image waits for its result)
-                    collect(block=False)
+                    # order (an image waits for its result: only then are the workers polled)
+                    if pending and pending[0][0] == "image" and pending[0][1] not in results:
+                        collect(block=False)
                     while pending and (pending[0][0] == "imu" or pending[0][1] in results
                                        or len(owner) >= ahead):
                         apply(*pending.popleft())

@@ -231,6 +231,17 @@ def odometry_values(x: np.ndarray, P: np.ndarray | None, omega_B: Sequence[float
     the IMU rate).
     """
     x = np.asarray(x, float)
+    if P is not None and _ODOMETRY_KERNEL is not None:      # compiled, same steps (below)
+        out = np.empty(85)
+        _ODOMETRY_KERNEL(x, np.asarray(P, float), np.asarray(omega_B, float), float(gyro_var),
+                         _ODOM_J, out)
+        return out
+    return _odometry_values_numpy(x, P, omega_B, gyro_var)
+
+
+def _odometry_values_numpy(x: np.ndarray, P: np.ndarray | None, omega_B: Sequence[float],
+                           gyro_var: float) -> np.ndarray:
+    """:func:`odometry_values` in numpy: the reference for :func:`_odometry_values_compiled`."""
     (d00, d01, d02, d10, d11, d12, d20, d21, d22), (dphi, dtheta, dpsi) = _euler_and_partials(x)
     vx, vy, vz = float(x[3]), float(x[4]), float(x[5])
     out = np.empty(85)
@@ -283,6 +294,58 @@ _ODOM_J = np.zeros((12, N_STATE))            # rows: pose [r, theta_G], twist [v
 _ODOM_J[0:3, POS] = np.eye(3)
 _ODOM_J[9:12, BIAS_GYR] = -np.eye(3)
 _GYRO_DIAG = np.array([9 * 13, 10 * 13, 11 * 13])
+
+
+def _odometry_values_compiled(x, P, omega_B, gyro_var, J0, out):
+    """:func:`_odometry_values_numpy` with P given, written for numba (filled into ``out``)."""
+    (d00, d01, d02, d10, d11, d12, d20, d21, d22), parts = _euler_and_partials(x)
+    q = quat_from_matrix(((d00, d10, d20), (d01, d11, d21), (d02, d12, d22)))
+    vx, vy, vz = x[3], x[4], x[5]
+    for i in range(3):
+        out[i] = x[i]
+        out[46 + i] = omega_B[i]
+    for i in range(4):
+        out[3 + i] = q[i]
+    out[43] = d00 * vx + d01 * vy + d02 * vz
+    out[44] = d10 * vx + d11 * vy + d12 * vz
+    out[45] = d20 * vx + d21 * vy + d22 * vz
+    J = J0.copy()
+    J[3, 6], J[3, 8] = 1.0, d20
+    J[4, 7], J[4, 8] = math.cos(x[6]), d21
+    J[5, 7], J[5, 8] = math.sin(x[6]), d22
+    J[6, 3], J[6, 4], J[6, 5] = d00, d01, d02
+    J[7, 3], J[7, 4], J[7, 5] = d10, d11, d12
+    J[8, 3], J[8, 4], J[8, 5] = d20, d21, d22
+    k = 0
+    for dk in parts:                       # dD/dalpha_k v_G: column 6 + k of the twist rows
+        for r in range(3):
+            J[6 + r, 6 + k] = dk[r][0] * vx + dk[r][1] * vy + dk[r][2] * vz
+        k += 1
+    C = J @ P @ J.T
+    for i in range(12):
+        for j in range(i + 1, 12):
+            v = 0.5 * (C[i, j] + C[j, i])
+            C[i, j] = v
+            C[j, i] = v
+    for i in range(9, 12):
+        C[i, i] += gyro_var
+    for i in range(6):
+        for j in range(6):
+            out[7 + 6 * i + j] = C[i, j]
+            out[49 + 6 * i + j] = C[6 + i, 6 + j]
+
+
+def _compile_odometry():
+    from ..core.predict_kernel import AVAILABLE, compiled
+
+    if not AVAILABLE:
+        return None
+    return compiled(_odometry_values_compiled,
+                    _euler_and_partials=compiled(_euler_and_partials),
+                    quat_from_matrix=compiled(quat_from_matrix))
+
+
+_ODOMETRY_KERNEL = _compile_odometry()
 
 
 def odometry_covariances(x: np.ndarray, P: np.ndarray, gyro_var: float = 0.0

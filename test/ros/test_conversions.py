@@ -231,3 +231,16 @@ def test_set_pose_conversion_and_covariance_inverse():
     o.x = math.nan
     with pytest.raises(InputRejected, match="set_pose_non_finite"):
         cv.pose_with_covariance_to_plain(m)
+
+
+def test_compiled_odometry_values_equal_the_numpy_reference():
+    if cv._ODOMETRY_KERNEL is None:
+        pytest.skip("numba is not installed")
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        x = rng.normal(size=N_STATE)
+        A = rng.normal(size=(N_STATE, N_STATE)) * 1e-2
+        P = A @ A.T
+        w = rng.normal(size=3)
+        np.testing.assert_allclose(cv.odometry_values(x, P, w, 1e-6),
+                                   cv._odometry_values_numpy(x, P, w, 1e-6), rtol=1e-12, atol=1e-18)
