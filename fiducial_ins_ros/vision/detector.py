@@ -438,8 +438,10 @@ def _fit_lines(t: np.ndarray, d: np.ndarray, valid: np.ndarray, powers: np.ndarr
     """Weighted least-squares lines ``d = alpha + beta t`` through the valid points of each
     edge (d, valid (M, E): M points on each of E edges; t the along-edge positions, either
     (M, 1) shared by all edges or (M, E)), refitted once without points beyond 3 sigmas of
-    the residual (at least 0.25 px). ``powers``: (3, M) rows 1, t, t^2 for a shared t
-    (computed when not given). Returns alpha, beta and ok (>= 4 points left), each (E,)."""
+    the residual (at least 0.25 px; when no point is beyond, the refit would repeat the fit
+    and is skipped: on the rendered frames it is nearly always so). ``powers``: (3, M) rows
+    1, t, t^2 for a shared t (computed when not given). Returns alpha, beta and ok (>= 4
+    points left), each (E,)."""
     w = valid.astype(np.float64)
     shared = t.shape[1] == 1
     if shared and powers is None:
@@ -460,6 +462,9 @@ def _fit_lines(t: np.ndarray, d: np.ndarray, valid: np.ndarray, powers: np.ndarr
         alpha = (sd - beta * st) / sw
         res = d - alpha - beta * t
         thr = np.maximum(3.0 * np.sqrt((w * res * res).sum(0) / sw), 0.25)
-        w = w * (np.abs(res) <= thr)
-    ok = (w.sum(0) >= 4) & np.isfinite(alpha) & np.isfinite(beta)
+        kept = w * (np.abs(res) <= thr)
+        if not (kept != w).any():
+            break                      # nothing rejected: the refit would be this fit again
+        w = kept
+    ok = (kept.sum(0) >= 4) & np.isfinite(alpha) & np.isfinite(beta)
     return alpha, beta, ok
