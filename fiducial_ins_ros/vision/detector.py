@@ -21,8 +21,9 @@ fitting straight lines to its four outer edges:
    across the edge on the position along it (the profiles run across the edge, so that is
    where the noise is) with one pass of outlier rejection, and adjacent lines are
    intersected; the corners are distorted back. Everything is vectorised over the quads of a
-   frame: the samples are one ``cv2.remap`` call per pass, laid out so that the per-profile
-   reductions run across contiguous rows.
+   frame (or of several frames: :meth:`MarkerDetector.detect_many`): the samples are one
+   ``cv2.remap`` call per pass and image, laid out so that the per-profile reductions run
+   across contiguous rows.
 
 Corners are in OpenCV's ArUco order (top-left, top-right, bottom-right, bottom-left of the
 printed marker) and pixel-centre convention (integer coordinates are pixel centres). No rclpy.
