@@ -175,7 +175,8 @@ def bench_worker(marker_map: MarkerMap, camera: CameraModel, scenario: int = 1,
     """CPU of a detection worker (:class:`DetectorProcess`, the process ``fiducial_ins run`` and
     the node detect in) per image, over the frames of SCENARIOS[scenario] (``passes`` times):
     fed one image at a time (each job answered before the next is sent: the node at 30 Hz),
-    and with three jobs in flight (the worker measures the jobs waiting together). Start-up
+    and with three jobs in flight, one sent as each answer comes back (as the offline run
+    does; the worker measures the jobs waiting when it takes one together). Start-up
     excluded (the first answer comes before the clock starts); from /proc, so Linux only."""
     from fiducial_ins_ros.detect_worker import DetectorProcess
     from fiducial_ins_ros.vision.measurement import MeasurementConfig
@@ -264,7 +265,7 @@ def main() -> str:
         lines += ["", f"| detection worker CPU per image ({worker['label']} markers, "
                   f"{worker['images']} images) | ms |", "|---|---|",
                   f"| fed one image at a time (the node) | {worker['one_ms']:.2f} |",
-                  f"| three jobs in flight, measured together (fiducial_ins run) | "
+                  f"| three jobs in flight, refilled as answers come (fiducial_ins run) | "
                   f"{worker['three_ms']:.2f} |"]
     lines += ["", "| render | ms per frame |", "|---|---|"]
     lines += [f"| {k} | {v:.2f} |" for k, v in render.items()]
