@@ -234,13 +234,7 @@ def serve(fd: int) -> int:
 
     if cv_threads > 0:
         cv2.setNumThreads(cv_threads)
-    shm = shared_memory.SharedMemory(name=shm_name)
-    try:   # the parent owns the segment: keep this process's tracker from unlinking it at exit
-        from multiprocessing import resource_tracker
-
-        resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
-    except Exception:
-        pass
+    shm = _attach_shared_memory(shm_name)
     buf = np.ndarray((n_slots, slot_bytes), np.uint8, shm.buf)
     camera = None
     measurer = None
@@ -284,6 +278,25 @@ def serve(fd: int) -> int:
     del buf
     shm.close()
     return 0
+
+
+def _attach_shared_memory(name: str) -> shared_memory.SharedMemory:
+    """The parent's segment ``name``, not registered with a resource tracker: the parent owns
+    it and unlinks it. Before Python 3.13 every attach registers the segment, which starts a
+    tracker process (another interpreter, 10-30 ms of CPU) in each worker, only for the worker
+    to unregister it again."""
+    try:
+        return shared_memory.SharedMemory(name=name, track=False)  # type: ignore[call-arg]
+    except TypeError:                               # Python < 3.13: no track argument
+        pass
+    from multiprocessing import resource_tracker
+
+    register = resource_tracker.register
+    resource_tracker.register = lambda *args, **kwargs: None  # type: ignore[assignment]
+    try:
+        return shared_memory.SharedMemory(name=name)
+    finally:
+        resource_tracker.register = register
 
 
 def _measure_jobs(measurer: Any, buf: np.ndarray, jobs: list[tuple]) -> list[tuple]:
