@@ -186,7 +186,9 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
         while True:
             free = [d for d in dets if d.has_free_slot()]
             if free:
-                d = min(free, key=lambda x: x.busy)
+                # the busiest worker with a free slot: jobs waiting together in one worker
+                # are measured as one batch (detect_worker), cheaper per image than alone
+                d = max(free, key=lambda x: x.busy)
                 try:
                     if d.submit(job, t, img, camera):
                         owner[job] = d

@@ -340,9 +340,11 @@ def _compile_odometry():
 
     if not AVAILABLE:
         return None
-    return compiled(_odometry_values_compiled,
-                    _euler_and_partials=compiled(_euler_and_partials),
-                    quat_from_matrix=compiled(quat_from_matrix))
+    kernel = compiled(_odometry_values_compiled,
+                      _euler_and_partials=compiled(_euler_and_partials),
+                      quat_from_matrix=compiled(quat_from_matrix))
+    kernel(np.zeros(N_STATE), np.eye(N_STATE), np.zeros(3), 0.0, _ODOM_J, np.empty(85))  # load now
+    return kernel
 
 
 _ODOMETRY_KERNEL = _compile_odometry()
