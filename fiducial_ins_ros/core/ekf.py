@@ -32,10 +32,8 @@ from .measurements import ImuSample, MarkerFrame, MarkerObservation
 from .model import (_F_CONST, _F_IDX, SINGULARITY_COS, F_matrix, attitude_noise_entries,
                     linearize_markers, propagate_mean, transition_matrix)
 from .predict_kernel import predict_step as _PREDICT
-from .predict_kernel import warm_up as predict_warm_up
 from .state import BIAS_ACC, BIAS_GYR, N_STATE, VEL
 from .update_kernel import frame_update as _KERNEL
-from .update_kernel import warm_up
 
 
 
@@ -116,10 +114,6 @@ class Ekf:
         self._gate = float(chi2.ppf(c.gate_probability, 3))
         self._max_iterations = c.update_max_iterations
         self._use_kernel = _KERNEL is not None and c.update_mode == "stacked"
-        if self._use_kernel:
-            warm_up()          # compile, or load numba's cache, now rather than at the first image
-        if _PREDICT is not None:
-            predict_warm_up()
         self._D_CB = c.D_CB
         self._r_B_CB = c.r_B_CB
         self._c_C = c.D_CB @ c.r_B_CB
@@ -133,6 +127,22 @@ class Ekf:
         self.x = np.zeros(N_STATE)
         self.P = c.initial_covariance()
         self._u_last: tuple[float, ...] | None = None
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Call the compiled steps once with arguments of exactly the types and memory layouts
+        the filter passes them, so that numba compiles (or loads from its cache) the versions
+        used now: otherwise the first image (or IMU sample) would, with the GIL held, which
+        stalled the node's IMU thread for 2.7 s after the kernel's source changed."""
+        if _PREDICT is not None:
+            u = (0.0, 0.0, float(self._g), 0.0, 0.0, 0.0)
+            _PREDICT(np.zeros(N_STATE), np.eye(N_STATE), u, u, 0.005, self._g, self._Qc_const,
+                     _F_CONST, _F_IDX, _ATT_IDX, self._q_gyr)
+        if self._use_kernel:
+            obs = MarkerObservation(0, np.array([0.0, 0.0, 1.0]), np.eye(3) * 1e-4, np.zeros(3))
+            Y, R, G = _stack_observations([obs])
+            _KERNEL(np.zeros(N_STATE), np.eye(N_STATE), Y, G, R, self._D_CB, self._c_C,
+                    self._gate, self._max_iterations)
 
     # ---- life cycle -----------------------------------------------------------------------
     @property

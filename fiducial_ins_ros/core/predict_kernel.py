@@ -84,11 +84,3 @@ if AVAILABLE:
                             attitude_noise_entries=attitude_noise_entries)
 else:                                                  # pragma: no cover
     predict_step = None
-
-
-def warm_up() -> None:
-    """Compile (or load from numba's cache) the step now rather than at the first IMU sample."""
-    if AVAILABLE:
-        u = (0.0, 0.0, 9.8, 0.0, 0.0, 0.0)
-        predict_step(np.zeros(15), np.eye(15), u, u, 0.005, 9.8, np.zeros((15, 15)),
-                     model._F_CONST, model._F_IDX, np.arange(9), 1e-8)

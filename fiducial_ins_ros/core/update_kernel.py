@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 
-__all__ = ["AVAILABLE", "frame_update", "warm_up"]
+__all__ = ["AVAILABLE", "frame_update"]
 
 try:                                                   # numba is optional (see module docstring)
     from numba import njit
@@ -216,10 +216,3 @@ if AVAILABLE:
     frame_update = njit(cache=True, nogil=True)(_frame_update)
 else:                                                  # pragma: no cover
     frame_update = None
-
-
-def warm_up() -> None:
-    """Compile (or load from numba's cache) the kernel now rather than at the first image."""
-    if AVAILABLE:
-        frame_update(np.zeros(15), np.eye(15), np.array([[0.0, 0.0, 1.0]]), np.zeros((1, 3)),
-                     np.eye(3)[None].copy(), np.eye(3), np.zeros(3), 10.0, 3)

@@ -131,3 +131,20 @@ def test_kernel_keeps_the_prior_when_the_covariance_is_not_positive():
 def test_sequential_mode_stays_on_the_numpy_steps():
     ekf = Ekf(EstimatorConfig.from_params({"update.mode": "sequential"}))
     assert not ekf._use_kernel
+
+
+def test_a_new_filter_has_compiled_what_its_steps_will_call():
+    """Ekf's warm-up uses the real argument types and layouts: a first image or IMU sample must
+    not compile anything (compiling holds the GIL: seconds of stalled IMU thread in the node)."""
+    from fiducial_ins_ros.core import predict_kernel
+    from fiducial_ins_ros.core.measurements import ImuSample
+
+    rng = np.random.default_rng(9)
+    ekf = Ekf()
+    n_upd = len(update_kernel.frame_update.signatures)
+    n_pred = len(predict_kernel.predict_step.signatures)
+    ekf.initialize(0.0, _state(rng)[0])
+    ekf.predict(ImuSample(0.005, np.array([0.0, 0.0, 9.8]), np.zeros(3)))
+    ekf.update(_frame(ekf, rng, 3))
+    assert len(update_kernel.frame_update.signatures) == n_upd
+    assert len(predict_kernel.predict_step.signatures) == n_pred

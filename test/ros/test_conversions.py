@@ -244,3 +244,14 @@ def test_compiled_odometry_values_equal_the_numpy_reference():
         w = rng.normal(size=3)
         np.testing.assert_allclose(cv.odometry_values(x, P, w, 1e-6),
                                    cv._odometry_values_numpy(x, P, w, 1e-6), rtol=1e-12, atol=1e-18)
+
+
+def test_the_odometry_kernel_is_compiled_for_the_calls_it_gets():
+    """Loaded at import for the types odometry_values passes: no compile at the first sample."""
+    if cv._ODOMETRY_KERNEL is None:
+        pytest.skip("numba is not installed")
+    n = len(cv._ODOMETRY_KERNEL.signatures)
+    x = np.zeros(N_STATE)
+    cv.odometry_values(x, np.eye(N_STATE), x[12:15] - np.ones(3), 1e-6)
+    cv.odometry_values(list(x), np.eye(N_STATE).tolist(), [0.0, 0.1, 0.2])
+    assert len(cv._ODOMETRY_KERNEL.signatures) == n
