@@ -113,6 +113,10 @@ SIM_PARAMS: tuple[ParamSpec, ...] = (
               0.0, 4e9),
     ParamSpec("marker_map", "", "synthetic: marker map YAML; empty: the package's config/markers.yaml"),
     ParamSpec("compressed", False, "synthetic: also publish /camera/image_raw/compressed (png)"),
+    ParamSpec("camera_outage_start", 0.0, "synthetic: sim time from which no images are "
+              "published (a covered or failed camera; camera_info goes on)", "s", 0.0, 86400.0),
+    ParamSpec("camera_outage_duration", 0.0, "synthetic: how long the outage lasts (0: none)",
+              "s", 0.0, 86400.0),
     ParamSpec("publish_clock", True, "publish /clock (rosgraph_msgs/Clock) from the stamps"),
     ParamSpec("exit_when_done", True, "exit after the last message (else stay up idle)"),
     ParamSpec("wait_for_subscribers", 0, "before the first message, wait (up to 30 s) until "

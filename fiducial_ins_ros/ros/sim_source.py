@@ -59,6 +59,7 @@ class SimSettings:
     compressed: bool = False
     raw_images: bool = True
     camera_time_offset_s: float | None = None
+    camera_outage_s: tuple[float, float] = (0.0, 0.0)   # (start, duration) without images
     world_frame: str = "map"
     body_frame: str = "base_link"
     imu_frame: str = "imu_link"
@@ -106,10 +107,13 @@ def sim_messages(s: SimSettings) -> Iterator[tuple[int, str, Any]]:
             yield ns, "/ground_truth/odom", state_to_odometry(ns, x, None, payload.omega_B,
                                                                s.world_frame, s.body_frame)
         else:
+            yield ns, "/camera/camera_info", camera_model_to_info(camera, ns, s.camera_frame)
+            t0_out, dur_out = s.camera_outage_s
+            if t0_out <= payload < t0_out + dur_out:
+                continue                         # the outage: camera_info only, no image
             tr = traj.sample(payload)
             D_CG, r_G_CG = camera_pose_from_body(euler_to_D(tr.alpha), tr.r_G, est.D_CB, est.r_B_CB)
-            img = renderer.render(D_CG, r_G_CG, frame=k)
-            yield ns, "/camera/camera_info", camera_model_to_info(camera, ns, s.camera_frame)
+            img = renderer.render(D_CG, r_G_CG, frame=k)   # noise seeded per frame
             if s.raw_images:
                 yield ns, "/camera/image_raw", mono_to_image(img, ns, s.camera_frame)
             if s.compressed:

@@ -24,12 +24,18 @@ EST = "fiducial_ins_ros.ros.estimator_node"
 SIM = "fiducial_ins_ros.ros.sim_node"
 
 
-def test_synthetic_rate_convergence_diagnostics_reset_and_sim_restart(tmp_path, domain_id, probe):
+def _start_estimator(tmp_path, domain_id, diagnostics_period: float):
+    """estimator_node on sim time; returns (process, log) once it waits for data."""
     est_log = tmp_path / "est.log"
-    est = start_node(EST, ["-p", "use_sim_time:=true", "-p", "diagnostics.period:=0.5"],
-                     domain_id, est_log)
+    est = start_node(EST, ["-p", "use_sim_time:=true", "-p",
+                           f"diagnostics.period:={diagnostics_period}"], domain_id, est_log)
+    wait_for_log(est_log, "waiting for data")
+    return est, est_log
+
+
+def test_synthetic_rate_convergence_diagnostics_reset_and_sim_restart(tmp_path, domain_id, probe):
+    est, est_log = _start_estimator(tmp_path, domain_id, 0.5)
     try:
-        wait_for_log(est_log, "waiting for data")
         probe.wait_for_publisher("/fiducial_ins/odom")
         sim_args = ["-p", "duration:=5.0", "-p", "rate:=2.0", "-p", "wait_for_subscribers:=1",
                     "-p", "start_delay:=0.5"]
@@ -131,3 +137,40 @@ def test_replay_of_a_damaged_bag_stops_with_a_clear_error(tmp_path, domain_id, r
     assert sim.wait(60) == 1
     text = log.read_text()
     assert "truncated or damaged" in text and "Traceback" not in text
+
+
+def test_camera_outage_over_dds_warns_then_errors_then_recovers(tmp_path, domain_id, probe):
+    """Issue 6 case 8 at the node: the sim node publishes no images for 5 s of sim time; the
+    estimator keeps publishing odometry at the IMU rate, its /diagnostics go WARN then ERROR,
+    and OK again with the estimate back on the truth once images return."""
+    est, est_log = _start_estimator(tmp_path, domain_id, 0.1)
+    try:
+        probe.wait_for_publisher("/fiducial_ins/odom")
+        sim = start_node(SIM, ["-p", "duration:=10.0", "-p", "rate:=2.0",
+                               "-p", "wait_for_subscribers:=1", "-p", "start_delay:=0.5",
+                               "-p", "camera_outage_start:=2.0", "-p", "camera_outage_duration:=5.0"],
+                         domain_id, tmp_path / "sim.log")
+        assert sim.wait(40) == 0, (tmp_path / "sim.log").read_text()[-2000:]
+        time.sleep(0.5)
+        with probe.lock:
+            odom, truth, diag = list(probe.odom), list(probe.truth), list(probe.diag)
+        t0 = truth[0].stamp_ns
+        t_of = lambda r: (r.stamp_ns - t0) * 1e-9  # noqa: E731
+        # odometry never stopped: every IMU stamp of the outage has its odometry
+        during = [r for r in odom if 2.2 <= t_of(r) <= 6.9]
+        assert len(during) >= 0.95 * 4.7 * 200, len(during)
+        levels = [(d.level, d.message) for d in diag]
+        ok = [i for i, (lv, _) in enumerate(levels) if lv == b"\x00"]
+        warn = [i for i, (lv, m) in enumerate(levels) if lv == b"\x01" and "no marker update" in m]
+        err = [i for i, (lv, m) in enumerate(levels) if lv == b"\x02" and "no marker update" in m]
+        # tracking, then WARN, then ERROR during the outage, then OK again after it
+        assert ok and warn and err and ok[0] < warn[0] < err[0] < ok[-1], levels
+        assert levels[-1][0] == b"\x00", levels[-3:]
+        # one second after the images return (7 s) the estimate is back on the truth
+        by_stamp = {r.stamp_ns: r for r in truth}
+        late = [r for r in odom if 8.0 <= t_of(r) <= 10.0]
+        e = np.array([r.r_G - by_stamp[r.stamp_ns].r_G for r in late])
+        assert np.sqrt((e ** 2).sum(1).mean()) < 0.01, e[-3:]
+    finally:
+        code = stop_node(est)
+    assert code == 0, est_log.read_text()[-3000:]
