@@ -113,7 +113,7 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
 
     The hot messages are handled as CDR bytes (:mod:`.io.cdr`): IMU and raw images are read from
     the bag's bytes and odometry is written as bytes, the same numbers the node publishes."""
-    from .io.cdr import OdometryEncoder
+    from .io.cdr import OdometryEncoder, without_stamp
     from .ros import conversions as cv
     from .ros import feed
 
@@ -247,11 +247,13 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
                         pending.append(("imu", _raw_or_decoded(feed.imu_sample, pipe, m)))
                     elif m.topic == "/camera/camera_info":
                         # the same calibration again changes nothing (set_camera would say
-                        # so): skip decoding it. The bytes after the stamp (CDR offset 12) are
-                        # compared, and only once they were accepted, so rejections still count
-                        if last_info is None or m.data[12:] != last_info:
+                        # so): skip decoding it. The bytes after the stamp are compared, and
+                        # only once they were accepted, so rejections still count (a writer that
+                        # leaves CDR padding uninitialised can defeat this: it then decodes)
+                        info = without_stamp(m.data)
+                        if info != last_info:
                             ok = feed.camera_info(pipe, m.decode())
-                            last_info = m.data[12:] if ok is not None else None
+                            last_info = info if ok is not None else None
                     elif m.topic == image_topic:
                         summary.images += 1
                         got = (feed.image_mono(pipe, m.decode(), True) if compressed else

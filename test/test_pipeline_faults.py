@@ -345,7 +345,7 @@ def test_near_the_euler_singularity_no_nan_is_published_and_the_diagnostics_warn
                                                                    R, r_G[i]) for i in range(4))))
     for out in outs:
         assert np.all(np.isfinite(out.x)) and np.all(np.isfinite(out.P))
-        assert feed.odometry(pipe, out, "map", "base_link") is not None      # publishable
+        assert feed.odometry_values(pipe, out) is not None                    # publishable
     level, message, v = pipe.status()
     assert level == WARN and "Euler singularity" in message and "89." in message
     assert v["filter.near_euler_singularity"] > 100 and v["markers_accepted"] > 50

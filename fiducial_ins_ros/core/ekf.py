@@ -439,8 +439,7 @@ class Ekf:
             if iterations > 1:
                 self.counters["update_iterated"] += 1
         except np.linalg.LinAlgError:
-            x_new, P_new = x, P
-            self._accept(x_new, P_new, False, valid, results)
+            self._accept(x, P, False, valid, results)
             return
         self._accept(x_new, P_new, True, valid, results)
 

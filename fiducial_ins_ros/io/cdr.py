@@ -26,7 +26,7 @@ from typing import NamedTuple
 import numpy as np
 
 __all__ = ["CdrError", "ImageFields", "OdometryEncoder", "PathEncoder", "decode_image",
-           "decode_imu", "ODOMETRY_VALUES"]
+           "decode_imu", "without_stamp", "ODOMETRY_VALUES"]
 
 _HEADER_LE = b"\x00\x01\x00\x00"
 _NS = 1_000_000_000
@@ -66,6 +66,13 @@ def _skip_header(data: bytes | memoryview) -> tuple[int, int]:
 
 
 # ---- decoding --------------------------------------------------------------------------------
+def without_stamp(data: bytes | memoryview) -> bytes:
+    """The bytes of a message that starts with a std_msgs/Header, after its stamp: equal for two
+    messages that differ in nothing else."""
+    return bytes(data[12:])
+
+
+
 def decode_imu(data: bytes | memoryview) -> tuple[int, tuple[float, float, float],
                                                   tuple[float, float, float]]:
     """sensor_msgs/Imu bytes -> ``(stamp [ns], (ax, ay, az), (wx, wy, wz))``.

@@ -51,7 +51,7 @@ __all__ = [
     "odometry_covariances", "odometry_values", "output_values", "state_to_odometry",
     "values_to_odometry", "OdometryRecord", "odometry_to_record",
     "transform_stamped", "marker_array", "diagnostic_array",
-    "pose_with_covariance_to_plain", "numbers_finite", "output_to_odometry", "pose_covariance_to_euler",
+    "pose_with_covariance_to_plain", "pose_covariance_to_euler",
     "IMAGE_ENCODINGS",
 ]
 
@@ -219,8 +219,9 @@ def attitude_rotvec_jacobian(alpha: Sequence[float]) -> np.ndarray:
 def odometry_values(x: np.ndarray, P: np.ndarray | None, omega_B: Sequence[float],
                     gyro_var: float = 0.0) -> np.ndarray:
     """The 85 numbers of the Odometry of state ``x`` (15,), ``P`` (15, 15) (None: zero
-    covariances, for ground truth), in wire order (:data:`..io.cdr.ODOMETRY_VALUES`): position,
-    orientation xyzw, pose covariance, v_B, omega_B, twist covariance.
+    covariances, for ground truth; ``gyro_var`` is then ignored), in wire order
+    (:data:`..io.cdr.ODOMETRY_VALUES`): position, orientation xyzw, pose covariance, v_B,
+    omega_B, twist covariance.
 
     pose: ``[r_G, theta_G]`` with ``J = blockdiag(I, J_att)``, ``J_att = d theta_G / d alpha``
     (:func:`attitude_rotvec_jacobian`; for 1-2-3 angles its columns are ``e_1``, ``D1^T e_2`` and
@@ -228,48 +229,13 @@ def odometry_values(x: np.ndarray, P: np.ndarray | None, omega_B: Sequence[float
     ``omega_B = omega_meas - beta_g``: ``J = [[D, [dD/dalpha_i v_G]_i, 0], [0, 0, -I]]`` over
     ``[v_G, alpha, beta_g]``, plus ``gyro_var`` (the white gyro noise variance of one reading,
     [rad^2/s^2]) on omega. Both through one (12, 15) Jacobian of the whole state (this runs at
-    the IMU rate).
+    the IMU rate: compiled with numba when it is installed, see :func:`_fill_odometry`).
     """
-    x = np.asarray(x, float)
-    if P is not None and _ODOMETRY_KERNEL is not None:      # compiled, same steps (below)
-        out = np.empty(85)
-        _ODOMETRY_KERNEL(x, np.asarray(P, float), np.asarray(omega_B, float), float(gyro_var),
-                         _ODOM_J, out)
-        return out
-    return _odometry_values_numpy(x, P, omega_B, gyro_var)
-
-
-def _odometry_values_numpy(x: np.ndarray, P: np.ndarray | None, omega_B: Sequence[float],
-                           gyro_var: float) -> np.ndarray:
-    """:func:`odometry_values` in numpy: the reference for :func:`_odometry_values_compiled`."""
-    (d00, d01, d02, d10, d11, d12, d20, d21, d22), (dphi, dtheta, dpsi) = _euler_and_partials(x)
-    vx, vy, vz = float(x[3]), float(x[4]), float(x[5])
     out = np.empty(85)
-    out[0:3] = x[POS]
-    out[3:7] = quat_from_matrix(((d00, d10, d20), (d01, d11, d21), (d02, d12, d22)))
-    out[43:46] = (d00 * vx + d01 * vy + d02 * vz, d10 * vx + d11 * vy + d12 * vz,
-                  d20 * vx + d21 * vy + d22 * vz)
-    out[46:49] = omega_B
     if P is None:
-        out[7:43] = 0.0
-        out[49:85] = 0.0
-        return out
-    cf, sf = math.cos(x[6]), math.sin(x[6])
-    # dD/dalpha_k v_G for k = phi, theta, psi (column k of the twist's attitude block)
-    a = [tuple(r[0] * vx + r[1] * vy + r[2] * vz for r in dk) for dk in (dphi, dtheta, dpsi)]
-    J = _ODOM_J.copy()
-    J[3:9, 3:9] = ((0.0, 0.0, 0.0, 1.0, 0.0, d20),
-                   (0.0, 0.0, 0.0, 0.0, cf, d21),
-                   (0.0, 0.0, 0.0, 0.0, sf, d22),
-                   (d00, d01, d02, a[0][0], a[1][0], a[2][0]),
-                   (d10, d11, d12, a[0][1], a[1][1], a[2][1]),
-                   (d20, d21, d22, a[0][2], a[1][2], a[2][2]))
-    C = J @ P @ J.T
-    C += C.T
-    C *= 0.5
-    C.ravel()[_GYRO_DIAG] += gyro_var
-    out[7:43] = C[0:6, 0:6].ravel()
-    out[49:85] = C[6:12, 6:12].ravel()
+        P, gyro_var = _NO_COVARIANCE, 0.0
+    _FILL_ODOMETRY(np.asarray(x, float), np.asarray(P, float), np.asarray(omega_B, float),
+                   float(gyro_var), _ODOM_J, out)
     return out
 
 
@@ -296,8 +262,9 @@ _ODOM_J[9:12, BIAS_GYR] = -np.eye(3)
 _GYRO_DIAG = np.array([9 * 13, 10 * 13, 11 * 13])
 
 
-def _odometry_values_compiled(x, P, omega_B, gyro_var, J0, out):
-    """:func:`_odometry_values_numpy` with P given, written for numba (filled into ``out``)."""
+def _fill_odometry(x, P, omega_B, gyro_var, J0, out):
+    """:func:`odometry_values` into ``out``: scalar code and one matrix product, so that numba
+    compiles it as it is (plain Python without numba, the same numbers, slower)."""
     (d00, d01, d02, d10, d11, d12, d20, d21, d22), parts = _euler_and_partials(x)
     q = quat_from_matrix(((d00, d10, d20), (d01, d11, d21), (d02, d12, d22)))
     vx, vy, vz = x[3], x[4], x[5]
@@ -339,15 +306,16 @@ def _compile_odometry():
     from ..core.predict_kernel import AVAILABLE, compiled
 
     if not AVAILABLE:
-        return None
-    kernel = compiled(_odometry_values_compiled,
+        return _fill_odometry
+    kernel = compiled(_fill_odometry,
                       _euler_and_partials=compiled(_euler_and_partials),
                       quat_from_matrix=compiled(quat_from_matrix))
     kernel(np.zeros(N_STATE), np.eye(N_STATE), np.zeros(3), 0.0, _ODOM_J, np.empty(85))  # load now
     return kernel
 
 
-_ODOMETRY_KERNEL = _compile_odometry()
+_NO_COVARIANCE = np.zeros((N_STATE, N_STATE))
+_FILL_ODOMETRY = _compile_odometry()
 
 
 def odometry_covariances(x: np.ndarray, P: np.ndarray, gyro_var: float = 0.0
@@ -499,20 +467,6 @@ def pose_with_covariance_to_plain(msg: PoseWithCovarianceStamped, t0_ns: int = 0
     except ValueError as e:
         raise InputRejected(f"set_pose_bad_quaternion: {e}") from None
     return (stamp_to_ns(msg.header.stamp) - t0_ns) * 1e-9, r, q / np.linalg.norm(q), cov
-
-
-def numbers_finite(*arrays: np.ndarray) -> bool:
-    """True when every number of every array is finite (checked before anything is published)."""
-    return all(math.isfinite(float(np.sum(a))) for a in arrays)
-
-
-def output_to_odometry(out: Any, frame_id: str, child_frame_id: str,
-                       reuse: Odometry | None = None) -> Odometry | None:
-    """A pipeline OdometryOutput -> nav_msgs/Odometry, or None when any number of it (state,
-    covariances, rates) is not finite: the one gate before publishing or writing odometry."""
-    v = output_values(out)
-    return None if v is None else values_to_odometry(out.stamp_ns, v, frame_id, child_frame_id,
-                                                      reuse)
 
 
 def output_values(out: Any) -> np.ndarray | None:

@@ -19,7 +19,7 @@ from ..io import cdr
 from ..pipeline import OdometryOutput, Pipeline
 from . import conversions as cv
 
-__all__ = ["imu_sample", "image_mono", "camera_info", "odometry", "odometry_values", "reason_of"]
+__all__ = ["imu_sample", "image_mono", "camera_info", "odometry_values", "reason_of"]
 
 _RAW = (bytes, bytearray, memoryview)
 
@@ -88,14 +88,6 @@ def camera_info(pipe: Pipeline, msg: Any) -> bool | None:
     except InputRejected as e:
         pipe.count_rejection(reason_of(e))
         return None
-
-
-def odometry(pipe: Pipeline, out: OdometryOutput, world: str, body: str,
-             reuse: Any | None = None) -> Any | None:
-    """The Odometry to publish for ``out``, or None (counted) if any number is not finite.
-    ``reuse``: a message to overwrite (see conversions.state_to_odometry)."""
-    v = odometry_values(pipe, out)
-    return None if v is None else cv.values_to_odometry(out.stamp_ns, v, world, body, reuse)
 
 
 def odometry_values(pipe: Pipeline, out: OdometryOutput) -> np.ndarray | None:

@@ -6,6 +6,8 @@ reader), and the decoders are fed rclpy's bytes.
 """
 from __future__ import annotations
 
+import struct
+
 import numpy as np
 import pytest
 from nav_msgs.msg import Odometry, Path
@@ -105,3 +107,13 @@ def test_decoders_reject_truncated_and_foreign_bytes():
     for cut in (5, 30, len(img) - 1):
         with pytest.raises(CdrError):
             decode_image(img[:cut])
+
+
+def test_without_stamp_compares_messages_apart_from_their_stamp():
+    from fiducial_ins_ros.io.cdr import without_stamp
+
+    head, rest = b"\x00\x01\x00\x00", b"\x04\x00\x00\x00cam\x00" + bytes(range(40))
+    a = head + struct.pack("<iI", 1, 2) + rest
+    b = head + struct.pack("<iI", 1_700_000_000, 999) + rest
+    c = head + struct.pack("<iI", 1, 2) + rest[:-1] + b"\xff"
+    assert a != b and without_stamp(a) == without_stamp(b) != without_stamp(c)

@@ -180,18 +180,18 @@ def test_state_to_odometry_fields_and_record_round_trip():
     assert rec.twist_cov[3, 3] == pytest.approx(1e-4 + 1e-6)
 
 
-def test_output_to_odometry_refuses_non_finite():
+def test_output_values_refuse_non_finite():
     class Out:
         stamp_ns, x, P, omega_B, gyro_var = 1, np.zeros(N_STATE), np.eye(N_STATE), np.zeros(3), 0.0
     ok = Out()
-    assert cv.output_to_odometry(ok, "map", "base_link") is not None
+    assert cv.output_values(ok) is not None
     bad = Out()
     bad.P = np.eye(N_STATE)
     bad.P[7, 7] = math.nan
-    assert cv.output_to_odometry(bad, "map", "base_link") is None
+    assert cv.output_values(bad) is None
     inf = Out()
     inf.omega_B = np.array([0.0, math.inf, 0.0])
-    assert cv.output_to_odometry(inf, "map", "base_link") is None
+    assert cv.output_values(inf) is None
 
 
 def test_transform_markers_diagnostics_builders():
@@ -233,8 +233,8 @@ def test_set_pose_conversion_and_covariance_inverse():
         cv.pose_with_covariance_to_plain(m)
 
 
-def test_compiled_odometry_values_equal_the_numpy_reference():
-    if cv._ODOMETRY_KERNEL is None:
+def test_compiled_odometry_values_equal_the_same_code_run_in_python():
+    if cv._FILL_ODOMETRY is cv._fill_odometry:
         pytest.skip("numba is not installed")
     rng = np.random.default_rng(4)
     for _ in range(50):
@@ -242,16 +242,17 @@ def test_compiled_odometry_values_equal_the_numpy_reference():
         A = rng.normal(size=(N_STATE, N_STATE)) * 1e-2
         P = A @ A.T
         w = rng.normal(size=3)
-        np.testing.assert_allclose(cv.odometry_values(x, P, w, 1e-6),
-                                   cv._odometry_values_numpy(x, P, w, 1e-6), rtol=1e-12, atol=1e-18)
+        ref = np.empty(85)
+        cv._fill_odometry(x, P, w, 1e-6, cv._ODOM_J, ref)
+        np.testing.assert_allclose(cv.odometry_values(x, P, w, 1e-6), ref, rtol=1e-12, atol=1e-18)
 
 
 def test_the_odometry_kernel_is_compiled_for_the_calls_it_gets():
     """Loaded at import for the types odometry_values passes: no compile at the first sample."""
-    if cv._ODOMETRY_KERNEL is None:
+    if cv._FILL_ODOMETRY is cv._fill_odometry:
         pytest.skip("numba is not installed")
-    n = len(cv._ODOMETRY_KERNEL.signatures)
+    n = len(cv._FILL_ODOMETRY.signatures)
     x = np.zeros(N_STATE)
     cv.odometry_values(x, np.eye(N_STATE), x[12:15] - np.ones(3), 1e-6)
     cv.odometry_values(list(x), np.eye(N_STATE).tolist(), [0.0, 0.1, 0.2])
-    assert len(cv._ODOMETRY_KERNEL.signatures) == n
+    assert len(cv._FILL_ODOMETRY.signatures) == n
