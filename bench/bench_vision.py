@@ -15,7 +15,7 @@ for that frame (a shared machine adds other jobs' time slices to some runs; the 
 CPU cost, and alternating leaves both with the same cache state); recall of the markers fully in view with >= 20 px edges and the
 median corner error against the rendered truth for both; the ratio of the median times; the CPU
 a detection worker process spends per image of the ~20 scenario (fed one image at a time, and
-with three jobs in flight, which it measures together); and the renderer's ms per frame with
+sent six at a time with two such batches in flight, as ``fiducial_ins run`` does); and the renderer's ms per frame with
 and without motion blur. Numbers come from a single run on a
 machine that may be shared: read the ratios, not the absolute times, and expect +-20 %.
 
@@ -175,10 +175,11 @@ def bench_worker(marker_map: MarkerMap, camera: CameraModel, scenario: int = 1,
     """CPU of a detection worker (:class:`DetectorProcess`, the process ``fiducial_ins run`` and
     the node detect in) per image, over the frames of SCENARIOS[scenario] (``passes`` times):
     fed one image at a time (each job answered before the next is sent: the node at 30 Hz),
-    and with three jobs in flight, one sent as each answer comes back (as the offline run
-    does; the worker measures the jobs waiting when it takes one together). Start-up
-    excluded (the first answer comes before the clock starts); from /proc, so Linux only."""
+    and as ``fiducial_ins run`` feeds it: jobs kept back and sent six at a time, up to two such
+    batches in flight (the worker measures each six as one batch). Start-up excluded (the
+    first answer comes before the clock starts); from /proc, so Linux only."""
     from fiducial_ins_ros.detect_worker import DetectorProcess
+    from fiducial_ins_ros.offline import _BATCH
     from fiducial_ins_ros.vision.measurement import MeasurementConfig
 
     label, h = SCENARIOS[scenario]
@@ -191,7 +192,7 @@ def bench_worker(marker_map: MarkerMap, camera: CameraModel, scenario: int = 1,
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
         return (int(fields[11]) + int(fields[12])) / tick
 
-    w = DetectorProcess(marker_map, MeasurementConfig(), slots=3)
+    w = DetectorProcess(marker_map, MeasurementConfig(), slots=2 * _BATCH, batch=_BATCH)
     try:
         w.submit(0, 0.0, images[0], camera)
         w.recv()
@@ -203,15 +204,21 @@ def bench_worker(marker_map: MarkerMap, camera: CameraModel, scenario: int = 1,
         c1 = cpu(w.pid)
         k = done = 0
         while done < len(jobs):
-            while k < len(jobs) and w.submit(k, 0.0, jobs[k], camera):
+            while k < len(jobs) and w.submit(k, 0.0, jobs[k], camera, send=False):
                 k += 1
+                if w.unsent >= _BATCH:
+                    w.flush()
+            w.flush()
             w.recv()
             done += 1
+            while w.has_result:                     # the rest of the batch's answers
+                w.recv()
+                done += 1
         c2 = cpu(w.pid)
     finally:
         w.close()
     return {"label": label, "images": len(jobs), "one_ms": 1e3 * (c1 - c0) / len(jobs),
-            "three_ms": 1e3 * (c2 - c1) / len(jobs)}
+            "batched_ms": 1e3 * (c2 - c1) / len(jobs), "batch": _BATCH}
 
 
 def bench_render(marker_map: MarkerMap, camera: CameraModel, n: int = 60) -> dict[str, float]:
@@ -265,8 +272,8 @@ def main() -> str:
         lines += ["", f"| detection worker CPU per image ({worker['label']} markers, "
                   f"{worker['images']} images) | ms |", "|---|---|",
                   f"| fed one image at a time (the node) | {worker['one_ms']:.2f} |",
-                  f"| three jobs in flight, refilled as answers come (fiducial_ins run) | "
-                  f"{worker['three_ms']:.2f} |"]
+                  f"| sent {worker['batch']} at a time, two batches in flight "
+                  f"(fiducial_ins run) | {worker['batched_ms']:.2f} |"]
     lines += ["", "| render | ms per frame |", "|---|---|"]
     lines += [f"| {k} | {v:.2f} |" for k, v in render.items()]
     lines += ["", f"Medians and ratios from one run ({time.perf_counter() - t_start:.0f} s). Each "

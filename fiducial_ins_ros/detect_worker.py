@@ -14,8 +14,11 @@ at 9 markers 0.13 ms to pickle in the worker and 60 us to unpickle here, now 0.0
 with the unpacking) and :meth:`recv` makes the two objects of it with
 :func:`~.vision.measurement.unpack_frame`, as ``MarkerMeasurer.process`` does in-process.
 Jobs that are already waiting when the worker takes one (up to ``batch``) are measured
-together, each still answered on its own. A slot is reused only after the result of its image
-came back, so the worker never sees an image change under it.
+together and answered in one message. The offline run keeps jobs back (``submit(...,
+send=False)``) and sends them six at a time (:meth:`DetectorProcess.flush`), so that its
+batches are full: per image 1.1 ms in sixes against 1.7 ms on average when each image was sent
+as it was read (most batches then held one image). A slot is reused only after the result of
+its image came back, so the worker never sees an image change under it.
 
 Lifetime: the worker ignores SIGINT (a Ctrl-C in the terminal reaches the whole process group;
 the parent decides when it ends), exits on ``stop`` or when its socket closes (the parent ended,
@@ -33,6 +36,7 @@ import signal
 import socket
 import subprocess
 import sys
+from collections import deque
 from multiprocessing import shared_memory
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -53,14 +57,16 @@ class DetectorProcess:
     """One detection worker process (module docstring).
 
     ``submit(job, t, image, camera)`` copies ``image`` ((H, W) uint8) into a free slot and sends
-    the job; False when all slots are in use. ``recv()`` returns ``("ok", job, frame, report)``
-    or ``("error", job, text)``, or raises WorkerDied. ``conn`` can be waited on with
-    :func:`multiprocessing.connection.wait`. Not thread-safe: one thread submits and receives,
-    or the caller holds a lock around both. ``batch`` (default: ``slots``): how many waiting
-    jobs the worker measures together (``MarkerMeasurer.process_many_packed``: the same
-    results; the refinement's and measurement's numpy steps cost about as much for one
-    image's markers as for three images', 2.0 ms per image alone, 1.4 ms in threes on the
-    default bag's frames); it never waits for a batch to fill.
+    the job (or keeps it for :meth:`flush`); False when all slots are in use. ``recv()``
+    returns ``("ok", job, frame, report)`` or ``("error", job, text)``, or raises WorkerDied.
+    ``conn`` can be waited on with :func:`multiprocessing.connection.wait`, once
+    :attr:`has_result` is False (the rest of a batch's answers are then read already). Not
+    thread-safe: one thread submits and receives, or the caller holds a lock around both.
+    ``batch`` (default: ``slots``): how many waiting jobs the worker measures together
+    (``MarkerMeasurer.process_many_packed``: the same results; the refinement's and
+    measurement's numpy steps cost about as much for one image's markers as for several
+    images', on the default bag's frames 2.0 ms per image alone, 1.3 in threes, 1.1 in sixes);
+    it never waits for a batch to fill.
     """
 
     def __init__(self, marker_map: Any, config: Any, slots: int = 3,
@@ -78,6 +84,8 @@ class DetectorProcess:
         self.in_flight: dict[int, int] = {}          # job -> slot (-1: image sent inline)
         self._free = list(range(self.n_slots))
         self._camera_sent: Any = None
+        self._unsent: list[tuple] = []              # messages kept by submit(send=False)
+        self._results: deque[tuple] = deque()       # received, not yet returned by recv
         from .vision.measurement import unpack_frame    # here: the worker imports it after init
         self._unpack = unpack_frame
         self.proc: subprocess.Popen | None = None
@@ -121,6 +129,7 @@ class DetectorProcess:
         lost = sorted(self.in_flight)
         self._kill()
         self.in_flight.clear()
+        self._unsent.clear()
         self._free = list(range(self.n_slots))
         self.restarts += 1
         self._start()
@@ -173,37 +182,60 @@ class DetectorProcess:
     def has_free_slot(self) -> bool:
         return bool(self._free)
 
-    def submit(self, job: int, t: float, image: np.ndarray, camera: Any) -> bool:
-        """Send one image; False (nothing sent) when every slot is in use. WorkerDied if the
-        worker is gone."""
+    def submit(self, job: int, t: float, image: np.ndarray, camera: Any, send: bool = True
+               ) -> bool:
+        """Put one image in a free slot and send the job; False (nothing done) when every slot
+        is in use. ``send=False`` keeps the job here until :meth:`flush` sends all kept jobs in
+        one message, so that the worker measures them as one batch. WorkerDied if the worker
+        is gone."""
         if not self._free:
             return False
         h, w = image.shape[:2]
         n = h * w
-        try:
-            if camera is not self._camera_sent:
-                self.conn.send(("camera", camera))
-                self._camera_sent = camera
-            if n <= self.slot_bytes:
-                slot = self._free.pop()
-                np.copyto(self._buf[slot, :n].reshape(h, w), image)
-                self.conn.send(("job", job, t, slot, h, w, None))
-            else:                                   # larger than a slot: inline bytes
-                slot = -1
-                self.conn.send(("job", job, t, -1, h, w, np.ascontiguousarray(image).tobytes()))
-        except (OSError, EOFError, ValueError, AttributeError) as e:
-            raise WorkerDied(f"detection worker {self.pid} is gone ({e})") from None
+        if camera is not self._camera_sent:
+            self._unsent.append(("camera", camera))
+            self._camera_sent = camera
+        if n <= self.slot_bytes:
+            slot = self._free.pop()
+            np.copyto(self._buf[slot, :n].reshape(h, w), image)
+            self._unsent.append(("job", job, t, slot, h, w, None))
+        else:                                       # larger than a slot: inline bytes
+            slot = -1
+            self._unsent.append(("job", job, t, -1, h, w, np.ascontiguousarray(image).tobytes()))
         self.in_flight[job] = slot
+        if send:
+            self.flush()
         return True
 
-    def recv(self) -> tuple:
-        """The next result (blocks); frees the job's slot. WorkerDied when the worker ended."""
+    @property
+    def unsent(self) -> int:
+        """Jobs submitted with ``send=False`` and not yet flushed."""
+        return sum(1 for m in self._unsent if m[0] == "job")
+
+    def flush(self) -> None:
+        """Send the jobs kept by ``submit(..., send=False)`` (one message). WorkerDied if the
+        worker is gone."""
+        if not self._unsent:
+            return
+        msgs, self._unsent = self._unsent, []
         try:
-            res = self.conn.recv()
-        except (EOFError, OSError, AttributeError) as e:
-            raise WorkerDied(f"detection worker {self.pid} died (exit status "
-                             f"{self.proc.poll() if self.proc else None}; {type(e).__name__})"
-                             ) from None
+            self.conn.send(msgs[0] if len(msgs) == 1 else ("many", msgs))
+        except (OSError, EOFError, ValueError, AttributeError) as e:
+            raise WorkerDied(f"detection worker {self.pid} is gone ({e})") from None
+
+    def recv(self) -> tuple:
+        """The next result (blocks); frees the job's slot. WorkerDied when the worker ended.
+        The worker answers a batch in one message: its other results wait here
+        (:attr:`has_result`)."""
+        if not self._results:
+            try:
+                msg = self.conn.recv()
+            except (EOFError, OSError, AttributeError) as e:
+                raise WorkerDied(f"detection worker {self.pid} died (exit status "
+                                 f"{self.proc.poll() if self.proc else None}; "
+                                 f"{type(e).__name__})") from None
+            self._results.extend(msg[1] if msg[0] == "many" else (msg,))
+        res = self._results.popleft()
         slot = self.in_flight.pop(res[1], -1)
         if slot >= 0:
             self._free.append(slot)
@@ -211,7 +243,14 @@ class DetectorProcess:
             return ("ok", res[1], *self._unpack(res[2]))
         return res
 
+    @property
+    def has_result(self) -> bool:
+        """A result already received (recv returns it without reading the socket)."""
+        return bool(self._results)
+
     def poll(self, timeout: float = 0.0) -> bool:
+        if self._results:
+            return True
         try:
             return self.conn is not None and self.conn.poll(timeout)
         except (EOFError, OSError):
@@ -238,32 +277,25 @@ def serve(fd: int) -> int:
     buf = np.ndarray((n_slots, slot_bytes), np.uint8, shm.buf)
     camera = None
     measurer = None
-    pending = None                                  # a message read while collecting jobs
+    inbox: deque[tuple] = deque()                   # messages read, in their order
     while True:
-        if pending is None:
-            try:
-                msg = conn.recv()
-            except (EOFError, OSError):
-                break                               # the parent ended
-        else:
-            msg, pending = pending, None
-        kind = msg[0]
+        try:
+            if not inbox:
+                _take(inbox, conn.recv())
+            while len(inbox) < batch and conn.poll():   # the jobs already waiting, too
+                _take(inbox, conn.recv())
+        except (EOFError, OSError):
+            break                                   # the parent ended
+        kind = inbox[0][0]
         if kind == "stop":
             break
         if kind == "camera":
-            camera, measurer = msg[1], None
+            camera, measurer = inbox.popleft()[1], None
             continue
-        # the jobs already waiting (up to ``batch``) are measured together
-        jobs = [msg]
-        try:
-            while len(jobs) < batch and conn.poll():
-                nxt = conn.recv()
-                if nxt[0] != "job":
-                    pending = nxt
-                    break
-                jobs.append(nxt)
-        except (EOFError, OSError):
-            break
+        # the jobs waiting (up to ``batch``) are measured together
+        jobs = []
+        while inbox and inbox[0][0] == "job" and len(jobs) < batch:
+            jobs.append(inbox.popleft())
         try:
             if measurer is None:
                 measurer = MarkerMeasurer(marker_map, camera, config)
@@ -271,13 +303,17 @@ def serve(fd: int) -> int:
         except Exception as e:                      # reported, the worker goes on
             outs = [("error", job[1], f"{type(e).__name__}: {e}") for job in jobs]
         try:
-            for out in outs:
-                conn.send(out)
+            conn.send(outs[0] if len(outs) == 1 else ("many", outs))
         except (OSError, ValueError):
             break
     del buf
     shm.close()
     return 0
+
+
+def _take(inbox: deque, msg: tuple) -> None:
+    """Queue one message from the parent (a ``("many", messages)`` as its messages)."""
+    inbox.extend(msg[1] if msg[0] == "many" else (msg,))
 
 
 def _attach_shared_memory(name: str) -> shared_memory.SharedMemory:

@@ -26,6 +26,10 @@ from .pipeline import pipeline_from_params
 
 __all__ = ["load_params_file", "simulate_bag", "run_bag", "RunSummary"]
 
+# images sent to a detection worker at a time (each worker holds two such batches: one being
+# measured, one filling)
+_BATCH = 6
+
 
 def load_params_file(path: str | Path | None) -> dict[str, Any]:
     """Validated dotted estimator-node parameters from a ROS params file (or the defaults)."""
@@ -151,27 +155,38 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
             for fd in fds:
                 poller[0].register(fd, select.POLLIN | select.POLLHUP | select.POLLERR)
         hot = {fd for fd, _ in poller[0].poll(0)}
-        return [d for d in busy if d.conn is None or d.conn.fileno() in hot]
+        return [d for d in busy if d.conn is None or d.has_result or d.conn.fileno() in hot]
 
     def collect(block: bool) -> None:
-        """Move the workers' answers into ``results`` (wait for one when ``block``)."""
+        """Move the workers' answers into ``results`` (wait for one when ``block``; the jobs
+        still kept for a batch are sent first, or the wait could be for ever)."""
         busy = [d for d in dets if d.busy]
         if not busy:
             return
         if block:
-            ready = wait_any([d.conn for d in busy], None)
-            busy = [d for d in busy if d.conn in ready]
+            for d in busy:
+                try:
+                    d.flush()
+                except WorkerDied:
+                    pass                            # its socket reads EOF: handled below
+            ready = [d for d in busy if d.has_result]
+            if not ready:
+                ready = wait_any([d.conn for d in busy], None)
+                ready = [d for d in busy if d.conn in ready]
+            busy = ready
         else:
             busy = ready_now(busy)
         for d in busy:
             try:
-                res = d.recv()
+                while True:                         # the answers of one batch come together
+                    res = d.recv()
+                    results[res[1]] = res
+                    if not d.has_result:
+                        break
             except WorkerDied as e:
                 for job in d.restart():
                     results[job] = ("error", job, str(e))
                 summary.detector_restarts += 1
-                continue
-            results[res[1]] = res
 
     def submit(job: int, got: tuple) -> None:
         t, img, camera = got
@@ -186,16 +201,23 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
         while True:
             free = [d for d in dets if d.has_free_slot()]
             if free:
-                # the busiest worker with a free slot: jobs waiting together in one worker
-                # are measured as one batch (detect_worker), cheaper per image than alone
+                # the busiest worker with a free slot, and the jobs are sent ``_BATCH`` at a
+                # time: the worker measures them as one batch, cheaper per image than alone
+                # (detect_worker; 1.1 ms per image in sixes, 2.0 ms alone, on the default
+                # bag's frames)
                 d = max(free, key=lambda x: x.busy)
                 try:
-                    if d.submit(job, t, img, camera):
-                        owner[job] = d
-                        return
+                    d.submit(job, t, img, camera, send=False)
+                    owner[job] = d
+                    if d.unsent >= _BATCH:
+                        d.flush()
+                    return
                 except WorkerDied:
-                    d.restart()
+                    for lost in d.restart():
+                        results[lost] = ("error", lost, "detection worker died")
                     summary.detector_restarts += 1
+                    if job in owner:
+                        return
                     continue
             collect(block=True)
 
@@ -231,9 +253,10 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
     n_jobs = 0
     try:
         with BagWriter(bag_out) as w:
-            dets.extend(DetectorProcess(pipe.marker_map, pipe.options.measurement, slots=3)
+            dets.extend(DetectorProcess(pipe.marker_map, pipe.options.measurement,
+                                        slots=2 * _BATCH, batch=_BATCH)
                         for _ in range(max(0, workers)))
-            ahead = 3 * max(1, workers)
+            ahead = 2 * _BATCH * max(1, workers)
             try:
                 for m in reader.messages(wanted):
                     first_ns = m.log_time_ns if first_ns is None else first_ns
@@ -264,8 +287,9 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
                             n_jobs += 1
                             submit(n_jobs, got)
                             pending.append(("image", n_jobs))
-                    # detection runs ahead by up to 3 images per worker; all is applied in bag
-                    # order (an image waits for its result: only then are the workers polled)
+                    # detection runs ahead by up to two batches per worker; all is applied in
+                    # bag order (an image waits for its result: only then are the workers
+                    # polled, and a batch still filling is sent)
                     if pending and pending[0][0] == "image" and pending[0][1] not in results:
                         collect(block=False)
                     while pending and (pending[0][0] == "imu" or pending[0][1] in results

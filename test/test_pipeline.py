@@ -70,14 +70,49 @@ def test_run_converges_to_ground_truth(sim_bag, tmp_path):
     assert np.mean(np.abs(pos) < 3 * sig) > 0.95
 
 
-def test_run_is_deterministic_whatever_the_detection_threads(sim_bag, tmp_path):
-    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
-    run_bag(sim_bag, a, progress=False, workers=1)
-    run_bag(sim_bag, b, progress=False, workers=3)
-    ea, _ = read_odometry(a)
-    eb, _ = read_odometry(b)
-    assert ea.keys() == eb.keys()
-    assert all(np.array_equal(ea[k].as_vector(), eb[k].as_vector()) for k in ea)
+def test_run_is_deterministic_whatever_the_detection_processes(sim_bag, tmp_path):
+    """In this process, in one worker, or in three (jobs sent in batches): the same output."""
+    outs = []
+    for n in (0, 1, 3):
+        out = tmp_path / f"w{n}.mcap"
+        s = run_bag(sim_bag, out, progress=False, workers=n)
+        assert s.error == "" and s.detector_restarts == 0 and not s.detector_errors
+        outs.append(read_odometry(out)[0])
+    ref = outs[0]
+    assert len(ref) > 0.95 * int(DURATION * 200)
+    for est in outs[1:]:
+        assert est.keys() == ref.keys()
+        assert all(np.array_equal(est[k].as_vector(), ref[k].as_vector()) for k in ref)
+
+
+def test_a_detection_worker_killed_during_a_run_is_restarted_and_counted(sim_bag, tmp_path):
+    """The run goes on to the end: the images the dead worker had are counted as detector
+    errors, the worker is restarted, and odometry keeps coming at every IMU sample."""
+    import os
+    import signal
+    from pathlib import Path
+
+    killed = []
+
+    def kill_a_worker(_msg) -> None:
+        if killed:
+            return
+        for task in Path(f"/proc/{os.getpid()}/task").iterdir():
+            for child in (task / "children").read_text().split():
+                cmd = Path(f"/proc/{child}/cmdline").read_bytes()
+                if b"fiducial_ins_ros.detect_worker" in cmd:
+                    os.kill(int(child), signal.SIGKILL)
+                    killed.append(int(child))
+                    return
+
+    out = tmp_path / "out.mcap"
+    s = run_bag(sim_bag, out, progress=False, workers=2, on_output=kill_a_worker)
+    assert killed and s.error == ""
+    assert s.detector_restarts == 1
+    assert all("died" in e or "gone" in e for e in s.detector_errors)
+    assert len(s.detector_errors) <= 2 * 6           # at most the two batches it held
+    est, _ = read_odometry(out)
+    assert len(est) == s.odom and s.odom > 0.95 * s.imu
 
 
 def test_truncated_input_gives_a_clear_error_and_a_valid_output(sim_bag, tmp_path, capsys):

@@ -84,6 +84,37 @@ def test_worker_results_equal_in_process_detection_and_no_rclpy_there(scene):
     assert not Path("/dev/shm", w.shm.name.lstrip("/")).exists()
 
 
+def test_jobs_kept_for_a_batch_go_on_flush_and_come_back_together(scene):
+    """``submit(send=False)`` keeps the jobs until ``flush``; the worker then measures them as
+    one batch and answers in one message, which ``recv`` hands out one result at a time."""
+    mm, cam, images = scene
+    cfg = MeasurementConfig()
+    ref = MarkerMeasurer(mm, cam, cfg)
+    w = DetectorProcess(mm, cfg, slots=3)
+    try:
+        for k, img in enumerate(images):
+            assert w.submit(k, 0.1 * k, img, cam, send=False)
+        assert w.unsent == 3 and w.busy == 3 and not w.has_free_slot()
+        assert not w.submit(9, 0.9, images[0], cam, send=False)     # no slot left
+        assert not w.poll(0.5)                      # nothing was sent, so nothing comes
+        w.flush()
+        assert w.unsent == 0
+        first = w.recv()
+        assert w.has_result and w.poll(0.0)         # the batch's other answers are here
+        got = [first, w.recv(), w.recv()]
+        assert not w.has_result and w.busy == 0 and w.has_free_slot()
+        assert sorted(r[1] for r in got) == [0, 1, 2]
+        for kind, job, frame, report in got:
+            f0, r0 = ref.process(0.1 * job, images[job])
+            assert kind == "ok" and report.rejections == r0.rejections
+            assert [o.marker_id for o in frame.observations] == \
+                [o.marker_id for o in f0.observations]
+            for a, b in zip(frame.observations, f0.observations):
+                assert np.array_equal(a.r_C_iC, b.r_C_iC) and np.array_equal(a.R_C, b.R_C)
+    finally:
+        w.close()
+
+
 def test_a_killed_worker_is_seen_and_restarted(scene):
     mm, cam, images = scene
     w = DetectorProcess(mm, MeasurementConfig(), slots=2)
