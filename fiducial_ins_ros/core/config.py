@@ -226,6 +226,11 @@ class EstimatorConfig:
     update_max_iterations: int
     initial_sigmas: np.ndarray = field(repr=False)  # (15,) 1-sigma per state
 
+    @property
+    def gate_nis(self) -> float:
+        """The NIS gate per marker: the ``gate_probability`` quantile of chi-square, 3 dof."""
+        return chi2_3_quantile(self.gate_probability)
+
     @staticmethod
     def from_params(values: Mapping[str, Any], ignore_prefixes: Iterable[str] = ()) -> "EstimatorConfig":
         """Build from dotted (or nested) keys; raises ConfigError naming the key and the reason."""
@@ -273,3 +278,31 @@ class EstimatorConfig:
 
     def initial_covariance(self) -> np.ndarray:
         return np.diag(self.initial_sigmas ** 2)
+
+
+def chi2_3_quantile(p: float) -> float:
+    """The ``p`` quantile of the chi-square distribution with 3 degrees of freedom (what
+    ``scipy.stats.chi2.ppf(p, 3)`` gives, to a few ulp; importing scipy.stats costs 0.4-0.5 s
+    of start-up, more than the rest of the filter's imports). Newton's method on the upper tail
+    ``Q(x) = erfc(sqrt(x/2)) + sqrt(2x/pi) exp(-x/2)`` (so that p near 1 keeps its precision),
+    from the Wilson-Hilferty approximation. ``p`` in (0, 1)."""
+    p = float(p)
+    if not 0.0 < p < 1.0:
+        raise ValueError(f"chi-square quantile of p = {p}: p must be in (0, 1)")
+    from statistics import NormalDist
+
+    q = 1.0 - p
+    z = NormalDist().inv_cdf(p)
+    x = max(3.0 * (1.0 - 2.0 / 27.0 + z * math.sqrt(2.0 / 27.0)) ** 3, 1e-6)
+    for _ in range(100):
+        s = math.sqrt(0.5 * x)
+        tail = math.erfc(s) + math.sqrt(2.0 * x / math.pi) * math.exp(-0.5 * x)
+        pdf = math.sqrt(x / (2.0 * math.pi)) * math.exp(-0.5 * x)
+        step = (tail - q) / pdf if p > 0.5 else ((1.0 - tail) - p) / -pdf
+        x_new = x + step
+        if x_new <= 0.0:
+            x_new = 0.5 * x
+        if abs(x_new - x) <= 1e-15 * x:
+            return x_new
+        x = x_new
+    return x

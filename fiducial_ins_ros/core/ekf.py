@@ -24,8 +24,6 @@ from collections import Counter
 from typing import NamedTuple
 
 import numpy as np
-from scipy.linalg.lapack import dposv
-from scipy.stats import chi2
 
 from .config import EstimatorConfig
 from .measurements import ImuSample, MarkerFrame, MarkerObservation
@@ -111,7 +109,7 @@ class Ekf:
         self._q_bg = c.gyro_bias_random_walk ** 2
         self._D_BI = c.D_BI
         self._imu_is_body = bool(np.allclose(c.D_BI, np.eye(3)))
-        self._gate = float(chi2.ppf(c.gate_probability, 3))
+        self._gate = c.gate_nis
         self._max_iterations = c.update_max_iterations
         self._use_kernel = _KERNEL is not None and c.update_mode == "stacked"
         self._D_CB = c.D_CB
@@ -511,7 +509,10 @@ def _joseph(P: np.ndarray, K: np.ndarray, H: np.ndarray, R: np.ndarray,
 
 
 def _gain(S: np.ndarray, HP: np.ndarray) -> np.ndarray:
-    """(5) ``K = P H^T S^-1`` from ``HP = H P``, via LAPACK's Cholesky solve (S is SPD)."""
+    """(5) ``K = P H^T S^-1`` from ``HP = H P``, via LAPACK's Cholesky solve (S is SPD). (The
+    numpy reference path; scipy.linalg is imported here, not at start-up: 0.15 s.)"""
+    from scipy.linalg.lapack import dposv
+
     _, KT, info = dposv(S, HP)
     if info != 0:
         raise np.linalg.LinAlgError(f"innovation covariance not positive definite (info {info})")

@@ -13,7 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
 
 from .config import EstimatorConfig
 from .measurements import MarkerFrame
@@ -57,7 +56,7 @@ def pose_from_markers(frame: MarkerFrame, config: EstimatorConfig, min_markers: 
     """
     obs = [o for o in frame.observations
            if np.all(np.isfinite(o.r_C_iC)) and np.all(np.isfinite(o.r_G_iG))]
-    gate = float(chi2.ppf(config.gate_probability, 3))
+    gate = config.gate_nis
     rejected: list[int] = []
     while len(obs) >= max(3, min_markers):
         sol = _solve_pose(obs, config, max_condition, iterations)

@@ -63,3 +63,32 @@ def test_malformed_yaml_file_is_a_config_error(tmp_path):
         load_yaml(p)
     with pytest.raises(ConfigError, match="cannot read"):
         load_yaml(tmp_path / "missing.yaml")
+
+
+@pytest.mark.parametrize("p", [0.5, 0.9, 0.95, 0.99, 0.999, 0.9999, 1 - 1e-6, 1 - 1e-9,
+                               1 - 1e-12])
+def test_chi2_quantile_for_three_dof_is_scipys(p):
+    from scipy.stats import chi2
+
+    from fiducial_ins_ros.core.config import chi2_3_quantile
+
+    assert chi2_3_quantile(p) == pytest.approx(chi2.ppf(p, 3), rel=1e-14)
+
+
+def test_chi2_quantile_rejects_p_outside_0_1():
+    from fiducial_ins_ros.core.config import chi2_3_quantile
+
+    for p in (0.0, 1.0, -0.1, float("nan")):
+        with pytest.raises(ValueError, match="must be in"):
+            chi2_3_quantile(p)
+
+
+def test_the_filter_does_not_import_scipy_stats_at_start():
+    """scipy.stats costs about 0.4 s of every start (node, CLI); the gate needs one quantile."""
+    import subprocess
+    import sys
+
+    code = ("import sys, fiducial_ins_ros.pipeline, fiducial_ins_ros.offline; "
+            "print('scipy.stats' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
