@@ -261,15 +261,16 @@ class DetectorProcess:
 def serve(fd: int) -> int:
     """The worker's loop (module docstring); returns its exit status."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    import cv2                                      # while the parent is still busy
+
+    from .vision.measurement import MarkerMeasurer
+
     conn = Connection(fd)
     try:
         init = conn.recv()
     except EOFError:
         return 0
     _, marker_map, config, shm_name, slot_bytes, n_slots, cv_threads, batch = init
-    import cv2
-
-    from .vision.measurement import MarkerMeasurer
 
     if cv_threads > 0:
         cv2.setNumThreads(cv_threads)

@@ -22,7 +22,7 @@ from .core.config import load_yaml, validate_params
 from .detect_worker import DetectorProcess, WorkerDied
 from .errors import BagError, InputRejected
 from .io.bag import BagReader, BagWriter
-from .pipeline import pipeline_from_params
+from .pipeline import PipelineOptions, marker_map_from_params, pipeline_from_params
 
 __all__ = ["load_params_file", "simulate_bag", "run_bag", "RunSummary"]
 
@@ -117,17 +117,36 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
 
     The hot messages are handled as CDR bytes (:mod:`.io.cdr`): IMU and raw images are read from
     the bag's bytes and odometry is written as bytes, the same numbers the node publishes."""
+    t_wall = time.perf_counter()
+    values = dict(params) if params is not None else load_params_file(None)
+    marker_map = marker_map_from_params(values)
+    measurement = PipelineOptions.from_params(values).measurement
+    dets: list[DetectorProcess] = []
+    try:
+        # the workers start first: their interpreters start while this process builds the
+        # filter and opens the bags
+        for _ in range(max(0, workers)):
+            dets.append(DetectorProcess(marker_map, measurement, slots=2 * _BATCH,
+                                        batch=_BATCH))
+        return _run(bag_in, bag_out, values, marker_map, dets, progress, on_output, t_wall)
+    finally:
+        for d in dets:
+            d.close()
+
+
+def _run(bag_in: str | Path, bag_out: str | Path, values: dict[str, Any], marker_map: Any,
+         dets: list[DetectorProcess], progress: bool, on_output: Callable[[Any], None] | None,
+         t_wall: float) -> RunSummary:
+    """:func:`run_bag` once its detection workers ``dets`` were started."""
     from .io.cdr import OdometryEncoder, without_stamp
     from .ros import conversions as cv
     from .ros import feed
 
-    values = dict(params) if params is not None else load_params_file(None)
-    pipe = pipeline_from_params(values)
+    pipe = pipeline_from_params(values, marker_map)
     world, body = values["frames.world"], values["frames.body"]
     compressed = bool(values["image.compressed"])
     image_topic = "/camera/image_raw/compressed" if compressed else "/camera/image_raw"
     summary = RunSummary()
-    t_wall = time.perf_counter()
     reader = BagReader(bag_in)
     topics = reader.topics()
     if "/imu/data" not in topics:
@@ -139,7 +158,6 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
     bar = _Progress((end - start) * 1e-9 if start is not None and end else 0.0, "run") \
         if progress else None
     pending: deque[tuple[str, Any]] = deque()     # ("imu", sample) / ("image", job), bag order
-    dets: list[DetectorProcess] = []
     results: dict[int, tuple] = {}                  # job -> the worker's answer
     owner: dict[int, DetectorProcess] = {}
 
@@ -253,10 +271,7 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
     n_jobs = 0
     try:
         with BagWriter(bag_out) as w:
-            dets.extend(DetectorProcess(pipe.marker_map, pipe.options.measurement,
-                                        slots=2 * _BATCH, batch=_BATCH)
-                        for _ in range(max(0, workers)))
-            ahead = 2 * _BATCH * max(1, workers)
+            ahead = 2 * _BATCH * max(1, len(dets))
             try:
                 for m in reader.messages(wanted):
                     first_ns = m.log_time_ns if first_ns is None else first_ns
@@ -288,9 +303,12 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
                             submit(n_jobs, got)
                             pending.append(("image", n_jobs))
                     # detection runs ahead by up to two batches per worker; all is applied in
-                    # bag order (an image waits for its result: only then are the workers
-                    # polled, and a batch still filling is sent)
-                    if pending and pending[0][0] == "image" and pending[0][1] not in results:
+                    # bag order. While an image waits for its result, the workers are polled
+                    # at each image read (answers come a batch at a time: polling at every
+                    # message cost 7 % of this process), and waited for, a batch still filling
+                    # sent first, once the workers hold all they can
+                    if m.topic == image_topic and pending and pending[0][0] == "image" \
+                            and pending[0][1] not in results:
                         collect(block=False)
                     while pending and (pending[0][0] == "imu" or pending[0][1] in results
                                        or len(owner) >= ahead):
@@ -300,8 +318,6 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
             while pending:
                 apply(*pending.popleft())
     finally:
-        for d in dets:
-            d.close()
         reader.close()
         if bar is not None:
             bar.done()

@@ -415,12 +415,19 @@ def load_camera_file(path: str) -> CameraModel:
         raise ConfigError(f"parameter 'camera_info_file': {e}") from None
 
 
-def pipeline_from_params(values: Mapping[str, Any]) -> Pipeline:
+def marker_map_from_params(values: Mapping[str, Any]) -> MarkerMap:
+    """The ``marker_map`` parameter's map (the package's markers.yaml when empty)."""
+    return MarkerMap.load(values.get("marker_map") or str(package_config_file("markers.yaml")))
+
+
+def pipeline_from_params(values: Mapping[str, Any], marker_map: MarkerMap | None = None
+                         ) -> Pipeline:
     """The pipeline for validated dotted parameters (estimator + node keys); ConfigError or
-    MarkerMapError naming the key or file and the reason."""
+    MarkerMapError naming the key or file and the reason. ``marker_map``: the map of
+    :func:`marker_map_from_params`, when it was loaded already."""
     config = estimator_config_from_params(values)
-    map_path = values.get("marker_map") or str(package_config_file("markers.yaml"))
-    marker_map = MarkerMap.load(map_path)
+    if marker_map is None:
+        marker_map = marker_map_from_params(values)
     cam_file = values.get("camera_info_file") or ""
     camera = load_camera_file(cam_file) if cam_file else None
     return Pipeline(config, marker_map, PipelineOptions.from_params(values), camera)
