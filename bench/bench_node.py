@@ -23,10 +23,12 @@ stamps each message as it is taken (as the estimator's IMU thread does), so that
 adds nothing to the measured latency.
 
 Offline part: ``fiducial_ins run`` over the default simulated bag (``fiducial_ins simulate``:
-figure8, 60 s, 200 Hz IMU, 30 Hz rendered 640x480 images; the wall time includes starting the
-detection workers),
-as a multiple of real time (target >= 20x), with the CPU seconds of the main process (bag
-read and decode, filter, odometry, bag write) and of the detection workers per second of bag.
+figure8, 60 s, 200 Hz IMU, 30 Hz rendered 640x480 images), as a multiple of real time (target
+>= 20x): three fresh ``fiducial_ins run`` commands, as a user types them (the speed the command
+prints, timed from the call of run_bag, so the detection workers' start and the filter's
+construction are in it; and the whole command's wall time, interpreter start and imports
+included); then one run in this process for the CPU seconds of the main process (bag read and
+decode, filter, odometry, bag write) and of the detection workers per second of bag.
 
 DDS stays on localhost with a domain id of its own (ROS_DOMAIN_ID from the caller, else drawn).
 """
@@ -292,17 +294,36 @@ def bench_dds(duration: float = 15.0, executor: str = "single", monitor=None,
             "detect_mean_ms": f("detect_ms.mean"), "replayed": f("replayed_imu_steps")}
 
 
-def bench_run(duration: float = 60.0) -> dict[str, float]:
-    """``fiducial_ins run`` over the default bag (``fiducial_ins simulate``: figure8, 60 s)."""
+def bench_run(duration: float = 60.0, commands: int = 3) -> dict[str, float]:
+    """``fiducial_ins run`` over the default bag (``fiducial_ins simulate``: figure8, 60 s):
+    ``commands`` times as a user runs it (a fresh ``fiducial_ins run`` process each: the speed
+    it prints, timed from the call of run_bag, and the whole command's wall time, interpreter
+    start and imports included; medians), then once in this process for the CPU split between
+    the main process and the detection workers."""
+    import re
+    import resource
+    import statistics
+
     from fiducial_ins_ros.cli import main as cli
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_run_"))
     bag, out = tmp / "sim.mcap", tmp / "out.mcap"
     cli(["simulate", "--duration", str(duration), "--out", str(bag), "--quiet"])
+    printed, whole = [], []
+    for _ in range(commands):
+        out.unlink(missing_ok=True)
+        t0 = time.perf_counter()
+        res = subprocess.run([sys.executable, "-m", "fiducial_ins_ros.cli", "run", str(bag),
+                              "--out", str(out), "--quiet"], capture_output=True, text=True,
+                             check=True)
+        whole.append(time.perf_counter() - t0)
+        m = re.search(r"in ([0-9.]+) s \(([0-9.]+)x real time\)", res.stdout + res.stderr)
+        if m is None:
+            raise RuntimeError(f"fiducial_ins run printed no speed: {res.stdout!r} {res.stderr!r}")
+        printed.append(float(m.group(2)))
     from fiducial_ins_ros.offline import run_bag
 
-    import resource
-
+    out.unlink(missing_ok=True)
     c0 = resource.getrusage(resource.RUSAGE_SELF)
     k0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     s = run_bag(bag, out, progress=False)
@@ -310,7 +331,12 @@ def bench_run(duration: float = 60.0) -> dict[str, float]:
     k1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     main_cpu = c1.ru_utime + c1.ru_stime - c0.ru_utime - c0.ru_stime
     worker_cpu = k1.ru_utime + k1.ru_stime - k0.ru_utime - k0.ru_stime
-    return {"duration_s": s.bag_duration_s, "wall_s": s.wall_s, "speed": s.speed,
+    whole_s = statistics.median(whole)
+    return {"duration_s": s.bag_duration_s, "commands": float(commands),
+            "speed": statistics.median(printed), "speed_min": min(printed),
+            "speed_max": max(printed), "whole_s": whole_s,
+            "whole_speed": s.bag_duration_s / whole_s,
+            "inproc_speed": s.speed, "inproc_wall_s": s.wall_s,
             "bag_mb": bag.stat().st_size / 1e6, "images": float(s.images),
             "main_cpu_per_s": main_cpu / s.bag_duration_s,
             "worker_cpu_per_s": worker_cpu / s.bag_duration_s,
@@ -337,7 +363,9 @@ def main(duration: float = 15.0, run_duration: float = 60.0, executor: str = "si
         f"| detection worker restarts | {r['detector_restarts']:.0f} | 0 |",
         f"| image applied without roll-back, mean | {r['update_mean_ms']:.2f} ms | |",
         f"| frames rolled back / IMU steps replayed | {r['frames_rolled_back']:.0f} / {r['replayed']:.0f} | |",
-        f"| `fiducial_ins run` over {o['duration_s']:.0f} s (200 Hz IMU, 30 Hz 640x480, {o['bag_mb']:.0f} MB) | {o['speed']:.1f}x real time ({o['wall_s']:.1f} s) | >= 20x |",
+        f"| `fiducial_ins run` over {o['duration_s']:.0f} s (200 Hz IMU, 30 Hz 640x480, {o['bag_mb']:.0f} MB): the speed it prints, median of {o['commands']:.0f} fresh commands (min / max) | {o['speed']:.1f}x real time ({o['speed_min']:.1f} / {o['speed_max']:.1f}) | >= 20x |",
+        f"| the same commands' whole wall time, Python start and imports included, median | {o['whole_s']:.2f} s ({o['whole_speed']:.1f}x) | |",
+        f"| one more run inside this benchmark's process (imports done), for the CPU split below | {o['inproc_speed']:.1f}x ({o['inproc_wall_s']:.2f} s) | |",
         f"| run: CPU per second of bag, main process (read, decode, filter, write) | {1e3 * o['main_cpu_per_s']:.0f} ms | |",
         f"| run: CPU per second of bag, detection workers ({o['worker_ms_per_image']:.1f} ms per image) | {1e3 * o['worker_cpu_per_s']:.0f} ms | |",
         f"| run: bound on {os.cpu_count()} cores from that CPU alone | {os.cpu_count() / (o['main_cpu_per_s'] + o['worker_cpu_per_s']):.1f}x | |",
