@@ -9,7 +9,10 @@ moved out and the directory removed); any other path gives a rosbag2 directory. 
 always closed, also when the caller fails half-way (``with`` block): what was written so far is
 then a complete, valid bag.
 
-Reading: :class:`BagReader` opens a rosbag2 directory or a single ``.mcap`` with rosbags. A file
+Reading: :class:`BagReader` opens a rosbag2 directory or a single ``.mcap`` with rosbags; the
+messages of an indexed ``.mcap`` file with uncompressed chunks (what BagWriter writes) are then
+read from a memory map (:class:`_IndexedMcap`: the same messages in the same order, a third of
+the copying). A file
 whose summary or footer is missing (a recording that was cut off) is read record by record with
 the ``mcap`` library's streaming reader instead, up to the first damaged record; the damage is
 then raised as :class:`BagError` with the count of messages read, after those messages were
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import importlib
 import shutil
+import struct
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -181,6 +185,7 @@ class BagReader:
         if not self.path.exists():
             raise BagError(f"bag {self.path} does not exist")
         self._reader = None
+        self._fast: _IndexedMcap | None = None
         self._stream_topics: dict[str, str] | None = None
         self.truncated = False
         self.start_ns: int | None = None
@@ -197,6 +202,7 @@ class BagReader:
         else:
             self._reader = reader
             self.start_ns, self.end_ns = reader.start_time, reader.end_time
+            self._fast = _IndexedMcap.open(self.path) if self.path.is_file() else None
 
     def _open_stream(self, cause: Exception) -> None:
         """Fall back to reading a file without a usable summary record by record.
@@ -217,6 +223,9 @@ class BagReader:
         self.truncated = True
 
     def close(self) -> None:
+        if self._fast is not None:
+            self._fast.close()
+            self._fast = None
         if self._reader is not None:
             self._reader.close()
             self._reader = None
@@ -242,9 +251,14 @@ class BagReader:
                 return
             n = 0
             try:
-                for conn, t, data in self._reader.messages(connections=conns):
+                if self._fast is not None:
+                    source = self._fast.messages({c.topic for c in conns})
+                else:
+                    source = ((c.topic, c.msgtype, int(t), bytes(d))
+                              for c, t, d in self._reader.messages(connections=conns))
+                for topic, msgtype, t, data in source:
                     n += 1
-                    yield BagMessage(conn.topic, conn.msgtype, int(t), bytes(data))
+                    yield BagMessage(topic, msgtype, t, data)
             except BagError:
                 raise
             except Exception as e:
@@ -292,3 +306,115 @@ class BagReader:
                            f"({type(e).__name__}: {e})") from None
         raise BagError(f"bag {self.path} has no summary (the recording was cut off); "
                        f"{n} messages were read")
+
+
+class _IndexedMcap:
+    """The messages of one indexed ``.mcap`` file with uncompressed chunks (what BagWriter and
+    ``fiducial_ins simulate`` write), read straight from a memory map: each message's bytes are
+    copied once. rosbags' reader copies them four times (chunk, chunk stream, record, data),
+    which cost 0.2-0.3 s of the offline run's 60 s default bag (568 MB); this reads it in
+    about a third of that. Same messages in the same order as rosbags: by log time, ties in
+    file order, chunks merged by time when they overlap; a chunk's CRC is checked when it has
+    one. Anything else (compressed chunks, no chunk index) is left to rosbags: :meth:`open`
+    returns None. A chunk that does not parse is read up to the damage; the caller's count
+    against the index then reports it."""
+
+    _REC = struct.Struct("<BQ")             # opcode, record length
+    _MSG = struct.Struct("<HIQQ")           # channel id, sequence, log time, publish time
+    _CHUNK = struct.Struct("<QQQI")         # start, end, uncompressed size, uncompressed CRC
+
+    def __init__(self, path: Path, f: Any, mm: Any, chunks: list,
+                 channels: dict[int, tuple[str, str]]) -> None:
+        self.path = path
+        self._file, self._mm = f, mm
+        self._chunks = chunks
+        self._channels = channels
+
+    @classmethod
+    def open(cls, path: Path) -> "_IndexedMcap | None":
+        import mmap
+
+        from mcap.reader import make_reader
+
+        f = path.open("rb")
+        try:
+            summary = make_reader(f).get_summary()
+            chunks = list(summary.chunk_indexes) if summary is not None else []
+            if not chunks or any(c.compression for c in chunks):
+                f.close()
+                return None
+            channels = {cid: (ch.topic, summary.schemas[ch.schema_id].name
+                              if ch.schema_id in summary.schemas else "")
+                        for cid, ch in summary.channels.items()}
+            mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        except Exception:                       # rosbags opened it: let rosbags read it
+            f.close()
+            return None
+        chunks.sort(key=lambda c: (c.message_start_time, c.chunk_start_offset))
+        return cls(path, f, mm, chunks, channels)
+
+    def close(self) -> None:
+        self._mm.close()
+        self._file.close()
+
+    def messages(self, topics: set[str]) -> Iterator[tuple[str, str, int, bytes]]:
+        """(topic, type, log time [ns], CDR bytes) of ``topics``, in log-time order."""
+        wanted = {cid: tc for cid, tc in self._channels.items() if tc[0] in topics}
+        chunks = [c for c in self._chunks if any(cid in wanted for cid in c.message_index_offsets)]
+        overlap = any(b.message_start_time < a.message_end_time
+                      for a, b in zip(chunks, chunks[1:]))
+        if not overlap:
+            for c in chunks:
+                yield from self._chunk(c, wanted)
+            return
+        import heapq
+
+        def keyed(c: Any, rank: int) -> Iterator[tuple[int, int, tuple]]:
+            yield c.message_start_time, rank, ()                  # opens the chunk in turn
+            for m in self._chunk(c, wanted):
+                yield m[2], rank, m
+
+        for _, _, m in heapq.merge(*(keyed(c, c.chunk_start_offset) for c in chunks)):
+            if m:
+                yield m
+
+    def _chunk(self, c: Any, wanted: dict[int, tuple[str, str]]) -> list[tuple]:
+        """One chunk's messages of the ``wanted`` channels, by log time (ties in file order)."""
+        import zlib
+
+        mm, rec, msg = self._mm, self._REC, self._MSG
+        size = len(mm)
+        out: list[tuple] = []
+        off = c.chunk_start_offset
+        if off + 9 + 32 > size or mm[off] != 0x06:
+            return out
+        _, _, raw_size, crc = self._CHUNK.unpack_from(mm, off + 9)
+        # after the header: compression (u32 length + name), records (u64 length + records)
+        comp_len = int.from_bytes(mm[off + 37:off + 41], "little")
+        start = off + 49 + comp_len
+        end = start + raw_size
+        if end > size:
+            return out
+        if crc and zlib.crc32(memoryview(mm)[start:end]) != crc:
+            raise BagError(f"bag {self.path} is damaged: its chunk at byte {off} fails its "
+                           "checksum")
+        pos = start
+        last = -1
+        ordered = True
+        while pos + 9 <= end:
+            op, length = rec.unpack_from(mm, pos)
+            body = pos + 9
+            pos = body + length
+            if pos > end:
+                break                                             # damaged: stop here
+            if op == 0x05 and length >= 22:
+                cid, _, t, _ = msg.unpack_from(mm, body)
+                tc = wanted.get(cid)
+                if tc is not None:
+                    if t < last:
+                        ordered = False
+                    last = t
+                    out.append((tc[0], tc[1], t, mm[body + 22:pos]))
+        if not ordered:
+            out.sort(key=lambda m: m[2])                          # stable: ties in file order
+        return out

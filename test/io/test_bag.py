@@ -136,3 +136,83 @@ def test_damaged_chunk_in_an_indexed_bag_is_an_error_after_the_readable_messages
             got.append(m)
     assert 0 < len(got) < N_IMU + N_IMU // 10 and f"only {len(got)} could be read" in str(e.value)
     r.close()
+
+
+# ---- the memory-mapped reader of indexed, uncompressed mcap files ------------------------------
+def _rosbags_messages(path, topics=None) -> list[tuple]:
+    """What rosbags' own reader gives: the reference for BagReader's fast path."""
+    from rosbags.rosbag2 import Reader
+
+    with Reader(path) as r:
+        conns = [c for c in r.connections if topics is None or c.topic in topics]
+        return [(c.topic, c.msgtype, int(t), bytes(d)) for c, t, d in r.messages(connections=conns)]
+
+
+def _ours(path, topics=None) -> tuple[list[tuple], bool]:
+    with BagReader(path) as r:
+        fast = r._fast is not None
+        return [(m.topic, m.msgtype, m.log_time_ns, m.data) for m in r.messages(topics)], fast
+
+
+def test_fast_reader_gives_what_rosbags_gives(bag_file):
+    for topics in (None, ["/camera/image_raw"], ["/imu/data"]):
+        got, fast = _ours(bag_file, topics)
+        assert fast and got == _rosbags_messages(bag_file, topics)
+        assert all(type(m[3]) is bytes for m in got)
+
+
+def test_fast_reader_orders_out_of_order_messages_and_overlapping_chunks_as_rosbags(tmp_path):
+    """Stamps written out of order: within chunks (sorted by time, ties in file order) and
+    across chunks whose time ranges overlap (merged by time)."""
+    p = tmp_path / "ooo.mcap"
+    rng = np.random.default_rng(3)
+    stamps = 1_000_000_000 + rng.permutation(120) * 10_000_000
+    stamps[10:14] = stamps[9]                           # ties
+    with BagWriter(p) as w:
+        for k, ns in enumerate(stamps.tolist()):
+            w.write("/imu/data", cv.sample_to_imu([0.0, 0.0, 9.8], [0.0, 0.0, 0.001 * k], ns,
+                                                  "imu"), ns)
+            if k % 3 == 0:                              # 307 kB: a chunk every few images
+                w.write("/camera/image_raw", cv.mono_to_image(
+                    np.full((480, 640), k % 256, np.uint8), ns, "cam"), ns)
+    got, fast = _ours(p)
+    ref = _rosbags_messages(p)
+    assert fast and len(got) == 160
+    assert [m[2] for m in got] == sorted(m[2] for m in got)
+    assert got == ref
+
+
+def _plain_mcap(path, compression) -> None:
+    """A ROS 2 mcap written by the mcap library (chunk CRCs on), not by rosbags."""
+    from mcap.writer import CompressionType
+    from mcap_ros2.writer import Writer
+
+    schema_text = ("builtin_interfaces/Time stamp\nstring frame_id\n"
+                   "================================================================================\n"
+                   "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n")
+    with path.open("wb") as f:
+        w = Writer(f, compression=getattr(CompressionType, compression))
+        schema = w.register_msgdef("std_msgs/msg/Header", schema_text)
+        for k in range(200):
+            w.write_message("/h", schema, {"stamp": {"sec": 1, "nanosec": k}, "frame_id": "x" * 500},
+                            log_time=1_000_000_000 + k * 1000, publish_time=0)
+        w.finish()
+
+
+def test_fast_reader_checks_chunk_crcs_and_leaves_compressed_chunks_to_rosbags(tmp_path):
+    plain, packed = tmp_path / "plain.mcap", tmp_path / "zstd.mcap"
+    _plain_mcap(plain, "NONE")
+    _plain_mcap(packed, "ZSTD")
+    got, fast = _ours(plain)
+    assert fast and len(got) == 200 and got == _rosbags_messages(plain)
+    got_z, fast_z = _ours(packed)
+    assert not fast_z and [m[:3] for m in got_z] == [m[:3] for m in got]
+    data = bytearray(plain.read_bytes())
+    i = data.index(b"x" * 500)                          # inside a message of the first chunk
+    data[i + 10] ^= 0xFF
+    bad = tmp_path / "flipped.mcap"
+    bad.write_bytes(bytes(data))
+    with BagReader(bad) as r:
+        assert r._fast is not None
+        with pytest.raises(BagError, match="fails its checksum"):
+            list(r.messages())
