@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 import os
 import random
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -307,40 +308,47 @@ def bench_run(duration: float = 60.0, commands: int = 3) -> dict[str, float]:
     from fiducial_ins_ros.cli import main as cli
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_run_"))
-    bag, out = tmp / "sim.mcap", tmp / "out.mcap"
-    cli(["simulate", "--duration", str(duration), "--out", str(bag), "--quiet"])
-    printed, whole = [], []
-    for _ in range(commands):
-        out.unlink(missing_ok=True)
-        t0 = time.perf_counter()
-        res = subprocess.run([sys.executable, "-m", "fiducial_ins_ros.cli", "run", str(bag),
-                              "--out", str(out), "--quiet"], capture_output=True, text=True,
-                             check=True)
-        whole.append(time.perf_counter() - t0)
-        m = re.search(r"in ([0-9.]+) s \(([0-9.]+)x real time\)", res.stdout + res.stderr)
-        if m is None:
-            raise RuntimeError(f"fiducial_ins run printed no speed: {res.stdout!r} {res.stderr!r}")
-        printed.append(float(m.group(2)))
-    from fiducial_ins_ros.offline import run_bag
+    try:
+        bag, out = tmp / "sim.mcap", tmp / "out.mcap"
+        cli(["simulate", "--duration", str(duration), "--out", str(bag), "--quiet"])
+        # the bag was just written: let the kernel write it out first, or the first command
+        # shares the machine with the write-back of 568 MB (it measured 18x where the others
+        # gave 22-24x)
+        os.sync()
+        printed, whole = [], []
+        for _ in range(commands):
+            out.unlink(missing_ok=True)
+            t0 = time.perf_counter()
+            res = subprocess.run([sys.executable, "-m", "fiducial_ins_ros.cli", "run", str(bag),
+                                  "--out", str(out), "--quiet"], capture_output=True, text=True,
+                                 check=True)
+            whole.append(time.perf_counter() - t0)
+            m = re.search(r"in ([0-9.]+) s \(([0-9.]+)x real time\)", res.stdout + res.stderr)
+            if m is None:
+                raise RuntimeError(f"fiducial_ins run printed no speed: {res.stdout!r} {res.stderr!r}")
+            printed.append(float(m.group(2)))
+        from fiducial_ins_ros.offline import run_bag
 
-    out.unlink(missing_ok=True)
-    c0 = resource.getrusage(resource.RUSAGE_SELF)
-    k0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    s = run_bag(bag, out, progress=False)
-    c1 = resource.getrusage(resource.RUSAGE_SELF)
-    k1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    main_cpu = c1.ru_utime + c1.ru_stime - c0.ru_utime - c0.ru_stime
-    worker_cpu = k1.ru_utime + k1.ru_stime - k0.ru_utime - k0.ru_stime
-    whole_s = statistics.median(whole)
-    return {"duration_s": s.bag_duration_s, "commands": float(commands),
-            "speed": statistics.median(printed), "speed_min": min(printed),
-            "speed_max": max(printed), "whole_s": whole_s,
-            "whole_speed": s.bag_duration_s / whole_s,
-            "inproc_speed": s.speed, "inproc_wall_s": s.wall_s,
-            "bag_mb": bag.stat().st_size / 1e6, "images": float(s.images),
-            "main_cpu_per_s": main_cpu / s.bag_duration_s,
-            "worker_cpu_per_s": worker_cpu / s.bag_duration_s,
-            "worker_ms_per_image": 1e3 * worker_cpu / max(s.images, 1)}
+        out.unlink(missing_ok=True)
+        c0 = resource.getrusage(resource.RUSAGE_SELF)
+        k0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        s = run_bag(bag, out, progress=False)
+        c1 = resource.getrusage(resource.RUSAGE_SELF)
+        k1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        main_cpu = c1.ru_utime + c1.ru_stime - c0.ru_utime - c0.ru_stime
+        worker_cpu = k1.ru_utime + k1.ru_stime - k0.ru_utime - k0.ru_stime
+        whole_s = statistics.median(whole)
+        return {"duration_s": s.bag_duration_s, "commands": float(commands),
+                "speed": statistics.median(printed), "speed_min": min(printed),
+                "speed_max": max(printed), "whole_s": whole_s,
+                "whole_speed": s.bag_duration_s / whole_s,
+                "inproc_speed": s.speed, "inproc_wall_s": s.wall_s,
+                "bag_mb": bag.stat().st_size / 1e6, "images": float(s.images),
+                "main_cpu_per_s": main_cpu / s.bag_duration_s,
+                "worker_cpu_per_s": worker_cpu / s.bag_duration_s,
+                "worker_ms_per_image": 1e3 * worker_cpu / max(s.images, 1)}
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)     # 0.6 GB of bags
 
 
 def main(duration: float = 15.0, run_duration: float = 60.0, executor: str = "single") -> str:

@@ -9,6 +9,12 @@ what was wrong and exits with status 1.
 
 Pacing runs in its own thread against the monotonic clock (a late message is sent at once and
 the schedule is kept, not shifted).
+
+The camera topics (``/camera/...``) are published by a second node, ``<name>_camera``, in a DDS
+participant of its own, as a separate camera driver would: Fast DDS gives each participant one
+shared-memory segment (512 KB) for all it sends, and a 307 KB image still held by a slow
+reader leaves too little room for the IMU samples sent meanwhile, which are then lost in the
+publisher (the bench publisher lost bursts of them at 1 kHz before it was split the same way).
 """
 from __future__ import annotations
 
@@ -38,8 +44,18 @@ def _qos(topic: str) -> QoSProfile:
 class SimNode(Node):
     """Publishes the synthetic stream or a bag (module docstring)."""
 
-    def __init__(self, **kwargs: Any) -> None:
+    def __init__(self, camera_context: Any = None, camera_args: list[str] | None = None,
+                 **kwargs: Any) -> None:
+        """``camera_context``: an initialised rclpy Context for the camera topics' own node
+        (module docstring; None: this node publishes everything); ``camera_args``: that
+        node's ROS arguments (the command line's, see :func:`camera_node_args`)."""
         super().__init__("sim_node", **kwargs)
+        self._camera_node = None
+        if camera_context is not None:
+            self._camera_node = rclpy.create_node(
+                f"{self.get_name()}_camera", namespace=self.get_namespace(),
+                context=camera_context, cli_args=camera_args, use_global_arguments=False,
+                start_parameter_services=False)
         self.values = v = declare_and_read(self, SIM_PARAMS)
         self.get_logger().info("configuration: " + ", ".join(f"{k}={x}" for k, x in sorted(v.items())))
         self._topic_pubs: dict[str, Any] = {}
@@ -63,8 +79,10 @@ class SimNode(Node):
         from ..io.bag import message_class
 
         for topic, msgtype in topics.items():     # all publishers up front, in this thread
-            self._topic_pubs[topic] = self.create_publisher(message_class(msgtype), topic,
-                                                            _qos(topic))
+            owner = self._camera_node if self._camera_node is not None and \
+                topic.startswith("/camera/") else self
+            self._topic_pubs[topic] = owner.create_publisher(message_class(msgtype), topic,
+                                                             _qos(topic))
         self.sent = 0
         self._thread = threading.Thread(target=self._run, name="sim", daemon=True)
         self._stop = threading.Event()
@@ -145,6 +163,34 @@ class SimNode(Node):
         self._stop.set()
         self._thread.join(timeout=2.0)
 
+    def destroy_node(self) -> None:
+        if self._camera_node is not None:
+            self._camera_node.destroy_node()
+            self._camera_node = None
+        super().destroy_node()
+
+
+def camera_node_args(args: list[str]) -> list[str]:
+    """The ROS arguments of the command line ``args`` for the camera topics' node: its topic
+    remappings (so that ``-r /camera/image_raw:=...`` applies to it), with a node prefix
+    (``sim_node:/camera/...:=``) dropped, since the two nodes are one sim node; not a node-name
+    remapping (``__node:=``, which would give both one name), nor parameters."""
+    rules: list[str] = []
+    in_ros = False
+    it = iter(args)
+    for a in it:
+        if a == "--ros-args":
+            in_ros = True
+        elif a == "--":
+            in_ros = False
+        elif in_ros and a in ("-r", "--remap"):
+            rule = next(it, "")
+            lhs, sep, rhs = rule.partition(":=")
+            name = lhs.rsplit(":", 1)[-1]
+            if sep and name not in ("__node", "__name"):
+                rules += ["-r", f"{name}:={rhs}"]
+    return ["--ros-args", *rules] if rules else []
+
 
 def main(args: list[str] | None = None) -> int:
     """``sim_node [--ros-args -p mode:=synthetic|replay -p bag:=FILE.mcap -p rate:=1.0 ...]``."""
@@ -152,11 +198,15 @@ def main(args: list[str] | None = None) -> int:
 
     if not init_rclpy(args, "sim_node"):
         return 2
+    camera_ctx = rclpy.Context()
+    rclpy.init(args=[], context=camera_ctx)
     try:
-        node = SimNode()
+        node = SimNode(camera_context=camera_ctx,
+                       camera_args=camera_node_args(sys.argv if args is None else args))
     except FiducialInsError as e:
         rclpy.logging.get_logger("sim_node").fatal(str(e))
         rclpy.try_shutdown()
+        camera_ctx.try_shutdown()
         return 2
     executor = SingleThreadedExecutor()
     executor.add_node(node)
@@ -174,6 +224,7 @@ def main(args: list[str] | None = None) -> int:
         node.stop()
         node.destroy_node()
         rclpy.try_shutdown()
+        camera_ctx.try_shutdown()
     return code
 
 
