@@ -66,18 +66,20 @@ class DetectorProcess:
     (``MarkerMeasurer.process_many_packed``: the same results; the refinement's and
     measurement's numpy steps cost about as much for one image's markers as for several
     images', on the default bag's frames 2.0 ms per image alone, 1.3 in threes, 1.1 in sixes);
-    it never waits for a batch to fill.
+    it never waits for a batch to fill. ``nice``: the worker lowers its scheduling priority by
+    this much (``os.nice``).
     """
 
     def __init__(self, marker_map: Any, config: Any, slots: int = 3,
-                 slot_bytes: int = SLOT_BYTES, cv_threads: int = 1, batch: int | None = None
-                 ) -> None:
+                 slot_bytes: int = SLOT_BYTES, cv_threads: int = 1, batch: int | None = None,
+                 nice: int = 0) -> None:
         self.marker_map = marker_map
         self.config = config
         self.n_slots = max(1, int(slots))
         self.batch = self.n_slots if batch is None else max(1, int(batch))
         self.slot_bytes = int(slot_bytes)
         self.cv_threads = int(cv_threads)
+        self.nice = max(0, int(nice))
         self.shm = shared_memory.SharedMemory(create=True, size=self.n_slots * self.slot_bytes)
         self._buf = np.ndarray((self.n_slots, self.slot_bytes), np.uint8, self.shm.buf)
         self.restarts = 0
@@ -114,7 +116,7 @@ class DetectorProcess:
             b.close()
         self.conn = Connection(a.detach())
         self.conn.send(("init", self.marker_map, self.config, self.shm.name, self.slot_bytes,
-                        self.n_slots, self.cv_threads, self.batch))
+                        self.n_slots, self.cv_threads, self.batch, self.nice))
         self._camera_sent = None
 
     @property
@@ -270,7 +272,9 @@ def serve(fd: int) -> int:
         init = conn.recv()
     except EOFError:
         return 0
-    _, marker_map, config, shm_name, slot_bytes, n_slots, cv_threads, batch = init
+    _, marker_map, config, shm_name, slot_bytes, n_slots, cv_threads, batch, nice = init
+    if nice:
+        os.nice(nice)                               # below the process that feeds it
 
     if cv_threads > 0:
         cv2.setNumThreads(cv_threads)

@@ -115,6 +115,23 @@ def test_jobs_kept_for_a_batch_go_on_flush_and_come_back_together(scene):
         w.close()
 
 
+def test_a_worker_can_run_at_a_lower_priority(scene):
+    """``nice``: the offline run's workers yield the CPU to the process that feeds them."""
+    mm, cam, images = scene
+    w = DetectorProcess(mm, MeasurementConfig(), slots=1, nice=7)
+    plain = DetectorProcess(mm, MeasurementConfig(), slots=1)
+    try:
+        for d in (w, plain):
+            assert d.submit(0, 0.0, images[0], cam)
+            assert d.recv()[0] == "ok"
+        nice = [int(Path(f"/proc/{d.pid}/stat").read_text().rsplit(")", 1)[1].split()[16])
+                for d in (w, plain)]
+        assert nice[0] == nice[1] + 7
+    finally:
+        w.close()
+        plain.close()
+
+
 def test_a_killed_worker_is_seen_and_restarted(scene):
     mm, cam, images = scene
     w = DetectorProcess(mm, MeasurementConfig(), slots=2)
