@@ -510,7 +510,8 @@ def _joseph(P: np.ndarray, K: np.ndarray, H: np.ndarray, R: np.ndarray,
 
 def _gain(S: np.ndarray, HP: np.ndarray) -> np.ndarray:
     """(5) ``K = P H^T S^-1`` from ``HP = H P``, via LAPACK's Cholesky solve (S is SPD). (The
-    numpy reference path; scipy.linalg is imported here, not at start-up: 0.15 s.)"""
+    numpy path: without numba, or in sequential mode. scipy.linalg is imported when it first
+    runs, not with the filter: 0.15 s of start-up that the compiled path does not need.)"""
     from scipy.linalg.lapack import dposv
 
     _, KT, info = dposv(S, HP)

@@ -11,8 +11,8 @@ then a complete, valid bag.
 
 Reading: :class:`BagReader` opens a rosbag2 directory or a single ``.mcap`` with rosbags; the
 messages of an indexed ``.mcap`` file with uncompressed chunks (what BagWriter writes) are then
-read from a memory map (:class:`_IndexedMcap`: the same messages in the same order, a third of
-the copying). A file
+read from a memory map (:class:`_IndexedMcap`: the same messages in the same order, each copied
+once instead of four times). A file
 whose summary or footer is missing (a recording that was cut off) is read record by record with
 the ``mcap`` library's streaming reader instead, up to the first damaged record; the damage is
 then raised as :class:`BagError` with the count of messages read, after those messages were
@@ -312,8 +312,8 @@ class _IndexedMcap:
     """The messages of one indexed ``.mcap`` file with uncompressed chunks (what BagWriter and
     ``fiducial_ins simulate`` write), read straight from a memory map: each message's bytes are
     copied once. rosbags' reader copies them four times (chunk, chunk stream, record, data),
-    which cost 0.2-0.3 s of the offline run's 60 s default bag (568 MB); this reads it in
-    about a third of that. Same messages in the same order as rosbags: by log time, ties in
+    which made reading the offline run's 60 s default bag (568 MB) take 0.21 s; this takes
+    0.13 s, of which 0.07 s are the parsing and the one copy. Same messages in the same order as rosbags: by log time, ties in
     file order, chunks merged by time when they overlap; a chunk's CRC is checked when it has
     one. Anything else (compressed chunks, no chunk index) is left to rosbags: :meth:`open`
     returns None. A chunk that does not parse is read up to the damage; the caller's count
