@@ -325,7 +325,8 @@ def bench_run(duration: float = 60.0, commands: int = 3) -> dict[str, float]:
             whole.append(time.perf_counter() - t0)
             m = re.search(r"in ([0-9.]+) s \(([0-9.]+)x real time\)", res.stdout + res.stderr)
             if m is None:
-                raise RuntimeError(f"fiducial_ins run printed no speed: {res.stdout!r} {res.stderr!r}")
+                raise RuntimeError("fiducial_ins run printed no speed: "
+                                   f"{res.stdout!r} {res.stderr!r}")
             printed.append(float(m.group(2)))
         from fiducial_ins_ros.offline import run_bag
 

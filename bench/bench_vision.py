@@ -15,8 +15,8 @@ for that frame (a shared machine adds other jobs' time slices to some runs; the 
 CPU cost, and alternating leaves both with the same cache state); recall of the markers fully in view with >= 20 px edges and the
 median corner error against the rendered truth for both; the ratio of the median times; the CPU
 a detection worker process spends per image of the ~20 scenario (fed one image at a time, and
-sent six at a time with two such batches in flight, as ``fiducial_ins run`` does); and the renderer's ms per frame with
-and without motion blur. Numbers come from a single run on a
+sent six at a time with two such batches in flight, as ``fiducial_ins run`` does); and the
+renderer's ms per frame with and without motion blur. Numbers come from a single run on a
 machine that may be shared: read the ratios, not the absolute times, and expect +-20 %.
 
 Run: ``.venv/bin/python bench/bench_vision.py`` (about half a minute to a minute).

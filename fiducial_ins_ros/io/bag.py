@@ -313,11 +313,11 @@ class _IndexedMcap:
     ``fiducial_ins simulate`` write), read straight from a memory map: each message's bytes are
     copied once. rosbags' reader copies them four times (chunk, chunk stream, record, data),
     which made reading the offline run's 60 s default bag (568 MB) take 0.21 s; this takes
-    0.13 s, of which 0.07 s are the parsing and the one copy. Same messages in the same order as rosbags: by log time, ties in
-    file order, chunks merged by time when they overlap; a chunk's CRC is checked when it has
-    one. Anything else (compressed chunks, no chunk index) is left to rosbags: :meth:`open`
-    returns None. A chunk that does not parse is read up to the damage; the caller's count
-    against the index then reports it."""
+    0.13 s, of which 0.07 s are the parsing and the one copy. Same messages in the same order
+    as rosbags: by log time, ties in file order, chunks merged by time when they overlap; a
+    chunk's CRC is checked when it has one. Anything else (compressed chunks, no chunk index)
+    is left to rosbags: :meth:`open` returns None. A chunk that does not parse is read up to
+    the damage; the caller's count against the index then reports it."""
 
     _REC = struct.Struct("<BQ")             # opcode, record length
     _MSG = struct.Struct("<HIQQ")           # channel id, sequence, log time, publish time

@@ -187,14 +187,14 @@ def _plain_mcap(path, compression) -> None:
     from mcap.writer import CompressionType
     from mcap_ros2.writer import Writer
 
-    schema_text = ("builtin_interfaces/Time stamp\nstring frame_id\n"
-                   "================================================================================\n"
+    schema_text = ("builtin_interfaces/Time stamp\nstring frame_id\n" + "=" * 80 + "\n"
                    "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n")
     with path.open("wb") as f:
         w = Writer(f, compression=getattr(CompressionType, compression))
         schema = w.register_msgdef("std_msgs/msg/Header", schema_text)
         for k in range(200):
-            w.write_message("/h", schema, {"stamp": {"sec": 1, "nanosec": k}, "frame_id": "x" * 500},
+            w.write_message("/h", schema,
+                            {"stamp": {"sec": 1, "nanosec": k}, "frame_id": "x" * 500},
                             log_time=1_000_000_000 + k * 1000, publish_time=0)
         w.finish()
 
