@@ -309,8 +309,9 @@ def _run(bag_in: str | Path, bag_out: str | Path, values: dict[str, Any], marker
                             pending.append(("image", n_jobs))
                     # detection runs ahead by up to two batches per worker; all is applied in
                     # bag order. While an image waits for its result, the workers are polled
-                    # at each image read (answers come a batch at a time: polling at every
-                    # message cost 7 % of this process), and waited for, a batch still filling
+                    # at each image read (answers come a batch at a time; polling at every
+                    # message was 7 % of this process's profile samples, and polling per image
+                    # saved 3 % of its CPU), and waited for, a batch still filling
                     # sent first, once the workers hold all they can
                     if m.topic == image_topic and pending and pending[0][0] == "image" \
                             and pending[0][1] not in results:
