@@ -12,14 +12,18 @@ fiducial_ins:
       # the TF transform body -> imu (it rotates IMU-frame vectors into body coordinates). Any
       # 3-D mounting, applied to both gyro and accelerometer. Default [0, 0, 0, 1] (aligned).
       orientation_in_body_xyzw: [0.0, 0.0, 0.0, 1.0]
-      # Gyro white-noise density sqrt(Q^g) [rad/s/sqrt(Hz)]. Default 1.7e-4 (ADIS16448 class).
-      gyro_noise_density: 1.7e-4
-      # Gyro bias random walk sqrt(Q^beta_g) [rad/s^2/sqrt(Hz)]. Default 1.9e-5.
-      gyro_bias_random_walk: 1.9e-5
-      # Accelerometer white-noise density sqrt(Q^a) [m/s^2/sqrt(Hz)]. Default 2.0e-3.
-      accel_noise_density: 2.0e-3
-      # Accelerometer bias random walk sqrt(Q^beta_a) [m/s^3/sqrt(Hz)]. Default 3.0e-3.
-      accel_bias_random_walk: 3.0e-3
+      # The IMU defaults are for a sensor on a vehicle, not its datasheet: vibration multiplies the
+      # effective white noise 10-30x (VINS-Mono's EuRoC settings are 24x / 40x the ADIS16448
+      # datasheet), and scale-factor errors and temperature drift make the biases wander. Datasheet
+      # values (a still sensor) diverge on real flights. Measure yours if you can.
+      # Gyro white-noise density sqrt(Q^g) [rad/s/sqrt(Hz)]. Default 3.4e-3 (20x ADIS16448).
+      gyro_noise_density: 3.4e-3
+      # Gyro bias random walk sqrt(Q^beta_g) [rad/s^2/sqrt(Hz)]. Default 1.0e-4.
+      gyro_bias_random_walk: 1.0e-4
+      # Accelerometer white-noise density sqrt(Q^a) [m/s^2/sqrt(Hz)]. Default 4.0e-2 (20x).
+      accel_noise_density: 4.0e-2
+      # Accelerometer bias random walk sqrt(Q^beta_a) [m/s^3/sqrt(Hz)]. Default 6.0e-3.
+      accel_bias_random_walk: 6.0e-3
       # Longest interval integrated in one step [s]; a longer gap is bridged in steps of this
       # length holding the last reading, and counted as imu_gap. Default 0.05.
       max_dt: 0.05
@@ -41,10 +45,20 @@ fiducial_ins:
       # and counted as marker_gated. Default 0.999 (NIS 16.27).
       probability: 0.999
 
+    map:
+      # 1-sigma of each axis of a mapped marker position: how well the map is known (a floor laid
+      # out with a tape measure and printed tags: a few mm). Added to the covariance R of every
+      # marker measurement [m]. Default 0.003.
+      position_sigma: 0.003
+
     update:
       # "stacked" (all markers of an image in one update) or "sequential" (one by one); the
       # results are identical. Default stacked.
       mode: stacked
+      # After the position update of an image, also use each accepted marker's in-plane rotation
+      # from its four corners (the part of its attitude the planar pose ambiguity leaves alone):
+      # with one marker in view it is what observes yaw. Default true.
+      marker_yaw: true
       # Iterated-EKF relinearisations per image at most; used only after a large correction
       # (start-up, after an outage). 1 gives the plain EKF. Default 5.
       max_iterations: 5
@@ -54,14 +68,16 @@ fiducial_ins:
       # rather than solved from markers [m]. Default 0.1.
       position_sigma: 0.1
       # 1-sigma of each velocity axis at start; the filter starts at rest, so this must cover
-      # the speed the platform may have then [m/s]. Default 1.0.
-      velocity_sigma: 1.0
+      # the speed the platform may have then [m/s]. Default 2.0.
+      velocity_sigma: 2.0
       # 1-sigma of each Euler angle when the pose is given rather than solved [rad]. Default 0.035.
       attitude_sigma: 0.035
-      # 1-sigma of each accelerometer bias axis at start [m/s^2]. Default 0.05.
-      accel_bias_sigma: 0.05
-      # 1-sigma of each gyro bias axis at start [rad/s]. Default 5.0e-3.
-      gyro_bias_sigma: 5.0e-3
+      # 1-sigma of each accelerometer bias axis at start [m/s^2] (MEMS turn-on offsets reach
+      # 0.2 m/s^2). Default 0.12.
+      accel_bias_sigma: 0.12
+      # 1-sigma of each gyro bias axis at start [rad/s] (MEMS turn-on biases reach 0.1 rad/s; a
+      # still IMU before the start measures it, see README). Default 0.06.
+      gyro_bias_sigma: 0.06
 
     # ==== node (estimator_node; fiducial_ins_ros/ros/node_params.py) ====
 
@@ -94,8 +110,9 @@ fiducial_ins:
 
     vision:
       # Corner noise floor per pixel coordinate of the measurement covariance R of seed (7) (real
-      # cameras: about 0.3) [px]. Range [0.0001, 10.0]. Default 0.045.
-      sigma_px: 0.045
+      # cameras: 0.3-1 px; the package's own renders need only 0.045) [px]. Range [0.0001, 10.0].
+      # Default 0.5.
+      sigma_px: 0.5
       # Corner noise that falls with the marker's edge e: sigma = sqrt(sigma_px^2 + (sigma_edge_px /
       # e)^2) [px]. Range [0.0, 100.0]. Default 1.43.
       sigma_edge_px: 1.43

@@ -93,21 +93,25 @@ class ParamSpec:
             raise ConfigError(f"{where} must be <= {self.max} {self.unit}, got {v}".rstrip())
 
 
-#: Every key the filter core reads. Defaults: ADIS16448-class IMU, downward camera at the body
-#: origin (camera x = body x, camera z = -body z).
+#: Every key the filter core reads. Defaults are chosen for a real vehicle, not a still sensor
+#: (issue 11; sim/profiles.py documents the numbers they cover): white noise 20x the ADIS16448
+#: datasheet densities (vibration multiplies them 10-30x on a vehicle; VINS-Mono's EuRoC settings
+#: are 24x / 40x), bias priors that cover MEMS turn-on biases of up to 0.1 rad/s and 0.2 m/s^2,
+#: bias random walks that follow temperature drift and scale-factor errors; downward camera at
+#: the body origin (camera x = body x, camera z = -body z).
 ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("gravity", 9.80665, "magnitude g of gravity; g_G = -g e3 (seed 5)", "m/s^2", 9.0, 10.5),
     ParamSpec("imu.orientation_in_body_xyzw", [0.0, 0.0, 0.0, 1.0],
               "rotation of the IMU frame in the body frame, as the quaternion of the TF "
               "body -> imu transform (rotates IMU vectors into body coordinates); any 3-D mounting",
               "", -1.0, 1.0, length=4),
-    ParamSpec("imu.gyro_noise_density", 1.7e-4, "gyro white noise Q^g (seed 3), continuous PSD sqrt",
+    ParamSpec("imu.gyro_noise_density", 3.4e-3, "gyro white noise Q^g (seed 3), continuous PSD sqrt",
               "rad/s/sqrt(Hz)", 1e-7, 1.0),
-    ParamSpec("imu.gyro_bias_random_walk", 1.9e-5, "gyro bias random walk Q^{beta_g} (seed 4)",
+    ParamSpec("imu.gyro_bias_random_walk", 1.0e-4, "gyro bias random walk Q^{beta_g} (seed 4)",
               "rad/s^2/sqrt(Hz)", 1e-9, 1.0),
-    ParamSpec("imu.accel_noise_density", 2.0e-3, "accelerometer white noise Q^a (seed 5)",
+    ParamSpec("imu.accel_noise_density", 4.0e-2, "accelerometer white noise Q^a (seed 5)",
               "m/s^2/sqrt(Hz)", 1e-6, 10.0),
-    ParamSpec("imu.accel_bias_random_walk", 3.0e-3, "accelerometer bias random walk Q^{beta_a} (seed 6)",
+    ParamSpec("imu.accel_bias_random_walk", 6.0e-3, "accelerometer bias random walk Q^{beta_a} (seed 6)",
               "m/s^3/sqrt(Hz)", 1e-8, 10.0),
     ParamSpec("imu.max_dt", 0.05, "longest IMU interval integrated in one step; a longer gap is "
               "bridged in steps of the nominal period, holding the last reading, and counted", "s",
@@ -124,21 +128,27 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("gate.probability", 0.999,
               "chi-square gate per marker (3 dof): a marker whose NIS exceeds this quantile is rejected",
               "", 0.5, 1.0 - 1e-12),
+    ParamSpec("map.position_sigma", 0.003, "1-sigma of each axis of a mapped marker position: "
+              "how well the map is known (tape-measured floors and printed tags: a few mm); added "
+              "to the covariance R of every marker measurement (7)", "m", 0.0, 10.0),
     ParamSpec("update.mode", "stacked", "apply the markers of one image as one stacked update or "
               "one by one (same result; sequential is cheaper for many markers)", "",
               choices=("stacked", "sequential")),
+    ParamSpec("update.marker_yaw", True, "after the position update (7) of an image, also use "
+              "each accepted marker's in-plane rotation from its four corners (core/marker_yaw.py): "
+              "with one marker in view it is what observes yaw"),
     ParamSpec("update.max_iterations", 5, "iterated-EKF relinearisations per image at most; they "
               "happen only after a large correction (start-up, after an outage); 1 = plain EKF",
               "", 1, 20),
     ParamSpec("initial.position_sigma", 0.1, "initial 1-sigma of each position axis when the "
               "pose is given rather than solved from markers", "m", 1e-6, 1e3),
-    ParamSpec("initial.velocity_sigma", 1.0, "initial 1-sigma of each velocity axis (the filter starts "
+    ParamSpec("initial.velocity_sigma", 2.0, "initial 1-sigma of each velocity axis (the filter starts "
               "at rest: this must cover the speed it may really have then)", "m/s", 1e-6, 1e3),
     ParamSpec("initial.attitude_sigma", 0.035, "initial 1-sigma of each Euler angle when the pose is "
               "given rather than solved from markers", "rad", 1e-6, 3.2),
-    ParamSpec("initial.accel_bias_sigma", 0.05, "initial 1-sigma of each accelerometer bias axis",
+    ParamSpec("initial.accel_bias_sigma", 0.12, "initial 1-sigma of each accelerometer bias axis",
               "m/s^2", 1e-6, 10.0),
-    ParamSpec("initial.gyro_bias_sigma", 5.0e-3, "initial 1-sigma of each gyro bias axis", "rad/s",
+    ParamSpec("initial.gyro_bias_sigma", 0.06, "initial 1-sigma of each gyro bias axis", "rad/s",
               1e-8, 1.0),
 )
 
@@ -225,6 +235,8 @@ class EstimatorConfig:
     update_mode: str
     update_max_iterations: int
     initial_sigmas: np.ndarray = field(repr=False)  # (15,) 1-sigma per state
+    map_position_sigma: float = 0.0                 # [m] per axis, added to every R of (7)
+    update_marker_yaw: bool = False
 
     @property
     def gate_nis(self) -> float:
@@ -259,7 +271,8 @@ class EstimatorConfig:
             D_CB=R_BC.T.copy(), r_B_CB=np.asarray(p["camera.position_in_body"], dtype=float),
             gate_probability=p["gate.probability"], update_mode=p["update.mode"],
             update_max_iterations=p["update.max_iterations"],
-            initial_sigmas=sig,
+            initial_sigmas=sig, map_position_sigma=p["map.position_sigma"],
+            update_marker_yaw=p["update.marker_yaw"],
         )
 
     @staticmethod

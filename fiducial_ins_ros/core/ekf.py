@@ -21,11 +21,13 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from statistics import NormalDist
 from typing import NamedTuple
 
 import numpy as np
 
 from .config import EstimatorConfig
+from .marker_yaw import yaw_measurements
 from .measurements import ImuSample, MarkerFrame, MarkerObservation
 from .model import (_F_CONST, _F_IDX, SINGULARITY_COS, F_matrix, attitude_noise_entries,
                     linearize_markers, propagate_mean, transition_matrix)
@@ -110,6 +112,7 @@ class Ekf:
         self._D_BI = c.D_BI
         self._imu_is_body = bool(np.allclose(c.D_BI, np.eye(3)))
         self._gate = c.gate_nis
+        self._gate_1 = NormalDist().inv_cdf(0.5 + 0.5 * c.gate_probability) ** 2   # 1 dof
         self._max_iterations = c.update_max_iterations
         self._use_kernel = _KERNEL is not None and c.update_mode == "stacked"
         self._D_CB = c.D_CB
@@ -367,6 +370,29 @@ class Ekf:
                 results[i] = UpdateResult(r.marker_id, r.innovation, r.S, r.nis, False,
                                           "update_non_finite")
 
+    def update_marker_yaw(self, observations) -> int:
+        """The in-plane rotation of the given markers (:mod:`.marker_yaw`), each gated at the
+        filter's gate probability (1 dof), the accepted ones applied together. Returns how many
+        were applied; the gated ones are counted as ``marker_yaw_gated``."""
+        nu, H, var = yaw_measurements(self.x, observations, self._D_CB)
+        if nu.size == 0:
+            return 0
+        S = np.einsum("ij,jk,ik->i", H, self.P, H) + var
+        keep = nu * nu / S <= self._gate_1
+        self.counters["marker_yaw_gated"] += int((~keep).sum())
+        if not keep.any():
+            return 0
+        try:
+            x_new, P_new = linear_update(self.x, self.P, nu[keep], H[keep], np.diag(var[keep]))
+        except np.linalg.LinAlgError:
+            self.counters["update_non_finite"] += 1
+            return 0
+        if not (math.isfinite(float(x_new.sum())) and math.isfinite(float(P_new.trace()))):
+            self.counters["update_non_finite"] += 1
+            return 0
+        self.x, self.P = _normalize_angles(x_new), P_new
+        return int(keep.sum())
+
     def check_observation(self, obs: MarkerObservation) -> str | None:
         """Why one observation cannot be used, or None."""
         y, R, r = obs.r_C_iC, obs.R_C, obs.r_G_iG
@@ -518,6 +544,15 @@ def _gain(S: np.ndarray, HP: np.ndarray) -> np.ndarray:
     if info != 0:
         raise np.linalg.LinAlgError(f"innovation covariance not positive definite (info {info})")
     return KT.T
+
+
+def linear_update(x: np.ndarray, P: np.ndarray, nu: np.ndarray, H: np.ndarray, R: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The Kalman update for any measurement linearised as innovation nu (m,), Jacobian H (m, 15)
+    and noise covariance R (m, m): gain (5), state, Joseph form (6). Returns (x, P)."""
+    HP = H @ P
+    K = _gain(HP @ H.T + R, HP)                                                       # (5)
+    return x + K @ nu, _joseph(P, K, H, R, HP)                                         # (6)
 
 
 def _second_order_error(x_new: np.ndarray, x_lin: np.ndarray, d_max: float) -> float:

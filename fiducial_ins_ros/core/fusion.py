@@ -11,11 +11,20 @@ reading interpolated there, update, then replay the newer IMU samples. A frame n
 IMU sample waits until the IMU passes its stamp. Frames older than the history are rejected
 (counted as ``frame_older_than_history``).
 
-Initialisation. Two frames with >= ``init_min_markers`` markers each, at most
-``init_max_pair_s`` apart, give two pose fixes; the filter starts at the second, with the
-velocity from their difference corrected by the IMU's acceleration (so it need not start at rest).
+Initialisation. The filter starts at the first frame that gives a pose fix: from
+``init_min_markers`` or more markers solved together (:func:`.initialization.pose_from_markers`),
+else from the best single marker's four corners (:func:`.initialization.best_single_marker_fix`,
+the planar ambiguity resolved by the accelerometer's up direction), velocity zero with
+``initial.velocity_sigma``. If the IMU stood still (:func:`.initialization.still_window`) over a
+window before the start, the window's mean gyro gives the gyro bias, and, when the window ends at
+the start, its mean specific force gives roll and pitch (:func:`.initialization.apply_still_window`).
 Until then :meth:`add_imu` returns None and ``counters["init_waiting_for_markers"]`` counts the
 frames that could not give a fix.
+
+Recovery. A :class:`.recovery.RecoveryMonitor` watches every applied frame; when most markers
+are gated frame after frame while the frames' own pose fixes agree, the filter restarts from those
+fixes, keeping its biases with their covariance inflated by the initial one
+(``counters["recoveries"]``, an event of kind ``recovery``).
 
 Time jumps. An IMU stamp more than ``max_backward_jump_s`` before the last one (a bag restarted)
 or after more than ``max_imu_gap_s`` of silence resets the estimator (logged in ``events``);
@@ -27,16 +36,18 @@ from __future__ import annotations
 import bisect
 import math
 from collections import Counter, deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Deque
 
 import numpy as np
 
 from .config import EstimatorConfig
 from .ekf import Ekf, EkfSnapshot, FrameUpdate
-from .initialization import PoseFix, initial_state, pose_from_markers
+from .initialization import (PoseFix, StillWindow, apply_still_window, best_single_marker_fix,
+                             initial_state, pose_from_markers, still_window)
 from .measurements import ImuSample, MarkerFrame
 from .model import gravity_G
+from .recovery import RecoveryMonitor
 from .rotations import euler_to_D
 from .state import BIAS_ACC, BIAS_GYR, N_STATE
 
@@ -71,7 +82,9 @@ class FusionEstimator:
 
     def __init__(self, config: EstimatorConfig | None = None, *, history_s: float = 1.0,
                  init_min_markers: int = 3, max_backward_jump_s: float = 1.0,
-                 max_imu_gap_s: float = 1.0):
+                 max_imu_gap_s: float = 1.0, single_marker_start: bool = True,
+                 recovery: bool = True, still_window_s: float = 1.0,
+                 still_gyro_std: float = 0.1, still_accel_std: float = 0.3):
         self.config = config or EstimatorConfig.default()
         self.ekf = Ekf(self.config)
         self.history_s = float(history_s)
@@ -88,9 +101,15 @@ class FusionEstimator:
         self.last_frame_update: FrameUpdate | None = None
         self.last_marker_update_t: float | None = None
         self.last_pose_fix: PoseFix | None = None
-        self.init_max_pair_s = 0.5               # two fixes at most this far apart start the filter
-        self._init_fix: PoseFix | None = None
-        self._init_pair: tuple[PoseFix, PoseFix] | None = None
+        self.single_marker_start = bool(single_marker_start)
+        self._init_fix: PoseFix | None = None    # the fix to start from once the IMU passes it
+        self.still_window_s = float(still_window_s)
+        self.still_gyro_std = float(still_gyro_std)
+        self.still_accel_std = float(still_accel_std)
+        self.last_still: StillWindow | None = None
+        self._still_checked_t = -math.inf
+        self.recovery = RecoveryMonitor(self.config) if recovery else None
+        self.last_recovery_t: float | None = None
         self.replayed_steps = 0                  # IMU steps re-run after delayed frames
         #: called with every applied FrameUpdate (diagnostics and tests read NIS from it)
         self.on_frame_update: Callable[[FrameUpdate], None] | None = None
@@ -130,7 +149,10 @@ class FusionEstimator:
         self.last_frame_update = None
         self.last_marker_update_t = None
         self._init_fix = None
-        self._init_pair = None
+        self.last_still = None
+        self._still_checked_t = -math.inf
+        if self.recovery is not None:
+            self.recovery.reset()
         self.counters["resets"] += 1
         self._event(math.nan if t is None else t, "reset", reason)
 
@@ -157,6 +179,7 @@ class FusionEstimator:
         self._imu_t.append(sample.t)
         self._trim(sample.t)
         if not self.ekf.initialized:
+            self._watch_still(sample.t)
             self._maybe_start()
             return self.estimate()
         res = self.ekf.predict(sample)
@@ -191,6 +214,7 @@ class FusionEstimator:
         if not math.isfinite(frame.t):
             self.counters["frame_non_finite_stamp"] += 1
             return None
+        frame = with_map_uncertainty(frame, self.config.map_position_sigma)
         if not self.ekf.initialized:
             self._try_initialize(frame)
             return None
@@ -209,8 +233,11 @@ class FusionEstimator:
         if frame.t > self._snap_t[k]:
             i = bisect.bisect_right(self._imu_t, frame.t)      # first raw sample after frame.t
             self.ekf.predict(interpolate_imu(self._imu[i - 1], self._imu[i], frame.t))
-        fu = self.ekf.update(frame)
-        if fu.n_accepted == 0:      # nothing changed: leave the timeline as it was
+        fu = marker_update(self.ekf, frame)
+        action = self.recovery.check(frame, fu) if self.recovery is not None else None
+        if action is not None and action.kind == "inflate":
+            self._inflate_biases(self.recovery.settings.inflate_fraction)
+        if fu.n_accepted == 0 and action is None:   # nothing changed: leave the timeline as it was
             self.ekf.restore(latest)
         else:
             del self._snaps[k + 1:], self._snap_t[k + 1:]
@@ -221,7 +248,34 @@ class FusionEstimator:
             self.on_frame_update(fu)
         if fu.n_accepted:
             self.last_marker_update_t = frame.t
+        if action is not None and action.kind == "recover":
+            self._recover(*action.fixes)
         return fu
+
+    def _inflate_biases(self, fraction: float) -> None:
+        """Add ``fraction`` of the initial bias covariance to the current one (counted)."""
+        bias = np.r_[BIAS_ACC, BIAS_GYR]
+        P = self.ekf.P.copy()
+        P[np.ix_(bias, bias)] += fraction * self.config.initial_covariance()[np.ix_(bias, bias)]
+        self.ekf.P = P
+        self.counters["bias_inflations"] += 1
+
+    def _recover(self, previous: PoseFix, fix: PoseFix) -> None:
+        """Restart from two agreeing pose fixes (velocity from their difference), keeping the
+        bias estimates with their covariance plus the initial one."""
+        bias = np.r_[BIAS_ACC, BIAS_GYR]
+        x_b, P_b = self.ekf.x[bias].copy(), self.ekf.P[np.ix_(bias, bias)].copy()
+        x0, P0 = initial_state(fix, self.config, previous, self._accel_G(fix))
+        x0[bias] = x_b
+        P0[np.ix_(bias, bias)] = P_b + self.config.initial_covariance()[np.ix_(bias, bias)]
+        reason = self.recovery.reason if self.recovery is not None else ""
+        self.start(fix.t, x0, P0)
+        self.counters["recoveries"] += 1
+        self.last_recovery_t = fix.t
+        self.last_marker_update_t = fix.t
+        self._event(fix.t, "recovery",
+                    f"filter diverged ({reason}): re-initialised from {fix.n_markers}-marker pose "
+                    f"fixes, biases kept with inflated covariance")
 
     def _replay_after(self, t: float) -> None:
         for j in range(bisect.bisect_right(self._imu_t, t), len(self._imu)):
@@ -230,36 +284,72 @@ class FusionEstimator:
             self.replayed_steps += 1
 
     def _try_initialize(self, frame: MarkerFrame) -> None:
-        """Two pose fixes from frames at most ``init_max_pair_s`` apart start the filter at the
-        second, with the velocity from their difference (see :func:`.initialization.initial_state`)."""
-        fix = pose_from_markers(frame, self.config, self.init_min_markers)
+        """A pose fix from this frame starts the filter at its stamp (module docstring)."""
+        fix = None
+        if len(frame.observations) >= self.init_min_markers:
+            fix = pose_from_markers(frame, self.config, self.init_min_markers)
+        if fix is None and self.single_marker_start:
+            fix = best_single_marker_fix(frame, self.config, self._up_B(frame.t))
         if fix is None:
             self.counters["init_waiting_for_markers"] += 1
             return
-        prev = self._init_fix
-        if prev is None or not (0.0 < fix.t - prev.t <= self.init_max_pair_s):
-            self._init_fix = fix                       # wait for a second fix
-            return
-        self._init_pair = (prev, fix)
-        self._init_fix = None
+        self._init_fix = fix
         self._maybe_start()
 
     def _maybe_start(self) -> None:
-        """Start from the pending pair of fixes once the IMU has passed the second one (so the
-        start does not depend on whether the frame or the IMU arrived first)."""
-        if self._init_pair is None or self.t is None or self.t < self._init_pair[1].t:
+        """Start from the pending fix once the IMU has passed it (so the start does not depend
+        on whether the frame or the IMU arrived first)."""
+        fix = self._init_fix
+        if fix is None or self.t is None or self.t < fix.t:
             return
-        prev, fix = self._init_pair
-        self._init_pair = None
-        x0, P0 = initial_state(fix, self.config, prev, self._accel_G(fix))
+        self._init_fix = None
+        x0, P0 = initial_state(fix, self.config)
+        still = self.last_still
+        note = ""
+        if still is not None and fix.t - still.t_end <= 60.0:
+            at_start = fix.t - still.t_end <= 0.25
+            x0, P0 = apply_still_window(x0, P0, still, self.config.gravity, with_tilt=at_start)
+            note = (f"; still IMU over {still.n} samples: gyro bias"
+                    f"{' and roll/pitch' if at_start else ''} from it")
         self.start(fix.t, x0, P0)
         self.last_pose_fix = fix
         self.last_marker_update_t = fix.t
+        what = (f"{fix.n_markers} markers" if fix.n_markers > 1 else "one marker's corners")
         self._event(fix.t, "initialized",
-                    f"initialised from {prev.n_markers} and {fix.n_markers} markers in two frames "
-                    f"{1000 * (fix.t - prev.t):.0f} ms apart (rms residual "
-                    f"{1000 * fix.rms_residual:.1f} mm, position sigma "
-                    f"{1000 * math.sqrt(max(fix.cov[0, 0], fix.cov[1, 1], fix.cov[2, 2])):.1f} mm)")
+                    f"initialised from {what} (position sigma "
+                    f"{1000 * math.sqrt(max(fix.cov[0, 0], fix.cov[1, 1], fix.cov[2, 2])):.1f} mm, "
+                    f"attitude sigma {math.degrees(math.sqrt(max(np.diag(fix.cov)[3:]))):.2f} deg)"
+                    + note)
+
+    def _body_imu(self, t0: float, t1: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Buffered IMU samples with t0 < t <= t1: stamps (n,), gyro and accel in B (n, 3)."""
+        i0 = bisect.bisect_right(self._imu_t, t0)
+        i1 = bisect.bisect_right(self._imu_t, t1)
+        samples = self._imu[i0:i1]
+        t = np.array(self._imu_t[i0:i1])
+        if not samples:
+            return t, np.zeros((0, 3)), np.zeros((0, 3))
+        D_BI = self.config.D_BI
+        gyro = np.array([s.gyro for s in samples], float) @ D_BI.T
+        accel = np.array([s.accel for s in samples], float) @ D_BI.T
+        return t, gyro, accel
+
+    def _up_B(self, t: float) -> np.ndarray | None:
+        """Mean specific force in B over the 0.1 s up to ``t``: 'up' when not accelerating."""
+        _, _, accel = self._body_imu(t - 0.1, t + 1e-9)
+        return accel.mean(axis=0) if len(accel) else None
+
+    def _watch_still(self, t: float) -> None:
+        """Before the start, every quarter window: is the IMU still over the last window?"""
+        if t - self._still_checked_t < 0.25 * self.still_window_s:
+            return
+        self._still_checked_t = t
+        ts, gyro, accel = self._body_imu(t - self.still_window_s, t)
+        if len(ts) and ts[-1] - ts[0] >= 0.9 * self.still_window_s:
+            w = still_window(ts, gyro, accel, self.config.gravity, self.still_gyro_std,
+                             self.still_accel_std)
+            if w is not None:
+                self.last_still = w
 
     def _accel_G(self, fix: PoseFix) -> np.ndarray | None:
         """Acceleration in G at the fix from the buffered IMU (biases taken as 0), if it covers it."""
@@ -299,7 +389,8 @@ class FusionEstimator:
             held = self._imu[i - 1]
         self.ekf.initialize(t, x0, P0, held)
         self._init_fix = None
-        self._init_pair = None
+        if self.recovery is not None:
+            self.recovery.reset()
         self._snaps.clear()
         self._snap_t.clear()
         self._push_snapshot()
@@ -313,6 +404,27 @@ class FusionEstimator:
         if self.last_marker_update_t is None or now is None:
             return math.inf
         return max(0.0, now - self.last_marker_update_t)
+
+
+def marker_update(ekf: Ekf, frame: MarkerFrame) -> FrameUpdate:
+    """One image's update: measurement (7) of every marker, then, if ``update.marker_yaw``, the
+    in-plane rotation of the accepted ones (:meth:`.ekf.Ekf.update_marker_yaw`). ``frame``
+    already carries the map's uncertainty (:func:`with_map_uncertainty`). The RTS smoother's
+    forward pass runs this same function."""
+    fu = ekf.update(frame)
+    if fu.n_accepted and ekf.config.update_marker_yaw:
+        accepted = {r.marker_id for r in fu.results if r.accepted}
+        ekf.update_marker_yaw([o for o in frame.observations if o.marker_id in accepted])
+    return fu
+
+
+def with_map_uncertainty(frame: MarkerFrame, sigma: float) -> MarkerFrame:
+    """``frame`` with ``sigma^2 I`` added to every marker's R: an error of the mapped position
+    r_G^{i/G} (isotropic, so the same in C) enters measurement (7) like measurement noise."""
+    if sigma <= 0.0 or not frame.observations:
+        return frame
+    add = (sigma * sigma) * np.eye(3)
+    return MarkerFrame(frame.t, tuple(replace(o, R_C=o.R_C + add) for o in frame.observations))
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:

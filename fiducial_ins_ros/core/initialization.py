@@ -10,15 +10,17 @@
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from .config import EstimatorConfig
-from .measurements import MarkerFrame
+from .ekf import linear_update
+from .measurements import MarkerFrame, MarkerObservation
 from .model import H_markers, h_markers
-from .rotations import D_to_euler, euler_to_D
-from .state import ATT, N_STATE, POS, VEL
+from .rotations import D_to_euler, euler_partials, euler_to_D
+from .state import ATT, BIAS_ACC, BIAS_GYR, N_STATE, POS, VEL
 
 
 @dataclass(frozen=True)
@@ -149,3 +151,170 @@ def initial_state(fix: PoseFix, config: EstimatorConfig, previous: PoseFix | Non
         P0[pose, 3:6] = cross
         P0[3:6, pose] = cross.T
     return x0, P0
+
+
+# ---- one marker: its four corners fix the whole pose ------------------------------------------
+def _so3_exp(phi: np.ndarray) -> np.ndarray:
+    """Rotation matrix exp([phi x]) (3, 3), Rodrigues."""
+    th = float(np.linalg.norm(phi))
+    K = np.array([[0.0, -phi[2], phi[1]], [phi[2], 0.0, -phi[0]], [-phi[1], phi[0], 0.0]])
+    if th < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + math.sin(th) / th * K + (1.0 - math.cos(th)) / th ** 2 * (K @ K)
+
+
+def mirrored_solution(R_CM: np.ndarray, r_C_iC: np.ndarray) -> np.ndarray:
+    """The other planar pose of a square seen at ``r_C_iC``: its normal reflected about the line
+    of sight (the two IPPE solutions are mirror images about it; exact under weak perspective,
+    which is where the two are hard to tell apart). Returns R_CM of the mirror (3, 3)."""
+    u = r_C_iC / np.linalg.norm(r_C_iC)
+    n1 = R_CM[:, 2]
+    n2 = 2.0 * float(n1 @ u) * u - n1
+    axis = np.cross(n1, n2)
+    s = float(np.linalg.norm(axis))
+    if s < 1e-12:
+        return R_CM.copy()
+    angle = math.atan2(s, float(n1 @ n2))
+    return _so3_exp(axis / s * angle) @ R_CM
+
+
+def _body_pose(R_CM: np.ndarray, r_C_iC: np.ndarray, obs: MarkerObservation,
+               config: EstimatorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(r_G^{B/G}, alpha) from one marker's pose in C and its mapped pose:
+    D_CG = R_CM R_GM^T, r_G^{C/G} = r_G^{i/G} - D_CG^T r_C^{i/C}, then the camera mounting."""
+    D_CG = R_CM @ np.asarray(obs.R_GM, float).T
+    r_G_CG = np.asarray(obs.r_G_iG, float) - D_CG.T @ r_C_iC
+    D_BG = config.D_CB.T @ D_CG
+    return r_G_CG - D_BG.T @ config.r_B_CB, D_to_euler(D_BG)
+
+
+def pose_from_single_marker(frame_t: float, obs: MarkerObservation, config: EstimatorConfig,
+                            up_B: np.ndarray | None = None) -> PoseFix | None:
+    """The body pose from one marker's four corners (issue 11): the marker's attitude R_CM and
+    position r_C^{i/C} in the camera, composed with its mapped pose (``obs.R_GM``, default flat
+    on the floor facing up) and the camera mounting.
+
+    A square seen from afar has two planar solutions, mirror images about the line of sight
+    (:func:`mirrored_solution`). ``up_B``, the direction of the specific force in body
+    coordinates (the accelerometer, which points up when the platform is not accelerating),
+    picks the one whose up-axis agrees better; without it the corners' better fit is kept. The
+    covariance is the corners' pose covariance ``obs.pose_cov`` carried to (r_G^{B/G}, alpha) by
+    the numerical Jacobian of that composition. None when the observation carries no pose."""
+    if obs.R_CM is None or obs.R_GM is None or obs.pose_cov is None:
+        return None
+    R_CM = np.asarray(obs.R_CM, float)
+    r_C = np.asarray(obs.r_C_iC, float)
+    C = np.asarray(obs.pose_cov, float)
+    if not (np.isfinite(R_CM).all() and np.isfinite(C).all() and np.isfinite(r_C).all()):
+        return None
+    candidates = [R_CM, mirrored_solution(R_CM, r_C)]
+    if up_B is not None and np.all(np.isfinite(up_B)) and np.linalg.norm(up_B) > 0:
+        u = np.asarray(up_B, float) / np.linalg.norm(up_B)
+        cosines = [float(euler_to_D(_body_pose(R, r_C, obs, config)[1])[:, 2] @ u)
+                   for R in candidates]
+        R_sel = candidates[int(np.argmax(cosines))]
+    else:
+        R_sel = R_CM
+    r0, a0 = _body_pose(R_sel, r_C, obs, config)
+    J = np.zeros((6, 6))
+    eps = 1e-6
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = eps
+        rp, ap = _body_pose(_so3_exp(d[:3]) @ R_sel, r_C + d[3:], obs, config)
+        rm, am = _body_pose(_so3_exp(-d[:3]) @ R_sel, r_C - d[3:], obs, config)
+        da = (ap - am + np.pi) % (2 * np.pi) - np.pi
+        J[:, k] = np.concatenate((rp - rm, da)) / (2 * eps)
+    cov = J @ C @ J.T
+    cov = 0.5 * (cov + cov.T) + np.eye(6) * 1e-12
+    if not np.all(np.isfinite(cov)):
+        return None
+    cov[:3, :3] += np.eye(3) * config.map_position_sigma ** 2
+    return PoseFix(frame_t, r0, a0, cov, 1, 0.0)
+
+
+def best_single_marker_fix(frame: MarkerFrame, config: EstimatorConfig,
+                           up_B: np.ndarray | None = None) -> PoseFix | None:
+    """:func:`pose_from_single_marker` of the frame's best-determined marker (smallest position
+    covariance), or None if no marker carries its pose."""
+    best: PoseFix | None = None
+    for o in frame.observations:
+        fix = pose_from_single_marker(frame.t, o, config, up_B)
+        if fix is not None and (best is None or np.trace(fix.cov[:3, :3]) < np.trace(best.cov[:3, :3])):
+            best = fix
+    return best
+
+
+# ---- a still IMU: gyro bias and the direction of gravity --------------------------------------
+@dataclass(frozen=True)
+class StillWindow:
+    """Statistics of a window of IMU samples over which the platform stood still: the end stamp,
+    the number of samples, and the means of gyro and accelerometer in body coordinates with the
+    covariances of those means (sample covariance / n)."""
+
+    t_end: float
+    n: int
+    gyro_mean: np.ndarray
+    gyro_mean_cov: np.ndarray
+    accel_mean: np.ndarray
+    accel_mean_cov: np.ndarray
+
+
+def still_window(t: np.ndarray, gyro_B: np.ndarray, accel_B: np.ndarray, gravity: float,
+                 max_gyro_std: float, max_accel_std: float, max_gyro_mean: float = 0.2,
+                 max_accel_error: float = 0.5) -> StillWindow | None:
+    """The :class:`StillWindow` of samples (n,), (n, 3), (n, 3), or None when they do not look
+    still: any axis' spread above ``max_gyro_std`` [rad/s] / ``max_accel_std`` [m/s^2], a mean
+    rate above ``max_gyro_mean`` (no MEMS bias is that large: the platform turns), or a specific
+    force whose norm differs from g by more than ``max_accel_error`` (it accelerates)."""
+    n = len(t)
+    if n < 10:
+        return None
+    g_std = gyro_B.std(axis=0, ddof=1)
+    a_std = accel_B.std(axis=0, ddof=1)
+    g_mean = gyro_B.mean(axis=0)
+    a_mean = accel_B.mean(axis=0)
+    if (g_std.max() > max_gyro_std or a_std.max() > max_accel_std
+            or np.linalg.norm(g_mean) > max_gyro_mean
+            or abs(np.linalg.norm(a_mean) - gravity) > max_accel_error):
+        return None
+    # the covariance of a mean is the spread over n, plus a floor for what a spread test cannot
+    # see: a slow turn or tilt inside the thresholds (0.005 rad/s, 0.05 m/s^2 per axis)
+    return StillWindow(float(t[-1]), n, g_mean, np.cov(gyro_B.T) / n + np.eye(3) * 0.005 ** 2,
+                       a_mean, np.cov(accel_B.T) / n + np.eye(3) * 0.05 ** 2)
+
+
+def apply_still_window(x: np.ndarray, P: np.ndarray, w: StillWindow, gravity: float,
+                       with_tilt: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Fuse a still window into the start state as two measurements, as the EKF would:
+    the mean gyro reading is ``beta_g`` (seed (3) at rest, omega = 0), and, when ``with_tilt``
+    (the platform is still at the start, not only before it), the mean specific force is
+    ``D(alpha) g e3 + beta_a`` (seed (5) at rest), which fixes roll and pitch up to the
+    accelerometer bias. Covariances from the window (covariance of the mean)."""
+    x = x.copy()
+    z = [w.gyro_mean]
+    Rs = [w.gyro_mean_cov + np.eye(3) * 1e-12]
+    Hs = []
+    H = np.zeros((3, N_STATE))
+    H[:, BIAS_GYR] = np.eye(3)
+    Hs.append(H)
+    h = [x[BIAS_GYR].copy()]
+    if with_tilt:
+        e3g = np.array([0.0, 0.0, gravity])
+        D = euler_to_D(x[ATT])
+        h.append(D @ e3g + x[BIAS_ACC])
+        dD = euler_partials(x[ATT])
+        Ha = np.zeros((3, N_STATE))
+        for k in range(3):
+            Ha[:, ATT.start + k] = dD[k] @ e3g
+        Ha[:, BIAS_ACC] = np.eye(3)
+        Hs.append(Ha)
+        z.append(w.accel_mean)
+        Rs.append(w.accel_mean_cov + np.eye(3) * 1e-8)
+    Hm = np.vstack(Hs)
+    nu = np.concatenate(z) - np.concatenate(h)
+    R = np.zeros((Hm.shape[0], Hm.shape[0]))
+    for k, Rk in enumerate(Rs):
+        R[3 * k:3 * k + 3, 3 * k:3 * k + 3] = Rk
+    x, P = linear_update(x, P, nu, Hm, R)
+    return x, 0.5 * (P + P.T)

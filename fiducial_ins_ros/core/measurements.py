@@ -32,6 +32,14 @@ class MarkerObservation:
     r_C_iC: np.ndarray
     R_C: np.ndarray
     r_G_iG: np.ndarray
+    #: optional, for the single-marker pose fix (start-up and recovery; the update uses only (7)):
+    #: the marker's attitude in C as the corners give it (maps marker to camera coordinates,
+    #: the better of the two planar solutions), its mapped attitude R_GM (marker -> G), and the
+    #: covariance (6, 6) of that pose over [dphi, dt] (rotation exp([dphi x]) R_CM, translation
+    #: of r_C, both in C)
+    R_CM: np.ndarray | None = None
+    R_GM: np.ndarray | None = None
+    pose_cov: np.ndarray | None = None
 
 
 @dataclass(frozen=True, slots=True)

@@ -30,8 +30,9 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("marker_map", "", "marker map YAML file; empty: the package's config/markers.yaml"),
     ParamSpec("camera_info_file", "", "camera intrinsics YAML (camera_calibration layout or "
               "CameraInfo fields) used until /camera/camera_info arrives; empty: wait for the topic"),
-    ParamSpec("vision.sigma_px", 0.045, "corner noise floor per pixel coordinate of the "
-              "measurement covariance R of seed (7) (real cameras: about 0.3)", "px", 1e-4, 10.0),
+    ParamSpec("vision.sigma_px", 0.5, "corner noise floor per pixel coordinate of the "
+              "measurement covariance R of seed (7) (real cameras: 0.3-1 px; the package's own renders "
+              "need only 0.045)", "px", 1e-4, 10.0),
     ParamSpec("vision.sigma_edge_px", 1.43, "corner noise that falls with the marker's edge e: "
               "sigma = sqrt(sigma_px^2 + (sigma_edge_px / e)^2)", "px", 0.0, 100.0),
     ParamSpec("vision.max_range", 15.0, "markers farther from the camera are rejected (too_far)",

@@ -82,3 +82,47 @@ class MarkerSimulator:
             y = r_C + np.linalg.cholesky(R) @ self.rng.standard_normal(3)    # seed (7)
             obs.append(MarkerObservation(self._ids[i], y, R, r_G_iG.copy()))
         return MarkerFrame(float(t), tuple(obs))
+
+
+class CornerSimulator:
+    """Marker frames through the vision's own measurement: the four corners of every marker in
+    view are projected through the (possibly distorted) camera from the true pose and the *true*
+    marker positions, disturbed by Gaussian pixel noise of ``corner_sigma_px`` per coordinate,
+    and handed as detections to :class:`~fiducial_ins_ros.vision.measurement.MarkerMeasurer`,
+    which solves measurement (7) and its covariance against the *mapped* positions, as it does
+    for a real detector's corners. Frames are dropped with ``drop_probability``.
+
+    This is the realistic profile's camera at signal level (no images): what an image-based run
+    adds beyond it, blur and lighting, is the renderer's (:mod:`.render`).
+    """
+
+    def __init__(self, true_map: MarkerMap, measurer, camera: CameraModel, D_CB: np.ndarray,
+                 r_B_CB: np.ndarray, corner_sigma_px: float, seed: int = 0,
+                 drop_probability: float = 0.0, min_edge_px: float = 10.0):
+        from ..vision.detector import Detections
+
+        self._Detections = Detections
+        self.geometry = MarkerSimulator(true_map, camera, D_CB, r_B_CB, seed=seed,
+                                        min_edge_px=min_edge_px)
+        self.measurer = measurer
+        self.corner_sigma_px = float(corner_sigma_px)
+        self.drop_probability = float(drop_probability)
+        self.rng = np.random.default_rng(seed)
+
+    def dropped(self) -> bool:
+        """Whether the next frame is lost (drawn once per frame, whatever is in view)."""
+        return self.drop_probability > 0.0 and self.rng.random() < self.drop_probability
+
+    def measure(self, t: float, r_G_BG: np.ndarray, alpha: np.ndarray) -> MarkerFrame:
+        g = self.geometry
+        vis = g.visible(r_G_BG, alpha)
+        if not vis:
+            return MarkerFrame(float(t), ())
+        D_CG = g.D_CB @ euler_to_D(alpha)
+        r_G_CG = r_G_BG + euler_to_D(alpha).T @ g.r_B_CB
+        c_C = (g._corners[vis] - r_G_CG) @ D_CG.T                         # (m, 4, 3)
+        uv = g.camera.project(c_C.reshape(-1, 3)).reshape(-1, 4, 2)
+        uv = uv + self.corner_sigma_px * self.rng.standard_normal(uv.shape)
+        det = self._Detections(np.array([g._ids[i] for i in vis]), uv, np.ones(len(vis), bool))
+        frame, _ = self.measurer.measure(float(t), det)
+        return frame

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import heapq
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Iterator
 
 import numpy as np
@@ -20,7 +20,9 @@ from ..core.measurements import ImuSample, MarkerFrame
 from ..core.state import ATT, N_STATE
 from ..vision.camera import CameraModel
 from ..vision.markers import MarkerMap
-from .fiducials import MarkerNoiseModel, MarkerSimulator
+from ..core.rotations import matrix_from_quat
+from .fiducials import CornerSimulator, MarkerNoiseModel, MarkerSimulator
+from .profiles import get_profile, perturbed_map
 from .imu import ImuNoiseModel, ImuStream, simulate_imu
 from .trajectory import Trajectory, make_trajectory
 
@@ -40,6 +42,12 @@ class ScenarioConfig:
     camera: CameraModel | None = None          # default: 640x480, 90 deg horizontal FOV
     estimator: EstimatorConfig | None = None   # default: EstimatorConfig.default()
     camera_outages: tuple[tuple[float, float], ...] = ()   # [start, end) with no markers
+    #: sensor profile (:mod:`.profiles`): "ideal" uses ``imu_noise`` and ``marker_noise`` as given;
+    #: "realistic" draws this seed's IMU errors, mounting, corner noise, distortion, dropped frames
+    #: and map errors, and measures the markers from simulated corners
+    profile: str = "ideal"
+    #: the vision's measurement settings for simulated corners (default: the package's defaults)
+    measurement: "MeasurementConfig | None" = None
 
 
 @dataclass(frozen=True)
@@ -50,6 +58,10 @@ class SignalRun:
     trajectory: Trajectory
     imu: ImuStream
     frames: tuple[MarkerFrame, ...]
+    #: the estimator configuration of this run (the scenario's, with the profile's IMU mounting)
+    estimator: EstimatorConfig | None = None
+    #: the camera the frames were measured with (the profile may add distortion)
+    camera: CameraModel | None = None
 
     def events(self) -> Iterator[ImuSample | MarkerFrame]:
         """IMU samples and marker frames merged by stamp (a frame after an IMU sample of the
@@ -72,15 +84,29 @@ def simulate(cfg: ScenarioConfig) -> SignalRun:
     """Generate the scenario; deterministic for ``cfg.seed``."""
     traj = make_trajectory(cfg.trajectory)
     marker_map, camera, est = default_setup(cfg)
-    imu = simulate_imu(traj, cfg.duration, cfg.imu_rate, cfg.imu_noise, seed=cfg.seed,
+    draw = get_profile(cfg.profile).draw(cfg.seed, camera)
+    imu_noise = cfg.imu_noise if cfg.profile == "ideal" else draw.imu_noise
+    if draw.imu_orientation_xyzw is not None:
+        est = replace(est, D_BI=matrix_from_quat(draw.imu_orientation_xyzw))
+    camera = draw.camera or camera
+    imu = simulate_imu(traj, cfg.duration, cfg.imu_rate, imu_noise, seed=cfg.seed,
                        D_BI=est.D_BI)
-    sim = MarkerSimulator(marker_map, camera, est.D_CB, est.r_B_CB, cfg.marker_noise,
-                          seed=cfg.seed + 1_000_003)
     n = int(math.floor(cfg.duration * cfg.camera_rate)) + 1
     t_cam = [j / cfg.camera_rate for j in range(n)]
     t_cam = [t for t in t_cam if not any(a <= t < b for a, b in cfg.camera_outages)]
+    if draw.corner_sigma_px is None:
+        sim = MarkerSimulator(marker_map, camera, est.D_CB, est.r_B_CB, cfg.marker_noise,
+                              seed=cfg.seed + 1_000_003)
+    else:
+        from ..vision.measurement import MarkerMeasurer
+
+        sim = CornerSimulator(perturbed_map(marker_map, draw.map_error_sigma, cfg.seed),
+                              MarkerMeasurer(marker_map, camera, cfg.measurement), camera, est.D_CB, est.r_B_CB,
+                              draw.corner_sigma_px, seed=cfg.seed + 1_000_003,
+                              drop_probability=draw.drop_probability)
+        t_cam = [t for t in t_cam if not sim.dropped()]
     frames = [sim.measure(s.t, s.r_G, s.alpha) for s in traj.sample_many(np.array(t_cam))]
-    return SignalRun(cfg, traj, imu, tuple(frames))
+    return SignalRun(cfg, traj, imu, tuple(frames), est, camera)
 
 
 def state_error(x_hat: np.ndarray, x_true: np.ndarray) -> np.ndarray:
@@ -119,7 +145,7 @@ def run_filter(run: SignalRun, estimator: FusionEstimator | None = None,
     With ``x0``/``P0`` the filter starts at the first IMU sample from that state (Monte-Carlo
     runs draw ``x0`` from ``N(x_true, P0)``); otherwise it initialises itself from markers.
     """
-    _, _, est_cfg = default_setup(run.config)
+    est_cfg = run.estimator or default_setup(run.config)[2]
     est = estimator or FusionEstimator(est_cfg)
     if x0 is not None:
         first = run.imu.sample(0)
@@ -155,10 +181,11 @@ def run_filter(run: SignalRun, estimator: FusionEstimator | None = None,
 
 
 def with_rendered_frames(run: SignalRun, *, noise_sigma: float = 2.0, exposure_s: float = 0.002,
-                         seed: int | None = None):
+                         seed: int | None = None, measurement=None):
     """The same run with its marker frames replaced by the full camera chain: images rendered
     from the true pose (with motion blur over ``exposure_s``), detected and measured by
-    :class:`~fiducial_ins_ros.vision.measurement.MarkerMeasurer`. Returns (run, reports)."""
+    :class:`~fiducial_ins_ros.vision.measurement.MarkerMeasurer` with ``measurement`` (default:
+    the scenario's, else the package defaults). Returns (run, reports)."""
     from dataclasses import replace
 
     from ..core.rotations import euler_to_D
@@ -168,7 +195,7 @@ def with_rendered_frames(run: SignalRun, *, noise_sigma: float = 2.0, exposure_s
     marker_map, camera, est = default_setup(run.config)
     renderer = FloorRenderer(marker_map, camera, noise_sigma=noise_sigma,
                              seed=run.config.seed if seed is None else seed)
-    measurer = MarkerMeasurer(marker_map, camera)
+    measurer = MarkerMeasurer(marker_map, camera, measurement or run.config.measurement)
     frames, reports = [], []
     for f in run.frames:
         s = run.trajectory.sample(f.t)

@@ -62,8 +62,12 @@ REJECTION_REASONS = ("bad_image", "unmapped", "duplicate", "too_small", "too_far
 @dataclass(frozen=True)
 class MeasurementConfig:
     """sigma_px, sigma_edge_px: corner noise model ``sqrt(sigma_px^2 + (sigma_edge_px / e)^2)``
-    per pixel coordinate [px], e the mean edge [px] (calibrated on rendered 640x480 images with
-    2 DN noise and 0.5 px blur; real cameras need more, e.g. sigma_px 0.3); k_los, k_lat: scale
+    per pixel coordinate [px], e the mean edge [px]. Defaults for real cameras (issue 11): real
+    corner noise is 0.3-1 px (0.05-0.24 px fit residuals on sharp real photographs, more under
+    motion and on fisheye lenses), so sigma_px 0.5 and no scaling (k_los = k_lat = 1); the
+    package's own renders need only 0.045 px with k_los 0.75, k_lat 0.59, which is what the
+    following describes (calibrated on rendered 640x480 images with 2 DN noise and 0.5 px blur);
+    k_los, k_lat: scale
     of the standard deviation along and across the line of sight (calibrated: 0.73-0.77 and
     0.56-0.62 on two sets of 100 rendered frames other than the test's, after the renderer's
     texture levels were made edge-aligned; a third set gives NEES mean 3.18. The NEES is
@@ -73,10 +77,10 @@ class MeasurementConfig:
     markers farther than this [m]; min_edge_px: reject markers whose shortest edge is shorter
     [px]; max_view_angle_deg: reject markers seen more obliquely [deg]."""
 
-    sigma_px: float = 0.045
+    sigma_px: float = 0.5
     sigma_edge_px: float = 1.43
-    k_los: float = 0.75
-    k_lat: float = 0.59
+    k_los: float = 1.0
+    k_lat: float = 1.0
     sigma_unrefined_px: float = 1.0
     max_range_m: float = 15.0
     min_edge_px: float = 12.0
@@ -134,7 +138,8 @@ _GN_TOL_PX = 1e-2
 
 
 def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.ndarray,
-                           sigma_px: float | np.ndarray, iterations: int = 5
+                           sigma_px: float | np.ndarray, iterations: int = 5,
+                           out_pose_cov: np.ndarray | None = None
                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Measurement (7) for n markers: corners (n, 4, 2) [px], edge sizes (n,) [m] and corner
     noise sigma_px (scalar or (n,)) [px] ->
@@ -151,7 +156,12 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     error is not taken); the Jacobian at the solution gives the covariance.
 
     The work is a fixed number of small numpy operations per call (whatever n), so the common
-    case (every marker solvable, every step taken) skips the index bookkeeping."""
+    case (every marker solvable, every step taken) skips the index bookkeeping.
+
+    ``out_pose_cov`` (n, 6, 6), if given, receives each marker's full pose covariance
+    ``sigma^2 (J^T J)^-1`` over ``[dphi, dt]``: a rotation ``R_CM <- exp([dphi x]) R_CM`` and a
+    translation of r_C, both in C (NaN where there is no solution); the single-marker pose fix
+    of the filter's start-up reads it."""
     corners = np.ascontiguousarray(corners, np.float64).reshape(-1, 4, 2)
     sizes = np.asarray(sizes, float).reshape(-1)
     n = corners.shape[0]
@@ -162,6 +172,8 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     R_CM = np.full((n, 3, 3), np.nan)
     cov = np.full((n, 3, 3), np.nan)
     ok = np.zeros(n, bool)
+    if out_pose_cov is not None:
+        out_pose_cov[:] = np.nan
     if n == 0:
         return r_C, cov, R_CM, ok
     finite = np.isfinite(corners).reshape(n, 8).all(1) & np.isfinite(sizes) & (sizes > 0)
@@ -250,6 +262,10 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
             cov_t = A_inv[:, 3:, 3:] * s2[:, None, None]
         else:
             cov_t[good] = A_inv[well][:, 3:, 3:] * s2[good][:, None, None]
+        if out_pose_cov is not None:
+            full = np.full((m, 6, 6), np.nan)
+            full[good] = A_inv[well] * s2[good][:, None, None]
+            out_pose_cov[idx] = 0.5 * (full + full.transpose(0, 2, 1))
     cov_t = 0.5 * (cov_t + cov_t.transpose(0, 2, 1))
     if every:
         cov = cov_t
@@ -451,13 +467,21 @@ def _pinhole_with_jacobian(camera: CameraModel, RX: np.ndarray, P: np.ndarray
     return uv, J.reshape(m, 8, 6)
 
 
+#: Column ranges of a PackedFrame's ``sol`` rows.
+_SOL = {"r_C": slice(0, 3), "R_C": slice(3, 12), "r_G": slice(12, 15), "R_CM": slice(15, 24),
+        "R_GM": slice(24, 33), "pose_cov": slice(33, 69)}
+SOL_COLUMNS = 69
+
+
 class PackedFrame(NamedTuple):
     """One image's :class:`MarkerFrame` and :class:`FrameReport` as a few arrays and lists
     (what the detection worker sends back: one small pickle instead of a dataclass and three
     arrays per marker); :func:`unpack_frame` builds the two objects.
 
-    ids, status: per detection; corners (n, 4, 2) [px]; sol (n, 15): r_C_iC (3), R_C (9,
-    row-major) and r_G_iG (3) of each detection with a solution (``has``), NaN otherwise."""
+    ids, status: per detection; corners (n, 4, 2) [px]; sol (n, SOL_COLUMNS): r_C_iC (3), R_C
+    (9, row-major), r_G_iG (3), the marker's attitude R_CM (9), its mapped attitude R_GM (9) and
+    the pose covariance over [dphi, dt] (36) of each detection with a solution (``has``), NaN
+    otherwise (:data:`_SOL` names the column ranges)."""
 
     t: float
     ids: list
@@ -481,12 +505,15 @@ def unpack_frame(p: PackedFrame) -> tuple[MarkerFrame, FrameReport]:
     for k, (mid, st) in enumerate(zip(p.ids, p.status)):
         if has[k]:
             row = sol[k]
-            r, cov = row[:3], row[3:12].reshape(3, 3)
+            r, cov = row[_SOL["r_C"]], row[_SOL["R_C"]].reshape(3, 3)
         else:
             r = cov = None
         results.append(MarkerResult(mid, corners[k], st, r, cov))
         if st == "ok":
-            obs.append(MarkerObservation(mid, r, cov, row[12:]))
+            obs.append(MarkerObservation(mid, r, cov, row[_SOL["r_G"]],
+                                         row[_SOL["R_CM"]].reshape(3, 3),
+                                         row[_SOL["R_GM"]].reshape(3, 3),
+                                         row[_SOL["pose_cov"]].reshape(6, 6)))
     t = p.t
     return (MarkerFrame(t, tuple(obs)),
             FrameReport(t, tuple(results), p.rejections, p.unmapped_ids, p.error, p.detect_ms,
@@ -513,8 +540,9 @@ class MarkerMeasurer:
         self.detector = MarkerDetector(marker_map, camera, detector_config)
         self._cos_max = math.cos(math.radians(self.config.max_view_angle_deg))
         self._scale_los = self.config.k_los != 1.0 or self.config.k_lat != 1.0
-        # per mapped id: (edge size [m], mapped position (3,) [m])
-        self._mapped = {int(i): (float(m.size), np.array(m.r_G_iG, float).reshape(3))
+        # per mapped id: (edge size [m], mapped position (3,) [m], mapped attitude R_GM (9,))
+        self._mapped = {int(i): (float(m.size), np.array(m.r_G_iG, float).reshape(3),
+                                 np.array(m.R_GM, float).reshape(9))
                         for i, m in marker_map.markers.items()}
 
     def process(self, t: float, image: np.ndarray) -> tuple[MarkerFrame, FrameReport]:
@@ -577,7 +605,7 @@ class MarkerMeasurer:
         # one copy of all the corners: each frame and result gets its own rows of it
         corners = (np.concatenate(corner_list) if len(corner_list) > 1
                    else np.array(corner_list[0], float)) if corner_list else _NO_CORNERS
-        sol = np.full((N, 15), np.nan)
+        sol = np.full((N, SOL_COLUMNS), np.nan)
         status: list[str] = []
         todo: list[int] = []
         has = [False] * N
@@ -599,9 +627,10 @@ class MarkerMeasurer:
             unref = np.concatenate(unrefined) if len(unrefined) > 1 else unrefined[0]
             if unref.any():
                 sigma = np.where(unref, cfg.sigma_unrefined_px, sigma)
+            pose_cov = np.empty((len(todo), 6, 6))
             r_C, R_C, R_CM, ok = solve_marker_positions(
                 self.camera, corners if every else corners[todo], sizes,
-                sigma if every else sigma[todo])
+                sigma if every else sigma[todo], out_pose_cov=pose_cov)
             rng = np.sqrt((r_C * r_C).sum(1))
             if self._scale_los:
                 los = r_C / np.where(ok, rng, 1.0)[:, None]
@@ -612,15 +641,18 @@ class MarkerMeasurer:
                 far = ~((r_C[:, 2] > 0) & (rng <= cfg.max_range_m))
                 oblique = -(R_CM[:, :, 2] * r_C).sum(1) / rng < self._cos_max
             rows = sol if every else sol[todo]
-            rows[:, :3] = r_C
-            rows[:, 3:12] = R_C.reshape(-1, 9)
+            rows[:, _SOL["r_C"]] = r_C
+            rows[:, _SOL["R_C"]] = R_C.reshape(-1, 9)
+            rows[:, _SOL["R_CM"]] = R_CM.reshape(-1, 9)
+            rows[:, _SOL["pose_cov"]] = pose_cov.reshape(-1, 36)
             for j, (k, g, f, o) in enumerate(zip(todo, ok.tolist(), far.tolist(),
                                                  oblique.tolist())):
                 has[k] = g
                 status[k] = "pnp_failed" if not g else "too_far" if f else \
                     "too_oblique" if o else "ok"
                 if status[k] == "ok":
-                    rows[j, 12:] = found_all[k][1]
+                    rows[j, _SOL["r_G"]] = found_all[k][1]
+                    rows[j, _SOL["R_GM"]] = found_all[k][2]
             if not every:
                 sol[todo] = rows
             sol[~np.array(has)] = np.nan
@@ -639,5 +671,5 @@ class MarkerMeasurer:
 
 
 _NO_CORNERS = np.zeros((0, 4, 2))
-_NO_SOLUTIONS = np.zeros((0, 15))
+_NO_SOLUTIONS = np.zeros((0, SOL_COLUMNS))
 _NEXT_CORNER = np.array([1, 2, 3, 0])

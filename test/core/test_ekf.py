@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from fiducial_ins_ros.core.config import EstimatorConfig
+from fiducial_ins_ros.sim.profiles import matched_config
 from fiducial_ins_ros.core.ekf import Ekf
 from fiducial_ins_ros.core.measurements import ImuSample, MarkerFrame, MarkerObservation
 from fiducial_ins_ros.core.model import h_markers
@@ -125,7 +126,7 @@ def test_imu_time_rules():
 
 
 def test_P_stays_symmetric_positive_definite_over_1e5_steps():
-    ekf = started()
+    ekf = started(matched_config())
     cfg = ekf.config
     rng = np.random.default_rng(11)
     r_G = np.array([[0.0, 0.0, 0.0], [1.0, 0.5, 0.0], [-0.5, 1.0, 0.0], [0.3, -1.0, 0.0]])

@@ -71,8 +71,9 @@ def test_filter_process_noise_is_G_Q_Gt():
     ekf = Ekf(cfg)
     for _ in range(10):
         x = random_state()
-        np.testing.assert_allclose(2 * ekf._half_process_noise(x, 1.0), process_noise_c(x, cfg.Q_c),
-                                   rtol=1e-12, atol=1e-20)
+        want = process_noise_c(x, cfg.Q_c)
+        np.testing.assert_allclose(2 * ekf._half_process_noise(x, 1.0), want,
+                                   rtol=1e-12, atol=1e-15 * np.abs(want).max())
     assert G_matrix(x).shape == (15, 12)
 
 

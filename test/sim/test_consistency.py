@@ -8,11 +8,12 @@ fail the same test.
 import numpy as np
 import pytest
 
-from fiducial_ins_ros.core.config import EstimatorConfig
 from fiducial_ins_ros.eval.consistency import monte_carlo
+from fiducial_ins_ros.sim.profiles import matched_config
 from fiducial_ins_ros.sim.scenario import ScenarioConfig, run_filter, simulate
 
-BASE = ScenarioConfig(trajectory="figure8", duration=20.0)
+# the filter told the simulator's own noise (the package defaults are for real platforms)
+BASE = ScenarioConfig(trajectory="figure8", duration=20.0, estimator=matched_config())
 RUNS = 30
 
 
@@ -33,16 +34,17 @@ def test_nis_is_inside_the_95_percent_band(nominal):
 
 
 def test_an_overconfident_filter_fails():
-    q = {"imu.gyro_noise_density": 1.7e-4 / 3, "imu.accel_noise_density": 2.0e-3 / 3,
-         "imu.gyro_bias_random_walk": 1.9e-5 / 3, "imu.accel_bias_random_walk": 3.0e-3 / 3}
-    over = monte_carlo(BASE, RUNS, estimator=EstimatorConfig.from_params(q))
+    over = monte_carlo(BASE, RUNS, estimator=matched_config(
+        imu__gyro_noise_density=1.7e-4 / 3, imu__accel_noise_density=2.0e-3 / 3,
+        imu__gyro_bias_random_walk=1.9e-5 / 3, imu__accel_bias_random_walk=3.0e-3 / 3))
     assert over.nees_inside < 0.5
     assert over.nees.mean() > 30
 
 
 def test_biases_are_estimated_within_30s_of_the_figure_eight():
     for seed in (0, 1, 2):
-        run = simulate(ScenarioConfig(trajectory="figure8", duration=30.0, seed=seed))
+        run = simulate(ScenarioConfig(trajectory="figure8", duration=30.0, seed=seed,
+                                      estimator=matched_config()))
         rec = run_filter(run)
         err = rec.error[-1]
         assert np.abs(err[12:15]).max() < 2e-3, f"gyro bias error {err[12:15]}"

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from fiducial_ins_ros.core.measurements import MarkerFrame, MarkerObservation
+from fiducial_ins_ros.sim.profiles import matched_config
 from fiducial_ins_ros.sim.scenario import ScenarioConfig, run_filter, simulate
 
 
@@ -15,7 +16,8 @@ def pos_rmse(rec, mask=None):
 
 @pytest.fixture(scope="module")
 def nominal():
-    run = simulate(ScenarioConfig(trajectory="figure8", duration=20.0, seed=2))
+    run = simulate(ScenarioConfig(trajectory="figure8", duration=20.0, seed=2,
+                                  estimator=matched_config()))
     return run, run_filter(run)
 
 
@@ -33,7 +35,7 @@ def test_one_map_entry_wrong_by_half_a_metre_is_gated_and_does_not_drag(nominal)
     gated, applied = [], []
     est_run = replace(run, frames=tuple(frames))
     from fiducial_ins_ros.core.fusion import FusionEstimator
-    est = FusionEstimator()
+    est = FusionEstimator(matched_config())
 
     def log(fu):
         for r in fu.results:
@@ -51,7 +53,7 @@ def test_one_map_entry_wrong_by_half_a_metre_is_gated_and_does_not_drag(nominal)
 
 def test_five_seconds_without_markers_coasts_honestly_and_reconverges():
     run = simulate(ScenarioConfig(trajectory="figure8", duration=20.0, seed=2,
-                                  camera_outages=((8.0, 13.0),)))
+                                  estimator=matched_config(), camera_outages=((8.0, 13.0),)))
     rec = run_filter(run)
     e = rec.error[:, 0:3]
     sig = np.sqrt(np.einsum("nii->ni", rec.P)[:, 0:3])

@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from fiducial_ins_ros.sim.profiles import RENDER_MEASUREMENT
 from fiducial_ins_ros.sim.render import true_corners_px
 from fiducial_ins_ros.vision.camera import CameraModel
 from fiducial_ins_ros.vision.detector import Detections
@@ -15,8 +16,9 @@ DOWN = np.diag([1.0, -1.0, -1.0])
 
 
 def test_nees_on_rendered_frames(dense_map, camera, rendered_frames):
-    """Normalised squared error of r_C_iC against the truth: chi-square with 3 dof, mean 3."""
-    measurer = MarkerMeasurer(dense_map, camera)
+    """Normalised squared error of r_C_iC against the truth: chi-square with 3 dof, mean 3, with
+    the settings calibrated on these renders (the defaults are for real cameras)."""
+    measurer = MarkerMeasurer(dense_map, camera, RENDER_MEASUREMENT)
     nees = []
     for image, D_CG, r in rendered_frames:
         ids, _, r_C_true = true_corners_px(dense_map, camera, D_CG, r)

@@ -1,0 +1,176 @@
+"""Divergence detection and automatic recovery (issue 11): the policy, apart from the filter.
+
+A filter whose state has left the truth gates every marker it sees, frame after frame: the
+markers are fine, the prediction is not. :class:`RecoveryMonitor` watches the applied frames and
+says when to re-initialise:
+
+* *most* of a frame's usable markers gated (more than ``fail_fraction``) for ``min_frames``
+  frames in a row, or the windowed NIS per degree of freedom of the accepted markers above
+  ``max_window_nis`` over the last ``window_frames`` frames (its chi-square band is about
+  0.7-1.4 for 15 frames of a few markers), and
+* a fresh pose fix from those same frames is self-consistent: at least two markers support it
+  (three or more solved together with their residuals inside the gate, or two single-marker
+  fixes that agree), and the fixes of the last two failing frames agree with each other.
+
+The second condition is what keeps one wrong map entry (issue 6 case 7) from firing it: alone
+in view it is one marker (no support), among others it is a minority of the frame (not failing),
+and beside one other marker the two single-marker fixes disagree. After a recovery the monitor
+waits ``holdoff_s`` before it may fire again, twice as long after each recovery that followed
+the previous one within five hold-off times (up to ``max_holdoff_s``), so it cannot oscillate.
+
+What PX4's EKF2 does, and what was taken: EKF2 counts the time since each aiding source last
+passed its innovation test; when external-vision position has failed its test continuously for
+longer than ``EKF2_NOAID_TOUT`` / ``reset_timeout_max`` (several seconds) while it is the only
+aiding source, it resets the position (and velocity) states to the vision measurement and keeps
+the rest of the state, bumping the reset counters that downstream consumers read. Taken: reset to
+the measurement after persistent innovation-test failure, keep the biases (here with their
+covariance inflated, since a diverged filter's biases are suspect), count every reset and report
+it. Not taken: the fixed timeout alone, because markers give a full pose fix whose own
+consistency can be checked, and a timeout of seconds is long at the speeds of issue 11's tests
+(2 s to recover), so the trigger is a few frames of failure plus a self-consistent fix.
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from .config import EstimatorConfig
+from .ekf import FrameUpdate
+from .initialization import PoseFix, pose_from_markers, pose_from_single_marker
+from .measurements import MarkerFrame
+from .rotations import euler_to_D
+
+
+@dataclass(frozen=True)
+class RecoverySettings:
+    """See the module docstring. Times [s]."""
+
+    fail_fraction: float = 0.5
+    min_frames: int = 5
+    window_frames: int = 15
+    max_window_nis: float = 6.0
+    holdoff_s: float = 1.0
+    max_holdoff_s: float = 30.0
+    inflate_window_nis: float = 1.8
+    inflate_fraction: float = 0.25
+    fix_agreement_m: float = 0.3
+    fix_agreement_rad: float = 0.17
+
+
+class Action(NamedTuple):
+    """What the monitor asks for: ``"inflate"`` the bias covariance (by ``inflate_fraction`` of
+    the initial one) or ``"recover"`` from ``fixes`` (previous, latest)."""
+
+    kind: str
+    fixes: tuple[PoseFix, PoseFix] | None = None
+
+
+def supported_fix(frame: MarkerFrame, config: EstimatorConfig) -> PoseFix | None:
+    """A pose fix of the frame that at least two of its markers support, else None: the
+    multi-marker solution (>= 3 markers, outliers dropped, residuals inside the gate), or two
+    single-marker fixes whose poses agree within their covariances (chi-square, 6 dof, at the
+    filter's gate probability scaled to 6 dof), fused by their information."""
+    fix = pose_from_markers(frame, config, 3)
+    if fix is not None and fix.n_markers >= 3:
+        return fix
+    singles = [f for f in (pose_from_single_marker(frame.t, o, config) for o in frame.observations)
+               if f is not None]
+    best = None
+    for i in range(len(singles)):
+        for j in range(i + 1, len(singles)):
+            a, b = singles[i], singles[j]
+            d = np.concatenate((a.r_G_BG - b.r_G_BG,
+                                (a.alpha - b.alpha + np.pi) % (2 * np.pi) - np.pi))
+            S = a.cov + b.cov
+            try:
+                m2 = float(d @ np.linalg.solve(S, d))
+            except np.linalg.LinAlgError:
+                continue
+            if m2 > 22.46:                      # chi-square 6 dof, 0.999
+                continue
+            Ia, Ib = np.linalg.inv(a.cov), np.linalg.inv(b.cov)
+            cov = np.linalg.inv(Ia + Ib)
+            x_a = np.concatenate((a.r_G_BG, a.alpha))
+            x = cov @ (Ia @ x_a + Ib @ (x_a - d))          # x_a - d: b on a's branch of angles
+            cand = PoseFix(frame.t, x[:3], x[3:], 0.5 * (cov + cov.T), 2, 0.0)
+            if best is None or np.trace(cand.cov[:3, :3]) < np.trace(best.cov[:3, :3]):
+                best = cand
+    return best
+
+
+class RecoveryMonitor:
+    """Fed every applied frame with its update result; :meth:`check` returns an
+    :class:`Action` or None.
+
+    Besides recovery, a softer response: when the accepted markers' windowed NIS per dof stays
+    above ``inflate_window_nis`` (their innovations are consistently larger than the filter
+    expects, but not so large that the gate rejects them: an unmodelled bias step does this) the
+    bias covariance is inflated once per window, so that the markers can move the biases again.
+    On the realistic profile the fault-free window stays below 1.5; a 0.1 rad/s gyro bias step
+    lifts it to 2.0-2.8 (test/core/test_recovery.py)."""
+
+    def __init__(self, config: EstimatorConfig, settings: RecoverySettings | None = None):
+        self.config = config
+        self.settings = settings or RecoverySettings()
+        self._failed = 0
+        self.inflations = 0
+        self._window: deque[tuple[float, int]] = deque(maxlen=self.settings.window_frames)
+        self._fixes: deque[PoseFix] = deque(maxlen=2)
+        self._last_recovery_t = -np.inf
+        self._holdoff = self.settings.holdoff_s
+        self.reason = ""
+
+    def reset(self) -> None:
+        self._failed = 0
+        self._window.clear()
+        self._fixes.clear()
+
+    def check(self, frame: MarkerFrame, fu: FrameUpdate) -> Action | None:
+        s = self.settings
+        usable = [r for r in fu.results if r.accepted or r.reason == "marker_gated"]
+        if not usable:
+            return None
+        gated = sum(1 for r in usable if not r.accepted)
+        # the window holds the accepted markers' NIS: a gated outlier (one wrong map entry) is
+        # the gate's business, a filter that accepts markers far outside their band is not fine
+        self._window.append((sum(r.nis for r in usable if r.accepted), 3 * (len(usable) - gated)))
+        failing = gated > s.fail_fraction * len(usable)
+        self._failed = self._failed + 1 if failing else 0
+        nis, dof = map(sum, zip(*self._window))
+        window_high = (len(self._window) == s.window_frames and dof > 0
+                       and nis / dof > s.max_window_nis)
+        if not failing and not window_high:
+            self._fixes.clear()
+            if (len(self._window) == s.window_frames and dof > 0
+                    and nis / dof > s.inflate_window_nis):
+                self._window.clear()              # once per window
+                return Action("inflate")
+            return None
+        fix = supported_fix(frame, self.config)
+        if fix is None:
+            self._fixes.clear()
+            return None
+        self._fixes.append(fix)
+        since = frame.t - self._last_recovery_t
+        if since < self._holdoff:
+            return None
+        if not (self._failed >= s.min_frames or window_high) or len(self._fixes) < 2:
+            return None
+        a, b = self._fixes
+        dr = float(np.linalg.norm(b.r_G_BG - a.r_G_BG))
+        dR = euler_to_D(b.alpha) @ euler_to_D(a.alpha).T
+        angle = float(np.arccos(np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0)))
+        if dr > s.fix_agreement_m or angle > s.fix_agreement_rad:
+            return None
+        self.reason = (f"{self._failed} frames in a row with most markers gated"
+                       if self._failed >= s.min_frames else
+                       f"NIS per dof {nis / dof:.1f} over the last {len(self._window)} frames")
+        # a recovery soon after the last one did not hold: wait twice as long before the next
+        self._holdoff = (min(2.0 * self._holdoff, s.max_holdoff_s) if since < 5.0 * self._holdoff
+                         else s.holdoff_s)
+        self._last_recovery_t = frame.t
+        self.reset()
+        return Action("recover", (a, b))
