@@ -52,6 +52,9 @@ def add_study_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-smoother", action="store_true", help="skip the RTS smoother")
     p.add_argument("--workers", type=int, default=1, help="processes (default 1)")
     p.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+    p.add_argument("--profile", choices=("ideal", "realistic"), default="realistic",
+                   help="sensor profile (sim/profiles.py; default realistic: a real vehicle's IMU, "
+                        "camera and map errors, the filter starting itself from the markers)")
 
 
 def parse_case(text: str):
@@ -77,8 +80,8 @@ def run_study_command(args: argparse.Namespace) -> int:
 
     cases = [parse_case(c) for c in args.cases] if args.cases else None
     summaries, wall = run_study(cases, args.runs, args.duration, args.settle,
-                                not args.no_smoother, args.workers, args.seed)
-    print(f"{args.runs} runs of {args.duration:g} s per case, scored after {args.settle:g} s; "
+                                not args.no_smoother, args.workers, args.seed, args.profile)
+    print(f"profile {args.profile}: {args.runs} runs of {args.duration:g} s per case, scored after {args.settle:g} s; "
           f"{wall:.0f} s wall time\n")
     print(study_table(summaries))
     print()

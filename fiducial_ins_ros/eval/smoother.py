@@ -4,8 +4,9 @@ this sensor set (IMU + markers) for the seed's model, against which the causal E
 Forward pass: the project's :class:`~fiducial_ins_ros.core.ekf.Ekf`, fed exactly as
 :class:`~fiducial_ins_ros.core.fusion.FusionEstimator` feeds it for in-order data (a frame
 stamped between two IMU samples is applied at its own stamp with the IMU reading interpolated
-there, then the filter predicts on to the next sample; a frame with no accepted marker leaves the
-timeline as it was). At every step it stores the posterior ``x(k|k), P(k|k)``, the next prior
+there, by the fusion's own :func:`~fiducial_ins_ros.core.fusion.marker_update`, then the filter
+predicts on to the next sample; a frame with no accepted marker leaves the timeline as it was;
+the fusion's recovery policy is not part of it, and a study checks the two agree). At every step it stores the posterior ``x(k|k), P(k|k)``, the next prior
 ``x(k+1|k), P(k+1|k)`` and the transition matrix ``Phi_k`` of the same linearisation the EKF's
 covariance predict used (:func:`~fiducial_ins_ros.core.model.F_matrix` at the start state and the
 midpoint reading, :func:`~fiducial_ins_ros.core.model.transition_matrix`). No filter math is
@@ -28,7 +29,7 @@ import numpy as np
 
 from ..core.config import EstimatorConfig
 from ..core.ekf import Ekf
-from ..core.fusion import interpolate_imu
+from ..core.fusion import interpolate_imu, marker_update, with_map_uncertainty
 from ..core.measurements import ImuSample, MarkerFrame
 from ..core.model import F_matrix, transition_matrix
 from ..core.state import ATT, N_STATE
@@ -108,7 +109,7 @@ def forward_pass(run: SignalRun, config: EstimatorConfig, x0: np.ndarray, P0: np
                 before = ekf.snapshot()
                 n_before = len(ts)
                 predict(interpolate_imu(prev, item, fr.t), False)
-                if ekf.update(fr).n_accepted == 0:
+                if marker_update(ekf, fr).n_accepted == 0:
                     ekf.restore(before)          # as FusionEstimator: timeline unchanged
                     for lst in (ts, xq, Pq, Phis, xp, Pp, imu_flag):
                         del lst[n_before:]
@@ -121,8 +122,9 @@ def forward_pass(run: SignalRun, config: EstimatorConfig, x0: np.ndarray, P0: np
         else:
             if item.t < ekf.t:
                 continue                         # before the start
+            item = with_map_uncertainty(item, config.map_position_sigma)
             if item.t == ekf.t:
-                if ekf.update(item).n_accepted:
+                if marker_update(ekf, item).n_accepted:
                     xp[-1], Pp[-1] = ekf.x, ekf.P
                     frames_applied += 1
             else:

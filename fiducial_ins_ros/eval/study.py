@@ -17,6 +17,13 @@ Every run of every case feeds the *same* simulated data (seed r: IMU, marker fra
 
 Errors are scored after ``settle_s`` (default 1 s, applied to every estimator alike) so that the
 start-up transient from the deliberately wrong ``x0`` does not dominate a millimetre RMSE.
+
+Sensor profiles (:mod:`~fiducial_ins_ros.sim.profiles`): ``ideal`` is the model the filter was
+derived from, with the filter started from ``x0 ~ N(x_true, P0)`` as above. ``realistic`` (the
+default of new studies) draws each run's IMU errors, mounting, corner noise, distortion, dropped
+frames and map errors, and the EKF starts *itself* from the markers, as on a real platform, with
+its default parameters; it is scored from ``settle_s`` after its first output. Both report the
+pose NEES (position and attitude, 6 dof) and the final position error (divergence: > 5 cm).
 """
 from __future__ import annotations
 
@@ -55,11 +62,11 @@ class StudyCase:
     def label(self) -> str:
         return f"{self.trajectory} {self.camera_rate:g} Hz {self.map_name}"
 
-    def scenario(self, seed: int, duration: float) -> ScenarioConfig:
+    def scenario(self, seed: int, duration: float, profile: str = "ideal") -> ScenarioConfig:
         nx, spacing = MAPS[self.map_name]
         return ScenarioConfig(trajectory=self.trajectory, duration=duration,
                               camera_rate=self.camera_rate, seed=seed,
-                              marker_map=MarkerMap.grid(nx, nx, spacing))
+                              marker_map=MarkerMap.grid(nx, nx, spacing), profile=profile)
 
 
 def default_cases() -> list[StudyCase]:
@@ -76,28 +83,48 @@ def _att_rmse_deg(err: np.ndarray) -> float:
     return float(np.degrees(np.sqrt(np.mean(np.sum(err[:, ATT] ** 2, axis=1))))) if len(err) else math.nan
 
 
+def pose_nees(rec) -> np.ndarray:
+    """NEES (n,) of the pose [r_G, alpha] (6 dof) of a :class:`FilterRecord`."""
+    idx = np.r_[POS, ATT]
+    e = rec.error[:, idx]
+    P = rec.P[:, idx][:, :, idx]
+    return np.einsum("ni,ni->n", e, np.linalg.solve(P, e[:, :, None])[:, :, 0])
+
+
 def run_once(case: StudyCase, seed: int, duration: float = 30.0, settle_s: float = 1.0,
-             smoother: bool = True) -> dict[str, float]:
+             smoother: bool = True, profile: str = "ideal") -> dict[str, float]:
     """One seeded run of ``case``; returns the figures of every estimator (module docstring).
 
     Keys: ``ekf_pos`` [m], ``ekf_att`` [deg], ``ekf_nees`` (15 dof, mean), ``tag_pos`` [m],
     ``tag_att`` [deg], ``tag_avail`` [0..1], ``imu_pos`` [m], ``smoother_pos`` [m],
-    ``smoother_att`` [deg], ``ekf_vs_forward`` (max |difference| of the two EKF runs).
+    ``smoother_att`` [deg], ``ekf_vs_forward`` (max |difference| of the two EKF runs),
+    ``ekf_pose_nees`` (6 dof, mean), ``ekf_final`` [m] (position error at the end),
+    ``ekf_start`` [s] (first output after the start of the run), ``ekf_recoveries``.
     """
     if duration <= settle_s:
         raise EvaluationError(f"duration {duration} s must exceed the settle time {settle_s} s")
-    run = simulate(case.scenario(seed, duration))
-    cfg = EstimatorConfig.default()
+    run = simulate(case.scenario(seed, duration, profile))
+    cfg = run.estimator or EstimatorConfig.default()
     P0 = cfg.initial_covariance()
     rng = np.random.default_rng(10_000 + seed)
     x0 = run.true_state(0) + np.linalg.cholesky(P0) @ rng.standard_normal(P0.shape[0])
     t_settle = float(run.imu.t[0]) + settle_s
 
-    rec = run_filter(run, FusionEstimator(cfg), x0=x0, P0=P0)
-    keep = rec.t >= t_settle
+    if profile == "ideal":
+        rec = run_filter(run, FusionEstimator(cfg), x0=x0, P0=P0)
+    else:                                  # a real platform's start: from the markers
+        rec = run_filter(run, FusionEstimator(cfg))
+    if len(rec.t) == 0:
+        raise EvaluationError(f"{case.label} seed {seed}: the filter never started")
+    t_ekf = max(t_settle, float(rec.t[0]) + settle_s)
+    keep = rec.t >= t_ekf
     e_ekf = rec.error[keep]
     out = {"ekf_pos": _pos_rmse(e_ekf), "ekf_att": _att_rmse_deg(e_ekf),
-           "ekf_nees": float(np.mean(rec.nees()[keep]))}
+           "ekf_nees": float(np.mean(rec.nees()[keep])),
+           "ekf_pose_nees": float(np.mean(pose_nees(rec)[keep])),
+           "ekf_final": float(np.linalg.norm(rec.error[-1, POS])),
+           "ekf_start": float(rec.t[0] - run.imu.t[0]),
+           "ekf_recoveries": float(rec.estimator.all_counters().get("recoveries", 0))}
 
     tag = tag_only(run, cfg)
     tk = tag.t >= t_settle
@@ -112,7 +139,7 @@ def run_once(case: StudyCase, seed: int, duration: float = 30.0, settle_s: float
     e_dr = (dr.x - dr.x_true)[dr.t >= t_settle]
     out["imu_pos"] = _pos_rmse(e_dr)
 
-    if smoother:
+    if smoother and profile == "ideal":
         fp, sm = smooth_run(run, cfg, x0, P0)
         imu_nodes = np.flatnonzero(fp.is_imu)[1:]
         # The estimator publishes at an IMU stamp before a frame of the same stamp is applied:
@@ -151,20 +178,22 @@ class CaseSummary:
         return float(np.mean(r)), float(np.std(r, ddof=1)) if r.size > 1 else 0.0
 
 
-def _job(args: tuple[StudyCase, int, float, float, bool]) -> tuple[StudyCase, dict[str, float]]:
-    case, seed, duration, settle, smoother = args
-    return case, run_once(case, seed, duration, settle, smoother)
+def _job(args: tuple[StudyCase, int, float, float, bool, str]
+         ) -> tuple[StudyCase, dict[str, float]]:
+    case, seed, duration, settle, smoother, profile = args
+    return case, run_once(case, seed, duration, settle, smoother, profile)
 
 
 def run_study(cases: list[StudyCase] | None = None, runs: int = 5, duration: float = 30.0,
               settle_s: float = 1.0, smoother: bool = True, workers: int = 1,
-              first_seed: int = 0) -> tuple[list[CaseSummary], float]:
+              first_seed: int = 0, profile: str = "ideal") -> tuple[list[CaseSummary], float]:
     """``runs`` seeded runs (seeds first_seed..) of each case; returns the summaries and the wall
     time [s]. ``workers`` > 1 runs them in that many processes (results do not depend on it)."""
     if runs < 1:
         raise EvaluationError(f"--runs must be >= 1, got {runs}")
     cases = cases or default_cases()
-    jobs = [(c, first_seed + r, duration, settle_s, smoother) for c in cases for r in range(runs)]
+    jobs = [(c, first_seed + r, duration, settle_s, smoother, profile)
+            for c in cases for r in range(runs)]
     t0 = time.perf_counter()
     if workers > 1:
         with ProcessPoolExecutor(workers) as pool:
@@ -187,9 +216,10 @@ def _pm(mean: float, std: float, scale: float, digits: int) -> str:
 def study_table(summaries: list[CaseSummary]) -> str:
     """Markdown: per case, mean ± standard deviation over runs of every estimator's figures."""
     has_sm = all("smoother_pos" in s.runs for s in summaries)
-    head = ("| case | runs | EKF pos RMSE [mm] | EKF att [deg] | EKF NEES (15) | tag-only pos [mm] "
+    head = ("| case | runs | EKF pos RMSE [mm] | EKF att [deg] | EKF NEES (15) | EKF pose NEES (6) "
+            "| EKF final error, worst run [mm] | tag-only pos [mm] "
             "| tag-only frames solved | IMU-only pos [m] |")
-    sep = "|---|---:|---:|---:|---:|---:|---:|---:|"
+    sep = "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
     if has_sm:
         head += " RTS smoother pos [mm] |"
         sep += "---:|"
@@ -199,6 +229,8 @@ def study_table(summaries: list[CaseSummary]) -> str:
         row = (f"| {s.case.label} | {n} | {_pm(s.mean('ekf_pos'), s.std('ekf_pos'), 1e3, 2)} "
                f"| {_pm(s.mean('ekf_att'), s.std('ekf_att'), 1, 3)} "
                f"| {_pm(s.mean('ekf_nees'), s.std('ekf_nees'), 1, 1)} "
+               f"| {_pm(s.mean('ekf_pose_nees'), s.std('ekf_pose_nees'), 1, 1)} "
+               f"| {1e3 * max(s.runs['ekf_final']):.1f} "
                f"| {_pm(s.mean('tag_pos'), s.std('tag_pos'), 1e3, 2)} "
                f"| {100 * s.mean('tag_avail'):.0f}% "
                f"| {_pm(s.mean('imu_pos'), s.std('imu_pos'), 1, 2)} |")

@@ -6,17 +6,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fiducial_ins_ros.core.config import EstimatorConfig
 from fiducial_ins_ros.core.fusion import FusionEstimator
 from fiducial_ins_ros.core.rotations import rotvec_G_from_euler_jacobian
+from fiducial_ins_ros.sim.profiles import matched_config
 from fiducial_ins_ros.sim.scenario import ScenarioConfig, run_filter, simulate
 
 
 @pytest.fixture(scope="session")
 def short_run():
     """A 6 s figure-eight (signal level) and the EKF's record over it, from x0 ~ N(x, P0)."""
-    run = simulate(ScenarioConfig(trajectory="figure8", duration=6.0, seed=3))
-    cfg = EstimatorConfig.default()
+    cfg = matched_config()                   # the filter told the simulator's noise
+    run = simulate(ScenarioConfig(trajectory="figure8", duration=6.0, seed=3, estimator=cfg))
     P0 = cfg.initial_covariance()
     x0 = run.true_state(0) + np.linalg.cholesky(P0) @ np.random.default_rng(7).standard_normal(15)
     rec = run_filter(run, FusionEstimator(cfg), x0=x0, P0=P0)

@@ -70,8 +70,14 @@ def test_eval_errors_are_one_line(tmp_path, short_run, bag_writer, capsys):
 
 
 def test_study_command_prints_both_tables(capsys):
-    assert main(["study", "--runs", "2", "--duration", "3", "--cases", "aggressive:30:dense"]) == 0
+    assert main(["study", "--runs", "2", "--duration", "3", "--cases", "aggressive:30:dense",
+                 "--profile", "ideal"]) == 0
     out = capsys.readouterr().out
-    assert "| aggressive 30 Hz dense | 2 |" in out
+    assert "profile ideal" in out and "| aggressive 30 Hz dense | 2 |" in out
     assert "EKF / tag-only" in out and "EKF / RTS smoother" in out
+    # the default is the realistic profile: the filter starts itself; no smoother column there
+    assert main(["study", "--runs", "1", "--duration", "3", "--cases", "hover:30:sparse"]) == 0
+    out = capsys.readouterr().out
+    assert "profile realistic" in out and "EKF pose NEES (6)" in out
+    assert "| hover 30 Hz sparse | 1 |" in out and "EKF / tag-only" in out
     assert main(["study", "--cases", "loop:30:dense"]) == 1
