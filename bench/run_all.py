@@ -27,6 +27,7 @@ BENCHES = [
     ("vision", "bench_vision", "Vision: detection and measurement"),
     ("node", "bench_node", "ROS node over DDS and offline run"),
     ("eval", "bench_eval", "Evaluation: Monte-Carlo study and baselines"),
+    ("profiles", "bench_profiles", "Sensor profiles: realistic and ideal, default parameters"),
     ("soak", "bench_soak", "Soak: 10 minutes over DDS"),
 ]
 

@@ -36,7 +36,11 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--start-time", type=float, default=100.0, help="stamp of the first sample [s]")
     p.add_argument("--compressed", action="store_true", help="also write png CompressedImage")
     p.add_argument("--no-raw", action="store_true", help="do not write raw Image messages")
-    p.add_argument("--params", help="estimator params file (its mountings and noise are simulated)")
+    p.add_argument("--params", help="estimator params file (its mountings are simulated)")
+    p.add_argument("--profile", choices=("ideal", "realistic"), default="ideal",
+                   help="sensor errors (sim/profiles.py): ideal (datasheet IMU, clean renders; "
+                        "default) or realistic (a real vehicle's IMU errors, lens distortion, map "
+                        "errors, dropped frames)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_simulate)
 
@@ -59,6 +63,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                            seed=args.seed, start_ns=int(round(args.start_time * 1e9)),
                            marker_map=marker_map, estimator=estimator_config_from_params(values),
                            compressed=args.compressed, raw_images=not args.no_raw,
+                           profile=args.profile,
                            world_frame=values["frames.world"], body_frame=values["frames.body"])
     n = simulate_bag(args.out, settings, progress=not args.quiet)
     print(f"wrote {n} messages to {args.out}")

@@ -39,6 +39,8 @@ from .vision.measurement import FrameReport, MarkerMeasurer, MeasurementConfig
 __all__ = ["TimeBase", "PipelineOptions", "OdometryOutput", "Pipeline", "OK", "WARN", "ERROR"]
 
 OK, WARN, ERROR = 0, 1, 2
+#: /diagnostics stays WARN this long after the filter recovered from divergence [s]
+RECOVERY_WARN_S = 5.0
 LEVEL_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR"}
 _REJECTION_PREFIXES = ("image_", "camera_info_", "imu_", "odom_", "output_", "set_pose_")
 _NOT_REJECTIONS = {"imu_received", "camera_info_set", "camera_info_changes"}
@@ -339,7 +341,8 @@ class Pipeline:
     def status(self) -> tuple[int, str, dict[str, Any]]:
         """``(level, message, values)`` for /diagnostics, per the loss-of-markers policy:
         ERROR when no marker update for ``error_after_s`` or the position sigma is too large;
-        WARN after ``warn_after_s``, before initialisation, or near the Euler singularity."""
+        WARN after ``warn_after_s``, before initialisation, near the Euler singularity, or for
+        ``RECOVERY_WARN_S`` after a recovery from divergence."""
         with self.lock:
             o = self.options
             f = self.fusion
@@ -378,6 +381,10 @@ class Pipeline:
                 return ERROR, f"position sigma {sigma:.3f} m > {o.max_position_sigma_m} m", values
             if tsm > o.warn_after_s:
                 return WARN, f"no marker update for {tsm:.2f} s (> {o.warn_after_s} s)", values
+            if f.last_recovery_t is not None and f.t is not None and \
+                    f.t - f.last_recovery_t < RECOVERY_WARN_S:
+                return WARN, (f"recovered from divergence {f.t - f.last_recovery_t:.1f} s ago "
+                              f"({f.recovery.reason})"), values
             if abs(math.cos(theta)) < SINGULARITY_COS:
                 return WARN, (f"attitude near the Euler singularity (theta {math.degrees(theta):.1f}"
                               " deg): attitude covariance unreliable"), values

@@ -421,7 +421,7 @@ class EstimatorNode(Node):
     def _log_events(self) -> None:
         for e in self.pipe.new_events():
             text = f"{e.kind}: {e.message}"
-            if e.kind == "reset":
+            if e.kind in ("reset", "recovery"):
                 self.get_logger().warning(text)
             else:
                 self.get_logger().info(text)

@@ -110,6 +110,9 @@ SIM_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("imu_rate", 200.0, "synthetic: IMU sample rate", "Hz", 1.0, 10000.0),
     ParamSpec("camera_rate", 30.0, "synthetic: image rate", "Hz", 0.1, 1000.0),
     ParamSpec("seed", 0, "synthetic: noise seed", "", 0, 2 ** 31 - 1),
+    ParamSpec("profile", "ideal", "synthetic: sensor errors (sim/profiles.py): ideal, or "
+              "realistic (a real vehicle's IMU errors, lens distortion, map errors, dropped "
+              "frames)", choices=("ideal", "realistic")),
     ParamSpec("start_time", 100.0, "synthetic: stamp of the first sample (ROS time)", "s",
               0.0, 4e9),
     ParamSpec("marker_map", "", "synthetic: marker map YAML; empty: the package's config/markers.yaml"),

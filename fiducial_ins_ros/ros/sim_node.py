@@ -100,6 +100,7 @@ class SimNode(Node):
                                imu_rate_hz=v["imu_rate"], camera_rate_hz=v["camera_rate"],
                                seed=v["seed"], start_ns=int(round(v["start_time"] * 1e9)),
                                marker_map=marker_map, compressed=v["compressed"],
+                               profile=v["profile"],
                                camera_outage_s=(v["camera_outage_start"],
                                                 v["camera_outage_duration"]))
         for ns, topic, msg in sim_messages(settings):

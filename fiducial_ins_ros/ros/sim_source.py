@@ -8,7 +8,11 @@ true camera pose with :class:`~fiducial_ins_ros.sim.render.FloorRenderer`.
 
 The signals come from the core simulator (:mod:`fiducial_ins_ros.sim`): the trajectory, the IMU
 per seed (3)-(6) with the estimator's mounting, and the camera pose from the estimator's camera
-mounting (seed (9)). Camera stamps are offset by half an IMU period from the IMU stamps by
+mounting (seed (9)). The sensors' errors come from the sensor profile (:mod:`..sim.profiles`):
+``ideal`` (the ADIS16448 datasheet, the default renderer), or ``realistic`` (this seed's draw of
+a real vehicle's IMU errors, lens distortion in the images and the camera_info, markers lying
+off their mapped positions, dropped frames; the IMU mounting stays the parameters', since the
+estimator reading the bag is told only those). Camera stamps are offset by half an IMU period from the IMU stamps by
 default, as an unsynchronised camera would be; this also avoids ties between the two streams,
 whose relative order would otherwise depend on the transport.
 """
@@ -23,7 +27,8 @@ import numpy as np
 
 from ..core.config import EstimatorConfig
 from ..core.rotations import euler_to_D
-from ..sim.imu import ImuNoiseModel, simulate_imu
+from ..sim.imu import simulate_imu
+from ..sim.profiles import get_profile, perturbed_map
 from ..sim.render import FloorRenderer, camera_pose_from_body
 from ..sim.trajectory import make_trajectory
 from ..vision.camera import CameraModel
@@ -64,6 +69,7 @@ class SimSettings:
     body_frame: str = "base_link"
     imu_frame: str = "imu_link"
     camera_frame: str = "camera_optical"
+    profile: str = "ideal"
 
 
 def sim_messages(s: SimSettings) -> Iterator[tuple[int, str, Any]]:
@@ -72,15 +78,15 @@ def sim_messages(s: SimSettings) -> Iterator[tuple[int, str, Any]]:
     traj = make_trajectory(s.scenario)
     est = s.estimator or EstimatorConfig.default()
     marker_map = s.marker_map or MarkerMap.grid()
-    camera = s.camera or CameraModel.from_fov()
-    noise = ImuNoiseModel(gyro_noise_density=est.gyro_noise_density,
-                          gyro_bias_random_walk=est.gyro_bias_random_walk,
-                          accel_noise_density=est.accel_noise_density,
-                          accel_bias_random_walk=est.accel_bias_random_walk)
+    draw = get_profile(s.profile).draw(s.seed, s.camera or CameraModel.from_fov())
+    camera = draw.camera or s.camera or CameraModel.from_fov()
+    noise = draw.imu_noise
     imu = simulate_imu(traj, s.duration_s, s.imu_rate_hz, noise, seed=s.seed, D_BI=est.D_BI)
-    renderer = FloorRenderer(marker_map, camera, seed=s.seed + 7)
-    accel_var = (est.accel_noise_density ** 2) * s.imu_rate_hz
-    gyro_var = (est.gyro_noise_density ** 2) * s.imu_rate_hz
+    renderer = FloorRenderer(perturbed_map(marker_map, draw.map_error_sigma, s.seed), camera,
+                             seed=s.seed + 7)
+    drops = np.random.default_rng([s.seed, 0xD0]).random(1 << 20) < draw.drop_probability
+    accel_var = (noise.accel_noise_density ** 2) * s.imu_rate_hz
+    gyro_var = (noise.gyro_noise_density ** 2) * s.imu_rate_hz
     offset = 0.5 / s.imu_rate_hz if s.camera_time_offset_s is None else s.camera_time_offset_s
     n_cam = int(math.floor((s.duration_s - offset) * s.camera_rate_hz)) + 1
     t_cam = offset + np.arange(max(n_cam, 0)) / s.camera_rate_hz
@@ -111,6 +117,8 @@ def sim_messages(s: SimSettings) -> Iterator[tuple[int, str, Any]]:
             t0_out, dur_out = s.camera_outage_s
             if t0_out <= payload < t0_out + dur_out:
                 continue                         # the outage: camera_info only, no image
+            if drops[k % drops.size]:
+                continue                         # a dropped frame (realistic profile)
             tr = traj.sample(payload)
             D_CG, r_G_CG = camera_pose_from_body(euler_to_D(tr.alpha), tr.r_G, est.D_CB, est.r_B_CB)
             img = renderer.render(D_CG, r_G_CG, frame=k)   # noise seeded per frame

@@ -1,0 +1,78 @@
+"""Sensor profiles (issue 11): the Monte-Carlo study on the realistic and the ideal profile, with
+the estimator's default parameters unchanged, and the verdicts against the issue's targets.
+
+Realistic: every run draws its own IMU errors (10-30x datasheet noise with vibration, turn-on
+biases up to 0.1 rad/s and 0.2 m/s^2, scale factor, misalignment, a random 3-D mounting), corner
+noise 0.3-1 px measured through the vision's own code, lens distortion, dropped frames and map
+errors (sim/profiles.py), and the EKF starts itself from the markers. Ideal: the profile the
+package was developed on, the EKF started from x0 ~ N(x_true, P0) as the study always did.
+
+Run: ``make bench`` or ``.venv/bin/python bench/bench_profiles.py [--runs 50]``;
+``fiducial_ins study --profile realistic --runs 50 --cases figure8:30:dense ...`` gives the same
+rows (same seeds).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from fiducial_ins_ros.eval.study import StudyCase, run_study  # noqa: E402
+
+RUNS = 50
+DURATION_S = 30.0
+SETTLE_S = 1.0
+CASES = [StudyCase(tr, 30.0, m) for tr in ("hover", "figure8", "aggressive")
+         for m in ("dense", "sparse")]
+TARGET_RMSE = {"dense": 0.005, "sparse": 0.015}
+
+
+def profile_table(profile: str, runs: int, workers: int) -> tuple[str, list]:
+    summaries, wall = run_study(CASES, runs=runs, duration=DURATION_S, settle_s=SETTLE_S,
+                                smoother=False, workers=workers, profile=profile)
+    lines = [f"{runs} seeded runs of {DURATION_S:g} s per case, 30 Hz camera, scored from "
+             f"{SETTLE_S:g} s after the EKF's first output; {wall:.0f} s on {workers} processes.\n",
+             "| case | runs | pos RMSE mean / worst [mm] | target | att RMSE [deg] | pose NEES "
+             "(6 dof) mean, target [3, 12] | final error worst [mm] (divergence: > 50) "
+             "| recoveries | first output [s] |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for s in summaries:
+        pos = s.runs["ekf_pos"]
+        lines.append(
+            f"| {s.case.trajectory} {s.case.map_name} | {len(pos)} "
+            f"| {1e3 * s.mean('ekf_pos'):.2f} / {1e3 * max(pos):.2f} "
+            f"| <= {1e3 * TARGET_RMSE[s.case.map_name]:.0f} "
+            f"| {s.mean('ekf_att'):.3f} | {s.mean('ekf_pose_nees'):.2f} "
+            f"| {1e3 * max(s.runs['ekf_final']):.1f} "
+            f"| {int(sum(s.runs['ekf_recoveries']))} | {max(s.runs['ekf_start']):.3f} |")
+    return "\n".join(lines), summaries
+
+
+def verdicts(summaries) -> str:
+    out = []
+    for s in summaries:
+        label = f"{s.case.trajectory} {s.case.map_name}"
+        checks = [("no divergence", max(s.runs["ekf_final"]) < 0.05),
+                  ("pose NEES in [3, 12]", 3.0 <= s.mean("ekf_pose_nees") <= 12.0),
+                  ("RMSE target", s.mean("ekf_pos") <= TARGET_RMSE[s.case.map_name])]
+        out.append(f"- {label}: " + ", ".join(f"{n} {'met' if ok else 'MISSED'}"
+                                             for n, ok in checks))
+    return "\n".join(out)
+
+
+def main(runs: int = RUNS) -> str:
+    workers = max(1, min(2, os.cpu_count() or 1))
+    real, real_s = profile_table("realistic", runs, workers)
+    ideal, _ = profile_table("ideal", runs, workers)
+    return ("### Realistic profile, default parameters\n\n" + real + "\n\nAgainst issue 11's "
+            "targets (RMSE: the mean over runs):\n\n" + verdicts(real_s)
+            + "\n\n### Ideal profile, the same default parameters\n\n" + ideal)
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--runs", type=int, default=RUNS)
+    print(main(ap.parse_args().runs))
