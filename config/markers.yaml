@@ -1,5 +1,11 @@
 # Default marker map: 11 x 11 AprilTag 36h11 markers, 1 m apart over a 10 m x 10 m floor.
 # Regenerate or make other grids with: fiducial_ins make-map --help
+# Each marker: position [x, y, z] of its centre in the world frame [m]; optional size (black-square
+# edge) [m] and orientation_xyzw, the quaternion rotating marker-frame vectors into the world frame
+# (marker x right and y up in the printed image, z out of its face, as OpenCV's ArUco frame).
+# Without orientation_xyzw a marker lies in the floor facing up (+z), its x along the world's x:
+# the filter's start from a single marker and its marker-yaw update use this orientation, so a
+# marker mounted otherwise (on a wall, or turned in the floor) must say so.
 dictionary: DICT_APRILTAG_36h11
 default_size: 0.2
 markers:

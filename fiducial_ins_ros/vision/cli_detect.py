@@ -154,7 +154,7 @@ def add_make_map(sub: argparse._SubParsersAction) -> None:
 
 def cmd_make_map(args: argparse.Namespace) -> int:
     from .detector import aruco_dictionary
-    from .markers import MarkerMap
+    from .markers import MAP_FILE_NOTE, MarkerMap
 
     dictionary = aruco_dictionary(args.dictionary)
     n_codes = int(dictionary.bytesList.shape[0])
@@ -170,7 +170,8 @@ def cmd_make_map(args: argparse.Namespace) -> int:
               f"{args.spacing} m apart.\n# Written by: fiducial_ins make-map --nx {args.nx} "
               f"--ny {args.ny} --spacing {args.spacing} --size {args.size} --dictionary "
               f"{args.dictionary} --first-id {args.first_id}"
-              + ("" if args.origin is None else f" --origin {args.origin[0]} {args.origin[1]}"))
+              + ("" if args.origin is None else f" --origin {args.origin[0]} {args.origin[1]}")
+              + "\n" + MAP_FILE_NOTE)
     try:
         mm.save(args.out, header=header)
     except OSError as e:

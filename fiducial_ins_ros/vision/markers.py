@@ -27,6 +27,14 @@ from ..errors import MarkerMapError
 
 DEFAULT_DICTIONARY = "DICT_APRILTAG_36h11"
 
+#: The comment every written map file carries: what the keys mean, and the default orientation.
+MAP_FILE_NOTE = """# Each marker: position [x, y, z] of its centre in the world frame [m]; optional size (black-square
+# edge) [m] and orientation_xyzw, the quaternion rotating marker-frame vectors into the world frame
+# (marker x right and y up in the printed image, z out of its face, as OpenCV's ArUco frame).
+# Without orientation_xyzw a marker lies in the floor facing up (+z), its x along the world's x:
+# the filter's start from a single marker and its marker-yaw update use this orientation, so a
+# marker mounted otherwise (on a wall, or turned in the floor) must say so."""
+
 
 @dataclass(frozen=True)
 class Marker:
