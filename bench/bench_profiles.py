@@ -32,7 +32,8 @@ TARGET_RMSE = {"dense": 0.005, "sparse": 0.015}
 
 def profile_table(profile: str, runs: int, workers: int) -> tuple[str, list]:
     summaries, wall = run_study(CASES, runs=runs, duration=DURATION_S, settle_s=SETTLE_S,
-                                smoother=False, workers=workers, profile=profile)
+                                smoother=False, workers=workers, profile=profile,
+                                baselines=False)
     lines = [f"{runs} seeded runs of {DURATION_S:g} s per case, 30 Hz camera, scored from "
              f"{SETTLE_S:g} s after the EKF's first output; {wall:.0f} s on {workers} processes.\n",
              "| case | runs | pos RMSE mean / worst [mm] | target | att RMSE [deg] | pose NEES "

@@ -55,9 +55,10 @@ fiducial_ins:
       # "stacked" (all markers of an image in one update) or "sequential" (one by one); the
       # results are identical. Default stacked.
       mode: stacked
-      # After the position update of an image, also use each accepted marker's in-plane rotation
-      # from its four corners (the part of its attitude the planar pose ambiguity leaves alone):
-      # with one marker in view it is what observes yaw. Default true.
+      # When an image gives fewer than three accepted markers, also use their in-plane rotation
+      # from their four corners (the part of a marker's attitude the planar pose ambiguity leaves
+      # alone) after the position update: with one marker in view it is what observes yaw; three
+      # or more positions observe it already. Default true.
       marker_yaw: true
       # Iterated-EKF relinearisations per image at most; used only after a large correction
       # (start-up, after an outage). 1 gives the plain EKF. Default 5.

@@ -134,9 +134,9 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("update.mode", "stacked", "apply the markers of one image as one stacked update or "
               "one by one (same result; sequential is cheaper for many markers)", "",
               choices=("stacked", "sequential")),
-    ParamSpec("update.marker_yaw", True, "after the position update (7) of an image, also use "
-              "each accepted marker's in-plane rotation from its four corners (core/marker_yaw.py): "
-              "with one marker in view it is what observes yaw"),
+    ParamSpec("update.marker_yaw", True, "when an image gives fewer than three accepted markers, "
+              "also use their in-plane rotation from their four corners after the position update "
+              "(7) (core/marker_yaw.py): with one marker in view it is what observes yaw"),
     ParamSpec("update.max_iterations", 5, "iterated-EKF relinearisations per image at most; they "
               "happen only after a large correction (start-up, after an outage); 1 = plain EKF",
               "", 1, 20),

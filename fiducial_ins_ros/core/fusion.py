@@ -36,7 +36,7 @@ from __future__ import annotations
 import bisect
 import math
 from collections import Counter, deque
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Callable, Deque
 
 import numpy as np
@@ -45,7 +45,7 @@ from .config import EstimatorConfig
 from .ekf import Ekf, EkfSnapshot, FrameUpdate
 from .initialization import (PoseFix, StillWindow, apply_still_window, best_single_marker_fix,
                              initial_state, pose_from_markers, still_window)
-from .measurements import ImuSample, MarkerFrame
+from .measurements import ImuSample, MarkerFrame, MarkerObservation
 from .model import gravity_G
 from .recovery import RecoveryMonitor
 from .rotations import euler_to_D
@@ -407,12 +407,14 @@ class FusionEstimator:
 
 
 def marker_update(ekf: Ekf, frame: MarkerFrame) -> FrameUpdate:
-    """One image's update: measurement (7) of every marker, then, if ``update.marker_yaw``, the
-    in-plane rotation of the accepted ones (:meth:`.ekf.Ekf.update_marker_yaw`). ``frame``
-    already carries the map's uncertainty (:func:`with_map_uncertainty`). The RTS smoother's
-    forward pass runs this same function."""
+    """One image's update: measurement (7) of every marker, then, if ``update.marker_yaw`` and
+    fewer than three markers were accepted, the in-plane rotation of those
+    (:meth:`.ekf.Ekf.update_marker_yaw`): three or more positions observe yaw already (and
+    computing it costs about as much as the position update), one or two leave it weak or
+    unobserved. ``frame`` already carries the map's uncertainty (:func:`with_map_uncertainty`).
+    The RTS smoother's forward pass runs this same function."""
     fu = ekf.update(frame)
-    if fu.n_accepted and ekf.config.update_marker_yaw:
+    if 0 < fu.n_accepted < 3 and ekf.config.update_marker_yaw:
         accepted = {r.marker_id for r in fu.results if r.accepted}
         ekf.update_marker_yaw([o for o in frame.observations if o.marker_id in accepted])
     return fu
@@ -424,7 +426,9 @@ def with_map_uncertainty(frame: MarkerFrame, sigma: float) -> MarkerFrame:
     if sigma <= 0.0 or not frame.observations:
         return frame
     add = (sigma * sigma) * np.eye(3)
-    return MarkerFrame(frame.t, tuple(replace(o, R_C=o.R_C + add) for o in frame.observations))
+    return MarkerFrame(frame.t, tuple(
+        MarkerObservation(o.marker_id, o.r_C_iC, o.R_C + add, o.r_G_iG, o.R_CM, o.R_GM, o.pose_cov)
+        for o in frame.observations))
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:

@@ -92,7 +92,8 @@ def pose_nees(rec) -> np.ndarray:
 
 
 def run_once(case: StudyCase, seed: int, duration: float = 30.0, settle_s: float = 1.0,
-             smoother: bool = True, profile: str = "ideal") -> dict[str, float]:
+             smoother: bool = True, profile: str = "ideal",
+             baselines: bool = True) -> dict[str, float]:
     """One seeded run of ``case``; returns the figures of every estimator (module docstring).
 
     Keys: ``ekf_pos`` [m], ``ekf_att`` [deg], ``ekf_nees`` (15 dof, mean), ``tag_pos`` [m],
@@ -126,6 +127,8 @@ def run_once(case: StudyCase, seed: int, duration: float = 30.0, settle_s: float
            "ekf_start": float(rec.t[0] - run.imu.t[0]),
            "ekf_recoveries": float(rec.estimator.all_counters().get("recoveries", 0))}
 
+    if not baselines:
+        return out
     tag = tag_only(run, cfg)
     tk = tag.t >= t_settle
     e_tag = np.zeros((int(tk.sum()), 15))
@@ -178,21 +181,22 @@ class CaseSummary:
         return float(np.mean(r)), float(np.std(r, ddof=1)) if r.size > 1 else 0.0
 
 
-def _job(args: tuple[StudyCase, int, float, float, bool, str]
+def _job(args: tuple[StudyCase, int, float, float, bool, str, bool]
          ) -> tuple[StudyCase, dict[str, float]]:
-    case, seed, duration, settle, smoother, profile = args
-    return case, run_once(case, seed, duration, settle, smoother, profile)
+    case, seed, duration, settle, smoother, profile, baselines = args
+    return case, run_once(case, seed, duration, settle, smoother, profile, baselines)
 
 
 def run_study(cases: list[StudyCase] | None = None, runs: int = 5, duration: float = 30.0,
               settle_s: float = 1.0, smoother: bool = True, workers: int = 1,
-              first_seed: int = 0, profile: str = "ideal") -> tuple[list[CaseSummary], float]:
+              first_seed: int = 0, profile: str = "ideal",
+              baselines: bool = True) -> tuple[list[CaseSummary], float]:
     """``runs`` seeded runs (seeds first_seed..) of each case; returns the summaries and the wall
     time [s]. ``workers`` > 1 runs them in that many processes (results do not depend on it)."""
     if runs < 1:
         raise EvaluationError(f"--runs must be >= 1, got {runs}")
     cases = cases or default_cases()
-    jobs = [(c, first_seed + r, duration, settle_s, smoother, profile)
+    jobs = [(c, first_seed + r, duration, settle_s, smoother, profile, baselines)
             for c in cases for r in range(runs)]
     t0 = time.perf_counter()
     if workers > 1:
