@@ -93,8 +93,17 @@ fiducial_ins:
     imu_queue_depth: 200
 
     vision:
+      # Auto: the corner noise of R (7) is scaled to what the markers' own pose-fit residuals
+      # measure (robust, over the last vision.corner_noise_window markers; vision.sigma_px is the
+      # prior); fixed: R from vision.sigma_px as given (the estimate is still reported in
+      # /diagnostics as vision.corner_sigma_px). One of: auto, fixed. Default "auto".
+      corner_noise: "auto"
+      # Markers the corner noise estimate is based on (the last ones; the estimate is recomputed
+      # every 50). Range [50, 1000000]. Default 1000.
+      corner_noise_window: 1000
       # Corner noise floor per pixel coordinate of the measurement covariance R of seed (7) (real
-      # cameras: about 0.3) [px]. Range [0.0001, 10.0]. Default 0.045.
+      # cameras: about 0.3; with vision.corner_noise auto the prior, until 50 markers were seen)
+      # [px]. Range [0.0001, 10.0]. Default 0.045.
       sigma_px: 0.045
       # Corner noise that falls with the marker's edge e: sigma = sqrt(sigma_px^2 + (sigma_edge_px /
       # e)^2) [px]. Range [0.0, 100.0]. Default 1.43.

@@ -34,6 +34,7 @@ from .core.state import ATT, BIAS_GYR, POS
 from .errors import InputRejected
 from .vision.camera import CameraModel
 from .vision.markers import MarkerMap
+from .vision.corner_noise import CornerNoiseConfig, CornerNoiseEstimator
 from .vision.measurement import FrameReport, MarkerMeasurer, MeasurementConfig
 
 __all__ = ["TimeBase", "PipelineOptions", "OdometryOutput", "Pipeline", "OK", "WARN", "ERROR"]
@@ -73,6 +74,7 @@ class PipelineOptions:
     max_imu_gap_s: float = 1.0
     given_pose: tuple[tuple[float, float, float], tuple[float, float, float, float]] | None = None
     measurement: MeasurementConfig = field(default_factory=MeasurementConfig)
+    corner_noise: CornerNoiseConfig = field(default_factory=CornerNoiseConfig)
     warn_after_s: float = 0.5
     error_after_s: float = 2.0
     max_position_sigma_m: float = 0.5
@@ -92,7 +94,11 @@ class PipelineOptions:
                               min_edge_px=g("vision.min_edge_px", d.measurement.min_edge_px),
                               max_view_angle_deg=g("vision.max_view_angle",
                                                    d.measurement.max_view_angle_deg))
+        cn = CornerNoiseConfig(mode=g("vision.corner_noise", d.corner_noise.mode),
+                               prior_px=m.sigma_px,
+                               window=g("vision.corner_noise_window", d.corner_noise.window))
         return PipelineOptions(
+            corner_noise=cn,
             history_s=g("history.seconds", d.history_s), init_min_markers=g("init.min_markers", 3),
             max_backward_jump_s=g("time.max_backward_jump", d.max_backward_jump_s),
             max_imu_gap_s=g("time.max_imu_gap", d.max_imu_gap_s), given_pose=given, measurement=m,
@@ -138,6 +144,8 @@ class Pipeline:
                                       max_imu_gap_s=o.max_imu_gap_s)
         self.fusion.on_frame_update = self._record_update   # also frames applied later
         self.time = TimeBase()
+        # the camera's corner noise from the fit residuals, fed in the order frames are applied
+        self.corner_noise = CornerNoiseEstimator(o.corner_noise)
         self.lock = threading.RLock()
         self.camera: CameraModel | None = None
         self._local = threading.local()     # one MarkerMeasurer per thread and camera
@@ -207,6 +215,7 @@ class Pipeline:
         with self.lock:
             self.counters["images_processed"] += 1
             if report is not None:
+                frame = self.corner_noise.apply(frame, report)
                 self.last_report = report
                 self.detect_ms.append(report.detect_ms + report.measure_ms)
                 self.counters["markers_seen"] += len(report.results) + len(report.unmapped_ids)
@@ -350,6 +359,7 @@ class Pipeline:
             for reason, n in sorted(self.marker_rejections.items()):
                 values[f"markers_rejected.{reason}"] = n
             values["replayed_imu_steps"] = f.replayed_steps
+            values.update(self.corner_noise.diagnostics())
             for name, q in (("rollback_ms", self.rollback_ms), ("update_ms", self.update_ms),
                             ("detect_ms", self.detect_ms)):
                 if q:

@@ -31,7 +31,15 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("camera_info_file", "", "camera intrinsics YAML (camera_calibration layout or "
               "CameraInfo fields) used until /camera/camera_info arrives; empty: wait for the topic"),
     ParamSpec("vision.sigma_px", 0.045, "corner noise floor per pixel coordinate of the "
-              "measurement covariance R of seed (7) (real cameras: about 0.3)", "px", 1e-4, 10.0),
+              "measurement covariance R of seed (7) (real cameras: about 0.3; with vision.corner_noise "
+              "auto the prior, until 50 markers were seen)", "px", 1e-4, 10.0),
+    ParamSpec("vision.corner_noise", "auto", "auto: the corner noise of R (7) is scaled to what "
+              "the markers' own pose-fit residuals measure (robust, over the last "
+              "vision.corner_noise_window markers; vision.sigma_px is the prior); fixed: R from "
+              "vision.sigma_px as given (the estimate is still reported in /diagnostics as "
+              "vision.corner_sigma_px)", choices=("auto", "fixed")),
+    ParamSpec("vision.corner_noise_window", 1000, "markers the corner noise estimate is based on "
+              "(the last ones; the estimate is recomputed every 50)", "", 50, 1000000),
     ParamSpec("vision.sigma_edge_px", 1.43, "corner noise that falls with the marker's edge e: "
               "sigma = sqrt(sigma_px^2 + (sigma_edge_px / e)^2)", "px", 0.0, 100.0),
     ParamSpec("vision.max_range", 15.0, "markers farther from the camera are rejected (too_far)",

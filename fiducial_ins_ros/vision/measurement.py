@@ -53,7 +53,8 @@ from .detector import Detections, DetectorConfig, MarkerDetector, undistort_pixe
 from .markers import MarkerMap
 
 __all__ = ["MeasurementConfig", "MarkerResult", "FrameReport", "MarkerMeasurer", "PackedFrame",
-           "REJECTION_REASONS", "marker_object_points", "solve_marker_positions", "unpack_frame"]
+           "MarkerSolutions", "REJECTION_REASONS", "marker_object_points",
+           "solve_marker_positions", "unpack_frame"]
 
 REJECTION_REASONS = ("bad_image", "unmapped", "duplicate", "too_small", "too_far",
                      "too_oblique", "pnp_failed")
@@ -103,7 +104,10 @@ class MarkerResult:
     corners: np.ndarray                 # (4, 2) px, OpenCV order
     status: str
     r_C_iC: np.ndarray | None = None    # (3,) [m]
-    R_C: np.ndarray | None = None       # (3, 3) [m^2]
+    R_C: np.ndarray | None = None       # (3, 3) [m^2], for the corner sigma ``sigma_px``
+    resid2_px2: float = math.nan        # the pose fit's sum of squared residuals [px^2]
+    sigma_px: float = math.nan          # the corner sigma R_C was computed with [px]
+    refined: bool = True                # the corners are edge-refined (else raw contour ones)
 
 
 @dataclass(frozen=True)
@@ -133,12 +137,28 @@ _GN_TOL_PX = 1e-2
 """Gauss-Newton stops for a marker once a step moved its corners by less than this [px]."""
 
 
+class MarkerSolutions(NamedTuple):
+    """What :func:`solve_marker_positions` found for n markers (NaN where ``ok`` is False).
+
+    r_C_iC (n, 3) [m]; R_C (n, 3, 3) [m^2] for the given corner sigma; R_CM (n, 3, 3) marker
+    attitudes; ok (n,) bool; resid2 (n,) [px^2]: the final sum of squared reprojection errors
+    over the 8 corner coordinates. The fit has 6 parameters, so for independent Gaussian corner
+    noise of sigma resid2 / sigma^2 is chi-square with 2 dof (:mod:`.corner_noise`)."""
+
+    r_C_iC: np.ndarray
+    R_C: np.ndarray
+    R_CM: np.ndarray
+    ok: np.ndarray
+    resid2: np.ndarray
+
+
 def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.ndarray,
                            sigma_px: float | np.ndarray, iterations: int = 5
-                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                           ) -> MarkerSolutions:
     """Measurement (7) for n markers: corners (n, 4, 2) [px], edge sizes (n,) [m] and corner
-    noise sigma_px (scalar or (n,)) [px] ->
-    ``(r_C_iC (n, 3), R_C (n, 3, 3), R_CM (n, 3, 3) marker attitudes, ok (n,) bool)``.
+    noise sigma_px (scalar or (n,)) [px] -> :class:`MarkerSolutions`
+    ``(r_C_iC (n, 3), R_C (n, 3, 3), R_CM (n, 3, 3) marker attitudes, ok (n,) bool,
+    resid2 (n,) px^2)``.
 
     IPPE_SQUARE (:func:`ippe_square`, all markers at once, the better of the two planar
     solutions) on the undistorted corners, then up to ``iterations``
@@ -162,8 +182,9 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     R_CM = np.full((n, 3, 3), np.nan)
     cov = np.full((n, 3, 3), np.nan)
     ok = np.zeros(n, bool)
+    resid2 = np.full(n, np.nan)
     if n == 0:
-        return r_C, cov, R_CM, ok
+        return MarkerSolutions(r_C, cov, R_CM, ok, resid2)
     finite = np.isfinite(corners).reshape(n, 8).all(1) & np.isfinite(sizes) & (sizes > 0)
     if finite.all():
         R_CM[:], r_C[:], ok[:] = ippe_square(normalized_points(camera, corners), sizes)
@@ -174,7 +195,7 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     idx = np.nonzero(ok)[0]
     m = idx.size
     if m == 0:
-        return r_C, cov, R_CM, ok
+        return MarkerSolutions(r_C, cov, R_CM, ok, resid2)
     every = m == n
     X = _object_points(sizes if every else sizes[idx])                       # (m, 4, 3)
     obs = (corners if every else corners[idx]).reshape(-1, 8)
@@ -254,10 +275,13 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     if every:
         cov = cov_t
         ok = good
+        resid2 = err
     else:
         cov[idx] = cov_t
         ok[idx[~good]] = False
-    return r_C, cov, R_CM, ok
+        resid2[idx] = err
+    resid2[~ok] = np.nan
+    return MarkerSolutions(r_C, cov, R_CM, ok, resid2)
 
 
 _EYE6_DAMP = 1e-9 * np.eye(6)
@@ -456,8 +480,12 @@ class PackedFrame(NamedTuple):
     (what the detection worker sends back: one small pickle instead of a dataclass and three
     arrays per marker); :func:`unpack_frame` builds the two objects.
 
-    ids, status: per detection; corners (n, 4, 2) [px]; sol (n, 15): r_C_iC (3), R_C (9,
-    row-major) and r_G_iG (3) of each detection with a solution (``has``), NaN otherwise."""
+    ids, status: per detection; corners (n, 4, 2) [px]; sol (n, 18): r_C_iC (3), R_C (9,
+    row-major), r_G_iG (3), the fit's squared residual [px^2], the corner sigma R_C was computed
+    with [px] and 1.0 / 0.0 for edge-refined / raw corners, of each detection with a solution
+    (``has``), NaN otherwise. The residuals travel back with the frame so that the corner noise
+    is estimated where the frames are applied, in their order
+    (:class:`~.corner_noise.CornerNoiseEstimator`), whatever process measured them."""
 
     t: float
     ids: list
@@ -481,12 +509,12 @@ def unpack_frame(p: PackedFrame) -> tuple[MarkerFrame, FrameReport]:
     for k, (mid, st) in enumerate(zip(p.ids, p.status)):
         if has[k]:
             row = sol[k]
-            r, cov = row[:3], row[3:12].reshape(3, 3)
+            results.append(MarkerResult(mid, corners[k], st, row[:3], row[3:12].reshape(3, 3),
+                                        float(row[15]), float(row[16]), bool(row[17] > 0.5)))
         else:
-            r = cov = None
-        results.append(MarkerResult(mid, corners[k], st, r, cov))
+            results.append(MarkerResult(mid, corners[k], st))
         if st == "ok":
-            obs.append(MarkerObservation(mid, r, cov, row[12:]))
+            obs.append(MarkerObservation(mid, row[:3], row[3:12].reshape(3, 3), row[12:15]))
     t = p.t
     return (MarkerFrame(t, tuple(obs)),
             FrameReport(t, tuple(results), p.rejections, p.unmapped_ids, p.error, p.detect_ms,
@@ -577,7 +605,7 @@ class MarkerMeasurer:
         # one copy of all the corners: each frame and result gets its own rows of it
         corners = (np.concatenate(corner_list) if len(corner_list) > 1
                    else np.array(corner_list[0], float)) if corner_list else _NO_CORNERS
-        sol = np.full((N, 15), np.nan)
+        sol = np.full((N, _SOL_COLUMNS), np.nan)
         status: list[str] = []
         todo: list[int] = []
         has = [False] * N
@@ -599,9 +627,9 @@ class MarkerMeasurer:
             unref = np.concatenate(unrefined) if len(unrefined) > 1 else unrefined[0]
             if unref.any():
                 sigma = np.where(unref, cfg.sigma_unrefined_px, sigma)
-            r_C, R_C, R_CM, ok = solve_marker_positions(
-                self.camera, corners if every else corners[todo], sizes,
-                sigma if every else sigma[todo])
+            sigma = sigma if every else sigma[todo]
+            r_C, R_C, R_CM, ok, resid2 = solve_marker_positions(
+                self.camera, corners if every else corners[todo], sizes, sigma)
             rng = np.sqrt((r_C * r_C).sum(1))
             if self._scale_los:
                 los = r_C / np.where(ok, rng, 1.0)[:, None]
@@ -614,13 +642,16 @@ class MarkerMeasurer:
             rows = sol if every else sol[todo]
             rows[:, :3] = r_C
             rows[:, 3:12] = R_C.reshape(-1, 9)
+            rows[:, 15] = resid2
+            rows[:, 16] = sigma
+            rows[:, 17] = ~(unref if every else unref[todo])
             for j, (k, g, f, o) in enumerate(zip(todo, ok.tolist(), far.tolist(),
                                                  oblique.tolist())):
                 has[k] = g
                 status[k] = "pnp_failed" if not g else "too_far" if f else \
                     "too_oblique" if o else "ok"
                 if status[k] == "ok":
-                    rows[j, 12:] = found_all[k][1]
+                    rows[j, 12:15] = found_all[k][1]
             if not every:
                 sol[todo] = rows
             sol[~np.array(has)] = np.nan
@@ -639,5 +670,6 @@ class MarkerMeasurer:
 
 
 _NO_CORNERS = np.zeros((0, 4, 2))
-_NO_SOLUTIONS = np.zeros((0, 15))
+_SOL_COLUMNS = 18
+_NO_SOLUTIONS = np.zeros((0, _SOL_COLUMNS))
 _NEXT_CORNER = np.array([1, 2, 3, 0])

@@ -47,14 +47,14 @@ def test_exact_corners_give_exact_position_and_covariance_matches_monte_carlo(ca
     r = np.array([0.1, -0.05, 1.6])
     ids, uv, r_C = true_corners_px(mm, cam, D_CG, r)
     sizes = np.full(len(ids), 0.2)
-    est, cov, _, ok = solve_marker_positions(cam, uv, sizes, 0.1)
+    est, cov, _, ok, _ = solve_marker_positions(cam, uv, sizes, 0.1)
     assert ok.all()
     np.testing.assert_allclose(est, r_C, atol=1e-6)
     # Monte Carlo of the centre marker with independent corner noise of 0.1 px
     k = int(np.argmin(np.linalg.norm(r_C[:, :2], axis=1)))
     rng = np.random.default_rng(0)
     noisy = uv[k] + rng.normal(0.0, 0.1, (2000, 4, 2))
-    samples, _, _, ok_mc = solve_marker_positions(cam, noisy, np.full(2000, 0.2), 0.1)
+    samples, _, _, ok_mc, _ = solve_marker_positions(cam, noisy, np.full(2000, 0.2), 0.1)
     emp = np.cov((samples[ok_mc] - r_C[k]).T)
     # each diagonal within 25 %: the sampling error of a variance is ~3 % here, the rest is the
     # planar pose ambiguity of a nearly fronto-parallel marker (a second, tilted minimum that some

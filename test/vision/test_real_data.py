@@ -6,17 +6,24 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import re
+
 import yaml
 
 from fiducial_ins_ros.core.rotations import matrix_from_quat
 from fiducial_ins_ros.vision.camera import CameraModel
-from fiducial_ins_ros.vision.detector import MarkerDetector
+from fiducial_ins_ros.vision.corner_noise import (CornerNoiseConfig, CornerNoiseEstimator,
+                                                  robust_chi2_scale)
+from fiducial_ins_ros.vision.detector import Detections, MarkerDetector
 from fiducial_ins_ros.vision.markers import Marker, MarkerMap
-from fiducial_ins_ros.vision.measurement import MarkerMeasurer, solve_marker_positions
+from fiducial_ins_ros.vision.measurement import (MarkerMeasurer, MeasurementConfig,
+                                                 solve_marker_positions)
 
 REAL = Path(__file__).resolve().parents[2].parent / "shared" / "real"
 TAGSLAM = REAL / "tagslam_test_16"
 ARUCO = REAL / "fiducials_aruco"
+SWARMATHON = REAL / "apriltag_swarmathon"
+ARUCO_IDS = [100, 103, 106, 107, 110, 111, 112]
 
 pytestmark = pytest.mark.skipif(not REAL.is_dir(), reason=f"{REAL} absent (real recordings)")
 
@@ -43,13 +50,9 @@ def _transform(tr) -> np.ndarray:
     return T
 
 
-def test_tagslam_real_corners_reproduce_reference_camera_positions():
-    """Per-tag IPPE poses (radtan distortion) composed with the tag map give the camera
-    position. Three estimates: (a) from the tag positions alone (Kabsch on >= 3 tags:
-    orientation and position from the measured r_C of the frame); (b) per tag r_C with the
-    reference camera orientation, averaged over the tags of the frame; (c) the full single-tag
-    pose (IPPE rotation and translation) composed with that tag's map pose, median over the
-    tags of the frame: the camera position from the measurement alone, what the issue asks."""
+def _tagslam():
+    """The camera model, the reference (stamp -> T_map_cam), the tag poses in map (id -> 4x4)
+    and the detections (stamp, ids, corners in OpenCV order) of tagslam_test_16."""
     cam_cfg = yaml.safe_load((TAGSLAM / "cameras.yaml").read_text())["cam0"]
     fx, fy, cx, cy = cam_cfg["intrinsics"]
     cam = CameraModel(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), *cam_cfg["resolution"],
@@ -67,20 +70,66 @@ def test_tagslam_real_corners_reproduce_reference_camera_positions():
     T_rig_cam = static[("cam_rig", "cam0")]
     tag_poses = {int(c[4:]): T_map_lab @ T for (p, c), T in static.items()
                  if p == "lab" and c.startswith("tag_")}
-    tags = {i: T[:3, 3] for i, T in tag_poses.items()}
-    err_a, err_b, err_c = [], [], []
+    cams = {t: T @ T_rig_cam for t, T in rig.items()}
+    dets = []
     for msg in _messages(TAGSLAM / "tag_detections.bag", "/detector/tags"):
-        t = _stamp(msg.header)
-        if t not in rig:
+        seen = [a for a in msg.apriltags if int(a.id) in tag_poses]
+        if seen:
+            # tag frame corners (-s,-s), (s,-s), (s,s), (-s,s) -> OpenCV order TL, TR, BR, BL
+            corners = np.array([[[p.x, p.y] for p in a.corners] for a in seen])[:, [3, 2, 1, 0]]
+            dets.append((_stamp(msg.header), np.array([int(a.id) for a in seen]), corners))
+    return cam, cams, tag_poses, dets
+
+
+def test_tagslam_r_C_nees_with_the_self_estimated_corner_noise():
+    """Issue 12 part 1 on real corners: the corner noise measured from the four-corner fits'
+    residuals (CornerNoiseEstimator, as the pipeline runs it, frame after frame) makes the R of
+    (7) honest: the r_C NEES against the reference (tag map and camera trajectory, itself an
+    optimised estimate) is within [1, 6] (3 ideal), where the rendered-image default
+    (fixed 0.045 px) is overconfident."""
+    cam, cams, tag_poses, dets = _tagslam()
+    mm = MarkerMap("DICT_APRILTAG_36h11", 0.16,
+                   {i: Marker(i, T[:3, 3], 0.16) for i, T in tag_poses.items()})
+    measurer = MarkerMeasurer(mm, cam)
+    auto = CornerNoiseEstimator(CornerNoiseConfig(prior_px=measurer.config.sigma_px))
+    nees_auto, nees_fixed = [], []
+    for t, ids, corners in dets:
+        if t not in cams:
             continue
-        T_map_cam = rig[t] @ T_rig_cam
-        seen = [a for a in msg.apriltags if int(a.id) in tags]
-        if not seen:
+        frame, report = measurer.measure(t * 1e-9, Detections(ids, corners, np.ones(len(ids), bool)))
+        scaled = auto.apply(frame, report)
+        T_cam_map = np.linalg.inv(cams[t])
+        for o, o_auto in zip(frame.observations, scaled.observations):
+            e = o.r_C_iC - (T_cam_map[:3, :3] @ tag_poses[o.marker_id][:3, 3] + T_cam_map[:3, 3])
+            nees_fixed.append(float(e @ np.linalg.solve(o.R_C, e)))
+            if auto.active:
+                nees_auto.append(float(e @ np.linalg.solve(o_auto.R_C, e)))
+    nees_auto, nees_fixed = np.array(nees_auto), np.array(nees_fixed)
+    print(f"tagslam: corner sigma estimated {auto.sigma_px:.3f} px (x{auto.scale:.2f} the "
+          f"configured model) from {auto.n_markers} markers; r_C NEES mean "
+          f"{nees_auto.mean():.2f} (median {np.median(nees_auto):.2f}) over {nees_auto.size} "
+          f"markers; with the fixed {measurer.config.sigma_px} px: mean {nees_fixed.mean():.2f} "
+          f"(median {np.median(nees_fixed):.2f})")
+    assert nees_auto.size >= 1000
+    assert 1.0 <= nees_auto.mean() <= 6.0
+    assert nees_fixed.mean() > nees_auto.mean()
+
+
+def test_tagslam_real_corners_reproduce_reference_camera_positions():
+    """Per-tag IPPE poses (radtan distortion) composed with the tag map give the camera
+    position. Three estimates: (a) from the tag positions alone (Kabsch on >= 3 tags:
+    orientation and position from the measured r_C of the frame); (b) per tag r_C with the
+    reference camera orientation, averaged over the tags of the frame; (c) the full single-tag
+    pose (IPPE rotation and translation) composed with that tag's map pose, median over the
+    tags of the frame: the camera position from the measurement alone, what the issue asks."""
+    cam, cams, tag_poses, dets = _tagslam()
+    err_a, err_b, err_c = [], [], []
+    for t, ids, corners in dets:
+        if t not in cams:
             continue
-        # tag frame corners (-s,-s), (s,-s), (s,s), (-s,s) -> OpenCV order TL, TR, BR, BL
-        corners = np.array([[[p.x, p.y] for p in a.corners] for a in seen])[:, [3, 2, 1, 0]]
-        r_C, _, R_CM, ok = solve_marker_positions(cam, corners, np.full(len(seen), 0.16), 0.5)
-        T_tags = np.array([tag_poses[int(a.id)] for a in seen])[ok]
+        T_map_cam = cams[t]
+        r_C, _, R_CM, ok, _ = solve_marker_positions(cam, corners, np.full(len(ids), 0.16), 0.5)
+        T_tags = np.array([tag_poses[i] for i in ids.tolist()])[ok]
         p_G = T_tags[:, :3, 3]
         r_C, R_CM = r_C[ok], R_CM[ok]
         c_true = T_map_cam[:3, 3]
@@ -117,13 +166,9 @@ def _kabsch(r_C: np.ndarray, p_G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R, mg - R @ mc
 
 
-def test_fiducials_aruco_jpeg_all_markers_within_1cm_at_1m():
-    """All 7 markers of the real JPEG detected and refined; positions within 1 cm of the
-    reference at about 1 m (ranges 1.0-1.31 m: ids 106, 107, 110, 111, 112); the error at every
-    range is printed. Ids 106 and 107 were once 125-143 mm off: their cells (17 px) are wider
-    than the adaptive-threshold window, the dark border thresholds as a ring and ArucoDetector
-    returns the ring's inner boundary, about 0.5 cell inside the true edge, which the fine
-    refinement window could not reach; the coarse outward search fixes it."""
+def _aruco_frame():
+    """The fiducials_aruco camera, grey image, reference positions r_C (id -> (3,)) and the map
+    of its marker ids."""
     info = next(_messages(ARUCO / "aruco_images.bag", "/raspicam_node/camera_info"))
     cam = CameraModel.from_camera_info_dict({"K": info.K, "D": info.D, "width": info.width,
                                              "height": info.height,
@@ -134,8 +179,19 @@ def test_fiducials_aruco_jpeg_all_markers_within_1cm_at_1m():
     assert _stamp(ref_msg.header) == _stamp(img_msg.header)
     ref = {int(f.fiducial_id): np.array([f.transform.translation.x, f.transform.translation.y,
                                          f.transform.translation.z]) for f in ref_msg.transforms}
-    ids = [100, 103, 106, 107, 110, 111, 112]
-    mm = MarkerMap("DICT_5X5_1000", 0.14, {i: Marker(i, np.zeros(3), 0.14) for i in ids})
+    mm = MarkerMap("DICT_5X5_1000", 0.14, {i: Marker(i, np.zeros(3), 0.14) for i in ARUCO_IDS})
+    return cam, image, ref, mm
+
+
+def test_fiducials_aruco_jpeg_all_markers_within_1cm_at_1m():
+    """All 7 markers of the real JPEG detected and refined; positions within 1 cm of the
+    reference at about 1 m (ranges 1.0-1.31 m: ids 106, 107, 110, 111, 112); the error at every
+    range is printed. Ids 106 and 107 were once 125-143 mm off: their cells (17 px) are wider
+    than the adaptive-threshold window, the dark border thresholds as a ring and ArucoDetector
+    returns the ring's inner boundary, about 0.5 cell inside the true edge, which the fine
+    refinement window could not reach; the coarse outward search fixes it."""
+    cam, image, ref, mm = _aruco_frame()
+    ids = ARUCO_IDS
     frame, report = MarkerMeasurer(mm, cam).process(0.0, image)
     got = {o.marker_id: o.r_C_iC for o in frame.observations}
     assert sorted(got) == ids, report.rejections
@@ -153,3 +209,91 @@ def test_fiducials_aruco_jpeg_all_markers_within_1cm_at_1m():
         else:                       # 2.8-3.4 m: reported; bounded loosely (about 1 % of range)
             assert e <= 0.015 * rng, (mid, rng, e)
     assert len(near) == 5
+
+
+def test_fiducials_aruco_self_estimated_corner_noise_makes_the_nees_honest():
+    """One real JPEG, 7 markers: the corner sigma from their own fit residuals (the estimator
+    told to trust 7 markers, no prior weight) turns the r_C NEES against the reference poses
+    from hundreds (the rendered-image default) into chi-square-like values."""
+    cam, image, ref, mm = _aruco_frame()
+    measurer = MarkerMeasurer(mm, cam)
+    frame, report = measurer.process(0.0, image)
+    assert len(frame.observations) == 7
+    est = CornerNoiseEstimator(CornerNoiseConfig(prior_px=measurer.config.sigma_px,
+                                                 min_markers=7, prior_markers=0))
+    scaled = est.apply(frame, report)
+    assert est.active and est.n_markers == 7
+    nees_fixed, nees_auto = [], []
+    for o, oa in zip(frame.observations, scaled.observations):
+        e = o.r_C_iC - ref[o.marker_id]
+        nees_fixed.append(float(e @ np.linalg.solve(o.R_C, e)))
+        nees_auto.append(float(e @ np.linalg.solve(oa.R_C, e)))
+    nees_fixed, nees_auto = np.array(nees_fixed), np.array(nees_auto)
+    print(f"fiducials_aruco: corner sigma estimated {est.sigma_px:.3f} px (x{est.scale:.1f} the "
+          f"configured model) from 7 markers; r_C NEES per marker {np.round(nees_auto, 1)}, "
+          f"mean {nees_auto.mean():.2f} (fixed {measurer.config.sigma_px} px: mean "
+          f"{nees_fixed.mean():.0f}, {np.round(nees_fixed, 0)})")
+    assert 0.1 <= est.sigma_px <= 1.5             # a real photograph: 0.1-1 px
+    # 7 markers x 3 dof: chi-square 21 / 7 has a standard deviation of 0.93 around 3
+    assert 0.75 <= nees_auto.mean() <= 6.0
+    assert nees_auto.max() < 16.3                  # chi-square 3 dof at 0.999
+    assert nees_fixed.mean() > 10 * nees_auto.mean()
+
+
+def _swarmathon_reference(txt: Path) -> list[tuple[int, np.ndarray]]:
+    """AprilTag 3's detections: (id, corners (4, 2) in OpenCV's pixel-centre convention)."""
+    out = []
+    for line in txt.read_text().splitlines():
+        nums = [float(x) for x in re.findall(r"-?\d+\.?\d*", line)]
+        if len(nums) == 9:
+            out.append((int(nums[0]), np.array(nums[1:]).reshape(4, 2) - 0.5))
+    return out
+
+
+def _residual_sigma(cam: CameraModel, corners: np.ndarray) -> float:
+    """The corner noise floor [px] the fit residuals of ``corners`` (n, 4, 2) imply, with the
+    package's corner model and residual factor (as the pipeline's estimator)."""
+    cfg, est = MeasurementConfig(), CornerNoiseConfig()
+    sides = corners - corners[:, [1, 2, 3, 0]]
+    sigma = cfg.corner_sigma(np.sqrt((sides ** 2).sum(-1)).mean(1))
+    sol = solve_marker_positions(cam, corners, np.full(len(corners), 0.1), sigma)
+    z = sol.resid2[sol.ok] / (est.residual_factor * sigma[sol.ok]) ** 2
+    return float(np.sqrt(robust_chi2_scale(z))) * cfg.sigma_px
+
+
+def test_swarmathon_residual_sigma_is_consistent_with_the_disagreement_of_two_detectors():
+    """Three real photographs without calibration (a pinhole of 60 deg is assumed, so the
+    residual holds the calibration error too): the corner sigma from the fit residuals of our
+    corners and of AprilTag 3's is reported; if each detector's corners carry independent errors
+    of those sizes, the RMS difference between the two per coordinate is their root sum square.
+    Checked within a factor of 2.5 (the two detectors' errors are not independent: the same
+    blur and the same pixels)."""
+    jpgs = sorted(SWARMATHON.glob("*.jpg"))
+    assert len(jpgs) == 3
+    for jpg in jpgs:
+        image = cv2.imread(str(jpg), cv2.IMREAD_GRAYSCALE)
+        ref = _swarmathon_reference(jpg.with_suffix(".txt"))
+        ids = sorted({i for i, _ in ref})
+        mm = MarkerMap("DICT_APRILTAG_36h11", 0.1, {i: Marker(i, np.zeros(3), 0.1) for i in ids})
+        cam = CameraModel.from_fov(image.shape[1], image.shape[0], 60.0)
+        det = MarkerDetector(mm, cam).detect(image)
+        ours = np.asarray(det.corners)[np.asarray(det.refined, bool)]
+        theirs, diffs = [], []
+        for c in ours:          # the AprilTag 3 detection at the same place, corners matched
+            _, best = min(ref, key=lambda r: np.linalg.norm(r[1].mean(0) - c.mean(0)))
+            if np.linalg.norm(best.mean(0) - c.mean(0)) > 3.0:
+                continue
+            orders = [np.roll(b, k, 0) for b in (best, best[::-1]) for k in range(4)]
+            b = min(orders, key=lambda x: np.abs(x - c).sum())
+            theirs.append(b)
+            diffs.append(b - c)
+        assert len(theirs) >= 0.7 * len(ours) >= 5
+        s_ours = _residual_sigma(cam, ours)
+        s_theirs = _residual_sigma(cam, np.array(theirs))
+        rms = float(np.sqrt(np.mean(np.square(diffs))))
+        print(f"swarmathon {jpg.name}: corner sigma from the fit residuals: ours {s_ours:.3f} px "
+              f"({len(ours)} tags), AprilTag 3's {s_theirs:.3f} px; RMS difference of the two "
+              f"per coordinate {rms:.3f} px (root sum square of the two sigmas "
+              f"{np.hypot(s_ours, s_theirs):.3f})")
+        assert 0.03 <= s_ours <= 1.5 and 0.03 <= s_theirs <= 1.5
+        assert 1 / 2.5 <= rms / np.hypot(s_ours, s_theirs) <= 2.5

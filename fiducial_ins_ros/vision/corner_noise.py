@@ -1,0 +1,214 @@
+"""The corner noise of the camera, measured from the markers' own redundancy.
+
+Four corners (8 pixel coordinates) over-determine the 6-dof pose of a square of known size: the
+Gauss-Newton fit of :func:`~.measurement.solve_marker_positions` leaves a residual with 2
+degrees of freedom per marker (the fit here always estimates all 6, also for markers whose
+orientation the map gives). For independent Gaussian corner noise of standard deviation sigma
+per coordinate, ``resid2 / sigma^2`` (resid2: the sum of the 8 squared reprojection errors
+[px^2]) is chi-square with 2 dof: mean 2, median ``2 ln 2`` (so the median of resid2 / 2 is
+``ln 2 sigma^2``, not sigma^2). The residuals measure the corner noise for free, on every frame,
+with the camera's real optics, blur and lighting.
+
+What is estimated: one scale factor ``k`` of the measurement's corner model,
+``sigma(e) = k sqrt(sigma_px^2 + (sigma_edge_px / e)^2)`` (e the marker's mean edge [px]). The
+model's shape (its fall with the edge length, calibrated on rendered images) is kept and the
+camera's noise, blur and contrast scale it as a whole (an edge-line fit's error is proportional
+to the image noise over the edge gradient, both terms alike). Each marker contributes
+``z = resid2 / (f sigma(e))^2`` (sigma(e) the model sigma its R was computed with), which is
+``k^2`` times a chi-square with 2 dof; :func:`robust_chi2_scale` estimates ``k^2`` from the last
+``window`` markers (edge-refined markers only: raw contour corners are another noise class):
+
+1. a median step, ``c0 = median(z) / (2 ln 2)`` (a misdetection or a blurred frame moves a
+   median by its share of the window only);
+2. the mean of the ``z`` under ``TRIM_CHI2 c0`` (chi-square 2 dof at 1 - 1e-6: only gross
+   outliers are cut) over the chi-square's mean below that cut. The mean, not the median,
+   because R is calibrated for the mean square corner error and real corner errors are a
+   mixture of scales (markers of other sizes, orientations, sharpness): on rendered frames
+   (FloorRenderer defaults) the median step alone gives a sigma 0.76 of the trimmed mean's,
+   where a single chi-square would give 1.
+
+``f`` (``residual_factor``, 0.85) relates the residual to the R that is consistent. Measured on
+rendered frames (FloorRenderer, 100 frames per set, 2,200-6,400 refined markers, against the
+true corners and the true r_C): the residual-based k^2 over the true mean square corner error
+per model variance is 0.96-1.01 in sigma for 2 DN noise and 0.5 px blur (three seeds; per edge
+class 12-20, 20-30, 30-50 px: 0.96-1.04), 1.12 at 6 DN, 1.21 at 1.2 px blur: the edge-line
+corners' correlations (two corners share each edge line) hide little of their error from the
+residual. But the R of (7) is not sigma^2 (J^T J)^-1 alone: its line-of-sight factors k_los,
+k_lat were calibrated with the model's sigma, which is 1.15-1.25x the true RMS corner error of
+today's renders, so the f that gives an r_C NEES of 3 on the default renders is 0.76-0.83 (three
+seeds), 0.92-0.94 on noisier or blurrier ones and about 1.0 on the real tagslam_test_16 corners.
+0.85 sits between them: r_C NEES in auto mode 2.4-3.5 on those renders (13.4 with the fixed
+model on the blurred ones), 2.1 on tagslam_test_16 (8.5 fixed);
+test/vision/test_corner_noise.py and test_real_data.py measure it again.
+
+Until ``min_markers`` were seen the estimate is the prior (``k = 1``: the configured
+``sigma_px``); after, the prior counts as ``prior_markers`` markers, and ``k sigma_px`` never
+goes below ``floor_px``. The estimate is recomputed every ``update_every`` markers, so it depends
+only on the sequence of frames fed: the pipeline feeds it where frames are applied, in their
+order, so the node (detection in a worker process) and the offline run (in workers or in
+process) compute the same numbers.
+
+No rclpy and no cv2 here.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..core.measurements import MarkerFrame, MarkerObservation
+from ..errors import ConfigError
+
+__all__ = ["CORNER_NOISE_MODES", "CornerNoiseConfig", "CornerNoiseEstimator", "TRIM_CHI2",
+           "robust_chi2_scale"]
+
+CORNER_NOISE_MODES = ("auto", "fixed")
+
+MEDIAN_CHI2_2 = 2.0 * math.log(2.0)
+"""Median of chi-square with 2 dof."""
+
+TRIM_CHI2 = -2.0 * math.log(1e-6)
+"""Chi-square 2 dof quantile at 1 - 1e-6 (27.6): beyond it a marker is a gross outlier."""
+
+_TRUNC_MEAN = 2.0 - TRIM_CHI2 * 1e-6 / (1.0 - 1e-6)
+"""E[chi2_2 | chi2_2 < TRIM_CHI2] (chi2_2 is exponential with mean 2)."""
+
+
+@dataclass(frozen=True)
+class CornerNoiseConfig:
+    """mode: ``auto`` (R of (7) from the estimate) or ``fixed`` (R from ``prior_px``; the estimate
+    is still made and reported); prior_px: the configured corner noise floor sigma_px [px] (the
+    floor the scale multiplies, for reporting and for ``floor_px``); window: markers kept;
+    min_markers: markers before the estimate replaces the prior; prior_markers: weight of the
+    prior [markers]; floor_px: lowest corner noise floor [px]; residual_factor: residual sigma
+    per consistent corner sigma (module docstring); update_every: markers between
+    recomputations."""
+
+    mode: str = "auto"
+    prior_px: float = 0.045
+    window: int = 1000
+    min_markers: int = 50
+    prior_markers: float = 20.0
+    floor_px: float = 0.01
+    residual_factor: float = 0.85
+    update_every: int = 50
+
+    def __post_init__(self) -> None:
+        if self.mode not in CORNER_NOISE_MODES:
+            raise ConfigError(f"corner noise mode must be one of {list(CORNER_NOISE_MODES)}, "
+                              f"got {self.mode!r}")
+        if not (self.prior_px > 0 and self.window >= 10
+                and self.min_markers >= 1 and self.prior_markers >= 0 and self.floor_px > 0
+                and self.residual_factor > 0 and self.update_every >= 1):
+            raise ConfigError("corner noise config: need prior_px > 0, "
+                              "window >= 10, min_markers >= 1, prior_markers >= 0, "
+                              f"floor_px > 0, residual_factor > 0, update_every >= 1; got {self}")
+
+
+def robust_chi2_scale(z: np.ndarray) -> float:
+    """The scale c of ``z`` (n,) when ``z / c`` is chi-square with 2 dof, robustly (module
+    docstring): the median step ``c0 = median(z) / (2 ln 2)``, then the mean of the ``z`` under
+    ``TRIM_CHI2 c0`` divided by the chi-square's mean below that cut. NaN without a finite
+    ``z``."""
+    z = np.asarray(z, float).ravel()
+    z = z[np.isfinite(z) & (z >= 0)]
+    if z.size == 0:
+        return math.nan
+    c0 = float(np.median(z)) / MEDIAN_CHI2_2
+    if c0 <= 0.0:
+        return float(z.mean()) / 2.0
+    kept = z[z < TRIM_CHI2 * c0]
+    return float(kept.mean()) / _TRUNC_MEAN
+
+
+class CornerNoiseEstimator:
+    """Running estimate of the corner noise of one camera (module docstring).
+
+    :meth:`apply` feeds one image's refined markers and returns its :class:`MarkerFrame` with
+    each refined marker's R scaled by ``scale^2`` (mode ``auto``, once ``min_markers`` were
+    seen; else the frame unchanged). ``scale`` is the current estimate of true corner sigma /
+    modelled corner sigma, ``sigma_px = scale * prior_px`` the corner noise floor it implies
+    [px], ``n_markers`` the markers in the window it is based on (0 while it is the prior)."""
+
+    def __init__(self, config: CornerNoiseConfig | None = None) -> None:
+        self.config = config or CornerNoiseConfig()
+        self._z = np.zeros(self.config.window)   # resid2 / (f sigma_model)^2, a ring
+        self._next = 0
+        self.n_seen = 0                 # markers fed in all
+        self._since = 0                 # fed since the last recomputation
+        self.scale = 1.0
+        self.n_markers = 0
+
+    @property
+    def sigma_px(self) -> float:
+        return self.scale * self.config.prior_px
+
+    @property
+    def active(self) -> bool:
+        """R is rescaled to the estimate (mode auto and enough markers seen)."""
+        return self.config.mode == "auto" and self.n_markers > 0
+
+    def feed(self, resid2: np.ndarray, sigma_model_px: np.ndarray) -> None:
+        """Add markers' squared fit residuals (n,) [px^2] with the corner sigma (n,) [px] their
+        R was computed with; non-finite or non-positive ones are ignored."""
+        r2 = np.asarray(resid2, float).ravel()
+        sig = np.asarray(sigma_model_px, float).ravel()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = r2 / (self.config.residual_factor * sig) ** 2
+        z = z[np.isfinite(z) & (z >= 0) & (sig > 0)]
+        W = self.config.window
+        n = min(z.size, W)
+        if n == 0:
+            return
+        pos = (self._next + np.arange(n)) % W
+        self._z[pos] = z[-n:]
+        self._next = int((self._next + n) % W)
+        self.n_seen += z.size
+        self._since += z.size
+        if self.n_seen >= self.config.min_markers and (self._since >= self.config.update_every
+                                                       or self.n_markers == 0):
+            self._recompute()
+
+    def _recompute(self) -> None:
+        c = self.config
+        m = min(self.n_seen, c.window)
+        k2 = robust_chi2_scale(self._z[:m])
+        self._since = 0
+        if not math.isfinite(k2):
+            return
+        k2 = (c.prior_markers + m * k2) / (c.prior_markers + m)      # the prior: scale 1
+        self.scale = max(math.sqrt(k2), c.floor_px / c.prior_px)
+        self.n_markers = m
+
+    def apply(self, frame: MarkerFrame, report: Any) -> MarkerFrame:
+        """Feed the refined, accepted markers of ``report`` (the
+        :class:`~.measurement.FrameReport` of ``frame``) and return ``frame`` with their R
+        scaled by ``scale^2`` when :attr:`active` (R is linear in the corner variance). The
+        observations of ``frame`` are the results of ``report`` whose status is ``ok``, in
+        order (as :func:`~.measurement.unpack_frame` builds them)."""
+        ok = [r for r in report.results if r.status == "ok"]
+        if len(ok) != len(frame.observations):
+            raise ValueError(f"the report has {len(ok)} accepted markers, the frame "
+                             f"{len(frame.observations)}: not the report of this frame")
+        refined = [r.refined for r in ok]
+        if any(refined):
+            self.feed(np.array([r.resid2_px2 for r in ok])[refined],
+                      np.array([r.sigma_px for r in ok])[refined])
+        if not self.active or not any(refined):
+            return frame
+        k2 = self.scale ** 2
+        obs = tuple(MarkerObservation(o.marker_id, o.r_C_iC, o.R_C * k2, o.r_G_iG) if f else o
+                    for o, f in zip(frame.observations, refined))
+        return MarkerFrame(frame.t, obs)
+
+    def diagnostics(self) -> dict[str, float | int | str]:
+        """The /diagnostics values: ``vision.corner_sigma_px`` (the corner noise floor the
+        estimate implies, or the prior before ``min_markers``), ``vision.corner_sigma_scale``
+        (over the configured model), ``vision.corner_sigma_markers`` (markers it is based on)
+        and ``vision.corner_noise`` (the mode)."""
+        return {"vision.corner_sigma_px": float(self.sigma_px),
+                "vision.corner_sigma_scale": float(self.scale),
+                "vision.corner_sigma_markers": int(self.n_markers),
+                "vision.corner_noise": self.config.mode}
