@@ -20,7 +20,7 @@ import math
 import threading
 import time
 from collections import Counter, deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Mapping
 
 import numpy as np
@@ -95,7 +95,6 @@ class PipelineOptions:
                               max_view_angle_deg=g("vision.max_view_angle",
                                                    d.measurement.max_view_angle_deg))
         cn = CornerNoiseConfig(mode=g("vision.corner_noise", d.corner_noise.mode),
-                               prior_px=m.sigma_px,
                                window=g("vision.corner_noise_window", d.corner_noise.window))
         return PipelineOptions(
             corner_noise=cn,
@@ -144,8 +143,11 @@ class Pipeline:
                                       max_imu_gap_s=o.max_imu_gap_s)
         self.fusion.on_frame_update = self._record_update   # also frames applied later
         self.time = TimeBase()
-        # the camera's corner noise from the fit residuals, fed in the order frames are applied
-        self.corner_noise = CornerNoiseEstimator(o.corner_noise)
+        # the camera's corner noise from the fit residuals, fed in the order frames are applied;
+        # its prior is the measurement's corner model
+        self.corner_noise = CornerNoiseEstimator(replace(
+            o.corner_noise, prior_px=o.measurement.sigma_px,
+            prior_edge_px=o.measurement.sigma_edge_px))
         self.lock = threading.RLock()
         self.camera: CameraModel | None = None
         self._local = threading.local()     # one MarkerMeasurer per thread and camera

@@ -31,8 +31,8 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("camera_info_file", "", "camera intrinsics YAML (camera_calibration layout or "
               "CameraInfo fields) used until /camera/camera_info arrives; empty: wait for the topic"),
     ParamSpec("vision.sigma_px", 0.045, "corner noise floor per pixel coordinate of the "
-              "measurement covariance R of seed (7) (real cameras: about 0.3; with vision.corner_noise "
-              "auto the prior, until 50 markers were seen)", "px", 1e-4, 10.0),
+              "measurement covariance R of seed (7) (real cameras: about 0.3; with "
+              "vision.corner_noise auto the prior, until 50 markers were seen)", "px", 1e-4, 10.0),
     ParamSpec("vision.corner_noise", "auto", "auto: the corner noise of R (7) is scaled to what "
               "the markers' own pose-fit residuals measure (robust, over the last "
               "vision.corner_noise_window markers; vision.sigma_px is the prior); fixed: R from "

@@ -218,6 +218,7 @@ def test_pipeline_scales_R_in_auto_mode_and_reports_the_estimate_in_both_modes()
     # 0.5 px corner noise on exact squares (independent: the residual is 1/0.85 of the
     # consistent value's) -> about 0.5 * 0.85 = 0.43 px
     assert v["vision.corner_sigma_px"] == pytest.approx(0.5 * 0.85, rel=0.15)
+    assert v["vision.corner_sigma_edge_px"] == pytest.approx(pipe.corner_noise.scale * 1.43)
     last_frame, last_report = frames[-1]
     applied = pipe.corner_noise.apply(last_frame, last_report)       # what add_frame did
     k2 = pipe.corner_noise.scale ** 2
@@ -232,7 +233,11 @@ def test_pipeline_scales_R_in_auto_mode_and_reports_the_estimate_in_both_modes()
 
 def test_params_select_the_mode_and_window():
     o = PipelineOptions.from_params({"vision.corner_noise": "fixed", "vision.sigma_px": 0.3,
+                                     "vision.sigma_edge_px": 2.0,
                                      "vision.corner_noise_window": 500})
-    assert o.corner_noise.mode == "fixed" and o.corner_noise.prior_px == 0.3
-    assert o.corner_noise.window == 500
+    assert o.corner_noise.mode == "fixed" and o.corner_noise.window == 500
+    pipe = Pipeline(EstimatorConfig.default(), MarkerMap.grid(2, 2, 1.0, 0.2), o)
+    _, _, v = pipe.status()          # the prior: the measurement's model
+    assert (v["vision.corner_sigma_px"], v["vision.corner_sigma_edge_px"]) == (0.3, 2.0)
+    assert v["vision.corner_sigma_markers"] == 0
     assert PipelineOptions.from_params({}).corner_noise.mode == "auto"

@@ -96,7 +96,8 @@ def test_tagslam_r_C_nees_with_the_self_estimated_corner_noise():
     for t, ids, corners in dets:
         if t not in cams:
             continue
-        frame, report = measurer.measure(t * 1e-9, Detections(ids, corners, np.ones(len(ids), bool)))
+        frame, report = measurer.measure(t * 1e-9,
+                                         Detections(ids, corners, np.ones(len(ids), bool)))
         scaled = auto.apply(frame, report)
         T_cam_map = np.linalg.inv(cams[t])
         for o, o_auto in zip(frame.observations, scaled.observations):
