@@ -27,7 +27,11 @@ A worker that died is seen as EOF on the socket (:class:`WorkerDied`);
 :meth:`DetectorProcess.restart` starts a new one and returns the jobs that were lost.
 
 Results are those of an in-process ``MarkerMeasurer.process`` on the same image: same code and
-same numbers (tested), so the node and ``fiducial_ins run`` stay equal whatever runs where.
+same numbers (tested), so the node and ``fiducial_ins run`` stay equal whatever runs where. The
+worker keeps no state across images that changes results: each marker's fit residual and the
+corner sigma its R was computed with travel back in the PackedFrame, and the corner noise is
+estimated from them in the parent, where the frames are applied in their order
+(:class:`~.vision.corner_noise.CornerNoiseEstimator`, test/vision/test_corner_noise.py).
 """
 from __future__ import annotations
 

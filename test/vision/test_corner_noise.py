@@ -241,3 +241,38 @@ def test_params_select_the_mode_and_window():
     assert (v["vision.corner_sigma_px"], v["vision.corner_sigma_edge_px"]) == (0.3, 2.0)
     assert v["vision.corner_sigma_markers"] == 0
     assert PipelineOptions.from_params({}).corner_noise.mode == "auto"
+
+
+def test_the_estimate_is_the_same_whether_detection_runs_in_a_worker_or_in_process(
+        dense_map, camera, rendered_frames):
+    """The residuals travel back in the PackedFrame, and the estimator runs where frames are
+    applied: a worker process and in-process measurement give the same residuals, the same
+    estimate and the same scaled R, bit for bit."""
+    from fiducial_ins_ros.detect_worker import DetectorProcess
+    from fiducial_ins_ros.vision.measurement import MeasurementConfig
+
+    images = [image for image, _, _ in rendered_frames[:12]]
+    local = MarkerMeasurer(dense_map, camera)
+    w = DetectorProcess(dense_map, MeasurementConfig(), slots=2)
+    try:
+        got = {}
+        k = 0
+        while len(got) < len(images):
+            while k < len(images) and w.submit(k, 0.1 * k, images[k], camera):
+                k += 1
+            res = w.recv()
+            assert res[0] == "ok", res
+            got[res[1]] = res[2:]
+    finally:
+        w.close()
+    a, b = CornerNoiseEstimator(), CornerNoiseEstimator()
+    for i, image in enumerate(images):
+        f_w, r_w = got[i]
+        f_l, r_l = local.process(0.1 * i, image)
+        for x, y in zip(r_w.results, r_l.results):
+            assert (x.resid2_px2, x.sigma_px, x.refined) == (y.resid2_px2, y.sigma_px, y.refined) \
+                or (x.status == y.status != "ok" and math.isnan(x.resid2_px2))
+        s_w, s_l = a.apply(f_w, r_w), b.apply(f_l, r_l)
+        for x, y in zip(s_w.observations, s_l.observations):
+            assert np.array_equal(x.R_C, y.R_C)
+    assert a.active and a.scale == b.scale and a.n_markers == b.n_markers
