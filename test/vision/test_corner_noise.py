@@ -256,13 +256,11 @@ def test_the_estimate_is_the_same_whether_detection_runs_in_a_worker_or_in_proce
     w = DetectorProcess(dense_map, MeasurementConfig(), slots=2)
     try:
         got = {}
-        k = 0
-        while len(got) < len(images):
-            while k < len(images) and w.submit(k, 0.1 * k, images[k], camera):
-                k += 1
-            res = w.recv()
-            assert res[0] == "ok", res
-            got[res[1]] = res[2:]
+        for k, image in enumerate(images):          # one at a time: each answer in turn
+            assert w.submit(k, 0.1 * k, image, camera)
+            kind, job, *result = w.recv()
+            assert kind == "ok" and job == k, result
+            got[k] = result
     finally:
         w.close()
     a, b = CornerNoiseEstimator(), CornerNoiseEstimator()
