@@ -28,6 +28,11 @@ distortion model is handled the same way), for all markers of a frame (or of a b
 :meth:`MarkerMeasurer.process_many_packed`) at once. ``sigma_px`` was calibrated on rendered
 images against the true corners: RMS corner error 0.10 px at 12-20 px edges, 0.071 at 20-30,
 0.051 at 30-50, 0.048 above 50 (test/vision/test_measurement.py checks the resulting NEES).
+Real cameras are noisier (0.07-0.5 px measured on the recordings in ../shared/real): the fit's
+residual (2 dof per marker) measures it, and each result carries it (``resid2_px2``, with the
+``sigma_px`` its R was computed with), so that :class:`~.corner_noise.CornerNoiseEstimator`
+can scale R where the frames are applied (the pipeline does, with ``vision.corner_noise:
+auto``).
 
 Rejections (counted per reason in :class:`FrameReport`): ``unmapped`` id not in the map,
 ``duplicate`` the same id more than once in a frame (all copies rejected: one of them is a
@@ -64,7 +69,8 @@ REJECTION_REASONS = ("bad_image", "unmapped", "duplicate", "too_small", "too_far
 class MeasurementConfig:
     """sigma_px, sigma_edge_px: corner noise model ``sqrt(sigma_px^2 + (sigma_edge_px / e)^2)``
     per pixel coordinate [px], e the mean edge [px] (calibrated on rendered 640x480 images with
-    2 DN noise and 0.5 px blur; real cameras need more, e.g. sigma_px 0.3); k_los, k_lat: scale
+    2 DN noise and 0.5 px blur; real cameras need more, e.g. sigma_px 0.3, or the pipeline's
+    estimate from the fit residuals, :mod:`.corner_noise`); k_los, k_lat: scale
     of the standard deviation along and across the line of sight (calibrated: 0.73-0.77 and
     0.56-0.62 on two sets of 100 rendered frames other than the test's, after the renderer's
     texture levels were made edge-aligned; a third set gives NEES mean 3.18. The NEES is
