@@ -33,8 +33,8 @@ from .core.rotations import quat_xyzw_to_euler
 from .core.state import ATT, BIAS_GYR, POS
 from .errors import InputRejected
 from .vision.camera import CameraModel
-from .vision.markers import MarkerMap
 from .vision.corner_noise import CornerNoiseConfig, CornerNoiseEstimator
+from .vision.markers import MarkerMap
 from .vision.measurement import FrameReport, MarkerMeasurer, MeasurementConfig
 
 __all__ = ["TimeBase", "PipelineOptions", "OdometryOutput", "Pipeline", "OK", "WARN", "ERROR"]

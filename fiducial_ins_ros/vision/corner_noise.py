@@ -60,7 +60,7 @@ from typing import Any
 import numpy as np
 
 from ..core.measurements import MarkerFrame, MarkerObservation
-from ..errors import ConfigError
+from ..errors import ConfigError, InputRejected
 
 __all__ = ["CORNER_NOISE_MODES", "CornerNoiseConfig", "CornerNoiseEstimator", "TRIM_CHI2",
            "robust_chi2_scale"]
@@ -194,11 +194,12 @@ class CornerNoiseEstimator:
         :class:`~.measurement.FrameReport` of ``frame``) and return ``frame`` with their R
         scaled by ``scale^2`` when :attr:`active` (R is linear in the corner variance). The
         observations of ``frame`` are the results of ``report`` whose status is ``ok``, in
-        order (as :func:`~.measurement.unpack_frame` builds them)."""
+        order (as :func:`~.measurement.unpack_frame` builds them); InputRejected if they are
+        not."""
         ok = [r for r in report.results if r.status == "ok"]
         if len(ok) != len(frame.observations):
-            raise ValueError(f"the report has {len(ok)} accepted markers, the frame "
-                             f"{len(frame.observations)}: not the report of this frame")
+            raise InputRejected(f"the report has {len(ok)} accepted markers, the frame "
+                                f"{len(frame.observations)}: not the report of this frame")
         refined = [r.refined for r in ok]
         if not any(refined):
             return frame

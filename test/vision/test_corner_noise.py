@@ -274,3 +274,14 @@ def test_the_estimate_is_the_same_whether_detection_runs_in_a_worker_or_in_proce
         for x, y in zip(s_w.observations, s_l.observations):
             assert np.array_equal(x.R_C, y.R_C)
     assert a.active and a.scale == b.scale and a.n_markers == b.n_markers
+
+
+def test_a_report_that_is_not_the_frames_is_refused(measured_frames):
+    from fiducial_ins_ros.errors import InputRejected
+
+    frame, report = next((f, r) for f, r, _, _ in measured_frames if len(f.observations) >= 3)
+    one = type(report)(report.t, report.results[:1], {})        # another frame's report
+    est = CornerNoiseEstimator()
+    with pytest.raises(InputRejected, match="not the report of this frame"):
+        est.apply(frame, one)
+    assert est.n_seen == 0
