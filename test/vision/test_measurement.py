@@ -171,3 +171,33 @@ def test_pinhole_jacobian_matches_finite_differences():
     uv_f, J_f = m._project_with_jacobian(nearly, R, t, X)
     np.testing.assert_allclose(uv_a, uv_f, atol=1e-9)
     np.testing.assert_allclose(J_a, J_f, atol=1e-6 * np.abs(J_f).max())
+
+
+def test_each_result_carries_its_fit_residual_corner_sigma_and_refinement():
+    """What the corner noise estimator feeds on: exact corners leave no residual, a corner moved
+    by 1 px leaves a 2-dof share of it; ``sigma_px`` is the corner sigma R was computed with (the
+    model's, or sigma_unrefined_px for raw corners), and it all survives the PackedFrame."""
+    from fiducial_ins_ros.vision.measurement import unpack_frame
+
+    m, mm, cam = _measurer()
+    ids = np.array([12, 7, 13])
+    _, uv, _ = true_corners_px(mm, cam, DOWN, np.array([0.1, 0.0, 1.2]), ids=ids)
+    uv[1, 2] += [1.0, 0.0]
+    det = Detections(ids, uv, np.array([True, True, False]))
+    packed = m.measure_packed(0.0, det)
+    frame, rep = unpack_frame(packed)
+    r = {x.marker_id: x for x in rep.results}
+    assert r[12].resid2_px2 < 1e-8 and r[12].refined and not r[13].refined
+    assert 0.05 < r[7].resid2_px2 < 1.0          # the fit absorbs most of a lone corner's shift
+    sides = uv - uv[:, [1, 2, 3, 0]]
+    edge = np.sqrt((sides ** 2).sum(-1)).mean(1)
+    assert r[12].sigma_px == pytest.approx(float(m.config.corner_sigma(edge[0])))
+    assert r[13].sigma_px == m.config.sigma_unrefined_px
+    # r_C and R of the results and observations are the packed rows, residuals beside them
+    sol = solve_marker_positions(cam, uv[:1], np.array([0.2]), r[12].sigma_px)
+    assert r[12].resid2_px2 == pytest.approx(float(sol.resid2[0]), abs=1e-12)
+    assert [o.marker_id for o in frame.observations] == [12, 7, 13]
+    # no solution: no residual
+    bad = Detections(np.array([12]), np.full((1, 4, 2), np.nan), np.array([True]))
+    _, rep_bad = m.measure(0.0, bad)
+    assert rep_bad.results[0].status != "ok" and np.isnan(rep_bad.results[0].resid2_px2)
