@@ -110,9 +110,17 @@ fiducial_ins:
     imu_queue_depth: 200
 
     vision:
+      # Auto: the corner noise of R (7) is scaled to what the markers' own pose-fit residuals
+      # measure (robust, over the last vision.corner_noise_window markers; vision.sigma_px is the
+      # prior); fixed: R from vision.sigma_px as given (the estimate is still reported in
+      # /diagnostics as vision.corner_sigma_px). One of: auto, fixed. Default "auto".
+      corner_noise: "auto"
+      # Markers the corner noise estimate is based on (the last ones; the estimate is recomputed
+      # every 50). Range [50, 1000000]. Default 1000.
+      corner_noise_window: 1000
       # Corner noise floor per pixel coordinate of the measurement covariance R of seed (7) (real
-      # cameras: 0.3-1 px; the package's own renders need only 0.045) [px]. Range [0.0001, 10.0].
-      # Default 0.5.
+      # cameras: 0.3-1 px; the package's own renders need only 0.045; with vision.corner_noise
+      # auto the prior, until 50 markers were seen) [px]. Range [0.0001, 10.0]. Default 0.5.
       sigma_px: 0.5
       # Corner noise that falls with the marker's edge e: sigma = sqrt(sigma_px^2 + (sigma_edge_px /
       # e)^2) [px]. Range [0.0, 100.0]. Default 1.43.

@@ -31,6 +31,7 @@ consistency can be checked, and a timeout of seconds is long at the speeds of is
 """
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -54,7 +55,7 @@ class RecoverySettings:
     max_window_nis: float = 6.0
     holdoff_s: float = 1.0
     max_holdoff_s: float = 30.0
-    inflate_window_nis: float = 1.8
+    inflate_tail_z: float = 4.75
     inflate_fraction: float = 0.25
     fix_agreement_m: float = 0.3
     fix_agreement_rad: float = 0.17
@@ -66,6 +67,13 @@ class Action(NamedTuple):
 
     kind: str
     fixes: tuple[PoseFix, PoseFix] | None = None
+
+
+def chi2_upper(dof: float, z: float) -> float:
+    """Upper quantile of chi-square with ``dof`` degrees of freedom at ``z`` standard normal
+    deviates (Wilson-Hilferty: within a few per cent for dof >= 3, ample for a trigger)."""
+    a = 2.0 / (9.0 * dof)
+    return dof * (1.0 - a + z * math.sqrt(a)) ** 3
 
 
 def supported_fix(frame: MarkerFrame, config: EstimatorConfig) -> PoseFix | None:
@@ -105,12 +113,14 @@ class RecoveryMonitor:
     """Fed every applied frame with its update result; :meth:`check` returns an
     :class:`Action` or None.
 
-    Besides recovery, a softer response: when the accepted markers' windowed NIS per dof stays
-    above ``inflate_window_nis`` (their innovations are consistently larger than the filter
-    expects, but not so large that the gate rejects them: an unmodelled bias step does this) the
-    bias covariance is inflated once per window, so that the markers can move the biases again.
-    On the realistic profile the fault-free window stays below 1.5; a 0.1 rad/s gyro bias step
-    lifts it to 2.0-2.8 (test/core/test_recovery.py)."""
+    Besides recovery, a softer response: when the accepted markers' windowed NIS is above its
+    chi-square quantile at ``inflate_tail_z`` standard normal deviates (about 1e-6; their
+    innovations are consistently larger than the filter expects, but not so large that the gate
+    rejects them: an unmodelled bias step does this) the bias covariance is inflated once per
+    window, so that the markers can move the biases again. On the realistic profile with its
+    corner noise measured, the fault-free window NIS per dof stays below 1.1 (quantile: 1.35 for
+    the 450 dof of a dense map's window); a 0.1 rad/s gyro bias step lifts it to 1.5-2.0
+    (test/core/test_recovery.py)."""
 
     def __init__(self, config: EstimatorConfig, settings: RecoverySettings | None = None):
         self.config = config
@@ -145,7 +155,7 @@ class RecoveryMonitor:
         if not failing and not window_high:
             self._fixes.clear()
             if (len(self._window) == s.window_frames and dof > 0
-                    and nis / dof > s.inflate_window_nis):
+                    and nis > chi2_upper(dof, s.inflate_tail_z)):
                 self._window.clear()              # once per window
                 return Action("inflate")
             return None

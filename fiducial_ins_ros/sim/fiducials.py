@@ -87,10 +87,14 @@ class MarkerSimulator:
 class CornerSimulator:
     """Marker frames through the vision's own measurement: the four corners of every marker in
     view are projected through the (possibly distorted) camera from the true pose and the *true*
-    marker positions, disturbed by Gaussian pixel noise of ``corner_sigma_px`` per coordinate,
-    and handed as detections to :class:`~fiducial_ins_ros.vision.measurement.MarkerMeasurer`,
+    marker positions, disturbed as an edge-line detector disturbs them (:func:`edge_line_noise`:
+    each of the four edge lines shifted and turned, the corners where the disturbed lines meet;
+    ``corner_sigma_px`` per corner coordinate), and handed as detections to :class:`~fiducial_ins_ros.vision.measurement.MarkerMeasurer`,
     which solves measurement (7) and its covariance against the *mapped* positions, as it does
-    for a real detector's corners. Frames are dropped with ``drop_probability``.
+    for a real detector's corners; ``corner_noise`` (a
+    :class:`~fiducial_ins_ros.vision.corner_noise.CornerNoiseEstimator`, as the pipeline holds
+    one) then scales R to the corner noise the fit residuals measure. Frames are dropped with
+    ``drop_probability``.
 
     This is the realistic profile's camera at signal level (no images): what an image-based run
     adds beyond it, blur and lighting, is the renderer's (:mod:`.render`).
@@ -98,7 +102,7 @@ class CornerSimulator:
 
     def __init__(self, true_map: MarkerMap, measurer, camera: CameraModel, D_CB: np.ndarray,
                  r_B_CB: np.ndarray, corner_sigma_px: float, seed: int = 0,
-                 drop_probability: float = 0.0, min_edge_px: float = 10.0):
+                 drop_probability: float = 0.0, min_edge_px: float = 10.0, corner_noise=None):
         from ..vision.detector import Detections
 
         self._Detections = Detections
@@ -107,6 +111,7 @@ class CornerSimulator:
         self.measurer = measurer
         self.corner_sigma_px = float(corner_sigma_px)
         self.drop_probability = float(drop_probability)
+        self.corner_noise = corner_noise
         self.rng = np.random.default_rng(seed)
 
     def dropped(self) -> bool:
@@ -122,7 +127,37 @@ class CornerSimulator:
         r_G_CG = r_G_BG + euler_to_D(alpha).T @ g.r_B_CB
         c_C = (g._corners[vis] - r_G_CG) @ D_CG.T                         # (m, 4, 3)
         uv = g.camera.project(c_C.reshape(-1, 3)).reshape(-1, 4, 2)
-        uv = uv + self.corner_sigma_px * self.rng.standard_normal(uv.shape)
+        uv = edge_line_noise(uv, self.corner_sigma_px, self.rng)
         det = self._Detections(np.array([g._ids[i] for i in vis]), uv, np.ones(len(vis), bool))
-        frame, _ = self.measurer.measure(float(t), det)
+        frame, report = self.measurer.measure(float(t), det)
+        if self.corner_noise is not None:
+            frame = self.corner_noise.apply(frame, report)
         return frame
+
+
+def edge_line_noise(uv: np.ndarray, sigma_px: float, rng: np.random.Generator) -> np.ndarray:
+    """Corners (m, 4, 2) [px] as an edge-line fit finds them: each edge line (corner k to k+1)
+    shifted along its normal by N(0, (sigma/2)^2) and turned about its midpoint by
+    N(0, 3 sigma^2 / L^2) (L its length), the corners where neighbouring disturbed lines meet.
+    At a line's ends that is a normal displacement of sigma: each corner coordinate has about
+    ``sigma_px`` of noise, but the errors of corners sharing a line are correlated, as those of
+    real detectors are (so the centre and size of the quad are better known than four
+    independent corners would give; the k_los, k_lat factors of the measurement model it)."""
+    if sigma_px <= 0.0 or uv.size == 0:
+        return uv
+    a = uv
+    b = np.roll(uv, -1, axis=1)                       # edge k runs from corner k to corner k+1
+    d = b - a
+    L = np.maximum(np.linalg.norm(d, axis=2, keepdims=True), 1e-9)
+    d = d / L
+    n = np.stack((-d[..., 1], d[..., 0]), axis=-1)
+    shift = rng.normal(0.0, 0.5 * sigma_px, L.shape)
+    turn = rng.normal(0.0, 1.0, L.shape) * (np.sqrt(3.0) * sigma_px / L)
+    p = 0.5 * (a + b) + shift * n                     # a point on each disturbed line
+    dd = d + turn * n                                 # its direction (first order in the turn)
+    # corner k is where edge k-1 (ending there) meets edge k (starting there)
+    p0, d0 = np.roll(p, 1, axis=1), np.roll(dd, 1, axis=1)
+    cross = d0[..., 0] * dd[..., 1] - d0[..., 1] * dd[..., 0]
+    w = p - p0
+    s = (w[..., 0] * dd[..., 1] - w[..., 1] * dd[..., 0]) / np.where(np.abs(cross) > 1e-12, cross, 1e-12)
+    return p0 + s[..., None] * d0

@@ -48,6 +48,9 @@ class ScenarioConfig:
     profile: str = "ideal"
     #: the vision's measurement settings for simulated corners (default: the package's defaults)
     measurement: "MeasurementConfig | None" = None
+    #: the corner noise of R: "auto" (estimated from the fit residuals, the default of the
+    #: pipeline, vision/corner_noise.py) or "fixed" (the measurement's sigma_px)
+    corner_noise: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -98,12 +101,16 @@ def simulate(cfg: ScenarioConfig) -> SignalRun:
         sim = MarkerSimulator(marker_map, camera, est.D_CB, est.r_B_CB, cfg.marker_noise,
                               seed=cfg.seed + 1_000_003)
     else:
-        from ..vision.measurement import MarkerMeasurer
+        from ..vision.corner_noise import CornerNoiseConfig, CornerNoiseEstimator
+        from ..vision.measurement import MarkerMeasurer, MeasurementConfig
 
+        m = cfg.measurement or MeasurementConfig()
+        noise = CornerNoiseEstimator(CornerNoiseConfig(mode=cfg.corner_noise, prior_px=m.sigma_px,
+                                                       prior_edge_px=m.sigma_edge_px))
         sim = CornerSimulator(perturbed_map(marker_map, draw.map_error_sigma, cfg.seed),
-                              MarkerMeasurer(marker_map, camera, cfg.measurement), camera, est.D_CB, est.r_B_CB,
+                              MarkerMeasurer(marker_map, camera, m), camera, est.D_CB, est.r_B_CB,
                               draw.corner_sigma_px, seed=cfg.seed + 1_000_003,
-                              drop_probability=draw.drop_probability)
+                              drop_probability=draw.drop_probability, corner_noise=noise)
         t_cam = [t for t in t_cam if not sim.dropped()]
     frames = [sim.measure(s.t, s.r_G, s.alpha) for s in traj.sample_many(np.array(t_cam))]
     return SignalRun(cfg, traj, imu, tuple(frames), est, camera)

@@ -28,6 +28,11 @@ distortion model is handled the same way), for all markers of a frame (or of a b
 :meth:`MarkerMeasurer.process_many_packed`) at once. ``sigma_px`` was calibrated on rendered
 images against the true corners: RMS corner error 0.10 px at 12-20 px edges, 0.071 at 20-30,
 0.051 at 30-50, 0.048 above 50 (test/vision/test_measurement.py checks the resulting NEES).
+Real cameras are noisier (0.07-0.5 px measured on the recordings in ../shared/real): the fit's
+residual (2 dof per marker) measures it, and each result carries it (``resid2_px2``, with the
+``sigma_px`` its R was computed with), so that :class:`~.corner_noise.CornerNoiseEstimator`
+can scale R where the frames are applied (the pipeline does, with ``vision.corner_noise:
+auto``).
 
 Rejections (counted per reason in :class:`FrameReport`): ``unmapped`` id not in the map,
 ``duplicate`` the same id more than once in a frame (all copies rejected: one of them is a
@@ -53,7 +58,8 @@ from .detector import Detections, DetectorConfig, MarkerDetector, undistort_pixe
 from .markers import MarkerMap
 
 __all__ = ["MeasurementConfig", "MarkerResult", "FrameReport", "MarkerMeasurer", "PackedFrame",
-           "REJECTION_REASONS", "marker_object_points", "solve_marker_positions", "unpack_frame"]
+           "MarkerSolutions", "REJECTION_REASONS", "marker_object_points",
+           "solve_marker_positions", "unpack_frame"]
 
 REJECTION_REASONS = ("bad_image", "unmapped", "duplicate", "too_small", "too_far",
                      "too_oblique", "pnp_failed")
@@ -62,25 +68,26 @@ REJECTION_REASONS = ("bad_image", "unmapped", "duplicate", "too_small", "too_far
 @dataclass(frozen=True)
 class MeasurementConfig:
     """sigma_px, sigma_edge_px: corner noise model ``sqrt(sigma_px^2 + (sigma_edge_px / e)^2)``
-    per pixel coordinate [px], e the mean edge [px]. Defaults for real cameras (issue 11): real
+    per pixel coordinate [px], e the mean edge [px]. Default for real cameras (issue 11): real
     corner noise is 0.3-1 px (0.05-0.24 px fit residuals on sharp real photographs, more under
-    motion and on fisheye lenses), so sigma_px 0.5 and no scaling (k_los = k_lat = 1); the
-    package's own renders need only 0.045 px with k_los 0.75, k_lat 0.59, which is what the
-    following describes (calibrated on rendered 640x480 images with 2 DN noise and 0.5 px blur);
-    k_los, k_lat: scale
+    motion and on fisheye lenses), so sigma_px 0.5, the prior of the pipeline's estimate from the
+    fit residuals (:mod:`.corner_noise`); the package's own renders need only 0.045 px
+    (calibrated on rendered 640x480 images with 2 DN noise and 0.5 px blur); k_los, k_lat: scale
     of the standard deviation along and across the line of sight (calibrated: 0.73-0.77 and
     0.56-0.62 on two sets of 100 rendered frames other than the test's, after the renderer's
     texture levels were made edge-aligned; a third set gives NEES mean 3.18. The NEES is
     heavier-tailed than chi-square: median about 0.55 against 2.37, i.e. most markers are
-    better than R says and a few, mostly axis-aligned small ones, worse); sigma_unrefined_px:
+    better than R says and a few, mostly axis-aligned small ones, worse; with the fit-residual
+    corner noise the same factors give an r_C NEES of 2.1 on the real tagslam_test_16 and
+    fiducials_aruco corners, test/vision/test_real_data.py); sigma_unrefined_px:
     corner noise of a marker whose edge refinement failed (raw contour corners); max_range_m: reject
     markers farther than this [m]; min_edge_px: reject markers whose shortest edge is shorter
     [px]; max_view_angle_deg: reject markers seen more obliquely [deg]."""
 
     sigma_px: float = 0.5
     sigma_edge_px: float = 1.43
-    k_los: float = 1.0
-    k_lat: float = 1.0
+    k_los: float = 0.75
+    k_lat: float = 0.59
     sigma_unrefined_px: float = 1.0
     max_range_m: float = 15.0
     min_edge_px: float = 12.0
@@ -107,7 +114,10 @@ class MarkerResult:
     corners: np.ndarray                 # (4, 2) px, OpenCV order
     status: str
     r_C_iC: np.ndarray | None = None    # (3,) [m]
-    R_C: np.ndarray | None = None       # (3, 3) [m^2]
+    R_C: np.ndarray | None = None       # (3, 3) [m^2], for the corner sigma ``sigma_px``
+    resid2_px2: float = math.nan        # the pose fit's sum of squared residuals [px^2]
+    sigma_px: float = math.nan          # the corner sigma R_C was computed with [px]
+    refined: bool = True                # the corners are edge-refined (else raw contour ones)
 
 
 @dataclass(frozen=True)
@@ -137,13 +147,32 @@ _GN_TOL_PX = 1e-2
 """Gauss-Newton stops for a marker once a step moved its corners by less than this [px]."""
 
 
+class MarkerSolutions(NamedTuple):
+    """What :func:`solve_marker_positions` found for n markers (NaN where ``ok`` is False).
+
+    r_C_iC (n, 3) [m]; R_C (n, 3, 3) [m^2] for the given corner sigma; R_CM (n, 3, 3) marker
+    attitudes; ok (n,) bool; resid2 (n,) [px^2]: the final sum of squared reprojection errors
+    over the 8 corner coordinates. The fit has 6 parameters, so for independent Gaussian corner
+    noise of sigma resid2 / sigma^2 is chi-square with 2 dof (:mod:`.corner_noise`); pose_cov
+    (n, 6, 6): the full pose covariance ``sigma^2 (J^T J)^-1`` over ``[dphi, dt]``, a rotation
+    ``R_CM <- exp([dphi x]) R_CM`` and a translation of r_C, both in C (the single-marker pose
+    fix of the filter's start-up and the marker-yaw update read it)."""
+
+    r_C_iC: np.ndarray
+    R_C: np.ndarray
+    R_CM: np.ndarray
+    ok: np.ndarray
+    resid2: np.ndarray
+    pose_cov: np.ndarray
+
+
 def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.ndarray,
-                           sigma_px: float | np.ndarray, iterations: int = 5,
-                           out_pose_cov: np.ndarray | None = None
-                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                           sigma_px: float | np.ndarray, iterations: int = 5
+                           ) -> MarkerSolutions:
     """Measurement (7) for n markers: corners (n, 4, 2) [px], edge sizes (n,) [m] and corner
-    noise sigma_px (scalar or (n,)) [px] ->
-    ``(r_C_iC (n, 3), R_C (n, 3, 3), R_CM (n, 3, 3) marker attitudes, ok (n,) bool)``.
+    noise sigma_px (scalar or (n,)) [px] -> :class:`MarkerSolutions`
+    ``(r_C_iC (n, 3), R_C (n, 3, 3), R_CM (n, 3, 3) marker attitudes, ok (n,) bool,
+    resid2 (n,) px^2)``.
 
     IPPE_SQUARE (:func:`ippe_square`, all markers at once, the better of the two planar
     solutions) on the undistorted corners, then up to ``iterations``
@@ -156,12 +185,7 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     error is not taken); the Jacobian at the solution gives the covariance.
 
     The work is a fixed number of small numpy operations per call (whatever n), so the common
-    case (every marker solvable, every step taken) skips the index bookkeeping.
-
-    ``out_pose_cov`` (n, 6, 6), if given, receives each marker's full pose covariance
-    ``sigma^2 (J^T J)^-1`` over ``[dphi, dt]``: a rotation ``R_CM <- exp([dphi x]) R_CM`` and a
-    translation of r_C, both in C (NaN where there is no solution); the single-marker pose fix
-    of the filter's start-up reads it."""
+    case (every marker solvable, every step taken) skips the index bookkeeping."""
     corners = np.ascontiguousarray(corners, np.float64).reshape(-1, 4, 2)
     sizes = np.asarray(sizes, float).reshape(-1)
     n = corners.shape[0]
@@ -172,10 +196,10 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     R_CM = np.full((n, 3, 3), np.nan)
     cov = np.full((n, 3, 3), np.nan)
     ok = np.zeros(n, bool)
-    if out_pose_cov is not None:
-        out_pose_cov[:] = np.nan
+    resid2 = np.full(n, np.nan)
+    pose_cov = np.full((n, 6, 6), np.nan)
     if n == 0:
-        return r_C, cov, R_CM, ok
+        return MarkerSolutions(r_C, cov, R_CM, ok, resid2, pose_cov)
     finite = np.isfinite(corners).reshape(n, 8).all(1) & np.isfinite(sizes) & (sizes > 0)
     if finite.all():
         R_CM[:], r_C[:], ok[:] = ippe_square(normalized_points(camera, corners), sizes)
@@ -186,7 +210,7 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     idx = np.nonzero(ok)[0]
     m = idx.size
     if m == 0:
-        return r_C, cov, R_CM, ok
+        return MarkerSolutions(r_C, cov, R_CM, ok, resid2, pose_cov)
     every = m == n
     X = _object_points(sizes if every else sizes[idx])                       # (m, 4, 3)
     obs = (corners if every else corners[idx]).reshape(-1, 8)
@@ -262,18 +286,20 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
             cov_t = A_inv[:, 3:, 3:] * s2[:, None, None]
         else:
             cov_t[good] = A_inv[well][:, 3:, 3:] * s2[good][:, None, None]
-        if out_pose_cov is not None:
-            full = np.full((m, 6, 6), np.nan)
-            full[good] = A_inv[well] * s2[good][:, None, None]
-            out_pose_cov[idx] = 0.5 * (full + full.transpose(0, 2, 1))
+        full = np.full((m, 6, 6), np.nan)
+        full[good] = A_inv[well] * s2[good][:, None, None]
+        pose_cov[idx] = 0.5 * (full + full.transpose(0, 2, 1))
     cov_t = 0.5 * (cov_t + cov_t.transpose(0, 2, 1))
     if every:
         cov = cov_t
         ok = good
+        resid2 = err
     else:
         cov[idx] = cov_t
         ok[idx[~good]] = False
-    return r_C, cov, R_CM, ok
+        resid2[idx] = err
+    resid2[~ok] = np.nan
+    return MarkerSolutions(r_C, cov, R_CM, ok, resid2, pose_cov)
 
 
 _EYE6_DAMP = 1e-9 * np.eye(6)
@@ -468,9 +494,10 @@ def _pinhole_with_jacobian(camera: CameraModel, RX: np.ndarray, P: np.ndarray
 
 
 #: Column ranges of a PackedFrame's ``sol`` rows.
-_SOL = {"r_C": slice(0, 3), "R_C": slice(3, 12), "r_G": slice(12, 15), "R_CM": slice(15, 24),
-        "R_GM": slice(24, 33), "pose_cov": slice(33, 69)}
-SOL_COLUMNS = 69
+_SOL = {"r_C": slice(0, 3), "R_C": slice(3, 12), "r_G": slice(12, 15), "resid2": 15,
+        "sigma": 16, "refined": 17, "R_CM": slice(18, 27), "R_GM": slice(27, 36),
+        "pose_cov": slice(36, 72)}
+SOL_COLUMNS = 72
 
 
 class PackedFrame(NamedTuple):
@@ -479,9 +506,13 @@ class PackedFrame(NamedTuple):
     arrays per marker); :func:`unpack_frame` builds the two objects.
 
     ids, status: per detection; corners (n, 4, 2) [px]; sol (n, SOL_COLUMNS): r_C_iC (3), R_C
-    (9, row-major), r_G_iG (3), the marker's attitude R_CM (9), its mapped attitude R_GM (9) and
-    the pose covariance over [dphi, dt] (36) of each detection with a solution (``has``), NaN
-    otherwise (:data:`_SOL` names the column ranges)."""
+    (9, row-major), r_G_iG (3), the fit's squared residual [px^2], the corner sigma R_C was
+    computed with [px], 1.0 / 0.0 for edge-refined / raw corners, the marker's attitude R_CM (9),
+    its mapped attitude R_GM (9) and the pose covariance over [dphi, dt] (36) of each detection
+    with a solution (``has``), NaN otherwise (:data:`_SOL` names the column ranges). The
+    residuals travel back with the frame so that the corner noise is estimated where the frames
+    are applied, in their order (:class:`~.corner_noise.CornerNoiseEstimator`), whatever process
+    measured them."""
 
     t: float
     ids: list
@@ -505,13 +536,14 @@ def unpack_frame(p: PackedFrame) -> tuple[MarkerFrame, FrameReport]:
     for k, (mid, st) in enumerate(zip(p.ids, p.status)):
         if has[k]:
             row = sol[k]
-            r, cov = row[_SOL["r_C"]], row[_SOL["R_C"]].reshape(3, 3)
+            results.append(MarkerResult(mid, corners[k], st, row[_SOL["r_C"]],
+                                        row[_SOL["R_C"]].reshape(3, 3), float(row[_SOL["resid2"]]),
+                                        float(row[_SOL["sigma"]]), bool(row[_SOL["refined"]] > 0.5)))
         else:
-            r = cov = None
-        results.append(MarkerResult(mid, corners[k], st, r, cov))
+            results.append(MarkerResult(mid, corners[k], st))
         if st == "ok":
-            obs.append(MarkerObservation(mid, r, cov, row[_SOL["r_G"]],
-                                         row[_SOL["R_CM"]].reshape(3, 3),
+            obs.append(MarkerObservation(mid, row[_SOL["r_C"]], row[_SOL["R_C"]].reshape(3, 3),
+                                         row[_SOL["r_G"]], row[_SOL["R_CM"]].reshape(3, 3),
                                          row[_SOL["R_GM"]].reshape(3, 3),
                                          row[_SOL["pose_cov"]].reshape(6, 6)))
     t = p.t
@@ -627,10 +659,9 @@ class MarkerMeasurer:
             unref = np.concatenate(unrefined) if len(unrefined) > 1 else unrefined[0]
             if unref.any():
                 sigma = np.where(unref, cfg.sigma_unrefined_px, sigma)
-            pose_cov = np.empty((len(todo), 6, 6))
-            r_C, R_C, R_CM, ok = solve_marker_positions(
-                self.camera, corners if every else corners[todo], sizes,
-                sigma if every else sigma[todo], out_pose_cov=pose_cov)
+            sigma = sigma if every else sigma[todo]
+            r_C, R_C, R_CM, ok, resid2, pose_cov = solve_marker_positions(
+                self.camera, corners if every else corners[todo], sizes, sigma)
             rng = np.sqrt((r_C * r_C).sum(1))
             if self._scale_los:
                 los = r_C / np.where(ok, rng, 1.0)[:, None]
@@ -643,6 +674,9 @@ class MarkerMeasurer:
             rows = sol if every else sol[todo]
             rows[:, _SOL["r_C"]] = r_C
             rows[:, _SOL["R_C"]] = R_C.reshape(-1, 9)
+            rows[:, _SOL["resid2"]] = resid2
+            rows[:, _SOL["sigma"]] = sigma
+            rows[:, _SOL["refined"]] = ~(unref if every else unref[todo])
             rows[:, _SOL["R_CM"]] = R_CM.reshape(-1, 9)
             rows[:, _SOL["pose_cov"]] = pose_cov.reshape(-1, 36)
             for j, (k, g, f, o) in enumerate(zip(todo, ok.tolist(), far.tolist(),
