@@ -2,7 +2,8 @@
 
 Subcommands:
   simulate  write a simulated rosbag2 mcap (the topics sim_node publishes, ground truth included)
-  run       the estimator over a bag as fast as it goes; writes /fiducial_ins/odom
+  run       the estimator over a bag as fast as it goes; writes odometry, diagnostics, biases and
+            per-image update results, and prints what happened
   demo      sim_node + estimator_node over DDS on localhost, then RMSE, rates and a PNG
   detect    ids, corners, r_C and covariance of the markers in one image (vision/cli_detect.py)
   make-map  write a grid marker map YAML (vision/cli_detect.py)
@@ -69,10 +70,17 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def add_run(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run the estimator over a bag",
                        description="Run the estimator over a rosbag2 (mcap file or directory) as "
-                                   "fast as it goes and write /fiducial_ins/odom (and "
-                                   "/ground_truth/odom when present) to OUT.")
+                                   "fast as it goes and write /fiducial_ins/odom, /diagnostics, "
+                                   "/fiducial_ins/imu_bias and /fiducial_ins/frame_updates (and "
+                                   "the ground truth when present) to OUT; print a summary.")
     p.add_argument("bag", help="input rosbag2: NAME.mcap or a directory")
     p.add_argument("--out", required=True, help="output: NAME.mcap or a directory")
+    p.add_argument("--force", action="store_true", help="replace OUT if it is a bag already")
+    p.add_argument("-r", "--remap", action="append", default=[], metavar="FROM:=TO",
+                   help="read input topic FROM from the bag's topic TO, as ROS spells it "
+                        "(several allowed), e.g. -r /imu/data:=/mavros/imu/data; FROM is one of "
+                        "/imu/data, /camera/image_raw, /camera/image_raw/compressed, "
+                        "/camera/camera_info, /ground_truth/odom")
     p.add_argument("--params", help="ROS params file (config/estimator.yaml layout)")
     p.add_argument("--workers", type=int, default=2, help="detection threads (default 2)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -80,12 +88,14 @@ def add_run(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .offline import load_params_file, run_bag
+    from .offline import load_params_file, parse_remaps, run_bag
 
+    remap = parse_remaps(args.remap)
     values = load_params_file(args.params)
-    s = run_bag(args.bag, args.out, values, progress=not args.quiet, workers=args.workers)
-    print(f"{s.imu} IMU samples, {s.images} images ({s.rejected_images} rejected) -> {s.odom} "
-          f"odometry messages in {s.wall_s:.1f} s ({s.speed:.1f}x real time); wrote {args.out}")
+    s = run_bag(args.bag, args.out, values, progress=not args.quiet, workers=args.workers,
+                remap=remap, force=args.force)
+    print(s.text())
+    print(f"wrote {args.out}")
     if s.error:
         print(f"fiducial_ins run: error: {s.error}; the output holds everything before it",
               file=sys.stderr)

@@ -6,9 +6,18 @@ publishes for the same bag (test/test_pipeline.py and the end-to-end test check 
 of the next images runs ahead in ``workers`` detection processes
 (:class:`~fiducial_ins_ros.detect_worker.DetectorProcess`, one core each; 0: in this process);
 results are applied in bag order, so the output does not depend on how many there are.
+
+What the run writes (:data:`RUN_OUTPUT_TOPICS`): the odometry, ``/diagnostics`` (the key/values
+the node publishes, once per second of bag time and at the end), ``/fiducial_ins/imu_bias`` (the
+bias estimate as sensor_msgs/Imu after each applied marker frame, :func:`.ros.feed.imu_bias`),
+``/fiducial_ins/frame_updates`` (one std_msgs/Float64MultiArray per applied image,
+:data:`.io.cdr.FRAME_UPDATE_FIELDS`) and the input's ground truth, unchanged. A message whose
+bytes do not decode is counted as rejected (``imu_malformed``, ``image_malformed``,
+``camera_info_malformed``) and the run goes on; damage to the bag itself stops it.
 """
 from __future__ import annotations
 
+import math
 import select
 import sys
 import time
@@ -18,13 +27,26 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
+import numpy as np
 from .core.config import load_yaml, validate_params
 from .detect_worker import DetectorProcess, WorkerDied
-from .errors import BagError, InputRejected
-from .io.bag import BagReader, BagWriter
+from .errors import BagError, ConfigError, InputRejected
+from .io.bag import BagReader, BagWriter, check_output
 from .pipeline import PipelineOptions, marker_map_from_params, pipeline_from_params
 
-__all__ = ["load_params_file", "simulate_bag", "run_bag", "RunSummary"]
+__all__ = ["load_params_file", "simulate_bag", "run_bag", "RunSummary", "INPUT_TOPICS",
+           "RUN_OUTPUT_TOPICS", "parse_remaps"]
+
+#: The topics ``run`` reads, by role, under their default names (``remap`` renames them).
+INPUT_TOPICS = {"imu": "/imu/data", "image": "/camera/image_raw",
+                "compressed": "/camera/image_raw/compressed", "camera_info": "/camera/camera_info",
+                "truth": "/ground_truth/odom"}
+#: The topics ``run`` writes (besides the ground truth, copied under its input name).
+RUN_OUTPUT_TOPICS = {"/fiducial_ins/odom": "nav_msgs/msg/Odometry",
+                     "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+                     "/fiducial_ins/imu_bias": "sensor_msgs/msg/Imu",
+                     "/fiducial_ins/frame_updates": "std_msgs/msg/Float64MultiArray"}
+_DIAG_PERIOD_NS = 1_000_000_000                   # /diagnostics once per second of bag time
 
 # images sent to a detection worker at a time (each worker holds two such batches: one being
 # measured, one filling)
@@ -64,9 +86,33 @@ def simulate_bag(out: str | Path, settings: Any, progress: bool = True) -> int:
     return w.count
 
 
+def parse_remaps(items: list[str] | None) -> dict[str, str]:
+    """``["/imu/data:=/mavros/imu/data", ...]`` (ROS's ``-r FROM:=TO``) -> {default: bag topic}.
+    ConfigError for a malformed item or a FROM that is not one of :data:`INPUT_TOPICS`."""
+    out: dict[str, str] = {}
+    for item in items or ():
+        src, sep, dst = item.partition(":=")
+        src, dst = src.strip(), dst.strip()
+        if not sep or not src or not dst:
+            raise ConfigError(f"remapping {item!r} must be FROM:=TO, e.g. "
+                              "/imu/data:=/mavros/imu/data")
+        if src not in INPUT_TOPICS.values():
+            raise ConfigError(f"remapping {item!r}: {src} is not a topic run reads; remap one of "
+                              f"{sorted(INPUT_TOPICS.values())}")
+        out[src] = dst
+    return out
+
+
 @dataclass
 class RunSummary:
-    """What ``run_bag`` did: counts, the bag's duration [s], wall time [s], speed (x real time)."""
+    """What ``run_bag`` did: counts, the bag's duration [s], wall time [s], speed (x real time),
+    and what happened to the inputs (:meth:`text` prints it):
+
+    ``rejections``: every input rejected, by reason (pipeline keys: ``image_*``, ``imu_*``,
+    ``filter.*``, ``markers_rejected.*``, ...); ``filter_counters``: the fusion's counters
+    (``resets``, ``recoveries`` when the filter has them, ...); ``first_odom_ns`` and
+    ``first_marker_image_ns``: stamps of the first odometry and of the first image that showed a
+    mapped marker (None: none)."""
 
     imu: int = 0
     images: int = 0
@@ -78,10 +124,47 @@ class RunSummary:
     error: str = ""
     detector_errors: list = field(default_factory=list)
     detector_restarts: int = 0
+    frame_updates: int = 0
+    bias_messages: int = 0
+    diagnostics: int = 0
+    markers_measured: int = 0
+    markers_accepted: int = 0
+    rejections: dict = field(default_factory=dict)
+    filter_counters: dict = field(default_factory=dict)
+    first_odom_ns: int | None = None
+    first_marker_image_ns: int | None = None
 
     @property
     def speed(self) -> float:
         return self.bag_duration_s / self.wall_s if self.wall_s > 0 else 0.0
+
+    def text(self) -> str:
+        """The summary ``fiducial_ins run`` prints."""
+        def stamp(ns: int | None) -> str:
+            return "never" if ns is None else f"{ns * 1e-9:.3f} s"
+
+        gated = self.rejections.get("markers_rejected.marker_gated", 0)
+        lines = [f"{self.imu} IMU samples, {self.images} images ({self.rejected_images} "
+                 f"rejected) -> {self.odom} odometry messages in {self.wall_s:.1f} s "
+                 f"({self.speed:.1f}x real time)",
+                 f"markers: {self.markers_measured} measured, {self.markers_accepted} accepted, "
+                 f"{gated} gated; {self.frame_updates} image updates, {self.bias_messages} bias "
+                 f"estimates, {self.diagnostics} diagnostics written",
+                 f"start: first image with a mapped marker {stamp(self.first_marker_image_ns)}, "
+                 f"first odometry {stamp(self.first_odom_ns)}",
+                 f"resets {self.filter_counters.get('resets', 0)}, recoveries "
+                 + (str(self.filter_counters["recoveries"]) if "recoveries" in
+                    self.filter_counters else "(not counted by this filter)")]
+        shown = {k: n for k, n in sorted(self.rejections.items()) if n}
+        lines.append("rejected by reason: " + (", ".join(f"{k} {n}" for k, n in shown.items())
+                                               or "none"))
+        other = {k: n for k, n in sorted(self.filter_counters.items())
+                 if n and f"filter.{k}" not in self.rejections
+                 and f"markers_rejected.{k}" not in self.rejections
+                 and k not in ("resets", "recoveries")}
+        if other:
+            lines.append("filter counters: " + ", ".join(f"{k} {n}" for k, n in other.items()))
+        return "\n".join(lines)
 
 
 class _Progress:
@@ -105,59 +188,77 @@ class _Progress:
                          f"{self.total:.1f} s  {done_s / wall if wall > 0 else 0:5.1f}x real time")
         sys.stderr.flush()
 
-    def done(self) -> None:
-        self.last = 0.0
-        self.update(self.total)
+    def done(self, complete: bool = True) -> None:
+        """End the line: at 100 % when ``complete`` (a run that stopped early stays where it
+        stopped)."""
+        if complete:
+            self.last = 0.0
+            self.update(self.total)
         sys.stderr.write("\n")
 
 
 def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] | None = None,
             progress: bool = True, workers: int = 2,
-            on_output: Callable[[Any], None] | None = None) -> RunSummary:
-    """The estimator over ``bag_in``; writes /fiducial_ins/odom (and /ground_truth/odom when the
-    input has it) to ``bag_out``. A damaged input stops the run with ``summary.error`` set after
-    the output (everything up to the damage) was closed as a valid bag. ``workers``: detection
-    processes (0: detect in this process). ``on_output`` gets each odometry message written; the
-    message object is reused for the next one, so copy what you keep.
+            on_output: Callable[[Any], None] | None = None,
+            remap: Mapping[str, str] | None = None, force: bool = False) -> RunSummary:
+    """The estimator over ``bag_in``; writes :data:`RUN_OUTPUT_TOPICS` (and the ground truth
+    when the input has it) to ``bag_out``. A damaged input stops the run with ``summary.error``
+    set after the output (everything up to the damage) was closed as a valid bag. ``workers``:
+    detection processes (0: detect in this process). ``on_output`` gets each odometry message
+    written; the message object is reused for the next one, so copy what you keep. ``remap``:
+    {default input topic: the bag's topic} (:func:`parse_remaps`). The input and the output
+    (its folder exists and is writable; it does not exist, or ``force`` removes it) are checked
+    before any work: BagError.
 
     The hot messages are handled as CDR bytes (:mod:`.io.cdr`): IMU and raw images are read from
     the bag's bytes and odometry is written as bytes, the same numbers the node publishes."""
     t_wall = time.perf_counter()
     values = dict(params) if params is not None else load_params_file(None)
-    marker_map = marker_map_from_params(values)
-    measurement = PipelineOptions.from_params(values).measurement
+    remap = dict(remap or {})
+    unknown = sorted(set(remap) - set(INPUT_TOPICS.values()))
+    if unknown:
+        raise ConfigError(f"cannot remap {unknown}: run reads {sorted(INPUT_TOPICS.values())}")
+    topics = {role: remap.get(name, name) for role, name in INPUT_TOPICS.items()}
+    reader = BagReader(bag_in)
     dets: list[DetectorProcess] = []
     try:
+        check_output(bag_out, force, bag_in)
+        marker_map = marker_map_from_params(values)
+        measurement = PipelineOptions.from_params(values).measurement
         # the workers start first: their interpreters start while this process builds the
-        # filter and opens the bags
+        # filter and opens the output
         for _ in range(max(0, workers)):
             dets.append(DetectorProcess(marker_map, measurement, slots=2 * _BATCH,
                                         batch=_BATCH, nice=_WORKER_NICE))
-        return _run(bag_in, bag_out, values, marker_map, dets, progress, on_output, t_wall)
+        return _run(reader, bag_out, values, marker_map, dets, progress, on_output, t_wall,
+                    topics)
     finally:
+        reader.close()
         for d in dets:
             d.close()
 
 
-def _run(bag_in: str | Path, bag_out: str | Path, values: dict[str, Any], marker_map: Any,
+def _run(reader: BagReader, bag_out: str | Path, values: dict[str, Any], marker_map: Any,
          dets: list[DetectorProcess], progress: bool, on_output: Callable[[Any], None] | None,
-         t_wall: float) -> RunSummary:
-    """:func:`run_bag` once its detection workers ``dets`` were started."""
-    from .io.cdr import OdometryEncoder, without_stamp
+         t_wall: float, names: dict[str, str]) -> RunSummary:
+    """:func:`run_bag` once its detection workers ``dets`` were started; ``names``: role ->
+    the bag's topic (:data:`INPUT_TOPICS`)."""
+    from .io.cdr import FrameUpdateEncoder, ImuBiasEncoder, OdometryEncoder, without_stamp
+    from .pipeline import LEVEL_NAMES
     from .ros import conversions as cv
     from .ros import feed
 
     pipe = pipeline_from_params(values, marker_map)
     world, body = values["frames.world"], values["frames.body"]
     compressed = bool(values["image.compressed"])
-    image_topic = "/camera/image_raw/compressed" if compressed else "/camera/image_raw"
+    imu_topic, info_topic, truth_topic = names["imu"], names["camera_info"], names["truth"]
+    image_topic = names["compressed" if compressed else "image"]
     summary = RunSummary()
-    reader = BagReader(bag_in)
     topics = reader.topics()
-    if "/imu/data" not in topics:
-        reader.close()
-        raise BagError(f"bag {bag_in} has no /imu/data topic (topics: {sorted(topics)})")
-    wanted = [t for t in ("/imu/data", image_topic, "/camera/camera_info", "/ground_truth/odom")
+    if imu_topic not in topics:
+        raise BagError(f"bag {reader.path} has no {imu_topic} topic (topics: {sorted(topics)}); "
+                       "remap it with -r /imu/data:=TOPIC")
+    wanted = [t for t in (imu_topic, image_topic, info_topic, truth_topic)
               if t in topics] if not reader.truncated else None
     start, end = reader.start_ns, reader.end_ns
     bar = _Progress((end - start) * 1e-9 if start is not None and end else 0.0, "run") \
@@ -165,6 +266,10 @@ def _run(bag_in: str | Path, bag_out: str | Path, values: dict[str, Any], marker
     pending: deque[tuple[str, Any]] = deque()     # ("imu", sample) / ("image", job), bag order
     results: dict[int, tuple] = {}                  # job -> the worker's answer
     owner: dict[int, DetectorProcess] = {}
+    updates: list = []                              # FrameUpdates applied, not yet written
+    pipe.frame_listeners.append(updates.append)
+    frame_enc, bias_enc = FrameUpdateEncoder(), ImuBiasEncoder(body)
+    diag = {"next_ns": None, "ref": None}
 
     poller: list = [None, ()]                     # a select.poll over the workers' pipes, their fds
 
@@ -244,9 +349,42 @@ def _run(bag_in: str | Path, bag_out: str | Path, values: dict[str, Any], marker
                     continue
             collect(block=True)
 
+    def write_records() -> None:
+        """The FrameUpdates applied since the last call, then the bias estimate after them."""
+        for fu in updates:
+            ns = pipe.time.ns(fu.t)
+            w.write_raw("/fiducial_ins/frame_updates", RUN_OUTPUT_TOPICS[
+                "/fiducial_ins/frame_updates"], frame_enc.encode(_frame_update_values(ns, fu)), ns)
+            summary.frame_updates += 1
+        updates.clear()
+        out = feed.imu_bias(pipe, bias_enc)
+        if out is not None:
+            w.write_raw("/fiducial_ins/imu_bias", "sensor_msgs/msg/Imu", out[1], out[0])
+            summary.bias_messages += 1
+
+    def write_diagnostics(ns: int) -> None:
+        """/diagnostics as the node publishes them (its rates per second of bag time)."""
+        level, message, values = pipe.status()
+        counts = {k: int(values.get(k, 0)) for k in _RATE_KEYS}
+        if diag["ref"] is not None and ns > diag["ref"][0]:
+            dt = (ns - diag["ref"][0]) * 1e-9
+            for k, n in counts.items():
+                values[f"rate.{k}_hz"] = (n - diag["ref"][1][k]) / dt
+        diag["ref"] = (ns, counts)
+        values["level"] = LEVEL_NAMES[level]
+        w.write("/diagnostics", cv.diagnostic_array(ns, "fiducial_ins: estimator", "fiducial_ins",
+                                                    level, message, values), ns)
+        summary.diagnostics += 1
+
     def apply(kind: str, item: Any) -> None:
         if kind == "imu":
             out = pipe.add_imu(item)
+            if updates:                             # a frame that waited for this sample
+                write_records()
+            ns = out.stamp_ns if out is not None else pipe.time.ns(item.t)
+            if diag["next_ns"] is None or ns >= diag["next_ns"]:
+                write_diagnostics(ns)
+                diag["next_ns"] = ns + _DIAG_PERIOD_NS
             if out is None:
                 return
             v = feed.odometry_values(pipe, out)
@@ -254,6 +392,8 @@ def _run(bag_in: str | Path, bag_out: str | Path, values: dict[str, Any], marker
                 w.write_raw("/fiducial_ins/odom", "nav_msgs/msg/Odometry",
                             odom_enc.encode(out.stamp_ns, v), out.stamp_ns)
                 summary.odom += 1
+                if summary.first_odom_ns is None:
+                    summary.first_odom_ns = out.stamp_ns
                 if on_output is not None:
                     on_output(cv.values_to_odometry(out.stamp_ns, v, world, body, odom_msg))
             return
@@ -262,7 +402,11 @@ def _run(bag_in: str | Path, bag_out: str | Path, values: dict[str, Any], marker
         res = results.pop(item)
         owner.pop(item, None)
         if res[0] == "ok":
+            if summary.first_marker_image_ns is None and res[3] is not None and res[3].results:
+                summary.first_marker_image_ns = pipe.time.ns(res[2].t)
             pipe.add_frame(res[2], res[3])
+            if updates:
+                write_records()
         elif res[0] == "error":                     # a detector fault must not end the run
             pipe.count_rejection("image_detector_error")
             summary.detector_errors.append(res[2])
@@ -282,25 +426,32 @@ def _run(bag_in: str | Path, bag_out: str | Path, values: dict[str, Any], marker
                     first_ns = m.log_time_ns if first_ns is None else first_ns
                     if bar is not None:
                         bar.update((m.log_time_ns - first_ns) * 1e-9)
-                    if m.topic == "/ground_truth/odom":
+                    if m.topic == truth_topic:
                         w.write_raw(m.topic, m.msgtype, m.data, m.log_time_ns)
                         summary.truth += 1
-                    elif m.topic == "/imu/data":
+                    elif m.topic == imu_topic:
                         summary.imu += 1
-                        pending.append(("imu", _raw_or_decoded(feed.imu_sample, pipe, m)))
-                    elif m.topic == "/camera/camera_info":
+                        sample = _raw_or_decoded(feed.imu_sample, pipe, m, "imu_malformed")
+                        if sample is not None:
+                            pending.append(("imu", sample))
+                    elif m.topic == info_topic:
                         # the same calibration again changes nothing (set_camera would say
                         # so): skip decoding it. The bytes after the stamp are compared, and
                         # only once they were accepted, so rejections still count (a writer that
                         # leaves CDR padding uninitialised can defeat this: it then decodes)
                         info = without_stamp(m.data)
                         if info != last_info:
-                            ok = feed.camera_info(pipe, m.decode())
+                            msg = _decoded(pipe, m, "camera_info_malformed")
+                            ok = None if msg is None else feed.camera_info(pipe, msg)
                             last_info = info if ok is not None else None
                     elif m.topic == image_topic:
                         summary.images += 1
-                        got = (feed.image_mono(pipe, m.decode(), True) if compressed else
-                               _raw_or_decoded(lambda p, d: feed.image_mono(p, d, False), pipe, m))
+                        if compressed:
+                            msg = _decoded(pipe, m, "image_malformed")
+                            got = None if msg is None else feed.image_mono(pipe, msg, True)
+                        else:
+                            got = _raw_or_decoded(lambda p, d: feed.image_mono(p, d, False),
+                                                  pipe, m, "image_malformed")
                         if got is None:
                             summary.rejected_images += 1
                         else:
@@ -323,23 +474,52 @@ def _run(bag_in: str | Path, bag_out: str | Path, values: dict[str, Any], marker
                 summary.error = str(e)
             while pending:
                 apply(*pending.popleft())
+            if diag["ref"] is not None and diag["ref"][0] < pipe.time.ns(pipe.fusion.t):
+                write_diagnostics(pipe.time.ns(pipe.fusion.t))      # the state at the end
     finally:
-        reader.close()
         if bar is not None:
-            bar.done()
+            bar.done(complete=not summary.error)
     summary.wall_s = time.perf_counter() - t_wall
     if start is not None and end:
         summary.bag_duration_s = (end - start) * 1e-9
+    summary.rejections = pipe.rejection_counts()
+    summary.filter_counters = dict(pipe.fusion.all_counters())
+    summary.markers_measured = pipe.counters["markers_measured"]
+    summary.markers_accepted = pipe.counters["markers_accepted"]
     return summary
 
 
-def _raw_or_decoded(convert: Callable[[Any, Any], Any], pipe: Any, m: Any) -> Any:
-    """``convert(pipe, bytes)``; bytes that do not deserialise are a damaged bag (BagError, as
-    ``m.decode()`` says it)."""
+_RATE_KEYS = ("imu_received", "images_received", "states_out", "images_processed")
+
+
+def _frame_update_values(stamp_ns: int, fu: Any) -> np.ndarray:
+    """The :data:`.io.cdr.FRAME_UPDATE_FIELDS` of one applied image's update."""
+    nis = [r.nis for r in fu.results if math.isfinite(r.nis)]
+    gated = sum(r.reason == "marker_gated" for r in fu.results)
+    n_ok = fu.n_accepted
+    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    return np.array((sec, nsec, len(fu.results), n_ok, gated, fu.nis_accepted, 3 * n_ok,
+                     max(nis) if nis else math.nan))
+
+
+def _decoded(pipe: Any, m: Any, reason: str) -> Any:
+    """The rclpy message of ``m``, or None (counted as ``reason``) when its bytes do not
+    decode."""
+    try:
+        return m.decode()
+    except BagError:
+        pipe.count_rejection(reason)
+        return None
+
+
+def _raw_or_decoded(convert: Callable[[Any, Any], Any], pipe: Any, m: Any, reason: str) -> Any:
+    """``convert(pipe, bytes)``, or None (counted as ``reason``) when the bytes do not
+    deserialise as the message's type; a failure of bytes that do deserialise is raised."""
     try:
         return convert(pipe, m.data)
     except BagError:
         raise
     except Exception:
-        m.decode()                                  # raises BagError naming the message
+        if _decoded(pipe, m, reason) is None:
+            return None
         raise

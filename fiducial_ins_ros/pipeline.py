@@ -155,6 +155,9 @@ class Pipeline:
         self.last_seen_ids: tuple[int, ...] = ()
         self.last_used_ids: tuple[int, ...] = ()
         self._last_event: Event | None = None
+        # called with every FrameUpdate applied (also a frame applied later, by add_imu), under
+        # the lock: the node's bias publisher and the offline run's per-image records
+        self.frame_listeners: list[Any] = []
         if camera is not None:
             self.set_camera(camera)
 
@@ -234,6 +237,15 @@ class Pipeline:
         for r in fu.results:
             if not r.accepted:
                 self.marker_rejections[r.reason or "rejected"] += 1
+        for listener in self.frame_listeners:
+            listener(fu)
+
+    def bias_estimate(self) -> tuple[int, np.ndarray, np.ndarray] | None:
+        """``(stamp [ns], x (15,), P (15, 15))`` of the current estimate (its bias states and
+        their covariance: :func:`.ros.conversions.imu_bias_values`), None before initialisation."""
+        with self.lock:
+            est = self.fusion.estimate()
+            return None if est is None else (self.time.ns(est.t), est.x, est.P)
 
     def process_image(self, t: float, image: np.ndarray) -> FrameUpdate | None:
         """:meth:`measure` then :meth:`add_frame` (the offline run); rejections are counted."""

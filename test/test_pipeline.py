@@ -22,7 +22,7 @@ def read_odometry(path) -> tuple[dict[int, object], dict[int, object]]:
     """(estimates, truth) by stamp [ns] from an output bag."""
     est, truth = {}, {}
     with BagReader(path) as r:
-        for m in r.messages():
+        for m in r.messages(["/fiducial_ins/odom", "/ground_truth/odom"]):
             rec = odometry_to_record(m.decode())
             (est if m.topic == "/fiducial_ins/odom" else truth)[rec.stamp_ns] = rec
     return est, truth

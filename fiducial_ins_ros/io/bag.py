@@ -22,6 +22,7 @@ lists) is a BagError too, after the readable messages. Every failure is a :class
 from __future__ import annotations
 
 import importlib
+import os
 import shutil
 import struct
 import tempfile
@@ -31,7 +32,8 @@ from typing import Any, Iterable, Iterator
 
 from ..errors import BagError
 
-__all__ = ["BagWriter", "BagReader", "BagMessage", "msgtype_of", "message_class", "TOPIC_TYPES"]
+__all__ = ["BagWriter", "BagReader", "BagMessage", "msgtype_of", "message_class", "TOPIC_TYPES",
+           "check_output"]
 
 #: The topics the simulator writes and the estimator reads or writes, with their types.
 TOPIC_TYPES = {
@@ -75,6 +77,33 @@ def _typestore(distro: str):
     if distro not in _DISTROS:
         raise BagError(f"unknown ROS distro {distro!r} for the bag; use one of {sorted(_DISTROS)}")
     return get_typestore(Stores.ROS2_JAZZY if distro == "jazzy" else Stores.ROS2_HUMBLE)
+
+
+def check_output(path: str | Path, force: bool = False, input_path: str | Path | None = None
+                 ) -> None:
+    """Raise BagError unless a bag can be written at ``path``: its folder exists and is
+    writable, and nothing is there (with ``force`` a bag that is there, an ``.mcap`` file or a
+    rosbag2 directory, is removed; anything else is left alone and is an error). ``input_path``:
+    the bag being read, which is never the output. For a command to check before any work."""
+    p = Path(path)
+    if input_path is not None and p.resolve() == Path(input_path).resolve():
+        raise BagError(f"output bag {p} is the input bag")
+    if not p.parent.is_dir():
+        raise BagError(f"output folder {p.parent} does not exist")
+    if not os.access(p.parent, os.W_OK | os.X_OK):
+        raise BagError(f"output folder {p.parent} is not writable")
+    if not (p.exists() or p.is_symlink()):
+        return
+    if not force:
+        raise BagError(f"output bag {p} exists already; remove it, choose another name or pass "
+                       "--force")
+    if p.is_file() and p.suffix == ".mcap":
+        p.unlink()
+    elif p.is_dir() and not p.is_symlink() and (p / "metadata.yaml").is_file():
+        shutil.rmtree(p)
+    else:
+        raise BagError(f"output {p} exists and is not a bag (an .mcap file or a rosbag2 "
+                       "directory); not removing it")
 
 
 class BagWriter:

@@ -8,7 +8,13 @@ IMU thread then waits for. These codecs do the same with ``struct`` and numpy vi
 * :func:`decode_image`: sensor_msgs/Image bytes -> its fields, the pixels as a view (no copy);
 * :class:`OdometryEncoder`: nav_msgs/Odometry bytes from 85 numbers (a fixed template per pair
   of frame ids, so one message costs a stamp and one array copy);
-* :class:`PathEncoder`: nav_msgs/Path bytes from (n,) stamps and (n, 7) poses, vectorised.
+* :class:`PathEncoder`: nav_msgs/Path bytes from (n,) stamps and (n, 7) poses, vectorised;
+* :class:`ImuBiasEncoder`: the IMU bias estimate as sensor_msgs/Imu bytes (24 numbers);
+* :class:`FrameUpdateEncoder`: one image's update result as std_msgs/Float64MultiArray bytes
+  (:data:`FRAME_UPDATE_FIELDS`).
+
+Every decoder raises only :class:`CdrError` for bytes it cannot read, whatever the bytes
+(test/io/test_cdr.py fuzzes them with truncations, bit flips and random lengths).
 
 The format is what rmw_fastrtps and rosbag2's mcap storage carry (``serialize_message``): a
 4-byte encapsulation header (``00 01 00 00``: plain CDR, little endian), then the fields in
@@ -25,8 +31,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["CdrError", "ImageFields", "OdometryEncoder", "PathEncoder", "decode_image",
-           "decode_imu", "without_stamp", "ODOMETRY_VALUES"]
+__all__ = ["CdrError", "ImageFields", "OdometryEncoder", "PathEncoder", "ImuBiasEncoder",
+           "FrameUpdateEncoder", "decode_image", "decode_imu", "without_stamp", "ODOMETRY_VALUES",
+           "IMU_BIAS_VALUES", "FRAME_UPDATE_FIELDS", "FRAME_UPDATE_LABEL"]
 
 _HEADER_LE = b"\x00\x01\x00\x00"
 _NS = 1_000_000_000
@@ -37,6 +44,20 @@ _VEC3 = struct.Struct("<3d")
 #: The 85 numbers of an Odometry in wire order: position (3), orientation xyzw (4), pose
 #: covariance (36, row major), linear and angular body velocity (6), twist covariance (36).
 ODOMETRY_VALUES = 85
+
+#: The 24 numbers of a bias estimate as sensor_msgs/Imu, in wire order: angular_velocity = gyro
+#: bias (3, body axes, rad/s), its covariance (9, row major), linear_acceleration = accelerometer
+#: bias (3, body axes, m/s^2), its covariance (9).
+IMU_BIAS_VALUES = 24
+
+#: The columns of one /fiducial_ins/frame_updates message (std_msgs/Float64MultiArray, one per
+#: applied image; ``layout.dim[0].label`` holds them comma-separated): the image stamp as
+#: ``stamp_sec`` and ``stamp_nanosec`` (exact), the markers the update saw, those accepted, those
+#: gated (NIS above the chi-square gate), the NIS summed over the accepted markers and its
+#: degrees of freedom (3 per accepted marker), the largest NIS of any marker (NaN: none).
+FRAME_UPDATE_FIELDS = ("stamp_sec", "stamp_nanosec", "markers", "accepted", "gated",
+                       "nis_accepted", "nis_dof", "nis_max")
+FRAME_UPDATE_LABEL = ",".join(FRAME_UPDATE_FIELDS)
 
 
 class CdrError(ValueError):
@@ -111,6 +132,8 @@ def decode_image(data: bytes | memoryview) -> ImageFields:
         raise CdrError("Image encoding runs past the end")
     encoding = bytes(data[o:o + n - 1]).decode("utf-8", "replace")
     o += n
+    if o + 1 > len(data):
+        raise CdrError("truncated Image after its encoding")
     is_bigendian = data[o]
     o = 4 + _align(o + 1 - 4, 4)
     if o + 8 > len(data):
@@ -219,3 +242,46 @@ class PathEncoder:
         rest["frame"] = self._frame
         rest["pose"] = poses[1:]
         return bytes(w.buf) + rest.tobytes()
+
+
+class ImuBiasEncoder:
+    """sensor_msgs/Imu bytes carrying a bias estimate (:data:`IMU_BIAS_VALUES`): no orientation
+    (``orientation_covariance[0] = -1``, REP-145; the orientation field is the identity)."""
+
+    def __init__(self, frame_id: str) -> None:
+        w = _Writer()
+        w.stamp(0)
+        w.string(frame_id)
+        at = w.doubles(4 + 9 + IMU_BIAS_VALUES)
+        self._values_at = at + 13 * 8
+        np.frombuffer(w.buf, np.float64, 5, at + 3 * 8)[:] = (1.0, -1.0, 0.0, 0.0, 0.0)
+        self._template = w.buf
+        self.frame_id = frame_id
+
+    def encode(self, stamp_ns: int, values: np.ndarray) -> bytes:
+        """``values``: the (24,) numbers in :data:`IMU_BIAS_VALUES` order."""
+        buf = self._template
+        _STAMP.pack_into(buf, 4, *divmod(max(0, int(stamp_ns)), _NS))
+        np.frombuffer(buf, np.float64, IMU_BIAS_VALUES, self._values_at)[:] = values
+        return bytes(buf)
+
+
+class FrameUpdateEncoder:
+    """std_msgs/Float64MultiArray bytes of :data:`FRAME_UPDATE_FIELDS` (one dimension labelled
+    with the field names; the template is built once, a message costs one array copy)."""
+
+    def __init__(self) -> None:
+        n = len(FRAME_UPDATE_FIELDS)
+        w = _Writer()
+        w.u32(1)                                      # layout.dim: one MultiArrayDimension
+        w.string(FRAME_UPDATE_LABEL)
+        w.u32(n)                                      # size
+        w.u32(n)                                      # stride
+        w.u32(0)                                      # layout.data_offset
+        w.u32(n)                                      # data: n doubles
+        self._at = w.doubles(n)
+        self._template = w.buf
+
+    def encode(self, values: np.ndarray) -> bytes:
+        np.frombuffer(self._template, np.float64, len(FRAME_UPDATE_FIELDS), self._at)[:] = values
+        return bytes(self._template)

@@ -40,7 +40,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from ..core.measurements import ImuSample
 from ..core.rotations import (euler_partials, euler_to_D, matrix_from_quat,
                               quat_from_matrix)
-from ..core.state import BIAS_GYR, N_STATE, POS
+from ..core.state import BIAS_ACC, BIAS_GYR, N_STATE, POS
 from ..errors import ConfigError, InputRejected
 from ..vision.camera import CameraModel
 
@@ -48,7 +48,7 @@ __all__ = [
     "stamp_to_ns", "ns_to_stamp", "imu_to_sample", "sample_to_imu", "image_to_mono", "mono_from_fields",
     "compressed_to_mono", "mono_to_image", "mono_to_compressed", "camera_info_to_model",
     "camera_model_to_info", "attitude_rotvec_jacobian",
-    "odometry_covariances", "odometry_values", "output_values", "state_to_odometry",
+    "odometry_covariances", "odometry_values", "output_values", "imu_bias_values", "state_to_odometry",
     "values_to_odometry", "OdometryRecord", "odometry_to_record",
     "transform_stamped", "marker_array", "diagnostic_array",
     "pose_with_covariance_to_plain", "pose_covariance_to_euler",
@@ -476,6 +476,16 @@ def output_values(out: Any) -> np.ndarray | None:
     if not math.isfinite(float(v.sum()) + float(out.x.sum())):
         return None
     return v
+
+
+def imu_bias_values(x: np.ndarray, P: np.ndarray) -> np.ndarray | None:
+    """The 24 numbers of the bias estimate as sensor_msgs/Imu (:data:`..io.cdr.IMU_BIAS_VALUES`
+    order: gyro bias, its 3x3 block of P, accelerometer bias, its block; body axes, seed (3)-(6)),
+    or None when any is not finite. Encode with :class:`..io.cdr.ImuBiasEncoder`."""
+    x, P = np.asarray(x, float), np.asarray(P, float)
+    v = np.concatenate((x[BIAS_GYR], P[BIAS_GYR, BIAS_GYR].ravel(),
+                        x[BIAS_ACC], P[BIAS_ACC, BIAS_ACC].ravel()))
+    return v if math.isfinite(float(v.sum())) else None
 
 
 def pose_covariance_to_euler(alpha: Sequence[float], cov6: np.ndarray) -> np.ndarray:

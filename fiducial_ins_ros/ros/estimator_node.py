@@ -49,7 +49,7 @@ from visualization_msgs.msg import MarkerArray
 from ..core.rotations import quat_xyzw_to_euler
 from ..detect_worker import DetectorProcess, WorkerDied
 from ..errors import FiducialInsError, InputRejected
-from ..io.cdr import OdometryEncoder, PathEncoder
+from ..io.cdr import ImuBiasEncoder, OdometryEncoder, PathEncoder
 from ..pipeline import LEVEL_NAMES, Pipeline, pipeline_from_params
 from . import conversions as cv
 from . import feed
@@ -89,6 +89,11 @@ class EstimatorNode(Node):
         self.pub_path = self.create_publisher(Path, "/fiducial_ins/path", 5)
         self.pub_markers = self.create_publisher(MarkerArray, "/fiducial_ins/markers", 5)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        # the IMU bias estimate (sensor_msgs/Imu: feed.imu_bias), after each applied marker frame
+        self.pub_bias = self.create_publisher(Imu, "/fiducial_ins/imu_bias", 10)
+        self._bias_enc = ImuBiasEncoder(self.body)
+        self._bias_due = False
+        self.pipe.frame_listeners.append(self._on_frame_update)
         self.compressed = bool(values["image.compressed"])
         # camera_info first: when both are ready in one executor round, it is taken first
         self.create_subscription(CameraInfo, "/camera/camera_info", self._on_camera_info,
@@ -348,6 +353,7 @@ class EstimatorNode(Node):
                     self.pipe.add_frame(res[2], res[3])
                     self._log_events()
                     self._publish_markers(stamp_ns)
+                    self._publish_bias()
                 else:
                     self.pipe.count_rejection("image_detector_error")
                     self.get_logger().error(f"image at {t:.3f} s: detection failed: {res[2]}",
@@ -434,6 +440,19 @@ class EstimatorNode(Node):
         self.pub_markers.publish(cv.marker_array(
             stamp_ns, self.world, self._map_positions, self.pipe.marker_map.default_size,
             self.pipe.last_seen_ids, self.pipe.last_used_ids, include_map))
+
+    def _on_frame_update(self, fu: Any) -> None:
+        self._bias_due = True       # published by the result thread, never on the IMU path
+
+    def _publish_bias(self) -> None:
+        """The bias estimate once per applied marker frame (a frame applied later, in the IMU
+        thread, is published with the next detection result)."""
+        if not self._bias_due:
+            return
+        self._bias_due = False
+        out = feed.imu_bias(self.pipe, self._bias_enc)
+        if out is not None:
+            self.pub_bias.publish(out[1])
 
     def _publish_path(self) -> None:
         if self._path:

@@ -19,7 +19,7 @@ from ..io import cdr
 from ..pipeline import OdometryOutput, Pipeline
 from . import conversions as cv
 
-__all__ = ["imu_sample", "image_mono", "camera_info", "odometry_values", "reason_of"]
+__all__ = ["imu_sample", "image_mono", "camera_info", "odometry_values", "imu_bias", "reason_of"]
 
 _RAW = (bytes, bytearray, memoryview)
 
@@ -97,3 +97,17 @@ def odometry_values(pipe: Pipeline, out: OdometryOutput) -> np.ndarray | None:
     if v is None:
         pipe.count_rejection("odom_non_finite")
     return v
+
+
+def imu_bias(pipe: Pipeline, encoder: cdr.ImuBiasEncoder) -> tuple[int, bytes] | None:
+    """``(stamp [ns], sensor_msgs/Imu bytes)`` of the current bias estimate (node and offline run
+    publish it after each applied marker frame), or None: not initialised, or not finite
+    (counted as ``imu_bias_non_finite``)."""
+    est = pipe.bias_estimate()
+    if est is None:
+        return None
+    v = cv.imu_bias_values(est[1], est[2])
+    if v is None:
+        pipe.count_rejection("imu_bias_non_finite")
+        return None
+    return est[0], encoder.encode(est[0], v)

@@ -216,3 +216,85 @@ def test_fast_reader_checks_chunk_crcs_and_leaves_compressed_chunks_to_rosbags(t
         assert r._fast is not None
         with pytest.raises(BagError, match="fails its checksum"):
             list(r.messages())
+
+
+# ---- record parsing that cannot be crashed -----------------------------------------------------
+hypothesis = pytest.importorskip("hypothesis")
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def small_bag(tmp_path_factory):
+    """A 30-message bag (IMU and tiny images): (its bytes, the same with every chunk CRC
+    zeroed, so that damage inside a chunk reaches the record parser instead of the checksum)."""
+    from mcap.reader import make_reader
+
+    p = tmp_path_factory.mktemp("fuzz") / "small.mcap"
+    with BagWriter(p) as w:
+        for k in range(30):
+            ns = 1_000_000_000 + k * 5_000_000
+            w.write("/imu/data", cv.sample_to_imu([0.0, 0.1, 9.8], [0.0, 0.0, 0.01], ns, "imu"), ns)
+            if k % 10 == 0:
+                w.write("/camera/image_raw", cv.mono_to_image(np.zeros((4, 6), np.uint8), ns,
+                                                              "cam"), ns)
+    data = p.read_bytes()
+    no_crc = bytearray(data)
+    with p.open("rb") as f:
+        for c in make_reader(f).get_summary().chunk_indexes:
+            at = c.chunk_start_offset + 9 + 24               # opcode, length, 3 x u64: the CRC
+            no_crc[at:at + 4] = bytes(4)
+    return data, bytes(no_crc)
+
+
+def _read_all(path) -> int:
+    """Open, list the topics, read every message: BagError is the only error allowed out."""
+    n = 0
+    try:
+        with BagReader(path) as r:
+            r.topics()
+            for _ in r.messages():
+                n += 1
+    except BagError:
+        pass
+    return n
+
+
+_FUZZ = settings(max_examples=150, deadline=None,
+                 suppress_health_check=[HealthCheck.function_scoped_fixture])
+
+
+@_FUZZ
+@given(st.booleans(), st.data())
+def test_bag_reader_raises_only_bag_error_on_truncations(small_bag, tmp_path, no_crc, data):
+    raw = small_bag[no_crc]
+    p = tmp_path / "t.mcap"
+    p.write_bytes(raw[:data.draw(st.integers(0, len(raw)))])
+    _read_all(p)
+
+
+@_FUZZ
+@given(st.booleans(), st.lists(st.tuples(st.integers(0, 10 ** 6), st.integers(0, 7)),
+                               min_size=1, max_size=6))
+def test_bag_reader_raises_only_bag_error_on_bit_flips(small_bag, tmp_path, no_crc, flips):
+    raw = bytearray(small_bag[no_crc])
+    for pos, bit in flips:
+        raw[pos % len(raw)] ^= 1 << bit
+    p = tmp_path / "f.mcap"
+    p.write_bytes(bytes(raw))
+    _read_all(p)
+
+
+@_FUZZ
+@given(st.booleans(), st.integers(0, 10 ** 6), st.sampled_from([4, 8]),
+       st.integers(0, 2 ** 64 - 1))
+def test_bag_reader_raises_only_bag_error_on_random_lengths(small_bag, tmp_path, no_crc, at,
+                                                             width, value):
+    """Any 4- or 8-byte little-endian number (record, string, chunk lengths among them)
+    written anywhere."""
+    raw = bytearray(small_bag[no_crc])
+    pos = at % (len(raw) - width)
+    raw[pos:pos + width] = (value % 2 ** (8 * width)).to_bytes(width, "little")
+    p = tmp_path / "l.mcap"
+    p.write_bytes(bytes(raw))
+    _read_all(p)

@@ -117,3 +117,112 @@ def test_without_stamp_compares_messages_apart_from_their_stamp():
     b = head + struct.pack("<iI", 1_700_000_000, 999) + rest
     c = head + struct.pack("<iI", 1, 2) + rest[:-1] + b"\xff"
     assert a != b and without_stamp(a) == without_stamp(b) != without_stamp(c)
+
+
+# ---- the bias and per-image records ----------------------------------------------------------
+def test_imu_bias_encoder_reads_back_in_rclpy_and_rosbags():
+    from rosbags.typesys import Stores, get_typestore
+
+    from fiducial_ins_ros.core.state import BIAS_ACC, BIAS_GYR
+    from fiducial_ins_ros.io.cdr import ImuBiasEncoder
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    rng = np.random.default_rng(4)
+    for frame in ("base_link", "b", "body_frame_x"):
+        enc = ImuBiasEncoder(frame)
+        x, P = _state(rng)
+        v = cv.imu_bias_values(x, P)
+        data = enc.encode(1_700_000_000_000_000_123, v)
+        for back in (deserialize_message(data, Imu), store.deserialize_cdr(data, "sensor_msgs/msg/Imu")):
+            assert back.header.frame_id == frame
+            assert (back.header.stamp.sec, back.header.stamp.nanosec) == (1_700_000_000, 123)
+            w, a = back.angular_velocity, back.linear_acceleration
+            assert [w.x, w.y, w.z] == x[BIAS_GYR].tolist() and [a.x, a.y, a.z] == x[BIAS_ACC].tolist()
+            np.testing.assert_array_equal(np.reshape(back.angular_velocity_covariance, (3, 3)),
+                                          P[BIAS_GYR, BIAS_GYR])
+            np.testing.assert_array_equal(np.reshape(back.linear_acceleration_covariance, (3, 3)),
+                                          P[BIAS_ACC, BIAS_ACC])
+            assert back.orientation_covariance[0] == -1.0 and back.orientation.w == 1.0
+    x[10] = np.nan
+    assert cv.imu_bias_values(x, P) is None
+
+
+def test_frame_update_encoder_reads_back_with_its_labelled_layout():
+    from rosbags.typesys import Stores, get_typestore
+    from std_msgs.msg import Float64MultiArray
+
+    from fiducial_ins_ros.io.cdr import FRAME_UPDATE_FIELDS, FrameUpdateEncoder
+
+    enc = FrameUpdateEncoder()
+    values = np.array([1_700_000_000, 999_999_999, 9, 7, 2, 18.5, 21, np.nan])
+    data = enc.encode(values)
+    store = get_typestore(Stores.ROS2_JAZZY)
+    for back in (deserialize_message(data, Float64MultiArray),
+                 store.deserialize_cdr(data, "std_msgs/msg/Float64MultiArray")):
+        assert back.layout.dim[0].label.split(",") == list(FRAME_UPDATE_FIELDS)
+        assert back.layout.dim[0].size == len(FRAME_UPDATE_FIELDS) == len(back.data)
+        np.testing.assert_array_equal(np.asarray(back.data), values)
+
+
+# ---- decoders that cannot be crashed ---------------------------------------------------------
+hypothesis = pytest.importorskip("hypothesis")
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+def _valid_records() -> list[bytes]:
+    img = cv.mono_to_image(np.arange(6 * 5, dtype=np.uint8).reshape(6, 5), 123, "camera_optical")
+    return [serialize_message(img), serialize_message(cv.sample_to_imu([0.1, 0.2, 9.8],
+                                                                       [0.0, 0.1, 0.2], 5, "imu")),
+            serialize_message(Image(height=2, width=3, encoding="bgr8", step=9,
+                                    data=bytes(range(18))))]
+
+
+def _decode_all(data: bytes) -> None:
+    """Every decoder on ``data``: a result or a CdrError, nothing else."""
+    from fiducial_ins_ros.io.cdr import without_stamp
+
+    without_stamp(data)
+    for decode in (decode_imu, decode_image):
+        try:
+            decode(data)
+        except CdrError:
+            pass
+
+
+def test_an_image_cut_right_after_its_encoding_is_a_cdr_error():
+    """The bug found by fuzzing: an IndexError where the is_bigendian byte should be."""
+    data = _valid_records()[0]
+    n = struct.unpack_from("<I", data, 4 + 8 + 4 + 16 + 8)[0]      # after frame, height, width
+    cut = 4 + 8 + 4 + 16 + 8 + 4 + n
+    with pytest.raises(CdrError, match="after its encoding"):
+        decode_image(data[:cut])
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 2), st.data())
+def test_decoders_raise_only_cdr_error_on_truncations(which, data):
+    raw = _valid_records()[which]
+    _decode_all(raw[:data.draw(st.integers(0, len(raw)))])
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 2), st.lists(st.tuples(st.integers(0, 10_000), st.integers(0, 7)),
+                                   min_size=1, max_size=8))
+def test_decoders_raise_only_cdr_error_on_bit_flips(which, flips):
+    raw = bytearray(_valid_records()[which])
+    for pos, bit in flips:
+        raw[pos % len(raw)] ^= 1 << bit
+    _decode_all(bytes(raw))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 2), st.integers(0, 80), st.integers(0, 2 ** 32 - 1), st.binary(max_size=64))
+def test_decoders_raise_only_cdr_error_on_random_lengths_and_bytes(which, at, length, tail):
+    """Any uint32 written over any aligned field (string and sequence lengths among them), and
+    random bytes after a valid header."""
+    raw = bytearray(_valid_records()[which])
+    pos = 4 + (4 * at) % (len(raw) - 8)
+    raw[pos:pos + 4] = struct.pack("<I", length)
+    _decode_all(bytes(raw))
+    _decode_all(b"\x00\x01\x00\x00" + tail)
