@@ -13,7 +13,18 @@ __all__ = ["add_eval_arguments", "run_eval", "add_study_arguments", "run_study_c
 
 def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("bag", help="bag with /fiducial_ins/odom (as `fiducial_ins run` writes it)")
-    p.add_argument("--gt", help="bag with /ground_truth/odom (default: the same bag)")
+    p.add_argument("--gt", help="the truth: a bag (default: the same bag) or a TUM file "
+                                "(FILE.tum / .txt: t x y z qx qy qz qw)")
+    p.add_argument("--gt-topic", help="truth topic in the bag (default /ground_truth/odom): "
+                                      "nav_msgs/Odometry, geometry_msgs/PoseStamped, "
+                                      "PoseWithCovarianceStamped, TransformStamped or /tf")
+    p.add_argument("--gt-child-frame", help="with /tf (tf2_msgs/TFMessage) or TransformStamped: "
+                                            "the child frame whose pose is the truth")
+    p.add_argument("--gt-body-offset", type=float, nargs=7, metavar=("X", "Y", "Z", "QX", "QY",
+                                                                     "QZ", "QW"),
+                   help="the fixed transform from the tracked rigid body to base_link (its "
+                        "position [m] and orientation in the rigid body's frame), for motion "
+                        "capture")
     p.add_argument("--png", help="report figure (default: BAG_STEM_eval.png beside the bag)")
     p.add_argument("--tum", help="estimate as a TUM file (default: BAG_STEM.tum); the truth, "
                                  "interpolated onto the same stamps, goes to ..._gt.tum")
@@ -30,13 +41,19 @@ def run_eval(args: argparse.Namespace) -> int:
     from .report import evaluate_bag, metrics_table, write_outputs
 
     bag = Path(args.bag)
-    ev = evaluate_bag(bag, args.gt, args.max_gap)
+    ev = evaluate_bag(bag, args.gt, args.max_gap, args.gt_topic, args.gt_child_frame,
+                      tuple(args.gt_body_offset) if args.gt_body_offset else None)
     png = Path(args.png) if args.png else _default(bag, "_eval.png")
     tum = Path(args.tum) if args.tum else _default(bag, ".tum")
     tum_gt = tum.with_name(tum.stem + "_gt" + tum.suffix)
     print(metrics_table(ev))
-    if not ev.has_biases:
-        print("bias panel skipped: the bag has no bias topics (nav_msgs/Odometry carries none)")
+    if ev.bias_estimate is None:
+        print("bias panels skipped: the bag has no /fiducial_ins/imu_bias (nav_msgs/Odometry "
+              "carries no biases)")
+    elif ev.bias_truth is None:
+        print("bias panels without truth: the truth bag has no /ground_truth/imu_bias")
+    if ev.frame_updates is None:
+        print("NIS panel skipped: the bag has no /fiducial_ins/frame_updates")
     for p in write_outputs(ev, png, tum, tum_gt):
         print(f"wrote {p}")
     return 0

@@ -40,8 +40,12 @@ def bag_writer():
 def write_bag(path: Path, series: dict[str, tuple], t0_ns: int = 100_000_000_000) -> Path:
     """A rosbag2 (mcap) directory written with rosbags alone.
 
-    ``series``: topic -> ("odom", t (n,), x (n, 15), P (n, 15, 15) or None) or
-    ("vec", t (n,), v (n, 3)) for geometry_msgs/Vector3Stamped.
+    ``series``: topic -> ("odom", t (n,), x (n, 15), P (n, 15, 15) or None) for
+    nav_msgs/Odometry; ("pose" | "posecov" | "tf" | "tfmsg", t (n,), r_G (n, 3), quat_xyzw (n, 4))
+    for geometry_msgs/PoseStamped, PoseWithCovarianceStamped, TransformStamped (child frame
+    ``body``) and tf2_msgs/TFMessage (an unrelated transform, then ``body``); ("bias", t (n,),
+    accel (n, 3), gyro (n, 3), sigma (n, 6) or None) for sensor_msgs/Imu as the estimator
+    writes its biases.
     """
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
@@ -72,11 +76,44 @@ def write_bag(path: Path, series: dict[str, tuple], t0_ns: int = 100_000_000_000
                     twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=twist,
                                                                      covariance=np.zeros(36)))
                 msgs.append((ns, topic, "nav_msgs/msg/Odometry", msg))
+            elif kind == "bias":
+                V3 = T["geometry_msgs/msg/Vector3"]
+                a, g = spec[2][k], spec[3][k]
+                var = np.zeros(6) if spec[4] is None else spec[4][k] ** 2
+                msg = T["sensor_msgs/msg/Imu"](
+                    header=hdr, orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0,
+                                                                             w=1.0),
+                    orientation_covariance=np.r_[-1.0, np.zeros(8)],
+                    angular_velocity=V3(x=g[0], y=g[1], z=g[2]),
+                    angular_velocity_covariance=np.diag(var[3:]).ravel(),
+                    linear_acceleration=V3(x=a[0], y=a[1], z=a[2]),
+                    linear_acceleration_covariance=np.diag(var[:3]).ravel())
+                msgs.append((ns, topic, "sensor_msgs/msg/Imu", msg))
             else:
-                v = spec[2][k]
-                msg = T["geometry_msgs/msg/Vector3Stamped"](
-                    header=hdr, vector=T["geometry_msgs/msg/Vector3"](x=v[0], y=v[1], z=v[2]))
-                msgs.append((ns, topic, "geometry_msgs/msg/Vector3Stamped", msg))
+                r, q = spec[2][k], spec[3][k]
+                pose = T["geometry_msgs/msg/Pose"](
+                    position=T["geometry_msgs/msg/Point"](x=r[0], y=r[1], z=r[2]),
+                    orientation=T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))
+                tf = T["geometry_msgs/msg/TransformStamped"](
+                    header=hdr, child_frame_id="body", transform=T["geometry_msgs/msg/Transform"](
+                        translation=T["geometry_msgs/msg/Vector3"](x=r[0], y=r[1], z=r[2]),
+                        rotation=pose.orientation))
+                if kind == "pose":
+                    msg, mt = T["geometry_msgs/msg/PoseStamped"](header=hdr, pose=pose), "PoseStamped"
+                elif kind == "posecov":
+                    msg = T["geometry_msgs/msg/PoseWithCovarianceStamped"](
+                        header=hdr, pose=T["geometry_msgs/msg/PoseWithCovariance"](
+                            pose=pose, covariance=np.eye(6).ravel() * 1e-6))
+                    mt = "PoseWithCovarianceStamped"
+                elif kind == "tf":
+                    msg, mt = tf, "TransformStamped"
+                else:
+                    other = T["geometry_msgs/msg/TransformStamped"](
+                        header=hdr, child_frame_id="camera", transform=tf.transform)
+                    msg = T["tf2_msgs/msg/TFMessage"](transforms=[other, tf])
+                    msgs.append((ns, topic, "tf2_msgs/msg/TFMessage", msg))
+                    continue
+                msgs.append((ns, topic, f"geometry_msgs/msg/{mt}", msg))
     msgs.sort(key=lambda m: m[0])
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
         conns = {}

@@ -1,0 +1,67 @@
+"""The estimator node publishes its IMU bias estimate (/fiducial_ins/imu_bias, sensor_msgs/Imu)
+after each applied marker frame: sim_node and estimator_node over DDS, a probe listening."""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from ros_test_helpers import start_node, stop_node, wait_for_log
+
+pytestmark = pytest.mark.timeout(240)
+
+
+def test_node_publishes_the_bias_estimate_after_each_applied_frame(tmp_path, domain_id, probe):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Imu
+
+    biases: list = []
+    lock = threading.Lock()
+
+    def on_bias(msg) -> None:
+        with lock:
+            biases.append(msg)
+
+    probe.node.create_subscription(Imu, "/fiducial_ins/imu_bias", on_bias,
+                                   QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+    est_log = tmp_path / "est.log"
+    est = start_node("fiducial_ins_ros.ros.estimator_node", ["-p", "use_sim_time:=true"],
+                     domain_id, est_log)
+    try:
+        wait_for_log(est_log, "waiting for data")
+        probe.wait_for_publisher("/fiducial_ins/imu_bias")
+        sim = start_node("fiducial_ins_ros.ros.sim_node",
+                         ["-p", "duration:=3.0", "-p", "rate:=1.0", "-p",
+                          "wait_for_subscribers:=1", "-p", "start_delay:=0.5"],
+                         domain_id, tmp_path / "sim.log")
+        assert sim.wait(60) == 0, (tmp_path / "sim.log").read_text()[-2000:]
+        t_end = time.monotonic() + 10.0         # the last frames' results, generously
+        while time.monotonic() < t_end:
+            with lock:
+                n0 = len(biases)
+            time.sleep(1.0)
+            with lock:
+                if len(biases) == n0 and n0 > 0:
+                    break
+    finally:
+        code = stop_node(est)
+    assert code == 0, est_log.read_text()[-3000:]
+    with lock:
+        got = list(biases)
+    with probe.lock:
+        odom_stamps = {r.stamp_ns for r in probe.odom}
+    # 90 images in 3 s, the first two start the filter: one message per applied frame, at
+    # most (a frame applied by the IMU thread is published with the next result)
+    assert 40 <= len(got) <= 88, len(got)
+    stamps = [m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec for m in got]
+    assert np.all(np.diff(stamps) >= 0)        # two frames may be applied at one IMU stamp
+    assert set(stamps) <= odom_stamps           # the estimate's stamp: an IMU stamp
+    for m in got:
+        assert m.header.frame_id == "base_link" and m.orientation_covariance[0] == -1.0
+        for cov in (m.linear_acceleration_covariance, m.angular_velocity_covariance):
+            C = np.reshape(cov, (3, 3))
+            assert np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
+    g = got[-1].angular_velocity
+    assert max(abs(g.x), abs(g.y), abs(g.z)) < 0.05          # the sim's gyro biases are small
