@@ -80,7 +80,7 @@ def add_run(sub: argparse._SubParsersAction) -> None:
                    help="read input topic FROM from the bag's topic TO, as ROS spells it "
                         "(several allowed), e.g. -r /imu/data:=/mavros/imu/data; FROM is one of "
                         "/imu/data, /camera/image_raw, /camera/image_raw/compressed, "
-                        "/camera/camera_info, /ground_truth/odom")
+                        "/camera/camera_info, /ground_truth/odom, /ground_truth/imu_bias")
     p.add_argument("--params", help="ROS params file (config/estimator.yaml layout)")
     p.add_argument("--workers", type=int, default=2, help="detection threads (default 2)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -11,7 +11,8 @@ What the run writes (:data:`RUN_OUTPUT_TOPICS`): the odometry, ``/diagnostics`` 
 the node publishes, once per second of bag time and at the end), ``/fiducial_ins/imu_bias`` (the
 bias estimate as sensor_msgs/Imu after each applied marker frame, :func:`.ros.feed.imu_bias`),
 ``/fiducial_ins/frame_updates`` (one std_msgs/Float64MultiArray per applied image,
-:data:`.io.cdr.FRAME_UPDATE_FIELDS`) and the input's ground truth, unchanged. A message whose
+:data:`.io.cdr.FRAME_UPDATE_FIELDS`) and the input's ground truth (odometry and biases),
+unchanged. A message whose
 bytes do not decode is counted as rejected (``imu_malformed``, ``image_malformed``,
 ``camera_info_malformed``) and the run goes on; damage to the bag itself stops it.
 """
@@ -40,7 +41,7 @@ __all__ = ["load_params_file", "simulate_bag", "run_bag", "RunSummary", "INPUT_T
 #: The topics ``run`` reads, by role, under their default names (``remap`` renames them).
 INPUT_TOPICS = {"imu": "/imu/data", "image": "/camera/image_raw",
                 "compressed": "/camera/image_raw/compressed", "camera_info": "/camera/camera_info",
-                "truth": "/ground_truth/odom"}
+                "truth": "/ground_truth/odom", "bias_truth": "/ground_truth/imu_bias"}
 #: The topics ``run`` writes (besides the ground truth, copied under its input name).
 RUN_OUTPUT_TOPICS = {"/fiducial_ins/odom": "nav_msgs/msg/Odometry",
                      "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
@@ -71,13 +72,16 @@ def load_params_file(path: str | Path | None) -> dict[str, Any]:
 
 def simulate_bag(out: str | Path, settings: Any, progress: bool = True) -> int:
     """Write :func:`~fiducial_ins_ros.ros.sim_source.sim_messages` to a bag; returns the count."""
-    from .ros.sim_source import sim_messages
+    from .ros.sim_source import SIM_TOPICS, sim_messages
 
     bar = _Progress(settings.duration_s, "simulate") if progress else None
     t_start = None
     with BagWriter(out) as w:
         for ns, topic, msg in sim_messages(settings):
-            w.write(topic, msg, ns)
+            if isinstance(msg, bytes):
+                w.write_raw(topic, SIM_TOPICS[topic], msg, ns)
+            else:
+                w.write(topic, msg, ns)
             if bar is not None:
                 t_start = ns if t_start is None else t_start
                 bar.update((ns - t_start) * 1e-9)
@@ -258,7 +262,8 @@ def _run(reader: BagReader, bag_out: str | Path, values: dict[str, Any], marker_
     if imu_topic not in topics:
         raise BagError(f"bag {reader.path} has no {imu_topic} topic (topics: {sorted(topics)}); "
                        "remap it with -r /imu/data:=TOPIC")
-    wanted = [t for t in (imu_topic, image_topic, info_topic, truth_topic)
+    copied = {truth_topic, names["bias_truth"]}            # written as they are
+    wanted = [t for t in (imu_topic, image_topic, info_topic, *copied)
               if t in topics] if not reader.truncated else None
     start, end = reader.start_ns, reader.end_ns
     bar = _Progress((end - start) * 1e-9 if start is not None and end else 0.0, "run") \
@@ -426,9 +431,9 @@ def _run(reader: BagReader, bag_out: str | Path, values: dict[str, Any], marker_
                     first_ns = m.log_time_ns if first_ns is None else first_ns
                     if bar is not None:
                         bar.update((m.log_time_ns - first_ns) * 1e-9)
-                    if m.topic == truth_topic:
+                    if m.topic in copied:
                         w.write_raw(m.topic, m.msgtype, m.data, m.log_time_ns)
-                        summary.truth += 1
+                        summary.truth += m.topic == truth_topic
                     elif m.topic == imu_topic:
                         summary.imu += 1
                         sample = _raw_or_decoded(feed.imu_sample, pipe, m, "imu_malformed")

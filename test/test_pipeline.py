@@ -43,9 +43,11 @@ def test_simulated_bag_has_the_sim_topics(sim_bag):
         for m in r.messages():
             counts[m.topic] = counts.get(m.topic, 0) + 1
     assert topics == {"/imu/data": "sensor_msgs/msg/Imu", "/ground_truth/odom": "nav_msgs/msg/Odometry",
+                      "/ground_truth/imu_bias": "sensor_msgs/msg/Imu",
                       "/camera/camera_info": "sensor_msgs/msg/CameraInfo",
                       "/camera/image_raw": "sensor_msgs/msg/Image"}
     assert counts["/imu/data"] == counts["/ground_truth/odom"] == int(DURATION * 200) + 1
+    assert counts["/ground_truth/imu_bias"] == counts["/imu/data"]
     assert counts["/camera/image_raw"] == counts["/camera/camera_info"] == int(DURATION * 30)
 
 

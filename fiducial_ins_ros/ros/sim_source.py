@@ -2,7 +2,9 @@
 ``fiducial_ins simulate`` writes to a bag (so that the two cannot differ).
 
 Topics: ``/imu/data`` (sensor_msgs/Imu, IMU frame), ``/ground_truth/odom`` (nav_msgs/Odometry of
-the true state, zero covariance, at every IMU sample), ``/camera/camera_info`` and
+the true state, zero covariance, at every IMU sample), ``/ground_truth/imu_bias`` (the true IMU
+biases at every IMU sample, as the estimator publishes its estimate: sensor_msgs/Imu CDR bytes,
+:func:`.feed.imu_bias`'s layout, zero covariance), ``/camera/camera_info`` and
 ``/camera/image_raw`` (mono8; optionally ``/camera/image_raw/compressed`` as png) rendered from the
 true camera pose with :class:`~fiducial_ins_ros.sim.render.FloorRenderer`.
 
@@ -23,19 +25,22 @@ import numpy as np
 
 from ..core.config import EstimatorConfig
 from ..core.rotations import euler_to_D
+from ..core.state import N_STATE
+from ..io.cdr import ImuBiasEncoder
 from ..sim.imu import ImuNoiseModel, simulate_imu
 from ..sim.render import FloorRenderer, camera_pose_from_body
 from ..sim.trajectory import make_trajectory
 from ..vision.camera import CameraModel
 from ..vision.markers import MarkerMap
-from .conversions import (camera_model_to_info, mono_to_compressed, mono_to_image, sample_to_imu,
-                          state_to_odometry)
+from .conversions import (camera_model_to_info, imu_bias_values, mono_to_compressed, mono_to_image,
+                          sample_to_imu, state_to_odometry)
 
 __all__ = ["SimSettings", "sim_messages", "SIM_TOPICS"]
 
 SIM_TOPICS = {
     "/imu/data": "sensor_msgs/msg/Imu",
     "/ground_truth/odom": "nav_msgs/msg/Odometry",
+    "/ground_truth/imu_bias": "sensor_msgs/msg/Imu",
     "/camera/camera_info": "sensor_msgs/msg/CameraInfo",
     "/camera/image_raw": "sensor_msgs/msg/Image",
     "/camera/image_raw/compressed": "sensor_msgs/msg/CompressedImage",
@@ -68,7 +73,8 @@ class SimSettings:
 
 def sim_messages(s: SimSettings) -> Iterator[tuple[int, str, Any]]:
     """``(stamp_ns, topic, rclpy message)`` in stamp order (IMU and truth before camera messages
-    of the same stamp). Images are rendered lazily, one per camera stamp."""
+    of the same stamp; the bias truth as CDR bytes). Images are rendered lazily, one per camera
+    stamp."""
     traj = make_trajectory(s.scenario)
     est = s.estimator or EstimatorConfig.default()
     marker_map = s.marker_map or MarkerMap.grid()
@@ -85,6 +91,7 @@ def sim_messages(s: SimSettings) -> Iterator[tuple[int, str, Any]]:
     n_cam = int(math.floor((s.duration_s - offset) * s.camera_rate_hz)) + 1
     t_cam = offset + np.arange(max(n_cam, 0)) / s.camera_rate_hz
     to_ns = lambda t: s.start_ns + int(round(float(t) * 1e9))  # noqa: E731
+    bias_enc, no_cov = ImuBiasEncoder(s.body_frame), np.zeros((N_STATE, N_STATE))
 
     def imu_items() -> Iterator[tuple[int, int, int, Any]]:
         chunk = 2000
@@ -106,6 +113,7 @@ def sim_messages(s: SimSettings) -> Iterator[tuple[int, str, Any]]:
             x = np.concatenate((imu.truth_nav[k], imu.accel_bias[k], imu.gyro_bias[k]))
             yield ns, "/ground_truth/odom", state_to_odometry(ns, x, None, payload.omega_B,
                                                                s.world_frame, s.body_frame)
+            yield ns, "/ground_truth/imu_bias", bias_enc.encode(ns, imu_bias_values(x, no_cov))
         else:
             yield ns, "/camera/camera_info", camera_model_to_info(camera, ns, s.camera_frame)
             t0_out, dur_out = s.camera_outage_s

@@ -28,10 +28,11 @@ def test_eval_on_the_project_chain(project_bag, capsys):
     assert printed == pytest.approx(1e3 * ev.metrics.ate, abs=1e-3)
     assert ev.metrics.ate < 5e-3                     # rendered images, millimetres
     assert ev.metrics.nees_mean is not None and 1.0 < ev.metrics.nees_mean < 30.0
-    # the run's bias estimates and per-image updates are there; the sim writes no bias truth
-    assert "final gyro bias estimate [rad/s]" in out and "bias panels without truth" in out
+    # the run's bias estimates and per-image updates are there, and the sim's bias truth
+    assert "final gyro bias error [rad/s]" in out and "bias panels" not in out
     assert "NIS per dof over accepted markers" in out and "NIS panel skipped" not in out
-    assert ev.bias_estimate is not None and ev.bias_estimate.gyro_sigma is not None
+    assert ev.has_biases and ev.bias_estimate.gyro_sigma is not None
+    assert ev.bias_truth.gyro_sigma is None                  # the truth has no covariance
     assert len(ev.frame_updates) > 80 and ev.frame_updates["accepted"].sum() > 500
     png = project_bag.with_name("out_eval.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
