@@ -478,13 +478,23 @@ def output_values(out: Any) -> np.ndarray | None:
     return v
 
 
+def _bias_index() -> np.ndarray:
+    """Where the 24 bias numbers are in ``concatenate((x, P.ravel()))``."""
+    def block(sl: slice) -> list[int]:
+        return [N_STATE + r * N_STATE + c for r in range(sl.start, sl.stop)
+                for c in range(sl.start, sl.stop)]
+    g, a = BIAS_GYR, BIAS_ACC
+    return np.array([*range(g.start, g.stop), *block(g), *range(a.start, a.stop), *block(a)])
+
+
+_BIAS_INDEX = _bias_index()
+
+
 def imu_bias_values(x: np.ndarray, P: np.ndarray) -> np.ndarray | None:
     """The 24 numbers of the bias estimate as sensor_msgs/Imu (:data:`..io.cdr.IMU_BIAS_VALUES`
     order: gyro bias, its 3x3 block of P, accelerometer bias, its block; body axes, seed (3)-(6)),
     or None when any is not finite. Encode with :class:`..io.cdr.ImuBiasEncoder`."""
-    x, P = np.asarray(x, float), np.asarray(P, float)
-    v = np.concatenate((x[BIAS_GYR], P[BIAS_GYR, BIAS_GYR].ravel(),
-                        x[BIAS_ACC], P[BIAS_ACC, BIAS_ACC].ravel()))
+    v = np.concatenate((np.ravel(x), np.ravel(P)))[_BIAS_INDEX]
     return v if math.isfinite(float(v.sum())) else None
 
 
