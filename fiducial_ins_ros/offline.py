@@ -12,9 +12,9 @@ the node publishes, once per second of bag time and at the end), ``/fiducial_ins
 bias estimate as sensor_msgs/Imu after each applied marker frame, :func:`.ros.feed.imu_bias`),
 ``/fiducial_ins/frame_updates`` (one std_msgs/Float64MultiArray per applied image,
 :data:`.io.cdr.FRAME_UPDATE_FIELDS`) and the input's ground truth (odometry and biases),
-unchanged. A message whose
-bytes do not decode is counted as rejected (``imu_malformed``, ``image_malformed``,
-``camera_info_malformed``) and the run goes on; damage to the bag itself stops it.
+unchanged. A message whose bytes do not decode is counted as rejected (``imu_malformed``,
+``image_malformed``, ``camera_info_malformed``) and the run goes on; damage to the bag itself
+stops it.
 """
 from __future__ import annotations
 
@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 import numpy as np
+
 from .core.config import load_yaml, validate_params
 from .detect_worker import DetectorProcess, WorkerDied
 from .errors import BagError, ConfigError, InputRejected
@@ -274,7 +275,7 @@ def _run(reader: BagReader, bag_out: str | Path, values: dict[str, Any], marker_
     updates: list = []                              # FrameUpdates applied, not yet written
     pipe.frame_listeners.append(updates.append)
     frame_enc, bias_enc = FrameUpdateEncoder(), ImuBiasEncoder(body)
-    diag = {"next_ns": None, "ref": None}
+    diag: dict[str, Any] = {"next_ns": None, "ref": None, "last_ns": None}
 
     poller: list = [None, ()]                     # a select.poll over the workers' pipes, their fds
 
@@ -387,6 +388,7 @@ def _run(reader: BagReader, bag_out: str | Path, values: dict[str, Any], marker_
             if updates:                             # a frame that waited for this sample
                 write_records()
             ns = out.stamp_ns if out is not None else pipe.time.ns(item.t)
+            diag["last_ns"] = ns
             if diag["next_ns"] is None or ns >= diag["next_ns"]:
                 write_diagnostics(ns)
                 diag["next_ns"] = ns + _DIAG_PERIOD_NS
@@ -479,8 +481,8 @@ def _run(reader: BagReader, bag_out: str | Path, values: dict[str, Any], marker_
                 summary.error = str(e)
             while pending:
                 apply(*pending.popleft())
-            if diag["ref"] is not None and diag["ref"][0] < pipe.time.ns(pipe.fusion.t):
-                write_diagnostics(pipe.time.ns(pipe.fusion.t))      # the state at the end
+            if diag["ref"] is not None and diag["ref"][0] < diag["last_ns"]:
+                write_diagnostics(diag["last_ns"])                  # the state at the end
     finally:
         if bar is not None:
             bar.done(complete=not summary.error)

@@ -99,7 +99,8 @@ def write_bag(path: Path, series: dict[str, tuple], t0_ns: int = 100_000_000_000
                         translation=T["geometry_msgs/msg/Vector3"](x=r[0], y=r[1], z=r[2]),
                         rotation=pose.orientation))
                 if kind == "pose":
-                    msg, mt = T["geometry_msgs/msg/PoseStamped"](header=hdr, pose=pose), "PoseStamped"
+                    msg = T["geometry_msgs/msg/PoseStamped"](header=hdr, pose=pose)
+                    mt = "PoseStamped"
                 elif kind == "posecov":
                     msg = T["geometry_msgs/msg/PoseWithCovarianceStamped"](
                         header=hdr, pose=T["geometry_msgs/msg/PoseWithCovariance"](

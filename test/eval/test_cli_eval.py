@@ -94,7 +94,8 @@ def test_eval_reads_every_truth_type(tmp_path, short_run, bag_writer, kind):
     assert ev.metrics.attitude_rmse == pytest.approx(ref.metrics.attitude_rmse, rel=1e-6, abs=1e-12)
 
 
-def test_eval_reads_a_tum_truth_and_moves_a_rigid_body_to_base_link(tmp_path, short_run, bag_writer):
+def test_eval_reads_a_tum_truth_and_moves_a_rigid_body_to_base_link(tmp_path, short_run,
+                                                                    bag_writer):
     """Motion capture tracks a rigid body R mounted on the robot: its poses, moved by the fixed
     R -> base_link transform, give the same errors as base_link's own truth."""
     from scipy.spatial.transform import Rotation
@@ -133,7 +134,8 @@ def test_eval_truth_errors_are_one_line(tmp_path, short_run, bag_writer, capsys)
     est = bag_writer(tmp_path / "est", {"/fiducial_ins/odom": ("odom", rec.t, rec.x, rec.P),
                                         "/tf": ("tfmsg", *_truth_pose(rec))})
     cases = [(["--gt-topic", "/tf"], "--gt-child-frame"),
-             (["--gt-topic", "/tf", "--gt-child-frame", "nope"], "child frames there: ['body', 'camera']"),
+             (["--gt-topic", "/tf", "--gt-child-frame", "nope"],
+              "child frames there: ['body', 'camera']"),
              (["--gt-topic", "/fiducial_ins/odom", "--gt-body-offset", "0", "0", "0", "0", "0",
                "0", "2"], "unit quaternion"),
              (["--gt-topic", "/none"], "no topic /none")]

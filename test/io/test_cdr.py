@@ -133,11 +133,13 @@ def test_imu_bias_encoder_reads_back_in_rclpy_and_rosbags():
         x, P = _state(rng)
         v = cv.imu_bias_values(x, P)
         data = enc.encode(1_700_000_000_000_000_123, v)
-        for back in (deserialize_message(data, Imu), store.deserialize_cdr(data, "sensor_msgs/msg/Imu")):
+        for back in (deserialize_message(data, Imu),
+                     store.deserialize_cdr(data, "sensor_msgs/msg/Imu")):
             assert back.header.frame_id == frame
             assert (back.header.stamp.sec, back.header.stamp.nanosec) == (1_700_000_000, 123)
             w, a = back.angular_velocity, back.linear_acceleration
-            assert [w.x, w.y, w.z] == x[BIAS_GYR].tolist() and [a.x, a.y, a.z] == x[BIAS_ACC].tolist()
+            assert [w.x, w.y, w.z] == x[BIAS_GYR].tolist()
+            assert [a.x, a.y, a.z] == x[BIAS_ACC].tolist()
             np.testing.assert_array_equal(np.reshape(back.angular_velocity_covariance, (3, 3)),
                                           P[BIAS_GYR, BIAS_GYR])
             np.testing.assert_array_equal(np.reshape(back.linear_acceleration_covariance, (3, 3)),
