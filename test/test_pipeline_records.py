@@ -5,6 +5,8 @@ One 3 s rendered-image bag from the simulator, written once per module, run once
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 from rosbags.typesys import Stores, get_typestore
@@ -227,3 +229,53 @@ def test_malformed_messages_are_counted_and_the_run_goes_on(ran, sim_bag, tmp_pa
     diag = _by_topic(tmp_path / "out.mcap")["/diagnostics"][-1][1].status[0]
     values = {kv.key: kv.value for kv in diag.values}
     assert values["imu_malformed"] == str(n_imu_bad) and values["image_malformed"] == "2"
+
+
+hypothesis = pytest.importorskip("hypothesis")
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@functools.lru_cache(maxsize=1)
+def _pipe():
+    from fiducial_ins_ros.offline import load_params_file
+    from fiducial_ins_ros.pipeline import pipeline_from_params
+
+    return pipeline_from_params(load_params_file(None))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.booleans(), st.data())
+def test_any_damage_to_an_imu_or_image_record_is_counted_or_decoded(is_imu, data):
+    """What run does with each IMU and raw image record: a sample, or None with the reason
+    counted; no other outcome (the fallback deserialiser included)."""
+    import struct as _struct
+
+    from rclpy.serialization import serialize_message
+
+    from fiducial_ins_ros.io.bag import BagMessage
+    from fiducial_ins_ros.offline import _raw_or_decoded
+    from fiducial_ins_ros.ros import conversions as cv
+    from fiducial_ins_ros.ros import feed
+
+    pipe = _pipe()
+    before = sum(n for k, n in pipe.counters.items() if k not in ("images_received",
+                                                                   "imu_received"))
+    if is_imu:
+        raw = serialize_message(cv.sample_to_imu([0.0, 0.1, 9.8], [0.0, 0.0, 0.1], 7, "imu"))
+        m_type, convert = "sensor_msgs/msg/Imu", feed.imu_sample
+    else:
+        raw = serialize_message(cv.mono_to_image(np.zeros((6, 5), np.uint8), 7, "cam"))
+        m_type, convert = "sensor_msgs/msg/Image", lambda p, d: feed.image_mono(p, d, False)
+    b = bytearray(raw[:data.draw(st.integers(0, len(raw)), label="cut")])
+    for pos, bit in data.draw(st.lists(st.tuples(st.integers(0, 999), st.integers(0, 7)),
+                                       max_size=4), label="flips"):
+        if b:
+            b[pos % len(b)] ^= 1 << bit
+    if len(b) >= 8 and data.draw(st.booleans(), label="length"):
+        at = data.draw(st.integers(0, len(b) - 4), label="at")
+        b[at:at + 4] = _struct.pack("<I", data.draw(st.integers(0, 2 ** 32 - 1), label="n"))
+    got = _raw_or_decoded(convert, pipe, BagMessage("/t", m_type, 0, bytes(b)), "x_malformed")
+    rejected = sum(n for k, n in pipe.counters.items()
+                   if k not in ("images_received", "imu_received")) - before
+    assert (got is None) == (rejected == 1)
