@@ -31,6 +31,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..errors import FiducialInsError
+
 __all__ = ["CdrError", "ImageFields", "OdometryEncoder", "PathEncoder", "ImuBiasEncoder",
            "FrameUpdateEncoder", "decode_image", "decode_imu", "without_stamp", "ODOMETRY_VALUES",
            "IMU_BIAS_VALUES", "FRAME_UPDATE_FIELDS", "FRAME_UPDATE_LABEL"]
@@ -60,7 +62,7 @@ FRAME_UPDATE_FIELDS = ("stamp_sec", "stamp_nanosec", "markers", "accepted", "gat
 FRAME_UPDATE_LABEL = ",".join(FRAME_UPDATE_FIELDS)
 
 
-class CdrError(ValueError):
+class CdrError(FiducialInsError, ValueError):
     """Bytes that are not a little-endian CDR message of the expected type (truncated, ...)."""
 
 
