@@ -6,6 +6,8 @@ all with sensor-data QoS (best effort, volatile); ``~/set_pose``
 (geometry_msgs/PoseWithCovarianceStamped). Publishes ``/fiducial_ins/odom`` at every IMU sample
 once initialised, ``/fiducial_ins/path``, ``/fiducial_ins/markers``, ``/diagnostics`` and TF
 world -> body when tf2_ros is importable. Service ``~/reset`` (std_srvs/Trigger).
+The IMU bias estimate goes to ``/fiducial_ins/imu_bias`` (sensor_msgs/Imu, :func:`.feed.imu_bias`)
+after each applied marker frame, from the result thread.
 
 Threads and processes: with ``imu_reader:=thread`` (default) the IMU subscription is served by a
 thread of its own that waits on it alone (an rclpy wait set with one subscription: no executor
