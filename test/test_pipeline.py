@@ -47,7 +47,7 @@ def test_simulated_bag_has_the_sim_topics(sim_bag):
                       "/camera/camera_info": "sensor_msgs/msg/CameraInfo",
                       "/camera/image_raw": "sensor_msgs/msg/Image"}
     assert counts["/imu/data"] == counts["/ground_truth/odom"] == int(DURATION * 200) + 1
-    assert counts["/ground_truth/imu_bias"] == counts["/imu/data"]
+    assert counts["/ground_truth/imu_bias"] == len(range(0, counts["/imu/data"], 10))
     assert counts["/camera/image_raw"] == counts["/camera/camera_info"] == int(DURATION * 30)
 
 

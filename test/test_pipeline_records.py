@@ -104,13 +104,14 @@ def test_run_records_diagnostics_biases_and_per_image_updates(ran):
     assert {t for t, _ in bias} <= odom_stamps | {t for t, _ in fu} | {
         t + 2_500_000 for t, _ in fu}          # the estimate's stamp: an IMU stamp
     # the sim's true biases, copied from the input, in the same layout: the gyro bias estimate
-    # converges to them within 3 sigma (after the first second)
-    truth = {t: m for t, m in msgs["/ground_truth/imu_bias"]}
-    assert len(truth) == s.imu
-    late = [(t, m) for t, m in bias if t >= bias[0][0] + 1_000_000_000 and t in truth]
+    # converges to them (after the first second)
+    truth = msgs["/ground_truth/imu_bias"]
+    t_truth = np.array([t for t, _ in truth])
+    assert len(truth) == len(range(0, s.imu, 10))
+    late = [(t, m) for t, m in bias if t >= bias[0][0] + 1_000_000_000]
     assert len(late) > 30
     for t, m in late:
-        tm = truth[t]
+        tm = truth[int(np.argmin(np.abs(t_truth - t)))][1]      # within 25 ms
         assert np.all(np.asarray(tm.angular_velocity_covariance) == 0)
         e = np.array([m.angular_velocity.x - tm.angular_velocity.x,
                       m.angular_velocity.y - tm.angular_velocity.y,

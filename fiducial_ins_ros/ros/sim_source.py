@@ -3,8 +3,9 @@
 
 Topics: ``/imu/data`` (sensor_msgs/Imu, IMU frame), ``/ground_truth/odom`` (nav_msgs/Odometry of
 the true state, zero covariance, at every IMU sample), ``/ground_truth/imu_bias`` (the true IMU
-biases at every IMU sample, as the estimator publishes its estimate: sensor_msgs/Imu CDR bytes,
-:func:`.feed.imu_bias`'s layout, zero covariance), ``/camera/camera_info`` and
+biases at every :data:`BIAS_TRUTH_EVERY`-th IMU sample, as the estimator publishes its estimate:
+sensor_msgs/Imu CDR bytes, :func:`.feed.imu_bias`'s layout, zero covariance),
+``/camera/camera_info`` and
 ``/camera/image_raw`` (mono8; optionally ``/camera/image_raw/compressed`` as png) rendered from the
 true camera pose with :class:`~fiducial_ins_ros.sim.render.FloorRenderer`.
 
@@ -35,7 +36,13 @@ from ..vision.markers import MarkerMap
 from .conversions import (camera_model_to_info, imu_bias_values, mono_to_compressed, mono_to_image,
                           sample_to_imu, state_to_odometry)
 
-__all__ = ["SimSettings", "sim_messages", "SIM_TOPICS"]
+__all__ = ["SimSettings", "sim_messages", "SIM_TOPICS", "BIAS_TRUTH_EVERY"]
+
+#: The bias truth goes out at every 10th IMU sample (20 Hz at 200 Hz): the biases are random
+#: walks, slow against that, and every message is one more for ``fiducial_ins run`` to read and
+#: copy on its serial path (at every sample: 5 % more main-process CPU on a 20 s bag, medians of
+#: 6 alternating runs on a busy machine).
+BIAS_TRUTH_EVERY = 10
 
 SIM_TOPICS = {
     "/imu/data": "sensor_msgs/msg/Imu",
@@ -113,7 +120,8 @@ def sim_messages(s: SimSettings) -> Iterator[tuple[int, str, Any]]:
             x = np.concatenate((imu.truth_nav[k], imu.accel_bias[k], imu.gyro_bias[k]))
             yield ns, "/ground_truth/odom", state_to_odometry(ns, x, None, payload.omega_B,
                                                                s.world_frame, s.body_frame)
-            yield ns, "/ground_truth/imu_bias", bias_enc.encode(ns, imu_bias_values(x, no_cov))
+            if k % BIAS_TRUTH_EVERY == 0:
+                yield ns, "/ground_truth/imu_bias", bias_enc.encode(ns, imu_bias_values(x, no_cov))
         else:
             yield ns, "/camera/camera_info", camera_model_to_info(camera, ns, s.camera_frame)
             t0_out, dur_out = s.camera_outage_s
