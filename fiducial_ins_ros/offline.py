@@ -224,6 +224,10 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
     if unknown:
         raise ConfigError(f"cannot remap {unknown}: run reads {sorted(INPUT_TOPICS.values())}")
     topics = {role: remap.get(name, name) for role, name in INPUT_TOPICS.items()}
+    image_role = "compressed" if values.get("image.compressed") else "image"
+    used = [topics[r] for r in ("imu", image_role, "camera_info", "truth", "bias_truth")]
+    if len(set(used)) < len(used):
+        raise ConfigError(f"two inputs would read the same topic: {sorted(used)}; check -r")
     reader = BagReader(bag_in)
     dets: list[DetectorProcess] = []
     try:

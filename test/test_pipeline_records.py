@@ -196,6 +196,9 @@ def test_remapping_spelling_and_unknown_topics_are_clear_errors(sim_bag, tmp_pat
     assert cli_main(["run", str(sim_bag), "--out", str(tmp_path / "o.mcap"), "-r",
                      "/imu:=/x"]) == 1
     assert "not a topic run reads" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match="same topic"):
+        run_bag(sim_bag, tmp_path / "o.mcap", progress=False,
+                remap={"/imu/data": "/x", "/camera/camera_info": "/x"})
 
 
 def test_malformed_messages_are_counted_and_the_run_goes_on(ran, sim_bag, tmp_path):
