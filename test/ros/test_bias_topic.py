@@ -1,5 +1,6 @@
 """The estimator node publishes its IMU bias estimate (/fiducial_ins/imu_bias, sensor_msgs/Imu)
-after each applied marker frame: sim_node and estimator_node over DDS, a probe listening."""
+after each applied marker frame: sim_node and estimator_node over DDS, a probe listening. The
+same run's /diagnostics keys are those `fiducial_ins run` records."""
 from __future__ import annotations
 
 import threading
@@ -8,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from ros_test_helpers import start_node, stop_node, wait_for_log
+from ros_test_helpers import start_node, stop_node, values_of, wait_for_log
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -65,3 +66,23 @@ def test_node_publishes_the_bias_estimate_after_each_applied_frame(tmp_path, dom
             assert np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
     g = got[-1].angular_velocity
     assert max(abs(g.x), abs(g.y), abs(g.z)) < 0.05          # the sim's gyro biases are small
+
+    # what `fiducial_ins run` records as /diagnostics: the node's keys (the node has more: its
+    # latencies, queues and worker), for the same 3 s of the simulator
+    from rosbags.typesys import Stores, get_typestore
+
+    from fiducial_ins_ros.cli import main as cli_main
+    from fiducial_ins_ros.io.bag import BagReader
+    from fiducial_ins_ros.offline import run_bag
+
+    bag, out = tmp_path / "sim.mcap", tmp_path / "out.mcap"
+    assert cli_main(["simulate", "--duration", "3.0", "--out", str(bag), "--quiet"]) == 0
+    assert run_bag(bag, out, progress=False).error == ""
+    store = get_typestore(Stores.ROS2_JAZZY)
+    with BagReader(out) as r:
+        last = [store.deserialize_cdr(m.data, m.msgtype) for m in r.messages(["/diagnostics"])][-1]
+    with probe.lock:
+        node_keys = set().union(*(values_of(d) for d in probe.diag))
+    run_keys = set(values_of(last.status[0]))
+    assert run_keys - node_keys == set()
+    assert {"level", "markers_accepted", "rate.imu_received_hz", "last_nis"} <= run_keys
