@@ -228,21 +228,25 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
     used = [topics[r] for r in ("imu", image_role, "camera_info", "truth", "bias_truth")]
     if len(set(used)) < len(used):
         raise ConfigError(f"two inputs would read the same topic: {sorted(used)}; check -r")
-    reader = BagReader(bag_in)
+    if not Path(bag_in).exists():
+        raise BagError(f"bag {bag_in} does not exist")
+    check_output(bag_out, force, bag_in)
+    marker_map = marker_map_from_params(values)
+    measurement = PipelineOptions.from_params(values).measurement
     dets: list[DetectorProcess] = []
+    reader = None
     try:
-        check_output(bag_out, force, bag_in)
-        marker_map = marker_map_from_params(values)
-        measurement = PipelineOptions.from_params(values).measurement
-        # the workers start first: their interpreters start while this process builds the
-        # filter and opens the output
+        # the workers start first: their interpreters start while this process opens the bags
+        # and builds the filter
         for _ in range(max(0, workers)):
             dets.append(DetectorProcess(marker_map, measurement, slots=2 * _BATCH,
                                         batch=_BATCH, nice=_WORKER_NICE))
+        reader = BagReader(bag_in)
         return _run(reader, bag_out, values, marker_map, dets, progress, on_output, t_wall,
                     topics)
     finally:
-        reader.close()
+        if reader is not None:
+            reader.close()
         for d in dets:
             d.close()
 
