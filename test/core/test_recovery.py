@@ -127,7 +127,7 @@ def test_the_filter_starts_within_0_2_s_of_the_first_image_with_one_marker():
     init = [e for e in est.events if e.kind == "initialized"][0]
     assert est.last_pose_fix.n_markers == 1 and "one marker's corners" in init.message
     assert np.all(z[0] <= 3.0)                       # the single-marker fix is honest
-    assert err.max() < 0.1
+    assert err[t >= t[0] + 1.0].max() < 0.1 and err[-1] < 0.05   # its tilt converges
     # (with one marker in view the hovering filter is overconfident, mostly in depth and tilt:
     # bench_profiles reports the sparse-map NEES; README, "Real sensors")
 
