@@ -21,6 +21,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fiducial_ins_ros.eval.study import StudyCase, run_study  # noqa: E402
+from fiducial_ins_ros.sim.profiles import matched_params  # noqa: E402
 
 RUNS = 50
 DURATION_S = 30.0
@@ -30,10 +31,11 @@ CASES = [StudyCase(tr, 30.0, m) for tr in ("hover", "figure8", "aggressive")
 TARGET_RMSE = {"dense": 0.005, "sparse": 0.015}
 
 
-def profile_table(profile: str, runs: int, workers: int) -> tuple[str, list]:
+def profile_table(profile: str, runs: int, workers: int, params: dict | None = None
+                  ) -> tuple[str, list]:
     summaries, wall = run_study(CASES, runs=runs, duration=DURATION_S, settle_s=SETTLE_S,
                                 smoother=False, workers=workers, profile=profile,
-                                baselines=False)
+                                baselines=False, params=params)
     lines = [f"{runs} seeded runs of {DURATION_S:g} s per case, 30 Hz camera, scored from "
              f"{SETTLE_S:g} s after the EKF's first output; {wall:.0f} s on {workers} processes.\n",
              "| case | runs | pos RMSE mean / worst [mm] | target | att RMSE [deg] | pose NEES "
@@ -64,13 +66,29 @@ def verdicts(summaries) -> str:
     return "\n".join(out)
 
 
+def ratios(new, old) -> str:
+    lines = ["| case | pos RMSE, defaults / matched [mm] | ratio (target <= 2) | att RMSE ratio |",
+             "|---|---:|---:|---:|"]
+    for a, b in zip(new, old):
+        r = a.mean("ekf_pos") / b.mean("ekf_pos")
+        lines.append(f"| {a.case.trajectory} {a.case.map_name} | {1e3 * a.mean('ekf_pos'):.2f} / "
+                     f"{1e3 * b.mean('ekf_pos'):.2f} | {r:.2f} {'met' if r <= 2.0 else 'MISSED'} "
+                     f"| {a.mean('ekf_att') / b.mean('ekf_att'):.2f} |")
+    return "\n".join(lines)
+
+
 def main(runs: int = RUNS) -> str:
     workers = max(1, min(2, os.cpu_count() or 1))
     real, real_s = profile_table("realistic", runs, workers)
-    ideal, _ = profile_table("ideal", runs, workers)
+    ideal, ideal_s = profile_table("ideal", runs, workers)
+    matched, matched_s = profile_table("ideal", runs, workers, matched_params())
     return ("### Realistic profile, default parameters\n\n" + real + "\n\nAgainst issue 11's "
             "targets (RMSE: the mean over runs):\n\n" + verdicts(real_s)
-            + "\n\n### Ideal profile, the same default parameters\n\n" + ideal)
+            + "\n\n### Ideal profile, the same default parameters\n\n" + ideal
+            + "\n\n### Ideal profile, the filter told the simulator's noise (the old defaults' "
+              "IMU densities and bias priors, an exact map)\n\n" + matched
+            + "\n\nThe defaults chosen for real platforms against that, side by side (same "
+              "seeds, same data):\n\n" + ratios(ideal_s, matched_s))
 
 
 if __name__ == "__main__":

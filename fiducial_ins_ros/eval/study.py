@@ -62,11 +62,14 @@ class StudyCase:
     def label(self) -> str:
         return f"{self.trajectory} {self.camera_rate:g} Hz {self.map_name}"
 
-    def scenario(self, seed: int, duration: float, profile: str = "ideal") -> ScenarioConfig:
+    def scenario(self, seed: int, duration: float, profile: str = "ideal",
+                 params: dict | None = None) -> ScenarioConfig:
+        """``params``: estimator parameters (dotted keys) over the defaults."""
         nx, spacing = MAPS[self.map_name]
         return ScenarioConfig(trajectory=self.trajectory, duration=duration,
                               camera_rate=self.camera_rate, seed=seed,
-                              marker_map=MarkerMap.grid(nx, nx, spacing), profile=profile)
+                              marker_map=MarkerMap.grid(nx, nx, spacing), profile=profile,
+                              estimator=EstimatorConfig.from_params(params) if params else None)
 
 
 def default_cases() -> list[StudyCase]:
@@ -93,7 +96,7 @@ def pose_nees(rec) -> np.ndarray:
 
 def run_once(case: StudyCase, seed: int, duration: float = 30.0, settle_s: float = 1.0,
              smoother: bool = True, profile: str = "ideal",
-             baselines: bool = True) -> dict[str, float]:
+             baselines: bool = True, params: dict | None = None) -> dict[str, float]:
     """One seeded run of ``case``; returns the figures of every estimator (module docstring).
 
     Keys: ``ekf_pos`` [m], ``ekf_att`` [deg], ``ekf_nees`` (15 dof, mean), ``tag_pos`` [m],
@@ -104,7 +107,7 @@ def run_once(case: StudyCase, seed: int, duration: float = 30.0, settle_s: float
     """
     if duration <= settle_s:
         raise EvaluationError(f"duration {duration} s must exceed the settle time {settle_s} s")
-    run = simulate(case.scenario(seed, duration, profile))
+    run = simulate(case.scenario(seed, duration, profile, params))
     cfg = run.estimator or EstimatorConfig.default()
     P0 = cfg.initial_covariance()
     rng = np.random.default_rng(10_000 + seed)
@@ -181,22 +184,21 @@ class CaseSummary:
         return float(np.mean(r)), float(np.std(r, ddof=1)) if r.size > 1 else 0.0
 
 
-def _job(args: tuple[StudyCase, int, float, float, bool, str, bool]
-         ) -> tuple[StudyCase, dict[str, float]]:
-    case, seed, duration, settle, smoother, profile, baselines = args
-    return case, run_once(case, seed, duration, settle, smoother, profile, baselines)
+def _job(args: tuple) -> tuple[StudyCase, dict[str, float]]:
+    case, seed, duration, settle, smoother, profile, baselines, params = args
+    return case, run_once(case, seed, duration, settle, smoother, profile, baselines, params)
 
 
 def run_study(cases: list[StudyCase] | None = None, runs: int = 5, duration: float = 30.0,
               settle_s: float = 1.0, smoother: bool = True, workers: int = 1,
-              first_seed: int = 0, profile: str = "ideal",
-              baselines: bool = True) -> tuple[list[CaseSummary], float]:
+              first_seed: int = 0, profile: str = "ideal", baselines: bool = True,
+              params: dict | None = None) -> tuple[list[CaseSummary], float]:
     """``runs`` seeded runs (seeds first_seed..) of each case; returns the summaries and the wall
     time [s]. ``workers`` > 1 runs them in that many processes (results do not depend on it)."""
     if runs < 1:
         raise EvaluationError(f"--runs must be >= 1, got {runs}")
     cases = cases or default_cases()
-    jobs = [(c, first_seed + r, duration, settle_s, smoother, profile, baselines)
+    jobs = [(c, first_seed + r, duration, settle_s, smoother, profile, baselines, params)
             for c in cases for r in range(runs)]
     t0 = time.perf_counter()
     if workers > 1:
