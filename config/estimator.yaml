@@ -118,13 +118,14 @@ fiducial_ins:
       # Markers the corner noise estimate is based on (the last ones; the estimate is recomputed
       # every 50). Range [50, 1000000]. Default 1000.
       corner_noise_window: 1000
-      # Corner noise floor per pixel coordinate of the measurement covariance R of seed (7) (real
-      # cameras: 0.3-1 px; the package's own renders need only 0.045; with vision.corner_noise
-      # auto the prior, until 50 markers were seen) [px]. Range [0.0001, 10.0]. Default 0.5.
-      sigma_px: 0.5
+      # Corner noise floor per pixel coordinate of the measurement covariance R of seed (7) [px]
+      # (real cameras, with sigma_edge_px 10: 0.54 / 0.39 / 0.28 px at 20 / 30 / 50 px edges; the
+      # package's own renders need only 0.045 and 1.43; with vision.corner_noise auto the prior,
+      # until 50 markers were seen). Range [0.0001, 10.0]. Default 0.2.
+      sigma_px: 0.2
       # Corner noise that falls with the marker's edge e: sigma = sqrt(sigma_px^2 + (sigma_edge_px /
-      # e)^2) [px]. Range [0.0, 100.0]. Default 1.43.
-      sigma_edge_px: 1.43
+      # e)^2) [px]. Range [0.0, 100.0]. Default 10.0.
+      sigma_edge_px: 10.0
       # Markers farther from the camera are rejected (too_far) [m]. Range [0.01, 1000.0]. Default
       # 15.0.
       max_range: 15.0

@@ -44,7 +44,12 @@ import numpy as np
 from .config import EstimatorConfig
 from .ekf import Ekf, EkfSnapshot, FrameUpdate
 from .initialization import (PoseFix, StillWindow, apply_still_window, best_single_marker_fix,
-                             initial_state, pose_from_markers, still_window)
+                             gravity_update, initial_state, pose_from_markers, still_window)
+
+#: At a start in motion, the accelerometer's mean over 0.1 s is gravity plus an acceleration the
+#: filter does not know yet: up to this much per axis (1-sigma) [m/s^2]. It still fixes a single
+#: marker's tilt (several degrees off when the marker is small and seen face-on) to about 6 deg.
+START_ACCEL_ALLOWANCE = 1.0
 from .measurements import ImuSample, MarkerFrame, MarkerObservation
 from .model import gravity_G
 from .recovery import RecoveryMonitor
@@ -306,11 +311,16 @@ class FusionEstimator:
         x0, P0 = initial_state(fix, self.config)
         still = self.last_still
         note = ""
+        at_start = still is not None and fix.t - still.t_end <= 0.25
         if still is not None and fix.t - still.t_end <= 60.0:
-            at_start = fix.t - still.t_end <= 0.25
             x0, P0 = apply_still_window(x0, P0, still, self.config.gravity, with_tilt=at_start)
             note = (f"; still IMU over {still.n} samples: gyro bias"
                     f"{' and roll/pitch' if at_start else ''} from it")
+        if not at_start:
+            up = self._up_B(fix.t)
+            if up is not None:          # moving: gravity with an allowance for acceleration
+                x0, P0 = gravity_update(x0, P0, up, np.eye(3) * START_ACCEL_ALLOWANCE ** 2,
+                                        self.config.gravity)
         self.start(fix.t, x0, P0)
         self.last_pose_fix = fix
         self.last_marker_update_t = fix.t

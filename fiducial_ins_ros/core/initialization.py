@@ -195,11 +195,17 @@ def pose_from_single_marker(frame_t: float, obs: MarkerObservation, config: Esti
     on the floor facing up) and the camera mounting.
 
     A square seen from afar has two planar solutions, mirror images about the line of sight
-    (:func:`mirrored_solution`). ``up_B``, the direction of the specific force in body
-    coordinates (the accelerometer, which points up when the platform is not accelerating),
-    picks the one whose up-axis agrees better; without it the corners' better fit is kept. The
-    covariance is the corners' pose covariance ``obs.pose_cov`` carried to (r_G^{B/G}, alpha) by
-    the numerical Jacobian of that composition. None when the observation carries no pose."""
+    (:func:`mirrored_solution`), and noise pushes a face-on marker's fitted tilt away from zero,
+    to either side (the fit's covariance is then far too small: on simulated 40 px markers at
+    1.5 m the fitted tilt is 10-15 deg off with a reported 2.4 deg). So, when the two are within
+    ``MIXTURE_SEPARATION_RAD`` of each other, the fix is the pair's mean with the pair's spread
+    added to the covariance and the foreshortening of that spurious tilt taken out of the range,
+    and the start's gravity update (the accelerometer's up direction,
+    :func:`gravity_update`) and the next images decide; farther apart, ``up_B`` (the specific
+    force in body coordinates) picks the one whose up-axis agrees better (without it, the
+    corners' better fit is kept), with the corners' pose covariance. The covariance is carried
+    to (r_G^{B/G}, alpha) by the numerical Jacobian of the composition. None when the
+    observation carries no pose."""
     if obs.R_CM is None or obs.R_GM is None or obs.pose_cov is None:
         return None
     R_CM = np.asarray(obs.R_CM, float)
@@ -208,14 +214,45 @@ def pose_from_single_marker(frame_t: float, obs: MarkerObservation, config: Esti
     if not (np.isfinite(R_CM).all() and np.isfinite(C).all() and np.isfinite(r_C).all()):
         return None
     candidates = [R_CM, mirrored_solution(R_CM, r_C)]
-    if up_B is not None and np.all(np.isfinite(up_B)) and np.linalg.norm(up_B) > 0:
-        u = np.asarray(up_B, float) / np.linalg.norm(up_B)
-        cosines = [float(euler_to_D(_body_pose(R, r_C, obs, config)[1])[:, 2] @ u)
-                   for R in candidates]
-        R_sel = candidates[int(np.argmax(cosines))]
-    else:
-        R_sel = R_CM
-    r0, a0 = _body_pose(R_sel, r_C, obs, config)
+    poses = [_body_pose(R, r_C, obs, config) for R in candidates]
+    ups = [euler_to_D(a)[:, 2] for _, a in poses]
+    separation = math.acos(max(-1.0, min(1.0, float(ups[0] @ ups[1]))))
+    pick = None
+    if separation > MIXTURE_SEPARATION_RAD:
+        pick = 0
+        if up_B is not None and np.all(np.isfinite(up_B)) and np.linalg.norm(up_B) > 0:
+            u = np.asarray(up_B, float) / np.linalg.norm(up_B)
+            pick = int(np.argmax([float(v @ u) for v in ups]))
+    cov = _fix_covariance(candidates[0 if pick is None else pick], r_C, obs, config, C)
+    if cov is None:
+        return None
+    if pick is not None:
+        r0, a0 = poses[pick]
+    else:                                   # the two solutions' moments
+        # both fitted a tilt of about half their separation that the marker need not have;
+        # foreshortening along that tilt brought the fitted marker closer by about
+        # (1 + cos(tilt)) / 2 (measured on simulated face-on markers: 1 % at 1.5 m, 0.8 px)
+        tilt = 0.5 * separation
+        r_C = r_C * (2.0 / (1.0 + math.cos(tilt)))
+        poses = [_body_pose(R, r_C, obs, config) for R in candidates]
+        (r1, a1), (r2, a2) = poses
+        da = (a2 - a1 + np.pi) % (2 * np.pi) - np.pi
+        d = np.concatenate((r2 - r1, da))
+        r0, a0 = 0.5 * (r1 + r2), a1 + 0.5 * da
+        cov = cov + 0.25 * np.outer(d, d)
+    cov[:3, :3] += np.eye(3) * config.map_position_sigma ** 2
+    return PoseFix(frame_t, r0, a0, cov, 1, 0.0)
+
+
+#: Two planar solutions closer than this in tilt are merged into one fix with their spread [rad]:
+#: noise alone moves a small face-on marker's fitted tilt by 10-15 deg.
+MIXTURE_SEPARATION_RAD = math.radians(40.0)
+
+
+def _fix_covariance(R_sel: np.ndarray, r_C: np.ndarray, obs: MarkerObservation,
+                    config: EstimatorConfig, C: np.ndarray) -> np.ndarray | None:
+    """The corners' pose covariance C (6, 6) over [dphi, dt] in C carried to (r_G^{B/G}, alpha)
+    through :func:`_body_pose` by central differences."""
     J = np.zeros((6, 6))
     eps = 1e-6
     for k in range(6):
@@ -227,10 +264,7 @@ def pose_from_single_marker(frame_t: float, obs: MarkerObservation, config: Esti
         J[:, k] = np.concatenate((rp - rm, da)) / (2 * eps)
     cov = J @ C @ J.T
     cov = 0.5 * (cov + cov.T) + np.eye(6) * 1e-12
-    if not np.all(np.isfinite(cov)):
-        return None
-    cov[:3, :3] += np.eye(3) * config.map_position_sigma ** 2
-    return PoseFix(frame_t, r0, a0, cov, 1, 0.0)
+    return cov if np.all(np.isfinite(cov)) else None
 
 
 def best_single_marker_fix(frame: MarkerFrame, config: EstimatorConfig,
@@ -284,37 +318,38 @@ def still_window(t: np.ndarray, gyro_B: np.ndarray, accel_B: np.ndarray, gravity
                        a_mean, np.cov(accel_B.T) / n + np.eye(3) * 0.05 ** 2)
 
 
+def gravity_update(x: np.ndarray, P: np.ndarray, accel_B: np.ndarray, accel_cov: np.ndarray,
+                   gravity: float, iterations: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Fuse a mean specific force ``accel_B`` (body axes) as ``D(alpha) g e3 + beta_a`` (seed (5)
+    without acceleration), covariance ``accel_cov`` (its noise plus whatever acceleration it may
+    hide): roll and pitch up to the accelerometer bias. Iterated (relinearised at the updated
+    attitude), since a single marker's tilt can be several degrees off."""
+    e3g = np.array([0.0, 0.0, gravity])
+    x_lin = x.copy()
+    for _ in range(max(1, iterations)):
+        D = euler_to_D(x_lin[ATT])
+        H = np.zeros((3, N_STATE))
+        for k, dD in enumerate(euler_partials(x_lin[ATT])):
+            H[:, ATT.start + k] = dD @ e3g
+        H[:, BIAS_ACC] = np.eye(3)
+        nu = accel_B - (D @ e3g + x_lin[BIAS_ACC]) - H @ (x - x_lin)
+        x_new, P_new = linear_update(x, P, nu, H, accel_cov)
+        if np.linalg.norm(x_new[ATT] - x_lin[ATT]) < 1e-9:
+            x_lin = x_new
+            break
+        x_lin = x_new
+    return x_lin, 0.5 * (P_new + P_new.T)
+
+
 def apply_still_window(x: np.ndarray, P: np.ndarray, w: StillWindow, gravity: float,
                        with_tilt: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Fuse a still window into the start state as two measurements, as the EKF would:
-    the mean gyro reading is ``beta_g`` (seed (3) at rest, omega = 0), and, when ``with_tilt``
-    (the platform is still at the start, not only before it), the mean specific force is
-    ``D(alpha) g e3 + beta_a`` (seed (5) at rest), which fixes roll and pitch up to the
-    accelerometer bias. Covariances from the window (covariance of the mean)."""
-    x = x.copy()
-    z = [w.gyro_mean]
-    Rs = [w.gyro_mean_cov + np.eye(3) * 1e-12]
-    Hs = []
+    """Fuse a still window into the start state as the EKF would: the mean gyro reading is
+    ``beta_g`` (seed (3) at rest, omega = 0), and, when ``with_tilt`` (the platform is still at
+    the start, not only before it), the mean specific force fixes roll and pitch
+    (:func:`gravity_update`). Covariances from the window (covariance of the mean)."""
     H = np.zeros((3, N_STATE))
     H[:, BIAS_GYR] = np.eye(3)
-    Hs.append(H)
-    h = [x[BIAS_GYR].copy()]
+    x, P = linear_update(x, P, w.gyro_mean - x[BIAS_GYR], H, w.gyro_mean_cov + np.eye(3) * 1e-12)
     if with_tilt:
-        e3g = np.array([0.0, 0.0, gravity])
-        D = euler_to_D(x[ATT])
-        h.append(D @ e3g + x[BIAS_ACC])
-        dD = euler_partials(x[ATT])
-        Ha = np.zeros((3, N_STATE))
-        for k in range(3):
-            Ha[:, ATT.start + k] = dD[k] @ e3g
-        Ha[:, BIAS_ACC] = np.eye(3)
-        Hs.append(Ha)
-        z.append(w.accel_mean)
-        Rs.append(w.accel_mean_cov + np.eye(3) * 1e-8)
-    Hm = np.vstack(Hs)
-    nu = np.concatenate(z) - np.concatenate(h)
-    R = np.zeros((Hm.shape[0], Hm.shape[0]))
-    for k, Rk in enumerate(Rs):
-        R[3 * k:3 * k + 3, 3 * k:3 * k + 3] = Rk
-    x, P = linear_update(x, P, nu, Hm, R)
+        x, P = gravity_update(x, P, w.accel_mean, w.accel_mean_cov + np.eye(3) * 1e-8, gravity)
     return x, 0.5 * (P + P.T)

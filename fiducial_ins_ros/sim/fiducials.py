@@ -89,7 +89,8 @@ class CornerSimulator:
     view are projected through the (possibly distorted) camera from the true pose and the *true*
     marker positions, disturbed as an edge-line detector disturbs them (:func:`edge_line_noise`:
     each of the four edge lines shifted and turned, the corners where the disturbed lines meet;
-    ``corner_sigma_px`` per corner coordinate), and handed as detections to :class:`~fiducial_ins_ros.vision.measurement.MarkerMeasurer`,
+    ``corner_sigma_px`` per corner coordinate for a 30 px edge, more for smaller markers and less
+    for larger ones, :func:`corner_noise_shape`), and handed as detections to :class:`~fiducial_ins_ros.vision.measurement.MarkerMeasurer`,
     which solves measurement (7) and its covariance against the *mapped* positions, as it does
     for a real detector's corners; ``corner_noise`` (a
     :class:`~fiducial_ins_ros.vision.corner_noise.CornerNoiseEstimator`, as the pipeline holds
@@ -127,7 +128,8 @@ class CornerSimulator:
         r_G_CG = r_G_BG + euler_to_D(alpha).T @ g.r_B_CB
         c_C = (g._corners[vis] - r_G_CG) @ D_CG.T                         # (m, 4, 3)
         uv = g.camera.project(c_C.reshape(-1, 3)).reshape(-1, 4, 2)
-        uv = edge_line_noise(uv, self.corner_sigma_px, self.rng)
+        edge = np.linalg.norm(uv - np.roll(uv, -1, axis=1), axis=2).mean(axis=1)
+        uv = edge_line_noise(uv, self.corner_sigma_px * corner_noise_shape(edge), self.rng)
         det = self._Detections(np.array([g._ids[i] for i in vis]), uv, np.ones(len(vis), bool))
         frame, report = self.measurer.measure(float(t), det)
         if self.corner_noise is not None:
@@ -135,16 +137,27 @@ class CornerSimulator:
         return frame
 
 
-def edge_line_noise(uv: np.ndarray, sigma_px: float, rng: np.random.Generator) -> np.ndarray:
+def corner_noise_shape(edge_px: np.ndarray) -> np.ndarray:
+    """How corner noise grows as markers get smaller: ``sqrt(0.2^2 + (10 / e)^2)`` relative to a
+    30 px edge e (the vision's default corner model: an edge-line fit averages the pixels along
+    the edge, so its noise falls with the edge's length down to a floor); 1.39 at 20 px, 0.72 at
+    50 px, 0.58 at 100 px."""
+    e = np.maximum(np.asarray(edge_px, float), 1.0)
+    return np.sqrt(0.04 + (10.0 / e) ** 2) / np.sqrt(0.04 + (10.0 / 30.0) ** 2)
+
+
+def edge_line_noise(uv: np.ndarray, sigma_px, rng: np.random.Generator) -> np.ndarray:
     """Corners (m, 4, 2) [px] as an edge-line fit finds them: each edge line (corner k to k+1)
     shifted along its normal by N(0, (sigma/2)^2) and turned about its midpoint by
     N(0, 3 sigma^2 / L^2) (L its length), the corners where neighbouring disturbed lines meet.
     At a line's ends that is a normal displacement of sigma: each corner coordinate has about
     ``sigma_px`` of noise, but the errors of corners sharing a line are correlated, as those of
     real detectors are (so the centre and size of the quad are better known than four
-    independent corners would give; the k_los, k_lat factors of the measurement model it)."""
-    if sigma_px <= 0.0 or uv.size == 0:
+    independent corners would give; the k_los, k_lat factors of the measurement model it).
+    ``sigma_px``: one value, or one per marker (m,)."""
+    if uv.size == 0:
         return uv
+    sigma_px = np.broadcast_to(np.asarray(sigma_px, float), (uv.shape[0],))[:, None, None]
     a = uv
     b = np.roll(uv, -1, axis=1)                       # edge k runs from corner k to corner k+1
     d = b - a

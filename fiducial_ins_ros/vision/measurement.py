@@ -68,11 +68,14 @@ REJECTION_REASONS = ("bad_image", "unmapped", "duplicate", "too_small", "too_far
 @dataclass(frozen=True)
 class MeasurementConfig:
     """sigma_px, sigma_edge_px: corner noise model ``sqrt(sigma_px^2 + (sigma_edge_px / e)^2)``
-    per pixel coordinate [px], e the mean edge [px]. Default for real cameras (issue 11): real
-    corner noise is 0.3-1 px (0.05-0.24 px fit residuals on sharp real photographs, more under
-    motion and on fisheye lenses), so sigma_px 0.5, the prior of the pipeline's estimate from the
-    fit residuals (:mod:`.corner_noise`); the package's own renders need only 0.045 px
-    (calibrated on rendered 640x480 images with 2 DN noise and 0.5 px blur); k_los, k_lat: scale
+    per pixel coordinate [px], e the mean edge [px]. Defaults for real cameras (issue 11), the
+    prior of the pipeline's estimate from the fit residuals (:mod:`.corner_noise`, which scales
+    this shape): sigma_px 0.2, sigma_edge_px 10, i.e. 0.54 / 0.39 / 0.28 px at 20 / 30 / 50 px
+    edges (real corner noise is 0.1-1 px: 0.05-0.24 px fit residuals on sharp real photographs,
+    more for small tags, under motion and on fisheye lenses; on the real tagslam_test_16 corners
+    a size-dependent prior lets the estimate reach r_C NEES 1.7 where a flat 0.5 px gives 1.1);
+    the package's own renders need only 0.045 and 1.43 (calibrated on rendered 640x480 images
+    with 2 DN noise and 0.5 px blur); k_los, k_lat: scale
     of the standard deviation along and across the line of sight (calibrated: 0.73-0.77 and
     0.56-0.62 on two sets of 100 rendered frames other than the test's, after the renderer's
     texture levels were made edge-aligned; a third set gives NEES mean 3.18. The NEES is
@@ -84,8 +87,8 @@ class MeasurementConfig:
     markers farther than this [m]; min_edge_px: reject markers whose shortest edge is shorter
     [px]; max_view_angle_deg: reject markers seen more obliquely [deg]."""
 
-    sigma_px: float = 0.5
-    sigma_edge_px: float = 1.43
+    sigma_px: float = 0.2
+    sigma_edge_px: float = 10.0
     k_los: float = 0.75
     k_lat: float = 0.59
     sigma_unrefined_px: float = 1.0

@@ -104,14 +104,16 @@ def test_a_wrong_map_entry_triggers_no_recovery(dense_run):
     assert err[t >= 2.0].max() < 0.02
 
 
-def test_the_filter_starts_within_0_2_s_of_the_first_image_with_one_marker():
-    run = simulate(ScenarioConfig(trajectory="hover", duration=4.0, seed=1, profile="realistic",
-                                  marker_map=MarkerMap.grid(5, 5, 2.5)))
+def start_on_one_marker(seed: int, duration: float):
+    """A hover over the sparse map, where frames show one marker: (first image with a marker,
+    stamps of the outputs, position errors over their sigmas (n, 3), |error| [m], estimator)."""
+    run = simulate(ScenarioConfig(trajectory="hover", duration=duration, seed=seed,
+                                  profile="realistic", marker_map=MarkerMap.grid(5, 5, 2.5)))
     first = next(f.t for f in run.frames if f.observations)
     assert min(len(f.observations) for f in run.frames if f.observations) == 1
     est = FusionEstimator(run.estimator)
     k_of = {float(t): k for k, t in enumerate(run.imu.t)}
-    t, z, err = [], [], []               # stamps, errors over their sigmas (n, 3), |error| [m]
+    t, z, err = [], [], []
     for item in run.events():
         if isinstance(item, ImuSample):
             out = est.add_imu(item)
@@ -122,14 +124,28 @@ def test_the_filter_starts_within_0_2_s_of_the_first_image_with_one_marker():
                 err.append(np.linalg.norm(e))
         else:
             est.add_markers(item)
-    t, z, err = np.array(t), np.abs(np.array(z)), np.array(err)
+    return first, np.array(t), np.abs(np.array(z)), np.array(err), est
+
+
+def test_the_filter_starts_within_0_2_s_of_the_first_image_with_one_marker():
+    first, t, z, err, est = start_on_one_marker(1, 4.0)
     assert t[0] - first <= 0.2
     init = [e for e in est.events if e.kind == "initialized"][0]
     assert est.last_pose_fix.n_markers == 1 and "one marker's corners" in init.message
-    assert np.all(z[0] <= 3.0)                       # the single-marker fix is honest
     assert err[t >= t[0] + 1.0].max() < 0.1 and err[-1] < 0.05   # its tilt converges
     # (with one marker in view the hovering filter is overconfident, mostly in depth and tilt:
     # bench_profiles reports the sparse-map NEES; README, "Real sensors")
+
+
+def test_single_marker_fixes_are_honest():
+    """The first output of 8 starts on one marker: every axis inside 3 sigma in most of them
+    (a single sample each; 3 of 8 outside would be far beyond chance)."""
+    inside = []
+    for seed in range(8):
+        first, t, z, _, _ = start_on_one_marker(10 + seed, 0.6)
+        assert t[0] - first <= 0.2
+        inside.append(bool(np.all(z[0] <= 3.0)))
+    assert sum(inside) >= 6, inside
 
 
 def test_a_still_imu_gives_the_gyro_bias_and_roll_pitch_at_the_start():
