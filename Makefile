@@ -14,6 +14,9 @@ $(VENV)/.installed: setup.py package.xml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[ros,test,bench,eval,build]'
+	# compile the EKF's numba steps once now (numba caches them next to the sources), so that
+	# the first demo does not lose its first seconds of odometry to the compiler
+	$(PY) -m fiducial_ins_ros.ros.estimator_node --warm-up
 	touch $@
 
 venv: $(VENV)/.installed

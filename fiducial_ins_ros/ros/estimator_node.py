@@ -56,10 +56,67 @@ from . import feed
 from .node_stats import LatencyHistogram, SequenceGaps
 from .node_params import ALL_ESTIMATOR_NODE_PARAMS, check_policy, declare_and_read, init_rclpy
 
-__all__ = ["EstimatorNode", "main"]
+__all__ = ["EstimatorNode", "main", "warm_up"]
 
 NODE_NAME = "fiducial_ins"
 GIL_SWITCH_INTERVAL_S = 0.0005     # see main()
+WARM_UP_SECONDS = 0.5              # of the synthetic stream, see warm_up()
+WARM_UP_FRAME_LAG = 3              # IMU samples an image is held back, see warm_up()
+
+
+def warm_up(values: dict[str, Any] | None = None) -> dict[str, float]:
+    """Run a throwaway pipeline over :data:`WARM_UP_SECONDS` of the synthetic stream along the
+    node's own code paths (IMU as CDR bytes, images and camera_info as messages, detection and
+    measurement, start-up, marker updates at the image's stamp after :data:`WARM_UP_FRAME_LAG`
+    newer IMU samples, i.e. roll-back and replay, odometry and path encoding), so that numba
+    compiles, or loads from its cache, every specialisation the running node will call.
+
+    Without it the first run after an install or a change compiled some of them at the first
+    image or odometry (with the GIL held): 181 of 2001 odometry messages in a 10 s demo with a
+    fresh cache. ``values``: the node's validated parameters (default: the defaults); the map
+    and camera are the package's defaults, whatever the node uses (the types are the same).
+    Returns ``{"seconds", "imu", "images", "states", "updates"}``.
+    """
+    from rclpy.serialization import serialize_message
+
+    from ..core.config import validate_params
+    from .sim_source import SimSettings, sim_messages
+
+    t0 = time.monotonic()
+    v = dict(validate_params({}, ALL_ESTIMATOR_NODE_PARAMS) if values is None else values)
+    v.update(marker_map="", camera_info_file="", **{"init.use_given_pose": False})
+    pipe = pipeline_from_params(v)
+    odom_enc = OdometryEncoder("map", "base_link")
+    path: list[tuple[int, list[float]]] = []
+    held: deque[tuple[int, Any]] = deque()
+    n = {"imu": 0, "images": 0, "states": 0, "updates": 0}
+    settings = SimSettings(duration_s=WARM_UP_SECONDS, marker_map=pipe.marker_map,
+                           estimator=pipe.config)
+    for _, topic, msg in sim_messages(settings):
+        if topic == "/imu/data":
+            out = pipe.add_imu(feed.imu_sample(pipe, serialize_message(msg)))
+            n["imu"] += 1
+            if out is not None:
+                vals = feed.odometry_values(pipe, out)
+                if vals is not None:
+                    odom_enc.encode(out.stamp_ns, vals)
+                    path.append((out.stamp_ns, vals[0:7].tolist()))
+                    n["states"] += 1
+            while held and n["imu"] - held[0][0] >= WARM_UP_FRAME_LAG:
+                frame, report = held.popleft()[1]
+                n["updates"] += pipe.add_frame(frame, report) is not None
+        elif topic == "/camera/camera_info":
+            feed.camera_info(pipe, msg)
+        elif topic == "/camera/image_raw":
+            got = feed.image_mono(pipe, msg, False)
+            if got is not None:
+                t, img, camera = got
+                held.append((n["imu"], pipe.measure(t, img, camera)))
+                n["images"] += 1
+    if path:
+        stamps, poses = zip(*path)
+        PathEncoder("map").encode(stamps[-1], stamps, poses)
+    return {"seconds": time.monotonic() - t0, **{k: float(x) for k, x in n.items()}}
 
 
 class EstimatorNode(Node):
@@ -73,12 +130,14 @@ class EstimatorNode(Node):
         values = declare_and_read(self, ALL_ESTIMATOR_NODE_PARAMS)
         check_policy(values)
         self.values = values
-        self.pipe: Pipeline = pipeline_from_params(values)
         self.world = values["frames.world"]
         self.body = values["frames.body"]
         self._log_config(values)
         log = self.get_logger()
         # ---- I/O ------------------------------------------------------------------------------
+        # Outputs first, then the pipeline and the warm-up, then the inputs: the node subscribes
+        # to its sensors only once it can process them at their rate, so that a publisher that
+        # waits for subscribers (sim_node's wait_for_subscribers) waits until it is ready.
         imu_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=values["imu_queue_depth"],
                              reliability=ReliabilityPolicy.BEST_EFFORT,
                              durability=DurabilityPolicy.VOLATILE)
@@ -90,6 +149,12 @@ class EstimatorNode(Node):
         self.pub_markers = self.create_publisher(MarkerArray, "/fiducial_ins/markers", 5)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.compressed = bool(values["image.compressed"])
+        self.pipe: Pipeline = pipeline_from_params(values)
+        if values["warm_up"]:
+            w = warm_up(values)
+            log.info(f"warmed up in {w['seconds']:.2f} s ({w['imu']:.0f} IMU samples, "
+                     f"{w['images']:.0f} images, {w['updates']:.0f} marker updates, "
+                     f"{w['states']:.0f} states; compiled steps loaded or compiled)")
         # camera_info first: when both are ready in one executor round, it is taken first
         self.create_subscription(CameraInfo, "/camera/camera_info", self._on_camera_info,
                                  qos_profile_sensor_data)
@@ -177,7 +242,7 @@ class EstimatorNode(Node):
         self._path_enc = PathEncoder(self.world)
         self._nan_logged = False
         self._rejections_logged: dict[str, int] = {}
-        log.info(f"waiting for data: {self.pipe.waiting_reason()}")
+        log.info(f"ready; waiting for data: {self.pipe.waiting_reason()}")
 
     # ---- start-up --------------------------------------------------------------------------------
     def _log_config(self, values: dict[str, Any]) -> None:
@@ -533,8 +598,17 @@ def make_executor(kind: str) -> Any:
 
 
 def main(args: list[str] | None = None) -> int:
-    """``estimator_node [--ros-args ...]``: exit status 2 for an invalid configuration."""
+    """``estimator_node [--ros-args ...]``: exit status 2 for an invalid configuration.
+    ``estimator_node --warm-up``: only :func:`warm_up` with the defaults, to fill numba's cache
+    (``make`` runs it after installing), then exit."""
     from rclpy.executors import ExternalShutdownException
+
+    argv = sys.argv[1:] if args is None else list(args)
+    if argv[:1] == ["--warm-up"]:
+        w = warm_up()
+        print(f"estimator_node: warmed up in {w['seconds']:.1f} s ({w['updates']:.0f} marker "
+              f"updates, {w['states']:.0f} states)")
+        return 0 if w["states"] > 0 and w["updates"] > 0 else 1
 
     if not init_rclpy(args, NODE_NAME):
         return 2

@@ -91,6 +91,10 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
               "on that subscription alone: no executor round per message, the lowest latency) or "
               "executor (a callback of the executor, like the other inputs)",
               choices=("thread", "executor")),
+    ParamSpec("warm_up", True, "before subscribing to the sensors, run a throwaway pipeline over "
+              "0.5 s of the synthetic stream so that every compiled step is compiled or loaded from "
+              "numba's cache (about 0.6 s when cached; without it the first images after an install "
+              "stalled the IMU path while numba compiled)"),
     ParamSpec("imu_queue_depth", 200, "subscription depth of /imu/data (best effort, volatile: "
               "sensor-data QoS with a deeper queue, so that a 1 kHz burst is not dropped)", "",
               1, 10000),
@@ -119,9 +123,15 @@ SIM_PARAMS: tuple[ParamSpec, ...] = (
               "s", 0.0, 86400.0),
     ParamSpec("publish_clock", True, "publish /clock (rosgraph_msgs/Clock) from the stamps"),
     ParamSpec("exit_when_done", True, "exit after the last message (else stay up idle)"),
-    ParamSpec("wait_for_subscribers", 0, "before the first message, wait (up to 30 s) until "
-              "/imu/data, the image topic and /ground_truth/odom each have this many matched "
-              "subscribers", "", 0, 100),
+    ParamSpec("wait_for_subscribers", 0, "before the first message, wait until each of "
+              "wait_for_topics has this many matched subscribers (the estimator subscribes once "
+              "it is ready)", "", 0, 100),
+    ParamSpec("wait_for_topics", "/imu/data,/camera/image_raw,/camera/image_raw/compressed,"
+              "/ground_truth/odom", "the topics wait_for_subscribers waits on (comma-separated; "
+              "those this node does not publish are skipped)"),
+    ParamSpec("wait_for_subscribers_timeout", 120.0, "how long wait_for_subscribers waits at most "
+              "(a first start compiles the estimator's steps: tens of seconds on a busy machine)",
+              "s", 0.0, 3600.0),
     ParamSpec("start_delay", 0.5, "wall time to wait before the first message, for subscribers "
               "to match", "s", 0.0, 60.0),
 )

@@ -114,7 +114,9 @@ class SimNode(Node):
     def _run(self) -> None:
         v = self.values
         rate = float(v["rate"])
-        self._wait_for_subscribers(int(v["wait_for_subscribers"]))
+        self._wait_for_subscribers(int(v["wait_for_subscribers"]),
+                                   [t.strip() for t in v["wait_for_topics"].split(",") if t.strip()],
+                                   float(v["wait_for_subscribers_timeout"]))
         time.sleep(float(v["start_delay"]))
         t0_wall = None
         t0_ns = None
@@ -146,18 +148,20 @@ class SimNode(Node):
         finally:
             self.done.set()
 
-    def _wait_for_subscribers(self, n: int, timeout: float = 30.0) -> None:
-        # the sensor topics and the ground truth: a recorder or evaluator of the truth (the demo,
-        # the tests) must not miss its first messages any more than the estimator its first IMU
-        pubs = [p for t, p in self._topic_pubs.items() if t in ("/imu/data", "/camera/image_raw",
-                                                                "/camera/image_raw/compressed",
-                                                                "/ground_truth/odom")]
+    def _wait_for_subscribers(self, n: int, topics: list[str], timeout: float) -> None:
+        # by default the sensor topics and the ground truth: a recorder or evaluator of the truth
+        # (the demo, the tests) must not miss its first messages any more than the estimator its
+        # first IMU; the estimator subscribes only once it is ready (warmed up), so this also
+        # waits for that
+        pubs = [p for t, p in self._topic_pubs.items() if t in topics]
         t_end = time.monotonic() + timeout
         while n > 0 and any(p.get_subscription_count() < n for p in pubs):
             if time.monotonic() > t_end or self._stop.wait(0.05):
-                self.get_logger().warning(f"starting without {n} subscriber(s) on every sensor "
-                                          "and ground-truth topic")
+                self.get_logger().warning(f"starting without {n} subscriber(s) on each of "
+                                          f"{topics} (waited {timeout:.0f} s)")
                 return
+        if n > 0:
+            self.get_logger().info(f"{n} subscriber(s) on each of {topics}")
 
     def stop(self) -> None:
         self._stop.set()

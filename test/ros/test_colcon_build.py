@@ -20,7 +20,7 @@ COLCON = Path(sys.executable).parent / "colcon"
 
 
 @pytest.mark.skipif(not COLCON.exists(), reason="colcon is not installed in this Python environment")
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(480)
 def test_colcon_build_gives_executables_that_start(tmp_path, domain_id):
     src = tmp_path / "ws" / "src" / "fiducial_ins_ros"
     files = subprocess.run(["git", "ls-files"], cwd=REPO, capture_output=True, text=True,
@@ -32,25 +32,34 @@ def test_colcon_build_gives_executables_that_start(tmp_path, domain_id):
     env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env["PATH"]
     env.pop("PYTHONPATH", None)              # the build must not see the source tree
     r = subprocess.run([str(COLCON), "build"], cwd=tmp_path / "ws", env=env, capture_output=True,
-                       text=True, timeout=90)
+                       text=True, timeout=240)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     prefix = tmp_path / "ws" / "install" / "fiducial_ins_ros"
     bindir = prefix / "lib" / "fiducial_ins_ros"
     assert {p.name for p in bindir.iterdir()} >= {"estimator_node", "sim_node", "fiducial_ins"}
+    share = prefix / "share" / "fiducial_ins_ros"
+    assert {p.name for p in (share / "launch").iterdir()} >= {
+        "estimator.launch.py", "demo.launch.py", "replay.launch.py"}
+    assert (share / "config" / "fiducial_ins.rviz").is_file()
     site = next(prefix.glob("lib/python*/site-packages"))
     env["PYTHONPATH"] = str(site)            # what sourcing install/setup.bash would add
     r = subprocess.run([str(bindir / "fiducial_ins"), "--help"], env=env, capture_output=True,
-                       text=True, timeout=30)
+                       text=True, timeout=120)
     assert r.returncode == 0 and "simulate" in r.stdout
     for exe, ready in (("estimator_node", "waiting for data"), ("sim_node", "configuration:")):
         log = tmp_path / f"{exe}.log"
         with open(log, "wb") as f:
-            p = subprocess.Popen([str(bindir / exe), "--ros-args", "-p", "use_sim_time:=true"]
+            # warm_up:=false: the fresh install has no numba cache yet, and compiling it here
+            # (test_first_run.py does that) would only make this start-up test slow
+            p = subprocess.Popen([str(bindir / exe), "--ros-args", "-p", "use_sim_time:=true",
+                                  "-p", "warm_up:=false"]
                                  if exe == "estimator_node" else
                                  [str(bindir / exe), "--ros-args", "-p", "duration:=0.5"],
                                  env=env, stdout=f, stderr=subprocess.STDOUT)
         try:
-            t_end = time.monotonic() + 30
+            # the fresh install compiles the EKF's numba steps at the node's start (no cache
+            # there yet): 20 s on a quiet machine, several times that on a busy one
+            t_end = time.monotonic() + 180
             while ready not in log.read_text() and p.poll() is None and time.monotonic() < t_end:
                 time.sleep(0.1)
             assert ready in log.read_text(), log.read_text()[-2000:]
