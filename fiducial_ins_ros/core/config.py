@@ -11,6 +11,7 @@ may wrap them ROS-style in ``<node_name>: {ros__parameters: {...}}``.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping
@@ -163,14 +164,87 @@ def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+# Plain (unquoted) scalars are typed as ROS 2's params parser types them (rcl_yaml_param_parser,
+# parse.c get_value): the bool words below, else a whole-string C strtol(..., 0) (decimal, 0x hex,
+# leading-0 octal), else a whole-string strtod (4e-3, 1e5, .5, +1.0, 5., inf, nan, hex floats)
+# or YAML's .inf/.nan; a value out of range (1e999, an int beyond 64 bits as an int) falls
+# through to the next type. Everything else is a string (1_000, 2026-12-17); ~ / null stay null.
+_ROS_TRUE = {"Y", "y", "yes", "Yes", "YES", "true", "True", "TRUE", "on", "On", "ON"}
+_ROS_FALSE = {"N", "n", "no", "No", "NO", "false", "False", "FALSE", "off", "Off", "OFF"}
+_C_INT = re.compile(r"[+-]?(?:0[xX][0-9a-fA-F]+|0[0-7]*|[1-9][0-9]*)")
+_C_DEC_FLOAT = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+_C_HEX_FLOAT = re.compile(r"[+-]?0[xX](?:[0-9a-fA-F]+\.?[0-9a-fA-F]*|\.[0-9a-fA-F]+)"
+                          r"(?:[pP][+-]?[0-9]+)?")
+_C_SPECIAL = re.compile(r"[+-]?(?:inf|infinity|nan)", re.IGNORECASE)
+_YAML_SPECIAL = {".nan": math.nan, ".NaN": math.nan, ".NAN": math.nan}
+_YAML_SPECIAL.update({f"{sign}{w}": (-math.inf if sign == "-" else math.inf)
+                      for sign in ("", "+", "-") for w in (".inf", ".Inf", ".INF")})
+
+
+def ros_scalar(text: str) -> Any:
+    """The value ROS 2's params parser gives the plain YAML scalar ``text`` (see above)."""
+    if text in _ROS_TRUE or text in _ROS_FALSE:
+        return text in _ROS_TRUE
+    if _C_INT.fullmatch(text):
+        digits = text.lstrip("+-")
+        base = 16 if digits[:2] in ("0x", "0X") else 8 if len(digits) > 1 and digits[0] == "0" \
+            else 10
+        v = int(digits[2:] if base == 16 else digits, base) * (-1 if text[0] == "-" else 1)
+        if -2 ** 63 <= v < 2 ** 63:
+            return v
+    if text in _YAML_SPECIAL:
+        return _YAML_SPECIAL[text]
+    if _C_SPECIAL.fullmatch(text):
+        return float(text)
+    v = None
+    if _C_DEC_FLOAT.fullmatch(text):
+        v = float(text)
+        mantissa = re.split(r"[eE]", text)[0]
+    elif _C_HEX_FLOAT.fullmatch(text):
+        v = float.fromhex(text)
+        mantissa = re.split(r"[pP]", text.lstrip("+-")[2:])[0]
+    if v is not None:
+        underflow = v == 0.0 and any(c not in "0.+-" for c in mantissa)
+        if math.isfinite(v) and not underflow:          # else strtod's ERANGE: a string
+            return v
+    return text
+
+
+def _ros_yaml_loader() -> type:
+    """A yaml SafeLoader typing plain scalars by :func:`ros_scalar`; mapping keys are never
+    booleans (a ``y:`` key stays the string ``y``), numbers there stay numbers (marker ids)."""
+    import yaml
+
+    str_tag, ros_tag = "tag:yaml.org,2002:str", "tag:fiducial_ins:ros_scalar"
+
+    class RosLoader(yaml.SafeLoader):
+        def resolve(self, kind, value, implicit):
+            if kind is yaml.ScalarNode and implicit[0] and value != "<<":     # << : a merge
+                if value in ("", "~", "null", "Null", "NULL"):
+                    return "tag:yaml.org,2002:null"
+                return ros_tag
+            return super().resolve(kind, value, implicit)
+
+        def construct_mapping(self, node, deep=False):
+            for key_node, _ in node.value:
+                if isinstance(key_node, yaml.ScalarNode) and key_node.tag == ros_tag and \
+                        isinstance(ros_scalar(key_node.value), bool):
+                    key_node.tag = str_tag
+            return super().construct_mapping(node, deep)
+
+    RosLoader.add_constructor(ros_tag, lambda loader, node: ros_scalar(node.value))
+    return RosLoader
+
+
 def read_yaml_file(path: str | Path, what: str, error: type[ConfigError] = ConfigError) -> Any:
     """The parsed content of a YAML file; ``error`` naming ``what`` and the file if it cannot be
-    read or is not valid YAML (the one reader for parameters, marker maps and camera infos)."""
+    read or is not valid YAML (the one reader for parameters, marker maps and camera infos).
+    Unquoted values are typed as ROS 2's own params parser types them (:func:`ros_scalar`)."""
     import yaml
 
     path = Path(path)
     try:
-        return yaml.safe_load(path.read_text())
+        return yaml.load(path.read_text(), Loader=_ros_yaml_loader())
     except OSError as e:
         raise error(f"cannot read {what} {path}: {e.strerror}") from None
     except yaml.YAMLError as e:

@@ -25,6 +25,7 @@ the message (:mod:`.feed`, :mod:`.conversions`) and feeds the shared
 """
 from __future__ import annotations
 
+import dataclasses
 import gc
 import math
 import sys
@@ -50,11 +51,13 @@ from ..core.rotations import quat_xyzw_to_euler
 from ..detect_worker import DetectorProcess, WorkerDied
 from ..errors import FiducialInsError, InputRejected
 from ..io.cdr import OdometryEncoder, PathEncoder
-from ..pipeline import LEVEL_NAMES, Pipeline, pipeline_from_params
+from ..pipeline import (LEVEL_NAMES, Pipeline, PipelineOptions, estimator_config_from_params,
+                        pipeline_from_params)
 from . import conversions as cv
 from . import feed
 from .node_stats import LatencyHistogram, SequenceGaps
-from .node_params import ALL_ESTIMATOR_NODE_PARAMS, check_policy, declare_and_read, init_rclpy
+from .node_params import (ALL_ESTIMATOR_NODE_PARAMS, LIVE_PARAMS, check_policy, declare_and_read,
+                          init_rclpy, validate_changes)
 
 __all__ = ["EstimatorNode", "main", "warm_up"]
 
@@ -127,7 +130,7 @@ class EstimatorNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        values = declare_and_read(self, ALL_ESTIMATOR_NODE_PARAMS)
+        values = declare_and_read(self, ALL_ESTIMATOR_NODE_PARAMS, live=LIVE_PARAMS)
         check_policy(values)
         self.values = values
         self.world = values["frames.world"]
@@ -208,6 +211,7 @@ class EstimatorNode(Node):
         if self._max_wait > 0.0 and self._imu_reader != "thread":
             self.create_timer(0.1, self._flush_imu_lag, clock=steady)
         self._stop = False
+        self._detector_config: Any = None          # vision settings changed at runtime, to apply
         self._restart_walls: deque[float] = deque(maxlen=5)
         self._detector = DetectorProcess(self.pipe.marker_map, self.pipe.options.measurement,
                                          slots=2)
@@ -242,12 +246,58 @@ class EstimatorNode(Node):
         self._path_enc = PathEncoder(self.world)
         self._nan_logged = False
         self._rejections_logged: dict[str, int] = {}
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
         log.info(f"ready; waiting for data: {self.pipe.waiting_reason()}")
 
     # ---- start-up --------------------------------------------------------------------------------
     def _log_config(self, values: dict[str, Any]) -> None:
         lines = [f"  {k} = {v}" for k, v in sorted(values.items())]
         self.get_logger().info("configuration:\n" + "\n".join(lines))
+
+    # ---- parameters at runtime ------------------------------------------------------------------
+    def _own_changes(self, params: list) -> dict[str, Any]:
+        names = {s.name for s in ALL_ESTIMATOR_NODE_PARAMS}
+        return {p.name: p.value for p in params if p.name in names}
+
+    def _check_parameters(self, params: list) -> Any:
+        """``ros2 param set`` and friends: validate with the start-up tables (range, type,
+        cross-key policy); only :data:`LIVE_PARAMS` may change (the others are declared
+        read-only, so rclpy refuses them before this is asked)."""
+        from rcl_interfaces.msg import SetParametersResult
+
+        try:
+            validate_changes(self.values, self._own_changes(params), ALL_ESTIMATOR_NODE_PARAMS,
+                             LIVE_PARAMS)
+        except FiducialInsError as e:
+            self.get_logger().warning(f"parameter change rejected: {e}")
+            return SetParametersResult(successful=False, reason=str(e))
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, params: list) -> None:
+        """Apply accepted changes to the running pipeline (after rclpy has set them)."""
+        changes = self._own_changes(params)
+        if not changes:
+            return
+        new = validate_changes(self.values, changes, ALL_ESTIMATOR_NODE_PARAMS, LIVE_PARAMS)
+        old, self.values = self.values, new
+        pipe = self.pipe
+        with pipe.lock:
+            old_fresh = Pipeline(pipe.config, pipe.marker_map, pipe.options)
+            new_fresh = Pipeline(estimator_config_from_params(new), pipe.marker_map,
+                                 PipelineOptions.from_params(new))
+            for obj, a, b in ((pipe, old_fresh, new_fresh),
+                              (pipe.fusion, old_fresh.fusion, new_fresh.fusion),
+                              (pipe.fusion.ekf, old_fresh.fusion.ekf, new_fresh.fusion.ekf)):
+                adopt_configuration(obj, a, b)
+        if pipe.options.measurement != old_fresh.options.measurement:
+            with self._cond:      # the worker measures with its own copy: the result thread,
+                self._detector_config = pipe.options.measurement     # which owns it, restarts it
+        self._path_period_ns = int(new["path.period"] * 1e9)
+        if new["path.max_length"] != self._path.maxlen:
+            self._path = deque(self._path, maxlen=int(new["path.max_length"]))
+        self.get_logger().info("parameters changed: " + ", ".join(
+            f"{k} {old[k]} -> {new[k]}" for k in sorted(changes) if old[k] != new[k]))
 
     # ---- callbacks: convert and feed -----------------------------------------------------------
     def _imu_loop(self) -> None:
@@ -392,6 +442,8 @@ class EstimatorNode(Node):
     def _result_loop(self) -> None:
         """Results of the worker, applied at their stamps; a dead worker is restarted."""
         while not self._stop:
+            if self._detector_config is not None:
+                self._reconfigure_detector()
             det = self._detector
             try:
                 if not det.poll(0.2):
@@ -428,6 +480,28 @@ class EstimatorNode(Node):
                     self._dispatch()
                     self._cond.notify_all()
 
+    def _restart_worker(self, lost_reason: str) -> int:
+        """Start a new detection worker (with ``self._detector.config``); the images the old one
+        had are dropped and counted as ``lost_reason``. Returns how many."""
+        with self._cond:
+            lost = self._detector.restart()
+            for job in lost:
+                t, _ = self._jobs.pop(job, (None, 0))
+                if t is not None and t in self._in_detection:
+                    self._in_detection.remove(t)
+                self.pipe.count_rejection(lost_reason)
+            self._dispatch()
+            self._cond.notify_all()
+        return len(lost)
+
+    def _reconfigure_detector(self) -> None:
+        """Restart the worker with the vision settings changed at runtime (result thread)."""
+        with self._cond:
+            self._detector.config, self._detector_config = self._detector_config, None
+        n = self._restart_worker("image_lost_to_reconfiguration")
+        self.get_logger().info(f"detection worker restarted with the new vision settings as "
+                               f"process {self._detector.pid} ({n} image(s) lost)")
+
     def _restart_detector(self, why: str) -> None:
         """The worker died: count it, drop what it had, start a new one (at most 5 per 10 s)."""
         self.pipe.count_rejection("detector_worker_restarts")
@@ -436,16 +510,8 @@ class EstimatorNode(Node):
                 now - self._restart_walls[0] < 10.0:
             time.sleep(1.0)                     # dying at once again and again: slow down
         self._restart_walls.append(time.monotonic())
-        with self._cond:
-            lost = self._detector.restart()
-            for job in lost:
-                t, _ = self._jobs.pop(job, (None, 0))
-                if t is not None and t in self._in_detection:
-                    self._in_detection.remove(t)
-                self.pipe.count_rejection("image_detector_error")
-            self._dispatch()
-            self._cond.notify_all()
-        self.get_logger().error(f"{why}; {len(lost)} image(s) lost; restarted as process "
+        n = self._restart_worker("image_detector_error")
+        self.get_logger().error(f"{why}; {n} image(s) lost; restarted as process "
                                 f"{self._detector.pid}")
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
@@ -580,6 +646,45 @@ class EstimatorNode(Node):
             self._imu_handle.destroy_when_not_in_use()
             self._imu_wake.destroy_when_not_in_use()
             self._imu_handle = None
+
+
+def _same_value(a: Any, b: Any) -> bool:
+    if type(a) is not type(b):
+        return False
+    if isinstance(a, np.ndarray):
+        return a.shape == b.shape and bool(np.array_equal(a, b))
+    if dataclasses.is_dataclass(a):
+        return all(_same_value(getattr(a, f.name), getattr(b, f.name))
+                   for f in dataclasses.fields(a))
+    if isinstance(a, (tuple, list)):
+        return len(a) == len(b) and all(_same_value(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+def _plain(v: Any) -> bool:
+    """A value (not an object with a state or an identity): what a configuration derives."""
+    if isinstance(v, (bool, int, float, str, type(None), np.ndarray, np.generic)):
+        return True
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return all(_plain(getattr(v, f.name)) for f in dataclasses.fields(v))
+    if isinstance(v, tuple):
+        return all(_plain(x) for x in v)
+    return False
+
+
+def adopt_configuration(obj: Any, old_fresh: Any, new_fresh: Any) -> list[str]:
+    """Give the running ``obj`` the configuration of ``new_fresh``, keeping its state: every
+    plain attribute (numbers, arrays, configs; :func:`_plain`) in which a fresh instance built
+    from the old configuration (``old_fresh``) and one built from the new (``new_fresh``) differ
+    is derived from the configuration, and is copied from ``new_fresh``; the rest (state,
+    counters, history, locks) stays. Returns the names copied. This keeps the one place where
+    each derived quantity is computed (the constructors) the only one."""
+    a, b = vars(old_fresh), vars(new_fresh)
+    changed = [k for k, v in b.items()
+               if k in vars(obj) and _plain(v) and not _same_value(a.get(k), v)]
+    for k in changed:
+        setattr(obj, k, b[k])
+    return changed
 
 
 def make_executor(kind: str) -> Any:

@@ -16,8 +16,9 @@ from typing import Any, Iterable, Mapping
 from ..core.config import ESTIMATOR_PARAMS, ParamSpec, validate_params
 from ..errors import ConfigError
 
-__all__ = ["NODE_PARAMS", "SIM_PARAMS", "ALL_ESTIMATOR_NODE_PARAMS", "declare_and_read",
-           "descriptor_for", "check_params_files", "init_rclpy"]
+__all__ = ["NODE_PARAMS", "SIM_PARAMS", "ALL_ESTIMATOR_NODE_PARAMS", "LIVE_PARAMS",
+           "declare_and_read", "descriptor_for", "validate_changes", "check_params_files",
+           "init_rclpy"]
 
 #: estimator_node parameters beyond the filter core's.
 NODE_PARAMS: tuple[ParamSpec, ...] = (
@@ -102,6 +103,22 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
 
 ALL_ESTIMATOR_NODE_PARAMS: tuple[ParamSpec, ...] = ESTIMATOR_PARAMS + NODE_PARAMS
 
+#: estimator_node parameters that may be changed while it runs (``ros2 param set``): the IMU
+#: noise model, the gate, the vision thresholds (they restart the detection worker), the
+#: diagnostics thresholds and the path settings. The others are read-only (READ_ONLY_REASON).
+LIVE_PARAMS: frozenset[str] = frozenset({
+    "imu.gyro_noise_density", "imu.gyro_bias_random_walk", "imu.accel_noise_density",
+    "imu.accel_bias_random_walk", "gate.probability",
+    "vision.sigma_px", "vision.sigma_edge_px", "vision.max_range", "vision.min_edge_px",
+    "vision.max_view_angle",
+    "diagnostics.warn_after", "diagnostics.error_after", "diagnostics.max_position_sigma",
+    "path.period", "path.max_length",
+})
+READ_ONLY_REASON = ("read-only: fixed at start-up (frames, mountings, topics, QoS, threads, the "
+                    "marker map and the filter's structure are built from it); restart the node "
+                    "to change it")
+LIVE_NOTE = "settable at runtime"
+
 #: sim_node parameters.
 SIM_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("mode", "synthetic", "synthetic: simulate; replay: play the rosbag2 'bag'",
@@ -137,8 +154,9 @@ SIM_PARAMS: tuple[ParamSpec, ...] = (
 )
 
 
-def descriptor_for(spec: ParamSpec, read_only: bool = True):
-    """rcl_interfaces/ParameterDescriptor for ``spec``: description with unit and choices, range."""
+def descriptor_for(spec: ParamSpec, live: frozenset[str] = frozenset()):
+    """rcl_interfaces/ParameterDescriptor for ``spec``: description with unit and choices, range;
+    read-only (with the reason in the description) unless ``spec.name`` is in ``live``."""
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
     text = spec.description
@@ -146,6 +164,8 @@ def descriptor_for(spec: ParamSpec, read_only: bool = True):
         text += f" [{spec.unit}]"
     if spec.choices:
         text += f"; one of {', '.join(spec.choices)}"
+    read_only = spec.name not in live
+    text += f" ({READ_ONLY_REASON if read_only else LIVE_NOTE})"
     d = ParameterDescriptor(description=text, read_only=read_only)
     kind = spec.kind
     if kind is float and (spec.min is not None or spec.max is not None):
@@ -170,8 +190,10 @@ def _default_for_ros(spec: ParamSpec) -> Any:
 
 
 def declare_and_read(node: Any, specs: Iterable[ParamSpec],
-                     allowed_extra: Iterable[str] = ("use_sim_time",)) -> dict[str, Any]:
-    """Declare every spec on ``node`` (rclpy Node) and return the validated dotted values.
+                     allowed_extra: Iterable[str] = ("use_sim_time",),
+                     live: frozenset[str] = frozenset()) -> dict[str, Any]:
+    """Declare every spec on ``node`` (rclpy Node) and return the validated dotted values; those
+    named in ``live`` are declared settable, the others read-only.
 
     Raises ConfigError naming the key and the reason for: a value of the wrong type or out of
     range, and a key given in a params file or on the command line that no spec declares.
@@ -183,7 +205,8 @@ def declare_and_read(node: Any, specs: Iterable[ParamSpec],
     raw: dict[str, Any] = {}
     for spec in specs:
         try:
-            p = node.declare_parameter(spec.name, _default_for_ros(spec), descriptor_for(spec))
+            p = node.declare_parameter(spec.name, _default_for_ros(spec),
+                                       descriptor_for(spec, live))
         except InvalidParameterTypeException as e:
             raise ConfigError(f"parameter '{spec.name}' has the wrong type: {e}; expected "
                               f"{spec.kind.__name__} like {spec.default!r}") from None
@@ -217,6 +240,23 @@ def check_policy(values: Mapping[str, Any]) -> None:
     if values["diagnostics.error_after"] < values["diagnostics.warn_after"]:
         raise ConfigError("parameter 'diagnostics.error_after' must be >= 'diagnostics.warn_after' "
                           f"({values['diagnostics.error_after']} < {values['diagnostics.warn_after']})")
+
+
+def validate_changes(current: Mapping[str, Any], changes: Mapping[str, Any],
+                     specs: Iterable[ParamSpec], live: frozenset[str]) -> dict[str, Any]:
+    """The node's values after the runtime ``changes`` (dotted name -> new value), validated with
+    the same tables as at start-up and :func:`check_policy`; ConfigError naming the key and the
+    reason for a value out of range, of the wrong type, a read-only or an unknown key."""
+    table = {s.name: s for s in specs}
+    out = dict(current)
+    for name, value in changes.items():
+        if name not in table:
+            raise ConfigError(f"unknown parameter '{name}'")
+        if name not in live:
+            raise ConfigError(f"parameter '{name}' is {READ_ONLY_REASON}")
+        out[name] = table[name].validate(list(value) if table[name].kind is list else value)
+    check_policy(out)
+    return out
 
 
 def check_params_files(argv: Iterable[str]) -> None:
