@@ -71,6 +71,19 @@ fiducial_ins:
       # Body frame B: child_frame_id of odometry (its twist is in this frame) and the TF child.
       # Default "base_link".
       body: "base_link"
+      # IMU frame: with extrinsics_from_tf, the mounting imu.orientation_in_body_xyzw is read from
+      # the TF transform frames.body -> this. Default "imu_link".
+      imu: "imu_link"
+      # Camera optical frame: with extrinsics_from_tf, camera.orientation_in_body_xyzw and
+      # camera.position_in_body are read from the TF transform frames.body -> this. Default
+      # "camera_optical_frame".
+      camera: "camera_optical_frame"
+    # Read the IMU and camera mountings from /tf_static (tf2_ros; a robot's URDF through
+    # robot_state_publisher) instead of the imu./camera. parameters; a transform not found within
+    # extrinsics_tf_timeout keeps its parameters; the node logs which it used. Default false.
+    extrinsics_from_tf: false
+    # How long to wait for each mounting transform at start-up [s]. Range [0.0, 60.0]. Default 2.0.
+    extrinsics_tf_timeout: 2.0
     # Broadcast world -> body on /tf (needs tf2_ros; without it the node says once that TF is
     # off). Default true.
     publish_tf: true

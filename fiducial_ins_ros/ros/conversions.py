@@ -50,7 +50,8 @@ __all__ = [
     "camera_model_to_info", "attitude_rotvec_jacobian",
     "odometry_covariances", "odometry_values", "output_values", "state_to_odometry",
     "values_to_odometry", "OdometryRecord", "odometry_to_record",
-    "transform_stamped", "marker_array", "diagnostic_array",
+    "transform_stamped", "transform_to_mounting", "extrinsics_params", "marker_array",
+    "diagnostic_array",
     "pose_with_covariance_to_plain", "pose_covariance_to_euler",
     "IMAGE_ENCODINGS",
 ]
@@ -401,6 +402,46 @@ def transform_stamped(stamp_ns: int, r_G: Sequence[float], quat_xyzw: Sequence[f
     t.x, t.y, t.z = (float(v) for v in r_G)
     r.x, r.y, r.z, r.w = (float(v) for v in quat_xyzw)
     return msg
+
+
+def transform_to_mounting(msg: TransformStamped, parent_frame: str, child_frame: str
+                          ) -> tuple[list[float], list[float]]:
+    """A TF transform ``parent -> child`` (as tf2's ``lookup_transform(parent, child)`` returns
+    it, or as /tf_static carries it) -> ``(quat_xyzw, position)``: the rotation of the child
+    frame in the parent (it rotates child vectors into parent coordinates; normalised) and the
+    child's origin in parent coordinates [m]. ConfigError when the frames are not the asked ones
+    or a number is not finite or the quaternion is zero."""
+    got = (msg.header.frame_id.lstrip("/"), msg.child_frame_id.lstrip("/"))
+    if got != (parent_frame.lstrip("/"), child_frame.lstrip("/")):
+        raise ConfigError(f"transform is {got[0]} -> {got[1]}, expected "
+                          f"{parent_frame} -> {child_frame}")
+    r, t = msg.transform.rotation, msg.transform.translation
+    q = [float(r.x), float(r.y), float(r.z), float(r.w)]
+    pos = [float(t.x), float(t.y), float(t.z)]
+    n = math.sqrt(sum(c * c for c in q))
+    if not all(math.isfinite(v) for v in q + pos) or n < 1e-9:
+        raise ConfigError(f"transform {parent_frame} -> {child_frame} is not finite or has a "
+                          f"zero quaternion: rotation {q}, translation {pos}")
+    return [c / n for c in q], pos
+
+
+def extrinsics_params(body_to_imu: TransformStamped | None,
+                      body_to_camera: TransformStamped | None, body_frame: str, imu_frame: str,
+                      camera_frame: str) -> dict[str, list[float]]:
+    """The mounting parameters given by TF: ``imu.orientation_in_body_xyzw`` from body -> imu,
+    ``camera.orientation_in_body_xyzw`` and ``camera.position_in_body`` from body -> camera
+    optical frame (seed (9): ``D^{C/B}`` is the transpose of that rotation, ``r_B^{C/B}`` its
+    translation). A transform that is None gives no keys (the parameters stay). The IMU's
+    translation is not a parameter: the model has the IMU at the body origin."""
+    out: dict[str, list[float]] = {}
+    if body_to_imu is not None:
+        out["imu.orientation_in_body_xyzw"] = transform_to_mounting(
+            body_to_imu, body_frame, imu_frame)[0]
+    if body_to_camera is not None:
+        q, pos = transform_to_mounting(body_to_camera, body_frame, camera_frame)
+        out["camera.orientation_in_body_xyzw"] = q
+        out["camera.position_in_body"] = pos
+    return out
 
 
 _GREY = ColorRGBA(r=0.6, g=0.6, b=0.6, a=0.8)

@@ -132,6 +132,8 @@ class EstimatorNode(Node):
         super().__init__(NODE_NAME, **kwargs)
         values = declare_and_read(self, ALL_ESTIMATOR_NODE_PARAMS, live=LIVE_PARAMS)
         check_policy(values)
+        if values["extrinsics_from_tf"]:
+            values = self._mountings_from_tf(values)
         self.values = values
         self.world = values["frames.world"]
         self.body = values["frames.body"]
@@ -254,6 +256,57 @@ class EstimatorNode(Node):
     def _log_config(self, values: dict[str, Any]) -> None:
         lines = [f"  {k} = {v}" for k, v in sorted(values.items())]
         self.get_logger().info("configuration:\n" + "\n".join(lines))
+
+    def _mountings_from_tf(self, values: dict[str, Any]) -> dict[str, Any]:
+        """``extrinsics_from_tf``: the values with the IMU and camera mountings of the TF
+        transforms frames.body -> frames.imu / frames.camera (tf2_ros, from /tf_static), each
+        waited for up to ``extrinsics_tf_timeout``; one not found (or malformed) keeps its
+        parameters. Logs which source each mounting came from."""
+        from ..core.config import validate_params
+
+        log = self.get_logger()
+        body = values["frames.body"]
+        frames = {"IMU": values["frames.imu"], "camera": values["frames.camera"]}
+        try:
+            from tf2_ros import Buffer, TransformException, TransformListener
+        except ImportError:
+            log.warning("extrinsics_from_tf: tf2_ros is not importable here, so /tf_static "
+                        "cannot be read; the IMU and camera mountings come from the parameters")
+            return values
+        from rclpy.duration import Duration
+        from rclpy.time import Time
+
+        timeout = float(values["extrinsics_tf_timeout"])
+        buffer = Buffer()
+        listener = TransformListener(buffer, self, spin_thread=True)
+        found: dict[str, dict[str, list[float]]] = {}
+        try:
+            for what, frame in frames.items():
+                try:
+                    tf = buffer.lookup_transform(body, frame, Time(),
+                                                 timeout=Duration(seconds=timeout))
+                    found[what] = cv.extrinsics_params(
+                        tf if what == "IMU" else None, tf if what == "camera" else None,
+                        body, frames["IMU"], frames["camera"])
+                except TransformException as e:
+                    log.warning(f"extrinsics: no transform {body} -> {frame} within {timeout} s "
+                                f"({type(e).__name__}: {e}); {what} mounting from the parameters")
+                except FiducialInsError as e:
+                    log.error(f"extrinsics: TF {body} -> {frame} unusable ({e}); {what} "
+                              "mounting from the parameters")
+        finally:
+            unregister = getattr(listener, "unregister", None)
+            if unregister is not None:
+                unregister()           # no /tf subscription for the rest of the run
+        merged = dict(values)
+        for what, params in found.items():
+            merged.update(params)
+            log.info(f"extrinsics: {what} mounting from TF {body} -> {frames[what]}: " +
+                     ", ".join(f"{k} = {np.round(v, 6).tolist()}" for k, v in params.items()))
+        for what in frames:
+            if what not in found:
+                log.info(f"extrinsics: {what} mounting from the parameters")
+        return validate_params(merged, ALL_ESTIMATOR_NODE_PARAMS)
 
     # ---- parameters at runtime ------------------------------------------------------------------
     def _own_changes(self, params: list) -> dict[str, Any]:

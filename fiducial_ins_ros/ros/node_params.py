@@ -26,6 +26,17 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
               "and the TF parent"),
     ParamSpec("frames.body", "base_link", "body frame B: child_frame_id of odometry (its twist is "
               "in this frame) and the TF child"),
+    ParamSpec("frames.imu", "imu_link", "IMU frame: with extrinsics_from_tf, the mounting "
+              "imu.orientation_in_body_xyzw is read from the TF transform frames.body -> this"),
+    ParamSpec("frames.camera", "camera_optical_frame", "camera optical frame: with "
+              "extrinsics_from_tf, camera.orientation_in_body_xyzw and camera.position_in_body "
+              "are read from the TF transform frames.body -> this"),
+    ParamSpec("extrinsics_from_tf", False, "read the IMU and camera mountings from /tf_static "
+              "(tf2_ros; a robot's URDF through robot_state_publisher) instead of the "
+              "imu./camera. parameters; a transform not found within extrinsics_tf_timeout keeps "
+              "its parameters; the node logs which it used"),
+    ParamSpec("extrinsics_tf_timeout", 2.0, "how long to wait for each mounting transform at "
+              "start-up", "s", 0.0, 60.0),
     ParamSpec("publish_tf", True, "broadcast world -> body on /tf (needs tf2_ros; without it the "
               "node says once that TF is off)"),
     ParamSpec("marker_map", "", "marker map YAML file; empty: the package's config/markers.yaml"),

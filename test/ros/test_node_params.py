@@ -81,9 +81,10 @@ def test_node_declares_descriptors_with_ranges(rclpy_context):
         d = node.describe_parameter("imu.gyro_noise_density")
         assert "seed 3" in d.description and "[rad/s/sqrt(Hz)]" in d.description
         assert d.floating_point_range[0].from_value == pytest.approx(1e-7)
-        assert d.read_only
+        assert not d.read_only and "settable at runtime" in d.description   # LIVE_PARAMS
         d = node.describe_parameter("image.queue_size")
         assert (d.integer_range[0].from_value, d.integer_range[0].to_value) == (1, 100)
+        assert d.read_only and "read-only: fixed at start-up" in d.description
     finally:
         node.stop()
         node.destroy_node()
