@@ -59,7 +59,8 @@ class SimNode(Node):
         self.values = v = declare_and_read(self, SIM_PARAMS)
         self.get_logger().info("configuration: " + ", ".join(f"{k}={x}" for k, x in sorted(v.items())))
         self._topic_pubs: dict[str, Any] = {}
-        self._clock_pub = self.create_publisher(ClockMsg, "/clock", 10) if v["publish_clock"] else None
+        self._clock_pub = self.create_publisher(ClockMsg, "/clock", _qos("/clock")) \
+            if v["publish_clock"] else None
         self.exit_code: int | None = None
         self.done = threading.Event()
         if v["mode"] == "replay":

@@ -78,8 +78,10 @@ class Probe:
         self.node.create_subscription(Odometry, "/fiducial_ins/odom", self._on(self.odom), q)
         self.node.create_subscription(Odometry, "/ground_truth/odom", self._on(self.truth), q)
         self.node.create_subscription(DiagnosticArray, "/diagnostics",
-                                      lambda m: self.diag.append(m.status[0]), 10)
-        self.node.create_subscription(Clock, "/clock", self._on_clock, 10)
+                                      lambda m: self.diag.append(m.status[0]), q)
+        # deep reliable queues: a probe that falls behind on a busy machine still gets every
+        # message (sim_node publishes /clock with a deep queue too)
+        self.node.create_subscription(Clock, "/clock", self._on_clock, q)
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
         self._stop = False
@@ -96,7 +98,8 @@ class Probe:
         return cb
 
     def _on_clock(self, msg) -> None:
-        self.clock += 1
+        with self.lock:
+            self.clock += 1
 
     def _spin(self) -> None:
         while not self._stop:
@@ -114,7 +117,7 @@ class Probe:
         assert fut.done(), "~/reset did not answer"
         return fut.result()
 
-    def wait_for_publisher(self, topic: str, timeout: float = 20.0) -> None:
+    def wait_for_publisher(self, topic: str, timeout: float = 120.0) -> None:
         """Until the graph shows a publisher of ``topic``, plus a second for the other side of
         the discovery (the publisher matching this subscriber)."""
         t_end = time.monotonic() + timeout
@@ -145,7 +148,9 @@ class Probe:
         rclpy.try_shutdown(context=self.ctx)
 
 
-def wait_for_log(path: Path, text: str, timeout: float = 30.0) -> None:
+def wait_for_log(path: Path, text: str, timeout: float = 120.0) -> None:
+    """Until ``text`` is in the log file (a generous deadline: a node starting on a busy machine,
+    imports and warm-up included, takes several times what it takes on a quiet one)."""
     t_end = time.monotonic() + timeout
     while time.monotonic() < t_end:
         if path.exists() and text in path.read_text(errors="replace"):
@@ -156,3 +161,21 @@ def wait_for_log(path: Path, text: str, timeout: float = 30.0) -> None:
 
 def values_of(status) -> dict[str, str]:
     return {kv.key: kv.value for kv in status.values}
+
+
+def wait_until_estimator_idle(probe: Probe, timeout: float = 60.0) -> dict[str, str]:
+    """Until the estimator has processed everything sent to it and the probe has every odometry
+    message it published: a /diagnostics period with no IMU received, whose ``states_out`` is
+    the number of odometry messages the probe holds. Returns those diagnostics values."""
+    out: dict[str, str] = {}
+
+    def idle() -> bool:
+        if not probe.diag:
+            return False
+        v = values_of(probe.diag[-1])
+        out.clear()
+        out.update(v)
+        return "rate.imu_received_hz" in v and float(v["rate.imu_received_hz"]) == 0.0 and \
+            int(v.get("states_out", -1)) == len(probe.odom)
+    probe.wait_for(idle, timeout, "the estimator idle with every odometry message received")
+    return dict(out)

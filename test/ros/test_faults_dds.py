@@ -35,7 +35,7 @@ def test_bad_imu_and_images_are_counted_in_diagnostics_logged_and_never_publishe
     p_info = node.create_publisher(CameraInfo, "/camera/camera_info", qos_profile_sensor_data)
     try:
         wait_for_log(log, "waiting for data")
-        t_end = time.monotonic() + 20
+        t_end = time.monotonic() + 60
         while min(p.get_subscription_count() for p in (p_imu, p_img, p_info)) == 0:
             assert time.monotonic() < t_end, "estimator did not subscribe"
             time.sleep(0.05)
@@ -82,7 +82,7 @@ def test_bad_imu_and_images_are_counted_in_diagnostics_logged_and_never_publishe
                 "filter.imu_gyro_out_of_range": 1, "filter.imu_duplicate_stamp": 1,
                 "filter.imu_out_of_order": 1, "filter.resets": 1, "image_no_camera_info": 2,
                 "image_bad_encoding": 1, "image_size_mismatch": 1, "image_zero_size": 1}
-        t_end = time.monotonic() + 10
+        t_end = time.monotonic() + 60
         while True:
             with probe.lock:
                 v = values_of(probe.diag[-1]) if probe.diag else {}
@@ -92,6 +92,7 @@ def test_bad_imu_and_images_are_counted_in_diagnostics_logged_and_never_publishe
             time.sleep(0.2)
         assert got == want
         assert est.poll() is None, "the estimator died"
+        probe.wait_for(lambda: len(probe.odom) >= good, 30.0, "an odometry for every good sample")
         with probe.lock:
             odom, diag = list(probe.odom), list(probe.diag)
     finally:
