@@ -169,7 +169,7 @@ def test_node_restarts_a_dead_worker_and_counts_it(domain_id, scene):
             node._on_image(cv.mono_to_image(images[k % 3], 100_000_000_000 + k * 33_000_000,
                                             "cam"))
 
-        def wait_for(cond, timeout: float = 20.0) -> None:
+        def wait_for(cond, timeout: float = 60.0) -> None:
             t_end = time.monotonic() + timeout
             while not cond():
                 assert time.monotonic() < t_end, dict(node.pipe.counters)
@@ -180,7 +180,8 @@ def test_node_restarts_a_dead_worker_and_counts_it(domain_id, scene):
         old = node._detector.pid
         os.kill(old, signal.SIGKILL)
         wait_for(lambda: node.pipe.counters["detector_worker_restarts"] == 1)
-        assert node._detector.pid != old and node._detector.alive()
+        # counted when the death is seen, restarted just after: wait for the new worker
+        wait_for(lambda: node._detector.pid != old and node._detector.alive())
         for k in range(1, 4):
             feed(k)
             wait_for(lambda: node.pipe.counters["images_processed"] == k + 1)
@@ -198,7 +199,7 @@ def test_the_worker_ends_with_the_node(tmp_path, domain_id, sig):
     log = tmp_path / "est.log"
     est = start_node("fiducial_ins_ros.ros.estimator_node", [], domain_id, log)
     try:
-        t_end = time.monotonic() + 30
+        t_end = time.monotonic() + 120
         while "waiting for data" not in (log.read_text() if log.exists() else ""):
             assert est.poll() is None and time.monotonic() < t_end, log.read_text()[-2000:]
             time.sleep(0.1)

@@ -27,7 +27,9 @@ def test_bad_imu_and_images_are_counted_in_diagnostics_logged_and_never_publishe
 
     log = tmp_path / "est.log"
     est = start_node(EST, ["-p", "init.use_given_pose:=true", "-p", "init.position:=[0.0, 0.0, 1.5]",
-                           "-p", "diagnostics.period:=0.2"], domain_id, log)
+                           "-p", "diagnostics.period:=0.2",
+                           # room for every sample sent: none overwritten while the node is slow
+                           "-p", "imu_queue_depth:=1000"], domain_id, log)
     node = probe.node
     p_imu = node.create_publisher(Imu, "/imu/data", QoSProfile(depth=1000,
                                                                reliability=ReliabilityPolicy.RELIABLE))
@@ -47,6 +49,10 @@ def test_bad_imu_and_images_are_counted_in_diagnostics_logged_and_never_publishe
             p_imu.publish(cv.sample_to_imu(a, w, ns, "imu_link"))
             time.sleep(0.002)
 
+        def diag_count(key: str, n: int) -> None:
+            probe.wait_for(lambda: probe.diag and int(values_of(probe.diag[-1]).get(key, 0)) >= n,
+                           60.0, f"{key} >= {n} in /diagnostics")
+
         good = 0
         for k in range(2):                                   # 5: before any camera_info
             p_img.publish(cv.mono_to_image(img, t0 + k * 33_000_000, "cam"))
@@ -64,8 +70,11 @@ def test_bad_imu_and_images_are_counted_in_diagnostics_logged_and_never_publishe
         for k in range(50, 100):
             imu(t0 + k * 5_000_000)
             good += 1
+        # the order matters (images before and after camera_info): wait for the node to have
+        # handled each step rather than for a time
+        diag_count("image_no_camera_info", 2)
         p_info.publish(cv.camera_model_to_info(CameraModel.from_fov(), t0, "cam"))
-        time.sleep(0.3)
+        diag_count("camera_info_set", 1)
         wrong = cv.mono_to_image(img, t0 + 100_000_000, "cam")     # 4: encoding, size, zero
         wrong.encoding = "yuv422"
         zero = cv.mono_to_image(img, t0 + 133_000_000, "cam")

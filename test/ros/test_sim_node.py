@@ -35,7 +35,8 @@ def test_images_come_from_a_second_participant_and_follow_remaps(tmp_path, domai
     rclpy.init(context=ctx)
     node = rclpy.create_node("sim_probe", context=ctx)
     got = {"img": 0, "imu": 0}
-    q = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    # reliable with room for every message: a probe slowed down by a busy machine loses none
+    q = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
     node.create_subscription(Image, "/cam/img", lambda m: got.__setitem__("img", got["img"] + 1), q)
     node.create_subscription(Imu, "/imu/data", lambda m: got.__setitem__("imu", got["imu"] + 1), q)
     node.create_subscription(Odometry, "/ground_truth/odom", lambda m: None, q)  # sim waits for it
@@ -49,14 +50,15 @@ def test_images_come_from_a_second_participant_and_follow_remaps(tmp_path, domai
     img_nodes: set[str] = set()
     imu_nodes: set[str] = set()
     try:
-        t_end = time.monotonic() + 60
+        t_end = time.monotonic() + 180
         while sim.poll() is None and time.monotonic() < t_end:
             ex.spin_once(timeout_sec=0.05)
             if not node.get_publishers_info_by_topic("/cam/img"):
                 continue
             img_nodes = {i.node_name for i in node.get_publishers_info_by_topic("/cam/img")}
             imu_nodes = {i.node_name for i in node.get_publishers_info_by_topic("/imu/data")}
-        for _ in range(40):                          # the last messages in flight
+        t_end = time.monotonic() + 30                # the last messages in flight
+        while (got["imu"], got["img"]) != (401, 60) and time.monotonic() < t_end:
             ex.spin_once(timeout_sec=0.05)
         assert sim.poll() == 0, (tmp_path / "sim.log").read_text()
         assert img_nodes == {"sim_x_camera"} and imu_nodes == {"sim_x"}
