@@ -22,6 +22,13 @@ processed once ``image.imu_lag_samples`` newer ones have arrived, and waits for 
 than it that are still in detection, so that the published odometry is that of the offline run). Every callback only converts
 the message (:mod:`.feed`, :mod:`.conversions`) and feeds the shared
 :class:`~fiducial_ins_ros.pipeline.Pipeline`.
+
+Start-up: parameters (with ``extrinsics_from_tf``, the IMU and camera mountings from TF), the
+publishers, the pipeline, :func:`warm_up` (numba compiles or loads every step the node calls),
+then the subscriptions and ``ready`` in the log: a publisher waiting for subscribers waits for a
+node that can keep up. At runtime the parameters in
+:data:`~fiducial_ins_ros.ros.node_params.LIVE_PARAMS` can be set (validated with the start-up
+tables, applied to the running pipeline); the others are read-only.
 """
 from __future__ import annotations
 
