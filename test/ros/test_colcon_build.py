@@ -43,23 +43,24 @@ def test_colcon_build_gives_executables_that_start(tmp_path, domain_id):
     assert (share / "config" / "fiducial_ins.rviz").is_file()
     site = next(prefix.glob("lib/python*/site-packages"))
     env["PYTHONPATH"] = str(site)            # what sourcing install/setup.bash would add
+    # the fresh install has no numba cache: compiling it would take this start-up test 20 s
+    # on a quiet machine and minutes on a busy one (test_first_run.py covers the compiling);
+    # with the JIT off the same steps run as Python
+    env["NUMBA_DISABLE_JIT"] = "1"
     r = subprocess.run([str(bindir / "fiducial_ins"), "--help"], env=env, capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 0 and "simulate" in r.stdout
     for exe, ready in (("estimator_node", "waiting for data"), ("sim_node", "configuration:")):
         log = tmp_path / f"{exe}.log"
         with open(log, "wb") as f:
-            # warm_up:=false: the fresh install has no numba cache yet, and compiling it here
-            # (test_first_run.py does that) would only make this start-up test slow
+            # warm_up:=false: uncompiled, the warm-up would take a while (see NUMBA_DISABLE_JIT)
             p = subprocess.Popen([str(bindir / exe), "--ros-args", "-p", "use_sim_time:=true",
                                   "-p", "warm_up:=false"]
                                  if exe == "estimator_node" else
                                  [str(bindir / exe), "--ros-args", "-p", "duration:=0.5"],
                                  env=env, stdout=f, stderr=subprocess.STDOUT)
         try:
-            # the fresh install compiles the EKF's numba steps at the node's start (no cache
-            # there yet): 20 s on a quiet machine, several times that on a busy one
-            t_end = time.monotonic() + 180
+            t_end = time.monotonic() + 180          # generous: a busy machine is slow
             while ready not in log.read_text() and p.poll() is None and time.monotonic() < t_end:
                 time.sleep(0.1)
             assert ready in log.read_text(), log.read_text()[-2000:]
