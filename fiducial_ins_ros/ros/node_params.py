@@ -157,8 +157,9 @@ SIM_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("wait_for_topics", "/imu/data,/camera/image_raw,/camera/image_raw/compressed,"
               "/ground_truth/odom", "the topics wait_for_subscribers waits on (comma-separated; "
               "those this node does not publish are skipped)"),
-    ParamSpec("wait_for_subscribers_timeout", 120.0, "how long wait_for_subscribers waits at most "
-              "(a first start compiles the estimator's steps: tens of seconds on a busy machine)",
+    ParamSpec("wait_for_subscribers_timeout", 300.0, "how long wait_for_subscribers waits at most "
+              "(a first start compiles the estimator's steps: 25 s on a quiet machine, 108 s seen "
+              "with a fresh cache and both cores busy)",
               "s", 0.0, 3600.0),
     ParamSpec("start_delay", 0.5, "wall time to wait before the first message, for subscribers "
               "to match", "s", 0.0, 60.0),
