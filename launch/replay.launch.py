@@ -4,8 +4,8 @@ the estimator on sim time (``estimator.launch.py``):
     ros2 launch fiducial_ins_ros replay.launch.py bag:=sim.mcap rate:=1.0
 
 For odometry equal to ``fiducial_ins run`` on the same bag, give a params file with
-``image.max_wait_for_detection: 1.0``. The input topic arguments of ``estimator.launch.py`` (``imu_topic:=...``) are passed on. The launch ends when the
-bag is played.
+``image.max_wait_for_detection: 1.0``. The input topic arguments of ``estimator.launch.py``
+(``imu_topic:=...``) are passed on. The launch ends when the bag is played.
 """
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, IncludeLaunchDescription, Shutdown

@@ -103,10 +103,10 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
               "on that subscription alone: no executor round per message, the lowest latency) or "
               "executor (a callback of the executor, like the other inputs)",
               choices=("thread", "executor")),
-    ParamSpec("warm_up", True, "before subscribing to the sensors, run a throwaway pipeline over "
-              "0.5 s of the synthetic stream so that every compiled step is compiled or loaded from "
-              "numba's cache (about 0.6 s when cached; without it the first images after an install "
-              "stalled the IMU path while numba compiled)"),
+    ParamSpec("warm_up", True, "before subscribing to the sensors, run a throwaway pipeline "
+              "over 0.5 s of the synthetic stream so that every compiled step is compiled or "
+              "loaded from numba's cache (about 0.6 s when cached; without it the first images "
+              "after an install stalled the IMU path while numba compiled)"),
     ParamSpec("imu_queue_depth", 200, "subscription depth of /imu/data (best effort, volatile: "
               "sensor-data QoS with a deeper queue, so that a 1 kHz burst is not dropped)", "",
               1, 10000),

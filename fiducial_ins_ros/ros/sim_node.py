@@ -115,8 +115,8 @@ class SimNode(Node):
     def _run(self) -> None:
         v = self.values
         rate = float(v["rate"])
-        self._wait_for_subscribers(int(v["wait_for_subscribers"]),
-                                   [t.strip() for t in v["wait_for_topics"].split(",") if t.strip()],
+        topics = [t.strip() for t in v["wait_for_topics"].split(",") if t.strip()]
+        self._wait_for_subscribers(int(v["wait_for_subscribers"]), topics,
                                    float(v["wait_for_subscribers_timeout"]))
         time.sleep(float(v["start_delay"]))
         t0_wall = None

@@ -90,7 +90,8 @@ class Parsed:
                     list(getattr(gen.target, "elts", []))
                 if not any(isinstance(t, ast.Name) and t.id == var for t in targets):
                     continue
-                k = next(i for i, t in enumerate(targets) if isinstance(t, ast.Name) and t.id == var)
+                k = next(i for i, t in enumerate(targets)
+                         if isinstance(t, ast.Name) and t.id == var)
                 it = gen.iter
                 if isinstance(it, ast.Call) and _call_name(it) == "zip":
                     it = it.args[k]

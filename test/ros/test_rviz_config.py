@@ -41,7 +41,8 @@ def test_rviz_config_parses_and_shows_the_published_topics():
             assert published.get(topic) == DISPLAY_TYPES[d["Class"]], (d["Name"], topic)
             shown.add(topic)
     assert {"/fiducial_ins/odom", "/fiducial_ins/path", "/fiducial_ins/markers"} <= shown
-    odom = next(d for d in vm["Displays"] if d.get("Topic", {}).get("Value") == "/fiducial_ins/odom")
+    odom = next(d for d in vm["Displays"]
+                if d.get("Topic", {}).get("Value") == "/fiducial_ins/odom")
     assert odom["Covariance"]["Value"] and odom["Covariance"]["Position"]["Value"]
     # the marker namespaces are those conversions.marker_array draws
     src = (REPO / "fiducial_ins_ros" / "ros" / "conversions.py").read_text()
