@@ -101,7 +101,7 @@ fiducial_ins:
     # executor round per message, the lowest latency) or executor (a callback of the executor,
     # like the other inputs). One of: thread, executor. Default "thread".
     imu_reader: "thread"
-    # Before subscribing to the sensors, run a throwaway pipeline over 1 s of the synthetic stream
+    # Before subscribing to the sensors, run a throwaway pipeline over 0.5 s of the synthetic stream
     # so that every compiled step is compiled or loaded from numba's cache (about 0.6 s when cached;
     # without it the first images after an install stalled the IMU path while numba compiled).
     # Default true.
