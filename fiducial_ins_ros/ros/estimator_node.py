@@ -24,9 +24,17 @@ processed once ``image.imu_lag_samples`` newer ones have arrived, and waits for 
 than it that are still in detection, so that the published odometry is that of the offline run). Every callback only converts
 the message (:mod:`.feed`, :mod:`.conversions`) and feeds the shared
 :class:`~fiducial_ins_ros.pipeline.Pipeline`.
+
+Start-up: parameters (with ``extrinsics_from_tf``, the IMU and camera mountings from TF), the
+publishers, the pipeline, :func:`warm_up` (numba compiles or loads every step the node calls),
+then the subscriptions and ``ready`` in the log: a publisher waiting for subscribers waits for a
+node that can keep up. At runtime the parameters in
+:data:`~fiducial_ins_ros.ros.node_params.LIVE_PARAMS` can be set (validated with the start-up
+tables, applied to the running pipeline); the others are read-only.
 """
 from __future__ import annotations
 
+import dataclasses
 import gc
 import math
 import sys
@@ -52,16 +60,75 @@ from ..core.rotations import quat_xyzw_to_euler
 from ..detect_worker import DetectorProcess, WorkerDied
 from ..errors import FiducialInsError, InputRejected
 from ..io.cdr import ImuBiasEncoder, OdometryEncoder, PathEncoder
-from ..pipeline import LEVEL_NAMES, Pipeline, pipeline_from_params
+from ..pipeline import (LEVEL_NAMES, Pipeline, PipelineOptions, estimator_config_from_params,
+                        pipeline_from_params)
 from . import conversions as cv
 from . import feed
 from .node_stats import LatencyHistogram, SequenceGaps
-from .node_params import ALL_ESTIMATOR_NODE_PARAMS, check_policy, declare_and_read, init_rclpy
+from .node_params import (ALL_ESTIMATOR_NODE_PARAMS, LIVE_PARAMS, check_policy, declare_and_read,
+                          init_rclpy, validate_changes)
 
-__all__ = ["EstimatorNode", "main"]
+__all__ = ["EstimatorNode", "main", "warm_up"]
 
 NODE_NAME = "fiducial_ins"
 GIL_SWITCH_INTERVAL_S = 0.0005     # see main()
+WARM_UP_SECONDS = 0.5              # of the synthetic stream, see warm_up()
+WARM_UP_FRAME_LAG = 3              # IMU samples an image is held back, see warm_up()
+
+
+def warm_up(values: dict[str, Any] | None = None) -> dict[str, float]:
+    """Run a throwaway pipeline over :data:`WARM_UP_SECONDS` of the synthetic stream along the
+    node's own code paths (IMU as CDR bytes, images and camera_info as messages, detection and
+    measurement, start-up, marker updates at the image's stamp after :data:`WARM_UP_FRAME_LAG`
+    newer IMU samples, i.e. roll-back and replay, odometry and path encoding), so that numba
+    compiles, or loads from its cache, every specialisation the running node will call.
+
+    Without it the first run after an install or a change compiled some of them at the first
+    image or odometry (with the GIL held): 181 of 2001 odometry messages in a 10 s demo with a
+    fresh cache. ``values``: the node's validated parameters (default: the defaults); the map
+    and camera are the package's defaults, whatever the node uses (the types are the same).
+    Returns ``{"seconds", "imu", "images", "states", "updates"}``.
+    """
+    from rclpy.serialization import serialize_message
+
+    from ..core.config import validate_params
+    from .sim_source import SimSettings, sim_messages
+
+    t0 = time.monotonic()
+    v = dict(validate_params({}, ALL_ESTIMATOR_NODE_PARAMS) if values is None else values)
+    v.update(marker_map="", camera_info_file="", **{"init.use_given_pose": False})
+    pipe = pipeline_from_params(v)
+    odom_enc = OdometryEncoder("map", "base_link")
+    path: list[tuple[int, list[float]]] = []
+    held: deque[tuple[int, Any]] = deque()
+    n = {"imu": 0, "images": 0, "states": 0, "updates": 0}
+    settings = SimSettings(duration_s=WARM_UP_SECONDS, marker_map=pipe.marker_map,
+                           estimator=pipe.config)
+    for _, topic, msg in sim_messages(settings):
+        if topic == "/imu/data":
+            out = pipe.add_imu(feed.imu_sample(pipe, serialize_message(msg)))
+            n["imu"] += 1
+            if out is not None:
+                vals = feed.odometry_values(pipe, out)
+                if vals is not None:
+                    odom_enc.encode(out.stamp_ns, vals)
+                    path.append((out.stamp_ns, vals[0:7].tolist()))
+                    n["states"] += 1
+            while held and n["imu"] - held[0][0] >= WARM_UP_FRAME_LAG:
+                frame, report = held.popleft()[1]
+                n["updates"] += pipe.add_frame(frame, report) is not None
+        elif topic == "/camera/camera_info":
+            feed.camera_info(pipe, msg)
+        elif topic == "/camera/image_raw":
+            got = feed.image_mono(pipe, msg, False)
+            if got is not None:
+                t, img, camera = got
+                held.append((n["imu"], pipe.measure(t, img, camera)))
+                n["images"] += 1
+    if path:
+        stamps, poses = zip(*path)
+        PathEncoder("map").encode(stamps[-1], stamps, poses)
+    return {"seconds": time.monotonic() - t0, **{k: float(x) for k, x in n.items()}}
 
 
 class EstimatorNode(Node):
@@ -72,15 +139,19 @@ class EstimatorNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        values = declare_and_read(self, ALL_ESTIMATOR_NODE_PARAMS)
+        values = declare_and_read(self, ALL_ESTIMATOR_NODE_PARAMS, live=LIVE_PARAMS)
         check_policy(values)
+        if values["extrinsics_from_tf"]:
+            values = self._mountings_from_tf(values)
         self.values = values
-        self.pipe: Pipeline = pipeline_from_params(values)
         self.world = values["frames.world"]
         self.body = values["frames.body"]
         self._log_config(values)
         log = self.get_logger()
         # ---- I/O ------------------------------------------------------------------------------
+        # Outputs first, then the pipeline and the warm-up, then the inputs: the node subscribes
+        # to its sensors only once it can process them at their rate, so that a publisher that
+        # waits for subscribers (sim_node's wait_for_subscribers) waits until it is ready.
         imu_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=values["imu_queue_depth"],
                              reliability=ReliabilityPolicy.BEST_EFFORT,
                              durability=DurabilityPolicy.VOLATILE)
@@ -95,8 +166,14 @@ class EstimatorNode(Node):
         self.pub_bias = self.create_publisher(Imu, "/fiducial_ins/imu_bias", 10)
         self._bias_enc = ImuBiasEncoder(self.body)
         self._bias_due = False
-        self.pipe.frame_listeners.append(self._on_frame_update)
         self.compressed = bool(values["image.compressed"])
+        self.pipe: Pipeline = pipeline_from_params(values)
+        self.pipe.frame_listeners.append(self._on_frame_update)
+        if values["warm_up"]:
+            w = warm_up(values)
+            log.info(f"warmed up in {w['seconds']:.2f} s ({w['imu']:.0f} IMU samples, "
+                     f"{w['images']:.0f} images, {w['updates']:.0f} marker updates, "
+                     f"{w['states']:.0f} states; compiled steps loaded or compiled)")
         # camera_info first: when both are ready in one executor round, it is taken first
         self.create_subscription(CameraInfo, "/camera/camera_info", self._on_camera_info,
                                  qos_profile_sensor_data)
@@ -150,6 +227,7 @@ class EstimatorNode(Node):
         if self._max_wait > 0.0 and self._imu_reader != "thread":
             self.create_timer(0.1, self._flush_imu_lag, clock=steady)
         self._stop = False
+        self._detector_config: Any = None          # vision settings changed at runtime, to apply
         self._restart_walls: deque[float] = deque(maxlen=5)
         self._detector = DetectorProcess(self.pipe.marker_map, self.pipe.options.measurement,
                                          slots=2)
@@ -184,12 +262,109 @@ class EstimatorNode(Node):
         self._path_enc = PathEncoder(self.world)
         self._nan_logged = False
         self._rejections_logged: dict[str, int] = {}
-        log.info(f"waiting for data: {self.pipe.waiting_reason()}")
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        log.info(f"ready; waiting for data: {self.pipe.waiting_reason()}")
 
     # ---- start-up --------------------------------------------------------------------------------
     def _log_config(self, values: dict[str, Any]) -> None:
         lines = [f"  {k} = {v}" for k, v in sorted(values.items())]
         self.get_logger().info("configuration:\n" + "\n".join(lines))
+
+    def _mountings_from_tf(self, values: dict[str, Any]) -> dict[str, Any]:
+        """``extrinsics_from_tf``: the values with the IMU and camera mountings of the TF
+        transforms frames.body -> frames.imu / frames.camera (tf2_ros, from /tf_static), each
+        waited for up to ``extrinsics_tf_timeout``; one not found (or malformed) keeps its
+        parameters. Logs which source each mounting came from."""
+        from ..core.config import validate_params
+
+        log = self.get_logger()
+        body = values["frames.body"]
+        frames = {"IMU": values["frames.imu"], "camera": values["frames.camera"]}
+        try:
+            from tf2_ros import Buffer, TransformException, TransformListener
+        except ImportError:
+            log.warning("extrinsics_from_tf: tf2_ros is not importable here, so /tf_static "
+                        "cannot be read; the IMU and camera mountings come from the parameters")
+            return values
+        from rclpy.duration import Duration
+        from rclpy.time import Time
+
+        timeout = float(values["extrinsics_tf_timeout"])
+        buffer = Buffer()
+        listener = TransformListener(buffer, self, spin_thread=True)
+        found: dict[str, dict[str, list[float]]] = {}
+        try:
+            for what, frame in frames.items():
+                try:
+                    tf = buffer.lookup_transform(body, frame, Time(),
+                                                 timeout=Duration(seconds=timeout))
+                    found[what] = cv.extrinsics_params(
+                        tf if what == "IMU" else None, tf if what == "camera" else None,
+                        body, frames["IMU"], frames["camera"])
+                except TransformException as e:
+                    log.warning(f"extrinsics: no transform {body} -> {frame} within {timeout} s "
+                                f"({type(e).__name__}: {e}); {what} mounting from the parameters")
+                except FiducialInsError as e:
+                    log.error(f"extrinsics: TF {body} -> {frame} unusable ({e}); {what} "
+                              "mounting from the parameters")
+        finally:
+            unregister = getattr(listener, "unregister", None)
+            if unregister is not None:
+                unregister()           # no /tf subscription for the rest of the run
+        merged = dict(values)
+        for what, params in found.items():
+            merged.update(params)
+            log.info(f"extrinsics: {what} mounting from TF {body} -> {frames[what]}: " +
+                     ", ".join(f"{k} = {np.round(v, 6).tolist()}" for k, v in params.items()))
+        for what in frames:
+            if what not in found:
+                log.info(f"extrinsics: {what} mounting from the parameters")
+        return validate_params(merged, ALL_ESTIMATOR_NODE_PARAMS)
+
+    # ---- parameters at runtime ------------------------------------------------------------------
+    def _own_changes(self, params: list) -> dict[str, Any]:
+        names = {s.name for s in ALL_ESTIMATOR_NODE_PARAMS}
+        return {p.name: p.value for p in params if p.name in names}
+
+    def _check_parameters(self, params: list) -> Any:
+        """``ros2 param set`` and friends: validate with the start-up tables (range, type,
+        cross-key policy); only :data:`LIVE_PARAMS` may change (the others are declared
+        read-only, so rclpy refuses them before this is asked)."""
+        from rcl_interfaces.msg import SetParametersResult
+
+        try:
+            validate_changes(self.values, self._own_changes(params), ALL_ESTIMATOR_NODE_PARAMS,
+                             LIVE_PARAMS)
+        except FiducialInsError as e:
+            self.get_logger().warning(f"parameter change rejected: {e}")
+            return SetParametersResult(successful=False, reason=str(e))
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, params: list) -> None:
+        """Apply accepted changes to the running pipeline (after rclpy has set them)."""
+        changes = self._own_changes(params)
+        if not changes:
+            return
+        new = validate_changes(self.values, changes, ALL_ESTIMATOR_NODE_PARAMS, LIVE_PARAMS)
+        old, self.values = self.values, new
+        pipe = self.pipe
+        with pipe.lock:
+            old_fresh = Pipeline(pipe.config, pipe.marker_map, pipe.options)
+            new_fresh = Pipeline(estimator_config_from_params(new), pipe.marker_map,
+                                 PipelineOptions.from_params(new))
+            for obj, a, b in ((pipe, old_fresh, new_fresh),
+                              (pipe.fusion, old_fresh.fusion, new_fresh.fusion),
+                              (pipe.fusion.ekf, old_fresh.fusion.ekf, new_fresh.fusion.ekf)):
+                adopt_configuration(obj, a, b)
+        if pipe.options.measurement != old_fresh.options.measurement:
+            with self._cond:      # the worker measures with its own copy: the result thread,
+                self._detector_config = pipe.options.measurement     # which owns it, restarts it
+        self._path_period_ns = int(new["path.period"] * 1e9)
+        if new["path.max_length"] != self._path.maxlen:
+            self._path = deque(self._path, maxlen=int(new["path.max_length"]))
+        self.get_logger().info("parameters changed: " + ", ".join(
+            f"{k} {old[k]} -> {new[k]}" for k in sorted(changes) if old[k] != new[k]))
 
     # ---- callbacks: convert and feed -----------------------------------------------------------
     def _imu_loop(self) -> None:
@@ -334,6 +509,8 @@ class EstimatorNode(Node):
     def _result_loop(self) -> None:
         """Results of the worker, applied at their stamps; a dead worker is restarted."""
         while not self._stop:
+            if self._detector_config is not None:
+                self._reconfigure_detector()
             det = self._detector
             try:
                 if not det.poll(0.2):
@@ -371,6 +548,28 @@ class EstimatorNode(Node):
                     self._dispatch()
                     self._cond.notify_all()
 
+    def _restart_worker(self, lost_reason: str) -> int:
+        """Start a new detection worker (with ``self._detector.config``); the images the old one
+        had are dropped and counted as ``lost_reason``. Returns how many."""
+        with self._cond:
+            lost = self._detector.restart()
+            for job in lost:
+                t, _ = self._jobs.pop(job, (None, 0))
+                if t is not None and t in self._in_detection:
+                    self._in_detection.remove(t)
+                self.pipe.count_rejection(lost_reason)
+            self._dispatch()
+            self._cond.notify_all()
+        return len(lost)
+
+    def _reconfigure_detector(self) -> None:
+        """Restart the worker with the vision settings changed at runtime (result thread)."""
+        with self._cond:
+            self._detector.config, self._detector_config = self._detector_config, None
+        n = self._restart_worker("image_lost_to_reconfiguration")
+        self.get_logger().info(f"detection worker restarted with the new vision settings as "
+                               f"process {self._detector.pid} ({n} image(s) lost)")
+
     def _restart_detector(self, why: str) -> None:
         """The worker died: count it, drop what it had, start a new one (at most 5 per 10 s)."""
         self.pipe.count_rejection("detector_worker_restarts")
@@ -379,16 +578,8 @@ class EstimatorNode(Node):
                 now - self._restart_walls[0] < 10.0:
             time.sleep(1.0)                     # dying at once again and again: slow down
         self._restart_walls.append(time.monotonic())
-        with self._cond:
-            lost = self._detector.restart()
-            for job in lost:
-                t, _ = self._jobs.pop(job, (None, 0))
-                if t is not None and t in self._in_detection:
-                    self._in_detection.remove(t)
-                self.pipe.count_rejection("image_detector_error")
-            self._dispatch()
-            self._cond.notify_all()
-        self.get_logger().error(f"{why}; {len(lost)} image(s) lost; restarted as process "
+        n = self._restart_worker("image_detector_error")
+        self.get_logger().error(f"{why}; {n} image(s) lost; restarted as process "
                                 f"{self._detector.pid}")
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
@@ -538,6 +729,45 @@ class EstimatorNode(Node):
             self._imu_handle = None
 
 
+def _same_value(a: Any, b: Any) -> bool:
+    if type(a) is not type(b):
+        return False
+    if isinstance(a, np.ndarray):
+        return a.shape == b.shape and bool(np.array_equal(a, b))
+    if dataclasses.is_dataclass(a):
+        return all(_same_value(getattr(a, f.name), getattr(b, f.name))
+                   for f in dataclasses.fields(a))
+    if isinstance(a, (tuple, list)):
+        return len(a) == len(b) and all(_same_value(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+def _plain(v: Any) -> bool:
+    """A value (not an object with a state or an identity): what a configuration derives."""
+    if isinstance(v, (bool, int, float, str, type(None), np.ndarray, np.generic)):
+        return True
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return all(_plain(getattr(v, f.name)) for f in dataclasses.fields(v))
+    if isinstance(v, tuple):
+        return all(_plain(x) for x in v)
+    return False
+
+
+def adopt_configuration(obj: Any, old_fresh: Any, new_fresh: Any) -> list[str]:
+    """Give the running ``obj`` the configuration of ``new_fresh``, keeping its state: every
+    plain attribute (numbers, arrays, configs; :func:`_plain`) in which a fresh instance built
+    from the old configuration (``old_fresh``) and one built from the new (``new_fresh``) differ
+    is derived from the configuration, and is copied from ``new_fresh``; the rest (state,
+    counters, history, locks) stays. Returns the names copied. This keeps the one place where
+    each derived quantity is computed (the constructors) the only one."""
+    a, b = vars(old_fresh), vars(new_fresh)
+    changed = [k for k, v in b.items()
+               if k in vars(obj) and _plain(v) and not _same_value(a.get(k), v)]
+    for k in changed:
+        setattr(obj, k, b[k])
+    return changed
+
+
 def make_executor(kind: str) -> Any:
     """The rclpy executor named by the ``executor`` parameter."""
     if kind == "events":
@@ -554,8 +784,17 @@ def make_executor(kind: str) -> Any:
 
 
 def main(args: list[str] | None = None) -> int:
-    """``estimator_node [--ros-args ...]``: exit status 2 for an invalid configuration."""
+    """``estimator_node [--ros-args ...]``: exit status 2 for an invalid configuration.
+    ``estimator_node --warm-up``: only :func:`warm_up` with the defaults, to fill numba's cache
+    (``make`` runs it after installing), then exit."""
     from rclpy.executors import ExternalShutdownException
+
+    argv = sys.argv[1:] if args is None else list(args)
+    if argv[:1] == ["--warm-up"]:
+        w = warm_up()
+        print(f"estimator_node: warmed up in {w['seconds']:.1f} s ({w['updates']:.0f} marker "
+              f"updates, {w['states']:.0f} states)")
+        return 0 if w["states"] > 0 and w["updates"] > 0 else 1
 
     if not init_rclpy(args, NODE_NAME):
         return 2

@@ -16,8 +16,9 @@ from typing import Any, Iterable, Mapping
 from ..core.config import ESTIMATOR_PARAMS, ParamSpec, validate_params
 from ..errors import ConfigError
 
-__all__ = ["NODE_PARAMS", "SIM_PARAMS", "ALL_ESTIMATOR_NODE_PARAMS", "declare_and_read",
-           "descriptor_for", "check_params_files", "init_rclpy"]
+__all__ = ["NODE_PARAMS", "SIM_PARAMS", "ALL_ESTIMATOR_NODE_PARAMS", "LIVE_PARAMS",
+           "declare_and_read", "descriptor_for", "validate_changes", "check_params_files",
+           "init_rclpy"]
 
 #: estimator_node parameters beyond the filter core's.
 NODE_PARAMS: tuple[ParamSpec, ...] = (
@@ -25,6 +26,17 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
               "and the TF parent"),
     ParamSpec("frames.body", "base_link", "body frame B: child_frame_id of odometry (its twist is "
               "in this frame) and the TF child"),
+    ParamSpec("frames.imu", "imu_link", "IMU frame: with extrinsics_from_tf, the mounting "
+              "imu.orientation_in_body_xyzw is read from the TF transform frames.body -> this"),
+    ParamSpec("frames.camera", "camera_optical_frame", "camera optical frame: with "
+              "extrinsics_from_tf, camera.orientation_in_body_xyzw and camera.position_in_body "
+              "are read from the TF transform frames.body -> this"),
+    ParamSpec("extrinsics_from_tf", False, "read the IMU and camera mountings from /tf_static "
+              "(tf2_ros; a robot's URDF through robot_state_publisher) instead of the "
+              "imu./camera. parameters; a transform not found within extrinsics_tf_timeout keeps "
+              "its parameters; the node logs which it used"),
+    ParamSpec("extrinsics_tf_timeout", 2.0, "how long to wait for each mounting transform at "
+              "start-up", "s", 0.0, 60.0),
     ParamSpec("publish_tf", True, "broadcast world -> body on /tf (needs tf2_ros; without it the "
               "node says once that TF is off)"),
     ParamSpec("marker_map", "", "marker map YAML file; empty: the package's config/markers.yaml"),
@@ -101,12 +113,32 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
               "on that subscription alone: no executor round per message, the lowest latency) or "
               "executor (a callback of the executor, like the other inputs)",
               choices=("thread", "executor")),
+    ParamSpec("warm_up", True, "before subscribing to the sensors, run a throwaway pipeline "
+              "over 0.5 s of the synthetic stream so that every compiled step is compiled or "
+              "loaded from numba's cache (about 0.6 s when cached; without it the first images "
+              "after an install stalled the IMU path while numba compiled)"),
     ParamSpec("imu_queue_depth", 200, "subscription depth of /imu/data (best effort, volatile: "
               "sensor-data QoS with a deeper queue, so that a 1 kHz burst is not dropped)", "",
               1, 10000),
 )
 
 ALL_ESTIMATOR_NODE_PARAMS: tuple[ParamSpec, ...] = ESTIMATOR_PARAMS + NODE_PARAMS
+
+#: estimator_node parameters that may be changed while it runs (``ros2 param set``): the IMU
+#: noise model, the gate, the vision thresholds (they restart the detection worker), the
+#: diagnostics thresholds and the path settings. The others are read-only (READ_ONLY_REASON).
+LIVE_PARAMS: frozenset[str] = frozenset({
+    "imu.gyro_noise_density", "imu.gyro_bias_random_walk", "imu.accel_noise_density",
+    "imu.accel_bias_random_walk", "gate.probability",
+    "vision.sigma_px", "vision.sigma_edge_px", "vision.max_range", "vision.min_edge_px",
+    "vision.max_view_angle",
+    "diagnostics.warn_after", "diagnostics.error_after", "diagnostics.max_position_sigma",
+    "path.period", "path.max_length",
+})
+READ_ONLY_REASON = ("read-only: fixed at start-up (frames, mountings, topics, QoS, threads, the "
+                    "marker map and the filter's structure are built from it); restart the node "
+                    "to change it")
+LIVE_NOTE = "settable at runtime"
 
 #: sim_node parameters.
 SIM_PARAMS: tuple[ParamSpec, ...] = (
@@ -132,16 +164,24 @@ SIM_PARAMS: tuple[ParamSpec, ...] = (
               "s", 0.0, 86400.0),
     ParamSpec("publish_clock", True, "publish /clock (rosgraph_msgs/Clock) from the stamps"),
     ParamSpec("exit_when_done", True, "exit after the last message (else stay up idle)"),
-    ParamSpec("wait_for_subscribers", 0, "before the first message, wait (up to 30 s) until "
-              "/imu/data, the image topic and /ground_truth/odom each have this many matched "
-              "subscribers", "", 0, 100),
+    ParamSpec("wait_for_subscribers", 0, "before the first message, wait until each of "
+              "wait_for_topics has this many matched subscribers (the estimator subscribes once "
+              "it is ready)", "", 0, 100),
+    ParamSpec("wait_for_topics", "/imu/data,/camera/image_raw,/camera/image_raw/compressed,"
+              "/ground_truth/odom", "the topics wait_for_subscribers waits on (comma-separated; "
+              "those this node does not publish are skipped)"),
+    ParamSpec("wait_for_subscribers_timeout", 300.0, "how long wait_for_subscribers waits at most "
+              "(a first start compiles the estimator's steps: 25 s on a quiet machine, 108 s seen "
+              "with a fresh cache and both cores busy)",
+              "s", 0.0, 3600.0),
     ParamSpec("start_delay", 0.5, "wall time to wait before the first message, for subscribers "
               "to match", "s", 0.0, 60.0),
 )
 
 
-def descriptor_for(spec: ParamSpec, read_only: bool = True):
-    """rcl_interfaces/ParameterDescriptor for ``spec``: description with unit and choices, range."""
+def descriptor_for(spec: ParamSpec, live: frozenset[str] = frozenset()):
+    """rcl_interfaces/ParameterDescriptor for ``spec``: description with unit and choices, range;
+    read-only (with the reason in the description) unless ``spec.name`` is in ``live``."""
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
     text = spec.description
@@ -149,6 +189,8 @@ def descriptor_for(spec: ParamSpec, read_only: bool = True):
         text += f" [{spec.unit}]"
     if spec.choices:
         text += f"; one of {', '.join(spec.choices)}"
+    read_only = spec.name not in live
+    text += f" ({READ_ONLY_REASON if read_only else LIVE_NOTE})"
     d = ParameterDescriptor(description=text, read_only=read_only)
     kind = spec.kind
     if kind is float and (spec.min is not None or spec.max is not None):
@@ -173,8 +215,10 @@ def _default_for_ros(spec: ParamSpec) -> Any:
 
 
 def declare_and_read(node: Any, specs: Iterable[ParamSpec],
-                     allowed_extra: Iterable[str] = ("use_sim_time",)) -> dict[str, Any]:
-    """Declare every spec on ``node`` (rclpy Node) and return the validated dotted values.
+                     allowed_extra: Iterable[str] = ("use_sim_time",),
+                     live: frozenset[str] = frozenset()) -> dict[str, Any]:
+    """Declare every spec on ``node`` (rclpy Node) and return the validated dotted values; those
+    named in ``live`` are declared settable, the others read-only.
 
     Raises ConfigError naming the key and the reason for: a value of the wrong type or out of
     range, and a key given in a params file or on the command line that no spec declares.
@@ -186,7 +230,8 @@ def declare_and_read(node: Any, specs: Iterable[ParamSpec],
     raw: dict[str, Any] = {}
     for spec in specs:
         try:
-            p = node.declare_parameter(spec.name, _default_for_ros(spec), descriptor_for(spec))
+            p = node.declare_parameter(spec.name, _default_for_ros(spec),
+                                       descriptor_for(spec, live))
         except InvalidParameterTypeException as e:
             raise ConfigError(f"parameter '{spec.name}' has the wrong type: {e}; expected "
                               f"{spec.kind.__name__} like {spec.default!r}") from None
@@ -220,6 +265,23 @@ def check_policy(values: Mapping[str, Any]) -> None:
     if values["diagnostics.error_after"] < values["diagnostics.warn_after"]:
         raise ConfigError("parameter 'diagnostics.error_after' must be >= 'diagnostics.warn_after' "
                           f"({values['diagnostics.error_after']} < {values['diagnostics.warn_after']})")
+
+
+def validate_changes(current: Mapping[str, Any], changes: Mapping[str, Any],
+                     specs: Iterable[ParamSpec], live: frozenset[str]) -> dict[str, Any]:
+    """The node's values after the runtime ``changes`` (dotted name -> new value), validated with
+    the same tables as at start-up and :func:`check_policy`; ConfigError naming the key and the
+    reason for a value out of range, of the wrong type, a read-only or an unknown key."""
+    table = {s.name: s for s in specs}
+    out = dict(current)
+    for name, value in changes.items():
+        if name not in table:
+            raise ConfigError(f"unknown parameter '{name}'")
+        if name not in live:
+            raise ConfigError(f"parameter '{name}' is {READ_ONLY_REASON}")
+        out[name] = table[name].validate(list(value) if table[name].kind is list else value)
+    check_policy(out)
+    return out
 
 
 def check_params_files(argv: Iterable[str]) -> None:

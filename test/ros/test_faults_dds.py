@@ -27,7 +27,9 @@ def test_bad_imu_and_images_are_counted_in_diagnostics_logged_and_never_publishe
 
     log = tmp_path / "est.log"
     est = start_node(EST, ["-p", "init.use_given_pose:=true", "-p", "init.position:=[0.0, 0.0, 1.5]",
-                           "-p", "diagnostics.period:=0.2"], domain_id, log)
+                           "-p", "diagnostics.period:=0.2",
+                           # room for every sample sent: none overwritten while the node is slow
+                           "-p", "imu_queue_depth:=1000"], domain_id, log)
     node = probe.node
     p_imu = node.create_publisher(Imu, "/imu/data", QoSProfile(depth=1000,
                                                                reliability=ReliabilityPolicy.RELIABLE))
@@ -35,7 +37,7 @@ def test_bad_imu_and_images_are_counted_in_diagnostics_logged_and_never_publishe
     p_info = node.create_publisher(CameraInfo, "/camera/camera_info", qos_profile_sensor_data)
     try:
         wait_for_log(log, "waiting for data")
-        t_end = time.monotonic() + 20
+        t_end = time.monotonic() + 60
         while min(p.get_subscription_count() for p in (p_imu, p_img, p_info)) == 0:
             assert time.monotonic() < t_end, "estimator did not subscribe"
             time.sleep(0.05)
@@ -46,6 +48,10 @@ def test_bad_imu_and_images_are_counted_in_diagnostics_logged_and_never_publishe
         def imu(ns, a=(0.0, 0.0, G), w=(0.0, 0.0, 0.0)):
             p_imu.publish(cv.sample_to_imu(a, w, ns, "imu_link"))
             time.sleep(0.002)
+
+        def diag_count(key: str, n: int) -> None:
+            probe.wait_for(lambda: probe.diag and int(values_of(probe.diag[-1]).get(key, 0)) >= n,
+                           60.0, f"{key} >= {n} in /diagnostics")
 
         good = 0
         for k in range(2):                                   # 5: before any camera_info
@@ -64,8 +70,11 @@ def test_bad_imu_and_images_are_counted_in_diagnostics_logged_and_never_publishe
         for k in range(50, 100):
             imu(t0 + k * 5_000_000)
             good += 1
+        # the order matters (images before and after camera_info): wait for the node to have
+        # handled each step rather than for a time
+        diag_count("image_no_camera_info", 2)
         p_info.publish(cv.camera_model_to_info(CameraModel.from_fov(), t0, "cam"))
-        time.sleep(0.3)
+        diag_count("camera_info_set", 1)
         wrong = cv.mono_to_image(img, t0 + 100_000_000, "cam")     # 4: encoding, size, zero
         wrong.encoding = "yuv422"
         zero = cv.mono_to_image(img, t0 + 133_000_000, "cam")
@@ -82,7 +91,7 @@ def test_bad_imu_and_images_are_counted_in_diagnostics_logged_and_never_publishe
                 "filter.imu_gyro_out_of_range": 1, "filter.imu_duplicate_stamp": 1,
                 "filter.imu_out_of_order": 1, "filter.resets": 1, "image_no_camera_info": 2,
                 "image_bad_encoding": 1, "image_size_mismatch": 1, "image_zero_size": 1}
-        t_end = time.monotonic() + 10
+        t_end = time.monotonic() + 60
         while True:
             with probe.lock:
                 v = values_of(probe.diag[-1]) if probe.diag else {}
@@ -92,6 +101,7 @@ def test_bad_imu_and_images_are_counted_in_diagnostics_logged_and_never_publishe
             time.sleep(0.2)
         assert got == want
         assert est.poll() is None, "the estimator died"
+        probe.wait_for(lambda: len(probe.odom) >= good, 30.0, "an odometry for every good sample")
         with probe.lock:
             odom, diag = list(probe.odom), list(probe.diag)
     finally:
