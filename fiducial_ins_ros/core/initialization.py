@@ -19,7 +19,7 @@ from .config import EstimatorConfig
 from .ekf import linear_update
 from .measurements import MarkerFrame, MarkerObservation
 from .model import H_markers, h_markers
-from .rotations import D_to_euler, euler_partials, euler_to_D
+from .rotations import D_to_euler, euler_partials, euler_to_D, rotvec_to_matrix
 from .state import ATT, BIAS_ACC, BIAS_GYR, N_STATE, POS, VEL
 
 
@@ -154,15 +154,6 @@ def initial_state(fix: PoseFix, config: EstimatorConfig, previous: PoseFix | Non
 
 
 # ---- one marker: its four corners fix the whole pose ------------------------------------------
-def _so3_exp(phi: np.ndarray) -> np.ndarray:
-    """Rotation matrix exp([phi x]) (3, 3), Rodrigues."""
-    th = float(np.linalg.norm(phi))
-    K = np.array([[0.0, -phi[2], phi[1]], [phi[2], 0.0, -phi[0]], [-phi[1], phi[0], 0.0]])
-    if th < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + math.sin(th) / th * K + (1.0 - math.cos(th)) / th ** 2 * (K @ K)
-
-
 def mirrored_solution(R_CM: np.ndarray, r_C_iC: np.ndarray) -> np.ndarray:
     """The other planar pose of a square seen at ``r_C_iC``: its normal reflected about the line
     of sight (the two IPPE solutions are mirror images about it; exact under weak perspective,
@@ -175,7 +166,7 @@ def mirrored_solution(R_CM: np.ndarray, r_C_iC: np.ndarray) -> np.ndarray:
     if s < 1e-12:
         return R_CM.copy()
     angle = math.atan2(s, float(n1 @ n2))
-    return _so3_exp(axis / s * angle) @ R_CM
+    return rotvec_to_matrix(axis / s * angle) @ R_CM
 
 
 def _body_pose(R_CM: np.ndarray, r_C_iC: np.ndarray, obs: MarkerObservation,
@@ -258,8 +249,8 @@ def _fix_covariance(R_sel: np.ndarray, r_C: np.ndarray, obs: MarkerObservation,
     for k in range(6):
         d = np.zeros(6)
         d[k] = eps
-        rp, ap = _body_pose(_so3_exp(d[:3]) @ R_sel, r_C + d[3:], obs, config)
-        rm, am = _body_pose(_so3_exp(-d[:3]) @ R_sel, r_C - d[3:], obs, config)
+        rp, ap = _body_pose(rotvec_to_matrix(d[:3]) @ R_sel, r_C + d[3:], obs, config)
+        rm, am = _body_pose(rotvec_to_matrix(-d[:3]) @ R_sel, r_C - d[3:], obs, config)
         da = (ap - am + np.pi) % (2 * np.pi) - np.pi
         J[:, k] = np.concatenate((rp - rm, da)) / (2 * eps)
     cov = J @ C @ J.T

@@ -10,11 +10,14 @@ says when to re-initialise:
   0.7-1.4 for 15 frames of a few markers), and
 * a fresh pose fix from those same frames is self-consistent: at least two markers support it
   (three or more solved together with their residuals inside the gate, or two single-marker
-  fixes that agree), and the fixes of the last two failing frames agree with each other.
+  fixes that agree), and the fixes of the last two failing frames agree with each other; after
+  ``min_frames_single`` failing frames in a row a frame that shows one marker only may give it
+  (a sparse map: there a diverged filter may not see two markers at once for a long time).
 
-The second condition is what keeps one wrong map entry (issue 6 case 7) from firing it: alone
-in view it is one marker (no support), among others it is a minority of the frame (not failing),
-and beside one other marker the two single-marker fixes disagree. After a recovery the monitor
+The second condition is what keeps one wrong map entry (issue 6 case 7) from firing it: among
+others it is a minority of the frame (not failing), beside one other marker the two
+single-marker fixes disagree, and alone in view it must be all the filter sees, and gated, for
+``min_frames_single`` frames (half a second at 30 Hz) before it counts. After a recovery the monitor
 waits ``holdoff_s`` before it may fire again, twice as long after each recovery that followed
 the previous one within five hold-off times (up to ``max_holdoff_s``), so it cannot oscillate.
 
@@ -59,6 +62,7 @@ class RecoverySettings:
     inflate_fraction: float = 0.25
     fix_agreement_m: float = 0.3
     fix_agreement_rad: float = 0.17
+    min_frames_single: int = 15
 
 
 class Action(NamedTuple):
@@ -76,11 +80,13 @@ def chi2_upper(dof: float, z: float) -> float:
     return dof * (1.0 - a + z * math.sqrt(a)) ** 3
 
 
-def supported_fix(frame: MarkerFrame, config: EstimatorConfig) -> PoseFix | None:
+def supported_fix(frame: MarkerFrame, config: EstimatorConfig,
+                  allow_single: bool = False) -> PoseFix | None:
     """A pose fix of the frame that at least two of its markers support, else None: the
     multi-marker solution (>= 3 markers, outliers dropped, residuals inside the gate), or two
     single-marker fixes whose poses agree within their covariances (chi-square, 6 dof, at the
-    filter's gate probability scaled to 6 dof), fused by their information."""
+    filter's gate probability scaled to 6 dof), fused by their information. With
+    ``allow_single``, a frame that shows one marker only gives that marker's fix."""
     fix = pose_from_markers(frame, config, 3)
     if fix is not None and fix.n_markers >= 3:
         return fix
@@ -106,6 +112,8 @@ def supported_fix(frame: MarkerFrame, config: EstimatorConfig) -> PoseFix | None
             cand = PoseFix(frame.t, x[:3], x[3:], 0.5 * (cov + cov.T), 2, 0.0)
             if best is None or np.trace(cand.cov[:3, :3]) < np.trace(best.cov[:3, :3]):
                 best = cand
+    if best is None and allow_single and len(frame.observations) == 1 and singles:
+        return singles[0]
     return best
 
 
@@ -159,7 +167,11 @@ class RecoveryMonitor:
                 self._window.clear()              # once per window
                 return Action("inflate")
             return None
-        fix = supported_fix(frame, self.config)
+        # one marker alone is trusted only after three times as long a failure: over a sparse
+        # map a diverged filter may see no two markers at once for a long time, and a lone wrong
+        # map entry is then indistinguishable from drift
+        single = self._failed >= s.min_frames_single
+        fix = supported_fix(frame, self.config, allow_single=single)
         if fix is None:
             self._fixes.clear()
             return None

@@ -170,6 +170,12 @@ def rotvec_to_frame_rotation(phi_x: float, phi_y: float, phi_z: float) -> np.nda
     return np.array(frame_rotation_entries(phi_x, phi_y, phi_z)).reshape(3, 3)
 
 
+def rotvec_to_matrix(phi) -> np.ndarray:
+    """``exp([phi x])`` (3, 3): the rotation by the rotation vector ``phi`` [rad] (the transpose
+    of :func:`rotvec_to_frame_rotation`)."""
+    return rotvec_to_frame_rotation(float(phi[0]), float(phi[1]), float(phi[2])).T
+
+
 def quat_from_matrix(R) -> np.ndarray:
     """Quaternion (x, y, z, w), w >= 0, of the rotation matrix ``R`` (which rotates vectors).
 

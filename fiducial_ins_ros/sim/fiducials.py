@@ -15,15 +15,22 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.measurements import MarkerFrame, MarkerObservation
-from ..core.rotations import euler_to_D
+from ..core.rotations import euler_to_D, rotvec_to_matrix
 from ..vision.camera import CameraModel
 from ..vision.markers import MarkerMap
 
 
 @dataclass(frozen=True)
 class MarkerNoiseModel:
+    """Position noise (module docstring) and the marker attitude's: rotation about the marker's
+    normal ``inplane_sigma_per_m * d``, about the axes in its plane ``tilt_sigma_per_m * d``
+    [rad] (what the corner fit gives for 0.3 px corners on that 0.2 m tag: the in-plane angle
+    from the corners' spread, the tilt from the small perspective of a distant square)."""
+
     lateral_sigma_per_m: float = 1.0e-3     # [m per m of range]
     range_sigma_per_m2: float = 4.0e-3      # [m per m^2 of range]
+    inplane_sigma_per_m: float = 4.0e-3     # [rad per m of range]
+    tilt_sigma_per_m: float = 2.0e-2        # [rad per m of range]
 
     def covariance(self, r_C: np.ndarray) -> np.ndarray:
         d = float(np.linalg.norm(r_C))
@@ -31,6 +38,12 @@ class MarkerNoiseModel:
         uu = np.outer(u, u)
         return (self.lateral_sigma_per_m * d) ** 2 * (np.eye(3) - uu) + \
             (self.range_sigma_per_m2 * d * d) ** 2 * uu
+
+    def rotation_covariance(self, d: float, n_C: np.ndarray) -> np.ndarray:
+        """Covariance (3, 3) of the marker attitude's rotation vector in C, n_C its normal."""
+        nn = np.outer(n_C, n_C)
+        return (self.inplane_sigma_per_m * d) ** 2 * nn + \
+            (self.tilt_sigma_per_m * d) ** 2 * (np.eye(3) - nn)
 
 
 class MarkerSimulator:
@@ -45,12 +58,14 @@ class MarkerSimulator:
         self.r_B_CB = np.asarray(r_B_CB, float)
         self.noise = noise or MarkerNoiseModel()
         self.rng = np.random.default_rng(seed)
+        self.rng_attitude = np.random.default_rng([seed, 0xA77])   # apart from the positions'
         self.margin = edge_margin_px
         self.min_edge_px = min_edge_px
         self._ids = list(marker_map.markers)
         self._centres = marker_map.positions()
         self._corners = np.array([marker_map.markers[i].corners_G() for i in self._ids])  # (n,4,3)
         self._normals = np.array([marker_map.markers[i].R_GM[:, 2] for i in self._ids])
+        self._R_GM = np.array([marker_map.markers[i].R_GM for i in self._ids]).reshape(-1, 3, 3)
 
     def visible(self, r_G_BG: np.ndarray, alpha: np.ndarray) -> list[int]:
         """Indices (into the map's order) of markers whose four corners are all in the image."""
@@ -72,15 +87,24 @@ class MarkerSimulator:
         return [int(i) for i in cand[inside & (edges >= self.min_edge_px)]]
 
     def measure(self, t: float, r_G_BG: np.ndarray, alpha: np.ndarray) -> MarkerFrame:
-        """One camera frame at time t from the true body pose: seed (9) plus noise (7)."""
+        """One camera frame at time t from the true body pose: seed (9) plus noise (7), and the
+        marker's attitude in C with its noise (for the single-marker fix and the marker yaw)."""
         D_BG = euler_to_D(alpha)
+        D_CG = self.D_CB @ D_BG
         obs = []
         for i in self.visible(r_G_BG, alpha):
             r_G_iG = self._centres[i]
             r_C = self.D_CB @ (D_BG @ (r_G_iG - r_G_BG) - self.r_B_CB)     # seed (9)
             R = self.noise.covariance(r_C)
             y = r_C + np.linalg.cholesky(R) @ self.rng.standard_normal(3)    # seed (7)
-            obs.append(MarkerObservation(self._ids[i], y, R, r_G_iG.copy()))
+            R_CM_true = D_CG @ self._R_GM[i]
+            C_rot = self.noise.rotation_covariance(float(np.linalg.norm(r_C)), R_CM_true[:, 2])
+            phi = np.linalg.cholesky(C_rot) @ self.rng_attitude.standard_normal(3)
+            pose_cov = np.zeros((6, 6))
+            pose_cov[:3, :3], pose_cov[3:, 3:] = C_rot, R
+            obs.append(MarkerObservation(self._ids[i], y, R, r_G_iG.copy(),
+                                         rotvec_to_matrix(phi) @ R_CM_true, self._R_GM[i].copy(),
+                                         pose_cov))
         return MarkerFrame(float(t), tuple(obs))
 
 
