@@ -26,6 +26,13 @@ Motion blur: the exposure is centred on the stamp; the camera moves with constan
 exposure are averaged (their number grows with the pixel motion). The pose convention matches
 the seed's kinematics (1): ``d/dt D_CG = -[omega_C x] D_CG``.
 
+Camera realism (:class:`CameraRealism`, drawn per run into :class:`CameraSettings`): after the
+optics blur, a fixed per-run light field (vignetting, a brightness gradient, a soft shadow) and
+a per-frame auto-exposure gain and offset multiply and shift the image; the noise then has a
+shot-noise part growing with the signal; an optional JPEG round trip follows, and
+:meth:`FloorRenderer.is_dropped` says which frames a run loses. ``CameraRealism.ideal()``
+skips all of that and renders exactly as before.
+
 Sensor noise: additive Gaussian, seeded. The image of frame k depends only on ``seed``, k and the
 pose, so a run is reproducible. OpenCV's RNG is reseeded for each frame (it is 4x faster than
 numpy's for a 640x480 frame).
@@ -41,11 +48,11 @@ import cv2
 import numpy as np
 
 from ..errors import ConfigError
-from ..vision.camera import CameraModel
+from ..vision.camera import DISTORTION_MODELS, CameraModel
 from ..vision.detector import aruco_dictionary
 from ..vision.markers import MarkerMap
 
-__all__ = ["FloorRenderer", "Motion", "camera_pose_from_body", "true_corners_px",
+__all__ = ["CameraRealism", "CameraSettings", "FloorRenderer", "Motion", "drop_frame", "camera_pose_from_body", "true_corners_px",
            "random_downward_poses", "markers_fully_in_view", "radial_corner_errors"]
 
 D_CB_DOWN = np.diag([1.0, -1.0, -1.0])
@@ -59,6 +66,256 @@ class Motion:
     omega_C: np.ndarray          # [rad/s], angular velocity of C w.r.t. G, in C
     v_C: np.ndarray              # [m/s], velocity of C's origin w.r.t. G, in C
     exposure_s: float = 0.002
+
+
+Range = tuple[float, float]
+
+
+def drop_frame(rng: np.random.Generator, probability: float) -> bool:
+    """Whether a frame is lost (one Bernoulli draw of ``probability`` from ``rng``): the one rule
+    for dropped frames, shared by the renderer (:meth:`FloorRenderer.is_dropped`) and the
+    signal-level simulator. Draws from ``rng`` only when ``probability`` > 0, so an ideal camera
+    leaves the generator's stream untouched."""
+    return probability > 0.0 and bool(rng.random() < probability)
+
+
+@dataclass(frozen=True)
+class CameraSettings:
+    """The concrete camera of one run, drawn by :meth:`CameraRealism.draw` (every range fixed
+    to one value). Grey levels and noise in DN of the 8-bit image.
+
+    noise_sigma: read noise [DN]; shot_noise: photon-noise variance per DN of signal
+    [DN^2/DN] (sigma^2 = noise_sigma^2 + shot_noise * signal); blur_sigma_px: optics blur
+    [px]; exposure_s: exposure [s] for :meth:`FloorRenderer.motion`; floor, black, white: grey
+    levels [DN]; gain_drift, gain_period_frames, gain_phase: the auto-exposure's slow gain
+    oscillation ``1 + gain_drift sin(2 pi k / period + phase)``; gain_jitter, offset_jitter:
+    per-frame gain (fraction) and offset [DN] standard deviations; vignetting: brightness lost
+    at the image corners (fraction, falls as r^2); gradient, gradient_angle: brightness lost
+    across the image along a direction (fraction, uneven light); shadow_depth,
+    shadow_angle, shadow_offset, shadow_soft_px: a soft-edged shadow over one side of a line
+    through the image (fraction of light lost, line normal angle, line offset from the centre
+    as a fraction of the half-diagonal, edge width [px]); distortion_model, D: lens
+    distortion applied to an undistorted camera (None: none); jpeg_quality: JPEG round trip
+    (None: none); drop_probability: per-frame probability of a lost frame.
+    """
+
+    noise_sigma: float = 2.0
+    shot_noise: float = 0.0
+    blur_sigma_px: float = 0.5
+    exposure_s: float = 0.002
+    floor: float = 120.0
+    black: float = 25.0
+    white: float = 230.0
+    gain_drift: float = 0.0
+    gain_period_frames: float = 150.0
+    gain_phase: float = 0.0
+    gain_jitter: float = 0.0
+    offset_jitter: float = 0.0
+    vignetting: float = 0.0
+    gradient: float = 0.0
+    gradient_angle: float = 0.0
+    shadow_depth: float = 0.0
+    shadow_angle: float = 0.0
+    shadow_offset: float = 0.0
+    shadow_soft_px: float = 8.0
+    distortion_model: str | None = None
+    D: tuple[float, ...] = ()
+    jpeg_quality: int | None = None
+    drop_probability: float = 0.0
+
+    def check(self) -> list[str]:
+        """Reasons why these settings are unusable (empty when they are fine)."""
+        out = []
+        vals = [getattr(self, f) for f in ("noise_sigma", "shot_noise", "blur_sigma_px",
+                                             "exposure_s", "floor", "black", "white",
+                                             "gain_drift", "gain_period_frames", "gain_jitter",
+                                             "offset_jitter", "vignetting", "gradient",
+                                             "shadow_depth", "shadow_soft_px")]
+        if not all(math.isfinite(v) and v >= 0 for v in vals):
+            out.append("noise, blur, exposure, grey levels and lighting must be finite and >= 0")
+        if not all(0.0 <= v < 1.0 for v in (self.gain_drift, self.vignetting, self.gradient,
+                                             self.shadow_depth)):
+            out.append("gain_drift, vignetting, gradient and shadow_depth must be in [0, 1)")
+        if not 0.0 <= self.drop_probability <= 1.0:
+            out.append(f"drop_probability must be in [0, 1], got {self.drop_probability}")
+        if self.jpeg_quality is not None and not 1 <= int(self.jpeg_quality) <= 100:
+            out.append(f"jpeg_quality must be in 1..100 or None, got {self.jpeg_quality}")
+        if self.distortion_model is not None and self.distortion_model not in DISTORTION_MODELS:
+            out.append(f"distortion_model must be None or one of {DISTORTION_MODELS}")
+        return out
+
+    @property
+    def lit(self) -> bool:
+        """Whether any brightness change (drift, jitter, vignetting, gradient, shadow) is on."""
+        return any(v > 0 for v in (self.gain_drift, self.gain_jitter, self.offset_jitter,
+                                   self.vignetting, self.gradient, self.shadow_depth))
+
+    def camera(self, camera: CameraModel) -> CameraModel:
+        """The camera the images are taken with: ``camera`` with this run's lens distortion
+        (``camera`` itself when there is none). Detection and measurement must use it."""
+        if self.distortion_model is None:
+            return camera
+        if camera.is_distorted:
+            raise ConfigError("the camera already has lens distortion: use a camera realism "
+                              "without distortion (distortion_models=()) for it")
+        return CameraModel(camera.K, camera.width, camera.height, np.array(self.D, float),
+                           self.distortion_model)
+
+    def illumination(self, width: int, height: int) -> np.ndarray | None:
+        """Per-pixel light factor (height, width) float32 of vignetting, gradient and shadow
+        (fixed in the image over a run: the camera's lens, and the light and the vehicle's own
+        shadow moving with the camera), or None when all three are off."""
+        if self.vignetting <= 0 and self.gradient <= 0 and self.shadow_depth <= 0:
+            return None
+        u = np.arange(width, dtype=np.float32) - 0.5 * (width - 1)
+        v = np.arange(height, dtype=np.float32)[:, None] - 0.5 * (height - 1)
+        half_diag = 0.5 * math.hypot(width, height)
+        light = np.ones((height, width), np.float32)
+        if self.vignetting > 0:
+            light *= 1.0 - self.vignetting * (u * u + v * v) / half_diag ** 2
+        if self.gradient > 0:
+            # linear from full light on one side to (1 - gradient) on the other
+            s = (math.cos(self.gradient_angle) * u + math.sin(self.gradient_angle) * v)
+            light *= 1.0 - self.gradient * (0.5 + s / (2.0 * half_diag))
+        if self.shadow_depth > 0:
+            d = (math.cos(self.shadow_angle) * u + math.sin(self.shadow_angle) * v
+                 - self.shadow_offset * half_diag) / max(self.shadow_soft_px, 1e-3)
+            light *= 1.0 - self.shadow_depth / (1.0 + np.exp(-np.clip(d, -30, 30)))
+        return light.astype(np.float32)
+
+
+@dataclass(frozen=True)
+class CameraRealism:
+    """How realistic the rendered camera is: each quantity a range ``(lo, hi)`` drawn once per
+    run by :meth:`draw` (equal bounds: a fixed value). ``ideal()`` is the renderer as it was
+    (2 DN noise, 0.5 px blur, fixed grey levels, nothing else); ``realistic()`` documents where
+    each of its numbers comes from. Fields as in :class:`CameraSettings`; distortion_models:
+    the lens models drawn from (empty: none), with plumb_bob coefficient ranges
+    ``plumb_bob_D`` (k1, k2, p1, p2, k3) and equidistant ``equidistant_D`` (k1..k4);
+    jpeg_quality: None or a range of qualities.
+    """
+
+    noise_sigma: Range = (2.0, 2.0)
+    shot_noise: Range = (0.0, 0.0)
+    blur_sigma_px: Range = (0.5, 0.5)
+    exposure_s: Range = (0.002, 0.002)
+    floor: Range = (120.0, 120.0)
+    black: Range = (25.0, 25.0)
+    white: Range = (230.0, 230.0)
+    gain_drift: Range = (0.0, 0.0)
+    gain_period_frames: Range = (150.0, 150.0)
+    gain_jitter: Range = (0.0, 0.0)
+    offset_jitter: Range = (0.0, 0.0)
+    vignetting: Range = (0.0, 0.0)
+    gradient: Range = (0.0, 0.0)
+    shadow_probability: float = 0.0
+    shadow_depth: Range = (0.0, 0.0)
+    shadow_soft_px: Range = (8.0, 8.0)
+    distortion_models: tuple[str, ...] = ()
+    plumb_bob_D: tuple[Range, ...] = ((0.0, 0.0),) * 5
+    equidistant_D: tuple[Range, ...] = ((0.0, 0.0),) * 4
+    jpeg_quality: Range | None = None
+    drop_probability: float = 0.0
+
+    @staticmethod
+    def ideal(noise_sigma: float = 2.0, blur_sigma_px: float = 0.5, floor: float = 120.0,
+              black: float = 25.0, white: float = 230.0) -> "CameraRealism":
+        """Today's renderer, bit for bit: fixed noise, blur and grey levels, nothing else."""
+        return CameraRealism(noise_sigma=(noise_sigma,) * 2, blur_sigma_px=(blur_sigma_px,) * 2,
+                             floor=(floor,) * 2, black=(black,) * 2, white=(white,) * 2)
+
+    @staticmethod
+    def realistic() -> "CameraRealism":
+        """A real 8-bit mono board camera over a lit floor. Each number, and where it comes
+        from: *measured* on real images here (../shared/real: apriltag_swarmathon, three
+        799x533 sunlit JPEG photographs; fiducials_aruco, a 1280x960 raspicam JPEG; the
+        tagslam and raspicam calibrations), or *assumed* (typical values, not measured here).
+
+        - noise_sigma 2-4 DN read noise, shot_noise 0.01-0.03 DN^2/DN (2.5-4.5 DN in all at
+          150 DN, before JPEG), *assumed* so that after the JPEG round trip the noise matches
+          the *measured* one: Immerkaer's estimate is 2.3-2.8 DN on the photographs and
+          1.2 DN on the raspicam JPEG; on the renders 0.7-3.7 DN (median 1.5);
+        - blur_sigma_px 0.5-0.9 px: *measured* tag edge spread (second moment of the gradient,
+          pixel integration included) 0.73-0.77 px on the photographs, 0.78 px on the
+          raspicam; the renders 0.64-1.16 px (median 0.75, motion blur included);
+        - exposure_s 5-20 ms, *assumed*: indoor auto-exposure at 30 Hz; the blur over it comes
+          from the :class:`Motion` given to :meth:`FloorRenderer.render`;
+        - black 15-45 DN, white 130-220 DN, floor 70-140 DN: *measured* on the photographs:
+          tag black border median 24-30 DN (5-75), white quiet zone median 144-188 DN
+          (101-234);
+        - gradient 0-40 %, and in 60 % of the runs a soft shadow losing 30-60 % of the light:
+          *measured* brightness of 200x180 px blocks spans 63-152 DN on the photographs
+          (sunlight, the robots' shadows) and 42-180 DN on the raspicam image;
+        - vignetting 10-35 % at the corners, gain_drift 3-10 % over 90-300 frames,
+          gain_jitter 1 %, offset_jitter 1 DN: *assumed* (wide-angle board lenses,
+          auto-exposure hunting);
+        - lens distortion, plumb_bob or equidistant: plumb_bob k1 -0.20..0.05, k2 0..0.08,
+          p1, p2 +-1.5e-3, *from the calibrations* in ../shared/real (raspicam: k1 0.157,
+          k2 -0.286, p2 1.6e-3 at 64 deg; tagslam: k1 -0.233, k2 0.218, k3 -0.091 at 46 deg)
+          scaled to keep the radial term of this wider 90 deg camera below about 25 % at the
+          image edge; equidistant k1 -0.05..0.05, k2 -0.02..0.02, *assumed* (small: the
+          f-theta mapping does the main work);
+        - jpeg_quality 85-95, *assumed* (compressed image topics; the real images are JPEGs);
+        - drop_probability 1 %, *assumed* (USB cameras on a loaded computer).
+
+        Corner error after detection on these frames (test/sim/test_render.py, moving camera,
+        20-40 px tags): median 0.10 px, rms 0.15 px against the true corners (AprilTag 3 on
+        the same frames: 0.22 px). That is below the 0.3-1 px real systems see: the image
+        effects at the measured levels do not make it; the rest lies outside this image model
+        (tag print and flatness, calibration residuals, rolling shutter). What the profile
+        reproduces is the detector's trouble with small, blurred tags in uneven light.
+        """
+        return CameraRealism(
+            noise_sigma=(2.0, 4.0), shot_noise=(0.01, 0.03), blur_sigma_px=(0.5, 0.9),
+            exposure_s=(0.005, 0.020), floor=(70.0, 140.0), black=(15.0, 45.0),
+            white=(130.0, 220.0), gain_drift=(0.03, 0.10), gain_period_frames=(90.0, 300.0),
+            gain_jitter=(0.01, 0.01), offset_jitter=(1.0, 1.0), vignetting=(0.10, 0.35),
+            gradient=(0.0, 0.40), shadow_probability=0.6, shadow_depth=(0.3, 0.6),
+            shadow_soft_px=(3.0, 20.0), distortion_models=("plumb_bob", "equidistant"),
+            plumb_bob_D=((-0.20, 0.05), (0.0, 0.08), (-1.5e-3, 1.5e-3), (-1.5e-3, 1.5e-3),
+                         (0.0, 0.0)),
+            equidistant_D=((-0.05, 0.05), (-0.02, 0.02), (0.0, 0.0), (0.0, 0.0)),
+            jpeg_quality=(85.0, 95.0), drop_probability=0.01)
+
+    def draw(self, rng: np.random.Generator) -> CameraSettings:
+        """This run's concrete camera: each range drawn uniformly from ``rng`` (a fixed value
+        draws nothing: an ideal realism leaves ``rng`` untouched)."""
+        def u(r: Range) -> float:
+            lo, hi = float(r[0]), float(r[1])
+            if hi < lo:
+                raise ConfigError(f"camera realism range {r}: upper bound below lower")
+            return lo if hi == lo else float(rng.uniform(lo, hi))
+
+        def angle(active: bool) -> float:
+            return float(rng.uniform(0.0, 2.0 * math.pi)) if active else 0.0
+
+        gradient = u(self.gradient)
+        shadow = (self.shadow_probability > 0 and bool(rng.random() < self.shadow_probability))
+        model, D = None, ()
+        if self.distortion_models:
+            k = int(rng.integers(len(self.distortion_models))) if len(self.distortion_models) > 1 \
+                else 0
+            model = self.distortion_models[k]
+            D = tuple(u(r) for r in (self.equidistant_D if model == "equidistant"
+                                     else self.plumb_bob_D))
+        drift = u(self.gain_drift)
+        s = CameraSettings(
+            noise_sigma=u(self.noise_sigma), shot_noise=u(self.shot_noise),
+            blur_sigma_px=u(self.blur_sigma_px), exposure_s=u(self.exposure_s),
+            floor=u(self.floor), black=u(self.black), white=u(self.white), gain_drift=drift,
+            gain_period_frames=u(self.gain_period_frames), gain_phase=angle(drift > 0),
+            gain_jitter=u(self.gain_jitter), offset_jitter=u(self.offset_jitter),
+            vignetting=u(self.vignetting), gradient=gradient, gradient_angle=angle(gradient > 0),
+            shadow_depth=u(self.shadow_depth) if shadow else 0.0,
+            shadow_angle=angle(shadow), shadow_offset=float(rng.uniform(-0.6, 0.6)) if shadow
+            else 0.0, shadow_soft_px=u(self.shadow_soft_px) if shadow else 8.0,
+            distortion_model=model, D=D,
+            jpeg_quality=None if self.jpeg_quality is None else int(round(u(self.jpeg_quality))),
+            drop_probability=float(self.drop_probability))
+        problems = s.check()
+        if problems:
+            raise ConfigError("camera realism: " + "; ".join(problems))
+        return s
 
 
 def camera_pose_from_body(D_BG: np.ndarray, r_G_BG: np.ndarray, D_CB: np.ndarray = D_CB_DOWN,
@@ -97,7 +354,10 @@ class FloorRenderer:
     marker_map: the markers (any cv2.aruco dictionary; ``size`` is the black square's edge);
     noise_sigma: sensor noise standard deviation [DN]; blur: apply the optics blur of
     ``blur_sigma_px`` [px]; seed: noise seed; floor, black, white: grey levels [DN];
-    quiet_zone_cells: white border width in cells of the code.
+    quiet_zone_cells: white border width in cells of the code; realism: a
+    :class:`CameraRealism` (drawn once from ``seed``) or drawn :class:`CameraSettings`, instead
+    of noise_sigma / blur / floor / black / white (None: ``CameraRealism.ideal`` of those).
+    With lens distortion drawn, :attr:`camera` is the distorted camera.
     """
 
     _LEVEL_RATIO = 1.25
@@ -107,15 +367,33 @@ class FloorRenderer:
     def __init__(self, marker_map: MarkerMap, camera: CameraModel, *, noise_sigma: float = 2.0,
                  blur: bool = True, blur_sigma_px: float = 0.5, seed: int = 0,
                  floor: float = 120.0, black: float = 25.0, white: float = 230.0,
-                 quiet_zone_cells: float = 1.0) -> None:
+                 quiet_zone_cells: float = 1.0,
+                 realism: CameraRealism | CameraSettings | None = None) -> None:
         if noise_sigma < 0 or blur_sigma_px < 0 or quiet_zone_cells < 0:
             raise ConfigError("noise_sigma, blur_sigma_px and quiet_zone_cells must be >= 0")
-        self.marker_map = marker_map
-        self.camera = camera
-        self.noise_sigma = float(noise_sigma)
-        self.blur_sigma_px = float(blur_sigma_px) if blur else 0.0
         self.seed = int(seed)
-        self.floor, self.black, self.white = float(floor), float(black), float(white)
+        legacy = (noise_sigma, blur, blur_sigma_px, floor, black, white)
+        if realism is None:
+            realism = CameraRealism.ideal(noise_sigma, blur_sigma_px if blur else 0.0, floor,
+                                          black, white)
+        elif legacy != (2.0, True, 0.5, 120.0, 25.0, 230.0):
+            raise ConfigError("FloorRenderer: give either realism= or noise_sigma/blur/floor/"
+                              "black/white, not both")
+        if isinstance(realism, CameraRealism):
+            # the run's draw comes from its own stream of the seed, apart from the noise's
+            realism = realism.draw(np.random.default_rng([self.seed, 0x5EA1]))
+        problems = realism.check()
+        if problems:
+            raise ConfigError("camera settings: " + "; ".join(problems))
+        self.settings: CameraSettings = realism
+        """This run's concrete camera (noise, blur, light, lens, JPEG, drops)."""
+        self.marker_map = marker_map
+        self.camera = realism.camera(camera)
+        """The camera the images are taken with (with the drawn lens distortion): publish it
+        as camera_info, detect and measure with it."""
+        self.noise_sigma = realism.noise_sigma
+        self.blur_sigma_px = realism.blur_sigma_px
+        self.floor, self.black, self.white = realism.floor, realism.black, realism.white
         self.quiet_zone_cells = float(quiet_zone_cells)
         self._dictionary = aruco_dictionary(marker_map.dictionary)
         self._cells = int(self._dictionary.markerSize) + 2   # data bits plus the black border
@@ -133,6 +411,7 @@ class FloorRenderer:
         self._centres_G = marker_map.positions()
         self._pyramids: dict[int, list[np.ndarray]] = {}
         self._setup_canvas()
+        self._light = realism.illumination(self.camera.width, self.camera.height)
 
     # ---- set-up -----------------------------------------------------------------------------
     def _setup_canvas(self) -> None:
@@ -206,12 +485,53 @@ class FloorRenderer:
         if frame is None:
             frame = self._frame
             self._frame += 1
-        if self.noise_sigma > 0:
+        st = self.settings
+        if self._light is not None:
+            img *= self._light
+        if st.lit:
+            gain, offset = self._exposure_gain(int(frame))
+            img *= np.float32(gain)
+            img += np.float32(offset)
+        if self.noise_sigma > 0 or st.shot_noise > 0:
             noise = np.empty_like(img)
             cv2.setRNGSeed((self.seed * 1_000_003 + int(frame)) & 0x7FFFFFFF)
-            cv2.randn(noise, 0.0, self.noise_sigma)
+            if st.shot_noise > 0:
+                # sigma^2 = read^2 + shot * signal (photon noise grows with the light)
+                cv2.randn(noise, 0.0, 1.0)
+                noise *= np.sqrt(np.float32(self.noise_sigma ** 2)
+                                 + np.float32(st.shot_noise) * np.maximum(img, 0.0))
+            else:
+                cv2.randn(noise, 0.0, self.noise_sigma)
             img += noise
-        return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+        out = np.clip(img + 0.5, 0, 255).astype(np.uint8)
+        if st.jpeg_quality is not None:
+            ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(st.jpeg_quality)])
+            out = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+        return out
+
+    def _exposure_gain(self, frame: int) -> tuple[float, float]:
+        """Gain and offset [DN] of frame ``frame``: the auto-exposure's slow oscillation plus a
+        per-frame jitter drawn from (seed, frame) alone, so any frame renders the same."""
+        st = self.settings
+        gain = 1.0 + st.gain_drift * math.sin(2.0 * math.pi * frame / st.gain_period_frames
+                                              + st.gain_phase)
+        if st.gain_jitter > 0 or st.offset_jitter > 0:
+            g, o = np.random.default_rng([self.seed, frame, 0x6A1]).standard_normal(2)
+            gain *= 1.0 + st.gain_jitter * float(g)
+            return gain, st.offset_jitter * float(o)
+        return gain, 0.0
+
+    def is_dropped(self, frame: int) -> bool:
+        """Whether frame ``frame`` is lost (:func:`drop_frame` with a generator of (seed,
+        frame), so the answer does not depend on which frames were asked about before)."""
+        p = self.settings.drop_probability
+        return drop_frame(np.random.default_rng([self.seed, int(frame), 0xD70]), p) if p > 0 \
+            else False
+
+    def motion(self, omega_C: np.ndarray, v_C: np.ndarray) -> Motion:
+        """Camera motion over this run's exposure (``settings.exposure_s``)."""
+        return Motion(np.asarray(omega_C, float), np.asarray(v_C, float),
+                      self.settings.exposure_s)
 
     def _exposure_poses(self, D_CG: np.ndarray, r_G_CG: np.ndarray, motion: Motion | None
                         ) -> list[tuple[np.ndarray, np.ndarray]]:

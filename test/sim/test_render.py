@@ -1,11 +1,17 @@
 """The simulator's camera (sim/render.py): perspective, determinism, distortion, blur, bad input."""
 from __future__ import annotations
 
+import re
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
 import numpy as np
 import pytest
 
 from fiducial_ins_ros.errors import ConfigError
-from fiducial_ins_ros.sim.render import (FloorRenderer, Motion, camera_pose_from_body,
+from fiducial_ins_ros.sim.render import (CameraRealism, CameraSettings, FloorRenderer, Motion,
+                                         camera_pose_from_body, drop_frame,
                                          markers_fully_in_view, radial_corner_errors,
                                          random_downward_poses)
 from fiducial_ins_ros.vision.camera import CameraModel
@@ -180,3 +186,231 @@ def test_radial_corner_errors_sign_and_size():
     big = 20.0 + 1.01 * (true - 20.0)
     np.testing.assert_allclose(radial_corner_errors(big, true), 0.01 * np.sqrt(200.0))
     assert abs(radial_corner_errors(true + [0.3, -0.2], true).mean()) < 1e-12
+
+
+# ---- camera realism ------------------------------------------------------------------------
+REAL = Path(__file__).resolve().parents[2].parent / "shared" / "real"
+SWARMATHON = REAL / "apriltag_swarmathon"
+
+
+def test_ideal_realism_renders_todays_images_bit_for_bit():
+    """``CameraRealism.ideal()`` (and the legacy keyword arguments) is the renderer as it was:
+    the same pixels, with and without motion blur and distortion, and its draw takes nothing
+    from the generator."""
+    poses = random_downward_poses(3, seed=2)
+    mot = Motion(np.array([0.5, 0.2, 0.1]), np.array([1.0, 0.0, 0.0]), 0.01)
+    for cam in (CameraModel.from_fov(), CameraModel.from_fov(D=[-0.25, 0.07, 0.001, 0, 0])):
+        for kw, ideal in (({}, CameraRealism.ideal()),
+                          ({"noise_sigma": 0.0, "blur": False}, CameraRealism.ideal(0.0, 0.0)),
+                          ({"noise_sigma": 3.0, "floor": 100.0},
+                           CameraRealism.ideal(3.0, floor=100.0))):
+            a, b = FloorRenderer(MAP, cam, seed=4, **kw), FloorRenderer(MAP, cam, seed=4,
+                                                                       realism=ideal)
+            assert b.camera is cam and not b.is_dropped(0)
+            for D, r in poses:
+                np.testing.assert_array_equal(a.render(D, r, frame=1), b.render(D, r, frame=1))
+                np.testing.assert_array_equal(a.render(D, r, motion=mot, frame=2),
+                                              b.render(D, r, motion=mot, frame=2))
+    rng = np.random.default_rng(3)
+    before = rng.bit_generator.state
+    CameraRealism.ideal().draw(rng)
+    assert rng.bit_generator.state == before
+
+
+def test_realistic_draw_is_seeded_and_within_its_ranges():
+    real = CameraRealism.realistic()
+    draws = [real.draw(np.random.default_rng(s)) for s in range(200)]
+    assert real.draw(np.random.default_rng(7)) == draws[7]
+    for f in ("noise_sigma", "shot_noise", "blur_sigma_px", "exposure_s", "floor", "black",
+              "white", "gain_drift", "vignetting", "gradient"):
+        lo, hi = getattr(real, f)
+        vals = np.array([getattr(d, f) for d in draws])
+        assert np.all((vals >= lo) & (vals <= hi)), f
+        assert vals.std() > 0.2 * (hi - lo) / np.sqrt(12.0) or hi == lo, f
+    models = [d.distortion_model for d in draws]
+    assert 60 < models.count("plumb_bob") < 140 and models.count("equidistant") > 60
+    shadows = np.mean([d.shadow_depth > 0 for d in draws])
+    assert 0.5 < shadows < 0.7
+    assert all(d.jpeg_quality is not None and 80 <= d.jpeg_quality <= 95 for d in draws)
+    assert all(d.black < d.white and not d.check() for d in draws)
+    # the renderer draws from its seed and takes pictures with the drawn lens
+    cam = CameraModel.from_fov()
+    r = FloorRenderer(MAP, cam, seed=5, realism=real)
+    assert r.settings == FloorRenderer(MAP, cam, seed=5, realism=real).settings
+    assert r.settings != FloorRenderer(MAP, cam, seed=6, realism=real).settings
+    assert r.camera.is_distorted and r.camera.distortion_model == r.settings.distortion_model
+    np.testing.assert_array_equal(r.camera.K, cam.K)
+    assert r.motion(np.zeros(3), np.ones(3)).exposure_s == r.settings.exposure_s
+
+
+def test_realism_bad_input_errors():
+    cam = CameraModel.from_fov()
+    real = CameraRealism.realistic()
+    with pytest.raises(ConfigError, match="already has lens distortion"):
+        FloorRenderer(MAP, CameraModel.from_fov(D=[-0.1, 0, 0, 0, 0]), realism=real)
+    # without drawn distortion a distorted camera is fine
+    nodist = replace(real, distortion_models=())
+    assert FloorRenderer(MAP, CameraModel.from_fov(D=[-0.1, 0, 0, 0, 0]),
+                         realism=nodist).camera.is_distorted
+    with pytest.raises(ConfigError, match="not both"):
+        FloorRenderer(MAP, cam, noise_sigma=3.0, realism=real)
+    with pytest.raises(ConfigError, match="upper bound"):
+        replace(real, noise_sigma=(3.0, 1.0)).draw(np.random.default_rng(0))
+    with pytest.raises(ConfigError, match="drop_probability"):
+        FloorRenderer(MAP, cam, realism=CameraSettings(drop_probability=1.5))
+    with pytest.raises(ConfigError, match="jpeg_quality"):
+        FloorRenderer(MAP, cam, realism=CameraSettings(jpeg_quality=0))
+    with pytest.raises(ConfigError, match=r"\[0, 1\)"):
+        FloorRenderer(MAP, cam, realism=CameraSettings(vignetting=1.2))
+
+
+def test_dropped_frames_follow_one_seeded_rule():
+    """The per-frame rule: a Bernoulli draw of drop_probability; none without it (and then no
+    draw at all); the renderer's answer for a frame depends on (seed, frame) only."""
+    rng = np.random.default_rng(1)
+    state = rng.bit_generator.state
+    assert not any(drop_frame(rng, 0.0) for _ in range(100))
+    assert rng.bit_generator.state == state
+    n, p = 20000, 0.01
+    drops = sum(drop_frame(rng, p) for _ in range(n))
+    assert abs(drops - n * p) < 4.0 * np.sqrt(n * p * (1 - p))
+    cam = CameraModel.from_fov()
+    settings = CameraSettings(drop_probability=0.05)
+    r = FloorRenderer(MAP, cam, seed=3, realism=settings)
+    forward = [r.is_dropped(k) for k in range(4000)]
+    backward = [r.is_dropped(k) for k in reversed(range(4000))][::-1]
+    assert forward == backward
+    assert abs(sum(forward) - 200) < 4.0 * np.sqrt(4000 * 0.05 * 0.95)
+    assert forward != [FloorRenderer(MAP, cam, seed=4, realism=settings).is_dropped(k)
+                       for k in range(4000)]
+
+
+def test_brightness_drift_vignetting_and_shadow():
+    """On a bare floor (camera looking up: nothing in view): the frame mean follows the
+    auto-exposure gain, the corners lose ``vignetting`` of the light, a shadow darkens one side
+    by its depth."""
+    cam = CameraModel.from_fov()
+    up = (np.eye(3), np.array([0.0, 0.0, 1.0]))
+    drift = CameraSettings(noise_sigma=0.0, blur_sigma_px=0.0, gain_drift=0.1,
+                           gain_period_frames=100.0, gain_jitter=0.01, offset_jitter=1.0)
+    r = FloorRenderer(MAP, cam, seed=1, realism=drift)
+    means = np.array([r.render(*up, frame=k).mean() for k in range(0, 100, 5)])
+    expected = 120.0 * (1 + 0.1 * np.sin(2 * np.pi * np.arange(0, 100, 5) / 100.0))
+    assert np.all(np.abs(means - expected) < 120.0 * 0.04 + 4.0)
+    assert means.max() - means.min() > 20.0
+    np.testing.assert_array_equal(r.render(*up, frame=7), r.render(*up, frame=7))
+    vig = FloorRenderer(MAP, cam, realism=CameraSettings(noise_sigma=0.0, blur_sigma_px=0.0,
+                                                         vignetting=0.3)).render(*up)
+    assert abs(float(vig[240, 320]) - 120.0) <= 1.0
+    assert abs(float(vig[0, 0]) - 120.0 * 0.7) <= 1.5
+    shadow = CameraSettings(noise_sigma=0.0, blur_sigma_px=0.0, shadow_depth=0.5,
+                            shadow_angle=0.0, shadow_offset=0.0, shadow_soft_px=4.0)
+    img = FloorRenderer(MAP, cam, realism=shadow).render(*up).astype(float)
+    assert abs(img[:, :250].mean() - 120.0) < 1.0          # lit side (left of the line)
+    assert abs(img[:, 390:].mean() - 60.0) < 1.0           # shadowed side
+
+
+def _noise_dn(image: np.ndarray) -> float:
+    """Immerkaer's noise estimate [DN] (a 3x3 Laplacian difference, robust to the scene)."""
+    M = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], float)
+    H, W = image.shape
+    s = np.abs(cv2.filter2D(image.astype(float), -1, M))[1:-1, 1:-1].sum()
+    return s * np.sqrt(np.pi / 2.0) / (6.0 * (W - 2) * (H - 2))
+
+
+def _edge_spread_px(image: np.ndarray, quads: np.ndarray) -> float:
+    """Median spread [px] (second moment of the positive gradient) of profiles across the
+    tags' outer edges, between 30 and 70 % of each edge: the blur a corner detector sees
+    (optics, motion, pixel integration, JPEG)."""
+    f = image.astype(np.float32)
+    s = np.linspace(-3.0, 3.0, 61)
+    mid = 0.5 * (s[1:] + s[:-1])
+    out = []
+    for q in np.asarray(quads, float).reshape(-1, 4, 2):
+        c = q.mean(0)
+        for k in range(4):
+            a, b = q[k], q[(k + 1) % 4]
+            e = (b - a) / np.linalg.norm(b - a)
+            n = np.array([e[1], -e[0]])
+            n = n if np.dot(0.5 * (a + b) - c, n) > 0 else -n
+            for t in np.linspace(0.3, 0.7, 5):
+                pts = ((a + t * (b - a))[None] + s[:, None] * n[None]).astype(np.float32)
+                prof = cv2.remap(f, pts[:, None, 0].copy(), pts[:, None, 1].copy(),
+                                 cv2.INTER_LINEAR)[:, 0]
+                g = np.maximum(np.diff(prof), 0.0)
+                if g.sum() < 20:
+                    continue
+                m = (g * mid).sum() / g.sum()
+                out.append(np.sqrt((g * (mid - m) ** 2).sum() / g.sum()))
+    return float(np.median(out))
+
+
+def _realistic_frames(n_runs: int = 6, per_run: int = 5):
+    """Frames of ``CameraRealism.realistic()``: (renderer, image, D_CG, r_G_CG), 20-40 px
+    markers (1.6-3.2 m over 0.2 m tags), moving (omega ~0.3 rad/s, v ~0.5 m/s per axis)."""
+    mm = MarkerMap.grid(21, 21, 0.5, 0.2)
+    out = []
+    for seed in range(n_runs):
+        r = FloorRenderer(mm, CameraModel.from_fov(), seed=seed, realism=CameraRealism.realistic())
+        rng = np.random.default_rng(seed)
+        for j, (D, p) in enumerate(random_downward_poses(per_run, seed=seed + 50,
+                                                         height=(1.6, 3.2), xy_half_range=2.0,
+                                                         tilt_sigma_rad=0.15)):
+            mot = r.motion(rng.normal(0.0, 0.3, 3), rng.normal(0.0, 0.5, 3))
+            out.append((r, r.render(D, p, motion=mot, frame=j), D, p))
+    return mm, out
+
+
+def test_realistic_corner_noise_after_detection():
+    """Corner error of the detector against the true corners on realistic frames (noise,
+    blur, motion over 5-20 ms, light, lens, JPEG). Measured: median 0.10 px, rms 0.15 px,
+    p95 0.26 px (AprilTag 3 on the same frames: median 0.22 px). The image effects at the
+    levels measured on real photographs (test below) give less than the 0.3-1 px corner noise
+    real systems show; the rest comes from outside the image model (print and flatness of
+    the tags, calibration residuals), see the docstring of ``CameraRealism.realistic``."""
+    mm, frames = _realistic_frames()
+    errs, n_truth = [], 0
+    for r, image, D, p in frames:
+        truth = markers_fully_in_view(mm, r.camera, D, p, min_edge_px=20.0)
+        det = MarkerDetector(mm, r.camera).detect(image)
+        got = {int(i): c for i, c in zip(det.ids, det.corners)}
+        n_truth += len(truth)
+        errs += [np.linalg.norm(got[m] - c, axis=1) for m, c in truth.items() if m in got]
+    e = np.concatenate(errs)
+    print(f"realistic corner error: median {np.median(e):.3f} px, rms "
+          f"{np.sqrt((e ** 2).mean()):.3f} px, p95 {np.percentile(e, 95):.3f} px over "
+          f"{len(errs)} markers of {n_truth}")
+    assert n_truth >= 600
+    assert 0.05 <= np.median(e) <= 0.2
+    assert np.percentile(e, 95) < 0.5
+
+
+@pytest.mark.skipif(not SWARMATHON.is_dir(), reason=f"{SWARMATHON} absent (real photographs)")
+def test_realistic_images_look_like_the_real_photographs():
+    """Noise (Immerkaer) and tag edge spread measured the same way on AprilTag 3's three
+    real photographs (tags from its reference detections) and on realistic renders.
+    Measured: photographs 2.3-2.8 DN and 0.73-0.77 px; renders (6 runs, each its own draw:
+    JPEG quality takes away much of the noise, motion blur adds spread) 0.7-3.7 DN (median
+    1.5) and 0.64-1.16 px (median 0.75); their
+    medians must be within 1 DN and 0.1 px of the photographs' range."""
+    real_noise, real_spread = [], []
+    for jpg in sorted(SWARMATHON.glob("*.jpg")):
+        image = cv2.imread(str(jpg), cv2.IMREAD_GRAYSCALE)
+        quads = [np.array([float(x) for x in re.findall(r"[-\d.]+", line)[1:]]).reshape(4, 2)
+                 - 0.5 for line in jpg.with_suffix(".txt").read_text().splitlines()]
+        real_noise.append(_noise_dn(image))
+        real_spread.append(_edge_spread_px(image, np.array(quads)))
+    mm, frames = _realistic_frames(n_runs=6, per_run=1)
+    noise, spread = [], []
+    for r, image, D, p in frames:
+        truth = markers_fully_in_view(mm, r.camera, D, p, min_edge_px=20.0)
+        noise.append(_noise_dn(image))
+        spread.append(_edge_spread_px(image, np.array(list(truth.values()))))
+    print(f"photographs: noise {np.round(real_noise, 2)} DN, edge spread "
+          f"{np.round(real_spread, 2)} px; realistic renders: noise {np.round(noise, 2)} DN, "
+          f"edge spread {np.round(spread, 2)} px")
+    assert all(2.0 <= v <= 3.0 for v in real_noise) and all(0.65 <= v <= 0.85
+                                                          for v in real_spread)
+    assert all(0.3 <= v <= 5.0 for v in noise) and all(0.5 <= v <= 1.3 for v in spread)
+    assert min(real_noise) - 1.0 <= np.median(noise) <= max(real_noise) + 1.0
+    assert min(real_spread) - 0.1 <= np.median(spread) <= max(real_spread) + 0.1
