@@ -52,8 +52,9 @@ from ..vision.camera import DISTORTION_MODELS, CameraModel
 from ..vision.detector import aruco_dictionary
 from ..vision.markers import MarkerMap
 
-__all__ = ["CameraRealism", "CameraSettings", "FloorRenderer", "Motion", "drop_frame", "camera_pose_from_body", "true_corners_px",
-           "random_downward_poses", "markers_fully_in_view", "radial_corner_errors"]
+__all__ = ["CameraRealism", "CameraSettings", "FloorRenderer", "Motion", "drop_frame",
+           "camera_pose_from_body", "true_corners_px", "random_downward_poses", "realistic_frames",
+           "markers_fully_in_view", "radial_corner_errors"]
 
 D_CB_DOWN = np.diag([1.0, -1.0, -1.0])
 """Default mounting: camera x = body x, y = -body y, z = -body z (looking down), MODEL.md (9)."""
@@ -659,6 +660,28 @@ def random_downward_poses(n: int, seed: int = 0, height: tuple[float, float] = (
         r = np.array([rng.uniform(-xy_half_range, xy_half_range),
                       rng.uniform(-xy_half_range, xy_half_range), h])
         out.append((D_CG, r))
+    return out
+
+
+def realistic_frames(marker_map: MarkerMap, camera: CameraModel, n_runs: int = 6,
+                     per_run: int = 5, height: tuple[float, float] = (1.6, 3.2),
+                     omega_sigma: float = 0.3, v_sigma: float = 0.5
+                     ) -> list[tuple["FloorRenderer", np.ndarray, np.ndarray, np.ndarray]]:
+    """Frames of ``CameraRealism.realistic()`` for tests and benchmarks: ``n_runs`` runs
+    (seeds 0..n_runs-1, each its own draw of the camera), ``per_run`` random downward poses
+    each at ``height`` [m] (1.6-3.2 m: 20-40 px edges for 0.2 m tags with the 90 deg camera),
+    moving with rates of ``omega_sigma`` [rad/s] and ``v_sigma`` [m/s] per axis over the
+    drawn exposure. Returns (renderer, image, D_CG, r_G_CG); ``renderer.camera`` is the
+    camera to detect with."""
+    out = []
+    for seed in range(n_runs):
+        r = FloorRenderer(marker_map, camera, seed=seed, realism=CameraRealism.realistic())
+        rng = np.random.default_rng(seed)
+        for j, (D, p) in enumerate(random_downward_poses(per_run, seed=seed + 50, height=height,
+                                                         xy_half_range=2.0,
+                                                         tilt_sigma_rad=0.15)):
+            mot = r.motion(rng.normal(0.0, omega_sigma, 3), rng.normal(0.0, v_sigma, 3))
+            out.append((r, r.render(D, p, motion=mot, frame=j), D, p))
     return out
 
 

@@ -93,49 +93,91 @@ def _distort_pixels(camera: CameraModel, uv_ideal: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class DetectorConfig:
-    """Tuning of the detector. Defaults were tuned on rendered 640x480 frames (bench_vision.py).
+    """Tuning of the detector. Defaults chosen on real photographs (AprilTag 3's own test
+    photographs, ../shared/real/apriltag_swarmathon: sunlit, blurred, 13-45 px tags, JPEG) and
+    on rendered frames of ``CameraRealism.realistic()`` (test/vision/test_detector.py,
+    test_real_data.py); the figures below are from those tests.
 
-    adaptive_win_*: adaptive-threshold window sizes [px] (min, max, step) of ArucoDetector; one
-    15 px window: each further window costs a full contour pass and found nothing more here;
+    adaptive_win_*: adaptive-threshold window sizes [px] (min, max, step) of ArucoDetector:
+    5, 14 and 23 px. The former single 15 px window found 28 of AprilTag 3's 47 tags in the
+    photographs and 92.9 % of the rendered realistic markers with 20-40 px edges (all the
+    former settings together; these find 42 and 98.8 %); a small
+    window separates the 2-3 px cells of small blurred tags, a large one holds large cells
+    and shadowed borders (each window is one more contour pass over the frame: three of them
+    cost about 2-3x the ArucoDetector time of one);
+    adaptive_thresh_constant: 5 (cv2's 7 lost low-contrast tags in shadow);
     min_perimeter_rate: smallest marker perimeter as a fraction of the image's larger side
-    (0.08: a 13 px edge at 640 px; smaller ones are mostly noise blobs that cost decoding time);
+    (0.03, cv2's default: a 5 px edge at 640 px; the former 0.08, a 13 px edge, dropped the
+    photographs' smallest tags before decoding);
+    error_correction_rate: 1.0, all the bit errors the dictionary's Hamming distance can
+    correct uniquely (5 for 36h11; cv2's 0.6 corrects 3): blur and JPEG flip cells of 2-3 px
+    (photographs: 44 tags found with 1.0, 42 with 0.8, 40 with 0.6). A random pattern then
+    passes as some 36h11 code more often (about 6.5x as often as with 4 bits): 5 wrong ids
+    among the rendered realistic markers, each rejected by the code check
+    (``max_code_errors``);
+    perspective_px_per_cell: ArucoDetector samples each code cell over this many pixels when
+    it removes the perspective (8 rather than cv2's 4: a finer, less aliased sampling of
+    blurred small cells);
     min_marker_distance_rate, min_group_distance: ArucoDetector's merging of nearby candidates;
     both 0, because with the default values a marker's black square is merged with the
     slightly larger square of its white quiet zone (a 1-cell zone on a darker floor), the
-    larger one is kept, fails to decode and about 4 % of the markers are lost;
+    larger one is kept, fails to decode and about 4 % of the markers are lost (the windows
+    run as separate ArucoDetectors, see :class:`MarkerDetector`);
     polygonal_approx_accuracy_rate: approxPolyDP tolerance as a fraction of the contour's
     perimeter (0.03 rather than OpenCV's 0.03-0.05: ArucoDetector is about 10 % faster, with
     the same recall on pinhole, plumb_bob and equidistant frames; 0.02 starts losing markers);
     refine: edge-line refinement on (off: the raw ArucoDetector contour corners);
+    max_code_errors: a decoded marker is dropped (and counted) when more of its cells than
+    this, sampled at its refined corners, disagree with its id's code (-1: no check): the
+    wrong decodings on the rendered realistic frames were 10-27 cells off, right ones 87 %
+    with none and 97 % with at most 3 (the rest partly outside the image);
     refine_iterations: re-centred fine passes after the coarse one (one is enough: a second
     changed the median corner error by < 0.001 px on the rendered frames); use_aruco3: ArucoDetector's faster
     pyramid search (misses small markers; off by default).
     """
 
-    adaptive_win_min: int = 15
-    adaptive_win_max: int = 15
-    adaptive_win_step: int = 10
-    adaptive_thresh_constant: float = 7.0
-    min_perimeter_rate: float = 0.08
+    adaptive_win_min: int = 5
+    adaptive_win_max: int = 23
+    adaptive_win_step: int = 9
+    adaptive_thresh_constant: float = 5.0
+    min_perimeter_rate: float = 0.03
     polygonal_approx_accuracy_rate: float = 0.03
     min_distance_to_border: int = 2
-    error_correction_rate: float = 0.6
+    error_correction_rate: float = 1.0
+    perspective_px_per_cell: int = 8
     min_marker_distance_rate: float = 0.0
     min_group_distance: float = 0.0
     refine: bool = True
     refine_iterations: int = 1
+    max_code_errors: int = 8
     use_aruco3: bool = False
 
-    def aruco_parameters(self) -> cv2.aruco.DetectorParameters:
+    @property
+    def windows(self) -> tuple[int, ...]:
+        """The adaptive-threshold window sizes [px]: min, min + step, ... up to max."""
+        lo, hi, step = int(self.adaptive_win_min), int(self.adaptive_win_max), \
+            int(self.adaptive_win_step)
+        if lo < 3 or hi < lo or step < 1:
+            raise ConfigError(f"adaptive-threshold windows {lo}..{hi} step {step}: need "
+                              "3 <= min <= max and step >= 1")
+        return tuple(range(lo, hi + 1, step))
+
+    def aruco_parameters(self, window: int | None = None) -> cv2.aruco.DetectorParameters:
+        """ArucoDetector's parameters, for one adaptive-threshold window ``window`` [px] (the
+        detector runs one ArucoDetector per window, see :class:`MarkerDetector`), or for the
+        whole range (None)."""
         p = cv2.aruco.DetectorParameters()
-        p.adaptiveThreshWinSizeMin = int(self.adaptive_win_min)
-        p.adaptiveThreshWinSizeMax = int(self.adaptive_win_max)
+        lo, hi = (window, window) if window is not None else (self.adaptive_win_min,
+                                                              self.adaptive_win_max)
+        p.adaptiveThreshWinSizeMin = int(lo)
+        p.adaptiveThreshWinSizeMax = int(hi)
         p.adaptiveThreshWinSizeStep = int(self.adaptive_win_step)
         p.adaptiveThreshConstant = float(self.adaptive_thresh_constant)
         p.minMarkerPerimeterRate = float(self.min_perimeter_rate)
         p.polygonalApproxAccuracyRate = float(self.polygonal_approx_accuracy_rate)
         p.minDistanceToBorder = int(self.min_distance_to_border)
         p.errorCorrectionRate = float(self.error_correction_rate)
+        p.perspectiveRemovePixelPerCell = int(self.perspective_px_per_cell)
         p.minMarkerDistanceRate = float(self.min_marker_distance_rate)
         p.minGroupDistance = float(self.min_group_distance)
         p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
@@ -149,13 +191,16 @@ class Detections:
 
     ids (n,) and corners (n, 4, 2) [px, OpenCV order] of the *mapped* markers (an id seen twice
     appears twice: :attr:`duplicate_ids` lists those); unmapped_ids: decoded ids that are not in
-    the map (ignored); refined (n,) bool: whether the edge-line refinement succeeded.
+    the map (ignored); refined (n,) bool: whether the edge-line refinement succeeded;
+    code_rejected: decodings dropped because the quad's cells disagree with the decoded id's
+    code (:attr:`DetectorConfig.max_code_errors`).
     """
 
     ids: np.ndarray
     corners: np.ndarray
     refined: np.ndarray
     unmapped_ids: tuple[int, ...] = field(default=())
+    code_rejected: int = 0
 
     @property
     def duplicate_ids(self) -> tuple[int, ...]:
@@ -170,7 +215,16 @@ class Detections:
 
 
 class MarkerDetector:
-    """Finds the markers of ``marker_map``'s dictionary in 8-bit mono images of ``camera``."""
+    """Finds the markers of ``marker_map``'s dictionary in 8-bit mono images of ``camera``.
+
+    One ArucoDetector per adaptive-threshold window, their markers joined (repeated decodings
+    of one marker merged, :func:`_merge_coincident`): cv2 5.1's own multi-window pass groups
+    the near-identical contours one marker gives in several windows and then loses some
+    markers that every single window finds (on a clean rendered frame at 1.3 m, 3 of 20 with
+    windows 5..23; with candidate merging at 2 % of the perimeter instead, a close-up marker
+    with 20 px cells was lost). The cost is about the same: each window is one threshold,
+    contour and decoding pass either way.
+    """
 
     def __init__(self, marker_map: MarkerMap, camera: CameraModel,
                  config: DetectorConfig | None = None) -> None:
@@ -179,8 +233,11 @@ class MarkerDetector:
         self.config = config or DetectorConfig()
         self.dictionary = aruco_dictionary(marker_map.dictionary)
         self.cells = int(self.dictionary.markerSize) + 2
-        self._detector = cv2.aruco.ArucoDetector(self.dictionary, self.config.aruco_parameters())
+        self._detectors = [cv2.aruco.ArucoDetector(self.dictionary,
+                                                   self.config.aruco_parameters(w))
+                           for w in self.config.windows]
         self._mapped = set(int(i) for i in marker_map.ids)
+        self._codes: dict[int, np.ndarray] = {}
 
     def detect(self, image: np.ndarray) -> Detections:
         """Detect, decode and refine. Raises InputRejected for an unusable image."""
@@ -202,12 +259,10 @@ class MarkerDetector:
             except InputRejected as e:
                 out[k] = e
                 continue
-            corners, ids, _ = self._detector.detectMarkers(image)
-            if ids is None or len(ids) == 0:
+            id_list, quads = self.aruco_candidates(image)
+            if not id_list:
                 out[k] = Detections(np.zeros(0, int), np.zeros((0, 4, 2)), np.zeros(0, bool))
                 continue
-            id_list = ids.ravel().tolist()
-            quads = np.array(corners, np.float64).reshape(-1, 4, 2)
             mapped = [i in self._mapped for i in id_list]
             unmapped: tuple[int, ...] = ()
             if not all(mapped):
@@ -223,12 +278,102 @@ class MarkerDetector:
                 quads, refined = _refine_edges([f[1] for f in found], counts, quads, self.cells,
                                                self.camera, self.config.refine_iterations)
             start = 0
-            for (k, _, id_list, _, unmapped), c in zip(found, counts):
-                ids, q, ok = _merge_coincident(np.array(id_list, int), quads[start:start + c],
-                                               refined[start:start + c])
-                out[k] = Detections(ids, q, ok, unmapped)
+            for (k, image, id_list, _, unmapped), c in zip(found, counts):
+                ids, q, ok = np.array(id_list, int), quads[start:start + c], \
+                    refined[start:start + c]
                 start += c
+                n_bad = 0
+                if self.config.max_code_errors >= 0 and ids.size:
+                    good = self._code_errors(image, ids, q) <= self.config.max_code_errors
+                    n_bad = int(ids.size - good.sum())
+                    if n_bad:
+                        ids, q, ok = ids[good], q[good], ok[good]
+                ids, q, ok = _merge_coincident(ids, q, ok)
+                out[k] = Detections(ids, q, ok, unmapped, n_bad)
         return out  # type: ignore[return-value]
+
+    def _code_errors(self, image: np.ndarray, ids: np.ndarray, quads: np.ndarray) -> np.ndarray:
+        """Cells (n,) of each quad, sampled at its cell centres through the homography of its
+        (refined) corners and thresholded at the quad's own Otsu level, that disagree with the
+        code of its decoded id (black border included). A marker decoded right disagrees in
+        0-2 cells nearly always; a wrong decoding (a pattern within ArucoDetector's error
+        correction of some code on its coarser sampling) in 10-27 on the rendered frames."""
+        cells = self.cells
+        n = ids.size
+        pts = quads if not self.camera.is_distorted else \
+            undistort_pixels(self.camera, quads.reshape(-1, 2)).reshape(n, 4, 2)
+        src = np.array([[0.0, 0.0], [cells, 0.0], [cells, cells], [0.0, cells]])
+        A = np.zeros((n, 8, 8))
+        b = np.zeros((n, 8))
+        for k, (x, y) in enumerate(src):
+            u, v = pts[:, k, 0], pts[:, k, 1]
+            A[:, 2 * k, 0:3] = (x, y, 1.0)
+            A[:, 2 * k + 1, 3:6] = (x, y, 1.0)
+            A[:, 2 * k, 6], A[:, 2 * k, 7] = -u * x, -u * y
+            A[:, 2 * k + 1, 6], A[:, 2 * k + 1, 7] = -v * x, -v * y
+            b[:, 2 * k], b[:, 2 * k + 1] = u, v
+        det_ok = np.abs(np.linalg.det(A)) > 1e-12
+        A[~det_ok] = np.eye(8)
+        h = np.linalg.solve(A, b[..., None])[..., 0]
+        Hm = np.concatenate((h, np.ones((n, 1))), axis=1).reshape(n, 3, 3)
+        centres = self._cell_centres()                                       # (3, c^2)
+        p = Hm @ centres
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = (p[:, :2] / p[:, 2:]).transpose(0, 2, 1).reshape(-1, 2)
+        if self.camera.is_distorted:
+            uv = _distort_pixels(self.camera, uv)
+        uv = np.where(np.isfinite(uv), uv, -1.0).astype(np.float32)
+        m = cells * cells
+        samples = cv2.remap(image, uv.reshape(n, m, 2), None, cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_REPLICATE).reshape(n, m).astype(np.float64)
+        # Otsu's threshold per quad over its m samples
+        srt = np.sort(samples, axis=1)
+        cs = np.cumsum(srt, axis=1)
+        k = np.arange(1, m)
+        w0 = k / m
+        mu0 = cs[:, :-1] / k
+        mu1 = (cs[:, -1:] - cs[:, :-1]) / (m - k)
+        j = np.argmax(w0 * (1.0 - w0) * (mu0 - mu1) ** 2, axis=1)
+        thr = 0.5 * (srt[np.arange(n), j] + srt[np.arange(n), j + 1])
+        bits = (samples > thr[:, None]).reshape(n, cells, cells)
+        expected = np.stack([self._code(int(i)) for i in ids])
+        errors = (bits != expected).sum(axis=(1, 2))
+        errors[~det_ok] = m
+        return errors
+
+    def _cell_centres(self) -> np.ndarray:
+        """Homogeneous cell-centre coordinates (3, cells^2) of the canonical marker square."""
+        g = np.arange(self.cells) + 0.5
+        gx, gy = np.meshgrid(g, g)
+        return np.stack((gx.ravel(), gy.ravel(), np.ones(gx.size)))
+
+    def _code(self, marker_id: int) -> np.ndarray:
+        """Cells (cells, cells) bool of ``marker_id``, white True, with its black border."""
+        code = self._codes.get(marker_id)
+        if code is None:
+            ms = self.cells - 2
+            inner = self.dictionary.getBitsFromByteList(
+                self.dictionary.bytesList[marker_id:marker_id + 1], ms).reshape(ms, ms) > 0
+            code = np.zeros((self.cells, self.cells), bool)
+            code[1:-1, 1:-1] = inner
+            self._codes[marker_id] = code
+        return code
+
+
+    def aruco_candidates(self, image: np.ndarray) -> tuple[list[int], np.ndarray]:
+        """ArucoDetector's decoded markers in ``image`` (checked uint8 mono) over every
+        threshold window, before refinement: ids and raw contour corners (n, 4, 2) [px], one
+        marker possibly more than once (one per window that found it)."""
+        id_list: list[int] = []
+        parts = []
+        for det in self._detectors:
+            corners, ids, _ = det.detectMarkers(image)
+            if ids is not None and len(ids):
+                id_list += ids.ravel().tolist()
+                parts.append(np.array(corners, np.float64).reshape(-1, 4, 2))
+        quads = (np.concatenate(parts) if len(parts) > 1 else parts[0]) if parts \
+            else np.zeros((0, 4, 2))
+        return id_list, quads
 
 
 def _merge_coincident(ids: np.ndarray, quads: np.ndarray, refined: np.ndarray

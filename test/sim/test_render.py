@@ -13,7 +13,7 @@ from fiducial_ins_ros.errors import ConfigError
 from fiducial_ins_ros.sim.render import (CameraRealism, CameraSettings, FloorRenderer, Motion,
                                          camera_pose_from_body, drop_frame,
                                          markers_fully_in_view, radial_corner_errors,
-                                         random_downward_poses)
+                                         random_downward_poses, realistic_frames)
 from fiducial_ins_ros.vision.camera import CameraModel
 from fiducial_ins_ros.vision.detector import MarkerDetector
 from fiducial_ins_ros.vision.markers import MarkerMap
@@ -346,19 +346,8 @@ def _edge_spread_px(image: np.ndarray, quads: np.ndarray) -> float:
 
 
 def _realistic_frames(n_runs: int = 6, per_run: int = 5):
-    """Frames of ``CameraRealism.realistic()``: (renderer, image, D_CG, r_G_CG), 20-40 px
-    markers (1.6-3.2 m over 0.2 m tags), moving (omega ~0.3 rad/s, v ~0.5 m/s per axis)."""
     mm = MarkerMap.grid(21, 21, 0.5, 0.2)
-    out = []
-    for seed in range(n_runs):
-        r = FloorRenderer(mm, CameraModel.from_fov(), seed=seed, realism=CameraRealism.realistic())
-        rng = np.random.default_rng(seed)
-        for j, (D, p) in enumerate(random_downward_poses(per_run, seed=seed + 50,
-                                                         height=(1.6, 3.2), xy_half_range=2.0,
-                                                         tilt_sigma_rad=0.15)):
-            mot = r.motion(rng.normal(0.0, 0.3, 3), rng.normal(0.0, 0.5, 3))
-            out.append((r, r.render(D, p, motion=mot, frame=j), D, p))
-    return mm, out
+    return mm, realistic_frames(mm, CameraModel.from_fov(), n_runs, per_run)
 
 
 def test_realistic_corner_noise_after_detection():

@@ -6,7 +6,8 @@ import pytest
 
 from fiducial_ins_ros.errors import InputRejected
 from fiducial_ins_ros.sim.render import (FloorRenderer, markers_fully_in_view, radial_corner_errors,
-                                         random_downward_poses)
+                                         random_downward_poses, realistic_frames,
+                                         true_corners_px)
 from fiducial_ins_ros.vision.camera import CameraModel
 from fiducial_ins_ros.vision.detector import Detections, MarkerDetector
 from fiducial_ins_ros.vision.markers import MarkerMap
@@ -132,3 +133,33 @@ def test_close_up_markers_refined_when_the_contour_is_inside_the_edge():
           f"max {np.max(worst):.3f} px")
     assert n >= 40
     assert np.max(worst) < 0.5
+
+
+def _wrong_ids(marker_map, camera, det, D_CG, r_G_CG) -> int:
+    """Detections whose id is not the marker at their place: corners over 3 px from that id's
+    true projected corners (markers partly out of view included)."""
+    ids, uv, _ = true_corners_px(marker_map, camera, D_CG, r_G_CG, det.ids)
+    err = np.linalg.norm(det.corners - uv, axis=2).max(axis=1)
+    return int(np.sum(~(err < 3.0)))
+
+
+def test_realistic_frames_small_markers_recall():
+    """CameraRealism.realistic() frames with 20-40 px markers (blur, motion over 5-20 ms,
+    uneven light and shadows, lens distortion, JPEG), detected with each run's distorted
+    camera: >= 98 % of the markers fully in view found, no wrong id. The former settings
+    (one 15 px threshold window, min_perimeter_rate 0.08, error correction 0.6) found 92.9 %
+    here (see the commit that changed them)."""
+    mm = MarkerMap.grid(21, 21, 0.5, 0.2)
+    frames = realistic_frames(mm, CameraModel.from_fov(), n_runs=8, per_run=6)
+    n_truth = n_found = wrong = 0
+    for renderer, image, D, r in frames:
+        truth = markers_fully_in_view(mm, renderer.camera, D, r, min_edge_px=20.0)
+        det = MarkerDetector(mm, renderer.camera).detect(image)
+        n_truth += len(truth)
+        n_found += len(set(truth) & set(det.ids.tolist()))
+        wrong += _wrong_ids(mm, renderer.camera, det, D, r)
+    print(f"realistic frames: recall {n_found / n_truth:.4f} ({n_found} of {n_truth}), "
+          f"{wrong} wrong ids")
+    assert n_truth >= 1000
+    assert n_found / n_truth >= 0.98
+    assert wrong == 0

@@ -1,6 +1,7 @@
 """Real recordings in ../shared/real (skipped when absent): real corners, real distortion."""
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import cv2
@@ -153,3 +154,83 @@ def test_fiducials_aruco_jpeg_all_markers_within_1cm_at_1m():
         else:                       # 2.8-3.4 m: reported; bounded loosely (about 1 % of range)
             assert e <= 0.015 * rng, (mid, rng, e)
     assert len(near) == 5
+
+
+SWARMATHON = REAL / "apriltag_swarmathon"
+APRILTAG_TO_OPENCV = [1, 0, 3, 2]     # AprilTag 3's corner k is OpenCV's APRILTAG_TO_OPENCV[k]
+
+
+def swarmathon_reference(txt: Path) -> list[tuple[int, np.ndarray]]:
+    """AprilTag 3's detections in a ``*.txt`` beside a photograph: (id, corners (4, 2)) in
+    OpenCV's corner order and pixel-centre convention (its corners minus 0.5 px)."""
+    out = []
+    for line in txt.read_text().splitlines():
+        nums = [float(x) for x in re.findall(r"[-+\d.eE]+", line)]
+        if len(nums) == 9:
+            out.append((int(nums[0]), np.array(nums[1:]).reshape(4, 2)[APRILTAG_TO_OPENCV] - 0.5))
+    return out
+
+
+def match_reference(ids: np.ndarray, corners: np.ndarray, reference) -> list[tuple[int, int]]:
+    """Pairs (reference index, detection index) by id and corner proximity (centres within a
+    quarter of the reference's edge, nearest first, each detection used once): ids repeat
+    within a photograph."""
+    pairs, used = [], set()
+    for k, (rid, rc) in enumerate(reference):
+        edge = np.linalg.norm(rc - np.roll(rc, 1, axis=0), axis=1).mean()
+        best = None
+        for j in np.nonzero(np.asarray(ids) == rid)[0]:
+            d = np.linalg.norm(corners[j].mean(0) - rc.mean(0))
+            if j not in used and d < 0.25 * edge and (best is None or d < best[0]):
+                best = (d, j)
+        if best is not None:
+            used.add(best[1])
+            pairs.append((k, best[1]))
+    return pairs
+
+
+@pytest.mark.skipif(not SWARMATHON.is_dir(), reason=f"{SWARMATHON} absent")
+def test_swarmathon_photographs_tags_found_against_apriltag3():
+    """AprilTag 3's three sunlit test photographs (47 tags, 10-45 px edges, many of id 0):
+    tags found by id and place, corner agreement after the convention shift, no id that is not
+    there. Measured: 44 of 47 (12/12, 22/25, 10/10; the former settings 28), corners a median
+    0.33 px from AprilTag 3's, 71 % of them within 0.5 px (AprilTag 3's own corners, without
+    its edge refinement, are no closer to the truth than that: on rendered realistic frames
+    they are a median 0.22 px off, ours 0.10 px). The three missed tags have 10-13 px edges
+    (1.3-1.6 px cells), below what ArucoDetector's contours resolve. The issue's target of
+    >= 98 % (46 of 47) is not reached. The corner order is checked on the data: AprilTag 3's
+    corner 0 is OpenCV's corner 1, i.e. the mirror order [1, 0, 3, 2] fits every tag best."""
+    mm = MarkerMap("DICT_APRILTAG_36h11", 0.1, {i: Marker(i, np.zeros(3), 0.1)
+                                                for i in range(587)})
+    n_ref = n_found = 0
+    errors, per_photo = [], []
+    for jpg in sorted(SWARMATHON.glob("*.jpg")):
+        image = cv2.imread(str(jpg), cv2.IMREAD_GRAYSCALE)
+        ref = swarmathon_reference(jpg.with_suffix(".txt"))
+        det = MarkerDetector(mm, CameraModel.from_fov(image.shape[1], image.shape[0],
+                                                      60.0)).detect(image)
+        assert set(det.ids.tolist()) <= {i for i, _ in ref}, "an id not in the photograph"
+        pairs = match_reference(det.ids, det.corners, ref)
+        for k, j in pairs:
+            errors.append(np.linalg.norm(det.corners[j] - ref[k][1], axis=1))
+            # the mirror order fits best among the 8 orderings of a square's corners
+            raw = ref[k][1][np.argsort(APRILTAG_TO_OPENCV)]      # back to AprilTag 3's order
+            fits = {}
+            for flip in (False, True):
+                base = raw[::-1] if flip else raw
+                for shift in range(4):
+                    order = np.roll(base, shift, axis=0)
+                    fits[(flip, shift)] = np.linalg.norm(det.corners[j] - order, axis=1).max()
+            best = min(fits, key=fits.get)
+            assert np.allclose(np.roll(raw[::-1] if best[0] else raw, best[1], axis=0),
+                               ref[k][1])
+        n_ref += len(ref)
+        n_found += len(pairs)
+        per_photo.append(f"{len(pairs)}/{len(ref)}")
+    e = np.concatenate(errors)
+    print(f"swarmathon: {n_found} of {n_ref} tags ({' '.join(per_photo)}); corners vs AprilTag 3 "
+          f"median {np.median(e):.3f} px, {np.mean(e <= 0.5) * 100:.0f} % within 0.5 px")
+    assert n_ref == 47
+    assert n_found >= 44
+    assert np.median(e) <= 0.4
+    assert np.mean(e <= 0.5) >= 0.65
