@@ -37,14 +37,23 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from fiducial_ins_ros.sim.render import (FloorRenderer, Motion, markers_fully_in_view,  # noqa: E402
                                          random_downward_poses)
 from fiducial_ins_ros.vision.camera import CameraModel  # noqa: E402
-from fiducial_ins_ros.vision.markers import MarkerMap  # noqa: E402
+from fiducial_ins_ros.vision.detector import DetectorConfig, MarkerDetector  # noqa: E402
+from fiducial_ins_ros.vision.markers import Marker, MarkerMap  # noqa: E402
 from fiducial_ins_ros.vision.measurement import MarkerMeasurer  # noqa: E402
+from fiducial_ins_ros.vision.reference import (apriltag_corners_to_opencv,  # noqa: E402
+                                               match_reference, read_apriltag_reference)
 
 # (label, camera height [m]) over a 0.5 m grid of 0.2 m tags: about 12 h^2 markers in view
 SCENARIOS = (("~5", 0.8), ("~20", 1.35), ("~50", 2.15))
 FRAMES = 100
 REPEATS = 3           # timed runs per frame and detector, alternating; the fastest counts
-APRILTAG_TO_OPENCV = [1, 0, 3, 2]     # pupil-apriltags corner order -> TL, TR, BR, BL
+SWARMATHON = Path(__file__).resolve().parents[2] / "shared" / "real" / "apriltag_swarmathon"
+# the detector settings before they were chosen on real photographs (one 15 px window, 0.08
+# perimeter rate, cv2's error correction and perspective sampling, no code check)
+FORMER_DETECTOR = DetectorConfig(adaptive_win_min=15, adaptive_win_max=15, adaptive_win_step=10,
+                                 adaptive_thresh_constant=7.0, min_perimeter_rate=0.08,
+                                 error_correction_rate=0.6, perspective_px_per_cell=4,
+                                 max_code_errors=-1)
 
 
 def _apriltag_detector():
@@ -80,12 +89,13 @@ def _scenario_poses(k: int, h: float) -> list:
 def bench_detection(marker_map: MarkerMap, camera: CameraModel, apriltag) -> list[dict]:
     renderer = FloorRenderer(marker_map, camera, seed=21)
     measurer = MarkerMeasurer(marker_map, camera)
+    former = MarkerMeasurer(marker_map, camera, detector_config=FORMER_DETECTOR)
     rows = []
     for k, (label, h) in enumerate(SCENARIOS):
         poses = _scenario_poses(k, h)
-        t_ours, t_at, n_view = [], [], []
+        t_ours, t_at, t_former, n_view = [], [], [], []
         parts: dict[str, list[float]] = {"aruco": [], "detect": [], "measure": []}
-        n_truth = hits_ours = hits_at = 0
+        n_truth = hits_ours = hits_at = hits_former = 0
         err_ours: list = []
         err_at: list = []
         for j, (D, r) in enumerate(poses):
@@ -96,13 +106,16 @@ def bench_detection(marker_map: MarkerMap, camera: CameraModel, apriltag) -> lis
             # REPEATS alternating runs of the two detectors on this frame, the fastest of each
             # kept (as timeit does: on a shared machine a run's time is its CPU cost plus
             # whatever else was scheduled; alternating keeps the cache state alike for both)
-            best_ours = best_at = best_aruco = math.inf
+            best_ours = best_at = best_aruco = best_former = math.inf
             for _ in range(REPEATS):
                 t0 = time.perf_counter()
                 _, rep = measurer.process(float(j), image)
                 dt = time.perf_counter() - t0
                 if dt < best_ours:
                     best_ours, report = dt, rep
+                t0 = time.perf_counter()
+                _, rep_former = former.process(float(j), image)
+                best_former = min(best_former, time.perf_counter() - t0)
                 if apriltag is not None:
                     t0 = time.perf_counter()
                     dets = apriltag.detect(image)
@@ -111,31 +124,106 @@ def bench_detection(marker_map: MarkerMap, camera: CameraModel, apriltag) -> lis
             # measurement split of the fastest process() run
             for _ in range(REPEATS):
                 t0 = time.perf_counter()
-                measurer.detector._detector.detectMarkers(image)
+                measurer.detector.aruco_candidates(image)
                 best_aruco = min(best_aruco, time.perf_counter() - t0)
             parts["aruco"].append(1e3 * best_aruco)
             parts["detect"].append(report.detect_ms)
             parts["measure"].append(report.measure_ms)
             t_ours.append(best_ours)
+            t_former.append(best_former)
             ours = {r_.marker_id: r_.corners for r_ in report.results}
             h_, e_ = _score(ours, truth)
             hits_ours += h_
             err_ours += e_
+            hits_former += _score({r_.marker_id: r_.corners for r_ in rep_former.results},
+                                  truth)[0]
             if apriltag is not None:
                 t_at.append(best_at)
-                at = {int(d.tag_id): np.asarray(d.corners, float)[APRILTAG_TO_OPENCV] - 0.5
-                      for d in dets}
+                at = {int(d.tag_id): apriltag_corners_to_opencv(d.corners) for d in dets}
                 h_, e_ = _score(at, truth)
                 hits_at += h_
                 err_at += e_
         row = {"label": label, "in_view": float(np.median(n_view)), "frames": FRAMES,
                "ours_ms": 1e3 * float(np.median(t_ours)), "ours_recall": hits_ours / n_truth,
                "ours_err": float(np.median(err_ours)),
+               "former_ms": 1e3 * float(np.median(t_former)),
+               "former_recall": hits_former / n_truth,
                **{f"{k}_ms": float(np.median(v)) for k, v in parts.items()}}
         if apriltag is not None:
             row.update(at_ms=1e3 * float(np.median(t_at)), at_recall=hits_at / n_truth,
                        at_err=float(np.median(err_at)))
         rows.append(row)
+    return rows
+
+
+def bench_real_recall() -> list[dict] | None:
+    """Tags found on AprilTag 3's three real photographs (../shared/real/apriltag_swarmathon)
+    against its own reference detections (quad_decimate 1, no edge refinement), matched by id
+    and place: ours (MarkerDetector, today's settings and the former ones), pupil-apriltags as
+    in the speed table (quad_decimate 2) and with the reference's settings, and plain cv2
+    ArucoDetector at its defaults. Per detector: found / reference per photograph, median
+    corner distance to the reference [px], tags decoded that match no reference tag, and the
+    median time per photograph (fastest of REPEATS). None when the photographs are absent."""
+    photos = sorted(SWARMATHON.glob("*.jpg")) if SWARMATHON.is_dir() else []
+    if not photos:
+        return None
+    data = [(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE), read_apriltag_reference(p.with_suffix(".txt")))
+            for p in photos]
+    mm = MarkerMap("DICT_APRILTAG_36h11", 0.1, {i: Marker(i, np.zeros(3), 0.1) for i in range(587)})
+    h, w = data[0][0].shape
+    cam = CameraModel.from_fov(w, h, 60.0)             # no calibration: recall and corners only
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    plain = cv2.aruco.ArucoDetector(dictionary, cv2.aruco.DetectorParameters())
+
+    def ours(config):
+        det = MarkerDetector(mm, cam, config)
+        return lambda img: (lambda d: (d.ids, d.corners))(det.detect(img))
+
+    def cv2_plain(img):
+        corners, ids, _ = plain.detectMarkers(img)
+        return (np.zeros(0, int), np.zeros((0, 4, 2))) if ids is None else \
+            (ids.ravel(), np.array(corners, float).reshape(-1, 4, 2))
+
+    detectors = [("ours", ours(DetectorConfig())), ("ours, former settings", ours(FORMER_DETECTOR)),
+                 ("plain cv2 ArucoDetector, defaults", cv2_plain)]
+    ats = []
+    try:
+        import pupil_apriltags
+        for label, dec in (("pupil-apriltags, quad_decimate 2", 2.0),
+                           ("pupil-apriltags, quad_decimate 1, no edge refinement (the "
+                            "reference's settings)", 1.0)):
+            at = pupil_apriltags.Detector(families="tag36h11", nthreads=1, quad_decimate=dec,
+                                          refine_edges=dec == 2.0)
+            ats.append(at)
+            detectors.append((label, (lambda a: lambda img: (
+                lambda ds: (np.array([d.tag_id for d in ds], int),
+                            apriltag_corners_to_opencv(np.array([d.corners for d in ds], float)
+                                                       .reshape(-1, 4, 2))))(a.detect(img)))(at)))
+    except ImportError:
+        pass
+    rows = []
+    try:
+        for label, fn in detectors:
+            found, errs, extra, times = [], [], 0, []
+            for img, ref in data:
+                best = math.inf
+                for _ in range(REPEATS):
+                    t0 = time.perf_counter()
+                    ids, corners = fn(img)
+                    best = min(best, time.perf_counter() - t0)
+                times.append(best)
+                pairs = match_reference(ids, corners, ref)
+                found.append(len(pairs))
+                extra += len(ids) - len(pairs)
+                errs += [np.linalg.norm(corners[j] - ref[k][1], axis=1) for k, j in pairs]
+            e = np.concatenate(errs) if errs else np.zeros(0)
+            rows.append({"label": label, "found": found, "ref": [len(r) for _, r in data],
+                         "err": float(np.median(e)) if e.size else math.nan,
+                         "within": float(np.mean(e <= 0.5)) if e.size else math.nan,
+                         "extra": extra, "ms": 1e3 * float(np.median(times))})
+    finally:
+        for at in ats:
+            _release_apriltag(at)
     return rows
 
 
@@ -247,6 +335,7 @@ def main() -> str:
         rows = bench_detection(marker_map, camera, apriltag)
     finally:
         _release_apriltag(apriltag)
+    real = bench_real_recall()
     worker = bench_worker(marker_map, camera) if sys.platform.startswith("linux") else None
     render = bench_render(marker_map, camera)
     lines = ["## Vision benchmark (640x480, AprilTag 36h11 0.2 m tags, one thread)", "",
@@ -258,6 +347,11 @@ def main() -> str:
               f"{r['ours_ms'] / r['at_ms']:.2f}") if "at_ms" in r else "n/a | n/a | n/a | n/a"
         lines.append(f"| {r['label']} ({r['in_view']:.0f}) | {r['frames']} | {r['ours_ms']:.2f} | "
                      f"{r['ours_recall']:.4f} | {r['ours_err']:.3f} | {at} |")
+    lines += ["", "| markers in view | ours ms | ours, former detector settings ms | former / "
+              "today | former recall |", "|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['label']} | {r['ours_ms']:.2f} | {r['former_ms']:.2f} | "
+                     f"{r['former_ms'] / r['ours_ms']:.2f} | {r['former_recall']:.4f} |")
     lines += ["", "ours = MarkerMeasurer.process: detection + refinement + measurement (7) with "
               "covariance; AprilTag 3 = pupil-apriltags detect only (quad_decimate 2). Recall over "
               "markers fully in view with >= 20 px edges; corner error = median distance to the "
@@ -274,6 +368,23 @@ def main() -> str:
                   f"| fed one image at a time (the node) | {worker['one_ms']:.2f} |",
                   f"| sent {worker['batch']} at a time, two batches in flight "
                   f"(fiducial_ins run) | {worker['batched_ms']:.2f} |"]
+    if real is not None:
+        lines += ["", "### Real photographs: AprilTag 3's swarmathon test images", "",
+                  "| detector | tags found / AprilTag 3 reference, per photo | total | median "
+                  "corner distance px | within 0.5 px | decoded, no reference tag there | "
+                  "ms per photo |", "|---|---|---|---|---|---|---|"]
+        for r in real:
+            per = " ".join(f"{f}/{n}" for f, n in zip(r["found"], r["ref"]))
+            lines.append(f"| {r['label']} | {per} | {sum(r['found'])}/{sum(r['ref'])} | "
+                         f"{r['err']:.3f} | {100 * r['within']:.0f} % | {r['extra']} | "
+                         f"{r['ms']:.1f} |")
+        lines += ["", "Three sunlit 799x533 JPEG photographs (NASA Swarmathon, CC BY-SA 2.0) with "
+                  "AprilTag 3's own detections from its regression test (AprilRobotics/apriltag, "
+                  "test/data), 10-45 px tags, all of id 0 (several cubes per photo): matched by "
+                  "id and place; its corners shifted by -0.5 px to the pixel-centre convention "
+                  "and reordered to OpenCV's. 'decoded, no reference tag there' counts "
+                  "detections that match no reference tag (a tag the reference missed, a second "
+                  "decoding of one tag, or a wrong id)."]
     lines += ["", "| render | ms per frame |", "|---|---|"]
     lines += [f"| {k} | {v:.2f} |" for k, v in render.items()]
     lines += ["", f"Medians and ratios from one run ({time.perf_counter() - t_start:.0f} s). Each "

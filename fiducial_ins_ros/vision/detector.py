@@ -260,6 +260,14 @@ class MarkerDetector:
                 out[k] = e
                 continue
             id_list, quads = self.aruco_candidates(image)
+            if len(self._detectors) > 1 and len(id_list) > 1:
+                # the same contour found in several windows: refine and check it once (copies
+                # that differ, e.g. a ring's inner boundary, all go on: the refinement and the
+                # code check decide, and _merge_coincident keeps one afterwards)
+                ids_u, quads, _ = _merge_coincident(np.array(id_list, int), quads,
+                                                    np.zeros(len(id_list), bool),
+                                                    max_corner_px=1.0)
+                id_list = ids_u.tolist()
             if not id_list:
                 out[k] = Detections(np.zeros(0, int), np.zeros((0, 4, 2)), np.zeros(0, bool))
                 continue
@@ -376,25 +384,34 @@ class MarkerDetector:
         return id_list, quads
 
 
-def _merge_coincident(ids: np.ndarray, quads: np.ndarray, refined: np.ndarray
+def _merge_coincident(ids: np.ndarray, quads: np.ndarray, refined: np.ndarray,
+                      max_corner_px: float | None = None
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Drop repeated decodings of one physical marker (same id, centres closer than a quarter
     of the edge: nested contours of one marker, which the disabled candidate grouping lets
-    through), keeping a refined one (its edges were found where the black square's are).
-    Copies farther apart are kept: they are a real duplicate for the measurement."""
+    through, and the same marker found in several threshold windows), keeping a refined one
+    (its edges were found where the black square's are), else the first. Copies farther
+    apart are kept: they are a real duplicate for the measurement. ``max_corner_px``: merge
+    only copies whose corners all lie within this distance [px] instead."""
     if ids.size < 2 or len(set(ids.tolist())) == ids.size:
         return ids, quads, refined
     order = np.argsort(~refined, kind="stable")           # refined first
     ids, quads, refined = ids[order], quads[order], refined[order]
-    centres = quads.mean(axis=1)
-    edge = np.linalg.norm(quads - np.roll(quads, 1, axis=1), axis=2).mean(axis=1)
+    if max_corner_px is None:
+        centres = quads.mean(axis=1)
+        edge = np.linalg.norm(quads - np.roll(quads, 1, axis=1), axis=2).mean(axis=1)
+        close = (np.linalg.norm(centres[:, None] - centres[None], axis=2)
+                 < 0.25 * np.minimum(edge[:, None], edge[None]))
+    else:
+        close = np.linalg.norm(quads[:, None] - quads[None], axis=3).max(axis=2) < max_corner_px
+    near = (ids[:, None] == ids[None]) & close
+    np.fill_diagonal(near, False)
     keep = np.ones(ids.size, bool)
-    for i in range(ids.size):
-        for j in range(i):
-            if (keep[j] and ids[i] == ids[j]
-                    and np.linalg.norm(centres[i] - centres[j]) < 0.25 * min(edge[i], edge[j])):
-                keep[i] = False
-                break
+    for i in np.nonzero(near.any(axis=1))[0]:             # in priority order
+        if keep[i]:
+            later = near[i].copy()
+            later[:i + 1] = False
+            keep[later] = False
     return ids[keep], quads[keep], refined[keep]
 
 

@@ -1,7 +1,6 @@
 """Real recordings in ../shared/real (skipped when absent): real corners, real distortion."""
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import cv2
@@ -14,6 +13,8 @@ from fiducial_ins_ros.vision.camera import CameraModel
 from fiducial_ins_ros.vision.detector import MarkerDetector
 from fiducial_ins_ros.vision.markers import Marker, MarkerMap
 from fiducial_ins_ros.vision.measurement import MarkerMeasurer, solve_marker_positions
+from fiducial_ins_ros.vision.reference import (APRILTAG_TO_OPENCV, match_reference,
+                                              read_apriltag_reference)
 
 REAL = Path(__file__).resolve().parents[2].parent / "shared" / "real"
 TAGSLAM = REAL / "tagslam_test_16"
@@ -157,36 +158,6 @@ def test_fiducials_aruco_jpeg_all_markers_within_1cm_at_1m():
 
 
 SWARMATHON = REAL / "apriltag_swarmathon"
-APRILTAG_TO_OPENCV = [1, 0, 3, 2]     # AprilTag 3's corner k is OpenCV's APRILTAG_TO_OPENCV[k]
-
-
-def swarmathon_reference(txt: Path) -> list[tuple[int, np.ndarray]]:
-    """AprilTag 3's detections in a ``*.txt`` beside a photograph: (id, corners (4, 2)) in
-    OpenCV's corner order and pixel-centre convention (its corners minus 0.5 px)."""
-    out = []
-    for line in txt.read_text().splitlines():
-        nums = [float(x) for x in re.findall(r"[-+\d.eE]+", line)]
-        if len(nums) == 9:
-            out.append((int(nums[0]), np.array(nums[1:]).reshape(4, 2)[APRILTAG_TO_OPENCV] - 0.5))
-    return out
-
-
-def match_reference(ids: np.ndarray, corners: np.ndarray, reference) -> list[tuple[int, int]]:
-    """Pairs (reference index, detection index) by id and corner proximity (centres within a
-    quarter of the reference's edge, nearest first, each detection used once): ids repeat
-    within a photograph."""
-    pairs, used = [], set()
-    for k, (rid, rc) in enumerate(reference):
-        edge = np.linalg.norm(rc - np.roll(rc, 1, axis=0), axis=1).mean()
-        best = None
-        for j in np.nonzero(np.asarray(ids) == rid)[0]:
-            d = np.linalg.norm(corners[j].mean(0) - rc.mean(0))
-            if j not in used and d < 0.25 * edge and (best is None or d < best[0]):
-                best = (d, j)
-        if best is not None:
-            used.add(best[1])
-            pairs.append((k, best[1]))
-    return pairs
 
 
 @pytest.mark.skipif(not SWARMATHON.is_dir(), reason=f"{SWARMATHON} absent")
@@ -206,7 +177,7 @@ def test_swarmathon_photographs_tags_found_against_apriltag3():
     errors, per_photo = [], []
     for jpg in sorted(SWARMATHON.glob("*.jpg")):
         image = cv2.imread(str(jpg), cv2.IMREAD_GRAYSCALE)
-        ref = swarmathon_reference(jpg.with_suffix(".txt"))
+        ref = read_apriltag_reference(jpg.with_suffix(".txt"))
         det = MarkerDetector(mm, CameraModel.from_fov(image.shape[1], image.shape[0],
                                                       60.0)).detect(image)
         assert set(det.ids.tolist()) <= {i for i, _ in ref}, "an id not in the photograph"
@@ -234,3 +205,18 @@ def test_swarmathon_photographs_tags_found_against_apriltag3():
     assert n_found >= 44
     assert np.median(e) <= 0.4
     assert np.mean(e <= 0.5) >= 0.65
+
+
+def test_reference_reading_and_matching(tmp_path):
+    """The AprilTag 3 text layout, its convention shift and mirror order, and matching by id
+    and place with repeated ids (no real data needed)."""
+    txt = tmp_path / "ref.txt"
+    txt.write_text("0, (10.5 20.5), (0.5 20.5), (0.5 30.5), (10.5 30.5)\n"
+                   "0, (50.5 20.5), (40.5 20.5), (40.5 30.5), (50.5 30.5)\nnot a tag\n")
+    ref = read_apriltag_reference(txt)
+    assert [i for i, _ in ref] == [0, 0]
+    np.testing.assert_allclose(ref[0][1], [[0, 20], [10, 20], [10, 30], [0, 30]])
+    dets = np.array([ref[1][1] + 0.3, ref[0][1] - 0.2, ref[0][1] + 40.0])
+    assert match_reference([0, 0, 0], dets, ref) == [(0, 1), (1, 0)]
+    assert match_reference([5, 0, 0], dets, ref) == [(0, 1)]
+    assert match_reference([], np.zeros((0, 4, 2)), ref) == []
