@@ -16,7 +16,12 @@ CPU cost, and alternating leaves both with the same cache state); recall of the 
 median corner error against the rendered truth for both; the ratio of the median times; the CPU
 a detection worker process spends per image of the ~20 scenario (fed one image at a time, and
 sent six at a time with two such batches in flight, as ``fiducial_ins run`` does); and the
-renderer's ms per frame with and without motion blur. Numbers come from a single run on a
+renderer's ms per frame with and without motion blur. Beside ours, the detector's former
+settings (``FORMER_DETECTOR``) are timed on the same frames in the same alternating loop, so
+the cost of today's settings is a ratio from one run. The real-photograph table
+(:func:`bench_real_recall`, when ../shared/real is there): AprilTag 3's three swarmathon test
+photographs, tags found against its own reference detections by ours, the former settings,
+plain cv2 ArucoDetector at its defaults and pupil-apriltags. Numbers come from a single run on a
 machine that may be shared: read the ratios, not the absolute times, and expect +-20 %.
 
 Run: ``.venv/bin/python bench/bench_vision.py`` (about half a minute to a minute).
@@ -27,6 +32,7 @@ import math
 import os
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -34,8 +40,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fiducial_ins_ros.sim.render import (FloorRenderer, Motion, markers_fully_in_view,  # noqa: E402
-                                         random_downward_poses)
+from fiducial_ins_ros.sim.render import (CameraRealism, FloorRenderer, Motion,  # noqa: E402
+                                         markers_fully_in_view, random_downward_poses)
 from fiducial_ins_ros.vision.camera import CameraModel  # noqa: E402
 from fiducial_ins_ros.vision.detector import DetectorConfig, MarkerDetector  # noqa: E402
 from fiducial_ins_ros.vision.markers import Marker, MarkerMap  # noqa: E402
@@ -167,9 +173,10 @@ def bench_real_recall() -> list[dict] | None:
     photos = sorted(SWARMATHON.glob("*.jpg")) if SWARMATHON.is_dir() else []
     if not photos:
         return None
-    data = [(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE), read_apriltag_reference(p.with_suffix(".txt")))
-            for p in photos]
-    mm = MarkerMap("DICT_APRILTAG_36h11", 0.1, {i: Marker(i, np.zeros(3), 0.1) for i in range(587)})
+    data = [(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE),
+             read_apriltag_reference(p.with_suffix(".txt"))) for p in photos]
+    mm = MarkerMap("DICT_APRILTAG_36h11", 0.1,
+                   {i: Marker(i, np.zeros(3), 0.1) for i in range(587)})
     h, w = data[0][0].shape
     cam = CameraModel.from_fov(w, h, 60.0)             # no calibration: recall and corners only
     dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
@@ -310,12 +317,22 @@ def bench_worker(marker_map: MarkerMap, camera: CameraModel, scenario: int = 1,
 
 
 def bench_render(marker_map: MarkerMap, camera: CameraModel, n: int = 60) -> dict[str, float]:
-    renderer = FloorRenderer(marker_map, camera, seed=3)
+    """The renderer's median ms per frame: the ideal camera still and with motion blur, and
+    CameraRealism.realistic() (its seed-3 draw, each lens model, the drawn 5-20 ms exposure)
+    with the same motion."""
     poses = random_downward_poses(n, seed=7, height=(0.8, 2.5), xy_half_range=2.0)
-    motion = Motion(omega_C=np.array([0.6, -0.4, 0.3]), v_C=np.array([0.8, 0.3, 0.0]),
-                    exposure_s=0.005)
+    omega_C, v_C = np.array([0.6, -0.4, 0.3]), np.array([0.8, 0.3, 0.0])
+    motion = Motion(omega_C=omega_C, v_C=v_C, exposure_s=0.005)
+    ideal = FloorRenderer(marker_map, camera, seed=3)
+    cases = [("no blur", ideal, None), ("motion blur (5 ms, 0.8 rad/s, 0.85 m/s)", ideal, motion)]
+    for lens in ("plumb_bob", "equidistant"):
+        real = FloorRenderer(marker_map, camera, seed=3, realism=replace(
+            CameraRealism.realistic(), distortion_models=(lens,)))
+        cases.append((f"realistic, {lens}, motion blur over its "
+                      f"{1e3 * real.settings.exposure_s:.0f} ms exposure",
+                      real, real.motion(omega_C, v_C)))
     out = {}
-    for name, mot in (("no blur", None), ("motion blur (5 ms, 0.8 rad/s, 0.85 m/s)", motion)):
+    for name, renderer, mot in cases:
         ts = []
         for j, (D, r) in enumerate(poses):
             t0 = time.perf_counter()

@@ -261,12 +261,13 @@ class MarkerDetector:
                 continue
             id_list, quads = self.aruco_candidates(image)
             if len(self._detectors) > 1 and len(id_list) > 1:
-                # the same contour found in several windows: refine and check it once (copies
+                # the same contour found in several windows (corners on the same or adjacent
+                # pixels): refine and check it once (copies
                 # that differ, e.g. a ring's inner boundary, all go on: the refinement and the
                 # code check decide, and _merge_coincident keeps one afterwards)
                 ids_u, quads, _ = _merge_coincident(np.array(id_list, int), quads,
                                                     np.zeros(len(id_list), bool),
-                                                    max_corner_px=1.0)
+                                                    max_corner_px=1.5)
                 id_list = ids_u.tolist()
             if not id_list:
                 out[k] = Detections(np.zeros(0, int), np.zeros((0, 4, 2)), np.zeros(0, bool))
@@ -397,21 +398,25 @@ def _merge_coincident(ids: np.ndarray, quads: np.ndarray, refined: np.ndarray,
         return ids, quads, refined
     order = np.argsort(~refined, kind="stable")           # refined first
     ids, quads, refined = ids[order], quads[order], refined[order]
-    if max_corner_px is None:
-        centres = quads.mean(axis=1)
-        edge = np.linalg.norm(quads - np.roll(quads, 1, axis=1), axis=2).mean(axis=1)
-        close = (np.linalg.norm(centres[:, None] - centres[None], axis=2)
-                 < 0.25 * np.minimum(edge[:, None], edge[None]))
-    else:
-        close = np.linalg.norm(quads[:, None] - quads[None], axis=3).max(axis=2) < max_corner_px
-    near = (ids[:, None] == ids[None]) & close
-    np.fill_diagonal(near, False)
     keep = np.ones(ids.size, bool)
-    for i in np.nonzero(near.any(axis=1))[0]:             # in priority order
-        if keep[i]:
-            later = near[i].copy()
-            later[:i + 1] = False
-            keep[later] = False
+    by_id = np.argsort(ids, kind="stable")                # each id's copies, refined first
+    starts = np.flatnonzero(np.r_[True, ids[by_id][1:] != ids[by_id][:-1]])
+    for members in np.split(by_id, starts[1:]):
+        if members.size < 2:
+            continue
+        q = quads[members]
+        if max_corner_px is None:
+            c = q.mean(axis=1)
+            edge = np.linalg.norm(q - np.roll(q, 1, axis=1), axis=2).mean(axis=1)
+            close = (np.linalg.norm(c[:, None] - c[None], axis=2)
+                     < 0.25 * np.minimum(edge[:, None], edge[None]))
+        else:
+            close = np.linalg.norm(q[:, None] - q[None], axis=3).max(axis=2) < max_corner_px
+        for i in range(members.size):                     # in priority order
+            if keep[members[i]]:
+                later = close[i].copy()
+                later[:i + 1] = False
+                keep[members[later]] = False
     return ids[keep], quads[keep], refined[keep]
 
 
