@@ -87,7 +87,9 @@ class CameraSettings:
 
     noise_sigma: read noise [DN]; shot_noise: photon-noise variance per DN of signal
     [DN^2/DN] (sigma^2 = noise_sigma^2 + shot_noise * signal); blur_sigma_px: optics blur
-    [px]; exposure_s: exposure [s] for :meth:`FloorRenderer.motion`; floor, black, white: grey
+    [px]; exposure_s: exposure [s] for :meth:`FloorRenderer.motion`; motion_step_px: image
+    motion [px] per sub-render of the motion blur (at most 16 sub-renders); floor, black,
+    white: grey
     levels [DN]; gain_drift, gain_period_frames, gain_phase: the auto-exposure's slow gain
     oscillation ``1 + gain_drift sin(2 pi k / period + phase)``; gain_jitter, offset_jitter:
     per-frame gain (fraction) and offset [DN] standard deviations; vignetting: brightness lost
@@ -104,6 +106,7 @@ class CameraSettings:
     shot_noise: float = 0.0
     blur_sigma_px: float = 0.5
     exposure_s: float = 0.002
+    motion_step_px: float = 0.5
     floor: float = 120.0
     black: float = 25.0
     white: float = 230.0
@@ -129,11 +132,14 @@ class CameraSettings:
         out = []
         vals = [getattr(self, f) for f in ("noise_sigma", "shot_noise", "blur_sigma_px",
                                              "exposure_s", "floor", "black", "white",
+                                             "motion_step_px",
                                              "gain_drift", "gain_period_frames", "gain_jitter",
                                              "offset_jitter", "vignetting", "gradient",
                                              "shadow_depth", "shadow_soft_px")]
         if not all(math.isfinite(v) and v >= 0 for v in vals):
             out.append("noise, blur, exposure, grey levels and lighting must be finite and >= 0")
+        if not self.motion_step_px > 0:
+            out.append("motion_step_px must be > 0")
         if not all(0.0 <= v < 1.0 for v in (self.gain_drift, self.vignetting, self.gradient,
                                              self.shadow_depth)):
             out.append("gain_drift, vignetting, gradient and shadow_depth must be in [0, 1)")
@@ -153,13 +159,22 @@ class CameraSettings:
 
     def camera(self, camera: CameraModel) -> CameraModel:
         """The camera the images are taken with: ``camera`` with this run's lens distortion
-        (``camera`` itself when there is none). Detection and measurement must use it."""
+        (``camera`` itself when there is none). Detection and measurement must use it. An
+        equidistant lens keeps the camera's horizontal field of view: fx and fy are scaled by
+        tan(h) / h, h the pinhole half-angle to the image's side edge (a 90 deg pinhole's
+        f = 320 px becomes 407 px), as a fisheye lens of that field of view has; without it
+        the f-theta mapping would widen the view to 144 deg across the diagonal and the
+        ideal-pinhole canvas to 3x the image."""
         if self.distortion_model is None:
             return camera
         if camera.is_distorted:
             raise ConfigError("the camera already has lens distortion: use a camera realism "
                               "without distortion (distortion_models=()) for it")
-        return CameraModel(camera.K, camera.width, camera.height, np.array(self.D, float),
+        K = camera.K.copy()
+        if self.distortion_model == "equidistant":
+            half = math.atan(0.5 * camera.width / camera.fx)
+            K[:2, :2] *= math.tan(half) / half
+        return CameraModel(K, camera.width, camera.height, np.array(self.D, float),
                            self.distortion_model)
 
     def illumination(self, width: int, height: int) -> np.ndarray | None:
@@ -200,6 +215,7 @@ class CameraRealism:
     shot_noise: Range = (0.0, 0.0)
     blur_sigma_px: Range = (0.5, 0.5)
     exposure_s: Range = (0.002, 0.002)
+    motion_step_px: float = 0.5
     floor: Range = (120.0, 120.0)
     black: Range = (25.0, 25.0)
     white: Range = (230.0, 230.0)
@@ -235,12 +251,14 @@ class CameraRealism:
         - noise_sigma 2-4 DN read noise, shot_noise 0.01-0.03 DN^2/DN (2.5-4.5 DN in all at
           150 DN, before JPEG), *assumed* so that after the JPEG round trip the noise matches
           the *measured* one: Immerkaer's estimate is 2.3-2.8 DN on the photographs and
-          1.2 DN on the raspicam JPEG; on the renders 0.7-3.7 DN (median 1.5);
+          1.2 DN on the raspicam JPEG; on the renders 0.7-3.3 DN (median 1.4);
         - blur_sigma_px 0.5-0.9 px: *measured* tag edge spread (second moment of the gradient,
           pixel integration included) 0.73-0.77 px on the photographs, 0.78 px on the
-          raspicam; the renders 0.64-1.16 px (median 0.75, motion blur included);
+          raspicam; the renders 0.71-1.16 px (median 0.79, motion blur included);
         - exposure_s 5-20 ms, *assumed*: indoor auto-exposure at 30 Hz; the blur over it comes
-          from the :class:`Motion` given to :meth:`FloorRenderer.render`;
+          from the :class:`Motion` given to :meth:`FloorRenderer.render`, one sub-render per
+          1 px of image motion (motion_step_px; the 0.5-0.9 px optics blur smooths the steps,
+          and it halves the render time of the ideal camera's 0.5 px);
         - black 15-45 DN, white 130-220 DN, floor 70-140 DN: *measured* on the photographs:
           tag black border median 24-30 DN (5-75), white quiet zone median 144-188 DN
           (101-234);
@@ -260,7 +278,7 @@ class CameraRealism:
         - drop_probability 1 %, *assumed* (USB cameras on a loaded computer).
 
         Corner error after detection on these frames (test/sim/test_render.py, moving camera,
-        20-40 px tags): median 0.10 px, rms 0.15 px against the true corners (AprilTag 3 on
+        20-40 px tags): median 0.09 px, rms 0.14 px against the true corners (AprilTag 3 on
         the same frames: 0.22 px). That is below the 0.3-1 px real systems see: the image
         effects at the measured levels do not make it; the rest lies outside this image model
         (tag print and flatness, calibration residuals, rolling shutter). What the profile
@@ -268,7 +286,8 @@ class CameraRealism:
         """
         return CameraRealism(
             noise_sigma=(2.0, 4.0), shot_noise=(0.01, 0.03), blur_sigma_px=(0.5, 0.9),
-            exposure_s=(0.005, 0.020), floor=(70.0, 140.0), black=(15.0, 45.0),
+            exposure_s=(0.005, 0.020), motion_step_px=1.0, floor=(70.0, 140.0),
+            black=(15.0, 45.0),
             white=(130.0, 220.0), gain_drift=(0.03, 0.10), gain_period_frames=(90.0, 300.0),
             gain_jitter=(0.01, 0.01), offset_jitter=(1.0, 1.0), vignetting=(0.10, 0.35),
             gradient=(0.0, 0.40), shadow_probability=0.6, shadow_depth=(0.3, 0.6),
@@ -303,6 +322,7 @@ class CameraRealism:
         s = CameraSettings(
             noise_sigma=u(self.noise_sigma), shot_noise=u(self.shot_noise),
             blur_sigma_px=u(self.blur_sigma_px), exposure_s=u(self.exposure_s),
+            motion_step_px=float(self.motion_step_px),
             floor=u(self.floor), black=u(self.black), white=u(self.white), gain_drift=drift,
             gain_period_frames=u(self.gain_period_frames), gain_phase=angle(drift > 0),
             gain_jitter=u(self.gain_jitter), offset_jitter=u(self.offset_jitter),
@@ -542,12 +562,13 @@ class FloorRenderer:
         v = np.asarray(motion.v_C, float).reshape(3)
         T = float(motion.exposure_s)
         # pixel motion over the exposure: rotation moves pixels by ~f*|w_xy|*T, translation by
-        # ~f*|v|*T/height; one sub-render per 0.5 px of motion, at most 16
+        # ~f*|v|*T/height; one sub-render per motion_step_px (ideal 0.5 px) of motion, at
+        # most 16
         height = max(abs(float((self._centres_G.mean(0) - r_G_CG) @ D_CG[2])), 0.1) \
             if len(self._centres_G) else 1.0
         f = max(self.camera.fx, self.camera.fy)
         px = f * T * (np.linalg.norm(w[:2]) + 0.5 * abs(w[2]) + np.linalg.norm(v) / height)
-        n = int(min(16, max(1, math.ceil(px / 0.5))))
+        n = int(min(16, max(1, math.ceil(px / self.settings.motion_step_px))))
         if n == 1:
             return [(D_CG, r_G_CG)]
         out = []
@@ -578,18 +599,20 @@ class FloorRenderer:
         lo = np.floor(uv.min(1)) - 1
         hi = np.ceil(uv.max(1)) + 2
         vis = (hi[:, 0] > 0) & (hi[:, 1] > 0) & (lo[:, 0] < W) & (lo[:, 1] < H)
+        # longest edge of each quad (the texture level's choice), for all quads at once
+        edges = np.sqrt(((np.roll(uv, -1, axis=1) - uv) ** 2).sum(axis=2)).max(axis=1)
         for j in np.nonzero(vis)[0]:
-            self._warp_marker(canvas, int(self._ids[idx[j]]), uv[j], lo[j], hi[j])
+            self._warp_marker(canvas, int(self._ids[idx[j]]), uv[j], lo[j], hi[j],
+                              float(edges[j]))
         return canvas
 
     def _warp_marker(self, canvas: np.ndarray, marker_id: int, uv: np.ndarray, lo: np.ndarray,
-                     hi: np.ndarray) -> None:
+                     hi: np.ndarray, edge: float) -> None:
         H, W = canvas.shape
         x0, y0 = int(max(lo[0], 0)), int(max(lo[1], 0))
         x1, y1 = int(min(hi[0], W)), int(min(hi[1], H))
         if x1 <= x0 or y1 <= y0:
             return
-        edge = max(float(np.linalg.norm(uv[(k + 1) % 4] - uv[k])) for k in range(4))
         pyr = self._pyramid(marker_id)
         # the coarsest level whose texels are still no larger than one pixel
         span = self._cells + 2.0 * self.quiet_zone_cells       # cells across the quiet-zone square
@@ -628,20 +651,20 @@ def _undistort_normalized(cam: CameraModel, u: np.ndarray, v: np.ndarray
     yd_t = (v - cam.cy) / cam.fy
     xd_t = (u - cam.cx - cam.K[0, 1] * yd_t) / cam.fx
     h = 1e-7
-    for _ in range(5):
-        xd, yd = cam.distort_normalized(x, y)
-        ex, ey = xd - xd_t, yd - yd_t
-        a, c = cam.distort_normalized(x + h, y)
-        b, d = cam.distort_normalized(x, y + h)
-        j11, j21 = (a - xd) / h, (c - yd) / h
-        j12, j22 = (b - xd) / h, (d - yd) / h
-        det = j11 * j22 - j12 * j21
-        with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for _ in range(5):
+            xd, yd = cam.distort_normalized(x, y)
+            ex, ey = xd - xd_t, yd - yd_t
+            a, c = cam.distort_normalized(x + h, y)
+            b, d = cam.distort_normalized(x, y + h)
+            j11, j21 = (a - xd) / h, (c - yd) / h
+            j12, j22 = (b - xd) / h, (d - yd) / h
+            det = j11 * j22 - j12 * j21
             x = x - (j22 * ex - j12 * ey) / det
             y = y - (-j21 * ex + j11 * ey) / det
-    xd, yd = cam.distort_normalized(x, y)
-    err = np.hypot((xd - xd_t) * cam.fx, (yd - yd_t) * cam.fy)
-    bad = ~(err < 1e-3)
+        xd, yd = cam.distort_normalized(x, y)
+        err = np.hypot((xd - xd_t) * cam.fx, (yd - yd_t) * cam.fy)
+        bad = ~(err < 1e-3)
     x[bad] = np.nan
     y[bad] = np.nan
     return x, y

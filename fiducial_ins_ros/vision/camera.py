@@ -42,7 +42,9 @@ class CameraModel:
         """Derived constants, read per image by the detector and the measurement (the model is
         frozen; ``is_distorted`` alone was a few microseconds of np.any per call)."""
         K = self.K
-        object.__setattr__(self, "_distorted", bool(np.any(self.D != 0.0)))
+        # equidistant is never a pinhole: with all k_i = 0 it is still the f-theta mapping
+        object.__setattr__(self, "_distorted", bool(np.any(self.D != 0.0))
+                           or self.distortion_model == "equidistant")
         object.__setattr__(self, "_intrinsics", (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
                                                  float(K[1, 2]), float(K[0, 1])))
 

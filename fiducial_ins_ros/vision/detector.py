@@ -100,12 +100,14 @@ class DetectorConfig:
 
     adaptive_win_*: adaptive-threshold window sizes [px] (min, max, step) of ArucoDetector:
     5, 14 and 23 px. The former single 15 px window found 28 of AprilTag 3's 47 tags in the
-    photographs and 92.9 % of the rendered realistic markers with 20-40 px edges (all the
-    former settings together; these find 42 and 98.8 %); a small
-    window separates the 2-3 px cells of small blurred tags, a large one holds large cells
-    and shadowed borders (each window is one more contour pass over the frame: three of them
-    cost about 2-3x the ArucoDetector time of one);
-    adaptive_thresh_constant: 5 (cv2's 7 lost low-contrast tags in shadow);
+    photographs and 95.2 % of the rendered realistic markers with 20-40 px edges (all the
+    former settings together; these find 44 and 98.8 %); a small window separates the
+    2-3 px cells of small blurred tags, a large one holds large cells and shadowed borders.
+    The cost: each window is one more threshold, contour and decoding pass over the frame;
+    bench_vision measured detection + measurement at 3.3-4x the former settings' time
+    (windows 7 and 23 alone: 42 of the 47 tags at about two thirds of that);
+    adaptive_thresh_constant: 5 rather than cv2's 7 (7 found 98.9 % instead of 99.1 % of the
+    realistic markers, in one comparison);
     min_perimeter_rate: smallest marker perimeter as a fraction of the image's larger side
     (0.03, cv2's default: a 5 px edge at 640 px; the former 0.08, a 13 px edge, dropped the
     photographs' smallest tags before decoding);

@@ -239,7 +239,12 @@ def test_realistic_draw_is_seeded_and_within_its_ranges():
     assert r.settings == FloorRenderer(MAP, cam, seed=5, realism=real).settings
     assert r.settings != FloorRenderer(MAP, cam, seed=6, realism=real).settings
     assert r.camera.is_distorted and r.camera.distortion_model == r.settings.distortion_model
-    np.testing.assert_array_equal(r.camera.K, cam.K)
+    for lens in ("plumb_bob", "equidistant"):
+        c = replace(r.settings, distortion_model=lens, D=(0.0, 0.0, 0.0, 0.0)).camera(cam)
+        np.testing.assert_array_equal(c.K[:2, 2], cam.K[:2, 2])
+        # the image's side edge stays at the pinhole's 45 deg (theta = r / f for equidistant)
+        edge = c.project(np.array([[1.0, 0.0, 1.0]]))[0, 0] - c.cx
+        assert abs(edge - 320.0) < 1e-6 if lens == "equidistant" else abs(edge - 320.0) < 1e-9
     assert r.motion(np.zeros(3), np.ones(3)).exposure_s == r.settings.exposure_s
 
 
@@ -352,8 +357,8 @@ def _realistic_frames(n_runs: int = 6, per_run: int = 5):
 
 def test_realistic_corner_noise_after_detection():
     """Corner error of the detector against the true corners on realistic frames (noise,
-    blur, motion over 5-20 ms, light, lens, JPEG). Measured: median 0.10 px, rms 0.15 px,
-    p95 0.26 px (AprilTag 3 on the same frames: median 0.22 px). The image effects at the
+    blur, motion over 5-20 ms, light, lens, JPEG). Measured: median 0.09 px, rms 0.14 px,
+    p95 0.25 px (AprilTag 3 on the same frames: median 0.22 px). The image effects at the
     levels measured on real photographs (test below) give less than the 0.3-1 px corner noise
     real systems show; the rest comes from outside the image model (print and flatness of
     the tags, calibration residuals), see the docstring of ``CameraRealism.realistic``."""
@@ -379,8 +384,8 @@ def test_realistic_images_look_like_the_real_photographs():
     """Noise (Immerkaer) and tag edge spread measured the same way on AprilTag 3's three
     real photographs (tags from its reference detections) and on realistic renders.
     Measured: photographs 2.3-2.8 DN and 0.73-0.77 px; renders (6 runs, each its own draw:
-    JPEG quality takes away much of the noise, motion blur adds spread) 0.7-3.7 DN (median
-    1.5) and 0.64-1.16 px (median 0.75); their
+    JPEG quality takes away much of the noise, motion blur adds spread) 0.7-3.3 DN (median
+    1.4) and 0.71-1.16 px (median 0.79); their
     medians must be within 1 DN and 0.1 px of the photographs' range."""
     real_noise, real_spread = [], []
     for jpg in sorted(SWARMATHON.glob("*.jpg")):

@@ -147,7 +147,7 @@ def test_realistic_frames_small_markers_recall():
     """CameraRealism.realistic() frames with 20-40 px markers (blur, motion over 5-20 ms,
     uneven light and shadows, lens distortion, JPEG), detected with each run's distorted
     camera: >= 98 % of the markers fully in view found, no wrong id. The former settings
-    (one 15 px threshold window, min_perimeter_rate 0.08, error correction 0.6) found 92.9 %
+    (one 15 px threshold window, min_perimeter_rate 0.08, error correction 0.6) found 95.2 %
     here (see the commit that changed them)."""
     mm = MarkerMap.grid(21, 21, 0.5, 0.2)
     frames = realistic_frames(mm, CameraModel.from_fov(), n_runs=8, per_run=6)
