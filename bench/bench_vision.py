@@ -24,7 +24,7 @@ photographs, tags found against its own reference detections by ours, the former
 plain cv2 ArucoDetector at its defaults and pupil-apriltags. Numbers come from a single run on a
 machine that may be shared: read the ratios, not the absolute times, and expect +-20 %.
 
-Run: ``.venv/bin/python bench/bench_vision.py`` (about half a minute to a minute).
+Run: ``.venv/bin/python bench/bench_vision.py`` (about one to two minutes).
 """
 from __future__ import annotations
 
