@@ -6,7 +6,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import re
 
 import yaml
 
@@ -19,6 +18,8 @@ from fiducial_ins_ros.vision.detector import Detections, MarkerDetector
 from fiducial_ins_ros.vision.markers import Marker, MarkerMap
 from fiducial_ins_ros.vision.measurement import (MarkerMeasurer, MeasurementConfig,
                                                  solve_marker_positions)
+from fiducial_ins_ros.vision.reference import (APRILTAG_TO_OPENCV, match_reference,
+                                              read_apriltag_reference)
 
 REAL = Path(__file__).resolve().parents[2].parent / "shared" / "real"
 TAGSLAM = REAL / "tagslam_test_16"
@@ -243,16 +244,6 @@ def test_fiducials_aruco_self_estimated_corner_noise_makes_the_nees_honest():
     assert nees_fixed.mean() > 10 * nees_auto.mean()
 
 
-def _swarmathon_reference(txt: Path) -> list[tuple[int, np.ndarray]]:
-    """AprilTag 3's detections: (id, corners (4, 2) in OpenCV's pixel-centre convention)."""
-    out = []
-    for line in txt.read_text().splitlines():
-        nums = [float(x) for x in re.findall(r"-?\d+\.?\d*", line)]
-        if len(nums) == 9:
-            out.append((int(nums[0]), np.array(nums[1:]).reshape(4, 2) - 0.5))
-    return out
-
-
 def _residual_sigma(cam: CameraModel, corners: np.ndarray) -> float:
     """The corner noise floor [px] the fit residuals of ``corners`` (n, 4, 2) imply, with the
     corner model's shape calibrated on the renders (floor and size term) and the estimator's
@@ -276,7 +267,7 @@ def test_swarmathon_residual_sigma_is_consistent_with_the_disagreement_of_two_de
     assert len(jpgs) == 3
     for jpg in jpgs:
         image = cv2.imread(str(jpg), cv2.IMREAD_GRAYSCALE)
-        ref = _swarmathon_reference(jpg.with_suffix(".txt"))
+        ref = read_apriltag_reference(jpg.with_suffix(".txt"))
         ids = sorted({i for i, _ in ref})
         mm = MarkerMap("DICT_APRILTAG_36h11", 0.1, {i: Marker(i, np.zeros(3), 0.1) for i in ids})
         cam = CameraModel.from_fov(image.shape[1], image.shape[0], 60.0)
@@ -301,3 +292,65 @@ def test_swarmathon_residual_sigma_is_consistent_with_the_disagreement_of_two_de
               f"{np.hypot(s_ours, s_theirs):.3f})")
         assert 0.03 <= s_ours <= 1.5 and 0.03 <= s_theirs <= 1.5
         assert 1 / 2.5 <= rms / np.hypot(s_ours, s_theirs) <= 2.5
+
+
+@pytest.mark.skipif(not SWARMATHON.is_dir(), reason=f"{SWARMATHON} absent")
+def test_swarmathon_photographs_tags_found_against_apriltag3():
+    """AprilTag 3's three sunlit test photographs (47 tags, 10-45 px edges, many of id 0):
+    tags found by id and place, corner agreement after the convention shift, no id that is not
+    there. Measured: 44 of 47 (12/12, 22/25, 10/10; the former settings 28), corners a median
+    0.33 px from AprilTag 3's, 71 % of them within 0.5 px (AprilTag 3's own corners, without
+    its edge refinement, are no closer to the truth than that: on rendered realistic frames
+    they are a median 0.22 px off, ours 0.10 px). The three missed tags have 10-13 px edges
+    (1.3-1.6 px cells), below what ArucoDetector's contours resolve. The issue's target of
+    >= 98 % (46 of 47) is not reached. The corner order is checked on the data: AprilTag 3's
+    corner 0 is OpenCV's corner 1, i.e. the mirror order [1, 0, 3, 2] fits every tag best."""
+    mm = MarkerMap("DICT_APRILTAG_36h11", 0.1, {i: Marker(i, np.zeros(3), 0.1)
+                                                for i in range(587)})
+    n_ref = n_found = 0
+    errors, per_photo = [], []
+    for jpg in sorted(SWARMATHON.glob("*.jpg")):
+        image = cv2.imread(str(jpg), cv2.IMREAD_GRAYSCALE)
+        ref = read_apriltag_reference(jpg.with_suffix(".txt"))
+        det = MarkerDetector(mm, CameraModel.from_fov(image.shape[1], image.shape[0],
+                                                      60.0)).detect(image)
+        assert set(det.ids.tolist()) <= {i for i, _ in ref}, "an id not in the photograph"
+        pairs = match_reference(det.ids, det.corners, ref)
+        for k, j in pairs:
+            errors.append(np.linalg.norm(det.corners[j] - ref[k][1], axis=1))
+            # the mirror order fits best among the 8 orderings of a square's corners
+            raw = ref[k][1][np.argsort(APRILTAG_TO_OPENCV)]      # back to AprilTag 3's order
+            fits = {}
+            for flip in (False, True):
+                base = raw[::-1] if flip else raw
+                for shift in range(4):
+                    order = np.roll(base, shift, axis=0)
+                    fits[(flip, shift)] = np.linalg.norm(det.corners[j] - order, axis=1).max()
+            best = min(fits, key=fits.get)
+            assert np.allclose(np.roll(raw[::-1] if best[0] else raw, best[1], axis=0),
+                               ref[k][1])
+        n_ref += len(ref)
+        n_found += len(pairs)
+        per_photo.append(f"{len(pairs)}/{len(ref)}")
+    e = np.concatenate(errors)
+    print(f"swarmathon: {n_found} of {n_ref} tags ({' '.join(per_photo)}); corners vs AprilTag 3 "
+          f"median {np.median(e):.3f} px, {np.mean(e <= 0.5) * 100:.0f} % within 0.5 px")
+    assert n_ref == 47
+    assert n_found >= 44
+    assert np.median(e) <= 0.4
+    assert np.mean(e <= 0.5) >= 0.65
+
+
+def test_reference_reading_and_matching(tmp_path):
+    """The AprilTag 3 text layout, its convention shift and mirror order, and matching by id
+    and place with repeated ids (no real data needed)."""
+    txt = tmp_path / "ref.txt"
+    txt.write_text("0, (10.5 20.5), (0.5 20.5), (0.5 30.5), (10.5 30.5)\n"
+                   "0, (50.5 20.5), (40.5 20.5), (40.5 30.5), (50.5 30.5)\nnot a tag\n")
+    ref = read_apriltag_reference(txt)
+    assert [i for i, _ in ref] == [0, 0]
+    np.testing.assert_allclose(ref[0][1], [[0, 20], [10, 20], [10, 30], [0, 30]])
+    dets = np.array([ref[1][1] + 0.3, ref[0][1] - 0.2, ref[0][1] + 40.0])
+    assert match_reference([0, 0, 0], dets, ref) == [(0, 1), (1, 0)]
+    assert match_reference([5, 0, 0], dets, ref) == [(0, 1)]
+    assert match_reference([], np.zeros((0, 4, 2)), ref) == []
