@@ -91,13 +91,13 @@ def sim_messages(s: SimSettings) -> Iterator[tuple[int, str, Any]]:
     traj = make_trajectory(s.scenario)
     est = s.estimator or EstimatorConfig.default()
     marker_map = s.marker_map or MarkerMap.grid()
-    draw = get_profile(s.profile).draw(s.seed, s.camera or CameraModel.from_fov())
-    camera = draw.camera or s.camera or CameraModel.from_fov()
+    base_camera = s.camera or CameraModel.from_fov()
+    draw = get_profile(s.profile).draw(s.seed, base_camera)
     noise = draw.imu_noise
     imu = simulate_imu(traj, s.duration_s, s.imu_rate_hz, noise, seed=s.seed, D_BI=est.D_BI)
-    renderer = FloorRenderer(perturbed_map(marker_map, draw.map_error_sigma, s.seed), camera,
-                             seed=s.seed + 7)
-    drops = np.random.default_rng([s.seed, 0xD0]).random(1 << 20) < draw.drop_probability
+    renderer = FloorRenderer(perturbed_map(marker_map, draw.map_error_sigma, s.seed), base_camera,
+                             seed=s.seed + 7, realism=draw.camera_settings)
+    camera = renderer.camera                   # with the drawn lens distortion, if any
     accel_var = (noise.accel_noise_density ** 2) * s.imu_rate_hz
     gyro_var = (noise.gyro_noise_density ** 2) * s.imu_rate_hz
     offset = 0.5 / s.imu_rate_hz if s.camera_time_offset_s is None else s.camera_time_offset_s
@@ -133,11 +133,15 @@ def sim_messages(s: SimSettings) -> Iterator[tuple[int, str, Any]]:
             t0_out, dur_out = s.camera_outage_s
             if t0_out <= payload < t0_out + dur_out:
                 continue                         # the outage: camera_info only, no image
-            if drops[k % drops.size]:
+            if renderer.is_dropped(k):
                 continue                         # a dropped frame (realistic profile)
             tr = traj.sample(payload)
             D_CG, r_G_CG = camera_pose_from_body(euler_to_D(tr.alpha), tr.r_G, est.D_CB, est.r_B_CB)
-            img = renderer.render(D_CG, r_G_CG, frame=k)   # noise seeded per frame
+            motion = None
+            if draw.camera_settings is not None:   # motion blur over the exposure
+                motion = renderer.motion(est.D_CB @ tr.omega_B, D_CG @ tr.v_G
+                                         + est.D_CB @ np.cross(tr.omega_B, est.r_B_CB))
+            img = renderer.render(D_CG, r_G_CG, frame=k, motion=motion)   # noise per frame
             if s.raw_images:
                 yield ns, "/camera/image_raw", mono_to_image(img, ns, s.camera_frame)
             if s.compressed:

@@ -141,7 +141,9 @@ class CornerSimulator:
 
     def dropped(self) -> bool:
         """Whether the next frame is lost (drawn once per frame, whatever is in view)."""
-        return self.drop_probability > 0.0 and self.rng.random() < self.drop_probability
+        from .render import drop_frame
+
+        return drop_frame(self.rng, self.drop_probability)
 
     def measure(self, t: float, r_G_BG: np.ndarray, alpha: np.ndarray) -> MarkerFrame:
         g = self.geometry

@@ -26,10 +26,10 @@ Realistic numbers, and where they come from:
 * Camera corner noise 0.3-1 px per coordinate (real detections: 0.05-0.24 px fit residuals on
   sharp real photographs, up to 1 px on a fisheye under motion; issue 12's measurements),
   uniform per run.
-* Lens distortion: half the runs plumb_bob (k1 in [-0.3, -0.05], k2 in [0, 0.1], small
-  tangential terms), half equidistant (k1 in [-0.05, 0.05], k2..k4 small); the calibration is
-  known to the filter, as a camera_info gives it.
-* 2 % of frames dropped (USB cameras under load).
+* The camera: :meth:`.render.CameraRealism.realistic` (its numbers and their sources are
+  there): plumb_bob or equidistant lens distortion, known to the filter as a camera_info gives
+  it, lighting changes, image noise and blur in rendered images, 1 % dropped frames. The
+  signal-level runs take its lens and dropped frames; rendered ones all of it.
 * Each marker off its mapped position by N(0, (2 mm)^2) per axis (a floor laid out with a tape
   measure and printed tags).
 """
@@ -45,6 +45,7 @@ from ..vision.camera import CameraModel
 from ..vision.markers import Marker, MarkerMap
 from ..vision.measurement import MeasurementConfig
 from .imu import ImuNoiseModel
+from .render import CameraRealism, CameraSettings
 
 __all__ = ["SensorProfile", "ProfileDraw", "PROFILES", "get_profile", "perturbed_map",
            "matched_params", "matched_config", "RENDER_MEASUREMENT"]
@@ -63,6 +64,8 @@ class ProfileDraw:
     camera: CameraModel | None                                        # None: the scenario's
     drop_probability: float
     map_error_sigma: float
+    #: the renderer's camera for this run (lens, light, noise, drops; :mod:`.render`), None: ideal
+    camera_settings: CameraSettings | None = None
 
 
 @dataclass(frozen=True)
@@ -81,8 +84,8 @@ class SensorProfile:
     misalignment_max_deg: float = 0.0
     random_mounting: bool = False
     corner_sigma_px: tuple[float, float] | None = None
-    distortion: bool = False
-    drop_probability: float = 0.0
+    #: the camera: lens distortion, lighting, image noise, dropped frames (:mod:`.render`)
+    camera: CameraRealism | None = None
     map_error_sigma: float = 0.0
     base_imu: ImuNoiseModel = field(default_factory=ImuNoiseModel)
 
@@ -111,20 +114,13 @@ class SensorProfile:
             q = tuple(float(c) for c in v / np.linalg.norm(v))
         sigma = float(rng.uniform(*self.corner_sigma_px)) if self.corner_sigma_px else None
         cam = camera or CameraModel.from_fov()
-        if self.distortion:
-            cam = _distorted(cam, rng)
-        return ProfileDraw(imu, q, sigma, cam, self.drop_probability, self.map_error_sigma)
-
-
-def _distorted(cam: CameraModel, rng: np.random.Generator) -> CameraModel:
-    """``cam`` with plumb_bob or equidistant distortion drawn from the docstring's ranges."""
-    if rng.random() < 0.5:
-        D = [rng.uniform(-0.3, -0.05), rng.uniform(0.0, 0.1), rng.uniform(-1e-3, 1e-3),
-             rng.uniform(-1e-3, 1e-3), 0.0]
-        return CameraModel(cam.K, cam.width, cam.height, np.array(D), "plumb_bob")
-    D = [rng.uniform(-0.05, 0.05), rng.uniform(-0.01, 0.01), rng.uniform(-5e-3, 5e-3),
-         rng.uniform(-1e-3, 1e-3)]
-    return CameraModel(cam.K, cam.width, cam.height, np.array(D), "equidistant")
+        settings = None
+        if self.camera is not None:
+            settings = self.camera.draw(np.random.default_rng([seed, 0x5EA1]))
+            cam = settings.camera(cam)
+        return ProfileDraw(imu, q, sigma, cam,
+                           settings.drop_probability if settings is not None else 0.0,
+                           self.map_error_sigma, settings)
 
 
 def perturbed_map(marker_map: MarkerMap, sigma: float, seed: int) -> MarkerMap:
@@ -170,7 +166,7 @@ REALISTIC = SensorProfile(
     accel_bias_rw_scale=(1.0, 3.0), vibration_accel_rms=(0.2, 1.0),
     vibration_gyro_rms=(0.005, 0.02), gyro_bias_max=0.1, accel_bias_max=0.2,
     scale_factor_max=0.01, misalignment_max_deg=0.5, random_mounting=True,
-    corner_sigma_px=(0.3, 1.0), distortion=True, drop_probability=0.02, map_error_sigma=0.002)
+    corner_sigma_px=(0.3, 1.0), camera=CameraRealism.realistic(), map_error_sigma=0.002)
 
 PROFILES = {"ideal": IDEAL, "realistic": REALISTIC}
 
