@@ -10,7 +10,7 @@ from __future__ import annotations
 import heapq
 import math
 from dataclasses import dataclass, field, replace
-from typing import Iterator
+from typing import TYPE_CHECKING, Iterator
 
 import numpy as np
 
@@ -25,6 +25,9 @@ from .fiducials import CornerSimulator, MarkerNoiseModel, MarkerSimulator
 from .profiles import get_profile, perturbed_map
 from .imu import ImuNoiseModel, ImuStream, simulate_imu
 from .trajectory import Trajectory, make_trajectory
+
+if TYPE_CHECKING:
+    from ..vision.measurement import MeasurementConfig
 
 
 @dataclass(frozen=True)

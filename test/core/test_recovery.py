@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fiducial_ins_ros.core.fusion import FusionEstimator
-from fiducial_ins_ros.core.measurements import ImuSample, MarkerFrame, MarkerObservation
+from fiducial_ins_ros.core.measurements import ImuSample, MarkerFrame
 from fiducial_ins_ros.core.rotations import euler_to_D
 from fiducial_ins_ros.core.state import ATT, BIAS_GYR, POS
 from fiducial_ins_ros.sim.scenario import ScenarioConfig, simulate
