@@ -53,9 +53,9 @@ def test_node_publishes_the_bias_estimate_after_each_applied_frame(tmp_path, dom
         got = list(biases)
     with probe.lock:
         odom_stamps = {r.stamp_ns for r in probe.odom}
-    # 90 images in 3 s, the first two start the filter: one message per applied frame, at
-    # most (a frame applied by the IMU thread is published with the next result)
-    assert 40 <= len(got) <= 88, len(got)
+    # 90 images in 3 s, the first starts the filter: one message per applied frame, at most
+    # (a frame applied by the IMU thread is published with the next result)
+    assert 40 <= len(got) <= 89, len(got)
     stamps = [m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec for m in got]
     assert np.all(np.diff(stamps) >= 0)        # two frames may be applied at one IMU stamp
     assert set(stamps) <= odom_stamps           # the estimate's stamp: an IMU stamp
