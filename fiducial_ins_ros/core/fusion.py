@@ -45,16 +45,18 @@ from .config import EstimatorConfig
 from .ekf import Ekf, EkfSnapshot, FrameUpdate
 from .initialization import (PoseFix, StillWindow, apply_still_window, best_single_marker_fix,
                              gravity_update, initial_state, pose_from_markers, still_window)
+from .measurements import ImuSample, MarkerFrame, MarkerObservation
+from .model import gravity_G
+from .recovery import RecoveryMonitor
+from .rotations import euler_to_D
+from .state import ATT, BIAS_ACC, BIAS_GYR, N_STATE, POS
 
 #: At a start in motion, the accelerometer's mean over 0.1 s is gravity plus an acceleration the
 #: filter does not know yet: up to this much per axis (1-sigma) [m/s^2]. It still fixes a single
 #: marker's tilt (several degrees off when the marker is small and seen face-on) to about 6 deg.
 START_ACCEL_ALLOWANCE = 1.0
-from .measurements import ImuSample, MarkerFrame, MarkerObservation
-from .model import gravity_G
-from .recovery import RecoveryMonitor
-from .rotations import euler_to_D
-from .state import BIAS_ACC, BIAS_GYR, N_STATE
+_BIASES = np.r_[BIAS_ACC, BIAS_GYR]            # both bias blocks, as state indices
+_POSE = np.r_[POS, ATT]
 
 
 @dataclass(frozen=True, slots=True)
@@ -259,20 +261,20 @@ class FusionEstimator:
 
     def _inflate_biases(self, fraction: float) -> None:
         """Add ``fraction`` of the initial bias covariance to the current one (counted)."""
-        bias = np.r_[BIAS_ACC, BIAS_GYR]
+        b = np.ix_(_BIASES, _BIASES)
         P = self.ekf.P.copy()
-        P[np.ix_(bias, bias)] += fraction * self.config.initial_covariance()[np.ix_(bias, bias)]
+        P[b] += fraction * self.config.initial_covariance()[b]
         self.ekf.P = P
         self.counters["bias_inflations"] += 1
 
     def _recover(self, previous: PoseFix, fix: PoseFix) -> None:
         """Restart from two agreeing pose fixes (velocity from their difference), keeping the
         bias estimates with their covariance plus the initial one."""
-        bias = np.r_[BIAS_ACC, BIAS_GYR]
-        x_b, P_b = self.ekf.x[bias].copy(), self.ekf.P[np.ix_(bias, bias)].copy()
+        b = np.ix_(_BIASES, _BIASES)
+        x_b, P_b = self.ekf.x[_BIASES].copy(), self.ekf.P[b].copy()
         x0, P0 = initial_state(fix, self.config, previous, self._accel_G(fix))
-        x0[bias] = x_b
-        P0[np.ix_(bias, bias)] = P_b + self.config.initial_covariance()[np.ix_(bias, bias)]
+        x0[_BIASES] = x_b
+        P0[b] = P_b + self.config.initial_covariance()[b]
         reason = self.recovery.reason if self.recovery is not None else ""
         self.start(fix.t, x0, P0)
         self.counters["recoveries"] += 1
@@ -379,12 +381,10 @@ class FusionEstimator:
         x0 = np.zeros(N_STATE)
         P0 = self.config.initial_covariance()
         if self.ekf.initialized:
-            x0[BIAS_ACC], x0[BIAS_GYR] = self.ekf.x[BIAS_ACC], self.ekf.x[BIAS_GYR]
-            b = np.r_[9:15]
-            P0[np.ix_(b, b)] = self.ekf.P[np.ix_(b, b)]
-        x0[0:3], x0[6:9] = r_G_BG, alpha
-        pose = np.r_[0:3, 6:9]
-        P0[np.ix_(pose, pose)] = np.asarray(cov_pose, float)
+            x0[_BIASES] = self.ekf.x[_BIASES]
+            P0[np.ix_(_BIASES, _BIASES)] = self.ekf.P[np.ix_(_BIASES, _BIASES)]
+        x0[POS], x0[ATT] = r_G_BG, alpha
+        P0[np.ix_(_POSE, _POSE)] = np.asarray(cov_pose, float)
         self.start(t, x0, P0)
         self._event(t, "set_pose", "pose set externally")
 

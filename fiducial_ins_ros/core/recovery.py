@@ -134,7 +134,6 @@ class RecoveryMonitor:
         self.config = config
         self.settings = settings or RecoverySettings()
         self._failed = 0
-        self.inflations = 0
         self._window: deque[tuple[float, int]] = deque(maxlen=self.settings.window_frames)
         self._fixes: deque[PoseFix] = deque(maxlen=2)
         self._last_recovery_t = -np.inf
