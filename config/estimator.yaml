@@ -39,6 +39,10 @@ fiducial_ins:
       orientation_in_body_xyzw: [1.0, 0.0, 0.0, 0.0]
       # Camera origin in body coordinates r_B^{C/B} [m]. Default [0, 0, 0].
       position_in_body: [0.0, 0.0, 0.0]
+      # Camera-IMU time offset t_d [s]: an image stamped t_cam was taken at t_cam + t_d on the
+      # IMU clock (OpenVINS's calib_camimu_dt convention). A camera stamped 20 ms late (driver
+      # or USB latency) has -0.02. Range [-0.5, 0.5]. Default 0.0.
+      time_offset: 0.0
 
     gate:
       # Chi-square gate per marker (3 dof): markers whose NIS exceeds this quantile are rejected

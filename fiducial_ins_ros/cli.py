@@ -42,6 +42,9 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
                    help="sensor errors (sim/profiles.py): ideal (datasheet IMU, clean renders; "
                         "default) or realistic (a real vehicle's IMU errors, lens distortion, map "
                         "errors, dropped frames)")
+    p.add_argument("--camera-delay", type=float, default=0.0, metavar="S",
+                   help="stamp the images this many seconds late (a camera-IMU time offset for "
+                        "camera.time_offset to undo; default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_simulate)
 
@@ -64,7 +67,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                            seed=args.seed, start_ns=int(round(args.start_time * 1e9)),
                            marker_map=marker_map, estimator=estimator_config_from_params(values),
                            compressed=args.compressed, raw_images=not args.no_raw,
-                           profile=args.profile,
+                           profile=args.profile, camera_delay_s=args.camera_delay,
                            world_frame=values["frames.world"], body_frame=values["frames.body"])
     n = simulate_bag(args.out, settings, progress=not args.quiet)
     print(f"wrote {n} messages to {args.out}")

@@ -126,6 +126,9 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
               "", -1.0, 1.0, length=4),
     ParamSpec("camera.position_in_body", [0.0, 0.0, 0.0],
               "camera origin in body coordinates, r_B^{C/B} of seed (9)", "m", -10.0, 10.0, length=3),
+    ParamSpec("camera.time_offset", 0.0, "camera-IMU time offset t_d: an image stamped t_cam was "
+              "taken at t_cam + t_d on the IMU clock (OpenVINS's calib_camimu_dt convention); a "
+              "camera stamped 20 ms late has -0.02", "s", -0.5, 0.5),
     ParamSpec("gate.probability", 0.999,
               "chi-square gate per marker (3 dof): a marker whose NIS exceeds this quantile is rejected",
               "", 0.5, 1.0 - 1e-12),
@@ -311,6 +314,7 @@ class EstimatorConfig:
     initial_sigmas: np.ndarray = field(repr=False)  # (15,) 1-sigma per state
     map_position_sigma: float = 0.0                 # [m] per axis, added to every R of (7)
     update_marker_yaw: bool = False
+    camera_time_offset: float = 0.0                 # [s] t_IMU = t_cam + this
 
     @property
     def gate_nis(self) -> float:
@@ -347,6 +351,7 @@ class EstimatorConfig:
             update_max_iterations=p["update.max_iterations"],
             initial_sigmas=sig, map_position_sigma=p["map.position_sigma"],
             update_marker_yaw=p["update.marker_yaw"],
+            camera_time_offset=p["camera.time_offset"],
         )
 
     @staticmethod

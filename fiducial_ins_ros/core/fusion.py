@@ -36,7 +36,7 @@ from __future__ import annotations
 import bisect
 import math
 from collections import Counter, deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Deque
 
 import numpy as np
@@ -222,6 +222,8 @@ class FusionEstimator:
             self.counters["frame_non_finite_stamp"] += 1
             return None
         frame = with_map_uncertainty(frame, self.config.map_position_sigma)
+        if self.config.camera_time_offset:          # onto the IMU clock: t_IMU = t_cam + t_d
+            frame = replace(frame, t=frame.t + self.config.camera_time_offset)
         if not self.ekf.initialized:
             self._try_initialize(frame)
             return None

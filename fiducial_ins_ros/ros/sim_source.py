@@ -82,6 +82,8 @@ class SimSettings:
     imu_frame: str = "imu_link"
     camera_frame: str = "camera_optical"
     profile: str = "ideal"
+    #: images (and their camera_info) are stamped this late [s]: taken at t, stamped t + delay
+    camera_delay_s: float = 0.0
 
 
 def sim_messages(s: SimSettings) -> Iterator[tuple[int, str, Any]]:
@@ -117,7 +119,7 @@ def sim_messages(s: SimSettings) -> Iterator[tuple[int, str, Any]]:
 
     def cam_items() -> Iterator[tuple[int, int, int, Any]]:
         for j, t in enumerate(t_cam):
-            yield to_ns(t), 1, j, ("cam", j, float(t))
+            yield to_ns(t + s.camera_delay_s), 1, j, ("cam", j, float(t))
 
     for ns, _, _, (kind, k, payload) in heapq.merge(imu_items(), cam_items()):
         if kind == "imu":

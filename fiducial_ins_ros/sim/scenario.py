@@ -54,6 +54,9 @@ class ScenarioConfig:
     #: the corner noise of R: "auto" (estimated from the fit residuals, the default of the
     #: pipeline, vision/corner_noise.py) or "fixed" (the measurement's sigma_px)
     corner_noise: str = "auto"
+    #: the camera's stamps are late by this [s] (an image taken at t is stamped t + delay): what
+    #: the estimator's ``camera.time_offset`` (= -delay) must undo
+    camera_delay: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -115,7 +118,8 @@ def simulate(cfg: ScenarioConfig) -> SignalRun:
                               draw.corner_sigma_px, seed=cfg.seed + 1_000_003,
                               drop_probability=draw.drop_probability, corner_noise=noise)
         t_cam = [t for t in t_cam if not sim.dropped()]
-    frames = [sim.measure(s.t, s.r_G, s.alpha) for s in traj.sample_many(np.array(t_cam))]
+    frames = [sim.measure(s.t + cfg.camera_delay, s.r_G, s.alpha)
+              for s in traj.sample_many(np.array(t_cam))]
     return SignalRun(cfg, traj, imu, tuple(frames), est, camera)
 
 
