@@ -13,6 +13,9 @@ This process subscribes /fiducial_ins/odom and /diagnostics and measures:
   since start; both clocks are this machine's CLOCK_REALTIME); and, as an upper bound,
   IMU stamp -> odometry received here, in another process (two DDS hops plus this process'
   scheduling); the node's split of the first (transport, wake-up, callback) is reported too;
+* where a tail sits in time: the node's p99 over its first 10 s (start-up) and after (steady
+  state), and its p99 and maximum per one-second window (``stamp_to_publish_ms.window_*``, one
+  window per /diagnostics message), in each of ``--repeats`` (3) DDS runs;
 * CPU share of the estimator process and of its detection worker process over the window
   (/proc/PID/stat), in % of one core;
 * the cost of applying images at their own stamp: roll-back + IMU replay, from its diagnostics,
@@ -35,6 +38,7 @@ DDS stays on localhost with a domain id of its own (ROS_DOMAIN_ID from the calle
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import random
 import shutil
@@ -272,6 +276,7 @@ def bench_dds(duration: float = 15.0, executor: str = "single", monitor=None,
     lat = np.array([(odom[s] - s) * 1e-6 for s in expected if s in odom])
     d = {kv.key: kv.value for kv in diag[-1].values} if diag else {}
     f = lambda k: float(d.get(k, "nan"))  # noqa: E731
+    timeline = latency_windows(diag)
     span = max(w1 - w0, 1e-9)
     node_cpu = 100.0 * (cpu1.get(est.pid, 0.0) - cpu0.get(est.pid, 0.0)) / span
     worker_cpu = 100.0 * sum(c - cpu0.get(p, 0.0) for p, c in cpu1.items() if p != est.pid) / span
@@ -281,6 +286,15 @@ def bench_dds(duration: float = 15.0, executor: str = "single", monitor=None,
             "cb_p50_us": f("imu_callback_us.p50"), "cb_p99_us": f("imu_callback_us.p99"),
             "pub_p50_ms": f("stamp_to_publish_ms.run_p50"), "pub_p99_ms": f("stamp_to_publish_ms.run_p99"),
             "pub_count": f("stamp_to_publish_ms.run_count"),
+            "startup_p99_ms": f("stamp_to_publish_ms.startup_p99"),
+            "steady_p99_ms": f("stamp_to_publish_ms.steady_p99"),
+            "steady_count": f("stamp_to_publish_ms.steady_count"),
+            "windows": float(len(timeline)),
+            "worst_window_p99_ms": max((w[1] for w in timeline), default=math.nan),
+            "worst_window_at_s": max(timeline, key=lambda w: w[1])[0] if timeline else math.nan,
+            "worst_window_max_ms": max((w[2] for w in timeline), default=math.nan),
+            "windows_p99_over_2ms": float(sum(w[1] > 2.0 for w in timeline)),
+            "windows_over_2ms_at_s": " ".join(f"{w[0]:.0f}" for w in timeline if w[1] > 2.0)[:80],
             "transport_p99_ms": f("imu_transport_ms.p99"), "wakeup_p99_ms": f("imu_wakeup_ms.p99"),
             "lost_before_take": f("imu_lost_before_take") if "imu_lost_before_take" in d else 0.0,
             "cpu_pct": node_cpu, "worker_cpu_pct": worker_cpu,
@@ -293,6 +307,19 @@ def bench_dds(duration: float = 15.0, executor: str = "single", monitor=None,
             "node_imu_received": f("imu_received"), "node_states_out": f("states_out"),
             "all_sent": float(len(sent)), "odom_received": float(len(odom)),
             "detect_mean_ms": f("detect_ms.mean"), "replayed": f("replayed_imu_steps")}
+
+
+def latency_windows(statuses) -> list[tuple[float, float, float]]:
+    """``(end [s since the node's first odometry], p99, max [ms])`` of each about-one-second
+    window the node's /diagnostics closed (``stamp_to_publish_ms.window_*``), in order."""
+    out = []
+    for st in statuses:
+        d = {kv.key: kv.value for kv in st.values}
+        if "stamp_to_publish_ms.window_p99" in d:
+            out.append((float(d["stamp_to_publish_ms.window_end_s"]),
+                        float(d["stamp_to_publish_ms.window_p99"]),
+                        float(d["stamp_to_publish_ms.window_max"])))
+    return out
 
 
 def bench_run(duration: float = 60.0, commands: int = 3) -> dict[str, float]:
@@ -352,11 +379,21 @@ def bench_run(duration: float = 60.0, commands: int = 3) -> dict[str, float]:
         shutil.rmtree(tmp, ignore_errors=True)     # 0.6 GB of bags
 
 
-def main(duration: float = 15.0, run_duration: float = 60.0, executor: str = "single") -> str:
-    r = bench_dds(duration, executor)
+def main(duration: float = 15.0, run_duration: float = 60.0, executor: str = "single",
+         repeats: int = 3) -> str:
+    runs = [bench_dds(duration, executor) for _ in range(repeats)]
+    r = runs[-1]
     o = bench_run(run_duration)
+    each = lambda fmt, key: " / ".join(fmt.format(x[key]) for x in runs)  # noqa: E731
     rows = [
         "| measure | value | target |", "| --- | --- | --- |",
+        f"| {repeats} DDS runs of {duration:.0f} s each: IMU messages dropped | {each('{:.0f}', 'dropped')} | 0 each |",
+        f"| in-node latency IMU stamp -> odometry publish, p99 over the whole run (start-up included), each run | {each('{:.2f}', 'pub_p99_ms')} ms | < 5 ms each |",
+        f"| the same in the first 10 s after the first odometry (start-up), each run | {each('{:.2f}', 'startup_p99_ms')} ms | |",
+        f"| the same after it (steady state), each run | {each('{:.2f}', 'steady_p99_ms')} ms | < 2 ms each |",
+        f"| worst one-second window p99 (at s after the first odometry) / its max, each run | " + " / ".join(f"{x['worst_window_p99_ms']:.2f} ({x['worst_window_at_s']:.0f} s), max {x['worst_window_max_ms']:.1f}" for x in runs) + " ms | |",
+        f"| one-second windows with p99 > 2 ms (of about {r['windows']:.0f}), each run; when (last run, s) | {each('{:.0f}', 'windows_p99_over_2ms')}; {r['windows_over_2ms_at_s'] or '-'} | |",
+        "| **the last run in detail** | | |",
         f"| IMU messages dropped (of {r['imu_sent']:.0f} at 1 kHz) | {r['dropped']:.0f} | 0 |",
         f"| latency IMU stamp -> odometry publish (in the node, all {r['pub_count']:.0f} samples), p50 | {r['pub_p50_ms']:.2f} ms | < 1 ms |",
         f"| latency IMU stamp -> odometry publish (in the node), p99 | {r['pub_p99_ms']:.2f} ms | < 5 ms |",
@@ -387,8 +424,9 @@ if __name__ == "__main__":
     ap.add_argument("--publish", nargs=2, metavar=("DURATION", "STAMPS_FILE"))
     ap.add_argument("--duration", type=float, default=15.0)
     ap.add_argument("--executor", default="single")
+    ap.add_argument("--repeats", type=int, default=3, help="DDS runs (default 3)")
     a = ap.parse_args()
     if a.publish:
         publish(float(a.publish[0]), a.publish[1])
     else:
-        print(main(a.duration, executor=a.executor))
+        print(main(a.duration, executor=a.executor, repeats=a.repeats))

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import gc
+import itertools
 import math
 import sys
 import threading
@@ -64,7 +65,7 @@ from ..pipeline import (LEVEL_NAMES, Pipeline, PipelineOptions, estimator_config
                         pipeline_from_params)
 from . import conversions as cv
 from . import feed
-from .node_stats import LatencyHistogram, SequenceGaps
+from .node_stats import LatencyHistogram, LatencyTimeline, SequenceGaps
 from .node_params import (ALL_ESTIMATOR_NODE_PARAMS, LIVE_PARAMS, check_policy, declare_and_read,
                           init_rclpy, validate_changes)
 
@@ -251,7 +252,7 @@ class EstimatorNode(Node):
         self._imu_transport_ms: deque[float] = deque(maxlen=5000)
         self._imu_wakeup_ms: deque[float] = deque(maxlen=5000)
         self._imu_seq = SequenceGaps()
-        self._latency_hist = LatencyHistogram()
+        self._latency = LatencyTimeline()           # run, start-up, steady state, per second
         self._minute_hist = LatencyHistogram()       # the current wall-clock minute
         self._minute_start = time.monotonic()
         self._minute_stats: tuple[int, float, float, int] | None = None  # index, p50, p99, n
@@ -447,7 +448,7 @@ class EstimatorNode(Node):
         self._callback_us.append((time.perf_counter() - t_cb) * 1e6)
         lat_ms = (time.time_ns() - out.stamp_ns) * 1e-6
         self._stamp_latency_ms.append(lat_ms)
-        self._latency_hist.add(lat_ms)
+        self._latency.add(lat_ms, t_cb)
         self._minute_hist.add(lat_ms)
         if self._tf is not None:
             self._tf.sendTransform(cv.transform_stamped(out.stamp_ns, v[0:3], v[3:7], self.world,
@@ -689,10 +690,9 @@ class EstimatorNode(Node):
             values["stamp_to_publish_ms.minute_p50"] = p50
             values["stamp_to_publish_ms.minute_p99"] = p99
             values["stamp_to_publish_ms.minute_count"] = n
-        if self._latency_hist.n:
-            values["stamp_to_publish_ms.run_p50"] = self._latency_hist.quantile(0.50)
-            values["stamp_to_publish_ms.run_p99"] = self._latency_hist.quantile(0.99)
-            values["stamp_to_publish_ms.run_count"] = self._latency_hist.n
+        for k, v in itertools.chain(self._latency.values().items(),
+                                    self._latency.close_window(time.perf_counter()).items()):
+            values[f"stamp_to_publish_ms.{k}"] = v
         values["level"] = LEVEL_NAMES[level]
         self._log_new_rejections()
         self.pub_diag.publish(cv.diagnostic_array(

@@ -1,9 +1,11 @@
 """Small running statistics of the estimator node's inputs and outputs (no rclpy)."""
 from __future__ import annotations
 
+import bisect
+import itertools
 import math
 
-__all__ = ["LatencyHistogram", "SequenceGaps"]
+__all__ = ["LatencyHistogram", "LatencyTimeline", "SequenceGaps"]
 
 
 class LatencyHistogram:
@@ -25,12 +27,58 @@ class LatencyHistogram:
         self.n += 1
 
     def quantile(self, p: float) -> float:
-        target, acc = p * self.n, 0
-        for k, c in enumerate(self.counts):
-            acc += c
-            if acc >= target and acc > 0:
-                return (k + 1) * self.BIN_MS
-        return math.inf
+        if self.n == 0:
+            return math.inf
+        cumulative = list(itertools.accumulate(self.counts))       # in C: ~40 us, not ~400 us
+        k = bisect.bisect_left(cumulative, max(p * self.n, 1))
+        return (min(k, self.N_BINS) + 1) * self.BIN_MS
+
+
+class LatencyTimeline:
+    """Where in time a latency tail sits: histograms of the whole run, of its start-up (the first
+    ``startup_s`` of wall time after the first sample: imports settling, caches, the first images,
+    the filter's start) and of the steady state after it, plus a window that
+    :meth:`close_window` ends (the node closes one per /diagnostics message, about once a second)
+    with its p99, maximum and its place in the run. ``add`` runs in the IMU thread, the window
+    is closed in the executor's: a swap of one reference, so at worst a sample lands in the
+    window just closed."""
+
+    def __init__(self, startup_s: float = 10.0) -> None:
+        self.startup_s = startup_s
+        self.run, self.startup, self.steady = LatencyHistogram(), LatencyHistogram(), LatencyHistogram()
+        self._window, self._window_max = LatencyHistogram(), 0.0
+        self.t0: float | None = None
+
+    def add(self, ms: float, now: float) -> None:
+        """One latency ``ms`` at ``now`` [s] (time.perf_counter, as :meth:`close_window`)."""
+        if self.t0 is None:
+            self.t0 = now
+        (self.startup if now - self.t0 < self.startup_s else self.steady).add(ms)
+        self.run.add(ms)
+        self._window.add(ms)
+        if ms > self._window_max:
+            self._window_max = ms
+
+    def close_window(self, now: float) -> dict[str, float]:
+        """The window since the last call (empty dict when it saw no sample): its end in seconds
+        since the first sample, count, p99 and maximum [ms]; a new window starts."""
+        w, mx = self._window, self._window_max
+        self._window, self._window_max = LatencyHistogram(), 0.0
+        if not w.n or self.t0 is None:
+            return {}
+        return {"window_end_s": now - self.t0, "window_count": float(w.n),
+                "window_p99": w.quantile(0.99), "window_max": mx}
+
+    def values(self) -> dict[str, float]:
+        """p50 / p99 / count of the run, the start-up and the steady state (where they have
+        samples), keyed ``run_p99`` etc."""
+        out: dict[str, float] = {}
+        for name, h in (("run", self.run), ("startup", self.startup), ("steady", self.steady)):
+            if h.n:
+                out[f"{name}_p50"] = h.quantile(0.50)
+                out[f"{name}_p99"] = h.quantile(0.99)
+                out[f"{name}_count"] = float(h.n)
+        return out
 
 
 class SequenceGaps:
