@@ -7,6 +7,7 @@ Subcommands:
   demo      sim_node + estimator_node over DDS on localhost, then RMSE, rates and a PNG
   detect    ids, corners, r_C and covariance of the markers in one image (vision/cli_detect.py)
   make-map  write a grid marker map YAML (vision/cli_detect.py)
+  tune      noise densities, corner noise and camera time offset from a bag (eval/tune.py)
 
 Each subcommand is one ``add_*`` function (its arguments) and one ``cmd_*`` function (its work);
 errors of this package are printed as one line, without a traceback, with exit status 1 (2 for
@@ -45,6 +46,9 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--camera-delay", type=float, default=0.0, metavar="S",
                    help="stamp the images this many seconds late (a camera-IMU time offset for "
                         "camera.time_offset to undo; default 0)")
+    p.add_argument("--still", type=float, default=0.0, metavar="S",
+                   help="stand still for S seconds before the motion (a still segment, as before "
+                        "take-off, for `fiducial_ins tune`'s Allan deviation; default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_simulate)
 
@@ -57,7 +61,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from .vision.markers import MarkerMap
 
     try:
-        make_trajectory(args.scenario)
+        make_trajectory(args.scenario, args.still)
     except ValueError as e:
         raise FiducialInsError(str(e)) from None
     values = load_params_file(args.params)
@@ -67,7 +71,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                            seed=args.seed, start_ns=int(round(args.start_time * 1e9)),
                            marker_map=marker_map, estimator=estimator_config_from_params(values),
                            compressed=args.compressed, raw_images=not args.no_raw,
-                           profile=args.profile, camera_delay_s=args.camera_delay,
+                           profile=args.profile, camera_delay_s=args.camera_delay, still_s=args.still,
                            world_frame=values["frames.world"], body_frame=values["frames.body"])
     n = simulate_bag(args.out, settings, progress=not args.quiet)
     print(f"wrote {n} messages to {args.out}")
@@ -164,8 +168,27 @@ def cmd_study(args: argparse.Namespace) -> int:
     return run_study_command(args)
 
 
+def add_tune(sub: argparse._SubParsersAction) -> None:
+    from .eval.commands import add_tune_arguments
+
+    p = sub.add_parser("tune", help="noise densities, corner noise and time offset from a bag",
+                       description="Tune the estimator's noise on a recording: Allan deviation "
+                                   "of the IMU where the bag stands still, then maximum "
+                                   "likelihood of the innovations over repeated offline runs; "
+                                   "prints NIS (and NEES with ground truth) before and after and "
+                                   "writes a commented params file.")
+    add_tune_arguments(p)
+    p.set_defaults(func=cmd_tune)
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    from .eval.commands import run_tune_command
+
+    return run_tune_command(args)
+
+
 SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [add_simulate, add_run, add_demo,
-                                                              add_eval, add_study]
+                                                              add_eval, add_study, add_tune]
 
 # vision subcommands (detect, make-map) live with the vision code
 from .vision.cli_detect import add_detect, add_make_map  # noqa: E402

@@ -1,4 +1,4 @@
-"""The work behind ``fiducial_ins eval`` and ``fiducial_ins study`` (cli.py registers them).
+"""The work behind ``fiducial_ins eval``, ``study`` and ``tune`` (cli.py registers them).
 
 Errors are :class:`~fiducial_ins_ros.errors.FiducialInsError` subclasses, printed by the CLI as
 one line.
@@ -8,7 +8,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-__all__ = ["add_eval_arguments", "run_eval", "add_study_arguments", "run_study_command"]
+__all__ = ["add_eval_arguments", "run_eval", "add_study_arguments", "run_study_command",
+           "add_scheduler_argument", "add_tune_arguments", "run_tune_command"]
 
 
 def add_eval_arguments(p: argparse.ArgumentParser) -> None:
@@ -59,6 +60,12 @@ def run_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_scheduler_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run the jobs on this Dask cluster (dask.distributed, e.g. "
+                        "tcp://10.0.0.5:8786) instead of local processes")
+
+
 def add_study_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--runs", type=int, default=20, help="seeded runs per case (default 20)")
     p.add_argument("--duration", type=float, default=30.0, help="seconds per run (default 30)")
@@ -67,7 +74,8 @@ def add_study_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cases", nargs="*", default=None,
                    help="subset as TRAJECTORY:RATE:MAP, e.g. figure8:30:dense (default: all 12)")
     p.add_argument("--no-smoother", action="store_true", help="skip the RTS smoother")
-    p.add_argument("--workers", type=int, default=1, help="processes (default 1)")
+    p.add_argument("--workers", type=int, default=1, help="local processes (default 1)")
+    add_scheduler_argument(p)
     p.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
     p.add_argument("--profile", choices=("ideal", "realistic"), default="realistic",
                    help="sensor profile (sim/profiles.py; default realistic: a real vehicle's IMU, "
@@ -97,10 +105,55 @@ def run_study_command(args: argparse.Namespace) -> int:
 
     cases = [parse_case(c) for c in args.cases] if args.cases else None
     summaries, wall = run_study(cases, args.runs, args.duration, args.settle,
-                                not args.no_smoother, args.workers, args.seed, args.profile)
+                                not args.no_smoother, args.workers, args.seed, args.profile,
+                                scheduler=args.scheduler)
     print(f"profile {args.profile}: {args.runs} runs of {args.duration:g} s per case, scored after {args.settle:g} s; "
           f"{wall:.0f} s wall time\n")
     print(study_table(summaries))
     print()
     print(baselines_table(summaries))
+    return 0
+
+
+def add_tune_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("bag", help="input rosbag2 (mcap file or directory) with IMU, camera images "
+                               "and camera_info, as `fiducial_ins run` reads it")
+    p.add_argument("--out", help="params file to write (default: BAG_STEM_tuned.yaml beside the "
+                                 "bag)")
+    p.add_argument("--force", action="store_true", help="replace OUT if it exists")
+    p.add_argument("--params", help="your ROS params file: its keys are kept, the tuned ones "
+                                    "replaced (default: the package's defaults)")
+    p.add_argument("-r", "--remap", action="append", default=[], metavar="FROM:=TO",
+                   help="input topic FROM read from the bag's topic TO, as for `fiducial_ins run`")
+    p.add_argument("--workers", type=int, default=2,
+                   help="local processes for the filter runs (default 2; 1: this process)")
+    add_scheduler_argument(p)
+    p.add_argument("--burn-in", type=float, default=2.0, metavar="S",
+                   help="seconds after the first marker whose images are not scored (default 2)")
+    p.add_argument("--rounds", type=int, default=12, help="most search rounds (default 12)")
+
+
+def run_tune_command(args: argparse.Namespace) -> int:
+    from ..core.config import load_yaml
+    from ..errors import ConfigError
+    from ..offline import load_params_file, parse_remaps
+    from .tune import params_file_text, summary_text, tune
+
+    bag = Path(args.bag)
+    out = Path(args.out) if args.out else _default(bag, "_tuned.yaml")
+    if out.exists() and not args.force:
+        raise ConfigError(f"{out} exists already; remove it, choose another --out or add --force")
+    if not out.parent.is_dir():
+        raise ConfigError(f"cannot write {out}: the folder {out.parent} does not exist")
+    if args.workers < 1 or args.rounds < 1 or not args.burn_in >= 0:
+        raise ConfigError("--workers and --rounds must be >= 1 and --burn-in >= 0")
+    values = load_params_file(args.params)
+    user = {} if args.params is None else load_yaml(args.params)
+    user.pop("use_sim_time", None)
+    result = tune(bag, values, parse_remaps(args.remap), workers=args.workers,
+                  scheduler=args.scheduler, burn_in_s=args.burn_in, max_rounds=args.rounds)
+    print()
+    print(summary_text(result))
+    out.write_text(params_file_text(result, user, str(bag)))
+    print(f"wrote {out}")
     return 0

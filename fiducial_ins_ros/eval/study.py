@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import math
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,6 +39,7 @@ from ..core.state import ATT, POS
 from ..sim.scenario import ScenarioConfig, run_filter, simulate
 from ..vision.markers import MarkerMap
 from .baselines import dead_reckoning, tag_only
+from .jobs import JobRunner
 from .metrics import EvaluationError
 from .smoother import smooth_run
 
@@ -192,20 +192,19 @@ def _job(args: tuple) -> tuple[StudyCase, dict[str, float]]:
 def run_study(cases: list[StudyCase] | None = None, runs: int = 5, duration: float = 30.0,
               settle_s: float = 1.0, smoother: bool = True, workers: int = 1,
               first_seed: int = 0, profile: str = "ideal", baselines: bool = True,
-              params: dict | None = None) -> tuple[list[CaseSummary], float]:
+              params: dict | None = None, scheduler=None) -> tuple[list[CaseSummary], float]:
     """``runs`` seeded runs (seeds first_seed..) of each case; returns the summaries and the wall
-    time [s]. ``workers`` > 1 runs them in that many processes (results do not depend on it)."""
+    time [s]. ``workers`` > 1 runs them in that many local processes, ``scheduler`` (a Dask
+    scheduler's address or a ``distributed.Client``) on that cluster (:class:`.jobs.JobRunner`;
+    the results do not depend on where they ran)."""
     if runs < 1:
         raise EvaluationError(f"--runs must be >= 1, got {runs}")
     cases = cases or default_cases()
     jobs = [(c, first_seed + r, duration, settle_s, smoother, profile, baselines, params)
             for c in cases for r in range(runs)]
     t0 = time.perf_counter()
-    if workers > 1:
-        with ProcessPoolExecutor(workers) as pool:
-            results = list(pool.map(_job, jobs))
-    else:
-        results = [_job(j) for j in jobs]
+    with JobRunner(_job, workers=workers, scheduler=scheduler) as runner:
+        results = runner.map((j,) for j in jobs)
     summaries = {c: CaseSummary(c) for c in cases}
     for case, figures in results:
         for k, v in figures.items():

@@ -84,13 +84,16 @@ class SimSettings:
     profile: str = "ideal"
     #: images (and their camera_info) are stamped this late [s]: taken at t, stamped t + delay
     camera_delay_s: float = 0.0
+    #: still at the trajectory's first pose for this long before the motion [s] (a still segment
+    #: for the IMU's Allan deviation, :mod:`..sim.trajectory`)
+    still_s: float = 0.0
 
 
 def sim_messages(s: SimSettings) -> Iterator[tuple[int, str, Any]]:
     """``(stamp_ns, topic, rclpy message)`` in stamp order (IMU and truth before camera messages
     of the same stamp; the bias truth as CDR bytes). Images are rendered lazily, one per camera
     stamp."""
-    traj = make_trajectory(s.scenario)
+    traj = make_trajectory(s.scenario, s.still_s)
     est = s.estimator or EstimatorConfig.default()
     marker_map = s.marker_map or MarkerMap.grid()
     base_camera = s.camera or CameraModel.from_fov()

@@ -7,10 +7,15 @@ specific force ``f_B = D(alpha) (a_G - g_G)`` (seed (5) without bias or noise) f
 
 Every component is a sum of sinusoids ``c + sum_k A_k sin(w_k t + p_k)``, so derivatives are
 exact to machine precision and the noise-free IMU integrates back onto the trajectory.
+
+``still_s`` > 0 holds the platform still at the trajectory's first pose for that long, then
+eases into the motion over ``ramp_s`` (a time warp ``s(t)`` whose rate goes smoothly from 0 to 1,
+so velocity and acceleration stay continuous): the still segment a user records before take-off,
+which ``fiducial_ins tune`` reads the IMU's noise from (Allan deviation).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -62,6 +67,22 @@ class Trajectory:
     position: tuple[Harmonic, Harmonic, Harmonic]
     attitude: tuple[Harmonic, Harmonic, Harmonic]
     gravity: float = 9.80665
+    still_s: float = 0.0       # [s] still at the first pose before the motion (module docstring)
+    ramp_s: float = 2.0        # [s] easing from still into the motion
+
+    def warp(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The time warp ``s(t)`` and its first two derivatives (the identity without a still
+        start): 0 while still, then ``s' = 3 u^2 - 2 u^3`` over the ramp (u from 0 to 1), then 1."""
+        t = np.asarray(t, dtype=float)
+        if self.still_s <= 0.0:
+            return t, np.ones_like(t), np.zeros_like(t)
+        T = self.ramp_s
+        u = np.clip((t - self.still_s) / T, 0.0, 1.0)
+        after = t - self.still_s - T
+        s = np.where(after > 0.0, after + 0.5 * T, T * (u ** 3 - 0.5 * u ** 4))
+        ds = 3.0 * u ** 2 - 2.0 * u ** 3
+        dds = np.where((u > 0.0) & (u < 1.0), (6.0 * u - 6.0 * u ** 2) / T, 0.0)
+        return s, ds, dds
 
     def sample(self, t: float) -> TruthSample:
         """Ground truth at one time."""
@@ -70,11 +91,14 @@ class Trajectory:
     def sample_many(self, t: np.ndarray) -> list[TruthSample]:
         """Ground truth at each of the times ``t`` (n,), evaluated in one vectorised pass."""
         t = np.asarray(t, dtype=float).ravel()
-        r = np.stack([h.eval(t) for h in self.position], axis=1)
-        v = np.stack([h.eval(t, 1) for h in self.position], axis=1)
-        a = np.stack([h.eval(t, 2) for h in self.position], axis=1)
-        alpha = np.stack([h.eval(t) for h in self.attitude], axis=1)
-        alpha_dot = np.stack([h.eval(t, 1) for h in self.attitude], axis=1)
+        s, ds, dds = self.warp(t)
+        r = np.stack([h.eval(s) for h in self.position], axis=1)
+        r_s = np.stack([h.eval(s, 1) for h in self.position], axis=1)
+        v = r_s * ds[:, None]
+        a = np.stack([h.eval(s, 2) for h in self.position], axis=1) * (ds * ds)[:, None] \
+            + r_s * dds[:, None]
+        alpha = np.stack([h.eval(s) for h in self.attitude], axis=1)
+        alpha_dot = np.stack([h.eval(s, 1) for h in self.attitude], axis=1) * ds[:, None]
         A = np.array([A_matrix(al) for al in alpha])
         D = np.array([euler_to_D(al) for al in alpha])
         omega_B = np.linalg.solve(A, alpha_dot[:, :, None])[:, :, 0]   # inverse of seed (1)
@@ -84,8 +108,8 @@ class Trajectory:
 
     def state(self, t: float) -> np.ndarray:
         """The true navigation part of the state: [r_G, v_G, alpha] (9,)."""
-        s = self.sample(t)
-        return np.concatenate((s.r_G, s.v_G, s.alpha))
+        x = self.sample(t)
+        return np.concatenate((x.r_G, x.v_G, x.alpha))
 
 
 def _h(offset: float, *terms: tuple[float, float, float]) -> Harmonic:
@@ -124,9 +148,13 @@ def aggressive() -> Trajectory:
 TRAJECTORIES = {"hover": hover, "figure8": figure_eight, "aggressive": aggressive}
 
 
-def make_trajectory(name: str) -> Trajectory:
-    """One of :data:`TRAJECTORIES` by name; ValueError listing the names otherwise."""
+def make_trajectory(name: str, still_s: float = 0.0) -> Trajectory:
+    """One of :data:`TRAJECTORIES` by name, still for ``still_s`` seconds first; ValueError
+    listing the names otherwise (or for a negative ``still_s``)."""
     try:
-        return TRAJECTORIES[name]()
+        traj = TRAJECTORIES[name]()
     except KeyError:
         raise ValueError(f"unknown scenario {name!r}; choose one of {sorted(TRAJECTORIES)}") from None
+    if not still_s >= 0.0:
+        raise ValueError(f"still time must be >= 0 s, got {still_s}")
+    return replace(traj, still_s=float(still_s)) if still_s > 0.0 else traj

@@ -63,7 +63,7 @@ from ..core.measurements import MarkerFrame, MarkerObservation
 from ..errors import ConfigError, InputRejected
 
 __all__ = ["CORNER_NOISE_MODES", "CornerNoiseConfig", "CornerNoiseEstimator", "TRIM_CHI2",
-           "robust_chi2_scale"]
+           "robust_chi2_scale", "scaled_corner_variance"]
 
 CORNER_NOISE_MODES = ("auto", "fixed")
 
@@ -124,6 +124,19 @@ def robust_chi2_scale(z: np.ndarray) -> float:
         return float(z.mean()) / 2.0
     kept = z[z < TRIM_CHI2 * c0]
     return float(kept.mean()) / _TRUNC_MEAN
+
+
+def scaled_corner_variance(frame: MarkerFrame, k2: float, which: Any = None) -> MarkerFrame:
+    """``frame`` with the R (and the pose covariance) of its markers times ``k2``, the ratio of
+    corner variances (R is linear in the corner variance); ``which``: one flag per marker
+    (default: all)."""
+    if k2 == 1.0 or not frame.observations:
+        return frame
+    flags = which if which is not None else (True,) * len(frame.observations)
+    return MarkerFrame(frame.t, tuple(
+        MarkerObservation(o.marker_id, o.r_C_iC, o.R_C * k2, o.r_G_iG, o.R_CM, o.R_GM,
+                          None if o.pose_cov is None else o.pose_cov * k2) if f else o
+        for o, f in zip(frame.observations, flags)))
 
 
 class CornerNoiseEstimator:
@@ -207,11 +220,7 @@ class CornerNoiseEstimator:
         self.feed(np.array([r.resid2_px2 for r in fed]), np.array([r.sigma_px for r in fed]))
         if not self.active:
             return frame
-        k2 = self.scale ** 2
-        return MarkerFrame(frame.t, tuple(
-            MarkerObservation(o.marker_id, o.r_C_iC, o.R_C * k2, o.r_G_iG, o.R_CM, o.R_GM,
-                              None if o.pose_cov is None else o.pose_cov * k2) if f else o
-            for o, f in zip(frame.observations, refined)))
+        return scaled_corner_variance(frame, self.scale ** 2, refined)
 
     def diagnostics(self) -> dict[str, float | int | str]:
         """The /diagnostics values: ``vision.corner_sigma_px`` and ``vision.corner_sigma_edge_px``

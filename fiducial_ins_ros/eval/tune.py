@@ -1,0 +1,727 @@
+"""``fiducial_ins tune BAG``: the noise parameters of a user's own recording, from the recording.
+
+Two steps, each on what the bag can tell:
+
+1. **Allan deviation** of the gyro and the accelerometer over the longest still segment of the
+   bag (consecutive 1 s windows that pass the filter's own still test,
+   :func:`~fiducial_ins_ros.core.initialization.still_window`): the overlapping Allan variance
+   fitted with ``N^2 / tau + K^2 tau / 3 + R^2 tau^2 / 2`` (white noise, rate random walk, a rate
+   ramp for slow drift), weighted by each tau's number of independent clusters. ``N`` is the
+   white-noise density (the -1/2 slope read at tau = 1 s), ``K`` the bias random walk (the +1/2
+   slope at tau = 3 s; reported only where the segment is long enough to show it, at least 30 s:
+   shorter segments cannot tell it from the white noise). The densities found are the start of
+   step 2 and its lower bound (vibration in motion only adds noise to a still sensor's).
+2. **Maximum likelihood of the innovations**: the bag is detected and measured **once** (the
+   package's :class:`~fiducial_ins_ros.vision.measurement.MarkerMeasurer` through the
+   :class:`~fiducial_ins_ros.pipeline.Pipeline`, as ``fiducial_ins run`` measures it; R from the
+   params' corner model, ``vision.corner_noise`` treated as ``fixed``), keeping the IMU samples
+   and the marker frames in bag order. Every evaluation of a candidate is then a
+   :class:`~fiducial_ins_ros.core.fusion.FusionEstimator` run over them with the candidate's
+   parameters, scored by ``sum(log det S + y' S^-1 y)`` over the markers of the images from
+   ``burn_in_s`` after the first marker on (the innovations' -2 log likelihood up to a
+   constant). The gate stays the params' own; a gated marker counts ``log det S + gate`` (its NIS
+   capped at the gate), so that candidates that gate different markers stay comparable.
+   Tuned: ``imu.accel_noise_density``, ``imu.gyro_noise_density`` (log scale), the corner noise
+   as one scale ``k`` of the corner model (R of (7) is linear in the corner variance: the
+   candidate multiplies every marker's R by ``k^2``; written as ``vision.sigma_px`` and
+   ``vision.sigma_edge_px`` times ``k``), and ``camera.time_offset``.
+
+The optimiser (:func:`optimise`) is a batched coordinate search: each round evaluates
+``centre +- step`` along every parameter as one batch (local processes by default, a Dask cluster
+with ``scheduler``: :class:`.jobs.JobRunner`), fits a parabola per parameter, then tries the
+combined parabola minimum and the best single move; a move is taken only if it lowers the
+objective by more than ``MIN_GAIN`` (the objective is -2 log L: a likelihood-ratio step),
+steps shrink where the centre stays best. At the end the parabolas' curvatures give each
+parameter's 95 % interval; a density the innovations cannot pin within a factor of 2 keeps its
+start (Allan's, or the params') and says so in the params file.
+
+The bag's noise parameters are not its bias random walks (a short bag cannot see them), nor
+``map.position_sigma``, the gate or the initial sigmas: those are the params' as given.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from ..core.measurements import ImuSample, MarkerFrame
+from ..core.state import POS
+from ..errors import BagError, ConfigError, InputRejected
+
+__all__ = ["allan_deviation", "AllanFit", "fit_allan", "still_segments", "ImuNoiseFit",
+           "imu_noise_from_still", "TuneData", "measure_bag", "Evaluation", "evaluate",
+           "TuneParameter", "optimise", "TuneResult", "tune", "params_file_text", "TUNED_KEYS",
+           "MIN_GAIN"]
+
+#: objective decrease [-2 log L] a move must bring to be taken (a likelihood-ratio step: 1 is
+#: e^0.5 in likelihood); smaller gains are noise of the search, not information
+MIN_GAIN = 1.0
+#: -2 log L rise that bounds a 95 % interval of one parameter (chi-square 1 dof)
+CHI2_1_95 = 3.841
+#: the smallest map sigma searched [m] (log scale: 0 is not reachable; 10 um is an exact map)
+MAP_SIGMA_FLOOR = 1e-5
+#: shortest still segment [s] whose Allan deviation is used
+MIN_STILL_S = 2.0
+#: shortest still segment [s] whose Allan deviation is read for the bias random walk
+MIN_STILL_RANDOM_WALK_S = 30.0
+
+TUNED_KEYS = ("imu.accel_noise_density", "imu.gyro_noise_density", "vision.sigma_px",
+              "vision.sigma_edge_px", "map.position_sigma", "camera.time_offset")
+
+
+# ---- Allan deviation -------------------------------------------------------------------------
+def allan_deviation(y: np.ndarray, rate_hz: float, taus: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Overlapping Allan deviation of ``y`` (n,) or (n, k) sampled at ``rate_hz``: ``(tau (m,)
+    [s], adev (m,) or (m, k), clusters (m,))``, ``clusters`` the number of independent
+    2-tau clusters (n / m, the weight of each tau). ``taus`` default: log-spaced from one sample
+    to a tenth of the record."""
+    y = np.asarray(y, float)
+    if y.ndim == 1:
+        return tuple(a if i != 1 else a[:, 0] for i, a in
+                     enumerate(allan_deviation(y[:, None], rate_hz, taus)))
+    n = y.shape[0]
+    if n < 20:
+        raise ConfigError(f"Allan deviation needs at least 20 samples, got {n}")
+    dt = 1.0 / rate_hz
+    if taus is None:
+        m = np.unique(np.round(np.logspace(0, math.log10(max(1, n // 10)), 40)).astype(int))
+    else:
+        m = np.unique(np.clip(np.round(np.asarray(taus) / dt).astype(int), 1, (n - 1) // 2))
+    theta = np.vstack((np.zeros((1, y.shape[1])), np.cumsum(y, axis=0) * dt))
+    out = np.empty((m.size, y.shape[1]))
+    for j, mj in enumerate(m):
+        d = theta[2 * mj:] - 2.0 * theta[mj:-mj] + theta[:-2 * mj]
+        out[j] = np.sqrt(np.mean(d * d, axis=0) / (2.0 * (mj * dt) ** 2))
+    return m * dt, out, n / m
+
+
+@dataclass(frozen=True)
+class AllanFit:
+    """White-noise density ``white`` (sigma at tau = 1 s on the -1/2 line) [unit/sqrt(Hz)],
+    bias random walk ``random_walk`` (sigma at tau = 3 s on the +1/2 line) [unit/s/sqrt(Hz)],
+    bias instability (the Allan deviation's minimum / 0.664) [unit], the record length [s]."""
+
+    white: float
+    random_walk: float
+    bias_instability: float
+    duration_s: float
+
+
+def fit_allan(tau: np.ndarray, adev: np.ndarray, clusters: np.ndarray, duration_s: float
+              ) -> AllanFit:
+    """Fit ``avar = N^2/tau + K^2 tau/3 + R^2 tau^2/2`` (non-negative terms) to one axis, each tau
+    weighted by its clusters over its variance (the relative error of an Allan variance is about
+    1/sqrt(clusters))."""
+    from scipy.optimize import nnls
+
+    avar = np.asarray(adev, float) ** 2
+    tau = np.asarray(tau, float)
+    keep = (avar > 0) & np.isfinite(avar) & (np.asarray(clusters) >= 4)
+    tau, avar, w = tau[keep], avar[keep], np.sqrt(np.asarray(clusters, float)[keep]) / avar[keep]
+    if tau.size < 3:
+        raise ConfigError("too few Allan deviation points to fit (the still segment is too short)")
+    A = np.column_stack((1.0 / tau, tau / 3.0, tau * tau / 2.0)) * w[:, None]
+    coef, _ = nnls(A, avar * w)
+    return AllanFit(float(math.sqrt(coef[0])), float(math.sqrt(coef[1])),
+                    float(np.sqrt(avar.min()) / 0.664), float(duration_s))
+
+
+def still_segments(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, gravity: float,
+                   window_s: float = 1.0, max_gyro_std: float = 0.1,
+                   max_accel_std: float = 0.3) -> list[tuple[int, int]]:
+    """Index ranges ``[i0, i1)`` of runs of consecutive ``window_s`` windows that each pass
+    :func:`~fiducial_ins_ros.core.initialization.still_window` (the filter's still-start test,
+    its thresholds), longest first."""
+    from ..core.initialization import still_window
+
+    t = np.asarray(t, float)
+    if t.size < 10:
+        return []
+    edges = np.searchsorted(t, np.arange(t[0], t[-1] + 1e-9, window_s))
+    edges = np.append(edges, t.size)
+    runs: list[tuple[int, int]] = []
+    start = None
+    for a, b in zip(edges[:-1], edges[1:]):
+        ok = b - a >= 10 and still_window(t[a:b], gyro[a:b], accel[a:b], gravity, max_gyro_std,
+                                          max_accel_std) is not None
+        if ok and start is None:
+            start = a
+        if not ok and start is not None:
+            runs.append((start, a))
+            start = None
+        if ok:
+            end = b
+    if start is not None:
+        runs.append((start, end))
+    return sorted(runs, key=lambda r: r[0] - r[1])
+
+
+@dataclass(frozen=True)
+class ImuNoiseFit:
+    """The Allan fits of gyro and accelerometer (per axis; ``gyro`` and ``accel`` the RMS over
+    the axes of the white densities), the segment [t0, t1] [s] they came from."""
+
+    gyro: float
+    accel: float
+    gyro_random_walk: float | None
+    accel_random_walk: float | None
+    gyro_axes: tuple[AllanFit, ...]
+    accel_axes: tuple[AllanFit, ...]
+    t0: float
+    t1: float
+
+    @property
+    def duration_s(self) -> float:
+        return self.t1 - self.t0
+
+
+def imu_noise_from_still(imu: Sequence[ImuSample], gravity: float) -> ImuNoiseFit | None:
+    """Allan fits over the longest still segment of ``imu`` (readings in the IMU's own axes: the
+    densities are the same in any axes), None when there is none of ``MIN_STILL_S``."""
+    if len(imu) < 20:
+        return None
+    t = np.array([s.t for s in imu])
+    g = np.array([s.gyro for s in imu])
+    a = np.array([s.accel for s in imu])
+    segs = still_segments(t, g, a, gravity)
+    if not segs:
+        return None
+    i0, i1 = segs[0]
+    dur = float(t[i1 - 1] - t[i0])
+    if dur < MIN_STILL_S or i1 - i0 < 40:
+        return None
+    rate = (i1 - i0 - 1) / dur
+    fits = {}
+    for name, y in (("gyro", g[i0:i1]), ("accel", a[i0:i1])):
+        tau, adev, cl = allan_deviation(y - y.mean(axis=0), rate)
+        fits[name] = tuple(fit_allan(tau, adev[:, k], cl, dur) for k in range(3))
+    rms = lambda fs, attr: float(np.sqrt(np.mean([getattr(f, attr) ** 2 for f in fs])))  # noqa
+    long = dur >= MIN_STILL_RANDOM_WALK_S
+    return ImuNoiseFit(rms(fits["gyro"], "white"), rms(fits["accel"], "white"),
+                       rms(fits["gyro"], "random_walk") if long else None,
+                       rms(fits["accel"], "random_walk") if long else None,
+                       fits["gyro"], fits["accel"], float(t[i0]), float(t[i1 - 1]))
+
+
+# ---- the bag, measured once ------------------------------------------------------------------
+@dataclass
+class TuneData:
+    """What every evaluation replays: the validated params, the IMU samples and marker frames in
+    bag order (``events``; frames with R from the params' corner model), the truth positions
+    when the bag has them (``truth_t`` [s], ``truth_r`` (n, 3) [m], filter time base), and the
+    stamp [s] from which images are scored."""
+
+    values: dict[str, Any]
+    events: list[ImuSample | MarkerFrame]
+    truth_t: np.ndarray | None = None
+    truth_r: np.ndarray | None = None
+    score_from: float = 0.0
+    images: int = 0
+    markers: int = 0
+    epoch_ns: int = 0
+    wall_s: float = 0.0
+
+    @property
+    def imu(self) -> list[ImuSample]:
+        return [e for e in self.events if isinstance(e, ImuSample)]
+
+
+def measure_bag(bag: str | Path, values: Mapping[str, Any], remap: Mapping[str, str] | None = None,
+                burn_in_s: float = 2.0) -> TuneData:
+    """Read ``bag`` once: IMU samples, each image detected and measured (as ``fiducial_ins run``
+    does, in this process), the truth positions. ConfigError/BagError with what is missing: no
+    IMU topic or samples, no images, no mapped marker in any image."""
+    from ..offline import INPUT_TOPICS
+    from ..pipeline import pipeline_from_params
+    from ..ros import feed
+    from ..io.bag import BagReader
+
+    t_wall = time.perf_counter()
+    values = dict(values)
+    remap = dict(remap or {})
+    names = {role: remap.get(n, n) for role, n in INPUT_TOPICS.items()}
+    compressed = bool(values.get("image.compressed"))
+    image_topic = names["compressed" if compressed else "image"]
+    pipe = pipeline_from_params(values)
+    events: list[ImuSample | MarkerFrame] = []
+    truth_t, truth_r = [], []
+    images = markers = 0
+    first_marker_t = None
+    reader = BagReader(bag)
+    try:
+        topics = reader.topics()
+        if names["imu"] not in topics:
+            raise BagError(f"bag {bag} has no {names['imu']} topic (topics: {sorted(topics)}); "
+                           "remap it with -r /imu/data:=TOPIC")
+        if image_topic not in topics:
+            raise BagError(f"bag {bag} has no {image_topic} topic (topics: {sorted(topics)}): "
+                           "tune needs the camera images")
+        wanted = [names["imu"], image_topic, names["camera_info"], names["truth"]]
+        for m in reader.messages([w for w in wanted if w in topics]):
+            if m.topic == names["imu"]:
+                try:
+                    events.append(feed.imu_sample(pipe, m.data))
+                except Exception:
+                    pipe.count_rejection("imu_malformed")
+            elif m.topic == names["camera_info"]:
+                msg = m.decode()
+                feed.camera_info(pipe, msg)
+            elif m.topic == image_topic:
+                msg = m.data if not compressed else m.decode()
+                got = feed.image_mono(pipe, msg, compressed)
+                if got is None:
+                    continue
+                try:
+                    frame, _report = pipe.measure(*got)
+                except InputRejected:
+                    continue
+                images += 1
+                events.append(frame)
+                if frame.observations:
+                    markers += len(frame.observations)
+                    if first_marker_t is None:
+                        first_marker_t = frame.t
+            elif m.topic == names["truth"]:
+                msg = m.decode()
+                p = msg.pose.pose.position
+                ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+                truth_t.append(pipe.time.seconds(ns))
+                truth_r.append((p.x, p.y, p.z))
+    finally:
+        reader.close()
+    n_imu = sum(isinstance(e, ImuSample) for e in events)
+    if n_imu < 20:
+        raise BagError(f"bag {bag}: {n_imu} usable IMU samples on {names['imu']}; tune needs the "
+                       "IMU")
+    if images == 0:
+        raise BagError(f"bag {bag}: no image could be measured on {image_topic} (is there a "
+                       f"{names['camera_info']}, or a camera_info_file in --params?)")
+    if first_marker_t is None:
+        raise BagError(f"bag {bag}: {images} images but not one mapped marker in them; check "
+                       "marker_map and the camera")
+    tt = np.array(truth_t) if truth_t else None
+    tr = np.array(truth_r) if truth_r else None
+    if tt is not None:
+        order = np.argsort(tt, kind="stable")
+        tt, tr = tt[order], tr[order]
+    return TuneData(values, events, tt, tr, first_marker_t + burn_in_s, images, markers,
+                    int(pipe.time.epoch_ns or 0), time.perf_counter() - t_wall)
+
+
+# ---- one evaluation --------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Evaluation:
+    """One filter run's score: ``objective`` (-2 log L of the scored innovations, up to a
+    constant), markers scored / accepted / gated, the accepted NIS sum and its dof, the position
+    NEES mean (3 dof; NaN without truth or when not asked), resets and recoveries."""
+
+    objective: float
+    scored: int
+    accepted: int
+    gated: int
+    nis: float
+    dof: int
+    nees: float = math.nan
+    nees_n: int = 0
+    recoveries: int = 0
+
+    @property
+    def nis_per_dof(self) -> float:
+        return self.nis / self.dof if self.dof else math.nan
+
+
+def candidate_values(values: Mapping[str, Any], candidate: Mapping[str, float]) -> dict[str, Any]:
+    """The params with a candidate's values: its keys are the dotted params, and ``corner_scale``
+    multiplies ``vision.sigma_px`` and ``vision.sigma_edge_px``."""
+    out = dict(values)
+    for k, v in candidate.items():
+        if k == "corner_scale":
+            out["vision.sigma_px"] = float(values["vision.sigma_px"]) * v
+            out["vision.sigma_edge_px"] = float(values["vision.sigma_edge_px"]) * v
+        else:
+            out[k] = float(v)
+    return out
+
+
+def evaluate(data: TuneData, candidate: Mapping[str, float], nees: bool = False) -> Evaluation:
+    """The filter over ``data`` with ``candidate`` (:func:`candidate_values`), scored (module
+    docstring). A module-level function of picklable arguments: the job the tuner distributes."""
+    from ..core.fusion import FusionEstimator
+    from ..pipeline import PipelineOptions, estimator_config_from_params
+    from ..vision.corner_noise import scaled_corner_variance
+
+    values = candidate_values(data.values, candidate)
+    cfg = estimator_config_from_params(values)
+    o = PipelineOptions.from_params(values)
+    est = FusionEstimator(cfg, history_s=o.history_s, init_min_markers=o.init_min_markers,
+                          max_backward_jump_s=o.max_backward_jump_s, max_imu_gap_s=o.max_imu_gap_s)
+    k2 = float(candidate.get("corner_scale", 1.0)) ** 2
+    gate = cfg.gate_nis
+    offset = cfg.camera_time_offset
+    score = {"obj": 0.0, "n": 0, "acc": 0, "gated": 0, "nis": 0.0}
+    ekf = est.ekf
+    ekf_update = ekf.update
+
+    def scored_update(frame: MarkerFrame):
+        """The filter's own update, then the frame's score from the prior it was applied to
+        (the Ekf replaces x and P on update, never edits them: the references stay the
+        prior)."""
+        x, P = ekf.x, ekf.P
+        fu = ekf_update(frame)
+        if fu.t - offset >= data.score_from:           # scored by the image's own stamp
+            _score_frame(frame, fu, x, P, cfg, gate, score)
+        return fu
+
+    ekf.update = scored_update
+    want_nees = nees and data.truth_t is not None
+    ts, rs, Ps = [], [], []
+    for e in data.events:
+        if isinstance(e, ImuSample):
+            out = est.add_imu(e)
+            if want_nees and out is not None and out.t >= data.score_from:
+                ts.append(out.t)
+                rs.append(out.x[POS])
+                Ps.append(out.P[POS, POS])
+        else:
+            est.add_markers(scaled_corner_variance(e, k2))
+    ekf.update = ekf_update
+    nees_mean, nees_n = math.nan, 0
+    if ts:
+        t = np.array(ts)
+        inside = (t >= data.truth_t[0]) & (t <= data.truth_t[-1])
+        if inside.any():
+            truth = np.column_stack([np.interp(t[inside], data.truth_t, data.truth_r[:, k])
+                                     for k in range(3)])
+            err = np.array(rs)[inside] - truth
+            P = np.array(Ps)[inside]
+            nees_v = np.einsum("ni,ni->n", err, np.linalg.solve(P, err[:, :, None])[:, :, 0])
+            nees_mean, nees_n = float(nees_v.mean()), int(inside.sum())
+    obj = score["obj"] if score["n"] else math.inf
+    return Evaluation(obj, score["n"], score["acc"], score["gated"], score["nis"],
+                      3 * score["acc"], nees_mean, nees_n,
+                      int(est.all_counters().get("recoveries", 0)))
+
+
+def _score_frame(frame: MarkerFrame, fu: Any, x: np.ndarray, P: np.ndarray, cfg: Any,
+                 gate: float, score: dict) -> None:
+    """Add one image to ``score``: the accepted markers' joint ``log det S + y' S^-1 y`` (their
+    stacked S = H P H' + R from the prior, so that the position uncertainty they share counts
+    once), each gated marker ``log det S_i + gate``."""
+    from ..core.model import linearize_markers
+
+    acc = [i for i, r in enumerate(fu.results) if r.accepted]
+    for r in fu.results:
+        if r.reason == "marker_gated" and r.S is not None:
+            sign, logdet = np.linalg.slogdet(r.S)
+            if sign > 0:
+                score["obj"] += logdet + gate
+                score["gated"] += 1
+                score["n"] += 1
+    if not acc:
+        return
+    obs = [frame.observations[i] for i in acc]
+    _, H = linearize_markers(x, np.array([o.r_G_iG for o in obs]), cfg.D_CB, cfg.r_B_CB)
+    nu = np.concatenate([fu.results[i].innovation for i in acc])
+    S = H @ P @ H.T
+    for j, o in enumerate(obs):
+        S[3 * j:3 * j + 3, 3 * j:3 * j + 3] += o.R_C
+    try:
+        L = np.linalg.cholesky(0.5 * (S + S.T))
+    except np.linalg.LinAlgError:
+        return
+    w = np.linalg.solve(L, nu)
+    score["obj"] += 2.0 * float(np.log(np.diag(L)).sum()) + float(w @ w)
+    score["n"] += len(acc)
+    score["acc"] += len(acc)
+    score["nis"] += sum(fu.results[i].nis for i in acc)
+
+
+def _objective_job(data: TuneData, candidate: dict) -> float:
+    return evaluate(data, candidate).objective
+
+
+# ---- the search ------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class TuneParameter:
+    """One tuned parameter: its candidate key, start, bounds, first and last step, and whether it
+    is searched on a log scale (steps are then factors: log(step))."""
+
+    key: str
+    start: float
+    lower: float
+    upper: float
+    step: float
+    min_step: float
+    log: bool = True
+    source: str = ""           # where the start came from, for the params file
+
+    def to_z(self, v: float) -> float:
+        return math.log(v) if self.log else v
+
+    def from_z(self, z: float) -> float:
+        return math.exp(z) if self.log else z
+
+    def clip(self, z: float) -> float:
+        return min(max(z, self.to_z(self.lower)), self.to_z(self.upper))
+
+
+@dataclass
+class SearchResult:
+    """The optimum (``values``: key -> value), its objective, the start's, each parameter's 95 %
+    half-width on its own scale (``half_width``, inf: not identified), the evaluations run and
+    the rounds."""
+
+    values: dict[str, float]
+    objective: float
+    start_objective: float
+    half_width: dict[str, float]
+    evaluations: int
+    rounds: int
+    wall_s: float
+
+
+def optimise(params: Sequence[TuneParameter], objective_batch, max_rounds: int = 12,
+             log: Any = None) -> SearchResult:
+    """Batched coordinate search (module docstring) over ``params``; ``objective_batch(list of
+    candidate dicts) -> list of objectives`` evaluates one batch (a :class:`.jobs.JobRunner`)."""
+    t0 = time.perf_counter()
+    z = {p.key: p.clip(p.to_z(p.start)) for p in params}
+    step = {p.key: p.step for p in params}
+    by_key = {p.key: p for p in params}
+    cand = lambda zz: {k: by_key[k].from_z(v) for k, v in zz.items()}  # noqa: E731
+    f0 = objective_batch([cand(z)])[0]
+    start_f = f0
+    n_eval = 1
+    curv: dict[str, float] = {}
+    rounds = 0
+    for rounds in range(1, max_rounds + 1):
+        probes = []
+        for p in params:
+            for sgn in (-1.0, 1.0):
+                zz = dict(z)
+                zz[p.key] = p.clip(z[p.key] + sgn * step[p.key])
+                probes.append(zz)
+        fs = objective_batch([cand(zz) for zz in probes])
+        n_eval += len(probes)
+        moves, singles = {}, []
+        for i, p in enumerate(params):
+            fm, fp = fs[2 * i], fs[2 * i + 1]
+            zm, zp = probes[2 * i][p.key], probes[2 * i + 1][p.key]
+            singles += [(fm, probes[2 * i]), (fp, probes[2 * i + 1])]
+            moves[p.key] = _parabola_move(z[p.key], zm, zp, f0, fm, fp, 2.0 * step[p.key])
+            h = 0.5 * (zp - zm)
+            if h > 0 and all(map(math.isfinite, (fm, fp, f0))):
+                curv[p.key] = (fm - 2.0 * f0 + fp) / (h * h)
+        combined = {k: by_key[k].clip(z[k] + moves[k]) for k in z}
+        best_single = min(singles, key=lambda s: s[0])
+        extra = [combined] + ([best_single[1]] if best_single[1] != combined else [])
+        fe = objective_batch([cand(zz) for zz in extra])
+        n_eval += len(extra)
+        options = [(f0, z)] + singles + list(zip(fe, extra))
+        f_best, z_best = min(options, key=lambda s: s[0] if math.isfinite(s[0]) else math.inf)
+        moved = f_best < f0 - MIN_GAIN
+        for p in params:
+            dz = abs(z_best[p.key] - z[p.key]) if moved else 0.0
+            if dz < 0.5 * step[p.key]:
+                step[p.key] = max(p.min_step, step[p.key] / 3.0)
+            elif dz > 1.5 * step[p.key]:
+                step[p.key] = min(p.step * 2.0, 1.5 * step[p.key])
+        if log is not None:
+            log(f"round {rounds}: objective {f_best if moved else f0:.1f} ("
+                + ", ".join(f"{p.key} {by_key[p.key].from_z((z_best if moved else z)[p.key]):.4g}"
+                            for p in params) + f"), {n_eval} evaluations")
+        if moved:
+            z, f0 = dict(z_best), f_best
+        elif all(step[p.key] <= p.min_step for p in params):
+            break
+    half = {k: (math.sqrt(2.0 * CHI2_1_95 / c) if c > 0 else math.inf) for k, c in curv.items()}
+    return SearchResult(cand(z), f0, start_f, half, n_eval, rounds, time.perf_counter() - t0)
+
+
+def _parabola_move(z0: float, zm: float, zp: float, f0: float, fm: float, fp: float,
+                   limit: float) -> float:
+    """The step from ``z0`` to the vertex of the parabola through the three points (clipped to
+    +-``limit``); toward the lower side when it opens downwards; 0 when nothing is finite."""
+    if not all(map(math.isfinite, (f0, fm, fp))) or zp <= zm:
+        finite = [(f, zz) for f, zz in ((f0, z0), (fm, zm), (fp, zp)) if math.isfinite(f)]
+        return (min(finite)[1] - z0) if finite else 0.0
+    # general three-point vertex (the probes may be clipped at a bound, so not symmetric)
+    a, b = zm - z0, zp - z0
+    den = a * b * (a - b)
+    if den == 0.0:
+        return 0.0
+    c2 = (b * (fm - f0) - a * (fp - f0)) / den
+    c1 = (a * a * (fp - f0) - b * b * (fm - f0)) / den
+    if c2 <= 0.0:
+        return a if fm < fp else b
+    return float(min(max(-c1 / (2.0 * c2), -limit), limit))
+
+
+# ---- the whole command -----------------------------------------------------------------------
+@dataclass
+class TuneResult:
+    """What ``tune`` found: the Allan fit (or None), the search, the values before and after (as
+    dotted params), the evaluations before and after, how each tuned key was found."""
+
+    allan: ImuNoiseFit | None
+    search: SearchResult
+    before: dict[str, Any]
+    after: dict[str, Any]
+    eval_before: Evaluation
+    eval_after: Evaluation
+    how: dict[str, str] = field(default_factory=dict)
+    data: TuneData | None = None
+    where: str = ""
+
+
+def tune_parameters(values: Mapping[str, Any], allan: ImuNoiseFit | None) -> list[TuneParameter]:
+    """The searched parameters: densities from Allan (bounds: 0.7x to 100x: vibration only adds
+    noise) or the params (1/100x to 100x), the corner scale (0.01-100), the time offset
+    (+-0.2 s around the params', first step 10 ms, last 0.2 ms), the map sigma (10 um-0.1 m)."""
+    out = []
+    for key, name in (("imu.accel_noise_density", "accel"), ("imu.gyro_noise_density", "gyro")):
+        if allan is not None:
+            v = getattr(allan, name)
+            out.append(TuneParameter(key, v, 0.7 * v, 100.0 * v, math.log(2.0), math.log(1.05),
+                                     source="allan"))
+        else:
+            v = float(values[key])
+            out.append(TuneParameter(key, v, v / 100.0, 100.0 * v, math.log(3.0), math.log(1.05),
+                                     source="params"))
+    out.append(TuneParameter("corner_scale", 1.0, 0.01, 100.0, math.log(2.0), math.log(1.05),
+                             source="params"))
+    sig = float(values["map.position_sigma"])
+    start = sig if sig >= MAP_SIGMA_FLOOR else 10.0 * MAP_SIGMA_FLOOR
+    out.append(TuneParameter("map.position_sigma", start, MAP_SIGMA_FLOOR, 0.1, math.log(3.0),
+                             math.log(1.1), source="params"))
+    off = float(values["camera.time_offset"])
+    out.append(TuneParameter("camera.time_offset", off, off - 0.2, off + 0.2, 0.01, 2e-4,
+                             log=False, source="params"))
+    return out
+
+
+def tune(bag: str | Path, values: Mapping[str, Any], remap: Mapping[str, str] | None = None,
+         workers: int = 2, scheduler: Any = None, burn_in_s: float = 2.0, max_rounds: int = 12,
+         log: Any = print, data: TuneData | None = None) -> TuneResult:
+    """Measure ``bag`` (or take ``data``), fit Allan on its still segment, search (module
+    docstring) with the jobs on ``workers`` local processes or the Dask ``scheduler``."""
+    from .jobs import JobRunner
+
+    if data is None:
+        data = measure_bag(bag, values, remap, burn_in_s)
+        log(f"measured {data.images} images ({data.markers} markers) and "
+            f"{len(data.imu)} IMU samples in {data.wall_s:.1f} s")
+    gravity = float(data.values.get("gravity", 9.80665))
+    allan = imu_noise_from_still(data.imu, gravity)
+    if allan is None:
+        log(f"no still segment of {MIN_STILL_S:g} s: the densities start from the params")
+    else:
+        log(f"still {allan.t0:.1f}-{allan.t1:.1f} s ({allan.duration_s:.1f} s): Allan white noise "
+            f"gyro {allan.gyro:.3g} rad/s/sqrt(Hz), accel {allan.accel:.3g} m/s^2/sqrt(Hz)")
+    params = tune_parameters(data.values, allan)
+    with JobRunner(_objective_job, shared=data, workers=workers, scheduler=scheduler) as runner:
+        where = runner.where
+        log(f"evaluations on {where}")
+        res = optimise(params, lambda cands: runner.map((c,) for c in cands),
+                       max_rounds=max_rounds, log=log)
+        final = dict(res.values)
+        how = {}
+        for p in params:
+            w = res.half_width.get(p.key, math.inf)
+            if p.log and w > math.log(2.0) and p.key.startswith("imu."):
+                final[p.key] = p.start
+                how[p.key] = (f"not identified by the innovations (95 % interval wider than a "
+                              f"factor 2): kept the {'Allan deviation' if p.source == 'allan' else 'params'} value")
+            elif p.log:
+                how[p.key] = (f"maximum likelihood of the innovations from "
+                              f"{'Allan deviation ' if p.source == 'allan' else ''}{p.start:.4g}, "
+                              f"95 % within x/{math.exp(w):.2f}")
+            else:
+                how[p.key] = (f"maximum likelihood of the innovations, 95 % within "
+                              f"+-{1e3 * w:.2f} ms" if math.isfinite(w) else
+                              "maximum likelihood of the innovations")
+    ev_before = evaluate(data, {}, nees=True)
+    ev_after = evaluate(data, final, nees=True)
+    before = {k: data.values[k] for k in TUNED_KEYS}
+    after = candidate_values(data.values, final)
+    after = {k: after[k] for k in TUNED_KEYS}
+    how["vision.sigma_px"] = how["vision.sigma_edge_px"] = (
+        f"corner model scaled x{final['corner_scale']:.3f}: " + how.pop("corner_scale"))
+    return TuneResult(allan, res, before, after, ev_before, ev_after, how, data, where)
+
+
+def params_file_text(result: TuneResult, user_values: Mapping[str, Any], bag: str,
+                     node: str = "fiducial_ins") -> str:
+    """A ROS params file: ``user_values`` (the keys the user's file set) with the tuned keys
+    replaced, each tuned key with a comment saying before -> after and how it was found."""
+    import yaml
+
+    values = dict(user_values)
+    values.update(result.after)
+    values["vision.corner_noise"] = "fixed"
+    tree: dict[str, Any] = {}
+    for k in sorted(values):
+        node_ = tree
+        parts = k.split(".")
+        for part in parts[:-1]:
+            node_ = node_.setdefault(part, {})
+        node_[parts[-1]] = values[k]
+    e0, e1 = result.eval_before, result.eval_after
+    lines = [f"# written by `fiducial_ins tune {bag}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
+             f"# NIS per dof {e0.nis_per_dof:.2f} -> {e1.nis_per_dof:.2f} (1 is consistent), "
+             f"markers gated {e0.gated} -> {e1.gated} of {e1.scored}"
+             + (f", position NEES (3 dof) {e0.nees:.2f} -> {e1.nees:.2f}"
+                if math.isfinite(e1.nees) else ""),
+             f"# {result.search.evaluations} filter runs over the bag ({result.where}); "
+             f"-2 log L {result.search.start_objective:.1f} -> {result.search.objective:.1f}",
+             f"{node}:", "  ros__parameters:"]
+    comments = {k: f"{_fmt(result.before[k])} -> {_fmt(result.after[k])}: {result.how[k]}"
+                for k in TUNED_KEYS}
+    comments["vision.corner_noise"] = ("fixed: the tuned corner model is used as found (auto "
+                                       "would re-estimate it from the fit residuals)")
+
+    def emit(d: Mapping[str, Any], prefix: str, indent: int) -> None:
+        for key, v in d.items():
+            dotted = f"{prefix}{key}"
+            pad = " " * indent
+            if isinstance(v, dict):
+                lines.append(f"{pad}{key}:")
+                emit(v, dotted + ".", indent + 2)
+                continue
+            if dotted in comments:
+                lines.append(f"{pad}# {comments[dotted]}")
+            text = repr(float(v)) if isinstance(v, float) else \
+                yaml.safe_dump(v, default_flow_style=True).strip().removesuffix("...").strip()
+            lines.append(f"{pad}{key}: {text}")
+    emit(tree, "", 4)
+    return "\n".join(lines) + "\n"
+
+
+def _fmt(v: Any) -> str:
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def summary_text(result: TuneResult) -> str:
+    """The table ``fiducial_ins tune`` prints: each tuned key before/after, NIS and NEES."""
+    e0, e1 = result.eval_before, result.eval_after
+    rows = ["| parameter | before | after | how |", "|---|---:|---:|---|"]
+    for k in TUNED_KEYS:
+        rows.append(f"| {k} | {_fmt(result.before[k])} | {_fmt(result.after[k])} | "
+                    f"{result.how[k]} |")
+    rows.append("")
+    rows.append(f"NIS per dof (accepted markers, from {result.data.score_from:.1f} s): "
+                f"{e0.nis_per_dof:.3f} before, {e1.nis_per_dof:.3f} after (1 is consistent); "
+                f"markers gated {e0.gated} -> {e1.gated} of {e1.scored}")
+    if math.isfinite(e0.nees) or math.isfinite(e1.nees):
+        rows.append(f"position NEES (3 dof, against /ground_truth/odom): {e0.nees:.2f} before, "
+                    f"{e1.nees:.2f} after (3 is consistent)")
+    else:
+        rows.append("NEES: the bag has no ground truth")
+    rows.append(f"{result.search.evaluations} filter runs in {result.search.rounds} rounds, "
+                f"{result.search.wall_s:.1f} s on {result.where}")
+    return "\n".join(rows)
