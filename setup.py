@@ -36,7 +36,8 @@ setup(
         "ros": ROS_WHEELS,
         "test": ["pytest>=7", "hypothesis>=6", "pytest-timeout>=2"],
         "bench": ["filterpy>=1.4", "pupil-apriltags>=1.0"],
-        "eval": ["evo>=1.20"],
+        # dask.distributed: `fiducial_ins study` and `tune` with --scheduler (eval/jobs.py)
+        "eval": ["evo>=1.20", "dask[distributed]>=2023.1"],
         # what `colcon build` of this package needs when no system ROS provides it (the test
         # that builds the package with colcon uses these)
         "build": ["colcon-common-extensions>=0.3", "ros-jazzy-ament-package"],

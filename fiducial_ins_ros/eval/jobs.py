@@ -44,9 +44,10 @@ def _call_with(fn: Callable, shared: Any, args: tuple) -> Any:
     return fn(shared, *args)
 
 
-def dask_client(scheduler: Any):
+def dask_client(scheduler: Any, timeout_s: float = 30.0):
     """A ``distributed.Client`` for ``scheduler`` (an address, or a Client, returned as it is);
-    ConfigError when dask.distributed is missing or the scheduler cannot be reached."""
+    ConfigError when dask.distributed is missing or the scheduler cannot be reached within
+    ``timeout_s``."""
     try:
         from distributed import Client
     except ImportError:
@@ -55,7 +56,7 @@ def dask_client(scheduler: Any):
     if isinstance(scheduler, Client):
         return scheduler
     try:
-        return Client(str(scheduler), timeout=30)
+        return Client(str(scheduler), timeout=timeout_s)
     except (OSError, TimeoutError) as e:
         raise ConfigError(f"cannot reach the Dask scheduler {scheduler}: {e}") from None
 

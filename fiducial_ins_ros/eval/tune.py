@@ -28,11 +28,14 @@ Two steps, each on what the bag can tell:
 
 The optimiser (:func:`optimise`) is a batched coordinate search: each round evaluates
 ``centre +- step`` along every parameter as one batch (local processes by default, a Dask cluster
-with ``scheduler``: :class:`.jobs.JobRunner`), fits a parabola per parameter, then tries the
-combined parabola minimum and the best single move; a move is taken only if it lowers the
-objective by more than ``MIN_GAIN`` (the objective is -2 log L: a likelihood-ratio step),
-steps shrink where the centre stays best. At the end the parabolas' curvatures give each
-parameter's 95 % interval; a density the innovations cannot pin within a factor of 2 keeps its
+with ``scheduler``: :class:`.jobs.JobRunner`), fits a parabola per parameter, then tries half,
+all and twice the parabolas' combined move and the best single probe as a second batch; a move
+is taken only if it lowers the objective by more than ``MIN_GAIN`` (the objective is -2 log L: a
+likelihood-ratio step); a step halves where the centre stays best along it and grows where the
+parabola's minimum lies beyond twice the step. The search ends when a round at the finest
+steps gains less than 3.84 (chi-square 1 dof, 95 %). Then one more batch probes each parameter at
++-25 % (+-1 ms for the time offset) around the optimum: the parabola's curvature gives its 95 %
+interval; a density the innovations cannot pin within a factor of 2 keeps its
 start (Allan's, or the params') and says so in the params file.
 
 The bag's noise parameters are not its bias random walks (a short bag cannot see them), nor
@@ -64,6 +67,9 @@ MIN_GAIN = 1.0
 CHI2_1_95 = 3.841
 #: the smallest map sigma searched [m] (log scale: 0 is not reachable; 10 um is an exact map)
 MAP_SIGMA_FLOOR = 1e-5
+#: lowest density searched, over Allan's: a moving sensor is no quieter than a still one, less
+#: the Allan estimate's own error (a few % on a 3 s segment at 200 Hz)
+ALLAN_FLOOR = 0.9
 #: shortest still segment [s] whose Allan deviation is used
 MIN_STILL_S = 2.0
 #: shortest still segment [s] whose Allan deviation is read for the bias random walk
@@ -213,14 +219,16 @@ def imu_noise_from_still(imu: Sequence[ImuSample], gravity: float) -> ImuNoiseFi
 class TuneData:
     """What every evaluation replays: the validated params, the IMU samples and marker frames in
     bag order (``events``; frames with R from the params' corner model), the truth positions
-    when the bag has them (``truth_t`` [s], ``truth_r`` (n, 3) [m], filter time base), and the
-    stamp [s] from which images are scored."""
+    when the bag has them (``truth_t`` [s], ``truth_r`` (n, 3) [m], filter time base), the
+    stamp [s] from which images are scored, and the corner model's scale that the markers' fit
+    residuals give (:mod:`..vision.corner_noise` over the whole bag: the search's start)."""
 
     values: dict[str, Any]
     events: list[ImuSample | MarkerFrame]
     truth_t: np.ndarray | None = None
     truth_r: np.ndarray | None = None
     score_from: float = 0.0
+    corner_scale: float = 1.0      # the corner noise's scale from the fits' residuals
     images: int = 0
     markers: int = 0
     epoch_ns: int = 0
@@ -237,9 +245,10 @@ def measure_bag(bag: str | Path, values: Mapping[str, Any], remap: Mapping[str, 
     does, in this process), the truth positions. ConfigError/BagError with what is missing: no
     IMU topic or samples, no images, no mapped marker in any image."""
     from ..offline import INPUT_TOPICS
+    from ..io.bag import BagReader
     from ..pipeline import pipeline_from_params
     from ..ros import feed
-    from ..io.bag import BagReader
+    from ..vision.corner_noise import CornerNoiseConfig, CornerNoiseEstimator
 
     t_wall = time.perf_counter()
     values = dict(values)
@@ -248,6 +257,9 @@ def measure_bag(bag: str | Path, values: Mapping[str, Any], remap: Mapping[str, 
     compressed = bool(values.get("image.compressed"))
     image_topic = names["compressed" if compressed else "image"]
     pipe = pipeline_from_params(values)
+    residuals = CornerNoiseEstimator(CornerNoiseConfig(
+        prior_px=float(values["vision.sigma_px"]), prior_edge_px=float(values["vision.sigma_edge_px"]),
+        window=1_000_000))
     events: list[ImuSample | MarkerFrame] = []
     truth_t, truth_r = [], []
     images = markers = 0
@@ -277,9 +289,10 @@ def measure_bag(bag: str | Path, values: Mapping[str, Any], remap: Mapping[str, 
                 if got is None:
                     continue
                 try:
-                    frame, _report = pipe.measure(*got)
+                    frame, report = pipe.measure(*got)
                 except InputRejected:
                     continue
+                residuals.apply(frame, report)          # fed; R stays the params' model
                 images += 1
                 events.append(frame)
                 if frame.observations:
@@ -309,7 +322,8 @@ def measure_bag(bag: str | Path, values: Mapping[str, Any], remap: Mapping[str, 
     if tt is not None:
         order = np.argsort(tt, kind="stable")
         tt, tr = tt[order], tr[order]
-    return TuneData(values, events, tt, tr, first_marker_t + burn_in_s, images, markers,
+    return TuneData(values, events, tt, tr, first_marker_t + burn_in_s, residuals.scale, images,
+                    markers,
                     int(pipe.time.epoch_ns or 0), time.perf_counter() - t_wall)
 
 
@@ -459,6 +473,7 @@ class TuneParameter:
     min_step: float
     log: bool = True
     source: str = ""           # where the start came from, for the params file
+    profile_step: float = math.log(1.25)   # the probe of the final 95 % interval
 
     def to_z(self, v: float) -> float:
         return math.log(v) if self.log else v
@@ -497,7 +512,6 @@ def optimise(params: Sequence[TuneParameter], objective_batch, max_rounds: int =
     f0 = objective_batch([cand(z)])[0]
     start_f = f0
     n_eval = 1
-    curv: dict[str, float] = {}
     rounds = 0
     for rounds in range(1, max_rounds + 1):
         probes = []
@@ -514,32 +528,44 @@ def optimise(params: Sequence[TuneParameter], objective_batch, max_rounds: int =
             zm, zp = probes[2 * i][p.key], probes[2 * i + 1][p.key]
             singles += [(fm, probes[2 * i]), (fp, probes[2 * i + 1])]
             moves[p.key] = _parabola_move(z[p.key], zm, zp, f0, fm, fp, 2.0 * step[p.key])
-            h = 0.5 * (zp - zm)
-            if h > 0 and all(map(math.isfinite, (fm, fp, f0))):
-                curv[p.key] = (fm - 2.0 * f0 + fp) / (h * h)
-        combined = {k: by_key[k].clip(z[k] + moves[k]) for k in z}
+        # along the parabolas' combined move: half, all and twice of it (correlated
+        # parameters make the valley diagonal), and the best single probe
+        extra = [{k: by_key[k].clip(z[k] + t * moves[k]) for k in z} for t in (0.5, 1.0, 2.0)]
         best_single = min(singles, key=lambda s: s[0])
-        extra = [combined] + ([best_single[1]] if best_single[1] != combined else [])
+        extra.append(best_single[1])
         fe = objective_batch([cand(zz) for zz in extra])
         n_eval += len(extra)
         options = [(f0, z)] + singles + list(zip(fe, extra))
         f_best, z_best = min(options, key=lambda s: s[0] if math.isfinite(s[0]) else math.inf)
         moved = f_best < f0 - MIN_GAIN
-        for p in params:
-            dz = abs(z_best[p.key] - z[p.key]) if moved else 0.0
-            if dz < 0.5 * step[p.key]:
-                step[p.key] = max(p.min_step, step[p.key] / 3.0)
-            elif dz > 1.5 * step[p.key]:
-                step[p.key] = min(p.step * 2.0, 1.5 * step[p.key])
+        for i, p in enumerate(params):
+            fm, fp = fs[2 * i], fs[2 * i + 1]
+            if not (fm < f0 - MIN_GAIN or fp < f0 - MIN_GAIN):      # the centre is best here
+                step[p.key] = max(p.min_step, 0.5 * step[p.key])
+            elif abs(moves[p.key]) >= 2.0 * step[p.key] * 0.999:    # far from its minimum
+                step[p.key] = min(2.0 * p.step, 1.5 * step[p.key])
         if log is not None:
             log(f"round {rounds}: objective {f_best if moved else f0:.1f} ("
                 + ", ".join(f"{p.key} {by_key[p.key].from_z((z_best if moved else z)[p.key]):.4g}"
                             for p in params) + f"), {n_eval} evaluations")
+        gain = f0 - f_best
         if moved:
             z, f0 = dict(z_best), f_best
-        elif all(step[p.key] <= p.min_step for p in params):
-            break
-    half = {k: (math.sqrt(2.0 * CHI2_1_95 / c) if c > 0 else math.inf) for k, c in curv.items()}
+        if gain < CHI2_1_95 and all(step[p.key] <= 2.0 * p.min_step for p in params):
+            break                           # no significant gain left at the finest steps
+    # each parameter's 95 % half-width from a parabola over +-profile_step at the optimum
+    probes = []
+    for p in params:
+        for sgn in (-1.0, 1.0):
+            zz = dict(z)
+            zz[p.key] = z[p.key] + sgn * p.profile_step      # may leave the bounds: a probe
+            probes.append(zz)
+    fs = objective_batch([cand(zz) for zz in probes])
+    n_eval += len(probes)
+    half = {}
+    for i, p in enumerate(params):
+        c = (fs[2 * i] - 2.0 * f0 + fs[2 * i + 1]) / p.profile_step ** 2
+        half[p.key] = math.sqrt(2.0 * CHI2_1_95 / c) if c > 0 and math.isfinite(c) else math.inf
     return SearchResult(cand(z), f0, start_f, half, n_eval, rounds, time.perf_counter() - t0)
 
 
@@ -579,29 +605,31 @@ class TuneResult:
     where: str = ""
 
 
-def tune_parameters(values: Mapping[str, Any], allan: ImuNoiseFit | None) -> list[TuneParameter]:
-    """The searched parameters: densities from Allan (bounds: 0.7x to 100x: vibration only adds
-    noise) or the params (1/100x to 100x), the corner scale (0.01-100), the time offset
+def tune_parameters(values: Mapping[str, Any], allan: ImuNoiseFit | None,
+                    corner_start: float = 1.0) -> list[TuneParameter]:
+    """The searched parameters: densities from Allan (bounds: ``ALLAN_FLOOR`` x to 100x: vibration
+    only adds noise) or the params (1/100x to 100x), the corner scale (0.01-100, from
+    ``corner_start``), the time offset
     (+-0.2 s around the params', first step 10 ms, last 0.2 ms), the map sigma (10 um-0.1 m)."""
     out = []
     for key, name in (("imu.accel_noise_density", "accel"), ("imu.gyro_noise_density", "gyro")):
         if allan is not None:
             v = getattr(allan, name)
-            out.append(TuneParameter(key, v, 0.7 * v, 100.0 * v, math.log(2.0), math.log(1.05),
-                                     source="allan"))
+            out.append(TuneParameter(key, v, ALLAN_FLOOR * v, 100.0 * v, math.log(2.0),
+                                     math.log(1.05), source="allan"))
         else:
             v = float(values[key])
             out.append(TuneParameter(key, v, v / 100.0, 100.0 * v, math.log(3.0), math.log(1.05),
                                      source="params"))
-    out.append(TuneParameter("corner_scale", 1.0, 0.01, 100.0, math.log(2.0), math.log(1.05),
-                             source="params"))
+    out.append(TuneParameter("corner_scale", corner_start, 0.01, 100.0, math.log(2.0),
+                             math.log(1.05), source="fit residuals"))
     sig = float(values["map.position_sigma"])
     start = sig if sig >= MAP_SIGMA_FLOOR else 10.0 * MAP_SIGMA_FLOOR
     out.append(TuneParameter("map.position_sigma", start, MAP_SIGMA_FLOOR, 0.1, math.log(3.0),
                              math.log(1.1), source="params"))
     off = float(values["camera.time_offset"])
     out.append(TuneParameter("camera.time_offset", off, off - 0.2, off + 0.2, 0.01, 2e-4,
-                             log=False, source="params"))
+                             log=False, source="params", profile_step=1e-3))
     return out
 
 
@@ -623,7 +651,7 @@ def tune(bag: str | Path, values: Mapping[str, Any], remap: Mapping[str, str] | 
     else:
         log(f"still {allan.t0:.1f}-{allan.t1:.1f} s ({allan.duration_s:.1f} s): Allan white noise "
             f"gyro {allan.gyro:.3g} rad/s/sqrt(Hz), accel {allan.accel:.3g} m/s^2/sqrt(Hz)")
-    params = tune_parameters(data.values, allan)
+    params = tune_parameters(data.values, allan, data.corner_scale)
     with JobRunner(_objective_job, shared=data, workers=workers, scheduler=scheduler) as runner:
         where = runner.where
         log(f"evaluations on {where}")
@@ -633,14 +661,19 @@ def tune(bag: str | Path, values: Mapping[str, Any], remap: Mapping[str, str] | 
         how = {}
         for p in params:
             w = res.half_width.get(p.key, math.inf)
-            if p.log and w > math.log(2.0) and p.key.startswith("imu."):
+            if p.source == "allan" and res.values[p.key] <= p.lower * (1.0 + 1e-9):
+                final[p.key] = p.start
+                how[p.key] = ("the innovations ask for less than the still sensor's noise (a "
+                              "mismatch elsewhere in the model): kept the Allan deviation value")
+            elif p.log and w > math.log(2.0) and p.key.startswith("imu."):
                 final[p.key] = p.start
                 how[p.key] = (f"not identified by the innovations (95 % interval wider than a "
                               f"factor 2): kept the {'Allan deviation' if p.source == 'allan' else 'params'} value")
             elif p.log:
-                how[p.key] = (f"maximum likelihood of the innovations from "
-                              f"{'Allan deviation ' if p.source == 'allan' else ''}{p.start:.4g}, "
-                              f"95 % within x/{math.exp(w):.2f}")
+                origin = {"allan": "the Allan deviation's ", "fit residuals":
+                          "the marker fits' residuals' "}.get(p.source, "")
+                how[p.key] = (f"maximum likelihood of the innovations from {origin}{p.start:.4g}"
+                              f", 95 % within x/{math.exp(w):.2f}")
             else:
                 how[p.key] = (f"maximum likelihood of the innovations, 95 % within "
                               f"+-{1e3 * w:.2f} ms" if math.isfinite(w) else

@@ -1,0 +1,166 @@
+"""``fiducial_ins tune``: Allan deviation, the innovation likelihood over a measured bag, the
+same answer on a Dask LocalCluster as in local processes, the params file, bad input.
+
+The bag: `fiducial_ins simulate`'s ideal profile (ADIS16448 densities: gyro 1.7e-4 rad/s/sqrt(Hz),
+accel 2.0e-3 m/s^2/sqrt(Hz)), still for 3 s, then 5 s of the aggressive trajectory (its fast
+turns make 1 ms of time offset visible in 5 s; a figure-eight needs longer), the images stamped 20 ms late
+(camera.time_offset -0.02 undoes it). The tuner starts from the package's defaults (densities
+20x, corner noise 4-8x the renders', a 3 mm map sigma for an exact map, no time offset).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from fiducial_ins_ros.core.config import load_yaml
+from fiducial_ins_ros.errors import BagError, ConfigError
+from fiducial_ins_ros.eval import tune as T
+from fiducial_ins_ros.offline import load_params_file, simulate_bag
+from fiducial_ins_ros.sim.imu import ImuNoiseModel
+
+TRUE_GYRO = ImuNoiseModel().gyro_noise_density
+TRUE_ACCEL = ImuNoiseModel().accel_noise_density
+DELAY = 0.02
+
+
+def test_allan_deviation_of_white_noise_and_random_walk():
+    """Synthetic white noise N plus a random walk K: the fit gives both within 10 %."""
+    rate, n = 10.0, 400_000                        # 40000 s: the random walk shows past tau ~ 30 s
+    N, K = 2e-3, 2e-4
+    rng = np.random.default_rng(1)
+    y = rng.normal(0, N * math.sqrt(rate), (n, 2)) \
+        + np.cumsum(rng.normal(0, K / math.sqrt(rate), (n, 2)), axis=0)
+    tau, adev, clusters = T.allan_deviation(y, rate)
+    assert tau[0] == pytest.approx(1 / rate) and adev.shape == (tau.size, 2)
+    for k in range(2):
+        fit = T.fit_allan(tau, adev[:, k], clusters, n / rate)
+        assert fit.white == pytest.approx(N, rel=0.1)
+        assert fit.random_walk == pytest.approx(K, rel=0.1)
+    # white noise alone: the slope -1/2, the density read at tau = 1 s
+    w = rng.normal(0, N * math.sqrt(rate), 20_000)
+    tau, adev, _ = T.allan_deviation(w, rate, taus=np.array([0.1, 1.0]))
+    assert adev[1] == pytest.approx(N, rel=0.1)
+    assert adev[0] / adev[1] == pytest.approx(math.sqrt(10), rel=0.1)
+
+
+def test_still_segments_find_the_still_part():
+    rate = 200.0
+    t = np.arange(0, 10, 1 / rate)
+    rng = np.random.default_rng(2)
+    gyro = rng.normal(0, 0.002, (t.size, 3))
+    accel = rng.normal(0, 0.02, (t.size, 3)) + [0, 0, 9.81]
+    moving = (t >= 4.0) & (t < 7.0)
+    gyro[moving] += np.sin(3 * t[moving])[:, None] * [1.0, 0.5, 0.2]
+    segs = T.still_segments(t, gyro, accel, 9.81)
+    (a0, a1), (b0, b1) = segs[:2]
+    assert t[a0] == 0.0 and t[a1 - 1] == pytest.approx(4.0, abs=1.01)
+    assert t[b0] == pytest.approx(7.0, abs=1.01) and t[b1 - 1] == t[-1]
+    assert T.still_segments(t[:5], gyro[:5], accel[:5], 9.81) == []
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory):
+    from fiducial_ins_ros.ros.sim_source import SimSettings
+
+    path = tmp_path_factory.mktemp("tune") / "still_late.mcap"
+    simulate_bag(path, SimSettings(scenario="aggressive", duration_s=8.0, still_s=3.0,
+                                   camera_delay_s=DELAY, seed=4), progress=False)
+    return path
+
+
+@pytest.fixture(scope="module")
+def data(bag):
+    return T.measure_bag(bag, load_params_file(None))
+
+
+@pytest.fixture(scope="module")
+def tuned(bag, data):
+    return T.tune(bag, data.values, workers=2, data=data, max_rounds=5, log=lambda s: None)
+
+
+def test_tune_recovers_densities_and_time_offset(data, tuned):
+    assert data.images > 200 and data.markers > 2000 and data.truth_t is not None
+    a = tuned.allan
+    assert a is not None and a.t0 == pytest.approx(data.imu[0].t) and a.duration_s > 2.5
+    assert a.gyro == pytest.approx(TRUE_GYRO, rel=0.15)
+    assert a.accel == pytest.approx(TRUE_ACCEL, rel=0.15)
+    after = tuned.after
+    assert after["imu.gyro_noise_density"] == pytest.approx(TRUE_GYRO, rel=0.3)
+    assert after["imu.accel_noise_density"] == pytest.approx(TRUE_ACCEL, rel=0.3)
+    assert abs(after["camera.time_offset"] + DELAY) < 1e-3
+    # the tuned filter is consistent on the innovations, the defaults' was not
+    assert tuned.eval_before.nis_per_dof < 0.5
+    assert 0.5 < tuned.eval_after.nis_per_dof < 2.0
+    assert tuned.eval_after.nees < tuned.eval_before.nees
+    assert tuned.search.objective < tuned.search.start_objective - 1000
+    # the corner model scales as one: both terms by the same factor
+    k = after["vision.sigma_px"] / tuned.before["vision.sigma_px"]
+    assert after["vision.sigma_edge_px"] / tuned.before["vision.sigma_edge_px"] == \
+        pytest.approx(k)
+    assert 0.02 < k < 0.5
+
+
+def test_a_dask_local_cluster_gives_the_same_answer(bag, data):
+    distributed = pytest.importorskip("distributed")
+    quiet = lambda s: None  # noqa: E731
+    local = T.tune(bag, data.values, workers=2, data=data, max_rounds=1, log=quiet)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                  dashboard_address=None) as cluster:
+        dask = T.tune(bag, data.values, scheduler=cluster.scheduler_address, data=data,
+                      max_rounds=1, log=quiet)
+    assert dask.where.startswith("dask scheduler")
+    assert dask.search.values == local.search.values
+    assert dask.search.objective == local.search.objective
+    assert dask.after == local.after
+
+
+def test_params_file_keeps_the_users_keys_and_says_how(tmp_path, tuned):
+    user = {"frames.world": "odom", "imu.gyro_noise_density": 1e-3, "vision.corner_noise": "auto"}
+    text = T.params_file_text(tuned, user, "my.mcap")
+    out = tmp_path / "tuned.yaml"
+    out.write_text(text)
+    values = load_params_file(out)                  # a valid params file
+    assert values["frames.world"] == "odom"
+    assert values["vision.corner_noise"] == "fixed"
+    for k in T.TUNED_KEYS:
+        assert values[k] == pytest.approx(tuned.after[k], rel=1e-12)
+    lines = text.splitlines()
+    for key in ("gyro_noise_density", "time_offset", "sigma_px", "position_sigma"):
+        i = next(i for i, ln in enumerate(lines) if ln.strip().startswith(key + ":"))
+        assert "->" in lines[i - 1] and lines[i - 1].strip().startswith("#")
+    assert "NIS per dof" in text and "NEES" in text
+    assert set(load_yaml(out)) == set(user) | set(T.TUNED_KEYS)
+
+
+def test_bad_input_gives_a_clear_error(tmp_path, bag):
+    values = load_params_file(None)
+    not_bag = tmp_path / "notes.mcap"
+    not_bag.write_text("not a bag")
+    with pytest.raises(BagError, match="cannot open bag"):
+        T.measure_bag(not_bag, values)
+    with pytest.raises(BagError, match="does not exist"):
+        T.measure_bag(tmp_path / "missing.mcap", values)
+    with pytest.raises(BagError, match="has no /no/imu topic"):
+        T.measure_bag(bag, values, remap={"/imu/data": "/no/imu"})
+    with pytest.raises(BagError, match="tune needs the camera images"):
+        T.measure_bag(bag, values, remap={"/camera/image_raw": "/no/images"})
+    # a map without the bag's markers
+    other = tmp_path / "map.yaml"
+    other.write_text("dictionary: DICT_APRILTAG_36h11\ndefault_size: 0.2\nmarkers:\n"
+                     "  500:\n    position: [40.0, 40.0, 0.0]\n")
+    with pytest.raises(BagError, match="not one mapped marker"):
+        T.measure_bag(bag, dict(values, marker_map=str(other)))
+
+
+def test_cli_tune_errors_before_work(tmp_path, bag):
+    from fiducial_ins_ros.cli import main
+
+    out = tmp_path / "exists.yaml"
+    out.write_text("x: 1\n")
+    assert main(["tune", str(bag), "--out", str(out)]) == 1
+    assert main(["tune", str(bag), "--out", str(tmp_path / "no" / "dir.yaml")]) == 1
+    assert main(["tune", str(tmp_path / "missing.mcap"), "--out", str(tmp_path / "o.yaml")]) == 1
+    with pytest.raises(ConfigError):
+        T.allan_deviation(np.zeros(5), 100.0)
