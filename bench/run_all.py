@@ -29,6 +29,7 @@ BENCHES = [
     ("eval", "bench_eval", "Evaluation: Monte-Carlo study and baselines"),
     ("profiles", "bench_profiles", "Sensor profiles: realistic and ideal, default parameters"),
     ("soak", "bench_soak", "Soak: 10 minutes over DDS"),
+    ("tune", "bench_tune", "Tuning on a bag: `fiducial_ins tune`"),
 ]
 
 

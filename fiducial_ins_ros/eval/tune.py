@@ -38,8 +38,14 @@ steps gains less than 3.84 (chi-square 1 dof, 95 %). Then one more batch probes 
 interval; a density the innovations cannot pin within a factor of 2 keeps its
 start (Allan's, or the params') and says so in the params file.
 
-The bag's noise parameters are not its bias random walks (a short bag cannot see them), nor
-``map.position_sigma``, the gate or the initial sigmas: those are the params' as given.
+Also tuned: ``map.position_sigma`` (log scale from 10 um; an exact map ends at the floor). Not
+tuned: the bias random walks (a short bag cannot see them; the Allan fit reports them from a
+still segment of 30 s or more), the gate, the initial sigmas (the params' as given). The filter
+always starts itself from the markers here (``init.use_given_pose`` is not replayed).
+
+What the innovations cannot see: an error that every marker of an image shares (a range bias of
+the corner detector, say) moves the position, not the innovations. On simulated bags the tuned
+filter's position NEES (3 dof, printed when the bag has ground truth) is the check.
 """
 from __future__ import annotations
 
@@ -281,11 +287,17 @@ def measure_bag(bag: str | Path, values: Mapping[str, Any], remap: Mapping[str, 
                 except Exception:
                     pipe.count_rejection("imu_malformed")
             elif m.topic == names["camera_info"]:
-                msg = m.decode()
-                feed.camera_info(pipe, msg)
+                try:
+                    feed.camera_info(pipe, m.decode())
+                except BagError:
+                    pipe.count_rejection("camera_info_malformed")
             elif m.topic == image_topic:
-                msg = m.data if not compressed else m.decode()
-                got = feed.image_mono(pipe, msg, compressed)
+                try:
+                    got = feed.image_mono(pipe, m.data if not compressed else m.decode(),
+                                          compressed)
+                except Exception:                   # bytes that do not decode as an image
+                    pipe.count_rejection("image_malformed")
+                    continue
                 if got is None:
                     continue
                 try:
@@ -300,8 +312,11 @@ def measure_bag(bag: str | Path, values: Mapping[str, Any], remap: Mapping[str, 
                     if first_marker_t is None:
                         first_marker_t = frame.t
             elif m.topic == names["truth"]:
-                msg = m.decode()
-                p = msg.pose.pose.position
+                try:
+                    msg = m.decode()
+                    p = msg.pose.pose.position
+                except (BagError, AttributeError):   # not nav_msgs/Odometry: no NEES
+                    continue
                 ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
                 truth_t.append(pipe.time.seconds(ns))
                 truth_r.append((p.x, p.y, p.z))
@@ -728,7 +743,7 @@ def params_file_text(result: TuneResult, user_values: Mapping[str, Any], bag: st
                 continue
             if dotted in comments:
                 lines.append(f"{pad}# {comments[dotted]}")
-            text = repr(float(v)) if isinstance(v, float) else \
+            text = repr(float(f"{v:.6g}")) if isinstance(v, float) else \
                 yaml.safe_dump(v, default_flow_style=True).strip().removesuffix("...").strip()
             lines.append(f"{pad}{key}: {text}")
     emit(tree, "", 4)

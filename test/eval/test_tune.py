@@ -125,7 +125,7 @@ def test_params_file_keeps_the_users_keys_and_says_how(tmp_path, tuned):
     assert values["frames.world"] == "odom"
     assert values["vision.corner_noise"] == "fixed"
     for k in T.TUNED_KEYS:
-        assert values[k] == pytest.approx(tuned.after[k], rel=1e-12)
+        assert values[k] == pytest.approx(tuned.after[k], rel=1e-5)     # 6 digits
     lines = text.splitlines()
     for key in ("gyro_noise_density", "time_offset", "sigma_px", "position_sigma"):
         i = next(i for i, ln in enumerate(lines) if ln.strip().startswith(key + ":"))
