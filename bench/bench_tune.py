@@ -8,7 +8,6 @@ offset) and writes nothing.
 """
 from __future__ import annotations
 
-import math
 import tempfile
 import time
 from pathlib import Path
@@ -31,7 +30,8 @@ def _row(name: str, dur: float, r: T.TuneResult, wall: float) -> str:
             f"({err(a['imu.gyro_noise_density'], n.gyro_noise_density)}) "
             f"| {a['imu.accel_noise_density']:.3g} "
             f"({err(a['imu.accel_noise_density'], n.accel_noise_density)}) "
-            f"| {1e3 * a['camera.time_offset']:.2f} ({1e3 * (a['camera.time_offset'] + DELAY):+.2f}) "
+            f"| {1e3 * a['camera.time_offset']:.2f} "
+            f"({1e3 * (a['camera.time_offset'] + DELAY):+.2f}) "
             f"| {a['vision.sigma_px']:.3g} + {a['vision.sigma_edge_px']:.3g}/e "
             f"| {e0.nis_per_dof:.2f} -> {e1.nis_per_dof:.2f} | {e0.nees:.0f} -> {e1.nees:.1f} "
             f"| {r.search.evaluations} in {wall:.0f} s |")

@@ -264,7 +264,8 @@ def measure_bag(bag: str | Path, values: Mapping[str, Any], remap: Mapping[str, 
     image_topic = names["compressed" if compressed else "image"]
     pipe = pipeline_from_params(values)
     residuals = CornerNoiseEstimator(CornerNoiseConfig(
-        prior_px=float(values["vision.sigma_px"]), prior_edge_px=float(values["vision.sigma_edge_px"]),
+        prior_px=float(values["vision.sigma_px"]),
+        prior_edge_px=float(values["vision.sigma_edge_px"]),
         window=1_000_000))
     events: list[ImuSample | MarkerFrame] = []
     truth_t, truth_r = [], []
@@ -377,9 +378,14 @@ def candidate_values(values: Mapping[str, Any], candidate: Mapping[str, float]) 
     return out
 
 
-def evaluate(data: TuneData, candidate: Mapping[str, float], nees: bool = False) -> Evaluation:
+def evaluate(data: TuneData, candidate: Mapping[str, float], nees: bool = False,
+             recovery: bool = False) -> Evaluation:
     """The filter over ``data`` with ``candidate`` (:func:`candidate_values`), scored (module
-    docstring). A module-level function of picklable arguments: the job the tuner distributes."""
+    docstring). A module-level function of picklable arguments: the job the tuner distributes.
+
+    ``recovery`` False (the default here): without the divergence monitor's bias inflations and
+    restarts, which are discrete events that made the objective jump by hundreds between time
+    offsets 0.5 ms apart (a 20 s figure-eight) where the filter itself is smooth in them."""
     from ..core.fusion import FusionEstimator
     from ..pipeline import PipelineOptions, estimator_config_from_params
     from ..vision.corner_noise import scaled_corner_variance
@@ -388,7 +394,8 @@ def evaluate(data: TuneData, candidate: Mapping[str, float], nees: bool = False)
     cfg = estimator_config_from_params(values)
     o = PipelineOptions.from_params(values)
     est = FusionEstimator(cfg, history_s=o.history_s, init_min_markers=o.init_min_markers,
-                          max_backward_jump_s=o.max_backward_jump_s, max_imu_gap_s=o.max_imu_gap_s)
+                          max_backward_jump_s=o.max_backward_jump_s, max_imu_gap_s=o.max_imu_gap_s,
+                          recovery=recovery)
     k2 = float(candidate.get("corner_scale", 1.0)) ** 2
     gate = cfg.gate_nis
     offset = cfg.camera_time_offset
@@ -682,8 +689,12 @@ def tune(bag: str | Path, values: Mapping[str, Any], remap: Mapping[str, str] | 
                               "mismatch elsewhere in the model): kept the Allan deviation value")
             elif p.log and w > math.log(2.0) and p.key.startswith("imu."):
                 final[p.key] = p.start
-                how[p.key] = (f"not identified by the innovations (95 % interval wider than a "
-                              f"factor 2): kept the {'Allan deviation' if p.source == 'allan' else 'params'} value")
+                kept = "Allan deviation" if p.source == "allan" else "params"
+                how[p.key] = ("not identified by the innovations (95 % interval wider than a "
+                              f"factor 2): kept the {kept} value")
+            elif p.key == "map.position_sigma" and res.values[p.key] <= p.lower * (1.0 + 1e-9):
+                how[p.key] = (f"maximum likelihood of the innovations from {p.start:.4g}: at the "
+                              "search's floor, the map looks exact to the innovations")
             elif p.log:
                 origin = {"allan": "the Allan deviation's ", "fit residuals":
                           "the marker fits' residuals' "}.get(p.source, "")
@@ -720,7 +731,8 @@ def params_file_text(result: TuneResult, user_values: Mapping[str, Any], bag: st
             node_ = node_.setdefault(part, {})
         node_[parts[-1]] = values[k]
     e0, e1 = result.eval_before, result.eval_after
-    lines = [f"# written by `fiducial_ins tune {bag}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
+    stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    lines = [f"# written by `fiducial_ins tune {bag}` on {stamp}",
              f"# NIS per dof {e0.nis_per_dof:.2f} -> {e1.nis_per_dof:.2f} (1 is consistent), "
              f"markers gated {e0.gated} -> {e1.gated} of {e1.scored}"
              + (f", position NEES (3 dof) {e0.nees:.2f} -> {e1.nees:.2f}"
@@ -762,6 +774,8 @@ def summary_text(result: TuneResult) -> str:
         rows.append(f"| {k} | {_fmt(result.before[k])} | {_fmt(result.after[k])} | "
                     f"{result.how[k]} |")
     rows.append("")
+    rows.append("before: your params with their corner model fixed (vision.corner_noise auto "
+                "would rescale it as it runs)")
     rows.append(f"NIS per dof (accepted markers, from {result.data.score_from:.1f} s): "
                 f"{e0.nis_per_dof:.3f} before, {e1.nis_per_dof:.3f} after (1 is consistent); "
                 f"markers gated {e0.gated} -> {e1.gated} of {e1.scored}")

@@ -39,7 +39,7 @@ def test_runner_gives_the_same_results_everywhere(cluster):
         assert r.map(jobs) == expected
         assert r.map(jobs[:3]) == expected[:3]          # the pool serves several batches
     with JobRunner(_affine, shared=shared, scheduler=cluster.scheduler_address) as r:
-        assert r.where.startswith("dask scheduler tcp://") or r.where.startswith("dask scheduler inproc://")
+        assert r.where.startswith(("dask scheduler tcp://", "dask scheduler inproc://"))
         assert r.map(jobs) == expected
         assert r.map([]) == []
     with JobRunner(_power, scheduler=cluster.scheduler_address) as r:

@@ -3,9 +3,9 @@ same answer on a Dask LocalCluster as in local processes, the params file, bad i
 
 The bag: `fiducial_ins simulate`'s ideal profile (ADIS16448 densities: gyro 1.7e-4 rad/s/sqrt(Hz),
 accel 2.0e-3 m/s^2/sqrt(Hz)), still for 3 s, then 5 s of the aggressive trajectory (its fast
-turns make 1 ms of time offset visible in 5 s; a figure-eight needs longer), the images stamped 20 ms late
-(camera.time_offset -0.02 undoes it). The tuner starts from the package's defaults (densities
-20x, corner noise 4-8x the renders', a 3 mm map sigma for an exact map, no time offset).
+turns make 1 ms of time offset visible in 5 s; a figure-eight needs longer), the images stamped
+20 ms late (camera.time_offset -0.02 undoes it). The tuner starts from the package's defaults
+(densities 20x, corner noise 4-8x the renders', a 3 mm map sigma for an exact map, no offset).
 """
 from __future__ import annotations
 
