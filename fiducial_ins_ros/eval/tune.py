@@ -737,6 +737,7 @@ def params_file_text(result: TuneResult, user_values: Mapping[str, Any], bag: st
              f"markers gated {e0.gated} -> {e1.gated} of {e1.scored}"
              + (f", position NEES (3 dof) {e0.nees:.2f} -> {e1.nees:.2f}"
                 if math.isfinite(e1.nees) else ""),
+             f"# {allan_text(result.allan)}",
              f"# {result.search.evaluations} filter runs over the bag ({result.where}); "
              f"-2 log L {result.search.start_objective:.1f} -> {result.search.objective:.1f}",
              f"{node}:", "  ros__parameters:"]
@@ -762,6 +763,21 @@ def params_file_text(result: TuneResult, user_values: Mapping[str, Any], bag: st
     return "\n".join(lines) + "\n"
 
 
+def allan_text(a: ImuNoiseFit | None) -> str:
+    """One line on the Allan fit: the segment, the densities, the bias random walks (or why
+    not), bias instability."""
+    if a is None:
+        return f"Allan deviation: no still segment of {MIN_STILL_S:g} s in the bag"
+    rw = (f"bias random walk gyro {a.gyro_random_walk:.3g} rad/s^2/sqrt(Hz), accel "
+          f"{a.accel_random_walk:.3g} m/s^3/sqrt(Hz) (not written: drift in flight adds to a "
+          "still sensor's)" if a.gyro_random_walk is not None else
+          f"bias random walk not read (segment under {MIN_STILL_RANDOM_WALK_S:g} s)")
+    bi = max(f.bias_instability for f in a.gyro_axes)
+    return (f"Allan deviation over {a.duration_s:.1f} s still: white noise gyro {a.gyro:.3g} "
+            f"rad/s/sqrt(Hz), accel {a.accel:.3g} m/s^2/sqrt(Hz); {rw}; gyro bias instability "
+            f"under {bi:.3g} rad/s")
+
+
 def _fmt(v: Any) -> str:
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
@@ -784,6 +800,7 @@ def summary_text(result: TuneResult) -> str:
                     f"{e1.nees:.2f} after (3 is consistent)")
     else:
         rows.append("NEES: the bag has no ground truth")
+    rows.append(allan_text(result.allan))
     rows.append(f"{result.search.evaluations} filter runs in {result.search.rounds} rounds, "
                 f"{result.search.wall_s:.1f} s on {result.where}")
     return "\n".join(rows)

@@ -164,3 +164,27 @@ def test_cli_tune_errors_before_work(tmp_path, bag):
     assert main(["tune", str(tmp_path / "missing.mcap"), "--out", str(tmp_path / "o.yaml")]) == 1
     with pytest.raises(ConfigError):
         T.allan_deviation(np.zeros(5), 100.0)
+
+
+def test_imu_noise_from_a_still_imu():
+    """A still IMU: the white densities within 10 %; the random walk read only from 30 s on."""
+    from fiducial_ins_ros.core.measurements import ImuSample
+
+    rate = 100.0
+    rng = np.random.default_rng(5)
+
+    def still(seconds):
+        n = int(seconds * rate)
+        g = rng.normal(0, 1e-3 * math.sqrt(rate), (n, 3))
+        a = rng.normal(0, 1e-2 * math.sqrt(rate), (n, 3)) + [0.0, 0.0, 9.80665]
+        return [ImuSample(k / rate, a[k], g[k]) for k in range(n)]
+
+    short = T.imu_noise_from_still(still(10.0), 9.80665)
+    assert short.gyro == pytest.approx(1e-3, rel=0.1)
+    assert short.accel == pytest.approx(1e-2, rel=0.1)
+    assert short.gyro_random_walk is None and "not read" in T.allan_text(short)
+    long = T.imu_noise_from_still(still(40.0), 9.80665)
+    assert long.gyro_random_walk is not None and long.duration_s > 39.0
+    assert "bias random walk gyro" in T.allan_text(long)
+    assert T.imu_noise_from_still(still(1.5), 9.80665) is None       # under MIN_STILL_S
+    assert "no still segment" in T.allan_text(None)
