@@ -145,15 +145,21 @@ def fit_allan(tau: np.ndarray, adev: np.ndarray, clusters: np.ndarray, duration_
 
 def still_segments(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, gravity: float,
                    window_s: float = 1.0, max_gyro_std: float = 0.1,
-                   max_accel_std: float = 0.3) -> list[tuple[int, int]]:
+                   max_accel_std: float = 0.3, smooth_s: float = 0.05) -> list[tuple[int, int]]:
     """Index ranges ``[i0, i1)`` of runs of consecutive ``window_s`` windows that each pass
     :func:`~fiducial_ins_ros.core.initialization.still_window` (the filter's still-start test,
-    its thresholds), longest first."""
+    its thresholds), longest first. The test sees the readings averaged over ``smooth_s``: a
+    vehicle standing with its motors running vibrates (tens of Hz, 0.2-1 m/s^2 on a multirotor)
+    without moving. (The Allan fit then reads the white noise under the tones; the search over
+    the innovations raises the densities for the vibration in motion.)"""
     from ..core.initialization import still_window
 
     t = np.asarray(t, float)
     if t.size < 10:
         return []
+    if t.size > 1 and smooth_s > 0.0:
+        k = max(1, int(round(smooth_s * (t.size - 1) / max(t[-1] - t[0], 1e-9))))
+        gyro, accel = _moving_mean(gyro, k), _moving_mean(accel, k)
     edges = np.searchsorted(t, np.arange(t[0], t[-1] + 1e-9, window_s))
     edges = np.append(edges, t.size)
     runs: list[tuple[int, int]] = []
@@ -171,6 +177,17 @@ def still_segments(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, gravity: 
     if start is not None:
         runs.append((start, end))
     return sorted(runs, key=lambda r: r[0] - r[1])
+
+
+def _moving_mean(y: np.ndarray, k: int) -> np.ndarray:
+    """Centred moving mean over ``k`` samples (shorter at the ends), same shape as ``y``."""
+    y = np.asarray(y, float)
+    if k <= 1:
+        return y
+    c = np.vstack((np.zeros((1, y.shape[1])), np.cumsum(y, axis=0)))
+    i = np.arange(y.shape[0])
+    lo, hi = np.maximum(i - k // 2, 0), np.minimum(i - k // 2 + k, y.shape[0])
+    return (c[hi] - c[lo]) / (hi - lo)[:, None]
 
 
 @dataclass(frozen=True)

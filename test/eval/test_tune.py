@@ -188,3 +188,22 @@ def test_imu_noise_from_a_still_imu():
     assert "bias random walk gyro" in T.allan_text(long)
     assert T.imu_noise_from_still(still(1.5), 9.80665) is None       # under MIN_STILL_S
     assert "no still segment" in T.allan_text(None)
+
+
+def test_a_vibrating_still_vehicle_is_still():
+    """Motor vibration (75 Hz, 0.5 m/s^2 and 0.02 rad/s RMS) does not hide a still segment, and
+    the Allan fit still reads the white noise under it (a tone is not white: the search over
+    the innovations raises the densities for it in motion)."""
+    from fiducial_ins_ros.core.measurements import ImuSample
+
+    rate = 200.0
+    t = np.arange(0, 6, 1 / rate)
+    rng = np.random.default_rng(6)
+    vib = np.sin(2 * np.pi * 75.0 * t)[:, None] * math.sqrt(2)
+    g = rng.normal(0, 1e-3 * math.sqrt(rate), (t.size, 3)) + 0.02 * vib
+    a = rng.normal(0, 1e-2 * math.sqrt(rate), (t.size, 3)) + 0.5 * vib + [0, 0, 9.80665]
+    assert T.still_segments(t, g, a, 9.80665, smooth_s=0.0) == []     # the raw test: moving
+    fit = T.imu_noise_from_still([ImuSample(t[k], a[k], g[k]) for k in range(t.size)], 9.80665)
+    assert fit is not None and fit.duration_s > 5.0
+    assert fit.accel == pytest.approx(1e-2, rel=0.2)
+    assert fit.gyro == pytest.approx(1e-3, rel=0.2)
