@@ -65,10 +65,10 @@ class JobRunner:
     """``map(args_list)`` -> ``[fn(*args) ...]`` (or ``fn(shared, *args)``) where the module
     docstring says; use as a context manager (it closes the pool or the client it opened)."""
 
-    def __init__(self, fn: Callable, *, shared: Any = None, has_shared: bool = False,
-                 workers: int = 1, scheduler: Any = None) -> None:
+    def __init__(self, fn: Callable, *, shared: Any = None, workers: int = 1,
+                 scheduler: Any = None) -> None:
         self.fn = fn
-        self.has_shared = has_shared or shared is not None
+        self.has_shared = shared is not None
         self.shared = shared
         self.workers = int(workers)
         self._pool: ProcessPoolExecutor | None = None
