@@ -153,6 +153,15 @@ fiducial_ins:
       # Markers seen more obliquely are rejected (too_oblique) [deg]. Range [1.0, 90.0]. Default
       # 75.0.
       max_view_angle: 75.0
+      # Between keyframes, measure the mapped markers where the previous frames' camera poses
+      # predict them (refined and verified by their code, ids known) instead of detecting over
+      # the whole frame; falls back to a full-frame detection when a prediction is uncertain or
+      # a marker predicted in view is not found. Deterministic: the node and fiducial_ins run
+      # still agree. Default false.
+      tracking: false
+      # With vision.tracking, a full-frame detection every this many images. Range [1, 1000].
+      # Default 10.
+      keyframe_interval: 10
 
     image:
       # Subscribe /camera/image_raw/compressed (sensor_msgs/CompressedImage, jpeg or png) instead of

@@ -26,9 +26,11 @@ also by SIGKILL). :meth:`DetectorProcess.close` asks it to stop, then terminates
 A worker that died is seen as EOF on the socket (:class:`WorkerDied`);
 :meth:`DetectorProcess.restart` starts a new one and returns the jobs that were lost.
 
-Results are those of an in-process ``MarkerMeasurer.process`` on the same image: same code and
-same numbers (tested), so the node and ``fiducial_ins run`` stay equal whatever runs where. The
-worker keeps no state across images that changes results: each marker's fit residual and the
+Results are those of an in-process ``MarkerMeasurer.process`` on the same image (and tracking
+prior): same code and same numbers (tested), so the node and ``fiducial_ins run`` stay equal
+whatever runs where. The worker keeps no state across images that changes results: a tracked
+image's prior (:mod:`.vision.tracking`) travels with its job, built by the parent from earlier
+results; each marker's fit residual and the
 corner sigma its R was computed with travel back in the PackedFrame, and the corner noise is
 estimated from them in the parent, where the frames are applied in their order
 (:class:`~.vision.corner_noise.CornerNoiseEstimator`, test/vision/test_corner_noise.py).
@@ -188,12 +190,13 @@ class DetectorProcess:
     def has_free_slot(self) -> bool:
         return bool(self._free)
 
-    def submit(self, job: int, t: float, image: np.ndarray, camera: Any, send: bool = True
-               ) -> bool:
+    def submit(self, job: int, t: float, image: np.ndarray, camera: Any, send: bool = True,
+               track: Any = None) -> bool:
         """Put one image in a free slot and send the job; False (nothing done) when every slot
         is in use. ``send=False`` keeps the job here until :meth:`flush` sends all kept jobs in
-        one message, so that the worker measures them as one batch. WorkerDied if the worker
-        is gone."""
+        one message, so that the worker measures them as one batch. ``track``: the image's
+        :class:`~.vision.tracking.TrackPrior` (None: full-frame detection). WorkerDied if the
+        worker is gone."""
         if not self._free:
             return False
         h, w = image.shape[:2]
@@ -204,10 +207,11 @@ class DetectorProcess:
         if n <= self.slot_bytes:
             slot = self._free.pop()
             np.copyto(self._buf[slot, :n].reshape(h, w), image)
-            self._unsent.append(("job", job, t, slot, h, w, None))
+            self._unsent.append(("job", job, t, slot, h, w, None, track))
         else:                                       # larger than a slot: inline bytes
             slot = -1
-            self._unsent.append(("job", job, t, -1, h, w, np.ascontiguousarray(image).tobytes()))
+            self._unsent.append(("job", job, t, -1, h, w, np.ascontiguousarray(image).tobytes(),
+                                 track))
         self.in_flight[job] = slot
         if send:
             self.flush()
@@ -345,23 +349,24 @@ def _attach_shared_memory(name: str) -> shared_memory.SharedMemory:
 
 
 def _measure_jobs(measurer: Any, buf: np.ndarray, jobs: list[tuple]) -> list[tuple]:
-    """The answers to ``jobs`` (``("job", job, t, slot, h, w, data)``), measured in one batch;
-    if the batch fails, one by one, so that only the image at fault reports the error."""
+    """The answers to ``jobs`` (``("job", job, t, slot, h, w, data, track)``), measured in one
+    batch; if the batch fails, one by one, so that only the image at fault reports the error."""
     def image(msg: tuple) -> np.ndarray:
-        _, _, _, slot, h, w, data = msg
+        _, _, _, slot, h, w, data, _ = msg
         return buf[slot, :h * w].reshape(h, w) if data is None else \
             np.frombuffer(data, np.uint8).reshape(h, w)
 
     if len(jobs) > 1:
         try:
-            packed = measurer.process_many_packed([(m[2], image(m)) for m in jobs])
+            packed = measurer.process_many_packed([(m[2], image(m)) for m in jobs],
+                                                  [m[7] for m in jobs])
             return [("ok", m[1], p) for m, p in zip(jobs, packed)]
         except Exception:
             pass
     outs = []
     for m in jobs:
         try:
-            outs.append(("ok", m[1], measurer.process_packed(m[2], image(m))))
+            outs.append(("ok", m[1], measurer.process_packed(m[2], image(m), m[7])))
         except Exception as e:                      # reported, the worker goes on
             outs.append(("error", m[1], f"{type(e).__name__}: {e}"))
     return outs

@@ -35,6 +35,7 @@ from .detect_worker import DetectorProcess, WorkerDied
 from .errors import BagError, ConfigError, InputRejected
 from .io.bag import BagReader, BagWriter, check_output
 from .pipeline import PipelineOptions, marker_map_from_params, pipeline_from_params
+from .vision.tracking import TrackScheduler
 
 __all__ = ["load_params_file", "simulate_bag", "run_bag", "RunSummary", "INPUT_TOPICS",
            "RUN_OUTPUT_TOPICS", "parse_remaps"]
@@ -280,6 +281,12 @@ def _run(reader: BagReader, bag_out: str | Path, values: dict[str, Any], marker_
     pending: deque[tuple[str, Any]] = deque()     # ("imu", sample) / ("image", job), bag order
     results: dict[int, tuple] = {}                  # job -> the worker's answer
     owner: dict[int, DetectorProcess] = {}
+    # tracking (vision/tracking.py): frame index of each job; frames whose prior waits for the
+    # result of the frame before them (frame -> (job, t, image, camera))
+    sched = TrackScheduler(pipe.options.measurement.tracking)
+    frame_of: dict[int, int] = {}
+    held: dict[int, tuple] = {}
+    releasing = [False]
     updates: list = []                              # FrameUpdates applied, not yet written
     pipe.frame_listeners.append(updates.append)
     frame_enc, bias_enc = FrameUpdateEncoder(), ImuBiasEncoder(body)
@@ -299,9 +306,34 @@ def _run(reader: BagReader, bag_out: str | Path, values: dict[str, Any], marker_
         hot = {fd for fd, _ in poller[0].poll(0)}
         return [d for d in busy if d.conn is None or d.has_result or d.conn.fileno() in hot]
 
+    def take_result(res: tuple) -> None:
+        """One answer: kept for apply; its tracking result recorded and the frame that waited
+        for it (if any) sent."""
+        results[res[1]] = res
+        i = frame_of.pop(res[1], None)
+        if i is not None:
+            sched.record(i, res[3].track if res[0] == "ok" else None)
+
+    def release() -> None:
+        """Send the held frames whose prior can now be built (in frame order)."""
+        if releasing[0]:
+            return
+        releasing[0] = True
+        try:
+            for i in sorted(held):
+                if sched.ready(i):
+                    send(i, *held.pop(i))
+        finally:
+            releasing[0] = False
+
     def collect(block: bool) -> None:
         """Move the workers' answers into ``results`` (wait for one when ``block``; the jobs
-        still kept for a batch are sent first, or the wait could be for ever)."""
+        still kept for a batch are sent first, or the wait could be for ever); then send the
+        tracked frames that waited for them."""
+        _collect(block)
+        release()
+
+    def _collect(block: bool) -> None:
         busy = [d for d in dets if d.busy]
         if not busy:
             return
@@ -321,25 +353,37 @@ def _run(reader: BagReader, bag_out: str | Path, values: dict[str, Any], marker_
         for d in busy:
             try:
                 while True:                         # the answers of one batch come together
-                    res = d.recv()
-                    results[res[1]] = res
+                    take_result(d.recv())
                     if not d.has_result:
                         break
             except WorkerDied as e:
                 for job in d.restart():
-                    results[job] = ("error", job, str(e))
+                    take_result(("error", job, str(e)))
                 summary.detector_restarts += 1
 
-    def submit(job: int, got: tuple) -> None:
-        t, img, camera = got
+    def submit(job: int, image: tuple) -> None:
+        t, img, camera = image
         try:
             camera = pipe.check_image(img, camera)
         except InputRejected:
             results[job] = ("rejected", job)
             return
+        i = sched.next_frame()
+        frame_of[job] = i
+        if sched.ready(i):
+            send(i, job, t, img, camera)
+        else:
+            held[i] = (job, t, img, camera)
+
+    def send(i: int, job: int, t: float, img: Any, camera: Any) -> None:
+        """Frame i (job ``job``) to a worker, with its tracking prior."""
+        track = sched.prior(i)
         if not dets:                                # workers=0: detect here
-            results[job] = ("ok", job, *pipe.measure(t, img, camera))
+            sched.sent(i)
+            take_result(("ok", job, *pipe.measure(t, img, camera, track)))
             return
+        # a tracked frame waited for the one before it: sent at once (the chain is serial)
+        chained = sched.depends_on(i) is not None
         while True:
             free = [d for d in dets if d.has_free_slot()]
             if free:
@@ -349,19 +393,20 @@ def _run(reader: BagReader, bag_out: str | Path, values: dict[str, Any], marker_
                 # bag's frames)
                 d = max(free, key=lambda x: x.busy)
                 try:
-                    d.submit(job, t, img, camera, send=False)
+                    d.submit(job, t, img, camera, send=False, track=track)
+                    sched.sent(i)
                     owner[job] = d
-                    if d.unsent >= _BATCH:
+                    if d.unsent >= _BATCH or chained:
                         d.flush()
                     return
                 except WorkerDied:
                     for lost in d.restart():
-                        results[lost] = ("error", lost, "detection worker died")
+                        take_result(("error", lost, "detection worker died"))
                     summary.detector_restarts += 1
                     if job in owner:
                         return
                     continue
-            collect(block=True)
+            _collect(block=True)
 
     def write_records() -> None:
         """The FrameUpdates applied since the last call, then the bias estimate after them."""
@@ -436,6 +481,9 @@ def _run(reader: BagReader, bag_out: str | Path, values: dict[str, Any], marker_
     try:
         with BagWriter(bag_out) as w:
             ahead = 2 * _BATCH * max(1, len(dets))
+            if sched.enabled:
+                # chains are serial: enough of them in flight to keep every worker busy
+                ahead = max(ahead, 3 * int(sched.config.keyframe_interval) * max(1, len(dets)))
             try:
                 for m in reader.messages(wanted):
                     first_ns = m.log_time_ns if first_ns is None else first_ns
@@ -483,7 +531,7 @@ def _run(reader: BagReader, bag_out: str | Path, values: dict[str, Any], marker_
                             and pending[0][1] not in results:
                         collect(block=False)
                     while pending and (pending[0][0] == "imu" or pending[0][1] in results
-                                       or len(owner) >= ahead):
+                                       or len(owner) + len(held) >= ahead):
                         apply(*pending.popleft())
             except BagError as e:
                 summary.error = str(e)

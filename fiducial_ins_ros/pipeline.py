@@ -36,6 +36,7 @@ from .vision.camera import CameraModel
 from .vision.corner_noise import CornerNoiseConfig, CornerNoiseEstimator
 from .vision.markers import MarkerMap
 from .vision.measurement import FrameReport, MarkerMeasurer, MeasurementConfig
+from .vision.tracking import TrackingConfig
 
 __all__ = ["TimeBase", "PipelineOptions", "OdometryOutput", "Pipeline", "OK", "WARN", "ERROR"]
 
@@ -95,7 +96,11 @@ class PipelineOptions:
                               max_range_m=g("vision.max_range", d.measurement.max_range_m),
                               min_edge_px=g("vision.min_edge_px", d.measurement.min_edge_px),
                               max_view_angle_deg=g("vision.max_view_angle",
-                                                   d.measurement.max_view_angle_deg))
+                                                   d.measurement.max_view_angle_deg),
+                              tracking=TrackingConfig(
+                                  enabled=g("vision.tracking", d.measurement.tracking.enabled),
+                                  keyframe_interval=g("vision.keyframe_interval",
+                                                      d.measurement.tracking.keyframe_interval)))
         cn = CornerNoiseConfig(mode=g("vision.corner_noise", d.corner_noise.mode),
                                window=g("vision.corner_noise_window", d.corner_noise.window))
         return PipelineOptions(
@@ -187,10 +192,11 @@ class Pipeline:
             return True
 
     # ---- images ------------------------------------------------------------------------------
-    def measure(self, t: float, image: np.ndarray, camera: CameraModel | None = None
-                ) -> tuple[MarkerFrame, FrameReport]:
+    def measure(self, t: float, image: np.ndarray, camera: CameraModel | None = None,
+                track: Any = None) -> tuple[MarkerFrame, FrameReport]:
         """Detect and measure the markers in ``image`` (H, W) uint8 stamped ``t`` [s] with
-        ``camera`` (default: the current one; pass the one current when the image arrived).
+        ``camera`` (default: the current one; pass the one current when the image arrived);
+        ``track``: its :class:`~.vision.tracking.TrackPrior` (None: full-frame detection).
 
         Raises InputRejected (and counts it) when there is no camera model yet or the image size
         disagrees with it. Thread-safe without the lock: each thread has its own detector.
@@ -200,7 +206,7 @@ class Pipeline:
         if measurer is None or measurer.camera is not camera:
             measurer = MarkerMeasurer(self.marker_map, camera, self.options.measurement)
             self._local.measurer = measurer
-        return measurer.process(t, image)
+        return measurer.process(t, image, track)
 
     def check_image(self, image: np.ndarray, camera: CameraModel | None = None) -> CameraModel:
         """The camera model to measure ``image`` with (default: the current one). Raises

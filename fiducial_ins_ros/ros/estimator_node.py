@@ -58,6 +58,7 @@ from visualization_msgs.msg import MarkerArray
 
 from ..core.rotations import quat_xyzw_to_euler
 from ..detect_worker import DetectorProcess, WorkerDied
+from ..vision.tracking import TrackScheduler
 from ..errors import FiducialInsError, InputRejected
 from ..io.cdr import ImuBiasEncoder, OdometryEncoder, PathEncoder
 from ..pipeline import (LEVEL_NAMES, Pipeline, PipelineOptions, estimator_config_from_params,
@@ -217,6 +218,10 @@ class EstimatorNode(Node):
         self._cond = threading.Condition()
         self._queue: deque[tuple[int, float, np.ndarray, Any, int]] = deque()  # waiting images
         self._jobs: dict[int, tuple[float, int]] = {}      # sent to the worker: job -> (t, ns)
+        # tracking (vision/tracking.py): one job at a time in the worker, so frame i's prior is
+        # built once frame i - 1's result was recorded, as in fiducial_ins run
+        self._track = TrackScheduler(self.pipe.options.measurement.tracking)
+        self._job_frame: dict[int, int] = {}
         self._job_ids = iter(range(1, 1 << 62))
         self._in_detection: list[float] = []          # stamps queued or being detected
         self._queue_size = int(values["image.queue_size"])
@@ -498,11 +503,15 @@ class EstimatorNode(Node):
                 self._in_detection.remove(t)
                 self.get_logger().warning(f"image rejected: {e}", throttle_duration_sec=5.0)
                 continue
+            i = self._track.upcoming
             try:
-                if not self._detector.submit(job, t, img, camera):
+                if not self._detector.submit(job, t, img, camera, track=self._track.prior(i)):
                     return
             except WorkerDied:
                 return                          # the result thread restarts it
+            self._track.next_frame()
+            self._track.sent(i)
+            self._job_frame[job] = i
             self._queue.popleft()
             self._jobs[job] = (t, stamp_ns)
 
@@ -527,6 +536,9 @@ class EstimatorNode(Node):
             kind, job = res[0], res[1]
             with self._cond:
                 t, stamp_ns = self._jobs.pop(job, (math.nan, 0))
+                i = self._job_frame.pop(job, None)
+                if i is not None:
+                    self._track.record(i, res[3].track if kind == "ok" else None)
             try:
                 if kind == "ok":
                     self.pipe.add_frame(res[2], res[3])
@@ -555,6 +567,9 @@ class EstimatorNode(Node):
             lost = self._detector.restart()
             for job in lost:
                 t, _ = self._jobs.pop(job, (None, 0))
+                i = self._job_frame.pop(job, None)
+                if i is not None:
+                    self._track.record(i, None)
                 if t is not None and t in self._in_detection:
                     self._in_detection.remove(t)
                 self.pipe.count_rejection(lost_reason)

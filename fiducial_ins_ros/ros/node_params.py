@@ -62,6 +62,13 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
               "(too_small)", "px", 0.0, 10000.0),
     ParamSpec("vision.max_view_angle", 75.0, "markers seen more obliquely are rejected "
               "(too_oblique)", "deg", 1.0, 90.0),
+    ParamSpec("vision.tracking", False, "between keyframes, measure the mapped markers where "
+              "the previous frames' camera poses predict them (refined and verified by their "
+              "code, ids known) instead of detecting over the whole frame; falls back to a "
+              "full-frame detection when a prediction is uncertain or a marker predicted in view "
+              "is not found. Deterministic: the node and fiducial_ins run still agree"),
+    ParamSpec("vision.keyframe_interval", 10, "with vision.tracking, a full-frame detection "
+              "every this many images", "", 1, 1000),
     ParamSpec("image.compressed", False, "subscribe /camera/image_raw/compressed "
               "(sensor_msgs/CompressedImage, jpeg or png) instead of /camera/image_raw"),
     ParamSpec("image.queue_size", 2, "images waiting for detection; when the detector falls "

@@ -303,6 +303,41 @@ class MarkerDetector:
                 out[k] = Detections(ids, q, ok, unmapped, n_bad)
         return out  # type: ignore[return-value]
 
+    @property
+    def tracked_max_code_errors(self) -> int:
+        """The most code cells a tracked quad may get wrong and still count as its predicted
+        id: the dictionary's ``maxCorrectionBits`` (under half the Hamming distance between any
+        two of its codes, rotations included: 5 for 36h11), at most ``max_code_errors``."""
+        n = int(self.dictionary.maxCorrectionBits)
+        return n if self.config.max_code_errors < 0 else min(n, int(self.config.max_code_errors))
+
+    def track_many(self, items: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                   coarse_cells: float = 0.7) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Refine and verify predicted quads (tracking, :mod:`.tracking`): ``items`` of
+        ``(image, ids (n,), quads (n, 4, 2))`` (images checked already) -> per item the refined
+        corners (n, 4, 2) and ``verified`` (n,) bool: the edge-line fit converged (searching
+        ``coarse_cells`` code cells either side of each predicted edge; 0: only the fine
+        passes, for predictions well inside their window) and the cells read in
+        the refined quad match the id's code within :attr:`tracked_max_code_errors`. All items'
+        quads are refined in one batch."""
+        counts = [int(np.asarray(i).size) for _, i, _ in items]
+        out: list[tuple[np.ndarray, np.ndarray]] = []
+        if not sum(counts):
+            return [(np.zeros((0, 4, 2)), np.zeros(0, bool)) for _ in items]
+        quads = np.concatenate([np.asarray(q, float).reshape(-1, 4, 2) for _, _, q in items])
+        refined, ok = _refine_edges([im for im, _, _ in items], counts, quads, self.cells,
+                                    self.camera, self.config.refine_iterations, coarse_cells)
+        limit = self.tracked_max_code_errors
+        start = 0
+        for (image, ids, _), c in zip(items, counts):
+            q, good = refined[start:start + c], ok[start:start + c].copy()
+            start += c
+            if good.any():
+                k = np.flatnonzero(good)
+                good[k] = self._code_errors(image, np.asarray(ids, int)[k], q[k]) <= limit
+            out.append((q, good))
+        return out
+
     def _code_errors(self, image: np.ndarray, ids: np.ndarray, quads: np.ndarray) -> np.ndarray:
         """Cells (n,) of each quad, sampled at its cell centres through the homography of its
         (refined) corners and thresholded at the quad's own Otsu level, that disagree with the
@@ -473,11 +508,15 @@ def refine_edges(image: np.ndarray, quads: np.ndarray, cells: int, camera: Camer
 
 
 def _refine_edges(images: Sequence[np.ndarray], counts: Sequence[int], quads: np.ndarray,
-                  cells: int, camera: CameraModel, iterations: int = 1
-                  ) -> tuple[np.ndarray, np.ndarray]:
+                  cells: int, camera: CameraModel, iterations: int = 1,
+                  coarse_cells: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`refine_edges` of the quads of several images at once: ``quads`` (n, 4, 2) holds
     ``counts[k]`` quads of ``images[k]`` after one another; each image is sampled by its own
     remap call, everything else is one batch (the same numbers as one call per image).
+    ``coarse_cells``: the coarse pass searches this many code cells (at least 2 px) either side
+    of each edge, for quads predicted rather than found as contours (tracking: the error of a
+    prediction has either sign); 0: no coarse pass (a prediction well inside the fine pass's
+    window); None: the contour's window (mostly outward, module docstring).
 
     A pass is about a hundred small numpy operations whatever the number of quads (which is
     what it costs at 5-50 markers), so their count is kept down: the 4n edges are one axis E,
@@ -494,7 +533,7 @@ def _refine_edges(images: Sequence[np.ndarray], counts: Sequence[int], quads: np
     distorted = camera.is_distorted
     d0 = quads.take(_NEXT, axis=1) - quads
     max_move2 = np.maximum(2.5, 0.2 * np.sqrt((d0 * d0).sum(-1)).min(1)) ** 2
-    for it in range(1 + max(1, iterations)):
+    for it in range(0 if coarse_cells != 0 else 1, 1 + max(1, iterations)):
         coarse = it == 0
         coef, t, t_col, powers = _pass_constants(_N_ALONG_COARSE if coarse else _N_ALONG)
         m_along = t.size
@@ -508,7 +547,13 @@ def _refine_edges(images: Sequence[np.ndarray], counts: Sequence[int], quads: np
         nrm = np.where(inward[..., None], -nrm, nrm)
         # one code cell across this edge [px]: the quad's width normal to the edge over cells
         cell = np.abs(((mid.take(_OPP, axis=1) - mid) * nrm).sum(-1)) / cells   # (n, 4)
-        if coarse:
+        if coarse and coarse_cells is not None:
+            # a predicted quad: symmetric about the prediction (its error has either sign).
+            # The window's inner end must stay on the one-cell black border (a profile needs
+            # dark inside and bright outside to count), so under a cell: the fine pass's
+            half = np.maximum(coarse_cells * cell, 2.0)
+            off, base = 0.0, cur
+        elif coarse:
             # coarse: the contour lies on or inside the black square's edge (by up to about
             # half the adaptive-threshold window when the dark border is thresholded as a
             # ring and the ring's inner boundary is the candidate), so search mostly outward;

@@ -46,8 +46,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
-from typing import NamedTuple, Sequence
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
@@ -56,6 +56,8 @@ from ..errors import ConfigError, InputRejected
 from .camera import CameraModel
 from .detector import Detections, DetectorConfig, MarkerDetector, undistort_pixels
 from .markers import MarkerMap
+from .tracking import (MarkerTable, TrackInfo, TrackingConfig, TrackPrior, camera_pose,
+                       predict_quads)
 
 __all__ = ["MeasurementConfig", "MarkerResult", "FrameReport", "MarkerMeasurer", "PackedFrame",
            "MarkerSolutions", "REJECTION_REASONS", "marker_object_points",
@@ -85,7 +87,8 @@ class MeasurementConfig:
     fiducials_aruco corners, test/vision/test_real_data.py); sigma_unrefined_px:
     corner noise of a marker whose edge refinement failed (raw contour corners); max_range_m: reject
     markers farther than this [m]; min_edge_px: reject markers whose shortest edge is shorter
-    [px]; max_view_angle_deg: reject markers seen more obliquely [deg]."""
+    [px]; max_view_angle_deg: reject markers seen more obliquely [deg]; tracking: measuring
+    the markers where the previous frames predict them (:mod:`.tracking`)."""
 
     sigma_px: float = 0.2
     sigma_edge_px: float = 10.0
@@ -95,6 +98,7 @@ class MeasurementConfig:
     max_range_m: float = 15.0
     min_edge_px: float = 12.0
     max_view_angle_deg: float = 75.0
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
 
     def corner_sigma(self, edge_px: np.ndarray) -> np.ndarray:
         """Corner noise standard deviation [px] for markers of mean edge ``edge_px``."""
@@ -134,6 +138,7 @@ class FrameReport:
     error: str = ""                     # why the image was unusable (then rejections bad_image)
     detect_ms: float = 0.0
     measure_ms: float = 0.0
+    track: Any = None                   # with tracking on: a .tracking.TrackInfo
 
     @property
     def n_accepted(self) -> int:
@@ -528,6 +533,7 @@ class PackedFrame(NamedTuple):
     error: str = ""
     detect_ms: float = 0.0
     measure_ms: float = 0.0
+    track: Any = None           # with tracking on: the frame's TrackInfo (.tracking)
 
 
 def unpack_frame(p: PackedFrame) -> tuple[MarkerFrame, FrameReport]:
@@ -552,7 +558,7 @@ def unpack_frame(p: PackedFrame) -> tuple[MarkerFrame, FrameReport]:
     t = p.t
     return (MarkerFrame(t, tuple(obs)),
             FrameReport(t, tuple(results), p.rejections, p.unmapped_ids, p.error, p.detect_ms,
-                        p.measure_ms))
+                        p.measure_ms, p.track))
 
 
 class MarkerMeasurer:
@@ -580,21 +586,32 @@ class MarkerMeasurer:
                                  np.array(m.R_GM, float).reshape(9))
                         for i, m in marker_map.markers.items()}
 
-    def process(self, t: float, image: np.ndarray) -> tuple[MarkerFrame, FrameReport]:
-        """Detect and measure in one 8-bit mono image stamped ``t`` [s]. An unusable image gives
-        an empty frame with a ``bad_image`` rejection and the reason in ``report.error``."""
-        return unpack_frame(self.process_many_packed([(t, image)])[0])
+    def process(self, t: float, image: np.ndarray, track: TrackPrior | None = None
+                ) -> tuple[MarkerFrame, FrameReport]:
+        """Detect and measure in one 8-bit mono image stamped ``t`` [s] (``track``: its
+        tracking prior, :meth:`process_many_packed`). An unusable image gives an empty frame
+        with a ``bad_image`` rejection and the reason in ``report.error``."""
+        return unpack_frame(self.process_many_packed([(t, image)], [track])[0])
 
-    def process_packed(self, t: float, image: np.ndarray) -> PackedFrame:
+    def process_packed(self, t: float, image: np.ndarray, track: TrackPrior | None = None
+                       ) -> PackedFrame:
         """:meth:`process` as a :class:`PackedFrame`."""
-        return self.process_many_packed([(t, image)])[0]
+        return self.process_many_packed([(t, image)], [track])[0]
 
-    def process_many_packed(self, items: Sequence[tuple[float, np.ndarray]]
+    def process_many_packed(self, items: Sequence[tuple[float, np.ndarray]],
+                            tracks: Sequence[TrackPrior | None] | None = None
                             ) -> list[PackedFrame]:
         """:meth:`process_packed` of several ``(t, image)`` at once, in their order. Each
-        frame's detect_ms and measure_ms are the batch's times shared out equally."""
+        frame's detect_ms and measure_ms are the batch's times shared out equally.
+        ``tracks``: per item None (a full-frame detection, no tracking) or its
+        :class:`~.tracking.TrackPrior` (tracking, :meth:`_detect_tracked`; the result then
+        carries a :class:`~.tracking.TrackInfo` in ``track``)."""
         t0 = time.perf_counter()
-        dets = self.detector.detect_many([image for _, image in items])
+        if tracks is None or all(p is None for p in tracks):
+            dets = self.detector.detect_many([image for _, image in items])
+            infos: list[Any] = [None] * len(items)
+        else:
+            dets, infos = self._detect_tracked(items, tracks)
         t1 = time.perf_counter()
         good = [k for k, d in enumerate(dets) if not isinstance(d, InputRejected)]
         measured = self.measure_many_packed([items[k][0] for k in good],
@@ -609,7 +626,91 @@ class MarkerMeasurer:
                                        {"bad_image": 1}, (), str(d)))
             else:
                 out.append(next(it)._replace(detect_ms=detect_ms, measure_ms=measure_ms))
+        for k, (p, mode) in enumerate(zip(out, infos)):
+            if mode is not None:
+                out[k] = p._replace(track=self._track_info(p, mode, tracks[k]))  # type: ignore
         return out
+
+    # ---- tracking (.tracking) ------------------------------------------------------------------
+    def _table(self) -> MarkerTable:
+        table = getattr(self, "_marker_table", None)
+        if table is None:
+            table = self._marker_table = MarkerTable(self.marker_map)
+        return table
+
+    def _predict(self, t: float, poses: Sequence[Any], excused: Sequence[int] = ()) -> Any:
+        cfg = self.config
+        return predict_quads(self.camera, self._table(), poses, t, self.detector.cells,
+                             cfg.min_edge_px, cfg.max_view_angle_deg,
+                             cfg.tracking.motion_fraction, excused)
+
+    def _detect_tracked(self, items: Sequence[tuple[float, np.ndarray]],
+                        tracks: Sequence[TrackPrior | None]
+                        ) -> tuple[list[Detections | InputRejected], list[str | None]]:
+        """Detections of ``items`` with tracking (:mod:`.tracking`): the frames with poses in
+        their prior are tracked (one refinement batch), those that fall back and the keyframes
+        are detected in full (one batch). Returns the detections and each frame's mode (None:
+        no tracking asked)."""
+        from .detector import check_mono_image
+
+        n = len(items)
+        dets: list[Any] = [None] * n
+        modes: list[str | None] = [None if p is None else "keyframe" for p in tracks]
+        tried = []                                  # (k, image, prediction, candidates)
+        limit = self.config.tracking.max_uncertainty_cells
+        for k, ((t, image), prior) in enumerate(zip(items, tracks)):
+            if prior is None or not prior.poses:
+                continue
+            try:
+                image = check_mono_image(image)
+            except InputRejected as e:
+                dets[k] = e
+                continue
+            modes[k] = "fallback"
+            pred = self._predict(t, prior.poses, prior.excused)
+            if pred.ids.size == 0 or (pred.required
+                                      & (pred.uncertainty > limit * pred.cell_px)).any():
+                continue                            # nothing to track, or too uncertain
+            tried.append((k, image, pred))
+        # the coarse pass is needed only where a prediction may lie outside the fine pass's
+        # window (0.7 cell, at most 5 px): skipped for a frame whose predictions are all known to
+        # within 40 % of it. Decided per frame and refined in one batch per decision, so that a
+        # frame's result does not depend on the frames batched with it
+        groups: dict[float, list] = {}
+        for entry in tried:
+            pred = entry[2]
+            fine = np.minimum(0.7 * pred.cell_px, 5.0)
+            groups.setdefault(0.0 if (pred.uncertainty <= 0.4 * fine).all() else 0.7,
+                              []).append(entry)                   # NaN: unknown, coarse
+        for coarse, group in sorted(groups.items()):
+            found = self.detector.track_many([(im, p.ids, p.quads) for _, im, p in group],
+                                             coarse)
+            for (k, _, pred), (quads, ok) in zip(group, found):
+                if (pred.required & ~ok).any():
+                    continue                        # a marker predicted in view is not there
+                modes[k] = "tracked"
+                dets[k] = Detections(pred.ids[ok], quads[ok], np.ones(int(ok.sum()), bool))
+        full = [k for k in range(n) if dets[k] is None]
+        if full:
+            for k, d in zip(full, self.detector.detect_many([items[k][1] for k in full])):
+                dets[k] = d
+        return dets, modes
+
+    def _track_info(self, p: PackedFrame, mode: str, prior: TrackPrior) -> TrackInfo:
+        """The :class:`~.tracking.TrackInfo` of a measured frame: its camera pose from the
+        markers measured ok, and the markers predicted in view (from that pose, or for a
+        tracked frame its prior's excused ones) that were not found."""
+        ok = [k for k, st in enumerate(p.status) if st == "ok"]
+        pose = camera_pose(self.camera, self._table(), p.t, [p.ids[k] for k in ok],
+                           p.corners[ok]) if ok else None
+        if mode == "tracked":
+            unseen = tuple(sorted(set(prior.excused) - set(p.ids)))
+        elif pose is not None:
+            pred = self._predict(p.t, (pose,))
+            unseen = tuple(sorted(set(pred.ids[pred.required].tolist()) - set(p.ids)))
+        else:
+            unseen = ()
+        return TrackInfo(pose, unseen, mode)
 
     def measure(self, t: float, detections: Detections) -> tuple[MarkerFrame, FrameReport]:
         """Measurement (7) for already detected markers (e.g. corners from another detector)."""
