@@ -118,7 +118,8 @@ class RunSummary:
     ``filter.*``, ``markers_rejected.*``, ...); ``filter_counters``: the fusion's counters
     (``resets``, ``recoveries`` when the filter has them, ...); ``first_odom_ns`` and
     ``first_marker_image_ns``: stamps of the first odometry and of the first image that showed a
-    mapped marker (None: none)."""
+    mapped marker (None: none); ``tracking``: with ``vision.tracking``, the images detected as
+    keyframes, tracked, and tracked with a fall-back to a full-frame detection."""
 
     imu: int = 0
     images: int = 0
@@ -139,6 +140,7 @@ class RunSummary:
     filter_counters: dict = field(default_factory=dict)
     first_odom_ns: int | None = None
     first_marker_image_ns: int | None = None
+    tracking: dict = field(default_factory=dict)
 
     @property
     def speed(self) -> float:
@@ -161,6 +163,9 @@ class RunSummary:
                  f"resets {self.filter_counters.get('resets', 0)}, recoveries from divergence "
                  f"{self.filter_counters.get('recoveries', 0)}, bias covariance inflations "
                  f"{self.filter_counters.get('bias_inflations', 0)}"]
+        if self.tracking:
+            lines.append("detection: {keyframe} keyframes, {tracked} tracked, {fallback} "
+                         "fell back to a full frame".format(**self.tracking))
         shown = {k: n for k, n in sorted(self.rejections.items()) if n}
         lines.append("rejected by reason: " + (", ".join(f"{k} {n}" for k, n in shown.items())
                                                or "none"))
@@ -549,6 +554,8 @@ def _run(reader: BagReader, bag_out: str | Path, values: dict[str, Any], marker_
     summary.filter_counters = dict(pipe.fusion.all_counters())
     summary.markers_measured = pipe.counters["markers_measured"]
     summary.markers_accepted = pipe.counters["markers_accepted"]
+    if sched.enabled:
+        summary.tracking = dict(sched.counts)
     return summary
 
 

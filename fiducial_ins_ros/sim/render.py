@@ -53,7 +53,8 @@ from ..vision.detector import aruco_dictionary
 from ..vision.markers import MarkerMap
 
 __all__ = ["CameraRealism", "CameraSettings", "FloorRenderer", "Motion", "drop_frame",
-           "camera_pose_from_body", "true_corners_px", "random_downward_poses", "realistic_frames",
+           "camera_pose_from_body", "true_corners_px", "random_downward_poses", "moving_downward_poses",
+           "realistic_frames",
            "markers_fully_in_view", "radial_corner_errors"]
 
 D_CB_DOWN = np.diag([1.0, -1.0, -1.0])
@@ -683,6 +684,22 @@ def random_downward_poses(n: int, seed: int = 0, height: tuple[float, float] = (
         r = np.array([rng.uniform(-xy_half_range, xy_half_range),
                       rng.uniform(-xy_half_range, xy_half_range), h])
         out.append((D_CG, r))
+    return out
+
+
+def moving_downward_poses(n: int, rate_hz: float = 30.0, height: float = 1.35,
+                          speed: float = 1.0, yaw_rate: float = 0.3, start_x: float = -1.0
+                          ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``n`` camera poses ``(D_CG, r_G_CG)`` at ``rate_hz`` along a smooth downward-looking
+    pass (for the tracking tests and bench): x from ``start_x`` at ``speed`` [m/s], a slow
+    0.3 m sway in y, ``height`` [m], yaw at ``yaw_rate`` [rad/s] and a few degrees of
+    oscillating tilt."""
+    out = []
+    for j in range(n):
+        t = j / rate_hz
+        r = np.array([start_x + speed * t, 0.3 * math.sin(2.0 * t), height])
+        phi = np.array([0.05 * math.sin(3.0 * t), 0.05 * math.cos(2.0 * t), yaw_rate * t])
+        out.append((_rotation_exp(phi) @ D_CB_DOWN, r))
     return out
 
 

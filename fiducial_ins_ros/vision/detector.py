@@ -513,7 +513,7 @@ def _refine_edges(images: Sequence[np.ndarray], counts: Sequence[int], quads: np
     """:func:`refine_edges` of the quads of several images at once: ``quads`` (n, 4, 2) holds
     ``counts[k]`` quads of ``images[k]`` after one another; each image is sampled by its own
     remap call, everything else is one batch (the same numbers as one call per image).
-    ``coarse_cells``: the coarse pass searches this many code cells (at least 2 px) either side
+    ``coarse_cells``: the coarse pass searches this many code cells (at least 1 px) either side
     of each edge, for quads predicted rather than found as contours (tracking: the error of a
     prediction has either sign); 0: no coarse pass (a prediction well inside the fine pass's
     window); None: the contour's window (mostly outward, module docstring).
@@ -550,8 +550,8 @@ def _refine_edges(images: Sequence[np.ndarray], counts: Sequence[int], quads: np
         if coarse and coarse_cells is not None:
             # a predicted quad: symmetric about the prediction (its error has either sign).
             # The window's inner end must stay on the one-cell black border (a profile needs
-            # dark inside and bright outside to count), so under a cell: the fine pass's
-            half = np.maximum(coarse_cells * cell, 2.0)
+            # dark inside and bright outside to count), so the caller keeps it under a cell
+            half = np.maximum(coarse_cells * cell, 1.0)
             off, base = 0.0, cur
         elif coarse:
             # coarse: the contour lies on or inside the black square's edge (by up to about

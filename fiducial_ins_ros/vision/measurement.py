@@ -673,23 +673,29 @@ class MarkerMeasurer:
                 continue                            # nothing to track, or too uncertain
             tried.append((k, image, pred))
         # the coarse pass is needed only where a prediction may lie outside the fine pass's
-        # window (0.7 cell, at most 5 px): skipped for a frame whose predictions are all known to
-        # within 40 % of it. Decided per frame and refined in one batch per decision, so that a
-        # frame's result does not depend on the frames batched with it
-        groups: dict[float, list] = {}
-        for entry in tried:
-            pred = entry[2]
+        # window (0.7 cell, at most 5 px): skipped for the markers known to within 40 % of it.
+        # Decided per marker (each quad's refinement is independent of the others in its
+        # batch), so a frame's result does not depend on the frames batched with it
+        split = []
+        for _, image, pred in tried:
             fine = np.minimum(0.7 * pred.cell_px, 5.0)
-            groups.setdefault(0.0 if (pred.uncertainty <= 0.4 * fine).all() else 0.7,
-                              []).append(entry)                   # NaN: unknown, coarse
-        for coarse, group in sorted(groups.items()):
-            found = self.detector.track_many([(im, p.ids, p.quads) for _, im, p in group],
-                                             coarse)
-            for (k, _, pred), (quads, ok) in zip(group, found):
-                if (pred.required & ~ok).any():
-                    continue                        # a marker predicted in view is not there
-                modes[k] = "tracked"
-                dets[k] = Detections(pred.ids[ok], quads[ok], np.ones(int(ok.sum()), bool))
+            skip = pred.uncertainty <= 0.4 * fine                   # NaN (unknown): coarse
+            split.append((np.flatnonzero(skip), np.flatnonzero(~skip)))
+        quads = [np.empty_like(p.quads) for _, _, p in tried]
+        ok = [np.zeros(p.ids.size, bool) for _, _, p in tried]
+        for g, coarse in ((0, 0.0), (1, 0.7)):
+            batch = [(f, idx[g]) for f, idx in enumerate(split) if idx[g].size]
+            if not batch:
+                continue
+            found = self.detector.track_many([(tried[f][1], tried[f][2].ids[i],
+                                               tried[f][2].quads[i]) for f, i in batch], coarse)
+            for (f, i), (q, good) in zip(batch, found):
+                quads[f][i], ok[f][i] = q, good
+        for (k, _, pred), q, good in zip(tried, quads, ok):
+            if (pred.required & ~good).any():
+                continue                            # a marker predicted in view is not there
+            modes[k] = "tracked"
+            dets[k] = Detections(pred.ids[good], q[good], np.ones(int(good.sum()), bool))
         full = [k for k in range(n) if dets[k] is None]
         if full:
             for k, d in zip(full, self.detector.detect_many([items[k][1] for k in full])):
