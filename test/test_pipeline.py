@@ -87,6 +87,38 @@ def test_run_is_deterministic_whatever_the_detection_processes(sim_bag, tmp_path
         assert all(np.array_equal(est[k].as_vector(), ref[k].as_vector()) for k in ref)
 
 
+def test_run_with_tracking_is_deterministic_and_as_accurate(sim_bag, tmp_path):
+    """vision.tracking: frames of one chain wait for each other's results, chains run in
+    parallel; the output is the same in this process, one worker or three, most frames are
+    tracked, and the estimate is as good as with full-frame detection."""
+    params = load_params_file(None)
+    params["vision.tracking"] = True
+    outs, summaries = [], []
+    for n in (0, 1, 3):
+        out = tmp_path / f"t{n}.mcap"
+        s = run_bag(sim_bag, out, params, progress=False, workers=n)
+        assert s.error == "" and s.detector_restarts == 0 and not s.detector_errors
+        outs.append(read_odometry(out)[0])
+        summaries.append(s)
+    ref = outs[0]
+    for est in outs[1:]:
+        assert est.keys() == ref.keys()
+        assert all(np.array_equal(est[k].as_vector(), ref[k].as_vector()) for k in ref)
+    counts = summaries[0].tracking
+    assert counts == summaries[2].tracking and sum(counts.values()) == summaries[0].images
+    assert counts["tracked"] > 0.7 * summaries[0].images, counts
+    assert "tracked" in summaries[0].text()
+    full = tmp_path / "full.mcap"
+    s_full = run_bag(sim_bag, full, progress=False, workers=1)
+    assert s_full.tracking == {} and "tracked" not in s_full.text()
+    est_full, truth = read_odometry(full)
+    common = sorted(set(ref) & set(truth))[len(ref) // 2:]
+    rmse = lambda est: np.sqrt(np.mean([np.sum((est[k].r_G - truth[k].r_G) ** 2)  # noqa: E731
+                                        for k in common]))
+    assert rmse(ref) < 1.2 * rmse(est_full) + 1e-4, (rmse(ref), rmse(est_full))
+    assert summaries[0].markers_accepted > 0.9 * s_full.markers_accepted
+
+
 def test_a_detection_worker_killed_during_a_run_is_restarted_and_counted(sim_bag, tmp_path):
     """The run goes on to the end: the images the dead worker had are counted as detector
     errors, the worker is restarted, and odometry keeps coming at every IMU sample."""

@@ -84,6 +84,42 @@ def test_worker_results_equal_in_process_detection_and_no_rclpy_there(scene):
     assert not Path("/dev/shm", w.shm.name.lstrip("/")).exists()
 
 
+def test_a_tracked_job_in_the_worker_equals_tracking_in_process(scene):
+    """The tracking prior travels with the job (the worker keeps nothing): a keyframe, then
+    each image tracked from its own keyframe pose, the same numbers as in this process."""
+    from dataclasses import replace
+
+    from fiducial_ins_ros.vision.tracking import TrackingConfig, TrackPrior
+
+    mm, cam, images = scene
+    cfg = replace(MeasurementConfig(), tracking=TrackingConfig(enabled=True))
+    ref = MarkerMeasurer(mm, cam, cfg)
+    w = DetectorProcess(mm, cfg, slots=3)
+    try:
+        for k, img in enumerate(images):
+            assert w.submit(k, 0.1 * k, img, cam, track=TrackPrior(()))
+        keys = {}
+        for _ in images:
+            res = w.recv()
+            keys[res[1]] = res[3].track
+        assert all(t.mode == "keyframe" and t.pose is not None for t in keys.values())
+        priors = [TrackPrior((keys[k].pose,), keys[k].unseen) for k in range(len(images))]
+        for k, img in enumerate(images):
+            assert w.submit(10 + k, 0.1 * k + 0.01, img, cam, send=False, track=priors[k])
+        w.flush()                                   # one batch
+        for _ in images:
+            kind, job, frame, report = w.recv()
+            f0, r0 = ref.process(0.1 * (job - 10) + 0.01, images[job - 10], priors[job - 10])
+            assert kind == "ok" and report.track.mode == r0.track.mode == "tracked"
+            assert [o.marker_id for o in frame.observations] == \
+                [o.marker_id for o in f0.observations]
+            assert all(np.array_equal(a.r_C_iC, b.r_C_iC)
+                       for a, b in zip(frame.observations, f0.observations))
+            assert np.array_equal(report.track.pose.t_C, r0.track.pose.t_C)
+    finally:
+        w.close()
+
+
 def test_jobs_kept_for_a_batch_go_on_flush_and_come_back_together(scene):
     """``submit(send=False)`` keeps the jobs until ``flush``; the worker then measures them as
     one batch and answers in one message, which ``recv`` hands out one result at a time."""

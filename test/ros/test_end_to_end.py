@@ -113,11 +113,12 @@ def recorded(tmp_path_factory):
     return bag, recs
 
 
-def test_replay_of_a_bag_equals_the_offline_run(tmp_path, domain_id, probe, recorded):
-    bag, offline = recorded
+def _replay_equals(tmp_path, domain_id, probe, bag, offline, extra: list[str]) -> None:
+    """The bag replayed over DDS into an estimator started with ``extra`` parameters (in the
+    reproducible mode) publishes exactly the ``offline`` run's odometry."""
     est_log = tmp_path / "est.log"
-    est = start_node(EST, ["-p", "use_sim_time:=true", "-p", "image.max_wait_for_detection:=1.0"],
-                     domain_id, est_log)
+    est = start_node(EST, ["-p", "use_sim_time:=true", "-p", "image.max_wait_for_detection:=1.0",
+                           *extra], domain_id, est_log)
     try:
         wait_for_log(est_log, "waiting for data")
         probe.wait_for_publisher("/fiducial_ins/odom")
@@ -139,6 +140,27 @@ def test_replay_of_a_bag_equals_the_offline_run(tmp_path, domain_id, probe, reco
                                                          live[0].stamp_ns, offline[0].stamp_ns)
     diffs = [np.max(np.abs(by_stamp[r.stamp_ns].as_vector() - r.as_vector())) for r in offline]
     assert max(diffs) <= 1e-9, f"{sum(d > 1e-9 for d in diffs)} of {len(diffs)} states differ"
+
+
+def test_replay_of_a_bag_equals_the_offline_run(tmp_path, domain_id, probe, recorded):
+    bag, offline = recorded
+    _replay_equals(tmp_path, domain_id, probe, bag, offline, [])
+
+
+def test_replay_with_tracking_equals_the_offline_run_with_tracking(tmp_path, domain_id, probe,
+                                                                   recorded):
+    """vision.tracking: the node builds each frame's prior from the results before it, as the
+    run does (vision/tracking.py), so the two still agree to the bit."""
+    from fiducial_ins_ros.offline import load_params_file
+
+    bag, _ = recorded
+    params = load_params_file(None)
+    params["vision.tracking"] = True
+    recs = []
+    s = run_bag(bag, tmp_path / "run.mcap", params, progress=False,
+                on_output=lambda m: recs.append(odometry_to_record(m)))
+    assert s.error == "" and s.tracking["tracked"] > 0.5 * s.images, s.tracking
+    _replay_equals(tmp_path, domain_id, probe, bag, recs, ["-p", "vision.tracking:=true"])
 
 
 def test_replay_of_a_damaged_bag_stops_with_a_clear_error(tmp_path, domain_id, recorded):
