@@ -162,6 +162,96 @@ def bench_detection(marker_map: MarkerMap, camera: CameraModel, apriltag) -> lis
     return rows
 
 
+TRACK_FRAMES = 100
+TRACK_INTERVAL = 10
+
+
+def bench_tracking(marker_map: MarkerMap, camera: CameraModel, apriltag) -> list[dict]:
+    """Tracking (vision/tracking.py) against full-frame detection and AprilTag 3, side by side
+    on the same frames: per SCENARIOS height, TRACK_FRAMES frames of a smooth 1 m/s pass at
+    30 Hz (``moving_downward_poses``, yawing 0.3 rad/s), each frame's prior built by the
+    TrackScheduler from the results before it (keyframe every TRACK_INTERVAL frames). Per
+    frame the fastest of REPEATS alternating runs of: ours with tracking (the frame's own
+    prior), ours full-frame, AprilTag 3. Reported: the median over the tracked frames, the
+    mean over all frames (keyframes and fall-backs included: what a run costs per image), the
+    full-frame and AprilTag 3 medians, and the recall of both of ours over the markers fully in
+    view with >= 20 px edges."""
+    from fiducial_ins_ros.sim.render import moving_downward_poses
+    from fiducial_ins_ros.vision.measurement import MeasurementConfig
+    from fiducial_ins_ros.vision.tracking import TrackingConfig, TrackScheduler
+
+    renderer = FloorRenderer(marker_map, camera, seed=21)
+    cfg = MeasurementConfig(tracking=TrackingConfig(enabled=True,
+                                                    keyframe_interval=TRACK_INTERVAL))
+    full, tracker = MarkerMeasurer(marker_map, camera), MarkerMeasurer(marker_map, camera, cfg)
+    rows = []
+    for label, h in SCENARIOS:
+        sched = TrackScheduler(cfg.tracking)
+        poses = moving_downward_poses(TRACK_FRAMES, 30.0, height=h)
+        t_trk, t_full, t_at, modes, n_view = [], [], [], [], []
+        hits_trk = hits_full = n_truth = 0
+        for j, (D, r) in enumerate(poses):
+            image = renderer.render(D, r, frame=j)
+            truth = markers_fully_in_view(marker_map, camera, D, r, min_edge_px=20.0)
+            n_view.append(len(truth))
+            n_truth += len(truth)
+            i = sched.next_frame()
+            prior = sched.prior(i)
+            sched.sent(i)
+            best_trk = best_full = best_at = math.inf
+            for _ in range(REPEATS):
+                t0 = time.perf_counter()
+                _, rep = tracker.process(j / 30.0, image, prior)
+                best_trk = min(best_trk, time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                _, rep_full = full.process(j / 30.0, image)
+                best_full = min(best_full, time.perf_counter() - t0)
+                if apriltag is not None:
+                    t0 = time.perf_counter()
+                    apriltag.detect(image)
+                    best_at = min(best_at, time.perf_counter() - t0)
+            sched.record(i, rep.track)
+            modes.append(rep.track.mode)
+            t_trk.append(best_trk)
+            t_full.append(best_full)
+            t_at.append(best_at)
+            hits_trk += _score({m.marker_id: m.corners for m in rep.results}, truth)[0]
+            hits_full += _score({m.marker_id: m.corners for m in rep_full.results}, truth)[0]
+        tracked = [t for t, m in zip(t_trk, modes) if m == "tracked"]
+        row = {"label": label, "in_view": float(np.median(n_view)), "frames": TRACK_FRAMES,
+               "tracked": len(tracked), "fallback": modes.count("fallback"),
+               "tracked_ms": 1e3 * float(np.median(tracked)) if tracked else math.nan,
+               "mean_ms": 1e3 * float(np.mean(t_trk)), "full_ms": 1e3 * float(np.median(t_full)),
+               "trk_recall": hits_trk / n_truth, "full_recall": hits_full / n_truth}
+        if apriltag is not None:
+            row["at_ms"] = 1e3 * float(np.median(t_at))
+        rows.append(row)
+    return rows
+
+
+def _tracking_lines(rows: list[dict]) -> list[str]:
+    lines = ["", "### Tracking: measured where the previous frames predict the markers",
+             "", "| markers in view (median) | frames: tracked / fell back | tracked frame ms "
+             "(median) | all frames ms (mean) | full-frame ms | AprilTag 3 ms | tracked / "
+             "AprilTag 3 | all frames / AprilTag 3 | recall tracking / full frame |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        at = (f"{r['at_ms']:.2f} | {r['tracked_ms'] / r['at_ms']:.2f} | "
+              f"{r['mean_ms'] / r['at_ms']:.2f}") if "at_ms" in r else "n/a | n/a | n/a"
+        lines.append(f"| {r['label']} ({r['in_view']:.0f}) | {r['tracked']} / {r['fallback']} of "
+                     f"{r['frames']} | {r['tracked_ms']:.2f} | {r['mean_ms']:.2f} | "
+                     f"{r['full_ms']:.2f} | {at} | {r['trk_recall']:.4f} / "
+                     f"{r['full_recall']:.4f} |")
+    lines += ["", f"A 1 m/s pass at 30 Hz (yawing 0.3 rad/s) over the same floor, "
+              f"{TRACK_FRAMES} frames per height, keyframe every {TRACK_INTERVAL} frames "
+              "(vision.tracking, vision.keyframe_interval); per frame the fastest of "
+              f"{REPEATS} alternating runs of ours with tracking, ours full-frame and AprilTag 3, "
+              "all three detection + measurement (7) except AprilTag 3 (detection only). The "
+              "frame after each keyframe has no velocity yet and falls back at this speed; "
+              "'all frames' is the mean over keyframes, fall-backs and tracked frames."]
+    return lines
+
+
 def bench_real_recall() -> list[dict] | None:
     """Tags found on AprilTag 3's three real photographs (../shared/real/apriltag_swarmathon)
     against its own reference detections (quad_decimate 1, no edge refinement), matched by id
@@ -350,6 +440,7 @@ def main() -> str:
     t_start = time.perf_counter()
     try:
         rows = bench_detection(marker_map, camera, apriltag)
+        tracking = bench_tracking(marker_map, camera, apriltag)
     finally:
         _release_apriltag(apriltag)
     real = bench_real_recall()
@@ -379,6 +470,7 @@ def main() -> str:
         share = f"{r['aruco_ms'] / r['at_ms']:.2f}" if "at_ms" in r else "n/a"
         lines.append(f"| {r['label']} | {r['aruco_ms']:.2f} | {r['detect_ms']:.2f} | "
                      f"{r['measure_ms']:.2f} | {share} |")
+    lines += _tracking_lines(tracking)
     if worker is not None:
         lines += ["", f"| detection worker CPU per image ({worker['label']} markers, "
                   f"{worker['images']} images) | ms |", "|---|---|",

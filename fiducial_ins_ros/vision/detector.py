@@ -389,9 +389,12 @@ class MarkerDetector:
 
     def _cell_centres(self) -> np.ndarray:
         """Homogeneous cell-centre coordinates (3, cells^2) of the canonical marker square."""
-        g = np.arange(self.cells) + 0.5
-        gx, gy = np.meshgrid(g, g)
-        return np.stack((gx.ravel(), gy.ravel(), np.ones(gx.size)))
+        c = getattr(self, "_centres", None)
+        if c is None:
+            g = np.arange(self.cells) + 0.5
+            gx, gy = np.meshgrid(g, g)
+            c = self._centres = np.stack((gx.ravel(), gy.ravel(), np.ones(gx.size)))
+        return c
 
     def _code(self, marker_id: int) -> np.ndarray:
         """Cells (cells, cells) bool of ``marker_id``, white True, with its black border."""

@@ -673,13 +673,13 @@ class MarkerMeasurer:
                 continue                            # nothing to track, or too uncertain
             tried.append((k, image, pred))
         # the coarse pass is needed only where a prediction may lie outside the fine pass's
-        # window (0.7 cell, at most 5 px): skipped for the markers known to within 40 % of it.
+        # window (0.7 cell, at most 5 px): skipped for the markers known to within 60 % of it.
         # Decided per marker (each quad's refinement is independent of the others in its
         # batch), so a frame's result does not depend on the frames batched with it
         split = []
         for _, image, pred in tried:
             fine = np.minimum(0.7 * pred.cell_px, 5.0)
-            skip = pred.uncertainty <= 0.4 * fine                   # NaN (unknown): coarse
+            skip = pred.uncertainty <= 0.6 * fine                   # NaN (unknown): coarse
             split.append((np.flatnonzero(skip), np.flatnonzero(~skip)))
         quads = [np.empty_like(p.quads) for _, _, p in tried]
         ok = [np.zeros(p.ids.size, bool) for _, _, p in tried]

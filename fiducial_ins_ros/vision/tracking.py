@@ -111,7 +111,7 @@ class TrackInfo(NamedTuple):
 
 class MarkerTable:
     """The mapped markers as arrays: ids (M,), corners in G (M, 4, 3) in OpenCV order, unit
-    normals in G (M, 3)."""
+    normals, centres (M, 3) and the centre-to-corner distance (M,) [m]."""
 
     def __init__(self, marker_map: MarkerMap) -> None:
         ids = sorted(int(i) for i in marker_map.markers)
@@ -120,9 +120,12 @@ class MarkerTable:
                                   float).reshape(-1, 4, 3)
         self.normals_G = np.array([np.asarray(marker_map.markers[i].R_GM, float)[:, 2]
                                    for i in ids]).reshape(-1, 3)
+        self.centres_G = self.corners_G.mean(1)
+        self.radius = np.sqrt(((self.corners_G - self.centres_G[:, None]) ** 2).sum(-1)).max(1)
         self.row = {i: k for k, i in enumerate(ids)}
 
 
+_NEXT = np.array([1, 2, 3, 0])
 _MAX_POSE_RMS_PX = 3.0      # a frame pose fitting its corners worse than this is no prior
 
 
@@ -171,13 +174,6 @@ def predict_pose(poses: Sequence[CameraPose], t: float) -> tuple[CameraPose, boo
     return CameraPose(float(t), R_s @ p1.R_CG, R_s @ p1.t_C + s * t_d), True
 
 
-def _project(camera: CameraModel, pose: CameraPose, X_G: np.ndarray) -> np.ndarray:
-    """Pixels (..., 2) of world points X_G (..., 3) seen from ``pose`` (NaN behind the camera)."""
-    shape = X_G.shape[:-1]
-    p = X_G.reshape(-1, 3) @ pose.R_CG.T + pose.t_C
-    return camera.project(p).reshape(*shape, 2)
-
-
 class Prediction(NamedTuple):
     """:func:`predict_quads`: per candidate marker its id, predicted corners (n, 4, 2) [px],
     corner uncertainty (n,) [px] (NaN, unknown, without a velocity), one code cell (n,) [px]
@@ -199,30 +195,40 @@ def predict_quads(camera: CameraModel, table: MarkerTable, poses: Sequence[Camer
     ``max_view_angle_deg``, all corners 2 px inside the image, shortest edge at least
     ``min_edge_px``. ``cells``: code cells across the black square (bits + 2)."""
     pose, moving = predict_pose(poses, t)
-    uv = _project(camera, pose, table.corners_G)                          # (M, 4, 2)
-    centre_C = table.corners_G.mean(1) @ pose.R_CG.T + pose.t_C            # (M, 3)
-    normal_C = table.normals_G @ pose.R_CG.T
-    rng = np.linalg.norm(centre_C, axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        facing = -(normal_C * centre_C).sum(1) / rng >= math.cos(math.radians(max_view_angle_deg))
-        edges = np.linalg.norm(uv - np.roll(uv, -1, axis=1), axis=2)       # (M, 4)
-        inside = camera.in_image(uv.reshape(-1, 2), 2.0).reshape(-1, 4).all(1)
-        keep = (np.isfinite(uv).reshape(-1, 8).all(1) & (centre_C[:, 2] > 0) & facing & inside
-                & (edges.min(1) >= min_edge_px))
-    k = np.flatnonzero(keep)
-    uv_k = uv[k]
-    cell = edges[k].mean(1) / cells
+    R, tc = pose.R_CG, pose.t_C
+    # markers whose centre is in front, facing the camera and within a marker's reach of the
+    # image; then their corners
+    centre_C = table.centres_G @ R.T + tc                                  # (M, 3)
+    rng = np.sqrt((centre_C * centre_C).sum(1))
+    facing = -(table.normals_G @ R.T * centre_C).sum(1) >= \
+        math.cos(math.radians(max_view_angle_deg)) * rng
+    near = np.flatnonzero(facing & (centre_C[:, 2] > 1e-3))
+    c_uv = camera.project(centre_C[near])
+    reach = table.radius[near] / centre_C[near, 2] * max(camera.fx, camera.fy)
+    w, h = camera.width, camera.height
+    with np.errstate(invalid="ignore"):
+        close = ((c_uv[:, 0] > -reach) & (c_uv[:, 0] < w + reach)
+                 & (c_uv[:, 1] > -reach) & (c_uv[:, 1] < h + reach))
+    k = near[close]
+    X = table.corners_G[k]                                                 # (n, 4, 3)
+    p = X.reshape(-1, 3) @ R.T + tc
+    uv_k = camera.project(p).reshape(-1, 4, 2)
+    edges = np.sqrt(((uv_k - uv_k[:, _NEXT]) ** 2).sum(-1))               # (n, 4)
+    lo, hi = uv_k.min(1), uv_k.max(1)                                      # (n, 2)
+    with np.errstate(invalid="ignore"):
+        keep = ((p[:, 2].reshape(-1, 4) > 1e-3).all(1) & (edges.min(1) >= min_edge_px)
+                & (lo >= 1.5).all(1) & (hi[:, 0] <= w - 2.5) & (hi[:, 1] <= h - 2.5))
+    k, uv_k, edges, lo, hi = k[keep], uv_k[keep], edges[keep], lo[keep], hi[keep]
+    cell = edges.mean(1) / cells
     unc = np.full(k.size, np.nan)
     if moving:
-        uv_last = _project(camera, CameraPose(t, poses[0].R_CG, poses[0].t_C),
-                           table.corners_G[k])
-        motion = np.sqrt(((uv_k - uv_last) ** 2).sum(-1)).max(1)
+        p1 = poses[0]
+        uv_last = camera.project(table.corners_G[k].reshape(-1, 3) @ p1.R_CG.T + p1.t_C)
+        motion = np.sqrt(((uv_k.reshape(-1, 2) - uv_last) ** 2).sum(-1)).reshape(-1, 4).max(1)
         unc = 0.5 + motion_fraction * motion
     margin = cell + 2.0                     # a code cell (and 2 px) inside the image
-    lo, hi = uv_k.min(1), uv_k.max(1)                                      # (n, 2)
     deep = ((lo[:, 0] >= margin - 0.5) & (lo[:, 1] >= margin - 0.5)
-            & (hi[:, 0] <= camera.width - 0.5 - margin)
-            & (hi[:, 1] <= camera.height - 0.5 - margin))
+            & (hi[:, 0] <= w - 0.5 - margin) & (hi[:, 1] <= h - 0.5 - margin))
     ids = table.ids[k]
     required = deep & ~np.isin(ids, np.asarray(list(excused), int))
     return Prediction(ids, uv_k, unc, cell, required)
