@@ -157,8 +157,8 @@ fiducial_ins:
       # predict them (refined and verified by their code, ids known) instead of detecting over
       # the whole frame; falls back to a full-frame detection when a prediction is uncertain or
       # a marker predicted in view is not found. Deterministic: the node and fiducial_ins run
-      # still agree. Default false.
-      tracking: false
+      # still agree. Default true.
+      tracking: true
       # With vision.tracking, a full-frame detection every this many images. Range [1, 1000].
       # Default 10.
       keyframe_interval: 10

@@ -88,9 +88,10 @@ def test_run_is_deterministic_whatever_the_detection_processes(sim_bag, tmp_path
 
 
 def test_run_with_tracking_is_deterministic_and_as_accurate(sim_bag, tmp_path):
-    """vision.tracking: frames of one chain wait for each other's results, chains run in
-    parallel; the output is the same in this process, one worker or three, most frames are
-    tracked, and the estimate is as good as with full-frame detection."""
+    """vision.tracking (the default): frames of one chain wait for each other's results,
+    chains run in parallel; the output is the same in this process, one worker or three, most
+    frames are tracked, and the estimate is as good as with full-frame detection (tracking
+    off)."""
     params = load_params_file(None)
     params["vision.tracking"] = True
     outs, summaries = [], []
@@ -109,7 +110,8 @@ def test_run_with_tracking_is_deterministic_and_as_accurate(sim_bag, tmp_path):
     assert counts["tracked"] > 0.7 * summaries[0].images, counts
     assert "tracked" in summaries[0].text()
     full = tmp_path / "full.mcap"
-    s_full = run_bag(sim_bag, full, progress=False, workers=1)
+    s_full = run_bag(sim_bag, full, {**params, "vision.tracking": False}, progress=False,
+                     workers=1)
     assert s_full.tracking == {} and "tracked" not in s_full.text()
     est_full, truth = read_odometry(full)
     common = sorted(set(ref) & set(truth))[len(ref) // 2:]

@@ -62,7 +62,7 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
               "(too_small)", "px", 0.0, 10000.0),
     ParamSpec("vision.max_view_angle", 75.0, "markers seen more obliquely are rejected "
               "(too_oblique)", "deg", 1.0, 90.0),
-    ParamSpec("vision.tracking", False, "between keyframes, measure the mapped markers where "
+    ParamSpec("vision.tracking", True, "between keyframes, measure the mapped markers where "
               "the previous frames' camera poses predict them (refined and verified by their "
               "code, ids known) instead of detecting over the whole frame; falls back to a "
               "full-frame detection when a prediction is uncertain or a marker predicted in view "

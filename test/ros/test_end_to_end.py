@@ -110,6 +110,7 @@ def recorded(tmp_path_factory):
     recs = []
     s = run_bag(bag, out, progress=False, on_output=lambda m: recs.append(odometry_to_record(m)))
     assert s.error == "" and s.odom == len(recs) > 500
+    assert s.tracking["tracked"] > 0.5 * s.images, s.tracking     # the default tracks
     return bag, recs
 
 
@@ -143,24 +144,25 @@ def _replay_equals(tmp_path, domain_id, probe, bag, offline, extra: list[str]) -
 
 
 def test_replay_of_a_bag_equals_the_offline_run(tmp_path, domain_id, probe, recorded):
+    """With the defaults, vision.tracking on: the node builds each frame's prior from the
+    results before it, as the run does (vision/tracking.py), so the two agree to the bit."""
     bag, offline = recorded
     _replay_equals(tmp_path, domain_id, probe, bag, offline, [])
 
 
-def test_replay_with_tracking_equals_the_offline_run_with_tracking(tmp_path, domain_id, probe,
-                                                                   recorded):
-    """vision.tracking: the node builds each frame's prior from the results before it, as the
-    run does (vision/tracking.py), so the two still agree to the bit."""
+def test_replay_without_tracking_equals_the_offline_run_without_tracking(tmp_path, domain_id,
+                                                                         probe, recorded):
+    """Every image detected over the whole frame (vision.tracking false): equal as well."""
     from fiducial_ins_ros.offline import load_params_file
 
     bag, _ = recorded
     params = load_params_file(None)
-    params["vision.tracking"] = True
+    params["vision.tracking"] = False
     recs = []
     s = run_bag(bag, tmp_path / "run.mcap", params, progress=False,
                 on_output=lambda m: recs.append(odometry_to_record(m)))
-    assert s.error == "" and s.tracking["tracked"] > 0.5 * s.images, s.tracking
-    _replay_equals(tmp_path, domain_id, probe, bag, recs, ["-p", "vision.tracking:=true"])
+    assert s.error == "" and s.tracking == {}
+    _replay_equals(tmp_path, domain_id, probe, bag, recs, ["-p", "vision.tracking:=false"])
 
 
 def test_replay_of_a_damaged_bag_stops_with_a_clear_error(tmp_path, domain_id, recorded):
