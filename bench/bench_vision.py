@@ -163,7 +163,7 @@ def bench_detection(marker_map: MarkerMap, camera: CameraModel, apriltag) -> lis
 
 
 TRACK_FRAMES = 100
-TRACK_INTERVAL = 10
+TRACK_INTERVAL = 20
 
 
 def bench_tracking(marker_map: MarkerMap, camera: CameraModel, apriltag) -> list[dict]:

@@ -160,8 +160,8 @@ fiducial_ins:
       # still agree. Default true.
       tracking: true
       # With vision.tracking, a full-frame detection every this many images. Range [1, 1000].
-      # Default 10.
-      keyframe_interval: 10
+      # Default 20.
+      keyframe_interval: 20
 
     image:
       # Subscribe /camera/image_raw/compressed (sensor_msgs/CompressedImage, jpeg or png) instead of

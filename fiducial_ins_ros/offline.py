@@ -5,7 +5,11 @@ conversions, same calls, in the bag's order), so that its /fiducial_ins/odom equ
 publishes for the same bag (test/test_pipeline.py and the end-to-end test check this). Detection
 of the next images runs ahead in ``workers`` detection processes
 (:class:`~fiducial_ins_ros.detect_worker.DetectorProcess`, one core each; 0: in this process);
-results are applied in bag order, so the output does not depend on how many there are.
+results are applied in bag order, so the output does not depend on how many there are. With
+``vision.tracking`` an image between keyframes is sent only once the result of the image before
+it is back (its prior is built from that result, :class:`~.vision.tracking.TrackScheduler`):
+the images of one keyframe interval are a serial chain, the chains run in parallel, and the run
+reads ahead three intervals per worker so that each worker has several chains to batch.
 
 What the run writes (:data:`RUN_OUTPUT_TOPICS`): the odometry, ``/diagnostics`` (the key/values
 the node publishes, once per second of bag time and at the end), ``/fiducial_ins/imu_bias`` (the

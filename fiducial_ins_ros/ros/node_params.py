@@ -67,7 +67,7 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
               "code, ids known) instead of detecting over the whole frame; falls back to a "
               "full-frame detection when a prediction is uncertain or a marker predicted in view "
               "is not found. Deterministic: the node and fiducial_ins run still agree"),
-    ParamSpec("vision.keyframe_interval", 10, "with vision.tracking, a full-frame detection "
+    ParamSpec("vision.keyframe_interval", 20, "with vision.tracking, a full-frame detection "
               "every this many images", "", 1, 1000),
     ParamSpec("image.compressed", False, "subscribe /camera/image_raw/compressed "
               "(sensor_msgs/CompressedImage, jpeg or png) instead of /camera/image_raw"),

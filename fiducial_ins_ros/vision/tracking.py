@@ -63,13 +63,15 @@ __all__ = ["TrackingConfig", "CameraPose", "TrackPrior", "TrackInfo", "TrackSche
 @dataclass(frozen=True)
 class TrackingConfig:
     """``enabled``: track between keyframes (module docstring); ``keyframe_interval``: a
-    full-frame detection every this many frames (1: every frame, as with tracking off);
+    full-frame detection every this many frames (1: every frame, as with tracking off; 20 by
+    measurement: detection CPU per image on the default bag 3.1 / 2.7 / 2.4 ms at 10 / 20 / 30
+    against 6.3 ms without tracking, and the run reads ahead three intervals per worker);
     ``motion_fraction``: how far off [fraction of one frame's predicted corner motion] a
     constant-velocity prediction is assumed to be; ``max_uncertainty_cells``: fall back to a
     full-frame detection when a predicted corner's uncertainty exceeds this many code cells."""
 
     enabled: bool = False
-    keyframe_interval: int = 10
+    keyframe_interval: int = 20
     motion_fraction: float = 0.1
     max_uncertainty_cells: float = 0.7
 
