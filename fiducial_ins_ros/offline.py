@@ -535,9 +535,11 @@ def _run(reader: BagReader, bag_out: str | Path, values: dict[str, Any], marker_
                     # at each image read (answers come a batch at a time; polling at every
                     # message was 7 % of this process's profile samples, and polling per image
                     # saved 3 % of its CPU), and waited for, a batch still filling
-                    # sent first, once the workers hold all they can
-                    if m.topic == image_topic and pending and pending[0][0] == "image" \
-                            and pending[0][1] not in results:
+                    # sent first, once the workers hold all they can. Tracked images held
+                    # for their chain's previous result are a reason to poll too: each answer
+                    # lets the next image of that chain go
+                    if m.topic == image_topic and (held or pending and pending[0][0] == "image"
+                                                   and pending[0][1] not in results):
                         collect(block=False)
                     while pending and (pending[0][0] == "imu" or pending[0][1] in results
                                        or len(owner) + len(held) >= ahead):
