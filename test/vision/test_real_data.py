@@ -214,6 +214,35 @@ def test_fiducials_aruco_jpeg_all_markers_within_1cm_at_1m():
     assert len(near) == 5
 
 
+def test_fiducials_aruco_tracked_from_its_own_pose_finds_all_7_markers():
+    """Tracking on a real JPEG (vision/tracking.py): the map made of the reference's marker
+    poses in the camera frame, the keyframe's camera pose as the next frame's prior. All 7
+    markers are tracked (refined where predicted, every code read with 0 cells wrong), within
+    a millimetre of the full-frame measurement."""
+    from fiducial_ins_ros.vision.tracking import TrackingConfig, TrackPrior
+
+    cam, image, ref, _ = _aruco_frame()
+    ref_msg = next(_messages(ARUCO / "aruco_transforms.bag", "/fiducial_transforms"))
+    mm = MarkerMap("DICT_5X5_1000", 0.14, {
+        int(f.fiducial_id): Marker(int(f.fiducial_id), ref[int(f.fiducial_id)], 0.14,
+                                   matrix_from_quat([f.transform.rotation.x, f.transform.rotation.y,
+                                                     f.transform.rotation.z,
+                                                     f.transform.rotation.w]))
+        for f in ref_msg.transforms})
+    m = MarkerMeasurer(mm, cam, MeasurementConfig(tracking=TrackingConfig(enabled=True)))
+    f0, r0 = m.process(0.0, image, TrackPrior(()))
+    assert r0.track.mode == "keyframe" and r0.track.pose is not None and not r0.track.unseen
+    f1, r1 = m.process(0.1, image, TrackPrior((r0.track.pose,), r0.track.unseen))
+    assert r1.track.mode == "tracked"
+    full = {o.marker_id: o.r_C_iC for o in f0.observations}
+    tracked = {o.marker_id: o.r_C_iC for o in f1.observations}
+    assert sorted(tracked) == sorted(full) == ARUCO_IDS
+    assert max(np.linalg.norm(tracked[i] - full[i]) for i in full) < 1e-3
+    pred = m._predict(0.1, (r0.track.pose,))
+    quads, ok = m.detector.track_many([(image, pred.ids, pred.quads)], 0.7)[0]
+    assert ok.all() and not m.detector._code_errors(image, pred.ids, quads).any()
+
+
 def test_fiducials_aruco_self_estimated_corner_noise_makes_the_nees_honest():
     """One real JPEG, 7 markers: the corner sigma from their own fit residuals (the estimator
     told to trust 7 markers, no prior weight) gives chi-square-like r_C NEES against the
