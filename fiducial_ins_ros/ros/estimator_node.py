@@ -16,10 +16,11 @@ executor runs it like any callback. The executor thread runs camera_info, the im
 (convert, check, hand over), the services and the timers. Detection runs in a worker process
 (:class:`~fiducial_ins_ros.detect_worker.DetectorProcess`: images through shared memory, no
 rclpy there), so it never holds this process's GIL; a result thread applies its results at the
-image's own stamp (roll-back and IMU replay in the fusion) under the pipeline's lock. The worker
-has one image at a time, so with ``vision.tracking`` each image's prior is built from the result
-of the image before it, exactly as ``fiducial_ins run`` builds it (:mod:`.vision.tracking`). A worker
-that dies is restarted and counted (``detector_worker_restarts`` in /diagnostics). The IMU path
+image's own stamp (roll-back and IMU replay in the fusion) under the pipeline's lock. The
+worker has one image at a time, so with ``vision.tracking`` each image's prior is built from
+the result of the image before it, as ``fiducial_ins run`` builds it (:mod:`.vision.tracking`).
+A worker that dies is restarted and counted (``detector_worker_restarts`` in /diagnostics).
+The IMU path
 never waits for detection (unless
 ``image.max_wait_for_detection`` > 0 asks for reproducible replays: then each IMU sample is
 processed once ``image.imu_lag_samples`` newer ones have arrived, and waits for the images older

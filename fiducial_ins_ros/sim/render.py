@@ -53,8 +53,8 @@ from ..vision.detector import aruco_dictionary
 from ..vision.markers import MarkerMap
 
 __all__ = ["CameraRealism", "CameraSettings", "FloorRenderer", "Motion", "drop_frame",
-           "camera_pose_from_body", "true_corners_px", "random_downward_poses", "moving_downward_poses",
-           "realistic_frames",
+           "camera_pose_from_body", "true_corners_px", "random_downward_poses",
+           "moving_downward_poses", "realistic_frames",
            "markers_fully_in_view", "radial_corner_errors"]
 
 D_CB_DOWN = np.diag([1.0, -1.0, -1.0])

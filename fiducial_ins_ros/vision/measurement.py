@@ -648,15 +648,15 @@ class MarkerMeasurer:
                         tracks: Sequence[TrackPrior | None]
                         ) -> tuple[list[Detections | InputRejected], list[str | None]]:
         """Detections of ``items`` with tracking (:mod:`.tracking`): the frames with poses in
-        their prior are tracked (one refinement batch), those that fall back and the keyframes
-        are detected in full (one batch). Returns the detections and each frame's mode (None:
-        no tracking asked)."""
+        their prior are tracked (their quads refined in at most two batches: with and without
+        the coarse pass), those that fall back and the keyframes are detected in full (one
+        batch). Returns the detections and each frame's mode (None: no tracking asked)."""
         from .detector import check_mono_image
 
         n = len(items)
         dets: list[Any] = [None] * n
         modes: list[str | None] = [None if p is None else "keyframe" for p in tracks]
-        tried = []                                  # (k, image, prediction, candidates)
+        tried = []                                  # (k, image, Prediction)
         limit = self.config.tracking.max_uncertainty_cells
         for k, ((t, image), prior) in enumerate(zip(items, tracks)):
             if prior is None or not prior.poses:

@@ -244,8 +244,9 @@ class TrackScheduler:
     ``next_frame()`` -> index i of the next frame; ``depends_on(i)`` -> the frame whose result
     i's prior needs (None: i is a keyframe or tracking is off); ``prior(i)`` -> the job's
     ``track`` argument (None with tracking off; call it only once ``depends_on(i)``'s result
-    was recorded, i.e. ``ready(i)``), then ``sent(i)`` once the job is out; ``record(i, info)`` with the :class:`TrackInfo` of frame i's result (None:
-    no result, an error or a rejected image). Frames are recorded in any order (chains run in
+    was recorded, i.e. ``ready(i)``), then ``sent(i)`` once the job is out; ``record(i,
+    info)`` with the :class:`TrackInfo` of frame i's result (None: no result, an error or a
+    rejected image). Frames are recorded in any order (chains run in
     parallel); a result is kept until the priors that need it were built.
     ``counts``: frames by mode (keyframe, tracked, fallback)."""
 
