@@ -686,6 +686,9 @@ class EstimatorNode(Node):
             values["images_in_detection"] = len(self._jobs)
             values["detector_worker_pid"] = self._detector.pid
             values["detector_worker_alive"] = self._detector.alive()
+            if self._track.enabled:                 # as fiducial_ins run prints them
+                for mode, n in self._track.counts.items():
+                    values[f"detection.{mode}_images"] = n
         for name, q in (("imu_callback_us", self._callback_us),
                         ("stamp_to_publish_ms", self._stamp_latency_ms),
                         ("imu_transport_ms", self._imu_transport_ms),

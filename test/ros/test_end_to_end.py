@@ -111,12 +111,13 @@ def recorded(tmp_path_factory):
     s = run_bag(bag, out, progress=False, on_output=lambda m: recs.append(odometry_to_record(m)))
     assert s.error == "" and s.odom == len(recs) > 500
     assert s.tracking["tracked"] > 0.5 * s.images, s.tracking     # the default tracks
-    return bag, recs
+    return bag, recs, s.tracking
 
 
-def _replay_equals(tmp_path, domain_id, probe, bag, offline, extra: list[str]) -> None:
+def _replay_equals(tmp_path, domain_id, probe, bag, offline, extra: list[str]) -> dict:
     """The bag replayed over DDS into an estimator started with ``extra`` parameters (in the
-    reproducible mode) publishes exactly the ``offline`` run's odometry."""
+    reproducible mode) publishes exactly the ``offline`` run's odometry. Returns the node's
+    last /diagnostics values."""
     est_log = tmp_path / "est.log"
     est = start_node(EST, ["-p", "use_sim_time:=true", "-p", "image.max_wait_for_detection:=1.0",
                            *extra], domain_id, est_log)
@@ -129,7 +130,7 @@ def _replay_equals(tmp_path, domain_id, probe, bag, offline, extra: list[str]) -
         assert sim.wait(180) == 0, (tmp_path / "sim.log").read_text()[-2000:]
         # the IMU lag of the reproducible mode is flushed once the IMU is silent: wait for it
         probe.wait_for(lambda: len(probe.odom) >= len(offline), 60.0, "the replay's odometry")
-        wait_until_estimator_idle(probe)
+        diag = wait_until_estimator_idle(probe)
     finally:
         code = stop_node(est)
     assert code == 0, est_log.read_text()[-3000:]
@@ -141,13 +142,16 @@ def _replay_equals(tmp_path, domain_id, probe, bag, offline, extra: list[str]) -
                                                          live[0].stamp_ns, offline[0].stamp_ns)
     diffs = [np.max(np.abs(by_stamp[r.stamp_ns].as_vector() - r.as_vector())) for r in offline]
     assert max(diffs) <= 1e-9, f"{sum(d > 1e-9 for d in diffs)} of {len(diffs)} states differ"
+    return diag
 
 
 def test_replay_of_a_bag_equals_the_offline_run(tmp_path, domain_id, probe, recorded):
     """With the defaults, vision.tracking on: the node builds each frame's prior from the
     results before it, as the run does (vision/tracking.py), so the two agree to the bit."""
-    bag, offline = recorded
-    _replay_equals(tmp_path, domain_id, probe, bag, offline, [])
+    bag, offline, tracking = recorded
+    diag = _replay_equals(tmp_path, domain_id, probe, bag, offline, [])
+    # the node's /diagnostics count the images as the run does
+    assert {m: int(diag[f"detection.{m}_images"]) for m in tracking} == tracking
 
 
 def test_replay_without_tracking_equals_the_offline_run_without_tracking(tmp_path, domain_id,
@@ -155,18 +159,19 @@ def test_replay_without_tracking_equals_the_offline_run_without_tracking(tmp_pat
     """Every image detected over the whole frame (vision.tracking false): equal as well."""
     from fiducial_ins_ros.offline import load_params_file
 
-    bag, _ = recorded
+    bag, _, _ = recorded
     params = load_params_file(None)
     params["vision.tracking"] = False
     recs = []
     s = run_bag(bag, tmp_path / "run.mcap", params, progress=False,
                 on_output=lambda m: recs.append(odometry_to_record(m)))
     assert s.error == "" and s.tracking == {}
-    _replay_equals(tmp_path, domain_id, probe, bag, recs, ["-p", "vision.tracking:=false"])
+    diag = _replay_equals(tmp_path, domain_id, probe, bag, recs, ["-p", "vision.tracking:=false"])
+    assert not any(k.startswith("detection.") for k in diag)
 
 
 def test_replay_of_a_damaged_bag_stops_with_a_clear_error(tmp_path, domain_id, recorded):
-    bag, _ = recorded
+    bag, _, _ = recorded
     cut = tmp_path / "cut.mcap"
     data = bag.read_bytes()
     cut.write_bytes(data[: len(data) // 2])
