@@ -296,9 +296,14 @@ class TrackScheduler:
         return TrackPrior(poses, tuple(last.unseen))
 
     def sent(self, i: int) -> None:
-        """Frame i was handed to detection with :meth:`prior`'s answer: what no later prior
-        needs is dropped (frame i - 2; and i - 1 when frame i + 1 is a keyframe)."""
-        self._info.pop(i - 2, None)
+        """Frame i was handed to detection with :meth:`prior`'s answer: what no later prior of
+        its chain needs is dropped (frame i - 2; and i - 1 when frame i + 1 is a keyframe).
+        Only within i's chain: a keyframe sent while the chain before it still runs (the
+        run's chains are in parallel) leaves that chain's results alone."""
+        if self.depends_on(i) is None:
+            return                                  # a keyframe used nothing
+        if self.depends_on(i - 1) is not None:      # i - 2 is in i's chain
+            self._info.pop(i - 2, None)
         if self.depends_on(i + 1) is None:
             self._info.pop(i - 1, None)
 

@@ -209,8 +209,17 @@ def test_the_keyframe_schedule_and_forced_keyframes():
         sched.record(i, TrackInfo(pose, (), "tracked"))
     assert sched.ready(9) and sched.ready(10) and sched.ready(5) and sched.ready(6)
     assert len(sched.prior(6).poses) == 2 and len(sched.prior(10).poses) == 2
+    # a keyframe sent while the chain before it still runs leaves that chain's results
+    sched.sent(8)
+    assert sched.ready(7) and sched.ready(9) and len(sched.prior(10).poses) == 2
     for i in (2, 3, 5, 6, 7, 9, 10, 11):
         sched.sent(i)
     assert not sched._info                      # nothing left behind
+    two = TrackScheduler(TrackingConfig(enabled=True, keyframe_interval=2))
+    two.record(0, TrackInfo(pose, (), "keyframe"))
+    two.sent(0)
+    assert two.ready(1)
+    two.sent(1)
+    assert not two._info
     off = TrackScheduler(TrackingConfig(enabled=False))
     assert off.prior(5) is None and off.depends_on(5) is None and off.ready(5)
