@@ -119,8 +119,11 @@ def _replay_equals(tmp_path, domain_id, probe, bag, offline, extra: list[str]) -
     reproducible mode) publishes exactly the ``offline`` run's odometry. Returns the node's
     last /diagnostics values."""
     est_log = tmp_path / "est.log"
+    # a queue that never drops an image for a newer one: on a loaded machine the worker can
+    # fall two images behind, and a dropped image (or, with tracking, the keyframe schedule
+    # shifted by it) makes the node differ from the run for reasons of timing, not of code
     est = start_node(EST, ["-p", "use_sim_time:=true", "-p", "image.max_wait_for_detection:=1.0",
-                           *extra], domain_id, est_log)
+                           "-p", "image.queue_size:=100", *extra], domain_id, est_log)
     try:
         wait_for_log(est_log, "waiting for data")
         probe.wait_for_publisher("/fiducial_ins/odom")
