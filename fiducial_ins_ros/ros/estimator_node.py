@@ -16,8 +16,11 @@ executor runs it like any callback. The executor thread runs camera_info, the im
 (convert, check, hand over), the services and the timers. Detection runs in a worker process
 (:class:`~fiducial_ins_ros.detect_worker.DetectorProcess`: images through shared memory, no
 rclpy there), so it never holds this process's GIL; a result thread applies its results at the
-image's own stamp (roll-back and IMU replay in the fusion) under the pipeline's lock. A worker
-that dies is restarted and counted (``detector_worker_restarts`` in /diagnostics). The IMU path
+image's own stamp (roll-back and IMU replay in the fusion) under the pipeline's lock. The
+worker has one image at a time, so with ``vision.tracking`` each image's prior is built from
+the result of the image before it, as ``fiducial_ins run`` builds it (:mod:`.vision.tracking`).
+A worker that dies is restarted and counted (``detector_worker_restarts`` in /diagnostics).
+The IMU path
 never waits for detection (unless
 ``image.max_wait_for_detection`` > 0 asks for reproducible replays: then each IMU sample is
 processed once ``image.imu_lag_samples`` newer ones have arrived, and waits for the images older
@@ -59,6 +62,7 @@ from visualization_msgs.msg import MarkerArray
 
 from ..core.rotations import quat_xyzw_to_euler
 from ..detect_worker import DetectorProcess, WorkerDied
+from ..vision.tracking import TrackScheduler
 from ..errors import FiducialInsError, InputRejected
 from ..io.cdr import ImuBiasEncoder, OdometryEncoder, PathEncoder
 from ..pipeline import (LEVEL_NAMES, Pipeline, PipelineOptions, estimator_config_from_params,
@@ -218,6 +222,10 @@ class EstimatorNode(Node):
         self._cond = threading.Condition()
         self._queue: deque[tuple[int, float, np.ndarray, Any, int]] = deque()  # waiting images
         self._jobs: dict[int, tuple[float, int]] = {}      # sent to the worker: job -> (t, ns)
+        # tracking (vision/tracking.py): one job at a time in the worker, so frame i's prior is
+        # built once frame i - 1's result was recorded, as in fiducial_ins run
+        self._track = TrackScheduler(self.pipe.options.measurement.tracking)
+        self._job_frame: dict[int, int] = {}
         self._job_ids = iter(range(1, 1 << 62))
         self._in_detection: list[float] = []          # stamps queued or being detected
         self._queue_size = int(values["image.queue_size"])
@@ -499,11 +507,15 @@ class EstimatorNode(Node):
                 self._in_detection.remove(t)
                 self.get_logger().warning(f"image rejected: {e}", throttle_duration_sec=5.0)
                 continue
+            i = self._track.upcoming
             try:
-                if not self._detector.submit(job, t, img, camera):
+                if not self._detector.submit(job, t, img, camera, track=self._track.prior(i)):
                     return
             except WorkerDied:
                 return                          # the result thread restarts it
+            self._track.next_frame()
+            self._track.sent(i)
+            self._job_frame[job] = i
             self._queue.popleft()
             self._jobs[job] = (t, stamp_ns)
 
@@ -528,6 +540,9 @@ class EstimatorNode(Node):
             kind, job = res[0], res[1]
             with self._cond:
                 t, stamp_ns = self._jobs.pop(job, (math.nan, 0))
+                i = self._job_frame.pop(job, None)
+                if i is not None:
+                    self._track.record(i, res[3].track if kind == "ok" else None)
             try:
                 if kind == "ok":
                     self.pipe.add_frame(res[2], res[3])
@@ -556,6 +571,9 @@ class EstimatorNode(Node):
             lost = self._detector.restart()
             for job in lost:
                 t, _ = self._jobs.pop(job, (None, 0))
+                i = self._job_frame.pop(job, None)
+                if i is not None:
+                    self._track.record(i, None)
                 if t is not None and t in self._in_detection:
                     self._in_detection.remove(t)
                 self.pipe.count_rejection(lost_reason)
@@ -669,6 +687,9 @@ class EstimatorNode(Node):
             values["images_in_detection"] = len(self._jobs)
             values["detector_worker_pid"] = self._detector.pid
             values["detector_worker_alive"] = self._detector.alive()
+            if self._track.enabled:                 # as fiducial_ins run prints them
+                for mode, n in self._track.counts.items():
+                    values[f"detection.{mode}_images"] = n
         for name, q in (("imu_callback_us", self._callback_us),
                         ("stamp_to_publish_ms", self._stamp_latency_ms),
                         ("imu_transport_ms", self._imu_transport_ms),
