@@ -84,6 +84,27 @@ fiducial_ins:
       # still IMU before the start measures it, see README). Default 0.06.
       gyro_bias_sigma: 0.06
 
+    adapt:
+      # Process-noise adaptation (core/adaptation.py): one common factor on the four IMU noise
+      # densities above, moved slowly so that the prior's error the markers show (the cross
+      # covariance of the markers of one image, which R does not enter) matches P. Off by
+      # default: the densities above hold on the realistic profile; turn it on when yours are
+      # unknown (started 10x off, it comes back within a factor of 2). Reported in /diagnostics
+      # (adapt.noise_density_scale) and by `fiducial_ins run`; to freeze it, multiply the four
+      # densities by the reported factor and set this false. Default false.
+      process_noise: false
+      # Sliding window of the adaptation's statistic [s]. Range [0.1, 60.0]. Default 2.0.
+      window: 2.0
+      # Time constant of the adaptation [s]: how slowly the factor follows the statistic.
+      # Range [0.1, 600.0]. Default 3.0.
+      time_constant: 3.0
+      # Smallest factor the adaptation may put on the configured densities. Range [0.001, 1].
+      # Default 0.05.
+      min_scale: 0.05
+      # Largest factor the adaptation may put on the configured densities. Range [1, 1000].
+      # Default 20.
+      max_scale: 20.0
+
     # ==== node (estimator_node; fiducial_ins_ros/ros/node_params.py) ====
 
     frames:

@@ -138,6 +138,8 @@ class RunSummary:
     filter_counters: dict = field(default_factory=dict)
     first_odom_ns: int | None = None
     first_marker_image_ns: int | None = None
+    #: adapt.process_noise: the final factor on the configured noise densities (None: off)
+    noise_density_scale: float | None = None
 
     @property
     def speed(self) -> float:
@@ -160,6 +162,9 @@ class RunSummary:
                  f"resets {self.filter_counters.get('resets', 0)}, recoveries from divergence "
                  f"{self.filter_counters.get('recoveries', 0)}, bias covariance inflations "
                  f"{self.filter_counters.get('bias_inflations', 0)}"]
+        if self.noise_density_scale is not None:
+            lines.append(f"process-noise adaptation: noise densities x "
+                         f"{self.noise_density_scale:.3g} of the configured ones")
         shown = {k: n for k, n in sorted(self.rejections.items()) if n}
         lines.append("rejected by reason: " + (", ".join(f"{k} {n}" for k, n in shown.items())
                                                or "none"))
@@ -501,6 +506,8 @@ def _run(reader: BagReader, bag_out: str | Path, values: dict[str, Any], marker_
     summary.filter_counters = dict(pipe.fusion.all_counters())
     summary.markers_measured = pipe.counters["markers_measured"]
     summary.markers_accepted = pipe.counters["markers_accepted"]
+    if pipe.fusion.adapter is not None:
+        summary.noise_density_scale = pipe.fusion.adapter.density_scale
     return summary
 
 

@@ -299,7 +299,9 @@ class Pipeline:
                 self.counters["output_non_finite"] += 1
                 return None
             self.counters["states_out"] += 1
-            return OdometryOutput(self.time.ns(est.t), x, P, omega_B, self._gyro_psd / self._last_dt)
+            return OdometryOutput(self.time.ns(est.t), x, P, omega_B,
+                                  self._gyro_psd * self.fusion.ekf.process_noise_scale
+                                  / self._last_dt)
 
     def _start_from_given_pose(self, t: float) -> None:
         (r, q) = self.options.given_pose  # type: ignore[misc]
@@ -377,6 +379,8 @@ class Pipeline:
                 values[f"markers_rejected.{reason}"] = n
             values["replayed_imu_steps"] = f.replayed_steps
             values.update(self.corner_noise.diagnostics())
+            if f.adapter is not None:
+                values.update(f.adapter.diagnostics())
             for name, q in (("rollback_ms", self.rollback_ms), ("update_ms", self.update_ms),
                             ("detect_ms", self.detect_ms)):
                 if q:

@@ -154,6 +154,17 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
               "m/s^2", 1e-6, 10.0),
     ParamSpec("initial.gyro_bias_sigma", 0.06, "initial 1-sigma of each gyro bias axis", "rad/s",
               1e-8, 1.0),
+    ParamSpec("adapt.process_noise", False, "scale the IMU noise densities and bias random walks "
+              "(one common factor) so that the marker innovations match their covariance "
+              "(core/adaptation.py: covariance matching over a sliding window)"),
+    ParamSpec("adapt.window", 2.0, "sliding window of the adaptation's innovation statistic", "s",
+              0.1, 60.0),
+    ParamSpec("adapt.time_constant", 3.0, "time constant of the adaptation: how slowly the scale "
+              "follows the window's statistic", "s", 0.1, 600.0),
+    ParamSpec("adapt.min_scale", 0.05, "smallest factor the adaptation may put on the configured "
+              "densities", "", 1e-3, 1.0),
+    ParamSpec("adapt.max_scale", 20.0, "largest factor the adaptation may put on the configured "
+              "densities", "", 1.0, 1e3),
 )
 
 _SPECS = {s.name: s for s in ESTIMATOR_PARAMS}
@@ -315,6 +326,10 @@ class EstimatorConfig:
     map_position_sigma: float = 0.0                 # [m] per axis, added to every R of (7)
     update_marker_yaw: bool = False
     camera_time_offset: float = 0.0                 # [s] t_IMU = t_cam + this
+    adapt_process_noise: bool = False               # core/adaptation.py
+    adapt_window: float = 2.0                       # [s]
+    adapt_time_constant: float = 3.0                # [s]
+    adapt_scale_bounds: tuple[float, float] = (0.05, 20.0)   # on the densities
 
     @property
     def gate_nis(self) -> float:
@@ -352,6 +367,9 @@ class EstimatorConfig:
             initial_sigmas=sig, map_position_sigma=p["map.position_sigma"],
             update_marker_yaw=p["update.marker_yaw"],
             camera_time_offset=p["camera.time_offset"],
+            adapt_process_noise=p["adapt.process_noise"], adapt_window=p["adapt.window"],
+            adapt_time_constant=p["adapt.time_constant"],
+            adapt_scale_bounds=(p["adapt.min_scale"], p["adapt.max_scale"]),
         )
 
     @staticmethod

@@ -105,10 +105,6 @@ class Ekf:
         c = self.config
         self._g = c.gravity
         self._Q = c.Q_c
-        self._q_acc = c.accel_noise_density ** 2
-        self._q_gyr = c.gyro_noise_density ** 2
-        self._q_ba = c.accel_bias_random_walk ** 2
-        self._q_bg = c.gyro_bias_random_walk ** 2
         self._D_BI = c.D_BI
         self._imu_is_body = bool(np.allclose(c.D_BI, np.eye(3)))
         self._gate = c.gate_nis
@@ -118,11 +114,7 @@ class Ekf:
         self._D_CB = c.D_CB
         self._r_B_CB = c.r_B_CB
         self._c_C = c.D_CB @ c.r_B_CB
-        Qc = np.zeros((N_STATE, N_STATE))
-        Qc[VEL, VEL] = np.eye(3) * self._q_acc
-        Qc[BIAS_ACC, BIAS_ACC] = np.eye(3) * self._q_ba
-        Qc[BIAS_GYR, BIAS_GYR] = np.eye(3) * self._q_bg
-        self._Qc_const = Qc
+        self.set_process_noise_scale(1.0)
         self.counters: Counter[str] = Counter()
         self.t: float | None = None
         self.x = np.zeros(N_STATE)
@@ -284,6 +276,19 @@ class Ekf:
         P += P.T
         P *= 0.5
         self.P = P
+
+    def set_process_noise_scale(self, scale: float) -> None:
+        """Use ``scale`` times the configured PSDs Q of seed (8) (all four: accelerometer and
+        gyro white noise, both bias random walks) from the next predict on. 1 is the
+        configuration; :mod:`.adaptation` sets it from the innovations."""
+        c = self.config
+        self.process_noise_scale = float(scale)
+        self._q_gyr = scale * c.gyro_noise_density ** 2
+        Qc = np.zeros((N_STATE, N_STATE))
+        Qc[VEL, VEL] = np.eye(3) * (scale * c.accel_noise_density ** 2)
+        Qc[BIAS_ACC, BIAS_ACC] = np.eye(3) * (scale * c.accel_bias_random_walk ** 2)
+        Qc[BIAS_GYR, BIAS_GYR] = np.eye(3) * (scale * c.gyro_bias_random_walk ** 2)
+        self._Qc_const = Qc
 
     def _half_process_noise(self, x: np.ndarray, dt: float) -> np.ndarray:
         """``Qc dt / 2`` with ``Qc = G Q G^T`` (seed 8), by blocks.

@@ -41,6 +41,7 @@ from typing import Callable, Deque
 
 import numpy as np
 
+from .adaptation import AdaptationSettings, ProcessNoiseAdapter
 from .config import EstimatorConfig
 from .ekf import Ekf, EkfSnapshot, FrameUpdate
 from .initialization import (PoseFix, StillWindow, apply_still_window, best_single_marker_fix,
@@ -118,6 +119,11 @@ class FusionEstimator:
         self.recovery = RecoveryMonitor(self.config) if recovery else None
         self.last_recovery_t: float | None = None
         self.replayed_steps = 0                  # IMU steps re-run after delayed frames
+        c = self.config
+        #: process-noise adaptation (adapt.process_noise; None when off): see _adapt
+        self.adapter = ProcessNoiseAdapter(AdaptationSettings(
+            c.adapt_window, c.adapt_time_constant, *c.adapt_scale_bounds), c.map_position_sigma) \
+            if c.adapt_process_noise else None
         #: called with every applied FrameUpdate (diagnostics and tests read NIS from it)
         self.on_frame_update: Callable[[FrameUpdate], None] | None = None
 
@@ -242,8 +248,10 @@ class FusionEstimator:
         if frame.t > self._snap_t[k]:
             i = bisect.bisect_right(self._imu_t, frame.t)      # first raw sample after frame.t
             self.ekf.predict(interpolate_imu(self._imu[i - 1], self._imu[i], frame.t))
+        x_prior, P_prior = self.ekf.x, self.ekf.P
         fu = marker_update(self.ekf, frame)
         action = self.recovery.check(frame, fu) if self.recovery is not None else None
+        self._adapt(frame, fu, x_prior, P_prior, action)
         if action is not None and action.kind == "inflate":
             self._inflate_biases(self.recovery.settings.inflate_fraction)
         if fu.n_accepted == 0 and action is None:   # nothing changed: leave the timeline as it was
@@ -260,6 +268,20 @@ class FusionEstimator:
         if action is not None and action.kind == "recover":
             self._recover(*action.fixes)
         return fu
+
+    def _adapt(self, frame: MarkerFrame, fu: FrameUpdate, x_prior: np.ndarray,
+               P_prior: np.ndarray, action) -> None:
+        """Process-noise adaptation (:mod:`.adaptation`) from the applied frame's innovations
+        against the prior ``x_prior``, ``P_prior``; the new scale applies to the filter's Q from
+        the next predict on. A recovery action (bias inflation, restart) empties its window:
+        recovery owns the transients, adaptation the steady level."""
+        a = self.adapter
+        if a is None:
+            return
+        if action is not None:
+            a.hold()
+        elif a.observe(frame, fu, x_prior, P_prior, self.config.D_CB):
+            self.ekf.set_process_noise_scale(a.scale)
 
     def _inflate_biases(self, fraction: float) -> None:
         """Add ``fraction`` of the initial bias covariance to the current one (counted)."""
@@ -401,6 +423,8 @@ class FusionEstimator:
             held = self._imu[i - 1]
         self.ekf.initialize(t, x0, P0, held)
         self._init_fix = None
+        if self.adapter is not None:
+            self.adapter.restart(t)
         if self.recovery is not None:
             self.recovery.reset()
         self._snaps.clear()

@@ -1,0 +1,173 @@
+"""Process-noise adaptation from the marker innovations (issue 12, part 2): covariance matching.
+
+Why the cross terms. The innovation of marker i, ``nu_i = y_i - h_i(x_prior)``, is
+``-H_i e + n_i``: the prior's error e, which the process noise Q of (8) drives, seen through H_i,
+plus the marker's own error n_i (corner noise and map error). Matching the per-marker NIS
+``nu_i^T S_i^-1 nu_i`` to its 3 dof would attribute any error of R to Q; it does: on the realistic
+profile the tuned filter's NIS is 0.6 per dof (its R, with the 3 mm map allowance, is larger
+than the truth's 2 mm), and adapting to it drove Q to its lower bound and the pose NEES to 15x
+its dof. The markers of one image have independent n_i but share e, so for two markers
+``E[nu_i nu_j^T] = H_i P H_j^T``: R is not in it. The statistic is that cross covariance, over the
+accepted markers of the frames of the last ``window_s``, each marker whitened by its own S
+(``L_i L_i^T = S_i``, so that every axis counts by its information):
+
+    a = sum_{frames} sum_{i<j} (L_i^-1 nu_i) . (L_j^-1 nu_j),
+    e = sum_{frames} sum_{i<j} tr(L_i^-1 H_i P H_j^T L_j^-T),      k = a / e,
+
+k > 1: the prior's error is larger than its P says (Q too small); k < 1: smaller. One correction:
+the map errors are static, so the prior has already been pulled towards the markers in view,
+and their innovations are anti-correlated by about ``sigma_map^2 / q`` per axis and pair (q
+markers; the residuals of q values about their mean). ``map.position_sigma`` gives that term, and
+it is added back to a (without it, k is 0.5-0.6 for the tuned filter on the realistic profile).
+
+Control: ``log q += (dt / time_constant_s) * log k`` per frame (``dt`` the time since the last
+frame, k clipped to [1/20, 20], one frame's cross term to 20 times its expectation): an
+integrator on the log of the PSD scale q, at rest where the innovations match P. q multiplies
+all four PSDs of seed (8) and stays within ``[min_scale^2, max_scale^2]`` (the bounds are on the
+densities, sqrt(q)). Robust: only accepted markers enter (the gate has removed the outliers;
+gated markers are counted); a frame is clipped; the window holds about 60 frames; the time
+constant is seconds. Frames with fewer than two accepted markers carry no cross term: over a
+sparse map (one marker in view) the scale stays where it is.
+
+Observability, what one scale can and cannot separate: marker positions observe position and
+attitude, and between two images their predicted covariance grows from the accelerometer's white
+noise (through v) and the gyro's (through alpha) alike; the bias random walks add a drift over
+seconds that the same innovations see only through its slow effect. Which of them is off cannot
+be told apart from the innovation covariance of an image interval, so one common scale keeps the
+configured ratios (the datasheet's or the user's) and corrects their level: the usual error, a
+vehicle's vibration or a copied datasheet, moves them all together.
+
+With :mod:`.recovery`: recovery owns the transients (a bias step: inflate the bias covariance
+once; divergence: restart from the markers), adaptation the steady level of Q, slowly. So that
+they do not fight: the window is emptied at every start, recovery and bias inflation (whose
+larger P lowers the cross terms' expectation on purpose, for a while), and the scale does not
+move for ``settle_s`` after a start or recovery (a fresh filter's P is the prior's, not Q's).
+The scale is kept through restarts: it belongs to the sensor, not to the trajectory.
+
+Deterministic: a function of the frames in the order they are applied (node and offline run
+alike).
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from .ekf import FrameUpdate
+from .measurements import MarkerFrame
+from .model import H_markers
+
+#: one frame's cross term is clipped to this many times its expectation
+MAX_FRAME_RATIO = 20.0
+#: largest factor one window may ask for (its log is what the integrator adds up)
+MAX_STEP_FACTOR = 20.0
+
+
+@dataclass(frozen=True)
+class AdaptationSettings:
+    """See the module docstring. Times [s]; scales of the noise densities (sqrt of the PSD)."""
+
+    window_s: float = 2.0
+    time_constant_s: float = 3.0
+    min_scale: float = 0.05
+    max_scale: float = 20.0
+    min_frames: int = 10
+    settle_s: float = 2.0
+
+    def __post_init__(self):
+        if not (0.0 < self.min_scale <= 1.0 <= self.max_scale):
+            raise ValueError(f"adaptation bounds must satisfy 0 < min_scale <= 1 <= max_scale, got "
+                             f"[{self.min_scale}, {self.max_scale}]")
+        if self.window_s <= 0.0 or self.time_constant_s <= 0.0:
+            raise ValueError("adaptation window and time constant must be positive")
+
+
+class ProcessNoiseAdapter:
+    """Fed every applied frame with its update result (:meth:`observe`); :attr:`scale` is the
+    PSD scale q to apply to Q (1 = the configuration)."""
+
+    def __init__(self, settings: AdaptationSettings | None = None, map_sigma: float = 0.0):
+        self.settings = settings or AdaptationSettings()
+        self.map_sigma = float(map_sigma)
+        self.scale = 1.0
+        self._log_min = 2.0 * math.log(self.settings.min_scale)
+        self._log_max = 2.0 * math.log(self.settings.max_scale)
+        self._window: deque[tuple[float, float, float]] = deque()   # (t, cross term, expected)
+        self._t_last: float | None = None
+        self._t_start = -math.inf
+        self.last_ratio = math.nan         # k of the last window
+        self.updates = 0                   # frames that moved the scale
+        self.markers_gated = 0             # gated markers seen (not used by the statistic)
+
+    @property
+    def density_scale(self) -> float:
+        """sqrt(q): the factor on the configured noise densities and random walks."""
+        return math.sqrt(self.scale)
+
+    def restart(self, t: float) -> None:
+        """The filter (re)started at ``t``: forget the window, wait ``settle_s``."""
+        self._window.clear()
+        self._t_last = None
+        self._t_start = t
+
+    def hold(self) -> None:
+        """A recovery action (bias inflation): forget the window (it predates the larger P)."""
+        self._window.clear()
+        self._t_last = None
+
+    def observe(self, frame: MarkerFrame, fu: FrameUpdate, x_prior: np.ndarray,
+                P_prior: np.ndarray, D_CB: np.ndarray) -> bool:
+        """Add one applied frame; True when the scale moved. ``x_prior`` (15,) and ``P_prior``
+        (15, 15): the state the innovations were computed at."""
+        s = self.settings
+        t = fu.t
+        if t - self._t_start < s.settle_s:
+            return False
+        idx = [i for i, r in enumerate(fu.results) if r.accepted and np.shape(r.innovation) == (3,)]
+        self.markers_gated += sum(r.reason == "marker_gated" for r in fu.results)
+        if len(idx) >= 2:
+            r_G = np.array([frame.observations[i].r_G_iG for i in idx], float)
+            H = H_markers(x_prior, r_G, D_CB)                       # (3q, 15), seed (9)
+            q = len(idx)
+            try:        # whiten each marker by its own S: every axis counts by its information
+                Li = np.linalg.inv(np.linalg.cholesky(np.array([fu.results[i].S for i in idx])))
+            except np.linalg.LinAlgError:
+                return False
+            nu = np.einsum("qab,qb->qa", Li,
+                           np.array([fu.results[i].innovation for i in idx], float))
+            Hw = np.einsum("qab,qbn->qan", Li, H.reshape(q, 3, -1)).reshape(3 * q, -1)
+            C = Hw @ P_prior @ Hw.T
+            blocks = np.trace(C.reshape(q, 3, q, 3), axis1=1, axis2=3)       # tr(H_i P H_j^T)
+            iu = np.triu_indices(q, 1)
+            a = float((nu @ nu.T)[iu].sum())
+            e = float(blocks[iu].sum())
+            if self.map_sigma > 0.0:
+                LL = np.einsum("iab,jcb->ijac", Li, Li)            # L_i^-1 L_j^-T
+                a += self.map_sigma ** 2 / q * float(
+                    np.trace(LL, axis1=2, axis2=3)[iu].sum())
+            if math.isfinite(a) and e > 0.0:
+                # one frame moves the window by at most MAX_FRAME_RATIO times its expectation
+                a = min(max(a, -MAX_FRAME_RATIO * e), MAX_FRAME_RATIO * e)
+                self._window.append((t, a, e))
+        while self._window and self._window[0][0] < t - s.window_s:
+            self._window.popleft()
+        dt = 0.0 if self._t_last is None else t - self._t_last
+        self._t_last = t
+        if len(self._window) < s.min_frames or dt <= 0.0:
+            return False
+        _, a, e = zip(*self._window)
+        k = min(max(sum(a) / sum(e), 1.0 / MAX_STEP_FACTOR), MAX_STEP_FACTOR)
+        self.last_ratio = k
+        log_q = math.log(self.scale) + min(dt, s.window_s) / s.time_constant_s * math.log(k)
+        self.scale = math.exp(min(max(log_q, self._log_min), self._log_max))
+        self.updates += 1
+        return True
+
+    def diagnostics(self) -> dict[str, float]:
+        return {"adapt.noise_density_scale": self.density_scale,
+                "adapt.window_ratio": self.last_ratio,
+                "adapt.window_frames": len(self._window),
+                "adapt.updates": self.updates,
+                "adapt.markers_gated": self.markers_gated}

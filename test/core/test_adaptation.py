@@ -1,0 +1,122 @@
+"""Process-noise adaptation (core/adaptation.py): the cross-covariance statistic, the bounded slow
+integrator, its robustness, and its wiring into the fusion."""
+import math
+
+import numpy as np
+import pytest
+
+from fiducial_ins_ros.core.adaptation import (MAX_STEP_FACTOR, AdaptationSettings,
+                                              ProcessNoiseAdapter)
+from fiducial_ins_ros.core.config import EstimatorConfig
+from fiducial_ins_ros.core.ekf import Ekf, FrameUpdate, UpdateResult
+from fiducial_ins_ros.core.fusion import FusionEstimator
+from fiducial_ins_ros.core.measurements import ImuSample, MarkerFrame, MarkerObservation
+from fiducial_ins_ros.core.model import H_markers
+from fiducial_ins_ros.core.state import N_STATE
+
+CFG = EstimatorConfig.default()
+X = np.zeros(N_STATE)
+X[2] = 1.5                                   # 1.5 m over the floor, level, camera looking down
+P = np.diag(np.r_[[2e-3] * 3, [0.05] * 3, [4e-3] * 3, [0.05] * 3, [0.01] * 3] ** 2)
+MARKERS = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-1.0, -0.5, 0.0]])
+R = np.diag([1.5e-3, 1.5e-3, 4e-3]) ** 2
+
+
+def frame_and_update(t, rng, k_true, markers=MARKERS, outlier=None):
+    """A frame whose prior error is drawn from k_true P and its update result (all accepted)."""
+    H = H_markers(X, markers, CFG.D_CB).reshape(len(markers), 3, N_STATE)
+    e = np.linalg.cholesky(k_true * P) @ rng.standard_normal(N_STATE)
+    obs, res = [], []
+    for i, (r_G, Hi) in enumerate(zip(markers, H)):
+        nu = -Hi @ e + np.linalg.cholesky(R) @ rng.standard_normal(3)
+        if outlier is not None and i == 0:
+            nu = nu + outlier
+        S = Hi @ P @ Hi.T + R
+        obs.append(MarkerObservation(i, np.zeros(3), R, r_G))
+        res.append(UpdateResult(i, nu, S, float(nu @ np.linalg.solve(S, nu)), True))
+    return MarkerFrame(t, tuple(obs)), FrameUpdate(t, tuple(res))
+
+
+def feed(adapter, n, k_true, seed=0, t0=0.0, rate=30.0, **kw):
+    rng = np.random.default_rng(seed)
+    moved = 0
+    for j in range(n):
+        frame, fu = frame_and_update(t0 + j / rate, rng, k_true, **kw)
+        moved += adapter.observe(frame, fu, X, P, CFG.D_CB)
+    return moved
+
+
+@pytest.mark.parametrize("k_true", [0.25, 1.0, 4.0])
+def test_the_cross_covariance_ratio_measures_the_prior_error_and_ignores_R(k_true):
+    # a window of 20 s (600 frames): the ratio alone, the scale frozen by a huge time constant
+    a = ProcessNoiseAdapter(AdaptationSettings(window_s=20.0, time_constant_s=1e9, settle_s=0.0))
+    feed(a, 600, k_true)
+    assert a.last_ratio == pytest.approx(k_true, rel=0.15)
+    assert a.scale == pytest.approx(1.0, abs=1e-6)
+
+
+def test_the_scale_follows_slowly_towards_more_noise_and_stays_bounded():
+    s = AdaptationSettings(window_s=2.0, time_constant_s=3.0, max_scale=2.0, settle_s=0.0)
+    a = ProcessNoiseAdapter(s)
+    feed(a, 30, 25.0)                                  # 1 s of a prior 25x worse than P
+    # at most dt / tau * log(MAX_STEP_FACTOR) per frame: slow
+    assert 1.0 < a.scale <= math.exp(1.0 / 3.0 * math.log(MAX_STEP_FACTOR)) + 1e-9
+    feed(a, 900, 25.0, t0=1.0)                         # 30 s more: at the bound, not beyond
+    assert a.density_scale == pytest.approx(2.0)
+    feed(a, 900, 1e-4, t0=31.0)
+    assert a.density_scale == pytest.approx(s.min_scale)
+
+
+def test_one_wild_frame_barely_moves_the_scale():
+    a = ProcessNoiseAdapter(AdaptationSettings(settle_s=0.0))
+    feed(a, 120, 1.0, seed=3)
+    before = a.scale
+    feed(a, 1, 1.0, seed=4, t0=4.0, outlier=np.array([0.05, -0.05, 0.2]))
+    b = ProcessNoiseAdapter(AdaptationSettings(settle_s=0.0))
+    feed(b, 120, 1.0, seed=3)
+    feed(b, 1, 1.0, seed=4, t0=4.0)
+    # the outlier frame is clipped to 20x its expectation within a window of ~60 frames
+    assert abs(math.log(a.scale / before)) < 0.05
+    assert abs(math.log(a.scale / b.scale)) < 0.05
+
+
+def test_settle_hold_and_single_markers():
+    a = ProcessNoiseAdapter(AdaptationSettings(settle_s=2.0))
+    a.restart(0.0)
+    assert feed(a, 59, 25.0) == 0 and a.scale == 1.0          # within the settle time
+    assert feed(a, 60, 25.0, t0=2.0) > 0 and a.scale > 1.0
+    a.hold()
+    moved = a.scale
+    assert feed(a, 9, 25.0, t0=4.0) == 0 and a.scale == moved  # refilling the window
+    # one marker per frame: no cross term, nothing to learn
+    c = ProcessNoiseAdapter(AdaptationSettings(settle_s=0.0))
+    assert feed(c, 300, 25.0, markers=MARKERS[:1]) == 0 and c.scale == 1.0
+
+
+def test_the_ekf_scale_multiplies_every_psd_and_one_is_the_configuration():
+    u = ImuSample(0.005, np.array([0.1, -0.2, 9.9]), np.array([0.01, 0.02, -0.03]))
+    x0 = np.zeros(N_STATE)
+    runs = []
+    for scale in (1.0, 2.0, 4.0):
+        ekf = Ekf(CFG)
+        ekf.set_process_noise_scale(scale)
+        ekf.initialize(0.0, x0, np.eye(N_STATE) * 1e-12)
+        ekf.predict(u)
+        runs.append(ekf.P)
+    ref = Ekf(CFG)
+    ref.initialize(0.0, x0, np.eye(N_STATE) * 1e-12)
+    ref.predict(u)
+    assert np.array_equal(runs[0], ref.P)
+    # P = Phi P0 Phi^T + scale Qd: linear in the scale
+    assert np.allclose(runs[2] - runs[1], 2.0 * (runs[1] - runs[0]), rtol=1e-6, atol=1e-22)
+    assert np.trace(runs[1] - runs[0]) > 0
+
+
+def test_the_fusion_builds_it_from_the_configuration():
+    assert FusionEstimator(CFG).adapter is None
+    on = EstimatorConfig.from_params({"adapt.process_noise": True, "adapt.window": 3.0,
+                                      "adapt.max_scale": 5.0})
+    f = FusionEstimator(on)
+    assert f.adapter is not None and f.adapter.settings.window_s == 3.0
+    assert f.adapter.settings.max_scale == 5.0
+    assert f.adapter.map_sigma == on.map_position_sigma
