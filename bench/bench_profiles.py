@@ -10,6 +10,13 @@ package was developed on, the EKF started from x0 ~ N(x_true, P0) as the study a
 Run: ``make bench`` or ``.venv/bin/python bench/bench_profiles.py [--runs 50]``;
 ``fiducial_ins study --profile realistic --runs 50 --cases figure8:30:dense ...`` gives the same
 rows (same seeds).
+
+Issue 12's self-calibration rows (``--robustness``): the realistic table repeated with the four
+IMU noise densities 0.1x and 10x the defaults and with the camera stamped 20 ms late, each
+with and without ``adapt.process_noise``, against the well-tuned case (the defaults). Options
+for one such table: ``--noise-factor F`` (the four densities times F), ``--camera-delay S``
+(stamps late by S seconds), ``--adapt`` (``adapt.process_noise: true``), ``--cases
+figure8:dense,hover:sparse``.
 """
 from __future__ import annotations
 
@@ -20,6 +27,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from fiducial_ins_ros.core.config import ESTIMATOR_PARAMS  # noqa: E402
 from fiducial_ins_ros.eval.study import StudyCase, run_study  # noqa: E402
 from fiducial_ins_ros.sim.profiles import matched_params  # noqa: E402
 
@@ -31,9 +39,28 @@ CASES = [StudyCase(tr, 30.0, m) for tr in ("hover", "figure8", "aggressive")
 TARGET_RMSE = {"dense": 0.005, "sparse": 0.015}
 
 
-def profile_table(profile: str, runs: int, workers: int, params: dict | None = None
-                  ) -> tuple[str, list]:
-    summaries, wall = run_study(CASES, runs=runs, duration=DURATION_S, settle_s=SETTLE_S,
+#: the IMU noise parameters --noise-factor multiplies
+NOISE_KEYS = ("imu.gyro_noise_density", "imu.accel_noise_density", "imu.gyro_bias_random_walk",
+              "imu.accel_bias_random_walk")
+
+
+def off_params(noise_factor: float = 1.0, adapt: bool = False) -> dict:
+    """Estimator parameters over the defaults: the IMU noise densities times ``noise_factor``,
+    process-noise adaptation on or off."""
+    defaults = {s.name: s.default for s in ESTIMATOR_PARAMS}
+    p = {k: defaults[k] * noise_factor for k in NOISE_KEYS}
+    p["adapt.process_noise"] = adapt
+    return p
+
+
+def parse_cases(text: str) -> list[StudyCase]:
+    """``figure8:dense,hover:sparse`` -> the 30 Hz cases."""
+    return [StudyCase(tr, 30.0, m) for tr, m in (c.split(":") for c in text.split(","))]
+
+
+def profile_table(profile: str, runs: int, workers: int, params: dict | None = None,
+                  cases: list[StudyCase] | None = None) -> tuple[str, list]:
+    summaries, wall = run_study(cases or CASES, runs=runs, duration=DURATION_S, settle_s=SETTLE_S,
                                 smoother=False, workers=workers, profile=profile,
                                 baselines=False, params=params)
     lines = [f"{runs} seeded runs of {DURATION_S:g} s per case, 30 Hz camera, scored from "
@@ -77,6 +104,35 @@ def ratios(new, old) -> str:
     return "\n".join(lines)
 
 
+def robustness(runs: int, cases: list[StudyCase], workers: int) -> str:
+    """Issue 12's done-when: NEES within [0.5, 2] x dof and RMSE within 1.5x of the well-tuned
+    case, with the noise parameters 10x off either way and with a 20 ms late camera."""
+    delayed = [StudyCase(c.trajectory, c.camera_rate, c.map_name, 0.02) for c in cases]
+    _, tuned = profile_table("realistic", runs, workers, off_params(1.0), cases)
+    rows = [("well tuned (defaults)", tuned)]
+    for label, params, cs in (("densities 0.1x", off_params(0.1), cases),
+                              ("densities 0.1x, adapt", off_params(0.1, True), cases),
+                              ("densities 10x", off_params(10.0), cases),
+                              ("densities 10x, adapt", off_params(10.0, True), cases),
+                              ("defaults, adapt", off_params(1.0, True), cases),
+                              ("camera 20 ms late", off_params(1.0), delayed)):
+        rows.append((label, profile_table("realistic", runs, workers, params, cs)[1]))
+    lines = [f"Realistic profile, {runs} seeded runs of {DURATION_S:g} s per case; pose NEES (6 "
+             "dof) mean over the run from 1 s after the first output, target [3, 12]; RMSE "
+             "ratio to the well-tuned case, target <= 1.5.\n",
+             "| setting | case | pos RMSE mean [mm] | ratio | pose NEES | verdict |",
+             "|---|---|---:|---:|---:|---|"]
+    for label, summaries in rows:
+        for s, ref in zip(summaries, tuned):
+            r = s.mean("ekf_pos") / ref.mean("ekf_pos")
+            nees = s.mean("ekf_pose_nees")
+            ok = 3.0 <= nees <= 12.0 and r <= 1.5
+            lines.append(f"| {label} | {s.case.trajectory} {s.case.map_name} "
+                         f"| {1e3 * s.mean('ekf_pos'):.2f} | {r:.2f} | {nees:.2f} "
+                         f"| {'met' if ok else 'MISSED'} |")
+    return "\n".join(lines)
+
+
 def main(runs: int = RUNS) -> str:
     workers = max(1, min(2, os.cpu_count() or 1))
     real, real_s = profile_table("realistic", runs, workers)
@@ -94,4 +150,23 @@ def main(runs: int = RUNS) -> str:
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=int, default=RUNS)
-    print(main(ap.parse_args().runs))
+    ap.add_argument("--robustness", action="store_true",
+                    help="issue 12's table: densities 0.1x / 10x, adaptation, 20 ms late camera")
+    ap.add_argument("--noise-factor", type=float, default=None,
+                    help="one realistic table with the four IMU noise densities times this")
+    ap.add_argument("--camera-delay", type=float, default=0.0,
+                    help="the camera's stamps late by this [s] (with --noise-factor or alone)")
+    ap.add_argument("--adapt", action="store_true", help="adapt.process_noise: true")
+    ap.add_argument("--cases", default=None, help="e.g. figure8:dense,hover:sparse (default: all)")
+    a = ap.parse_args()
+    n_workers = max(1, min(2, os.cpu_count() or 1))
+    chosen = parse_cases(a.cases) if a.cases else CASES
+    if a.robustness:
+        print(robustness(a.runs, chosen, n_workers))
+    elif a.noise_factor is not None or a.camera_delay or a.adapt:
+        chosen = [StudyCase(c.trajectory, c.camera_rate, c.map_name, a.camera_delay)
+                  for c in chosen]
+        print(profile_table("realistic", a.runs, n_workers,
+                            off_params(a.noise_factor or 1.0, a.adapt), chosen)[0])
+    else:
+        print(main(a.runs))

@@ -93,11 +93,11 @@ fiducial_ins:
       # (adapt.noise_density_scale) and by `fiducial_ins run`; to freeze it, multiply the four
       # densities by the reported factor and set this false. Default false.
       process_noise: false
-      # Sliding window of the adaptation's statistic [s]. Range [0.1, 60.0]. Default 2.0.
-      window: 2.0
+      # Sliding window of the adaptation's statistic [s]. Range [0.1, 60.0]. Default 4.0.
+      window: 4.0
       # Time constant of the adaptation [s]: how slowly the factor follows the statistic.
-      # Range [0.1, 600.0]. Default 3.0.
-      time_constant: 3.0
+      # Range [0.1, 600.0]. Default 4.0.
+      time_constant: 4.0
       # Smallest factor the adaptation may put on the configured densities. Range [0.001, 1].
       # Default 0.05.
       min_scale: 0.05

@@ -25,7 +25,7 @@ frame, k clipped to [1/20, 20], one frame's cross term to 20 times its expectati
 integrator on the log of the PSD scale q, at rest where the innovations match P. q multiplies
 all four PSDs of seed (8) and stays within ``[min_scale^2, max_scale^2]`` (the bounds are on the
 densities, sqrt(q)). Robust: only accepted markers enter (the gate has removed the outliers;
-gated markers are counted); a frame is clipped; the window holds about 60 frames; the time
+gated markers are counted); a frame is clipped; the window holds about 120 frames; the time
 constant is seconds. Frames with fewer than two accepted markers carry no cross term: over a
 sparse map (one marker in view) the scale stays where it is.
 
@@ -69,8 +69,8 @@ MAX_STEP_FACTOR = 20.0
 class AdaptationSettings:
     """See the module docstring. Times [s]; scales of the noise densities (sqrt of the PSD)."""
 
-    window_s: float = 2.0
-    time_constant_s: float = 3.0
+    window_s: float = 4.0
+    time_constant_s: float = 4.0
     min_scale: float = 0.05
     max_scale: float = 20.0
     min_frames: int = 10

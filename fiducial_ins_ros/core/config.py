@@ -157,9 +157,9 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("adapt.process_noise", False, "scale the IMU noise densities and bias random walks "
               "(one common factor) so that the marker innovations match their covariance "
               "(core/adaptation.py: covariance matching over a sliding window)"),
-    ParamSpec("adapt.window", 2.0, "sliding window of the adaptation's innovation statistic", "s",
+    ParamSpec("adapt.window", 4.0, "sliding window of the adaptation's innovation statistic", "s",
               0.1, 60.0),
-    ParamSpec("adapt.time_constant", 3.0, "time constant of the adaptation: how slowly the scale "
+    ParamSpec("adapt.time_constant", 4.0, "time constant of the adaptation: how slowly the scale "
               "follows the window's statistic", "s", 0.1, 600.0),
     ParamSpec("adapt.min_scale", 0.05, "smallest factor the adaptation may put on the configured "
               "densities", "", 1e-3, 1.0),
@@ -327,8 +327,8 @@ class EstimatorConfig:
     update_marker_yaw: bool = False
     camera_time_offset: float = 0.0                 # [s] t_IMU = t_cam + this
     adapt_process_noise: bool = False               # core/adaptation.py
-    adapt_window: float = 2.0                       # [s]
-    adapt_time_constant: float = 3.0                # [s]
+    adapt_window: float = 4.0                       # [s]
+    adapt_time_constant: float = 4.0                # [s]
     adapt_scale_bounds: tuple[float, float] = (0.05, 20.0)   # on the densities
 
     @property

@@ -52,11 +52,13 @@ MAPS = {"dense": (11, 1.0), "sparse": (5, 2.5)}
 
 @dataclass(frozen=True)
 class StudyCase:
-    """One cell of the study: trajectory name, camera rate [Hz], map name (:data:`MAPS`)."""
+    """One cell of the study: trajectory name, camera rate [Hz], map name (:data:`MAPS`), and
+    how late the camera's stamps are [s] (:attr:`.ScenarioConfig.camera_delay`)."""
 
     trajectory: str
     camera_rate: float
     map_name: str
+    camera_delay: float = 0.0
 
     @property
     def label(self) -> str:
@@ -69,7 +71,8 @@ class StudyCase:
         return ScenarioConfig(trajectory=self.trajectory, duration=duration,
                               camera_rate=self.camera_rate, seed=seed,
                               marker_map=MarkerMap.grid(nx, nx, spacing), profile=profile,
-                              estimator=EstimatorConfig.from_params(params) if params else None)
+                              estimator=EstimatorConfig.from_params(params) if params else None,
+                              camera_delay=self.camera_delay)
 
 
 def default_cases() -> list[StudyCase]:

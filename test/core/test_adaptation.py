@@ -75,7 +75,7 @@ def test_one_wild_frame_barely_moves_the_scale():
     b = ProcessNoiseAdapter(AdaptationSettings(settle_s=0.0))
     feed(b, 120, 1.0, seed=3)
     feed(b, 1, 1.0, seed=4, t0=4.0)
-    # the outlier frame is clipped to 20x its expectation within a window of ~60 frames
+    # the outlier frame is clipped to 20x its expectation within a window of ~120 frames
     assert abs(math.log(a.scale / before)) < 0.05
     assert abs(math.log(a.scale / b.scale)) < 0.05
 

@@ -1,0 +1,57 @@
+"""Issue 12 part 2, statistically: the IMU noise densities started 10x too small and 10x too
+large, process-noise adaptation brings the run-averaged pose NEES back inside [0.5, 2] x its dof
+within 20 s on the realistic profile (figure-eight, dense map) and keeps the accuracy within 1.5x
+of the well-tuned filter's; without it the same runs are far outside."""
+import numpy as np
+import pytest
+
+from fiducial_ins_ros.core.config import ESTIMATOR_PARAMS
+from fiducial_ins_ros.core.fusion import FusionEstimator
+from fiducial_ins_ros.eval.study import StudyCase, pose_nees
+from fiducial_ins_ros.sim.scenario import run_filter, simulate
+
+SEEDS = range(4)
+DURATION = 30.0
+GRID = np.arange(0.0, DURATION, 0.25)
+NOISE = ("imu.gyro_noise_density", "imu.accel_noise_density", "imu.gyro_bias_random_walk",
+         "imu.accel_bias_random_walk")
+DEFAULTS = {s.name: s.default for s in ESTIMATOR_PARAMS}
+
+
+def monte_carlo(factor: float, adapt: bool):
+    """Run-averaged pose NEES on GRID, mean position RMSE [m] and the final density scales."""
+    curves, rmse, scales = [], [], []
+    for seed in SEEDS:
+        params = {k: DEFAULTS[k] * factor for k in NOISE}
+        params["adapt.process_noise"] = adapt
+        run = simulate(StudyCase("figure8", 30.0, "dense").scenario(seed, DURATION, "realistic",
+                                                                      params))
+        rec = run_filter(run, FusionEstimator(run.estimator))
+        t = rec.t - run.imu.t[0]
+        curves.append(np.interp(GRID, t, pose_nees(rec)))
+        keep = t >= t[0] + 1.0
+        rmse.append(np.sqrt(np.mean(np.sum(rec.error[keep, 0:3] ** 2, axis=1))))
+        scales.append(rec.estimator.adapter.density_scale if adapt else 1.0)
+    return np.mean(curves, axis=0), float(np.mean(rmse)), scales
+
+
+@pytest.fixture(scope="module")
+def tuned():
+    return monte_carlo(1.0, False)
+
+
+@pytest.mark.parametrize("factor", [0.1, 10.0])
+def test_adaptation_brings_the_nees_back_within_20_s(tuned, factor):
+    nees, rmse, scales = monte_carlo(factor, True)
+    late = nees[GRID >= 20.0]
+    # the run-averaged NEES (6 dof) over 20-25 s and over 25-30 s inside [3, 12] (4 runs: a
+    # second's average still swings by +-30 %, the well-tuned filter's as well)
+    blocks = late.reshape(2, -1).mean(axis=1)
+    assert np.all((blocks >= 3.0) & (blocks <= 12.0)), blocks
+    assert rmse <= 1.5 * tuned[1], (rmse, tuned[1])
+    # the factor went the right way, most of the 10x back
+    assert all((s > 3.0) if factor < 1 else (s < 0.3) for s in scales), scales
+    # and without adaptation the same runs are inconsistent
+    off, _, _ = monte_carlo(factor, False)
+    off_late = off[GRID >= 20.0].mean()
+    assert off_late > 24.0 if factor < 1 else off_late < 1.5, off_late
