@@ -20,9 +20,14 @@ and their innovations are anti-correlated by about ``sigma_map^2 / q`` per axis 
 markers; the residuals of q values about their mean). ``map.position_sigma`` gives that term, and
 it is added back to a (without it, k is 0.5-0.6 for the tuned filter on the realistic profile).
 
-Control: ``log q += (dt / time_constant_s) * log k`` per frame (``dt`` the time since the last
-frame, k clipped to [1/20, 20], one frame's cross term to 20 times its expectation): an
-integrator on the log of the PSD scale q, at rest where the innovations match P. q multiplies
+Control: ``log q += (dt / time_constant_s) * (log k + var(k) / (2 max(k, 1)^2))`` per frame
+(``dt`` the time since the last frame, k clipped to [1/20, 20], one frame's cross term to 20
+times its expectation, var(k) from the spread of the window's frames about k; the second term
+undoes the downward bias of the log of a noisy ratio): an integrator on the log of the PSD scale
+q, at rest where the innovations match P. It moves only while ``sigma(k) <= 0.3 max(k, 1)``:
+where R dominates S (the ideal profile's quiet IMU) the ratio swings 0.05-1.9 from window to
+window, and acting on it drove the matched filter's 15-state NEES from 15 to 61 (or, with the
+log corrected, to 10); gated so, the scale stays at 1 there. q multiplies
 all four PSDs of seed (8) and stays within ``[min_scale^2, max_scale^2]`` (the bounds are on the
 densities, sqrt(q)). Robust: only accepted markers enter (the gate has removed the outliers;
 gated markers are counted); a frame is clipped; the window holds about 120 frames; the time
@@ -63,6 +68,8 @@ from .model import H_markers
 MAX_FRAME_RATIO = 20.0
 #: largest factor one window may ask for (its log is what the integrator adds up)
 MAX_STEP_FACTOR = 20.0
+#: the scale moves only while the window's ratio k is known to this sigma, relative to max(k, 1)
+MAX_RELATIVE_SIGMA = 0.3
 
 
 @dataclass(frozen=True)
@@ -98,6 +105,7 @@ class ProcessNoiseAdapter:
         self._t_last: float | None = None
         self._t_start = -math.inf
         self.last_ratio = math.nan         # k of the last window
+        self.last_ratio_sigma = math.nan   # its sigma from the window's spread
         self.updates = 0                   # frames that moved the scale
         self.markers_gated = 0             # gated markers seen (not used by the statistic)
 
@@ -158,9 +166,21 @@ class ProcessNoiseAdapter:
         if len(self._window) < s.min_frames or dt <= 0.0:
             return False
         _, a, e = zip(*self._window)
-        k = min(max(sum(a) / sum(e), 1.0 / MAX_STEP_FACTOR), MAX_STEP_FACTOR)
+        a, e = np.asarray(a), np.asarray(e)
+        sum_e = float(e.sum())
+        ratio = float(a.sum()) / sum_e
+        k = min(max(ratio, 1.0 / MAX_STEP_FACTOR), MAX_STEP_FACTOR)
         self.last_ratio = k
-        log_q = math.log(self.scale) + min(dt, s.window_s) / s.time_constant_s * math.log(k)
+        # log k of a noisy k is low by var(k) / (2 k^2) on average (delta method; here bounded,
+        # with max(k, 1) for k); and where R dominates S the window's k is too noisy to act on
+        # (the ideal profile: k 0.05-1.9 from window to window): there the scale stays
+        var_k = float(np.sum((a - ratio * e) ** 2)) / (sum_e * sum_e)
+        self.last_ratio_sigma = math.sqrt(var_k)
+        ref = max(k, 1.0)
+        if var_k > (MAX_RELATIVE_SIGMA * ref) ** 2:     # the window cannot tell: do not move
+            return False
+        step = math.log(k) + var_k / (2.0 * ref * ref)
+        log_q = math.log(self.scale) + min(dt, s.window_s) / s.time_constant_s * step
         self.scale = math.exp(min(max(log_q, self._log_min), self._log_max))
         self.updates += 1
         return True
@@ -168,6 +188,7 @@ class ProcessNoiseAdapter:
     def diagnostics(self) -> dict[str, float]:
         return {"adapt.noise_density_scale": self.density_scale,
                 "adapt.window_ratio": self.last_ratio,
+                "adapt.window_ratio_sigma": self.last_ratio_sigma,
                 "adapt.window_frames": len(self._window),
                 "adapt.updates": self.updates,
                 "adapt.markers_gated": self.markers_gated}
