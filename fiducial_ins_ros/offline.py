@@ -145,6 +145,8 @@ class RunSummary:
     first_odom_ns: int | None = None
     first_marker_image_ns: int | None = None
     tracking: dict = field(default_factory=dict)
+    #: adapt.process_noise: the final factor on the configured noise densities (None: off)
+    noise_density_scale: float | None = None
 
     @property
     def speed(self) -> float:
@@ -170,6 +172,9 @@ class RunSummary:
         if self.tracking:
             lines.append("detection: {keyframe} keyframes, {tracked} tracked, {fallback} "
                          "fell back to a full frame".format(**self.tracking))
+        if self.noise_density_scale is not None:
+            lines.append(f"process-noise adaptation: noise densities x "
+                         f"{self.noise_density_scale:.3g} of the configured ones")
         shown = {k: n for k, n in sorted(self.rejections.items()) if n}
         lines.append("rejected by reason: " + (", ".join(f"{k} {n}" for k, n in shown.items())
                                                or "none"))
@@ -562,6 +567,8 @@ def _run(reader: BagReader, bag_out: str | Path, values: dict[str, Any], marker_
     summary.markers_accepted = pipe.counters["markers_accepted"]
     if sched.enabled:
         summary.tracking = dict(sched.counts)
+    if pipe.fusion.adapter is not None:
+        summary.noise_density_scale = pipe.fusion.adapter.density_scale
     return summary
 
 
