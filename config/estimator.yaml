@@ -60,6 +60,11 @@ fiducial_ins:
       # alone) after the position update: with one marker in view it is what observes yaw; three
       # or more positions observe it already. Default true.
       marker_yaw: true
+      # What a marker contributes: "position" (its position relative to the camera, seed (7),
+      # 3 numbers) or "corners" (its four corners' undistorted image coordinates predicted from
+      # the state through its mapped pose and size, 8 numbers: one marker observes yaw, and
+      # marker_yaw is not needed for it). Default position.
+      measurement: position
       # Iterated-EKF relinearisations per image at most; used only after a large correction
       # (start-up, after an outage). 1 gives the plain EKF. Default 5.
       max_iterations: 5

@@ -513,7 +513,7 @@ def _frame_update_values(stamp_ns: int, fu: Any) -> np.ndarray:
     gated = sum(r.reason == "marker_gated" for r in fu.results)
     n_ok = fu.n_accepted
     sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
-    return np.array((sec, nsec, len(fu.results), n_ok, gated, fu.nis_accepted, 3 * n_ok,
+    return np.array((sec, nsec, len(fu.results), n_ok, gated, fu.nis_accepted, fu.dof_accepted,
                      max(nis) if nis else math.nan))
 
 

@@ -386,7 +386,7 @@ class Pipeline:
             if self.last_update is not None and self.last_update.n_accepted:
                 fu = self.last_update
                 values["last_nis"] = fu.nis_accepted
-                values["last_nis_dof"] = 3 * fu.n_accepted
+                values["last_nis_dof"] = fu.dof_accepted
             values["markers_used_last_image"] = len(self.last_used_ids)
             if not f.initialized:
                 return WARN, self.waiting_reason(), values

@@ -138,6 +138,11 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("update.marker_yaw", True, "when an image gives fewer than three accepted markers, "
               "also use their in-plane rotation from their four corners after the position update "
               "(7) (core/marker_yaw.py): with one marker in view it is what observes yaw"),
+    ParamSpec("update.measurement", "position", "what a marker contributes: 'position', its "
+              "position relative to the camera (seed (7)), or 'corners', its four corners' "
+              "undistorted image coordinates predicted from the state through its mapped pose "
+              "and size (core/corners.py: 8 numbers, so one marker in view observes yaw)", "",
+              choices=("position", "corners")),
     ParamSpec("update.max_iterations", 5, "iterated-EKF relinearisations per image at most; they "
               "happen only after a large correction (start-up, after an outage); 1 = plain EKF",
               "", 1, 20),
@@ -311,11 +316,16 @@ class EstimatorConfig:
     initial_sigmas: np.ndarray = field(repr=False)  # (15,) 1-sigma per state
     map_position_sigma: float = 0.0                 # [m] per axis, added to every R of (7)
     update_marker_yaw: bool = False
+    update_measurement: str = "position"
 
     @property
     def gate_nis(self) -> float:
         """The NIS gate per marker: the ``gate_probability`` quantile of chi-square, 3 dof."""
-        return chi2_3_quantile(self.gate_probability)
+        return chi2_quantile(self.gate_probability, 3)
+
+    def gate_nis_dof(self, dof: int) -> float:
+        """The NIS gate of a measurement with ``dof`` degrees of freedom (8: a marker's corners)."""
+        return chi2_quantile(self.gate_probability, dof)
 
     @staticmethod
     def from_params(values: Mapping[str, Any], ignore_prefixes: Iterable[str] = ()) -> "EstimatorConfig":
@@ -346,7 +356,7 @@ class EstimatorConfig:
             gate_probability=p["gate.probability"], update_mode=p["update.mode"],
             update_max_iterations=p["update.max_iterations"],
             initial_sigmas=sig, map_position_sigma=p["map.position_sigma"],
-            update_marker_yaw=p["update.marker_yaw"],
+            update_marker_yaw=p["update.marker_yaw"], update_measurement=p["update.measurement"],
         )
 
     @staticmethod
@@ -368,23 +378,51 @@ class EstimatorConfig:
 
 
 def chi2_3_quantile(p: float) -> float:
-    """The ``p`` quantile of the chi-square distribution with 3 degrees of freedom (what
-    ``scipy.stats.chi2.ppf(p, 3)`` gives, to a few ulp; importing scipy.stats costs 0.4-0.5 s
-    of start-up, more than the rest of the filter's imports). Newton's method on the upper tail
-    ``Q(x) = erfc(sqrt(x/2)) + sqrt(2x/pi) exp(-x/2)`` (so that p near 1 keeps its precision),
-    from the Wilson-Hilferty approximation. ``p`` in (0, 1)."""
+    """The ``p`` quantile of chi-square with 3 dof (:func:`chi2_quantile`)."""
+    return chi2_quantile(p, 3)
+
+
+def chi2_upper_tail(x: float, dof: int) -> float:
+    """``Q(x) = P(chi2_dof > x)`` for an integer dof >= 1, in closed form: for even dof
+    ``exp(-x/2) sum_{j<dof/2} (x/2)^j / j!``; for odd dof ``erfc(sqrt(x/2))`` plus
+    ``exp(-x/2) sum_{j=1}^{(dof-1)/2} (x/2)^(j-1/2) / Gamma(j+1/2)``."""
+    h = 0.5 * x
+    if dof % 2 == 0:
+        term, total = 1.0, 1.0
+        for j in range(1, dof // 2):
+            term *= h / j
+            total += term
+        return math.exp(-h) * total
+    total = math.erfc(math.sqrt(h))
+    term = math.sqrt(h) / math.gamma(1.5)          # (x/2)^(1/2) / Gamma(3/2)
+    for j in range(1, (dof - 1) // 2 + 1):
+        total += math.exp(-h) * term
+        term *= h / (j + 0.5)
+    return total
+
+
+def chi2_quantile(p: float, dof: int = 3) -> float:
+    """The ``p`` quantile of the chi-square distribution with ``dof`` (integer >= 1) degrees of
+    freedom (what ``scipy.stats.chi2.ppf(p, dof)`` gives, to a few ulp; importing scipy.stats
+    costs 0.4-0.5 s of start-up, more than the rest of the filter's imports). Newton's method on
+    the upper tail :func:`chi2_upper_tail` (so that p near 1 keeps its precision), from the
+    Wilson-Hilferty approximation. ``p`` in (0, 1)."""
     p = float(p)
     if not 0.0 < p < 1.0:
         raise ValueError(f"chi-square quantile of p = {p}: p must be in (0, 1)")
+    if int(dof) != dof or dof < 1:
+        raise ValueError(f"chi-square quantile with {dof} dof: dof must be an integer >= 1")
     from statistics import NormalDist
 
+    k = int(dof)
     q = 1.0 - p
     z = NormalDist().inv_cdf(p)
-    x = max(3.0 * (1.0 - 2.0 / 27.0 + z * math.sqrt(2.0 / 27.0)) ** 3, 1e-6)
+    c = 2.0 / (9.0 * k)
+    x = max(k * (1.0 - c + z * math.sqrt(c)) ** 3, 1e-6)
+    log_norm = 0.5 * k * math.log(2.0) + math.lgamma(0.5 * k)
     for _ in range(100):
-        s = math.sqrt(0.5 * x)
-        tail = math.erfc(s) + math.sqrt(2.0 * x / math.pi) * math.exp(-0.5 * x)
-        pdf = math.sqrt(x / (2.0 * math.pi)) * math.exp(-0.5 * x)
+        tail = chi2_upper_tail(x, k)
+        pdf = math.exp((0.5 * k - 1.0) * math.log(x) - 0.5 * x - log_norm)
         step = (tail - q) / pdf if p > 0.5 else ((1.0 - tail) - p) / -pdf
         x_new = x + step
         if x_new <= 0.0:

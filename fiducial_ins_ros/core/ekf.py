@@ -15,6 +15,11 @@ Update (all markers of one image, linearised once at the prior):
         prior: the iterated EKF (Bar-Shalom et al. 10.5.2). ``update.max_iterations = 1`` gives
         the plain EKF.
 
+With ``update.measurement: corners`` a marker that carries its corners is measured by them
+instead (:mod:`.corners`: 8 dof per marker, gated at chi2_8(p)), through the same gain (5) and
+Joseph form (6) (:func:`linear_update`), stacked over the markers of the image and iterated as
+in (7); markers without corners (the ideal signal-level simulator's) keep measurement (7).
+
 Rejected inputs never touch the state; each rejection is counted by reason.
 """
 from __future__ import annotations
@@ -27,6 +32,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .config import EstimatorConfig
+from .corners import block_nis, corner_arrays, corner_noise, has_corners, linearize_corners
 from .marker_yaw import yaw_measurements
 from .measurements import ImuSample, MarkerFrame, MarkerObservation
 from .model import (_F_CONST, _F_IDX, SINGULARITY_COS, F_matrix, attitude_noise_entries,
@@ -50,7 +56,9 @@ class PredictResult(NamedTuple):
 
 
 class UpdateResult(NamedTuple):
-    """One marker's update: innovation nu (3,) [m], S (3, 3) [m^2], NIS, gate decision, reason."""
+    """One marker's update: innovation nu (dof,), S (dof, dof), NIS, gate decision, reason and
+    the measurement's dof: 3 for measurement (7) (nu in m), 8 for the corners (nu in normalised
+    image coordinates, :mod:`.corners`)."""
 
     marker_id: int
     innovation: np.ndarray
@@ -58,6 +66,7 @@ class UpdateResult(NamedTuple):
     nis: float
     accepted: bool
     reason: str | None = None
+    dof: int = 3
 
 
 class FrameUpdate(NamedTuple):
@@ -76,8 +85,13 @@ class FrameUpdate(NamedTuple):
 
     @property
     def nis_accepted(self) -> float:
-        """Sum of the NIS of the accepted markers (chi-square with 3 n_accepted dof)."""
+        """Sum of the NIS of the accepted markers (chi-square with :attr:`dof_accepted` dof)."""
         return float(sum(r.nis for r in self.results if r.accepted))
+
+    @property
+    def dof_accepted(self) -> int:
+        """Degrees of freedom of the accepted markers' measurements (3 or 8 each)."""
+        return sum(r.dof for r in self.results if r.accepted)
 
 
 class EkfSnapshot(NamedTuple):
@@ -113,6 +127,8 @@ class Ekf:
         self._imu_is_body = bool(np.allclose(c.D_BI, np.eye(3)))
         self._gate = c.gate_nis
         self._gate_1 = NormalDist().inv_cdf(0.5 + 0.5 * c.gate_probability) ** 2   # 1 dof
+        self._corners = c.update_measurement == "corners"
+        self._gate_8 = c.gate_nis_dof(8)
         self._max_iterations = c.update_max_iterations
         self._use_kernel = _KERNEL is not None and c.update_mode == "stacked"
         self._D_CB = c.D_CB
@@ -303,6 +319,8 @@ class Ekf:
         the accepted ones are then applied together, stacked or sequentially per
         ``update.mode`` (identical results: both linearise once at the prior). Stacked, with
         numba installed, the steps run compiled (:mod:`.update_kernel`; same results).
+        With ``update.measurement: corners`` the markers that carry corners are measured by them
+        (:meth:`_update_corners`), after measurement (7) of any that do not.
         """
         obs = frame.observations
         if not obs:
@@ -310,6 +328,24 @@ class Ekf:
         if self.t is None:
             self.counters["not_initialized"] += len(obs)
             return FrameUpdate(frame.t, tuple(_rejected(o.marker_id, "not_initialized") for o in obs))
+        if self._corners:
+            with_c = [has_corners(o) for o in obs]
+            if any(with_c):
+                results: list[UpdateResult | None] = [None] * len(obs)
+                rest = [i for i, c in enumerate(with_c) if not c]
+                if rest:
+                    fu = self._update_positions(MarkerFrame(frame.t, tuple(obs[i] for i in rest)))
+                    for i, r in zip(rest, fu.results):
+                        results[i] = r
+                idx = [i for i, c in enumerate(with_c) if c]
+                for i, r in zip(idx, self._update_corners([obs[i] for i in idx])):
+                    results[i] = r
+                return FrameUpdate(frame.t, tuple(results))  # type: ignore[arg-type]
+        return self._update_positions(frame)
+
+    def _update_positions(self, frame: MarkerFrame) -> FrameUpdate:
+        """Measurement (7) of every marker of ``frame`` (:meth:`update`), the filter running."""
+        obs = frame.observations
         arrays = _stack_observations(obs)
         results: list[UpdateResult | None] = [None] * len(obs)
         if arrays is not None and self._use_kernel:
@@ -369,6 +405,77 @@ class Ekf:
             if r.accepted:
                 results[i] = UpdateResult(r.marker_id, r.innovation, r.S, r.nis, False,
                                           "update_non_finite")
+
+    def _update_corners(self, obs) -> list[UpdateResult]:
+        """The corners of the markers ``obs`` (all :func:`.corners.has_corners`): each gated on
+        its 8-dof NIS against the prior, the accepted ones applied together by
+        :func:`linear_update`, relinearised (iterated EKF, up to ``update.max_iterations``) while
+        the model's curvature over the correction exceeds a tenth of the smallest corner sigma:
+        ``|h(x+) - h(x_lin) - H (x+ - x_lin)|``. Returns the results in the order of ``obs``."""
+        results: list[UpdateResult] = [None] * len(obs)  # type: ignore[list-item]
+        y, C, r_G, R_GM, size = corner_arrays(obs)
+        finite = (np.isfinite(y).all(1) & np.isfinite(C).reshape(len(obs), -1).all(1)
+                  & np.isfinite(r_G).all(1) & np.isfinite(R_GM).reshape(len(obs), -1).all(1))
+        valid = []
+        for i, o in enumerate(obs):
+            reason = None if finite[i] else "marker_non_finite"
+            if reason is None:
+                try:
+                    np.linalg.cholesky(C[i])
+                except np.linalg.LinAlgError:
+                    reason = "marker_covariance_not_positive"
+            if reason is None:
+                valid.append(i)
+            else:
+                self.counters[reason] += 1
+                results[i] = UpdateResult(o.marker_id, np.full(8, np.nan), np.full((8, 8), np.nan),
+                                          math.nan, False, reason, 8)
+        if not valid:
+            return results
+        if len(valid) < len(obs):
+            y, C, r_G, R_GM, size = y[valid], C[valid], r_G[valid], R_GM[valid], size[valid]
+        x, P = self.x, self.P
+        sigma_m = self.config.map_position_sigma
+        lin = (self._D_CB, self._r_B_CB, self._c_C)
+        h, H, J_m = linearize_corners(x, r_G, R_GM, size, *lin)
+        R = corner_noise(C, J_m, sigma_m)
+        nu = y - h                                                                    # (3)
+        S_blocks = np.einsum("qik,kl,qjl->qij", H, P, H) + R
+        nis = block_nis(S_blocks, nu)                                                 # (4)
+        keep = nis <= self._gate_8
+        for j, i in enumerate(valid):
+            ok = bool(keep[j])
+            if not ok:
+                self.counters["marker_gated"] += 1
+            results[i] = UpdateResult(obs[i].marker_id, nu[j], S_blocks[j], float(nis[j]), ok,
+                                      None if ok else "marker_gated", 8)
+        if not keep.any():
+            return results
+        y, C, r_G, R_GM, size = y[keep], C[keep], r_G[keep], R_GM[keep], size[keep]
+        h, H, R = h[keep], H[keep], R[keep]
+        tol = 0.1 * math.sqrt(float(np.min(np.diagonal(R, axis1=1, axis2=2))))
+        try:
+            x_new, P_new = linear_update(x, P, (y - h).ravel(), H.reshape(-1, N_STATE),
+                                         _block_diag(R))                             # (5)-(6)
+            iterations = 1
+            x_lin = x
+            while iterations < self._max_iterations:                                  # (7)
+                h2, H2, J2 = linearize_corners(x_new, r_G, R_GM, size, *lin)
+                curvature = h2 - h - (H @ (x_new - x_lin))
+                if not float(np.max(np.abs(curvature))) > tol:
+                    break
+                x_lin, h, H = x_new, h2, H2
+                nu2 = y - h - H @ (x - x_lin)                  # the innovation about the prior
+                x_new, P_new = linear_update(x, P, nu2.ravel(), H.reshape(-1, N_STATE),
+                                             _block_diag(corner_noise(C, J2, sigma_m)))
+                iterations += 1
+            if iterations > 1:
+                self.counters["update_iterated"] += 1
+        except np.linalg.LinAlgError:
+            self._accept(x, P, False, valid, results)
+            return results
+        self._accept(x_new, P_new, True, valid, results)
+        return results
 
     def update_marker_yaw(self, observations) -> int:
         """The in-plane rotation of the given markers (:mod:`.marker_yaw`), each gated at the
@@ -512,10 +619,11 @@ def _rejected(marker_id: int, reason: str) -> UpdateResult:
 
 
 def _block_diag(Rm: np.ndarray) -> np.ndarray:
-    m = Rm.shape[0]
-    out = np.zeros((3 * m, 3 * m))
+    """The block-diagonal matrix (k m, k m) of m blocks Rm (m, k, k)."""
+    m, k = Rm.shape[0], Rm.shape[1]
+    out = np.zeros((k * m, k * m))
     for j in range(m):
-        out[3 * j:3 * j + 3, 3 * j:3 * j + 3] = Rm[j]
+        out[k * j:k * j + k, k * j:k * j + k] = Rm[j]
     return out
 
 

@@ -36,7 +36,7 @@ from __future__ import annotations
 import bisect
 import math
 from collections import Counter, deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Deque
 
 import numpy as np
@@ -45,7 +45,7 @@ from .config import EstimatorConfig
 from .ekf import Ekf, EkfSnapshot, FrameUpdate
 from .initialization import (PoseFix, StillWindow, apply_still_window, best_single_marker_fix,
                              gravity_update, initial_state, pose_from_markers, still_window)
-from .measurements import ImuSample, MarkerFrame, MarkerObservation
+from .measurements import ImuSample, MarkerFrame
 from .model import gravity_G
 from .recovery import RecoveryMonitor
 from .rotations import euler_to_D
@@ -417,28 +417,30 @@ class FusionEstimator:
 
 
 def marker_update(ekf: Ekf, frame: MarkerFrame) -> FrameUpdate:
-    """One image's update: measurement (7) of every marker, then, if ``update.marker_yaw`` and
-    fewer than three markers were accepted, the in-plane rotation of those
+    """One image's update: measurement (7) of every marker (or its corners, with
+    ``update.measurement: corners``), then, if ``update.marker_yaw`` and fewer than three
+    markers were accepted by their position, the in-plane rotation of those
     (:meth:`.ekf.Ekf.update_marker_yaw`): three or more positions observe yaw already (and
     computing it costs about as much as the position update), one or two leave it weak or
-    unobserved. ``frame`` already carries the map's uncertainty (:func:`with_map_uncertainty`).
-    The RTS smoother's forward pass runs this same function."""
+    unobserved. A marker measured by its corners has its whole attitude in them already, so it
+    never gets the yaw term. ``frame`` already carries the map's uncertainty
+    (:func:`with_map_uncertainty`). The RTS smoother's forward pass runs this same function."""
     fu = ekf.update(frame)
-    if 0 < fu.n_accepted < 3 and ekf.config.update_marker_yaw:
-        accepted = {r.marker_id for r in fu.results if r.accepted}
-        ekf.update_marker_yaw([o for o in frame.observations if o.marker_id in accepted])
+    if ekf.config.update_marker_yaw:
+        accepted = {r.marker_id for r in fu.results if r.accepted and r.dof == 3}
+        if 0 < len(accepted) < 3:
+            ekf.update_marker_yaw([o for o in frame.observations if o.marker_id in accepted])
     return fu
 
 
 def with_map_uncertainty(frame: MarkerFrame, sigma: float) -> MarkerFrame:
     """``frame`` with ``sigma^2 I`` added to every marker's R: an error of the mapped position
-    r_G^{i/G} (isotropic, so the same in C) enters measurement (7) like measurement noise."""
+    r_G^{i/G} (isotropic, so the same in C) enters measurement (7) like measurement noise. (The
+    corners' R gets it through their Jacobian, in the update: :func:`.corners.corner_noise`.)"""
     if sigma <= 0.0 or not frame.observations:
         return frame
     add = (sigma * sigma) * np.eye(3)
-    return MarkerFrame(frame.t, tuple(
-        MarkerObservation(o.marker_id, o.r_C_iC, o.R_C + add, o.r_G_iG, o.R_CM, o.R_GM, o.pose_cov)
-        for o in frame.observations))
+    return MarkerFrame(frame.t, tuple(replace(o, R_C=o.R_C + add) for o in frame.observations))
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:

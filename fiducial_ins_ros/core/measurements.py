@@ -40,6 +40,12 @@ class MarkerObservation:
     R_CM: np.ndarray | None = None
     R_GM: np.ndarray | None = None
     pose_cov: np.ndarray | None = None
+    #: optional, for ``update.measurement: corners`` (:mod:`.corners`): the four corners (4, 2)
+    #: as undistorted normalised image coordinates (x/z, y/z in C), OpenCV's order, their
+    #: covariance (8, 8) (ordered x0, y0, x1, ...), and the marker's mapped edge size [m]
+    corners_n: np.ndarray | None = None
+    corners_cov: np.ndarray | None = None
+    size: float | None = None
 
 
 @dataclass(frozen=True, slots=True)

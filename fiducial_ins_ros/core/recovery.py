@@ -153,7 +153,8 @@ class RecoveryMonitor:
         gated = sum(1 for r in usable if not r.accepted)
         # the window holds the accepted markers' NIS: a gated outlier (one wrong map entry) is
         # the gate's business, a filter that accepts markers far outside their band is not fine
-        self._window.append((sum(r.nis for r in usable if r.accepted), 3 * (len(usable) - gated)))
+        self._window.append((sum(r.nis for r in usable if r.accepted),
+                             sum(r.dof for r in usable if r.accepted)))
         failing = gated > s.fail_fraction * len(usable)
         self._failed = self._failed + 1 if failing else 0
         nis, dof = map(sum, zip(*self._window))

@@ -103,7 +103,8 @@ def run_once(case: StudyCase, seed: int, duration: float = 30.0, settle_s: float
     ``tag_att`` [deg], ``tag_avail`` [0..1], ``imu_pos`` [m], ``smoother_pos`` [m],
     ``smoother_att`` [deg], ``ekf_vs_forward`` (max |difference| of the two EKF runs),
     ``ekf_pose_nees`` (6 dof, mean), ``ekf_final`` [m] (position error at the end),
-    ``ekf_start`` [s] (first output after the start of the run), ``ekf_recoveries``.
+    ``ekf_start`` [s] (first output after the start of the run), ``ekf_recoveries``, ``ekf_yaw``
+    [deg] (RMSE of psi), ``ekf_gated`` (fraction of the markers measured that the gate rejected).
     """
     if duration <= settle_s:
         raise EvaluationError(f"duration {duration} s must exceed the settle time {settle_s} s")
@@ -128,7 +129,10 @@ def run_once(case: StudyCase, seed: int, duration: float = 30.0, settle_s: float
            "ekf_pose_nees": float(np.mean(pose_nees(rec)[keep])),
            "ekf_final": float(np.linalg.norm(rec.error[-1, POS])),
            "ekf_start": float(rec.t[0] - run.imu.t[0]),
-           "ekf_recoveries": float(rec.estimator.all_counters().get("recoveries", 0))}
+           "ekf_recoveries": float(rec.estimator.all_counters().get("recoveries", 0)),
+           "ekf_yaw": float(np.degrees(np.sqrt(np.mean(e_ekf[:, 8] ** 2)))),
+           "ekf_gated": rec.estimator.all_counters().get("marker_gated", 0)
+           / max(1, sum(len(f.observations) for f in run.frames))}
 
     if not baselines:
         return out

@@ -168,7 +168,7 @@ def run_filter(run: SignalRun, estimator: FusionEstimator | None = None,
 
     def record(fu):
         if fu.n_accepted:
-            nis.append((fu.t, fu.nis_accepted, 3 * fu.n_accepted))
+            nis.append((fu.t, fu.nis_accepted, fu.dof_accepted))
         if previous is not None:
             previous(fu)
     est.on_frame_update = record

@@ -54,12 +54,12 @@ No rclpy and no cv2 here.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
-from ..core.measurements import MarkerFrame, MarkerObservation
+from ..core.measurements import MarkerFrame
 from ..errors import ConfigError, InputRejected
 
 __all__ = ["CORNER_NOISE_MODES", "CornerNoiseConfig", "CornerNoiseEstimator", "TRIM_CHI2",
@@ -209,8 +209,8 @@ class CornerNoiseEstimator:
             return frame
         k2 = self.scale ** 2
         return MarkerFrame(frame.t, tuple(
-            MarkerObservation(o.marker_id, o.r_C_iC, o.R_C * k2, o.r_G_iG, o.R_CM, o.R_GM,
-                              None if o.pose_cov is None else o.pose_cov * k2) if f else o
+            replace(o, R_C=o.R_C * k2, pose_cov=None if o.pose_cov is None else o.pose_cov * k2,
+                    corners_cov=None if o.corners_cov is None else o.corners_cov * k2) if f else o
             for o, f in zip(frame.observations, refined)))
 
     def diagnostics(self) -> dict[str, float | int | str]:

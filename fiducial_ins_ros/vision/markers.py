@@ -22,6 +22,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from ..core.corners import UNIT_CORNERS
 from ..core.rotations import matrix_from_quat, quat_from_matrix
 from ..errors import MarkerMapError
 
@@ -48,9 +49,7 @@ class Marker:
     def corners_G(self) -> np.ndarray:
         """The four corners in G (4, 3), in OpenCV's ArUco order: top-left, top-right,
         bottom-right, bottom-left of the printed image (marker frame (-s,s), (s,s), (s,-s), (-s,-s))."""
-        s = self.size / 2.0
-        local = np.array([[-s, s, 0.0], [s, s, 0.0], [s, -s, 0.0], [-s, -s, 0.0]])
-        return self.r_G_iG + local @ self.R_GM.T
+        return self.r_G_iG + (self.size * UNIT_CORNERS) @ self.R_GM.T
 
 
 @dataclass(frozen=True)

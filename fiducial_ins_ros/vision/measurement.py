@@ -51,6 +51,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from ..core.corners import UNIT_CORNERS
 from ..core.measurements import MarkerFrame, MarkerObservation
 from ..errors import ConfigError, InputRejected
 from .camera import CameraModel
@@ -142,8 +143,7 @@ class FrameReport:
 
 def marker_object_points(size: float) -> np.ndarray:
     """Corners (4, 3) in the marker frame in OpenCV order, as SOLVEPNP_IPPE_SQUARE requires."""
-    s = size / 2.0
-    return np.array([[-s, s, 0.0], [s, s, 0.0], [s, -s, 0.0], [-s, -s, 0.0]])
+    return float(size) * UNIT_CORNERS
 
 
 _GN_TOL_PX = 1e-2
@@ -307,7 +307,7 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
 
 _EYE6_DAMP = 1e-9 * np.eye(6)
 _UNIT_SQUARE = np.array([[-1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])
-_UNIT_OBJECT = np.array([[-0.5, 0.5, 0.0], [0.5, 0.5, 0.0], [0.5, -0.5, 0.0], [-0.5, -0.5, 0.0]])
+_UNIT_OBJECT = UNIT_CORNERS
 # phi (m, 3) @ _SKEW_MAP -> [phi x] (m, 9), row-major
 _SKEW_MAP = np.zeros((3, 9))
 _SKEW_MAP[2, 1], _SKEW_MAP[1, 2], _SKEW_MAP[0, 5] = -1.0, 1.0, -1.0
@@ -323,6 +323,37 @@ def normalized_points(camera: CameraModel, corners: np.ndarray) -> np.ndarray:
     y = out[..., 1]
     np.divide(uv[..., 1] - cy, fy, out=y)
     out[..., 0] = ((uv[..., 0] - cx - sk * y) if sk else (uv[..., 0] - cx)) / fx
+    return out
+
+
+def normalized_corner_cov(camera: CameraModel, xn: np.ndarray, sigma_px) -> np.ndarray:
+    """Covariance (n, 4, 2, 2) of undistorted normalised corners xn (n, 4, 2) whose pixels have
+    independent noise ``sigma_px`` (scalar or (n,)) per coordinate: ``sigma^2 J^-1 J^-T`` per
+    corner, J = d pixel / d normalised (K's focal lengths and skew, times the lens' distortion
+    Jacobian there, by central differences through :meth:`CameraModel.project`)."""
+    xn = np.asarray(xn, float).reshape(-1, 4, 2)
+    n = xn.shape[0]
+    fx, fy, _, _, sk = camera.intrinsics
+    if camera.is_distorted:
+        h = 1e-6
+        offs = np.array([[h, 0.0], [-h, 0.0], [0.0, h], [0.0, -h]])
+        p = (xn[:, :, None, :] + offs).reshape(-1, 2)
+        uv = camera.project(np.column_stack((p, np.ones(len(p))))).reshape(n, 4, 4, 2)
+        J = np.stack(((uv[:, :, 0] - uv[:, :, 1]), (uv[:, :, 2] - uv[:, :, 3])), axis=-1) / (2 * h)
+    else:
+        J = np.broadcast_to(np.array([[fx, sk], [0.0, fy]]), (n, 4, 2, 2))
+    with np.errstate(invalid="ignore"):
+        Ji = np.linalg.inv(np.where(np.isfinite(J), J, np.nan))
+    s2 = np.broadcast_to(np.asarray(sigma_px, float) ** 2, (n,))[:, None, None, None]
+    return s2 * (Ji @ np.swapaxes(Ji, -1, -2))
+
+
+def _corner_blocks(c: np.ndarray) -> np.ndarray:
+    """The (8, 8) block-diagonal covariance of four corners from their 2 x 2 blocks (16,)."""
+    out = np.zeros((8, 8))
+    b = c.reshape(4, 2, 2)
+    for k in range(4):
+        out[2 * k:2 * k + 2, 2 * k:2 * k + 2] = b[k]
     return out
 
 
@@ -499,8 +530,9 @@ def _pinhole_with_jacobian(camera: CameraModel, RX: np.ndarray, P: np.ndarray
 #: Column ranges of a PackedFrame's ``sol`` rows.
 _SOL = {"r_C": slice(0, 3), "R_C": slice(3, 12), "r_G": slice(12, 15), "resid2": 15,
         "sigma": 16, "refined": 17, "R_CM": slice(18, 27), "R_GM": slice(27, 36),
-        "pose_cov": slice(36, 72)}
-SOL_COLUMNS = 72
+        "pose_cov": slice(36, 72), "corners_n": slice(72, 80), "corners_cov": slice(80, 96),
+        "size": 96}
+SOL_COLUMNS = 97
 
 
 class PackedFrame(NamedTuple):
@@ -511,7 +543,9 @@ class PackedFrame(NamedTuple):
     ids, status: per detection; corners (n, 4, 2) [px]; sol (n, SOL_COLUMNS): r_C_iC (3), R_C
     (9, row-major), r_G_iG (3), the fit's squared residual [px^2], the corner sigma R_C was
     computed with [px], 1.0 / 0.0 for edge-refined / raw corners, the marker's attitude R_CM (9),
-    its mapped attitude R_GM (9) and the pose covariance over [dphi, dt] (36) of each detection
+    its mapped attitude R_GM (9), the pose covariance over [dphi, dt] (36), the corners as
+    undistorted normalised coordinates (8), their 2 x 2 covariances (16,
+    :func:`normalized_corner_cov`) and the mapped edge size [m] of each detection
     with a solution (``has``), NaN otherwise (:data:`_SOL` names the column ranges). The
     residuals travel back with the frame so that the corner noise is estimated where the frames
     are applied, in their order (:class:`~.corner_noise.CornerNoiseEstimator`), whatever process
@@ -548,7 +582,10 @@ def unpack_frame(p: PackedFrame) -> tuple[MarkerFrame, FrameReport]:
             obs.append(MarkerObservation(mid, row[_SOL["r_C"]], row[_SOL["R_C"]].reshape(3, 3),
                                          row[_SOL["r_G"]], row[_SOL["R_CM"]].reshape(3, 3),
                                          row[_SOL["R_GM"]].reshape(3, 3),
-                                         row[_SOL["pose_cov"]].reshape(6, 6)))
+                                         row[_SOL["pose_cov"]].reshape(6, 6),
+                                         row[_SOL["corners_n"]].reshape(4, 2),
+                                         _corner_blocks(row[_SOL["corners_cov"]]),
+                                         float(row[_SOL["size"]])))
     t = p.t
     return (MarkerFrame(t, tuple(obs)),
             FrameReport(t, tuple(results), p.rejections, p.unmapped_ids, p.error, p.detect_ms,
@@ -682,6 +719,11 @@ class MarkerMeasurer:
             rows[:, _SOL["refined"]] = ~(unref if every else unref[todo])
             rows[:, _SOL["R_CM"]] = R_CM.reshape(-1, 9)
             rows[:, _SOL["pose_cov"]] = pose_cov.reshape(-1, 36)
+            xn = normalized_points(self.camera, corners if every else corners[todo])
+            rows[:, _SOL["corners_n"]] = xn.reshape(-1, 8)
+            rows[:, _SOL["corners_cov"]] = normalized_corner_cov(self.camera, xn,
+                                                                 sigma).reshape(-1, 16)
+            rows[:, _SOL["size"]] = sizes
             for j, (k, g, f, o) in enumerate(zip(todo, ok.tolist(), far.tolist(),
                                                  oblique.tolist())):
                 has[k] = g

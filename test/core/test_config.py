@@ -75,6 +75,18 @@ def test_chi2_quantile_for_three_dof_is_scipys(p):
     assert chi2_3_quantile(p) == pytest.approx(chi2.ppf(p, 3), rel=1e-14)
 
 
+@pytest.mark.parametrize("dof", [1, 2, 3, 4, 5, 8, 16, 24])
+@pytest.mark.parametrize("p", [0.01, 0.5, 0.95, 0.999, 1 - 1e-9])
+def test_chi2_quantile_for_any_dof_is_scipys(p, dof):
+    from scipy.stats import chi2
+
+    from fiducial_ins_ros.core.config import chi2_quantile
+
+    assert chi2_quantile(p, dof) == pytest.approx(chi2.ppf(p, dof), rel=1e-13)
+    with pytest.raises(ValueError, match="dof must be"):
+        chi2_quantile(p, 0)
+
+
 def test_chi2_quantile_rejects_p_outside_0_1():
     from fiducial_ins_ros.core.config import chi2_3_quantile
 

@@ -1,0 +1,120 @@
+"""A marker's four corners as the measurement: ``update.measurement: corners`` (issue 12).
+
+Measurement (7) is the marker's position alone; with one marker in view it leaves yaw
+unobserved. The four corners carry the marker's whole pose (8 numbers for 6 dof), so here they
+are the measurement, tightly coupled: for mapped marker i (centre ``r_G^{i/G}``, attitude
+``R_GM`` mapping marker to G coordinates, edge ``s``) corner k lies at
+``p_G^k = r_G^{i/G} + R_GM s U_k`` (``U_k``: :data:`UNIT_CORNERS`, OpenCV's order), in the
+camera at ``p_C^k = D^{C/B} (D(alpha) (p_G^k - r_G^{B/G}) - r_B^{C/B})`` (seed (9) applied to the
+corner) and in the image at the undistorted normalised coordinates
+
+``y^k = h^k(x) + n^k,   h^k(x) = (p_C^k,x / p_C^k,z,  p_C^k,y / p_C^k,z)``.
+
+The vision gives ``y`` (the detector's corners undistorted, :mod:`..vision.measurement`) and
+their covariance (the corner noise over the focal length, through the lens model). The map's
+uncertainty (``map.position_sigma``, per axis) enters as ``sigma_m^2 J_m J_m^T`` with
+``J_m = dh/dr_G^{i/G}``: one shift of the marker moves all four corners, so it is correlated
+across them (and it depends on the state, so it is recomputed at every linearisation).
+
+Jacobian (analytic): ``dh^k/dx = Pi_k dp_C^k/dx`` with ``Pi_k = (1/z) [[1, 0, -h_x], [0, 1, -h_y]]``
+and ``dp_C^k/dx`` the Jacobian of seed (9) (:func:`.model.linearize_markers`: ``-D^{C/B} D`` on
+the position, ``D^{C/B} dD/dalpha_j (p_G^k - r)`` on the attitude); ``dp_C^k/dr_G^{i/G} =
+D^{C/B} D``. Checked against central differences in test/core/test_corners.py.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .measurements import MarkerObservation
+from .model import linearize_markers
+from .state import N_STATE, POS
+
+#: A unit marker's corners (4, 3) in the marker frame, OpenCV's ArUco order (top-left, top-right,
+#: bottom-right, bottom-left of the printed image; what SOLVEPNP_IPPE_SQUARE expects). Times the
+#: edge size: the corners of a mapped marker (the vision's object points are these).
+UNIT_CORNERS = np.array([[-0.5, 0.5, 0.0], [0.5, 0.5, 0.0], [0.5, -0.5, 0.0], [-0.5, -0.5, 0.0]])
+UNIT_CORNERS.flags.writeable = False
+
+#: Predicted corners closer to the camera plane than this [m] cannot be projected (NaN h).
+MIN_DEPTH = 1e-6
+
+
+def has_corners(obs: MarkerObservation) -> bool:
+    """Whether the observation carries its corners for this measurement (shapes checked)."""
+    return (obs.corners_n is not None and obs.corners_cov is not None and obs.R_GM is not None
+            and np.shape(obs.corners_n) == (4, 2) and np.shape(obs.corners_cov) == (8, 8)
+            and np.shape(obs.R_GM) == (3, 3) and obs.size is not None and obs.size > 0.0)
+
+
+def corners_G(r_G_iG: np.ndarray, R_GM: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """The corners in G (q, 4, 3) of q markers: centres (q, 3), attitudes (q, 3, 3), edges (q,)."""
+    local = np.asarray(size, float).reshape(-1, 1, 1) * UNIT_CORNERS               # (q, 4, 3)
+    return np.asarray(r_G_iG, float)[:, None, :] + local @ np.asarray(R_GM, float).transpose(0, 2, 1)
+
+
+def linearize_corners(x: np.ndarray, r_G_iG: np.ndarray, R_GM: np.ndarray, size: np.ndarray,
+                      D_CB: np.ndarray, r_B_CB: np.ndarray, c_C: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``h (q, 8)``, ``H = dh/dx (q, 8, 15)`` and ``J_m = dh/dr_G^{i/G} (q, 8, 3)`` of q markers
+    at state x (module docstring); rows ordered corner 0 x, corner 0 y, corner 1 x, ...
+    A corner at depth below :data:`MIN_DEPTH` gives NaN rows (the marker cannot be predicted)."""
+    q = np.asarray(r_G_iG).reshape(-1, 3).shape[0]
+    P_G = corners_G(np.asarray(r_G_iG, float).reshape(-1, 3), R_GM, size).reshape(-1, 3)
+    p_C, Hp = linearize_markers(x, P_G, D_CB, r_B_CB, c_C)           # (4q, 3), (12q, 15)
+    Hp = Hp.reshape(-1, 3, N_STATE)
+    z = p_C[:, 2]
+    iz = np.divide(1.0, z, out=np.full(z.shape, np.nan), where=z > MIN_DEPTH)
+    hx, hy = p_C[:, 0] * iz, p_C[:, 1] * iz
+    Pi = np.zeros((p_C.shape[0], 2, 3))                              # d(h_x, h_y) / d p_C
+    Pi[:, 0, 0] = Pi[:, 1, 1] = iz
+    Pi[:, 0, 2], Pi[:, 1, 2] = -hx * iz, -hy * iz
+    H = Pi @ Hp                                                      # (4q, 2, 15)
+    J_m = -(Pi @ Hp[:, :, POS])                                      # dp_C/dr_i = -dp_C/dr
+    h = np.stack((hx, hy), axis=1)
+    return h.reshape(q, 8), H.reshape(q, 8, N_STATE), J_m.reshape(q, 8, 3)
+
+
+def corner_arrays(obs) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The corner measurements of observations that :func:`has_corners`, stacked: ``y (q, 8)``,
+    their noise ``C (q, 8, 8)``, centres ``(q, 3)``, attitudes ``(q, 3, 3)``, edges ``(q,)``."""
+    y = np.array([o.corners_n for o in obs], float).reshape(-1, 8)
+    C = np.array([o.corners_cov for o in obs], float).reshape(-1, 8, 8)
+    r = np.array([o.r_G_iG for o in obs], float).reshape(-1, 3)
+    R = np.array([o.R_GM for o in obs], float).reshape(-1, 3, 3)
+    s = np.array([o.size for o in obs], float)
+    return y, C, r, R, s
+
+
+def corner_noise(C: np.ndarray, J_m: np.ndarray, map_sigma: float) -> np.ndarray:
+    """R (q, 8, 8) of each marker's corners: their own noise C plus the map's
+    ``sigma_m^2 J_m J_m^T`` (module docstring), symmetrised."""
+    R = C + (map_sigma * map_sigma) * (J_m @ J_m.transpose(0, 2, 1)) if map_sigma > 0.0 else C.copy()
+    return 0.5 * (R + R.transpose(0, 2, 1))
+
+
+def block_nis(S_blocks: np.ndarray, nu: np.ndarray) -> np.ndarray:
+    """``nu_j^T S_j^-1 nu_j`` per block, S_blocks (q, m, m), nu (q, m), by Cholesky; inf where a
+    block is not positive definite or anything is not finite."""
+    q = nu.shape[0]
+    out = np.full(q, math.inf)
+    ok = np.isfinite(S_blocks).reshape(q, -1).all(1) & np.isfinite(nu).all(1)
+    if q and ok.all():                              # the usual case: all at once
+        try:
+            w = np.linalg.solve(np.linalg.cholesky(S_blocks), nu[..., None])[..., 0]
+            return (w * w).sum(1)
+        except np.linalg.LinAlgError:
+            pass                                    # find which, one by one
+    for j in np.flatnonzero(ok):
+        try:
+            L = np.linalg.cholesky(S_blocks[j])
+        except np.linalg.LinAlgError:
+            continue
+        w = np.linalg.solve(L, nu[j])
+        out[j] = float(w @ w)
+    return out
+
+
+__all__ = ["UNIT_CORNERS", "MIN_DEPTH", "has_corners", "corners_G", "linearize_corners",
+           "corner_arrays", "corner_noise", "block_nis"]

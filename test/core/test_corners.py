@@ -1,0 +1,261 @@
+"""The corners measurement (``update.measurement: corners``, core/corners.py): the prediction
+equals what the vision measures from exact corners (through a distorted lens too), the analytic
+Jacobians equal central differences, the 8-dof NIS is chi-square, one marker observes yaw, the
+gate, the iterated update, bad input, and no marker-yaw term beside the corners."""
+import math
+
+import numpy as np
+import pytest
+
+from fiducial_ins_ros.core.config import EstimatorConfig
+from fiducial_ins_ros.core.corners import (block_nis, corner_noise, corners_G, has_corners,
+                                           linearize_corners)
+from fiducial_ins_ros.core.ekf import Ekf
+from fiducial_ins_ros.core.fusion import marker_update
+from fiducial_ins_ros.core.measurements import MarkerFrame, MarkerObservation
+from fiducial_ins_ros.core.rotations import D1, euler_to_D
+from fiducial_ins_ros.core.state import ATT, N_STATE, POS
+
+D_CB = D1(np.pi)
+R_B_CB = np.array([0.02, -0.01, -0.03])
+C_C = D_CB @ R_B_CB
+SIZE = 0.2
+
+
+def _state(rng, height=1.5):
+    x = np.zeros(N_STATE)
+    x[POS] = rng.normal(0.0, 0.3, 3) + [0.0, 0.0, height]
+    x[ATT] = rng.normal(0.0, 0.15, 3)
+    return x
+
+
+def _marker(rng):
+    """A marker below the camera, tilted a little off the floor."""
+    return rng.normal(0.0, 0.3, 3) * [1, 1, 0.1], euler_to_D(rng.normal(0.0, 0.2, 3)).T
+
+
+def _h(x, r, R, s=SIZE):
+    return linearize_corners(x, r[None], R[None], np.array([s]), D_CB, R_B_CB)[0][0]
+
+
+def test_the_prediction_is_what_the_vision_measures_from_exact_corners():
+    from fiducial_ins_ros.vision.camera import CameraModel
+    from fiducial_ins_ros.vision.detector import Detections
+    from fiducial_ins_ros.vision.markers import Marker, MarkerMap
+    from fiducial_ins_ros.vision.measurement import MarkerMeasurer
+
+    rng = np.random.default_rng(1)
+    cameras = [CameraModel.from_fov(),
+               CameraModel.from_fov(D=[-0.28, 0.09, 1e-3, -5e-4, -0.012]),
+               CameraModel.from_fov(D=[0.05, -0.01, 0.002, -0.001], distortion_model="equidistant")]
+    for camera in cameras:
+        for _ in range(5):
+            x = _state(rng)
+            r, R = _marker(rng)
+            m = Marker(7, r, SIZE, R)
+            mmap = MarkerMap("DICT_APRILTAG_36h11", SIZE, {7: m})
+            D_CG = D_CB @ euler_to_D(x[ATT])
+            p_C = (m.corners_G() - x[POS]) @ D_CG.T - C_C
+            uv = camera.project(p_C)
+            frame, report = MarkerMeasurer(mmap, camera).measure(
+                0.0, Detections(np.array([7]), uv[None], np.ones(1, bool)))
+            assert report.results[0].status == "ok"
+            o = frame.observations[0]
+            assert has_corners(o) and o.size == SIZE
+            np.testing.assert_allclose(o.corners_n.ravel(), _h(x, r, R), atol=1e-9)
+            np.testing.assert_allclose(o.corners_cov, o.corners_cov.T)
+            assert np.all(np.linalg.eigvalsh(o.corners_cov) > 0)
+
+
+def test_the_corner_covariance_is_the_pixel_noise_through_the_lens():
+    from fiducial_ins_ros.vision.camera import CameraModel
+    from fiducial_ins_ros.vision.measurement import normalized_corner_cov, normalized_points
+
+    plain = CameraModel.from_fov()
+    xn = np.array([[[0.1, -0.2], [0.3, 0.1], [-0.4, 0.3], [0.0, 0.0]]])
+    np.testing.assert_allclose(normalized_corner_cov(plain, xn, 0.5)[0, 1],
+                               np.eye(2) * (0.5 / plain.fx) ** 2, rtol=1e-12)
+    fish = CameraModel.from_fov(D=[0.05, -0.01, 0.002, -0.001], distortion_model="equidistant")
+    uv = fish.project(np.column_stack((xn.reshape(-1, 2), np.ones(4)))).reshape(1, 4, 2)
+    cov = normalized_corner_cov(fish, xn, 1.0)
+    # first order: a pixel step dp moves the normalised corner by J^-1 dp, so cov = J^-1 J^-T
+    for k in range(4):
+        Jinv = np.zeros((2, 2))
+        for a in range(2):
+            d = np.zeros((1, 4, 2))
+            d[0, k, a] = 1e-3
+            Jinv[:, a] = (normalized_points(fish, uv + d) - normalized_points(fish, uv - d))[0, k] / 2e-3
+        np.testing.assert_allclose(cov[0, k], Jinv @ Jinv.T, rtol=1e-5)
+
+
+def test_the_jacobians_are_the_derivatives():
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        x = _state(rng)
+        r, R = _marker(rng)
+        h, H, J_m = linearize_corners(x, r[None], R[None], np.array([SIZE]), D_CB, R_B_CB)
+        num = np.zeros((8, N_STATE))
+        for k in range(N_STATE):
+            d = np.zeros(N_STATE)
+            d[k] = 1e-6
+            num[:, k] = (_h(x + d, r, R) - _h(x - d, r, R)) / 2e-6
+        np.testing.assert_allclose(H[0], num, atol=1e-7)
+        assert not H[0][:, 3:6].any() and not H[0][:, 9:].any()
+        num_m = np.zeros((8, 3))
+        for k in range(3):
+            d = np.zeros(3)
+            d[k] = 1e-6
+            num_m[:, k] = (_h(x, r + d, R) - _h(x, r - d, R)) / 2e-6
+        np.testing.assert_allclose(J_m[0], num_m, atol=1e-7)
+        np.testing.assert_allclose(corners_G(r[None], R[None], [SIZE])[0].mean(0), r, atol=1e-15)
+
+
+def test_block_nis_and_map_noise():
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(4, 8, 8))
+    S = A @ A.transpose(0, 2, 1) + np.eye(8)
+    nu = rng.normal(size=(4, 8))
+    want = [float(n @ np.linalg.solve(s, n)) for s, n in zip(S, nu)]
+    np.testing.assert_allclose(block_nis(S, nu), want, rtol=1e-12)
+    S[2] = -S[2]                                   # not positive definite: inf, the rest kept
+    got = block_nis(S, nu)
+    assert got[2] == math.inf and np.allclose(got[[0, 1, 3]], np.array(want)[[0, 1, 3]])
+    J = rng.normal(size=(1, 8, 3))
+    R = corner_noise(np.eye(8)[None] * 1e-6, J, 0.003)
+    np.testing.assert_allclose(R[0], np.eye(8) * 1e-6 + 9e-6 * J[0] @ J[0].T, rtol=1e-12)
+
+
+def _obs(x, r, R, rng, sigma_n=1e-3, marker_id=1, r_map=None):
+    """Corners of marker (r, R) seen from x with N(0, sigma_n^2) noise per coordinate."""
+    y = _h(x, r, R) + rng.normal(0.0, sigma_n, 8)
+    r_map = r if r_map is None else r_map
+    return MarkerObservation(marker_id, np.zeros(3), np.eye(3), r_map, None, R, None,
+                             y.reshape(4, 2), np.eye(8) * sigma_n ** 2, SIZE)
+
+
+def _corner_config(**extra):
+    return EstimatorConfig.from_params({"update.measurement": "corners", "map.position_sigma": 0.0,
+                                        "camera.position_in_body": R_B_CB.tolist(), **extra})
+
+
+def test_the_8_dof_nis_is_chi_square_and_the_update_is_consistent():
+    rng = np.random.default_rng(4)
+    x_true = np.zeros(N_STATE)
+    x_true[POS] = [0.1, -0.2, 1.5]
+    x_true[ATT] = [0.05, -0.03, 0.4]
+    r, R = np.array([0.3, 0.1, 0.0]), np.eye(3)
+    P = np.diag(np.r_[np.full(3, 0.01), np.full(3, 0.1), np.full(3, 0.01), np.full(6, 0.01)] ** 2)
+    L = np.linalg.cholesky(P)
+    ekf = Ekf(_corner_config())
+    nis, nees = [], []
+    for _ in range(400):
+        x0 = x_true + L @ rng.standard_normal(N_STATE)
+        ekf.initialize(0.0, x0, P)
+        fu = ekf.update(MarkerFrame(0.0, (_obs(x_true, r, R, rng, 2e-3),)))
+        res = fu.results[0]
+        assert res.dof == 8 and res.innovation.shape == (8,) and res.S.shape == (8, 8)
+        nis.append(res.nis)
+        if not res.accepted:                       # the gate's 0.1 %
+            continue
+        assert fu.dof_accepted == 8
+        e = (ekf.x - x_true)[np.r_[POS, ATT]]
+        nees.append(float(e @ np.linalg.solve(ekf.P[np.ix_(np.r_[POS, ATT], np.r_[POS, ATT])], e)))
+    # chi-square 8: mean 8, sd of the mean sqrt(16 / 400) = 0.2; pose NEES 6 dof: sd 0.17
+    assert abs(np.mean(nis) - 8.0) < 0.7 and len(nees) >= 395
+    assert abs(np.mean(nees) - 6.0) < 0.6
+
+
+def test_one_marker_observes_yaw_where_its_position_alone_does_not():
+    rng = np.random.default_rng(5)
+    x_true = np.zeros(N_STATE)
+    x_true[POS] = [0.0, 0.0, 1.2]
+    x_true[ATT] = [0.0, 0.0, 0.3]
+    r, R = np.array([0.2, 0.1, 0.0]), np.eye(3)
+    P0 = np.diag(np.r_[np.full(3, 0.05), np.full(3, 0.1), [0.02, 0.02, 0.2], np.full(6, 0.01)] ** 2)
+    x0 = x_true.copy()
+    x0[8] += 0.15                                  # 8.6 deg of yaw error
+    x0[POS] += [0.03, -0.02, 0.01]
+    sig = {}
+    for mode in ("corners", "position"):
+        ekf = Ekf(_corner_config(**{"update.measurement": mode, "update.marker_yaw": False}))
+        ekf.initialize(0.0, x0, P0)
+        for _ in range(30):
+            o = _obs(x_true, r, R, rng, 1e-3)
+            p_C = D_CB @ (euler_to_D(x_true[ATT]) @ (r - x_true[POS])) - C_C
+            o = MarkerObservation(1, p_C + rng.normal(0, 1e-3, 3), np.eye(3) * 1e-6, r, None, R,
+                                  None, o.corners_n, o.corners_cov, SIZE)
+            assert ekf.update(MarkerFrame(0.0, (o,))).results[0].accepted
+        sig[mode] = math.degrees(math.sqrt(ekf.P[8, 8]))
+        if mode == "corners":
+            assert abs(math.degrees(ekf.x[8] - x_true[8])) < 0.2
+            assert abs(ekf.x[8] - x_true[8]) < 3.0 * math.sqrt(ekf.P[8, 8])
+            assert ekf.counters["update_iterated"] >= 1        # the first, large correction
+    assert sig["corners"] < 0.1 and sig["position"] > 20.0 * sig["corners"]  # only the prior
+
+
+def test_a_wrong_map_entry_and_bad_input_are_rejected_and_leave_the_state():
+    rng = np.random.default_rng(6)
+    x = _state(rng)
+    r, R = np.array([0.2, 0.1, 0.0]), np.eye(3)
+    ekf = Ekf(_corner_config())
+    P = np.eye(N_STATE) * 1e-4
+    ekf.initialize(0.0, x, P)
+    wrong = _obs(x, r, R, rng, 1e-3, marker_id=3, r_map=r + [0.5, 0.0, 0.0])
+    fu = ekf.update(MarkerFrame(0.0, (wrong,)))
+    assert fu.results[0].reason == "marker_gated" and fu.results[0].dof == 8
+    assert ekf.counters["marker_gated"] == 1 and np.array_equal(ekf.x, x)
+    good = _obs(x, r, R, rng, 1e-3)
+    bad_y = good.corners_n.copy()
+    bad_y[1, 0] = np.nan
+    nan_obs = MarkerObservation(4, good.r_C_iC, good.R_C, r, None, R, None, bad_y,
+                                good.corners_cov, SIZE)
+    neg_obs = MarkerObservation(5, good.r_C_iC, good.R_C, r, None, R, None, good.corners_n,
+                                -good.corners_cov, SIZE)
+    fu = ekf.update(MarkerFrame(0.0, (nan_obs, neg_obs)))
+    assert [r_.reason for r_ in fu.results] == ["marker_non_finite", "marker_covariance_not_positive"]
+    assert np.array_equal(ekf.x, x) and np.array_equal(ekf.P, P)
+    # a marker the state puts behind the camera cannot be predicted: gated, no NaN anywhere
+    below = x.copy()
+    below[2] = -1.0                                # the camera under the floor, looking down
+    ekf.initialize(0.0, below, P)
+    fu = ekf.update(MarkerFrame(0.0, (good,)))
+    assert not fu.results[0].accepted and np.all(np.isfinite(ekf.x))
+
+
+def test_observations_without_corners_keep_measurement_7_and_its_yaw_term(monkeypatch):
+    rng = np.random.default_rng(7)
+    x = _state(rng)
+    r, R = np.array([0.2, 0.1, 0.0]), np.eye(3)
+    ekf = Ekf(_corner_config(**{"update.marker_yaw": True}))
+    ekf.initialize(0.0, x, np.eye(N_STATE) * 1e-4)
+    calls = []
+    monkeypatch.setattr(Ekf, "update_marker_yaw", lambda self, obs: calls.append(len(obs)) or 0)
+    with_c = _obs(x, r, R, rng, 1e-3, marker_id=1)
+    p_C = D_CB @ (euler_to_D(x[ATT]) @ (r - x[POS])) - C_C
+    plain = MarkerObservation(2, p_C, np.eye(3) * 1e-6, r, None, R, None)
+    fu = marker_update(ekf, MarkerFrame(0.0, (with_c,)))
+    assert fu.results[0].dof == 8 and calls == []          # the corners carry the yaw already
+    fu = marker_update(ekf, MarkerFrame(0.0, (plain, with_c)))
+    assert [r_.dof for r_ in fu.results] == [3, 8] and all(r_.accepted for r_ in fu.results)
+    assert fu.dof_accepted == 11 and calls == [1]          # the position-only marker's yaw
+
+
+def test_corner_noise_scaling_scales_the_corner_covariance():
+    from fiducial_ins_ros.vision.corner_noise import CornerNoiseConfig, CornerNoiseEstimator
+    from fiducial_ins_ros.vision.measurement import MarkerResult
+
+    rng = np.random.default_rng(8)
+    x = _state(rng)
+    r, R = _marker(rng)
+    o = _obs(x, r, R, rng)
+    o = MarkerObservation(1, o.r_C_iC, o.R_C, r, np.eye(3), R, np.eye(6), o.corners_n,
+                          o.corners_cov, SIZE)
+    est = CornerNoiseEstimator(CornerNoiseConfig(min_markers=1, prior_markers=0, update_every=1))
+    report = type("Report", (), {"results": (MarkerResult(1, np.zeros((4, 2)), "ok", o.r_C_iC,
+                                                          o.R_C, 8.0, 1.0, True),)})()
+    out = est.apply(MarkerFrame(0.0, (o,)), report).observations[0]
+    k2 = est.scale ** 2
+    assert k2 != pytest.approx(1.0)
+    np.testing.assert_allclose(out.corners_cov, o.corners_cov * k2)
+    np.testing.assert_allclose(out.R_C, o.R_C * k2)
+    assert out.size == SIZE and out.corners_n is o.corners_n
