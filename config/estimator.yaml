@@ -139,12 +139,12 @@ fiducial_ins:
       # /diagnostics as vision.corner_sigma_px). One of: auto, fixed. Default "auto".
       corner_noise: "auto"
       # Markers the corner noise estimate is based on (the last ones; the estimate is recomputed
-      # every 50). Range [50, 1000000]. Default 1000.
+      # every 10). Range [50, 1000000]. Default 1000.
       corner_noise_window: 1000
       # Corner noise floor per pixel coordinate of the measurement covariance R of seed (7) [px]
       # (real cameras, with sigma_edge_px 10: 0.54 / 0.39 / 0.28 px at 20 / 30 / 50 px edges; the
       # package's own renders need only 0.045 and 1.43; with vision.corner_noise auto the prior,
-      # until 50 markers were seen). Range [0.0001, 10.0]. Default 0.2.
+      # until 10 markers were seen). Range [0.0001, 10.0]. Default 0.2.
       sigma_px: 0.2
       # Corner noise that falls with the marker's edge e: sigma = sqrt(sigma_px^2 + (sigma_edge_px /
       # e)^2) [px]. Range [0.0, 100.0]. Default 10.0.

@@ -17,8 +17,9 @@ Update (all markers of one image, linearised once at the prior):
 
 With ``update.measurement: corners`` a marker that carries its corners is measured by them
 instead (:mod:`.corners`: 8 dof per marker, gated at chi2_8(p)), through the same gain (5) and
-Joseph form (6) (:func:`linear_update`), stacked over the markers of the image and iterated as
-in (7); markers without corners (the ideal signal-level simulator's) keep measurement (7).
+Joseph form (6), all markers of the image linearised at one point (applied one after the other
+about it, :func:`_sequential_update`, which equals the stacked update) and iterated as in (7);
+markers without corners (the ideal signal-level simulator's) keep measurement (7).
 
 Rejected inputs never touch the state; each rejection is counted by reason.
 """
@@ -408,18 +409,28 @@ class Ekf:
 
     def _update_corners(self, obs) -> list[UpdateResult]:
         """The corners of the markers ``obs`` (all :func:`.corners.has_corners`): each gated on
-        its 8-dof NIS against the prior, the accepted ones applied together by
-        :func:`linear_update`, relinearised (iterated EKF, up to ``update.max_iterations``) while
-        the model's curvature over the correction exceeds a tenth of the smallest corner sigma:
-        ``|h(x+) - h(x_lin) - H (x+ - x_lin)|``. Returns the results in the order of ``obs``."""
+        its 8-dof NIS against the prior, the accepted ones applied together, all linearised at
+        the same point, relinearised (iterated EKF, up to ``update.max_iterations``) while the
+        model's curvature over the correction exceeds a tenth of the smallest corner sigma:
+        ``|h(x+) - h(x_lin) - H (x+ - x_lin)|``. Applied marker after marker about that common
+        linearisation (:func:`_sequential_update`: the stacked update's result, R being block
+        diagonal): one 8q x 8q solve for a dozen markers ran multi-threaded in BLAS and took
+        30 ms on the loaded 2-core machine, twelve 8 x 8 solves take well under one.
+        Returns the results in the order of ``obs``."""
         results: list[UpdateResult] = [None] * len(obs)  # type: ignore[list-item]
         y, C, r_G, R_GM, size = corner_arrays(obs)
         finite = (np.isfinite(y).all(1) & np.isfinite(C).reshape(len(obs), -1).all(1)
                   & np.isfinite(r_G).all(1) & np.isfinite(R_GM).reshape(len(obs), -1).all(1))
+        positive = np.ones(len(obs), bool)
+        try:
+            if finite.all():
+                np.linalg.cholesky(C)                  # the usual case: all at once
+        except np.linalg.LinAlgError:
+            positive[:] = False
         valid = []
         for i, o in enumerate(obs):
             reason = None if finite[i] else "marker_non_finite"
-            if reason is None:
+            if reason is None and not (positive[i] and finite.all()):
                 try:
                     np.linalg.cholesky(C[i])
                 except np.linalg.LinAlgError:
@@ -440,7 +451,7 @@ class Ekf:
         h, H, J_m = linearize_corners(x, r_G, R_GM, size, *lin)
         R = corner_noise(C, J_m, sigma_m)
         nu = y - h                                                                    # (3)
-        S_blocks = np.einsum("qik,kl,qjl->qij", H, P, H) + R
+        S_blocks = (H @ P) @ H.transpose(0, 2, 1) + R
         nis = block_nis(S_blocks, nu)                                                 # (4)
         keep = nis <= self._gate_8
         for j, i in enumerate(valid):
@@ -455,8 +466,7 @@ class Ekf:
         h, H, R = h[keep], H[keep], R[keep]
         tol = 0.1 * math.sqrt(float(np.min(np.diagonal(R, axis1=1, axis2=2))))
         try:
-            x_new, P_new = linear_update(x, P, (y - h).ravel(), H.reshape(-1, N_STATE),
-                                         _block_diag(R))                             # (5)-(6)
+            x_new, P_new = _sequential_update(x, P, H.reshape(-1, N_STATE), y - h, R)  # (5)-(6)
             iterations = 1
             x_lin = x
             while iterations < self._max_iterations:                                  # (7)
@@ -466,8 +476,8 @@ class Ekf:
                     break
                 x_lin, h, H = x_new, h2, H2
                 nu2 = y - h - H @ (x - x_lin)                  # the innovation about the prior
-                x_new, P_new = linear_update(x, P, nu2.ravel(), H.reshape(-1, N_STATE),
-                                             _block_diag(corner_noise(C, J2, sigma_m)))
+                x_new, P_new = _sequential_update(x, P, H.reshape(-1, N_STATE), nu2,
+                                                  corner_noise(C, J2, sigma_m))
                 iterations += 1
             if iterations > 1:
                 self.counters["update_iterated"] += 1
@@ -619,11 +629,10 @@ def _rejected(marker_id: int, reason: str) -> UpdateResult:
 
 
 def _block_diag(Rm: np.ndarray) -> np.ndarray:
-    """The block-diagonal matrix (k m, k m) of m blocks Rm (m, k, k)."""
-    m, k = Rm.shape[0], Rm.shape[1]
-    out = np.zeros((k * m, k * m))
+    m = Rm.shape[0]
+    out = np.zeros((3 * m, 3 * m))
     for j in range(m):
-        out[k * j:k * j + k, k * j:k * j + k] = Rm[j]
+        out[3 * j:3 * j + 3, 3 * j:3 * j + 3] = Rm[j]
     return out
 
 
@@ -685,10 +694,12 @@ def _stacked_update(x, P, H, HP, S, nu, R):
 
 
 def _sequential_update(x, P, H, nu, Rm):
-    """One marker at a time, all linearised at the prior (so equal to the stacked update)."""
+    """One marker at a time, all linearised at the prior (so equal to the stacked update):
+    nu (q, k), H (k q, 15), Rm (q, k, k), k = 3 for (7), 8 for the corners."""
     x0 = x
+    k = Rm.shape[1]
     for i in range(nu.shape[0]):
-        Hi = H[3 * i:3 * i + 3]
+        Hi = H[k * i:k * i + k]
         nu_i = nu[i] - Hi @ (x - x0)   # innovation w.r.t. the running estimate, same linearisation
         HP = Hi @ P
         K = _gain(HP @ Hi.T + Rm[i], HP)                                              # (5)

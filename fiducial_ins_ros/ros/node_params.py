@@ -45,7 +45,7 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("vision.sigma_px", 0.2, "corner noise floor per pixel coordinate of the "
               "measurement covariance R of seed (7) (real cameras: with sigma_edge_px 10, "
               "0.54 / 0.39 / 0.28 px at 20 / 30 / 50 px edges; the package's own renders need only "
-              "0.045 and 1.43; with vision.corner_noise auto the prior, until 50 markers were "
+              "0.045 and 1.43; with vision.corner_noise auto the prior, until 10 markers were "
               "seen)", "px", 1e-4, 10.0),
     ParamSpec("vision.corner_noise", "auto", "auto: the corner noise of R (7) is scaled to what "
               "the markers' own pose-fit residuals measure (robust, over the last "
@@ -53,7 +53,7 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
               "vision.sigma_px as given (the estimate is still reported in /diagnostics as "
               "vision.corner_sigma_px)", choices=("auto", "fixed")),
     ParamSpec("vision.corner_noise_window", 1000, "markers the corner noise estimate is based on "
-              "(the last ones; the estimate is recomputed every 50)", "", 50, 1000000),
+              "(the last ones; the estimate is recomputed every 10)", "", 50, 1000000),
     ParamSpec("vision.sigma_edge_px", 10.0, "corner noise that falls with the marker's edge e: "
               "sigma = sqrt(sigma_px^2 + (sigma_edge_px / e)^2)", "px", 0.0, 100.0),
     ParamSpec("vision.max_range", 15.0, "markers farther from the camera are rejected (too_far)",

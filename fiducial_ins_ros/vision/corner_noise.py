@@ -47,7 +47,13 @@ goes below ``floor_px``. The estimate is recomputed every ``update_every`` marke
 only on the sequence of frames fed: the pipeline feeds it where frames are applied, in their
 order, so the node (detection in a worker process) and the offline run (in workers or in
 process) compute the same numbers. In the main process it costs about 70 us per image of 12
-markers (0.04 ms per recomputation of a 1,000-marker window, every 50 markers).
+markers (0.04 ms per recomputation of a 1,000-marker window, every 10 markers).
+
+``min_markers`` and ``update_every`` are 10 (they were 50): over a sparse map that is one marker
+per frame, so 50 kept the prior for 1.7 s, and a camera with 1 px corners against the prior's
+0.39 px had its first frames gated (with the corners measurement, 8 dof, a recovery at 0.17 s
+in 2 of 10 dense hovers; none with 10, bench/bench_measurement.py). The prior still weighs
+``prior_markers`` (20) markers, so ten noisy residuals move the scale by a third of their say.
 
 No rclpy and no cv2 here.
 """
@@ -92,11 +98,11 @@ class CornerNoiseConfig:
     prior_px: float = 0.045
     prior_edge_px: float = 1.43
     window: int = 1000
-    min_markers: int = 50
+    min_markers: int = 10
     prior_markers: float = 20.0
     floor_px: float = 0.01
     residual_factor: float = 0.85
-    update_every: int = 50
+    update_every: int = 10
 
     def __post_init__(self) -> None:
         if self.mode not in CORNER_NOISE_MODES:

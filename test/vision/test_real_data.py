@@ -118,6 +118,50 @@ def test_tagslam_r_C_nees_with_the_self_estimated_corner_noise():
     assert abs(np.log(nees_auto.mean() / 3.0)) < abs(np.log(nees_fixed.mean() / 3.0))
 
 
+def test_tagslam_corners_predicted_from_the_reference_match_the_real_ones():
+    """The corners measurement (``update.measurement: corners``, core/corners.py) on real
+    corners through a real lens: each tag's four corners predicted from the reference camera
+    pose and the tag's mapped pose and size (the filter's h, the camera taken as the body) equal
+    the detected corners, undistorted, within their covariance: the 8-dof NEES with the
+    self-estimated corner noise is within [8/3, 16] (8 ideal: the same band as the r_C NEES'
+    [1, 6] for 3 dof; the reference is itself an estimate). A wrong corner order, marker
+    orientation or lens convention would give thousands."""
+    from fiducial_ins_ros.core.corners import linearize_corners
+    from fiducial_ins_ros.core.rotations import D_to_euler
+
+    cam, cams, tag_poses, dets = _tagslam()
+    mm = MarkerMap("DICT_APRILTAG_36h11", 0.16,
+                   {i: Marker(i, T[:3, 3], 0.16, T[:3, :3]) for i, T in tag_poses.items()})
+    measurer = MarkerMeasurer(mm, cam)
+    auto = CornerNoiseEstimator(CornerNoiseConfig(prior_px=measurer.config.sigma_px))
+    nees, resid_px = [], []
+    for t, ids, corners in dets:
+        if t not in cams:
+            continue
+        frame, report = measurer.measure(t * 1e-9,
+                                         Detections(ids, corners, np.ones(len(ids), bool)))
+        frame = auto.apply(frame, report)
+        if not auto.active or not frame.observations:
+            continue
+        x = np.zeros(15)
+        x[0:3] = cams[t][:3, 3]
+        x[6:9] = D_to_euler(cams[t][:3, :3].T)          # D(alpha): map -> camera coordinates
+        obs = frame.observations
+        h, _, _ = linearize_corners(x, np.array([o.r_G_iG for o in obs]),
+                                    np.array([o.R_GM for o in obs]),
+                                    np.array([o.size for o in obs]), np.eye(3), np.zeros(3))
+        for o, hk in zip(obs, h):
+            e = o.corners_n.ravel() - hk
+            nees.append(float(e @ np.linalg.solve(o.corners_cov, e)))
+            resid_px.append(float(np.sqrt(np.mean(e ** 2))) * cam.fx)
+    nees = np.array(nees)
+    print(f"tagslam corners: 8-dof NEES against the reference mean {nees.mean():.2f} (median "
+          f"{np.median(nees):.2f}) over {nees.size} markers; corner residual RMS median "
+          f"{np.median(resid_px):.2f} px (times fx)")
+    assert nees.size >= 1000
+    assert 8.0 / 3.0 <= nees.mean() <= 16.0
+
+
 def test_tagslam_real_corners_reproduce_reference_camera_positions():
     """Per-tag IPPE poses (radtan distortion) composed with the tag map give the camera
     position. Three estimates: (a) from the tag positions alone (Kabsch on >= 3 tags:
