@@ -83,25 +83,37 @@ def _tagslam():
     return cam, cams, tag_poses, dets
 
 
+def _tagslam_measured(orientation: bool = False):
+    """tagslam_test_16 through the measurement with the self-estimated corner noise, as the
+    pipeline runs it: ``(cam, tag_poses, measurer, estimator, frames)``, frames yielding
+    ``(T_map_cam, frame, frame with R scaled by the estimate)`` for the frames with a reference
+    pose. ``orientation``: the map has the tags' orientations (else the default, facing up)."""
+    cam, cams, tag_poses, dets = _tagslam()
+    mm = MarkerMap("DICT_APRILTAG_36h11", 0.16,
+                   {i: Marker(i, T[:3, 3], 0.16, T[:3, :3] if orientation else np.eye(3))
+                    for i, T in tag_poses.items()})
+    measurer = MarkerMeasurer(mm, cam)
+    auto = CornerNoiseEstimator(CornerNoiseConfig(prior_px=measurer.config.sigma_px))
+
+    def frames():
+        for t, ids, corners in dets:
+            if t in cams:
+                frame, report = measurer.measure(t * 1e-9,
+                                                 Detections(ids, corners, np.ones(len(ids), bool)))
+                yield cams[t], frame, auto.apply(frame, report)
+    return cam, tag_poses, measurer, auto, frames()
+
+
 def test_tagslam_r_C_nees_with_the_self_estimated_corner_noise():
     """Issue 12 part 1 on real corners: the corner noise measured from the four-corner fits'
     residuals (CornerNoiseEstimator, as the pipeline runs it, frame after frame) makes the R of
     (7) honest: the r_C NEES against the reference (tag map and camera trajectory, itself an
     optimised estimate) is within [1, 6] (3 ideal) with the package's defaults, and nearer 3
     than the fixed default corner noise gives (0.5 px, the prior: too cautious on this camera)."""
-    cam, cams, tag_poses, dets = _tagslam()
-    mm = MarkerMap("DICT_APRILTAG_36h11", 0.16,
-                   {i: Marker(i, T[:3, 3], 0.16) for i, T in tag_poses.items()})
-    measurer = MarkerMeasurer(mm, cam)
-    auto = CornerNoiseEstimator(CornerNoiseConfig(prior_px=measurer.config.sigma_px))
+    _, tag_poses, measurer, auto, frames = _tagslam_measured()
     nees_auto, nees_fixed = [], []
-    for t, ids, corners in dets:
-        if t not in cams:
-            continue
-        frame, report = measurer.measure(t * 1e-9,
-                                         Detections(ids, corners, np.ones(len(ids), bool)))
-        scaled = auto.apply(frame, report)
-        T_cam_map = np.linalg.inv(cams[t])
+    for T_map_cam, frame, scaled in frames:
+        T_cam_map = np.linalg.inv(T_map_cam)
         for o, o_auto in zip(frame.observations, scaled.observations):
             e = o.r_C_iC - (T_cam_map[:3, :3] @ tag_poses[o.marker_id][:3, 3] + T_cam_map[:3, 3])
             nees_fixed.append(float(e @ np.linalg.solve(o.R_C, e)))
@@ -129,23 +141,14 @@ def test_tagslam_corners_predicted_from_the_reference_match_the_real_ones():
     from fiducial_ins_ros.core.corners import linearize_corners
     from fiducial_ins_ros.core.rotations import D_to_euler
 
-    cam, cams, tag_poses, dets = _tagslam()
-    mm = MarkerMap("DICT_APRILTAG_36h11", 0.16,
-                   {i: Marker(i, T[:3, 3], 0.16, T[:3, :3]) for i, T in tag_poses.items()})
-    measurer = MarkerMeasurer(mm, cam)
-    auto = CornerNoiseEstimator(CornerNoiseConfig(prior_px=measurer.config.sigma_px))
+    cam, _, _, auto, frames = _tagslam_measured(orientation=True)
     nees, resid_px = [], []
-    for t, ids, corners in dets:
-        if t not in cams:
-            continue
-        frame, report = measurer.measure(t * 1e-9,
-                                         Detections(ids, corners, np.ones(len(ids), bool)))
-        frame = auto.apply(frame, report)
+    for T_map_cam, _, frame in frames:
         if not auto.active or not frame.observations:
             continue
         x = np.zeros(15)
-        x[0:3] = cams[t][:3, 3]
-        x[6:9] = D_to_euler(cams[t][:3, :3].T)          # D(alpha): map -> camera coordinates
+        x[0:3] = T_map_cam[:3, 3]
+        x[6:9] = D_to_euler(T_map_cam[:3, :3].T)        # D(alpha): map -> camera coordinates
         obs = frame.observations
         h, _, _ = linearize_corners(x, np.array([o.r_G_iG for o in obs]),
                                     np.array([o.R_GM for o in obs]),
