@@ -21,23 +21,24 @@ from fiducial_ins_ros.eval.study import run_study  # noqa: E402
 MODES = ("position", "corners")
 
 
-def table(runs: int, profile: str = "realistic", workers: int | None = None) -> str:
+def table(runs: int, profile: str = "realistic", workers: int | None = None,
+          modes: tuple[str, ...] = MODES) -> str:
     workers = workers or max(1, min(2, os.cpu_count() or 1))
     rows = {}
     walls = {}
-    for mode in MODES:
+    for mode in modes:
         rows[mode], walls[mode] = run_study(CASES, runs=runs, duration=DURATION_S,
                                             settle_s=SETTLE_S, smoother=False, workers=workers,
                                             profile=profile, baselines=False,
                                             params={"update.measurement": mode})
     lines = [f"{profile} profile, {runs} seeded runs of {DURATION_S:g} s per case and mode "
              f"(same seeds), scored from {SETTLE_S:g} s after the first output; "
-             + ", ".join(f"{m} {walls[m]:.0f} s" for m in MODES) + f" on {workers} processes.\n",
+             + ", ".join(f"{m} {walls[m]:.0f} s" for m in modes) + f" on {workers} processes.\n",
              "| case | measurement | pos RMSE mean / worst [mm] | target | pose NEES (6 dof) "
              "| yaw RMSE [deg] | gated [%] | final error worst [mm] | recoveries |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for k, case in enumerate(CASES):
-        for mode in MODES:
+        for mode in modes:
             s = rows[mode][k]
             pos = s.runs["ekf_pos"]
             lines.append(
@@ -53,5 +54,6 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--profile", default="realistic", choices=("realistic", "ideal"))
+    ap.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     a = ap.parse_args()
-    print(table(a.runs, a.profile))
+    print(table(a.runs, a.profile, modes=tuple(a.modes)))

@@ -55,15 +55,19 @@ fiducial_ins:
       # "stacked" (all markers of an image in one update) or "sequential" (one by one); the
       # results are identical. Default stacked.
       mode: stacked
-      # When an image gives fewer than three accepted markers, also use their in-plane rotation
-      # from their four corners (the part of a marker's attitude the planar pose ambiguity leaves
-      # alone) after the position update: with one marker in view it is what observes yaw; three
-      # or more positions observe it already. Default true.
+      # When an image gives fewer than three markers accepted by their position (7), also use
+      # their in-plane rotation from their four corners (the part of a marker's attitude the
+      # planar pose ambiguity leaves alone) after the position update: with one marker in view it
+      # is what observes yaw; three or more positions observe it already. Markers measured by
+      # their corners (update.measurement corners) have it in them and never get it. Default true.
       marker_yaw: true
-      # What a marker contributes: "position" (its position relative to the camera, seed (7),
-      # 3 numbers) or "corners" (its four corners' undistorted image coordinates predicted from
-      # the state through its mapped pose and size, 8 numbers: one marker observes yaw, and
-      # marker_yaw is not needed for it). Default position.
+      # What a marker contributes: "position" (its position relative to the camera, seed (7), 3
+      # numbers) or "corners" (its four corners' undistorted image coordinates predicted from the
+      # state through its mapped pose and size, 8 numbers, gated on 8 dof: one marker observes
+      # yaw). Markers without corners (the signal-level simulator) give their position. Corners:
+      # pose NEES 5.6-8.9 (6 dof) against 7.3-11.2 and lower position RMSE in 5 of 6 realistic
+      # cases, but an unmodelled 0.1 rad/s gyro-bias step is not absorbed within 2 s (README).
+      # Default position.
       measurement: position
       # Iterated-EKF relinearisations per image at most; used only after a large correction
       # (start-up, after an outage). 1 gives the plain EKF. Default 5.

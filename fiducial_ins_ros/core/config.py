@@ -141,7 +141,8 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("update.measurement", "position", "what a marker contributes: 'position', its "
               "position relative to the camera (seed (7)), or 'corners', its four corners' "
               "undistorted image coordinates predicted from the state through its mapped pose "
-              "and size (core/corners.py: 8 numbers, so one marker in view observes yaw)", "",
+              "and size (core/corners.py: 8 numbers, so one marker in view observes yaw); "
+              "markers without corners (signal-level simulation) always give their position", "",
               choices=("position", "corners")),
     ParamSpec("update.max_iterations", 5, "iterated-EKF relinearisations per image at most; they "
               "happen only after a large correction (start-up, after an outage); 1 = plain EKF",

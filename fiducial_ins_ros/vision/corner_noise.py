@@ -214,9 +214,12 @@ class CornerNoiseEstimator:
         if not self.active:
             return frame
         k2 = self.scale ** 2
+        # the corners themselves (update.measurement corners) take the corner sigma the
+        # residuals measure, k f sigma_model: f calibrates the R of (7) (module docstring)
+        kc2 = k2 * self.config.residual_factor ** 2
         return MarkerFrame(frame.t, tuple(
             replace(o, R_C=o.R_C * k2, pose_cov=None if o.pose_cov is None else o.pose_cov * k2,
-                    corners_cov=None if o.corners_cov is None else o.corners_cov * k2) if f else o
+                    corners_cov=None if o.corners_cov is None else o.corners_cov * kc2) if f else o
             for o, f in zip(frame.observations, refined)))
 
     def diagnostics(self) -> dict[str, float | int | str]:

@@ -240,7 +240,7 @@ def test_observations_without_corners_keep_measurement_7_and_its_yaw_term(monkey
     assert fu.dof_accepted == 11 and calls == [1]          # the position-only marker's yaw
 
 
-def test_corner_noise_scaling_scales_the_corner_covariance():
+def test_corner_noise_scaling_scales_the_corner_covariance_to_the_residuals_sigma():
     from fiducial_ins_ros.vision.corner_noise import CornerNoiseConfig, CornerNoiseEstimator
     from fiducial_ins_ros.vision.measurement import MarkerResult
 
@@ -256,6 +256,25 @@ def test_corner_noise_scaling_scales_the_corner_covariance():
     out = est.apply(MarkerFrame(0.0, (o,)), report).observations[0]
     k2 = est.scale ** 2
     assert k2 != pytest.approx(1.0)
-    np.testing.assert_allclose(out.corners_cov, o.corners_cov * k2)
+    np.testing.assert_allclose(out.corners_cov, o.corners_cov * k2 * est.config.residual_factor ** 2)
     np.testing.assert_allclose(out.R_C, o.R_C * k2)
     assert out.size == SIZE and out.corners_n is o.corners_n
+
+
+def test_the_recovery_monitor_counts_8_dof_per_marker_measured_by_its_corners():
+    """15 frames of one accepted marker with NIS 40: 5 per dof for corners (8 dof: not above
+    the monitor's 6 per dof, but above the chi-square tail over the window: the bias
+    covariance is inflated); counted as 3 dof it would read 13 per dof and seek a recovery."""
+    from fiducial_ins_ros.core.ekf import FrameUpdate, UpdateResult
+    from fiducial_ins_ros.core.recovery import RecoveryMonitor
+
+    rng = np.random.default_rng(9)
+    x = _state(rng)
+    r, R = np.array([0.2, 0.1, 0.0]), np.eye(3)
+    monitor = RecoveryMonitor(_corner_config())
+    actions = []
+    for k in range(15):
+        frame = MarkerFrame(k / 30.0, (_obs(x, r, R, rng),))
+        fu = FrameUpdate(frame.t, (UpdateResult(1, np.zeros(8), np.eye(8), 40.0, True, None, 8),))
+        actions.append(monitor.check(frame, fu))
+    assert all(a is None for a in actions[:-1]) and actions[-1].kind == "inflate"
