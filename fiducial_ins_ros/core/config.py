@@ -316,8 +316,8 @@ class EstimatorConfig:
     update_max_iterations: int
     initial_sigmas: np.ndarray = field(repr=False)  # (15,) 1-sigma per state
     map_position_sigma: float = 0.0                 # [m] per axis, added to every R of (7)
+    update_measurement: str = "position"            # "position" (7) or "corners" (core/corners)
     update_marker_yaw: bool = False
-    update_measurement: str = "position"
 
     @property
     def gate_nis(self) -> float:
@@ -355,9 +355,10 @@ class EstimatorConfig:
             imu_max_gyro=p["imu.max_gyro"],
             D_CB=R_BC.T.copy(), r_B_CB=np.asarray(p["camera.position_in_body"], dtype=float),
             gate_probability=p["gate.probability"], update_mode=p["update.mode"],
+            update_measurement=p["update.measurement"],
             update_max_iterations=p["update.max_iterations"],
             initial_sigmas=sig, map_position_sigma=p["map.position_sigma"],
-            update_marker_yaw=p["update.marker_yaw"], update_measurement=p["update.measurement"],
+            update_marker_yaw=p["update.marker_yaw"],
         )
 
     @staticmethod
