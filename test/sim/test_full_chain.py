@@ -62,3 +62,24 @@ def test_the_package_defaults_reach_the_targets_on_rendered_images_too():
     rec = run_filter(rendered, FusionEstimator())
     pos, vel, att = rmse(rec)
     assert pos <= 0.010 and att <= 0.3 and vel <= 0.030, (pos, att, vel)
+
+
+def test_the_corners_measurement_on_the_same_rendered_images(chain):
+    """``update.measurement: corners`` over the same rendered frames (every marker carries its
+    corners, so every update has 8 dof per marker): within 1.3x of (7)'s accuracy (measured
+    0.128 against 0.111 mm, 0.0039 against 0.0035 deg) and not overconfident. Its NIS per dof
+    sits lower than (7)'s (measured 0.48): the renders' corner model is 1.15-1.25x their true
+    corner error, and (7)'s R has factors calibrated against that (MeasurementConfig.k_los,
+    k_lat), the corners' noise has not, so here it weighs the corners a little low."""
+    from dataclasses import replace
+
+    run, rendered, _, rec_position = chain
+    est = FusionEstimator(replace(run.estimator, update_measurement="corners"))
+    rec = run_filter(rendered, est)
+    assert rec.nis and all(d > 0 and d % 8 == 0 for _, _, d in rec.nis)
+    pos, vel, att = rmse(rec)
+    pos_7, _, att_7 = rmse(rec_position)
+    assert pos <= 1.3 * pos_7 and att <= 1.3 * att_7, (pos, pos_7, att, att_7)
+    assert 2.0 < np.mean(rec.nees()) < 30.0
+    nis_per_dof = np.array([n / d for _, n, d in rec.nis])
+    assert 0.3 < nis_per_dof.mean() < 1.5
