@@ -3,7 +3,8 @@ same seeds: the realistic profile with the package defaults otherwise (bench_pro
 position RMSE, pose NEES (6 dof), yaw (psi) RMSE, the fraction of markers gated, the worst
 final error and the recoveries.
 
-Run: ``.venv/bin/python bench/bench_measurement.py [--runs 20] [--profile realistic]``.
+Run: ``.venv/bin/python bench/bench_measurement.py [--runs 20] [--profile realistic]``;
+``--cost``: the update's time per image of 1, 4 and 12 markers in each mode instead.
 """
 from __future__ import annotations
 
@@ -16,6 +17,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench_profiles import CASES, DURATION_S, SETTLE_S, TARGET_RMSE  # noqa: E402
 
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from fiducial_ins_ros.core.config import EstimatorConfig  # noqa: E402
+from fiducial_ins_ros.core.corners import linearize_corners  # noqa: E402
+from fiducial_ins_ros.core.ekf import Ekf  # noqa: E402
+from fiducial_ins_ros.core.measurements import MarkerFrame, MarkerObservation  # noqa: E402
+from fiducial_ins_ros.core.model import h_markers  # noqa: E402
 from fiducial_ins_ros.eval.study import run_study  # noqa: E402
 
 MODES = ("position", "corners")
@@ -50,10 +60,44 @@ def table(runs: int, profile: str = "realistic", workers: int | None = None,
     return "\n".join(lines)
 
 
+def update_cost(counts=(1, 4, 12), repeats: int = 300) -> str:
+    """Median time of ``Ekf.update`` per image of q markers 1.5 m below, each observation with
+    both its position and its corners (exact, the filter at the truth), in each mode."""
+    x = np.zeros(15)
+    x[2], x[8] = 1.5, 0.3
+    P = np.eye(15) * 1e-4
+    lines = ["| markers | " + " | ".join(f"{m} [us]" for m in MODES) + " |",
+             "|---:|" + "---:|" * len(MODES)]
+    for q in counts:
+        r_G = np.column_stack((np.linspace(-0.6, 0.6, q), np.tile([-0.3, 0.0, 0.3], q)[:q],
+                               np.zeros(q)))
+        cfg = {m: EstimatorConfig.from_params({"update.measurement": m}) for m in MODES}
+        c = cfg["corners"]
+        y = h_markers(x, r_G, c.D_CB, c.r_B_CB)
+        hc, _, _ = linearize_corners(x, r_G, np.tile(np.eye(3), (q, 1, 1)), np.full(q, 0.2),
+                                     c.D_CB, c.r_B_CB)
+        frame = MarkerFrame(0.0, tuple(
+            MarkerObservation(i, y[i], np.eye(3) * 1e-6, r_G[i], None, np.eye(3), None,
+                              hc[i].reshape(4, 2), np.eye(8) * 1e-6, 0.2) for i in range(q)))
+        row = []
+        for m in MODES:
+            ekf = Ekf(cfg[m])
+            ts = []
+            for _ in range(repeats):
+                ekf.initialize(0.0, x, P)
+                t0 = time.perf_counter()
+                ekf.update(frame)
+                ts.append(time.perf_counter() - t0)
+            row.append(f"{1e6 * float(np.median(ts)):.0f}")
+        lines.append(f"| {q} | " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--profile", default="realistic", choices=("realistic", "ideal"))
     ap.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
+    ap.add_argument("--cost", action="store_true")
     a = ap.parse_args()
-    print(table(a.runs, a.profile, modes=tuple(a.modes)))
+    print(update_cost() if a.cost else table(a.runs, a.profile, modes=tuple(a.modes)))
