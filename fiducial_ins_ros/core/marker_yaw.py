@@ -15,6 +15,10 @@ the truth and its Jacobian with respect to alpha is taken numerically (three cen
 differences); nothing else of the state enters. Used after the position update of the same
 frame, for the markers that update accepted (``update.marker_yaw``), gated at the filter's gate
 probability for 1 dof.
+
+With ``update.measurement: corners`` (:mod:`.corners`) a marker measured by its corners carries
+its whole attitude in them, so this term is not applied to it (:func:`.fusion.marker_update`);
+it stays for markers measured by their position (7).
 """
 from __future__ import annotations
 
