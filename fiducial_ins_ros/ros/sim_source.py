@@ -82,13 +82,18 @@ class SimSettings:
     imu_frame: str = "imu_link"
     camera_frame: str = "camera_optical"
     profile: str = "ideal"
+    #: images (and their camera_info) are stamped this late [s]: taken at t, stamped t + delay
+    camera_delay_s: float = 0.0
+    #: still at the trajectory's first pose for this long before the motion [s] (a still segment
+    #: for the IMU's Allan deviation, :mod:`..sim.trajectory`)
+    still_s: float = 0.0
 
 
 def sim_messages(s: SimSettings) -> Iterator[tuple[int, str, Any]]:
     """``(stamp_ns, topic, rclpy message)`` in stamp order (IMU and truth before camera messages
     of the same stamp; the bias truth as CDR bytes). Images are rendered lazily, one per camera
     stamp."""
-    traj = make_trajectory(s.scenario)
+    traj = make_trajectory(s.scenario, s.still_s)
     est = s.estimator or EstimatorConfig.default()
     marker_map = s.marker_map or MarkerMap.grid()
     base_camera = s.camera or CameraModel.from_fov()
@@ -117,7 +122,7 @@ def sim_messages(s: SimSettings) -> Iterator[tuple[int, str, Any]]:
 
     def cam_items() -> Iterator[tuple[int, int, int, Any]]:
         for j, t in enumerate(t_cam):
-            yield to_ns(t), 1, j, ("cam", j, float(t))
+            yield to_ns(t + s.camera_delay_s), 1, j, ("cam", j, float(t))
 
     for ns, _, _, (kind, k, payload) in heapq.merge(imu_items(), cam_items()):
         if kind == "imu":

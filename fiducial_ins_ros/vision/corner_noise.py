@@ -69,7 +69,7 @@ from ..core.measurements import MarkerFrame
 from ..errors import ConfigError, InputRejected
 
 __all__ = ["CORNER_NOISE_MODES", "CornerNoiseConfig", "CornerNoiseEstimator", "TRIM_CHI2",
-           "robust_chi2_scale"]
+           "robust_chi2_scale", "scaled_corner_variance"]
 
 CORNER_NOISE_MODES = ("auto", "fixed")
 
@@ -130,6 +130,22 @@ def robust_chi2_scale(z: np.ndarray) -> float:
         return float(z.mean()) / 2.0
     kept = z[z < TRIM_CHI2 * c0]
     return float(kept.mean()) / _TRUNC_MEAN
+
+
+def scaled_corner_variance(frame: MarkerFrame, k2: float, which: Any = None,
+                           k2_corners: float | None = None) -> MarkerFrame:
+    """``frame`` with the R (and the pose covariance) of its markers times ``k2``, the ratio of
+    corner variances (R is linear in the corner variance), and the corners' own covariance
+    (``update.measurement: corners``) times ``k2_corners`` (default ``k2``); ``which``: one flag
+    per marker (default: all)."""
+    kc2 = k2 if k2_corners is None else k2_corners
+    if (k2 == 1.0 and kc2 == 1.0) or not frame.observations:
+        return frame
+    flags = which if which is not None else (True,) * len(frame.observations)
+    return MarkerFrame(frame.t, tuple(
+        replace(o, R_C=o.R_C * k2, pose_cov=None if o.pose_cov is None else o.pose_cov * k2,
+                corners_cov=None if o.corners_cov is None else o.corners_cov * kc2) if f else o
+        for o, f in zip(frame.observations, flags)))
 
 
 class CornerNoiseEstimator:
@@ -213,14 +229,10 @@ class CornerNoiseEstimator:
         self.feed(np.array([r.resid2_px2 for r in fed]), np.array([r.sigma_px for r in fed]))
         if not self.active:
             return frame
-        k2 = self.scale ** 2
         # the corners themselves (update.measurement corners) take the corner sigma the
         # residuals measure, k f sigma_model: f calibrates the R of (7) (module docstring)
-        kc2 = k2 * self.config.residual_factor ** 2
-        return MarkerFrame(frame.t, tuple(
-            replace(o, R_C=o.R_C * k2, pose_cov=None if o.pose_cov is None else o.pose_cov * k2,
-                    corners_cov=None if o.corners_cov is None else o.corners_cov * kc2) if f else o
-            for o, f in zip(frame.observations, refined)))
+        k2 = self.scale ** 2
+        return scaled_corner_variance(frame, k2, refined, k2 * self.config.residual_factor ** 2)
 
     def diagnostics(self) -> dict[str, float | int | str]:
         """The /diagnostics values: ``vision.corner_sigma_px`` and ``vision.corner_sigma_edge_px``
