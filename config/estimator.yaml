@@ -59,11 +59,20 @@ fiducial_ins:
       # "stacked" (all markers of an image in one update) or "sequential" (one by one); the
       # results are identical. Default stacked.
       mode: stacked
-      # When an image gives fewer than three accepted markers, also use their in-plane rotation
-      # from their four corners (the part of a marker's attitude the planar pose ambiguity leaves
-      # alone) after the position update: with one marker in view it is what observes yaw; three
-      # or more positions observe it already. Default true.
+      # When an image gives fewer than three markers accepted by their position (7), also use
+      # their in-plane rotation from their four corners (the part of a marker's attitude the
+      # planar pose ambiguity leaves alone) after the position update: with one marker in view it
+      # is what observes yaw; three or more positions observe it already. Markers measured by
+      # their corners (update.measurement corners) have it in them and never get it. Default true.
       marker_yaw: true
+      # What a marker contributes: "position" (its position relative to the camera, seed (7), 3
+      # numbers) or "corners" (its four corners' undistorted image coordinates predicted from the
+      # state through its mapped pose and size, 8 numbers, gated on 8 dof: one marker observes
+      # yaw). Markers without corners (the signal-level simulator) give their position. Corners:
+      # pose NEES 5.6-8.9 (6 dof) against 7.3-11.2 and lower position RMSE in 5 of 6 realistic
+      # cases, but an unmodelled 0.1 rad/s gyro-bias step is not absorbed within 2 s (README).
+      # Default position.
+      measurement: position
       # Iterated-EKF relinearisations per image at most; used only after a large correction
       # (start-up, after an outage). 1 gives the plain EKF. Default 5.
       max_iterations: 5
@@ -159,12 +168,12 @@ fiducial_ins:
       # /diagnostics as vision.corner_sigma_px). One of: auto, fixed. Default "auto".
       corner_noise: "auto"
       # Markers the corner noise estimate is based on (the last ones; the estimate is recomputed
-      # every 50). Range [50, 1000000]. Default 1000.
+      # every 10). Range [50, 1000000]. Default 1000.
       corner_noise_window: 1000
       # Corner noise floor per pixel coordinate of the measurement covariance R of seed (7) [px]
       # (real cameras, with sigma_edge_px 10: 0.54 / 0.39 / 0.28 px at 20 / 30 / 50 px edges; the
       # package's own renders need only 0.045 and 1.43; with vision.corner_noise auto the prior,
-      # until 50 markers were seen). Range [0.0001, 10.0]. Default 0.2.
+      # until 10 markers were seen). Range [0.0001, 10.0]. Default 0.2.
       sigma_px: 0.2
       # Corner noise that falls with the marker's edge e: sigma = sqrt(sigma_px^2 + (sigma_edge_px /
       # e)^2) [px]. Range [0.0, 100.0]. Default 10.0.

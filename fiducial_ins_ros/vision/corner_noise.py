@@ -47,19 +47,25 @@ goes below ``floor_px``. The estimate is recomputed every ``update_every`` marke
 only on the sequence of frames fed: the pipeline feeds it where frames are applied, in their
 order, so the node (detection in a worker process) and the offline run (in workers or in
 process) compute the same numbers. In the main process it costs about 70 us per image of 12
-markers (0.04 ms per recomputation of a 1,000-marker window, every 50 markers).
+markers (0.04 ms per recomputation of a 1,000-marker window, every 10 markers).
+
+``min_markers`` and ``update_every`` are 10 (they were 50): over a sparse map that is one marker
+per frame, so 50 kept the prior for 1.7 s, and a camera with 1 px corners against the prior's
+0.39 px had its first frames gated (with the corners measurement, 8 dof, a recovery at 0.17 s
+in 2 of 10 dense hovers; none with 10, bench/bench_measurement.py). The prior still weighs
+``prior_markers`` (20) markers, so ten noisy residuals move the scale by a third of their say.
 
 No rclpy and no cv2 here.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
-from ..core.measurements import MarkerFrame, MarkerObservation
+from ..core.measurements import MarkerFrame
 from ..errors import ConfigError, InputRejected
 
 __all__ = ["CORNER_NOISE_MODES", "CornerNoiseConfig", "CornerNoiseEstimator", "TRIM_CHI2",
@@ -92,11 +98,11 @@ class CornerNoiseConfig:
     prior_px: float = 0.045
     prior_edge_px: float = 1.43
     window: int = 1000
-    min_markers: int = 50
+    min_markers: int = 10
     prior_markers: float = 20.0
     floor_px: float = 0.01
     residual_factor: float = 0.85
-    update_every: int = 50
+    update_every: int = 10
 
     def __post_init__(self) -> None:
         if self.mode not in CORNER_NOISE_MODES:
@@ -126,16 +132,19 @@ def robust_chi2_scale(z: np.ndarray) -> float:
     return float(kept.mean()) / _TRUNC_MEAN
 
 
-def scaled_corner_variance(frame: MarkerFrame, k2: float, which: Any = None) -> MarkerFrame:
+def scaled_corner_variance(frame: MarkerFrame, k2: float, which: Any = None,
+                           k2_corners: float | None = None) -> MarkerFrame:
     """``frame`` with the R (and the pose covariance) of its markers times ``k2``, the ratio of
-    corner variances (R is linear in the corner variance); ``which``: one flag per marker
-    (default: all)."""
-    if k2 == 1.0 or not frame.observations:
+    corner variances (R is linear in the corner variance), and the corners' own covariance
+    (``update.measurement: corners``) times ``k2_corners`` (default ``k2``); ``which``: one flag
+    per marker (default: all)."""
+    kc2 = k2 if k2_corners is None else k2_corners
+    if (k2 == 1.0 and kc2 == 1.0) or not frame.observations:
         return frame
     flags = which if which is not None else (True,) * len(frame.observations)
     return MarkerFrame(frame.t, tuple(
-        MarkerObservation(o.marker_id, o.r_C_iC, o.R_C * k2, o.r_G_iG, o.R_CM, o.R_GM,
-                          None if o.pose_cov is None else o.pose_cov * k2) if f else o
+        replace(o, R_C=o.R_C * k2, pose_cov=None if o.pose_cov is None else o.pose_cov * k2,
+                corners_cov=None if o.corners_cov is None else o.corners_cov * kc2) if f else o
         for o, f in zip(frame.observations, flags)))
 
 
@@ -220,7 +229,10 @@ class CornerNoiseEstimator:
         self.feed(np.array([r.resid2_px2 for r in fed]), np.array([r.sigma_px for r in fed]))
         if not self.active:
             return frame
-        return scaled_corner_variance(frame, self.scale ** 2, refined)
+        # the corners themselves (update.measurement corners) take the corner sigma the
+        # residuals measure, k f sigma_model: f calibrates the R of (7) (module docstring)
+        k2 = self.scale ** 2
+        return scaled_corner_variance(frame, k2, refined, k2 * self.config.residual_factor ** 2)
 
     def diagnostics(self) -> dict[str, float | int | str]:
         """The /diagnostics values: ``vision.corner_sigma_px`` and ``vision.corner_sigma_edge_px``

@@ -83,25 +83,37 @@ def _tagslam():
     return cam, cams, tag_poses, dets
 
 
+def _tagslam_measured(orientation: bool = False):
+    """tagslam_test_16 through the measurement with the self-estimated corner noise, as the
+    pipeline runs it: ``(cam, tag_poses, measurer, estimator, frames)``, frames yielding
+    ``(T_map_cam, frame, frame with R scaled by the estimate)`` for the frames with a reference
+    pose. ``orientation``: the map has the tags' orientations (else the default, facing up)."""
+    cam, cams, tag_poses, dets = _tagslam()
+    mm = MarkerMap("DICT_APRILTAG_36h11", 0.16,
+                   {i: Marker(i, T[:3, 3], 0.16, T[:3, :3] if orientation else np.eye(3))
+                    for i, T in tag_poses.items()})
+    measurer = MarkerMeasurer(mm, cam)
+    auto = CornerNoiseEstimator(CornerNoiseConfig(prior_px=measurer.config.sigma_px))
+
+    def frames():
+        for t, ids, corners in dets:
+            if t in cams:
+                frame, report = measurer.measure(t * 1e-9,
+                                                 Detections(ids, corners, np.ones(len(ids), bool)))
+                yield cams[t], frame, auto.apply(frame, report)
+    return cam, tag_poses, measurer, auto, frames()
+
+
 def test_tagslam_r_C_nees_with_the_self_estimated_corner_noise():
     """Issue 12 part 1 on real corners: the corner noise measured from the four-corner fits'
     residuals (CornerNoiseEstimator, as the pipeline runs it, frame after frame) makes the R of
     (7) honest: the r_C NEES against the reference (tag map and camera trajectory, itself an
     optimised estimate) is within [1, 6] (3 ideal) with the package's defaults, and nearer 3
     than the fixed default corner noise gives (0.5 px, the prior: too cautious on this camera)."""
-    cam, cams, tag_poses, dets = _tagslam()
-    mm = MarkerMap("DICT_APRILTAG_36h11", 0.16,
-                   {i: Marker(i, T[:3, 3], 0.16) for i, T in tag_poses.items()})
-    measurer = MarkerMeasurer(mm, cam)
-    auto = CornerNoiseEstimator(CornerNoiseConfig(prior_px=measurer.config.sigma_px))
+    _, tag_poses, measurer, auto, frames = _tagslam_measured()
     nees_auto, nees_fixed = [], []
-    for t, ids, corners in dets:
-        if t not in cams:
-            continue
-        frame, report = measurer.measure(t * 1e-9,
-                                         Detections(ids, corners, np.ones(len(ids), bool)))
-        scaled = auto.apply(frame, report)
-        T_cam_map = np.linalg.inv(cams[t])
+    for T_map_cam, frame, scaled in frames:
+        T_cam_map = np.linalg.inv(T_map_cam)
         for o, o_auto in zip(frame.observations, scaled.observations):
             e = o.r_C_iC - (T_cam_map[:3, :3] @ tag_poses[o.marker_id][:3, 3] + T_cam_map[:3, 3])
             nees_fixed.append(float(e @ np.linalg.solve(o.R_C, e)))
@@ -116,6 +128,41 @@ def test_tagslam_r_C_nees_with_the_self_estimated_corner_noise():
     assert nees_auto.size >= 1000
     assert 1.0 <= nees_auto.mean() <= 6.0
     assert abs(np.log(nees_auto.mean() / 3.0)) < abs(np.log(nees_fixed.mean() / 3.0))
+
+
+def test_tagslam_corners_predicted_from_the_reference_match_the_real_ones():
+    """The corners measurement (``update.measurement: corners``, core/corners.py) on real
+    corners through a real lens: each tag's four corners predicted from the reference camera
+    pose and the tag's mapped pose and size (the filter's h, the camera taken as the body) equal
+    the detected corners, undistorted, within their covariance: the 8-dof NEES with the
+    self-estimated corner noise is within [8/3, 16] (8 ideal: the same band as the r_C NEES'
+    [1, 6] for 3 dof; the reference is itself an estimate). A wrong corner order, marker
+    orientation or lens convention would give thousands."""
+    from fiducial_ins_ros.core.corners import linearize_corners
+    from fiducial_ins_ros.core.rotations import D_to_euler
+
+    cam, _, _, auto, frames = _tagslam_measured(orientation=True)
+    nees, resid_px = [], []
+    for T_map_cam, _, frame in frames:
+        if not auto.active or not frame.observations:
+            continue
+        x = np.zeros(15)
+        x[0:3] = T_map_cam[:3, 3]
+        x[6:9] = D_to_euler(T_map_cam[:3, :3].T)        # D(alpha): map -> camera coordinates
+        obs = frame.observations
+        h, _, _ = linearize_corners(x, np.array([o.r_G_iG for o in obs]),
+                                    np.array([o.R_GM for o in obs]),
+                                    np.array([o.size for o in obs]), np.eye(3), np.zeros(3))
+        for o, hk in zip(obs, h):
+            e = o.corners_n.ravel() - hk
+            nees.append(float(e @ np.linalg.solve(o.corners_cov, e)))
+            resid_px.append(float(np.sqrt(np.mean(e ** 2))) * cam.fx)
+    nees = np.array(nees)
+    print(f"tagslam corners: 8-dof NEES against the reference mean {nees.mean():.2f} (median "
+          f"{np.median(nees):.2f}) over {nees.size} markers; corner residual RMS median "
+          f"{np.median(resid_px):.2f} px (times fx)")
+    assert nees.size >= 1000
+    assert 8.0 / 3.0 <= nees.mean() <= 16.0
 
 
 def test_tagslam_real_corners_reproduce_reference_camera_positions():
