@@ -407,7 +407,9 @@ def evaluate(data: TuneData, candidate: Mapping[str, float], nees: bool = False,
     from ..pipeline import PipelineOptions, estimator_config_from_params
     from ..vision.corner_noise import scaled_corner_variance
 
-    values = candidate_values(data.values, candidate)
+    # scored on the position measurement (7) whatever the user's update.measurement: the
+    # parameters tuned (IMU densities, corner and map sigma, time offset) are those of both modes
+    values = {**candidate_values(data.values, candidate), "update.measurement": "position"}
     cfg = estimator_config_from_params(values)
     o = PipelineOptions.from_params(values)
     est = FusionEstimator(cfg, history_s=o.history_s, init_min_markers=o.init_min_markers,

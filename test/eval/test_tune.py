@@ -207,3 +207,13 @@ def test_a_vibrating_still_vehicle_is_still():
     assert fit is not None and fit.duration_s > 5.0
     assert fit.accel == pytest.approx(1e-2, rel=0.2)
     assert fit.gyro == pytest.approx(1e-3, rel=0.2)
+
+
+def test_tune_scores_the_position_measurement_whatever_the_update_mode(data):
+    """The tuned parameters serve both update.measurement modes; the score is (7)'s, so a user's
+    `corners` params give the same evaluation (and never the 8-number innovations)."""
+    from dataclasses import replace
+
+    corners = replace(data, values={**data.values, "update.measurement": "corners"})
+    a, b = T.evaluate(data, {}), T.evaluate(corners, {})
+    assert a.accepted > 1000 and a.objective == b.objective and a.nis == b.nis and a.dof == b.dof
