@@ -24,8 +24,10 @@ venv: $(VENV)/.installed
 demo: venv
 	$(PY) -m fiducial_ins_ros.cli demo
 
+# two pytest-xdist workers, whole files per worker (module fixtures built once); each worker
+# keeps to its own share of DDS domain ids (test/ros/ros_test_helpers.py)
 test: venv
-	$(PY) -m pytest -q test
+	$(PY) -m pytest -q -n 2 --dist loadfile test
 
 bench: venv
 	$(PY) bench/run_all.py

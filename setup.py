@@ -34,7 +34,7 @@ setup(
                       "numba>=0.58"],
     extras_require={
         "ros": ROS_WHEELS,
-        "test": ["pytest>=7", "hypothesis>=6", "pytest-timeout>=2"],
+        "test": ["pytest>=7", "hypothesis>=6", "pytest-timeout>=2", "pytest-xdist>=3"],
         "bench": ["filterpy>=1.4", "pupil-apriltags>=1.0"],
         # dask.distributed: `fiducial_ins study` and `tune` with --scheduler (eval/jobs.py)
         "eval": ["evo>=1.20", "dask[distributed]>=2023.1"],

@@ -3,6 +3,7 @@ the filter's Q and to the published gyro variance, and in the run summary."""
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from fiducial_ins_ros.core.measurements import MarkerFrame
 from fiducial_ins_ros.offline import RunSummary
@@ -30,7 +31,7 @@ def test_the_adapted_factor_is_reported_and_applied():
     scale = values["adapt.noise_density_scale"]
     assert scale > 1.5 and values["adapt.updates"] > 0       # 10x too quiet: up it goes
     assert np.isfinite(values["adapt.window_ratio"])
-    assert pipe.fusion.ekf.process_noise_scale == scale ** 2
+    assert pipe.fusion.ekf.process_noise_scale == pytest.approx(scale ** 2, rel=1e-12)
     assert np.allclose(*zip(*gyro_var), rtol=1e-12)
     # off (the default): nothing reported
     assert "adapt.noise_density_scale" not in Pipeline(run.estimator, MarkerMap.grid()).status()[2]

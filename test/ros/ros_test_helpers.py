@@ -2,7 +2,7 @@
 an in-process probe node that records what the nodes publish.
 
 Ids come from a per-session random base plus a counter, within 10..89 (above ~101 Fast DDS ports
-reach the ephemeral range). Subprocess environments are set explicitly, never inherited by chance.
+reach the ephemeral range), and within a share of that range per pytest-xdist worker. Subprocess environments are set explicitly, never inherited by chance.
 """
 from __future__ import annotations
 
@@ -20,8 +20,21 @@ _BASE = random.Random(os.getpid() ^ int.from_bytes(os.urandom(4), "little")).ran
 _COUNTER = itertools.count()
 
 
+def worker_domain_range() -> range:
+    """The domain ids this test process may use: all of 10..89, or under pytest-xdist (``make
+    test`` runs two workers) a share of them of its own, so that two workers never meet."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    n = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1") or 1)
+    if not worker.startswith("gw") or n <= 1:
+        return range(10, 90)
+    span = 80 // n
+    k = int(worker[2:]) % n
+    return range(10 + k * span, 10 + (k + 1) * span)
+
+
 def next_domain_id() -> int:
-    return 10 + (_BASE + next(_COUNTER) * 7) % 80
+    ids = worker_domain_range()
+    return ids[(_BASE + next(_COUNTER) * 7) % len(ids)]
 
 
 def node_env(domain_id: int) -> dict[str, str]:
