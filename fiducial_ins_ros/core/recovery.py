@@ -57,7 +57,7 @@ class RecoverySettings:
     window_frames: int = 15
     max_window_nis: float = 6.0
     holdoff_s: float = 1.0
-    max_holdoff_s: float = 30.0
+    max_holdoff_s: float = 4.0
     inflate_tail_z: float = 4.75
     inflate_fraction: float = 0.25
     fix_agreement_m: float = 0.3
