@@ -17,8 +17,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from fiducial_ins_ros.core.config import EstimatorConfig  # noqa: E402
 from fiducial_ins_ros.core.ekf import Ekf  # noqa: E402
 from fiducial_ins_ros.core.measurements import ImuSample, MarkerFrame, MarkerObservation  # noqa: E402
-from fiducial_ins_ros.core.model import (F_matrix, discretize, h_markers,  # noqa: E402
-                                         linearize_markers, process_noise_c, propagate_mean)
+from fiducial_ins_ros.core.model import (F_matrix, h_markers, half_process_noise,  # noqa: E402
+                                         linearize_markers, propagate_mean, transition_matrix)
 from fiducial_ins_ros.sim.scenario import ScenarioConfig, run_filter, simulate  # noqa: E402
 
 
@@ -70,11 +70,11 @@ def timing_table(n: int = 20000) -> str:
     ours = _started(cfg)
     t_pred = _median_us(lambda i: ours.predict(samples[i]), n)
 
-    # filterpy on identical matrices: Phi, Qd from our model, mean by our integrator
+    # filterpy on identical matrices: Phi, Qd from the model functions the filter runs, mean by
+    # its integrator
     fp = ExtendedKalmanFilter(dim_x=15, dim_z=12)
     ref = _started(cfg)
     fp.x, fp.P = ref.x.copy(), ref.P.copy()
-    Q = cfg.Q_c
     state = {"u0": None}
 
     def fp_predict(i):
@@ -82,8 +82,9 @@ def timing_table(n: int = 20000) -> str:
         u1 = np.r_[s.accel, s.gyro]
         u0 = u1 if state["u0"] is None else state["u0"]
         x = fp.x
-        Phi, Qd = discretize(F_matrix(x, 0.5 * (u0 + u1)), process_noise_c(x, Q), 0.005)
-        fp.F, fp.Q = Phi, Qd
+        Phi = transition_matrix(F_matrix(x, 0.5 * (u0 + u1)), 0.005)
+        Qh = half_process_noise(ref._Qc_const, x, ref._q_gyr, 0.005)
+        fp.F, fp.Q = Phi, Phi @ Qh @ Phi.T + Qh         # Qd = (Phi Qc Phi^T + Qc) dt / 2
         fp.predict_x = lambda u, x=x, u0=u0, u1=u1: setattr(
             fp, "x", propagate_mean(x, u0, u1, 0.005, cfg.gravity))
         fp.predict()
@@ -143,7 +144,7 @@ def timing_table(n: int = 20000) -> str:
              ("update, 4 markers; filterpy given H, h(x) precomputed", upd[4], t_fp_pre),
              ("update, 16 markers", upd[16], None)]
     targets = {"predict (one IMU sample)": 30.0, "update, 4 markers": 60.0}
-    from fiducial_ins_ros.core import update_kernel
+    from fiducial_ins_ros.core import jit
     out = ["| step | fiducial_ins [us] | filterpy EKF [us] | filterpy / ours | target [us] |",
            "|---|---:|---:|---:|---:|"]
     for name, ours_us, fp_us in rows:
@@ -158,13 +159,18 @@ def timing_table(n: int = 20000) -> str:
                "same mean integrator; "
                "ours also checks and gates every marker, builds its per-marker results and runs "
                "the iterated-EKF test. "
-               + ("Ours runs its update compiled (numba: core/update_kernel.py, linearisation "
-                  "included); filterpy's callbacks are this package's numpy model functions, so "
-                  "the third row gives filterpy H and h(x) for free to compare the update steps "
-                  "alone."
-                  if update_kernel.AVAILABLE else
-                  "numba is not installed here: ours runs its numpy update steps."))
+               + ("Ours runs its steps compiled (numba: core/predict_kernel.py and "
+                  "core/update_kernel.py, linearisation included); filterpy's callbacks are this "
+                  "package's model functions, so the third row gives filterpy H and h(x) for free "
+                  "to compare the update steps alone."
+                  if jit.AVAILABLE and not _jit_disabled() else
+                  "numba is not in use here: ours runs the same steps uncompiled."))
     return "\n".join(out)
+
+
+def _jit_disabled() -> bool:
+    from numba import config
+    return bool(config.DISABLE_JIT)
 
 
 def accuracy_table(seeds=(0, 1, 2, 3, 4), duration: float = 60.0) -> str:

@@ -23,8 +23,6 @@ D^{C/B} D``. Checked against central differences in test/core/test_corners.py.
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from .measurements import MarkerObservation
@@ -94,27 +92,5 @@ def corner_noise(C: np.ndarray, J_m: np.ndarray, map_sigma: float) -> np.ndarray
     return 0.5 * (R + R.transpose(0, 2, 1))
 
 
-def block_nis(S_blocks: np.ndarray, nu: np.ndarray) -> np.ndarray:
-    """``nu_j^T S_j^-1 nu_j`` per block, S_blocks (q, m, m), nu (q, m), by Cholesky; inf where a
-    block is not positive definite or anything is not finite."""
-    q = nu.shape[0]
-    out = np.full(q, math.inf)
-    ok = np.isfinite(S_blocks).reshape(q, -1).all(1) & np.isfinite(nu).all(1)
-    if q and ok.all():                              # the usual case: all at once
-        try:
-            w = np.linalg.solve(np.linalg.cholesky(S_blocks), nu[..., None])[..., 0]
-            return (w * w).sum(1)
-        except np.linalg.LinAlgError:
-            pass                                    # find which, one by one
-    for j in np.flatnonzero(ok):
-        try:
-            L = np.linalg.cholesky(S_blocks[j])
-        except np.linalg.LinAlgError:
-            continue
-        w = np.linalg.solve(L, nu[j])
-        out[j] = float(w @ w)
-    return out
-
-
 __all__ = ["UNIT_CORNERS", "MIN_DEPTH", "has_corners", "corners_G", "linearize_corners",
-           "corner_arrays", "corner_noise", "block_nis"]
+           "corner_arrays", "corner_noise"]

@@ -20,8 +20,9 @@ import math
 import numpy as np
 
 __all__ = [
-    "D1", "D2", "D3", "euler_entries", "frame_rotation_entries", "euler_to_D", "euler_partials", "A_matrix", "A_partials",
-    "D_to_euler", "skew", "rotvec_to_frame_rotation", "quat_from_matrix", "matrix_from_quat",
+    "D1", "D2", "D3", "euler_entries", "euler_and_partial_entries", "frame_rotation_entries",
+    "euler_to_D", "euler_partials", "A_entries", "A_partial_entries", "A_matrix",
+    "euler_from_entries", "D_to_euler", "skew", "rotvec_to_frame_rotation", "quat_from_matrix", "matrix_from_quat",
     "wrap_angle", "euler_to_quat_xyzw", "quat_xyzw_to_euler", "rotvec_G_from_euler_jacobian",
     "euler_from_rotvec_G_jacobian",
 ]
@@ -45,19 +46,33 @@ def D3(r: float) -> np.ndarray:
     return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _trig(alpha) -> tuple[float, float, float, float, float, float]:
-    phi, theta, psi = float(alpha[0]), float(alpha[1]), float(alpha[2])
-    return (math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta),
-            math.cos(psi), math.sin(psi))
-
-
 def euler_entries(phi: float, theta: float, psi: float) -> tuple[float, ...]:
-    """The 9 entries of ``D(alpha) = D3(psi) D2(theta) D1(phi)``, row-major."""
+    """The 9 entries of ``D(alpha) = D3(psi) D2(theta) D1(phi)``, row-major: the one place D is
+    written out (everything else, compiled or not, calls this or :func:`euler_and_partial_entries`)."""
     cf, sf, ct, st = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta)
     cp, sp = math.cos(psi), math.sin(psi)
     return (cp * ct, cp * st * sf + sp * cf, -cp * st * cf + sp * sf,
             -sp * ct, -sp * st * sf + cp * cf, sp * st * cf + cp * sf,
             st, -ct * sf, ct * cf)
+
+
+def euler_and_partial_entries(phi: float, theta: float, psi: float
+                              ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...],
+                                         tuple[float, ...]]:
+    """``(D, dD/dphi, dD/dtheta, dD/dpsi)`` of :func:`euler_entries`, each 9 floats row-major.
+
+    ``dD/dphi = D3 D2 dD1/dphi`` has the columns ``[0, -D[:, 2], D[:, 1]]`` and
+    ``dD/dpsi = dD3/dpsi D2 D1`` the rows ``[D[1]; -D[0]; 0]``; only dD/dtheta needs its own
+    entries.
+    """
+    d = euler_entries(phi, theta, psi)
+    cf, sf, ct, st = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    d_phi = (0.0, -d[2], d[1], 0.0, -d[5], d[4], 0.0, -d[8], d[7])
+    d_theta = (-cp * st, cp * ct * sf, -cp * ct * cf, sp * st, -sp * ct * sf, sp * ct * cf,
+               ct, st * sf, -st * cf)
+    d_psi = (d[3], d[4], d[5], -d[0], -d[1], -d[2], 0.0, 0.0, 0.0)
+    return d, d_phi, d_theta, d_psi
 
 
 def euler_to_D(alpha) -> np.ndarray:
@@ -67,51 +82,38 @@ def euler_to_D(alpha) -> np.ndarray:
 
 def euler_partials(alpha) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(dD/dphi, dD/dtheta, dD/dpsi)``, each (3, 3), for ``D = euler_to_D(alpha)``."""
-    cf, sf, ct, st, cp, sp = _trig(alpha)
-    d_phi = np.array([
-        [0.0, cp * st * cf - sp * sf, cp * st * sf + sp * cf],
-        [0.0, -sp * st * cf - cp * sf, -sp * st * sf + cp * cf],
-        [0.0, -ct * cf, -ct * sf],
-    ])
-    d_theta = np.array([
-        [-cp * st, cp * ct * sf, -cp * ct * cf],
-        [sp * st, -sp * ct * sf, sp * ct * cf],
-        [ct, st * sf, -st * cf],
-    ])
-    d_psi = np.array([
-        [-sp * ct, -sp * st * sf + cp * cf, sp * st * cf + cp * sf],
-        [-cp * ct, -cp * st * sf - sp * cf, cp * st * cf - sp * sf],
-        [0.0, 0.0, 0.0],
-    ])
-    return d_phi, d_theta, d_psi
+    _, d_phi, d_theta, d_psi = euler_and_partial_entries(float(alpha[0]), float(alpha[1]),
+                                                         float(alpha[2]))
+    return (np.array(d_phi).reshape(3, 3), np.array(d_theta).reshape(3, 3),
+            np.array(d_psi).reshape(3, 3))
+
+
+def A_entries(theta: float, psi: float, cos_theta: float) -> tuple[float, ...]:
+    """The 9 entries (row-major) of ``A(alpha)`` of seed (1), ``alpha_dot = A omega_B^{B/G}``,
+    with ``cos(theta)`` passed in (the covariance propagation clamps it near the singularity,
+    :func:`.model.clamped_cos`)."""
+    sp, cp = math.sin(psi), math.cos(psi)
+    ict = 1.0 / cos_theta
+    tt = math.sin(theta) * ict
+    return (cp * ict, -sp * ict, 0.0, sp, cp, 0.0, -cp * tt, sp * tt, 1.0)
+
+
+def A_partial_entries(theta: float, psi: float, cos_theta: float
+                      ) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """``(dA/dtheta, dA/dpsi)`` of :func:`A_entries`, 9 floats each (``dA/dphi`` is zero)."""
+    sp, cp = math.sin(psi), math.cos(psi)
+    ict = 1.0 / cos_theta
+    tt = math.sin(theta) * ict
+    ict2 = ict * ict
+    d_theta = (cp * tt * ict, -sp * tt * ict, 0.0, 0.0, 0.0, 0.0, -cp * ict2, sp * ict2, 0.0)
+    d_psi = (-sp * ict, -cp * ict, 0.0, cp, -sp, 0.0, sp * tt, cp * tt, 0.0)
+    return d_theta, d_psi
 
 
 def A_matrix(alpha) -> np.ndarray:
     """Seed (1): ``alpha_dot = A(alpha) omega_B^{B/G}``, shape (3, 3). Singular at theta = +-90 deg."""
-    _, _, ct, st, cp, sp = _trig(alpha)
-    return np.array([
-        [cp / ct, -sp / ct, 0.0],
-        [sp, cp, 0.0],
-        [-cp * st / ct, sp * st / ct, 1.0],
-    ])
-
-
-def A_partials(alpha) -> tuple[np.ndarray, np.ndarray]:
-    """``(dA/dtheta, dA/dpsi)`` for seed (1); ``dA/dphi`` is zero."""
-    _, _, ct, st, cp, sp = _trig(alpha)
-    ct2 = ct * ct
-    d_theta = np.array([
-        [cp * st / ct2, -sp * st / ct2, 0.0],
-        [0.0, 0.0, 0.0],
-        [-cp / ct2, sp / ct2, 0.0],
-    ])
-    tt = st / ct
-    d_psi = np.array([
-        [-sp / ct, -cp / ct, 0.0],
-        [cp, -sp, 0.0],
-        [sp * tt, cp * tt, 0.0],
-    ])
-    return d_theta, d_psi
+    theta = float(alpha[1])
+    return np.array(A_entries(theta, float(alpha[2]), math.cos(theta))).reshape(3, 3)
 
 
 def wrap_angle(a: float) -> float:
@@ -119,21 +121,23 @@ def wrap_angle(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-def D_to_euler(D) -> np.ndarray:
-    """Inverse of :func:`euler_to_D`: Euler 1-2-3 angles (3,) with theta in [-pi/2, pi/2].
+def euler_from_entries(d) -> tuple[float, float, float]:
+    """Euler 1-2-3 angles ``(phi, theta, psi)`` of the 9 row-major entries ``d`` of a D, theta in
+    [-pi/2, pi/2]: the inverse of :func:`euler_entries`.
 
     At the singularity (|theta| = 90 deg) phi and psi are not separable; psi is then set to 0
     and phi carries the whole rotation about the common axis.
     """
-    s_theta = max(-1.0, min(1.0, float(D[2][0])))
+    s_theta = max(-1.0, min(1.0, d[6]))
     theta = math.asin(s_theta)
     if abs(s_theta) < 1.0 - 1e-12:
-        phi = math.atan2(-float(D[2][1]), float(D[2][2]))
-        psi = math.atan2(-float(D[1][0]), float(D[0][0]))
-    else:  # gimbal lock: D[0][1], D[1][1] hold the combined angle
-        psi = 0.0
-        phi = math.atan2(float(D[1][2]), float(D[1][1]))
-    return np.array([phi, theta, psi])
+        return math.atan2(-d[7], d[8]), theta, math.atan2(-d[3], d[0])
+    return math.atan2(d[5], d[4]), theta, 0.0      # gimbal lock: d[4], d[5] hold the sum
+
+
+def D_to_euler(D) -> np.ndarray:
+    """Inverse of :func:`euler_to_D`: Euler 1-2-3 angles (3,) (:func:`euler_from_entries`)."""
+    return np.array(euler_from_entries([float(v) for row in D for v in row]))
 
 
 def skew(v) -> np.ndarray:

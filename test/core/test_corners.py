@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 
 from fiducial_ins_ros.core.config import EstimatorConfig
-from fiducial_ins_ros.core.corners import (block_nis, corner_noise, corners_G, has_corners,
-                                           linearize_corners)
+from fiducial_ins_ros.core.corners import corner_noise, corners_G, has_corners, linearize_corners
 from fiducial_ins_ros.core.ekf import Ekf
 from fiducial_ins_ros.core.fusion import marker_update
 from fiducial_ins_ros.core.measurements import MarkerFrame, MarkerObservation
 from fiducial_ins_ros.core.rotations import D1, euler_to_D
 from fiducial_ins_ros.core.state import ATT, N_STATE, POS
+from fiducial_ins_ros.core.update_kernel import block_nis
 
 D_CB = D1(np.pi)
 R_B_CB = np.array([0.02, -0.01, -0.03])

@@ -2,11 +2,11 @@
 import numpy as np
 import pytest
 
+from filter_reference import G_matrix, discretize, process_noise_c
 from fiducial_ins_ros.core.config import EstimatorConfig
 from fiducial_ins_ros.core.ekf import Ekf
-from fiducial_ins_ros.core.model import (F_matrix, G_matrix, H_marker, H_markers, discretize, f,
-                                         h_marker, h_markers, process_noise_c, propagate_mean,
-                                         transition_matrix)
+from fiducial_ins_ros.core.model import (F_matrix, H_marker, H_markers, f, h_marker, h_markers,
+                                         half_process_noise, propagate_mean, transition_matrix)
 from fiducial_ins_ros.core.rotations import D1, D3, euler_to_D
 from fiducial_ins_ros.core.state import ATT, BIAS_ACC, BIAS_GYR, N_STATE, POS, VEL
 from fiducial_ins_ros.sim.imu import ImuNoiseModel, simulate_imu
@@ -72,7 +72,7 @@ def test_filter_process_noise_is_G_Q_Gt():
     for _ in range(10):
         x = random_state()
         want = process_noise_c(x, cfg.Q_c)
-        np.testing.assert_allclose(2 * ekf._half_process_noise(x, 1.0), want,
+        np.testing.assert_allclose(2 * half_process_noise(ekf._Qc_const, x, ekf._q_gyr, 1.0), want,
                                    rtol=1e-12, atol=1e-15 * np.abs(want).max())
     assert G_matrix(x).shape == (15, 12)
 

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from fiducial_ins_ros.core.rotations import (A_matrix, D1, D2, D3, D_to_euler, euler_partials,
+from fiducial_ins_ros.core.rotations import (A_entries, A_matrix, A_partial_entries, D1, D2, D3, D_to_euler, euler_partials,
                                              euler_to_D, euler_to_quat_xyzw,
                                              euler_from_rotvec_G_jacobian, matrix_from_quat,
                                              quat_from_matrix, quat_xyzw_to_euler,
@@ -52,6 +52,21 @@ def test_euler_partials_against_finite_differences():
             e[k] = 1e-6
             num = (euler_to_D(alpha + e) - euler_to_D(alpha - e)) / 2e-6
             np.testing.assert_allclose(dD, num, atol=1e-8)
+
+
+def test_A_partials_against_finite_differences():
+    """The partials F uses (at any cos(theta) passed in: unclamped here)."""
+    for alpha in random_alphas(20):
+        theta, psi = alpha[1], alpha[2]
+        d_theta, d_psi = A_partial_entries(theta, psi, np.cos(theta))
+
+        def A(t, p):
+            return np.array(A_entries(t, p, np.cos(t))).reshape(3, 3)
+        num_theta = (A(theta + 1e-6, psi) - A(theta - 1e-6, psi)) / 2e-6
+        num_psi = (A(theta, psi + 1e-6) - A(theta, psi - 1e-6)) / 2e-6
+        np.testing.assert_allclose(np.reshape(d_theta, (3, 3)), num_theta, atol=1e-6)
+        np.testing.assert_allclose(np.reshape(d_psi, (3, 3)), num_psi, atol=1e-6)
+        np.testing.assert_allclose(A(theta, psi), A_matrix(alpha), atol=1e-15)
 
 
 def test_quaternions_rotate_body_into_ground_like_geometry_msgs():

@@ -1,0 +1,100 @@
+"""Textbook reference implementations for the filter tests (not used by the filter).
+
+Written directly from the equations, in plain numpy with general solves and inverses, so that a
+test comparing the filter against them checks the filter's re-associated, compiled forms:
+
+* seed (8)'s noise input G(x), ``Qc = G Q G^T`` and the discretisation of :mod:`.model`'s
+  docstring, ``Phi = I + F dt + (F dt)^2 / 2``, ``Qd = (Phi Qc Phi^T + Qc) dt / 2``;
+* the EKF update of Bar-Shalom et al. (5.2, 10.5.2): per-marker NIS gate, gain
+  ``K = P H^T S^-1``, Joseph form ``(I - K H) P (I - K H)^T + K R K^T``, the iterated EKF.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from fiducial_ins_ros.core.model import F_matrix, linearize_markers, propagate_mean
+from fiducial_ins_ros.core.rotations import A_matrix, euler_to_D
+from fiducial_ins_ros.core.state import (ATT, BIAS_ACC, BIAS_GYR, N_NOISE, N_STATE, POS, VEL,
+                                         W_ACC, W_BIAS_ACC, W_BIAS_GYR, W_GYR)
+
+
+def G_matrix(x: np.ndarray) -> np.ndarray:
+    """Seed (8) noise input matrix ``G(x)``, shape (15, 12)."""
+    Gm = np.zeros((N_STATE, N_NOISE))
+    Gm[VEL, W_ACC] = -euler_to_D(x[ATT]).T
+    Gm[ATT, W_GYR] = -A_matrix(x[ATT])
+    Gm[BIAS_ACC, W_BIAS_ACC] = np.eye(3)
+    Gm[BIAS_GYR, W_BIAS_GYR] = np.eye(3)
+    return Gm
+
+
+def process_noise_c(x: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """``Qc = G(x) Q G(x)^T`` (15, 15) for the 12x12 PSD ``Q`` of seed (8)."""
+    Gm = G_matrix(x)
+    return Gm @ Q @ Gm.T
+
+
+def discretize(F: np.ndarray, Qc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(Phi, Qd)`` for one interval ``dt``: Phi (15, 15), Qd (15, 15)."""
+    Fdt = F * dt
+    Phi = np.eye(N_STATE) + Fdt + (Fdt @ Fdt) * 0.5
+    Qd = (Phi @ Qc @ Phi.T + Qc) * (0.5 * dt)
+    return Phi, Qd
+
+
+def predict(x, P, u0, u1, dt, config):
+    """One interval of steps (1)-(2): ``P = Phi P Phi^T + Qd``."""
+    u0, u1 = np.asarray(u0, float), np.asarray(u1, float)
+    F = F_matrix(x, 0.5 * (u0 + u1))
+    Phi, Qd = discretize(F, process_noise_c(x, config.Q_c), dt)
+    P = Phi @ P @ Phi.T + Qd
+    return propagate_mean(x, u0, u1, dt, config.gravity), 0.5 * (P + P.T)
+
+
+def joseph_update(x, P, H, nu, R):
+    """Textbook gain (5) and Joseph form (6) with an explicit inverse."""
+    S = H @ P @ H.T + R
+    K = P @ H.T @ np.linalg.inv(S)
+    I_KH = np.eye(N_STATE) - K @ H
+    return x + K @ nu, I_KH @ P @ I_KH.T + K @ R @ K.T
+
+
+def marker_update(x, P, observations, config):
+    """The stacked marker update of one image with the iterated EKF (7), written out.
+
+    Returns ``(x, P, nu (q, 3), S_jj (q, 3, 3), nis (q,), keep (q,), iterations)``."""
+    Y = np.array([o.r_C_iC for o in observations], float)
+    r_G = np.array([o.r_G_iG for o in observations], float)
+    Rm = np.array([o.R_C for o in observations], float)
+    q = len(observations)
+    h, H = linearize_markers(x, r_G, config.D_CB, config.r_B_CB)
+    R = np.zeros((3 * q, 3 * q))
+    for j in range(q):
+        R[3 * j:3 * j + 3, 3 * j:3 * j + 3] = Rm[j]
+    nu = Y - h
+    S = H @ P @ H.T + R
+    S_jj = np.array([S[3 * j:3 * j + 3, 3 * j:3 * j + 3] for j in range(q)])
+    nis = np.array([nu[j] @ np.linalg.solve(S_jj[j], nu[j]) for j in range(q)])
+    keep = nis <= config.gate_nis
+    if not keep.any():
+        return x, P, nu, S_jj, nis, keep, 0
+    rows = np.flatnonzero(np.repeat(keep, 3))
+    sel = np.flatnonzero(keep)
+    d_max = math.sqrt(float(np.max(np.sum(Y * Y, axis=1))))
+    tol = 0.1 * math.sqrt(float(np.min(np.diagonal(Rm, axis1=1, axis2=2))))
+    Rk = R[np.ix_(rows, rows)]
+    x_new, P_new = joseph_update(x, P, H[rows], nu[sel].ravel(), Rk)
+    x_lin, iterations = x, 1
+    while iterations < config.update_max_iterations:
+        da = np.abs(x_new[ATT] - x_lin[ATT]).max()
+        dr = np.abs(x_new[POS] - x_lin[POS]).max()
+        if not da * (dr + d_max * da) > tol:
+            break
+        x_lin = x_new
+        h_i, H_i = linearize_markers(x_lin, r_G[sel], config.D_CB, config.r_B_CB)
+        nu_i = (Y[sel] - h_i).ravel() - H_i @ (x - x_lin)
+        x_new, P_new = joseph_update(x, P, H_i, nu_i, Rk)
+        iterations += 1
+    return x_new, P_new, nu, S_jj, nis, keep, iterations
