@@ -163,14 +163,9 @@ def timing_table(n: int = 20000) -> str:
                   "core/update_kernel.py, linearisation included); filterpy's callbacks are this "
                   "package's model functions, so the third row gives filterpy H and h(x) for free "
                   "to compare the update steps alone."
-                  if jit.AVAILABLE and not _jit_disabled() else
+                  if jit.AVAILABLE else
                   "numba is not in use here: ours runs the same steps uncompiled."))
     return "\n".join(out)
-
-
-def _jit_disabled() -> bool:
-    from numba import config
-    return bool(config.DISABLE_JIT)
 
 
 def accuracy_table(seeds=(0, 1, 2, 3, 4), duration: float = 60.0) -> str:

@@ -3,7 +3,8 @@
 The filter's equations are written once, as plain scalar/array Python that numba can compile
 (:mod:`.rotations`, :mod:`.model`, :mod:`.predict_kernel`, :mod:`.update_kernel`). With numba
 installed, :func:`compiled` hands numba the very function objects the plain path would run;
-without it (or with ``NUMBA_DISABLE_JIT=1``) the same functions run uncompiled, so the two paths
+without it (or with ``NUMBA_DISABLE_JIT=1``: :data:`AVAILABLE` is False) the same functions
+run uncompiled, so the two paths
 cannot disagree.
 """
 from __future__ import annotations
@@ -13,8 +14,9 @@ import types
 __all__ = ["AVAILABLE", "compiled"]
 
 try:                                                   # numba is optional for correctness
+    from numba import config as _numba_config
     from numba import njit
-    AVAILABLE = True
+    AVAILABLE = not _numba_config.DISABLE_JIT          # NUMBA_DISABLE_JIT=1: the plain path
 except ImportError:                                    # pragma: no cover - exercised without numba
     njit = None
     AVAILABLE = False

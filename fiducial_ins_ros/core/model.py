@@ -179,7 +179,7 @@ def propagate_mean(x: np.ndarray, u0, u1, dt: float, g: float) -> np.ndarray:
     """The state mean (15,) after one IMU interval (:func:`propagate`); u0, u1: body-frame
     readings [a_meas, omega_meas] (6,) at the start and end of the interval."""
     out = np.array(x, float)
-    out[0:9] = _propagate(out, tuple(float(v) for v in u0), tuple(float(v) for v in u1), dt, g)
+    out[POS.start:ATT.stop] = _propagate(out, tuple(float(v) for v in u0), tuple(float(v) for v in u1), dt, g)
     return out
 
 

@@ -37,7 +37,7 @@ def _predict_step(x, P, u0, u1, dt, g, Qc_const, q_gyr):
     Qh = half_process_noise(Qc_const, x, q_gyr, dt)
     m = propagate(x, u0, u1, dt, g)                                          # (1)
     x_new = x.copy()
-    for i in range(9):
+    for i in range(ATT.stop):                                                  # r, v, alpha
         x_new[i] = m[i]
     P_new = Phi @ (P + Qh) @ Phi.T                                            # (2)
     tr = 0.0
