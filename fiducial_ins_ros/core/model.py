@@ -25,24 +25,14 @@ import math
 import numpy as np
 
 from .jit import compiled
-from .rotations import (A_entries, A_matrix, A_partial_entries, euler_and_partial_entries, euler_entries,
-                        euler_from_entries, euler_to_D, frame_rotation_entries)
+from .rotations import (A_entries, A_partial_entries, euler_and_partial_entries, euler_entries,
+                        euler_from_entries, frame_rotation_entries)
 from .state import ATT, BIAS_ACC, BIAS_GYR, N_STATE, POS, VEL
 
 
 def gravity_G(g: float) -> np.ndarray:
     """``g_G = -g e3`` (seed 5), in ground coordinates [m/s^2]."""
     return np.array([0.0, 0.0, -g])
-
-
-def f(x: np.ndarray, u: np.ndarray, g: float) -> np.ndarray:
-    """Seed (8) drift ``f(x, u)``, shape (15,)."""
-    D, A = euler_to_D(x[ATT]), A_matrix(x[ATT])
-    out = np.zeros(N_STATE)
-    out[POS] = x[VEL]
-    out[VEL] = D.T @ (u[0:3] - x[BIAS_ACC]) + gravity_G(g)
-    out[ATT] = A @ (u[3:6] - x[BIAS_GYR])
-    return out
 
 
 #: Near theta = +-90 deg, A(alpha) of seed (1) grows as 1/cos(theta). The covariance propagation
@@ -89,7 +79,8 @@ def fill_F(F, x, u):
     ``dr/dv = I``; ``dv/dalpha_k = (dD/dalpha_k)^T a``, ``dv/dbeta_a = -D^T``;
     ``dalpha/dalpha_k = (dA/dalpha_k) w``, ``dalpha/dbeta_g = -A``; with the bias-corrected
     readings ``a = a_meas - beta_a``, ``w = omega_meas - beta_g`` and cos(theta) clamped
-    (:data:`SINGULARITY_COS`). The finite-difference test of :func:`f` checks it.
+    (:data:`SINGULARITY_COS`). test/core/test_model.py checks it against central differences
+    of the drift f(x, u) of (8) written out there.
     """
     phi, theta, psi = x[ATT.start], x[ATT.start + 1], x[ATT.start + 2]
     ba, bg = BIAS_ACC.start, BIAS_GYR.start

@@ -3,7 +3,7 @@
 Written directly from the equations, in plain numpy with general solves and inverses, so that a
 test comparing the filter against them checks the filter's re-associated, compiled forms:
 
-* seed (8)'s noise input G(x), ``Qc = G Q G^T`` and the discretisation of :mod:`.model`'s
+* seed (8)'s drift f(x, u) and noise input G(x), ``Qc = G Q G^T`` and the discretisation of :mod:`.model`'s
   docstring, ``Phi = I + F dt + (F dt)^2 / 2``, ``Qd = (Phi Qc Phi^T + Qc) dt / 2``;
 * the EKF update of Bar-Shalom et al. (5.2, 10.5.2): per-marker NIS gate, gain
   ``K = P H^T S^-1``, Joseph form ``(I - K H) P (I - K H)^T + K R K^T``, the iterated EKF.
@@ -14,10 +14,20 @@ import math
 
 import numpy as np
 
-from fiducial_ins_ros.core.model import F_matrix, linearize_markers, propagate_mean
+from fiducial_ins_ros.core.model import F_matrix, gravity_G, linearize_markers, propagate_mean
 from fiducial_ins_ros.core.rotations import A_matrix, euler_to_D
 from fiducial_ins_ros.core.state import (ATT, BIAS_ACC, BIAS_GYR, N_NOISE, N_STATE, POS, VEL,
                                          W_ACC, W_BIAS_ACC, W_BIAS_GYR, W_GYR)
+
+
+def drift(x: np.ndarray, u: np.ndarray, g: float) -> np.ndarray:
+    """Seed (8) drift ``f(x, u)``, shape (15,): r' = v, v' = D^T (a - beta_a) + g_G,
+    alpha' = A(alpha) (omega - beta_g), constant biases."""
+    out = np.zeros(N_STATE)
+    out[POS] = x[VEL]
+    out[VEL] = euler_to_D(x[ATT]).T @ (u[0:3] - x[BIAS_ACC]) + gravity_G(g)
+    out[ATT] = A_matrix(x[ATT]) @ (u[3:6] - x[BIAS_GYR])
+    return out
 
 
 def G_matrix(x: np.ndarray) -> np.ndarray:

@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-from filter_reference import G_matrix, discretize, process_noise_c
+from filter_reference import G_matrix, discretize, drift, process_noise_c
 from fiducial_ins_ros.core.config import EstimatorConfig
 from fiducial_ins_ros.core.ekf import Ekf
-from fiducial_ins_ros.core.model import (F_matrix, H_marker, H_markers, f, h_marker, h_markers,
+from fiducial_ins_ros.core.model import (F_matrix, H_marker, H_markers, h_marker, h_markers,
                                          half_process_noise, propagate_mean, transition_matrix)
 from fiducial_ins_ros.core.rotations import D1, D3, euler_to_D
 from fiducial_ins_ros.core.state import ATT, BIAS_ACC, BIAS_GYR, N_STATE, POS, VEL
@@ -35,7 +35,7 @@ def test_F_against_central_differences(trial):
     for k in range(N_STATE):
         e = np.zeros(N_STATE)
         e[k] = 1e-6
-        num[:, k] = (f(x + e, u, 9.81) - f(x - e, u, 9.81)) / 2e-6
+        num[:, k] = (drift(x + e, u, 9.81) - drift(x - e, u, 9.81)) / 2e-6
     assert rel_err(F_matrix(x, u), num) < 1e-6
 
 
