@@ -268,9 +268,9 @@ class Ekf:
     def _step(self, u0: tuple[float, ...], u1: tuple[float, ...], dt: float) -> None:
         """Steps (1)-(2) over one interval; a non-finite result (only reachable at the Euler
         singularity) keeps the last good state."""
-        step = predict_step(self.x, self.P, u0, u1, dt, self._g, self._Qc_const, self._q_gyr)
-        if step.ok:
-            self.x, self.P = step.x, step.P
+        ok, x, P = predict_step(self.x, self.P, u0, u1, dt, self._g, self._Qc_const, self._q_gyr)
+        if ok:
+            self.x, self.P = x, P
         else:
             self.counters["predict_non_finite"] += 1
 

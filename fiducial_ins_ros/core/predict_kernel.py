@@ -8,29 +8,21 @@ source. With ``Qd = (Phi Qc Phi^T + Qc) dt/2`` (:mod:`.model`) step (2) is
 """
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import numpy as np
 
 from .jit import AVAILABLE, compiled
 from .model import fill_F, half_process_noise, propagate, transition_matrix
 from .state import ATT, N_STATE
 
-__all__ = ["AVAILABLE", "compiled", "PredictStep", "predict_step"]
-
-
-class PredictStep(NamedTuple):
-    """One interval's outcome: ``ok`` False when a number came out non-finite (only reachable
-    at the Euler singularity; the caller keeps its state), x (15,), P (15, 15)."""
-
-    ok: bool
-    x: np.ndarray
-    P: np.ndarray
+__all__ = ["AVAILABLE", "compiled", "predict_step"]
 
 
 def _predict_step(x, P, u0, u1, dt, g, Qc_const, q_gyr):
     """Steps (1)-(2) over ``dt`` from x (15,), P (15, 15) with the body-frame readings u0, u1
-    (6 floats each) at the interval's ends: a :class:`PredictStep`."""
+    (6 floats each) at the interval's ends: ``(ok, x+, P+)``, ok False when a number came out
+    non-finite (only reachable at the Euler singularity; the caller keeps its state). A plain
+    tuple, not a NamedTuple: numba boxes a NamedTuple through its class, a cost per IMU sample
+    comparable to the arithmetic."""
     um = ((u0[0] + u1[0]) * 0.5, (u0[1] + u1[1]) * 0.5, (u0[2] + u1[2]) * 0.5,
           (u0[3] + u1[3]) * 0.5, (u0[4] + u1[4]) * 0.5, (u0[5] + u1[5]) * 0.5)
     Phi = transition_matrix(fill_F(np.zeros((N_STATE, N_STATE)), x, um), dt)
@@ -49,7 +41,7 @@ def _predict_step(x, P, u0, u1, dt, g, Qc_const, q_gyr):
         tr += P_new[i, i]
     a = ATT.start
     ok = np.isfinite(x_new[a] + x_new[a + 1] + x_new[a + 2]) and np.isfinite(tr)
-    return PredictStep(ok, x_new, P_new)
+    return ok, x_new, P_new
 
 
 predict_step = compiled(_predict_step)
