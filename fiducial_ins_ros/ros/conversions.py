@@ -38,9 +38,9 @@ from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 from ..core.measurements import ImuSample
-from ..core.rotations import (euler_partials, euler_to_D, matrix_from_quat,
-                              quat_from_matrix)
-from ..core.state import BIAS_ACC, BIAS_GYR, N_STATE, POS
+from ..core.rotations import (euler_and_partial_entries, euler_partials, euler_to_D,
+                              matrix_from_quat, quat_from_matrix)
+from ..core.state import ATT, BIAS_ACC, BIAS_GYR, N_STATE, POS
 from ..errors import ConfigError, InputRejected
 from ..vision.camera import CameraModel
 
@@ -240,23 +240,6 @@ def odometry_values(x: np.ndarray, P: np.ndarray | None, omega_B: Sequence[float
     return out
 
 
-def _euler_and_partials(x: np.ndarray):
-    """D(alpha) entries (9, row major) and dD/dphi, dD/dtheta, dD/dpsi (each 3 rows of 3)."""
-    cf, sf = math.cos(x[6]), math.sin(x[6])
-    ct, st = math.cos(x[7]), math.sin(x[7])
-    cp, sp = math.cos(x[8]), math.sin(x[8])
-    d00, d01, d02 = cp * ct, cp * st * sf + sp * cf, -cp * st * cf + sp * sf
-    d10, d11, d12 = -sp * ct, -sp * st * sf + cp * cf, sp * st * cf + cp * sf
-    d20, d21, d22 = st, -ct * sf, ct * cf
-    # the same partials as rotations.euler_partials: dD/dphi = [0, -D col 2, D col 1],
-    # dD/dpsi = [D row 1; -D row 0; 0]
-    dphi = ((0.0, -d02, d01), (0.0, -d12, d11), (0.0, -d22, d21))
-    dtheta = ((-cp * st, cp * ct * sf, -cp * ct * cf), (sp * st, -sp * ct * sf, sp * ct * cf),
-              (ct, st * sf, -st * cf))
-    dpsi = ((d10, d11, d12), (-d00, -d01, -d02), (0.0, 0.0, 0.0))
-    return (d00, d01, d02, d10, d11, d12, d20, d21, d22), (dphi, dtheta, dpsi)
-
-
 _ODOM_J = np.zeros((12, N_STATE))            # rows: pose [r, theta_G], twist [v_B, omega_B]
 _ODOM_J[0:3, POS] = np.eye(3)
 _ODOM_J[9:12, BIAS_GYR] = -np.eye(3)
@@ -266,7 +249,9 @@ _GYRO_DIAG = np.array([9 * 13, 10 * 13, 11 * 13])
 def _fill_odometry(x, P, omega_B, gyro_var, J0, out):
     """:func:`odometry_values` into ``out``: scalar code and one matrix product, so that numba
     compiles it as it is (plain Python without numba, the same numbers, slower)."""
-    (d00, d01, d02, d10, d11, d12, d20, d21, d22), parts = _euler_and_partials(x)
+    a = ATT.start
+    D, d_phi, d_theta, d_psi = euler_and_partial_entries(x[a], x[a + 1], x[a + 2])
+    d00, d01, d02, d10, d11, d12, d20, d21, d22 = D
     q = quat_from_matrix(((d00, d10, d20), (d01, d11, d21), (d02, d12, d22)))
     vx, vy, vz = x[3], x[4], x[5]
     for i in range(3):
@@ -279,16 +264,14 @@ def _fill_odometry(x, P, omega_B, gyro_var, J0, out):
     out[45] = d20 * vx + d21 * vy + d22 * vz
     J = J0.copy()
     J[3, 6], J[3, 8] = 1.0, d20
-    J[4, 7], J[4, 8] = math.cos(x[6]), d21
-    J[5, 7], J[5, 8] = math.sin(x[6]), d22
+    J[4, 7], J[4, 8] = math.cos(x[a]), d21
+    J[5, 7], J[5, 8] = math.sin(x[a]), d22
     J[6, 3], J[6, 4], J[6, 5] = d00, d01, d02
     J[7, 3], J[7, 4], J[7, 5] = d10, d11, d12
     J[8, 3], J[8, 4], J[8, 5] = d20, d21, d22
-    k = 0
-    for dk in parts:                       # dD/dalpha_k v_G: column 6 + k of the twist rows
+    for k, dk in enumerate((d_phi, d_theta, d_psi)):   # dD/dalpha_k v_G: column 6 + k (twist)
         for r in range(3):
-            J[6 + r, 6 + k] = dk[r][0] * vx + dk[r][1] * vy + dk[r][2] * vz
-        k += 1
+            J[6 + r, 6 + k] = dk[3 * r] * vx + dk[3 * r + 1] * vy + dk[3 * r + 2] * vz
     C = J @ P @ J.T
     for i in range(12):
         for j in range(i + 1, 12):
@@ -308,9 +291,7 @@ def _compile_odometry():
 
     if not AVAILABLE:
         return _fill_odometry
-    kernel = compiled(_fill_odometry,
-                      _euler_and_partials=compiled(_euler_and_partials),
-                      quat_from_matrix=compiled(quat_from_matrix))
+    kernel = compiled(_fill_odometry)       # its callees (D and partials, quaternion) too
     kernel(np.zeros(N_STATE), np.eye(N_STATE), np.zeros(3), 0.0, _ODOM_J, np.empty(85))  # load now
     return kernel
 
