@@ -705,14 +705,25 @@ def moving_downward_poses(n: int, rate_hz: float = 30.0, height: float = 1.35,
 
 def realistic_frames(marker_map: MarkerMap, camera: CameraModel, n_runs: int = 6,
                      per_run: int = 5, height: tuple[float, float] = (1.6, 3.2),
-                     omega_sigma: float = 0.3, v_sigma: float = 0.5
+                     omega_sigma: float = 0.3, v_sigma: float = 0.5,
+                     edge_px: tuple[float, float] | None = None
                      ) -> list[tuple["FloorRenderer", np.ndarray, np.ndarray, np.ndarray]]:
     """Frames of ``CameraRealism.realistic()`` for tests and benchmarks: ``n_runs`` runs
     (seeds 0..n_runs-1, each its own draw of the camera), ``per_run`` random downward poses
     each at ``height`` [m] (1.6-3.2 m: 20-40 px edges for 0.2 m tags with the 90 deg camera),
     moving with rates of ``omega_sigma`` [rad/s] and ``v_sigma`` [m/s] per axis over the
-    drawn exposure. Returns (renderer, image, D_CG, r_G_CG); ``renderer.camera`` is the
-    camera to detect with."""
+    drawn exposure. ``edge_px``: instead of ``height``, the range of marker edges [px] in the
+    image centre (the heights where the map's default-size marker has those edges at
+    ``camera.fx``): (10, 16) gives the far, small tags of the real photographs that
+    ArucoDetector's contours fail to decode (../shared/real/apriltag_swarmathon: 10-13 px,
+    1.3-1.6 px code cells). Returns (renderer, image, D_CG, r_G_CG); ``renderer.camera`` is
+    the camera to detect with."""
+    if edge_px is not None:
+        lo, hi = (float(v) for v in edge_px)
+        if not 0.0 < lo <= hi:
+            raise ConfigError(f"edge_px must be 0 < lo <= hi, got {edge_px}")
+        f_size = camera.fx * marker_map.default_size
+        height = (f_size / hi, f_size / lo)
     out = []
     for seed in range(n_runs):
         r = FloorRenderer(marker_map, camera, seed=seed, realism=CameraRealism.realistic())
