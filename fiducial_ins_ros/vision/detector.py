@@ -25,6 +25,13 @@ fitting straight lines to its four outer edges:
    ``cv2.remap`` call per pass and image, laid out so that the per-profile reductions run
    across contiguous rows.
 
+A second pass reads the small quads ArucoDetector found but could not decode (its rejected
+contours, up to ``DetectorConfig.redecode_max_edge_px``): ArucoDetector samples the cells
+through the contour's integer corners, which on a 10-13 px tag (1.3-1.6 px cells) are off by
+most of a cell; the same cells sampled through the edge-refined corners read right. Such a quad
+whose cells are near one code of the dictionary (``redecode_max_errors``,
+``redecode_min_margin``) goes on as a candidate of that id (:meth:`MarkerDetector._redecode`).
+
 Corners are in OpenCV's ArUco order (top-left, top-right, bottom-right, bottom-left of the
 printed marker) and pixel-centre convention (integer coordinates are pixel centres). No rclpy.
 """
@@ -133,6 +140,18 @@ class DetectorConfig:
     this, sampled at its refined corners, disagree with its id's code (-1: no check): the
     wrong decodings on the rendered realistic frames were 10-27 cells off, right ones 87 %
     with none and 97 % with at most 3 (the rest partly outside the image);
+    redecode_max_edge_px: the second pass (module docstring) over the contours ArucoDetector
+    could not decode with a mean edge up to this [px] (0: off). 24 px: 3 px cells, above which
+    ArucoDetector's own sampling reads them; on AprilTag 3's photographs it finds 2 of the 3
+    tags the first pass missed (46 of 47), on rendered realistic frames of far 10-16 px tags
+    69.8 % instead of 48.6 % of the markers (96.3 % instead of 78.6 % of those AprilTag 3
+    finds), and costs 7-10 % of the detection time of full rendered frames (bench_vision);
+    redecode_max_errors: the most cells (black border included) a re-read quad may disagree in
+    with its nearest code, 6; redecode_min_margin: how many more data cells the next nearest
+    code (any id, any rotation) must disagree in, 2. On the far renders, of the quads re-read
+    with 6 cells off, 2 of 151 were at a marker of another id, both with a margin of 1, and
+    with 7 cells off 9 of 122 (margins 0-2); none with 0-5 cells off. The code check
+    (``max_code_errors``) still applies after the refinement;
     refine_iterations: re-centred fine passes after the coarse one (one is enough: a second
     changed the median corner error by < 0.001 px on the rendered frames); use_aruco3: ArucoDetector's faster
     pyramid search (misses small markers; off by default).
@@ -152,6 +171,9 @@ class DetectorConfig:
     refine: bool = True
     refine_iterations: int = 1
     max_code_errors: int = 8
+    redecode_max_edge_px: float = 24.0
+    redecode_max_errors: int = 6
+    redecode_min_margin: int = 2
     use_aruco3: bool = False
 
     @property
@@ -261,7 +283,10 @@ class MarkerDetector:
             except InputRejected as e:
                 out[k] = e
                 continue
-            id_list, quads = self.aruco_candidates(image)
+            id_list, quads, rejected = self._aruco_pass(image)
+            more_ids, more = self._redecode(image, rejected, quads)
+            if more_ids:
+                id_list, quads = id_list + more_ids, np.concatenate((quads, more))
             if len(self._detectors) > 1 and len(id_list) > 1:
                 # the same contour found in several windows (corners on the same or adjacent
                 # pixels): refine and check it once (copies
@@ -344,8 +369,18 @@ class MarkerDetector:
         code of its decoded id (black border included). A marker decoded right disagrees in
         0-2 cells nearly always; a wrong decoding (a pattern within ArucoDetector's error
         correction of some code on its coarser sampling) in 10-27 on the rendered frames."""
+        bits, det_ok = self._read_cells(image, quads)
+        expected = np.stack([self._code(int(i)) for i in ids])
+        errors = (bits != expected).sum(axis=(1, 2))
+        errors[~det_ok] = self.cells * self.cells
+        return errors
+
+    def _read_cells(self, image: np.ndarray, quads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The cells (n, cells, cells) bool (white True) of quads (n, 4, 2): sampled at their
+        centres through the homography of the corners and thresholded at each quad's own Otsu
+        level; and ok (n,): the homography exists."""
         cells = self.cells
-        n = ids.size
+        n = quads.shape[0]
         pts = quads if not self.camera.is_distorted else \
             undistort_pixels(self.camera, quads.reshape(-1, 2)).reshape(n, 4, 2)
         src = np.array([[0.0, 0.0], [cells, 0.0], [cells, cells], [0.0, cells]])
@@ -381,11 +416,7 @@ class MarkerDetector:
         mu1 = (cs[:, -1:] - cs[:, :-1]) / (m - k)
         j = np.argmax(w0 * (1.0 - w0) * (mu0 - mu1) ** 2, axis=1)
         thr = 0.5 * (srt[np.arange(n), j] + srt[np.arange(n), j + 1])
-        bits = (samples > thr[:, None]).reshape(n, cells, cells)
-        expected = np.stack([self._code(int(i)) for i in ids])
-        errors = (bits != expected).sum(axis=(1, 2))
-        errors[~det_ok] = m
-        return errors
+        return (samples > thr[:, None]).reshape(n, cells, cells), det_ok
 
     def _cell_centres(self) -> np.ndarray:
         """Homogeneous cell-centre coordinates (3, cells^2) of the canonical marker square."""
@@ -413,16 +444,123 @@ class MarkerDetector:
         """ArucoDetector's decoded markers in ``image`` (checked uint8 mono) over every
         threshold window, before refinement: ids and raw contour corners (n, 4, 2) [px], one
         marker possibly more than once (one per window that found it)."""
+        return self._aruco_pass(image)[:2]
+
+    def _aruco_pass(self, image: np.ndarray) -> tuple[list[int], np.ndarray, np.ndarray]:
+        """:meth:`aruco_candidates` and the quads ArucoDetector found but could not decode
+        (its rejected candidates, raw contour corners (m, 4, 2), over every window)."""
         id_list: list[int] = []
-        parts = []
+        parts, rejected = [], []
         for det in self._detectors:
-            corners, ids, _ = det.detectMarkers(image)
+            corners, ids, rej = det.detectMarkers(image)
             if ids is not None and len(ids):
                 id_list += ids.ravel().tolist()
                 parts.append(np.array(corners, np.float64).reshape(-1, 4, 2))
-        quads = (np.concatenate(parts) if len(parts) > 1 else parts[0]) if parts \
-            else np.zeros((0, 4, 2))
-        return id_list, quads
+            if len(rej):
+                rejected.append(np.array(rej, np.float64).reshape(-1, 4, 2))
+        quads, rej = (np.concatenate(x) if x else np.zeros((0, 4, 2)) for x in (parts, rejected))
+        return id_list, quads, rej
+
+    def _redecode(self, image: np.ndarray, rejected: np.ndarray, decoded: np.ndarray
+                  ) -> tuple[list[int], np.ndarray]:
+        """The second pass over contours ArucoDetector could not decode (class docstring):
+        ``rejected`` (m, 4, 2) raw contours, ``decoded`` (n, 4, 2) the quads it did decode.
+        The small ones (mean edge <= ``redecode_max_edge_px``) that lie inside no decoded quad
+        are edge-refined and their cells read through the refined corners
+        (:meth:`_read_cells`); a quad whose cells are within ``redecode_max_errors`` of a code
+        of the dictionary (black border included, one code nearest) gives that id, its raw
+        contour corners rolled to the marker's corner order, for the main path to refine and
+        check like any other candidate."""
+        cfg = self.config
+        if cfg.redecode_max_edge_px <= 0 or rejected.shape[0] == 0:
+            return [], np.zeros((0, 4, 2))
+        edge = np.sqrt(((rejected - rejected.take(_NEXT, axis=1)) ** 2).sum(-1)).mean(1)
+        cand = rejected[edge <= cfg.redecode_max_edge_px]
+        if cand.shape[0] and decoded.shape[0]:
+            cand = cand[~_inside_any(cand.mean(1), decoded)]
+        cand = _unique_quads(cand, 1.5)        # the same contour from several windows: once
+        if cand.shape[0] == 0:
+            return [], np.zeros((0, 4, 2))
+        refined, ok = _refine_edges([image], [cand.shape[0]], cand, self.cells, self.camera,
+                                    cfg.refine_iterations)
+        if not ok.any():
+            return [], np.zeros((0, 4, 2))
+        cand, refined = cand[ok], refined[ok]
+        bits, det_ok = self._read_cells(image, refined)
+        ids, rot, errors, margin = self._identify(bits)
+        good = det_ok & (errors <= cfg.redecode_max_errors) & (margin >= cfg.redecode_min_margin)
+        # corner j of the marker is corner (j + k) % 4 of the contour
+        order = (np.arange(4)[None, :] + rot[good][:, None]) % 4
+        return ids[good].tolist(), np.take_along_axis(cand[good], order[..., None], axis=1)
+
+    def _identify(self, bits: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The dictionary's code nearest to each quad's cells ``bits`` (n, cells, cells) (white
+        True), over the four rotations: ids (n,), the rotation k (n,) such that the quad's
+        corners rolled by -k are in the marker's corner order, the cells (n,) that disagree
+        with that code, black border included (the count :meth:`_code_errors` gives for the
+        rolled corners), and the margin (n,): how many more data cells the next nearest code
+        (any id and rotation) disagrees in."""
+        words = _code_words(self.marker_map.dictionary)                    # (N,) uint64
+        n, ms = bits.shape[0], self.cells - 2
+        inner = bits[:, 1:-1, 1:-1]
+        border = bits.sum((1, 2)) - inner.sum((1, 2))                # white border cells
+        weights = np.left_shift(np.uint64(1), np.arange(ms * ms, dtype=np.uint64))
+        # the quad's corners rolled by -k read the cells rotated by k quarter turns
+        rot = np.stack([np.rot90(inner, k, axes=(1, 2)) for k in range(4)], 1)
+        w = (rot.reshape(n, 4, ms * ms).astype(np.uint64) * weights).sum(-1, dtype=np.uint64)
+        dist = np.bitwise_count(w[:, :, None] ^ words[None, None, :]).reshape(n, -1)
+        two = np.partition(dist, 1, axis=1)[:, :2].astype(int)                  # best, next
+        k, ids = np.divmod(dist.argmin(1), words.size)
+        return ids, k, two[:, 0] + border, two[:, 1] - two[:, 0]
+
+
+
+_WORDS: dict[str, np.ndarray] = {}
+_ROLLS = np.array([np.roll(np.arange(4), s) for s in range(4)])     # corner orders of a quad
+
+
+def _code_words(name: str) -> np.ndarray:
+    """Every code of the cv2.aruco dictionary ``name`` as an integer of its data cells
+    (row-major, white 1, cell j is bit j), as :meth:`MarkerDetector._identify` reads them."""
+    w = _WORDS.get(name)
+    if w is None:
+        dictionary = aruco_dictionary(name)
+        ms = int(dictionary.markerSize)
+        codes = dictionary.bytesList
+        n = codes.shape[0]
+        bits = np.array([dictionary.getBitsFromByteList(codes[i:i + 1], ms)
+                         for i in range(n)]).reshape(n, ms * ms) > 0
+        weights = np.left_shift(np.uint64(1), np.arange(ms * ms, dtype=np.uint64))
+        w = _WORDS[name] = (bits.astype(np.uint64) * weights).sum(-1, dtype=np.uint64)
+    return w
+
+
+def _unique_quads(quads: np.ndarray, max_corner_px: float) -> np.ndarray:
+    """``quads`` (n, 4, 2) without repeats: a quad whose corners all lie within
+    ``max_corner_px`` of an earlier kept one's (in some rolled order) is dropped. Only
+    pairs with centres that close are compared."""
+    n = quads.shape[0]
+    if n < 2:
+        return quads
+    c = quads.mean(1)
+    d2 = ((c[:, None] - c[None]) ** 2).sum(-1)
+    i, j = np.nonzero(np.triu(d2 < max_corner_px ** 2, 1))
+    # the largest corner gap of each close pair in its best-matching roll of the corners
+    gap = np.abs(quads[j][:, _ROLLS] - quads[i][:, None]).max((2, 3)).min(1)
+    keep = np.ones(n, bool)
+    for a, b in zip(i[gap < max_corner_px].tolist(), j[gap < max_corner_px].tolist()):
+        if keep[a]:                                        # a < b, in order of a
+            keep[b] = False
+    return quads[keep]
+
+
+def _inside_any(points: np.ndarray, quads: np.ndarray) -> np.ndarray:
+    """(m,) bool: each point (m, 2) lies inside (or on) at least one of the convex quads
+    (n, 4, 2), whichever their winding."""
+    d = quads.take(_NEXT, axis=1) - quads                                   # (n, 4, 2)
+    rel = points[:, None, None, :] - quads[None]                            # (m, n, 4, 2)
+    cross = d[None, ..., 0] * rel[..., 1] - d[None, ..., 1] * rel[..., 0]   # (m, n, 4)
+    return ((cross >= 0).all(-1) | (cross <= 0).all(-1)).any(-1)
 
 
 def _merge_coincident(ids: np.ndarray, quads: np.ndarray, refined: np.ndarray,

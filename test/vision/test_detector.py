@@ -192,7 +192,6 @@ def _far_scores(mm, frames, apriltag=None):
     return n_truth, n_found, wrong, n_at, n_both
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13: the detector does not decode these yet")
 def test_far_small_tags_recall(far_frames):
     """Issue 13's misses on rendered data: the realistic camera (blur, motion, uneven light,
     lens, JPEG) at 4-6.4 m, where ArucoDetector finds the contour of a small tag but cannot
@@ -209,7 +208,6 @@ def test_far_small_tags_recall(far_frames):
     assert wrong == 0
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13: the detector does not decode these yet")
 def test_far_small_tags_found_against_apriltag3(far_frames):
     """The real photographs' measure on the same renders: of the tags AprilTag 3 finds
     (pupil-apriltags at the reference's settings: quad_decimate 1, no edge refinement), ours

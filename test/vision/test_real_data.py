@@ -14,7 +14,7 @@ from fiducial_ins_ros.sim.profiles import RENDER_MEASUREMENT
 from fiducial_ins_ros.vision.camera import CameraModel
 from fiducial_ins_ros.vision.corner_noise import (CornerNoiseConfig, CornerNoiseEstimator,
                                                   robust_chi2_scale)
-from fiducial_ins_ros.vision.detector import Detections, MarkerDetector
+from fiducial_ins_ros.vision.detector import Detections, MarkerDetector, _inside_any
 from fiducial_ins_ros.vision.markers import Marker, MarkerMap
 from fiducial_ins_ros.vision.measurement import (MarkerMeasurer, MeasurementConfig,
                                                  solve_marker_positions)
@@ -358,7 +358,8 @@ def test_swarmathon_residual_sigma_is_consistent_with_the_disagreement_of_two_de
             b = min(orders, key=lambda x: np.abs(x - c).sum())
             theirs.append(b)
             diffs.append(b - c)
-        assert len(theirs) >= 0.7 * len(ours) >= 5
+        # ours holds tags the reference missed too (oblique cube faces, see the recall test)
+        assert len(theirs) >= 0.9 * len(ref) and len(theirs) >= 5
         s_ours = _residual_sigma(cam, ours)
         s_theirs = _residual_sigma(cam, np.array(theirs))
         rms = float(np.sqrt(np.mean(np.square(diffs))))
@@ -372,18 +373,33 @@ def test_swarmathon_residual_sigma_is_consistent_with_the_disagreement_of_two_de
 
 @pytest.mark.skipif(not SWARMATHON.is_dir(), reason=f"{SWARMATHON} absent")
 def test_swarmathon_photographs_tags_found_against_apriltag3():
-    """AprilTag 3's three sunlit test photographs (47 tags, 10-45 px edges, many of id 0):
-    tags found by id and place, corner agreement after the convention shift, no id that is not
-    there. Measured: 44 of 47 (12/12, 22/25, 10/10; the former settings 28), corners a median
-    0.33 px from AprilTag 3's, 71 % of them within 0.5 px (AprilTag 3's own corners, without
-    its edge refinement, are no closer to the truth than that: on rendered realistic frames
-    they are a median 0.22 px off, ours 0.10 px). The three missed tags have 10-13 px edges
-    (1.3-1.6 px cells), below what ArucoDetector's contours resolve. The issue's target of
-    >= 98 % (46 of 47) is not reached. The corner order is checked on the data: AprilTag 3's
-    corner 0 is OpenCV's corner 1, i.e. the mirror order [1, 0, 3, 2] fits every tag best."""
+    """AprilTag 3's three sunlit test photographs (47 tags, 10-45 px edges, all of id 0):
+    tags found by id and place, corner agreement after the convention shift, no wrong id.
+
+    Asserted, and why:
+    - >= 46 of the 47 reference tags (issue 13: >= 98 %). Measured 46 (12/12, 24/25, 10/10;
+      44 before the second pass over undecoded contours, the former settings 28). Two of the
+      three small tags ArucoDetector could not decode (10-13 px edges, 1.3-1.6 px cells) are
+      read through their refined corners, one with 6 cells off and a margin of 2 to the next
+      code (at the second pass's limits, DetectorConfig.redecode_*); the third (ref 14 of the
+      second photo) gives no four-corner contour at all and stays missed.
+    - No wrong id: every id decoded is 0 (decoding against all 587 codes: a misread pattern
+      would nearly always give another id), and each detection that matches no reference tag
+      is a separate tag: its centre lies inside no reference tag and no other detection (not
+      a second decoding). Those (16 measured) are cube faces AprilTag 3 missed, seen
+      obliquely (side and top faces, 11-45 px edges); each was checked by eye on its
+      rectified patch, and the renders' wrong-id counts (test_detector.py) are 0.
+    - Corners: median <= 0.4 px from AprilTag 3's and >= 65 % within 0.5 px (measured
+      0.335 px and 69 %). The issue's "within 0.5 px" cannot be asserted for every corner:
+      AprilTag 3 without its edge refinement (the reference's setting) is itself not that
+      close to the truth: on rendered realistic frames its corners are a median 0.22 px
+      off, ours 0.10 px (test/sim/test_render.py), so most of the 0.33 px here is its
+      share; and on a 10 px tag in JPEG blur neither is good to 0.5 px.
+    - The corner order, on the data: AprilTag 3's corner 0 is OpenCV's corner 1, i.e. the
+      mirror order [1, 0, 3, 2] fits every tag best."""
     mm = MarkerMap("DICT_APRILTAG_36h11", 0.1, {i: Marker(i, np.zeros(3), 0.1)
                                                 for i in range(587)})
-    n_ref = n_found = 0
+    n_ref = n_found = n_extra = 0
     errors, per_photo = [], []
     for jpg in sorted(SWARMATHON.glob("*.jpg")):
         image = cv2.imread(str(jpg), cv2.IMREAD_GRAYSCALE)
@@ -405,14 +421,21 @@ def test_swarmathon_photographs_tags_found_against_apriltag3():
             best = min(fits, key=fits.get)
             assert np.allclose(np.roll(raw[::-1] if best[0] else raw, best[1], axis=0),
                                ref[k][1])
+        refq = np.array([c for _, c in ref])
+        for j in sorted(set(range(len(det))) - {j for _, j in pairs}):
+            others = np.concatenate((refq, np.delete(det.corners, j, axis=0)))
+            assert not _inside_any(det.corners[j].mean(0)[None], others)[0], \
+                f"{jpg.name}: detection {j} is a second decoding of a tag"
+            n_extra += 1
         n_ref += len(ref)
         n_found += len(pairs)
         per_photo.append(f"{len(pairs)}/{len(ref)}")
     e = np.concatenate(errors)
     print(f"swarmathon: {n_found} of {n_ref} tags ({' '.join(per_photo)}); corners vs AprilTag 3 "
-          f"median {np.median(e):.3f} px, {np.mean(e <= 0.5) * 100:.0f} % within 0.5 px")
+          f"median {np.median(e):.3f} px, {np.mean(e <= 0.5) * 100:.0f} % within 0.5 px; "
+          f"{n_extra} separate tags the reference does not list")
     assert n_ref == 47
-    assert n_found >= 44
+    assert n_found >= 46
     assert np.median(e) <= 0.4
     assert np.mean(e <= 0.5) >= 0.65
 
