@@ -663,120 +663,168 @@ def _refine_edges(images: Sequence[np.ndarray], counts: Sequence[int], quads: np
     what it costs at 5-50 markers), so their count is kept down: the 4n edges are one axis E,
     the profiles are laid out (M, E) (one matmul per weighted sum of the line fits),
     permutations are ``take`` (not fancy indexing) and an undistorted camera skips the
-    undistortion."""
+    undistortion. One pass: :func:`_pass_window` (where to look), :func:`_sample_profiles`,
+    :func:`_edge_offsets` (where the edge is on each profile), :func:`_fit_edge_lines` and
+    :func:`_intersect_lines` (the corners)."""
     quads = np.asarray(quads, np.float64).reshape(-1, 4, 2)
     n = quads.shape[0]
     cur = quads.copy()
     ok = np.ones(n, bool)
     if n == 0:
         return cur, ok
-    E = 4 * n
-    distorted = camera.is_distorted
     d0 = quads.take(_NEXT, axis=1) - quads
     max_move2 = np.maximum(2.5, 0.2 * np.sqrt((d0 * d0).sum(-1)).min(1)) ** 2
     for it in range(0 if coarse_cells != 0 else 1, 1 + max(1, iterations)):
         coarse = it == 0
         coef, t, t_col, powers = _pass_constants(_N_ALONG_COARSE if coarse else _N_ALONG)
-        m_along = t.size
-        # edge k from corner k to k+1: vector ab, length L, unit direction e, outward normal
-        ab = cur.take(_NEXT, axis=1) - cur                                     # (n, 4, 2)
-        L = np.sqrt((ab * ab).sum(-1))                                         # (n, 4)
-        e = ab / np.maximum(L, 1e-9)[..., None]
-        nrm = e[..., ::-1] * _RIGHT
-        mid = cur + 0.5 * ab
-        inward = ((mid - 0.25 * cur.sum(1, keepdims=True)) * nrm).sum(-1) < 0
-        nrm = np.where(inward[..., None], -nrm, nrm)
-        # one code cell across this edge [px]: the quad's width normal to the edge over cells
-        cell = np.abs(((mid.take(_OPP, axis=1) - mid) * nrm).sum(-1)) / cells   # (n, 4)
-        if coarse and coarse_cells is not None:
-            # a predicted quad: symmetric about the prediction (its error has either sign).
-            # The window's inner end must stay on the one-cell black border (a profile needs
-            # dark inside and bright outside to count), so the caller keeps it under a cell
-            half = np.maximum(coarse_cells * cell, 1.0)
-            off, base = 0.0, cur
-        elif coarse:
-            # coarse: the contour lies on or inside the black square's edge (by up to about
-            # half the adaptive-threshold window when the dark border is thresholded as a
-            # ring and the ring's inner boundary is the candidate), so search mostly outward;
-            # only rising (dark to bright) steps count, the bits' edges and the quiet zone's
-            # outer edge fall, so a window over a cell wide is safe
-            lo = -np.maximum(_COARSE_IN * cell, np.minimum(1.5, 0.6 * cell))
-            hi = np.maximum(_COARSE_OUT * cell, 2.0)
-            off, half = 0.5 * (hi + lo), 0.5 * (hi - lo)
-            base = cur + off[..., None] * nrm
-            off = off.reshape(E)
-        else:
-            # fine: symmetric, under one code cell (data bits and floor stay out)
-            off, half = 0.0, np.minimum(np.maximum(0.7 * cell, 1.0), 5.0)
-            base = cur
+        win = _pass_window(cur, cells, coarse, coarse_cells)
         # sample positions base + t_j ab + s_k half nrm (float32) for the M profiles x S
         # samples of each edge, laid out (S, M*E): sample k of every profile in one row, so
-        # the per-profile reductions below run across rows; one interleaved (x, y) map
-        basis = np.stack((base, ab, half[..., None] * nrm)).astype(np.float32).reshape(3, 2 * E)
-        maps = coef @ basis                                            # (S*M, 2E): (S, M, E, 2)
-        if len(images) == 1:
-            prof = cv2.remap(images[0], maps.reshape(_N_ACROSS, -1, 2), None, cv2.INTER_LINEAR,
-                             borderMode=cv2.BORDER_REPLICATE)
-        else:                          # each image's edges: a range of E in every profile row
-            maps = maps.reshape(_N_ACROSS, m_along, E, 2)
-            parts, e0 = [], 0
-            for image, c in zip(images, counts):
-                if c:
-                    part = np.ascontiguousarray(maps[:, :, e0:e0 + 4 * c])
-                    parts.append(cv2.remap(image, part.reshape(_N_ACROSS, -1, 2), None,
-                                           cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-                                           ).reshape(_N_ACROSS, m_along, -1))
-                    e0 += 4 * c
-            prof = np.concatenate(parts, axis=2).reshape(_N_ACROSS, -1)
-        prof = prof.astype(np.float32)                                          # (S, M*E)
-        grad = prof[1:] - prof[:-1]
-        grad -= 0.2 * grad.max(axis=0)
-        np.maximum(grad, 0.0, out=grad)
-        wsum, first = _MOMENTS_T @ grad                              # per profile: sum, first
-        contrast = _CONTRAST @ prof                                  # 2 x (bright out - dark in)
-        half = half.reshape(E)
-        s_hat = (first / np.maximum(wsum, 1e-9)).reshape(m_along, E) * half      # (M, E)
-        valid = (((wsum > 0) & (contrast > 30.0)).reshape(m_along, E)
-                 & (np.abs(s_hat) < 0.95 * half))
-        # edge points in each edge's frame: tau along the edge from its start corner, d across
-        # it (outward). The profiles run along the normal, so the noise is in d only and the
-        # line is fitted by weighted least squares of d on tau
-        if distorted:
-            # straight lines live in the undistorted image: same frames there (one
-            # undistortion call for the edge points and the corners)
-            pts = (base.reshape(E, 2) + t[:, None, None] * ab.reshape(E, 2)
-                   + s_hat[..., None] * nrm.reshape(E, 2))                     # (M, E, 2)
-            und = undistort_pixels(camera, np.concatenate((pts.reshape(-1, 2),
-                                                           cur.reshape(-1, 2))))
-            pts = und[:m_along * E].reshape(m_along, E, 2)
-            o, e_dir, nrm_u = (x.reshape(E, 2) for x in _edge_frames(und[m_along * E:]
-                                                                        .reshape(n, 4, 2)))
-            rel = pts - o
-            alpha, beta, line_ok = _fit_lines((rel * e_dir).sum(-1), (rel * nrm_u).sum(-1),
-                                              valid)                     # (E,) each
-        else:
-            o, e_dir, nrm_u = cur.reshape(E, 2), e.reshape(E, 2), nrm.reshape(E, 2)
-            alpha, beta, line_ok = _fit_lines(t_col, s_hat + off, valid, powers)  # tau = t L
-            beta = beta / np.maximum(L.reshape(E), 1e-9)
-        # line d = alpha + beta tau  <=>  (n - beta e) . (p - o) = alpha: homogeneous lines
-        # (l_x, l_y, -(l . o) - alpha); corner k where edges k-1 and k meet: their cross product
-        lines = np.empty((E, 3))
-        lines[:, :2] = nrm_u - beta[:, None] * e_dir
-        lines[:, 2] = -(lines[:, :2] * o).sum(-1) - alpha
-        lines = lines.reshape(n, 4, 3)
-        lp = lines.take(_PREV, axis=1)
-        P = (lp.take(_CROSS_A, axis=2) * lines.take(_CROSS_B, axis=2)
-             - lp.take(_CROSS_B, axis=2) * lines.take(_CROSS_A, axis=2))         # (n, 4, 3)
-        good = np.abs(P[..., 2]) > 1e-12 * np.abs(P[..., :2]).max(-1)
-        new = P[..., :2] / np.where(good, P[..., 2], 1.0)[..., None]
-        if distorted:
+        # the per-profile reductions run across rows; one interleaved (x, y) map
+        basis = np.stack((win.base, win.ab, win.half[..., None] * win.nrm)
+                         ).astype(np.float32).reshape(3, 8 * n)
+        prof = _sample_profiles(images, counts, coef @ basis, t.size)
+        s_hat, valid = _edge_offsets(prof, win.half.reshape(4 * n), t.size)
+        alpha, beta, line_ok, frames = _fit_edge_lines(camera, cur, win, t, t_col, powers,
+                                                       s_hat, valid)
+        new, good = _intersect_lines(alpha, beta, *frames, n)
+        if camera.is_distorted:
             new = _distort_pixels(camera, new.reshape(-1, 2)).reshape(n, 4, 2)
         moved = ((new - quads) ** 2).sum(-1).max(1)
-        step_ok = (line_ok.reshape(n, 4).all(1) & good.all(1)
-                   & (moved < max_move2))                                # NaN fails too
-        ok &= step_ok
+        ok &= (line_ok.reshape(n, 4).all(1) & good.all(1)
+               & (moved < max_move2))                                    # NaN fails too
         cur = np.where(ok[:, None, None], new, quads)
     return cur, ok
+
+
+@dataclass(frozen=True)
+class _Window:
+    """One pass's search window per edge (n, 4, ...): edge start ``base`` (shifted by ``off``
+    along the outward normal ``nrm``), edge vector ``ab``, length ``L``, unit direction ``e``,
+    half-width ``half`` [px] and the window centre's offset ``off`` [px] from the edge (0, or
+    (4n,) for the contour's coarse pass)."""
+
+    base: np.ndarray
+    ab: np.ndarray
+    L: np.ndarray
+    e: np.ndarray
+    nrm: np.ndarray
+    half: np.ndarray
+    off: np.ndarray | float
+
+
+def _pass_window(cur: np.ndarray, cells: int, coarse: bool, coarse_cells: float | None
+                 ) -> _Window:
+    """Where one pass of :func:`_refine_edges` looks for each edge of the quads ``cur``."""
+    # edge k from corner k to k+1: vector ab, length L, unit direction e, outward normal
+    ab = cur.take(_NEXT, axis=1) - cur                                         # (n, 4, 2)
+    L = np.sqrt((ab * ab).sum(-1))                                             # (n, 4)
+    e = ab / np.maximum(L, 1e-9)[..., None]
+    nrm = e[..., ::-1] * _RIGHT
+    mid = cur + 0.5 * ab
+    inward = ((mid - 0.25 * cur.sum(1, keepdims=True)) * nrm).sum(-1) < 0
+    nrm = np.where(inward[..., None], -nrm, nrm)
+    # one code cell across this edge [px]: the quad's width normal to the edge over cells
+    cell = np.abs(((mid.take(_OPP, axis=1) - mid) * nrm).sum(-1)) / cells       # (n, 4)
+    if coarse and coarse_cells is not None:
+        # a predicted quad: symmetric about the prediction (its error has either sign).
+        # The window's inner end must stay on the one-cell black border (a profile needs
+        # dark inside and bright outside to count), so the caller keeps it under a cell
+        return _Window(cur, ab, L, e, nrm, np.maximum(coarse_cells * cell, 1.0), 0.0)
+    if coarse:
+        # coarse: the contour lies on or inside the black square's edge (by up to about
+        # half the adaptive-threshold window when the dark border is thresholded as a
+        # ring and the ring's inner boundary is the candidate), so search mostly outward;
+        # only rising (dark to bright) steps count, the bits' edges and the quiet zone's
+        # outer edge fall, so a window over a cell wide is safe
+        lo = -np.maximum(_COARSE_IN * cell, np.minimum(1.5, 0.6 * cell))
+        hi = np.maximum(_COARSE_OUT * cell, 2.0)
+        off = 0.5 * (hi + lo)
+        return _Window(cur + off[..., None] * nrm, ab, L, e, nrm, 0.5 * (hi - lo),
+                       off.reshape(-1))
+    # fine: symmetric, under one code cell (data bits and floor stay out)
+    return _Window(cur, ab, L, e, nrm, np.minimum(np.maximum(0.7 * cell, 1.0), 5.0), 0.0)
+
+
+def _sample_profiles(images: Sequence[np.ndarray], counts: Sequence[int], maps: np.ndarray,
+                     m_along: int) -> np.ndarray:
+    """The intensity profiles (S, M*E) float32 at the sample map ``maps`` (S*M, 2E) (rows:
+    sample k of profile j; E = 4 x the quads, ``counts[k]`` of them in ``images[k]``)."""
+    if len(images) == 1:
+        prof = cv2.remap(images[0], maps.reshape(_N_ACROSS, -1, 2), None, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
+        return prof.astype(np.float32)
+    # each image's edges: a range of E in every profile row
+    maps = maps.reshape(_N_ACROSS, m_along, -1, 2)
+    parts, e0 = [], 0
+    for image, c in zip(images, counts):
+        if c:
+            part = np.ascontiguousarray(maps[:, :, e0:e0 + 4 * c])
+            parts.append(cv2.remap(image, part.reshape(_N_ACROSS, -1, 2), None,
+                                   cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+                                   ).reshape(_N_ACROSS, m_along, -1))
+            e0 += 4 * c
+    return np.concatenate(parts, axis=2).reshape(_N_ACROSS, -1).astype(np.float32)
+
+
+def _edge_offsets(prof: np.ndarray, half: np.ndarray, m_along: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Per profile (M, E): the edge's offset from the window centre [px] (the centroid of the
+    positive derivative, dark inside to bright outside) and whether it counts (a rising
+    step of over 15 DN, inside the window); ``half`` (E,) the windows' half-widths."""
+    E = half.size
+    grad = prof[1:] - prof[:-1]
+    grad -= 0.2 * grad.max(axis=0)
+    np.maximum(grad, 0.0, out=grad)
+    wsum, first = _MOMENTS_T @ grad                              # per profile: sum, first
+    contrast = _CONTRAST @ prof                                  # 2 x (bright out - dark in)
+    s_hat = (first / np.maximum(wsum, 1e-9)).reshape(m_along, E) * half        # (M, E)
+    valid = (((wsum > 0) & (contrast > 30.0)).reshape(m_along, E)
+             & (np.abs(s_hat) < 0.95 * half))
+    return s_hat, valid
+
+
+def _fit_edge_lines(camera: CameraModel, cur: np.ndarray, win: _Window, t: np.ndarray,
+                    t_col: np.ndarray, powers: np.ndarray, s_hat: np.ndarray,
+                    valid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple]:
+    """The line of each edge through its edge points: ``alpha, beta, ok`` (E,) of
+    ``d = alpha + beta tau`` in the edge's frame (tau along the edge from its start corner,
+    d across it, outward) and the frames ``(o, e_dir, nrm)`` (E, 2) each. The profiles run
+    along the normal, so the noise is in d only and the line is fitted by weighted least
+    squares of d on tau; with distortion, in the undistorted image (same frames there, one
+    undistortion call for the edge points and the corners)."""
+    n = cur.shape[0]
+    E = 4 * n
+    if camera.is_distorted:
+        m_along = t.size
+        pts = (win.base.reshape(E, 2) + t[:, None, None] * win.ab.reshape(E, 2)
+               + s_hat[..., None] * win.nrm.reshape(E, 2))                         # (M, E, 2)
+        und = undistort_pixels(camera, np.concatenate((pts.reshape(-1, 2), cur.reshape(-1, 2))))
+        pts = und[:m_along * E].reshape(m_along, E, 2)
+        o, e_dir, nrm_u = (x.reshape(E, 2) for x in _edge_frames(und[m_along * E:]
+                                                                    .reshape(n, 4, 2)))
+        rel = pts - o
+        alpha, beta, ok = _fit_lines((rel * e_dir).sum(-1), (rel * nrm_u).sum(-1), valid)
+        return alpha, beta, ok, (o, e_dir, nrm_u)
+    alpha, beta, ok = _fit_lines(t_col, s_hat + win.off, valid, powers)          # tau = t L
+    return (alpha, beta / np.maximum(win.L.reshape(E), 1e-9), ok,
+            (cur.reshape(E, 2), win.e.reshape(E, 2), win.nrm.reshape(E, 2)))
+
+
+def _intersect_lines(alpha: np.ndarray, beta: np.ndarray, o: np.ndarray, e_dir: np.ndarray,
+                     nrm: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Corners (n, 4, 2) where the lines of edges k-1 and k meet, and whether they do (n, 4).
+    Line d = alpha + beta tau  <=>  (nrm - beta e) . (p - o) = alpha: homogeneous lines
+    (l_x, l_y, -(l . o) - alpha); the corner is their cross product."""
+    lines = np.empty((4 * n, 3))
+    lines[:, :2] = nrm - beta[:, None] * e_dir
+    lines[:, 2] = -(lines[:, :2] * o).sum(-1) - alpha
+    lines = lines.reshape(n, 4, 3)
+    lp = lines.take(_PREV, axis=1)
+    P = (lp.take(_CROSS_A, axis=2) * lines.take(_CROSS_B, axis=2)
+         - lp.take(_CROSS_B, axis=2) * lines.take(_CROSS_A, axis=2))             # (n, 4, 3)
+    good = np.abs(P[..., 2]) > 1e-12 * np.abs(P[..., :2]).max(-1)
+    return P[..., :2] / np.where(good, P[..., 2], 1.0)[..., None], good
 
 
 def _edge_frames(quads: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
