@@ -408,3 +408,25 @@ def test_realistic_images_look_like_the_real_photographs():
     assert all(0.3 <= v <= 5.0 for v in noise) and all(0.5 <= v <= 1.3 for v in spread)
     assert min(real_noise) - 1.0 <= np.median(noise) <= max(real_noise) + 1.0
     assert min(real_spread) - 0.1 <= np.median(spread) <= max(real_spread) + 0.1
+
+
+def test_realistic_frames_edge_px_gives_tags_of_that_size():
+    """``realistic_frames(edge_px=(lo, hi))`` renders the map's tags with edges of about lo-hi
+    px in the image centre (the heights f * size / edge), and refuses an empty range."""
+    mm = MarkerMap.grid(21, 21, 0.5, 0.2)
+    cam = CameraModel.from_fov()
+    frames = realistic_frames(mm, cam, n_runs=2, per_run=2, edge_px=(10.0, 16.0))
+    assert len(frames) == 4
+    edges = []
+    for renderer, image, D, r in frames:
+        assert image.shape == (cam.height, cam.width) and image.dtype == np.uint8
+        assert cam.fx * 0.2 / 16.0 <= r[2] <= cam.fx * 0.2 / 10.0
+        truth = markers_fully_in_view(mm, renderer.camera, D, r, min_edge_px=1.0)
+        edges += [float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).mean())
+                  for c in truth.values()]
+    print(f"edge_px=(10, 16): tag edges median {np.median(edges):.1f} px, "
+          f"5-95 % {np.percentile(edges, 5):.1f}-{np.percentile(edges, 95):.1f} px")
+    assert 10.0 <= np.median(edges) <= 16.0
+    for bad in ((0.0, 10.0), (16.0, 10.0)):
+        with pytest.raises(ConfigError):
+            realistic_frames(mm, cam, n_runs=1, per_run=1, edge_px=bad)

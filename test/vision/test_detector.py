@@ -227,3 +227,41 @@ def test_far_small_tags_found_against_apriltag3(far_frames):
     assert n_at >= 800
     assert n_both / n_at >= 0.95
     assert wrong == 0
+
+
+def test_far_small_tags_corners_nearer_the_truth_than_apriltag3s(far_frames):
+    """Whose is the 0.33 px median between our corners and AprilTag 3's on the real
+    photographs (test_real_data.py)? On the far renders, where the truth is known, for the
+    tags both find: ours are a median <= 0.2 px from the true corners, AprilTag 3's (at the
+    reference's settings, without its edge refinement) over 1.5x as far, and the distance
+    between the two is mostly AprilTag 3's own error (within 25 % of it). Measured over 1157
+    tags: ours 0.158 px, AprilTag 3 0.301 px, ours to AprilTag 3 0.280 px (a first run with
+    fewer tags: 99 %, 85 % and 86 % of the corners within 0.5 px; 69 % between the two on
+    the photographs)."""
+    from fiducial_ins_ros.vision.reference import apriltag_corners_to_opencv
+
+    pupil = pytest.importorskip("pupil_apriltags")
+    mm, frames = far_frames
+    at = pupil.Detector(families="tag36h11", nthreads=1, quad_decimate=1.0, refine_edges=False)
+    e_ours, e_at, e_between = [], [], []
+    try:
+        for renderer, image, D, r in frames:
+            truth = markers_fully_in_view(mm, renderer.camera, D, r, min_edge_px=10.0)
+            det = MarkerDetector(mm, renderer.camera).detect(image)
+            ours = {int(i): c for i, c in zip(det.ids, det.corners)}
+            theirs = {int(d.tag_id): apriltag_corners_to_opencv(d.corners)
+                      for d in at.detect(image)}
+            for mid in set(ours) & set(theirs) & set(truth):
+                e_ours.append(np.linalg.norm(ours[mid] - truth[mid], axis=1))
+                e_at.append(np.linalg.norm(theirs[mid] - truth[mid], axis=1))
+                e_between.append(np.linalg.norm(ours[mid] - theirs[mid], axis=1))
+    finally:
+        at.libc.apriltag_detector_clear_families(at.tag_detector_ptr)
+    m_ours, m_at, m_between = (float(np.median(np.concatenate(e)))
+                               for e in (e_ours, e_at, e_between))
+    print(f"far small tags, {len(e_ours)} found by both: corners to the truth: ours median "
+          f"{m_ours:.3f} px, AprilTag 3 {m_at:.3f} px; ours to AprilTag 3 {m_between:.3f} px")
+    assert len(e_ours) >= 500
+    assert m_ours <= 0.2
+    assert m_at >= 1.5 * m_ours
+    assert abs(m_between - m_at) <= 0.25 * m_at

@@ -392,9 +392,11 @@ def test_swarmathon_photographs_tags_found_against_apriltag3():
     - Corners: median <= 0.4 px from AprilTag 3's and >= 65 % within 0.5 px (measured
       0.335 px and 69 %). The issue's "within 0.5 px" cannot be asserted for every corner:
       AprilTag 3 without its edge refinement (the reference's setting) is itself not that
-      close to the truth: on rendered realistic frames its corners are a median 0.22 px
-      off, ours 0.10 px (test/sim/test_render.py), so most of the 0.33 px here is its
-      share; and on a 10 px tag in JPEG blur neither is good to 0.5 px.
+      close to the truth. On rendered far 10-16 px tags its corners are a median 0.30 px
+      from the true ones, ours 0.16 px, and ours to its 0.28 px: the distance between the
+      two detectors is mostly its error, not ours
+      (test_detector.py::test_far_small_tags_corners_nearer_the_truth_than_apriltag3s; on
+      20-40 px realistic renders 0.22 and 0.10 px).
     - The corner order, on the data: AprilTag 3's corner 0 is OpenCV's corner 1, i.e. the
       mirror order [1, 0, 3, 2] fits every tag best."""
     mm = MarkerMap("DICT_APRILTAG_36h11", 0.1, {i: Marker(i, np.zeros(3), 0.1)
