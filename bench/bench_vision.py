@@ -59,7 +59,9 @@ SWARMATHON = Path(__file__).resolve().parents[2] / "shared" / "real" / "apriltag
 FORMER_DETECTOR = DetectorConfig(adaptive_win_min=15, adaptive_win_max=15, adaptive_win_step=10,
                                  adaptive_thresh_constant=7.0, min_perimeter_rate=0.08,
                                  error_correction_rate=0.6, perspective_px_per_cell=4,
-                                 max_code_errors=-1)
+                                 max_code_errors=-1, redecode_max_edge_px=0.0)
+# today's settings without the second pass over undecoded small contours (issue 13)
+NO_REDECODE = DetectorConfig(redecode_max_edge_px=0.0)
 
 
 def _apriltag_detector():
@@ -281,7 +283,9 @@ def bench_real_recall() -> list[dict] | None:
         return (np.zeros(0, int), np.zeros((0, 4, 2))) if ids is None else \
             (ids.ravel(), np.array(corners, float).reshape(-1, 4, 2))
 
-    detectors = [("ours", ours(DetectorConfig())), ("ours, former settings", ours(FORMER_DETECTOR)),
+    detectors = [("ours", ours(DetectorConfig())),
+                 ("ours without the second pass (redecode_max_edge_px 0)", ours(NO_REDECODE)),
+                 ("ours, former settings", ours(FORMER_DETECTOR)),
                  ("plain cv2 ArucoDetector, defaults", cv2_plain)]
     ats = []
     try:
@@ -322,6 +326,92 @@ def bench_real_recall() -> list[dict] | None:
         for at in ats:
             _release_apriltag(at)
     return rows
+
+
+def bench_far_tags(marker_map: MarkerMap, camera: CameraModel) -> dict | None:
+    """Far, small tags on rendered frames (``realistic_frames(edge_px=(10, 16))``: the
+    realistic camera at 4-6.4 m, 8 runs of 3 frames, as test_detector.py's far tests): recall
+    over the markers fully in view with >= 12 px edges, and among those AprilTag 3 finds at the
+    reference's settings (quad_decimate 1, no edge refinement), for ours, ours without the
+    second pass and plain cv2 at its defaults; wrong ids (an id not on the floor, or over 3 px
+    from its id's true corners) and the median ms per frame (detection only, one run each;
+    these frames hold 100-200 markers). None without pupil-apriltags."""
+    from fiducial_ins_ros.sim.render import realistic_frames, true_corners_px
+    try:
+        import pupil_apriltags
+    except ImportError:
+        return None
+    frames = realistic_frames(marker_map, camera, n_runs=8, per_run=3, edge_px=(10.0, 16.0))
+    at = pupil_apriltags.Detector(families="tag36h11", nthreads=1, quad_decimate=1.0,
+                                  refine_edges=False)
+    plain = cv2.aruco.ArucoDetector(
+        cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11),
+        cv2.aruco.DetectorParameters())
+
+    def ours(config):
+        # one detector per run's camera, made before the frames are timed
+        dets = {id(rd): MarkerDetector(marker_map, rd.camera, config) for rd, *_ in frames}
+
+        def detect(renderer, image):
+            d = dets[id(renderer)].detect(image)
+            return d.ids, d.corners
+        return detect
+
+    def cv2_plain(renderer, image):
+        corners, ids, _ = plain.detectMarkers(image)
+        return (np.zeros(0, int), np.zeros((0, 4, 2))) if ids is None else \
+            (ids.ravel(), np.array(corners, float).reshape(-1, 4, 2))
+
+    cases = [("ours", ours(DetectorConfig())),
+             ("ours without the second pass", ours(NO_REDECODE)),
+             ("plain cv2 ArucoDetector, defaults", cv2_plain)]
+    stats = {label: {"found": 0, "of_at": 0, "wrong": 0, "ms": []} for label, _ in cases}
+    stats["AprilTag 3 (reference settings)"] = {"found": 0, "of_at": 0, "wrong": 0, "ms": []}
+    n_truth = n_at = 0
+    try:
+        for renderer, image, D, r in frames:
+            truth = set(markers_fully_in_view(marker_map, renderer.camera, D, r,
+                                              min_edge_px=12.0))
+            t0 = time.perf_counter()
+            theirs = {int(d.tag_id) for d in at.detect(image)}
+            st = stats["AprilTag 3 (reference settings)"]
+            st["ms"].append(1e3 * (time.perf_counter() - t0))
+            n_truth += len(truth)
+            n_at += len(theirs & truth)
+            st["found"] += len(theirs & truth)
+            st["of_at"] += len(theirs & truth)
+            for label, fn in cases:
+                t0 = time.perf_counter()
+                ids, corners = fn(renderer, image)
+                stats[label]["ms"].append(1e3 * (time.perf_counter() - t0))
+                # an id not on the floor is wrong; so is one over 3 px from its true corners
+                on_floor = np.isin(ids, marker_map.ids)
+                _, uv, _ = true_corners_px(marker_map, renderer.camera, D, r, ids[on_floor])
+                far_off = ~(np.linalg.norm(corners[on_floor] - uv, axis=2).max(axis=1) < 3.0)
+                got = set(ids[on_floor].tolist())
+                stats[label]["found"] += len(got & truth)
+                stats[label]["of_at"] += len(got & truth & theirs)
+                stats[label]["wrong"] += int((~on_floor).sum() + far_off.sum())
+    finally:
+        _release_apriltag(at)
+    return {"frames": len(frames), "truth": n_truth, "at": n_at, "rows": stats}
+
+
+def _far_lines(far: dict) -> list[str]:
+    lines = ["", "### Far, small tags on renders (10-16 px edges, realistic camera)", "",
+             "| detector | recall (>= 12 px edges) | of AprilTag 3's | wrong ids | ms per frame "
+             "(median) |", "|---|---|---|---|---|"]
+    for label, st in far["rows"].items():
+        lines.append(f"| {label} | {st['found'] / far['truth']:.4f} | "
+                     f"{st['of_at'] / max(far['at'], 1):.4f} | {st['wrong']} | "
+                     f"{float(np.median(st['ms'])):.1f} |")
+    lines += ["", f"{far['frames']} frames of ``realistic_frames(edge_px=(10, 16))`` (4-6.4 m "
+              f"with the 90 deg camera; blur, motion, uneven light, lens, JPEG): {far['truth']} "
+              f"markers fully in view with >= 12 px edges, {far['at']} of them found by "
+              "AprilTag 3 at the reference's settings (quad_decimate 1, no edge refinement). "
+              "The second pass reads the small contours ArucoDetector could not decode "
+              "through their edge-refined corners (vision/detector.py)."]
+    return lines
 
 
 def _beat_text(rows: list[dict]) -> str:
@@ -444,6 +534,7 @@ def main() -> str:
     finally:
         _release_apriltag(apriltag)
     real = bench_real_recall()
+    far = bench_far_tags(marker_map, camera)
     worker = bench_worker(marker_map, camera) if sys.platform.startswith("linux") else None
     render = bench_render(marker_map, camera)
     lines = ["## Vision benchmark (640x480, AprilTag 36h11 0.2 m tags, one thread)", "",
@@ -494,6 +585,8 @@ def main() -> str:
                   "and reordered to OpenCV's. 'decoded, no reference tag there' counts "
                   "detections that match no reference tag (a tag the reference missed, a second "
                   "decoding of one tag, or a wrong id)."]
+    if far is not None:
+        lines += _far_lines(far)
     lines += ["", "| render | ms per frame |", "|---|---|"]
     lines += [f"| {k} | {v:.2f} |" for k, v in render.items()]
     lines += ["", f"Medians and ratios from one run ({time.perf_counter() - t_start:.0f} s). Each "
