@@ -30,7 +30,8 @@ contours, up to ``DetectorConfig.redecode_max_edge_px``): ArucoDetector samples 
 through the contour's integer corners, which on a 10-13 px tag (1.3-1.6 px cells) are off by
 most of a cell; the same cells sampled through the edge-refined corners read right. Such a quad
 whose cells are near one code of the dictionary (``redecode_max_errors``,
-``redecode_min_margin``) goes on as a candidate of that id (:meth:`MarkerDetector._redecode`).
+``redecode_min_margin``) joins the detections as that id, with its refined corners
+(:meth:`MarkerDetector._undecoded`, :meth:`MarkerDetector._redecode`).
 
 Corners are in OpenCV's ArUco order (top-left, top-right, bottom-right, bottom-left of the
 printed marker) and pixel-centre convention (integer coordinates are pixel centres). No rclpy.
@@ -273,60 +274,80 @@ class MarkerDetector:
     def detect_many(self, images: Sequence[np.ndarray]) -> list[Detections | InputRejected]:
         """:meth:`detect` for several images: the same results, with the edge refinement of
         all their quads in one batch (its numpy steps cost the same for one quad or a hundred,
-        so two images cost little more than one). An unusable image gives the InputRejected
-        saying why in its place (not raised)."""
+        so two images cost little more than one), the second pass's quads included. An
+        unusable image gives the InputRejected saying why in its place (not raised)."""
         out: list[Detections | InputRejected | None] = [None] * len(images)
-        found = []                                 # (index, image, ids, quads, unmapped)
+        found = []                          # (index, image, ids, quads, unmapped, undecoded)
         for k, image in enumerate(images):
             try:
                 image = check_mono_image(image)
             except InputRejected as e:
                 out[k] = e
                 continue
-            id_list, quads, rejected = self._aruco_pass(image)
-            more_ids, more = self._redecode(image, rejected, quads)
-            if more_ids:
-                id_list, quads = id_list + more_ids, np.concatenate((quads, more))
-            if len(self._detectors) > 1 and len(id_list) > 1:
-                # the same contour found in several windows (corners on the same or adjacent
-                # pixels): refine and check it once (copies
-                # that differ, e.g. a ring's inner boundary, all go on: the refinement and the
-                # code check decide, and _merge_coincident keeps one afterwards)
-                ids_u, quads, _ = _merge_coincident(np.array(id_list, int), quads,
-                                                    np.zeros(len(id_list), bool),
-                                                    max_corner_px=1.5)
-                id_list = ids_u.tolist()
-            if not id_list:
-                out[k] = Detections(np.zeros(0, int), np.zeros((0, 4, 2)), np.zeros(0, bool))
-                continue
-            mapped = [i in self._mapped for i in id_list]
-            unmapped: tuple[int, ...] = ()
-            if not all(mapped):
-                unmapped = tuple(sorted({i for i, m in zip(id_list, mapped) if not m}))
-                quads = quads[np.array(mapped, bool)]
-                id_list = [i for i, m in zip(id_list, mapped) if m]
-            found.append((k, image, id_list, quads, unmapped))
-        counts = [len(f[2]) for f in found]
-        if found:
-            quads = np.concatenate([f[3] for f in found]) if len(found) > 1 else found[0][3]
-            refined = np.zeros(quads.shape[0], bool)
-            if self.config.refine and quads.shape[0]:
-                quads, refined = _refine_edges([f[1] for f in found], counts, quads, self.cells,
-                                               self.camera, self.config.refine_iterations)
-            start = 0
-            for (k, image, id_list, _, unmapped), c in zip(found, counts):
-                ids, q, ok = np.array(id_list, int), quads[start:start + c], \
-                    refined[start:start + c]
-                start += c
-                n_bad = 0
-                if self.config.max_code_errors >= 0 and ids.size:
-                    good = self._code_errors(image, ids, q) <= self.config.max_code_errors
-                    n_bad = int(ids.size - good.sum())
-                    if n_bad:
-                        ids, q, ok = ids[good], q[good], ok[good]
-                ids, q, ok = _merge_coincident(ids, q, ok)
-                out[k] = Detections(ids, q, ok, unmapped, n_bad)
+            found.append((k, image, *self._candidates(image)))
+        counts = [len(f[2]) + f[5].shape[0] for f in found]
+        if not found:
+            return out  # type: ignore[return-value]
+        quads = np.concatenate([np.concatenate((f[3], f[5])) for f in found])
+        refined = np.zeros(quads.shape[0], bool)
+        if self.config.refine and quads.shape[0]:
+            quads, refined = _refine_edges([f[1] for f in found], counts, quads, self.cells,
+                                           self.camera, self.config.refine_iterations)
+        start = 0
+        for (k, image, id_list, _, unmapped, _), c in zip(found, counts):
+            q, ok = quads[start:start + c], refined[start:start + c]
+            start += c
+            out[k] = self._finish(image, np.array(id_list, int), q, ok, unmapped)
         return out  # type: ignore[return-value]
+
+    def _candidates(self, image: np.ndarray
+                    ) -> tuple[list[int], np.ndarray, tuple[int, ...], np.ndarray]:
+        """ArucoDetector's mapped markers in ``image`` (ids, raw corners (n, 4, 2)), the
+        unmapped ids it decoded, and the second pass's undecoded small quads (m, 4, 2)."""
+        id_list, quads, rejected = self._aruco_pass(image)
+        undecoded = self._undecoded(rejected, quads) if self.config.refine \
+            else np.zeros((0, 4, 2))
+        if len(self._detectors) > 1 and len(id_list) > 1:
+            # the same contour found in several windows (corners on the same or adjacent
+            # pixels): refine and check it once (copies that differ, e.g. a ring's inner
+            # boundary, all go on: the refinement and the code check decide, and
+            # _merge_coincident keeps one afterwards)
+            ids_u, quads, _ = _merge_coincident(np.array(id_list, int), quads,
+                                                np.zeros(len(id_list), bool),
+                                                max_corner_px=1.5)
+            id_list = ids_u.tolist()
+        mapped = [i in self._mapped for i in id_list]
+        unmapped: tuple[int, ...] = ()
+        if not all(mapped):
+            unmapped = tuple(sorted({i for i, m in zip(id_list, mapped) if not m}))
+            quads = quads[np.array(mapped, bool)]
+            id_list = [i for i, m in zip(id_list, mapped) if m]
+        return id_list, quads.reshape(-1, 4, 2), unmapped, undecoded
+
+    def _finish(self, image: np.ndarray, ids: np.ndarray, quads: np.ndarray, ok: np.ndarray,
+                unmapped: tuple[int, ...]) -> Detections:
+        """One image's Detections from its refined quads (n + m, 4, 2) and ok flags: the n
+        decoded ones (``ids``) and after them the second pass's m undecoded ones, read here
+        (:meth:`_redecode`); then the code check and the merge of repeated decodings."""
+        n = ids.size
+        more_ids, more, more_ok = self._redecode(image, quads[n:], ok[n:])
+        if more_ids.size:
+            mapped = np.isin(more_ids, list(self._mapped))
+            if not mapped.all():
+                unmapped = tuple(sorted(set(unmapped) | set(more_ids[~mapped].tolist())))
+            ids = np.concatenate((ids, more_ids[mapped]))
+            quads = np.concatenate((quads[:n], more[mapped]))
+            ok = np.concatenate((ok[:n], more_ok[mapped]))
+        else:
+            quads, ok = quads[:n], ok[:n]
+        n_bad = 0
+        if self.config.max_code_errors >= 0 and ids.size:
+            good = self._code_errors(image, ids, quads) <= self.config.max_code_errors
+            n_bad = int(ids.size - good.sum())
+            if n_bad:
+                ids, quads, ok = ids[good], quads[good], ok[good]
+        ids, quads, ok = _merge_coincident(ids, quads, ok)
+        return Detections(ids, quads, ok, unmapped, n_bad)
 
     @property
     def tracked_max_code_errors(self) -> int:
@@ -448,7 +469,8 @@ class MarkerDetector:
 
     def _aruco_pass(self, image: np.ndarray) -> tuple[list[int], np.ndarray, np.ndarray]:
         """:meth:`aruco_candidates` and the quads ArucoDetector found but could not decode
-        (its rejected candidates, raw contour corners (m, 4, 2), over every window)."""
+        (its rejected candidates, raw contour corners (m, 4, 2), over every window; none when
+        the second pass is off)."""
         id_list: list[int] = []
         parts, rejected = [], []
         for det in self._detectors:
@@ -456,42 +478,44 @@ class MarkerDetector:
             if ids is not None and len(ids):
                 id_list += ids.ravel().tolist()
                 parts.append(np.array(corners, np.float64).reshape(-1, 4, 2))
-            if len(rej):
+            if len(rej) and self.config.redecode_max_edge_px > 0:
                 rejected.append(np.array(rej, np.float64).reshape(-1, 4, 2))
         quads, rej = (np.concatenate(x) if x else np.zeros((0, 4, 2)) for x in (parts, rejected))
         return id_list, quads, rej
 
-    def _redecode(self, image: np.ndarray, rejected: np.ndarray, decoded: np.ndarray
-                  ) -> tuple[list[int], np.ndarray]:
-        """The second pass over contours ArucoDetector could not decode (class docstring):
-        ``rejected`` (m, 4, 2) raw contours, ``decoded`` (n, 4, 2) the quads it did decode.
-        The small ones (mean edge <= ``redecode_max_edge_px``) that lie inside no decoded quad
-        are edge-refined and their cells read through the refined corners
-        (:meth:`_read_cells`); a quad whose cells are within ``redecode_max_errors`` of a code
-        of the dictionary (black border included, one code nearest) gives that id, its raw
-        contour corners rolled to the marker's corner order, for the main path to refine and
-        check like any other candidate."""
+    def _undecoded(self, rejected: np.ndarray, decoded: np.ndarray) -> np.ndarray:
+        """The second pass's candidates (module docstring) among the contours ArucoDetector
+        could not decode, ``rejected`` (m, 4, 2): the small ones (mean edge <=
+        ``redecode_max_edge_px``) that lie inside no decoded quad (``decoded`` (n, 4, 2): not
+        a cell of a found marker), each contour once (several windows find it)."""
         cfg = self.config
         if cfg.redecode_max_edge_px <= 0 or rejected.shape[0] == 0:
-            return [], np.zeros((0, 4, 2))
+            return np.zeros((0, 4, 2))
         edge = np.sqrt(((rejected - rejected.take(_NEXT, axis=1)) ** 2).sum(-1)).mean(1)
         cand = rejected[edge <= cfg.redecode_max_edge_px]
         if cand.shape[0] and decoded.shape[0]:
             cand = cand[~_inside_any(cand.mean(1), decoded)]
-        cand = _unique_quads(cand, 1.5)        # the same contour from several windows: once
-        if cand.shape[0] == 0:
-            return [], np.zeros((0, 4, 2))
-        refined, ok = _refine_edges([image], [cand.shape[0]], cand, self.cells, self.camera,
-                                    cfg.refine_iterations)
+        return _unique_quads(cand, 1.5)
+
+    def _redecode(self, image: np.ndarray, refined: np.ndarray, ok: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The second pass's reading of its edge-refined quads ``refined`` (m, 4, 2) (``ok``:
+        the refinement converged): the cells read through the refined corners
+        (:meth:`_read_cells`); a quad within ``redecode_max_errors`` cells of its nearest code
+        (black border included) and ``redecode_min_margin`` data cells nearer it than the next
+        gives that id. Returns ids (k,), their corners rolled to the marker's corner order
+        (k, 4, 2) and ok flags (k,) (all True)."""
+        cfg = self.config
         if not ok.any():
-            return [], np.zeros((0, 4, 2))
-        cand, refined = cand[ok], refined[ok]
+            return np.zeros(0, int), np.zeros((0, 4, 2)), np.zeros(0, bool)
+        refined = refined[ok]
         bits, det_ok = self._read_cells(image, refined)
         ids, rot, errors, margin = self._identify(bits)
         good = det_ok & (errors <= cfg.redecode_max_errors) & (margin >= cfg.redecode_min_margin)
-        # corner j of the marker is corner (j + k) % 4 of the contour
+        # corner j of the marker is corner (j + k) % 4 of the quad
         order = (np.arange(4)[None, :] + rot[good][:, None]) % 4
-        return ids[good].tolist(), np.take_along_axis(cand[good], order[..., None], axis=1)
+        return (ids[good].astype(int), np.take_along_axis(refined[good], order[..., None], axis=1),
+                np.ones(int(good.sum()), bool))
 
     def _identify(self, bits: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The dictionary's code nearest to each quad's cells ``bits`` (n, cells, cells) (white
