@@ -377,7 +377,8 @@ def test_swarmathon_photographs_tags_found_against_apriltag3():
     tags found by id and place, corner agreement after the convention shift, no wrong id.
 
     Asserted, and why:
-    - >= 46 of the 47 reference tags (issue 13: >= 98 %). Measured 46 (12/12, 24/25, 10/10;
+    - >= 46 of the 47 reference tags (issue 13: >= 98 %; 46 is 97.9 %, 47 would need the tag
+      that gives no contour, below). Measured 46 (12/12, 24/25, 10/10;
       44 before the second pass over undecoded contours, the former settings 28). Two of the
       three small tags ArucoDetector could not decode (10-13 px edges, 1.3-1.6 px cells) are
       read through their refined corners, one with 6 cells off and a margin of 2 to the next
