@@ -152,7 +152,10 @@ class DetectorConfig:
     code (any id, any rotation) must disagree in, 2. On the far renders, of the quads re-read
     with 6 cells off, 2 of 151 were at a marker of another id, both with a margin of 1, and
     with 7 cells off 9 of 122 (margins 0-2); none with 0-5 cells off. The code check
-    (``max_code_errors``) still applies after the refinement;
+    (``max_code_errors``) still applies after the refinement. The alternative, ArucoDetector
+    again on each undecoded small contour's region upsampled 2-4x, found 45 of the 47 tags at
+    best and which ones depended on the factor and interpolation (2x: one of the three; 3x
+    cubic: another; 4x: none), at 20-60 ms per photograph;
     refine_iterations: re-centred fine passes after the coarse one (one is enough: a second
     changed the median corner error by < 0.001 px on the rendered frames); use_aruco3: ArucoDetector's faster
     pyramid search (misses small markers; off by default).
