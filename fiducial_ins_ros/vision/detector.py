@@ -146,7 +146,8 @@ class DetectorConfig:
     ArucoDetector's own sampling reads them; on AprilTag 3's photographs it finds 2 of the 3
     tags the first pass missed (46 of 47), on rendered realistic frames of far 10-16 px tags
     69.8 % instead of 48.6 % of the markers (96.3 % instead of 78.6 % of those AprilTag 3
-    finds), and costs 7-10 % of the detection time of full rendered frames (bench_vision);
+    finds), and costs 0.3-0.5 ms a rendered full frame (choosing the candidates, the extra
+    quads in the frame's refinement batch, reading them; BENCHMARKS.md, real photographs);
     redecode_max_errors: the most cells (black border included) a re-read quad may disagree in
     with its nearest code, 6; redecode_min_margin: how many more data cells the next nearest
     code (any id, any rotation) must disagree in, 2. On the far renders, of the quads re-read
