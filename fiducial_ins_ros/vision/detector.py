@@ -25,6 +25,14 @@ fitting straight lines to its four outer edges:
    ``cv2.remap`` call per pass and image, laid out so that the per-profile reductions run
    across contiguous rows.
 
+A second pass reads the small quads ArucoDetector found but could not decode (its rejected
+contours, up to ``DetectorConfig.redecode_max_edge_px``): ArucoDetector samples the cells
+through the contour's integer corners, which on a 10-13 px tag (1.3-1.6 px cells) are off by
+most of a cell; the same cells sampled through the edge-refined corners read right. Such a quad
+whose cells are near one code of the dictionary (``redecode_max_errors``,
+``redecode_min_margin``) joins the detections as that id, with its refined corners
+(:meth:`MarkerDetector._undecoded`, :meth:`MarkerDetector._redecode`).
+
 Corners are in OpenCV's ArUco order (top-left, top-right, bottom-right, bottom-left of the
 printed marker) and pixel-centre convention (integer coordinates are pixel centres). No rclpy.
 """
@@ -133,6 +141,22 @@ class DetectorConfig:
     this, sampled at its refined corners, disagree with its id's code (-1: no check): the
     wrong decodings on the rendered realistic frames were 10-27 cells off, right ones 87 %
     with none and 97 % with at most 3 (the rest partly outside the image);
+    redecode_max_edge_px: the second pass (module docstring) over the contours ArucoDetector
+    could not decode with a mean edge up to this [px] (0: off). 24 px: 3 px cells, above which
+    ArucoDetector's own sampling reads them; on AprilTag 3's photographs it finds 2 of the 3
+    tags the first pass missed (46 of 47), on rendered realistic frames of far 10-16 px tags
+    69.8 % instead of 48.6 % of the markers (96.3 % instead of 78.6 % of those AprilTag 3
+    finds), and costs 0.3-0.5 ms a rendered full frame (choosing the candidates, the extra
+    quads in the frame's refinement batch, reading them; BENCHMARKS.md, real photographs);
+    redecode_max_errors: the most cells (black border included) a re-read quad may disagree in
+    with its nearest code, 6; redecode_min_margin: how many more data cells the next nearest
+    code (any id, any rotation) must disagree in, 2. On the far renders, of the quads re-read
+    with 6 cells off, 2 of 151 were at a marker of another id, both with a margin of 1, and
+    with 7 cells off 9 of 122 (margins 0-2); none with 0-5 cells off. The code check
+    (``max_code_errors``) still applies after the refinement. The alternative, ArucoDetector
+    again on each undecoded small contour's region upsampled 2-4x, found 45 of the 47 tags at
+    best and which ones depended on the factor and interpolation (2x: one of the three; 3x
+    cubic: another; 4x: none), at 20-60 ms per photograph;
     refine_iterations: re-centred fine passes after the coarse one (one is enough: a second
     changed the median corner error by < 0.001 px on the rendered frames); use_aruco3: ArucoDetector's faster
     pyramid search (misses small markers; off by default).
@@ -152,6 +176,9 @@ class DetectorConfig:
     refine: bool = True
     refine_iterations: int = 1
     max_code_errors: int = 8
+    redecode_max_edge_px: float = 24.0
+    redecode_max_errors: int = 6
+    redecode_min_margin: int = 2
     use_aruco3: bool = False
 
     @property
@@ -251,57 +278,80 @@ class MarkerDetector:
     def detect_many(self, images: Sequence[np.ndarray]) -> list[Detections | InputRejected]:
         """:meth:`detect` for several images: the same results, with the edge refinement of
         all their quads in one batch (its numpy steps cost the same for one quad or a hundred,
-        so two images cost little more than one). An unusable image gives the InputRejected
-        saying why in its place (not raised)."""
+        so two images cost little more than one), the second pass's quads included. An
+        unusable image gives the InputRejected saying why in its place (not raised)."""
         out: list[Detections | InputRejected | None] = [None] * len(images)
-        found = []                                 # (index, image, ids, quads, unmapped)
+        found = []                          # (index, image, ids, quads, unmapped, undecoded)
         for k, image in enumerate(images):
             try:
                 image = check_mono_image(image)
             except InputRejected as e:
                 out[k] = e
                 continue
-            id_list, quads = self.aruco_candidates(image)
-            if len(self._detectors) > 1 and len(id_list) > 1:
-                # the same contour found in several windows (corners on the same or adjacent
-                # pixels): refine and check it once (copies
-                # that differ, e.g. a ring's inner boundary, all go on: the refinement and the
-                # code check decide, and _merge_coincident keeps one afterwards)
-                ids_u, quads, _ = _merge_coincident(np.array(id_list, int), quads,
-                                                    np.zeros(len(id_list), bool),
-                                                    max_corner_px=1.5)
-                id_list = ids_u.tolist()
-            if not id_list:
-                out[k] = Detections(np.zeros(0, int), np.zeros((0, 4, 2)), np.zeros(0, bool))
-                continue
-            mapped = [i in self._mapped for i in id_list]
-            unmapped: tuple[int, ...] = ()
-            if not all(mapped):
-                unmapped = tuple(sorted({i for i, m in zip(id_list, mapped) if not m}))
-                quads = quads[np.array(mapped, bool)]
-                id_list = [i for i, m in zip(id_list, mapped) if m]
-            found.append((k, image, id_list, quads, unmapped))
-        counts = [len(f[2]) for f in found]
-        if found:
-            quads = np.concatenate([f[3] for f in found]) if len(found) > 1 else found[0][3]
-            refined = np.zeros(quads.shape[0], bool)
-            if self.config.refine and quads.shape[0]:
-                quads, refined = _refine_edges([f[1] for f in found], counts, quads, self.cells,
-                                               self.camera, self.config.refine_iterations)
-            start = 0
-            for (k, image, id_list, _, unmapped), c in zip(found, counts):
-                ids, q, ok = np.array(id_list, int), quads[start:start + c], \
-                    refined[start:start + c]
-                start += c
-                n_bad = 0
-                if self.config.max_code_errors >= 0 and ids.size:
-                    good = self._code_errors(image, ids, q) <= self.config.max_code_errors
-                    n_bad = int(ids.size - good.sum())
-                    if n_bad:
-                        ids, q, ok = ids[good], q[good], ok[good]
-                ids, q, ok = _merge_coincident(ids, q, ok)
-                out[k] = Detections(ids, q, ok, unmapped, n_bad)
+            found.append((k, image, *self._candidates(image)))
+        counts = [len(f[2]) + f[5].shape[0] for f in found]
+        if not found:
+            return out  # type: ignore[return-value]
+        quads = np.concatenate([np.concatenate((f[3], f[5])) for f in found])
+        refined = np.zeros(quads.shape[0], bool)
+        if self.config.refine and quads.shape[0]:
+            quads, refined = _refine_edges([f[1] for f in found], counts, quads, self.cells,
+                                           self.camera, self.config.refine_iterations)
+        start = 0
+        for (k, image, id_list, _, unmapped, _), c in zip(found, counts):
+            q, ok = quads[start:start + c], refined[start:start + c]
+            start += c
+            out[k] = self._finish(image, np.array(id_list, int), q, ok, unmapped)
         return out  # type: ignore[return-value]
+
+    def _candidates(self, image: np.ndarray
+                    ) -> tuple[list[int], np.ndarray, tuple[int, ...], np.ndarray]:
+        """ArucoDetector's mapped markers in ``image`` (ids, raw corners (n, 4, 2)), the
+        unmapped ids it decoded, and the second pass's undecoded small quads (m, 4, 2)."""
+        id_list, quads, rejected = self._aruco_pass(image)
+        undecoded = self._undecoded(rejected, quads) if self.config.refine \
+            else np.zeros((0, 4, 2))
+        if len(self._detectors) > 1 and len(id_list) > 1:
+            # the same contour found in several windows (corners on the same or adjacent
+            # pixels): refine and check it once (copies that differ, e.g. a ring's inner
+            # boundary, all go on: the refinement and the code check decide, and
+            # _merge_coincident keeps one afterwards)
+            ids_u, quads, _ = _merge_coincident(np.array(id_list, int), quads,
+                                                np.zeros(len(id_list), bool),
+                                                max_corner_px=1.5)
+            id_list = ids_u.tolist()
+        mapped = [i in self._mapped for i in id_list]
+        unmapped: tuple[int, ...] = ()
+        if not all(mapped):
+            unmapped = tuple(sorted({i for i, m in zip(id_list, mapped) if not m}))
+            quads = quads[np.array(mapped, bool)]
+            id_list = [i for i, m in zip(id_list, mapped) if m]
+        return id_list, quads.reshape(-1, 4, 2), unmapped, undecoded
+
+    def _finish(self, image: np.ndarray, ids: np.ndarray, quads: np.ndarray, ok: np.ndarray,
+                unmapped: tuple[int, ...]) -> Detections:
+        """One image's Detections from its refined quads (n + m, 4, 2) and ok flags: the n
+        decoded ones (``ids``) and after them the second pass's m undecoded ones, read here
+        (:meth:`_redecode`); then the code check and the merge of repeated decodings."""
+        n = ids.size
+        more_ids, more, more_ok = self._redecode(image, quads[n:], ok[n:])
+        if more_ids.size:
+            mapped = np.isin(more_ids, list(self._mapped))
+            if not mapped.all():
+                unmapped = tuple(sorted(set(unmapped) | set(more_ids[~mapped].tolist())))
+            ids = np.concatenate((ids, more_ids[mapped]))
+            quads = np.concatenate((quads[:n], more[mapped]))
+            ok = np.concatenate((ok[:n], more_ok[mapped]))
+        else:
+            quads, ok = quads[:n], ok[:n]
+        n_bad = 0
+        if self.config.max_code_errors >= 0 and ids.size:
+            good = self._code_errors(image, ids, quads) <= self.config.max_code_errors
+            n_bad = int(ids.size - good.sum())
+            if n_bad:
+                ids, quads, ok = ids[good], quads[good], ok[good]
+        ids, quads, ok = _merge_coincident(ids, quads, ok)
+        return Detections(ids, quads, ok, unmapped, n_bad)
 
     @property
     def tracked_max_code_errors(self) -> int:
@@ -344,8 +394,18 @@ class MarkerDetector:
         code of its decoded id (black border included). A marker decoded right disagrees in
         0-2 cells nearly always; a wrong decoding (a pattern within ArucoDetector's error
         correction of some code on its coarser sampling) in 10-27 on the rendered frames."""
+        bits, det_ok = self._read_cells(image, quads)
+        expected = np.stack([self._code(int(i)) for i in ids])
+        errors = (bits != expected).sum(axis=(1, 2))
+        errors[~det_ok] = self.cells * self.cells
+        return errors
+
+    def _read_cells(self, image: np.ndarray, quads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The cells (n, cells, cells) bool (white True) of quads (n, 4, 2): sampled at their
+        centres through the homography of the corners and thresholded at each quad's own Otsu
+        level; and ok (n,): the homography exists."""
         cells = self.cells
-        n = ids.size
+        n = quads.shape[0]
         pts = quads if not self.camera.is_distorted else \
             undistort_pixels(self.camera, quads.reshape(-1, 2)).reshape(n, 4, 2)
         src = np.array([[0.0, 0.0], [cells, 0.0], [cells, cells], [0.0, cells]])
@@ -381,11 +441,7 @@ class MarkerDetector:
         mu1 = (cs[:, -1:] - cs[:, :-1]) / (m - k)
         j = np.argmax(w0 * (1.0 - w0) * (mu0 - mu1) ** 2, axis=1)
         thr = 0.5 * (srt[np.arange(n), j] + srt[np.arange(n), j + 1])
-        bits = (samples > thr[:, None]).reshape(n, cells, cells)
-        expected = np.stack([self._code(int(i)) for i in ids])
-        errors = (bits != expected).sum(axis=(1, 2))
-        errors[~det_ok] = m
-        return errors
+        return (samples > thr[:, None]).reshape(n, cells, cells), det_ok
 
     def _cell_centres(self) -> np.ndarray:
         """Homogeneous cell-centre coordinates (3, cells^2) of the canonical marker square."""
@@ -413,16 +469,126 @@ class MarkerDetector:
         """ArucoDetector's decoded markers in ``image`` (checked uint8 mono) over every
         threshold window, before refinement: ids and raw contour corners (n, 4, 2) [px], one
         marker possibly more than once (one per window that found it)."""
+        return self._aruco_pass(image)[:2]
+
+    def _aruco_pass(self, image: np.ndarray) -> tuple[list[int], np.ndarray, np.ndarray]:
+        """:meth:`aruco_candidates` and the quads ArucoDetector found but could not decode
+        (its rejected candidates, raw contour corners (m, 4, 2), over every window; none when
+        the second pass is off)."""
         id_list: list[int] = []
-        parts = []
+        parts, rejected = [], []
         for det in self._detectors:
-            corners, ids, _ = det.detectMarkers(image)
+            corners, ids, rej = det.detectMarkers(image)
             if ids is not None and len(ids):
                 id_list += ids.ravel().tolist()
                 parts.append(np.array(corners, np.float64).reshape(-1, 4, 2))
-        quads = (np.concatenate(parts) if len(parts) > 1 else parts[0]) if parts \
-            else np.zeros((0, 4, 2))
-        return id_list, quads
+            if len(rej) and self.config.redecode_max_edge_px > 0:
+                rejected.append(np.array(rej, np.float64).reshape(-1, 4, 2))
+        quads, rej = (np.concatenate(x) if x else np.zeros((0, 4, 2)) for x in (parts, rejected))
+        return id_list, quads, rej
+
+    def _undecoded(self, rejected: np.ndarray, decoded: np.ndarray) -> np.ndarray:
+        """The second pass's candidates (module docstring) among the contours ArucoDetector
+        could not decode, ``rejected`` (m, 4, 2): the small ones (mean edge <=
+        ``redecode_max_edge_px``) that lie inside no decoded quad (``decoded`` (n, 4, 2): not
+        a cell of a found marker), each contour once (several windows find it)."""
+        cfg = self.config
+        if cfg.redecode_max_edge_px <= 0 or rejected.shape[0] == 0:
+            return np.zeros((0, 4, 2))
+        edge = np.sqrt(((rejected - rejected.take(_NEXT, axis=1)) ** 2).sum(-1)).mean(1)
+        cand = rejected[edge <= cfg.redecode_max_edge_px]
+        if cand.shape[0] and decoded.shape[0]:
+            cand = cand[~_inside_any(cand.mean(1), decoded)]
+        return _unique_quads(cand, 1.5)
+
+    def _redecode(self, image: np.ndarray, refined: np.ndarray, ok: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The second pass's reading of its edge-refined quads ``refined`` (m, 4, 2) (``ok``:
+        the refinement converged): the cells read through the refined corners
+        (:meth:`_read_cells`); a quad within ``redecode_max_errors`` cells of its nearest code
+        (black border included) and ``redecode_min_margin`` data cells nearer it than the next
+        gives that id. Returns ids (k,), their corners rolled to the marker's corner order
+        (k, 4, 2) and ok flags (k,) (all True)."""
+        cfg = self.config
+        if not ok.any():
+            return np.zeros(0, int), np.zeros((0, 4, 2)), np.zeros(0, bool)
+        refined = refined[ok]
+        bits, det_ok = self._read_cells(image, refined)
+        ids, rot, errors, margin = self._identify(bits)
+        good = det_ok & (errors <= cfg.redecode_max_errors) & (margin >= cfg.redecode_min_margin)
+        # corner j of the marker is corner (j + k) % 4 of the quad
+        order = (np.arange(4)[None, :] + rot[good][:, None]) % 4
+        return (ids[good].astype(int), np.take_along_axis(refined[good], order[..., None], axis=1),
+                np.ones(int(good.sum()), bool))
+
+    def _identify(self, bits: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The dictionary's code nearest to each quad's cells ``bits`` (n, cells, cells) (white
+        True), over the four rotations: ids (n,), the rotation k (n,) such that the quad's
+        corners rolled by -k are in the marker's corner order, the cells (n,) that disagree
+        with that code, black border included (the count :meth:`_code_errors` gives for the
+        rolled corners), and the margin (n,): how many more data cells the next nearest code
+        (any id and rotation) disagrees in."""
+        words = _code_words(self.marker_map.dictionary)                    # (N,) uint64
+        n, ms = bits.shape[0], self.cells - 2
+        inner = bits[:, 1:-1, 1:-1]
+        border = bits.sum((1, 2)) - inner.sum((1, 2))                # white border cells
+        weights = np.left_shift(np.uint64(1), np.arange(ms * ms, dtype=np.uint64))
+        # the quad's corners rolled by -k read the cells rotated by k quarter turns
+        rot = np.stack([np.rot90(inner, k, axes=(1, 2)) for k in range(4)], 1)
+        w = (rot.reshape(n, 4, ms * ms).astype(np.uint64) * weights).sum(-1, dtype=np.uint64)
+        dist = np.bitwise_count(w[:, :, None] ^ words[None, None, :]).reshape(n, -1)
+        two = np.partition(dist, 1, axis=1)[:, :2].astype(int)                  # best, next
+        k, ids = np.divmod(dist.argmin(1), words.size)
+        return ids, k, two[:, 0] + border, two[:, 1] - two[:, 0]
+
+
+
+_WORDS: dict[str, np.ndarray] = {}
+_ROLLS = np.array([np.roll(np.arange(4), s) for s in range(4)])     # corner orders of a quad
+
+
+def _code_words(name: str) -> np.ndarray:
+    """Every code of the cv2.aruco dictionary ``name`` as an integer of its data cells
+    (row-major, white 1, cell j is bit j), as :meth:`MarkerDetector._identify` reads them."""
+    w = _WORDS.get(name)
+    if w is None:
+        dictionary = aruco_dictionary(name)
+        ms = int(dictionary.markerSize)
+        codes = dictionary.bytesList
+        n = codes.shape[0]
+        bits = np.array([dictionary.getBitsFromByteList(codes[i:i + 1], ms)
+                         for i in range(n)]).reshape(n, ms * ms) > 0
+        weights = np.left_shift(np.uint64(1), np.arange(ms * ms, dtype=np.uint64))
+        w = _WORDS[name] = (bits.astype(np.uint64) * weights).sum(-1, dtype=np.uint64)
+    return w
+
+
+def _unique_quads(quads: np.ndarray, max_corner_px: float) -> np.ndarray:
+    """``quads`` (n, 4, 2) without repeats: a quad whose corners all lie within
+    ``max_corner_px`` of an earlier kept one's (in some rolled order) is dropped. Only
+    pairs with centres that close are compared."""
+    n = quads.shape[0]
+    if n < 2:
+        return quads
+    c = quads.mean(1)
+    d2 = ((c[:, None] - c[None]) ** 2).sum(-1)
+    i, j = np.nonzero(np.triu(d2 < max_corner_px ** 2, 1))
+    # the largest corner gap of each close pair in its best-matching roll of the corners
+    gap = np.abs(quads[j][:, _ROLLS] - quads[i][:, None]).max((2, 3)).min(1)
+    keep = np.ones(n, bool)
+    for a, b in zip(i[gap < max_corner_px].tolist(), j[gap < max_corner_px].tolist()):
+        if keep[a]:                                        # a < b, in order of a
+            keep[b] = False
+    return quads[keep]
+
+
+def _inside_any(points: np.ndarray, quads: np.ndarray) -> np.ndarray:
+    """(m,) bool: each point (m, 2) lies inside (or on) at least one of the convex quads
+    (n, 4, 2), whichever their winding."""
+    d = quads.take(_NEXT, axis=1) - quads                                   # (n, 4, 2)
+    rel = points[:, None, None, :] - quads[None]                            # (m, n, 4, 2)
+    cross = d[None, ..., 0] * rel[..., 1] - d[None, ..., 1] * rel[..., 0]   # (m, n, 4)
+    return ((cross >= 0).all(-1) | (cross <= 0).all(-1)).any(-1)
 
 
 def _merge_coincident(ids: np.ndarray, quads: np.ndarray, refined: np.ndarray,
@@ -525,120 +691,168 @@ def _refine_edges(images: Sequence[np.ndarray], counts: Sequence[int], quads: np
     what it costs at 5-50 markers), so their count is kept down: the 4n edges are one axis E,
     the profiles are laid out (M, E) (one matmul per weighted sum of the line fits),
     permutations are ``take`` (not fancy indexing) and an undistorted camera skips the
-    undistortion."""
+    undistortion. One pass: :func:`_pass_window` (where to look), :func:`_sample_profiles`,
+    :func:`_edge_offsets` (where the edge is on each profile), :func:`_fit_edge_lines` and
+    :func:`_intersect_lines` (the corners)."""
     quads = np.asarray(quads, np.float64).reshape(-1, 4, 2)
     n = quads.shape[0]
     cur = quads.copy()
     ok = np.ones(n, bool)
     if n == 0:
         return cur, ok
-    E = 4 * n
-    distorted = camera.is_distorted
     d0 = quads.take(_NEXT, axis=1) - quads
     max_move2 = np.maximum(2.5, 0.2 * np.sqrt((d0 * d0).sum(-1)).min(1)) ** 2
     for it in range(0 if coarse_cells != 0 else 1, 1 + max(1, iterations)):
         coarse = it == 0
         coef, t, t_col, powers = _pass_constants(_N_ALONG_COARSE if coarse else _N_ALONG)
-        m_along = t.size
-        # edge k from corner k to k+1: vector ab, length L, unit direction e, outward normal
-        ab = cur.take(_NEXT, axis=1) - cur                                     # (n, 4, 2)
-        L = np.sqrt((ab * ab).sum(-1))                                         # (n, 4)
-        e = ab / np.maximum(L, 1e-9)[..., None]
-        nrm = e[..., ::-1] * _RIGHT
-        mid = cur + 0.5 * ab
-        inward = ((mid - 0.25 * cur.sum(1, keepdims=True)) * nrm).sum(-1) < 0
-        nrm = np.where(inward[..., None], -nrm, nrm)
-        # one code cell across this edge [px]: the quad's width normal to the edge over cells
-        cell = np.abs(((mid.take(_OPP, axis=1) - mid) * nrm).sum(-1)) / cells   # (n, 4)
-        if coarse and coarse_cells is not None:
-            # a predicted quad: symmetric about the prediction (its error has either sign).
-            # The window's inner end must stay on the one-cell black border (a profile needs
-            # dark inside and bright outside to count), so the caller keeps it under a cell
-            half = np.maximum(coarse_cells * cell, 1.0)
-            off, base = 0.0, cur
-        elif coarse:
-            # coarse: the contour lies on or inside the black square's edge (by up to about
-            # half the adaptive-threshold window when the dark border is thresholded as a
-            # ring and the ring's inner boundary is the candidate), so search mostly outward;
-            # only rising (dark to bright) steps count, the bits' edges and the quiet zone's
-            # outer edge fall, so a window over a cell wide is safe
-            lo = -np.maximum(_COARSE_IN * cell, np.minimum(1.5, 0.6 * cell))
-            hi = np.maximum(_COARSE_OUT * cell, 2.0)
-            off, half = 0.5 * (hi + lo), 0.5 * (hi - lo)
-            base = cur + off[..., None] * nrm
-            off = off.reshape(E)
-        else:
-            # fine: symmetric, under one code cell (data bits and floor stay out)
-            off, half = 0.0, np.minimum(np.maximum(0.7 * cell, 1.0), 5.0)
-            base = cur
+        win = _pass_window(cur, cells, coarse, coarse_cells)
         # sample positions base + t_j ab + s_k half nrm (float32) for the M profiles x S
         # samples of each edge, laid out (S, M*E): sample k of every profile in one row, so
-        # the per-profile reductions below run across rows; one interleaved (x, y) map
-        basis = np.stack((base, ab, half[..., None] * nrm)).astype(np.float32).reshape(3, 2 * E)
-        maps = coef @ basis                                            # (S*M, 2E): (S, M, E, 2)
-        if len(images) == 1:
-            prof = cv2.remap(images[0], maps.reshape(_N_ACROSS, -1, 2), None, cv2.INTER_LINEAR,
-                             borderMode=cv2.BORDER_REPLICATE)
-        else:                          # each image's edges: a range of E in every profile row
-            maps = maps.reshape(_N_ACROSS, m_along, E, 2)
-            parts, e0 = [], 0
-            for image, c in zip(images, counts):
-                if c:
-                    part = np.ascontiguousarray(maps[:, :, e0:e0 + 4 * c])
-                    parts.append(cv2.remap(image, part.reshape(_N_ACROSS, -1, 2), None,
-                                           cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-                                           ).reshape(_N_ACROSS, m_along, -1))
-                    e0 += 4 * c
-            prof = np.concatenate(parts, axis=2).reshape(_N_ACROSS, -1)
-        prof = prof.astype(np.float32)                                          # (S, M*E)
-        grad = prof[1:] - prof[:-1]
-        grad -= 0.2 * grad.max(axis=0)
-        np.maximum(grad, 0.0, out=grad)
-        wsum, first = _MOMENTS_T @ grad                              # per profile: sum, first
-        contrast = _CONTRAST @ prof                                  # 2 x (bright out - dark in)
-        half = half.reshape(E)
-        s_hat = (first / np.maximum(wsum, 1e-9)).reshape(m_along, E) * half      # (M, E)
-        valid = (((wsum > 0) & (contrast > 30.0)).reshape(m_along, E)
-                 & (np.abs(s_hat) < 0.95 * half))
-        # edge points in each edge's frame: tau along the edge from its start corner, d across
-        # it (outward). The profiles run along the normal, so the noise is in d only and the
-        # line is fitted by weighted least squares of d on tau
-        if distorted:
-            # straight lines live in the undistorted image: same frames there (one
-            # undistortion call for the edge points and the corners)
-            pts = (base.reshape(E, 2) + t[:, None, None] * ab.reshape(E, 2)
-                   + s_hat[..., None] * nrm.reshape(E, 2))                     # (M, E, 2)
-            und = undistort_pixels(camera, np.concatenate((pts.reshape(-1, 2),
-                                                           cur.reshape(-1, 2))))
-            pts = und[:m_along * E].reshape(m_along, E, 2)
-            o, e_dir, nrm_u = (x.reshape(E, 2) for x in _edge_frames(und[m_along * E:]
-                                                                        .reshape(n, 4, 2)))
-            rel = pts - o
-            alpha, beta, line_ok = _fit_lines((rel * e_dir).sum(-1), (rel * nrm_u).sum(-1),
-                                              valid)                     # (E,) each
-        else:
-            o, e_dir, nrm_u = cur.reshape(E, 2), e.reshape(E, 2), nrm.reshape(E, 2)
-            alpha, beta, line_ok = _fit_lines(t_col, s_hat + off, valid, powers)  # tau = t L
-            beta = beta / np.maximum(L.reshape(E), 1e-9)
-        # line d = alpha + beta tau  <=>  (n - beta e) . (p - o) = alpha: homogeneous lines
-        # (l_x, l_y, -(l . o) - alpha); corner k where edges k-1 and k meet: their cross product
-        lines = np.empty((E, 3))
-        lines[:, :2] = nrm_u - beta[:, None] * e_dir
-        lines[:, 2] = -(lines[:, :2] * o).sum(-1) - alpha
-        lines = lines.reshape(n, 4, 3)
-        lp = lines.take(_PREV, axis=1)
-        P = (lp.take(_CROSS_A, axis=2) * lines.take(_CROSS_B, axis=2)
-             - lp.take(_CROSS_B, axis=2) * lines.take(_CROSS_A, axis=2))         # (n, 4, 3)
-        good = np.abs(P[..., 2]) > 1e-12 * np.abs(P[..., :2]).max(-1)
-        new = P[..., :2] / np.where(good, P[..., 2], 1.0)[..., None]
-        if distorted:
+        # the per-profile reductions run across rows; one interleaved (x, y) map
+        basis = np.stack((win.base, win.ab, win.half[..., None] * win.nrm)
+                         ).astype(np.float32).reshape(3, 8 * n)
+        prof = _sample_profiles(images, counts, coef @ basis, t.size)
+        s_hat, valid = _edge_offsets(prof, win.half.reshape(4 * n), t.size)
+        alpha, beta, line_ok, frames = _fit_edge_lines(camera, cur, win, t, t_col, powers,
+                                                       s_hat, valid)
+        new, good = _intersect_lines(alpha, beta, *frames, n)
+        if camera.is_distorted:
             new = _distort_pixels(camera, new.reshape(-1, 2)).reshape(n, 4, 2)
         moved = ((new - quads) ** 2).sum(-1).max(1)
-        step_ok = (line_ok.reshape(n, 4).all(1) & good.all(1)
-                   & (moved < max_move2))                                # NaN fails too
-        ok &= step_ok
+        ok &= (line_ok.reshape(n, 4).all(1) & good.all(1)
+               & (moved < max_move2))                                    # NaN fails too
         cur = np.where(ok[:, None, None], new, quads)
     return cur, ok
+
+
+@dataclass(frozen=True)
+class _Window:
+    """One pass's search window per edge (n, 4, ...): edge start ``base`` (shifted by ``off``
+    along the outward normal ``nrm``), edge vector ``ab``, length ``L``, unit direction ``e``,
+    half-width ``half`` [px] and the window centre's offset ``off`` [px] from the edge (0, or
+    (4n,) for the contour's coarse pass)."""
+
+    base: np.ndarray
+    ab: np.ndarray
+    L: np.ndarray
+    e: np.ndarray
+    nrm: np.ndarray
+    half: np.ndarray
+    off: np.ndarray | float
+
+
+def _pass_window(cur: np.ndarray, cells: int, coarse: bool, coarse_cells: float | None
+                 ) -> _Window:
+    """Where one pass of :func:`_refine_edges` looks for each edge of the quads ``cur``."""
+    # edge k from corner k to k+1: vector ab, length L, unit direction e, outward normal
+    ab = cur.take(_NEXT, axis=1) - cur                                         # (n, 4, 2)
+    L = np.sqrt((ab * ab).sum(-1))                                             # (n, 4)
+    e = ab / np.maximum(L, 1e-9)[..., None]
+    nrm = e[..., ::-1] * _RIGHT
+    mid = cur + 0.5 * ab
+    inward = ((mid - 0.25 * cur.sum(1, keepdims=True)) * nrm).sum(-1) < 0
+    nrm = np.where(inward[..., None], -nrm, nrm)
+    # one code cell across this edge [px]: the quad's width normal to the edge over cells
+    cell = np.abs(((mid.take(_OPP, axis=1) - mid) * nrm).sum(-1)) / cells       # (n, 4)
+    if coarse and coarse_cells is not None:
+        # a predicted quad: symmetric about the prediction (its error has either sign).
+        # The window's inner end must stay on the one-cell black border (a profile needs
+        # dark inside and bright outside to count), so the caller keeps it under a cell
+        return _Window(cur, ab, L, e, nrm, np.maximum(coarse_cells * cell, 1.0), 0.0)
+    if coarse:
+        # coarse: the contour lies on or inside the black square's edge (by up to about
+        # half the adaptive-threshold window when the dark border is thresholded as a
+        # ring and the ring's inner boundary is the candidate), so search mostly outward;
+        # only rising (dark to bright) steps count, the bits' edges and the quiet zone's
+        # outer edge fall, so a window over a cell wide is safe
+        lo = -np.maximum(_COARSE_IN * cell, np.minimum(1.5, 0.6 * cell))
+        hi = np.maximum(_COARSE_OUT * cell, 2.0)
+        off = 0.5 * (hi + lo)
+        return _Window(cur + off[..., None] * nrm, ab, L, e, nrm, 0.5 * (hi - lo),
+                       off.reshape(-1))
+    # fine: symmetric, under one code cell (data bits and floor stay out)
+    return _Window(cur, ab, L, e, nrm, np.minimum(np.maximum(0.7 * cell, 1.0), 5.0), 0.0)
+
+
+def _sample_profiles(images: Sequence[np.ndarray], counts: Sequence[int], maps: np.ndarray,
+                     m_along: int) -> np.ndarray:
+    """The intensity profiles (S, M*E) float32 at the sample map ``maps`` (S*M, 2E) (rows:
+    sample k of profile j; E = 4 x the quads, ``counts[k]`` of them in ``images[k]``)."""
+    if len(images) == 1:
+        prof = cv2.remap(images[0], maps.reshape(_N_ACROSS, -1, 2), None, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
+        return prof.astype(np.float32)
+    # each image's edges: a range of E in every profile row
+    maps = maps.reshape(_N_ACROSS, m_along, -1, 2)
+    parts, e0 = [], 0
+    for image, c in zip(images, counts):
+        if c:
+            part = np.ascontiguousarray(maps[:, :, e0:e0 + 4 * c])
+            parts.append(cv2.remap(image, part.reshape(_N_ACROSS, -1, 2), None,
+                                   cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+                                   ).reshape(_N_ACROSS, m_along, -1))
+            e0 += 4 * c
+    return np.concatenate(parts, axis=2).reshape(_N_ACROSS, -1).astype(np.float32)
+
+
+def _edge_offsets(prof: np.ndarray, half: np.ndarray, m_along: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Per profile (M, E): the edge's offset from the window centre [px] (the centroid of the
+    positive derivative, dark inside to bright outside) and whether it counts (a rising
+    step of over 15 DN, inside the window); ``half`` (E,) the windows' half-widths."""
+    E = half.size
+    grad = prof[1:] - prof[:-1]
+    grad -= 0.2 * grad.max(axis=0)
+    np.maximum(grad, 0.0, out=grad)
+    wsum, first = _MOMENTS_T @ grad                              # per profile: sum, first
+    contrast = _CONTRAST @ prof                                  # 2 x (bright out - dark in)
+    s_hat = (first / np.maximum(wsum, 1e-9)).reshape(m_along, E) * half        # (M, E)
+    valid = (((wsum > 0) & (contrast > 30.0)).reshape(m_along, E)
+             & (np.abs(s_hat) < 0.95 * half))
+    return s_hat, valid
+
+
+def _fit_edge_lines(camera: CameraModel, cur: np.ndarray, win: _Window, t: np.ndarray,
+                    t_col: np.ndarray, powers: np.ndarray, s_hat: np.ndarray,
+                    valid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple]:
+    """The line of each edge through its edge points: ``alpha, beta, ok`` (E,) of
+    ``d = alpha + beta tau`` in the edge's frame (tau along the edge from its start corner,
+    d across it, outward) and the frames ``(o, e_dir, nrm)`` (E, 2) each. The profiles run
+    along the normal, so the noise is in d only and the line is fitted by weighted least
+    squares of d on tau; with distortion, in the undistorted image (same frames there, one
+    undistortion call for the edge points and the corners)."""
+    n = cur.shape[0]
+    E = 4 * n
+    if camera.is_distorted:
+        m_along = t.size
+        pts = (win.base.reshape(E, 2) + t[:, None, None] * win.ab.reshape(E, 2)
+               + s_hat[..., None] * win.nrm.reshape(E, 2))                         # (M, E, 2)
+        und = undistort_pixels(camera, np.concatenate((pts.reshape(-1, 2), cur.reshape(-1, 2))))
+        pts = und[:m_along * E].reshape(m_along, E, 2)
+        o, e_dir, nrm_u = (x.reshape(E, 2) for x in _edge_frames(und[m_along * E:]
+                                                                    .reshape(n, 4, 2)))
+        rel = pts - o
+        alpha, beta, ok = _fit_lines((rel * e_dir).sum(-1), (rel * nrm_u).sum(-1), valid)
+        return alpha, beta, ok, (o, e_dir, nrm_u)
+    alpha, beta, ok = _fit_lines(t_col, s_hat + win.off, valid, powers)          # tau = t L
+    return (alpha, beta / np.maximum(win.L.reshape(E), 1e-9), ok,
+            (cur.reshape(E, 2), win.e.reshape(E, 2), win.nrm.reshape(E, 2)))
+
+
+def _intersect_lines(alpha: np.ndarray, beta: np.ndarray, o: np.ndarray, e_dir: np.ndarray,
+                     nrm: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Corners (n, 4, 2) where the lines of edges k-1 and k meet, and whether they do (n, 4).
+    Line d = alpha + beta tau  <=>  (nrm - beta e) . (p - o) = alpha: homogeneous lines
+    (l_x, l_y, -(l . o) - alpha); the corner is their cross product."""
+    lines = np.empty((4 * n, 3))
+    lines[:, :2] = nrm - beta[:, None] * e_dir
+    lines[:, 2] = -(lines[:, :2] * o).sum(-1) - alpha
+    lines = lines.reshape(n, 4, 3)
+    lp = lines.take(_PREV, axis=1)
+    P = (lp.take(_CROSS_A, axis=2) * lines.take(_CROSS_B, axis=2)
+         - lp.take(_CROSS_B, axis=2) * lines.take(_CROSS_A, axis=2))             # (n, 4, 3)
+    good = np.abs(P[..., 2]) > 1e-12 * np.abs(P[..., :2]).max(-1)
+    return P[..., :2] / np.where(good, P[..., 2], 1.0)[..., None], good
 
 
 def _edge_frames(quads: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
