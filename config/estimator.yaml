@@ -113,6 +113,45 @@ fiducial_ins:
       # Largest factor the adaptation may put on the configured densities. Range [1, 1000].
       # Default 20.
       max_scale: 20.0
+      # Frames with a cross term (two or more accepted markers) the window must hold before the
+      # factor may move. Range [1, 10000]. Default 10.
+      min_frames: 10
+      # After a start or recovery the factor does not move for this long [s]: a fresh filter's P
+      # is its prior's, not Q's. Range [0, 600]. Default 2.0.
+      settle: 2.0
+
+    recovery:
+      # Divergence detection and recovery (core/recovery.py). A frame fails when more than this
+      # fraction of its usable (accepted or gated) markers is gated. Range [0, 1]. Default 0.5.
+      fail_fraction: 0.5
+      # Failing frames in a row before the filter restarts from the markers' pose fixes.
+      # Range [1, 1000]. Default 5.
+      min_frames: 5
+      # Failing frames in a row before a frame showing one marker alone may give that fix (a
+      # sparse map; a lone wrong map entry must fail this long first). Range [1, 10000]. Default 15.
+      min_frames_single: 15
+      # Frames over which the accepted markers' NIS is summed. Range [1, 10000]. Default 15.
+      window_frames: 15
+      # That windowed NIS per dof above this also counts as divergence (its chi-square band is
+      # about 0.7-1.4). Range [1, 1e6]. Default 6.0.
+      max_window_nis: 6.0
+      # After a recovery the next one waits at least this long [s]. Range [0, 3600]. Default 1.0.
+      holdoff: 1.0
+      # The wait doubles after each recovery that did not hold, up to this [s]. Range [0, 3600].
+      # Default 4.0.
+      max_holdoff: 4.0
+      # The bias covariance is inflated (once per window) when the windowed NIS exceeds its
+      # chi-square quantile at this many standard normal deviates (about 1e-6). Range [0, 100].
+      # Default 4.75.
+      inflate_tail_z: 4.75
+      # That inflation adds this fraction of the initial bias covariance. Range [0, 100].
+      # Default 0.25.
+      inflate_fraction: 0.25
+      # The last two failing frames' pose fixes must agree within this in position [m].
+      # Range [0, 100]. Default 0.3.
+      fix_agreement: 0.3
+      # ... and within this in attitude [rad]. Range [0, 3.2]. Default 0.17.
+      fix_agreement_angle: 0.17
 
     # ==== node (estimator_node; fiducial_ins_ros/ros/node_params.py) ====
 
@@ -218,10 +257,38 @@ fiducial_ins:
       # How far back a late image can still be applied at its own stamp (IMU samples and states kept
       # for roll-back and replay) [s]. Range [0.05, 30.0]. Default 1.0.
       seconds: 1.0
+      # IMU samples (and filter states) older than history.seconds kept before the history is
+      # trimmed: it is cut in batches of this many, one list deletion per batch instead of one per
+      # IMU sample. Range [1, 100000]. Default 64.
+      extra_samples: 64
 
     init:
       # Markers needed in one image to initialise automatically from it. Range [3, 100]. Default 3.
       min_markers: 3
+      # When no image shows init.min_markers markers, start from the best single marker's four
+      # corners (the planar ambiguity resolved by the accelerometer's up direction). Default true.
+      single_marker: true
+      # Before the start, a window this long over which the IMU stood still gives the gyro bias
+      # (and, when it ends at the start, roll and pitch) [s]. Range [0.05, 60]. Default 1.0.
+      still_window: 1.0
+      # The IMU counts as still over that window when its gyro spread stays below this [rad/s]
+      # Range [1e-6, 10]. Default 0.1.
+      still_gyro_std: 0.1
+      # ... and its specific-force spread below this [m/s^2]. Range [1e-6, 100]. Default 0.3.
+      still_accel_std: 0.3
+      # A still window that ended longer than this before the start is not used [s].
+      # Range [0, 3600]. Default 60.
+      still_max_age: 60.0
+      # A still window that ended at most this long before the start also gives roll and pitch
+      # [s]. Range [0, 10]. Default 0.25.
+      still_at_start: 0.25
+      # The mean specific force over this long before a fix gives 'up' (a start in motion, the
+      # single-marker ambiguity) [s]. Range [0.001, 10]. Default 0.1.
+      up_window: 0.1
+      # At a start in motion, the acceleration that mean holds beyond gravity, per axis
+      # (1-sigma) [m/s^2]: it still fixes a small single marker's tilt to about 6 deg.
+      # Range [0.001, 100]. Default 1.0.
+      start_accel_allowance: 1.0
       # Start from init.position / init.orientation_xyzw at the first IMU sample instead of waiting
       # for markers (sigmas: initial.*). Default false.
       use_given_pose: false

@@ -55,7 +55,7 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from .offline import load_params_file, simulate_bag
-    from .pipeline import estimator_config_from_params, package_config_file
+    from .pipeline import PipelineConfig, package_config_file
     from .ros.sim_source import SimSettings
     from .sim.trajectory import make_trajectory
     from .vision.markers import MarkerMap
@@ -69,7 +69,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     settings = SimSettings(scenario=args.scenario, duration_s=args.duration,
                            imu_rate_hz=args.imu_rate, camera_rate_hz=args.camera_rate,
                            seed=args.seed, start_ns=int(round(args.start_time * 1e9)),
-                           marker_map=marker_map, estimator=estimator_config_from_params(values),
+                           marker_map=marker_map, estimator=PipelineConfig.from_params(values).estimator,
                            compressed=args.compressed, raw_images=not args.no_raw,
                            profile=args.profile, camera_delay_s=args.camera_delay, still_s=args.still,
                            world_frame=values["frames.world"], body_frame=values["frames.body"])

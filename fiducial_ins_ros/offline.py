@@ -38,7 +38,7 @@ from .core.config import load_yaml, validate_params
 from .detect_worker import DetectorProcess, WorkerDied
 from .errors import BagError, ConfigError, InputRejected
 from .io.bag import BagReader, BagWriter, check_output
-from .pipeline import PipelineOptions, marker_map_from_params, pipeline_from_params
+from .pipeline import PipelineConfig, marker_map_from_params, pipeline_from_params
 from .vision.tracking import TrackScheduler
 
 __all__ = ["load_params_file", "simulate_bag", "run_bag", "RunSummary", "INPUT_TOPICS",
@@ -247,7 +247,7 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
         raise BagError(f"bag {bag_in} does not exist")
     check_output(bag_out, force, bag_in)
     marker_map = marker_map_from_params(values)
-    measurement = PipelineOptions.from_params(values).measurement
+    measurement = PipelineConfig.from_params(values).measurement
     dets: list[DetectorProcess] = []
     reader = None
     try:
@@ -297,7 +297,7 @@ def _run(reader: BagReader, bag_out: str | Path, values: dict[str, Any], marker_
     owner: dict[int, DetectorProcess] = {}
     # tracking (vision/tracking.py): frame index of each job; frames whose prior waits for the
     # result of the frame before them (frame -> (job, t, image, camera))
-    sched = TrackScheduler(pipe.options.measurement.tracking)
+    sched = TrackScheduler(pipe.settings.measurement.tracking)
     frame_of: dict[int, int] = {}
     held: dict[int, tuple] = {}
     releasing = [False]

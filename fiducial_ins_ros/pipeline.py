@@ -38,7 +38,7 @@ from .vision.markers import MarkerMap
 from .vision.measurement import FrameReport, MarkerMeasurer, MeasurementConfig
 from .vision.tracking import TrackingConfig
 
-__all__ = ["TimeBase", "PipelineOptions", "OdometryOutput", "Pipeline", "OK", "WARN", "ERROR"]
+__all__ = ["TimeBase", "PipelineConfig", "OdometryOutput", "Pipeline", "OK", "WARN", "ERROR"]
 
 OK, WARN, ERROR = 0, 1, 2
 #: /diagnostics stays WARN this long after the filter recovered from divergence [s]
@@ -68,13 +68,13 @@ class TimeBase:
 
 
 @dataclass(frozen=True)
-class PipelineOptions:
-    """Node-level settings the pipeline needs (see ros/node_params.py for units and meaning)."""
+class PipelineConfig:
+    """The one typed configuration of a :class:`Pipeline`: the filter core's
+    :class:`~.core.config.EstimatorConfig` (``estimator``) and what the pipeline around it needs
+    (the vision front end's, a given start pose, the diagnostics thresholds; see
+    ros/node_params.py for units and meaning). Build it with :meth:`from_params`."""
 
-    history_s: float = 1.0
-    init_min_markers: int = 3
-    max_backward_jump_s: float = 1.0
-    max_imu_gap_s: float = 1.0
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig.default)
     given_pose: tuple[tuple[float, float, float], tuple[float, float, float, float]] | None = None
     measurement: MeasurementConfig = field(default_factory=MeasurementConfig)
     corner_noise: CornerNoiseConfig = field(default_factory=CornerNoiseConfig)
@@ -83,34 +83,34 @@ class PipelineOptions:
     max_position_sigma_m: float = 0.5
 
     @staticmethod
-    def from_params(p: Mapping[str, Any]) -> "PipelineOptions":
-        """From the validated dotted node parameters (missing keys take their defaults)."""
-        d = PipelineOptions()
+    def from_params(p: Mapping[str, Any]) -> "PipelineConfig":
+        """From the validated dotted parameters, the core's and the node's (missing node keys
+        take their defaults); ConfigError naming a core key and the reason."""
+        names = {s.name for s in ESTIMATOR_PARAMS}
+        estimator = EstimatorConfig.from_params({k: v for k, v in p.items() if k in names})
+        d = PipelineConfig(estimator)
         g = lambda k, v: p.get(k, v)  # noqa: E731
         given = None
         if g("init.use_given_pose", False):
             given = (tuple(g("init.position", [0.0, 0.0, 0.0])),
                      tuple(g("init.orientation_xyzw", [0.0, 0.0, 0.0, 1.0])))
-        m = MeasurementConfig(sigma_px=g("vision.sigma_px", d.measurement.sigma_px),
-                              sigma_edge_px=g("vision.sigma_edge_px", d.measurement.sigma_edge_px),
-                              max_range_m=g("vision.max_range", d.measurement.max_range_m),
-                              min_edge_px=g("vision.min_edge_px", d.measurement.min_edge_px),
-                              max_view_angle_deg=g("vision.max_view_angle",
-                                                   d.measurement.max_view_angle_deg),
+        dm, dt = d.measurement, d.measurement.tracking
+        m = MeasurementConfig(sigma_px=g("vision.sigma_px", dm.sigma_px),
+                              sigma_edge_px=g("vision.sigma_edge_px", dm.sigma_edge_px),
+                              max_range_m=g("vision.max_range", dm.max_range_m),
+                              min_edge_px=g("vision.min_edge_px", dm.min_edge_px),
+                              max_view_angle_deg=g("vision.max_view_angle", dm.max_view_angle_deg),
                               tracking=TrackingConfig(
-                                  enabled=g("vision.tracking", d.measurement.tracking.enabled),
+                                  enabled=g("vision.tracking", dt.enabled),
                                   keyframe_interval=g("vision.keyframe_interval",
-                                                      d.measurement.tracking.keyframe_interval)))
+                                                      dt.keyframe_interval)))
         cn = CornerNoiseConfig(mode=g("vision.corner_noise", d.corner_noise.mode),
                                window=g("vision.corner_noise_window", d.corner_noise.window))
-        return PipelineOptions(
-            corner_noise=cn,
-            history_s=g("history.seconds", d.history_s), init_min_markers=g("init.min_markers", 3),
-            max_backward_jump_s=g("time.max_backward_jump", d.max_backward_jump_s),
-            max_imu_gap_s=g("time.max_imu_gap", d.max_imu_gap_s), given_pose=given, measurement=m,
-            warn_after_s=g("diagnostics.warn_after", d.warn_after_s),
-            error_after_s=g("diagnostics.error_after", d.error_after_s),
-            max_position_sigma_m=g("diagnostics.max_position_sigma", d.max_position_sigma_m))
+        return replace(d, given_pose=given, measurement=m, corner_noise=cn,
+                       warn_after_s=g("diagnostics.warn_after", d.warn_after_s),
+                       error_after_s=g("diagnostics.error_after", d.error_after_s),
+                       max_position_sigma_m=g("diagnostics.max_position_sigma",
+                                              d.max_position_sigma_m))
 
 
 @dataclass(frozen=True, slots=True)
@@ -125,12 +125,6 @@ class OdometryOutput:
     gyro_var: float
 
 
-def estimator_config_from_params(p: Mapping[str, Any]) -> EstimatorConfig:
-    """The core's config from the dotted values of its own keys (others ignored)."""
-    names = {s.name for s in ESTIMATOR_PARAMS}
-    return EstimatorConfig.from_params({k: v for k, v in p.items() if k in names})
-
-
 class Pipeline:
     """Vision + fusion, fed in stamp order (module docstring).
 
@@ -138,16 +132,16 @@ class Pipeline:
     call holds :attr:`lock` (an RLock) itself, so they may be called from any thread.
     """
 
-    def __init__(self, config: EstimatorConfig, marker_map: MarkerMap,
-                 options: PipelineOptions | None = None, camera: CameraModel | None = None) -> None:
-        self.config = config
+    def __init__(self, settings: PipelineConfig | EstimatorConfig, marker_map: MarkerMap,
+                 camera: CameraModel | None = None) -> None:
+        if isinstance(settings, EstimatorConfig):     # the pipeline's own settings at defaults
+            settings = PipelineConfig(settings)
+        #: the whole configuration; :attr:`config` is its filter core's part
+        self.settings = settings
+        self.config = config = settings.estimator
         self.marker_map = marker_map
-        self.options = options or PipelineOptions()
-        o = self.options
-        self.fusion = FusionEstimator(config, history_s=o.history_s,
-                                      init_min_markers=o.init_min_markers,
-                                      max_backward_jump_s=o.max_backward_jump_s,
-                                      max_imu_gap_s=o.max_imu_gap_s)
+        o = settings
+        self.fusion = FusionEstimator(config)
         self.fusion.on_frame_update = self._record_update   # also frames applied later
         self.time = TimeBase()
         # the camera's corner noise from the fit residuals, fed in the order frames are applied;
@@ -204,7 +198,7 @@ class Pipeline:
         camera = self.check_image(image, camera)
         measurer = getattr(self._local, "measurer", None)
         if measurer is None or measurer.camera is not camera:
-            measurer = MarkerMeasurer(self.marker_map, camera, self.options.measurement)
+            measurer = MarkerMeasurer(self.marker_map, camera, self.settings.measurement)
             self._local.measurer = measurer
         return measurer.process(t, image, track)
 
@@ -288,11 +282,11 @@ class Pipeline:
                 self._last_dt = min(sample.t - self._last_imu_t, 1.0)
             est = self.fusion.add_imu(sample)
             if self._last_imu_t is None or sample.t > self._last_imu_t \
-                    or sample.t < self._last_imu_t - self.options.max_backward_jump_s:
+                    or sample.t < self._last_imu_t - self.config.max_backward_jump_s:
                 self._last_imu_t = sample.t
             # a given pose (init.use_given_pose) starts the filter whenever it is not running:
             # at the first sample and after every reset (service, time jump, IMU gap)
-            if est is None and self.options.given_pose is not None \
+            if est is None and self.settings.given_pose is not None \
                     and not self.fusion.initialized and self.fusion.t == sample.t:
                 self._start_from_given_pose(sample.t)
                 est = self.fusion.estimate()
@@ -310,7 +304,7 @@ class Pipeline:
                                   / self._last_dt)
 
     def _start_from_given_pose(self, t: float) -> None:
-        (r, q) = self.options.given_pose  # type: ignore[misc]
+        (r, q) = self.settings.given_pose  # type: ignore[misc]
         sig = self.config.initial_sigmas
         cov = np.diag(np.r_[sig[POS], sig[ATT]] ** 2)
         self.fusion.set_pose(t, np.asarray(r, float), quat_xyzw_to_euler(q), cov)
@@ -366,7 +360,7 @@ class Pipeline:
         if self.counters["images_processed"] == 0:
             return "waiting for images"
         n = len(self.last_seen_ids)
-        return (f"waiting for an image with >= {self.options.init_min_markers} usable markers "
+        return (f"waiting for an image with >= {self.config.init_min_markers} usable markers "
                 f"(last image: {n})")
 
     def status(self) -> tuple[int, str, dict[str, Any]]:
@@ -375,7 +369,7 @@ class Pipeline:
         WARN after ``warn_after_s``, before initialisation, near the Euler singularity, or for
         ``RECOVERY_WARN_S`` after a recovery from divergence."""
         with self.lock:
-            o = self.options
+            o = self.settings
             f = self.fusion
             values: dict[str, Any] = {"initialized": f.initialized}
             values.update({k: v for k, v in sorted(self.counters.items())})
@@ -466,9 +460,9 @@ def pipeline_from_params(values: Mapping[str, Any], marker_map: MarkerMap | None
     """The pipeline for validated dotted parameters (estimator + node keys); ConfigError or
     MarkerMapError naming the key or file and the reason. ``marker_map``: the map of
     :func:`marker_map_from_params`, when it was loaded already."""
-    config = estimator_config_from_params(values)
+    settings = PipelineConfig.from_params(values)
     if marker_map is None:
         marker_map = marker_map_from_params(values)
     cam_file = values.get("camera_info_file") or ""
     camera = load_camera_file(cam_file) if cam_file else None
-    return Pipeline(config, marker_map, PipelineOptions.from_params(values), camera)
+    return Pipeline(settings, marker_map, camera)

@@ -18,7 +18,7 @@ from fiducial_ins_ros.core.rotations import euler_to_D, euler_to_quat_xyzw
 from fiducial_ins_ros.errors import InputRejected
 from fiducial_ins_ros.io.bag import BagReader
 from fiducial_ins_ros.offline import load_params_file
-from fiducial_ins_ros.pipeline import (ERROR, OK, WARN, Pipeline, PipelineOptions,
+from fiducial_ins_ros.pipeline import (ERROR, OK, WARN, Pipeline, PipelineConfig,
                                        package_config_file, pipeline_from_params)
 from fiducial_ins_ros.ros import conversions as cv
 from fiducial_ins_ros.ros import feed
@@ -35,8 +35,7 @@ DOWN = np.diag([1.0, -1.0, -1.0])          # camera looking straight down, image
 
 def given_pose_pipeline(alpha=(0.0, 0.0, 0.0), r=(0.0, 0.0, 1.5), **kw) -> Pipeline:
     q = tuple(float(v) for v in euler_to_quat_xyzw(np.asarray(alpha, float)))
-    return Pipeline(EstimatorConfig.default(), MarkerMap.grid(),
-                    PipelineOptions(given_pose=(tuple(r), q), **kw))
+    return Pipeline(PipelineConfig(given_pose=(tuple(r), q), **kw), MarkerMap.grid())
 
 
 def at_rest(t: float, alpha=(0.0, 0.0, 0.0), cfg: EstimatorConfig | None = None) -> ImuSample:
@@ -277,8 +276,7 @@ def test_five_seconds_without_markers_warn_then_error_then_ok_and_reconverged():
     OK again at the first frame back, and the error back to its level within 1 s."""
     run = simulate(ScenarioConfig(trajectory="figure8", duration=14.0, seed=2,
                                   camera_outages=((6.0, 11.0),)))
-    pipe = Pipeline(EstimatorConfig.default(), MarkerMap.grid(),
-                    PipelineOptions(warn_after_s=0.5, error_after_s=2.0))
+    pipe = Pipeline(PipelineConfig(warn_after_s=0.5, error_after_s=2.0), MarkerMap.grid())
     rows = []                       # t, level, time_since_marker_update, |error|, sigma_max
     k = -1
     for item in run.events():

@@ -8,7 +8,7 @@ profile the tuned filter's NIS is 0.6 per dof (its R, with the 3 mm map allowanc
 than the truth's 2 mm), and adapting to it drove Q to its lower bound and the pose NEES to 15x
 its dof. The markers of one image have independent n_i but share e, so for two markers
 ``E[nu_i nu_j^T] = H_i P H_j^T``: R is not in it. The statistic is that cross covariance, over the
-accepted markers of the frames of the last ``window_s``, each marker whitened by its own S
+accepted markers of the frames of the last ``adapt.window``, each marker whitened by its own S
 (``L_i L_i^T = S_i``, so that every axis counts by its information):
 
     a = sum_{frames} sum_{i<j} (L_i^-1 nu_i) . (L_j^-1 nu_j),
@@ -27,8 +27,8 @@ undoes the downward bias of the log of a noisy ratio): an integrator on the log 
 q, at rest where the innovations match P. It moves only while ``sigma(k) <= 0.3 max(k, 1)``:
 where R dominates S (the ideal profile's quiet IMU) the ratio swings 0.05-1.9 from window to
 window, and acting on it drove the matched filter's 15-state NEES from 15 to 61 (or, with the
-log corrected, to 10); gated so, the scale stays at 1 there. q multiplies
-all four PSDs of seed (8) and stays within ``[min_scale^2, max_scale^2]`` (the bounds are on the
+log corrected, to 10); gated so, the scale stays at 1 there. q multiplies all four PSDs of
+seed (8) and stays within ``[adapt.min_scale^2, adapt.max_scale^2]`` (the bounds are on the
 densities, sqrt(q)). Robust: only accepted markers enter (the gate has removed the outliers;
 gated markers are counted); a frame is clipped; the window holds about 120 frames; the time
 constant is seconds. Frames with fewer than two accepted markers carry no cross term: over a
@@ -46,7 +46,7 @@ With :mod:`.recovery`: recovery owns the transients (a bias step: inflate the bi
 once; divergence: restart from the markers), adaptation the steady level of Q, slowly. So that
 they do not fight: the window is emptied at every start, recovery and bias inflation (whose
 larger P lowers the cross terms' expectation on purpose, for a while), and the scale does not
-move for ``settle_s`` after a start or recovery (a fresh filter's P is the prior's, not Q's).
+move for ``adapt.settle`` after a start or recovery (a fresh filter's P is the prior's, not Q's).
 The scale is kept through restarts: it belongs to the sensor, not to the trajectory.
 
 Deterministic: a function of the frames in the order they are applied (node and offline run
@@ -56,10 +56,9 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
-
 import numpy as np
 
+from .config import EstimatorConfig
 from .ekf import FrameUpdate
 from .measurements import MarkerFrame
 from .model import H_markers
@@ -72,35 +71,18 @@ MAX_STEP_FACTOR = 20.0
 MAX_RELATIVE_SIGMA = 0.3
 
 
-@dataclass(frozen=True)
-class AdaptationSettings:
-    """See the module docstring. Times [s]; scales of the noise densities (sqrt of the PSD)."""
-
-    window_s: float = 4.0
-    time_constant_s: float = 4.0
-    min_scale: float = 0.05
-    max_scale: float = 20.0
-    min_frames: int = 10
-    settle_s: float = 2.0
-
-    def __post_init__(self):
-        if not (0.0 < self.min_scale <= 1.0 <= self.max_scale):
-            raise ValueError(f"adaptation bounds must satisfy 0 < min_scale <= 1 <= max_scale, got "
-                             f"[{self.min_scale}, {self.max_scale}]")
-        if self.window_s <= 0.0 or self.time_constant_s <= 0.0:
-            raise ValueError("adaptation window and time constant must be positive")
-
-
 class ProcessNoiseAdapter:
     """Fed every applied frame with its update result (:meth:`observe`); :attr:`scale` is the
-    PSD scale q to apply to Q (1 = the configuration)."""
+    PSD scale q to apply to Q (1 = the configuration). Its settings are the ``adapt.`` keys of
+    ``config`` (window, time constant, scale bounds on the densities, min frames, settle time)
+    and ``map.position_sigma``."""
 
-    def __init__(self, settings: AdaptationSettings | None = None, map_sigma: float = 0.0):
-        self.settings = settings or AdaptationSettings()
-        self.map_sigma = float(map_sigma)
+    def __init__(self, config: EstimatorConfig):
+        self.config = config
+        self.map_sigma = float(config.map_position_sigma)
         self.scale = 1.0
-        self._log_min = 2.0 * math.log(self.settings.min_scale)
-        self._log_max = 2.0 * math.log(self.settings.max_scale)
+        self._log_min = 2.0 * math.log(config.adapt_scale_bounds[0])
+        self._log_max = 2.0 * math.log(config.adapt_scale_bounds[1])
         self._window: deque[tuple[float, float, float]] = deque()   # (t, cross term, expected)
         self._t_last: float | None = None
         self._t_start = -math.inf
@@ -115,7 +97,7 @@ class ProcessNoiseAdapter:
         return math.sqrt(self.scale)
 
     def restart(self, t: float) -> None:
-        """The filter (re)started at ``t``: forget the window, wait ``settle_s``."""
+        """The filter (re)started at ``t``: forget the window, wait ``adapt.settle``."""
         self._window.clear()
         self._t_last = None
         self._t_start = t
@@ -129,9 +111,9 @@ class ProcessNoiseAdapter:
                 P_prior: np.ndarray, D_CB: np.ndarray) -> bool:
         """Add one applied frame; True when the scale moved. ``x_prior`` (15,) and ``P_prior``
         (15, 15): the state the innovations were computed at."""
-        s = self.settings
+        c = self.config
         t = fu.t
-        if t - self._t_start < s.settle_s:
+        if t - self._t_start < c.adapt_settle:
             return False
         idx = [i for i, r in enumerate(fu.results) if r.accepted and np.shape(r.innovation) == (3,)]
         self.markers_gated += sum(r.reason == "marker_gated" for r in fu.results)
@@ -159,11 +141,11 @@ class ProcessNoiseAdapter:
                 # one frame moves the window by at most MAX_FRAME_RATIO times its expectation
                 a = min(max(a, -MAX_FRAME_RATIO * e), MAX_FRAME_RATIO * e)
                 self._window.append((t, a, e))
-        while self._window and self._window[0][0] < t - s.window_s:
+        while self._window and self._window[0][0] < t - c.adapt_window:
             self._window.popleft()
         dt = 0.0 if self._t_last is None else t - self._t_last
         self._t_last = t
-        if len(self._window) < s.min_frames or dt <= 0.0:
+        if len(self._window) < c.adapt_min_frames or dt <= 0.0:
             return False
         _, a, e = zip(*self._window)
         a, e = np.asarray(a), np.asarray(e)
@@ -180,7 +162,7 @@ class ProcessNoiseAdapter:
         if var_k > (MAX_RELATIVE_SIGMA * ref) ** 2:     # the window cannot tell: do not move
             return False
         step = math.log(k) + var_k / (2.0 * ref * ref)
-        log_q = math.log(self.scale) + min(dt, s.window_s) / s.time_constant_s * step
+        log_q = math.log(self.scale) + min(dt, c.adapt_window) / c.adapt_time_constant * step
         self.scale = math.exp(min(max(log_q, self._log_min), self._log_max))
         self.updates += 1
         return True

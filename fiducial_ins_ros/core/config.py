@@ -171,6 +171,65 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
               "densities", "", 1e-3, 1.0),
     ParamSpec("adapt.max_scale", 20.0, "largest factor the adaptation may put on the configured "
               "densities", "", 1.0, 1e3),
+    ParamSpec("adapt.min_frames", 10, "frames with a cross term the adaptation's window must hold "
+              "before the scale may move", "", 1, 10000),
+    ParamSpec("adapt.settle", 2.0, "after a start or recovery the scale does not move for this "
+              "long (a fresh filter's P is the prior's, not Q's)", "s", 0.0, 600.0),
+    # ---- fusion (core/history.py, core/startup.py, core/policy.py) ----
+    ParamSpec("history.seconds", 1.0, "how far back a late image can still be applied at its own "
+              "stamp (IMU samples and states kept for roll-back and replay)", "s", 0.05, 30.0),
+    ParamSpec("history.extra_samples", 64, "IMU samples (and filter states) older than "
+              "history.seconds kept before the history is trimmed: it is cut in batches of this "
+              "many, one list deletion per batch instead of one per IMU sample", "", 1, 100000),
+    ParamSpec("init.min_markers", 3, "markers needed in one image to initialise automatically "
+              "from it", "", 3, 100),
+    ParamSpec("init.single_marker", True, "when no image shows init.min_markers markers, start "
+              "from the best single marker's four corners (the planar ambiguity resolved by the "
+              "accelerometer's up direction)"),
+    ParamSpec("init.still_window", 1.0, "before the start, a window of this length over which the "
+              "IMU stood still gives the gyro bias (and, when it ends at the start, roll and "
+              "pitch)", "s", 0.05, 60.0),
+    ParamSpec("init.still_gyro_std", 0.1, "the IMU counts as still over the window when its gyro "
+              "spread stays below this", "rad/s", 1e-6, 10.0),
+    ParamSpec("init.still_accel_std", 0.3, "... and its specific force spread below this",
+              "m/s^2", 1e-6, 100.0),
+    ParamSpec("init.still_max_age", 60.0, "a still window that ended longer than this before the "
+              "start is not used for the gyro bias", "s", 0.0, 3600.0),
+    ParamSpec("init.still_at_start", 0.25, "a still window that ended at most this long before "
+              "the start also gives roll and pitch", "s", 0.0, 10.0),
+    ParamSpec("init.up_window", 0.1, "at a start in motion (or a single-marker fix), the mean "
+              "specific force over this long before the start gives 'up'", "s", 0.001, 10.0),
+    ParamSpec("init.start_accel_allowance", 1.0, "at a start in motion, the acceleration the "
+              "filter does not know yet in that mean, per axis (1-sigma): it still fixes a small "
+              "single marker's tilt to about 6 deg", "m/s^2", 1e-3, 100.0),
+    ParamSpec("time.max_backward_jump", 1.0, "an IMU stamp this much older than the last one (a bag "
+              "restarted) resets the filter; smaller steps back are dropped and counted", "s",
+              0.0, 3600.0),
+    ParamSpec("time.max_imu_gap", 1.0, "no IMU sample for this long resets the filter", "s",
+              0.01, 3600.0),
+    # ---- divergence recovery (core/recovery.py, its module docstring) ----
+    ParamSpec("recovery.fail_fraction", 0.5, "a frame fails when more than this fraction of its "
+              "usable markers is gated", "", 0.0, 1.0),
+    ParamSpec("recovery.min_frames", 5, "failing frames in a row before a recovery", "", 1, 1000),
+    ParamSpec("recovery.min_frames_single", 15, "failing frames in a row before a frame with one "
+              "marker alone may give the recovery's fix (a sparse map)", "", 1, 10000),
+    ParamSpec("recovery.window_frames", 15, "frames of the windowed NIS of the accepted markers",
+              "", 1, 10000),
+    ParamSpec("recovery.max_window_nis", 6.0, "windowed NIS per dof above this also triggers a "
+              "recovery", "", 1.0, 1e6),
+    ParamSpec("recovery.holdoff", 1.0, "after a recovery, the next waits at least this long",
+              "s", 0.0, 3600.0),
+    ParamSpec("recovery.max_holdoff", 4.0, "the hold-off doubles after each recovery that did not "
+              "hold, up to this", "s", 0.0, 3600.0),
+    ParamSpec("recovery.inflate_tail_z", 4.75, "the bias covariance is inflated when the windowed "
+              "NIS exceeds its chi-square quantile at this many standard normal deviates", "",
+              0.0, 100.0),
+    ParamSpec("recovery.inflate_fraction", 0.25, "the inflation adds this fraction of the initial "
+              "bias covariance", "", 0.0, 100.0),
+    ParamSpec("recovery.fix_agreement", 0.3, "the last two failing frames' pose fixes must agree "
+              "in position within this", "m", 0.0, 100.0),
+    ParamSpec("recovery.fix_agreement_angle", 0.17, "... and in attitude within this", "rad",
+              0.0, 3.2),
 )
 
 _SPECS = {s.name: s for s in ESTIMATOR_PARAMS}
@@ -310,6 +369,38 @@ def validate_params(values: Mapping[str, Any], specs: Iterable[ParamSpec],
     return out
 
 
+#: RecoverySettings' fields -> their ``recovery.`` keys
+_RECOVERY_KEYS = {"fail_fraction": "fail_fraction", "min_frames": "min_frames",
+                  "window_frames": "window_frames", "max_window_nis": "max_window_nis",
+                  "holdoff_s": "holdoff", "max_holdoff_s": "max_holdoff",
+                  "inflate_tail_z": "inflate_tail_z", "inflate_fraction": "inflate_fraction",
+                  "fix_agreement_m": "fix_agreement", "fix_agreement_rad": "fix_agreement_angle",
+                  "min_frames_single": "min_frames_single"}
+
+
+@dataclass(frozen=True)
+class RecoverySettings:
+    """Divergence detection and recovery (core/recovery.py's module docstring): the
+    ``recovery.`` keys of :data:`ESTIMATOR_PARAMS`. Times [s]."""
+
+    fail_fraction: float = 0.5
+    min_frames: int = 5
+    window_frames: int = 15
+    max_window_nis: float = 6.0
+    holdoff_s: float = 1.0
+    max_holdoff_s: float = 4.0
+    inflate_tail_z: float = 4.75
+    inflate_fraction: float = 0.25
+    fix_agreement_m: float = 0.3
+    fix_agreement_rad: float = 0.17
+    min_frames_single: int = 15
+
+    @staticmethod
+    def from_values(p: Mapping[str, Any]) -> "RecoverySettings":
+        """From the validated dotted values ``p`` (every ``recovery.`` key present)."""
+        return RecoverySettings(**{f: p[f"recovery.{k}"] for f, k in _RECOVERY_KEYS.items()})
+
+
 @dataclass(frozen=True)
 class EstimatorConfig:
     """Everything the EKF needs, validated. Build with :meth:`from_params` or :meth:`default`."""
@@ -337,6 +428,23 @@ class EstimatorConfig:
     adapt_window: float = 4.0                       # [s]
     adapt_time_constant: float = 4.0                # [s]
     adapt_scale_bounds: tuple[float, float] = (0.05, 20.0)   # on the densities
+    adapt_min_frames: int = 10
+    adapt_settle: float = 2.0                       # [s]
+    # the fusion's own numbers (core/history.py, core/startup.py, core/policy.py)
+    history_s: float = 1.0                          # [s] history.seconds
+    history_extra_samples: int = 64                 # history.extra_samples
+    init_min_markers: int = 3                       # init.min_markers
+    init_single_marker: bool = True                 # init.single_marker
+    still_window_s: float = 1.0                     # [s] init.still_window
+    still_gyro_std: float = 0.1                     # [rad/s] init.still_gyro_std
+    still_accel_std: float = 0.3                    # [m/s^2] init.still_accel_std
+    still_max_age_s: float = 60.0                   # [s] init.still_max_age
+    still_at_start_s: float = 0.25                  # [s] init.still_at_start
+    up_window_s: float = 0.1                        # [s] init.up_window
+    start_accel_allowance: float = 1.0              # [m/s^2] init.start_accel_allowance
+    max_backward_jump_s: float = 1.0                # [s] time.max_backward_jump
+    max_imu_gap_s: float = 1.0                      # [s] time.max_imu_gap
+    recovery: RecoverySettings = field(default_factory=RecoverySettings)   # recovery.*
 
     @property
     def gate_nis(self) -> float:
@@ -382,6 +490,15 @@ class EstimatorConfig:
             adapt_process_noise=p["adapt.process_noise"], adapt_window=p["adapt.window"],
             adapt_time_constant=p["adapt.time_constant"],
             adapt_scale_bounds=(p["adapt.min_scale"], p["adapt.max_scale"]),
+            adapt_min_frames=p["adapt.min_frames"], adapt_settle=p["adapt.settle"],
+            history_s=p["history.seconds"], history_extra_samples=p["history.extra_samples"],
+            init_min_markers=p["init.min_markers"], init_single_marker=p["init.single_marker"],
+            still_window_s=p["init.still_window"], still_gyro_std=p["init.still_gyro_std"],
+            still_accel_std=p["init.still_accel_std"], still_max_age_s=p["init.still_max_age"],
+            still_at_start_s=p["init.still_at_start"], up_window_s=p["init.up_window"],
+            start_accel_allowance=p["init.start_accel_allowance"],
+            max_backward_jump_s=p["time.max_backward_jump"], max_imu_gap_s=p["time.max_imu_gap"],
+            recovery=RecoverySettings.from_values(p),
         )
 
     @staticmethod

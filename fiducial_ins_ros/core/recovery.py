@@ -36,33 +36,15 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 
-from .config import EstimatorConfig
+from .config import EstimatorConfig, RecoverySettings  # noqa: F401 (re-exported)
 from .ekf import FrameUpdate
 from .initialization import PoseFix, pose_from_markers, pose_from_single_marker
 from .measurements import MarkerFrame
 from .rotations import euler_to_D
-
-
-@dataclass(frozen=True)
-class RecoverySettings:
-    """See the module docstring. Times [s]."""
-
-    fail_fraction: float = 0.5
-    min_frames: int = 5
-    window_frames: int = 15
-    max_window_nis: float = 6.0
-    holdoff_s: float = 1.0
-    max_holdoff_s: float = 4.0
-    inflate_tail_z: float = 4.75
-    inflate_fraction: float = 0.25
-    fix_agreement_m: float = 0.3
-    fix_agreement_rad: float = 0.17
-    min_frames_single: int = 15
 
 
 class Action(NamedTuple):
@@ -130,9 +112,9 @@ class RecoveryMonitor:
     the 450 dof of a dense map's window); a 0.1 rad/s gyro bias step lifts it to 1.5-2.0
     (test/core/test_recovery.py)."""
 
-    def __init__(self, config: EstimatorConfig, settings: RecoverySettings | None = None):
+    def __init__(self, config: EstimatorConfig):
         self.config = config
-        self.settings = settings or RecoverySettings()
+        self.settings = config.recovery
         self._failed = 0
         self._window: deque[tuple[float, int]] = deque(maxlen=self.settings.window_frames)
         self._fixes: deque[PoseFix] = deque(maxlen=2)

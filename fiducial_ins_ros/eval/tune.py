@@ -404,17 +404,14 @@ def evaluate(data: TuneData, candidate: Mapping[str, float], nees: bool = False,
     restarts, which are discrete events that made the objective jump by hundreds between time
     offsets 0.5 ms apart (a 20 s figure-eight) where the filter itself is smooth in them."""
     from ..core.fusion import FusionEstimator
-    from ..pipeline import PipelineOptions, estimator_config_from_params
+    from ..pipeline import PipelineConfig
     from ..vision.corner_noise import scaled_corner_variance
 
     # scored on the position measurement (7) whatever the user's update.measurement: the
     # parameters tuned (IMU densities, corner and map sigma, time offset) are those of both modes
     values = {**candidate_values(data.values, candidate), "update.measurement": "position"}
-    cfg = estimator_config_from_params(values)
-    o = PipelineOptions.from_params(values)
-    est = FusionEstimator(cfg, history_s=o.history_s, init_min_markers=o.init_min_markers,
-                          max_backward_jump_s=o.max_backward_jump_s, max_imu_gap_s=o.max_imu_gap_s,
-                          recovery=recovery)
+    cfg = PipelineConfig.from_params(values).estimator
+    est = FusionEstimator(cfg, recovery=recovery)
     k2 = float(candidate.get("corner_scale", 1.0)) ** 2
     gate = cfg.gate_nis
     offset = cfg.camera_time_offset

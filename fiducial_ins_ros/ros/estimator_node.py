@@ -65,7 +65,7 @@ from ..detect_worker import DetectorProcess, WorkerDied
 from ..vision.tracking import TrackScheduler
 from ..errors import FiducialInsError, InputRejected
 from ..io.cdr import ImuBiasEncoder, OdometryEncoder, PathEncoder
-from ..pipeline import (LEVEL_NAMES, Pipeline, PipelineOptions, estimator_config_from_params,
+from ..pipeline import (LEVEL_NAMES, Pipeline, PipelineConfig,
                         pipeline_from_params)
 from . import conversions as cv
 from . import feed
@@ -224,7 +224,7 @@ class EstimatorNode(Node):
         self._jobs: dict[int, tuple[float, int]] = {}      # sent to the worker: job -> (t, ns)
         # tracking (vision/tracking.py): one job at a time in the worker, so frame i's prior is
         # built once frame i - 1's result was recorded, as in fiducial_ins run
-        self._track = TrackScheduler(self.pipe.options.measurement.tracking)
+        self._track = TrackScheduler(self.pipe.settings.measurement.tracking)
         self._job_frame: dict[int, int] = {}
         self._job_ids = iter(range(1, 1 << 62))
         self._in_detection: list[float] = []          # stamps queued or being detected
@@ -238,7 +238,7 @@ class EstimatorNode(Node):
         self._stop = False
         self._detector_config: Any = None          # vision settings changed at runtime, to apply
         self._restart_walls: deque[float] = deque(maxlen=5)
-        self._detector = DetectorProcess(self.pipe.marker_map, self.pipe.options.measurement,
+        self._detector = DetectorProcess(self.pipe.marker_map, self.pipe.settings.measurement,
                                          slots=2)
         log.info(f"detection worker process {self._detector.pid} started")
         self._worker = threading.Thread(target=self._result_loop, name="detection-results",
@@ -359,16 +359,14 @@ class EstimatorNode(Node):
         old, self.values = self.values, new
         pipe = self.pipe
         with pipe.lock:
-            old_fresh = Pipeline(pipe.config, pipe.marker_map, pipe.options)
-            new_fresh = Pipeline(estimator_config_from_params(new), pipe.marker_map,
-                                 PipelineOptions.from_params(new))
-            for obj, a, b in ((pipe, old_fresh, new_fresh),
-                              (pipe.fusion, old_fresh.fusion, new_fresh.fusion),
-                              (pipe.fusion.ekf, old_fresh.fusion.ekf, new_fresh.fusion.ekf)):
-                adopt_configuration(obj, a, b)
-        if pipe.options.measurement != old_fresh.options.measurement:
+            old_fresh = Pipeline(pipe.settings, pipe.marker_map)
+            new_fresh = Pipeline(PipelineConfig.from_params(new), pipe.marker_map)
+            for part in (lambda p: p, lambda p: p.fusion, lambda p: p.fusion.ekf,
+                         lambda p: p.fusion.startup, lambda p: p.fusion.policy):
+                adopt_configuration(part(pipe), part(old_fresh), part(new_fresh))
+        if pipe.settings.measurement != old_fresh.settings.measurement:
             with self._cond:      # the worker measures with its own copy: the result thread,
-                self._detector_config = pipe.options.measurement     # which owns it, restarts it
+                self._detector_config = pipe.settings.measurement     # which owns it, restarts it
         self._path_period_ns = int(new["path.period"] * 1e9)
         if new["path.max_length"] != self._path.maxlen:
             self._path = deque(self._path, maxlen=int(new["path.max_length"]))

@@ -82,21 +82,12 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
               "processed only after this many newer ones arrived, so that an image sent before it "
               "but delivered after it (large messages travel slower) is still applied in stamp "
               "order; the lag is flushed when the IMU stops", "", 0, 1000),
-    ParamSpec("history.seconds", 1.0, "how far back a late image can still be applied at its own "
-              "stamp (IMU samples and states kept for roll-back and replay)", "s", 0.05, 30.0),
-    ParamSpec("init.min_markers", 3, "markers needed in one image to initialise automatically "
-              "from it", "", 3, 100),
     ParamSpec("init.use_given_pose", False, "start from init.position / init.orientation_xyzw at "
               "the first IMU sample instead of waiting for markers (sigmas: initial.*)"),
     ParamSpec("init.position", [0.0, 0.0, 0.0], "the given initial position of B in G", "m",
               -1e6, 1e6, length=3),
     ParamSpec("init.orientation_xyzw", [0.0, 0.0, 0.0, 1.0], "the given initial attitude "
               "(quaternion rotating body vectors into G)", "", -1.0, 1.0, length=4),
-    ParamSpec("time.max_backward_jump", 1.0, "an IMU stamp this much older than the last one (a bag "
-              "restarted) resets the filter; smaller steps back are dropped and counted", "s",
-              0.0, 3600.0),
-    ParamSpec("time.max_imu_gap", 1.0, "no IMU sample for this long resets the filter", "s",
-              0.01, 3600.0),
     ParamSpec("diagnostics.period", 1.0, "period of /diagnostics (wall clock)", "s", 0.05, 60.0),
     ParamSpec("diagnostics.warn_after", 0.5, "loss-of-markers policy: WARN when no marker update "
               "was accepted for this long", "s", 0.0, 3600.0),

@@ -1,12 +1,12 @@
 """Process-noise adaptation (core/adaptation.py): the cross-covariance statistic, the bounded slow
 integrator, its robustness, and its wiring into the fusion."""
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from fiducial_ins_ros.core.adaptation import (MAX_STEP_FACTOR, AdaptationSettings,
-                                              ProcessNoiseAdapter)
+from fiducial_ins_ros.core.adaptation import MAX_STEP_FACTOR, ProcessNoiseAdapter
 from fiducial_ins_ros.core.config import EstimatorConfig
 from fiducial_ins_ros.core.ekf import Ekf, FrameUpdate, UpdateResult
 from fiducial_ins_ros.core.fusion import FusionEstimator
@@ -20,6 +20,11 @@ X[2] = 1.5                                   # 1.5 m over the floor, level, came
 P = np.diag(np.r_[[2e-3] * 3, [0.05] * 3, [4e-3] * 3, [0.05] * 3, [0.01] * 3] ** 2)
 MARKERS = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-1.0, -0.5, 0.0]])
 R = np.diag([1.5e-3, 1.5e-3, 4e-3]) ** 2
+
+
+def adapter(**kw) -> ProcessNoiseAdapter:
+    """An adapter with the adapt.* settings ``kw`` (EstimatorConfig field names), no map error."""
+    return ProcessNoiseAdapter(replace(CFG, map_position_sigma=0.0, **kw))
 
 
 def frame_and_update(t, rng, k_true, markers=MARKERS, outlier=None):
@@ -49,30 +54,30 @@ def feed(adapter, n, k_true, seed=0, t0=0.0, rate=30.0, **kw):
 @pytest.mark.parametrize("k_true", [0.25, 1.0, 4.0])
 def test_the_cross_covariance_ratio_measures_the_prior_error_and_ignores_R(k_true):
     # a window of 20 s (600 frames): the ratio alone, the scale frozen by a huge time constant
-    a = ProcessNoiseAdapter(AdaptationSettings(window_s=20.0, time_constant_s=1e9, settle_s=0.0))
+    a = adapter(adapt_window=20.0, adapt_time_constant=1e9, adapt_settle=0.0)
     feed(a, 600, k_true)
     assert a.last_ratio == pytest.approx(k_true, rel=0.15)
     assert a.scale == pytest.approx(1.0, abs=1e-6)
 
 
 def test_the_scale_follows_slowly_towards_more_noise_and_stays_bounded():
-    s = AdaptationSettings(window_s=2.0, time_constant_s=3.0, max_scale=2.0, settle_s=0.0)
-    a = ProcessNoiseAdapter(s)
+    a = adapter(adapt_window=2.0, adapt_time_constant=3.0, adapt_scale_bounds=(0.05, 2.0),
+                adapt_settle=0.0)
     feed(a, 30, 25.0)                                  # 1 s of a prior 25x worse than P
     # at most dt / tau * log(MAX_STEP_FACTOR) per frame: slow
     assert 1.0 < a.scale <= math.exp(1.0 / 3.0 * math.log(MAX_STEP_FACTOR)) + 1e-9
     feed(a, 900, 25.0, t0=1.0)                         # 30 s more: at the bound, not beyond
     assert a.density_scale == pytest.approx(2.0)
     feed(a, 900, 1e-4, t0=31.0)
-    assert a.density_scale == pytest.approx(s.min_scale)
+    assert a.density_scale == pytest.approx(0.05)
 
 
 def test_one_wild_frame_barely_moves_the_scale():
-    a = ProcessNoiseAdapter(AdaptationSettings(settle_s=0.0))
+    a = adapter(adapt_settle=0.0)
     feed(a, 120, 1.0, seed=3)
     before = a.scale
     feed(a, 1, 1.0, seed=4, t0=4.0, outlier=np.array([0.05, -0.05, 0.2]))
-    b = ProcessNoiseAdapter(AdaptationSettings(settle_s=0.0))
+    b = adapter(adapt_settle=0.0)
     feed(b, 120, 1.0, seed=3)
     feed(b, 1, 1.0, seed=4, t0=4.0)
     # the outlier frame is clipped to 20x its expectation within a window of ~120 frames
@@ -81,7 +86,7 @@ def test_one_wild_frame_barely_moves_the_scale():
 
 
 def test_settle_hold_and_single_markers():
-    a = ProcessNoiseAdapter(AdaptationSettings(settle_s=2.0))
+    a = adapter(adapt_settle=2.0)
     a.restart(0.0)
     assert feed(a, 59, 25.0) == 0 and a.scale == 1.0          # within the settle time
     assert feed(a, 60, 25.0, t0=2.0) > 0 and a.scale > 1.0
@@ -89,7 +94,7 @@ def test_settle_hold_and_single_markers():
     moved = a.scale
     assert feed(a, 9, 25.0, t0=4.0) == 0 and a.scale == moved  # refilling the window
     # one marker per frame: no cross term, nothing to learn
-    c = ProcessNoiseAdapter(AdaptationSettings(settle_s=0.0))
+    c = adapter(adapt_settle=0.0)
     assert feed(c, 300, 25.0, markers=MARKERS[:1]) == 0 and c.scale == 1.0
 
 
@@ -117,6 +122,6 @@ def test_the_fusion_builds_it_from_the_configuration():
     on = EstimatorConfig.from_params({"adapt.process_noise": True, "adapt.window": 3.0,
                                       "adapt.max_scale": 5.0})
     f = FusionEstimator(on)
-    assert f.adapter is not None and f.adapter.settings.window_s == 3.0
-    assert f.adapter.settings.max_scale == 5.0
+    assert f.adapter is not None and f.adapter.config.adapt_window == 3.0
+    assert f.adapter.config.adapt_scale_bounds[1] == 5.0
     assert f.adapter.map_sigma == on.map_position_sigma

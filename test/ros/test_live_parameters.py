@@ -11,7 +11,7 @@ import pytest
 
 from fiducial_ins_ros.core.ekf import Ekf
 from fiducial_ins_ros.core.measurements import ImuSample
-from fiducial_ins_ros.pipeline import estimator_config_from_params
+from fiducial_ins_ros.pipeline import PipelineConfig
 from fiducial_ins_ros.ros.node_params import ALL_ESTIMATOR_NODE_PARAMS, LIVE_PARAMS
 
 pytestmark = pytest.mark.timeout(120)
@@ -73,7 +73,7 @@ def test_noise_and_gate_changes_reach_the_running_filter(node):
     assert pipe.fusion.ekf is before                     # the same filter, its state kept
     assert pipe.config.accel_noise_density == 4e-3 and pipe.config.gate_probability == 0.99
     assert pipe.fusion.config is pipe.config and pipe.fusion.ekf.config is pipe.config
-    expected = estimator_config_from_params(node.values)
+    expected = PipelineConfig.from_params(node.values).estimator
     assert node.values["imu.accel_noise_density"] == 4e-3
     # the running filter now predicts exactly as a fresh one with the new values, not the old
     P_live = _predicted_P(pipe.fusion.ekf)
@@ -98,11 +98,11 @@ def test_vision_diagnostics_and_path_changes_are_applied(node):
     results = _set(node, vision__max_range=5.0, diagnostics__warn_after=0.25,
                    diagnostics__error_after=1.0, path__max_length=10, path__period=0.5)
     assert all(r.successful for r in results), [r.reason for r in results]
-    assert node.pipe.options.measurement.max_range_m == 5.0
+    assert node.pipe.settings.measurement.max_range_m == 5.0
     t_end = time.monotonic() + 60.0            # the result thread restarts the worker
     while node._detector.pid == pid and time.monotonic() < t_end:
         time.sleep(0.05)
     assert node._detector.pid != pid and node._detector.config.max_range_m == 5.0
     assert node._detector.alive()
-    assert node.pipe.options.warn_after_s == 0.25 and node.pipe.options.error_after_s == 1.0
+    assert node.pipe.settings.warn_after_s == 0.25 and node.pipe.settings.error_after_s == 1.0
     assert node._path.maxlen == 10 and node._path_period_ns == 500_000_000

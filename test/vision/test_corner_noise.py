@@ -9,7 +9,7 @@ import pytest
 
 from fiducial_ins_ros.core.config import EstimatorConfig
 from fiducial_ins_ros.errors import ConfigError
-from fiducial_ins_ros.pipeline import Pipeline, PipelineOptions
+from fiducial_ins_ros.pipeline import Pipeline, PipelineConfig
 from fiducial_ins_ros.sim.profiles import RENDER_MEASUREMENT
 from fiducial_ins_ros.sim.render import true_corners_px
 from fiducial_ins_ros.vision.camera import CameraModel
@@ -195,9 +195,9 @@ def _pipeline_with_frames(mode: str):
     mm = MarkerMap.grid(5, 5, 0.5, 0.2)
     cam = CameraModel.from_fov()
     # the render-calibrated 0.045 px as the prior: the estimate must find the 0.5 px
-    opts = PipelineOptions(corner_noise=CornerNoiseConfig(mode=mode, min_markers=50),
-                           measurement=RENDER_MEASUREMENT)
-    pipe = Pipeline(EstimatorConfig.default(), mm, opts, camera=cam)
+    opts = PipelineConfig(corner_noise=CornerNoiseConfig(mode=mode, min_markers=50),
+                          measurement=RENDER_MEASUREMENT)
+    pipe = Pipeline(opts, mm, camera=cam)
     m = MarkerMeasurer(mm, cam, RENDER_MEASUREMENT)
     rng = np.random.default_rng(2)
     D = np.diag([1.0, -1.0, -1.0])
@@ -236,15 +236,15 @@ def test_pipeline_scales_R_in_auto_mode_and_reports_the_estimate_in_both_modes()
 
 
 def test_params_select_the_mode_and_window():
-    o = PipelineOptions.from_params({"vision.corner_noise": "fixed", "vision.sigma_px": 0.3,
-                                     "vision.sigma_edge_px": 2.0,
-                                     "vision.corner_noise_window": 500})
+    o = PipelineConfig.from_params({"vision.corner_noise": "fixed", "vision.sigma_px": 0.3,
+                                    "vision.sigma_edge_px": 2.0,
+                                    "vision.corner_noise_window": 500})
     assert o.corner_noise.mode == "fixed" and o.corner_noise.window == 500
-    pipe = Pipeline(EstimatorConfig.default(), MarkerMap.grid(2, 2, 1.0, 0.2), o)
+    pipe = Pipeline(o, MarkerMap.grid(2, 2, 1.0, 0.2))
     _, _, v = pipe.status()          # the prior: the measurement's model
     assert (v["vision.corner_sigma_px"], v["vision.corner_sigma_edge_px"]) == (0.3, 2.0)
     assert v["vision.corner_sigma_markers"] == 0
-    assert PipelineOptions.from_params({}).corner_noise.mode == "auto"
+    assert PipelineConfig.from_params({}).corner_noise.mode == "auto"
 
 
 def test_the_estimate_is_the_same_whether_detection_runs_in_a_worker_or_in_process(
