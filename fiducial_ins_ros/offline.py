@@ -271,84 +271,90 @@ def _run(reader: BagReader, bag_out: str | Path, values: dict[str, Any], marker_
          t_wall: float, names: dict[str, str]) -> RunSummary:
     """:func:`run_bag` once its detection workers ``dets`` were started; ``names``: role ->
     the bag's topic (:data:`INPUT_TOPICS`)."""
-    from .io.cdr import FrameUpdateEncoder, ImuBiasEncoder, OdometryEncoder, without_stamp
-    from .pipeline import LEVEL_NAMES
-    from .ros import conversions as cv
-    from .ros import feed
+    run = _BagRun(reader, values, marker_map, dets, names, on_output)
+    bar = run.progress_bar() if progress else None
+    try:
+        with BagWriter(bag_out) as w:
+            run.out = _RunWriter(w, run.pipe, run.summary, values["frames.body"])
+            run.read(bar)
+            run.finish_stream()
+    finally:
+        if bar is not None:
+            bar.done(complete=not run.summary.error)
+    return run.summarize(t_wall)
 
-    pipe = pipeline_from_params(values, marker_map)
-    world, body = values["frames.world"], values["frames.body"]
-    compressed = bool(values["image.compressed"])
-    imu_topic, info_topic, truth_topic = names["imu"], names["camera_info"], names["truth"]
-    image_topic = names["compressed" if compressed else "image"]
-    summary = RunSummary()
-    topics = reader.topics()
-    if imu_topic not in topics:
-        raise BagError(f"bag {reader.path} has no {imu_topic} topic (topics: {sorted(topics)}); "
-                       "remap it with -r /imu/data:=TOPIC")
-    copied = {truth_topic, names["bias_truth"]}            # written as they are
-    wanted = [t for t in (imu_topic, image_topic, info_topic, *copied)
-              if t in topics] if not reader.truncated else None
-    start, end = reader.start_ns, reader.end_ns
-    bar = _Progress((end - start) * 1e-9 if start is not None and end else 0.0, "run") \
-        if progress else None
-    pending: deque[tuple[str, Any]] = deque()     # ("imu", sample) / ("image", job), bag order
-    results: dict[int, tuple] = {}                  # job -> the worker's answer
-    owner: dict[int, DetectorProcess] = {}
-    # tracking (vision/tracking.py): frame index of each job; frames whose prior waits for the
-    # result of the frame before them (frame -> (job, t, image, camera))
-    sched = TrackScheduler(pipe.settings.measurement.tracking)
-    frame_of: dict[int, int] = {}
-    held: dict[int, tuple] = {}
-    releasing = [False]
-    updates: list = []                              # FrameUpdates applied, not yet written
-    pipe.frame_listeners.append(updates.append)
-    frame_enc, bias_enc = FrameUpdateEncoder(), ImuBiasEncoder(body)
-    diag: dict[str, Any] = {"next_ns": None, "ref": None, "last_ns": None}
 
-    poller: list = [None, ()]                     # a select.poll over the workers' pipes, their fds
+class _Detection:
+    """The images' detection, ahead of the filter: jobs sent to the workers ``dets`` in
+    batches (or measured here without workers), with tracking's serial chains
+    (:class:`~.vision.tracking.TrackScheduler`: a frame between keyframes waits for the result
+    of the frame before it); answers kept in :attr:`results` by job until applied."""
 
-    def ready_now(busy: list[DetectorProcess]) -> list[DetectorProcess]:
+    def __init__(self, pipe: Any, dets: list[DetectorProcess], summary: RunSummary):
+        self.pipe = pipe
+        self.dets = dets
+        self.summary = summary
+        self.results: dict[int, tuple] = {}        # job -> the worker's answer
+        self.owner: dict[int, DetectorProcess] = {}
+        self.sched = TrackScheduler(pipe.settings.measurement.tracking)
+        self.frame_of: dict[int, int] = {}         # job -> tracking frame index
+        self.held: dict[int, tuple] = {}           # frame -> (job, t, image, camera)
+        self._releasing = False
+        self._poller: Any = None                   # a select.poll over the workers' pipes
+        self._poll_fds: tuple = ()
+
+    def ahead(self) -> int:
+        """How many jobs may be in flight before the oldest is waited for."""
+        n = 2 * _BATCH * max(1, len(self.dets))
+        if self.sched.enabled:
+            # chains are serial: enough of them in flight to keep every worker busy
+            n = max(n, 3 * int(self.sched.config.keyframe_interval) * max(1, len(self.dets)))
+        return n
+
+    def in_flight(self) -> int:
+        return len(self.owner) + len(self.held)
+
+    def _ready_now(self, busy: list[DetectorProcess]) -> list[DetectorProcess]:
         """The busy workers with an answer waiting, without blocking: one poll(0) on a poller
         kept across calls (multiprocessing's wait builds a selector per call, which cost more
         than the rest of this loop)."""
-        fds = tuple(d.conn.fileno() for d in dets if d.conn is not None)
-        if poller[1] != fds:
-            poller[0], poller[1] = select.poll(), fds
+        fds = tuple(d.conn.fileno() for d in self.dets if d.conn is not None)
+        if self._poll_fds != fds:
+            self._poller, self._poll_fds = select.poll(), fds
             for fd in fds:
-                poller[0].register(fd, select.POLLIN | select.POLLHUP | select.POLLERR)
-        hot = {fd for fd, _ in poller[0].poll(0)}
+                self._poller.register(fd, select.POLLIN | select.POLLHUP | select.POLLERR)
+        hot = {fd for fd, _ in self._poller.poll(0)}
         return [d for d in busy if d.conn is None or d.has_result or d.conn.fileno() in hot]
 
-    def take_result(res: tuple) -> None:
+    def _take_result(self, res: tuple) -> None:
         """One answer: kept for apply; its tracking result recorded and the frame that waited
         for it (if any) sent."""
-        results[res[1]] = res
-        i = frame_of.pop(res[1], None)
+        self.results[res[1]] = res
+        i = self.frame_of.pop(res[1], None)
         if i is not None:
-            sched.record(i, res[3].track if res[0] == "ok" else None)
+            self.sched.record(i, res[3].track if res[0] == "ok" else None)
 
-    def release() -> None:
+    def _release(self) -> None:
         """Send the held frames whose prior can now be built (in frame order)."""
-        if releasing[0]:
+        if self._releasing:
             return
-        releasing[0] = True
+        self._releasing = True
         try:
-            for i in sorted(held):
-                if sched.ready(i):
-                    send(i, *held.pop(i))
+            for i in sorted(self.held):
+                if self.sched.ready(i):
+                    self._send(i, *self.held.pop(i))
         finally:
-            releasing[0] = False
+            self._releasing = False
 
-    def collect(block: bool) -> None:
+    def collect(self, block: bool) -> None:
         """Move the workers' answers into ``results`` (wait for one when ``block``; the jobs
         still kept for a batch are sent first, or the wait could be for ever); then send the
         tracked frames that waited for them."""
-        _collect(block)
-        release()
+        self._collect(block)
+        self._release()
 
-    def _collect(block: bool) -> None:
-        busy = [d for d in dets if d.busy]
+    def _collect(self, block: bool) -> None:
+        busy = [d for d in self.dets if d.busy]
         if not busy:
             return
         if block:
@@ -363,43 +369,46 @@ def _run(reader: BagReader, bag_out: str | Path, values: dict[str, Any], marker_
                 ready = [d for d in busy if d.conn in ready]
             busy = ready
         else:
-            busy = ready_now(busy)
+            busy = self._ready_now(busy)
         for d in busy:
             try:
                 while True:                         # the answers of one batch come together
-                    take_result(d.recv())
+                    self._take_result(d.recv())
                     if not d.has_result:
                         break
             except WorkerDied as e:
-                for job in d.restart():
-                    take_result(("error", job, str(e)))
-                summary.detector_restarts += 1
+                self._restarted(d, str(e))
 
-    def submit(job: int, image: tuple) -> None:
+    def _restarted(self, d: DetectorProcess, why: str) -> None:
+        for job in d.restart():
+            self._take_result(("error", job, why))
+        self.summary.detector_restarts += 1
+
+    def submit(self, job: int, image: tuple) -> None:
         t, img, camera = image
         try:
-            camera = pipe.check_image(img, camera)
+            camera = self.pipe.check_image(img, camera)
         except InputRejected:
-            results[job] = ("rejected", job)
+            self.results[job] = ("rejected", job)
             return
-        i = sched.next_frame()
-        frame_of[job] = i
-        if sched.ready(i):
-            send(i, job, t, img, camera)
+        i = self.sched.next_frame()
+        self.frame_of[job] = i
+        if self.sched.ready(i):
+            self._send(i, job, t, img, camera)
         else:
-            held[i] = (job, t, img, camera)
+            self.held[i] = (job, t, img, camera)
 
-    def send(i: int, job: int, t: float, img: Any, camera: Any) -> None:
+    def _send(self, i: int, job: int, t: float, img: Any, camera: Any) -> None:
         """Frame i (job ``job``) to a worker, with its tracking prior."""
-        track = sched.prior(i)
-        if not dets:                                # workers=0: detect here
-            sched.sent(i)
-            take_result(("ok", job, *pipe.measure(t, img, camera, track)))
+        track = self.sched.prior(i)
+        if not self.dets:                           # workers=0: detect here
+            self.sched.sent(i)
+            self._take_result(("ok", job, *self.pipe.measure(t, img, camera, track)))
             return
         # a tracked frame waited for the one before it: sent at once (the chain is serial)
-        chained = sched.depends_on(i) is not None
+        chained = self.sched.depends_on(i) is not None
         while True:
-            free = [d for d in dets if d.has_free_slot()]
+            free = [d for d in self.dets if d.has_free_slot()]
             if free:
                 # the busiest worker with a free slot, and the jobs are sent ``_BATCH`` at a
                 # time: the worker measures them as one batch, cheaper per image than alone
@@ -408,168 +417,261 @@ def _run(reader: BagReader, bag_out: str | Path, values: dict[str, Any], marker_
                 d = max(free, key=lambda x: x.busy)
                 try:
                     d.submit(job, t, img, camera, send=False, track=track)
-                    sched.sent(i)
-                    owner[job] = d
+                    self.sched.sent(i)
+                    self.owner[job] = d
                     if d.unsent >= _BATCH or chained:
                         d.flush()
                     return
                 except WorkerDied:
-                    for lost in d.restart():
-                        take_result(("error", lost, "detection worker died"))
-                    summary.detector_restarts += 1
-                    if job in owner:
+                    self._restarted(d, "detection worker died")
+                    if job in self.owner:
                         return
                     continue
-            _collect(block=True)
+            self._collect(block=True)
 
-    def write_records() -> None:
+    def take(self, job: int) -> tuple:
+        """The answer for ``job``, waited for."""
+        while job not in self.results:
+            self.collect(block=True)
+        self.owner.pop(job, None)
+        return self.results.pop(job)
+
+
+class _RunWriter:
+    """The run's outputs into the bag ``w``: odometry, per-image records, bias estimates and
+    /diagnostics as the node publishes them."""
+
+    def __init__(self, w: BagWriter, pipe: Any, summary: RunSummary, body: str):
+        from .io.cdr import FrameUpdateEncoder, ImuBiasEncoder
+
+        self.w = w
+        self.pipe = pipe
+        self.summary = summary
+        self.updates: list = []                     # FrameUpdates applied, not yet written
+        pipe.frame_listeners.append(self.updates.append)
+        self.frame_enc, self.bias_enc = FrameUpdateEncoder(), ImuBiasEncoder(body)
+        self.diag_next_ns: int | None = None
+        self.diag_ref: tuple[int, dict] | None = None
+        self.diag_last_ns: int | None = None
+
+    def records(self) -> None:
         """The FrameUpdates applied since the last call, then the bias estimate after them."""
-        for fu in updates:
-            ns = pipe.time.ns(fu.t)
-            w.write_raw("/fiducial_ins/frame_updates", RUN_OUTPUT_TOPICS[
-                "/fiducial_ins/frame_updates"], frame_enc.encode(_frame_update_values(ns, fu)), ns)
-            summary.frame_updates += 1
-        updates.clear()
-        out = feed.imu_bias(pipe, bias_enc)
+        from .ros import feed
+
+        for fu in self.updates:
+            ns = self.pipe.time.ns(fu.t)
+            self.w.write_raw("/fiducial_ins/frame_updates", RUN_OUTPUT_TOPICS[
+                "/fiducial_ins/frame_updates"],
+                self.frame_enc.encode(_frame_update_values(ns, fu)), ns)
+            self.summary.frame_updates += 1
+        self.updates.clear()
+        out = feed.imu_bias(self.pipe, self.bias_enc)
         if out is not None:
-            w.write_raw("/fiducial_ins/imu_bias", "sensor_msgs/msg/Imu", out[1], out[0])
-            summary.bias_messages += 1
+            self.w.write_raw("/fiducial_ins/imu_bias", "sensor_msgs/msg/Imu", out[1], out[0])
+            self.summary.bias_messages += 1
 
-    def write_diagnostics(ns: int) -> None:
+    def diagnostics_at(self, ns: int) -> None:
+        """/diagnostics once per second of bag time."""
+        self.diag_last_ns = ns
+        if self.diag_next_ns is None or ns >= self.diag_next_ns:
+            self.diagnostics(ns)
+            self.diag_next_ns = ns + _DIAG_PERIOD_NS
+
+    def diagnostics(self, ns: int) -> None:
         """/diagnostics as the node publishes them (its rates per second of bag time)."""
-        level, message, values = pipe.status()
-        counts = {k: int(values.get(k, 0)) for k in _RATE_KEYS}
-        if diag["ref"] is not None and ns > diag["ref"][0]:
-            dt = (ns - diag["ref"][0]) * 1e-9
-            for k, n in counts.items():
-                values[f"rate.{k}_hz"] = (n - diag["ref"][1][k]) / dt
-        diag["ref"] = (ns, counts)
-        values["level"] = LEVEL_NAMES[level]
-        w.write("/diagnostics", cv.diagnostic_array(ns, "fiducial_ins: estimator", "fiducial_ins",
-                                                    level, message, values), ns)
-        summary.diagnostics += 1
+        from .pipeline import LEVEL_NAMES
+        from .ros import conversions as cv
 
-    def apply(kind: str, item: Any) -> None:
+        level, message, values = self.pipe.status()
+        counts = {k: int(values.get(k, 0)) for k in _RATE_KEYS}
+        if self.diag_ref is not None and ns > self.diag_ref[0]:
+            dt = (ns - self.diag_ref[0]) * 1e-9
+            for k, n in counts.items():
+                values[f"rate.{k}_hz"] = (n - self.diag_ref[1][k]) / dt
+        self.diag_ref = (ns, counts)
+        values["level"] = LEVEL_NAMES[level]
+        self.w.write("/diagnostics", cv.diagnostic_array(
+            ns, "fiducial_ins: estimator", "fiducial_ins", level, message, values), ns)
+        self.summary.diagnostics += 1
+
+    def final_diagnostics(self) -> None:
+        """The state at the end, unless the last /diagnostics was written at it."""
+        if self.diag_ref is not None and self.diag_ref[0] < self.diag_last_ns:
+            self.diagnostics(self.diag_last_ns)
+
+
+class _BagRun:
+    """One ``fiducial_ins run``: :meth:`read` the bag's messages in order, hand images to
+    :class:`_Detection`, :meth:`fuse` IMU samples and detections in bag order, write through
+    :class:`_RunWriter` (:attr:`out`, set by the caller once the bag is open), then
+    :meth:`summarize`."""
+
+    def __init__(self, reader: BagReader, values: dict[str, Any], marker_map: Any,
+                 dets: list[DetectorProcess], names: dict[str, str],
+                 on_output: Callable[[Any], None] | None):
+        from nav_msgs.msg import Odometry
+
+        from .io.cdr import OdometryEncoder
+
+        self.reader = reader
+        self.pipe = pipeline_from_params(values, marker_map)
+        self.world, self.body = values["frames.world"], values["frames.body"]
+        self.compressed = bool(values["image.compressed"])
+        self.imu_topic, self.info_topic = names["imu"], names["camera_info"]
+        self.truth_topic = names["truth"]
+        self.image_topic = names["compressed" if self.compressed else "image"]
+        self.summary = RunSummary()
+        topics = reader.topics()
+        if self.imu_topic not in topics:
+            raise BagError(f"bag {reader.path} has no {self.imu_topic} topic (topics: "
+                           f"{sorted(topics)}); remap it with -r /imu/data:=TOPIC")
+        self.copied = {self.truth_topic, names["bias_truth"]}          # written as they are
+        self.wanted = [t for t in (self.imu_topic, self.image_topic, self.info_topic,
+                                   *self.copied) if t in topics] if not reader.truncated else None
+        self.detection = _Detection(self.pipe, dets, self.summary)
+        self.pending: deque[tuple[str, Any]] = deque()   # ("imu", sample) / ("image", job)
+        self.on_output = on_output
+        self.odom_msg = Odometry()        # for on_output: one message reused
+        self.odom_enc = OdometryEncoder(self.world, self.body)
+        self.out: _RunWriter | None = None
+        self._last_info = None
+        self._n_jobs = 0
+
+    def progress_bar(self) -> _Progress:
+        start, end = self.reader.start_ns, self.reader.end_ns
+        return _Progress((end - start) * 1e-9 if start is not None and end else 0.0, "run")
+
+    # ---- read ------------------------------------------------------------------------------
+    def read(self, bar: _Progress | None) -> None:
+        """Every wanted message in bag order; a damaged bag ends the reading (summary.error)."""
+        first_ns = None
+        det, pending = self.detection, self.pending
+        ahead = det.ahead()
+        try:
+            for m in self.reader.messages(self.wanted):
+                first_ns = m.log_time_ns if first_ns is None else first_ns
+                if bar is not None:
+                    bar.update((m.log_time_ns - first_ns) * 1e-9)
+                self._dispatch(m)
+                # detection runs ahead by up to two batches per worker; all is applied in bag
+                # order. While an image waits for its result, the workers are polled at each
+                # image read (answers come a batch at a time; polling at every message was 7 %
+                # of this process's profile samples, and polling per image saved 3 % of its
+                # CPU), and waited for, a batch still filling sent first, once the workers hold
+                # all they can. Tracked images held for their chain's previous result are a
+                # reason to poll too: each answer lets the next image of that chain go
+                if m.topic == self.image_topic and (
+                        det.held or pending and pending[0][0] == "image"
+                        and pending[0][1] not in det.results):
+                    det.collect(block=False)
+                while pending and (pending[0][0] == "imu" or pending[0][1] in det.results
+                                   or det.in_flight() >= ahead):
+                    self.fuse(*pending.popleft())
+        except BagError as e:
+            self.summary.error = str(e)
+
+    def _dispatch(self, m: Any) -> None:
+        """One message: copied, or converted and queued (images sent to detection)."""
+        from .io.cdr import without_stamp
+        from .ros import feed
+
+        pipe, summary = self.pipe, self.summary
+        if m.topic in self.copied:
+            self.out.w.write_raw(m.topic, m.msgtype, m.data, m.log_time_ns)
+            summary.truth += m.topic == self.truth_topic
+        elif m.topic == self.imu_topic:
+            summary.imu += 1
+            sample = _raw_or_decoded(feed.imu_sample, pipe, m, "imu_malformed")
+            if sample is not None:
+                self.pending.append(("imu", sample))
+        elif m.topic == self.info_topic:
+            # the same calibration again changes nothing (set_camera would say so): skip
+            # decoding it. The bytes after the stamp are compared, and only once they were
+            # accepted, so rejections still count (a writer that leaves CDR padding
+            # uninitialised can defeat this: it then decodes)
+            info = without_stamp(m.data)
+            if info != self._last_info:
+                msg = _decoded(pipe, m, "camera_info_malformed")
+                ok = None if msg is None else feed.camera_info(pipe, msg)
+                self._last_info = info if ok is not None else None
+        elif m.topic == self.image_topic:
+            summary.images += 1
+            if self.compressed:
+                msg = _decoded(pipe, m, "image_malformed")
+                got = None if msg is None else feed.image_mono(pipe, msg, True)
+            else:
+                got = _raw_or_decoded(lambda p, d: feed.image_mono(p, d, False), pipe, m,
+                                      "image_malformed")
+            if got is None:
+                summary.rejected_images += 1
+            else:
+                self._n_jobs += 1
+                self.detection.submit(self._n_jobs, got)
+                self.pending.append(("image", self._n_jobs))
+
+    # ---- fuse ------------------------------------------------------------------------------
+    def fuse(self, kind: str, item: Any) -> None:
+        """An IMU sample, or a detection job's answer, into the pipeline; its outputs written."""
         if kind == "imu":
-            out = pipe.add_imu(item)
-            if updates:                             # a frame that waited for this sample
-                write_records()
-            ns = out.stamp_ns if out is not None else pipe.time.ns(item.t)
-            diag["last_ns"] = ns
-            if diag["next_ns"] is None or ns >= diag["next_ns"]:
-                write_diagnostics(ns)
-                diag["next_ns"] = ns + _DIAG_PERIOD_NS
-            if out is None:
-                return
-            v = feed.odometry_values(pipe, out)
-            if v is not None:
-                w.write_raw("/fiducial_ins/odom", "nav_msgs/msg/Odometry",
-                            odom_enc.encode(out.stamp_ns, v), out.stamp_ns)
-                summary.odom += 1
-                if summary.first_odom_ns is None:
-                    summary.first_odom_ns = out.stamp_ns
-                if on_output is not None:
-                    on_output(cv.values_to_odometry(out.stamp_ns, v, world, body, odom_msg))
+            self._fuse_imu(item)
             return
-        while item not in results:
-            collect(block=True)
-        res = results.pop(item)
-        owner.pop(item, None)
+        res = self.detection.take(item)
+        pipe, summary = self.pipe, self.summary
         if res[0] == "ok":
             if summary.first_marker_image_ns is None and res[3] is not None and res[3].results:
                 summary.first_marker_image_ns = pipe.time.ns(res[2].t)
             pipe.add_frame(res[2], res[3])
-            if updates:
-                write_records()
+            if self.out.updates:
+                self.out.records()
         elif res[0] == "error":                     # a detector fault must not end the run
             pipe.count_rejection("image_detector_error")
             summary.detector_errors.append(res[2])
 
-    from nav_msgs.msg import Odometry
+    def _fuse_imu(self, sample: Any) -> None:
+        from .ros import conversions as cv
+        from .ros import feed
 
-    odom_msg = Odometry()        # for on_output: one message reused
-    odom_enc = OdometryEncoder(world, body)
-    first_ns = None
-    last_info = None
-    n_jobs = 0
-    try:
-        with BagWriter(bag_out) as w:
-            ahead = 2 * _BATCH * max(1, len(dets))
-            if sched.enabled:
-                # chains are serial: enough of them in flight to keep every worker busy
-                ahead = max(ahead, 3 * int(sched.config.keyframe_interval) * max(1, len(dets)))
-            try:
-                for m in reader.messages(wanted):
-                    first_ns = m.log_time_ns if first_ns is None else first_ns
-                    if bar is not None:
-                        bar.update((m.log_time_ns - first_ns) * 1e-9)
-                    if m.topic in copied:
-                        w.write_raw(m.topic, m.msgtype, m.data, m.log_time_ns)
-                        summary.truth += m.topic == truth_topic
-                    elif m.topic == imu_topic:
-                        summary.imu += 1
-                        sample = _raw_or_decoded(feed.imu_sample, pipe, m, "imu_malformed")
-                        if sample is not None:
-                            pending.append(("imu", sample))
-                    elif m.topic == info_topic:
-                        # the same calibration again changes nothing (set_camera would say
-                        # so): skip decoding it. The bytes after the stamp are compared, and
-                        # only once they were accepted, so rejections still count (a writer that
-                        # leaves CDR padding uninitialised can defeat this: it then decodes)
-                        info = without_stamp(m.data)
-                        if info != last_info:
-                            msg = _decoded(pipe, m, "camera_info_malformed")
-                            ok = None if msg is None else feed.camera_info(pipe, msg)
-                            last_info = info if ok is not None else None
-                    elif m.topic == image_topic:
-                        summary.images += 1
-                        if compressed:
-                            msg = _decoded(pipe, m, "image_malformed")
-                            got = None if msg is None else feed.image_mono(pipe, msg, True)
-                        else:
-                            got = _raw_or_decoded(lambda p, d: feed.image_mono(p, d, False),
-                                                  pipe, m, "image_malformed")
-                        if got is None:
-                            summary.rejected_images += 1
-                        else:
-                            n_jobs += 1
-                            submit(n_jobs, got)
-                            pending.append(("image", n_jobs))
-                    # detection runs ahead by up to two batches per worker; all is applied in
-                    # bag order. While an image waits for its result, the workers are polled
-                    # at each image read (answers come a batch at a time; polling at every
-                    # message was 7 % of this process's profile samples, and polling per image
-                    # saved 3 % of its CPU), and waited for, a batch still filling
-                    # sent first, once the workers hold all they can. Tracked images held
-                    # for their chain's previous result are a reason to poll too: each answer
-                    # lets the next image of that chain go
-                    if m.topic == image_topic and (held or pending and pending[0][0] == "image"
-                                                   and pending[0][1] not in results):
-                        collect(block=False)
-                    while pending and (pending[0][0] == "imu" or pending[0][1] in results
-                                       or len(owner) + len(held) >= ahead):
-                        apply(*pending.popleft())
-            except BagError as e:
-                summary.error = str(e)
-            while pending:
-                apply(*pending.popleft())
-            if diag["ref"] is not None and diag["ref"][0] < diag["last_ns"]:
-                write_diagnostics(diag["last_ns"])                  # the state at the end
-    finally:
-        if bar is not None:
-            bar.done(complete=not summary.error)
-    summary.wall_s = time.perf_counter() - t_wall
-    if start is not None and end:
-        summary.bag_duration_s = (end - start) * 1e-9
-    summary.rejections = pipe.rejection_counts()
-    summary.filter_counters = dict(pipe.fusion.all_counters())
-    summary.markers_measured = pipe.counters["markers_measured"]
-    summary.markers_accepted = pipe.counters["markers_accepted"]
-    if sched.enabled:
-        summary.tracking = dict(sched.counts)
-    if pipe.fusion.adapter is not None:
-        summary.noise_density_scale = pipe.fusion.adapter.density_scale
-    return summary
+        pipe, out, summary = self.pipe, self.out, self.summary
+        odom = pipe.add_imu(sample)
+        if out.updates:                             # a frame that waited for this sample
+            out.records()
+        out.diagnostics_at(odom.stamp_ns if odom is not None else pipe.time.ns(sample.t))
+        if odom is None:
+            return
+        v = feed.odometry_values(pipe, odom)
+        if v is not None:
+            out.w.write_raw("/fiducial_ins/odom", "nav_msgs/msg/Odometry",
+                            self.odom_enc.encode(odom.stamp_ns, v), odom.stamp_ns)
+            summary.odom += 1
+            if summary.first_odom_ns is None:
+                summary.first_odom_ns = odom.stamp_ns
+            if self.on_output is not None:
+                self.on_output(cv.values_to_odometry(odom.stamp_ns, v, self.world, self.body,
+                                                     self.odom_msg))
+
+    # ---- write -----------------------------------------------------------------------------
+    def finish_stream(self) -> None:
+        """What is still queued, then the final /diagnostics."""
+        while self.pending:
+            self.fuse(*self.pending.popleft())
+        self.out.final_diagnostics()
+
+    def summarize(self, t_wall: float) -> RunSummary:
+        """The summary, counted since ``t_wall`` (perf_counter at the call of run_bag)."""
+        s, pipe = self.summary, self.pipe
+        s.wall_s = time.perf_counter() - t_wall
+        start, end = self.reader.start_ns, self.reader.end_ns
+        if start is not None and end:
+            s.bag_duration_s = (end - start) * 1e-9
+        s.rejections = pipe.rejection_counts()
+        s.filter_counters = dict(pipe.fusion.all_counters())
+        s.markers_measured = pipe.counters["markers_measured"]
+        s.markers_accepted = pipe.counters["markers_accepted"]
+        if self.detection.sched.enabled:
+            s.tracking = dict(self.detection.sched.counts)
+        if pipe.fusion.adapter is not None:
+            s.noise_density_scale = pipe.fusion.adapter.density_scale
+        return s
 
 
 _RATE_KEYS = ("imu_received", "images_received", "states_out", "images_processed")

@@ -152,14 +152,21 @@ class EstimatorNode(Node):
         self.world = values["frames.world"]
         self.body = values["frames.body"]
         self._log_config(values)
-        log = self.get_logger()
-        # ---- I/O ------------------------------------------------------------------------------
         # Outputs first, then the pipeline and the warm-up, then the inputs: the node subscribes
         # to its sensors only once it can process them at their rate, so that a publisher that
         # waits for subscribers (sim_node's wait_for_subscribers) waits until it is ready.
-        imu_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=values["imu_queue_depth"],
-                             reliability=ReliabilityPolicy.BEST_EFFORT,
-                             durability=DurabilityPolicy.VOLATILE)
+        self._create_outputs()
+        self._create_pipeline(values)
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._subscribe(values, steady)
+        self._start_detection(values, steady)
+        self._init_output_state(values)
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self.get_logger().info(f"ready; waiting for data: {self.pipe.waiting_reason()}")
+
+    def _create_outputs(self) -> None:
+        """The publishers: odometry, path, markers, diagnostics, bias estimates."""
         out_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                              reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.VOLATILE)
@@ -171,14 +178,25 @@ class EstimatorNode(Node):
         self.pub_bias = self.create_publisher(Imu, "/fiducial_ins/imu_bias", 10)
         self._bias_enc = ImuBiasEncoder(self.body)
         self._bias_due = False
+
+    def _create_pipeline(self, values: dict[str, Any]) -> None:
+        """The pipeline, warmed up (``warm_up``) before any input is subscribed."""
         self.compressed = bool(values["image.compressed"])
         self.pipe: Pipeline = pipeline_from_params(values)
         self.pipe.frame_listeners.append(self._on_frame_update)
         if values["warm_up"]:
             w = warm_up(values)
-            log.info(f"warmed up in {w['seconds']:.2f} s ({w['imu']:.0f} IMU samples, "
-                     f"{w['images']:.0f} images, {w['updates']:.0f} marker updates, "
-                     f"{w['states']:.0f} states; compiled steps loaded or compiled)")
+            self.get_logger().info(
+                f"warmed up in {w['seconds']:.2f} s ({w['imu']:.0f} IMU samples, "
+                f"{w['images']:.0f} images, {w['updates']:.0f} marker updates, "
+                f"{w['states']:.0f} states; compiled steps loaded or compiled)")
+
+    def _subscribe(self, values: dict[str, Any], steady: Clock) -> None:
+        """The inputs (the IMU on its own thread or the executor's, camera, commands), TF and
+        the timers."""
+        imu_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=values["imu_queue_depth"],
+                             reliability=ReliabilityPolicy.BEST_EFFORT,
+                             durability=DurabilityPolicy.VOLATILE)
         # camera_info first: when both are ready in one executor round, it is taken first
         self.create_subscription(CameraInfo, "/camera/camera_info", self._on_camera_info,
                                  qos_profile_sensor_data)
@@ -206,7 +224,6 @@ class EstimatorNode(Node):
                                      qos_profile_sensor_data)
         self.create_subscription(PoseWithCovarianceStamped, "~/set_pose", self._on_set_pose, 10)
         self.create_service(Trigger, "~/reset", self._on_reset)
-        steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(values["diagnostics.period"], self._publish_diagnostics, clock=steady)
         self.create_timer(values["path.publish_period"], self._publish_path, clock=steady)
         self._tf = None
@@ -216,9 +233,11 @@ class EstimatorNode(Node):
 
                 self._tf = TransformBroadcaster(self)
             except ImportError:
-                log.warning("TF is off: tf2_ros is not importable here; world -> body is still "
-                            "published as /fiducial_ins/odom")
-        # ---- detection worker process and its result thread -----------------------------------
+                self.get_logger().warning("TF is off: tf2_ros is not importable here; world -> "
+                                          "body is still published as /fiducial_ins/odom")
+
+    def _start_detection(self, values: dict[str, Any], steady: Clock) -> None:
+        """The detection worker process and its result thread, and the IMU thread."""
         self._cond = threading.Condition()
         self._queue: deque[tuple[int, float, np.ndarray, Any, int]] = deque()  # waiting images
         self._jobs: dict[int, tuple[float, int]] = {}      # sent to the worker: job -> (t, ns)
@@ -240,7 +259,7 @@ class EstimatorNode(Node):
         self._restart_walls: deque[float] = deque(maxlen=5)
         self._detector = DetectorProcess(self.pipe.marker_map, self.pipe.settings.measurement,
                                          slots=2)
-        log.info(f"detection worker process {self._detector.pid} started")
+        self.get_logger().info(f"detection worker process {self._detector.pid} started")
         self._worker = threading.Thread(target=self._result_loop, name="detection-results",
                                         daemon=True)
         self._worker.start()
@@ -248,7 +267,9 @@ class EstimatorNode(Node):
         if self._imu_handle is not None:
             self._imu_thread = threading.Thread(target=self._imu_loop, name="imu", daemon=True)
             self._imu_thread.start()
-        # ---- state for outputs ----------------------------------------------------------------
+
+    def _init_output_state(self, values: dict[str, Any]) -> None:
+        """What the outputs keep between messages: path, map, latency statistics, encoders."""
         self._path: deque = deque(maxlen=int(values["path.max_length"]))
         self._path_period_ns = int(values["path.period"] * 1e9)
         self._last_path_ns: int | None = None
@@ -271,9 +292,6 @@ class EstimatorNode(Node):
         self._path_enc = PathEncoder(self.world)
         self._nan_logged = False
         self._rejections_logged: dict[str, int] = {}
-        self.add_on_set_parameters_callback(self._check_parameters)
-        self.add_post_set_parameters_callback(self._apply_parameters)
-        log.info(f"ready; waiting for data: {self.pipe.waiting_reason()}")
 
     # ---- start-up --------------------------------------------------------------------------------
     def _log_config(self, values: dict[str, Any]) -> None:

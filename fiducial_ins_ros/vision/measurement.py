@@ -200,20 +200,7 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     sig = np.asarray(sigma_px, float)
     if sig.shape != (n,):
         sig = np.broadcast_to(sig, (n,))
-    r_C = np.full((n, 3), np.nan)
-    R_CM = np.full((n, 3, 3), np.nan)
-    cov = np.full((n, 3, 3), np.nan)
-    ok = np.zeros(n, bool)
-    resid2 = np.full(n, np.nan)
-    pose_cov = np.full((n, 6, 6), np.nan)
-    if n == 0:
-        return MarkerSolutions(r_C, cov, R_CM, ok, resid2, pose_cov)
-    finite = np.isfinite(corners).reshape(n, 8).all(1) & np.isfinite(sizes) & (sizes > 0)
-    if finite.all():
-        R_CM[:], r_C[:], ok[:] = ippe_square(normalized_points(camera, corners), sizes)
-    elif finite.any():
-        k = np.nonzero(finite)[0]
-        R_CM[k], r_C[k], ok[k] = ippe_square(normalized_points(camera, corners[k]), sizes[k])
+    r_C, cov, R_CM, ok, resid2, pose_cov = _ippe_start(camera, corners, sizes)
     # (ippe_square's ok includes a finite R and t)
     idx = np.nonzero(ok)[0]
     m = idx.size
@@ -223,6 +210,52 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     X = _object_points(sizes if every else sizes[idx])                       # (m, 4, 3)
     obs = (corners if every else corners[idx]).reshape(-1, 8)
     R, t = (R_CM.copy(), r_C.copy()) if every else (R_CM[idx], r_C[idx])
+    R, t, J, err = _gauss_newton(camera, R, t, X, obs, iterations)
+    if every:
+        R_CM, r_C = R, t
+    else:
+        R_CM[idx], r_C[idx] = R, t
+    cov_t, full, good = _pose_covariance(J, sig if every else sig[idx])
+    if full is not None:
+        pose_cov[idx] = full
+    if every:
+        cov = cov_t
+        ok = good
+        resid2 = err
+    else:
+        cov[idx] = cov_t
+        ok[idx[~good]] = False
+        resid2[idx] = err
+    resid2[~ok] = np.nan
+    return MarkerSolutions(r_C, cov, R_CM, ok, resid2, pose_cov)
+
+
+def _ippe_start(camera: CameraModel, corners: np.ndarray, sizes: np.ndarray) -> MarkerSolutions:
+    """:func:`ippe_square` of the markers with finite corners and a positive size: their r_C,
+    R_CM and ok filled in, the other fields NaN (solve_marker_positions fills them)."""
+    n = corners.shape[0]
+    r_C = np.full((n, 3), np.nan)
+    R_CM = np.full((n, 3, 3), np.nan)
+    ok = np.zeros(n, bool)
+    if n:
+        finite = np.isfinite(corners).reshape(n, 8).all(1) & np.isfinite(sizes) & (sizes > 0)
+        if finite.all():
+            R_CM[:], r_C[:], ok[:] = ippe_square(normalized_points(camera, corners), sizes)
+        elif finite.any():
+            k = np.nonzero(finite)[0]
+            R_CM[k], r_C[k], ok[k] = ippe_square(normalized_points(camera, corners[k]), sizes[k])
+    return MarkerSolutions(r_C, np.full((n, 3, 3), np.nan), R_CM, ok, np.full(n, np.nan),
+                           np.full((n, 6, 6), np.nan))
+
+
+def _gauss_newton(camera: CameraModel, R: np.ndarray, t: np.ndarray, X: np.ndarray,
+                  obs: np.ndarray, iterations: int
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Up to ``iterations`` Gauss-Newton steps on the raw-pixel reprojection error of m markers
+    from ``R`` (m, 3, 3), ``t`` (m, 3) (edited in place where a step is taken), object points
+    X (m, 4, 3) and observed corners obs (m, 8): ``(R, t, J (m, 8, 6), err (m,))`` at the
+    result (:func:`solve_marker_positions`)."""
+    m = R.shape[0]
     uv, J = _project_with_jacobian(camera, R, t, X)
     err = _sq_error(obs, uv)
     act = None                                # markers still moving (None: all of them)
@@ -232,22 +265,7 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
         else:
             Ja, obs_a, uv_a, R_a, t_a, X_a, err_a = (J[act], obs[act], uv[act], R[act], t[act],
                                                      X[act], err[act])
-        JaT = Ja.transpose(0, 2, 1)
-        JtJ = JaT @ Ja
-        Jtr = JaT @ (obs_a - uv_a.reshape(-1, 8))[..., None]                  # (a, 6, 1)
-        # a whisker of Levenberg damping keeps every system solvable; a step that does not
-        # lower the error (or is not finite) is dropped below (a non-finite J gives a
-        # non-finite JtJ, a non-finite residual a non-finite step)
-        diag = JtJ.reshape(-1, 36)[:, ::7]                                   # (a, 6)
-        good = np.isfinite(JtJ).reshape(-1, 36).all(1) & (diag.min(1) > 0)
-        A = JtJ + diag[:, :, None] * _EYE6_DAMP
-        if good.all():
-            delta = np.linalg.solve(A, Jtr)[..., 0]
-        else:
-            delta = np.zeros((good.size, 6))
-            if np.any(good):
-                delta[good] = np.linalg.solve(A[good], Jtr[good])[..., 0]
-        good &= np.isfinite(delta).all(1)
+        delta, good = _damped_step(Ja, obs_a - uv_a.reshape(-1, 8))
         R_new = _exp_so3(delta[:, :3]) @ R_a
         t_new = t_a + delta[:, 3:]
         uv_new, J_new = _project_with_jacobian(camera, R_new, t_new, X_a)
@@ -268,17 +286,42 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
         act = (np.arange(m) if act is None else act)[moving]
         if act.size == 0:
             break
-    if every:
-        R_CM, r_C = R, t
+    return R, t, J, err
+
+
+def _damped_step(Ja: np.ndarray, residual: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The Gauss-Newton step (a, 6) of a markers from their Jacobians Ja (a, 8, 6) and
+    residuals (a, 8), and which are usable (finite, solvable)."""
+    JaT = Ja.transpose(0, 2, 1)
+    JtJ = JaT @ Ja
+    Jtr = JaT @ residual[..., None]                                          # (a, 6, 1)
+    # a whisker of Levenberg damping keeps every system solvable; a step that does not
+    # lower the error (or is not finite) is dropped by the caller (a non-finite J gives a
+    # non-finite JtJ, a non-finite residual a non-finite step)
+    diag = JtJ.reshape(-1, 36)[:, ::7]                                       # (a, 6)
+    good = np.isfinite(JtJ).reshape(-1, 36).all(1) & (diag.min(1) > 0)
+    A = JtJ + diag[:, :, None] * _EYE6_DAMP
+    if good.all():
+        delta = np.linalg.solve(A, Jtr)[..., 0]
     else:
-        R_CM[idx], r_C[idx] = R, t
+        delta = np.zeros((good.size, 6))
+        if np.any(good):
+            delta[good] = np.linalg.solve(A[good], Jtr[good])[..., 0]
+    good &= np.isfinite(delta).all(1)
+    return delta, good
+
+
+def _pose_covariance(J: np.ndarray, sig: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """From the Jacobians J (m, 8, 6) at the solutions and the corner sigmas sig (m,) [px]:
+    the translation covariances (m, 3, 3), the full pose covariances ``sigma^2 (J^T J)^-1``
+    (m, 6, 6; None when no J is finite) and which markers are well conditioned (m,)."""
+    m = J.shape[0]
     JtJ = J.transpose(0, 2, 1) @ J
     good = np.isfinite(JtJ).reshape(-1, 36).all(1)
     cov_t = np.full((m, 3, 3), np.nan)
-    if good.all():
-        A = JtJ
-    else:
-        A = JtJ[good]
+    full_sym = None
+    A = JtJ if good.all() else JtJ[good]
     if A.shape[0]:
         try:
             A_inv = np.linalg.inv(A)
@@ -289,25 +332,16 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
         cond1 = np.abs(A).sum(1).max(1) * np.abs(A_inv).sum(1).max(1)
         well = np.isfinite(cond1) & (cond1 < 1e12)
         good[good] = well
-        s2 = (sig if every else sig[idx]) ** 2
+        s2 = sig ** 2
         if well.all() and A.shape[0] == m:
             cov_t = A_inv[:, 3:, 3:] * s2[:, None, None]
         else:
             cov_t[good] = A_inv[well][:, 3:, 3:] * s2[good][:, None, None]
         full = np.full((m, 6, 6), np.nan)
         full[good] = A_inv[well] * s2[good][:, None, None]
-        pose_cov[idx] = 0.5 * (full + full.transpose(0, 2, 1))
+        full_sym = 0.5 * (full + full.transpose(0, 2, 1))
     cov_t = 0.5 * (cov_t + cov_t.transpose(0, 2, 1))
-    if every:
-        cov = cov_t
-        ok = good
-        resid2 = err
-    else:
-        cov[idx] = cov_t
-        ok[idx[~good]] = False
-        resid2[idx] = err
-    resid2[~ok] = np.nan
-    return MarkerSolutions(r_C, cov, R_CM, ok, resid2, pose_cov)
+    return cov_t, full_sym, good
 
 
 _EYE6_DAMP = 1e-9 * np.eye(6)
@@ -379,6 +413,24 @@ def ippe_square(xn: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarr
     if not finite.all():
         xn = np.where(finite[:, None, None], xn, 0.1 * _UNIT_SQUARE)  # placeholder, not ok
     u, v = xn[..., 0], xn[..., 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p, q, jac, solvable = _square_homography(u, v, finite)
+        R2 = _ippe_rotations(p, q, jac)                                     # (2, n, 3, 3)
+        t2, e2, spread_ok = _ippe_translations(R2, xn, sizes)
+        solvable &= spread_ok
+    e2 = np.where(np.isfinite(e2), e2, np.inf)
+    pick = e2[1] < e2[0]
+    R = np.where(pick[:, None, None], R2[1], R2[0])
+    t = np.where(pick[:, None], t2[1], t2[0])
+    ok = (solvable & np.isfinite(np.minimum(e2[0], e2[1])) & np.isfinite(R).reshape(n, 9).all(1)
+          & np.isfinite(t).all(1) & (t[:, 2] > 0))
+    return R, t, ok
+
+
+def _square_homography(u: np.ndarray, v: np.ndarray, finite: np.ndarray) -> tuple:
+    """IPPE's first step for n squares with normalised corners u, v (n, 4): the image (p, q) of
+    the square's centre, the Jacobian ``(j00, j01, j10, j11)`` of the homography H from the
+    +-1 square to the image there, and which squares have one (``finite`` and a regular H)."""
     u0, u1, u2, u3 = u.T
     v0, v1, v2, v3 = v.T
     # H from the unit square (s, t) in [0, 1]^2 to the four points, in closed form (Heckbert's
@@ -388,69 +440,76 @@ def ippe_square(xn: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarr
     den = dx1 * dy2 - dx2 * dy1
     solvable = finite & (np.abs(den) > 1e-12 * (np.abs(dx1 * dy2) + np.abs(dx2 * dy1) + 1e-300))
     den = np.where(solvable, den, 1.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        g, h = (dx3 * dy2 - dx2 * dy3) / den, (dx1 * dy3 - dx3 * dy1) / den
-        h00, h01 = u1 - u0 + g * u1, u3 - u0 + h * u3
-        h10, h11 = v1 - v0 + g * v1, v3 - v0 + h * v3
-        # H_sq @ [[1/2, 0, 1/2], [0, -1/2, 1/2], [0, 0, 1]], scaled to H[2, 2] = 1
-        k = 1.0 / (0.5 * (g + h) + 1.0)
-        p = (0.5 * (h00 + h01) + u0) * k          # the centre's image
-        q = (0.5 * (h10 + h11) + v0) * k
-        H00, H01, H10, H11 = 0.5 * h00 * k, -0.5 * h01 * k, 0.5 * h10 * k, -0.5 * h11 * k
-        H20, H21 = 0.5 * g * k, -0.5 * h * k
-        solvable &= np.isfinite(k)
-        j00, j01 = H00 - H20 * p, H01 - H21 * p            # Jacobian of H at the centre
-        j10, j11 = H10 - H20 * q, H11 - H21 * q
-        # Rv: rotation taking the z axis to the centre's line of sight
-        nrm = np.sqrt(p * p + q * q + 1.0)
-        ax, ay, az = p / nrm, q / nrm, 1.0 / nrm
-        d = 1.0 / (1.0 + az)
-        Rv = np.empty((n, 3, 3))
-        Rv[:, 0, 0], Rv[:, 1, 0], Rv[:, 2, 0] = 1.0 - ax * ax * d, -ax * ay * d, -ax
-        Rv[:, 0, 1], Rv[:, 1, 1], Rv[:, 2, 1] = -ax * ay * d, 1.0 - ay * ay * d, -ay
-        Rv[:, 0, 2], Rv[:, 1, 2], Rv[:, 2, 2] = ax, ay, 1.0 - (ax * ax + ay * ay) * d
-        b00, b01 = Rv[:, 0, 0] - p * Rv[:, 2, 0], Rv[:, 0, 1] - p * Rv[:, 2, 1]
-        b10, b11 = Rv[:, 1, 0] - q * Rv[:, 2, 0], Rv[:, 1, 1] - q * Rv[:, 2, 1]
-        det = b00 * b11 - b01 * b10
-        a00, a01 = (b11 * j00 - b01 * j10) / det, (b11 * j01 - b01 * j11) / det
-        a10, a11 = (b00 * j10 - b10 * j00) / det, (b00 * j11 - b10 * j01) / det
-        s00, s01, s11 = a00 * a00 + a01 * a01, a00 * a10 + a01 * a11, a10 * a10 + a11 * a11
-        gamma = np.sqrt(0.5 * (s00 + s11 + np.sqrt((s00 - s11) ** 2 + 4.0 * s01 * s01)))
-        r00, r01, r10, r11 = a00 / gamma, a01 / gamma, a10 / gamma, a11 / gamma
-        b0 = np.sqrt(np.maximum(1.0 - r00 * r00 - r10 * r10, 0.0))
-        b1 = np.sqrt(np.maximum(1.0 - r01 * r01 - r11 * r11, 0.0))
-        b1 = np.where(r00 * r01 + r10 * r11 > 0, -b1, b1)     # orthogonal columns
-        # both solutions at once along a leading axis of 2 (b -> -b): columns c0 = (r00, r10,
-        # +-b0), c1 = (r01, r11, +-b1) and c2 = c0 x c1 of the rotation in Rv's frame
-        C = np.empty((2, n, 3, 3))
-        C[:, :, 0, 0], C[:, :, 1, 0], C[0, :, 2, 0], C[1, :, 2, 0] = r00, r10, b0, -b0
-        C[:, :, 0, 1], C[:, :, 1, 1], C[0, :, 2, 1], C[1, :, 2, 1] = r01, r11, b1, -b1
-        cx, cy = r10 * b1 - b0 * r11, b0 * r01 - r00 * b1
-        C[0, :, 0, 2], C[1, :, 0, 2], C[0, :, 1, 2], C[1, :, 1, 2] = cx, -cx, cy, -cy
-        C[:, :, 2, 2] = r00 * r11 - r10 * r01
-        R2 = Rv @ C                                                            # (2, n, 3, 3)
-        obj = _UNIT_SQUARE[None] * (0.5 * np.asarray(sizes, float))[:, None, None]  # (n, 4, 2)
-        RX = obj @ R2[..., :2].transpose(0, 1, 3, 2)                          # (2, n, 4, 3)
-        # translation: (R X + t)_xy - x (R X + t)_z = 0 in the least-squares sense, in closed
-        # form (eliminating t_x, t_y leaves one equation in t_z)
-        du, dv = u - 0.25 * u.sum(1, keepdims=True), v - 0.25 * v.sum(1, keepdims=True)
-        inv_spread = 1.0 / (du * du + dv * dv).sum(1)
-        solvable &= np.isfinite(inv_spread)
-        bx, by = u * RX[..., 2] - RX[..., 0], v * RX[..., 2] - RX[..., 1]
-        tz = -((du * bx + dv * by).sum(-1)) * inv_spread                      # (2, n)
-        t2 = np.empty((2, n, 3))
-        t2[..., 0] = 0.25 * (bx + u * tz[..., None]).sum(-1)
-        t2[..., 1] = 0.25 * (by + v * tz[..., None]).sum(-1)
-        t2[..., 2] = tz
-        P = RX + t2[..., None, :]
-        e2 = ((P[..., :2] / P[..., 2:3] - xn) ** 2).sum(axis=(-2, -1))            # (2, n)
-    e2 = np.where(np.isfinite(e2), e2, np.inf)
-    pick = e2[1] < e2[0]
-    R = np.where(pick[:, None, None], R2[1], R2[0])
-    t = np.where(pick[:, None], t2[1], t2[0])
-    ok = (solvable & np.isfinite(np.minimum(e2[0], e2[1])) & np.isfinite(R).reshape(n, 9).all(1)
-          & np.isfinite(t).all(1) & (t[:, 2] > 0))
-    return R, t, ok
+    g, h = (dx3 * dy2 - dx2 * dy3) / den, (dx1 * dy3 - dx3 * dy1) / den
+    h00, h01 = u1 - u0 + g * u1, u3 - u0 + h * u3
+    h10, h11 = v1 - v0 + g * v1, v3 - v0 + h * v3
+    # H_sq @ [[1/2, 0, 1/2], [0, -1/2, 1/2], [0, 0, 1]], scaled to H[2, 2] = 1
+    k = 1.0 / (0.5 * (g + h) + 1.0)
+    p = (0.5 * (h00 + h01) + u0) * k          # the centre's image
+    q = (0.5 * (h10 + h11) + v0) * k
+    H00, H01, H10, H11 = 0.5 * h00 * k, -0.5 * h01 * k, 0.5 * h10 * k, -0.5 * h11 * k
+    H20, H21 = 0.5 * g * k, -0.5 * h * k
+    solvable &= np.isfinite(k)
+    jac = (H00 - H20 * p, H01 - H21 * p, H10 - H20 * q, H11 - H21 * q)
+    return p, q, jac, solvable
+
+
+def _ippe_rotations(p: np.ndarray, q: np.ndarray, jac: tuple) -> np.ndarray:
+    """IPPE's two rotations (2, n, 3, 3) (mirror images about the line of sight) from the
+    centre's image (p, q) and the homography's Jacobian there (:func:`_square_homography`)."""
+    j00, j01, j10, j11 = jac
+    n = p.shape[0]
+    # Rv: rotation taking the z axis to the centre's line of sight
+    nrm = np.sqrt(p * p + q * q + 1.0)
+    ax, ay, az = p / nrm, q / nrm, 1.0 / nrm
+    d = 1.0 / (1.0 + az)
+    Rv = np.empty((n, 3, 3))
+    Rv[:, 0, 0], Rv[:, 1, 0], Rv[:, 2, 0] = 1.0 - ax * ax * d, -ax * ay * d, -ax
+    Rv[:, 0, 1], Rv[:, 1, 1], Rv[:, 2, 1] = -ax * ay * d, 1.0 - ay * ay * d, -ay
+    Rv[:, 0, 2], Rv[:, 1, 2], Rv[:, 2, 2] = ax, ay, 1.0 - (ax * ax + ay * ay) * d
+    b00, b01 = Rv[:, 0, 0] - p * Rv[:, 2, 0], Rv[:, 0, 1] - p * Rv[:, 2, 1]
+    b10, b11 = Rv[:, 1, 0] - q * Rv[:, 2, 0], Rv[:, 1, 1] - q * Rv[:, 2, 1]
+    det = b00 * b11 - b01 * b10
+    a00, a01 = (b11 * j00 - b01 * j10) / det, (b11 * j01 - b01 * j11) / det
+    a10, a11 = (b00 * j10 - b10 * j00) / det, (b00 * j11 - b10 * j01) / det
+    s00, s01, s11 = a00 * a00 + a01 * a01, a00 * a10 + a01 * a11, a10 * a10 + a11 * a11
+    gamma = np.sqrt(0.5 * (s00 + s11 + np.sqrt((s00 - s11) ** 2 + 4.0 * s01 * s01)))
+    r00, r01, r10, r11 = a00 / gamma, a01 / gamma, a10 / gamma, a11 / gamma
+    b0 = np.sqrt(np.maximum(1.0 - r00 * r00 - r10 * r10, 0.0))
+    b1 = np.sqrt(np.maximum(1.0 - r01 * r01 - r11 * r11, 0.0))
+    b1 = np.where(r00 * r01 + r10 * r11 > 0, -b1, b1)     # orthogonal columns
+    # both solutions at once along a leading axis of 2 (b -> -b): columns c0 = (r00, r10,
+    # +-b0), c1 = (r01, r11, +-b1) and c2 = c0 x c1 of the rotation in Rv's frame
+    C = np.empty((2, n, 3, 3))
+    C[:, :, 0, 0], C[:, :, 1, 0], C[0, :, 2, 0], C[1, :, 2, 0] = r00, r10, b0, -b0
+    C[:, :, 0, 1], C[:, :, 1, 1], C[0, :, 2, 1], C[1, :, 2, 1] = r01, r11, b1, -b1
+    cx, cy = r10 * b1 - b0 * r11, b0 * r01 - r00 * b1
+    C[0, :, 0, 2], C[1, :, 0, 2], C[0, :, 1, 2], C[1, :, 1, 2] = cx, -cx, cy, -cy
+    C[:, :, 2, 2] = r00 * r11 - r10 * r01
+    return Rv @ C
+
+
+def _ippe_translations(R2: np.ndarray, xn: np.ndarray, sizes: np.ndarray) -> tuple:
+    """The translation (2, n, 3) of each of IPPE's rotations R2 (2, n, 3, 3) by linear least
+    squares on the normalised corners xn (n, 4, 2), their squared reprojection errors (2, n)
+    and which squares have a finite corner spread."""
+    n = xn.shape[0]
+    u, v = xn[..., 0], xn[..., 1]
+    obj = _UNIT_SQUARE[None] * (0.5 * np.asarray(sizes, float))[:, None, None]  # (n, 4, 2)
+    RX = obj @ R2[..., :2].transpose(0, 1, 3, 2)                          # (2, n, 4, 3)
+    # translation: (R X + t)_xy - x (R X + t)_z = 0 in the least-squares sense, in closed
+    # form (eliminating t_x, t_y leaves one equation in t_z)
+    du, dv = u - 0.25 * u.sum(1, keepdims=True), v - 0.25 * v.sum(1, keepdims=True)
+    inv_spread = 1.0 / (du * du + dv * dv).sum(1)
+    bx, by = u * RX[..., 2] - RX[..., 0], v * RX[..., 2] - RX[..., 1]
+    tz = -((du * bx + dv * by).sum(-1)) * inv_spread                      # (2, n)
+    t2 = np.empty((2, n, 3))
+    t2[..., 0] = 0.25 * (bx + u * tz[..., None]).sum(-1)
+    t2[..., 1] = 0.25 * (by + v * tz[..., None]).sum(-1)
+    t2[..., 2] = tz
+    P = RX + t2[..., None, :]
+    e2 = ((P[..., :2] / P[..., 2:3] - xn) ** 2).sum(axis=(-2, -1))            # (2, n)
+    return t2, e2, np.isfinite(inv_spread)
 
 
 def _object_points(sizes: np.ndarray) -> np.ndarray:
@@ -766,7 +825,6 @@ class MarkerMeasurer:
     def measure_many_packed(self, ts: Sequence[float], detections: Sequence[Detections]
                             ) -> list[PackedFrame]:
         """:meth:`measure_packed` of several frames, their markers solved in one batch."""
-        cfg = self.config
         frames = []                   # per frame: id list, found, statuses, rows of the batch
         corner_list, unrefined = [], []
         start = 0
@@ -786,74 +844,93 @@ class MarkerMeasurer:
                    else np.array(corner_list[0], float)) if corner_list else _NO_CORNERS
         sol = np.full((N, SOL_COLUMNS), np.nan)
         status: list[str] = []
-        todo: list[int] = []
         has = [False] * N
         if N:
-            sides = corners - corners.take(_NEXT_CORNER, axis=1)
-            edge_len = np.sqrt((sides * sides).sum(-1))                          # (N, 4)
-            small = (~(np.isfinite(corners).reshape(N, 8).all(1)
-                       & (edge_len.min(1) >= cfg.min_edge_px))).tolist()
-            for id_list, found, dup, s0, n in frames:
-                status += ["unmapped" if f is None else "duplicate" if i in dup else
-                           "too_small" if s else "ok"
-                           for i, f, s in zip(id_list, found, small[s0:s0 + n])]
-            found_all = [f for fr in frames for f in fr[1]]
+            edge_len, status, found_all = self._screen(corners, frames)
             todo = [k for k, st in enumerate(status) if st == "ok"]
-        if todo:
-            every = len(todo) == N
-            sizes = np.array([found_all[k][0] for k in todo], float)
-            sigma = cfg.corner_sigma(0.25 * edge_len.sum(1))
-            unref = np.concatenate(unrefined) if len(unrefined) > 1 else unrefined[0]
-            if unref.any():
-                sigma = np.where(unref, cfg.sigma_unrefined_px, sigma)
-            sigma = sigma if every else sigma[todo]
-            r_C, R_C, R_CM, ok, resid2, pose_cov = solve_marker_positions(
-                self.camera, corners if every else corners[todo], sizes, sigma)
-            rng = np.sqrt((r_C * r_C).sum(1))
-            if self._scale_los:
-                los = r_C / np.where(ok, rng, 1.0)[:, None]
-                P = los[:, :, None] * los[:, None, :]
-                S = cfg.k_los * P + cfg.k_lat * (_EYE3 - P)
-                R_C = S @ R_C @ S
-            with np.errstate(invalid="ignore"):
-                far = ~((r_C[:, 2] > 0) & (rng <= cfg.max_range_m))
-                oblique = -(R_CM[:, :, 2] * r_C).sum(1) / rng < self._cos_max
-            rows = sol if every else sol[todo]
-            rows[:, _SOL["r_C"]] = r_C
-            rows[:, _SOL["R_C"]] = R_C.reshape(-1, 9)
-            rows[:, _SOL["resid2"]] = resid2
-            rows[:, _SOL["sigma"]] = sigma
-            rows[:, _SOL["refined"]] = ~(unref if every else unref[todo])
-            rows[:, _SOL["R_CM"]] = R_CM.reshape(-1, 9)
-            rows[:, _SOL["pose_cov"]] = pose_cov.reshape(-1, 36)
-            xn = normalized_points(self.camera, corners if every else corners[todo])
-            rows[:, _SOL["corners_n"]] = xn.reshape(-1, 8)
-            rows[:, _SOL["corners_cov"]] = normalized_corner_cov(self.camera, xn,
-                                                                 sigma).reshape(-1, 16)
-            rows[:, _SOL["size"]] = sizes
-            for j, (k, g, f, o) in enumerate(zip(todo, ok.tolist(), far.tolist(),
-                                                 oblique.tolist())):
-                has[k] = g
-                status[k] = "pnp_failed" if not g else "too_far" if f else \
-                    "too_oblique" if o else "ok"
-                if status[k] == "ok":
-                    rows[j, _SOL["r_G"]] = found_all[k][1]
-                    rows[j, _SOL["R_GM"]] = found_all[k][2]
-            if not every:
-                sol[todo] = rows
-            sol[~np.array(has)] = np.nan
-        out = []
-        for t, d, (id_list, _, _, s0, n) in zip(ts, detections, frames):
-            rej: dict[str, int] = {}
-            unmapped_ids = tuple(d.unmapped_ids)
-            if unmapped_ids:
-                rej["unmapped"] = len(unmapped_ids)
-            for st in status[s0:s0 + n]:
-                if st != "ok":
-                    rej[st] = rej.get(st, 0) + 1
-            out.append(PackedFrame(float(t), id_list, status[s0:s0 + n], corners[s0:s0 + n],
-                                   sol[s0:s0 + n], has[s0:s0 + n], rej, unmapped_ids))
-        return out
+            if todo:
+                unref = np.concatenate(unrefined) if len(unrefined) > 1 else unrefined[0]
+                self._solve_rows(corners, edge_len, unref, todo, found_all, sol, status, has)
+        return [self._packed(t, d, status, corners, sol, has, fr)
+                for t, d, fr in zip(ts, detections, frames)]
+
+    def _screen(self, corners: np.ndarray, frames: list) -> tuple[np.ndarray, list[str], list]:
+        """Edge lengths (N, 4) [px] of the batch's corners, each detection's status before the
+        solve (unmapped, duplicate, too_small or ok) and its map entry (None: unmapped)."""
+        N = corners.shape[0]
+        sides = corners - corners.take(_NEXT_CORNER, axis=1)
+        edge_len = np.sqrt((sides * sides).sum(-1))                              # (N, 4)
+        small = (~(np.isfinite(corners).reshape(N, 8).all(1)
+                   & (edge_len.min(1) >= self.config.min_edge_px))).tolist()
+        status: list[str] = []
+        for id_list, found, dup, s0, n in frames:
+            status += ["unmapped" if f is None else "duplicate" if i in dup else
+                       "too_small" if s else "ok"
+                       for i, f, s in zip(id_list, found, small[s0:s0 + n])]
+        return edge_len, status, [f for fr in frames for f in fr[1]]
+
+    def _solve_rows(self, corners: np.ndarray, edge_len: np.ndarray, unref: np.ndarray,
+                    todo: list[int], found_all: list, sol: np.ndarray, status: list[str],
+                    has: list[bool]) -> None:
+        """Measurement (7) of the detections ``todo`` into their rows of ``sol`` (their
+        ``status`` and ``has`` updated: pnp_failed, too_far, too_oblique or ok)."""
+        cfg = self.config
+        every = len(todo) == corners.shape[0]
+        sizes = np.array([found_all[k][0] for k in todo], float)
+        sigma = cfg.corner_sigma(0.25 * edge_len.sum(1))
+        if unref.any():
+            sigma = np.where(unref, cfg.sigma_unrefined_px, sigma)
+        sigma = sigma if every else sigma[todo]
+        mine = corners if every else corners[todo]
+        r_C, R_C, R_CM, ok, resid2, pose_cov = solve_marker_positions(self.camera, mine, sizes,
+                                                                      sigma)
+        rng = np.sqrt((r_C * r_C).sum(1))
+        if self._scale_los:
+            los = r_C / np.where(ok, rng, 1.0)[:, None]
+            P = los[:, :, None] * los[:, None, :]
+            S = cfg.k_los * P + cfg.k_lat * (_EYE3 - P)
+            R_C = S @ R_C @ S
+        with np.errstate(invalid="ignore"):
+            far = ~((r_C[:, 2] > 0) & (rng <= cfg.max_range_m))
+            oblique = -(R_CM[:, :, 2] * r_C).sum(1) / rng < self._cos_max
+        rows = sol if every else sol[todo]
+        rows[:, _SOL["r_C"]] = r_C
+        rows[:, _SOL["R_C"]] = R_C.reshape(-1, 9)
+        rows[:, _SOL["resid2"]] = resid2
+        rows[:, _SOL["sigma"]] = sigma
+        rows[:, _SOL["refined"]] = ~(unref if every else unref[todo])
+        rows[:, _SOL["R_CM"]] = R_CM.reshape(-1, 9)
+        rows[:, _SOL["pose_cov"]] = pose_cov.reshape(-1, 36)
+        xn = normalized_points(self.camera, mine)
+        rows[:, _SOL["corners_n"]] = xn.reshape(-1, 8)
+        rows[:, _SOL["corners_cov"]] = normalized_corner_cov(self.camera, xn,
+                                                             sigma).reshape(-1, 16)
+        rows[:, _SOL["size"]] = sizes
+        for j, (k, g, f, o) in enumerate(zip(todo, ok.tolist(), far.tolist(), oblique.tolist())):
+            has[k] = g
+            status[k] = "pnp_failed" if not g else "too_far" if f else \
+                "too_oblique" if o else "ok"
+            if status[k] == "ok":
+                rows[j, _SOL["r_G"]] = found_all[k][1]
+                rows[j, _SOL["R_GM"]] = found_all[k][2]
+        if not every:
+            sol[todo] = rows
+        sol[~np.array(has)] = np.nan
+
+    @staticmethod
+    def _packed(t: float, d: Detections, status: list[str], corners: np.ndarray,
+                sol: np.ndarray, has: list[bool], frame: tuple) -> PackedFrame:
+        """One frame's rows of the batch as a :class:`PackedFrame`, its rejections counted."""
+        id_list, _, _, s0, n = frame
+        rej: dict[str, int] = {}
+        unmapped_ids = tuple(d.unmapped_ids)
+        if unmapped_ids:
+            rej["unmapped"] = len(unmapped_ids)
+        for st in status[s0:s0 + n]:
+            if st != "ok":
+                rej[st] = rej.get(st, 0) + 1
+        return PackedFrame(float(t), id_list, status[s0:s0 + n], corners[s0:s0 + n],
+                           sol[s0:s0 + n], has[s0:s0 + n], rej, unmapped_ids)
 
 
 _NO_CORNERS = np.zeros((0, 4, 2))
