@@ -363,7 +363,7 @@ def bench_worker(marker_map: MarkerMap, camera: CameraModel, scenario: int = 1,
     and as ``fiducial_ins run`` feeds it: jobs kept back and sent six at a time, up to two such
     batches in flight (the worker measures each six as one batch). Start-up excluded (the
     first answer comes before the clock starts); from /proc, so Linux only."""
-    from fiducial_ins_ros.detect_worker import DetectorProcess
+    from fiducial_ins_ros.detection_worker import DetectorProcess
     from fiducial_ins_ros.offline import _BATCH
     from fiducial_ins_ros.vision.measurement import MeasurementConfig
 

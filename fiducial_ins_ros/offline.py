@@ -4,7 +4,7 @@
 conversions, same calls, in the bag's order), so that its /fiducial_ins/odom equals what the node
 publishes for the same bag (test/test_pipeline.py and the end-to-end test check this). Detection
 of the next images runs ahead in ``workers`` detection processes
-(:class:`~fiducial_ins_ros.detect_worker.DetectorProcess`, one core each; 0: in this process);
+(:class:`~fiducial_ins_ros.detection_worker.DetectorProcess`, one core each; 0: in this process);
 results are applied in bag order, so the output does not depend on how many there are. With
 ``vision.tracking`` an image between keyframes is sent only once the result of the image before
 it is back (its prior is built from that result, :class:`~.vision.tracking.TrackScheduler`):
@@ -35,7 +35,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from .core.config import load_yaml, validate_params
-from .detect_worker import DetectorProcess, WorkerDied
+from .detection_worker import DetectorProcess, WorkerDied
 from .errors import BagError, ConfigError, InputRejected
 from .io.bag import BagReader, BagWriter, check_output
 from .pipeline import PipelineConfig, marker_map_from_params, pipeline_from_params
@@ -412,7 +412,7 @@ class _Detection:
             if free:
                 # the busiest worker with a free slot, and the jobs are sent ``_BATCH`` at a
                 # time: the worker measures them as one batch, cheaper per image than alone
-                # (detect_worker; 1.1 ms per image in sixes, 2.0 ms alone, on the default
+                # (detection_worker; 1.1 ms per image in sixes, 2.0 ms alone, on the default
                 # bag's frames)
                 d = max(free, key=lambda x: x.busy)
                 try:

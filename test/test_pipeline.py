@@ -136,7 +136,7 @@ def test_a_detection_worker_killed_during_a_run_is_restarted_and_counted(sim_bag
         for task in Path(f"/proc/{os.getpid()}/task").iterdir():
             for child in (task / "children").read_text().split():
                 cmd = Path(f"/proc/{child}/cmdline").read_bytes()
-                if b"fiducial_ins_ros.detect_worker" in cmd:
+                if b"fiducial_ins_ros.detection_worker" in cmd:
                     os.kill(int(child), signal.SIGKILL)
                     killed.append(int(child))
                     return

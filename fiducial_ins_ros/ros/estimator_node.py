@@ -14,7 +14,7 @@ thread of its own that waits on it alone (an rclpy wait set with one subscriptio
 round per message) and runs convert, predict, publish; with ``imu_reader:=executor`` the
 executor runs it like any callback. The executor thread runs camera_info, the image callback
 (convert, check, hand over), the services and the timers. Detection runs in a worker process
-(:class:`~fiducial_ins_ros.detect_worker.DetectorProcess`: images through shared memory, no
+(:class:`~fiducial_ins_ros.detection_worker.DetectorProcess`: images through shared memory, no
 rclpy there), so it never holds this process's GIL; a result thread applies its results at the
 image's own stamp (roll-back and IMU replay in the fusion) under the pipeline's lock. The
 worker has one image at a time, so with ``vision.tracking`` each image's prior is built from
@@ -61,7 +61,7 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from ..core.rotations import quat_xyzw_to_euler
-from ..detect_worker import DetectorProcess, WorkerDied
+from ..detection_worker import DetectorProcess, WorkerDied
 from ..vision.tracking import TrackScheduler
 from ..errors import FiducialInsError, InputRejected
 from ..io.cdr import ImuBiasEncoder, OdometryEncoder, PathEncoder

@@ -216,7 +216,7 @@ class CornerNoiseEstimator:
         :class:`~.measurement.FrameReport` of ``frame``) and return ``frame`` with their R
         scaled by ``scale^2`` when :attr:`active` (R is linear in the corner variance). The
         observations of ``frame`` are the results of ``report`` whose status is ``ok``, in
-        order (as :func:`~.measurement.unpack_frame` builds them); InputRejected if they are
+        order (as :class:`~.measurement.MarkerMeasurer` builds them); InputRejected if they are
         not."""
         ok = [r for r in report.results if r.status == "ok"]
         if len(ok) != len(frame.observations):

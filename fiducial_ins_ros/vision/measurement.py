@@ -25,7 +25,7 @@ common to all its profiles): both the quad's centre (k_lat < 1) and its size (k_
 better known than independent corners imply. J is analytic for an undistorted camera and
 otherwise computed by central differences through :meth:`CameraModel.project` (so every
 distortion model is handled the same way), for all markers of a frame (or of a batch of frames,
-:meth:`MarkerMeasurer.process_many_packed`) at once. ``sigma_px`` was calibrated on rendered
+:meth:`MarkerMeasurer.process_many`) at once. ``sigma_px`` was calibrated on rendered
 images against the true corners: RMS corner error 0.10 px at 12-20 px edges, 0.071 at 20-30,
 0.051 at 30-50, 0.048 above 50 (test/vision/test_measurement.py checks the resulting NEES).
 Real cameras are noisier (0.07-0.5 px measured on the recordings in ../shared/real): the fit's
@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, NamedTuple, Sequence
 
 import numpy as np
@@ -60,9 +60,9 @@ from .markers import MarkerMap
 from .tracking import (MarkerTable, TrackInfo, TrackingConfig, TrackPrior, camera_pose,
                        predict_quads)
 
-__all__ = ["MeasurementConfig", "MarkerResult", "FrameReport", "MarkerMeasurer", "PackedFrame",
+__all__ = ["MeasurementConfig", "MarkerResult", "FrameReport", "MarkerMeasurer",
            "MarkerSolutions", "REJECTION_REASONS", "marker_object_points",
-           "solve_marker_positions", "unpack_frame"]
+           "solve_marker_positions", "corner_blocks"]
 
 REJECTION_REASONS = ("bad_image", "unmapped", "duplicate", "too_small", "too_far",
                      "too_oblique", "pnp_failed")
@@ -387,8 +387,8 @@ def normalized_corner_cov(camera: CameraModel, xn: np.ndarray, sigma_px) -> np.n
     return s2 * (Ji @ np.swapaxes(Ji, -1, -2))
 
 
-def _corner_blocks(c: np.ndarray) -> np.ndarray:
-    """The (8, 8) block-diagonal covariance of four corners from their 2 x 2 blocks (16,)."""
+def corner_blocks(c: np.ndarray) -> np.ndarray:
+    """The (8, 8) block-diagonal covariance of four corners from their 2 x 2 blocks (4, 2, 2)."""
     out = np.zeros((8, 8))
     b = c.reshape(4, 2, 2)
     for k in range(4):
@@ -591,81 +591,43 @@ def _pinhole_with_jacobian(camera: CameraModel, RX: np.ndarray, P: np.ndarray
     return uv, J.reshape(m, 8, 6)
 
 
-#: Column ranges of a PackedFrame's ``sol`` rows.
-_SOL = {"r_C": slice(0, 3), "R_C": slice(3, 12), "r_G": slice(12, 15), "resid2": 15,
-        "sigma": 16, "refined": 17, "R_CM": slice(18, 27), "R_GM": slice(27, 36),
-        "pose_cov": slice(36, 72), "corners_n": slice(72, 80), "corners_cov": slice(80, 96),
-        "size": 96}
-SOL_COLUMNS = 97
+class _BatchSolution(NamedTuple):
+    """Measurement (7) of the N detections of a batch of frames, by detection (NaN where a
+    detection has no solution): r_C (N, 3), R_C (N, 3, 3), resid2 (N,), sigma (N,) [px],
+    refined (N,), R_CM (N, 3, 3), pose_cov (N, 6, 6), corners_n (N, 4, 2), corners_cov
+    (N, 4, 2, 2), size (N,), and for the accepted ones the map's r_G (N, 3) and R_GM (N, 3, 3)."""
 
+    r_C: np.ndarray
+    R_C: np.ndarray
+    resid2: np.ndarray
+    sigma: np.ndarray
+    refined: np.ndarray
+    R_CM: np.ndarray
+    pose_cov: np.ndarray
+    corners_n: np.ndarray
+    corners_cov: np.ndarray
+    size: np.ndarray
+    r_G: np.ndarray
+    R_GM: np.ndarray
 
-class PackedFrame(NamedTuple):
-    """One image's :class:`MarkerFrame` and :class:`FrameReport` as a few arrays and lists
-    (what the detection worker sends back: one small pickle instead of a dataclass and three
-    arrays per marker); :func:`unpack_frame` builds the two objects.
-
-    ids, status: per detection; corners (n, 4, 2) [px]; sol (n, SOL_COLUMNS): r_C_iC (3), R_C
-    (9, row-major), r_G_iG (3), the fit's squared residual [px^2], the corner sigma R_C was
-    computed with [px], 1.0 / 0.0 for edge-refined / raw corners, the marker's attitude R_CM (9),
-    its mapped attitude R_GM (9), the pose covariance over [dphi, dt] (36), the corners as
-    undistorted normalised coordinates (8), their 2 x 2 covariances (16,
-    :func:`normalized_corner_cov`) and the mapped edge size [m] of each detection
-    with a solution (``has``), NaN otherwise (:data:`_SOL` names the column ranges). The
-    residuals travel back with the frame so that the corner noise is estimated where the frames
-    are applied, in their order (:class:`~.corner_noise.CornerNoiseEstimator`), whatever process
-    measured them."""
-
-    t: float
-    ids: list
-    status: list
-    corners: np.ndarray
-    sol: np.ndarray
-    has: list
-    rejections: dict
-    unmapped_ids: tuple
-    error: str = ""
-    detect_ms: float = 0.0
-    measure_ms: float = 0.0
-    track: Any = None           # with tracking on: the frame's TrackInfo (.tracking)
-
-
-def unpack_frame(p: PackedFrame) -> tuple[MarkerFrame, FrameReport]:
-    """The :class:`MarkerFrame` and :class:`FrameReport` of a :class:`PackedFrame` (each
-    result's arrays are views of the packed rows)."""
-    results: list[MarkerResult] = []
-    obs: list[MarkerObservation] = []
-    corners, sol, has = p.corners, p.sol, p.has
-    for k, (mid, st) in enumerate(zip(p.ids, p.status)):
-        if has[k]:
-            row = sol[k]
-            results.append(MarkerResult(mid, corners[k], st, row[_SOL["r_C"]],
-                                        row[_SOL["R_C"]].reshape(3, 3), float(row[_SOL["resid2"]]),
-                                        float(row[_SOL["sigma"]]), bool(row[_SOL["refined"]] > 0.5)))
-        else:
-            results.append(MarkerResult(mid, corners[k], st))
-        if st == "ok":
-            obs.append(MarkerObservation(mid, row[_SOL["r_C"]], row[_SOL["R_C"]].reshape(3, 3),
-                                         row[_SOL["r_G"]], row[_SOL["R_CM"]].reshape(3, 3),
-                                         row[_SOL["R_GM"]].reshape(3, 3),
-                                         row[_SOL["pose_cov"]].reshape(6, 6),
-                                         row[_SOL["corners_n"]].reshape(4, 2),
-                                         _corner_blocks(row[_SOL["corners_cov"]]),
-                                         float(row[_SOL["size"]])))
-    t = p.t
-    return (MarkerFrame(t, tuple(obs)),
-            FrameReport(t, tuple(results), p.rejections, p.unmapped_ids, p.error, p.detect_ms,
-                        p.measure_ms, p.track))
+    @staticmethod
+    def empty(N: int) -> "_BatchSolution":
+        nan = np.nan
+        return _BatchSolution(np.full((N, 3), nan), np.full((N, 3, 3), nan), np.full(N, nan),
+                              np.full(N, nan), np.zeros(N, bool), np.full((N, 3, 3), nan),
+                              np.full((N, 6, 6), nan), np.full((N, 4, 2), nan),
+                              np.full((N, 4, 2, 2), nan), np.full(N, nan), np.full((N, 3), nan),
+                              np.full((N, 3, 3), nan))
 
 
 class MarkerMeasurer:
     """Detector + measurement (7): the one entry point the nodes and the CLI call.
 
     ``process(t, image)`` returns the :class:`MarkerFrame` for the filter and a
-    :class:`FrameReport` with every detection's fate; ``process_packed`` the same as a
-    :class:`PackedFrame` (:func:`unpack_frame` makes the two objects of it), and
-    ``process_many_packed`` for several images at once (the same results; the numpy steps of
-    the refinement and the measurement cost about the same for one image's markers as for
-    several images', so a batch of two costs about 0.3 ms less per image).
+    :class:`FrameReport` with every detection's fate, and ``process_many`` the same for
+    several images at once (the same results; the numpy steps of the refinement and the
+    measurement cost about the same for one image's markers as for several images', so a
+    batch of two costs about 0.3 ms less per image).
     """
 
     def __init__(self, marker_map: MarkerMap, camera: CameraModel,
@@ -685,19 +647,14 @@ class MarkerMeasurer:
     def process(self, t: float, image: np.ndarray, track: TrackPrior | None = None
                 ) -> tuple[MarkerFrame, FrameReport]:
         """Detect and measure in one 8-bit mono image stamped ``t`` [s] (``track``: its
-        tracking prior, :meth:`process_many_packed`). An unusable image gives an empty frame
-        with a ``bad_image`` rejection and the reason in ``report.error``."""
-        return unpack_frame(self.process_many_packed([(t, image)], [track])[0])
+        tracking prior, :meth:`process_many`). An unusable image gives an empty frame with a
+        ``bad_image`` rejection and the reason in ``report.error``."""
+        return self.process_many([(t, image)], [track])[0]
 
-    def process_packed(self, t: float, image: np.ndarray, track: TrackPrior | None = None
-                       ) -> PackedFrame:
-        """:meth:`process` as a :class:`PackedFrame`."""
-        return self.process_many_packed([(t, image)], [track])[0]
-
-    def process_many_packed(self, items: Sequence[tuple[float, np.ndarray]],
-                            tracks: Sequence[TrackPrior | None] | None = None
-                            ) -> list[PackedFrame]:
-        """:meth:`process_packed` of several ``(t, image)`` at once, in their order. Each
+    def process_many(self, items: Sequence[tuple[float, np.ndarray]],
+                     tracks: Sequence[TrackPrior | None] | None = None
+                     ) -> list[tuple[MarkerFrame, FrameReport]]:
+        """:meth:`process` of several ``(t, image)`` at once, in their order. Each
         frame's detect_ms and measure_ms are the batch's times shared out equally.
         ``tracks``: per item None (a full-frame detection, no tracking) or its
         :class:`~.tracking.TrackPrior` (tracking, :meth:`_detect_tracked`; the result then
@@ -710,21 +667,23 @@ class MarkerMeasurer:
             dets, infos = self._detect_tracked(items, tracks)
         t1 = time.perf_counter()
         good = [k for k, d in enumerate(dets) if not isinstance(d, InputRejected)]
-        measured = self.measure_many_packed([items[k][0] for k in good],
-                                            [dets[k] for k in good])  # type: ignore[misc]
+        measured = self.measure_many([items[k][0] for k in good],
+                                     [dets[k] for k in good])  # type: ignore[misc]
         t2 = time.perf_counter()
         detect_ms, measure_ms = (t1 - t0) * 1e3 / len(items), (t2 - t1) * 1e3 / max(len(good), 1)
-        out: list[PackedFrame] = []
+        out: list[tuple[MarkerFrame, FrameReport]] = []
         it = iter(measured)
-        for (t, _), d in zip(items, dets):
+        for k, ((t, _), d) in enumerate(zip(items, dets)):
             if isinstance(d, InputRejected):
-                out.append(PackedFrame(float(t), [], [], _NO_CORNERS, _NO_SOLUTIONS, [],
-                                       {"bad_image": 1}, (), str(d)))
+                t = float(t)
+                frame, report = MarkerFrame(t, ()), FrameReport(t, (), {"bad_image": 1}, (),
+                                                                 str(d))
             else:
-                out.append(next(it)._replace(detect_ms=detect_ms, measure_ms=measure_ms))
-        for k, (p, mode) in enumerate(zip(out, infos)):
-            if mode is not None:
-                out[k] = p._replace(track=self._track_info(p, mode, tracks[k]))  # type: ignore
+                frame, report = next(it)
+                report = replace(report, detect_ms=detect_ms, measure_ms=measure_ms)
+            if infos[k] is not None:
+                report = replace(report, track=self._track_info(report, infos[k], tracks[k]))
+            out.append((frame, report))
         return out
 
     # ---- tracking (.tracking) ------------------------------------------------------------------
@@ -798,33 +757,30 @@ class MarkerMeasurer:
                 dets[k] = d
         return dets, modes
 
-    def _track_info(self, p: PackedFrame, mode: str, prior: TrackPrior) -> TrackInfo:
+    def _track_info(self, report: FrameReport, mode: str, prior: TrackPrior) -> TrackInfo:
         """The :class:`~.tracking.TrackInfo` of a measured frame: its camera pose from the
         markers measured ok, and the markers predicted in view (from that pose, or for a
         tracked frame its prior's excused ones) that were not found."""
-        ok = [k for k, st in enumerate(p.status) if st == "ok"]
-        pose = camera_pose(self.camera, self._table(), p.t, [p.ids[k] for k in ok],
-                           p.corners[ok]) if ok else None
+        ok = [r for r in report.results if r.status == "ok"]
+        ids = {r.marker_id for r in report.results}
+        pose = camera_pose(self.camera, self._table(), report.t, [r.marker_id for r in ok],
+                           np.array([r.corners for r in ok])) if ok else None
         if mode == "tracked":
-            unseen = tuple(sorted(set(prior.excused) - set(p.ids)))
+            unseen = tuple(sorted(set(prior.excused) - ids))
         elif pose is not None:
-            pred = self._predict(p.t, (pose,))
-            unseen = tuple(sorted(set(pred.ids[pred.required].tolist()) - set(p.ids)))
+            pred = self._predict(report.t, (pose,))
+            unseen = tuple(sorted(set(pred.ids[pred.required].tolist()) - ids))
         else:
             unseen = ()
         return TrackInfo(pose, unseen, mode)
 
     def measure(self, t: float, detections: Detections) -> tuple[MarkerFrame, FrameReport]:
         """Measurement (7) for already detected markers (e.g. corners from another detector)."""
-        return unpack_frame(self.measure_many_packed([t], [detections])[0])
+        return self.measure_many([t], [detections])[0]
 
-    def measure_packed(self, t: float, detections: Detections) -> PackedFrame:
-        """:meth:`measure` as a :class:`PackedFrame`."""
-        return self.measure_many_packed([t], [detections])[0]
-
-    def measure_many_packed(self, ts: Sequence[float], detections: Sequence[Detections]
-                            ) -> list[PackedFrame]:
-        """:meth:`measure_packed` of several frames, their markers solved in one batch."""
+    def measure_many(self, ts: Sequence[float], detections: Sequence[Detections]
+                     ) -> list[tuple[MarkerFrame, FrameReport]]:
+        """:meth:`measure` of several frames, their markers solved in one batch."""
         frames = []                   # per frame: id list, found, statuses, rows of the batch
         corner_list, unrefined = [], []
         start = 0
@@ -842,7 +798,7 @@ class MarkerMeasurer:
         # one copy of all the corners: each frame and result gets its own rows of it
         corners = (np.concatenate(corner_list) if len(corner_list) > 1
                    else np.array(corner_list[0], float)) if corner_list else _NO_CORNERS
-        sol = np.full((N, SOL_COLUMNS), np.nan)
+        sol = _BatchSolution.empty(N)
         status: list[str] = []
         has = [False] * N
         if N:
@@ -851,7 +807,7 @@ class MarkerMeasurer:
             if todo:
                 unref = np.concatenate(unrefined) if len(unrefined) > 1 else unrefined[0]
                 self._solve_rows(corners, edge_len, unref, todo, found_all, sol, status, has)
-        return [self._packed(t, d, status, corners, sol, has, fr)
+        return [self._frame_objects(t, d, status, corners, sol, has, fr)
                 for t, d, fr in zip(ts, detections, frames)]
 
     def _screen(self, corners: np.ndarray, frames: list) -> tuple[np.ndarray, list[str], list]:
@@ -870,18 +826,16 @@ class MarkerMeasurer:
         return edge_len, status, [f for fr in frames for f in fr[1]]
 
     def _solve_rows(self, corners: np.ndarray, edge_len: np.ndarray, unref: np.ndarray,
-                    todo: list[int], found_all: list, sol: np.ndarray, status: list[str],
+                    todo: list[int], found_all: list, sol: _BatchSolution, status: list[str],
                     has: list[bool]) -> None:
-        """Measurement (7) of the detections ``todo`` into their rows of ``sol`` (their
+        """Measurement (7) of the detections ``todo`` into their entries of ``sol`` (their
         ``status`` and ``has`` updated: pnp_failed, too_far, too_oblique or ok)."""
         cfg = self.config
-        every = len(todo) == corners.shape[0]
         sizes = np.array([found_all[k][0] for k in todo], float)
         sigma = cfg.corner_sigma(0.25 * edge_len.sum(1))
         if unref.any():
             sigma = np.where(unref, cfg.sigma_unrefined_px, sigma)
-        sigma = sigma if every else sigma[todo]
-        mine = corners if every else corners[todo]
+        sigma, mine = sigma[todo], corners[todo]
         r_C, R_C, R_CM, ok, resid2, pose_cov = solve_marker_positions(self.camera, mine, sizes,
                                                                       sigma)
         rng = np.sqrt((r_C * r_C).sum(1))
@@ -893,46 +847,50 @@ class MarkerMeasurer:
         with np.errstate(invalid="ignore"):
             far = ~((r_C[:, 2] > 0) & (rng <= cfg.max_range_m))
             oblique = -(R_CM[:, :, 2] * r_C).sum(1) / rng < self._cos_max
-        rows = sol if every else sol[todo]
-        rows[:, _SOL["r_C"]] = r_C
-        rows[:, _SOL["R_C"]] = R_C.reshape(-1, 9)
-        rows[:, _SOL["resid2"]] = resid2
-        rows[:, _SOL["sigma"]] = sigma
-        rows[:, _SOL["refined"]] = ~(unref if every else unref[todo])
-        rows[:, _SOL["R_CM"]] = R_CM.reshape(-1, 9)
-        rows[:, _SOL["pose_cov"]] = pose_cov.reshape(-1, 36)
         xn = normalized_points(self.camera, mine)
-        rows[:, _SOL["corners_n"]] = xn.reshape(-1, 8)
-        rows[:, _SOL["corners_cov"]] = normalized_corner_cov(self.camera, xn,
-                                                             sigma).reshape(-1, 16)
-        rows[:, _SOL["size"]] = sizes
-        for j, (k, g, f, o) in enumerate(zip(todo, ok.tolist(), far.tolist(), oblique.tolist())):
+        sol.r_C[todo], sol.R_C[todo], sol.resid2[todo], sol.sigma[todo] = r_C, R_C, resid2, sigma
+        sol.refined[todo], sol.R_CM[todo], sol.pose_cov[todo] = ~unref[todo], R_CM, pose_cov
+        sol.corners_n[todo], sol.size[todo] = xn, sizes
+        sol.corners_cov[todo] = normalized_corner_cov(self.camera, xn, sigma)
+        for k, g, f, o in zip(todo, ok.tolist(), far.tolist(), oblique.tolist()):
             has[k] = g
             status[k] = "pnp_failed" if not g else "too_far" if f else \
                 "too_oblique" if o else "ok"
             if status[k] == "ok":
-                rows[j, _SOL["r_G"]] = found_all[k][1]
-                rows[j, _SOL["R_GM"]] = found_all[k][2]
-        if not every:
-            sol[todo] = rows
-        sol[~np.array(has)] = np.nan
+                sol.r_G[k] = found_all[k][1]
+                sol.R_GM[k] = found_all[k][2].reshape(3, 3)
 
     @staticmethod
-    def _packed(t: float, d: Detections, status: list[str], corners: np.ndarray,
-                sol: np.ndarray, has: list[bool], frame: tuple) -> PackedFrame:
-        """One frame's rows of the batch as a :class:`PackedFrame`, its rejections counted."""
+    def _frame_objects(t: float, d: Detections, status: list[str], corners: np.ndarray,
+                       sol: _BatchSolution, has: list[bool], frame: tuple
+                       ) -> tuple[MarkerFrame, FrameReport]:
+        """One frame's part of the batch as its MarkerFrame and FrameReport, its rejections
+        counted."""
         id_list, _, _, s0, n = frame
+        results: list[MarkerResult] = []
+        obs: list[MarkerObservation] = []
         rej: dict[str, int] = {}
         unmapped_ids = tuple(d.unmapped_ids)
         if unmapped_ids:
             rej["unmapped"] = len(unmapped_ids)
-        for st in status[s0:s0 + n]:
+        for k, mid in enumerate(id_list, s0):
+            st = status[k]
             if st != "ok":
                 rej[st] = rej.get(st, 0) + 1
-        return PackedFrame(float(t), id_list, status[s0:s0 + n], corners[s0:s0 + n],
-                           sol[s0:s0 + n], has[s0:s0 + n], rej, unmapped_ids)
+            if not has[k]:
+                results.append(MarkerResult(mid, corners[k], st))
+                continue
+            results.append(MarkerResult(mid, corners[k], st, sol.r_C[k], sol.R_C[k],
+                                        float(sol.resid2[k]), float(sol.sigma[k]),
+                                        bool(sol.refined[k])))
+            if st == "ok":
+                obs.append(MarkerObservation(mid, sol.r_C[k], sol.R_C[k], sol.r_G[k], sol.R_CM[k],
+                                             sol.R_GM[k], sol.pose_cov[k], sol.corners_n[k],
+                                             corner_blocks(sol.corners_cov[k]),
+                                             float(sol.size[k])))
+        t = float(t)
+        return MarkerFrame(t, tuple(obs)), FrameReport(t, tuple(results), rej, unmapped_ids)
 
 
 _NO_CORNERS = np.zeros((0, 4, 2))
-_NO_SOLUTIONS = np.zeros((0, SOL_COLUMNS))
 _NEXT_CORNER = np.array([1, 2, 3, 0])

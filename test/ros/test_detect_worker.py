@@ -1,4 +1,4 @@
-"""Detection in a worker process (fiducial_ins_ros/detect_worker.py) and how the estimator node
+"""Detection in a worker process (fiducial_ins_ros/detection_worker/) and how the estimator node
 uses it: same results as in-process detection, no rclpy in the worker, a killed worker is seen,
 restarted and counted, and the worker ends with the node (SIGTERM)."""
 from __future__ import annotations
@@ -13,7 +13,7 @@ import pytest
 
 from fiducial_ins_ros.core.config import EstimatorConfig
 from fiducial_ins_ros.core.rotations import euler_to_D
-from fiducial_ins_ros.detect_worker import DetectorProcess, WorkerDied
+from fiducial_ins_ros.detection_worker import DetectorProcess, WorkerDied
 from fiducial_ins_ros.pipeline import package_config_file
 from fiducial_ins_ros.sim.render import FloorRenderer, camera_pose_from_body
 from fiducial_ins_ros.vision.camera import CameraModel

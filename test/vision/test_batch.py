@@ -1,6 +1,6 @@
-"""Several images at once (MarkerDetector.detect_many, MarkerMeasurer.process_many_packed, the
-worker's batches) give exactly what one image at a time gives, and the packed results unpack to
-what process() returns."""
+"""Several images at once (MarkerDetector.detect_many, MarkerMeasurer.process_many, the
+worker's batches) give exactly what one image at a time gives, and the worker's packed form
+(detection_worker/transport.py) unpacks to what process() returns."""
 from __future__ import annotations
 
 import numpy as np
@@ -8,7 +8,8 @@ import pytest
 
 from fiducial_ins_ros.errors import InputRejected
 from fiducial_ins_ros.vision.detector import MarkerDetector
-from fiducial_ins_ros.vision.measurement import MarkerMeasurer, MeasurementConfig, unpack_frame
+from fiducial_ins_ros.detection_worker.transport import pack_frame, unpack_frame
+from fiducial_ins_ros.vision.measurement import MarkerMeasurer, MeasurementConfig
 
 
 def _same_packed(a, b) -> bool:
@@ -39,17 +40,17 @@ def test_detect_many_equals_one_at_a_time(dense_map, camera, rendered_frames):
                 assert np.array_equal(d.refined, ref.refined)
 
 
-def test_process_many_packed_equals_one_at_a_time(dense_map, camera, rendered_frames):
+def test_process_many_equals_one_at_a_time(dense_map, camera, rendered_frames):
     m = MarkerMeasurer(dense_map, camera)
     items = [(0.1 * k, f[0]) for k, f in enumerate(rendered_frames[:9])]
     items.insert(4, (9.0, np.zeros(5, np.uint8)))
-    ref = [m.process_packed(t, image) for t, image in items]
+    ref = [pack_frame(*m.process(t, image)) for t, image in items]
     assert ref[4].rejections == {"bad_image": 1} and ref[4].error
     assert sum(len(p.ids) for p in ref) > 100
     for size in (2, 3, 4):
         got = []
         for j in range(0, len(items), size):
-            got += m.process_many_packed(items[j:j + size])
+            got += [pack_frame(*fr) for fr in m.process_many(items[j:j + size])]
         assert all(_same_packed(a, b) for a, b in zip(got, ref))
     # the packed form unpacks to what process() returns
     for (t, image), p in zip(items, ref):
@@ -73,7 +74,7 @@ def test_process_many_packed_equals_one_at_a_time(dense_map, camera, rendered_fr
 def test_worker_batches_give_the_in_process_results(dense_map, camera, rendered_frames):
     """Three jobs in flight: the worker measures those waiting together; every answer is the
     in-process one for its own image, in submission order."""
-    from fiducial_ins_ros.detect_worker import DetectorProcess
+    from fiducial_ins_ros.detection_worker import DetectorProcess
 
     cfg = MeasurementConfig()
     ref = MarkerMeasurer(dense_map, camera, cfg)

@@ -252,7 +252,7 @@ def test_the_estimate_is_the_same_whether_detection_runs_in_a_worker_or_in_proce
     """The residuals travel back in the PackedFrame, and the estimator runs where frames are
     applied: a worker process and in-process measurement give the same residuals, the same
     estimate and the same scaled R, bit for bit."""
-    from fiducial_ins_ros.detect_worker import DetectorProcess
+    from fiducial_ins_ros.detection_worker import DetectorProcess
     from fiducial_ins_ros.vision.measurement import MeasurementConfig
 
     images = [image for image, _, _ in rendered_frames[:12]]

@@ -178,16 +178,16 @@ def test_pinhole_jacobian_matches_finite_differences():
 def test_each_result_carries_its_fit_residual_corner_sigma_and_refinement():
     """What the corner noise estimator feeds on: exact corners leave no residual, a corner moved
     by 1 px leaves a 2-dof share of it; ``sigma_px`` is the corner sigma R was computed with (the
-    model's, or sigma_unrefined_px for raw corners), and it all survives the PackedFrame."""
-    from fiducial_ins_ros.vision.measurement import unpack_frame
+    model's, or sigma_unrefined_px for raw corners), and it all survives the worker's
+    PackedFrame (detection_worker/transport.py)."""
+    from fiducial_ins_ros.detection_worker.transport import pack_frame, unpack_frame
 
     m, mm, cam = _measurer()
     ids = np.array([12, 7, 13])
     _, uv, _ = true_corners_px(mm, cam, DOWN, np.array([0.1, 0.0, 1.2]), ids=ids)
     uv[1, 2] += [1.0, 0.0]
     det = Detections(ids, uv, np.array([True, True, False]))
-    packed = m.measure_packed(0.0, det)
-    frame, rep = unpack_frame(packed)
+    frame, rep = unpack_frame(pack_frame(*m.measure(0.0, det)))
     r = {x.marker_id: x for x in rep.results}
     assert r[12].resid2_px2 < 1e-8 and r[12].refined and not r[13].refined
     assert 0.05 < r[7].resid2_px2 < 1.0          # the fit absorbs most of a lone corner's shift

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from fiducial_ins_ros.detection_worker.transport import pack_frame
 from fiducial_ins_ros.sim.render import FloorRenderer, markers_fully_in_view, moving_downward_poses
 from fiducial_ins_ros.vision.measurement import MarkerMeasurer, MeasurementConfig
 from fiducial_ins_ros.vision.tracking import (CameraPose, MarkerTable, TrackInfo, TrackingConfig,
@@ -168,8 +169,8 @@ def test_tracking_off_is_the_full_frame_detection_and_batches_do_not_change_resu
     plain = MarkerMeasurer(dense_map, camera)
     off = MarkerMeasurer(dense_map, camera, MeasurementConfig())
     image = sequence[3][0]
-    a = plain.process_packed(0.1, image)
-    b = off.process_packed(0.1, image, None)
+    a = pack_frame(*plain.process(0.1, image))
+    b = pack_frame(*off.process(0.1, image, None))
     assert a.ids == b.ids and np.array_equal(a.sol, b.sol, equal_nan=True) and b.track is None
     # a batch of keyframes, tracked frames and a fall-back equals each frame alone
     measurer = MarkerMeasurer(dense_map, camera, TRACKING)
@@ -178,9 +179,9 @@ def test_tracking_off_is_the_full_frame_detection_and_batches_do_not_change_resu
                                             (r.track.pose, reports[k - 1].track.pose))
                                  for k, r in enumerate(reports[:5])]
     items = [(j / RATE, f[0]) for j, f in enumerate(sequence[:6])]
-    batch = measurer.process_many_packed(items, priors)
+    batch = [pack_frame(*fr) for fr in measurer.process_many(items, priors)]
     for (t, image), prior, p in zip(items, priors, batch):
-        one = measurer.process_packed(t, image, prior)
+        one = pack_frame(*measurer.process(t, image, prior))
         assert one.ids == p.ids and one.status == p.status
         assert np.array_equal(one.sol, p.sol, equal_nan=True)
         assert one.track.mode == p.track.mode

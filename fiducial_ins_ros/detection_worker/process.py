@@ -1,18 +1,16 @@
 """Marker detection in worker processes, so that it never holds the GIL of the process that runs
 the IMU path (the estimator node) and runs on several cores (the offline run).
 
-A :class:`DetectorProcess` is one worker: a plain ``python -m fiducial_ins_ros.detect_worker``
+A :class:`DetectorProcess` is one worker: a plain ``python -m fiducial_ins_ros.detection_worker``
 child (no rclpy is imported there; not a multiprocessing child either, because spawn and
 forkserver children re-import the parent's main module, which imports rclpy in the node) that
-owns a :class:`~.vision.measurement.MarkerMeasurer`. Images travel through a ring of
+owns a :class:`~..vision.measurement.MarkerMeasurer`. Images travel through a ring of
 ``slots`` shared-memory buffers (one copy, no pickling); the job, the camera model when it
 changed, and the result travel pickled over a private socket pair
-(:mod:`multiprocessing.connection`). The result goes as a
-:class:`~.vision.measurement.PackedFrame` (two arrays and a few lists: a small pickle, where
-the :class:`MarkerFrame` and :class:`FrameReport` took a dataclass and three arrays per marker:
-at 9 markers 0.13 ms to pickle in the worker and 60 us to unpickle here, now 0.04 ms and 30 us
-with the unpacking) and :meth:`recv` makes the two objects of it with
-:func:`~.vision.measurement.unpack_frame`, as ``MarkerMeasurer.process`` does in-process.
+(:mod:`multiprocessing.connection`). The result goes as a :class:`~.transport.PackedFrame`
+(:func:`~.transport.pack_frame`: two arrays and a few lists, a small pickle) and :meth:`recv`
+makes the MarkerFrame and FrameReport of it again (:func:`~.transport.unpack_frame`), the
+objects ``MarkerMeasurer.process`` gives in-process.
 Jobs that are already waiting when the worker takes one (up to ``batch``) are measured
 together and answered in one message. The offline run keeps jobs back (``submit(...,
 send=False)``) and sends them six at a time (:meth:`DetectorProcess.flush`), so that its
@@ -29,11 +27,11 @@ A worker that died is seen as EOF on the socket (:class:`WorkerDied`);
 Results are those of an in-process ``MarkerMeasurer.process`` on the same image (and tracking
 prior): same code and same numbers (tested), so the node and ``fiducial_ins run`` stay equal
 whatever runs where. The worker keeps no state across images that changes results: a tracked
-image's prior (:mod:`.vision.tracking`) travels with its job, built by the parent from earlier
+image's prior (:mod:`..vision.tracking`) travels with its job, built by the parent from earlier
 results; each marker's fit residual and the
 corner sigma its R was computed with travel back in the PackedFrame, and the corner noise is
 estimated from them in the parent, where the frames are applied in their order
-(:class:`~.vision.corner_noise.CornerNoiseEstimator`, test/vision/test_corner_noise.py).
+(:class:`~..vision.corner_noise.CornerNoiseEstimator`, test/vision/test_corner_noise.py).
 """
 from __future__ import annotations
 
@@ -69,7 +67,7 @@ class DetectorProcess:
     :attr:`has_result` is False (the rest of a batch's answers are then read already). Not
     thread-safe: one thread submits and receives, or the caller holds a lock around both.
     ``batch`` (default: ``slots``): how many waiting jobs the worker measures together
-    (``MarkerMeasurer.process_many_packed``: the same results; the refinement's and
+    (``MarkerMeasurer.process_many``: the same results; the refinement's and
     measurement's numpy steps cost about as much for one image's markers as for several
     images', on the default bag's frames 2.0 ms per image alone, 1.3 in threes, 1.1 in sixes);
     it never waits for a batch to fill. ``nice``: the worker lowers its scheduling priority by
@@ -94,7 +92,7 @@ class DetectorProcess:
         self._camera_sent: Any = None
         self._unsent: list[tuple] = []              # messages kept by submit(send=False)
         self._results: deque[tuple] = deque()       # received, not yet returned by recv
-        from .vision.measurement import unpack_frame    # here: the worker imports it after init
+        from .transport import unpack_frame     # here: the worker imports it after init
         self._unpack = unpack_frame
         self.proc: subprocess.Popen | None = None
         self.conn: Connection | None = None
@@ -104,7 +102,7 @@ class DetectorProcess:
     def _start(self) -> None:
         a, b = socket.socketpair()
         env = dict(os.environ)
-        pkg_root = str(Path(__file__).resolve().parent.parent)
+        pkg_root = str(Path(__file__).resolve().parents[2])
         env["PYTHONPATH"] = pkg_root + os.pathsep + env.get("PYTHONPATH", "")
         for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             env[k] = "1"
@@ -115,7 +113,7 @@ class DetectorProcess:
         for k in ("MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_"):
             env.setdefault(k, str(64 << 20))
         try:
-            self.proc = subprocess.Popen([sys.executable, "-m", "fiducial_ins_ros.detect_worker",
+            self.proc = subprocess.Popen([sys.executable, "-m", "fiducial_ins_ros.detection_worker",
                                           str(b.fileno())], pass_fds=[b.fileno()], env=env,
                                          stdin=subprocess.DEVNULL)
         finally:
@@ -195,7 +193,7 @@ class DetectorProcess:
         """Put one image in a free slot and send the job; False (nothing done) when every slot
         is in use. ``send=False`` keeps the job here until :meth:`flush` sends all kept jobs in
         one message, so that the worker measures them as one batch. ``track``: the image's
-        :class:`~.vision.tracking.TrackPrior` (None: full-frame detection). WorkerDied if the
+        :class:`~..vision.tracking.TrackPrior` (None: full-frame detection). WorkerDied if the
         worker is gone."""
         if not self._free:
             return False
@@ -273,7 +271,7 @@ def serve(fd: int) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     import cv2                                      # while the parent is still busy
 
-    from .vision.measurement import MarkerMeasurer
+    from ..vision.measurement import MarkerMeasurer
 
     conn = Connection(fd)
     try:
@@ -356,21 +354,19 @@ def _measure_jobs(measurer: Any, buf: np.ndarray, jobs: list[tuple]) -> list[tup
         return buf[slot, :h * w].reshape(h, w) if data is None else \
             np.frombuffer(data, np.uint8).reshape(h, w)
 
+    from .transport import pack_frame
+
     if len(jobs) > 1:
         try:
-            packed = measurer.process_many_packed([(m[2], image(m)) for m in jobs],
-                                                  [m[7] for m in jobs])
-            return [("ok", m[1], p) for m, p in zip(jobs, packed)]
+            measured = measurer.process_many([(m[2], image(m)) for m in jobs],
+                                             [m[7] for m in jobs])
+            return [("ok", m[1], pack_frame(*fr)) for m, fr in zip(jobs, measured)]
         except Exception:
             pass
     outs = []
     for m in jobs:
         try:
-            outs.append(("ok", m[1], measurer.process_packed(m[2], image(m), m[7])))
+            outs.append(("ok", m[1], pack_frame(*measurer.process(m[2], image(m), m[7]))))
         except Exception as e:                      # reported, the worker goes on
             outs.append(("error", m[1], f"{type(e).__name__}: {e}"))
     return outs
-
-
-if __name__ == "__main__":
-    sys.exit(serve(int(sys.argv[1])))

@@ -1,0 +1,6 @@
+"""``python -m fiducial_ins_ros.detection_worker FD``: one detection worker (:func:`.process.serve`)."""
+import sys
+
+from .process import serve
+
+sys.exit(serve(int(sys.argv[1])))

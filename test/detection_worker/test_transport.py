@@ -1,0 +1,77 @@
+"""The worker's packed form (detection_worker/transport.py): pack_frame then unpack_frame gives
+back every number of the MarkerFrame and FrameReport, for every kind of detection."""
+from __future__ import annotations
+
+import math
+import pickle
+
+import numpy as np
+
+from fiducial_ins_ros.detection_worker.transport import PackedFrame, pack_frame, unpack_frame
+from fiducial_ins_ros.sim.render import true_corners_px
+from fiducial_ins_ros.vision.camera import CameraModel
+from fiducial_ins_ros.vision.detector import Detections
+from fiducial_ins_ros.vision.markers import MarkerMap
+from fiducial_ins_ros.vision.measurement import MarkerMeasurer, MeasurementConfig
+
+DOWN = np.diag([1.0, -1.0, -1.0])
+OBS_FIELDS = ("r_C_iC", "R_C", "r_G_iG", "R_CM", "R_GM", "pose_cov", "corners_n", "corners_cov")
+
+
+def _same(a, b) -> bool:
+    return np.array_equal(np.asarray(a, float), np.asarray(b, float), equal_nan=True)
+
+
+def _measured():
+    """A frame with accepted markers, a raw-cornered one, one too far, one too small, a
+    duplicate and an unmapped id."""
+    mm = MarkerMap.grid(5, 5, 0.5, 0.2)
+    cam = CameraModel.from_fov()
+    m = MarkerMeasurer(mm, cam, MeasurementConfig(max_range_m=1.5))
+    ids = np.array([12, 7, 13, 18, 8, 8])
+    _, uv, _ = true_corners_px(mm, cam, DOWN, np.array([0.1, 0.0, 1.2]), ids=ids)
+    uv[1, 2] += [0.7, -0.3]
+    uv[3] = uv[3].mean(0) + 0.02 * (uv[3] - uv[3].mean(0))              # too small
+    det = Detections(ids, uv, np.array([True, True, False, True, True, True]), unmapped_ids=(999,))
+    far = Detections(np.array([12]), true_corners_px(mm, cam, DOWN, np.array([0.0, 0.0, 1.6]),
+                                                     ids=np.array([12]))[1], np.ones(1, bool))
+    return m.measure_many([0.25, 0.5], [det, far])
+
+
+def test_pack_then_unpack_gives_back_every_number():
+    measured = _measured()
+    statuses = {r.status for _, rep in measured for r in rep.results}
+    assert {"ok", "too_small", "duplicate", "too_far"} <= statuses, statuses
+    for frame, report in measured:
+        packed = pickle.loads(pickle.dumps(pack_frame(frame, report)))   # as the socket has it
+        assert isinstance(packed, PackedFrame)
+        f2, r2 = unpack_frame(packed)
+        assert f2.t == frame.t and r2.t == report.t
+        assert (r2.rejections, r2.unmapped_ids, r2.error) == \
+            (report.rejections, report.unmapped_ids, report.error)
+        assert len(r2.results) == len(report.results)
+        for a, b in zip(r2.results, report.results):
+            assert (a.marker_id, a.status, a.refined) == (b.marker_id, b.status, b.refined)
+            assert _same(a.corners, b.corners)
+            assert (a.r_C_iC is None) == (b.r_C_iC is None)
+            if b.r_C_iC is not None:
+                assert _same(a.r_C_iC, b.r_C_iC) and _same(a.R_C, b.R_C)
+                assert a.resid2_px2 == b.resid2_px2 and a.sigma_px == b.sigma_px
+            else:
+                assert math.isnan(a.resid2_px2)
+        assert [o.marker_id for o in f2.observations] == [o.marker_id for o in frame.observations]
+        for a, b in zip(f2.observations, frame.observations):
+            for name in OBS_FIELDS:
+                assert _same(getattr(a, name), getattr(b, name)), name
+            assert a.size == b.size
+    assert sum(len(f.observations) for f, _ in measured) >= 2
+
+
+def test_an_empty_frame_packs_too():
+    from fiducial_ins_ros.core.measurements import MarkerFrame
+    from fiducial_ins_ros.vision.measurement import FrameReport
+
+    frame, report = MarkerFrame(1.0, ()), FrameReport(1.0, (), {"bad_image": 1}, (), "too small")
+    f2, r2 = unpack_frame(pack_frame(frame, report))
+    assert f2.observations == () and r2.results == () and r2.error == "too small"
+    assert r2.rejections == {"bad_image": 1}
