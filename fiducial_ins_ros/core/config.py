@@ -180,55 +180,62 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
               "stamp (IMU samples and states kept for roll-back and replay)", "s", 0.05, 30.0),
     ParamSpec("history.extra_samples", 64, "IMU samples (and filter states) older than "
               "history.seconds kept before the history is trimmed: it is cut in batches of this "
-              "many, one list deletion per batch instead of one per IMU sample", "", 1, 100000),
+              "many, one list deletion per batch instead of one per IMU sample", "",
+              1, 100000),
     ParamSpec("init.min_markers", 3, "markers needed in one image to initialise automatically "
               "from it", "", 3, 100),
     ParamSpec("init.single_marker", True, "when no image shows init.min_markers markers, start "
               "from the best single marker's four corners (the planar ambiguity resolved by the "
               "accelerometer's up direction)"),
-    ParamSpec("init.still_window", 1.0, "before the start, a window of this length over which the "
-              "IMU stood still gives the gyro bias (and, when it ends at the start, roll and "
-              "pitch)", "s", 0.05, 60.0),
-    ParamSpec("init.still_gyro_std", 0.1, "the IMU counts as still over the window when its gyro "
-              "spread stays below this", "rad/s", 1e-6, 10.0),
-    ParamSpec("init.still_accel_std", 0.3, "... and its specific force spread below this",
-              "m/s^2", 1e-6, 100.0),
-    ParamSpec("init.still_max_age", 60.0, "a still window that ended longer than this before the "
-              "start is not used for the gyro bias", "s", 0.0, 3600.0),
-    ParamSpec("init.still_at_start", 0.25, "a still window that ended at most this long before "
-              "the start also gives roll and pitch", "s", 0.0, 10.0),
-    ParamSpec("init.up_window", 0.1, "at a start in motion (or a single-marker fix), the mean "
-              "specific force over this long before the start gives 'up'", "s", 0.001, 10.0),
-    ParamSpec("init.start_accel_allowance", 1.0, "at a start in motion, the acceleration the "
-              "filter does not know yet in that mean, per axis (1-sigma): it still fixes a small "
-              "single marker's tilt to about 6 deg", "m/s^2", 1e-3, 100.0),
     ParamSpec("time.max_backward_jump", 1.0, "an IMU stamp this much older than the last one (a bag "
               "restarted) resets the filter; smaller steps back are dropped and counted", "s",
               0.0, 3600.0),
     ParamSpec("time.max_imu_gap", 1.0, "no IMU sample for this long resets the filter", "s",
               0.01, 3600.0),
-    # ---- divergence recovery (core/recovery.py, its module docstring) ----
+    # ---- the start-up's IMU checks (core/startup.py's module docstring) ----
+    ParamSpec("init.still_window", 1.0, "a window this long over which the IMU stood still "
+              "before the start gives the gyro bias (and roll and pitch, when it ends at the "
+              "start)", "s", 0.05, 60.0),
+    ParamSpec("init.still_gyro_std", 0.1, "still: the gyro spread over the window stays below "
+              "this", "rad/s", 1e-6, 10.0),
+    ParamSpec("init.still_accel_std", 0.3, "still: the specific force spread stays below this",
+              "m/s^2", 1e-6, 100.0),
+    ParamSpec("init.still_max_age", 60.0, "a still window that ended longer than this before the "
+              "start is not used (the gyro bias may have moved since)", "s", 0.0, 3600.0),
+    ParamSpec("init.still_at_start", 0.25, "roll and pitch from the still window only when it "
+              "ended at most this long before the start (the vehicle may have tilted since)",
+              "s", 0.0, 10.0),
+    ParamSpec("init.up_window", 0.1, "'up' is the mean specific force over this long before a "
+              "fix", "s", 0.001, 10.0),
+    ParamSpec("init.start_accel_allowance", 1.0, "at a start in motion, that mean is gravity "
+              "plus an acceleration the filter does not know yet, up to this per axis "
+              "(1-sigma): it still fixes a small single marker's tilt to about 6 deg", "m/s^2",
+              1e-3, 100.0),
+    # ---- divergence recovery (core/recovery.py's module docstring) ----
     ParamSpec("recovery.fail_fraction", 0.5, "a frame fails when more than this fraction of its "
               "usable markers is gated", "", 0.0, 1.0),
     ParamSpec("recovery.min_frames", 5, "failing frames in a row before a recovery", "", 1, 1000),
-    ParamSpec("recovery.min_frames_single", 15, "failing frames in a row before a frame with one "
-              "marker alone may give the recovery's fix (a sparse map)", "", 1, 10000),
-    ParamSpec("recovery.window_frames", 15, "frames of the windowed NIS of the accepted markers",
-              "", 1, 10000),
-    ParamSpec("recovery.max_window_nis", 6.0, "windowed NIS per dof above this also triggers a "
-              "recovery", "", 1.0, 1e6),
+    ParamSpec("recovery.min_frames_single", 15, "failing frames in a row before a frame that "
+              "shows one marker alone may give the fix: over a sparse map a diverged filter may "
+              "not see two markers at once for a long time, and a lone wrong map entry must "
+              "fail this long first", "", 1, 10000),
+    ParamSpec("recovery.window_frames", 15, "frames of the accepted markers' windowed NIS", "",
+              1, 10000),
+    ParamSpec("recovery.max_window_nis", 6.0, "that windowed NIS per dof above this also counts as "
+              "divergence (its chi-square band is about 0.7-1.4)", "", 1.0, 1e6),
     ParamSpec("recovery.holdoff", 1.0, "after a recovery, the next waits at least this long",
               "s", 0.0, 3600.0),
     ParamSpec("recovery.max_holdoff", 4.0, "the hold-off doubles after each recovery that did not "
-              "hold, up to this", "s", 0.0, 3600.0),
-    ParamSpec("recovery.inflate_tail_z", 4.75, "the bias covariance is inflated when the windowed "
-              "NIS exceeds its chi-square quantile at this many standard normal deviates", "",
-              0.0, 100.0),
-    ParamSpec("recovery.inflate_fraction", 0.25, "the inflation adds this fraction of the initial "
+              "hold (the next one came within five hold-offs), up to this: a persistent fault "
+              "must not leave the filter coasting on the IMU for long", "s", 0.0, 3600.0),
+    ParamSpec("recovery.inflate_tail_z", 4.75, "the bias covariance is inflated (once per window) "
+              "when the windowed NIS exceeds its chi-square quantile at this many standard "
+              "normal deviates (about 1e-6)", "", 0.0, 100.0),
+    ParamSpec("recovery.inflate_fraction", 0.25, "that inflation adds this fraction of the initial "
               "bias covariance", "", 0.0, 100.0),
-    ParamSpec("recovery.fix_agreement", 0.3, "the last two failing frames' pose fixes must agree "
-              "in position within this", "m", 0.0, 100.0),
-    ParamSpec("recovery.fix_agreement_angle", 0.17, "... and in attitude within this", "rad",
+    ParamSpec("recovery.fix_agreement", 0.3, "the pose fixes of the last two failing frames must "
+              "agree within this in position", "m", 0.0, 100.0),
+    ParamSpec("recovery.fix_agreement_angle", 0.17, "... and within this in attitude", "rad",
               0.0, 3.2),
 )
 

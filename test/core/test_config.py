@@ -104,3 +104,21 @@ def test_the_filter_does_not_import_scipy_stats_at_start():
             "print('scipy.stats' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_the_typed_defaults_are_the_tables():
+    """EstimatorConfig's and RecoverySettings' own defaults (a bare ``EstimatorConfig(...)`` or
+    ``RecoverySettings()``) are those of ESTIMATOR_PARAMS, so the two cannot drift apart."""
+    from dataclasses import fields
+
+    from fiducial_ins_ros.core.config import RecoverySettings
+
+    built = EstimatorConfig.default()
+    assert RecoverySettings() == built.recovery
+    for f in fields(EstimatorConfig):
+        if f.name in ("history_s", "history_extra_samples", "init_min_markers",
+                      "init_single_marker", "still_window_s", "still_gyro_std",
+                      "still_accel_std", "still_max_age_s", "still_at_start_s", "up_window_s",
+                      "start_accel_allowance", "max_backward_jump_s", "max_imu_gap_s",
+                      "adapt_min_frames", "adapt_settle"):
+            assert f.default == getattr(built, f.name), f.name
