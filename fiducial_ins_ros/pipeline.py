@@ -140,15 +140,14 @@ class Pipeline:
         self.settings = settings
         self.config = config = settings.estimator
         self.marker_map = marker_map
-        o = settings
         self.fusion = FusionEstimator(config)
         self.fusion.on_frame_update = self._record_update   # also frames applied later
         self.time = TimeBase()
         # the camera's corner noise from the fit residuals, fed in the order frames are applied;
         # its prior is the measurement's corner model
         self.corner_noise = CornerNoiseEstimator(replace(
-            o.corner_noise, prior_px=o.measurement.sigma_px,
-            prior_edge_px=o.measurement.sigma_edge_px))
+            settings.corner_noise, prior_px=settings.measurement.sigma_px,
+            prior_edge_px=settings.measurement.sigma_edge_px))
         self.lock = threading.RLock()
         self.camera: CameraModel | None = None
         self._local = threading.local()     # one MarkerMeasurer per thread and camera

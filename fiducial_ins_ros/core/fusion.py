@@ -97,12 +97,12 @@ class FusionEstimator:
 
     @property
     def adapter(self):
-        """The process-noise adaptation (:class:`.adaptation.ProcessNoiseAdapter`), None when off."""
+        """The process-noise adaptation (:class:`.adaptation.ProcessNoiseAdapter`); None: off."""
         return self.policy.adapter
 
     @property
     def last_still(self):
-        """The last still IMU window seen before the start (:class:`.initialization.StillWindow`)."""
+        """The last still IMU window before the start (:class:`.initialization.StillWindow`)."""
         return self.startup.last_still
 
     @property

@@ -2,7 +2,9 @@
 
 A filter whose state has left the truth gates every marker it sees, frame after frame: the
 markers are fine, the prediction is not. :class:`RecoveryMonitor` watches the applied frames and
-says when to re-initialise:
+says when to re-initialise (its numbers, named below by their
+:class:`~.config.RecoverySettings` fields, are the ``recovery.`` keys of the configuration;
+:mod:`.policy` carries out what it asks):
 
 * *most* of a frame's usable markers gated (more than ``fail_fraction``) for ``min_frames``
   frames in a row, or the windowed NIS per degree of freedom of the accepted markers above

@@ -1,4 +1,5 @@
-"""``python -m fiducial_ins_ros.detection_worker FD``: one detection worker (:func:`.process.serve`)."""
+"""``python -m fiducial_ins_ros.detection_worker FD``: one detection worker, serving the socket
+FD (:func:`.process.serve`)."""
 import sys
 
 from .process import serve

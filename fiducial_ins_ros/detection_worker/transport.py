@@ -66,21 +66,25 @@ def pack_frame(frame: MarkerFrame, report: FrameReport) -> PackedFrame:
     sol = np.full((n, SOL_COLUMNS), np.nan)
     has = [r.r_C_iC is not None for r in results]
     corners = np.array([r.corners for r in results], float) if n else _NO_CORNERS
-    obs = iter(frame.observations)
-    for k, r in enumerate(results):
-        if not has[k]:
-            continue
-        row = sol[k]
-        row[_SOL["r_C"]], row[_SOL["R_C"]] = r.r_C_iC, np.ravel(r.R_C)
-        row[_SOL["resid2"]], row[_SOL["sigma"]] = r.resid2_px2, r.sigma_px
-        row[_SOL["refined"]] = 1.0 if r.refined else 0.0
-        if r.status == "ok":
-            o = next(obs)
-            row[_SOL["r_G"]], row[_SOL["R_CM"]] = o.r_G_iG, np.ravel(o.R_CM)
-            row[_SOL["R_GM"]], row[_SOL["pose_cov"]] = np.ravel(o.R_GM), np.ravel(o.pose_cov)
-            row[_SOL["corners_n"]] = np.ravel(o.corners_n)
-            row[_SOL["corners_cov"]] = np.asarray(o.corners_cov)[_BLOCK_ROWS, _BLOCK_COLS].ravel()
-            row[_SOL["size"]] = o.size
+    solved = [r for r in results if r.r_C_iC is not None]
+    if solved:
+        rows = [k for k in range(n) if has[k]]
+        sol[rows, _SOL["r_C"]] = np.array([r.r_C_iC for r in solved])
+        sol[rows, _SOL["R_C"]] = np.array([r.R_C for r in solved]).reshape(-1, 9)
+        sol[rows, _SOL["resid2"]] = [r.resid2_px2 for r in solved]
+        sol[rows, _SOL["sigma"]] = [r.sigma_px for r in solved]
+        sol[rows, _SOL["refined"]] = [1.0 if r.refined else 0.0 for r in solved]
+    obs = frame.observations
+    if obs:
+        rows = [k for k, r in enumerate(results) if r.status == "ok"]
+        sol[rows, _SOL["r_G"]] = np.array([o.r_G_iG for o in obs])
+        sol[rows, _SOL["R_CM"]] = np.array([o.R_CM for o in obs]).reshape(-1, 9)
+        sol[rows, _SOL["R_GM"]] = np.array([o.R_GM for o in obs]).reshape(-1, 9)
+        sol[rows, _SOL["pose_cov"]] = np.array([o.pose_cov for o in obs]).reshape(-1, 36)
+        sol[rows, _SOL["corners_n"]] = np.array([o.corners_n for o in obs]).reshape(-1, 8)
+        sol[rows, _SOL["corners_cov"]] = np.array(
+            [o.corners_cov for o in obs])[:, _BLOCK_ROWS, _BLOCK_COLS].reshape(-1, 16)
+        sol[rows, _SOL["size"]] = [o.size for o in obs]
     return PackedFrame(frame.t, [r.marker_id for r in results], [r.status for r in results],
                        corners, sol, has, report.rejections, report.unmapped_ids, report.error,
                        report.detect_ms, report.measure_ms, report.track)

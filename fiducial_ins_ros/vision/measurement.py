@@ -387,6 +387,14 @@ def normalized_corner_cov(camera: CameraModel, xn: np.ndarray, sigma_px) -> np.n
     return s2 * (Ji @ np.swapaxes(Ji, -1, -2))
 
 
+def _block_diagonal(c: np.ndarray) -> np.ndarray:
+    """:func:`corner_blocks` of m markers at once: (m, 4, 2, 2) -> (m, 8, 8)."""
+    out = np.zeros((c.shape[0], 8, 8))
+    for k in range(4):
+        out[:, 2 * k:2 * k + 2, 2 * k:2 * k + 2] = c[:, k]
+    return out
+
+
 def corner_blocks(c: np.ndarray) -> np.ndarray:
     """The (8, 8) block-diagonal covariance of four corners from their 2 x 2 blocks (4, 2, 2)."""
     out = np.zeros((8, 8))
@@ -595,7 +603,8 @@ class _BatchSolution(NamedTuple):
     """Measurement (7) of the N detections of a batch of frames, by detection (NaN where a
     detection has no solution): r_C (N, 3), R_C (N, 3, 3), resid2 (N,), sigma (N,) [px],
     refined (N,), R_CM (N, 3, 3), pose_cov (N, 6, 6), corners_n (N, 4, 2), corners_cov
-    (N, 4, 2, 2), size (N,), and for the accepted ones the map's r_G (N, 3) and R_GM (N, 3, 3)."""
+    (N, 8, 8) (block-diagonal, :func:`corner_blocks`), size (N,), and for the accepted ones the
+    map's r_G (N, 3) and R_GM (N, 3, 3)."""
 
     r_C: np.ndarray
     R_C: np.ndarray
@@ -616,7 +625,7 @@ class _BatchSolution(NamedTuple):
         return _BatchSolution(np.full((N, 3), nan), np.full((N, 3, 3), nan), np.full(N, nan),
                               np.full(N, nan), np.zeros(N, bool), np.full((N, 3, 3), nan),
                               np.full((N, 6, 6), nan), np.full((N, 4, 2), nan),
-                              np.full((N, 4, 2, 2), nan), np.full(N, nan), np.full((N, 3), nan),
+                              np.full((N, 8, 8), nan), np.full(N, nan), np.full((N, 3), nan),
                               np.full((N, 3, 3), nan))
 
 
@@ -851,7 +860,7 @@ class MarkerMeasurer:
         sol.r_C[todo], sol.R_C[todo], sol.resid2[todo], sol.sigma[todo] = r_C, R_C, resid2, sigma
         sol.refined[todo], sol.R_CM[todo], sol.pose_cov[todo] = ~unref[todo], R_CM, pose_cov
         sol.corners_n[todo], sol.size[todo] = xn, sizes
-        sol.corners_cov[todo] = normalized_corner_cov(self.camera, xn, sigma)
+        sol.corners_cov[todo] = _block_diagonal(normalized_corner_cov(self.camera, xn, sigma))
         for k, g, f, o in zip(todo, ok.tolist(), far.tolist(), oblique.tolist()):
             has[k] = g
             status[k] = "pnp_failed" if not g else "too_far" if f else \
@@ -886,8 +895,7 @@ class MarkerMeasurer:
             if st == "ok":
                 obs.append(MarkerObservation(mid, sol.r_C[k], sol.R_C[k], sol.r_G[k], sol.R_CM[k],
                                              sol.R_GM[k], sol.pose_cov[k], sol.corners_n[k],
-                                             corner_blocks(sol.corners_cov[k]),
-                                             float(sol.size[k])))
+                                             sol.corners_cov[k], float(sol.size[k])))
         t = float(t)
         return MarkerFrame(t, tuple(obs)), FrameReport(t, tuple(results), rej, unmapped_ids)
 
