@@ -84,5 +84,8 @@ def test_node_publishes_the_bias_estimate_after_each_applied_frame(tmp_path, dom
     with probe.lock:
         node_keys = set().union(*(values_of(d) for d in probe.diag))
     run_keys = set(values_of(last.status[0]))
-    assert run_keys - node_keys == set()
+    # a count by reason appears once its event happened: whether the node, under load, gated a
+    # marker in its 3 s (it may drop other images than the run) is not the point here
+    by_reason = ("filter.", "markers_rejected.")
+    assert {k for k in run_keys - node_keys if not k.startswith(by_reason)} == set()
     assert {"level", "markers_accepted", "rate.imu_received_hz", "last_nis"} <= run_keys
