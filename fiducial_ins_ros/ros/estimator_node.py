@@ -14,7 +14,7 @@ thread of its own that waits on it alone (an rclpy wait set with one subscriptio
 round per message) and runs convert, predict, publish; with ``imu_reader:=executor`` the
 executor runs it like any callback. The executor thread runs camera_info, the image callback
 (convert, check, hand over), the services and the timers. Detection runs in a worker process
-(:class:`~fiducial_ins_ros.detect_worker.DetectorProcess`: images through shared memory, no
+(:class:`~fiducial_ins_ros.detection_worker.DetectorProcess`: images through shared memory, no
 rclpy there), so it never holds this process's GIL; a result thread applies its results at the
 image's own stamp (roll-back and IMU replay in the fusion) under the pipeline's lock. The
 worker has one image at a time, so with ``vision.tracking`` each image's prior is built from
@@ -61,11 +61,11 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from ..core.rotations import quat_xyzw_to_euler
-from ..detect_worker import DetectorProcess, WorkerDied
+from ..detection_worker import DetectorProcess, WorkerDied
 from ..vision.tracking import TrackScheduler
 from ..errors import FiducialInsError, InputRejected
 from ..io.cdr import ImuBiasEncoder, OdometryEncoder, PathEncoder
-from ..pipeline import (LEVEL_NAMES, Pipeline, PipelineOptions, estimator_config_from_params,
+from ..pipeline import (LEVEL_NAMES, Pipeline, PipelineConfig,
                         pipeline_from_params)
 from . import conversions as cv
 from . import feed
@@ -152,14 +152,21 @@ class EstimatorNode(Node):
         self.world = values["frames.world"]
         self.body = values["frames.body"]
         self._log_config(values)
-        log = self.get_logger()
-        # ---- I/O ------------------------------------------------------------------------------
         # Outputs first, then the pipeline and the warm-up, then the inputs: the node subscribes
         # to its sensors only once it can process them at their rate, so that a publisher that
         # waits for subscribers (sim_node's wait_for_subscribers) waits until it is ready.
-        imu_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=values["imu_queue_depth"],
-                             reliability=ReliabilityPolicy.BEST_EFFORT,
-                             durability=DurabilityPolicy.VOLATILE)
+        self._create_outputs()
+        self._create_pipeline(values)
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._subscribe(values, steady)
+        self._start_detection(values, steady)
+        self._init_output_state(values)
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self.get_logger().info(f"ready; waiting for data: {self.pipe.waiting_reason()}")
+
+    def _create_outputs(self) -> None:
+        """The publishers: odometry, path, markers, diagnostics, bias estimates."""
         out_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                              reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.VOLATILE)
@@ -171,14 +178,25 @@ class EstimatorNode(Node):
         self.pub_bias = self.create_publisher(Imu, "/fiducial_ins/imu_bias", 10)
         self._bias_enc = ImuBiasEncoder(self.body)
         self._bias_due = False
+
+    def _create_pipeline(self, values: dict[str, Any]) -> None:
+        """The pipeline, warmed up (``warm_up``) before any input is subscribed."""
         self.compressed = bool(values["image.compressed"])
         self.pipe: Pipeline = pipeline_from_params(values)
         self.pipe.frame_listeners.append(self._on_frame_update)
         if values["warm_up"]:
             w = warm_up(values)
-            log.info(f"warmed up in {w['seconds']:.2f} s ({w['imu']:.0f} IMU samples, "
-                     f"{w['images']:.0f} images, {w['updates']:.0f} marker updates, "
-                     f"{w['states']:.0f} states; compiled steps loaded or compiled)")
+            self.get_logger().info(
+                f"warmed up in {w['seconds']:.2f} s ({w['imu']:.0f} IMU samples, "
+                f"{w['images']:.0f} images, {w['updates']:.0f} marker updates, "
+                f"{w['states']:.0f} states; compiled steps loaded or compiled)")
+
+    def _subscribe(self, values: dict[str, Any], steady: Clock) -> None:
+        """The inputs (the IMU on its own thread or the executor's, camera, commands), TF and
+        the timers."""
+        imu_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=values["imu_queue_depth"],
+                             reliability=ReliabilityPolicy.BEST_EFFORT,
+                             durability=DurabilityPolicy.VOLATILE)
         # camera_info first: when both are ready in one executor round, it is taken first
         self.create_subscription(CameraInfo, "/camera/camera_info", self._on_camera_info,
                                  qos_profile_sensor_data)
@@ -206,7 +224,6 @@ class EstimatorNode(Node):
                                      qos_profile_sensor_data)
         self.create_subscription(PoseWithCovarianceStamped, "~/set_pose", self._on_set_pose, 10)
         self.create_service(Trigger, "~/reset", self._on_reset)
-        steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(values["diagnostics.period"], self._publish_diagnostics, clock=steady)
         self.create_timer(values["path.publish_period"], self._publish_path, clock=steady)
         self._tf = None
@@ -216,15 +233,17 @@ class EstimatorNode(Node):
 
                 self._tf = TransformBroadcaster(self)
             except ImportError:
-                log.warning("TF is off: tf2_ros is not importable here; world -> body is still "
-                            "published as /fiducial_ins/odom")
-        # ---- detection worker process and its result thread -----------------------------------
+                self.get_logger().warning("TF is off: tf2_ros is not importable here; world -> "
+                                          "body is still published as /fiducial_ins/odom")
+
+    def _start_detection(self, values: dict[str, Any], steady: Clock) -> None:
+        """The detection worker process and its result thread, and the IMU thread."""
         self._cond = threading.Condition()
         self._queue: deque[tuple[int, float, np.ndarray, Any, int]] = deque()  # waiting images
         self._jobs: dict[int, tuple[float, int]] = {}      # sent to the worker: job -> (t, ns)
         # tracking (vision/tracking.py): one job at a time in the worker, so frame i's prior is
         # built once frame i - 1's result was recorded, as in fiducial_ins run
-        self._track = TrackScheduler(self.pipe.options.measurement.tracking)
+        self._track = TrackScheduler(self.pipe.settings.measurement.tracking)
         self._job_frame: dict[int, int] = {}
         self._job_ids = iter(range(1, 1 << 62))
         self._in_detection: list[float] = []          # stamps queued or being detected
@@ -238,9 +257,9 @@ class EstimatorNode(Node):
         self._stop = False
         self._detector_config: Any = None          # vision settings changed at runtime, to apply
         self._restart_walls: deque[float] = deque(maxlen=5)
-        self._detector = DetectorProcess(self.pipe.marker_map, self.pipe.options.measurement,
+        self._detector = DetectorProcess(self.pipe.marker_map, self.pipe.settings.measurement,
                                          slots=2)
-        log.info(f"detection worker process {self._detector.pid} started")
+        self.get_logger().info(f"detection worker process {self._detector.pid} started")
         self._worker = threading.Thread(target=self._result_loop, name="detection-results",
                                         daemon=True)
         self._worker.start()
@@ -248,7 +267,9 @@ class EstimatorNode(Node):
         if self._imu_handle is not None:
             self._imu_thread = threading.Thread(target=self._imu_loop, name="imu", daemon=True)
             self._imu_thread.start()
-        # ---- state for outputs ----------------------------------------------------------------
+
+    def _init_output_state(self, values: dict[str, Any]) -> None:
+        """What the outputs keep between messages: path, map, latency statistics, encoders."""
         self._path: deque = deque(maxlen=int(values["path.max_length"]))
         self._path_period_ns = int(values["path.period"] * 1e9)
         self._last_path_ns: int | None = None
@@ -271,9 +292,6 @@ class EstimatorNode(Node):
         self._path_enc = PathEncoder(self.world)
         self._nan_logged = False
         self._rejections_logged: dict[str, int] = {}
-        self.add_on_set_parameters_callback(self._check_parameters)
-        self.add_post_set_parameters_callback(self._apply_parameters)
-        log.info(f"ready; waiting for data: {self.pipe.waiting_reason()}")
 
     # ---- start-up --------------------------------------------------------------------------------
     def _log_config(self, values: dict[str, Any]) -> None:
@@ -359,16 +377,14 @@ class EstimatorNode(Node):
         old, self.values = self.values, new
         pipe = self.pipe
         with pipe.lock:
-            old_fresh = Pipeline(pipe.config, pipe.marker_map, pipe.options)
-            new_fresh = Pipeline(estimator_config_from_params(new), pipe.marker_map,
-                                 PipelineOptions.from_params(new))
-            for obj, a, b in ((pipe, old_fresh, new_fresh),
-                              (pipe.fusion, old_fresh.fusion, new_fresh.fusion),
-                              (pipe.fusion.ekf, old_fresh.fusion.ekf, new_fresh.fusion.ekf)):
-                adopt_configuration(obj, a, b)
-        if pipe.options.measurement != old_fresh.options.measurement:
+            old_fresh = Pipeline(pipe.settings, pipe.marker_map)
+            new_fresh = Pipeline(PipelineConfig.from_params(new), pipe.marker_map)
+            for part in (lambda p: p, lambda p: p.fusion, lambda p: p.fusion.ekf,
+                         lambda p: p.fusion.startup, lambda p: p.fusion.policy):
+                adopt_configuration(part(pipe), part(old_fresh), part(new_fresh))
+        if pipe.settings.measurement != old_fresh.settings.measurement:
             with self._cond:      # the worker measures with its own copy: the result thread,
-                self._detector_config = pipe.options.measurement     # which owns it, restarts it
+                self._detector_config = pipe.settings.measurement     # which owns it, restarts it
         self._path_period_ns = int(new["path.period"] * 1e9)
         if new["path.max_length"] != self._path.maxlen:
             self._path = deque(self._path, maxlen=int(new["path.max_length"]))
