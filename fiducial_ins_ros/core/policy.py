@@ -84,7 +84,8 @@ class FaultPolicy:
         """Watch the update ``fu`` of ``frame`` (from the prior ``x_prior``, ``P_prior``): adapt
         Q, inflate the bias covariance when asked; the monitor's action (a ``recover`` is the
         caller's to carry out, :meth:`recovery_start`)."""
-        action = self.recovery.check(frame, fu) if self.recovery is not None else None
+        action = (self.recovery.check(frame, fu, (x_prior, P_prior))
+                  if self.recovery is not None else None)
         a = self.adapter
         if a is not None:
             if action is not None:

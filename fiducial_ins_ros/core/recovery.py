@@ -9,7 +9,8 @@ says when to re-initialise (its numbers, named below by their
 * *most* of a frame's usable markers gated (more than ``fail_fraction``) for ``min_frames``
   frames in a row, or the windowed NIS per degree of freedom of the accepted markers above
   ``max_window_nis`` over the last ``window_frames`` frames (its chi-square band is about
-  0.7-1.4 for 15 frames of a few markers), and
+  0.7-1.4 for 15 frames of a few markers; each marker counts by its position's NIS, 3 dof,
+  also where the corners measured it: :func:`position_nis`), and
 * a fresh pose fix from those same frames is self-consistent: at least two markers support it
   (three or more solved together with their residuals inside the gate, or two single-marker
   fixes that agree), and the fixes of the last two failing frames agree with each other; after
@@ -45,8 +46,11 @@ import numpy as np
 from .config import EstimatorConfig, RecoverySettings  # noqa: F401 (re-exported)
 from .ekf import FrameUpdate
 from .initialization import PoseFix, pose_from_markers, pose_from_single_marker
-from .measurements import MarkerFrame
+from .measurements import MarkerFrame, MarkerObservation
+from .model import linearize_markers
 from .rotations import euler_to_D
+from .state import N_STATE
+from .update_kernel import gate_blocks_c
 
 
 class Action(NamedTuple):
@@ -62,6 +66,22 @@ def chi2_upper(dof: float, z: float) -> float:
     deviates (Wilson-Hilferty: within a few per cent for dof >= 3, ample for a trigger)."""
     a = 2.0 / (9.0 * dof)
     return dof * (1.0 - a + z * math.sqrt(a)) ** 3
+
+
+def position_nis(x: np.ndarray, P: np.ndarray, observations, config: EstimatorConfig
+                 ) -> np.ndarray:
+    """The NIS (q,) of measurement (7) (each marker's position, 3 dof) of ``observations``
+    against the state ``x``, ``P``. Where a marker is measured by its corners (8 dof) the
+    monitor uses this instead of the update's own NIS: an attitude or gyro-bias error shows in
+    the position as much as in the corners, but the corners' other five degrees of freedom add
+    their chi-square spread without adding to the signal, so the window's NIS per dof rises
+    about half as much (a 0.1 rad/s gyro bias step then went unnoticed for more than 2 s)."""
+    r_G = np.array([o.r_G_iG for o in observations], float).reshape(-1, 3)
+    h, H = linearize_markers(x, r_G, config.D_CB, config.r_B_CB)
+    H = H.reshape(-1, 3, N_STATE)
+    S = H @ P @ H.transpose(0, 2, 1) + np.array([o.R_C for o in observations], float)
+    nu = np.array([o.r_C_iC for o in observations], float) - h
+    return gate_blocks_c(np.ascontiguousarray(S), np.ascontiguousarray(nu), math.inf)[0]
 
 
 def supported_fix(frame: MarkerFrame, config: EstimatorConfig,
@@ -129,16 +149,27 @@ class RecoveryMonitor:
         self._window.clear()
         self._fixes.clear()
 
-    def check(self, frame: MarkerFrame, fu: FrameUpdate) -> Action | None:
+    def check(self, frame: MarkerFrame, fu: FrameUpdate,
+              prior: tuple[np.ndarray, np.ndarray] | None = None) -> Action | None:
+        """``prior``: the state and covariance the frame was applied to; with it, markers
+        measured by their corners count in the window by their position's NIS
+        (:func:`position_nis`)."""
         s = self.settings
-        usable = [r for r in fu.results if r.accepted or r.reason == "marker_gated"]
+        usable = [(r, o) for r, o in zip(fu.results, frame.observations)
+                  if r.accepted or r.reason == "marker_gated"]
         if not usable:
             return None
-        gated = sum(1 for r in usable if not r.accepted)
+        gated = sum(1 for r, _ in usable if not r.accepted)
         # the window holds the accepted markers' NIS: a gated outlier (one wrong map entry) is
         # the gate's business, a filter that accepts markers far outside their band is not fine
-        self._window.append((sum(r.nis for r in usable if r.accepted),
-                             sum(r.dof for r in usable if r.accepted)))
+        accepted = [(r, o) for r, o in usable if r.accepted]
+        own = [r for r, _ in accepted if r.dof == 3 or prior is None]
+        by_corners = [o for r, o in accepted if r.dof != 3 and prior is not None]
+        nis, dof = sum(r.nis for r in own), sum(r.dof for r in own)
+        if by_corners:
+            nis += float(position_nis(prior[0], prior[1], by_corners, self.config).sum())
+            dof += 3 * len(by_corners)
+        self._window.append((nis, dof))
         failing = gated > s.fail_fraction * len(usable)
         self._failed = self._failed + 1 if failing else 0
         nis, dof = map(sum, zip(*self._window))

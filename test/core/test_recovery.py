@@ -80,10 +80,16 @@ def test_an_injected_state_error_is_recovered_within_two_seconds(dense_run, nomi
     assert rec and "diverged" in rec[0].message and 5.0 < rec[0].t < 6.0
 
 
-def test_an_unmodelled_gyro_bias_step_is_recovered_within_two_seconds(dense_run, nominal_error):
-    est = FusionEstimator(dense_run.estimator)
+@pytest.mark.parametrize("measurement", ["position", "corners"])
+def test_an_unmodelled_gyro_bias_step_is_recovered_within_two_seconds(dense_run, nominal_error,
+                                                                      measurement):
+    """In both measurement modes: the monitor judges every marker by its position's NIS
+    (:func:`.recovery.position_nis`), so the corners' extra degrees of freedom do not dilute the
+    bias's signal (with their own 8-dof NIS it was 4.6 cm off 2 s after the step)."""
+    est = FusionEstimator(replace(dense_run.estimator, update_measurement=measurement))
     t, err = feed(dense_run, est, t_fault=5.0, gyro_step=np.array([0.1, 0.0, 0.0]))
     assert_recovered(t, err, nominal_error)
+    assert est.all_counters()["bias_inflations"] >= 1
 
 
 def test_a_wrong_map_entry_triggers_no_recovery(dense_run):
