@@ -68,11 +68,11 @@ fiducial_ins:
       # What a marker contributes: "position" (its position relative to the camera, seed (7), 3
       # numbers) or "corners" (its four corners' undistorted image coordinates predicted from the
       # state through its mapped pose and size, 8 numbers, gated on 8 dof: one marker observes
-      # yaw). Markers without corners (the signal-level simulator) give their position. Corners:
-      # pose NEES 5.6-8.9 (6 dof) against 7.3-11.2 and lower position RMSE in 5 of 6 realistic
-      # cases, but an unmodelled 0.1 rad/s gyro-bias step is not absorbed within 2 s (README).
-      # Default position.
-      measurement: position
+      # yaw). Markers without corners (the signal-level simulator) give their position. Corners,
+      # realistic profile, 20 runs per case: pose NEES (6 dof) 6.7-9.5 in every case against
+      # 8.1-12.1, position RMSE lower in 5 of 6 cases (figure-eight sparse 16.0 against 22.9 mm);
+      # the injected faults of issue 11 are recovered in both modes (README). Default corners.
+      measurement: corners
       # Iterated-EKF relinearisations per image at most; used only after a large correction
       # (start-up, after an outage). 1 gives the plain EKF. Default 5.
       max_iterations: 5

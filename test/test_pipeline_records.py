@@ -12,6 +12,7 @@ import pytest
 from rosbags.typesys import Stores, get_typestore
 
 from fiducial_ins_ros.cli import main as cli_main
+from fiducial_ins_ros.core.config import EstimatorConfig
 from fiducial_ins_ros.errors import BagError, ConfigError
 from fiducial_ins_ros.io.bag import BagReader, BagWriter
 from fiducial_ins_ros.io.cdr import FRAME_UPDATE_FIELDS
@@ -85,7 +86,9 @@ def test_run_records_diagnostics_biases_and_per_image_updates(ran):
     assert np.array_equal(stamps, [t for t, _ in fu])       # log time = the image's stamp
     assert col["accepted"].sum() == s.markers_accepted     # the start-up fix is no update
     assert col["gated"].sum() == s.rejections.get("markers_rejected.marker_gated", 0)
-    assert np.array_equal(col["nis_dof"], 3 * col["accepted"])
+    # the defaults' measurement: every rendered marker carries its corners (8 dof) or not (3)
+    dof = 8 if EstimatorConfig.default().update_measurement == "corners" else 3
+    assert np.array_equal(col["nis_dof"], dof * col["accepted"])
     assert np.all(col["accepted"] + col["gated"] <= col["markers"])
     ok = col["accepted"] > 0
     assert np.all(col["nis_accepted"][ok] > 0) and np.all(col["nis_max"][ok] > 0)

@@ -59,7 +59,7 @@ from collections import deque
 import numpy as np
 
 from .config import EstimatorConfig
-from .ekf import FrameUpdate
+from .ekf import FrameUpdate, position_innovations
 from .measurements import MarkerFrame
 from .model import H_markers
 
@@ -115,18 +115,19 @@ class ProcessNoiseAdapter:
         t = fu.t
         if t - self._t_start < c.adapt_settle:
             return False
-        idx = [i for i, r in enumerate(fu.results) if r.accepted and np.shape(r.innovation) == (3,)]
+        idx = [i for i, r in enumerate(fu.results) if r.accepted]
         self.markers_gated += sum(r.reason == "marker_gated" for r in fu.results)
         if len(idx) >= 2:
-            r_G = np.array([frame.observations[i].r_G_iG for i in idx], float)
-            H = H_markers(x_prior, r_G, D_CB)                       # (3q, 15), seed (9)
+            obs = [frame.observations[i] for i in idx]
+            # measurement (7)'s innovations at the prior, also where the corners measured
+            nu, S = position_innovations(x_prior, P_prior, obs, D_CB, c.r_B_CB)
+            H = H_markers(x_prior, np.array([o.r_G_iG for o in obs], float), D_CB)  # (3q, 15)
             q = len(idx)
             try:        # whiten each marker by its own S: every axis counts by its information
-                Li = np.linalg.inv(np.linalg.cholesky(np.array([fu.results[i].S for i in idx])))
+                Li = np.linalg.inv(np.linalg.cholesky(S))
             except np.linalg.LinAlgError:
                 return False
-            nu = np.einsum("qab,qb->qa", Li,
-                           np.array([fu.results[i].innovation for i in idx], float))
+            nu = np.einsum("qab,qb->qa", Li, nu)
             Hw = np.einsum("qab,qbn->qan", Li, H.reshape(q, 3, -1)).reshape(3 * q, -1)
             C = Hw @ P_prior @ Hw.T
             blocks = np.trace(C.reshape(q, 3, q, 3), axis1=1, axis2=3)       # tr(H_i P H_j^T)

@@ -141,7 +141,7 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("update.marker_yaw", True, "when an image gives fewer than three accepted markers, "
               "also use their in-plane rotation from their four corners after the position update "
               "(7) (core/marker_yaw.py): with one marker in view it is what observes yaw"),
-    ParamSpec("update.measurement", "position", "what a marker contributes: 'position', its "
+    ParamSpec("update.measurement", "corners", "what a marker contributes: 'position', its "
               "position relative to the camera (seed (7)), or 'corners', its four corners' "
               "undistorted image coordinates predicted from the state through its mapped pose "
               "and size (core/corners.py: 8 numbers, so one marker in view observes yaw); "
@@ -428,7 +428,7 @@ class EstimatorConfig:
     update_max_iterations: int
     initial_sigmas: np.ndarray = field(repr=False)  # (15,) 1-sigma per state
     map_position_sigma: float = 0.0                 # [m] per axis, added to every R of (7)
-    update_measurement: str = "position"            # "position" (7) or "corners" (core/corners)
+    update_measurement: str = "corners"             # "position" (7) or "corners" (core/corners)
     update_marker_yaw: bool = False
     camera_time_offset: float = 0.0                 # [s] t_IMU = t_cam + this
     adapt_process_noise: bool = False               # core/adaptation.py

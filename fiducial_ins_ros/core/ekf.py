@@ -41,7 +41,7 @@ from .config import EstimatorConfig
 from .corners import corner_arrays, corner_noise, has_corners, linearize_corners
 from .marker_yaw import yaw_measurements
 from .measurements import ImuSample, MarkerFrame, MarkerObservation
-from .model import SINGULARITY_COS
+from .model import SINGULARITY_COS, linearize_markers
 from .predict_kernel import predict_step
 from .state import ATT, BIAS_ACC, BIAS_GYR, N_STATE, VEL
 from .update_kernel import (FrameSolution, GainStep, UpdateStatus, frame_update, gate_blocks_c,
@@ -489,6 +489,19 @@ def _stack_observations(obs) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None
     return YG[:, 0], R, YG[:, 1]
 
 
+def position_innovations(x: np.ndarray, P: np.ndarray, observations, D_CB: np.ndarray,
+                         r_B_CB: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(nu (q, 3), S (q, 3, 3))``: measurement (7)'s innovation of each observation against
+    the state x, P and its covariance ``H P H^T + R``, whatever measurement the update used.
+    What watches the filter (:mod:`.recovery`, :mod:`.adaptation`) judges every marker by it,
+    so that its statistic does not change with ``update.measurement``."""
+    r_G = np.array([o.r_G_iG for o in observations], float).reshape(-1, 3)
+    h, H = linearize_markers(x, r_G, D_CB, r_B_CB)
+    H = H.reshape(-1, 3, N_STATE)
+    S = H @ P @ H.transpose(0, 2, 1) + np.array([o.R_C for o in observations], float)
+    return np.array([o.r_C_iC for o in observations], float) - h, S
+
+
 def _rejected(marker_id: int, reason: str) -> UpdateResult:
     return UpdateResult(marker_id, np.full(3, np.nan), np.full((3, 3), np.nan), math.nan, False, reason)
 
@@ -518,4 +531,5 @@ def _normalize_angles(x: np.ndarray) -> np.ndarray:
 
 
 __all__ = ["Ekf", "EkfSnapshot", "FrameUpdate", "PredictResult", "UpdateResult", "SINGULARITY_COS",
+           "position_innovations",
            "linear_update"]

@@ -44,12 +44,10 @@ from typing import NamedTuple
 import numpy as np
 
 from .config import EstimatorConfig, RecoverySettings  # noqa: F401 (re-exported)
-from .ekf import FrameUpdate
+from .ekf import FrameUpdate, position_innovations
 from .initialization import PoseFix, pose_from_markers, pose_from_single_marker
 from .measurements import MarkerFrame, MarkerObservation
-from .model import linearize_markers
 from .rotations import euler_to_D
-from .state import N_STATE
 from .update_kernel import gate_blocks_c
 
 
@@ -71,16 +69,13 @@ def chi2_upper(dof: float, z: float) -> float:
 def position_nis(x: np.ndarray, P: np.ndarray, observations, config: EstimatorConfig
                  ) -> np.ndarray:
     """The NIS (q,) of measurement (7) (each marker's position, 3 dof) of ``observations``
-    against the state ``x``, ``P``. Where a marker is measured by its corners (8 dof) the
-    monitor uses this instead of the update's own NIS: an attitude or gyro-bias error shows in
-    the position as much as in the corners, but the corners' other five degrees of freedom add
-    their chi-square spread without adding to the signal, so the window's NIS per dof rises
-    about half as much (a 0.1 rad/s gyro bias step then went unnoticed for more than 2 s)."""
-    r_G = np.array([o.r_G_iG for o in observations], float).reshape(-1, 3)
-    h, H = linearize_markers(x, r_G, config.D_CB, config.r_B_CB)
-    H = H.reshape(-1, 3, N_STATE)
-    S = H @ P @ H.transpose(0, 2, 1) + np.array([o.R_C for o in observations], float)
-    nu = np.array([o.r_C_iC for o in observations], float) - h
+    against the state ``x``, ``P`` (:func:`.ekf.position_innovations`). Where a marker is
+    measured by its corners (8 dof) the monitor uses this instead of the update's own NIS: an
+    attitude or gyro-bias error shows in the position as much as in the corners, but the
+    corners' other five degrees of freedom add their chi-square spread without adding to the
+    signal, so the window's NIS per dof rises about half as much (a 0.1 rad/s gyro bias step
+    then went unnoticed for more than 2 s)."""
+    nu, S = position_innovations(x, P, observations, config.D_CB, config.r_B_CB)
     return gate_blocks_c(np.ascontiguousarray(S), np.ascontiguousarray(nu), math.inf)[0]
 
 

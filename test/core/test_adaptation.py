@@ -11,7 +11,7 @@ from fiducial_ins_ros.core.config import EstimatorConfig
 from fiducial_ins_ros.core.ekf import Ekf, FrameUpdate, UpdateResult
 from fiducial_ins_ros.core.fusion import FusionEstimator
 from fiducial_ins_ros.core.measurements import ImuSample, MarkerFrame, MarkerObservation
-from fiducial_ins_ros.core.model import H_markers
+from fiducial_ins_ros.core.model import H_markers, h_markers
 from fiducial_ins_ros.core.state import N_STATE
 
 CFG = EstimatorConfig.default()
@@ -28,8 +28,10 @@ def adapter(**kw) -> ProcessNoiseAdapter:
 
 
 def frame_and_update(t, rng, k_true, markers=MARKERS, outlier=None):
-    """A frame whose prior error is drawn from k_true P and its update result (all accepted)."""
+    """A frame whose prior error is drawn from k_true P and its update result (all accepted):
+    each marker measured ``nu`` off its prediction at the prior."""
     H = H_markers(X, markers, CFG.D_CB).reshape(len(markers), 3, N_STATE)
+    h = h_markers(X, markers, CFG.D_CB, CFG.r_B_CB)
     e = np.linalg.cholesky(k_true * P) @ rng.standard_normal(N_STATE)
     obs, res = [], []
     for i, (r_G, Hi) in enumerate(zip(markers, H)):
@@ -37,7 +39,7 @@ def frame_and_update(t, rng, k_true, markers=MARKERS, outlier=None):
         if outlier is not None and i == 0:
             nu = nu + outlier
         S = Hi @ P @ Hi.T + R
-        obs.append(MarkerObservation(i, np.zeros(3), R, r_G))
+        obs.append(MarkerObservation(i, h[i] + nu, R, r_G))     # measured: nu off the prior
         res.append(UpdateResult(i, nu, S, float(nu @ np.linalg.solve(S, nu)), True))
     return MarkerFrame(t, tuple(obs)), FrameUpdate(t, tuple(res))
 

@@ -12,8 +12,10 @@ from fiducial_ins_ros.sim.scenario import ScenarioConfig, run_filter, simulate, 
 
 @pytest.fixture(scope="module")
 def chain():
+    # measurement (7) here; test_the_corners_measurement_on_the_same_rendered_images: corners
     run = simulate(ScenarioConfig(trajectory="figure8", duration=20.0, seed=3,
-                                  estimator=matched_config(), measurement=RENDER_MEASUREMENT))
+                                  estimator=matched_config(update__measurement="position"),
+                                  measurement=RENDER_MEASUREMENT))
     rendered, reports = with_rendered_frames(run)
     return run, rendered, reports, run_filter(rendered)
 
