@@ -15,7 +15,8 @@ Issue 12's self-calibration rows (``--robustness``): the realistic table repeate
 IMU noise densities 0.1x and 10x the defaults and with the camera stamped 20 ms late, each
 with and without ``adapt.process_noise``, against the well-tuned case (the defaults). Options
 for one such table: ``--noise-factor F`` (the four densities times F), ``--camera-delay S``
-(stamps late by S seconds), ``--adapt`` (``adapt.process_noise: true``), ``--cases
+(stamps late by S seconds), ``--adapt`` (``adapt.process_noise: true``), ``--estimate-time-offset``
+(``camera.estimate_time_offset: true``), ``--cases
 figure8:dense,hover:sparse``.
 """
 from __future__ import annotations
@@ -44,12 +45,14 @@ NOISE_KEYS = ("imu.gyro_noise_density", "imu.accel_noise_density", "imu.gyro_bia
               "imu.accel_bias_random_walk")
 
 
-def off_params(noise_factor: float = 1.0, adapt: bool = False) -> dict:
+def off_params(noise_factor: float = 1.0, adapt: bool = False,
+               estimate_time_offset: bool = False) -> dict:
     """Estimator parameters over the defaults: the IMU noise densities times ``noise_factor``,
-    process-noise adaptation on or off."""
+    process-noise adaptation on or off, the camera-IMU time offset estimated or not."""
     defaults = {s.name: s.default for s in ESTIMATOR_PARAMS}
     p = {k: defaults[k] * noise_factor for k in NOISE_KEYS}
     p["adapt.process_noise"] = adapt
+    p["camera.estimate_time_offset"] = estimate_time_offset
     return p
 
 
@@ -115,7 +118,11 @@ def robustness(runs: int, cases: list[StudyCase], workers: int) -> str:
                               ("densities 10x", off_params(10.0), cases),
                               ("densities 10x, adapt", off_params(10.0, True), cases),
                               ("defaults, adapt", off_params(1.0, True), cases),
-                              ("camera 20 ms late", off_params(1.0), delayed)):
+                              ("camera 20 ms late", off_params(1.0), delayed),
+                              ("camera 20 ms late, t_d estimated",
+                               off_params(1.0, estimate_time_offset=True), delayed),
+                              ("defaults, t_d estimated",
+                               off_params(1.0, estimate_time_offset=True), cases)):
         rows.append((label, profile_table("realistic", runs, workers, params, cs)[1]))
     lines = [f"Realistic profile, {runs} seeded runs of {DURATION_S:g} s per case; pose NEES (6 "
              "dof) mean over the run from 1 s after the first output, target [3, 12]; RMSE "
@@ -157,16 +164,19 @@ if __name__ == "__main__":
     ap.add_argument("--camera-delay", type=float, default=0.0,
                     help="the camera's stamps late by this [s] (with --noise-factor or alone)")
     ap.add_argument("--adapt", action="store_true", help="adapt.process_noise: true")
+    ap.add_argument("--estimate-time-offset", action="store_true",
+                    help="camera.estimate_time_offset: true")
     ap.add_argument("--cases", default=None, help="e.g. figure8:dense,hover:sparse (default: all)")
     a = ap.parse_args()
     n_workers = max(1, min(2, os.cpu_count() or 1))
     chosen = parse_cases(a.cases) if a.cases else CASES
     if a.robustness:
         print(robustness(a.runs, chosen, n_workers))
-    elif a.noise_factor is not None or a.camera_delay or a.adapt:
+    elif a.noise_factor is not None or a.camera_delay or a.adapt or a.estimate_time_offset:
         chosen = [StudyCase(c.trajectory, c.camera_rate, c.map_name, a.camera_delay)
                   for c in chosen]
         print(profile_table("realistic", a.runs, n_workers,
-                            off_params(a.noise_factor or 1.0, a.adapt), chosen)[0])
+                            off_params(a.noise_factor or 1.0, a.adapt, a.estimate_time_offset),
+                            chosen)[0])
     else:
         print(main(a.runs))

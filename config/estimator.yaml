@@ -43,6 +43,24 @@ fiducial_ins:
       # IMU clock (OpenVINS's calib_camimu_dt convention). A camera stamped 20 ms late (driver
       # or USB latency) has -0.02. Range [-0.5, 0.5]. Default 0.0.
       time_offset: 0.0
+      # Estimate t_d online (a 16th, calibration state beside the 15; time_offset is then its
+      # prior), for a camera whose stamps are suspect. Rotation makes it observable: within
+      # 1 ms in a few seconds of aggressive flight; after 14 s of a 1 m/s figure-eight its
+      # sigma is still 3-4 ms; hovering, it stays near its prior (README). Each image then
+      # waits time_offset_rate_window for the IMU, which costs the real-time output some
+      # accuracy in fast flight. Default false.
+      estimate_time_offset: false
+      # Prior 1-sigma of t_d when it is estimated. Range [1e-06, 0.5]. Default 0.02.
+      time_offset_sigma: 0.02
+      # After each (re)start t_d is only considered (its uncertainty counted, its estimate
+      # held) for this long, so the start's transient is not read as an offset. Range
+      # [0.0, 60.0]. Default 2.0.
+      time_offset_hold: 2.0
+      # Half width of the window centred on an image over which the gyro is averaged for
+      # t_d's Jacobian: one sample's noise would read as information about t_d (narrower
+      # windows left the figure-eight's estimate 13 ms off at a sigma of 2 ms). Range
+      # [0.0, 0.5]. Default 0.1.
+      time_offset_rate_window: 0.1
 
     gate:
       # Chi-square gate per marker (3 dof): markers whose NIS exceeds this quantile are rejected

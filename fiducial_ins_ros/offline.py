@@ -147,6 +147,8 @@ class RunSummary:
     tracking: dict = field(default_factory=dict)
     #: adapt.process_noise: the final factor on the configured noise densities (None: off)
     noise_density_scale: float | None = None
+    #: camera.estimate_time_offset: the final estimate of t_d and its sigma [s] (None: off)
+    time_offset: tuple[float, float] | None = None
 
     @property
     def speed(self) -> float:
@@ -175,6 +177,9 @@ class RunSummary:
         if self.noise_density_scale is not None:
             lines.append(f"process-noise adaptation: noise densities x "
                          f"{self.noise_density_scale:.3g} of the configured ones")
+        if self.time_offset is not None:
+            lines.append(f"camera time offset estimated: {1e3 * self.time_offset[0]:.2f} ms "
+                         f"+- {1e3 * self.time_offset[1]:.2f} ms")
         shown = {k: n for k, n in sorted(self.rejections.items()) if n}
         lines.append("rejected by reason: " + (", ".join(f"{k} {n}" for k, n in shown.items())
                                                or "none"))
@@ -671,6 +676,9 @@ class _BagRun:
             s.tracking = dict(self.detection.sched.counts)
         if pipe.fusion.adapter is not None:
             s.noise_density_scale = pipe.fusion.adapter.density_scale
+        td = pipe.fusion.ekf.time_offset
+        if td is not None:
+            s.time_offset = (td.mean, math.sqrt(td.var))
         return s
 
 

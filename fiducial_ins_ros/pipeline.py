@@ -380,6 +380,10 @@ class Pipeline:
             values.update(self.corner_noise.diagnostics())
             if f.adapter is not None:
                 values.update(f.adapter.diagnostics())
+            td = f.ekf.time_offset              # camera.estimate_time_offset
+            if td is not None:
+                values["time_offset_ms"] = 1e3 * td.mean
+                values["time_offset_sigma_ms"] = 1e3 * math.sqrt(td.var)
             for name, q in (("rollback_ms", self.rollback_ms), ("update_ms", self.update_ms),
                             ("detect_ms", self.detect_ms)):
                 if q:

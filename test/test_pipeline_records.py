@@ -16,7 +16,7 @@ from fiducial_ins_ros.core.config import EstimatorConfig
 from fiducial_ins_ros.errors import BagError, ConfigError
 from fiducial_ins_ros.io.bag import BagReader, BagWriter
 from fiducial_ins_ros.io.cdr import FRAME_UPDATE_FIELDS
-from fiducial_ins_ros.offline import RUN_OUTPUT_TOPICS, parse_remaps, run_bag
+from fiducial_ins_ros.offline import RUN_OUTPUT_TOPICS, load_params_file, parse_remaps, run_bag
 
 DURATION = 3.0
 STORE = get_typestore(Stores.ROS2_JAZZY)
@@ -246,7 +246,6 @@ from hypothesis import strategies as st  # noqa: E402
 
 @functools.lru_cache(maxsize=1)
 def _pipe():
-    from fiducial_ins_ros.offline import load_params_file
     from fiducial_ins_ros.pipeline import pipeline_from_params
 
     return pipeline_from_params(load_params_file(None))
@@ -287,3 +286,19 @@ def test_any_damage_to_an_imu_or_image_record_is_counted_or_decoded(is_imu, data
     rejected = sum(n for k, n in pipe.counters.items()
                    if k not in ("images_received", "imu_received")) - before
     assert (got is None) == (rejected == 1)
+
+
+def test_the_estimated_time_offset_is_reported(sim_bag, tmp_path):
+    """camera.estimate_time_offset: the run summary and the last /diagnostics carry t_d's
+    estimate and sigma (this bag's camera is on time: t_d stays within its prior)."""
+    params = {**load_params_file(None), "camera.estimate_time_offset": True}
+    s = run_bag(sim_bag, tmp_path / "out.mcap", params=params, progress=False)
+    assert s.error == "" and s.time_offset is not None
+    mean, sigma = s.time_offset
+    assert abs(mean) < 0.02 and 0.0 < sigma < 0.02               # prior: 0 +- 20 ms
+    assert f"camera time offset estimated: {1e3 * mean:.2f} ms" in s.text()
+    diag = _by_topic(tmp_path / "out.mcap")["/diagnostics"][-1][1].status[0]
+    values = {kv.key: kv.value for kv in diag.values}
+    assert float(values["time_offset_ms"]) == pytest.approx(1e3 * mean, abs=0.5)
+    assert float(values["time_offset_sigma_ms"]) == pytest.approx(1e3 * sigma, abs=0.5)
+    assert run_bag(sim_bag, tmp_path / "off.mcap", progress=False).time_offset is None

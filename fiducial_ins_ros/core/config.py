@@ -129,6 +129,16 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("camera.time_offset", 0.0, "camera-IMU time offset t_d: an image stamped t_cam was "
               "taken at t_cam + t_d on the IMU clock (OpenVINS's calib_camimu_dt convention); a "
               "camera stamped 20 ms late has -0.02", "s", -0.5, 0.5),
+    ParamSpec("camera.estimate_time_offset", False, "estimate t_d online as a 16th, calibration "
+              "state (core/time_offset.py), camera.time_offset being its prior", ""),
+    ParamSpec("camera.time_offset_sigma", 0.02, "prior 1-sigma of t_d when it is estimated", "s",
+              1e-6, 0.5),
+    ParamSpec("camera.time_offset_hold", 2.0, "after each (re)start t_d is only considered "
+              "(its uncertainty counted, the estimate held) for this long: a filter that has "
+              "just started would read its own transient as a time offset", "s", 0.0, 60.0),
+    ParamSpec("camera.time_offset_rate_window", 0.1, "half width of the window centred on an "
+              "image over which the gyro is averaged for t_d's Jacobian (one sample's noise "
+              "would look like information); a frame waits for the IMU to pass it", "s", 0.0, 0.5),
     ParamSpec("gate.probability", 0.999,
               "chi-square gate per marker (3 dof): a marker whose NIS exceeds this quantile is rejected",
               "", 0.5, 1.0 - 1e-12),
@@ -431,6 +441,10 @@ class EstimatorConfig:
     update_measurement: str = "corners"             # "position" (7) or "corners" (core/corners)
     update_marker_yaw: bool = False
     camera_time_offset: float = 0.0                 # [s] t_IMU = t_cam + this
+    camera_estimate_time_offset: bool = False       # t_d as a state (core/time_offset.py)
+    camera_time_offset_sigma: float = 0.02          # [s] its prior sigma
+    camera_time_offset_hold: float = 2.0            # [s] considered, not moved, after a start
+    camera_time_offset_rate_window: float = 0.1     # [s] half window of the gyro mean
     adapt_process_noise: bool = False               # core/adaptation.py
     adapt_window: float = 4.0                       # [s]
     adapt_time_constant: float = 4.0                # [s]
@@ -494,6 +508,10 @@ class EstimatorConfig:
             initial_sigmas=sig, map_position_sigma=p["map.position_sigma"],
             update_marker_yaw=p["update.marker_yaw"],
             camera_time_offset=p["camera.time_offset"],
+            camera_estimate_time_offset=p["camera.estimate_time_offset"],
+            camera_time_offset_sigma=p["camera.time_offset_sigma"],
+            camera_time_offset_hold=p["camera.time_offset_hold"],
+            camera_time_offset_rate_window=p["camera.time_offset_rate_window"],
             adapt_process_noise=p["adapt.process_noise"], adapt_window=p["adapt.window"],
             adapt_time_constant=p["adapt.time_constant"],
             adapt_scale_bounds=(p["adapt.min_scale"], p["adapt.max_scale"]),

@@ -27,6 +27,7 @@ import numpy as np
 
 from .measurements import MarkerObservation
 from .model import linearize_markers
+from .time_offset import point_rates
 from .state import N_STATE, POS
 
 #: A unit marker's corners (4, 3) in the marker frame, OpenCV's ArUco order (top-left, top-right,
@@ -94,3 +95,19 @@ def corner_noise(C: np.ndarray, J_m: np.ndarray, map_sigma: float) -> np.ndarray
 
 __all__ = ["UNIT_CORNERS", "MIN_DEPTH", "has_corners", "corners_G", "linearize_corners",
            "corner_arrays", "corner_noise"]
+
+
+def corner_rates(x: np.ndarray, r_G_iG: np.ndarray, R_GM: np.ndarray, size: np.ndarray,
+                 D_CB: np.ndarray, r_B_CB: np.ndarray, omega_B: np.ndarray) -> np.ndarray:
+    """``dh/dt (q, 8)``: how fast the corners of q markers move in the image as the body moves
+    (velocity of the state, body rate ``omega_B``): ``Pi_k dp_C^k/dt`` with
+    :func:`.time_offset.point_rates` (the column for the time offset t_d)."""
+    q = np.asarray(r_G_iG).reshape(-1, 3).shape[0]
+    P_G = corners_G(np.asarray(r_G_iG, float).reshape(-1, 3), R_GM, size).reshape(-1, 3)
+    p_C = linearize_markers(x, P_G, D_CB, r_B_CB)[0]
+    dp = point_rates(x, P_G, D_CB, omega_B)
+    z = p_C[:, 2]
+    iz = np.divide(1.0, z, out=np.full(z.shape, np.nan), where=z > MIN_DEPTH)
+    rates = np.stack(((dp[:, 0] - p_C[:, 0] * iz * dp[:, 2]) * iz,
+                      (dp[:, 1] - p_C[:, 1] * iz * dp[:, 2]) * iz), axis=1)
+    return rates.reshape(q, 8)

@@ -38,14 +38,17 @@ from typing import NamedTuple
 import numpy as np
 
 from .config import EstimatorConfig
-from .corners import corner_arrays, corner_noise, has_corners, linearize_corners
+from .corners import corner_arrays, corner_noise, corner_rates, has_corners, linearize_corners
 from .marker_yaw import yaw_measurements
 from .measurements import ImuSample, MarkerFrame, MarkerObservation
 from .model import SINGULARITY_COS, linearize_markers
 from .predict_kernel import predict_step
 from .state import ATT, BIAS_ACC, BIAS_GYR, N_STATE, VEL
+from .time_offset import TimeOffset, augmented, point_rates, split
 from .update_kernel import (FrameSolution, GainStep, UpdateStatus, frame_update, gate_blocks_c,
                             kalman_update_c, positive_definite_c, sequential_update_c)
+
+_NO_CROSS = np.zeros((0, N_STATE))
 
 
 class PredictResult(NamedTuple):
@@ -106,6 +109,7 @@ class EkfSnapshot(NamedTuple):
     x: np.ndarray
     P: np.ndarray
     u_last: tuple[float, ...] | None    # last body-frame IMU reading [a, omega], held until the next
+    time_offset: TimeOffset | None = None   # t_d when it is estimated (:mod:`.time_offset`)
 
 
 _OK = PredictResult(True)
@@ -139,6 +143,8 @@ class Ekf:
         self.x = np.zeros(N_STATE)
         self.P = c.initial_covariance()
         self._u_last: tuple[float, ...] | None = None
+        #: t_d, when ``camera.estimate_time_offset`` (:mod:`.time_offset`): set at the start
+        self.time_offset: TimeOffset | None = None
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -148,14 +154,15 @@ class Ekf:
         IMU thread in the node)."""
         u = (0.0, 0.0, float(self._g), 0.0, 0.0, 0.0)
         x, P = np.zeros(N_STATE), np.eye(N_STATE)
-        predict_step(x, P, u, u, 0.005, self._g, self._Qc_const, self._q_gyr)
+        predict_step(x, P, u, u, 0.005, self._g, self._Qc_const, self._q_gyr, _NO_CROSS)
         obs = MarkerObservation(0, np.array([0.0, 0.0, 1.0]), np.eye(3) * 1e-4, np.zeros(3))
         Y, R, G = _stack_observations([obs])
-        self._solve(Y, R, G)
+        frame_update(x, P, Y, G, R, self._D_CB, self._c_C, self._gate, self._max_iterations,
+                     self._sequential, np.zeros_like(Y), N_STATE)
         positive_definite_c(R[0])
         gate_blocks_c(R, Y, self._gate)
-        kalman_update_c(x, P, np.eye(3, N_STATE), Y[0], R[0])
-        sequential_update_c(x, P, np.eye(3, N_STATE), Y[0], R)
+        kalman_update_c(x, P, np.eye(3, N_STATE), Y[0], R[0], N_STATE)
+        sequential_update_c(x, P, np.eye(3, N_STATE), Y[0], R, N_STATE)
 
     # ---- life cycle -----------------------------------------------------------------------
     @property
@@ -182,6 +189,12 @@ class Ekf:
         self.x = x0.copy()
         self.P = P0
         self._u_last = None if imu is None else self._to_body(imu)
+        c = self.config
+        if c.camera_estimate_time_offset:       # kept over re-initialisations, like the biases
+            self.time_offset = (
+                TimeOffset.prior(c.camera_time_offset, c.camera_time_offset_sigma, t,
+                                 c.camera_time_offset_hold) if self.time_offset is None
+                else self.time_offset.restarted(t, c.camera_time_offset_hold))
 
     def reset(self) -> None:
         """Back to uninitialised; counters are kept."""
@@ -189,18 +202,20 @@ class Ekf:
         self._u_last = None
         self.x = np.zeros(N_STATE)
         self.P = self.config.initial_covariance()
+        self.time_offset = None
 
     def snapshot(self) -> EkfSnapshot:
         """The current state, without copying: the filter replaces ``x`` and ``P`` at every step
         and never edits them in place, so a snapshot stays valid (and costs nothing)."""
         assert self.t is not None, "snapshot of an uninitialised filter"
-        return EkfSnapshot(self.t, self.x, self.P, self._u_last)
+        return EkfSnapshot(self.t, self.x, self.P, self._u_last, self.time_offset)
 
     def restore(self, snap: EkfSnapshot) -> None:
         self.t = snap.t
         self.x = snap.x
         self.P = snap.P
         self._u_last = snap.u_last
+        self.time_offset = snap.time_offset
 
     # ---- predict --------------------------------------------------------------------------
     def check_imu(self, sample: ImuSample) -> str | None:
@@ -268,9 +283,13 @@ class Ekf:
     def _step(self, u0: tuple[float, ...], u1: tuple[float, ...], dt: float) -> None:
         """Steps (1)-(2) over one interval; a non-finite result (only reachable at the Euler
         singularity) keeps the last good state."""
-        ok, x, P = predict_step(self.x, self.P, u0, u1, dt, self._g, self._Qc_const, self._q_gyr)
+        td = self.time_offset
+        ok, x, P, cross = predict_step(self.x, self.P, u0, u1, dt, self._g, self._Qc_const,
+                                       self._q_gyr, _NO_CROSS if td is None else td.cross[None])
         if ok:
             self.x, self.P = x, P
+            if td is not None:
+                self.time_offset = td._replace(cross=cross[0])
         else:
             self.counters["predict_non_finite"] += 1
 
@@ -288,7 +307,7 @@ class Ekf:
         self._Qc_const = Qc
 
     # ---- update ---------------------------------------------------------------------------
-    def update(self, frame: MarkerFrame) -> FrameUpdate:
+    def update(self, frame: MarkerFrame, rate: np.ndarray | None = None) -> FrameUpdate:
         """Apply all markers of one image (seed 9) at the current filter time.
 
         Each marker is gated on its own NIS against the prior (3 dof, ``gate.probability``);
@@ -296,7 +315,9 @@ class Ekf:
         ``update.mode`` (identical results: both linearise once at the prior), by
         :func:`.update_kernel.frame_update`. With ``update.measurement: corners`` the markers
         that carry corners are measured by them (:meth:`_update_corners`), after measurement (7)
-        of any that do not.
+        of any that do not. With the time offset estimated, ``rate`` is the gyro's mean around
+        the image in body coordinates (:func:`.time_offset.mean_rate`; default: the last
+        reading) and the update runs on the state with t_d appended.
         """
         obs = frame.observations
         if not obs:
@@ -304,27 +325,46 @@ class Ekf:
         if self.t is None:
             self.counters["not_initialized"] += len(obs)
             return FrameUpdate(frame.t, tuple(_rejected(o.marker_id, "not_initialized") for o in obs))
+        motion = self._motion(frame, rate)
         with_c = [has_corners(o) for o in obs] if self._corners else []
         if not any(with_c):
-            return self._update_positions(frame)
+            return self._update_positions(frame, motion)
         results: list[UpdateResult | None] = [None] * len(obs)
         rest = [i for i, c in enumerate(with_c) if not c]
         if rest:
-            fu = self._update_positions(MarkerFrame(frame.t, tuple(obs[i] for i in rest)))
+            fu = self._update_positions(MarkerFrame(frame.t, tuple(obs[i] for i in rest)), motion)
             for i, r in zip(rest, fu.results):
                 results[i] = r
         idx = [i for i, c in enumerate(with_c) if c]
-        for i, r in zip(idx, self._update_corners([obs[i] for i in idx])):
+        for i, r in zip(idx, self._update_corners([obs[i] for i in idx], motion)):
             results[i] = r
         return FrameUpdate(frame.t, tuple(results))  # type: ignore[arg-type]
 
-    def _update_positions(self, frame: MarkerFrame) -> FrameUpdate:
+    def _motion(self, frame: MarkerFrame, rate: np.ndarray | None
+                ) -> tuple[np.ndarray, float] | None:
+        """With t_d estimated: (the bias-corrected body rate for its Jacobian, the offset s the
+        frame's stamp was moved by); None otherwise."""
+        if self.time_offset is None:
+            return None
+        w = np.asarray(self._u_last[3:6] if rate is None else rate, float) - self.x[BIAS_GYR]
+        return w, float(frame.time_offset)
+
+    def _working_state(self) -> tuple[np.ndarray, np.ndarray, int]:
+        """``(x, P, n_est)`` an update works on: the 15 navigation states, or with t_d appended
+        (:func:`.time_offset.augmented`), t_d moving only after its hold (``n_est``)."""
+        td = self.time_offset
+        if td is None:
+            return self.x, self.P, N_STATE
+        xa, Pa = augmented(self.x, self.P, td)
+        return xa, Pa, N_STATE + 1 if self.t >= td.free_from else N_STATE
+
+    def _update_positions(self, frame: MarkerFrame, motion=None) -> FrameUpdate:
         """Measurement (7) of every marker of ``frame`` (:meth:`update`), the filter running."""
         obs = frame.observations
         arrays = _stack_observations(obs)
         results: list[UpdateResult | None] = [None] * len(obs)
         if arrays is not None:                      # the usual case: every marker usable
-            solution = self._solve(*arrays)
+            solution = self._solve(*arrays, motion)
             if solution.status != UpdateStatus.UNUSABLE:
                 self._take(obs, range(len(obs)), results, solution)
                 return FrameUpdate(frame.t, tuple(results))  # type: ignore[arg-type]
@@ -338,12 +378,19 @@ class Ekf:
                 results[i] = _rejected(o.marker_id, reason)
         if valid:
             arrays = _stack_observations([obs[i] for i in valid])
-            self._take(obs, valid, results, self._solve(*arrays))
+            self._take(obs, valid, results, self._solve(*arrays, motion))
         return FrameUpdate(frame.t, tuple(results))  # type: ignore[arg-type]
 
-    def _solve(self, Y: np.ndarray, Rm: np.ndarray, r_G: np.ndarray) -> FrameSolution:
-        return frame_update(self.x, self.P, Y, r_G, Rm, self._D_CB, self._c_C, self._gate,
-                            self._max_iterations, self._sequential)
+    def _solve(self, Y: np.ndarray, Rm: np.ndarray, r_G: np.ndarray, motion=None
+               ) -> FrameSolution:
+        x, P, n_est = self._working_state()
+        if motion is None:
+            Hd = np.zeros_like(Y)
+        else:                                   # t_d's column; Y + Hd s: see _kept_system
+            Hd = point_rates(self.x, r_G, self._D_CB, motion[0])
+            Y = Y + Hd * motion[1]
+        return frame_update(x, P, Y, r_G, Rm, self._D_CB, self._c_C, self._gate,
+                            self._max_iterations, self._sequential, Hd, n_est)
 
     def _take(self, obs, valid, results: list, solution: FrameSolution) -> None:
         """Per-marker results and the new state from :func:`.update_kernel.frame_update`."""
@@ -361,10 +408,16 @@ class Ekf:
         self._accept(solution.x, solution.P, solution.status == UpdateStatus.APPLIED, valid,
                      results)
 
+    def _set_state(self, x: np.ndarray, P: np.ndarray) -> None:
+        """Take an update's state, the working state of :meth:`_working_state`."""
+        if x.shape[0] > N_STATE:
+            x, P, self.time_offset = split(x, P, self.time_offset)
+        self.x, self.P = _normalize_angles(x), P
+
     def _accept(self, x_new: np.ndarray, P_new: np.ndarray, ok: bool, valid, results: list) -> None:
         """Take the updated state if it is finite; otherwise keep the prior and say why."""
         if ok and math.isfinite(float(x_new.sum())) and math.isfinite(float(P_new.trace())):
-            self.x, self.P = _normalize_angles(x_new), P_new
+            self._set_state(x_new, P_new)
             return
         self.counters["update_non_finite"] += 1
         for i in valid:
@@ -391,7 +444,23 @@ class Ekf:
                                       math.nan, False, reason, 8)
         return valid
 
-    def _update_corners(self, obs) -> list[UpdateResult]:
+    def _corner_model(self, markers, motion):
+        """``lin(x) -> (h (q, 8), H (q, 8, n), J_m)`` of the corners of ``markers`` (centres,
+        attitudes, edges) at the working state x (:meth:`_working_state`): with t_d appended,
+        ``h + rate (t_d - s)`` and t_d's column ``rate`` (:func:`.corners.corner_rates`, taken
+        once at the prior)."""
+        args = (*markers, self._D_CB, self._r_B_CB, self._c_C)
+        if motion is None:
+            return lambda x: linearize_corners(x, *args)
+        col = corner_rates(self.x, *markers, self._D_CB, self._r_B_CB, motion[0])
+        s = motion[1]
+
+        def lin(x):
+            h, H, J_m = linearize_corners(x[:N_STATE], *args)
+            return (h + col * (x[N_STATE] - s), np.concatenate((H, col[:, :, None]), axis=2), J_m)
+        return lin
+
+    def _update_corners(self, obs, motion=None) -> list[UpdateResult]:
         """The corners of the markers ``obs`` (all :func:`.corners.has_corners`): each gated on
         its 8-dof NIS against the prior, the accepted ones applied together
         (:meth:`_apply_corners`). Returns the results in the order of ``obs``."""
@@ -400,8 +469,8 @@ class Ekf:
         if not valid:
             return results
         y, C, r_G, R_GM, size = corner_arrays([obs[i] for i in valid])
-        x, P = self.x, self.P
-        h, H, J_m = linearize_corners(x, r_G, R_GM, size, self._D_CB, self._r_B_CB, self._c_C)
+        x, P, _ = self._working_state()
+        h, H, J_m = self._corner_model((r_G, R_GM, size), motion)(x)
         R = corner_noise(C, J_m, self.config.map_position_sigma)
         nu = y - h                                                                    # (3)
         S_blocks = (H @ P) @ H.transpose(0, 2, 1) + R
@@ -412,33 +481,33 @@ class Ekf:
             results[i] = UpdateResult(obs[i].marker_id, nu[j], S_blocks[j], float(nis[j]), ok,
                                       None if ok else "marker_gated", 8)
         if keep.any():
-            step = self._apply_corners(y[keep], C[keep], (r_G[keep], R_GM[keep], size[keep]),
-                                       h[keep], H[keep], R[keep])
+            lin = self._corner_model((r_G[keep], R_GM[keep], size[keep]), motion)
+            step = self._apply_corners(y[keep], C[keep], lin, h[keep], H[keep], R[keep])
             self._accept(step.x, step.P, step.ok, valid, results)
         return results
 
-    def _apply_corners(self, y, C, markers, h, H, R) -> GainStep:
-        """Steps (5)-(7) for the kept corner measurements y (q, 8) with noise C (q, 8, 8) of the
-        markers (centres, attitudes, edges), linearised at the prior as h, H, R.
+    def _apply_corners(self, y, C, lin, h, H, R) -> GainStep:
+        """Steps (5)-(7) for the kept corner measurements y (q, 8) with noise C (q, 8, 8),
+        modelled by ``lin`` (:meth:`_corner_model`), linearised at the prior as h, H, R.
 
         Applied marker after marker about one linearisation (:func:`.update_kernel.
         sequential_update`: the stacked result, R being block diagonal, at a fraction of one
         8q x 8q solve), relinearised (iterated EKF, up to ``update.max_iterations``) while the
         model's curvature over the correction exceeds a tenth of the smallest corner sigma:
         ``|h(x+) - h(x_lin) - H (x+ - x_lin)|``."""
-        x, P = self.x, self.P
-        lin = (self._D_CB, self._r_B_CB, self._c_C)
+        x, P, n_est = self._working_state()
+        n = x.shape[0]
         tol = 0.1 * math.sqrt(float(np.min(np.diagonal(R, axis1=1, axis2=2))))
-        step = sequential_update_c(x, P, H.reshape(-1, N_STATE), (y - h).ravel(), R)   # (5)-(6)
+        step = sequential_update_c(x, P, H.reshape(-1, n), (y - h).ravel(), R, n_est)  # (5)-(6)
         iterations, x_lin = 1, x
         while step.ok and iterations < self._max_iterations:                          # (7)
-            h2, H2, J2 = linearize_corners(step.x, *markers, *lin)
+            h2, H2, J2 = lin(step.x)
             if not float(np.max(np.abs(h2 - h - H @ (step.x - x_lin)))) > tol:
                 break
             x_lin, h, H = step.x, h2, H2
             nu = y - h - H @ (x - x_lin)                        # the innovation about the prior
-            step = sequential_update_c(x, P, H.reshape(-1, N_STATE), nu.ravel(),
-                                       corner_noise(C, J2, self.config.map_position_sigma))
+            step = sequential_update_c(x, P, H.reshape(-1, n), nu.ravel(),
+                                       corner_noise(C, J2, self.config.map_position_sigma), n_est)
             iterations += 1
         if iterations > 1:
             self.counters["update_iterated"] += 1
@@ -456,12 +525,15 @@ class Ekf:
         self.counters["marker_yaw_gated"] += int((~keep).sum())
         if not keep.any():
             return 0
-        step = kalman_update_c(self.x, self.P, H[keep], nu[keep], np.diag(var[keep]))
+        x, P, n_est = self._working_state()       # t_d's column zero: it moves by correlation
+        Hk = np.zeros((int(keep.sum()), x.shape[0]))
+        Hk[:, :N_STATE] = H[keep]
+        step = kalman_update_c(x, P, Hk, nu[keep], np.diag(var[keep]), n_est)
         if not (step.ok and math.isfinite(float(step.x.sum()))
                 and math.isfinite(float(step.P.trace()))):
             self.counters["update_non_finite"] += 1
             return 0
-        self.x, self.P = _normalize_angles(step.x), step.P
+        self._set_state(step.x, step.P)
         return int(keep.sum())
 
     def check_observation(self, obs: MarkerObservation) -> str | None:
@@ -514,7 +586,7 @@ def linear_update(x: np.ndarray, P: np.ndarray, nu: np.ndarray, H: np.ndarray, R
     when S is not positive definite."""
     def c(a):
         return np.ascontiguousarray(a, dtype=float)
-    step = kalman_update_c(c(x), c(P), c(H), c(nu), c(R))
+    step = kalman_update_c(c(x), c(P), c(H), c(nu), c(R), np.shape(x)[0])
     if not step.ok:
         raise np.linalg.LinAlgError("innovation covariance not positive definite")
     return step.x, step.P

@@ -73,6 +73,10 @@ class FusionEstimator:
         self.policy = FaultPolicy(self.config, self.counters, recovery)
         self.events: Deque[Event] = deque(maxlen=200)
         self._pending: list[MarkerFrame] = []    # frames newer than the last IMU sample
+        #: with t_d estimated a frame waits until the IMU has passed the window of the gyro mean
+        #: in t_d's Jacobian (:mod:`.time_offset`), so that the window is centred on it
+        self._wait = (self.config.camera_time_offset_rate_window
+                      if self.config.camera_estimate_time_offset else 0.0)
         self.last_frame_update: FrameUpdate | None = None
         self.last_marker_update_t: float | None = None
         self.last_pose_fix: PoseFix | None = None
@@ -159,7 +163,7 @@ class FusionEstimator:
             return self.estimate()
         if not self.history.step(sample):   # cannot happen after the checks above
             return None
-        while self._pending and self._pending[0].t <= sample.t:
+        while self._pending and self._pending[0].t + self._wait <= sample.t:
             self._apply_frame(self._pending.pop(0))
         return self.estimate()
 
@@ -171,15 +175,17 @@ class FusionEstimator:
             self.counters["frame_non_finite_stamp"] += 1
             return None
         frame = with_map_uncertainty(frame, self.config.map_position_sigma)
-        if self.config.camera_time_offset:          # onto the IMU clock: t_IMU = t_cam + t_d
-            frame = replace(frame, t=frame.t + self.config.camera_time_offset)
+        td = self.ekf.time_offset                   # estimated (core/time_offset) or the prior
+        shift = self.config.camera_time_offset if td is None else td.mean
+        if shift:                                   # onto the IMU clock: t_IMU = t_cam + t_d
+            frame = replace(frame, t=frame.t + shift, time_offset=frame.time_offset + shift)
         if not self.ekf.initialized:
             if self.startup.offer(frame):
                 self._maybe_start()
             else:
                 self.counters["init_waiting_for_markers"] += 1
             return None
-        if frame.t > self.ekf.t:
+        if frame.t + self._wait > self.ekf.t:
             bisect.insort(self._pending, frame, key=lambda f: f.t)
             return None
         return self._apply_frame(frame)
@@ -191,7 +197,10 @@ class FusionEstimator:
             self.counters["frame_older_than_history"] += 1
             return None
         x_prior, P_prior = self.ekf.x, self.ekf.P
-        fu = marker_update(self.ekf, frame)
+        rate = None
+        if self.ekf.time_offset is not None:
+            rate = self.history.mean_body_rate(frame.t, self._wait, self.config.D_BI)
+        fu = marker_update(self.ekf, frame, rate)
         action = self.policy.after_update(self.ekf, frame, fu, x_prior, P_prior)
         if fu.n_accepted == 0 and action is None:   # nothing changed: leave the timeline as it was
             self.history.undo(latest)
@@ -260,7 +269,7 @@ class FusionEstimator:
         return max(0.0, now - self.last_marker_update_t)
 
 
-def marker_update(ekf: Ekf, frame: MarkerFrame) -> FrameUpdate:
+def marker_update(ekf: Ekf, frame: MarkerFrame, rate: np.ndarray | None = None) -> FrameUpdate:
     """One image's update: measurement (7) of every marker (or its corners, with
     ``update.measurement: corners``), then, if ``update.marker_yaw`` and fewer than three
     markers were accepted by their position, the in-plane rotation of those
@@ -268,8 +277,9 @@ def marker_update(ekf: Ekf, frame: MarkerFrame) -> FrameUpdate:
     computing it costs about as much as the position update), one or two leave it weak or
     unobserved. A marker measured by its corners has its whole attitude in them already, so it
     never gets the yaw term. ``frame`` already carries the map's uncertainty
-    (:func:`with_map_uncertainty`). The RTS smoother's forward pass runs this same function."""
-    fu = ekf.update(frame)
+    (:func:`with_map_uncertainty`); ``rate``: see :meth:`.ekf.Ekf.update`. The RTS smoother's
+    forward pass runs this same function."""
+    fu = ekf.update(frame, rate)
     if ekf.config.update_marker_yaw:
         accepted = {r.marker_id for r in fu.results if r.accepted and r.dof == 3}
         if 0 < len(accepted) < 3:

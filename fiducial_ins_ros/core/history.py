@@ -103,6 +103,16 @@ class FilterHistory:
         accel = np.array([s.accel for s in samples], float) @ D_BI.T
         return t, gyro, accel
 
+    def mean_body_rate(self, t: float, half_window: float, D_BI: np.ndarray) -> np.ndarray | None:
+        """The gyro's mean over the kept samples within ``half_window`` of ``t``, in body
+        coordinates (3,); the reading at ``t`` when none is inside; None without one
+        (:mod:`.time_offset`: the rate in t_d's Jacobian)."""
+        _, gyro, _ = self.body_imu(t - half_window, t + half_window, D_BI)
+        if gyro.shape[0]:
+            return gyro.mean(axis=0)
+        s = self.reading_at(t, hold_last=True)
+        return None if s is None else D_BI @ np.asarray(s.gyro, float)
+
     # ---- filter states: start, roll back, replay ------------------------------------------
     def _push_snapshot(self) -> None:
         snap = self.ekf.snapshot()

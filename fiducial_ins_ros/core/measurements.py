@@ -50,7 +50,9 @@ class MarkerObservation:
 
 @dataclass(frozen=True, slots=True)
 class MarkerFrame:
-    """All mapped markers seen in one image at stamp ``t`` [s]."""
+    """All mapped markers seen in one image at stamp ``t`` [s]. ``time_offset`` [s]: how far
+    ``t`` was moved from the camera's stamp onto the IMU clock (s of :mod:`.time_offset`)."""
 
     t: float
     observations: tuple[MarkerObservation, ...]
+    time_offset: float = 0.0

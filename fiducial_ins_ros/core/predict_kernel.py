@@ -17,11 +17,13 @@ from .state import ATT, N_STATE
 __all__ = ["AVAILABLE", "compiled", "predict_step"]
 
 
-def _predict_step(x, P, u0, u1, dt, g, Qc_const, q_gyr):
+def _predict_step(x, P, u0, u1, dt, g, Qc_const, q_gyr, cross):
     """Steps (1)-(2) over ``dt`` from x (15,), P (15, 15) with the body-frame readings u0, u1
-    (6 floats each) at the interval's ends: ``(ok, x+, P+)``, ok False when a number came out
-    non-finite (only reachable at the Euler singularity; the caller keeps its state). A plain
-    tuple, not a NamedTuple: numba boxes a NamedTuple through its class, a cost per IMU sample
+    (6 floats each) at the interval's ends: ``(ok, x+, P+, cross+)``, ok False when a number
+    came out non-finite (only reachable at the Euler singularity; the caller keeps its state).
+    ``cross`` (m, 15): the cross covariances of m constant states (the time offset of
+    :mod:`.time_offset`; m = 0 without) with the 15, propagated as ``Phi c``. A plain tuple,
+    not a NamedTuple: numba boxes a NamedTuple through its class, a cost per IMU sample
     comparable to the arithmetic."""
     um = ((u0[0] + u1[0]) * 0.5, (u0[1] + u1[1]) * 0.5, (u0[2] + u1[2]) * 0.5,
           (u0[3] + u1[3]) * 0.5, (u0[4] + u1[4]) * 0.5, (u0[5] + u1[5]) * 0.5)
@@ -41,7 +43,7 @@ def _predict_step(x, P, u0, u1, dt, g, Qc_const, q_gyr):
         tr += P_new[i, i]
     a = ATT.start
     ok = np.isfinite(x_new[a] + x_new[a + 1] + x_new[a + 2]) and np.isfinite(tr)
-    return ok, x_new, P_new
+    return ok, x_new, P_new, cross @ Phi.T
 
 
 predict_step = compiled(_predict_step)

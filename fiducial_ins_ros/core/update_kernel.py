@@ -28,7 +28,7 @@ import numpy as np
 
 from .jit import AVAILABLE, compiled
 from .model import fill_markers
-from .state import ATT, POS
+from .state import ATT, N_STATE, POS
 
 __all__ = ["AVAILABLE", "UpdateStatus", "FrameSolution", "GainStep", "cholesky",
            "positive_definite", "block_nis", "gate_blocks", "gain_step", "kalman_update",
@@ -147,13 +147,17 @@ def gate_blocks(S_blocks, nu, gate):
     return nis, nis <= gate
 
 
-def gain_step(x, P, H, HP, S, nu):
-    """Steps (5)-(6) for innovation nu (m,), Jacobian H (m, 15), ``HP = H P`` and
-    ``S = H P H^T + R`` (m, m): a :class:`GainStep` (module docstring)."""
+def gain_step(x, P, H, HP, S, nu, n_est):
+    """Steps (5)-(6) for innovation nu (m,), Jacobian H (m, n), ``HP = H P`` and
+    ``S = H P H^T + R`` (m, m): a :class:`GainStep` (module docstring). Only the first
+    ``n_est`` states move: the gain of the others is zero (considered states, Schmidt; the
+    Joseph form keeps P exact for that gain)."""
     ok, L = cholesky(S)                                                       # (5)
     if not ok:
         return GainStep(False, x, P)
     KT = _cholesky_solve(L, HP)
+    for c in range(n_est, KT.shape[1]):
+        KT[:, c] = 0.0
     K = KT.T.copy()
     x_new = x + K @ nu                                                        # (6)
     P_new = (P - K @ HP) + (K @ S - HP.T) @ KT
@@ -166,21 +170,23 @@ def gain_step(x, P, H, HP, S, nu):
     return GainStep(True, x_new, P_new)
 
 
-def kalman_update(x, P, H, nu, R):
-    """Steps (5)-(6) for any linearised measurement: nu (m,), H (m, 15), R (m, m)."""
+def kalman_update(x, P, H, nu, R, n_est):
+    """Steps (5)-(6) for any linearised measurement: nu (m,), H (m, n), R (m, m); the first
+    ``n_est`` states move (:func:`gain_step`)."""
     HP = H @ P
-    return gain_step(x, P, H, HP, HP @ H.T + R, nu)
+    return gain_step(x, P, H, HP, HP @ H.T + R, nu, n_est)
 
 
-def sequential_update(x, P, H, nu, R_blocks):
-    """The blocks of nu (q m,), H (q m, 15), R_blocks (q, m, m) applied one after the other, all
+def sequential_update(x, P, H, nu, R_blocks, n_est):
+    """The blocks of nu (q m,), H (q m, n), R_blocks (q, m, m) applied one after the other, all
     linearised at x (the innovation of each taken w.r.t. the running estimate): the stacked
     update's result, R being block diagonal."""
     m = R_blocks.shape[1]
     x0 = x
     for i in range(R_blocks.shape[0]):
         Hi = H[m * i:m * i + m].copy()
-        step = kalman_update(x, P, Hi, nu[m * i:m * i + m] - Hi @ (x - x0), R_blocks[i].copy())
+        step = kalman_update(x, P, Hi, nu[m * i:m * i + m] - Hi @ (x - x0), R_blocks[i].copy(),
+                             n_est)
         if not step.ok:
             return step
         x, P = step.x, step.P
@@ -213,13 +219,20 @@ def _usable(Y, G, Rm):
     return True, d2_max, var_min
 
 
-def _kept_system(x, x_lin, P, Y, G, Rm, D_CB, c_C, kept):
+def _kept_system(x, x_lin, P, Y, G, Rm, D_CB, c_C, kept, Hd):
     """``(H, HP, S, nu)`` of the markers ``kept`` linearised at x_lin, the innovation about x:
-    ``nu = y - h(x_lin) - H (x - x_lin)`` (``y - h(x)`` at the prior)."""
+    ``nu = y - h(x_lin) - H (x - x_lin)`` (``y - h(x)`` at the prior). A state longer than the
+    15 navigation states carries the time offset t_d last: marker j then predicts
+    ``h_j + Hd_j t_d`` (:mod:`.time_offset`; Y holds ``y + Hd s``)."""
     mk = 3 * kept.size
     h = np.empty((kept.size, 3))
     H = np.empty((mk, x.shape[0]))
     fill_markers(x_lin, G, D_CB, c_C, kept, h, H)
+    if x.shape[0] > N_STATE:
+        for i in range(kept.size):
+            for r in range(3):
+                h[i, r] += Hd[kept[i], r] * x_lin[N_STATE]
+                H[3 * i + r, N_STATE] = Hd[kept[i], r]
     nu = np.empty(mk)
     for i in range(kept.size):
         for r in range(3):
@@ -235,17 +248,17 @@ def _kept_system(x, x_lin, P, Y, G, Rm, D_CB, c_C, kept):
     return H, HP, S, nu
 
 
-def _apply(x, P, H, HP, S, nu, Rm, kept, sequential):
+def _apply(x, P, H, HP, S, nu, Rm, kept, sequential, n_est):
     """Steps (5)-(6) on the kept markers, stacked or one after the other."""
     if sequential:
-        return sequential_update(x, P, H, nu, Rm[kept])
-    return gain_step(x, P, H, HP, S, nu)
+        return sequential_update(x, P, H, nu, Rm[kept], n_est)
+    return gain_step(x, P, H, HP, S, nu, n_est)
 
 
-def _gate_markers(x, P, Y, G, Rm, D_CB, c_C, gate):
+def _gate_markers(x, P, Y, G, Rm, D_CB, c_C, gate, Hd):
     """Steps (3)-(4) for every marker at the prior: ``(H, HP, S (3q, 3q), nu (3q,), nis, keep)``."""
     q = Y.shape[0]
-    H, HP, S, nu = _kept_system(x, x, P, Y, G, Rm, D_CB, c_C, np.arange(q))     # (3)
+    H, HP, S, nu = _kept_system(x, x, P, Y, G, Rm, D_CB, c_C, np.arange(q), Hd)  # (3)
     S_blocks = np.empty((q, 3, 3))
     for j in range(q):
         S_blocks[j] = S[3 * j:3 * j + 3, 3 * j:3 * j + 3]
@@ -253,32 +266,34 @@ def _gate_markers(x, P, Y, G, Rm, D_CB, c_C, gate):
     return H, HP, S, nu, nis, keep
 
 
-def _frame_update(x, P, Y, G, Rm, D_CB, c_C, gate, max_iterations, sequential):
+def _frame_update(x, P, Y, G, Rm, D_CB, c_C, gate, max_iterations, sequential, Hd, n_est):
     """One image's update (module docstring): Y (q, 3) measured, G (q, 3) mapped positions,
-    Rm (q, 3, 3) their covariances. A :class:`FrameSolution`."""
+    Rm (q, 3, 3) their covariances; with the time offset appended to x, Hd (q, 3) its column
+    (:func:`_kept_system`; otherwise unused) and ``n_est`` the states that move
+    (:func:`gain_step`). A :class:`FrameSolution`."""
     q = Y.shape[0]
     usable, d2_max, var_min = _usable(Y, G, Rm)
     if not usable:
         return FrameSolution(UpdateStatus.UNUSABLE.value, x, P, np.zeros((q, 3)),
                              np.zeros((3 * q, 3 * q)), np.full(q, np.inf), np.zeros(q, np.bool_), 0)
-    H, HP, S, nu, nis, keep = _gate_markers(x, P, Y, G, Rm, D_CB, c_C, gate)
+    H, HP, S, nu, nis, keep = _gate_markers(x, P, Y, G, Rm, D_CB, c_C, gate, Hd)
     kept = np.flatnonzero(keep)
     nu_q = nu.reshape(q, 3)
     if kept.size == 0:
         return FrameSolution(UpdateStatus.NONE_KEPT.value, x, P, nu_q, S, nis, keep, 0)
     if kept.size < q:
-        H, HP, Sk, nuk = _kept_system(x, x, P, Y, G, Rm, D_CB, c_C, kept)
+        H, HP, Sk, nuk = _kept_system(x, x, P, Y, G, Rm, D_CB, c_C, kept, Hd)
     else:
         Sk, nuk = S, nu
-    step = _apply(x, P, H, HP, Sk, nuk, Rm, kept, sequential)
+    step = _apply(x, P, H, HP, Sk, nuk, Rm, kept, sequential, n_est)
     iterations = 1
     d_max, tol = math.sqrt(d2_max), 0.1 * math.sqrt(var_min)
     x_lin = x
     while step.ok and iterations < max_iterations and \
             second_order_error(step.x, x_lin, d_max) > tol:                  # (7)
         x_lin = step.x
-        H, HP, Sk, nuk = _kept_system(x, x_lin, P, Y, G, Rm, D_CB, c_C, kept)
-        step = _apply(x, P, H, HP, Sk, nuk, Rm, kept, sequential)
+        H, HP, Sk, nuk = _kept_system(x, x_lin, P, Y, G, Rm, D_CB, c_C, kept, Hd)
+        step = _apply(x, P, H, HP, Sk, nuk, Rm, kept, sequential, n_est)
         iterations += 1
     if not step.ok:
         return FrameSolution(UpdateStatus.NOT_POSITIVE.value, x, P, nu_q, S, nis, keep, iterations)

@@ -53,14 +53,14 @@ def test_gain_step_is_the_textbook_joseph_update():
     for m in (1, 3, 12):
         x, P = rng.normal(size=15), _spd(rng, 15, 0.1)
         H, R, nu = rng.normal(size=(m, 15)), _spd(rng, m, 0.05), rng.normal(size=m) * 0.1
-        step = kalman_update(x, P, H, nu, R)
+        step = kalman_update(x, P, H, nu, R, 15)
         x_ref, P_ref = joseph_update(x, P, H, nu, R)
         assert step.ok
         np.testing.assert_allclose(step.x, x_ref, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(step.P, P_ref, rtol=1e-8, atol=1e-13)
         assert np.array_equal(step.P, step.P.T)
         np.testing.assert_allclose(linear_update(x, P, nu, H, R)[1], step.P, rtol=1e-12, atol=1e-15)
-    bad = gain_step(x, P, H, H @ P, -np.eye(m), nu)
+    bad = gain_step(x, P, H, H @ P, -np.eye(m), nu, 15)
     assert not bad.ok and bad.x is x and bad.P is P
     with pytest.raises(np.linalg.LinAlgError):
         linear_update(x, P, nu, H, -np.eye(m) * 1e3)
@@ -76,7 +76,7 @@ def test_sequential_blocks_equal_the_stacked_update():
         R = np.zeros((q * m, q * m))
         for j in range(q):
             R[m * j:m * j + m, m * j:m * j + m] = Rb[j]
-        seq, stacked = sequential_update(x, P, H, nu, Rb), kalman_update(x, P, H, nu, R)
+        seq, stacked = sequential_update(x, P, H, nu, Rb, 15), kalman_update(x, P, H, nu, R, 15)
         np.testing.assert_allclose(seq.x, stacked.x, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(seq.P, stacked.P, rtol=1e-7, atol=1e-12)
 
