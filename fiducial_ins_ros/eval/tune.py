@@ -408,8 +408,10 @@ def evaluate(data: TuneData, candidate: Mapping[str, float], nees: bool = False,
     from ..vision.corner_noise import scaled_corner_variance
 
     # scored on the position measurement (7) whatever the user's update.measurement: the
-    # parameters tuned (IMU densities, corner and map sigma, time offset) are those of both modes
-    values = {**candidate_values(data.values, candidate), "update.measurement": "position"}
+    # parameters tuned (IMU densities, corner and map sigma, time offset) are those of both
+    # modes; the time offset is a candidate here, so the filter holds it fixed
+    values = {**candidate_values(data.values, candidate), "update.measurement": "position",
+              "camera.estimate_time_offset": False}
     cfg = PipelineConfig.from_params(values).estimator
     est = FusionEstimator(cfg, recovery=recovery)
     k2 = float(candidate.get("corner_scale", 1.0)) ** 2
@@ -419,12 +421,12 @@ def evaluate(data: TuneData, candidate: Mapping[str, float], nees: bool = False,
     ekf = est.ekf
     ekf_update = ekf.update
 
-    def scored_update(frame: MarkerFrame):
+    def scored_update(frame: MarkerFrame, rate=None):
         """The filter's own update, then the frame's score from the prior it was applied to
         (the Ekf replaces x and P on update, never edits them: the references stay the
         prior)."""
         x, P = ekf.x, ekf.P
-        fu = ekf_update(frame)
+        fu = ekf_update(frame, rate)
         if fu.t - offset >= data.score_from:           # scored by the image's own stamp
             _score_frame(frame, fu, x, P, cfg, gate, score)
         return fu

@@ -211,9 +211,14 @@ def test_a_vibrating_still_vehicle_is_still():
 
 def test_tune_scores_the_position_measurement_whatever_the_update_mode(data):
     """The tuned parameters serve both update.measurement modes; the score is (7)'s, so a user's
-    `corners` params give the same evaluation (and never the 8-number innovations)."""
+    `corners` params give the same evaluation (and never the 8-number innovations); the time
+    offset being one of the candidates, the filter holds it fixed even when the user's params
+    estimate it."""
     from dataclasses import replace
 
+    position = replace(data, values={**data.values, "update.measurement": "position"})
     corners = replace(data, values={**data.values, "update.measurement": "corners"})
-    a, b = T.evaluate(data, {}), T.evaluate(corners, {})
+    estimating = replace(data, values={**data.values, "camera.estimate_time_offset": True})
+    a, b, c = T.evaluate(position, {}), T.evaluate(corners, {}), T.evaluate(estimating, {})
     assert a.accepted > 1000 and a.objective == b.objective and a.nis == b.nis and a.dof == b.dof
+    assert c.objective == a.objective and c.nis == a.nis
