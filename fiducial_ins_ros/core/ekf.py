@@ -45,10 +45,12 @@ from .model import SINGULARITY_COS, linearize_markers
 from .predict_kernel import predict_step
 from .state import ATT, BIAS_ACC, BIAS_GYR, N_STATE, VEL
 from .time_offset import TimeOffset, augmented, point_rates, split
-from .update_kernel import (FrameSolution, GainStep, UpdateStatus, frame_update, gate_blocks_c,
-                            kalman_update_c, positive_definite_c, sequential_update_c)
+from .update_kernel import (FrameSolution, GainStep, UpdateStatus, finite_state_c, frame_update,
+                            gate_blocks_c, kalman_update_c, positive_definite_c,
+                            sequential_update_c)
 
-_NO_CROSS = np.zeros((0, N_STATE))
+_NO_CROSS = np.zeros((0, N_STATE))       # no time offset: no cross covariance, no t_d column
+_NO_HD = np.zeros((0, 3))
 
 
 class PredictResult(NamedTuple):
@@ -158,11 +160,12 @@ class Ekf:
         obs = MarkerObservation(0, np.array([0.0, 0.0, 1.0]), np.eye(3) * 1e-4, np.zeros(3))
         Y, R, G = _stack_observations([obs])
         frame_update(x, P, Y, G, R, self._D_CB, self._c_C, self._gate, self._max_iterations,
-                     self._sequential, np.zeros_like(Y), N_STATE)
+                     self._sequential, _NO_HD, N_STATE)
         positive_definite_c(R[0])
         gate_blocks_c(R, Y, self._gate)
         kalman_update_c(x, P, np.eye(3, N_STATE), Y[0], R[0], N_STATE)
         sequential_update_c(x, P, np.eye(3, N_STATE), Y[0], R, N_STATE)
+        finite_state_c(x, P)
 
     # ---- life cycle -----------------------------------------------------------------------
     @property
@@ -385,12 +388,12 @@ class Ekf:
                ) -> FrameSolution:
         x, P, n_est = self._working_state()
         if motion is None:
-            Hd = np.zeros_like(Y)
+            Hd = _NO_HD
         else:                                   # t_d's column; Y + Hd s: see _kept_system
             Hd = point_rates(self.x, r_G, self._D_CB, motion[0])
             Y = Y + Hd * motion[1]
-        return frame_update(x, P, Y, r_G, Rm, self._D_CB, self._c_C, self._gate,
-                            self._max_iterations, self._sequential, Hd, n_est)
+        return FrameSolution(*frame_update(x, P, Y, r_G, Rm, self._D_CB, self._c_C, self._gate,
+                                           self._max_iterations, self._sequential, Hd, n_est))
 
     def _take(self, obs, valid, results: list, solution: FrameSolution) -> None:
         """Per-marker results and the new state from :func:`.update_kernel.frame_update`."""
@@ -416,7 +419,7 @@ class Ekf:
 
     def _accept(self, x_new: np.ndarray, P_new: np.ndarray, ok: bool, valid, results: list) -> None:
         """Take the updated state if it is finite; otherwise keep the prior and say why."""
-        if ok and math.isfinite(float(x_new.sum())) and math.isfinite(float(P_new.trace())):
+        if ok and finite_state_c(x_new, P_new):
             self._set_state(x_new, P_new)
             return
         self.counters["update_non_finite"] += 1
@@ -529,8 +532,7 @@ class Ekf:
         Hk = np.zeros((int(keep.sum()), x.shape[0]))
         Hk[:, :N_STATE] = H[keep]
         step = kalman_update_c(x, P, Hk, nu[keep], np.diag(var[keep]), n_est)
-        if not (step.ok and math.isfinite(float(step.x.sum()))
-                and math.isfinite(float(step.P.trace()))):
+        if not (step.ok and finite_state_c(step.x, step.P)):
             self.counters["update_non_finite"] += 1
             return 0
         self._set_state(step.x, step.P)

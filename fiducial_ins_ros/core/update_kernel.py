@@ -32,7 +32,7 @@ from .state import ATT, N_STATE, POS
 
 __all__ = ["AVAILABLE", "UpdateStatus", "FrameSolution", "GainStep", "cholesky",
            "positive_definite", "block_nis", "gate_blocks", "gain_step", "kalman_update",
-           "sequential_update", "second_order_error", "frame_update"]
+           "sequential_update", "second_order_error", "finite_state", "frame_update"]
 
 
 class UpdateStatus(IntEnum):
@@ -193,6 +193,15 @@ def sequential_update(x, P, H, nu, R_blocks, n_est):
     return GainStep(True, x, P)
 
 
+def finite_state(x, P):
+    """Whether every entry of x and the trace of P are finite (an update's result is taken only
+    then)."""
+    s = 0.0
+    for i in range(x.shape[0]):
+        s += x[i] + P[i, i]
+    return math.isfinite(s)
+
+
 def second_order_error(x_new, x_lin, d_max):
     """Bound on the neglected second-order terms of (9) for the change x_lin -> x_new [m]:
     attitude change times (position change + range times attitude change)."""
@@ -269,18 +278,19 @@ def _gate_markers(x, P, Y, G, Rm, D_CB, c_C, gate, Hd):
 def _frame_update(x, P, Y, G, Rm, D_CB, c_C, gate, max_iterations, sequential, Hd, n_est):
     """One image's update (module docstring): Y (q, 3) measured, G (q, 3) mapped positions,
     Rm (q, 3, 3) their covariances; with the time offset appended to x, Hd (q, 3) its column
-    (:func:`_kept_system`; otherwise unused) and ``n_est`` the states that move
-    (:func:`gain_step`). A :class:`FrameSolution`."""
+    (:func:`_kept_system`; otherwise unused, may be empty) and ``n_est`` the states that move
+    (:func:`gain_step`). The fields of a :class:`FrameSolution` as a plain tuple (numba boxes a
+    NamedTuple through its class, several microseconds per image): ``FrameSolution(*out)``."""
     q = Y.shape[0]
     usable, d2_max, var_min = _usable(Y, G, Rm)
     if not usable:
-        return FrameSolution(UpdateStatus.UNUSABLE.value, x, P, np.zeros((q, 3)),
+        return (UpdateStatus.UNUSABLE.value, x, P, np.zeros((q, 3)),
                              np.zeros((3 * q, 3 * q)), np.full(q, np.inf), np.zeros(q, np.bool_), 0)
     H, HP, S, nu, nis, keep = _gate_markers(x, P, Y, G, Rm, D_CB, c_C, gate, Hd)
     kept = np.flatnonzero(keep)
     nu_q = nu.reshape(q, 3)
     if kept.size == 0:
-        return FrameSolution(UpdateStatus.NONE_KEPT.value, x, P, nu_q, S, nis, keep, 0)
+        return (UpdateStatus.NONE_KEPT.value, x, P, nu_q, S, nis, keep, 0)
     if kept.size < q:
         H, HP, Sk, nuk = _kept_system(x, x, P, Y, G, Rm, D_CB, c_C, kept, Hd)
     else:
@@ -296,8 +306,8 @@ def _frame_update(x, P, Y, G, Rm, D_CB, c_C, gate, max_iterations, sequential, H
         step = _apply(x, P, H, HP, Sk, nuk, Rm, kept, sequential, n_est)
         iterations += 1
     if not step.ok:
-        return FrameSolution(UpdateStatus.NOT_POSITIVE.value, x, P, nu_q, S, nis, keep, iterations)
-    return FrameSolution(UpdateStatus.APPLIED.value, step.x, step.P, nu_q, S, nis, keep, iterations)
+        return (UpdateStatus.NOT_POSITIVE.value, x, P, nu_q, S, nis, keep, iterations)
+    return (UpdateStatus.APPLIED.value, step.x, step.P, nu_q, S, nis, keep, iterations)
 
 
 frame_update = compiled(_frame_update)
@@ -305,3 +315,4 @@ positive_definite_c = compiled(positive_definite)
 gate_blocks_c = compiled(gate_blocks)
 kalman_update_c = compiled(kalman_update)
 sequential_update_c = compiled(sequential_update)
+finite_state_c = compiled(finite_state)

@@ -202,3 +202,17 @@ def test_a_new_filter_has_compiled_what_its_steps_will_call():
     ekf.update(_frame(ekf.x, ekf.config, rng, 3))
     assert len(update_kernel.frame_update.signatures) == n_upd
     assert len(predict_kernel.predict_step.signatures) == n_pred
+
+
+def test_finite_state_sees_any_non_finite_entry():
+    from fiducial_ins_ros.core.update_kernel import finite_state, finite_state_c
+
+    x, P = np.zeros(4), np.eye(4)
+    for f in (finite_state, finite_state_c):
+        assert f(x, P)
+        for bad in (np.nan, np.inf, -np.inf):
+            y = x.copy()
+            y[2] = bad
+            Q = P.copy()
+            Q[3, 3] = bad
+            assert not f(y, P) and not f(x, Q)
