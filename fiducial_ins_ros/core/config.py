@@ -129,16 +129,17 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("camera.time_offset", 0.0, "camera-IMU time offset t_d: an image stamped t_cam was "
               "taken at t_cam + t_d on the IMU clock (OpenVINS's calib_camimu_dt convention); a "
               "camera stamped 20 ms late has -0.02", "s", -0.5, 0.5),
+    # the time offset as a state (core/time_offset.py)
     ParamSpec("camera.estimate_time_offset", False, "estimate t_d online as a 16th, calibration "
-              "state (core/time_offset.py), camera.time_offset being its prior", ""),
-    ParamSpec("camera.time_offset_sigma", 0.02, "prior 1-sigma of t_d when it is estimated", "s",
-              1e-6, 0.5),
-    ParamSpec("camera.time_offset_hold", 2.0, "after each (re)start t_d is only considered "
-              "(its uncertainty counted, the estimate held) for this long: a filter that has "
-              "just started would read its own transient as a time offset", "s", 0.0, 60.0),
-    ParamSpec("camera.time_offset_rate_window", 0.1, "half width of the window centred on an "
-              "image over which the gyro is averaged for t_d's Jacobian (one sample's noise "
-              "would look like information); a frame waits for the IMU to pass it", "s", 0.0, 0.5),
+              "state (core/time_offset.py), camera.time_offset being its prior"),
+    ParamSpec("camera.time_offset_sigma", 0.02, "prior 1-sigma of t_d when it is estimated",
+              unit="s", min=1e-6, max=0.5),
+    ParamSpec("camera.time_offset_hold", 2.0, "after each (re)start t_d is only considered (its "
+              "uncertainty counted, the estimate held) for this long: a filter that has just "
+              "started would read its own transient as a time offset", unit="s", min=0.0, max=60.0),
+    ParamSpec("camera.time_offset_rate_window", 0.1, "half width of the window centred on an image "
+              "over which the gyro is averaged for t_d's Jacobian (one sample's noise would look "
+              "like information); a frame waits for the IMU to pass it", unit="s", min=0.0, max=0.5),
     ParamSpec("gate.probability", 0.999,
               "chi-square gate per marker (3 dof): a marker whose NIS exceeds this quantile is rejected",
               "", 0.5, 1.0 - 1e-12),
@@ -510,8 +511,8 @@ class EstimatorConfig:
             camera_time_offset=p["camera.time_offset"],
             camera_estimate_time_offset=p["camera.estimate_time_offset"],
             camera_time_offset_sigma=p["camera.time_offset_sigma"],
-            camera_time_offset_hold=p["camera.time_offset_hold"],
-            camera_time_offset_rate_window=p["camera.time_offset_rate_window"],
+            camera_time_offset_hold=p["camera.time_offset_hold"], camera_time_offset_rate_window=(
+                p["camera.time_offset_rate_window"]),
             adapt_process_noise=p["adapt.process_noise"], adapt_window=p["adapt.window"],
             adapt_time_constant=p["adapt.time_constant"],
             adapt_scale_bounds=(p["adapt.min_scale"], p["adapt.max_scale"]),

@@ -144,6 +144,18 @@ class RecoveryMonitor:
         self._window.clear()
         self._fixes.clear()
 
+    def _accepted_nis(self, usable, prior) -> tuple[float, int]:
+        """(NIS, dof) of the accepted markers among ``usable`` (result, observation) pairs:
+        those measured by their corners by their position's NIS when ``prior`` is given."""
+        accepted = [(r, o) for r, o in usable if r.accepted]
+        own = [r for r, _ in accepted if r.dof == 3 or prior is None]
+        by_corners = [o for r, o in accepted if r.dof != 3 and prior is not None]
+        nis, dof = sum(r.nis for r in own), sum(r.dof for r in own)
+        if by_corners:
+            nis += float(position_nis(prior[0], prior[1], by_corners, self.config).sum())
+            dof += 3 * len(by_corners)
+        return nis, dof
+
     def check(self, frame: MarkerFrame, fu: FrameUpdate,
               prior: tuple[np.ndarray, np.ndarray] | None = None) -> Action | None:
         """``prior``: the state and covariance the frame was applied to; with it, markers
@@ -157,14 +169,7 @@ class RecoveryMonitor:
         gated = sum(1 for r, _ in usable if not r.accepted)
         # the window holds the accepted markers' NIS: a gated outlier (one wrong map entry) is
         # the gate's business, a filter that accepts markers far outside their band is not fine
-        accepted = [(r, o) for r, o in usable if r.accepted]
-        own = [r for r, _ in accepted if r.dof == 3 or prior is None]
-        by_corners = [o for r, o in accepted if r.dof != 3 and prior is not None]
-        nis, dof = sum(r.nis for r in own), sum(r.dof for r in own)
-        if by_corners:
-            nis += float(position_nis(prior[0], prior[1], by_corners, self.config).sum())
-            dof += 3 * len(by_corners)
-        self._window.append((nis, dof))
+        self._window.append(self._accepted_nis(usable, prior))
         failing = gated > s.fail_fraction * len(usable)
         self._failed = self._failed + 1 if failing else 0
         nis, dof = map(sum, zip(*self._window))
