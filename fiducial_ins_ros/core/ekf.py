@@ -319,8 +319,8 @@ class Ekf:
         :func:`.update_kernel.frame_update`. With ``update.measurement: corners`` the markers
         that carry corners are measured by them (:meth:`_update_corners`), after measurement (7)
         of any that do not. With the time offset estimated, ``rate`` is the gyro's mean around
-        the image in body coordinates (:func:`.time_offset.mean_rate`; default: the last
-        reading) and the update runs on the state with t_d appended.
+        the image in body coordinates (:meth:`.history.FilterHistory.mean_body_rate`; default:
+        the last reading) and the update runs on the state with t_d appended.
         """
         obs = frame.observations
         if not obs:
@@ -349,7 +349,9 @@ class Ekf:
         frame's stamp was moved by); None otherwise."""
         if self.time_offset is None:
             return None
-        w = np.asarray(self._u_last[3:6] if rate is None else rate, float) - self.x[BIAS_GYR]
+        if rate is None:                        # the last reading (none yet: at rest)
+            rate = self._u_last[3:6] if self._u_last is not None else (0.0, 0.0, 0.0)
+        w = np.asarray(rate, float) - self.x[BIAS_GYR]
         return w, float(frame.time_offset)
 
     def _working_state(self) -> tuple[np.ndarray, np.ndarray, int]:
