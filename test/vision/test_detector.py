@@ -1,6 +1,8 @@
 """Detection on rendered frames against the true corners: recall, corner error, bias, bad input."""
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import pytest
 
@@ -192,6 +194,19 @@ def _far_scores(mm, frames, apriltag=None):
     return n_truth, n_found, wrong, n_at, n_both
 
 
+@contextlib.contextmanager
+def _apriltag3():
+    """pupil-apriltags at the reference's settings (quad_decimate 1, no edge refinement; the
+    test skips without it). It frees its families before the detector at collection (a
+    segfault at exit now and then): they are detached first, as bench_vision does."""
+    pupil = pytest.importorskip("pupil_apriltags")
+    at = pupil.Detector(families="tag36h11", nthreads=1, quad_decimate=1.0, refine_edges=False)
+    try:
+        yield at
+    finally:
+        at.libc.apriltag_detector_clear_families(at.tag_detector_ptr)
+
+
 def test_far_small_tags_recall(far_frames):
     """Issue 13's misses on rendered data: the realistic camera (blur, motion, uneven light,
     lens, JPEG) at 4-6.4 m, where ArucoDetector finds the contour of a small tag but cannot
@@ -213,15 +228,9 @@ def test_far_small_tags_found_against_apriltag3(far_frames):
     (pupil-apriltags at the reference's settings: quad_decimate 1, no edge refinement), ours
     must find >= 95 %. Measured: 96.3 % (1005 of 1044); without the second pass 78.6 %
     (821), which is how the photographs' 3 misses in 47 show on renders."""
-    pupil = pytest.importorskip("pupil_apriltags")
     mm, frames = far_frames
-    at = pupil.Detector(families="tag36h11", nthreads=1, quad_decimate=1.0, refine_edges=False)
-    try:
+    with _apriltag3() as at:
         _, _, wrong, n_at, n_both = _far_scores(mm, frames, at)
-    finally:
-        # pupil-apriltags frees its families before the detector at collection (a segfault
-        # at exit now and then): detach them first, as bench_vision does
-        at.libc.apriltag_detector_clear_families(at.tag_detector_ptr)
     print(f"far small tags: ours found {n_both} of AprilTag 3's {n_at} "
           f"({n_both / n_at:.4f}), {wrong} wrong ids")
     assert n_at >= 800
@@ -240,11 +249,9 @@ def test_far_small_tags_corners_nearer_the_truth_than_apriltag3s(far_frames):
     the photographs)."""
     from fiducial_ins_ros.vision.reference import apriltag_corners_to_opencv
 
-    pupil = pytest.importorskip("pupil_apriltags")
     mm, frames = far_frames
-    at = pupil.Detector(families="tag36h11", nthreads=1, quad_decimate=1.0, refine_edges=False)
     e_ours, e_at, e_between = [], [], []
-    try:
+    with _apriltag3() as at:
         for renderer, image, D, r in frames:
             truth = markers_fully_in_view(mm, renderer.camera, D, r, min_edge_px=10.0)
             det = MarkerDetector(mm, renderer.camera).detect(image)
@@ -255,8 +262,6 @@ def test_far_small_tags_corners_nearer_the_truth_than_apriltag3s(far_frames):
                 e_ours.append(np.linalg.norm(ours[mid] - truth[mid], axis=1))
                 e_at.append(np.linalg.norm(theirs[mid] - truth[mid], axis=1))
                 e_between.append(np.linalg.norm(ours[mid] - theirs[mid], axis=1))
-    finally:
-        at.libc.apriltag_detector_clear_families(at.tag_detector_ptr)
     m_ours, m_at, m_between = (float(np.median(np.concatenate(e)))
                                for e in (e_ours, e_at, e_between))
     print(f"far small tags, {len(e_ours)} found by both: corners to the truth: ours median "
