@@ -61,7 +61,6 @@ import numpy as np
 from .config import EstimatorConfig
 from .ekf import FrameUpdate, position_innovations
 from .measurements import MarkerFrame
-from .model import H_markers
 
 #: one frame's cross term is clipped to this many times its expectation
 MAX_FRAME_RATIO = 20.0
@@ -120,15 +119,14 @@ class ProcessNoiseAdapter:
         if len(idx) >= 2:
             obs = [frame.observations[i] for i in idx]
             # measurement (7)'s innovations at the prior, also where the corners measured
-            nu, S = position_innovations(x_prior, P_prior, obs, D_CB, c.r_B_CB)
-            H = H_markers(x_prior, np.array([o.r_G_iG for o in obs], float), D_CB)  # (3q, 15)
+            nu, S, H = position_innovations(x_prior, P_prior, obs, D_CB, c.r_B_CB)
             q = len(idx)
             try:        # whiten each marker by its own S: every axis counts by its information
                 Li = np.linalg.inv(np.linalg.cholesky(S))
             except np.linalg.LinAlgError:
                 return False
             nu = np.einsum("qab,qb->qa", Li, nu)
-            Hw = np.einsum("qab,qbn->qan", Li, H.reshape(q, 3, -1)).reshape(3 * q, -1)
+            Hw = np.einsum("qab,qbn->qan", Li, H).reshape(3 * q, -1)             # seed (9)
             C = Hw @ P_prior @ Hw.T
             blocks = np.trace(C.reshape(q, 3, q, 3), axis1=1, axis2=3)       # tr(H_i P H_j^T)
             iu = np.triu_indices(q, 1)

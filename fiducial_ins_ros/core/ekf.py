@@ -566,16 +566,17 @@ def _stack_observations(obs) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None
 
 
 def position_innovations(x: np.ndarray, P: np.ndarray, observations, D_CB: np.ndarray,
-                         r_B_CB: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(nu (q, 3), S (q, 3, 3))``: measurement (7)'s innovation of each observation against
-    the state x, P and its covariance ``H P H^T + R``, whatever measurement the update used.
+                         r_B_CB: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(nu (q, 3), S (q, 3, 3), H (q, 3, 15))``: measurement (7)'s innovation of each
+    observation against the state x, P, its covariance ``H P H^T + R`` and its Jacobian,
+    whatever measurement the update used.
     What watches the filter (:mod:`.recovery`, :mod:`.adaptation`) judges every marker by it,
     so that its statistic does not change with ``update.measurement``."""
     r_G = np.array([o.r_G_iG for o in observations], float).reshape(-1, 3)
     h, H = linearize_markers(x, r_G, D_CB, r_B_CB)
     H = H.reshape(-1, 3, N_STATE)
     S = H @ P @ H.transpose(0, 2, 1) + np.array([o.R_C for o in observations], float)
-    return np.array([o.r_C_iC for o in observations], float) - h, S
+    return np.array([o.r_C_iC for o in observations], float) - h, S, H
 
 
 def _rejected(marker_id: int, reason: str) -> UpdateResult:

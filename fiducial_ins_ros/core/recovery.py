@@ -75,7 +75,7 @@ def position_nis(x: np.ndarray, P: np.ndarray, observations, config: EstimatorCo
     corners' other five degrees of freedom add their chi-square spread without adding to the
     signal, so the window's NIS per dof rises about half as much (a 0.1 rad/s gyro bias step
     then went unnoticed for more than 2 s)."""
-    nu, S = position_innovations(x, P, observations, config.D_CB, config.r_B_CB)
+    nu, S, _ = position_innovations(x, P, observations, config.D_CB, config.r_B_CB)
     return gate_blocks_c(np.ascontiguousarray(S), np.ascontiguousarray(nu), math.inf)[0]
 
 
