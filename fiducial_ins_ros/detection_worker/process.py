@@ -18,6 +18,11 @@ batches are full: per image 1.1 ms in sixes against 1.7 ms on average when each 
 as it was read (most batches then held one image). A slot is reused only after the result of
 its image came back, so the worker never sees an image change under it.
 
+Start-up: once it has imported what it runs and attached the shared memory, the worker says
+``ready``; :meth:`DetectorProcess.wait_ready` waits for that (the node does, before it
+subscribes to images: a worker still importing cv2 on a busy machine otherwise made the node drop
+its first seconds of images, 2 s seen). :meth:`recv` passes over a ``ready`` it finds first.
+
 Lifetime: the worker ignores SIGINT (a Ctrl-C in the terminal reaches the whole process group;
 the parent decides when it ends), exits on ``stop`` or when its socket closes (the parent ended,
 also by SIGKILL). :meth:`DetectorProcess.close` asks it to stop, then terminates / kills it.
@@ -96,6 +101,7 @@ class DetectorProcess:
         self._unpack = unpack_frame
         self.proc: subprocess.Popen | None = None
         self.conn: Connection | None = None
+        self.ready = False                          # the worker said ``ready`` (wait_ready)
         self._start()
 
     # ---- process -------------------------------------------------------------------------------
@@ -122,6 +128,33 @@ class DetectorProcess:
         self.conn.send(("init", self.marker_map, self.config, self.shm.name, self.slot_bytes,
                         self.n_slots, self.cv_threads, self.batch, self.nice))
         self._camera_sent = None
+        self.ready = False
+
+    def wait_ready(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` [s] until the worker said ``ready`` (module docstring); False
+        when it did not in time (it may still, :meth:`recv` passes over the message). WorkerDied
+        if it ended instead."""
+        while not self.ready and not self._results:
+            try:
+                if not self.conn.poll(timeout):
+                    return False
+            except (EOFError, OSError) as e:
+                raise WorkerDied(f"detection worker {self.pid} died at start ({e})") from None
+            self._read()
+        return self.ready
+
+    def _read(self) -> None:
+        """Read one message from the worker into the results (a ``ready`` sets :attr:`ready`)."""
+        try:
+            msg = self.conn.recv()
+        except (EOFError, OSError, AttributeError) as e:
+            raise WorkerDied(f"detection worker {self.pid} died (exit status "
+                             f"{self.proc.poll() if self.proc else None}; "
+                             f"{type(e).__name__})") from None
+        if msg[0] == "ready":
+            self.ready = True
+        else:
+            self._results.extend(msg[1] if msg[0] == "many" else (msg,))
 
     @property
     def pid(self) -> int:
@@ -235,14 +268,8 @@ class DetectorProcess:
         """The next result (blocks); frees the job's slot. WorkerDied when the worker ended.
         The worker answers a batch in one message: its other results wait here
         (:attr:`has_result`)."""
-        if not self._results:
-            try:
-                msg = self.conn.recv()
-            except (EOFError, OSError, AttributeError) as e:
-                raise WorkerDied(f"detection worker {self.pid} died (exit status "
-                                 f"{self.proc.poll() if self.proc else None}; "
-                                 f"{type(e).__name__})") from None
-            self._results.extend(msg[1] if msg[0] == "many" else (msg,))
+        while not self._results:
+            self._read()
         res = self._results.popleft()
         slot = self.in_flight.pop(res[1], -1)
         if slot >= 0:
@@ -257,11 +284,18 @@ class DetectorProcess:
         return bool(self._results)
 
     def poll(self, timeout: float = 0.0) -> bool:
+        """A result waiting (recv returns without blocking), within ``timeout`` [s]. True also
+        when the worker is gone (recv raises WorkerDied). A ``ready`` is read and passed over."""
         if self._results:
             return True
         try:
-            return self.conn is not None and self.conn.poll(timeout)
-        except (EOFError, OSError):
+            if self.conn is None or not self.conn.poll(timeout):
+                return False
+            if self.ready:
+                return True
+            self._read()                            # a new worker's first message: ``ready``
+            return bool(self._results) or self.conn.poll(0)
+        except (WorkerDied, EOFError, OSError):
             return True                             # recv() will raise WorkerDied
 
 
@@ -286,6 +320,10 @@ def serve(fd: int) -> int:
         cv2.setNumThreads(cv_threads)
     shm = _attach_shared_memory(shm_name)
     buf = np.ndarray((n_slots, slot_bytes), np.uint8, shm.buf)
+    try:
+        conn.send(("ready", os.getpid()))
+    except (OSError, ValueError):
+        return 0                                    # the parent ended
     camera = None
     measurer = None
     inbox: deque[tuple] = deque()                   # messages read, in their order

@@ -79,6 +79,7 @@ NODE_NAME = "fiducial_ins"
 GIL_SWITCH_INTERVAL_S = 0.0005     # see main()
 WARM_UP_SECONDS = 0.5              # of the synthetic stream, see warm_up()
 WARM_UP_FRAME_LAG = 3              # IMU samples an image is held back, see warm_up()
+WORKER_READY_TIMEOUT_S = 60.0      # at start, how long the node waits for the detection worker
 
 
 def warm_up(values: dict[str, Any] | None = None) -> dict[str, float]:
@@ -157,6 +158,7 @@ class EstimatorNode(Node):
         # waits for subscribers (sim_node's wait_for_subscribers) waits until it is ready.
         self._create_outputs()
         self._create_pipeline(values)
+        self._start_worker()
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._subscribe(values, steady)
         self._start_detection(values, steady)
@@ -236,6 +238,24 @@ class EstimatorNode(Node):
                 self.get_logger().warning("TF is off: tf2_ros is not importable here; world -> "
                                           "body is still published as /fiducial_ins/odom")
 
+    def _start_worker(self) -> None:
+        """The detection worker process, ready (imports done) before the node subscribes to
+        images: one still starting on a busy machine made the node drop its first images."""
+        self._detector = DetectorProcess(self.pipe.marker_map, self.pipe.settings.measurement,
+                                         slots=2)
+        t0 = time.monotonic()
+        try:
+            ready = self._detector.wait_ready(WORKER_READY_TIMEOUT_S)
+        except WorkerDied as e:                 # the result thread restarts it
+            self.get_logger().error(f"{e}; it will be restarted")
+            return
+        if ready:
+            self.get_logger().info(f"detection worker process {self._detector.pid} ready in "
+                                   f"{time.monotonic() - t0:.2f} s")
+        else:
+            self.get_logger().warning(f"detection worker process {self._detector.pid} not ready "
+                                      f"after {WORKER_READY_TIMEOUT_S:.0f} s; going on")
+
     def _start_detection(self, values: dict[str, Any], steady: Clock) -> None:
         """The detection worker process and its result thread, and the IMU thread."""
         self._cond = threading.Condition()
@@ -257,9 +277,6 @@ class EstimatorNode(Node):
         self._stop = False
         self._detector_config: Any = None          # vision settings changed at runtime, to apply
         self._restart_walls: deque[float] = deque(maxlen=5)
-        self._detector = DetectorProcess(self.pipe.marker_map, self.pipe.settings.measurement,
-                                         slots=2)
-        self.get_logger().info(f"detection worker process {self._detector.pid} started")
         self._worker = threading.Thread(target=self._result_loop, name="detection-results",
                                         daemon=True)
         self._worker.start()

@@ -187,6 +187,35 @@ def test_a_killed_worker_is_seen_and_restarted(scene):
         w.close()
 
 
+def test_a_worker_says_ready_once_and_poll_passes_over_it(scene):
+    """The node waits for ``ready`` before it subscribes; poll() must not report it as a result
+    (the node's result thread would then block in recv with its lock held)."""
+    mm, cam, images = scene
+    w = DetectorProcess(mm, MeasurementConfig(), slots=2)
+    try:
+        assert not w.ready
+        assert w.wait_ready(60.0) and w.ready
+        assert not w.poll(0.2)                       # nothing else was sent
+        assert w.submit(3, 0.0, images[0], cam)
+        assert w.poll(60.0)
+        kind, job, frame, _ = w.recv()
+        assert (kind, job) == ("ok", 3) and len(frame.observations) >= 3
+        # a restarted worker says ready again: poll reads it and still reports no result
+        w.restart()
+        assert not w.ready
+        t_end = time.monotonic() + 60.0
+        while not w.ready and time.monotonic() < t_end:
+            assert not w.poll(0.2)
+        assert w.ready
+        # and recv() passes over a ``ready`` it meets first (the offline run reads this way)
+        w.restart()
+        assert w.submit(4, 0.5, images[1], cam)
+        kind, job, frame, _ = w.recv()
+        assert (kind, job) == ("ok", 4) and w.ready
+    finally:
+        w.close()
+
+
 def test_node_restarts_a_dead_worker_and_counts_it(domain_id, scene):
     import rclpy
     from rclpy.parameter import Parameter

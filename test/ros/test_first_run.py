@@ -44,6 +44,9 @@ def test_first_run_with_an_empty_numba_cache_publishes_99_percent(tmp_path, doma
     # the cache really was empty: this run compiled, and the node said ready only after that
     assert any(f.suffix == ".nbc" for f in cache.rglob("*")), "nothing was compiled"
     assert text.index("warmed up in") < text.index("ready; waiting for data")
+    # and its detection worker had started (imports done) before it subscribed to images
+    assert text.index("detection worker process") < text.index("ready; waiting for data")
+    assert re.search(r"detection worker process \d+ ready in", text), text[-2000:]
     with probe.lock:
         odom, truth = list(probe.odom), list(probe.truth)
     assert len(truth) == int(duration * 200) + 1
