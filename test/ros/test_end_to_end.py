@@ -194,11 +194,13 @@ def test_replay_of_a_damaged_bag_stops_with_a_clear_error(tmp_path, domain_id, r
 def test_camera_outage_over_dds_warns_then_errors_then_recovers(tmp_path, domain_id, probe):
     """Issue 6 case 8 at the node: the sim node publishes no images for 5 s of sim time; the
     estimator keeps publishing odometry at the IMU rate, its /diagnostics go WARN then ERROR,
-    and OK again with the estimate back on the truth once images return."""
+    and OK again with the estimate back on the truth once images return. At real-time rate: at
+    twice it, on a machine whose other core compiled numba for a minute, the node fell so far
+    behind that no image after the outage was applied before the run ended (CI)."""
     est, est_log = _start_estimator(tmp_path, domain_id, 0.1)
     try:
         probe.wait_for_publisher("/fiducial_ins/odom")
-        sim = start_node(SIM, ["-p", "duration:=10.0", "-p", "rate:=2.0",
+        sim = start_node(SIM, ["-p", "duration:=10.0", "-p", "rate:=1.0",
                                "-p", "wait_for_subscribers:=1", "-p", "start_delay:=0.5",
                                "-p", "camera_outage_start:=2.0", "-p", "camera_outage_duration:=5.0"],
                          domain_id, tmp_path / "sim.log")
@@ -220,8 +222,10 @@ def test_camera_outage_over_dds_warns_then_errors_then_recovers(tmp_path, domain
         warn = [i for i, (lv, m) in enumerate(levels) if lv == b"\x01" and "no marker update" in m]
         err = [i for i, (lv, m) in enumerate(levels) if lv == b"\x02" and "no marker update" in m]
         # tracking, then WARN, then ERROR during the outage, then OK again after it
-        assert ok and warn and err and ok[0] < warn[0] < err[0] < ok[-1], levels
-        assert levels[-1][0] == b"\x00", levels[-3:]
+        said = {k: x for k, x in v.items() if k.startswith(("rejected", "markers_rejected",
+                                                              "image_", "filter."))}
+        assert ok and warn and err and ok[0] < warn[0] < err[0] < ok[-1], (levels[-5:], said)
+        assert levels[-1][0] == b"\x00", (levels[-3:], said)
         # one second after the images return (7 s) the estimate is back on the truth
         by_stamp = {r.stamp_ns: r for r in truth}
         late = [r for r in odom if 8.0 <= t_of(r) <= 10.0]
