@@ -2,10 +2,12 @@
 large, process-noise adaptation brings the run-averaged pose NEES back inside [0.5, 2] x its dof
 within 20 s on the realistic profile (figure-eight, dense map) and keeps the accuracy within 1.5x
 of the well-tuned filter's; without it the same runs are far outside."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
-from fiducial_ins_ros.core.config import ESTIMATOR_PARAMS
+from fiducial_ins_ros.core.config import ESTIMATOR_PARAMS, EstimatorConfig
 from fiducial_ins_ros.core.fusion import FusionEstimator
 from fiducial_ins_ros.eval.study import StudyCase, pose_nees
 from fiducial_ins_ros.sim.scenario import run_filter, simulate
@@ -18,15 +20,25 @@ NOISE = ("imu.gyro_noise_density", "imu.accel_noise_density", "imu.gyro_bias_ran
 DEFAULTS = {s.name: s.default for s in ESTIMATOR_PARAMS}
 
 
-def monte_carlo(factor: float, adapt: bool):
+@pytest.fixture(scope="module")
+def runs():
+    """The 4 simulated runs, once: what is simulated does not depend on the filter's noise
+    parameters (only on the seed, the profile and the mountings), so every filter below is fed
+    the same data (5 s of the 6 s a run costs is the simulation)."""
+    return [simulate(StudyCase("figure8", 30.0, "dense").scenario(seed, DURATION, "realistic"))
+            for seed in SEEDS]
+
+
+def monte_carlo(runs, factor: float, adapt: bool):
     """Run-averaged pose NEES on GRID, mean position RMSE [m] and the final density scales."""
     curves, rmse, scales = [], [], []
-    for seed in SEEDS:
+    for run in runs:
         params = {k: DEFAULTS[k] * factor for k in NOISE}
         params["adapt.process_noise"] = adapt
-        run = simulate(StudyCase("figure8", 30.0, "dense").scenario(seed, DURATION, "realistic",
-                                                                      params))
-        rec = run_filter(run, FusionEstimator(run.estimator))
+        # this run's IMU mounting (the profile drew it) under the filter's parameters
+        config = replace(EstimatorConfig.from_params(params), D_BI=run.estimator.D_BI)
+        assert np.array_equal(config.D_CB, run.estimator.D_CB)
+        rec = run_filter(run, FusionEstimator(config))
         t = rec.t - run.imu.t[0]
         curves.append(np.interp(GRID, t, pose_nees(rec)))
         keep = t >= t[0] + 1.0
@@ -36,13 +48,13 @@ def monte_carlo(factor: float, adapt: bool):
 
 
 @pytest.fixture(scope="module")
-def tuned():
-    return monte_carlo(1.0, False)
+def tuned(runs):
+    return monte_carlo(runs, 1.0, False)
 
 
 @pytest.mark.parametrize("factor", [0.1, 10.0])
-def test_adaptation_brings_the_nees_back_within_20_s(tuned, factor):
-    nees, rmse, scales = monte_carlo(factor, True)
+def test_adaptation_brings_the_nees_back_within_20_s(runs, tuned, factor):
+    nees, rmse, scales = monte_carlo(runs, factor, True)
     late = nees[GRID >= 20.0]
     # the run-averaged NEES (6 dof) over 20-25 s and over 25-30 s inside [3, 12] (4 runs: a
     # second's average still swings by +-30 %, the well-tuned filter's as well)
@@ -52,6 +64,6 @@ def test_adaptation_brings_the_nees_back_within_20_s(tuned, factor):
     # the factor went the right way, most of the 10x back
     assert all((s > 3.0) if factor < 1 else (s < 0.3) for s in scales), scales
     # and without adaptation the same runs are inconsistent
-    off, _, _ = monte_carlo(factor, False)
+    off, _, _ = monte_carlo(runs, factor, False)
     off_late = off[GRID >= 20.0].mean()
     assert off_late > 24.0 if factor < 1 else off_late < 1.5, off_late
