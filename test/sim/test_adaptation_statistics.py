@@ -24,7 +24,7 @@ DEFAULTS = {s.name: s.default for s in ESTIMATOR_PARAMS}
 def runs():
     """The 4 simulated runs, once: what is simulated does not depend on the filter's noise
     parameters (only on the seed, the profile and the mountings), so every filter below is fed
-    the same data (5 s of the 6 s a run costs is the simulation)."""
+    the same data (simulating was about half of each run's time)."""
     return [simulate(StudyCase("figure8", 30.0, "dense").scenario(seed, DURATION, "realistic"))
             for seed in SEEDS]
 
