@@ -285,13 +285,25 @@ class StillWindow:
     accel_mean_cov: np.ndarray
 
 
+#: A still window's four quarter means may differ by no more than white noise lets them: per axis
+#: sum_q (m_q - m)^2 / (s^2 / n_q), chi-square with 3 dof for a still sensor; this bound is its
+#: 1e-4 tail (21.1). A slow turn passes the spread and mean tests (the simulator's figure-eight
+#: between 1 and 2 s: gyro spread 0.06 rad/s, mean 0.11 rad/s, taken for a bias, the filter then
+#: gated every marker); its quarter means gave 30-190. Still realistic-profile IMUs with their
+#: vibration (20 seeds, 2300 windows of 1 s): at most 17.1.
+STILL_DRIFT_CHI2 = 21.1
+
+
 def still_window(t: np.ndarray, gyro_B: np.ndarray, accel_B: np.ndarray, gravity: float,
                  max_gyro_std: float, max_accel_std: float, max_gyro_mean: float = 0.2,
-                 max_accel_error: float = 0.5) -> StillWindow | None:
+                 max_accel_error: float = 0.5,
+                 max_drift_chi2: float = STILL_DRIFT_CHI2) -> StillWindow | None:
     """The :class:`StillWindow` of samples (n,), (n, 3), (n, 3), or None when they do not look
     still: any axis' spread above ``max_gyro_std`` [rad/s] / ``max_accel_std`` [m/s^2], a mean
-    rate above ``max_gyro_mean`` (no MEMS bias is that large: the platform turns), or a specific
-    force whose norm differs from g by more than ``max_accel_error`` (it accelerates)."""
+    rate above ``max_gyro_mean`` (no MEMS bias is that large: the platform turns), a specific
+    force whose norm differs from g by more than ``max_accel_error`` (it accelerates), or quarter
+    means that drift more than white noise allows (:data:`STILL_DRIFT_CHI2`; ``inf`` for readings
+    that were smoothed, whose neighbours are correlated)."""
     n = len(t)
     if n < 10:
         return None
@@ -301,12 +313,24 @@ def still_window(t: np.ndarray, gyro_B: np.ndarray, accel_B: np.ndarray, gravity
     a_mean = accel_B.mean(axis=0)
     if (g_std.max() > max_gyro_std or a_std.max() > max_accel_std
             or np.linalg.norm(g_mean) > max_gyro_mean
-            or abs(np.linalg.norm(a_mean) - gravity) > max_accel_error):
+            or abs(np.linalg.norm(a_mean) - gravity) > max_accel_error
+            or _drift_chi2(gyro_B, g_std) > max_drift_chi2
+            or _drift_chi2(accel_B, a_std) > max_drift_chi2):
         return None
     # the covariance of a mean is the spread over n, plus a floor for what a spread test cannot
     # see: a slow turn or tilt inside the thresholds (0.005 rad/s, 0.05 m/s^2 per axis)
     return StillWindow(float(t[-1]), n, g_mean, np.cov(gyro_B.T) / n + np.eye(3) * 0.005 ** 2,
                        a_mean, np.cov(accel_B.T) / n + np.eye(3) * 0.05 ** 2)
+
+
+def _drift_chi2(x: np.ndarray, std: np.ndarray) -> float:
+    """The largest per-axis spread of the four quarter means of ``x`` (n, 3) in units of white
+    noise of spread ``std`` (:data:`STILL_DRIFT_CHI2`)."""
+    quarters = np.array_split(x, 4)
+    means = np.array([q.mean(axis=0) for q in quarters])
+    n_q = np.array([len(q) for q in quarters], float)[:, None]
+    dev = (means - means.mean(axis=0)) ** 2 * n_q
+    return float(np.max(dev.sum(axis=0) / np.maximum(std ** 2, 1e-300)))
 
 
 def gravity_update(x: np.ndarray, P: np.ndarray, accel_B: np.ndarray, accel_cov: np.ndarray,

@@ -166,7 +166,7 @@ def still_segments(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, gravity: 
     start = None
     for a, b in zip(edges[:-1], edges[1:]):
         ok = b - a >= 10 and still_window(t[a:b], gyro[a:b], accel[a:b], gravity, max_gyro_std,
-                                          max_accel_std) is not None
+                                          max_accel_std, max_drift_chi2=math.inf) is not None
         if ok and start is None:
             start = a
         if not ok and start is not None:

@@ -84,3 +84,33 @@ def test_a_wrong_map_entry_is_dropped_from_the_fix():
     fix = pose_from_markers(MarkerFrame(0.0, tuple(obs)), CFG)
     assert fix is not None and fix.rejected_ids == (3,) and fix.n_markers == 6
     assert np.linalg.norm(fix.r_G_BG - x[0:3]) < 0.01
+
+
+def test_a_slow_turn_is_not_taken_for_a_still_imu_but_a_vibrating_still_one_is():
+    """The still test's drift check (STILL_DRIFT_CHI2): the simulator's figure-eight between 1
+    and 2 s passes the spread and mean tests (its turn would become a 0.1 rad/s 'bias');
+    realistic-profile IMUs standing still, with their vibration, pass it in every 1 s window."""
+    from fiducial_ins_ros.core.initialization import still_window
+    from fiducial_ins_ros.sim.imu import ImuNoiseModel, simulate_imu
+    from fiducial_ins_ros.sim.profiles import get_profile
+    from fiducial_ins_ros.sim.trajectory import make_trajectory
+    from fiducial_ins_ros.vision.camera import CameraModel
+
+    g = 9.80665
+    moving = simulate_imu(make_trajectory("figure8"), 2.0, 200.0, ImuNoiseModel(), seed=0)
+    k = (moving.t >= 1.0) & (moving.t < 2.0)
+    w = moving.gyro[k]
+    assert w.std(axis=0, ddof=1).max() < 0.1 and 0.05 < np.linalg.norm(w.mean(axis=0)) < 0.2
+    assert still_window(moving.t[k], w, moving.accel[k], g, 0.1, 0.3,
+                        max_drift_chi2=np.inf) is not None        # what the old test said
+    assert still_window(moving.t[k], w, moving.accel[k], g, 0.1, 0.3) is None
+    still = make_trajectory("figure8", still_s=10.0)
+    for seed in range(4):
+        noise = get_profile("realistic").draw(seed, CameraModel.from_fov()).imu_noise
+        imu = simulate_imu(still, 10.0, 200.0, noise, seed=seed)
+        for t0 in np.arange(0.0, 9.0, 0.5):
+            k = (imu.t >= t0) & (imu.t < t0 + 1.0)
+            # spread bounds opened: their vibration (0.5 m/s^2) is above the default's 0.3; only
+            # the mean and drift tests decide here
+            assert still_window(imu.t[k], imu.gyro[k], imu.accel[k], g, 1.0, 3.0) is not None, \
+                (seed, t0)
