@@ -292,8 +292,11 @@ fiducial_ins:
       # The IMU counts as still over that window when its gyro spread stays below this [rad/s]
       # Range [1e-6, 10]. Default 0.1.
       still_gyro_std: 0.1
-      # ... and its specific-force spread below this [m/s^2]. Range [1e-6, 100]. Default 0.3.
-      still_accel_std: 0.3
+      # ... and its specific-force spread below this [m/s^2]: a vehicle standing with its motors
+      # running vibrates (0.5 m/s^2 in the realistic profile, which 0.3 never took for still);
+      # slow motion is told apart by its drifting quarter means (core/initialization.py,
+      # STILL_DRIFT_CHI2). Range [1e-6, 100]. Default 1.5.
+      still_accel_std: 1.5
       # A still window that ended longer than this before the start is not used [s].
       # Range [0, 3600]. Default 60.
       still_max_age: 60.0

@@ -209,7 +209,9 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
               "start)", "s", 0.05, 60.0),
     ParamSpec("init.still_gyro_std", 0.1, "still: the gyro spread over the window stays below "
               "this", "rad/s", 1e-6, 10.0),
-    ParamSpec("init.still_accel_std", 0.3, "still: the specific force spread stays below this",
+    ParamSpec("init.still_accel_std", 1.5, "still: the specific force spread stays below this "
+              "(a vehicle standing with its motors running vibrates: 0.5 m/s^2 in the realistic "
+              "profile, which 0.3 never took for still; slow motion fails the drift test)",
               "m/s^2", 1e-6, 100.0),
     ParamSpec("init.still_max_age", 60.0, "a still window that ended longer than this before the "
               "start is not used (the gyro bias may have moved since)", "s", 0.0, 3600.0),
@@ -459,7 +461,7 @@ class EstimatorConfig:
     init_single_marker: bool = True                 # init.single_marker
     still_window_s: float = 1.0                     # [s] init.still_window
     still_gyro_std: float = 0.1                     # [rad/s] init.still_gyro_std
-    still_accel_std: float = 0.3                    # [m/s^2] init.still_accel_std
+    still_accel_std: float = 1.5                    # [m/s^2] init.still_accel_std
     still_max_age_s: float = 60.0                   # [s] init.still_max_age
     still_at_start_s: float = 0.25                  # [s] init.still_at_start
     up_window_s: float = 0.1                        # [s] init.up_window

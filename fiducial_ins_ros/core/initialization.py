@@ -292,6 +292,9 @@ class StillWindow:
 #: gated every marker); its quarter means gave 30-190. Still realistic-profile IMUs with their
 #: vibration (20 seeds, 2300 windows of 1 s): at most 17.1.
 STILL_DRIFT_CHI2 = 21.1
+#: Floors of the 1-sigma of a still window's mean gyro [rad/s] and specific force [m/s^2] per axis
+STILL_GYRO_FLOOR = 0.01
+STILL_ACCEL_FLOOR = 0.05
 
 
 def still_window(t: np.ndarray, gyro_B: np.ndarray, accel_B: np.ndarray, gravity: float,
@@ -317,10 +320,12 @@ def still_window(t: np.ndarray, gyro_B: np.ndarray, accel_B: np.ndarray, gravity
             or _drift_chi2(gyro_B, g_std) > max_drift_chi2
             or _drift_chi2(accel_B, a_std) > max_drift_chi2):
         return None
-    # the covariance of a mean is the spread over n, plus a floor for what a spread test cannot
-    # see: a slow turn or tilt inside the thresholds (0.005 rad/s, 0.05 m/s^2 per axis)
-    return StillWindow(float(t[-1]), n, g_mean, np.cov(gyro_B.T) / n + np.eye(3) * 0.005 ** 2,
-                       a_mean, np.cov(accel_B.T) / n + np.eye(3) * 0.05 ** 2)
+    # the covariance of a mean is the spread over n, plus a floor for what the tests cannot see:
+    # a slow turn or tilt hidden in the noise (the realistic profile's hover, which moves at
+    # about 0.015 rad/s, passes as still: its 'bias' is then 2-4 x 0.005 rad/s off)
+    return StillWindow(float(t[-1]), n, g_mean,
+                       np.cov(gyro_B.T) / n + np.eye(3) * STILL_GYRO_FLOOR ** 2,
+                       a_mean, np.cov(accel_B.T) / n + np.eye(3) * STILL_ACCEL_FLOOR ** 2)
 
 
 def _drift_chi2(x: np.ndarray, std: np.ndarray) -> float:

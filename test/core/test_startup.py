@@ -5,7 +5,7 @@ import numpy as np
 from fiducial_ins_ros.core.config import EstimatorConfig
 from fiducial_ins_ros.core.ekf import Ekf
 from fiducial_ins_ros.core.history import FilterHistory
-from fiducial_ins_ros.core.initialization import PoseFix
+from fiducial_ins_ros.core.initialization import STILL_GYRO_FLOOR, PoseFix
 from fiducial_ins_ros.core.measurements import ImuSample
 from fiducial_ins_ros.core.startup import Startup, describe_start
 from fiducial_ins_ros.core.state import BIAS_GYR
@@ -40,7 +40,10 @@ def test_the_start_waits_for_the_imu_and_uses_the_still_window():
     fix = s.take(2.5)
     assert fix is not None and s.pending is None
     x0, _, note = s.initial_state(fix)
-    np.testing.assert_allclose(x0[BIAS_GYR], GYRO_BIAS, atol=3e-4)
+    # the window's mean (sigma: its floor, STILL_GYRO_FLOOR) fused with the prior of mean zero
+    s0 = cfg.initial_sigmas[BIAS_GYR][0]
+    np.testing.assert_allclose(x0[BIAS_GYR], GYRO_BIAS * s0 ** 2 / (s0 ** 2 + STILL_GYRO_FLOOR ** 2),
+                               atol=1.5e-4)
     assert "gyro bias" in note and "roll/pitch" not in note     # ended 0.5 s before: no tilt
     x1, _, note1 = s.initial_state(fix_at(2.0))
     assert "roll/pitch" in note1 and abs(x1[3]) < 0.01 and abs(x1[4]) < 0.01
