@@ -24,10 +24,11 @@ venv: $(VENV)/.installed
 demo: venv
 	$(PY) -m fiducial_ins_ros.cli demo
 
-# two pytest-xdist workers, whole files per worker (module fixtures built once); each worker
+# two pytest-xdist workers, whole files per worker (module fixtures built once), the slow files
+# first (test/conftest.py: SLOW_FILES_FIRST, so both workers end together); each worker
 # keeps to its own share of DDS domain ids (test/ros/ros_test_helpers.py)
 test: venv
-	$(PY) -m pytest -q -n 2 --dist loadfile test
+	$(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder test
 
 bench: venv
 	$(PY) bench/run_all.py

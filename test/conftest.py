@@ -20,3 +20,29 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     os.environ["ROS_DOMAIN_ID"] = str(_ids[os.getpid() % len(_ids)])
 else:
     os.environ.setdefault("ROS_DOMAIN_ID", str(10 + os.getpid() % 80))
+
+
+#: The files that take longest, slowest first (seconds of one xdist worker, `pytest --durations`,
+#: 2026-12-17, before their speed-ups). `make test` hands whole files to two workers in collection
+#: order (--dist loadfile --no-loadscope-reorder): long files first, so that both workers end
+#: together instead of one running test_first_run.py (one test, a minute) alone at the end.
+SLOW_FILES_FIRST = (
+    "test/sim/test_adaptation_statistics.py",     # 135
+    "test/ros/test_end_to_end.py",                # 92
+    "test/sim/test_consistency.py",               # 75
+    "test/ros/test_first_run.py",                 # 62
+    "test/eval/test_tune.py",                     # 57
+    "test/vision/test_detector.py",               # 41
+    "test/eval/test_cli_eval.py",                 # 39
+    "test/test_pipeline.py",                      # 34
+    "test/sim/test_full_chain.py",                # 27
+    "test/sim/test_render.py",                    # 27
+    "test/test_pipeline_records.py",              # 24
+    "test/ros/test_bias_topic.py",                # 18
+)
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """Slow files first (:data:`SLOW_FILES_FIRST`), the rest in their order (a stable sort)."""
+    rank = {f: i for i, f in enumerate(SLOW_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::", 1)[0], len(rank)))
