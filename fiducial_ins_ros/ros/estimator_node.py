@@ -257,7 +257,8 @@ class EstimatorNode(Node):
                                       f"after {WORKER_READY_TIMEOUT_S:.0f} s; going on")
 
     def _start_detection(self, values: dict[str, Any], steady: Clock) -> None:
-        """The detection worker process and its result thread, and the IMU thread."""
+        """The detection worker's result thread (the worker runs: _start_worker) and the IMU
+        thread."""
         self._cond = threading.Condition()
         self._queue: deque[tuple[int, float, np.ndarray, Any, int]] = deque()  # waiting images
         self._jobs: dict[int, tuple[float, int]] = {}      # sent to the worker: job -> (t, ns)
