@@ -60,7 +60,10 @@ import numpy as np
 
 from .config import EstimatorConfig
 from .ekf import FrameUpdate, position_innovations
+from .jit import compiled
 from .measurements import MarkerFrame
+from .state import N_STATE
+from .update_kernel import _cholesky_into
 
 #: one frame's cross term is clipped to this many times its expectation
 MAX_FRAME_RATIO = 20.0
@@ -89,6 +92,9 @@ class ProcessNoiseAdapter:
         self.last_ratio_sigma = math.nan   # its sigma from the window's spread
         self.updates = 0                   # frames that moved the scale
         self.markers_gated = 0             # gated markers seen (not used by the statistic)
+        # compiled now (or loaded from numba's cache), not at the first frame with the GIL held
+        _cross_terms_c(np.zeros((2, 3)), np.repeat(np.eye(3)[None], 2, axis=0),
+                       np.zeros((2, 3, N_STATE)), np.eye(N_STATE), 0.0)
 
     @property
     def density_scale(self) -> float:
@@ -107,9 +113,11 @@ class ProcessNoiseAdapter:
         self._t_last = None
 
     def observe(self, frame: MarkerFrame, fu: FrameUpdate, x_prior: np.ndarray,
-                P_prior: np.ndarray, D_CB: np.ndarray) -> bool:
+                P_prior: np.ndarray, D_CB: np.ndarray, innovations=None) -> bool:
         """Add one applied frame; True when the scale moved. ``x_prior`` (15,) and ``P_prior``
-        (15, 15): the state the innovations were computed at."""
+        (15, 15): the state the innovations were computed at. ``innovations``: measurement
+        (7)'s ``(nu, S, H)`` of the frame's accepted markers at that prior, in their order
+        (:func:`.ekf.position_innovations`), if the caller has them already."""
         c = self.config
         t = fu.t
         if t - self._t_start < c.adapt_settle:
@@ -117,25 +125,16 @@ class ProcessNoiseAdapter:
         idx = [i for i, r in enumerate(fu.results) if r.accepted]
         self.markers_gated += sum(r.reason == "marker_gated" for r in fu.results)
         if len(idx) >= 2:
-            obs = [frame.observations[i] for i in idx]
-            # measurement (7)'s innovations at the prior, also where the corners measured
-            nu, S, H = position_innovations(x_prior, P_prior, obs, D_CB, c.r_B_CB)
-            q = len(idx)
-            try:        # whiten each marker by its own S: every axis counts by its information
-                Li = np.linalg.inv(np.linalg.cholesky(S))
-            except np.linalg.LinAlgError:
+            if innovations is None:     # measurement (7)'s innovations at the prior
+                innovations = position_innovations(x_prior, P_prior,
+                                                   [frame.observations[i] for i in idx], D_CB,
+                                                   c.r_B_CB)
+            nu, S, H = innovations
+            ok, a, e = _cross_terms_c(np.ascontiguousarray(nu), np.ascontiguousarray(S),
+                                      np.ascontiguousarray(H), np.ascontiguousarray(P_prior),
+                                      self.map_sigma)
+            if not ok:                  # an S not positive definite: nothing to learn here
                 return False
-            nu = np.einsum("qab,qb->qa", Li, nu)
-            Hw = np.einsum("qab,qbn->qan", Li, H).reshape(3 * q, -1)             # seed (9)
-            C = Hw @ P_prior @ Hw.T
-            blocks = np.trace(C.reshape(q, 3, q, 3), axis1=1, axis2=3)       # tr(H_i P H_j^T)
-            iu = np.triu_indices(q, 1)
-            a = float((nu @ nu.T)[iu].sum())
-            e = float(blocks[iu].sum())
-            if self.map_sigma > 0.0:
-                LL = np.einsum("iab,jcb->ijac", Li, Li)            # L_i^-1 L_j^-T
-                a += self.map_sigma ** 2 / q * float(
-                    np.trace(LL, axis1=2, axis2=3)[iu].sum())
             if math.isfinite(a) and e > 0.0:
                 # one frame moves the window by at most MAX_FRAME_RATIO times its expectation
                 a = min(max(a, -MAX_FRAME_RATIO * e), MAX_FRAME_RATIO * e)
@@ -173,3 +172,43 @@ class ProcessNoiseAdapter:
                 "adapt.window_frames": len(self._window),
                 "adapt.updates": self.updates,
                 "adapt.markers_gated": self.markers_gated}
+
+
+def cross_terms(nu, S, H, P, map_sigma):
+    """The frame's ``(ok, a, e)`` of the module docstring for q accepted markers: measurement
+    (7)'s innovations nu (q, 3), their S (q, 3, 3) and Jacobians H (q, 3, n) at the prior P
+    (n, n); ``a`` includes the map term ``sigma_m^2 / q sum_{i<j} tr(L_i^-1 L_j^-T)``. ok False
+    when an S is not positive definite. Plain loops: numba compiles them (:mod:`.jit`)."""
+    q, n = H.shape[0], H.shape[2]
+    L = np.zeros((3, 3))
+    Li = np.zeros((q, 3, 3))                       # L_i^-1, L_i L_i^T = S_i
+    for i in range(q):
+        if not _cholesky_into(S[i], L):
+            return False, 0.0, 0.0
+        for c in range(3):                         # L_i^-1 e_c by forward substitution
+            for r in range(c, 3):
+                s = 1.0 if r == c else 0.0
+                for k in range(c, r):
+                    s -= L[r, k] * Li[i, k, c]
+                Li[i, r, c] = s / L[r, r]
+    w = np.empty((q, 3))                           # whitened innovations L_i^-1 nu_i
+    Hw = np.empty((q, 3, n))                       # whitened Jacobians L_i^-1 H_i
+    for i in range(q):
+        w[i] = Li[i] @ nu[i]
+        Hw[i] = Li[i] @ H[i]
+    a, e, m = 0.0, 0.0, 0.0
+    for i in range(q):
+        HwP = Hw[i] @ P
+        for j in range(i + 1, q):
+            for r in range(3):
+                a += w[i, r] * w[j, r]
+                for k in range(n):
+                    e += HwP[r, k] * Hw[j, r, k]           # tr(L_i^-1 H_i P H_j^T L_j^-T)
+                for k in range(3):
+                    m += Li[i, r, k] * Li[j, r, k]         # tr(L_i^-1 L_j^-T)
+    if map_sigma > 0.0:
+        a += map_sigma * map_sigma / q * m
+    return True, a, e
+
+
+_cross_terms_c = compiled(cross_terms)

@@ -26,7 +26,8 @@ from __future__ import annotations
 import numpy as np
 
 from .measurements import MarkerObservation
-from .model import linearize_markers
+from .jit import compiled
+from .model import fill_markers, linearize_markers
 from .time_offset import point_rates
 from .state import N_STATE, POS
 
@@ -44,13 +45,60 @@ def has_corners(obs: MarkerObservation) -> bool:
     """Whether the observation carries its corners for this measurement (shapes checked)."""
     return (obs.corners_n is not None and obs.corners_cov is not None and obs.R_GM is not None
             and np.shape(obs.corners_n) == (4, 2) and np.shape(obs.corners_cov) == (8, 8)
-            and np.shape(obs.R_GM) == (3, 3) and obs.size is not None and obs.size > 0.0)
+            and np.shape(obs.R_GM) == (3, 3) and np.shape(obs.r_G_iG) == (3,)
+            and obs.size is not None and obs.size > 0.0)
+
+
+def corner_points(r_G_iG, R_GM, size):
+    """The corners in G (4q, 3) of q markers, marker after marker: centres (q, 3), attitudes
+    (q, 3, 3), edges (q,); ``p_G^k = r_G^{i/G} + R_GM s U_k`` (module docstring)."""
+    q = r_G_iG.shape[0]
+    out = np.empty((4 * q, 3))
+    for i in range(q):
+        for k in range(4):
+            u0, u1, u2 = (size[i] * UNIT_CORNERS[k, 0], size[i] * UNIT_CORNERS[k, 1],
+                          size[i] * UNIT_CORNERS[k, 2])
+            for r in range(3):
+                out[4 * i + k, r] = r_G_iG[i, r] + (R_GM[i, r, 0] * u0 + R_GM[i, r, 1] * u1
+                                                    + R_GM[i, r, 2] * u2)
+    return out
+
+
+def _marker_arrays(r_G_iG, R_GM, size):
+    """Centres (q, 3), attitudes (q, 3, 3), edges (q,) as contiguous float arrays."""
+    r = np.ascontiguousarray(np.asarray(r_G_iG, float).reshape(-1, 3))
+    return (r, np.ascontiguousarray(np.asarray(R_GM, float).reshape(-1, 3, 3)),
+            np.ascontiguousarray(np.asarray(size, float).reshape(-1)))
 
 
 def corners_G(r_G_iG: np.ndarray, R_GM: np.ndarray, size: np.ndarray) -> np.ndarray:
     """The corners in G (q, 4, 3) of q markers: centres (q, 3), attitudes (q, 3, 3), edges (q,)."""
-    local = np.asarray(size, float).reshape(-1, 1, 1) * UNIT_CORNERS               # (q, 4, 3)
-    return np.asarray(r_G_iG, float)[:, None, :] + local @ np.asarray(R_GM, float).transpose(0, 2, 1)
+    r, R, s = _marker_arrays(r_G_iG, R_GM, size)
+    return _corner_points(r, R, s).reshape(-1, 4, 3)
+
+
+def project_corners(x, r_G_iG, R_GM, size, D_CB, c_C):
+    """``(h (q, 8), H (q, 8, 15), J_m (q, 8, 3))`` of :func:`linearize_corners` (its
+    docstring), for contiguous float arrays; plain loops that numba compiles (:mod:`.jit`):
+    seed (9) of the corners by :func:`.model.fill_markers`, then ``Pi_k``."""
+    q = r_G_iG.shape[0]
+    P_G = corner_points(r_G_iG, R_GM, size)
+    p_C, Hp = np.empty((4 * q, 3)), np.empty((12 * q, N_STATE))
+    fill_markers(x, P_G, D_CB, c_C, np.arange(4 * q), p_C, Hp)
+    h, H, J_m = np.empty((q, 8)), np.empty((q, 8, N_STATE)), np.empty((q, 8, 3))
+    for k in range(4 * q):
+        i, row = k // 4, 2 * (k % 4)
+        z = p_C[k, 2]
+        iz = 1.0 / z if z > MIN_DEPTH else np.nan
+        hx, hy = p_C[k, 0] * iz, p_C[k, 1] * iz
+        h[i, row], h[i, row + 1] = hx, hy
+        for c in range(N_STATE):             # Pi_k dp_C/dx, Pi_k = [[iz, 0, -hx iz], [0, iz, -hy iz]]
+            H[i, row, c] = iz * Hp[3 * k, c] - hx * iz * Hp[3 * k + 2, c]
+            H[i, row + 1, c] = iz * Hp[3 * k + 1, c] - hy * iz * Hp[3 * k + 2, c]
+        for c in range(3):                   # dp_C/dr_i = -dp_C/dr
+            J_m[i, row, c] = -H[i, row, POS.start + c]
+            J_m[i, row + 1, c] = -H[i, row + 1, POS.start + c]
+    return h, H, J_m
 
 
 def linearize_corners(x: np.ndarray, r_G_iG: np.ndarray, R_GM: np.ndarray, size: np.ndarray,
@@ -59,20 +107,10 @@ def linearize_corners(x: np.ndarray, r_G_iG: np.ndarray, R_GM: np.ndarray, size:
     """``h (q, 8)``, ``H = dh/dx (q, 8, 15)`` and ``J_m = dh/dr_G^{i/G} (q, 8, 3)`` of q markers
     at state x (module docstring); rows ordered corner 0 x, corner 0 y, corner 1 x, ...
     A corner at depth below :data:`MIN_DEPTH` gives NaN rows (the marker cannot be predicted)."""
-    q = np.asarray(r_G_iG).reshape(-1, 3).shape[0]
-    P_G = corners_G(np.asarray(r_G_iG, float).reshape(-1, 3), R_GM, size).reshape(-1, 3)
-    p_C, Hp = linearize_markers(x, P_G, D_CB, r_B_CB, c_C)           # (4q, 3), (12q, 15)
-    Hp = Hp.reshape(-1, 3, N_STATE)
-    z = p_C[:, 2]
-    iz = np.divide(1.0, z, out=np.full(z.shape, np.nan), where=z > MIN_DEPTH)
-    hx, hy = p_C[:, 0] * iz, p_C[:, 1] * iz
-    Pi = np.zeros((p_C.shape[0], 2, 3))                              # d(h_x, h_y) / d p_C
-    Pi[:, 0, 0] = Pi[:, 1, 1] = iz
-    Pi[:, 0, 2], Pi[:, 1, 2] = -hx * iz, -hy * iz
-    H = Pi @ Hp                                                      # (4q, 2, 15)
-    J_m = -(Pi @ Hp[:, :, POS])                                      # dp_C/dr_i = -dp_C/dr
-    h = np.stack((hx, hy), axis=1)
-    return h.reshape(q, 8), H.reshape(q, 8, N_STATE), J_m.reshape(q, 8, 3)
+    D_CB = np.ascontiguousarray(D_CB, dtype=float)
+    c = D_CB @ np.asarray(r_B_CB, float) if c_C is None else np.asarray(c_C, float)
+    return _project_corners(np.ascontiguousarray(x[:N_STATE], dtype=float),
+                            *_marker_arrays(r_G_iG, R_GM, size), D_CB, np.ascontiguousarray(c))
 
 
 def corner_arrays(obs) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -93,8 +131,8 @@ def corner_noise(C: np.ndarray, J_m: np.ndarray, map_sigma: float) -> np.ndarray
     return 0.5 * (R + R.transpose(0, 2, 1))
 
 
-__all__ = ["UNIT_CORNERS", "MIN_DEPTH", "has_corners", "corners_G", "linearize_corners",
-           "corner_arrays", "corner_noise"]
+__all__ = ["UNIT_CORNERS", "MIN_DEPTH", "has_corners", "corner_points", "corners_G",
+           "project_corners", "linearize_corners", "corner_arrays", "corner_noise"]
 
 
 def corner_rates(x: np.ndarray, r_G_iG: np.ndarray, R_GM: np.ndarray, size: np.ndarray,
@@ -111,3 +149,7 @@ def corner_rates(x: np.ndarray, r_G_iG: np.ndarray, R_GM: np.ndarray, size: np.n
     rates = np.stack(((dp[:, 0] - p_C[:, 0] * iz * dp[:, 2]) * iz,
                       (dp[:, 1] - p_C[:, 1] * iz * dp[:, 2]) * iz), axis=1)
     return rates.reshape(q, 8)
+
+
+_corner_points = compiled(corner_points)
+_project_corners = compiled(project_corners)

@@ -46,8 +46,8 @@ from .predict_kernel import predict_step
 from .state import ATT, BIAS_ACC, BIAS_GYR, N_STATE, VEL
 from .time_offset import TimeOffset, augmented, point_rates, split
 from .update_kernel import (FrameSolution, GainStep, UpdateStatus, finite_state_c, frame_update,
-                            gate_blocks_c, kalman_update_c, positive_definite_c,
-                            sequential_update_c)
+                            gate_blocks_c, kalman_update_c, positive_definite_blocks_c,
+                            positive_definite_c, sequential_update_c)
 
 _NO_CROSS = np.zeros((0, N_STATE))       # no time offset: no cross covariance, no t_d column
 _NO_HD = np.zeros((0, 3))
@@ -162,6 +162,9 @@ class Ekf:
         frame_update(x, P, Y, G, R, self._D_CB, self._c_C, self._gate, self._max_iterations,
                      self._sequential, _NO_HD, N_STATE)
         positive_definite_c(R[0])
+        positive_definite_blocks_c(np.eye(8)[None])
+        linearize_corners(x, np.zeros((1, 3)), np.eye(3)[None], np.ones(1), self._D_CB,
+                          self._r_B_CB, self._c_C)
         gate_blocks_c(R, Y, self._gate)
         kalman_update_c(x, P, np.eye(3, N_STATE), Y[0], R[0], N_STATE)
         sequential_update_c(x, P, np.eye(3, N_STATE), Y[0], R, N_STATE)
@@ -431,23 +434,25 @@ class Ekf:
                 results[i] = UpdateResult(r.marker_id, r.innovation, r.S, r.nis, False,
                                           "update_non_finite")
 
-    def _usable_corners(self, obs, results: list) -> list[int]:
-        """Indices of the corner observations that are finite with a positive definite corner
-        covariance; the others get their rejection (counted) in ``results``."""
-        valid = []
-        for i, o in enumerate(obs):
-            arrays = (o.corners_n, o.corners_cov, o.r_G_iG, o.R_GM)
-            if not all(np.isfinite(np.asarray(a, float)).all() for a in arrays):
-                reason = "marker_non_finite"
-            elif not positive_definite_c(np.ascontiguousarray(o.corners_cov, dtype=float)):
-                reason = "marker_covariance_not_positive"
-            else:
-                valid.append(i)
-                continue
+    def _usable_corners(self, obs, results: list):
+        """``(valid, arrays)``: indices of the corner observations that are finite with a
+        positive definite corner covariance, and their :func:`.corners.corner_arrays`; the
+        others get their rejection (counted) in ``results``."""
+        arrays = corner_arrays(obs)
+        finite = np.ones(len(obs), dtype=bool)
+        for a in arrays:
+            finite &= np.isfinite(a).reshape(len(obs), -1).all(axis=1)
+        usable = finite.copy()
+        if finite.any():
+            usable[finite] = positive_definite_blocks_c(np.ascontiguousarray(arrays[1][finite]))
+        if usable.all():
+            return list(range(len(obs))), arrays
+        for i in np.flatnonzero(~usable).tolist():
+            reason = "marker_non_finite" if not finite[i] else "marker_covariance_not_positive"
             self.counters[reason] += 1
-            results[i] = UpdateResult(o.marker_id, np.full(8, np.nan), np.full((8, 8), np.nan),
-                                      math.nan, False, reason, 8)
-        return valid
+            results[i] = UpdateResult(obs[i].marker_id, np.full(8, np.nan),
+                                      np.full((8, 8), np.nan), math.nan, False, reason, 8)
+        return np.flatnonzero(usable).tolist(), tuple(a[usable] for a in arrays)
 
     def _corner_model(self, markers, motion):
         """``lin(x) -> (h (q, 8), H (q, 8, n), J_m)`` of the corners of ``markers`` (centres,
@@ -470,10 +475,9 @@ class Ekf:
         its 8-dof NIS against the prior, the accepted ones applied together
         (:meth:`_apply_corners`). Returns the results in the order of ``obs``."""
         results: list[UpdateResult] = [None] * len(obs)  # type: ignore[list-item]
-        valid = self._usable_corners(obs, results)
+        valid, (y, C, r_G, R_GM, size) = self._usable_corners(obs, results)
         if not valid:
             return results
-        y, C, r_G, R_GM, size = corner_arrays([obs[i] for i in valid])
         x, P, _ = self._working_state()
         h, H, J_m = self._corner_model((r_G, R_GM, size), motion)(x)
         R = corner_noise(C, J_m, self.config.map_position_sigma)

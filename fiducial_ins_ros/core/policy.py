@@ -20,7 +20,7 @@ import numpy as np
 
 from .adaptation import ProcessNoiseAdapter
 from .config import EstimatorConfig
-from .ekf import Ekf, FrameUpdate
+from .ekf import Ekf, FrameUpdate, position_innovations
 from .initialization import PoseFix, initial_state
 from .measurements import MarkerFrame
 from .model import gravity_G
@@ -84,17 +84,32 @@ class FaultPolicy:
         """Watch the update ``fu`` of ``frame`` (from the prior ``x_prior``, ``P_prior``): adapt
         Q, inflate the bias covariance when asked; the monitor's action (a ``recover`` is the
         caller's to carry out, :meth:`recovery_start`)."""
-        action = (self.recovery.check(frame, fu, (x_prior, P_prior))
+        inn = self._accepted_innovations(frame, fu, x_prior, P_prior)
+        action = (self.recovery.check(frame, fu, (x_prior, P_prior), inn)
                   if self.recovery is not None else None)
         a = self.adapter
         if a is not None:
             if action is not None:
                 a.hold()
-            elif a.observe(frame, fu, x_prior, P_prior, self.config.D_CB):
+            elif a.observe(frame, fu, x_prior, P_prior, self.config.D_CB, inn):
                 ekf.set_process_noise_scale(a.scale)
         if action is not None and action.kind == "inflate":
             self._inflate_biases(ekf)
         return action
+
+    def _accepted_innovations(self, frame: MarkerFrame, fu: FrameUpdate, x_prior: np.ndarray,
+                              P_prior: np.ndarray):
+        """Measurement (7)'s ``(nu, S, H)`` of the accepted markers at the prior
+        (:func:`.ekf.position_innovations`), computed once for the monitor and the adaptation
+        (both judge every marker by it); None when neither needs them."""
+        accepted = [o for r, o in zip(fu.results, frame.observations) if r.accepted]
+        need = ((self.adapter is not None and len(accepted) >= 2)
+                or (self.recovery is not None
+                    and any(r.accepted and r.dof != 3 for r in fu.results)))
+        if not need:
+            return None
+        return position_innovations(x_prior, P_prior, accepted, self.config.D_CB,
+                                    self.config.r_B_CB)
 
     def _inflate_biases(self, ekf: Ekf) -> None:
         """Add ``recovery.inflate_fraction`` of the initial bias covariance to the current one."""

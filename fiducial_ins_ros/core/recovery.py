@@ -144,23 +144,31 @@ class RecoveryMonitor:
         self._window.clear()
         self._fixes.clear()
 
-    def _accepted_nis(self, usable, prior) -> tuple[float, int]:
+    def _accepted_nis(self, usable, prior, innovations=None) -> tuple[float, int]:
         """(NIS, dof) of the accepted markers among ``usable`` (result, observation) pairs:
-        those measured by their corners by their position's NIS when ``prior`` is given."""
+        those measured by their corners by their position's NIS when ``prior`` is given
+        (from ``innovations``, :meth:`check`, when the caller has them)."""
         accepted = [(r, o) for r, o in usable if r.accepted]
         own = [r for r, _ in accepted if r.dof == 3 or prior is None]
-        by_corners = [o for r, o in accepted if r.dof != 3 and prior is not None]
         nis, dof = sum(r.nis for r in own), sum(r.dof for r in own)
-        if by_corners:
+        if len(own) == len(accepted):
+            return nis, dof
+        if innovations is None:
+            by_corners = [o for r, o in accepted if r.dof != 3]
             nis += float(position_nis(prior[0], prior[1], by_corners, self.config).sum())
-            dof += 3 * len(by_corners)
-        return nis, dof
+        else:
+            rows = [k for k, (r, _) in enumerate(accepted) if r.dof != 3]
+            nu, S = innovations[0][rows], innovations[1][rows]
+            nis += float(gate_blocks_c(S, nu, math.inf)[0].sum())
+        return nis, dof + 3 * (len(accepted) - len(own))
 
     def check(self, frame: MarkerFrame, fu: FrameUpdate,
-              prior: tuple[np.ndarray, np.ndarray] | None = None) -> Action | None:
+              prior: tuple[np.ndarray, np.ndarray] | None = None,
+              innovations=None) -> Action | None:
         """``prior``: the state and covariance the frame was applied to; with it, markers
         measured by their corners count in the window by their position's NIS
-        (:func:`position_nis`)."""
+        (:func:`position_nis`). ``innovations``: measurement (7)'s ``(nu, S, H)`` of the
+        frame's accepted markers at that prior, in their order, if the caller has them."""
         s = self.settings
         usable = [(r, o) for r, o in zip(fu.results, frame.observations)
                   if r.accepted or r.reason == "marker_gated"]
@@ -169,7 +177,7 @@ class RecoveryMonitor:
         gated = sum(1 for r, _ in usable if not r.accepted)
         # the window holds the accepted markers' NIS: a gated outlier (one wrong map entry) is
         # the gate's business, a filter that accepts markers far outside their band is not fine
-        self._window.append(self._accepted_nis(usable, prior))
+        self._window.append(self._accepted_nis(usable, prior, innovations))
         failing = gated > s.fail_fraction * len(usable)
         self._failed = self._failed + 1 if failing else 0
         nis, dof = map(sum, zip(*self._window))

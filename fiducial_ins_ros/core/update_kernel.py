@@ -31,7 +31,7 @@ from .model import fill_markers
 from .state import ATT, N_STATE, POS
 
 __all__ = ["AVAILABLE", "UpdateStatus", "FrameSolution", "GainStep", "cholesky",
-           "positive_definite", "block_nis", "gate_blocks", "gain_step", "kalman_update",
+           "positive_definite", "positive_definite_blocks", "block_nis", "gate_blocks", "gain_step", "kalman_update",
            "sequential_update", "second_order_error", "finite_state", "frame_update"]
 
 
@@ -95,6 +95,16 @@ def cholesky(S):
 def positive_definite(R) -> bool:
     """Whether the symmetric part of R is positive definite (and finite)."""
     return cholesky(R)[0]
+
+
+def positive_definite_blocks(R_blocks):
+    """:func:`positive_definite` of each block of R_blocks (q, m, m): (q,) booleans."""
+    q, m = R_blocks.shape[0], R_blocks.shape[1]
+    out = np.zeros(q, np.bool_)
+    L = np.zeros((m, m))
+    for j in range(q):
+        out[j] = _cholesky_into(R_blocks[j], L)
+    return out
 
 
 def _forward_norm2(L, b, w):
@@ -312,6 +322,7 @@ def _frame_update(x, P, Y, G, Rm, D_CB, c_C, gate, max_iterations, sequential, H
 
 frame_update = compiled(_frame_update)
 positive_definite_c = compiled(positive_definite)
+positive_definite_blocks_c = compiled(positive_definite_blocks)
 gate_blocks_c = compiled(gate_blocks)
 kalman_update_c = compiled(kalman_update)
 sequential_update_c = compiled(sequential_update)
