@@ -85,7 +85,9 @@ class ProcessNoiseAdapter:
         self.scale = 1.0
         self._log_min = 2.0 * math.log(config.adapt_scale_bounds[0])
         self._log_max = 2.0 * math.log(config.adapt_scale_bounds[1])
-        self._window: deque[tuple[float, float, float]] = deque()   # (t, cross term, expected)
+        self._window: deque[float] = deque()      # the frames' stamps, and of each frame its
+        self._a: deque[float] = deque()           # cross term a
+        self._e: deque[float] = deque()           # and its expectation e
         self._t_last: float | None = None
         self._t_start = -math.inf
         self.last_ratio = math.nan         # k of the last window
@@ -95,6 +97,7 @@ class ProcessNoiseAdapter:
         # compiled now (or loaded from numba's cache), not at the first frame with the GIL held
         _cross_terms_c(np.zeros((2, 3)), np.repeat(np.eye(3)[None], 2, axis=0),
                        np.zeros((2, 3, N_STATE)), np.eye(N_STATE), 0.0)
+        _window_ratio_c(np.ones(2), np.ones(2))
 
     @property
     def density_scale(self) -> float:
@@ -103,13 +106,13 @@ class ProcessNoiseAdapter:
 
     def restart(self, t: float) -> None:
         """The filter (re)started at ``t``: forget the window, wait ``adapt.settle``."""
-        self._window.clear()
-        self._t_last = None
+        self.hold()
         self._t_start = t
 
     def hold(self) -> None:
         """A recovery action (bias inflation): forget the window (it predates the larger P)."""
-        self._window.clear()
+        for d in (self._window, self._a, self._e):
+            d.clear()
         self._t_last = None
 
     def observe(self, frame: MarkerFrame, fu: FrameUpdate, x_prior: np.ndarray,
@@ -138,23 +141,24 @@ class ProcessNoiseAdapter:
             if math.isfinite(a) and e > 0.0:
                 # one frame moves the window by at most MAX_FRAME_RATIO times its expectation
                 a = min(max(a, -MAX_FRAME_RATIO * e), MAX_FRAME_RATIO * e)
-                self._window.append((t, a, e))
-        while self._window and self._window[0][0] < t - c.adapt_window:
-            self._window.popleft()
+                self._window.append(t)
+                self._a.append(a)
+                self._e.append(e)
+        while self._window and self._window[0] < t - c.adapt_window:
+            for d in (self._window, self._a, self._e):
+                d.popleft()
         dt = 0.0 if self._t_last is None else t - self._t_last
         self._t_last = t
         if len(self._window) < c.adapt_min_frames or dt <= 0.0:
             return False
-        _, a, e = zip(*self._window)
-        a, e = np.asarray(a), np.asarray(e)
-        sum_e = float(e.sum())
-        ratio = float(a.sum()) / sum_e
+        n = len(self._window)
+        ratio, var_k = _window_ratio_c(np.fromiter(self._a, float, n),
+                                       np.fromiter(self._e, float, n))
         k = min(max(ratio, 1.0 / MAX_STEP_FACTOR), MAX_STEP_FACTOR)
         self.last_ratio = k
         # log k of a noisy k is low by var(k) / (2 k^2) on average (delta method; here bounded,
         # with max(k, 1) for k); and where R dominates S the window's k is too noisy to act on
         # (the ideal profile: k 0.05-1.9 from window to window): there the scale stays
-        var_k = float(np.sum((a - ratio * e) ** 2)) / (sum_e * sum_e)
         self.last_ratio_sigma = math.sqrt(var_k)
         ref = max(k, 1.0)
         if var_k > (MAX_RELATIVE_SIGMA * ref) ** 2:     # the window cannot tell: do not move
@@ -211,4 +215,19 @@ def cross_terms(nu, S, H, P, map_sigma):
     return True, a, e
 
 
+def window_ratio(a, e):
+    """The window's ``(k, var(k))`` from its frames' cross terms a (n,) and expectations e (n,):
+    ``k = sum a / sum e`` and ``var(k) = sum (a - k e)^2 / (sum e)^2`` (module docstring)."""
+    sum_a, sum_e = 0.0, 0.0
+    for i in range(a.shape[0]):
+        sum_a += a[i]
+        sum_e += e[i]
+    ratio = sum_a / sum_e
+    v = 0.0
+    for i in range(a.shape[0]):
+        v += (a[i] - ratio * e[i]) ** 2
+    return ratio, v / (sum_e * sum_e)
+
+
 _cross_terms_c = compiled(cross_terms)
+_window_ratio_c = compiled(window_ratio)

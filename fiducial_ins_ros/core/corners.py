@@ -23,6 +23,8 @@ D^{C/B} D``. Checked against central differences in test/core/test_corners.py.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .measurements import MarkerObservation
@@ -124,15 +126,56 @@ def corner_arrays(obs) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, 
     return y, C, r, R, s
 
 
+def corner_noise_blocks(C, J_m, map_sigma):
+    """:func:`corner_noise` for contiguous float arrays: plain loops that numba compiles."""
+    q, m = C.shape[0], C.shape[1]
+    k = map_sigma * map_sigma
+    R = C.copy()
+    if map_sigma > 0.0:
+        for i in range(q):
+            for a in range(m):
+                for b in range(m):
+                    R[i, a, b] += k * (J_m[i, a, 0] * J_m[i, b, 0] + J_m[i, a, 1] * J_m[i, b, 1]
+                                       + J_m[i, a, 2] * J_m[i, b, 2])
+    for i in range(q):
+        for a in range(m):
+            for b in range(a, m):
+                v = 0.5 * (R[i, a, b] + R[i, b, a])
+                R[i, a, b] = v
+                R[i, b, a] = v
+    return R
+
+
 def corner_noise(C: np.ndarray, J_m: np.ndarray, map_sigma: float) -> np.ndarray:
     """R (q, 8, 8) of each marker's corners: their own noise C plus the map's
     ``sigma_m^2 J_m J_m^T`` (module docstring), symmetrised."""
-    R = C + (map_sigma * map_sigma) * (J_m @ J_m.transpose(0, 2, 1)) if map_sigma > 0.0 else C.copy()
-    return 0.5 * (R + R.transpose(0, 2, 1))
+    return _corner_noise_blocks(np.ascontiguousarray(C, dtype=float),
+                                np.ascontiguousarray(J_m, dtype=float), float(map_sigma))
+
+
+def finite_markers(y, C, r_G_iG, R_GM, size):
+    """(q,) booleans: whether every number of marker i's corner arrays
+    (:func:`corner_arrays`) is finite."""
+    q = y.shape[0]
+    out = np.zeros(q, np.bool_)
+    for i in range(q):
+        ok = math.isfinite(size[i])
+        for a in range(y.shape[1]):
+            ok = ok and math.isfinite(y[i, a])
+        for a in range(3):
+            ok = ok and math.isfinite(r_G_iG[i, a])
+            for b in range(3):
+                ok = ok and math.isfinite(R_GM[i, a, b])
+        for a in range(C.shape[1]):
+            for b in range(C.shape[2]):
+                ok = ok and math.isfinite(C[i, a, b])
+        out[i] = ok
+    return out
 
 
 __all__ = ["UNIT_CORNERS", "MIN_DEPTH", "has_corners", "corner_points", "corners_G",
-           "project_corners", "linearize_corners", "corner_arrays", "corner_noise"]
+           "project_corners", "linearize_corners", "corner_arrays", "corner_noise_blocks",
+           "corner_noise", "finite_markers"]
 
 
 def corner_rates(x: np.ndarray, r_G_iG: np.ndarray, R_GM: np.ndarray, size: np.ndarray,
@@ -153,3 +196,5 @@ def corner_rates(x: np.ndarray, r_G_iG: np.ndarray, R_GM: np.ndarray, size: np.n
 
 _corner_points = compiled(corner_points)
 _project_corners = compiled(project_corners)
+_corner_noise_blocks = compiled(corner_noise_blocks)
+finite_markers_c = compiled(finite_markers)

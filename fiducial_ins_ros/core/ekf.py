@@ -38,7 +38,8 @@ from typing import NamedTuple
 import numpy as np
 
 from .config import EstimatorConfig
-from .corners import corner_arrays, corner_noise, corner_rates, has_corners, linearize_corners
+from .corners import (corner_arrays, corner_noise, corner_rates, finite_markers_c, has_corners,
+                      linearize_corners)
 from .marker_yaw import yaw_measurements
 from .measurements import ImuSample, MarkerFrame, MarkerObservation
 from .model import SINGULARITY_COS, linearize_markers
@@ -46,8 +47,8 @@ from .predict_kernel import predict_step
 from .state import ATT, BIAS_ACC, BIAS_GYR, N_STATE, VEL
 from .time_offset import TimeOffset, augmented, point_rates, split
 from .update_kernel import (FrameSolution, GainStep, UpdateStatus, finite_state_c, frame_update,
-                            gate_blocks_c, kalman_update_c, positive_definite_blocks_c,
-                            positive_definite_c, sequential_update_c)
+                            gate_blocks_c, innovation_blocks_c, kalman_update_c,
+                            positive_definite_blocks_c, positive_definite_c, sequential_update_c)
 
 _NO_CROSS = np.zeros((0, N_STATE))       # no time offset: no cross covariance, no t_d column
 _NO_HD = np.zeros((0, 3))
@@ -139,6 +140,11 @@ class Ekf:
         self._D_CB = np.ascontiguousarray(c.D_CB, dtype=float)
         self._r_B_CB = c.r_B_CB
         self._c_C = self._D_CB @ c.r_B_CB
+        Qc = np.zeros((N_STATE, N_STATE))      # the state-independent blocks of Qc = G Q G^T
+        Qc[VEL, VEL] = np.eye(3) * c.accel_noise_density ** 2
+        Qc[BIAS_ACC, BIAS_ACC] = np.eye(3) * c.accel_bias_random_walk ** 2
+        Qc[BIAS_GYR, BIAS_GYR] = np.eye(3) * c.gyro_bias_random_walk ** 2
+        self._Qc_unit = Qc                     # at scale 1 (:meth:`set_process_noise_scale`)
         self.set_process_noise_scale(1.0)
         self.counters: Counter[str] = Counter()
         self.t: float | None = None
@@ -163,8 +169,11 @@ class Ekf:
                      self._sequential, _NO_HD, N_STATE)
         positive_definite_c(R[0])
         positive_definite_blocks_c(np.eye(8)[None])
-        linearize_corners(x, np.zeros((1, 3)), np.eye(3)[None], np.ones(1), self._D_CB,
-                          self._r_B_CB, self._c_C)
+        h, H, J_m = linearize_corners(x, np.zeros((1, 3)), np.eye(3)[None], np.ones(1),
+                                      self._D_CB, self._r_B_CB, self._c_C)
+        R8 = corner_noise(np.eye(8)[None], J_m, 1e-3)
+        finite_markers_c(h, R8, np.zeros((1, 3)), np.eye(3)[None], np.ones(1))
+        innovation_blocks_c(H, P, R8)
         gate_blocks_c(R, Y, self._gate)
         kalman_update_c(x, P, np.eye(3, N_STATE), Y[0], R[0], N_STATE)
         sequential_update_c(x, P, np.eye(3, N_STATE), Y[0], R, N_STATE)
@@ -306,11 +315,7 @@ class Ekf:
         c = self.config
         self.process_noise_scale = float(scale)
         self._q_gyr = scale * c.gyro_noise_density ** 2
-        Qc = np.zeros((N_STATE, N_STATE))      # the state-independent blocks of Qc = G Q G^T
-        Qc[VEL, VEL] = np.eye(3) * (scale * c.accel_noise_density ** 2)
-        Qc[BIAS_ACC, BIAS_ACC] = np.eye(3) * (scale * c.accel_bias_random_walk ** 2)
-        Qc[BIAS_GYR, BIAS_GYR] = np.eye(3) * (scale * c.gyro_bias_random_walk ** 2)
-        self._Qc_const = Qc
+        self._Qc_const = self._Qc_unit * scale
 
     # ---- update ---------------------------------------------------------------------------
     def update(self, frame: MarkerFrame, rate: np.ndarray | None = None) -> FrameUpdate:
@@ -439,9 +444,7 @@ class Ekf:
         positive definite corner covariance, and their :func:`.corners.corner_arrays`; the
         others get their rejection (counted) in ``results``."""
         arrays = corner_arrays(obs)
-        finite = np.ones(len(obs), dtype=bool)
-        for a in arrays:
-            finite &= np.isfinite(a).reshape(len(obs), -1).all(axis=1)
+        finite = finite_markers_c(*arrays)
         usable = finite.copy()
         if finite.any():
             usable[finite] = positive_definite_blocks_c(np.ascontiguousarray(arrays[1][finite]))
@@ -482,7 +485,7 @@ class Ekf:
         h, H, J_m = self._corner_model((r_G, R_GM, size), motion)(x)
         R = corner_noise(C, J_m, self.config.map_position_sigma)
         nu = y - h                                                                    # (3)
-        S_blocks = (H @ P) @ H.transpose(0, 2, 1) + R
+        S_blocks = innovation_blocks_c(H, P, R)
         nis, keep = gate_blocks_c(S_blocks, nu, self._gate_8)                         # (4)
         for j, (i, ok) in enumerate(zip(valid, keep.tolist())):
             if not ok:
@@ -579,7 +582,8 @@ def position_innovations(x: np.ndarray, P: np.ndarray, observations, D_CB: np.nd
     r_G = np.array([o.r_G_iG for o in observations], float).reshape(-1, 3)
     h, H = linearize_markers(x, r_G, D_CB, r_B_CB)
     H = H.reshape(-1, 3, N_STATE)
-    S = H @ P @ H.transpose(0, 2, 1) + np.array([o.R_C for o in observations], float)
+    S = innovation_blocks_c(H, np.ascontiguousarray(P, dtype=float),
+                            np.array([o.R_C for o in observations], float))
     return np.array([o.r_C_iC for o in observations], float) - h, S, H
 
 

@@ -23,7 +23,8 @@ from __future__ import annotations
 import bisect
 import math
 from collections import Counter, deque
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
+from operator import attrgetter
 from typing import Callable, Deque
 
 import numpy as np
@@ -32,7 +33,7 @@ from .config import EstimatorConfig
 from .ekf import Ekf, FrameUpdate
 from .history import FilterHistory, interpolate_imu  # noqa: F401 (interpolate_imu: re-exported)
 from .initialization import PoseFix
-from .measurements import ImuSample, MarkerFrame
+from .measurements import ImuSample, MarkerFrame, MarkerObservation
 from .policy import FaultPolicy, imu_stamp_verdict, with_biases_of
 from .startup import Startup, describe_start
 from .state import ATT, N_STATE, POS
@@ -291,10 +292,29 @@ def with_map_uncertainty(frame: MarkerFrame, sigma: float) -> MarkerFrame:
     """``frame`` with ``sigma^2 I`` added to every marker's R: an error of the mapped position
     r_G^{i/G} (isotropic, so the same in C) enters measurement (7) like measurement noise. (The
     corners' R gets it through their Jacobian, in the update: :func:`.corners.corner_noise`.)"""
-    if sigma <= 0.0 or not frame.observations:
+    obs = frame.observations
+    if sigma <= 0.0 or not obs:
         return frame
     add = (sigma * sigma) * np.eye(3)
-    return MarkerFrame(frame.t, tuple(replace(o, R_C=o.R_C + add) for o in frame.observations))
+    try:
+        R_C = np.array([o.R_C for o in obs], float)
+    except (ValueError, TypeError):
+        R_C = None
+    if R_C is not None and R_C.shape == (len(obs), 3, 3):
+        R_C = R_C + add
+    else:                                # a malformed R_C is kept: the update rejects it by reason
+        R_C = [o.R_C + add if np.shape(o.R_C) == (3, 3) else o.R_C for o in obs]
+    return replace(frame, observations=tuple(_with_R_C(o, R) for o, R in zip(obs, R_C)))
+
+
+_OBS_FIELDS = attrgetter(*(f.name for f in fields(MarkerObservation)))
+_R_C = [f.name for f in fields(MarkerObservation)].index("R_C")
+
+
+def _with_R_C(o: MarkerObservation, R_C: np.ndarray) -> MarkerObservation:
+    """``dataclasses.replace(o, R_C=R_C)`` at half its cost (once per marker and frame)."""
+    v = _OBS_FIELDS(o)
+    return MarkerObservation(*v[:_R_C], R_C, *v[_R_C + 1:])
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:

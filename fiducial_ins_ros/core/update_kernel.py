@@ -31,7 +31,7 @@ from .model import fill_markers
 from .state import ATT, N_STATE, POS
 
 __all__ = ["AVAILABLE", "UpdateStatus", "FrameSolution", "GainStep", "cholesky",
-           "positive_definite", "positive_definite_blocks", "block_nis", "gate_blocks", "gain_step", "kalman_update",
+           "positive_definite", "positive_definite_blocks", "innovation_blocks", "block_nis", "gate_blocks", "gain_step", "kalman_update",
            "sequential_update", "second_order_error", "finite_state", "frame_update"]
 
 
@@ -105,6 +105,15 @@ def positive_definite_blocks(R_blocks):
     for j in range(q):
         out[j] = _cholesky_into(R_blocks[j], L)
     return out
+
+
+def innovation_blocks(H, P, R):
+    """Step (3)'s ``S_j = H_j P H_j^T + R_j`` (q, m, m) of q measurement blocks, H (q, m, n),
+    P (n, n), R (q, m, m); each block on its own (its gate, step (4))."""
+    S = np.empty(R.shape)
+    for j in range(H.shape[0]):
+        S[j] = (H[j] @ P) @ H[j].T + R[j]
+    return S
 
 
 def _forward_norm2(L, b, w):
@@ -323,6 +332,7 @@ def _frame_update(x, P, Y, G, Rm, D_CB, c_C, gate, max_iterations, sequential, H
 frame_update = compiled(_frame_update)
 positive_definite_c = compiled(positive_definite)
 positive_definite_blocks_c = compiled(positive_definite_blocks)
+innovation_blocks_c = compiled(innovation_blocks)
 gate_blocks_c = compiled(gate_blocks)
 kalman_update_c = compiled(kalman_update)
 sequential_update_c = compiled(sequential_update)
