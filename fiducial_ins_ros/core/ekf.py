@@ -261,17 +261,18 @@ class Ekf:
         self.counters[reason] += 1
         return PredictResult(False, reason, dt)
 
-    def predict(self, sample: ImuSample) -> PredictResult:
+    def predict(self, sample: ImuSample, checked: bool = False) -> PredictResult:
         """Propagate from the filter time to ``sample.t`` with seed (8); see :mod:`.model`.
 
         The readings are held linear between the previous sample and this one. Rejected
         (state untouched, counted): non-finite or absurd readings, a stamp not after the filter
         time. A gap longer than ``imu.max_dt`` is bridged in steps of ``imu.max_dt`` holding
-        the previous reading, and counted as ``imu_gap``.
+        the previous reading, and counted as ``imu_gap``. ``checked``: the caller has had the
+        reading pass :meth:`check_imu` already (:class:`.history.FilterHistory`'s samples).
         """
         if self.t is None:
             return self._reject("not_initialized")
-        reason = self.check_imu(sample)
+        reason = None if checked else self.check_imu(sample)
         if reason is not None:
             return self._reject(reason)
         dt = sample.t - self.t

@@ -54,7 +54,8 @@ class FilterHistory:
 
     # ---- IMU samples ----------------------------------------------------------------------
     def add_sample(self, sample: ImuSample) -> None:
-        """Keep ``sample`` (newer than every kept one) and forget what fell out of the window."""
+        """Keep ``sample`` (newer than every kept one, its reading passed
+        :meth:`.ekf.Ekf.check_imu`) and forget what fell out of the window."""
         self._imu.append(sample)
         self._imu_t.append(sample.t)
         self._trim(sample.t)
@@ -62,7 +63,7 @@ class FilterHistory:
     def step(self, sample: ImuSample) -> bool:
         """Predict the filter with the sample just added and keep the state after it; False
         (and the sample forgotten) when the filter refused it."""
-        if not self.ekf.predict(sample).accepted:
+        if not self.ekf.predict(sample, checked=True).accepted:
             self._imu.pop()
             self._imu_t.pop()
             return False
@@ -137,7 +138,7 @@ class FilterHistory:
         latest = self._snaps[-1]
         self.ekf.restore(self._snaps[k])
         if t > self._snap_t[k]:
-            self.ekf.predict(self.reading_at(t))
+            self.ekf.predict(self.reading_at(t), checked=True)
         self._rolled_back_to = k
         return latest
 
@@ -155,6 +156,6 @@ class FilterHistory:
 
     def _replay_after(self, t: float) -> None:
         for j in range(bisect.bisect_right(self._imu_t, t), len(self._imu)):
-            self.ekf.predict(self._imu[j])
+            self.ekf.predict(self._imu[j], checked=True)
             self._push_snapshot()
             self.replayed_steps += 1

@@ -132,17 +132,22 @@ def _cholesky_solve(L, B):
     """``S^-1 B`` (m, n) from the Cholesky factor L of S: two triangular solves per column."""
     m, n = B.shape
     X = B.copy()
-    for c in range(n):
-        for i in range(m):
-            s = X[i, c]
-            for k in range(i):
-                s -= L[i, k] * X[k, c]
-            X[i, c] = s / L[i, i]
-        for i in range(m - 1, -1, -1):
-            s = X[i, c]
-            for k in range(i + 1, m):
-                s -= L[k, i] * X[k, c]
-            X[i, c] = s / L[i, i]
+    for i in range(m):              # row by row, all columns at once (contiguous rows of X)
+        for k in range(i):
+            a = L[i, k]
+            for c in range(n):
+                X[i, c] -= a * X[k, c]
+        d = L[i, i]
+        for c in range(n):
+            X[i, c] /= d
+    for i in range(m - 1, -1, -1):
+        for k in range(i + 1, m):
+            a = L[k, i]
+            for c in range(n):
+                X[i, c] -= a * X[k, c]
+        d = L[i, i]
+        for c in range(n):
+            X[i, c] /= d
     return X
 
 
