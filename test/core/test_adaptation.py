@@ -127,3 +127,39 @@ def test_the_fusion_builds_it_from_the_configuration():
     assert f.adapter is not None and f.adapter.config.adapt_window == 3.0
     assert f.adapter.config.adapt_scale_bounds[1] == 5.0
     assert f.adapter.map_sigma == on.map_position_sigma
+
+
+def test_the_compiled_cross_terms_equal_their_plain_source_and_the_matrix_form():
+    """issue 15: the frame's cross terms and the window's ratio run compiled from the same
+    source as the plain path, and equal the matrix form of the module docstring (whitening by
+    inv(cholesky(S)), einsum, the upper triangle of the marker pairs)."""
+    from fiducial_ins_ros.core.adaptation import (_cross_terms_c, _window_ratio_c, cross_terms,
+                                                  window_ratio)
+
+    rng = np.random.default_rng(5)
+    for q in (2, 3, 7):
+        H = rng.normal(size=(q, 3, N_STATE))
+        S = np.einsum("qab,qcb->qac", H, H) @ np.eye(3) * 1e-4 + np.eye(3) * 1e-5
+        nu = rng.normal(size=(q, 3)) * 1e-2
+        Li = np.linalg.inv(np.linalg.cholesky(S))
+        w = np.einsum("qab,qb->qa", Li, nu)
+        Hw = np.einsum("qab,qbn->qan", Li, H).reshape(3 * q, -1)
+        blocks = np.trace((Hw @ P @ Hw.T).reshape(q, 3, q, 3), axis1=1, axis2=3)
+        iu = np.triu_indices(q, 1)
+        LL = np.trace(np.einsum("iab,jcb->ijac", Li, Li), axis1=2, axis2=3)
+        want_a, want_e = float((w @ w.T)[iu].sum()), float(blocks[iu].sum())
+        for f in (cross_terms, _cross_terms_c):
+            ok, a, e = f(nu, S, H, P, 0.003)
+            assert ok
+            assert a == pytest.approx(want_a + 0.003 ** 2 / q * float(LL[iu].sum()), rel=1e-12)
+            assert e == pytest.approx(want_e, rel=1e-12)
+            assert f(nu, S, H, P, 0.0)[1] == pytest.approx(want_a, rel=1e-12)
+            S_bad = S.copy()
+            S_bad[1] = -S_bad[1]
+            assert not f(nu, S_bad, H, P, 0.003)[0]
+    a, e = rng.normal(size=50), rng.uniform(0.5, 2.0, 50)
+    k = a.sum() / e.sum()
+    for f in (window_ratio, _window_ratio_c):
+        ratio, var = f(a, e)
+        assert ratio == pytest.approx(k, rel=1e-12)
+        assert var == pytest.approx(np.sum((a - k * e) ** 2) / e.sum() ** 2, rel=1e-12)

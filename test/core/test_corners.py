@@ -11,6 +11,7 @@ from fiducial_ins_ros.core.config import EstimatorConfig
 from fiducial_ins_ros.core.corners import corner_noise, corners_G, has_corners, linearize_corners
 from fiducial_ins_ros.core.ekf import Ekf
 from fiducial_ins_ros.core.fusion import marker_update
+from fiducial_ins_ros.core.jit import AVAILABLE as JIT_AVAILABLE
 from fiducial_ins_ros.core.measurements import MarkerFrame, MarkerObservation
 from fiducial_ins_ros.core.rotations import D1, euler_to_D
 from fiducial_ins_ros.core.state import ATT, N_STATE, POS
@@ -278,3 +279,67 @@ def test_the_recovery_monitor_counts_8_dof_per_marker_measured_by_its_corners():
         fu = FrameUpdate(frame.t, (UpdateResult(1, np.zeros(8), np.eye(8), 40.0, True, None, 8),))
         actions.append(monitor.check(frame, fu))
     assert all(a is None for a in actions[:-1]) and actions[-1].kind == "inflate"
+
+
+def test_the_compiled_corner_kernels_equal_their_plain_source_and_the_numpy_forms():
+    """issue 15: the corners' linearisation, noise and finiteness checks run compiled (numba)
+    from the same source the plain path runs; both equal the vectorised numpy forms they
+    replaced (Pi_k dp_C/dx by broadcasting, C + sigma^2 J J^T, np.isfinite)."""
+    from fiducial_ins_ros.core import corners
+    from fiducial_ins_ros.core.model import linearize_markers
+
+    rng = np.random.default_rng(11)
+    for q in (1, 3, 7):
+        x = _state(rng)
+        r, R = zip(*(_marker(rng) for _ in range(q)))
+        r, R, s = np.array(r), np.array(R), rng.uniform(0.1, 0.3, q)
+        local = s.reshape(-1, 1, 1) * corners.UNIT_CORNERS
+        P_G = (r[:, None, :] + local @ R.transpose(0, 2, 1)).reshape(-1, 3)
+        p_C, Hp = linearize_markers(x, P_G, D_CB, R_B_CB)
+        Hp = Hp.reshape(-1, 3, N_STATE)
+        iz = 1.0 / p_C[:, 2]
+        Pi = np.zeros((4 * q, 2, 3))
+        Pi[:, 0, 0] = Pi[:, 1, 1] = iz
+        Pi[:, 0, 2], Pi[:, 1, 2] = -p_C[:, 0] * iz * iz, -p_C[:, 1] * iz * iz
+        want = ((p_C[:, :2] * iz[:, None]).reshape(q, 8), (Pi @ Hp).reshape(q, 8, N_STATE),
+                -(Pi @ Hp[:, :, POS]).reshape(q, 8, 3))
+        args = (x, r, R, s, D_CB, C_C)
+        for got in (corners.project_corners(*args), corners._project_corners(*args)):
+            for g, w in zip(got, want):
+                np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(corners_G(r, R, s).reshape(-1, 3), P_G, rtol=0, atol=1e-15)
+        J, C = want[2], np.repeat(np.eye(8)[None], q, axis=0) * 1e-6
+        R8 = C + 9e-6 * J @ J.transpose(0, 2, 1)
+        for f in (corners.corner_noise_blocks, corners._corner_noise_blocks):
+            np.testing.assert_allclose(f(C, J, 0.003), 0.5 * (R8 + R8.transpose(0, 2, 1)),
+                                       rtol=1e-13, atol=1e-20)
+            np.testing.assert_array_equal(f(C, J, 0.0), C)
+    arrays = [np.ones((4, 8)), np.repeat(np.eye(8)[None], 4, axis=0), np.zeros((4, 3)),
+              np.repeat(np.eye(3)[None], 4, axis=0), np.full(4, SIZE)]
+    for f in (corners.finite_markers, corners.finite_markers_c):
+        assert f(*arrays).tolist() == [True] * 4
+        for k, bad in enumerate((np.nan, np.inf, -np.inf, np.nan, np.inf)):
+            a = [v.copy() for v in arrays]
+            a[k].reshape(4, -1)[k % 4, -1] = bad
+            assert f(*a).tolist() == [i != k % 4 for i in range(4)]
+
+
+@pytest.mark.skipif(not JIT_AVAILABLE, reason="numba is not installed")
+def test_a_corners_filter_with_adaptation_has_compiled_what_its_first_frame_calls():
+    """The warm-up of Ekf and of the adaptation covers the corner kernels with the layouts the
+    update passes them: the first frame compiles nothing (that would hold the GIL)."""
+    from dataclasses import replace
+
+    from fiducial_ins_ros.core import adaptation, corners, update_kernel
+    from fiducial_ins_ros.core.fusion import FusionEstimator
+    from test_pinned_run import run
+
+    kernels = [corners._project_corners, corners._corner_noise_blocks, corners.finite_markers_c,
+               update_kernel.innovation_blocks_c, update_kernel.positive_definite_blocks_c,
+               update_kernel.gate_blocks_c, update_kernel.sequential_update_c,
+               adaptation._cross_terms_c, adaptation._window_ratio_c]
+    FusionEstimator(replace(EstimatorConfig.default(), adapt_process_noise=True))  # warm-ups
+    before = [len(k.signatures) for k in kernels]
+    est, _, _ = run(1.5)
+    assert est.adapter.updates > 0
+    assert [len(k.signatures) for k in kernels] == before

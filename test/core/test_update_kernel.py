@@ -216,3 +216,22 @@ def test_finite_state_sees_any_non_finite_entry():
             Q = P.copy()
             Q[3, 3] = bad
             assert not f(y, P) and not f(x, Q)
+
+
+def test_innovation_and_positivity_blocks_match_numpy():
+    from fiducial_ins_ros.core.update_kernel import (innovation_blocks, innovation_blocks_c,
+                                                     positive_definite_blocks,
+                                                     positive_definite_blocks_c)
+
+    rng = np.random.default_rng(12)
+    P = _spd(rng, 15, 0.1)
+    for m in (3, 8):
+        H, R = rng.normal(size=(4, m, 15)), np.array([_spd(rng, m, 0.05) for _ in range(4)])
+        bad = R.copy()
+        bad[2] = -bad[2]
+        bad[3, 0, 0] = np.nan
+        for f, g in ((innovation_blocks, positive_definite_blocks),
+                     (innovation_blocks_c, positive_definite_blocks_c)):
+            np.testing.assert_allclose(f(H, P, R), H @ P @ H.transpose(0, 2, 1) + R, rtol=1e-12)
+            assert g(R).tolist() == [True] * 4
+            assert g(bad).tolist() == [True, True, False, False]
