@@ -58,6 +58,20 @@ def _frame(ekf: Ekf, q: int, rng) -> MarkerFrame:
                                     for i in range(q)))
 
 
+def applied_frame_us(seconds: float = 20.0) -> float:
+    """Median time [us] of one image's ``FusionEstimator.add_markers`` with the defaults of a
+    real platform (corners, process-noise adaptation, recovery monitor), 7 markers per image,
+    each image two IMU samples late: roll back, the corners update, adaptation and monitor,
+    replay. The run is test/core/test_pinned_run.py's (its numbers are pinned there)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test" / "core"))
+    from test_pinned_run import run
+
+    run(1.0)                                       # compiled code loaded, caches warm
+    times: list[float] = []
+    run(seconds, times)
+    return float(np.median(times) * 1e6)
+
+
 def timing_table(n: int = 20000) -> str:
     from filterpy.kalman import ExtendedKalmanFilter
 
@@ -142,7 +156,8 @@ def timing_table(n: int = 20000) -> str:
     t_fp_pre = _median_us(fp_update_pre, 5000, setup=fp_setup)
     rows += [("update, 1 marker", upd[1], None), ("update, 4 markers", upd[4], t_fp_upd),
              ("update, 4 markers; filterpy given H, h(x) precomputed", upd[4], t_fp_pre),
-             ("update, 16 markers", upd[16], None)]
+             ("update, 16 markers", upd[16], None),
+             ("applied frame, corners default, 7 markers", applied_frame_us(), None)]
     targets = {"predict (one IMU sample)": 30.0, "update, 4 markers": 60.0}
     from fiducial_ins_ros.core import jit
     out = ["| step | fiducial_ins [us] | filterpy EKF [us] | filterpy / ours | target [us] |",
@@ -154,6 +169,9 @@ def timing_table(n: int = 20000) -> str:
         out.append(f"| {name} | {ours_us:.1f} | {fps} | {ratio} | {tgt} |")
     out.append("")
     out.append(f"Medians of {n} predicts and 5000 updates (each from the same steady-state prior). "
+               "The applied frame: the median over the 20 s run of test/core/test_pinned_run.py "
+               "(corners, adaptation and recovery on, each image applied two IMU samples late: "
+               "roll back, update, adaptation, monitor, replay of two samples). "
                "filterpy runs the same Phi, Qd, H, h(x) and R, computed by this package's model "
                "functions (one linearisation per update serving both its HJacobian and Hx), and the "
                "same mean integrator; "

@@ -483,7 +483,8 @@ class Ekf:
         if not valid:
             return results
         x, P, _ = self._working_state()
-        h, H, J_m = self._corner_model((r_G, R_GM, size), motion)(x)
+        model = self._corner_model((r_G, R_GM, size), motion)
+        h, H, J_m = model(x)
         R = corner_noise(C, J_m, self.config.map_position_sigma)
         nu = y - h                                                                    # (3)
         S_blocks = innovation_blocks_c(H, P, R)
@@ -494,8 +495,10 @@ class Ekf:
             results[i] = UpdateResult(obs[i].marker_id, nu[j], S_blocks[j], float(nis[j]), ok,
                                       None if ok else "marker_gated", 8)
         if keep.any():
-            lin = self._corner_model((r_G[keep], R_GM[keep], size[keep]), motion)
-            step = self._apply_corners(y[keep], C[keep], lin, h[keep], H[keep], R[keep])
+            if not keep.all():
+                y, C, h, H, R = y[keep], C[keep], h[keep], H[keep], R[keep]
+                model = self._corner_model((r_G[keep], R_GM[keep], size[keep]), motion)
+            step = self._apply_corners(y, C, model, h, H, R)
             self._accept(step.x, step.P, step.ok, valid, results)
         return results
 

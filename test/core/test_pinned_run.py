@@ -11,6 +11,7 @@ samples late (roll back, update, replay). The pinned values were computed by thi
 """
 from __future__ import annotations
 
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -53,8 +54,9 @@ def _frame(t: float, cfg: EstimatorConfig, rng) -> MarkerFrame:
     return MarkerFrame(t, tuple(obs))
 
 
-def run(seconds: float = 4.0):
-    """``(estimator, recorded x (n, 15), recorded sqrt(diag P) (n, 15))`` of the run."""
+def run(seconds: float = 4.0, frame_times: list | None = None):
+    """``(estimator, recorded x (n, 15), recorded sqrt(diag P) (n, 15))`` of the run;
+    ``frame_times`` gets the time [s] of every ``add_markers`` (bench/bench_core.py's row)."""
     cfg = replace(EstimatorConfig.default(), adapt_process_noise=True, adapt_settle=0.5)
     assert cfg.update_measurement == "corners"
     rng = np.random.default_rng(7)
@@ -78,7 +80,10 @@ def run(seconds: float = 4.0):
         if k % FRAME_EVERY == 0:
             late.append(_frame(t, cfg, rng))
         if late and k % FRAME_EVERY == 2:           # two samples after its stamp
+            t0 = time.perf_counter()
             est.add_markers(late.pop(0))
+            if frame_times is not None:
+                frame_times.append(time.perf_counter() - t0)
     return est, np.array(xs), np.array(sig)
 
 
