@@ -212,8 +212,13 @@ def test_a_wrong_map_entry_and_bad_input_are_rejected_and_leave_the_state():
                                 good.corners_cov, SIZE)
     neg_obs = MarkerObservation(5, good.r_C_iC, good.R_C, r, None, R, None, good.corners_n,
                                 -good.corners_cov, SIZE)
-    fu = ekf.update(MarkerFrame(0.0, (nan_obs, neg_obs)))
-    assert [r_.reason for r_ in fu.results] == ["marker_non_finite", "marker_covariance_not_positive"]
+    flat_map = MarkerObservation(6, good.r_C_iC, good.R_C, r[:2], None, R, None, good.corners_n,
+                                 good.corners_cov, SIZE)          # a mapped position of 2 numbers
+    inf_size = MarkerObservation(7, good.r_C_iC, good.R_C, r, None, R, None, good.corners_n,
+                                 good.corners_cov, math.inf)
+    fu = ekf.update(MarkerFrame(0.0, (nan_obs, neg_obs, flat_map, inf_size)))
+    assert [r_.reason for r_ in fu.results] == ["marker_non_finite", "marker_covariance_not_positive",
+                                                "marker_bad_shape", "marker_non_finite"]
     assert np.array_equal(ekf.x, x) and np.array_equal(ekf.P, P)
     # a marker the state puts behind the camera cannot be predicted: gated, no NaN anywhere
     below = x.copy()
