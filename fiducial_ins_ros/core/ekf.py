@@ -38,7 +38,8 @@ from typing import NamedTuple
 import numpy as np
 
 from .config import EstimatorConfig
-from .corners import corner_arrays, corner_noise, corner_rates, has_corners, linearize_corners
+from .corners import (corner_arrays, corner_noise, corner_rates, finite_markers_c, has_corners,
+                      linearize_corners)
 from .marker_yaw import yaw_measurements
 from .measurements import ImuSample, MarkerFrame, MarkerObservation
 from .model import SINGULARITY_COS, linearize_markers
@@ -46,8 +47,8 @@ from .predict_kernel import predict_step
 from .state import ATT, BIAS_ACC, BIAS_GYR, N_STATE, VEL
 from .time_offset import TimeOffset, augmented, point_rates, split
 from .update_kernel import (FrameSolution, GainStep, UpdateStatus, finite_state_c, frame_update,
-                            gate_blocks_c, kalman_update_c, positive_definite_c,
-                            sequential_update_c)
+                            gate_blocks_c, innovation_blocks_c, kalman_update_c,
+                            positive_definite_blocks_c, positive_definite_c, sequential_update_c)
 
 _NO_CROSS = np.zeros((0, N_STATE))       # no time offset: no cross covariance, no t_d column
 _NO_HD = np.zeros((0, 3))
@@ -139,6 +140,11 @@ class Ekf:
         self._D_CB = np.ascontiguousarray(c.D_CB, dtype=float)
         self._r_B_CB = c.r_B_CB
         self._c_C = self._D_CB @ c.r_B_CB
+        Qc = np.zeros((N_STATE, N_STATE))      # the state-independent blocks of Qc = G Q G^T
+        Qc[VEL, VEL] = np.eye(3) * c.accel_noise_density ** 2
+        Qc[BIAS_ACC, BIAS_ACC] = np.eye(3) * c.accel_bias_random_walk ** 2
+        Qc[BIAS_GYR, BIAS_GYR] = np.eye(3) * c.gyro_bias_random_walk ** 2
+        self._Qc_unit = Qc                     # at scale 1 (:meth:`set_process_noise_scale`)
         self.set_process_noise_scale(1.0)
         self.counters: Counter[str] = Counter()
         self.t: float | None = None
@@ -162,6 +168,12 @@ class Ekf:
         frame_update(x, P, Y, G, R, self._D_CB, self._c_C, self._gate, self._max_iterations,
                      self._sequential, _NO_HD, N_STATE)
         positive_definite_c(R[0])
+        positive_definite_blocks_c(np.eye(8)[None])
+        h, H, J_m = linearize_corners(x, np.zeros((1, 3)), np.eye(3)[None], np.ones(1),
+                                      self._D_CB, self._r_B_CB, self._c_C)
+        R8 = corner_noise(np.eye(8)[None], J_m, 1e-3)
+        finite_markers_c(h, R8, np.zeros((1, 3)), np.eye(3)[None], np.ones(1))
+        innovation_blocks_c(H, P, R8)
         gate_blocks_c(R, Y, self._gate)
         kalman_update_c(x, P, np.eye(3, N_STATE), Y[0], R[0], N_STATE)
         sequential_update_c(x, P, np.eye(3, N_STATE), Y[0], R, N_STATE)
@@ -249,17 +261,18 @@ class Ekf:
         self.counters[reason] += 1
         return PredictResult(False, reason, dt)
 
-    def predict(self, sample: ImuSample) -> PredictResult:
+    def predict(self, sample: ImuSample, checked: bool = False) -> PredictResult:
         """Propagate from the filter time to ``sample.t`` with seed (8); see :mod:`.model`.
 
         The readings are held linear between the previous sample and this one. Rejected
         (state untouched, counted): non-finite or absurd readings, a stamp not after the filter
         time. A gap longer than ``imu.max_dt`` is bridged in steps of ``imu.max_dt`` holding
-        the previous reading, and counted as ``imu_gap``.
+        the previous reading, and counted as ``imu_gap``. ``checked``: the caller has had the
+        reading pass :meth:`check_imu` already (:class:`.history.FilterHistory`'s samples).
         """
         if self.t is None:
             return self._reject("not_initialized")
-        reason = self.check_imu(sample)
+        reason = None if checked else self.check_imu(sample)
         if reason is not None:
             return self._reject(reason)
         dt = sample.t - self.t
@@ -303,11 +316,7 @@ class Ekf:
         c = self.config
         self.process_noise_scale = float(scale)
         self._q_gyr = scale * c.gyro_noise_density ** 2
-        Qc = np.zeros((N_STATE, N_STATE))      # the state-independent blocks of Qc = G Q G^T
-        Qc[VEL, VEL] = np.eye(3) * (scale * c.accel_noise_density ** 2)
-        Qc[BIAS_ACC, BIAS_ACC] = np.eye(3) * (scale * c.accel_bias_random_walk ** 2)
-        Qc[BIAS_GYR, BIAS_GYR] = np.eye(3) * (scale * c.gyro_bias_random_walk ** 2)
-        self._Qc_const = Qc
+        self._Qc_const = self._Qc_unit * scale
 
     # ---- update ---------------------------------------------------------------------------
     def update(self, frame: MarkerFrame, rate: np.ndarray | None = None) -> FrameUpdate:
@@ -431,23 +440,23 @@ class Ekf:
                 results[i] = UpdateResult(r.marker_id, r.innovation, r.S, r.nis, False,
                                           "update_non_finite")
 
-    def _usable_corners(self, obs, results: list) -> list[int]:
-        """Indices of the corner observations that are finite with a positive definite corner
-        covariance; the others get their rejection (counted) in ``results``."""
-        valid = []
-        for i, o in enumerate(obs):
-            arrays = (o.corners_n, o.corners_cov, o.r_G_iG, o.R_GM)
-            if not all(np.isfinite(np.asarray(a, float)).all() for a in arrays):
-                reason = "marker_non_finite"
-            elif not positive_definite_c(np.ascontiguousarray(o.corners_cov, dtype=float)):
-                reason = "marker_covariance_not_positive"
-            else:
-                valid.append(i)
-                continue
+    def _usable_corners(self, obs, results: list):
+        """``(valid, arrays)``: indices of the corner observations that are finite with a
+        positive definite corner covariance, and their :func:`.corners.corner_arrays`; the
+        others get their rejection (counted) in ``results``."""
+        arrays = corner_arrays(obs)
+        finite = finite_markers_c(*arrays)
+        usable = finite.copy()
+        if finite.any():
+            usable[finite] = positive_definite_blocks_c(np.ascontiguousarray(arrays[1][finite]))
+        if usable.all():
+            return list(range(len(obs))), arrays
+        for i in np.flatnonzero(~usable).tolist():
+            reason = "marker_non_finite" if not finite[i] else "marker_covariance_not_positive"
             self.counters[reason] += 1
-            results[i] = UpdateResult(o.marker_id, np.full(8, np.nan), np.full((8, 8), np.nan),
-                                      math.nan, False, reason, 8)
-        return valid
+            results[i] = UpdateResult(obs[i].marker_id, np.full(8, np.nan),
+                                      np.full((8, 8), np.nan), math.nan, False, reason, 8)
+        return np.flatnonzero(usable).tolist(), tuple(a[usable] for a in arrays)
 
     def _corner_model(self, markers, motion):
         """``lin(x) -> (h (q, 8), H (q, 8, n), J_m)`` of the corners of ``markers`` (centres,
@@ -470,15 +479,15 @@ class Ekf:
         its 8-dof NIS against the prior, the accepted ones applied together
         (:meth:`_apply_corners`). Returns the results in the order of ``obs``."""
         results: list[UpdateResult] = [None] * len(obs)  # type: ignore[list-item]
-        valid = self._usable_corners(obs, results)
+        valid, (y, C, r_G, R_GM, size) = self._usable_corners(obs, results)
         if not valid:
             return results
-        y, C, r_G, R_GM, size = corner_arrays([obs[i] for i in valid])
         x, P, _ = self._working_state()
-        h, H, J_m = self._corner_model((r_G, R_GM, size), motion)(x)
+        model = self._corner_model((r_G, R_GM, size), motion)
+        h, H, J_m = model(x)
         R = corner_noise(C, J_m, self.config.map_position_sigma)
         nu = y - h                                                                    # (3)
-        S_blocks = (H @ P) @ H.transpose(0, 2, 1) + R
+        S_blocks = innovation_blocks_c(H, P, R)
         nis, keep = gate_blocks_c(S_blocks, nu, self._gate_8)                         # (4)
         for j, (i, ok) in enumerate(zip(valid, keep.tolist())):
             if not ok:
@@ -486,8 +495,10 @@ class Ekf:
             results[i] = UpdateResult(obs[i].marker_id, nu[j], S_blocks[j], float(nis[j]), ok,
                                       None if ok else "marker_gated", 8)
         if keep.any():
-            lin = self._corner_model((r_G[keep], R_GM[keep], size[keep]), motion)
-            step = self._apply_corners(y[keep], C[keep], lin, h[keep], H[keep], R[keep])
+            if not keep.all():
+                y, C, h, H, R = y[keep], C[keep], h[keep], H[keep], R[keep]
+                model = self._corner_model((r_G[keep], R_GM[keep], size[keep]), motion)
+            step = self._apply_corners(y, C, model, h, H, R)
             self._accept(step.x, step.P, step.ok, valid, results)
         return results
 
@@ -575,7 +586,8 @@ def position_innovations(x: np.ndarray, P: np.ndarray, observations, D_CB: np.nd
     r_G = np.array([o.r_G_iG for o in observations], float).reshape(-1, 3)
     h, H = linearize_markers(x, r_G, D_CB, r_B_CB)
     H = H.reshape(-1, 3, N_STATE)
-    S = H @ P @ H.transpose(0, 2, 1) + np.array([o.R_C for o in observations], float)
+    S = innovation_blocks_c(H, np.ascontiguousarray(P, dtype=float),
+                            np.array([o.R_C for o in observations], float))
     return np.array([o.r_C_iC for o in observations], float) - h, S, H
 
 

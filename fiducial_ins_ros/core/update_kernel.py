@@ -31,7 +31,7 @@ from .model import fill_markers
 from .state import ATT, N_STATE, POS
 
 __all__ = ["AVAILABLE", "UpdateStatus", "FrameSolution", "GainStep", "cholesky",
-           "positive_definite", "block_nis", "gate_blocks", "gain_step", "kalman_update",
+           "positive_definite", "positive_definite_blocks", "innovation_blocks", "block_nis", "gate_blocks", "gain_step", "kalman_update",
            "sequential_update", "second_order_error", "finite_state", "frame_update"]
 
 
@@ -97,6 +97,25 @@ def positive_definite(R) -> bool:
     return cholesky(R)[0]
 
 
+def positive_definite_blocks(R_blocks):
+    """:func:`positive_definite` of each block of R_blocks (q, m, m): (q,) booleans."""
+    q, m = R_blocks.shape[0], R_blocks.shape[1]
+    out = np.zeros(q, np.bool_)
+    L = np.zeros((m, m))
+    for j in range(q):
+        out[j] = _cholesky_into(R_blocks[j], L)
+    return out
+
+
+def innovation_blocks(H, P, R):
+    """Step (3)'s ``S_j = H_j P H_j^T + R_j`` (q, m, m) of q measurement blocks, H (q, m, n),
+    P (n, n), R (q, m, m); each block on its own (its gate, step (4))."""
+    S = np.empty(R.shape)
+    for j in range(H.shape[0]):
+        S[j] = (H[j] @ P) @ H[j].T + R[j]
+    return S
+
+
 def _forward_norm2(L, b, w):
     """``|L^-1 b|^2`` for lower-triangular L, with w (m,) as workspace."""
     v = 0.0
@@ -113,17 +132,22 @@ def _cholesky_solve(L, B):
     """``S^-1 B`` (m, n) from the Cholesky factor L of S: two triangular solves per column."""
     m, n = B.shape
     X = B.copy()
-    for c in range(n):
-        for i in range(m):
-            s = X[i, c]
-            for k in range(i):
-                s -= L[i, k] * X[k, c]
-            X[i, c] = s / L[i, i]
-        for i in range(m - 1, -1, -1):
-            s = X[i, c]
-            for k in range(i + 1, m):
-                s -= L[k, i] * X[k, c]
-            X[i, c] = s / L[i, i]
+    for i in range(m):              # row by row, all columns at once (contiguous rows of X)
+        for k in range(i):
+            a = L[i, k]
+            for c in range(n):
+                X[i, c] -= a * X[k, c]
+        d = L[i, i]
+        for c in range(n):
+            X[i, c] /= d
+    for i in range(m - 1, -1, -1):
+        for k in range(i + 1, m):
+            a = L[k, i]
+            for c in range(n):
+                X[i, c] -= a * X[k, c]
+        d = L[i, i]
+        for c in range(n):
+            X[i, c] /= d
     return X
 
 
@@ -312,6 +336,8 @@ def _frame_update(x, P, Y, G, Rm, D_CB, c_C, gate, max_iterations, sequential, H
 
 frame_update = compiled(_frame_update)
 positive_definite_c = compiled(positive_definite)
+positive_definite_blocks_c = compiled(positive_definite_blocks)
+innovation_blocks_c = compiled(innovation_blocks)
 gate_blocks_c = compiled(gate_blocks)
 kalman_update_c = compiled(kalman_update)
 sequential_update_c = compiled(sequential_update)
