@@ -146,7 +146,8 @@ def _replay_equals(tmp_path, domain_id, probe, bag, offline, extra: list[str]) -
     diffs = [np.max(np.abs(by_stamp[r.stamp_ns].as_vector() - r.as_vector())) for r in offline]
     # what the node counted that the run cannot have: images dropped or applied late
     odd = {k: v for k, v in diag.items() if ("dropped" in k or "timeout" in k or "lost" in k
-                                             or k.startswith("detection.")) and v not in ("0",)}
+                                             or k.startswith("detection.")
+                                             or k == "replayed_imu_steps") and v not in ("0",)}
     first = next((k for k, d in enumerate(diffs) if d > 1e-9), None)
     assert max(diffs) <= 1e-9, (f"{sum(d > 1e-9 for d in diffs)} of {len(diffs)} states "
                                 f"differ, the first at {first}; node: {odd}")
