@@ -329,7 +329,10 @@ class _Detection:
             for fd in fds:
                 self._poller.register(fd, select.POLLIN | select.POLLHUP | select.POLLERR)
         hot = {fd for fd, _ in self._poller.poll(0)}
-        return [d for d in busy if d.conn is None or d.has_result or d.conn.fileno() in hot]
+        # a readable socket may hold only the worker's ``ready``: poll(0) reads it and says
+        # whether a result is left (recv would otherwise block on jobs still kept for a batch)
+        return [d for d in busy if d.conn is None or d.has_result
+                or (d.conn.fileno() in hot and d.poll(0))]
 
     def _take_result(self, res: tuple) -> None:
         """One answer: kept for apply; its tracking result recorded and the frame that waited

@@ -207,6 +207,16 @@ def test_a_worker_says_ready_once_and_poll_passes_over_it(scene):
         while not w.ready and time.monotonic() < t_end:
             assert not w.poll(0.2)
         assert w.ready
+        # a job kept back for a batch while the ``ready`` of a new worker is waiting: poll(0)
+        # reads the ready and says no result (the offline run recv'd here and hung for ever)
+        w.restart()
+        assert w.submit(5, 0.2, images[2], cam, send=False)
+        assert w.conn.poll(60.0)                     # readable: the ready (the job is not sent)
+        assert not w.poll(0.0) and w.ready
+        w.flush()
+        assert w.poll(60.0)
+        kind, job, _, _ = w.recv()
+        assert (kind, job) == ("ok", 5)
         # and recv() passes over a ``ready`` it meets first (the offline run reads this way)
         w.restart()
         assert w.submit(4, 0.5, images[1], cam)
