@@ -7,10 +7,12 @@ forkserver children re-import the parent's main module, which imports rclpy in t
 owns a :class:`~..vision.measurement.MarkerMeasurer`. Images travel through a ring of
 ``slots`` shared-memory buffers (one copy, no pickling); the job, the camera model when it
 changed, and the result travel pickled over a private socket pair
-(:mod:`multiprocessing.connection`). The result goes as a :class:`~.transport.PackedFrame`
-(:func:`~.transport.pack_frame`: two arrays and a few lists, a small pickle) and :meth:`recv`
-makes the MarkerFrame and FrameReport of it again (:func:`~.transport.unpack_frame`), the
-objects ``MarkerMeasurer.process`` gives in-process.
+(:mod:`multiprocessing.connection`). The result goes as the
+:class:`~..vision.packed.PackedFrame` the measurement wrote its solutions into
+(``MarkerMeasurer.process_many_packed``: two arrays and a few lists, a small pickle, no objects
+made and packed again in the worker) and :meth:`recv` makes the MarkerFrame and FrameReport of
+it (:func:`~..vision.packed.unpack_frame`), the objects ``MarkerMeasurer.process`` gives
+in-process.
 Jobs that are already waiting when the worker takes one (up to ``batch``) are measured
 together and answered in one message. The offline run keeps jobs back (``submit(...,
 send=False)``) and sends them six at a time (:meth:`DetectorProcess.flush`), so that its
@@ -67,7 +69,7 @@ class DetectorProcess:
     :attr:`has_result` is False (the rest of a batch's answers are then read already). Not
     thread-safe: one thread submits and receives, or the caller holds a lock around both.
     ``batch`` (default: ``slots``): how many waiting jobs the worker measures together
-    (``MarkerMeasurer.process_many``: the same results; the refinement's and
+    (``MarkerMeasurer.process_many_packed``: the same results; the refinement's and
     measurement's numpy steps cost about as much for one image's markers as for several
     images', on the default bag's frames 2.0 ms per image alone, 1.3 in threes, 1.1 in sixes);
     it never waits for a batch to fill. ``nice``: the worker lowers its scheduling priority by
@@ -92,7 +94,7 @@ class DetectorProcess:
         self._camera_sent: Any = None
         self._unsent: list[tuple] = []              # messages kept by submit(send=False)
         self._results: deque[tuple] = deque()       # received, not yet returned by recv
-        from .transport import unpack_frame     # here: the worker imports it after init
+        from ..vision.packed import unpack_frame   # here: the worker imports it after init
         self._unpack = unpack_frame
         self.proc: subprocess.Popen | None = None
         self.conn: Connection | None = None
@@ -354,19 +356,18 @@ def _measure_jobs(measurer: Any, buf: np.ndarray, jobs: list[tuple]) -> list[tup
         return buf[slot, :h * w].reshape(h, w) if data is None else \
             np.frombuffer(data, np.uint8).reshape(h, w)
 
-    from .transport import pack_frame
-
     if len(jobs) > 1:
         try:
-            measured = measurer.process_many([(m[2], image(m)) for m in jobs],
-                                             [m[7] for m in jobs])
-            return [("ok", m[1], pack_frame(*fr)) for m, fr in zip(jobs, measured)]
+            measured = measurer.process_many_packed([(m[2], image(m)) for m in jobs],
+                                                    [m[7] for m in jobs])
+            return [("ok", m[1], p) for m, p in zip(jobs, measured)]
         except Exception:
             pass
     outs = []
     for m in jobs:
         try:
-            outs.append(("ok", m[1], pack_frame(*measurer.process(m[2], image(m), m[7]))))
+            p, = measurer.process_many_packed([(m[2], image(m))], [m[7]])
+            outs.append(("ok", m[1], p))
         except Exception as e:                      # reported, the worker goes on
             outs.append(("error", m[1], f"{type(e).__name__}: {e}"))
     return outs

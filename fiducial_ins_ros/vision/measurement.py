@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Sequence
 
 import numpy as np
@@ -57,12 +57,14 @@ from ..errors import ConfigError, InputRejected
 from .camera import CameraModel
 from .detector import Detections, DetectorConfig, MarkerDetector, undistort_pixels
 from .markers import MarkerMap
+from .packed import (ACCEPTED_ONLY, SOL, SOL_COLUMNS, FrameReport, MarkerResult,
+                     PackedFrame, corner_blocks, unpack_frame)
 from .tracking import (MarkerTable, TrackInfo, TrackingConfig, TrackPrior, camera_pose,
                        predict_quads)
 
 __all__ = ["MeasurementConfig", "MarkerResult", "FrameReport", "MarkerMeasurer",
-           "MarkerSolutions", "REJECTION_REASONS", "marker_object_points",
-           "solve_marker_positions", "corner_blocks"]
+           "MarkerSolutions", "PackedFrame", "REJECTION_REASONS", "marker_object_points",
+           "solve_marker_positions", "corner_blocks", "unpack_frame"]
 
 REJECTION_REASONS = ("bad_image", "unmapped", "duplicate", "too_small", "too_far",
                      "too_oblique", "pnp_failed")
@@ -112,38 +114,6 @@ class MeasurementConfig:
             raise ConfigError("measurement config: need sigma_px > 0, max_range_m > 0, "
                               "min_edge_px >= 0 and 0 < max_view_angle_deg <= 90; got "
                               f"{self}")
-
-
-@dataclass(frozen=True)
-class MarkerResult:
-    """One detection and what became of it: status ``"ok"`` or a rejection reason."""
-
-    marker_id: int
-    corners: np.ndarray                 # (4, 2) px, OpenCV order
-    status: str
-    r_C_iC: np.ndarray | None = None    # (3,) [m]
-    R_C: np.ndarray | None = None       # (3, 3) [m^2], for the corner sigma ``sigma_px``
-    resid2_px2: float = math.nan        # the pose fit's sum of squared residuals [px^2]
-    sigma_px: float = math.nan          # the corner sigma R_C was computed with [px]
-    refined: bool = True                # the corners are edge-refined (else raw contour ones)
-
-
-@dataclass(frozen=True)
-class FrameReport:
-    """What happened to one image: per-detection results, rejections counted by reason, timing."""
-
-    t: float
-    results: tuple[MarkerResult, ...]
-    rejections: dict[str, int]
-    unmapped_ids: tuple[int, ...] = ()
-    error: str = ""                     # why the image was unusable (then rejections bad_image)
-    detect_ms: float = 0.0
-    measure_ms: float = 0.0
-    track: Any = None                   # with tracking on: a .tracking.TrackInfo
-
-    @property
-    def n_accepted(self) -> int:
-        return sum(r.status == "ok" for r in self.results)
 
 
 def marker_object_points(size: float) -> np.ndarray:
@@ -387,23 +357,6 @@ def normalized_corner_cov(camera: CameraModel, xn: np.ndarray, sigma_px) -> np.n
     return s2 * (Ji @ np.swapaxes(Ji, -1, -2))
 
 
-def _block_diagonal(c: np.ndarray) -> np.ndarray:
-    """:func:`corner_blocks` of m markers at once: (m, 4, 2, 2) -> (m, 8, 8)."""
-    out = np.zeros((c.shape[0], 8, 8))
-    for k in range(4):
-        out[:, 2 * k:2 * k + 2, 2 * k:2 * k + 2] = c[:, k]
-    return out
-
-
-def corner_blocks(c: np.ndarray) -> np.ndarray:
-    """The (8, 8) block-diagonal covariance of four corners from their 2 x 2 blocks (4, 2, 2)."""
-    out = np.zeros((8, 8))
-    b = c.reshape(4, 2, 2)
-    for k in range(4):
-        out[2 * k:2 * k + 2, 2 * k:2 * k + 2] = b[k]
-    return out
-
-
 def ippe_square(xn: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Infinitesimal plane-based pose (Collins & Bartoli 2014, the algorithm behind
     SOLVEPNP_IPPE_SQUARE) for n squares at once: normalised corners xn (n, 4, 2) in the order of
@@ -599,36 +552,6 @@ def _pinhole_with_jacobian(camera: CameraModel, RX: np.ndarray, P: np.ndarray
     return uv, J.reshape(m, 8, 6)
 
 
-class _BatchSolution(NamedTuple):
-    """Measurement (7) of the N detections of a batch of frames, by detection (NaN where a
-    detection has no solution): r_C (N, 3), R_C (N, 3, 3), resid2 (N,), sigma (N,) [px],
-    refined (N,), R_CM (N, 3, 3), pose_cov (N, 6, 6), corners_n (N, 4, 2), corners_cov
-    (N, 8, 8) (block-diagonal, :func:`corner_blocks`), size (N,), and for the accepted ones the
-    map's r_G (N, 3) and R_GM (N, 3, 3)."""
-
-    r_C: np.ndarray
-    R_C: np.ndarray
-    resid2: np.ndarray
-    sigma: np.ndarray
-    refined: np.ndarray
-    R_CM: np.ndarray
-    pose_cov: np.ndarray
-    corners_n: np.ndarray
-    corners_cov: np.ndarray
-    size: np.ndarray
-    r_G: np.ndarray
-    R_GM: np.ndarray
-
-    @staticmethod
-    def empty(N: int) -> "_BatchSolution":
-        nan = np.nan
-        return _BatchSolution(np.full((N, 3), nan), np.full((N, 3, 3), nan), np.full(N, nan),
-                              np.full(N, nan), np.zeros(N, bool), np.full((N, 3, 3), nan),
-                              np.full((N, 6, 6), nan), np.full((N, 4, 2), nan),
-                              np.full((N, 8, 8), nan), np.full(N, nan), np.full((N, 3), nan),
-                              np.full((N, 3, 3), nan))
-
-
 class MarkerMeasurer:
     """Detector + measurement (7): the one entry point the nodes and the CLI call.
 
@@ -656,18 +579,27 @@ class MarkerMeasurer:
     def process(self, t: float, image: np.ndarray, track: TrackPrior | None = None
                 ) -> tuple[MarkerFrame, FrameReport]:
         """Detect and measure in one 8-bit mono image stamped ``t`` [s] (``track``: its
-        tracking prior, :meth:`process_many`). An unusable image gives an empty frame with a
-        ``bad_image`` rejection and the reason in ``report.error``."""
-        return self.process_many([(t, image)], [track])[0]
+        tracking prior, :meth:`process_many_packed`). An unusable image gives an empty frame
+        with a ``bad_image`` rejection and the reason in ``report.error``."""
+        return unpack_frame(self.process_many_packed([(t, image)], [track])[0])
 
     def process_many(self, items: Sequence[tuple[float, np.ndarray]],
                      tracks: Sequence[TrackPrior | None] | None = None
                      ) -> list[tuple[MarkerFrame, FrameReport]]:
-        """:meth:`process` of several ``(t, image)`` at once, in their order. Each
-        frame's detect_ms and measure_ms are the batch's times shared out equally.
-        ``tracks``: per item None (a full-frame detection, no tracking) or its
-        :class:`~.tracking.TrackPrior` (tracking, :meth:`_detect_tracked`; the result then
-        carries a :class:`~.tracking.TrackInfo` in ``track``)."""
+        """:meth:`process` of several ``(t, image)`` at once (:meth:`process_many_packed`,
+        unpacked)."""
+        return [unpack_frame(p) for p in self.process_many_packed(items, tracks)]
+
+    def process_many_packed(self, items: Sequence[tuple[float, np.ndarray]],
+                            tracks: Sequence[TrackPrior | None] | None = None
+                            ) -> list[PackedFrame]:
+        """:meth:`process` of several ``(t, image)`` at once, in their order, each as the
+        :class:`~.packed.PackedFrame` the measurement wrote (what a detection worker sends;
+        :func:`~.packed.unpack_frame` gives the objects). Each frame's detect_ms and
+        measure_ms are the batch's times shared out equally. ``tracks``: per item None (a
+        full-frame detection, no tracking) or its :class:`~.tracking.TrackPrior` (tracking,
+        :meth:`_detect_tracked`; the result then carries a :class:`~.tracking.TrackInfo` in
+        ``track``)."""
         t0 = time.perf_counter()
         if tracks is None or all(p is None for p in tracks):
             dets = self.detector.detect_many([image for _, image in items])
@@ -676,23 +608,21 @@ class MarkerMeasurer:
             dets, infos = self._detect_tracked(items, tracks)
         t1 = time.perf_counter()
         good = [k for k, d in enumerate(dets) if not isinstance(d, InputRejected)]
-        measured = self.measure_many([items[k][0] for k in good],
-                                     [dets[k] for k in good])  # type: ignore[misc]
+        measured = self.measure_many_packed([items[k][0] for k in good],
+                                            [dets[k] for k in good])  # type: ignore[misc]
         t2 = time.perf_counter()
         detect_ms, measure_ms = (t1 - t0) * 1e3 / len(items), (t2 - t1) * 1e3 / max(len(good), 1)
-        out: list[tuple[MarkerFrame, FrameReport]] = []
+        out: list[PackedFrame] = []
         it = iter(measured)
         for k, ((t, _), d) in enumerate(zip(items, dets)):
             if isinstance(d, InputRejected):
-                t = float(t)
-                frame, report = MarkerFrame(t, ()), FrameReport(t, (), {"bad_image": 1}, (),
-                                                                 str(d))
+                p = PackedFrame(float(t), [], [], _NO_CORNERS, _NO_SOLUTIONS, [],
+                                {"bad_image": 1}, (), str(d))
             else:
-                frame, report = next(it)
-                report = replace(report, detect_ms=detect_ms, measure_ms=measure_ms)
+                p = next(it)._replace(detect_ms=detect_ms, measure_ms=measure_ms)
             if infos[k] is not None:
-                report = replace(report, track=self._track_info(report, infos[k], tracks[k]))
-            out.append((frame, report))
+                p = p._replace(track=self._track_info(p, infos[k], tracks[k]))  # type: ignore
+            out.append(p)
         return out
 
     # ---- tracking (.tracking) ------------------------------------------------------------------
@@ -766,18 +696,18 @@ class MarkerMeasurer:
                 dets[k] = d
         return dets, modes
 
-    def _track_info(self, report: FrameReport, mode: str, prior: TrackPrior) -> TrackInfo:
+    def _track_info(self, p: PackedFrame, mode: str, prior: TrackPrior) -> TrackInfo:
         """The :class:`~.tracking.TrackInfo` of a measured frame: its camera pose from the
         markers measured ok, and the markers predicted in view (from that pose, or for a
         tracked frame its prior's excused ones) that were not found."""
-        ok = [r for r in report.results if r.status == "ok"]
-        ids = {r.marker_id for r in report.results}
-        pose = camera_pose(self.camera, self._table(), report.t, [r.marker_id for r in ok],
-                           np.array([r.corners for r in ok])) if ok else None
+        ok = [k for k, st in enumerate(p.status) if st == "ok"]
+        ids = set(p.ids)
+        pose = camera_pose(self.camera, self._table(), p.t, [p.ids[k] for k in ok],
+                           p.corners[ok]) if ok else None
         if mode == "tracked":
             unseen = tuple(sorted(set(prior.excused) - ids))
         elif pose is not None:
-            pred = self._predict(report.t, (pose,))
+            pred = self._predict(p.t, (pose,))
             unseen = tuple(sorted(set(pred.ids[pred.required].tolist()) - ids))
         else:
             unseen = ()
@@ -785,11 +715,17 @@ class MarkerMeasurer:
 
     def measure(self, t: float, detections: Detections) -> tuple[MarkerFrame, FrameReport]:
         """Measurement (7) for already detected markers (e.g. corners from another detector)."""
-        return self.measure_many([t], [detections])[0]
+        return unpack_frame(self.measure_many_packed([t], [detections])[0])
 
     def measure_many(self, ts: Sequence[float], detections: Sequence[Detections]
                      ) -> list[tuple[MarkerFrame, FrameReport]]:
         """:meth:`measure` of several frames, their markers solved in one batch."""
+        return [unpack_frame(p) for p in self.measure_many_packed(ts, detections)]
+
+    def measure_many_packed(self, ts: Sequence[float], detections: Sequence[Detections]
+                            ) -> list[PackedFrame]:
+        """:meth:`measure_many` as one :class:`~.packed.PackedFrame` per frame: the solutions
+        are written straight into the rows of one array (each frame gets its rows)."""
         frames = []                   # per frame: id list, found, statuses, rows of the batch
         corner_list, unrefined = [], []
         start = 0
@@ -807,7 +743,7 @@ class MarkerMeasurer:
         # one copy of all the corners: each frame and result gets its own rows of it
         corners = (np.concatenate(corner_list) if len(corner_list) > 1
                    else np.array(corner_list[0], float)) if corner_list else _NO_CORNERS
-        sol = _BatchSolution.empty(N)
+        sol = np.full((N, SOL_COLUMNS), np.nan)
         status: list[str] = []
         has = [False] * N
         if N:
@@ -816,7 +752,12 @@ class MarkerMeasurer:
             if todo:
                 unref = np.concatenate(unrefined) if len(unrefined) > 1 else unrefined[0]
                 self._solve_rows(corners, edge_len, unref, todo, found_all, sol, status, has)
-        return [self._frame_objects(t, d, status, corners, sol, has, fr)
+                sol[~np.array(has)] = np.nan
+                rejected = [k for k in todo if status[k] != "ok"]
+                if rejected:
+                    for name in ACCEPTED_ONLY:
+                        sol[rejected, SOL[name]] = np.nan
+        return [self._frame_packed(t, d, status, corners, sol, has, fr)
                 for t, d, fr in zip(ts, detections, frames)]
 
     def _screen(self, corners: np.ndarray, frames: list) -> tuple[np.ndarray, list[str], list]:
@@ -835,10 +776,11 @@ class MarkerMeasurer:
         return edge_len, status, [f for fr in frames for f in fr[1]]
 
     def _solve_rows(self, corners: np.ndarray, edge_len: np.ndarray, unref: np.ndarray,
-                    todo: list[int], found_all: list, sol: _BatchSolution, status: list[str],
+                    todo: list[int], found_all: list, sol: np.ndarray, status: list[str],
                     has: list[bool]) -> None:
-        """Measurement (7) of the detections ``todo`` into their entries of ``sol`` (their
-        ``status`` and ``has`` updated: pnp_failed, too_far, too_oblique or ok)."""
+        """Measurement (7) of the detections ``todo`` into their rows of ``sol`` (N,
+        SOL_COLUMNS) (their ``status`` and ``has`` updated: pnp_failed, too_far, too_oblique
+        or ok; the caller clears what a rejected row must not carry)."""
         cfg = self.config
         sizes = np.array([found_all[k][0] for k in todo], float)
         sigma = cfg.corner_sigma(0.25 * edge_len.sum(1))
@@ -857,48 +799,39 @@ class MarkerMeasurer:
             far = ~((r_C[:, 2] > 0) & (rng <= cfg.max_range_m))
             oblique = -(R_CM[:, :, 2] * r_C).sum(1) / rng < self._cos_max
         xn = normalized_points(self.camera, mine)
-        sol.r_C[todo], sol.R_C[todo], sol.resid2[todo], sol.sigma[todo] = r_C, R_C, resid2, sigma
-        sol.refined[todo], sol.R_CM[todo], sol.pose_cov[todo] = ~unref[todo], R_CM, pose_cov
-        sol.corners_n[todo], sol.size[todo] = xn, sizes
-        sol.corners_cov[todo] = _block_diagonal(normalized_corner_cov(self.camera, xn, sigma))
-        for k, g, f, o in zip(todo, ok.tolist(), far.tolist(), oblique.tolist()):
+        rows = sol[todo]
+        rows[:, SOL["r_C"]], rows[:, SOL["R_C"]] = r_C, R_C.reshape(-1, 9)
+        rows[:, SOL["resid2"]], rows[:, SOL["sigma"]] = resid2, sigma
+        rows[:, SOL["refined"]] = ~unref[todo]
+        rows[:, SOL["R_CM"]], rows[:, SOL["pose_cov"]] = R_CM.reshape(-1, 9), pose_cov.reshape(-1, 36)
+        rows[:, SOL["corners_n"]], rows[:, SOL["size"]] = xn.reshape(-1, 8), sizes
+        rows[:, SOL["corners_cov"]] = normalized_corner_cov(self.camera, xn, sigma).reshape(-1, 16)
+        for j, (k, g, f, o) in enumerate(zip(todo, ok.tolist(), far.tolist(), oblique.tolist())):
             has[k] = g
             status[k] = "pnp_failed" if not g else "too_far" if f else \
                 "too_oblique" if o else "ok"
             if status[k] == "ok":
-                sol.r_G[k] = found_all[k][1]
-                sol.R_GM[k] = found_all[k][2].reshape(3, 3)
+                rows[j, SOL["r_G"]] = found_all[k][1]
+                rows[j, SOL["R_GM"]] = found_all[k][2]
+        sol[todo] = rows
 
     @staticmethod
-    def _frame_objects(t: float, d: Detections, status: list[str], corners: np.ndarray,
-                       sol: _BatchSolution, has: list[bool], frame: tuple
-                       ) -> tuple[MarkerFrame, FrameReport]:
-        """One frame's part of the batch as its MarkerFrame and FrameReport, its rejections
-        counted."""
-        id_list, _, _, s0, n = frame
-        results: list[MarkerResult] = []
-        obs: list[MarkerObservation] = []
+    def _frame_packed(t: float, d: Detections, status: list[str], corners: np.ndarray,
+                      sol: np.ndarray, has: list[bool], frame: tuple) -> PackedFrame:
+        """One frame's rows of the batch as its PackedFrame, its rejections counted."""
+        _, _, _, s0, n = frame
         rej: dict[str, int] = {}
         unmapped_ids = tuple(d.unmapped_ids)
         if unmapped_ids:
             rej["unmapped"] = len(unmapped_ids)
-        for k, mid in enumerate(id_list, s0):
-            st = status[k]
+        mine = status[s0:s0 + n]
+        for st in mine:
             if st != "ok":
                 rej[st] = rej.get(st, 0) + 1
-            if not has[k]:
-                results.append(MarkerResult(mid, corners[k], st))
-                continue
-            results.append(MarkerResult(mid, corners[k], st, sol.r_C[k], sol.R_C[k],
-                                        float(sol.resid2[k]), float(sol.sigma[k]),
-                                        bool(sol.refined[k])))
-            if st == "ok":
-                obs.append(MarkerObservation(mid, sol.r_C[k], sol.R_C[k], sol.r_G[k], sol.R_CM[k],
-                                             sol.R_GM[k], sol.pose_cov[k], sol.corners_n[k],
-                                             sol.corners_cov[k], float(sol.size[k])))
-        t = float(t)
-        return MarkerFrame(t, tuple(obs)), FrameReport(t, tuple(results), rej, unmapped_ids)
+        return PackedFrame(float(t), frame[0], mine, corners[s0:s0 + n], sol[s0:s0 + n],
+                           has[s0:s0 + n], rej, unmapped_ids)
 
 
 _NO_CORNERS = np.zeros((0, 4, 2))
+_NO_SOLUTIONS = np.zeros((0, SOL_COLUMNS))
 _NEXT_CORNER = np.array([1, 2, 3, 0])

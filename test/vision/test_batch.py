@@ -1,6 +1,6 @@
 """Several images at once (MarkerDetector.detect_many, MarkerMeasurer.process_many, the
 worker's batches) give exactly what one image at a time gives, and the worker's packed form
-(detection_worker/transport.py) unpacks to what process() returns."""
+(vision/packed.py) unpacks to what process() returns."""
 from __future__ import annotations
 
 import numpy as np
@@ -8,7 +8,7 @@ import pytest
 
 from fiducial_ins_ros.errors import InputRejected
 from fiducial_ins_ros.vision.detector import MarkerDetector
-from fiducial_ins_ros.detection_worker.transport import pack_frame, unpack_frame
+from fiducial_ins_ros.vision.packed import pack_frame, unpack_frame
 from fiducial_ins_ros.vision.measurement import MarkerMeasurer, MeasurementConfig
 
 

@@ -179,8 +179,8 @@ def test_each_result_carries_its_fit_residual_corner_sigma_and_refinement():
     """What the corner noise estimator feeds on: exact corners leave no residual, a corner moved
     by 1 px leaves a 2-dof share of it; ``sigma_px`` is the corner sigma R was computed with (the
     model's, or sigma_unrefined_px for raw corners), and it all survives the worker's
-    PackedFrame (detection_worker/transport.py)."""
-    from fiducial_ins_ros.detection_worker.transport import pack_frame, unpack_frame
+    PackedFrame (vision/packed.py)."""
+    from fiducial_ins_ros.vision.packed import pack_frame, unpack_frame
 
     m, mm, cam = _measurer()
     ids = np.array([12, 7, 13])

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fiducial_ins_ros.detection_worker.transport import pack_frame
+from fiducial_ins_ros.vision.packed import pack_frame
 from fiducial_ins_ros.sim.render import FloorRenderer, markers_fully_in_view, moving_downward_poses
 from fiducial_ins_ros.vision.measurement import MarkerMeasurer, MeasurementConfig
 from fiducial_ins_ros.vision.tracking import (CameraPose, MarkerTable, TrackInfo, TrackingConfig,

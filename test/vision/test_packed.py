@@ -1,4 +1,4 @@
-"""The worker's packed form (detection_worker/transport.py): pack_frame then unpack_frame gives
+"""The worker's packed form (vision/packed.py): pack_frame then unpack_frame gives
 back every number of the MarkerFrame and FrameReport, for every kind of detection."""
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pickle
 
 import numpy as np
 
-from fiducial_ins_ros.detection_worker.transport import PackedFrame, pack_frame, unpack_frame
+from fiducial_ins_ros.vision.packed import PackedFrame, pack_frame, unpack_frame
 from fiducial_ins_ros.sim.render import true_corners_px
 from fiducial_ins_ros.vision.camera import CameraModel
 from fiducial_ins_ros.vision.detector import Detections

@@ -1,0 +1,166 @@
+"""One image's measurement as a few arrays and lists: what a detection worker sends back, and
+what :class:`~.measurement.MarkerMeasurer` fills in directly.
+
+:class:`PackedFrame` holds one array of rows for all of an image's detections; the measurer
+writes its solutions straight into those rows (``MarkerMeasurer.process_many_packed``), the
+worker pickles it as it is (a small pickle: no dataclass and arrays per marker), and
+:func:`unpack_frame` makes the :class:`~..core.measurements.MarkerFrame` and
+:class:`FrameReport` of it where they are used, with the same numbers. :func:`pack_frame`
+goes the other way, for objects made elsewhere. No rclpy, no cv2.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from ..core.measurements import MarkerFrame, MarkerObservation
+
+__all__ = ["MarkerResult", "FrameReport", "PackedFrame", "pack_frame", "unpack_frame",
+           "corner_blocks", "SOL", "SOL_COLUMNS", "ACCEPTED_ONLY"]
+
+
+@dataclass(frozen=True)
+class MarkerResult:
+    """One detection and what became of it: status ``"ok"`` or a rejection reason."""
+
+    marker_id: int
+    corners: np.ndarray                 # (4, 2) px, OpenCV order
+    status: str
+    r_C_iC: np.ndarray | None = None    # (3,) [m]
+    R_C: np.ndarray | None = None       # (3, 3) [m^2], for the corner sigma ``sigma_px``
+    resid2_px2: float = math.nan        # the pose fit's sum of squared residuals [px^2]
+    sigma_px: float = math.nan          # the corner sigma R_C was computed with [px]
+    refined: bool = True                # the corners are edge-refined (else raw contour ones)
+
+
+@dataclass(frozen=True)
+class FrameReport:
+    """What happened to one image: per-detection results, rejections counted by reason, timing."""
+
+    t: float
+    results: tuple[MarkerResult, ...]
+    rejections: dict[str, int]
+    unmapped_ids: tuple[int, ...] = ()
+    error: str = ""                     # why the image was unusable (then rejections bad_image)
+    detect_ms: float = 0.0
+    measure_ms: float = 0.0
+    track: Any = None                   # with tracking on: a .tracking.TrackInfo
+
+    @property
+    def n_accepted(self) -> int:
+        return sum(r.status == "ok" for r in self.results)
+
+
+
+#: Column ranges of a PackedFrame's ``sol`` rows.
+SOL = {"r_C": slice(0, 3), "R_C": slice(3, 12), "r_G": slice(12, 15), "resid2": 15,
+        "sigma": 16, "refined": 17, "R_CM": slice(18, 27), "R_GM": slice(27, 36),
+        "pose_cov": slice(36, 72), "corners_n": slice(72, 80), "corners_cov": slice(80, 96),
+        "size": 96}
+SOL_COLUMNS = 97
+#: The columns filled only for accepted detections (status ok); the others for every one with
+#: a solution.
+ACCEPTED_ONLY = ("r_G", "R_CM", "R_GM", "pose_cov", "corners_n", "corners_cov", "size")
+_NO_CORNERS = np.zeros((0, 4, 2))
+_BLOCK_ROWS, _BLOCK_COLS = (np.repeat(np.arange(8).reshape(4, 2), 2, axis=1).reshape(4, 2, 2),
+                            np.tile(np.arange(8).reshape(4, 1, 2), (1, 2, 1)))
+
+
+class PackedFrame(NamedTuple):
+    """One image's :class:`MarkerFrame` and :class:`FrameReport` as a few arrays and lists.
+
+    ids, status: per detection; corners (n, 4, 2) [px]; sol (n, SOL_COLUMNS): r_C_iC (3), R_C
+    (9, row-major), r_G_iG (3), the fit's squared residual [px^2], the corner sigma R_C was
+    computed with [px], 1.0 / 0.0 for edge-refined / raw corners, the marker's attitude R_CM (9),
+    its mapped attitude R_GM (9), the pose covariance over [dphi, dt] (36), the corners as
+    undistorted normalised coordinates (8), their 2 x 2 covariances (16) and the mapped edge
+    size [m]; the first five for each detection with a solution (``has``), the rest
+    (:data:`ACCEPTED_ONLY`) for the accepted ones, NaN otherwise (:data:`SOL` names the column ranges). The residuals travel
+    back with the frame so that the corner noise is estimated where the frames are applied, in
+    their order (:class:`~..vision.corner_noise.CornerNoiseEstimator`), whatever process
+    measured them."""
+
+    t: float
+    ids: list
+    status: list
+    corners: np.ndarray
+    sol: np.ndarray
+    has: list
+    rejections: dict
+    unmapped_ids: tuple
+    error: str = ""
+    detect_ms: float = 0.0
+    measure_ms: float = 0.0
+    track: Any = None           # with tracking on: the frame's TrackInfo (vision.tracking)
+
+
+def pack_frame(frame: MarkerFrame, report: FrameReport) -> PackedFrame:
+    """``frame`` and ``report`` (as :class:`~..vision.measurement.MarkerMeasurer` gives them:
+    one observation per result with status ok, in the results' order) as a PackedFrame."""
+    results = report.results
+    n = len(results)
+    sol = np.full((n, SOL_COLUMNS), np.nan)
+    has = [r.r_C_iC is not None for r in results]
+    corners = np.array([r.corners for r in results], float) if n else _NO_CORNERS
+    solved = [r for r in results if r.r_C_iC is not None]
+    if solved:
+        rows = [k for k in range(n) if has[k]]
+        sol[rows, SOL["r_C"]] = np.array([r.r_C_iC for r in solved])
+        sol[rows, SOL["R_C"]] = np.array([r.R_C for r in solved]).reshape(-1, 9)
+        sol[rows, SOL["resid2"]] = [r.resid2_px2 for r in solved]
+        sol[rows, SOL["sigma"]] = [r.sigma_px for r in solved]
+        sol[rows, SOL["refined"]] = [1.0 if r.refined else 0.0 for r in solved]
+    obs = frame.observations
+    if obs:
+        rows = [k for k, r in enumerate(results) if r.status == "ok"]
+        sol[rows, SOL["r_G"]] = np.array([o.r_G_iG for o in obs])
+        sol[rows, SOL["R_CM"]] = np.array([o.R_CM for o in obs]).reshape(-1, 9)
+        sol[rows, SOL["R_GM"]] = np.array([o.R_GM for o in obs]).reshape(-1, 9)
+        sol[rows, SOL["pose_cov"]] = np.array([o.pose_cov for o in obs]).reshape(-1, 36)
+        sol[rows, SOL["corners_n"]] = np.array([o.corners_n for o in obs]).reshape(-1, 8)
+        sol[rows, SOL["corners_cov"]] = np.array(
+            [o.corners_cov for o in obs])[:, _BLOCK_ROWS, _BLOCK_COLS].reshape(-1, 16)
+        sol[rows, SOL["size"]] = [o.size for o in obs]
+    return PackedFrame(frame.t, [r.marker_id for r in results], [r.status for r in results],
+                       corners, sol, has, report.rejections, report.unmapped_ids, report.error,
+                       report.detect_ms, report.measure_ms, report.track)
+
+
+def unpack_frame(p: PackedFrame) -> tuple[MarkerFrame, FrameReport]:
+    """The :class:`MarkerFrame` and :class:`FrameReport` of a :class:`PackedFrame` (each
+    result's arrays are views of the packed rows)."""
+    results: list[MarkerResult] = []
+    obs: list[MarkerObservation] = []
+    corners, sol, has = p.corners, p.sol, p.has
+    for k, (mid, st) in enumerate(zip(p.ids, p.status)):
+        if not has[k]:
+            results.append(MarkerResult(mid, corners[k], st))
+            continue
+        row = sol[k]
+        results.append(MarkerResult(mid, corners[k], st, row[SOL["r_C"]],
+                                    row[SOL["R_C"]].reshape(3, 3), float(row[SOL["resid2"]]),
+                                    float(row[SOL["sigma"]]), bool(row[SOL["refined"]] > 0.5)))
+        if st == "ok":
+            obs.append(MarkerObservation(mid, row[SOL["r_C"]], row[SOL["R_C"]].reshape(3, 3),
+                                         row[SOL["r_G"]], row[SOL["R_CM"]].reshape(3, 3),
+                                         row[SOL["R_GM"]].reshape(3, 3),
+                                         row[SOL["pose_cov"]].reshape(6, 6),
+                                         row[SOL["corners_n"]].reshape(4, 2),
+                                         corner_blocks(row[SOL["corners_cov"]]),
+                                         float(row[SOL["size"]])))
+    t = p.t
+    return (MarkerFrame(t, tuple(obs)),
+            FrameReport(t, tuple(results), p.rejections, p.unmapped_ids, p.error, p.detect_ms,
+                        p.measure_ms, p.track))
+
+
+def corner_blocks(c: np.ndarray) -> np.ndarray:
+    """The (8, 8) block-diagonal covariance of four corners from their 2 x 2 blocks (4, 2, 2)."""
+    out = np.zeros((8, 8))
+    b = c.reshape(4, 2, 2)
+    for k in range(4):
+        out[2 * k:2 * k + 2, 2 * k:2 * k + 2] = b[k]
+    return out
