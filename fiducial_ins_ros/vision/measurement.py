@@ -349,12 +349,12 @@ def normalized_corner_cov(camera: CameraModel, xn: np.ndarray, sigma_px) -> np.n
         p = (xn[:, :, None, :] + offs).reshape(-1, 2)
         uv = camera.project(np.column_stack((p, np.ones(len(p))))).reshape(n, 4, 4, 2)
         J = np.stack(((uv[:, :, 0] - uv[:, :, 1]), (uv[:, :, 2] - uv[:, :, 3])), axis=-1) / (2 * h)
-    else:
-        J = np.broadcast_to(np.array([[fx, sk], [0.0, fy]]), (n, 4, 2, 2))
+    else:                                   # J is K's: one 2 x 2 for every corner
+        J = np.array([[fx, sk], [0.0, fy]])
     with np.errstate(invalid="ignore"):
         Ji = np.linalg.inv(np.where(np.isfinite(J), J, np.nan))
     s2 = np.broadcast_to(np.asarray(sigma_px, float) ** 2, (n,))[:, None, None, None]
-    return s2 * (Ji @ np.swapaxes(Ji, -1, -2))
+    return s2 * np.broadcast_to(Ji @ np.swapaxes(Ji, -1, -2), (n, 4, 2, 2))
 
 
 def ippe_square(xn: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
