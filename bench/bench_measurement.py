@@ -4,7 +4,9 @@ position RMSE, pose NEES (6 dof), yaw (psi) RMSE, the fraction of markers gated,
 final error and the recoveries.
 
 Run: ``.venv/bin/python bench/bench_measurement.py [--runs 20] [--profile realistic]``;
-``--cost``: the update's time per image of 1, 4 and 12 markers in each mode instead.
+``--cost``: the update's time per image of 1, 4 and 12 markers in each mode instead;
+``--vision``: the marker measurement's own time per frame (``MarkerMeasurer.measure``:
+IPPE, Gauss-Newton, covariances, from given corners) of 1, 7 and 20 markers instead.
 """
 from __future__ import annotations
 
@@ -93,11 +95,53 @@ def update_cost(counts=(1, 4, 12), repeats: int = 300) -> str:
     return "\n".join(lines)
 
 
+def vision_cost(counts=(1, 7, 20), repeats: int = 300) -> str:
+    """Median CPU time of ``MarkerMeasurer.measure`` per frame of q markers 1.5 m below a camera
+    looking down (true corners plus 0.1 px noise), for an undistorted and a plumb_bob camera;
+    the signal-level simulator (``sim.fiducials.CornerSimulator``) and the workers run it per
+    frame."""
+    from dataclasses import replace
+
+    from fiducial_ins_ros.sim.render import true_corners_px
+    from fiducial_ins_ros.vision.camera import CameraModel
+    from fiducial_ins_ros.vision.detector import Detections
+    from fiducial_ins_ros.vision.markers import MarkerMap
+    from fiducial_ins_ros.vision.measurement import MarkerMeasurer
+
+    mm = MarkerMap.grid(9, 9, 0.3, 0.12)
+    plain = CameraModel.from_fov()
+    cams = {"pinhole": plain,
+            "plumb_bob": replace(plain, D=np.array([-0.05, 0.01, 0.0, 0.0, 0.0]))}
+    rng = np.random.default_rng(0)
+    lines = ["| markers | " + " | ".join(f"{c} [ms]" for c in cams) + " |",
+             "|---:|" + "---:|" * len(cams)]
+    for q in counts:
+        row = []
+        for cam in cams.values():
+            ids = mm.ids[np.argsort(np.linalg.norm(
+                np.array([mm.markers[int(i)].r_G_iG for i in mm.ids])[:, :2] - 1.2, axis=1))[:q]]
+            _, uv, _ = true_corners_px(mm, cam, np.diag([1.0, -1.0, -1.0]),
+                                       np.array([1.2, 1.2, 1.5]), ids=ids)
+            det = Detections(ids, uv + rng.normal(0.0, 0.1, uv.shape), np.ones(q, bool))
+            m = MarkerMeasurer(mm, cam)
+            assert len(m.measure(0.0, det)[0].observations) == q
+            ts = []
+            for _ in range(repeats):                # CPU time: others' time slices left out
+                t0 = time.thread_time()
+                m.measure(0.0, det)
+                ts.append(time.thread_time() - t0)
+            row.append(f"{1e3 * float(np.median(ts)):.3f}")
+        lines.append(f"| {q} | " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--profile", default="realistic", choices=("realistic", "ideal"))
     ap.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     ap.add_argument("--cost", action="store_true")
+    ap.add_argument("--vision", action="store_true")
     a = ap.parse_args()
-    print(update_cost() if a.cost else table(a.runs, a.profile, modes=tuple(a.modes)))
+    print(vision_cost() if a.vision else update_cost() if a.cost
+          else table(a.runs, a.profile, modes=tuple(a.modes)))
