@@ -1,4 +1,4 @@
-"""The worker's packed form (vision/packed.py): pack_frame then unpack_frame gives
+"""The packed form (vision/packed.py): pack_frame then unpack_frame gives
 back every number of the MarkerFrame and FrameReport, for every kind of detection."""
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ import pickle
 
 import numpy as np
 
-from fiducial_ins_ros.vision.packed import PackedFrame, pack_frame, unpack_frame
+from fiducial_ins_ros.vision.packed import (ACCEPTED_ONLY, SOL, PackedFrame, pack_frame,
+                                            unpack_frame)
 from fiducial_ins_ros.sim.render import true_corners_px
 from fiducial_ins_ros.vision.camera import CameraModel
 from fiducial_ins_ros.vision.detector import Detections
@@ -22,9 +23,9 @@ def _same(a, b) -> bool:
     return np.array_equal(np.asarray(a, float), np.asarray(b, float), equal_nan=True)
 
 
-def _measured():
-    """A frame with accepted markers, a raw-cornered one, one too far, one too small, a
-    duplicate and an unmapped id."""
+def _inputs():
+    """A measurer and two frames' detections: accepted markers, a raw-cornered one, one too
+    far, one too small, a duplicate and an unmapped id."""
     mm = MarkerMap.grid(5, 5, 0.5, 0.2)
     cam = CameraModel.from_fov()
     m = MarkerMeasurer(mm, cam, MeasurementConfig(max_range_m=1.5))
@@ -35,6 +36,11 @@ def _measured():
     det = Detections(ids, uv, np.array([True, True, False, True, True, True]), unmapped_ids=(999,))
     far = Detections(np.array([12]), true_corners_px(mm, cam, DOWN, np.array([0.0, 0.0, 1.6]),
                                                      ids=np.array([12]))[1], np.ones(1, bool))
+    return m, det, far
+
+
+def _measured():
+    m, det, far = _inputs()
     return m.measure_many([0.25, 0.5], [det, far])
 
 
@@ -75,3 +81,22 @@ def test_an_empty_frame_packs_too():
     f2, r2 = unpack_frame(pack_frame(frame, report))
     assert f2.observations == () and r2.results == () and r2.error == "too small"
     assert r2.rejections == {"bad_image": 1}
+
+
+def test_the_measurement_writes_what_packing_its_objects_gives():
+    """measure_many_packed writes the rows straight (the worker sends them as they are): they
+    are exactly pack_frame of the objects unpacked from them, NaN where a detection has no
+    solution or is not accepted."""
+    m, det, far = _inputs()
+    packed = m.measure_many_packed([0.25, 0.5], [det, far])
+    assert {s for p in packed for s in p.status} >= {"ok", "too_small", "duplicate", "too_far"}
+    for p in packed:
+        again = pack_frame(*unpack_frame(p))
+        assert (again.t, again.ids, again.status, again.has, again.rejections,
+                again.unmapped_ids) == (p.t, p.ids, p.status, p.has, p.rejections, p.unmapped_ids)
+        assert _same(again.corners, p.corners) and _same(again.sol, p.sol)
+    too_far = packed[1]
+    assert too_far.status == ["too_far"] and too_far.has == [True]
+    for name in ACCEPTED_ONLY:                              # solved, but not accepted
+        assert np.isnan(too_far.sol[0, SOL[name]]).all(), name
+    assert np.isfinite(too_far.sol[0, SOL["r_C"]]).all()
