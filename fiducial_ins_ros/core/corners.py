@@ -27,17 +27,12 @@ import math
 
 import numpy as np
 
-from .measurements import MarkerObservation
+from .measurements import UNIT_CORNERS, MarkerObservation
 from .jit import compiled
 from .model import fill_markers, linearize_markers
 from .time_offset import point_rates
 from .state import N_STATE, POS
 
-#: A unit marker's corners (4, 3) in the marker frame, OpenCV's ArUco order (top-left, top-right,
-#: bottom-right, bottom-left of the printed image; what SOLVEPNP_IPPE_SQUARE expects). Times the
-#: edge size: the corners of a mapped marker (the vision's object points are these).
-UNIT_CORNERS = np.array([[-0.5, 0.5, 0.0], [0.5, 0.5, 0.0], [0.5, -0.5, 0.0], [-0.5, -0.5, 0.0]])
-UNIT_CORNERS.flags.writeable = False
 
 #: Predicted corners closer to the camera plane than this [m] cannot be projected (NaN h).
 MIN_DEPTH = 1e-6

@@ -6,6 +6,14 @@ from dataclasses import dataclass
 import numpy as np
 
 
+#: A unit marker's corners (4, 3) in the marker frame, OpenCV's ArUco order (top-left, top-right,
+#: bottom-right, bottom-left of the printed image; what SOLVEPNP_IPPE_SQUARE expects). Times the
+#: edge size: the corners of a mapped marker (the vision's object points are these). Here, not in
+#: corners.py, so that the detection workers import no numba (0.5 s of CPU at each start).
+UNIT_CORNERS = np.array([[-0.5, 0.5, 0.0], [0.5, 0.5, 0.0], [0.5, -0.5, 0.0], [-0.5, -0.5, 0.0]])
+UNIT_CORNERS.flags.writeable = False
+
+
 @dataclass(frozen=True, slots=True)
 class ImuSample:
     """One IMU reading, in the IMU's own frame (the filter applies the mounting).

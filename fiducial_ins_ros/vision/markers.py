@@ -22,7 +22,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..core.corners import UNIT_CORNERS
+from ..core.measurements import UNIT_CORNERS
 from ..core.rotations import matrix_from_quat, quat_from_matrix
 from ..errors import MarkerMapError
 

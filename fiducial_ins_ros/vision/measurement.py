@@ -51,7 +51,7 @@ from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
-from ..core.corners import UNIT_CORNERS
+from ..core.measurements import UNIT_CORNERS
 from ..core.measurements import MarkerFrame, MarkerObservation
 from ..errors import ConfigError, InputRejected
 from .camera import CameraModel

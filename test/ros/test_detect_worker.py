@@ -76,7 +76,8 @@ def test_worker_results_equal_in_process_detection_and_no_rclpy_there(scene):
                 assert np.array_equal(a.r_C_iC, b.r_C_iC) and np.array_equal(a.R_C, b.R_C)
             assert report.rejections == r0.rejections
         maps = Path(f"/proc/{w.pid}/maps").read_text()
-        assert "cv2" in maps and "rclpy" not in maps
+        # nor numba (llvmlite's library): its import cost each worker 0.5 s of CPU at start
+        assert "cv2" in maps and "rclpy" not in maps and "llvmlite" not in maps
     finally:
         pid = w.pid
         w.close()
