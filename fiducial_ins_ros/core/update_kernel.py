@@ -130,25 +130,29 @@ def _forward_norm2(L, b, w):
 
 def _cholesky_solve(L, B):
     """``S^-1 B`` (m, n) from the Cholesky factor L of S: two triangular solves per column."""
-    m, n = B.shape
+    m = B.shape[0]
     X = B.copy()
     for i in range(m):              # row by row, all columns at once (contiguous rows of X)
-        for k in range(i):
-            a = L[i, k]
-            for c in range(n):
-                X[i, c] -= a * X[k, c]
-        d = L[i, i]
-        for c in range(n):
-            X[i, c] /= d
-    for i in range(m - 1, -1, -1):
+        for k in range(i):          # L y = B
+            _row_minus(X, i, k, L[i, k])
+        _row_divide(X, i, L[i, i])
+    for i in range(m - 1, -1, -1):  # L^T x = y
         for k in range(i + 1, m):
-            a = L[k, i]
-            for c in range(n):
-                X[i, c] -= a * X[k, c]
-        d = L[i, i]
-        for c in range(n):
-            X[i, c] /= d
+            _row_minus(X, i, k, L[k, i])
+        _row_divide(X, i, L[i, i])
     return X
+
+
+def _row_minus(X, i, k, a):
+    """``X[i] -= a X[k]``."""
+    for c in range(X.shape[1]):
+        X[i, c] -= a * X[k, c]
+
+
+def _row_divide(X, i, d):
+    """``X[i] /= d``."""
+    for c in range(X.shape[1]):
+        X[i, c] /= d
 
 
 def block_nis(S_blocks, nu):
