@@ -63,7 +63,8 @@ def test_adaptation_brings_the_nees_back_within_20_s(runs, tuned, factor):
     assert rmse <= 1.5 * tuned[1], (rmse, tuned[1])
     # the factor went the right way, most of the 10x back
     assert all((s > 3.0) if factor < 1 else (s < 0.3) for s in scales), scales
-    # and without adaptation the same runs are inconsistent
-    off, _, _ = monte_carlo(runs, factor, False)
+    # and without adaptation the same runs are inconsistent (a gross failure: two runs show it,
+    # 101.9 and 0.8 over 20-30 s for the two factors)
+    off, _, _ = monte_carlo(runs[:2], factor, False)
     off_late = off[GRID >= 20.0].mean()
     assert off_late > 24.0 if factor < 1 else off_late < 1.5, off_late

@@ -34,9 +34,9 @@ def test_nis_is_inside_the_95_percent_band(nominal):
 
 
 def test_an_overconfident_filter_fails():
-    # a gross failure: 10 runs show it (their chi-square band is wider than 30 runs' and
-    # still far below)
-    over = monte_carlo(BASE, 10, estimator=matched_config(
+    # a gross failure: 5 runs show it (their chi-square band is wider than 30 runs' and still
+    # far below: inside 2.4 % of the time, mean NEES 78; 10 runs gave 2.5 % and 80)
+    over = monte_carlo(BASE, 5, estimator=matched_config(
         imu__gyro_noise_density=1.7e-4 / 3, imu__accel_noise_density=2.0e-3 / 3,
         imu__gyro_bias_random_walk=1.9e-5 / 3, imu__accel_bias_random_walk=3.0e-3 / 3))
     assert over.nees_inside < 0.5
