@@ -23,22 +23,25 @@ else:
 
 
 #: The files that take longest, slowest first (seconds of one xdist worker, `pytest --durations`,
-#: 2026-12-17, before their speed-ups). `make test` hands whole files to two workers in collection
-#: order (--dist loadfile --no-loadscope-reorder): long files first, so that both workers end
-#: together instead of one running test_first_run.py (one test, a minute) alone at the end.
+#: 2026-12-17, session 7, quiet machine). `make test` hands whole files to two workers in
+#: collection order (--dist loadfile --no-loadscope-reorder): long files first, so that both
+#: workers end together; xdist's own order (by number of tests) handed test_first_run.py (one
+#: test, most of a minute) out last, to run alone at the end.
 SLOW_FILES_FIRST = (
-    "test/sim/test_adaptation_statistics.py",     # 135
-    "test/ros/test_end_to_end.py",                # 92
-    "test/sim/test_consistency.py",               # 75
-    "test/ros/test_first_run.py",                 # 62
-    "test/eval/test_tune.py",                     # 57
-    "test/vision/test_detector.py",               # 41
-    "test/eval/test_cli_eval.py",                 # 39
-    "test/test_pipeline.py",                      # 34
-    "test/sim/test_full_chain.py",                # 27
-    "test/sim/test_render.py",                    # 27
-    "test/test_pipeline_records.py",              # 24
+    "test/ros/test_end_to_end.py",                # 87
+    "test/sim/test_consistency.py",               # 51 (before its 10 -> 5 run cut)
+    "test/ros/test_first_run.py",                 # 44
+    "test/sim/test_adaptation_statistics.py",     # 37 (before its 4 -> 2 seed cut)
+    "test/eval/test_tune.py",                     # 36
+    "test/vision/test_detector.py",               # 33
+    "test/sim/test_render.py",                    # 31
+    "test/eval/test_cli_eval.py",                 # 30
+    "test/test_pipeline.py",                      # 21
     "test/ros/test_bias_topic.py",                # 18
+    "test/sim/test_full_chain.py",                # 18
+    "test/ros/test_detect_worker.py",             # 15
+    "test/ros/test_node_params.py",               # 14
+    "test/test_pipeline_records.py",              # 12
 )
 
 
