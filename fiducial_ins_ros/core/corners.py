@@ -39,10 +39,13 @@ MIN_DEPTH = 1e-6
 
 
 def has_corners(obs: MarkerObservation) -> bool:
-    """Whether the observation carries its corners for this measurement (shapes checked)."""
+    """Whether the observation carries its corners for this measurement (shapes checked; also
+    those of its position measurement (7), which the recovery monitor and the adaptation read
+    for every accepted marker: without them it goes to (7), which rejects it by reason)."""
     return (obs.corners_n is not None and obs.corners_cov is not None and obs.R_GM is not None
             and np.shape(obs.corners_n) == (4, 2) and np.shape(obs.corners_cov) == (8, 8)
             and np.shape(obs.R_GM) == (3, 3) and np.shape(obs.r_G_iG) == (3,)
+            and np.shape(obs.r_C_iC) == (3,) and np.shape(obs.R_C) == (3, 3)
             and obs.size is not None and obs.size > 0.0)
 
 

@@ -441,14 +441,19 @@ class Ekf:
                                           "update_non_finite")
 
     def _usable_corners(self, obs, results: list):
-        """``(valid, arrays)``: indices of the corner observations that are finite with a
-        positive definite corner covariance, and their :func:`.corners.corner_arrays`; the
-        others get their rejection (counted) in ``results``."""
+        """``(valid, arrays)``: indices of the corner observations that are finite with positive
+        definite corner and position (7) covariances (the monitor and the adaptation read (7)
+        for every accepted marker), and their :func:`.corners.corner_arrays`; the others get
+        their rejection (counted) in ``results``."""
         arrays = corner_arrays(obs)
-        finite = finite_markers_c(*arrays)
+        R_C = np.array([o.R_C for o in obs], float)          # shapes: has_corners
+        r_C = np.array([o.r_C_iC for o in obs], float)
+        finite = (finite_markers_c(*arrays) & np.isfinite(R_C).reshape(len(obs), 9).all(1)
+                  & np.isfinite(r_C).all(1))
         usable = finite.copy()
         if finite.any():
-            usable[finite] = positive_definite_blocks_c(np.ascontiguousarray(arrays[1][finite]))
+            usable[finite] = (positive_definite_blocks_c(np.ascontiguousarray(arrays[1][finite]))
+                              & positive_definite_blocks_c(np.ascontiguousarray(R_C[finite])))
         if usable.all():
             return list(range(len(obs))), arrays
         for i in np.flatnonzero(~usable).tolist():

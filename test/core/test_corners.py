@@ -219,6 +219,19 @@ def test_a_wrong_map_entry_and_bad_input_are_rejected_and_leave_the_state():
     fu = ekf.update(MarkerFrame(0.0, (nan_obs, neg_obs, flat_map, inf_size)))
     assert [r_.reason for r_ in fu.results] == ["marker_non_finite", "marker_covariance_not_positive",
                                                 "marker_bad_shape", "marker_non_finite"]
+    # good corners, broken position measurement (7) (which the monitor and the adaptation read
+    # for every accepted marker): rejected by reason, not accepted (a missing R_C raised
+    # ValueError in the monitor, a NaN one filled its window with inf)
+    nan_R = MarkerObservation(8, good.r_C_iC, good.R_C * np.nan, r, None, R, None,
+                              good.corners_n, good.corners_cov, SIZE)
+    neg_R = MarkerObservation(9, good.r_C_iC, -good.R_C, r, None, R, None, good.corners_n,
+                              good.corners_cov, SIZE)
+    no_R = MarkerObservation(10, good.r_C_iC, None, r, None, R, None, good.corners_n,
+                             good.corners_cov, SIZE)
+    fu = ekf.update(MarkerFrame(0.0, (nan_R, neg_R, no_R)))
+    assert [r_.reason for r_ in fu.results] == ["marker_non_finite", "marker_covariance_not_positive",
+                                                "marker_bad_shape"]
+    assert not any(r_.accepted for r_ in fu.results)
     assert np.array_equal(ekf.x, x) and np.array_equal(ekf.P, P)
     # a marker the state puts behind the camera cannot be predicted: gated, no NaN anywhere
     below = x.copy()
