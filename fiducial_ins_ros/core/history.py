@@ -131,14 +131,17 @@ class FilterHistory:
     def roll_back(self, t: float) -> EkfSnapshot | None:
         """Put the filter at stamp ``t`` (the last state at or before it, predicted to ``t``);
         the latest state, for :meth:`undo`. None (filter untouched) when ``t`` is older than
-        the history."""
+        the history, or no kept IMU sample is at or before it to predict with."""
         k = bisect.bisect_right(self._snap_t, t) - 1
         if k < 0:
             return None
+        reading = self.reading_at(t) if t > self._snap_t[k] else None
+        if t > self._snap_t[k] and reading is None:
+            return None                 # no kept IMU sample at or before t: nothing to predict with
         latest = self._snaps[-1]
         self.ekf.restore(self._snaps[k])
-        if t > self._snap_t[k]:
-            self.ekf.predict(self.reading_at(t), checked=True)
+        if reading is not None:
+            self.ekf.predict(reading, checked=True)
         self._rolled_back_to = k
         return latest
 

@@ -82,3 +82,17 @@ def test_the_trim_batch_is_the_configured_key():
     c = EstimatorConfig.from_params({"history.extra_samples": 5, "history.seconds": 0.2})
     assert (c.history_s, c.history_extra_samples) == (0.2, 5)
     assert replace(CFG).history_extra_samples == 64
+
+
+def test_roll_back_without_a_sample_before_the_stamp_leaves_the_filter():
+    """Started by a frame before the first IMU sample, a later frame between the two: there
+    is no reading to predict with, so the roll back is refused (it raised AttributeError)."""
+    ekf = Ekf(CFG)
+    h = FilterHistory(ekf, 1.0, 64)
+    ekf.initialize(0.0, np.zeros(N_STATE), CFG.initial_covariance())
+    h.restart(0.0)                                  # the start's state only, no sample yet
+    h.add_sample(sample(0.05))
+    assert h.step(sample(0.05))
+    x, t = ekf.x.copy(), ekf.t
+    assert h.roll_back(0.02) is None
+    assert ekf.t == t and np.array_equal(ekf.x, x)
