@@ -104,7 +104,13 @@ class DetectorProcess:
         self.proc: subprocess.Popen | None = None
         self.conn: Connection | None = None
         self.ready = False                          # the worker said ``ready`` (wait_ready)
-        self._start()
+        try:
+            self._start()
+        except BaseException:                       # no worker: nobody else frees the memory
+            self._kill()
+            self.shm.close()
+            self.shm.unlink()
+            raise
 
     # ---- process -------------------------------------------------------------------------------
     def _start(self) -> None:
@@ -124,6 +130,9 @@ class DetectorProcess:
             self.proc = subprocess.Popen([sys.executable, "-m", "fiducial_ins_ros.detection_worker",
                                           str(b.fileno())], pass_fds=[b.fileno()], env=env,
                                          stdin=subprocess.DEVNULL)
+        except BaseException:
+            a.close()
+            raise
         finally:
             b.close()
         self.conn = Connection(a.detach())
@@ -170,6 +179,7 @@ class DetectorProcess:
         lost = sorted(self.in_flight)
         self._kill()
         self.in_flight.clear()
+        self._results.clear()           # received, not returned: counted among the lost
         self._unsent.clear()
         self._free = list(range(self.n_slots))
         self.restarts += 1

@@ -160,9 +160,13 @@ class EstimatorNode(Node):
         self._create_pipeline(values)
         self._start_worker()
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self._subscribe(values, steady)
-        self._start_detection(values, steady)
-        self._init_output_state(values)
+        try:
+            self._subscribe(values, steady)
+            self._start_detection(values, steady)
+            self._init_output_state(values)
+        except BaseException:                   # the worker must not outlive a failed start
+            self._detector.close()
+            raise
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.get_logger().info(f"ready; waiting for data: {self.pipe.waiting_reason()}")
