@@ -332,7 +332,7 @@ class _Detection:
         # a readable socket may hold only the worker's ``ready``: poll(0) reads it and says
         # whether a result is left (recv would otherwise block on jobs still kept for a batch)
         return [d for d in busy if d.conn is None or d.has_result
-                or (d.conn.fileno() in hot and d.poll(0))]
+                or (d.conn.fileno() in hot and (d.ready or d.poll(0)))]
 
     def _take_result(self, res: tuple) -> None:
         """One answer: kept for apply; its tracking result recorded and the frame that waited
@@ -451,7 +451,10 @@ class _RunWriter:
 
     def __init__(self, w: BagWriter, pipe: Any, summary: RunSummary, body: str):
         from .io.cdr import FrameUpdateEncoder, ImuBiasEncoder
+        from .ros import conversions as cv     # here, not per call: they run per frame
+        from .ros import feed
 
+        self._cv, self._feed = cv, feed
         self.w = w
         self.pipe = pipe
         self.summary = summary
@@ -464,8 +467,6 @@ class _RunWriter:
 
     def records(self) -> None:
         """The FrameUpdates applied since the last call, then the bias estimate after them."""
-        from .ros import feed
-
         for fu in self.updates:
             ns = self.pipe.time.ns(fu.t)
             self.w.write_raw("/fiducial_ins/frame_updates", RUN_OUTPUT_TOPICS[
@@ -473,7 +474,7 @@ class _RunWriter:
                 self.frame_enc.encode(_frame_update_values(ns, fu)), ns)
             self.summary.frame_updates += 1
         self.updates.clear()
-        out = feed.imu_bias(self.pipe, self.bias_enc)
+        out = self._feed.imu_bias(self.pipe, self.bias_enc)
         if out is not None:
             self.w.write_raw("/fiducial_ins/imu_bias", "sensor_msgs/msg/Imu", out[1], out[0])
             self.summary.bias_messages += 1
@@ -488,7 +489,6 @@ class _RunWriter:
     def diagnostics(self, ns: int) -> None:
         """/diagnostics as the node publishes them (its rates per second of bag time)."""
         from .pipeline import LEVEL_NAMES
-        from .ros import conversions as cv
 
         level, message, values = self.pipe.status()
         counts = {k: int(values.get(k, 0)) for k in _RATE_KEYS}
@@ -498,7 +498,7 @@ class _RunWriter:
                 values[f"rate.{k}_hz"] = (n - self.diag_ref[1][k]) / dt
         self.diag_ref = (ns, counts)
         values["level"] = LEVEL_NAMES[level]
-        self.w.write("/diagnostics", cv.diagnostic_array(
+        self.w.write("/diagnostics", self._cv.diagnostic_array(
             ns, "fiducial_ins: estimator", "fiducial_ins", level, message, values), ns)
         self.summary.diagnostics += 1
 
@@ -519,8 +519,11 @@ class _BagRun:
                  on_output: Callable[[Any], None] | None):
         from nav_msgs.msg import Odometry
 
-        from .io.cdr import OdometryEncoder
+        from .io.cdr import OdometryEncoder, without_stamp
+        from .ros import conversions as cv     # here, not per message (about 1 us per import)
+        from .ros import feed
 
+        self._cv, self._feed, self._without_stamp = cv, feed, without_stamp
         self.reader = reader
         self.pipe = pipeline_from_params(values, marker_map)
         self.world, self.body = values["frames.world"], values["frames.body"]
@@ -580,9 +583,7 @@ class _BagRun:
 
     def _dispatch(self, m: Any) -> None:
         """One message: copied, or converted and queued (images sent to detection)."""
-        from .io.cdr import without_stamp
-        from .ros import feed
-
+        feed = self._feed
         pipe, summary = self.pipe, self.summary
         if m.topic in self.copied:
             self.out.w.write_raw(m.topic, m.msgtype, m.data, m.log_time_ns)
@@ -597,7 +598,7 @@ class _BagRun:
             # decoding it. The bytes after the stamp are compared, and only once they were
             # accepted, so rejections still count (a writer that leaves CDR padding
             # uninitialised can defeat this: it then decodes)
-            info = without_stamp(m.data)
+            info = self._without_stamp(m.data)
             if info != self._last_info:
                 msg = _decoded(pipe, m, "camera_info_malformed")
                 ok = None if msg is None else feed.camera_info(pipe, msg)
@@ -636,9 +637,6 @@ class _BagRun:
             summary.detector_errors.append(res[2])
 
     def _fuse_imu(self, sample: Any) -> None:
-        from .ros import conversions as cv
-        from .ros import feed
-
         pipe, out, summary = self.pipe, self.out, self.summary
         odom = pipe.add_imu(sample)
         if out.updates:                             # a frame that waited for this sample
@@ -646,7 +644,7 @@ class _BagRun:
         out.diagnostics_at(odom.stamp_ns if odom is not None else pipe.time.ns(sample.t))
         if odom is None:
             return
-        v = feed.odometry_values(pipe, odom)
+        v = self._feed.odometry_values(pipe, odom)
         if v is not None:
             out.w.write_raw("/fiducial_ins/odom", "nav_msgs/msg/Odometry",
                             self.odom_enc.encode(odom.stamp_ns, v), odom.stamp_ns)
@@ -654,7 +652,7 @@ class _BagRun:
             if summary.first_odom_ns is None:
                 summary.first_odom_ns = odom.stamp_ns
             if self.on_output is not None:
-                self.on_output(cv.values_to_odometry(odom.stamp_ns, v, self.world, self.body,
+                self.on_output(self._cv.values_to_odometry(odom.stamp_ns, v, self.world, self.body,
                                                      self.odom_msg))
 
     # ---- write -----------------------------------------------------------------------------
