@@ -31,7 +31,7 @@ import numpy as np
 
 from .config import EstimatorConfig
 from .ekf import Ekf, FrameUpdate
-from .history import FilterHistory, interpolate_imu  # noqa: F401 (interpolate_imu: re-exported)
+from .history import FilterHistory
 from .initialization import PoseFix
 from .measurements import ImuSample, MarkerFrame, MarkerObservation
 from .policy import FaultPolicy, imu_stamp_verdict, with_biases_of

@@ -43,10 +43,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .config import EstimatorConfig, RecoverySettings  # noqa: F401 (re-exported)
+from .config import EstimatorConfig
 from .ekf import FrameUpdate, position_innovations
 from .initialization import PoseFix, pose_from_markers, pose_from_single_marker
-from .measurements import MarkerFrame, MarkerObservation
+from .measurements import MarkerFrame
 from .rotations import euler_to_D
 from .update_kernel import gate_blocks_c
 

@@ -29,7 +29,8 @@ import numpy as np
 
 from ..core.config import EstimatorConfig
 from ..core.ekf import Ekf
-from ..core.fusion import interpolate_imu, marker_update, with_map_uncertainty
+from ..core.fusion import marker_update, with_map_uncertainty
+from ..core.history import interpolate_imu
 from ..core.measurements import ImuSample, MarkerFrame
 from ..core.model import F_matrix, transition_matrix
 from ..core.state import ATT, N_STATE

@@ -51,20 +51,19 @@ from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
-from ..core.measurements import UNIT_CORNERS
-from ..core.measurements import MarkerFrame, MarkerObservation
+from ..core.measurements import UNIT_CORNERS, MarkerFrame
 from ..errors import ConfigError, InputRejected
 from .camera import CameraModel
 from .detector import Detections, DetectorConfig, MarkerDetector, undistort_pixels
 from .markers import MarkerMap
-from .packed import (ACCEPTED_ONLY, SOL, SOL_COLUMNS, FrameReport, MarkerResult,
-                     PackedFrame, corner_blocks, unpack_frame)
+from .packed import (_NO_CORNERS, ACCEPTED_ONLY, SOL, SOL_COLUMNS, FrameReport, MarkerResult,
+                     PackedFrame, unpack_frame)
 from .tracking import (MarkerTable, TrackInfo, TrackingConfig, TrackPrior, camera_pose,
                        predict_quads)
 
 __all__ = ["MeasurementConfig", "MarkerResult", "FrameReport", "MarkerMeasurer",
            "MarkerSolutions", "PackedFrame", "REJECTION_REASONS", "marker_object_points",
-           "solve_marker_positions", "corner_blocks", "unpack_frame"]
+           "solve_marker_positions", "unpack_frame"]
 
 REJECTION_REASONS = ("bad_image", "unmapped", "duplicate", "too_small", "too_far",
                      "too_oblique", "pnp_failed")
@@ -832,6 +831,5 @@ class MarkerMeasurer:
                            has[s0:s0 + n], rej, unmapped_ids)
 
 
-_NO_CORNERS = np.zeros((0, 4, 2))
 _NO_SOLUTIONS = np.zeros((0, SOL_COLUMNS))
 _NEXT_CORNER = np.array([1, 2, 3, 0])
