@@ -33,15 +33,20 @@ class MarkerNoiseModel:
     tilt_sigma_per_m: float = 2.0e-2        # [rad per m of range]
 
     def covariance(self, r_C: np.ndarray) -> np.ndarray:
-        d = float(np.linalg.norm(r_C))
-        u = r_C / d
-        uu = np.outer(u, u)
+        """R (..., 3, 3) of the positions ``r_C`` (..., 3) (module docstring)."""
+        r_C = np.asarray(r_C, float)
+        d = np.linalg.norm(r_C, axis=-1)[..., None, None]
+        u = r_C[..., :, None] / d
+        uu = u * np.swapaxes(u, -1, -2)
         return (self.lateral_sigma_per_m * d) ** 2 * (np.eye(3) - uu) + \
             (self.range_sigma_per_m2 * d * d) ** 2 * uu
 
-    def rotation_covariance(self, d: float, n_C: np.ndarray) -> np.ndarray:
-        """Covariance (3, 3) of the marker attitude's rotation vector in C, n_C its normal."""
-        nn = np.outer(n_C, n_C)
+    def rotation_covariance(self, d, n_C: np.ndarray) -> np.ndarray:
+        """Covariance (..., 3, 3) of the marker attitude's rotation vector in C at the ranges
+        ``d`` (...), ``n_C`` (..., 3) its normal."""
+        n_C = np.asarray(n_C, float)
+        d = np.asarray(d, float)[..., None, None]
+        nn = n_C[..., :, None] * n_C[..., None, :]
         return (self.inplane_sigma_per_m * d) ** 2 * nn + \
             (self.tilt_sigma_per_m * d) ** 2 * (np.eye(3) - nn)
 
@@ -91,20 +96,24 @@ class MarkerSimulator:
         marker's attitude in C with its noise (for the single-marker fix and the marker yaw)."""
         D_BG = euler_to_D(alpha)
         D_CG = self.D_CB @ D_BG
-        obs = []
-        for i in self.visible(r_G_BG, alpha):
-            r_G_iG = self._centres[i]
-            r_C = self.D_CB @ (D_BG @ (r_G_iG - r_G_BG) - self.r_B_CB)     # seed (9)
-            R = self.noise.covariance(r_C)
-            y = r_C + np.linalg.cholesky(R) @ self.rng.standard_normal(3)    # seed (7)
-            R_CM_true = D_CG @ self._R_GM[i]
-            C_rot = self.noise.rotation_covariance(float(np.linalg.norm(r_C)), R_CM_true[:, 2])
-            phi = np.linalg.cholesky(C_rot) @ self.rng_attitude.standard_normal(3)
-            pose_cov = np.zeros((6, 6))
-            pose_cov[:3, :3], pose_cov[3:, 3:] = C_rot, R
-            obs.append(MarkerObservation(self._ids[i], y, R, r_G_iG.copy(),
-                                         rotvec_to_matrix(phi) @ R_CM_true, self._R_GM[i].copy(),
-                                         pose_cov))
+        idx = self.visible(r_G_BG, alpha)
+        n = len(idx)
+        r_G = self._centres[idx].reshape(n, 3)
+        r_C = ((r_G - r_G_BG) @ D_BG.T - self.r_B_CB) @ self.D_CB.T         # seed (9)
+        R = self.noise.covariance(r_C)
+        # every marker's draws in turn, as one marker at a time would take them
+        y = r_C + np.einsum("nij,nj->ni", np.linalg.cholesky(R),
+                            self.rng.standard_normal((n, 3)))                # seed (7)
+        R_CM_true = D_CG @ self._R_GM[idx].reshape(n, 3, 3)
+        C_rot = self.noise.rotation_covariance(np.linalg.norm(r_C, axis=1), R_CM_true[:, :, 2])
+        phi = np.einsum("nij,nj->ni", np.linalg.cholesky(C_rot),
+                        self.rng_attitude.standard_normal((n, 3)))
+        pose_cov = np.zeros((n, 6, 6))
+        pose_cov[:, :3, :3], pose_cov[:, 3:, 3:] = C_rot, R
+        obs = [MarkerObservation(self._ids[i], y[k], R[k], r_G[k].copy(),
+                                 rotvec_to_matrix(phi[k]) @ R_CM_true[k], self._R_GM[i].copy(),
+                                 pose_cov[k])
+               for k, i in enumerate(idx)]
         return MarkerFrame(float(t), tuple(obs))
 
 
