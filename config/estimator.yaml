@@ -261,14 +261,13 @@ fiducial_ins:
       # Images waiting for detection; when the detector falls behind the oldest waiting image is
       # dropped and counted (image_dropped_busy). Range [1, 100]. Default 2.
       queue_size: 2
-      # 0: the IMU path never waits (default). > 0: an IMU sample newer than an image still in
-      # detection waits up to this long for it, so that the published odometry is exactly that of
-      # the offline 'fiducial_ins run' (reproducible replays) [s]. Range [0.0, 5.0]. Default 0.0.
+      # 0: the IMU path never waits (default). > 0: reproducible replays, the published odometry
+      # exactly that of the offline 'fiducial_ins run': an IMU sample waits until an image stamped
+      # after it has arrived and the images before it are applied, up to this long for each [s].
+      # Range [0.0, 5.0]. Default 0.0.
       max_wait_for_detection: 0.0
       # With image.max_wait_for_detection > 0: an IMU sample is processed only after this many newer
-      # ones arrived, so that an image sent before it but delivered after it (large messages travel
-      # slower) is still applied in stamp order; the lag is flushed when the IMU stops. Range [0,
-      # 1000]. Default 5.
+      # ones arrived as well; the lag is flushed when the IMU stops. Range [0, 1000]. Default 5.
       imu_lag_samples: 5
 
     history:

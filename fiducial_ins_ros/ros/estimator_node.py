@@ -23,8 +23,10 @@ A worker that dies is restarted and counted (``detector_worker_restarts`` in /di
 The IMU path
 never waits for detection (unless
 ``image.max_wait_for_detection`` > 0 asks for reproducible replays: then each IMU sample is
-processed once ``image.imu_lag_samples`` newer ones have arrived, and waits for the images older
-than it that are still in detection, so that the published odometry is that of the offline run). Every callback only converts
+processed once ``image.imu_lag_samples`` newer ones and an image stamped after it have arrived
+(however late a loaded machine delivers the images; without one, ``max_wait_for_detection``
+after the sample came), and waits for the images older than it that are still in detection, so
+that the published odometry is that of the offline run). Every callback only converts
 the message (:mod:`.feed`, :mod:`.conversions`) and feeds the shared
 :class:`~fiducial_ins_ros.pipeline.Pipeline`.
 
@@ -60,6 +62,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
+from ..core.measurements import ImuSample
 from ..core.rotations import quat_xyzw_to_euler
 from ..detection_worker import DetectorProcess, WorkerDied
 from ..vision.tracking import TrackScheduler
@@ -274,11 +277,12 @@ class EstimatorNode(Node):
         self._in_detection: list[float] = []          # stamps queued or being detected
         self._queue_size = int(values["image.queue_size"])
         self._max_wait = float(values["image.max_wait_for_detection"])
-        self._imu_lag: deque[Any] = deque()
+        self._imu_lag: deque[tuple[ImuSample, float]] = deque()   # (sample, arrival monotonic)
         self._imu_lag_n = int(values["image.imu_lag_samples"])
+        self._newest_image_t = -math.inf               # the newest image stamp received [s]
         self._last_imu_wall = time.monotonic()
         if self._max_wait > 0.0 and self._imu_reader != "thread":
-            self.create_timer(0.1, self._flush_imu_lag, clock=steady)
+            self.create_timer(0.1, self._drain_imu_lag, clock=steady)
         self._stop = False
         self._detector_config: Any = None          # vision settings changed at runtime, to apply
         self._restart_walls: deque[float] = deque(maxlen=5)
@@ -441,7 +445,7 @@ class EstimatorNode(Node):
                 time.sleep(0.01)
                 continue
             if self._max_wait > 0.0:
-                self._flush_imu_lag()
+                self._drain_imu_lag()
 
     def _imu_arrival(self, info: dict) -> None:
         """Transport figures of one IMU message from its rmw message info: publish -> received
@@ -461,22 +465,33 @@ class EstimatorNode(Node):
             self.pipe.count_rejection("imu_lost_before_take", lost)
 
     def _on_imu(self, msg: Imu) -> None:
-        if self._max_wait <= 0.0:
-            self._process_imu(msg, time.perf_counter())
-            return
-        self._imu_lag.append(msg)                  # reproducible mode (module docstring)
-        self._last_imu_wall = time.monotonic()
-        while len(self._imu_lag) > self._imu_lag_n:
-            self._process_imu(self._imu_lag.popleft(), time.perf_counter())
-
-    def _flush_imu_lag(self) -> None:
-        """Reproducible mode: the IMU stopped (end of a replay): process what the lag holds."""
-        if self._imu_lag and time.monotonic() - self._last_imu_wall > 0.3:
-            while self._imu_lag:
-                self._process_imu(self._imu_lag.popleft(), time.perf_counter())
-
-    def _process_imu(self, msg: Imu, t_cb: float) -> None:
+        t_cb = time.perf_counter()
         sample = feed.imu_sample(self.pipe, msg)
+        if self._max_wait <= 0.0:
+            self._process_imu(sample, t_cb)
+            return
+        self._last_imu_wall = time.monotonic()     # reproducible mode (module docstring)
+        self._imu_lag.append((sample, self._last_imu_wall))
+        self._drain_imu_lag()
+
+    def _drain_imu_lag(self) -> None:
+        """Reproducible mode: process the lag's samples that may go, in order: one with
+        ``image.imu_lag_samples`` newer ones behind it and an image stamped after it received
+        (the images arrive in stamp order: every image before it is here), or waiting longer
+        than ``image.max_wait_for_detection`` for such an image; everything once the IMU
+        stopped for 0.3 s (the end of a replay)."""
+        lag = self._imu_lag
+        now = time.monotonic()
+        silent = now - self._last_imu_wall > 0.3
+        while lag:
+            sample, arrived = lag[0]
+            if not silent and (len(lag) <= self._imu_lag_n or (
+                    self._newest_image_t <= sample.t and now - arrived < self._max_wait)):
+                return
+            lag.popleft()
+            self._process_imu(sample, time.perf_counter())
+
+    def _process_imu(self, sample: ImuSample, t_cb: float) -> None:
         if self._max_wait > 0.0:
             self._wait_for_detection(sample.t)
         out = self.pipe.add_imu(sample)
@@ -532,6 +547,10 @@ class EstimatorNode(Node):
             self._in_detection.append(t)
             self._dispatch()
             self._cond.notify_all()
+        if self._max_wait > 0.0 and t > self._newest_image_t:
+            self._newest_image_t = t            # reproducible mode: IMU samples before t may go
+            if self._imu_reader == "thread":
+                self._imu_wake.trigger_guard_condition()
 
     def _dispatch(self) -> None:
         """Send waiting images to the worker while it has a free slot (``self._cond`` held).

@@ -75,13 +75,13 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
               "behind the oldest waiting image is dropped and counted (image_dropped_busy)", "",
               1, 100),
     ParamSpec("image.max_wait_for_detection", 0.0,
-              "0: the IMU path never waits (default). > 0: an IMU sample newer than an image still "
-              "in detection waits up to this long for it, so that the published odometry is exactly "
-              "that of the offline 'fiducial_ins run' (reproducible replays)", "s", 0.0, 5.0),
+              "0: the IMU path never waits (default). > 0: reproducible replays, the published "
+              "odometry exactly that of the offline 'fiducial_ins run': an IMU sample waits until "
+              "an image stamped after it has arrived and the images before it are applied, up to "
+              "this long for each", "s", 0.0, 5.0),
     ParamSpec("image.imu_lag_samples", 5, "with image.max_wait_for_detection > 0: an IMU sample is "
-              "processed only after this many newer ones arrived, so that an image sent before it "
-              "but delivered after it (large messages travel slower) is still applied in stamp "
-              "order; the lag is flushed when the IMU stops", "", 0, 1000),
+              "processed only after this many newer ones arrived as well; the lag is flushed when "
+              "the IMU stops", "", 0, 1000),
     ParamSpec("init.use_given_pose", False, "start from init.position / init.orientation_xyzw at "
               "the first IMU sample instead of waiting for markers (sigmas: initial.*)"),
     ParamSpec("init.position", [0.0, 0.0, 0.0], "the given initial position of B in G", "m",
