@@ -37,7 +37,6 @@ SLOW_FILES_FIRST = (
     "test/sim/test_render.py",                    # 31
     "test/eval/test_cli_eval.py",                 # 30
     "test/test_pipeline.py",                      # 21
-    "test/ros/test_bias_topic.py",                # 18
     "test/sim/test_full_chain.py",                # 18
     "test/ros/test_detect_worker.py",             # 15
     "test/ros/test_node_params.py",               # 14

@@ -1,13 +1,16 @@
 """End to end over DDS: sim_node and estimator_node in their own processes, on localhost, each
 test in a domain of its own; a probe node in this process listens.
 
-1. synthetic sim (faster than real time) -> odometry at the IMU rate, converged to the ground
-   truth, diagnostics OK; the ~/reset service; the sim restarted under the running estimator
-   (time jumps back: the estimator resets, says so, and continues).
+1. synthetic sim at real-time rate -> odometry at the IMU rate, converged to the ground
+   truth, diagnostics OK (with the keys `fiducial_ins run` records); the IMU bias estimate on
+   /fiducial_ins/imu_bias after each applied marker frame; the ~/reset service; the sim
+   restarted under the running estimator (time jumps back: the estimator resets, says so, and
+   continues).
 2. replay of a recorded bag -> the published odometry equals ``fiducial_ins run`` on that bag.
 """
 from __future__ import annotations
 
+import threading
 
 import numpy as np
 import pytest
@@ -25,8 +28,24 @@ pytestmark = pytest.mark.timeout(420)
 # wait has a generous deadline and returns as soon as its condition holds.
 N_IMU = 1001                      # 5 s at 200 Hz, both ends included
 
+# the first odometry of a run (the start, after the reset, after the sim restarted) comes at
+# most this much sim time after the run's first IMU sample: at rate 1 and 30 Hz images, a few
+# images dropped while the detection worker is busy on a loaded machine (0.15 s was exceeded
+# by CI once), not the 4 s a start that needed several frames would take
+INIT_WITHIN_NS = 1_000_000_000
+
 EST = "fiducial_ins_ros.ros.estimator_node"
 SIM = "fiducial_ins_ros.ros.sim_node"
+
+
+def _assert_covers(stamps: np.ndarray, first_ns: int, last_ns: int, diag: dict) -> None:
+    """Odometry ``stamps`` (in order) start at most INIT_WITHIN_NS after the run's first IMU
+    stamp, never pause longer than that, and reach its last one (less what DDS lost)."""
+    lost = int(diag.get("imu_lost_before_take", 0))
+    assert np.all(np.diff(stamps) > 0)
+    assert stamps[0] - first_ns <= INIT_WITHIN_NS, (stamps[0] - first_ns) / 1e9
+    assert np.diff(stamps).max() <= INIT_WITHIN_NS, np.diff(stamps).max() / 1e9
+    assert stamps[-1] >= last_ns - 5_000_000 * lost, ((last_ns - stamps[-1]) / 1e9, lost)
 
 
 def _start_estimator(tmp_path, domain_id, diagnostics_period: float):
@@ -38,10 +57,47 @@ def _start_estimator(tmp_path, domain_id, diagnostics_period: float):
     return est, est_log
 
 
-def test_synthetic_rate_convergence_diagnostics_reset_and_sim_restart(tmp_path, domain_id, probe):
+def _listen_to_biases(probe) -> tuple[list, threading.Lock]:
+    """The probe also records /fiducial_ins/imu_bias (sensor_msgs/Imu)."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Imu
+
+    biases: list = []
+    lock = threading.Lock()
+
+    def on_bias(msg) -> None:
+        with lock:
+            biases.append(msg)
+
+    probe.node.create_subscription(Imu, "/fiducial_ins/imu_bias", on_bias,
+                                   QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+    return biases, lock
+
+
+def _check_biases(got: list, odom_stamps: set, n_images: int) -> None:
+    """One bias message per applied marker frame (at most one per image; a frame applied by
+    the IMU thread is published with the next result), stamped with an IMU stamp, in base_link,
+    with positive definite covariances, near the sim's small gyro biases."""
+    assert n_images * 0.3 <= len(got) < n_images, (len(got), n_images)
+    stamps = [m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec for m in got]
+    assert np.all(np.diff(stamps) >= 0)        # two frames may be applied at one IMU stamp
+    assert set(stamps) <= odom_stamps           # the estimate's stamp: an IMU stamp
+    for m in got:
+        assert m.header.frame_id == "base_link" and m.orientation_covariance[0] == -1.0
+        for cov in (m.linear_acceleration_covariance, m.angular_velocity_covariance):
+            C = np.reshape(cov, (3, 3))
+            assert np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
+    g = got[-1].angular_velocity
+    assert max(abs(g.x), abs(g.y), abs(g.z)) < 0.05          # the sim's gyro biases are small
+
+
+def test_synthetic_rate_convergence_diagnostics_reset_and_sim_restart(tmp_path, domain_id, probe,
+                                                                      recorded):
+    biases, bias_lock = _listen_to_biases(probe)
     est, est_log = _start_estimator(tmp_path, domain_id, 0.5)
     try:
         probe.wait_for_publisher("/fiducial_ins/odom")
+        probe.wait_for_publisher("/fiducial_ins/imu_bias")
         sim_args = ["-p", "duration:=5.0", "-p", "rate:=1.0", "-p", "wait_for_subscribers:=1",
                     "-p", "start_delay:=0.5"]
         sim = start_node(SIM, sim_args, domain_id, tmp_path / "sim1.log")
@@ -57,11 +113,18 @@ def test_synthetic_rate_convergence_diagnostics_reset_and_sim_restart(tmp_path, 
         v = wait_until_estimator_idle(probe)
         with probe.lock:
             odom1, truth1 = list(probe.odom), list(probe.truth)
-        # odometry at the IMU rate: one per IMU sample the estimator took once initialised; the
-        # two initialisations (start, after the reset) each wait for two images: <= 30 samples
+        with bias_lock:
+            biases1 = list(biases)
+        _check_biases(biases1, {r.stamp_ns for r in odom1}, 5 * 30)
+        # odometry at the IMU rate: one per IMU sample the estimator took once initialised,
+        # from the first image it detected a marker in (at the start, and after the reset) to
+        # the sim's last sample. How late that image comes depends on the machine (a busy
+        # worker drops images), hence the generous INIT_WITHIN_NS for the gaps
         stamps = np.array([r.stamp_ns for r in odom1])
         n_imu = int(v["imu_received"])
-        assert int(v["states_out"]) == len(odom1) >= n_imu - 2 * 30, (len(odom1), n_imu)
+        assert int(v["states_out"]) == len(odom1), (len(odom1), v)
+        _assert_covers(stamps, truth1[0].stamp_ns, truth1[-1].stamp_ns, v)
+        assert len(odom1) >= n_imu - 2 * INIT_WITHIN_NS // 5_000_000, (len(odom1), n_imu)
         assert n_imu + int(v.get("imu_lost_before_take", 0)) >= N_IMU - 5, v   # nothing vanished
         assert np.median(np.diff(stamps)) == 5_000_000
         truth_by_stamp = {r.stamp_ns: r for r in truth1}
@@ -78,6 +141,7 @@ def test_synthetic_rate_convergence_diagnostics_reset_and_sim_restart(tmp_path, 
         assert int(v["filter.resets"]) >= 1 and int(v["markers_accepted"]) > 100
         rates = [float(values_of(d).get("rate.imu_received_hz", 0.0)) for d in diag]
         assert max(rates) > 0.0                  # the rate keys are there (values: CPU-bound)
+        _same_diagnostics_keys_as_the_run(diag, recorded[3])
         text = est_log.read_text()
         assert "reset by the ~/reset service" in text and text.count("initialized:") >= 2
         # the sim restarted: its stamps start again from the beginning (a jump back of 5 s)
@@ -90,8 +154,10 @@ def test_synthetic_rate_convergence_diagnostics_reset_and_sim_restart(tmp_path, 
         with probe.lock:
             odom2 = probe.odom[n1:]
         n_imu2 = int(v["imu_received"]) - n_imu1
-        assert len(odom2) >= n_imu2 - 30 and n_imu2 >= N_IMU - 5 - int(
-            v.get("imu_lost_before_take", 0)), (len(odom2), n_imu2)
+        stamps2 = np.array([r.stamp_ns for r in odom2])
+        _assert_covers(stamps2, truth1[0].stamp_ns, truth1[-1].stamp_ns, v)
+        assert len(odom2) >= n_imu2 - INIT_WITHIN_NS // 5_000_000, (len(odom2), n_imu2)
+        assert n_imu2 >= N_IMU - 5 - int(v.get("imu_lost_before_take", 0)), (len(odom2), n_imu2)
         late = [r for r in odom2 if r.stamp_ns >= odom2[-1].stamp_ns - 1_000_000_000]
         err = np.array([r.r_G - truth_by_stamp[r.stamp_ns].r_G for r in late])
         assert np.sqrt((err ** 2).sum(1).mean()) < 0.05
@@ -99,6 +165,25 @@ def test_synthetic_rate_convergence_diagnostics_reset_and_sim_restart(tmp_path, 
     finally:
         code = stop_node(est)
     assert code == 0, est_log.read_text()[-3000:]
+
+
+def _same_diagnostics_keys_as_the_run(node_diag: list, run_out) -> None:
+    """What `fiducial_ins run` records as /diagnostics (``run_out``: its output bag of a
+    simulated bag) has the node's keys (the node has more: its latencies, queues and worker)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from fiducial_ins_ros.io.bag import BagReader
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    with BagReader(run_out) as r:
+        last = [store.deserialize_cdr(m.data, m.msgtype) for m in r.messages(["/diagnostics"])][-1]
+    node_keys = set().union(*(values_of(d) for d in node_diag))
+    run_keys = set(values_of(last.status[0]))
+    # a count by reason appears once its event happened: whether the node, under load, gated a
+    # marker (it may drop other images than the run) is not the point here
+    by_reason = ("filter.", "markers_rejected.")
+    assert {k for k in run_keys - node_keys if not k.startswith(by_reason)} == set()
+    assert {"level", "markers_accepted", "rate.imu_received_hz", "last_nis"} <= run_keys
 
 
 @pytest.fixture(scope="module")
@@ -111,7 +196,7 @@ def recorded(tmp_path_factory):
     s = run_bag(bag, out, progress=False, on_output=lambda m: recs.append(odometry_to_record(m)))
     assert s.error == "" and s.odom == len(recs) > 500
     assert s.tracking["tracked"] > 0.5 * s.images, s.tracking     # the default tracks
-    return bag, recs, s.tracking
+    return bag, recs, s.tracking, out
 
 
 def _replay_equals(tmp_path, domain_id, probe, bag, offline, extra: list[str]) -> dict:
@@ -157,7 +242,7 @@ def _replay_equals(tmp_path, domain_id, probe, bag, offline, extra: list[str]) -
 def test_replay_of_a_bag_equals_the_offline_run(tmp_path, domain_id, probe, recorded):
     """With the defaults, vision.tracking on: the node builds each frame's prior from the
     results before it, as the run does (vision/tracking.py), so the two agree to the bit."""
-    bag, offline, tracking = recorded
+    bag, offline, tracking, _ = recorded
     diag = _replay_equals(tmp_path, domain_id, probe, bag, offline, [])
     # the node's /diagnostics count the images as the run does
     assert {m: int(diag[f"detection.{m}_images"]) for m in tracking} == tracking
@@ -168,7 +253,7 @@ def test_replay_without_tracking_equals_the_offline_run_without_tracking(tmp_pat
     """Every image detected over the whole frame (vision.tracking false): equal as well."""
     from fiducial_ins_ros.offline import load_params_file
 
-    bag, _, _ = recorded
+    bag, _, _, _ = recorded
     params = load_params_file(None)
     params["vision.tracking"] = False
     recs = []
@@ -180,7 +265,7 @@ def test_replay_without_tracking_equals_the_offline_run_without_tracking(tmp_pat
 
 
 def test_replay_of_a_damaged_bag_stops_with_a_clear_error(tmp_path, domain_id, recorded):
-    bag, _, _ = recorded
+    bag, _, _, _ = recorded
     cut = tmp_path / "cut.mcap"
     data = bag.read_bytes()
     cut.write_bytes(data[: len(data) // 2])
