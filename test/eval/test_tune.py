@@ -75,9 +75,15 @@ def data(bag):
     return T.measure_bag(bag, load_params_file(None))
 
 
+#: the search's rounds in these tests: the first finds the offset and the densities (within 11 %
+#: on this bag), the second moves the corner scale and the map sigma; later rounds move the
+#: objective by < 1 % of the first's gain (5 rounds took 40 s on a loaded machine, 2 take 16 s)
+ROUNDS = 2
+
+
 @pytest.fixture(scope="module")
 def tuned(bag, data):
-    return T.tune(bag, data.values, workers=2, data=data, max_rounds=5, log=lambda s: None)
+    return T.tune(bag, data.values, workers=2, data=data, max_rounds=ROUNDS, log=lambda s: None)
 
 
 def test_tune_recovers_densities_and_time_offset(data, tuned):
@@ -102,14 +108,13 @@ def test_tune_recovers_densities_and_time_offset(data, tuned):
     assert 0.02 < k < 0.5
 
 
-def test_a_dask_local_cluster_gives_the_same_answer(bag, data):
+def test_a_dask_local_cluster_gives_the_same_answer(bag, data, tuned):
     distributed = pytest.importorskip("distributed")
-    quiet = lambda s: None  # noqa: E731
-    local = T.tune(bag, data.values, workers=2, data=data, max_rounds=1, log=quiet)
+    local = tuned                                   # on 2 local processes
     with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
                                   dashboard_address=None) as cluster:
         dask = T.tune(bag, data.values, scheduler=cluster.scheduler_address, data=data,
-                      max_rounds=1, log=quiet)
+                      max_rounds=ROUNDS, log=lambda s: None)
     assert dask.where.startswith("dask scheduler")
     assert dask.search.values == local.search.values
     assert dask.search.objective == local.search.objective
