@@ -31,7 +31,13 @@ through the contour's integer corners, which on a 10-13 px tag (1.3-1.6 px cells
 most of a cell; the same cells sampled through the edge-refined corners read right. Such a quad
 whose cells are near one code of the dictionary (``redecode_max_errors``,
 ``redecode_min_margin``) joins the detections as that id, with its refined corners
-(:meth:`MarkerDetector._undecoded`, :meth:`MarkerDetector._redecode`).
+(:meth:`MarkerDetector._undecoded`, :meth:`MarkerDetector._redecode`). Its candidates include
+the small-quad finder's (:meth:`MarkerDetector._small_quads`): a small tag whose 1-2 px black
+border ArucoDetector's mean threshold leaves open, or joins to a dark neighbour (the last of
+AprilTag 3's 47 photograph tags: its corner touches the floor, darker than the mean beside a
+white line), is closed in a min/max threshold (AprilTag 3's: below the mean of the local
+minimum and maximum, where they differ enough); the outer four-corner contours of that
+threshold, outside the decoded markers, go to the second pass with ArucoDetector's.
 
 Corners are in OpenCV's ArUco order (top-left, top-right, bottom-right, bottom-left of the
 printed marker) and pixel-centre convention (integer coordinates are pixel centres). No rclpy.
@@ -43,6 +49,7 @@ from typing import Sequence
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..errors import ConfigError, InputRejected
 from .camera import CameraModel
@@ -157,6 +164,14 @@ class DetectorConfig:
     again on each undecoded small contour's region upsampled 2-4x, found 45 of the 47 tags at
     best and which ones depended on the factor and interpolation (2x: one of the three; 3x
     cubic: another; 4x: none), at 20-60 ms per photograph;
+    small_quad_window: the small-quad finder's min/max window [px] (0: off), 7: closes the
+    contours of small tags ArucoDetector's windows do not (module docstring); with it AprilTag
+    3's photographs give 47 of 47 instead of 46 and the far renders 71.9 % instead of 69.8 %
+    of the markers (97.1 % instead of 96.3 % of AprilTag 3's), 0 wrong ids (9 px: 47 and
+    71.7 %); small_quad_min_contrast: the local max - min [DN] below which a pixel is not
+    dark (20; 40 halves the contours on the far renders and finds 70.9 %). It costs a
+    contour pass over the frame's dark pixels (decoded markers blanked out first), about a
+    tenth of ArucoDetector's time on the realistic renders (BENCHMARKS.md, real photographs);
     refine_iterations: re-centred fine passes after the coarse one (one is enough: a second
     changed the median corner error by < 0.001 px on the rendered frames); use_aruco3: ArucoDetector's faster
     pyramid search (misses small markers; off by default).
@@ -179,6 +194,8 @@ class DetectorConfig:
     redecode_max_edge_px: float = 24.0
     redecode_max_errors: int = 6
     redecode_min_margin: int = 2
+    small_quad_window: int = 7
+    small_quad_min_contrast: float = 20.0
     use_aruco3: bool = False
 
     @property
@@ -309,8 +326,9 @@ class MarkerDetector:
         """ArucoDetector's mapped markers in ``image`` (ids, raw corners (n, 4, 2)), the
         unmapped ids it decoded, and the second pass's undecoded small quads (m, 4, 2)."""
         id_list, quads, rejected = self._aruco_pass(image)
-        undecoded = self._undecoded(rejected, quads) if self.config.refine \
-            else np.zeros((0, 4, 2))
+        undecoded = np.zeros((0, 4, 2))
+        if self.config.refine and self.config.redecode_max_edge_px > 0:
+            undecoded = self._undecoded(rejected, quads, self._small_quads(image, quads))
         if len(self._detectors) > 1 and len(id_list) > 1:
             # the same contour found in several windows (corners on the same or adjacent
             # pixels): refine and check it once (copies that differ, e.g. a ring's inner
@@ -487,19 +505,70 @@ class MarkerDetector:
         quads, rej = (np.concatenate(x) if x else np.zeros((0, 4, 2)) for x in (parts, rejected))
         return id_list, quads, rej
 
-    def _undecoded(self, rejected: np.ndarray, decoded: np.ndarray) -> np.ndarray:
+    def _undecoded(self, rejected: np.ndarray, decoded: np.ndarray,
+                   small: np.ndarray | None = None) -> np.ndarray:
         """The second pass's candidates (module docstring) among the contours ArucoDetector
         could not decode, ``rejected`` (m, 4, 2): the small ones (mean edge <=
         ``redecode_max_edge_px``) that lie inside no decoded quad (``decoded`` (n, 4, 2): not
-        a cell of a found marker), each contour once (several windows find it)."""
+        a cell of a found marker), then the small-quad finder's ``small`` (k, 4, 2; found
+        outside the decoded quads already, :meth:`_small_quads`), each contour once (several
+        windows find it, and the finder mostly the same ones again)."""
         cfg = self.config
-        if cfg.redecode_max_edge_px <= 0 or rejected.shape[0] == 0:
+        if cfg.redecode_max_edge_px <= 0:
             return np.zeros((0, 4, 2))
-        edge = np.sqrt(((rejected - rejected.take(_NEXT, axis=1)) ** 2).sum(-1)).mean(1)
-        cand = rejected[edge <= cfg.redecode_max_edge_px]
-        if cand.shape[0] and decoded.shape[0]:
-            cand = cand[~_inside_any(cand.mean(1), decoded)]
-        return _unique_quads(cand, 1.5)
+        parts = []
+        for quads, check_inside in ((rejected, True), (small, False)):
+            if quads is None or quads.shape[0] == 0:
+                continue
+            edge = np.sqrt(((quads - quads.take(_NEXT, axis=1)) ** 2).sum(-1)).mean(1)
+            cand = quads[edge <= cfg.redecode_max_edge_px]
+            if check_inside and cand.shape[0] and decoded.shape[0]:
+                cand = cand[~_inside_any(cand.mean(1), decoded)]
+            parts.append(cand)
+        if not parts:
+            return np.zeros((0, 4, 2))
+        return _unique_quads(np.concatenate(parts), 1.5)
+
+    def _small_quads(self, image: np.ndarray, decoded: np.ndarray) -> np.ndarray:
+        """The small tags' quads whose contour ArucoDetector's mean threshold does not close
+        (module docstring): convex four-corner contours (m, 4, 2) of the dark pixels of a
+        local min/max threshold, up to ``redecode_max_edge_px``, outside the decoded quads
+        ``decoded`` (n, 4, 2), in ArucoDetector's corner winding; none when
+        ``small_quad_window`` is 0."""
+        cfg = self.config
+        k = int(cfg.small_quad_window)
+        if k <= 0:
+            return np.zeros((0, 4, 2))
+        dark = _minmax_dark(image, k, cfg.small_quad_min_contrast)
+        if decoded.shape[0]:
+            # a found marker's own contours need no second look
+            # (one call per quad: fillPoly's even-odd rule would reopen where the copies
+            # several windows find overlap)
+            c = decoded.mean(1, keepdims=True)
+            for q in np.rint(c + 1.3 * (decoded - c)).astype(np.int32):
+                cv2.fillConvexPoly(dark, q, 0)
+        # outer boundaries only (RETR_CCOMP's top level): the holes a tag's white cells make
+        # in its black square are no tags
+        contours, hierarchy = cv2.findContours(dark, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+        if not contours:
+            return np.zeros((0, 4, 2))
+        outer = hierarchy[0, :, 3] < 0
+        # perimeter in contour pixels: 4 edges of 8 px up to 4 of redecode_max_edge_px
+        # with some slack
+        lo, hi = 32, int(5 * cfg.redecode_max_edge_px)
+        out = []
+        for c, top in zip(contours, outer.tolist()):
+            if top and lo <= len(c) <= hi:
+                a = cv2.approxPolyDP(c, _SMALL_QUAD_EPS * len(c), True)
+                if len(a) == 4 and cv2.isContourConvex(a):
+                    out.append(a)
+        if not out:
+            return np.zeros((0, 4, 2))
+        q = np.array(out, np.float64).reshape(-1, 4, 2)
+        d1, d2 = q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]
+        flip = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0] < 0       # ArucoDetector's winding
+        q[flip] = q[flip][:, [0, 3, 2, 1]]
+        return q
 
     def _redecode(self, image: np.ndarray, refined: np.ndarray, ok: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -563,6 +632,21 @@ def _code_words(name: str) -> np.ndarray:
     return w
 
 
+_SMALL_QUAD_EPS = 0.045      # approxPolyDP tolerance of the small-quad contours / perimeter
+
+
+def _minmax_dark(image: np.ndarray, k: int, min_contrast: float) -> np.ndarray:
+    """uint8 mask (1 dark) of the pixels below the mean of the local min and max over a
+    ``k`` x ``k`` window, where that max and min differ by at least ``min_contrast``
+    (AprilTag 3's threshold, per pixel rather than per tile)."""
+    ker = np.ones((k, k), np.uint8)
+    hi, lo = cv2.dilate(image, ker), cv2.erode(image, ker)
+    mid = cv2.addWeighted(hi, 0.5, lo, 0.5, 0.0)
+    dark = cv2.compare(image, mid, cv2.CMP_LT)
+    contrast = cv2.compare(cv2.subtract(hi, lo), float(min_contrast), cv2.CMP_GE)
+    return cv2.bitwise_and(dark, contrast, dst=dark) // 255
+
+
 def _unique_quads(quads: np.ndarray, max_corner_px: float) -> np.ndarray:
     """``quads`` (n, 4, 2) without repeats: a quad whose corners all lie within
     ``max_corner_px`` of an earlier kept one's (in some rolled order) is dropped. Only
@@ -571,8 +655,15 @@ def _unique_quads(quads: np.ndarray, max_corner_px: float) -> np.ndarray:
     if n < 2:
         return quads
     c = quads.mean(1)
-    d2 = ((c[:, None] - c[None]) ** 2).sum(-1)
-    i, j = np.nonzero(np.triu(d2 < max_corner_px ** 2, 1))
+    # close pairs i < j in (i, j) order, from a k-d tree (the second pass can hold hundreds
+    # of candidates: no n x n matrix)
+    pairs = cKDTree(c).query_pairs(max_corner_px, output_type="ndarray")
+    if pairs.shape[0] == 0:
+        return quads
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    i, j = pairs[:, 0], pairs[:, 1]
+    close = ((c[i] - c[j]) ** 2).sum(-1) < max_corner_px ** 2
+    i, j = i[close], j[close]
     # the largest corner gap of each close pair in its best-matching roll of the corners
     gap = np.abs(quads[j][:, _ROLLS] - quads[i][:, None]).max((2, 3)).min(1)
     keep = np.ones(n, bool)

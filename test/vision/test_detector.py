@@ -212,29 +212,33 @@ def test_far_small_tags_recall(far_frames):
     lens, JPEG) at 4-6.4 m, where ArucoDetector finds the contour of a small tag but cannot
     decode its 1.3-2 px cells from the contour's integer corners. The second pass
     (DetectorConfig.redecode_*: those contours edge-refined and their cells read through the
-    refined corners) must find >= 65 % of the markers with >= 12 px edges, with no wrong id.
-    Measured: 69.8 % (1625 of 2327), 0 wrong; without the second pass 48.6 % (1131)."""
+    refined corners), with the small-quad finder's contours (DetectorConfig.small_quad_*:
+    a min/max threshold closes the black square where ArucoDetector's mean threshold does
+    not) must find >= 71 % of the markers with >= 12 px edges, with no wrong id.
+    Measured: 71.9 % (1674 of 2327), 0 wrong; without the finder 69.8 % (1625), without the
+    second pass 48.6 % (1131)."""
     mm, frames = far_frames
     n_truth, n_found, wrong, _, _ = _far_scores(mm, frames)
     print(f"far small tags: recall {n_found / n_truth:.4f} ({n_found} of {n_truth}), "
           f"{wrong} wrong ids")
     assert n_truth >= 2000
-    assert n_found / n_truth >= 0.65
+    assert n_found / n_truth >= 0.71
     assert wrong == 0
 
 
 def test_far_small_tags_found_against_apriltag3(far_frames):
     """The real photographs' measure on the same renders: of the tags AprilTag 3 finds
     (pupil-apriltags at the reference's settings: quad_decimate 1, no edge refinement), ours
-    must find >= 95 %. Measured: 96.3 % (1005 of 1044); without the second pass 78.6 %
-    (821), which is how the photographs' 3 misses in 47 show on renders."""
+    must find >= 96.5 %. Measured: 97.1 % (1014 of 1044); without the small-quad finder
+    96.3 % (1005), without the second pass 78.6 % (821), which is how the photographs' 3
+    misses in 47 show on renders."""
     mm, frames = far_frames
     with _apriltag3() as at:
         _, _, wrong, n_at, n_both = _far_scores(mm, frames, at)
     print(f"far small tags: ours found {n_both} of AprilTag 3's {n_at} "
           f"({n_both / n_at:.4f}), {wrong} wrong ids")
     assert n_at >= 800
-    assert n_both / n_at >= 0.95
+    assert n_both / n_at >= 0.965
     assert wrong == 0
 
 
@@ -270,3 +274,35 @@ def test_far_small_tags_corners_nearer_the_truth_than_apriltag3s(far_frames):
     assert m_ours <= 0.2
     assert m_at >= 1.5 * m_ours
     assert abs(m_between - m_at) <= 0.25 * m_at
+
+
+def test_unique_quads_matches_the_pairwise_rule():
+    """_unique_quads (close pairs from a k-d tree) keeps exactly the quads the all-pairs rule
+    keeps: a quad is dropped when its centre is within the distance of an earlier kept one's
+    and all its corners are, in some rolled order. Clusters of near copies (rolled, shifted
+    by less and by more than the distance) among scattered quads."""
+    from fiducial_ins_ros.vision.detector import _ROLLS, _unique_quads
+
+    def pairwise(quads, r):
+        keep = np.ones(len(quads), bool)
+        for a in range(len(quads)):
+            if not keep[a]:
+                continue
+            for b in range(a + 1, len(quads)):
+                if np.sum((quads[a].mean(0) - quads[b].mean(0)) ** 2) < r * r and \
+                        np.abs(quads[b][_ROLLS] - quads[a]).max((1, 2)).min() < r:
+                    keep[b] = False
+        return quads[keep]
+
+    rng = np.random.default_rng(3)
+    square = np.array([[0.0, 0.0], [12.0, 0.0], [12.0, 12.0], [0.0, 12.0]])
+    quads = []
+    for c in rng.uniform(0, 200, (40, 2)):
+        for _ in range(rng.integers(1, 5)):
+            q = np.roll(square + c, rng.integers(0, 4), axis=0)
+            quads.append(q + rng.normal(0.0, 0.8, (4, 2)))
+    quads = np.array(quads)[rng.permutation(len(quads))]
+    kept = _unique_quads(quads, 1.5)
+    expected = pairwise(quads, 1.5)
+    assert 40 <= len(kept) < len(quads)
+    np.testing.assert_array_equal(kept, expected)

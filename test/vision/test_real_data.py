@@ -377,13 +377,16 @@ def test_swarmathon_photographs_tags_found_against_apriltag3():
     tags found by id and place, corner agreement after the convention shift, no wrong id.
 
     Asserted, and why:
-    - >= 46 of the 47 reference tags (issue 13: >= 98 %; 46 is 97.9 %, 47 would need the tag
-      that gives no contour, below). Measured 46 (12/12, 24/25, 10/10;
-      44 before the second pass over undecoded contours, the former settings 28). Two of the
-      three small tags ArucoDetector could not decode (10-13 px edges, 1.3-1.6 px cells) are
-      read through their refined corners, one with 6 cells off and a margin of 2 to the next
-      code (at the second pass's limits, DetectorConfig.redecode_*); the third (ref 14 of the
-      second photo) gives no four-corner contour at all and stays missed.
+    - All 47 reference tags (issue 13: >= 98 %, i.e. 47 of 47). Measured 47 (12/12, 25/25,
+      10/10; 46 with the small-quad finder off, 44 without the second pass over undecoded
+      contours, the former settings 28). Two of the three small tags ArucoDetector could not
+      decode (10-13 px edges, 1.3-1.6 px cells) are read through their refined corners, one
+      with 6 cells off and a margin of 2 to the next code (at the second pass's limits,
+      DetectorConfig.redecode_*); the third (ref 14 of the second photo, a 10 x 16 px side
+      face) gives no four-corner contour in ArucoDetector's mean threshold (its black border
+      touches the floor, which is darker than the mean next to a white line, diagonally at
+      its top-left corner); the min/max threshold's contour finds it
+      (DetectorConfig.small_quad_*).
     - No wrong id: every id decoded is 0 (decoding against all 587 codes: a misread pattern
       would nearly always give another id), and each detection that matches no reference tag
       is a separate tag: its centre lies inside no reference tag and no other detection (not
@@ -438,9 +441,30 @@ def test_swarmathon_photographs_tags_found_against_apriltag3():
           f"median {np.median(e):.3f} px, {np.mean(e <= 0.5) * 100:.0f} % within 0.5 px; "
           f"{n_extra} separate tags the reference does not list")
     assert n_ref == 47
-    assert n_found >= 46
+    assert n_found == 47
     assert np.median(e) <= 0.4
     assert np.mean(e <= 0.5) >= 0.65
+
+
+@pytest.mark.skipif(not SWARMATHON.is_dir(), reason=f"{SWARMATHON} absent")
+def test_swarmathon_small_quad_finder_closes_the_tag_the_mean_threshold_leaves_open():
+    """The 47th tag (ref 14 of the second photo, a 10 x 16 px side face): none of
+    ArucoDetector's contours (decoded or rejected, any window) lies on it, because in its mean
+    threshold the black border joins the floor at a corner; the small-quad finder's min/max
+    threshold gives its four-corner contour, within 1.5 px of AprilTag 3's corners."""
+    jpg = sorted(SWARMATHON.glob("*.jpg"))[1]
+    image = cv2.imread(str(jpg), cv2.IMREAD_GRAYSCALE)
+    ref = read_apriltag_reference(jpg.with_suffix(".txt"))[14][1]
+    mm = MarkerMap("DICT_APRILTAG_36h11", 0.1, {0: Marker(0, np.zeros(3), 0.1)})
+    det = MarkerDetector(mm, CameraModel.from_fov(image.shape[1], image.shape[0], 60.0))
+    _, decoded, rejected = det._aruco_pass(image)
+    near = lambda q: np.linalg.norm(q.mean(1) - ref.mean(0), axis=1) < 3.0   # noqa: E731
+    assert not near(np.concatenate((decoded, rejected))).any()
+    small = det._small_quads(image, decoded)
+    hits = small[near(small)]
+    assert len(hits) == 1
+    gap = min(np.abs(np.roll(hits[0], k, axis=0) - ref).max() for k in range(4))
+    assert gap < 1.5
 
 
 def test_reference_reading_and_matching(tmp_path):
