@@ -26,7 +26,10 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
                    help="the fixed transform from the tracked rigid body to base_link (its "
                         "position [m] and orientation in the rigid body's frame), for motion "
                         "capture")
-    p.add_argument("--png", help="report figure (default: BAG_STEM_eval.png beside the bag)")
+    fig = p.add_mutually_exclusive_group()
+    fig.add_argument("--png", help="report figure (default: BAG_STEM_eval.png beside the bag)")
+    fig.add_argument("--no-png", action="store_true",
+                     help="no report figure (the metrics and the TUM files only)")
     p.add_argument("--tum", help="estimate as a TUM file (default: BAG_STEM.tum); the truth, "
                                  "interpolated onto the same stamps, goes to ..._gt.tum")
     p.add_argument("--max-gap", type=float, default=0.05,
@@ -44,7 +47,7 @@ def run_eval(args: argparse.Namespace) -> int:
     bag = Path(args.bag)
     ev = evaluate_bag(bag, args.gt, args.max_gap, args.gt_topic, args.gt_child_frame,
                       tuple(args.gt_body_offset) if args.gt_body_offset else None)
-    png = Path(args.png) if args.png else _default(bag, "_eval.png")
+    png = None if args.no_png else Path(args.png) if args.png else _default(bag, "_eval.png")
     tum = Path(args.tum) if args.tum else _default(bag, ".tum")
     tum_gt = tum.with_name(tum.stem + "_gt" + tum.suffix)
     print(metrics_table(ev))

@@ -86,10 +86,11 @@ def test_eval_reads_every_truth_type(tmp_path, short_run, bag_writer, kind):
     gt = bag_writer(tmp_path / "gt", {topic: (kind, *_truth_pose(rec))})
     ref = evaluate_bag(est)
     child = "body" if kind in ("tf", "tfmsg") else None
-    png = tmp_path / "r.png"
-    args = ["eval", str(est), "--gt", str(gt), "--gt-topic", topic, "--png", str(png),
+    # the truth's reading is the point here: no figure (drawing one takes most of a second)
+    args = ["eval", str(est), "--gt", str(gt), "--gt-topic", topic, "--no-png",
             "--tum", str(tmp_path / "e.tum")] + (["--gt-child-frame", child] if child else [])
     assert main(args) == 0
+    assert not list(tmp_path.rglob("*.png")) and (tmp_path / "e_gt.tum").exists()
     ev = evaluate_bag(est, gt, gt_topic=topic, gt_child_frame=child)
     assert ev.metrics.n == ref.metrics.n
     assert ev.metrics.ate == pytest.approx(ref.metrics.ate, rel=1e-9)
@@ -127,7 +128,7 @@ def test_eval_reads_a_tum_truth_and_moves_a_rigid_body_to_base_link(tmp_path, sh
     unmoved = evaluate_bag(est, gt, gt_topic="/mocap/rigid_body")
     assert unmoved.metrics.ate > 0.1                          # the offset matters
     assert main(["eval", str(est), "--gt", str(gt), "--gt-topic", "/mocap/rigid_body",
-                 "--gt-body-offset", *map(str, offset), "--png", str(tmp_path / "m.png"),
+                 "--gt-body-offset", *map(str, offset), "--no-png",
                  "--tum", str(tmp_path / "m.tum")]) == 0
 
 
