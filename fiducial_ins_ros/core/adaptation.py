@@ -118,7 +118,9 @@ class ProcessNoiseAdapter:
     def observe(self, frame: MarkerFrame, fu: FrameUpdate, x_prior: np.ndarray,
                 P_prior: np.ndarray, D_CB: np.ndarray, innovations=None) -> bool:
         """Add one applied frame; True when the scale moved. ``x_prior`` (15,) and ``P_prior``
-        (15, 15): the state the innovations were computed at. ``innovations``: measurement
+        (15, 15): the state the innovations were computed at (with t_d estimated, the update's
+        augmented prior, 16 states, and ``innovations`` given: :meth:`.policy.FaultPolicy.
+        after_update`). ``innovations``: measurement
         (7)'s ``(nu, S, H)`` of the frame's accepted markers at that prior, in their order
         (:func:`.ekf.position_innovations`), if the caller has them already."""
         c = self.config

@@ -337,7 +337,7 @@ class Ekf:
         if self.t is None:
             self.counters["not_initialized"] += len(obs)
             return FrameUpdate(frame.t, tuple(_rejected(o.marker_id, "not_initialized") for o in obs))
-        motion = self._motion(frame, rate)
+        motion = self.motion(frame, rate)
         with_c = [has_corners(o) for o in obs] if self._corners else []
         if not any(with_c):
             return self._update_positions(frame, motion)
@@ -352,10 +352,12 @@ class Ekf:
             results[i] = r
         return FrameUpdate(frame.t, tuple(results))  # type: ignore[arg-type]
 
-    def _motion(self, frame: MarkerFrame, rate: np.ndarray | None
-                ) -> tuple[np.ndarray, float] | None:
+    def motion(self, frame: MarkerFrame, rate: np.ndarray | None = None
+               ) -> tuple[np.ndarray, float] | None:
         """With t_d estimated: (the bias-corrected body rate for its Jacobian, the offset s the
-        frame's stamp was moved by); None otherwise."""
+        frame's stamp was moved by) at the current state, as :meth:`update` takes them; None
+        otherwise. What watches an update (:mod:`.policy`) asks for it at the prior, with the
+        same ``rate``, to judge the frame as the update did (:func:`position_innovations`)."""
         if self.time_offset is None:
             return None
         if rate is None:                        # the last reading (none yet: at rest)
@@ -398,11 +400,7 @@ class Ekf:
     def _solve(self, Y: np.ndarray, Rm: np.ndarray, r_G: np.ndarray, motion=None
                ) -> FrameSolution:
         x, P, n_est = self._working_state()
-        if motion is None:
-            Hd = _NO_HD
-        else:                                   # t_d's column; Y + Hd s: see _kept_system
-            Hd = point_rates(self.x, r_G, self._D_CB, motion[0])
-            Y = Y + Hd * motion[1]
+        Hd, Y = time_offset_column(self.x, r_G, self._D_CB, motion, Y)
         return FrameSolution(*frame_update(x, P, Y, r_G, Rm, self._D_CB, self._c_C, self._gate,
                                            self._max_iterations, self._sequential, Hd, n_est))
 
@@ -581,19 +579,51 @@ def _stack_observations(obs) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None
     return YG[:, 0], R, YG[:, 1]
 
 
+def time_offset_column(x: np.ndarray, r_G: np.ndarray, D_CB: np.ndarray, motion,
+                       Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(Hd (q, 3), Y + Hd s)``: measurement (7)'s column for t_d of the markers mapped at r_G
+    (q, 3) seen from the navigation state x (15,) (:func:`.time_offset.point_rates` at the
+    bias-corrected rate of ``motion = (omega, s)``, :meth:`Ekf.motion`), and the measurements
+    Y (q, 3) shifted by it, so that with t_d appended to the state marker j predicts
+    ``h_j + Hd_j t_d`` against ``y_j + Hd_j s`` (:func:`.update_kernel._kept_system`):
+    innovation ``y - h - Hd (t_d - s)``. No motion (t_d not estimated): no column, Y as it is."""
+    if motion is None:
+        return _NO_HD, Y
+    Hd = point_rates(x, r_G, D_CB, motion[0])
+    return Hd, Y + Hd * motion[1]
+
+
 def position_innovations(x: np.ndarray, P: np.ndarray, observations, D_CB: np.ndarray,
-                         r_B_CB: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(nu (q, 3), S (q, 3, 3), H (q, 3, 15))``: measurement (7)'s innovation of each
-    observation against the state x, P, its covariance ``H P H^T + R`` and its Jacobian,
-    whatever measurement the update used.
+                         r_B_CB: np.ndarray, motion=None
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(nu (q, 3), S (q, 3, 3), H (q, 3, n))``: measurement (7)'s innovation of each
+    observation against the state x (n,), P (n, n), its covariance ``H P H^T + R`` and its
+    Jacobian, whatever measurement the update used.
     What watches the filter (:mod:`.recovery`, :mod:`.adaptation`) judges every marker by it,
-    so that its statistic does not change with ``update.measurement``."""
+    so that its statistic does not change with ``update.measurement``.
+
+    With t_d estimated x, P are the update's augmented prior (n = 16, t_d last:
+    :func:`.time_offset.augmented`) and ``motion`` the update's (:meth:`Ekf.motion`): H then has t_d's
+    column and nu the update's shift (:func:`time_offset_column`), so that S is the S the
+    update gated the marker with (measurement (7)). Judged by the 15 states alone, S lacks
+    t_d's variance: with a t_d sigma of a few ms and a fast turn one axis came out about 90x
+    too small, and the monitor and the adaptation saw divergence that was not there."""
+    n = np.shape(x)[0]
+    if (n > N_STATE) != (motion is not None):
+        raise ValueError("t_d appended to the state and its motion go together "
+                         f"(state of {n}, motion {'given' if motion is not None else 'None'})")
     r_G = np.array([o.r_G_iG for o in observations], float).reshape(-1, 3)
-    h, H = linearize_markers(x, r_G, D_CB, r_B_CB)
-    H = H.reshape(-1, 3, N_STATE)
+    x15 = np.asarray(x, float)[:N_STATE]
+    h, H15 = linearize_markers(x15, r_G, D_CB, r_B_CB)
+    Y = np.array([o.r_C_iC for o in observations], float).reshape(-1, 3)
+    Hd, Y = time_offset_column(x15, r_G, D_CB, motion, Y)
+    H = H15.reshape(-1, 3, N_STATE)
+    if n > N_STATE:
+        H = np.concatenate((H, Hd[:, :, None]), axis=2)
+        h = h + Hd * x[N_STATE]
     S = innovation_blocks_c(H, np.ascontiguousarray(P, dtype=float),
                             np.array([o.R_C for o in observations], float))
-    return np.array([o.r_C_iC for o in observations], float) - h, S, H
+    return Y - h, S, H
 
 
 def _rejected(marker_id: int, reason: str) -> UpdateResult:
@@ -625,5 +655,5 @@ def _normalize_angles(x: np.ndarray) -> np.ndarray:
 
 
 __all__ = ["Ekf", "EkfSnapshot", "FrameUpdate", "PredictResult", "UpdateResult", "SINGULARITY_COS",
-           "position_innovations",
+           "position_innovations", "time_offset_column",
            "linear_update"]

@@ -197,12 +197,15 @@ class FusionEstimator:
         if latest is None:
             self.counters["frame_older_than_history"] += 1
             return None
-        x_prior, P_prior = self.ekf.x, self.ekf.P
+        # the prior, t_d's included, and t_d's motion: the policy judges the frame by them
+        x_prior, P_prior, td_prior = self.ekf.x, self.ekf.P, self.ekf.time_offset
         rate = None
-        if self.ekf.time_offset is not None:
+        if td_prior is not None:
             rate = self.history.mean_body_rate(frame.t, self._wait, self.config.D_BI)
+        motion = self.ekf.motion(frame, rate)
         fu = marker_update(self.ekf, frame, rate)
-        action = self.policy.after_update(self.ekf, frame, fu, x_prior, P_prior)
+        action = self.policy.after_update(self.ekf, frame, fu, x_prior, P_prior, td_prior,
+                                          motion)
         if fu.n_accepted == 0 and action is None:   # nothing changed: leave the timeline as it was
             self.history.undo(latest)
         else:

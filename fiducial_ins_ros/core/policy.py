@@ -27,6 +27,7 @@ from .model import gravity_G
 from .recovery import Action, RecoveryMonitor
 from .rotations import euler_to_D
 from .state import BIAS_ACC, BIAS_GYR
+from .time_offset import TimeOffset, augmented
 
 _BIASES = np.r_[BIAS_ACC, BIAS_GYR]            # both bias blocks, as state indices
 _BIAS_BLOCK = np.ix_(_BIASES, _BIASES)
@@ -80,11 +81,17 @@ class FaultPolicy:
             self.recovery.reset()
 
     def after_update(self, ekf: Ekf, frame: MarkerFrame, fu: FrameUpdate, x_prior: np.ndarray,
-                     P_prior: np.ndarray) -> Action | None:
-        """Watch the update ``fu`` of ``frame`` (from the prior ``x_prior``, ``P_prior``): adapt
-        Q, inflate the bias covariance when asked; the monitor's action (a ``recover`` is the
-        caller's to carry out, :meth:`recovery_start`)."""
-        inn = self._accepted_innovations(frame, fu, x_prior, P_prior)
+                     P_prior: np.ndarray, time_offset: TimeOffset | None = None,
+                     motion=None) -> Action | None:
+        """Watch the update ``fu`` of ``frame`` (from the prior ``x_prior``, ``P_prior``, and
+        with t_d estimated its prior ``time_offset`` and the update's ``motion``,
+        :meth:`.ekf.Ekf.motion`): adapt Q, inflate the bias covariance when asked; the monitor's
+        action (a ``recover`` is the caller's to carry out, :meth:`recovery_start`). With t_d
+        both judge the frame on the augmented prior the update used (:func:`.time_offset.
+        augmented`, :func:`.ekf.position_innovations`)."""
+        if time_offset is not None:
+            x_prior, P_prior = augmented(x_prior, P_prior, time_offset)
+        inn = self._accepted_innovations(frame, fu, x_prior, P_prior, motion)
         action = (self.recovery.check(frame, fu, (x_prior, P_prior), inn)
                   if self.recovery is not None else None)
         a = self.adapter
@@ -98,10 +105,11 @@ class FaultPolicy:
         return action
 
     def _accepted_innovations(self, frame: MarkerFrame, fu: FrameUpdate, x_prior: np.ndarray,
-                              P_prior: np.ndarray):
+                              P_prior: np.ndarray, motion=None):
         """Measurement (7)'s ``(nu, S, H)`` of the accepted markers at the prior
-        (:func:`.ekf.position_innovations`), computed once for the monitor and the adaptation
-        (both judge every marker by it); None when neither needs them."""
+        (:func:`.ekf.position_innovations`; t_d appended and its ``motion`` when estimated),
+        computed once for the monitor and the adaptation (both judge every marker by it); None
+        when neither needs them."""
         accepted = [o for r, o in zip(fu.results, frame.observations) if r.accepted]
         need = ((self.adapter is not None and len(accepted) >= 2)
                 or (self.recovery is not None
@@ -109,7 +117,7 @@ class FaultPolicy:
         if not need:
             return None
         return position_innovations(x_prior, P_prior, accepted, self.config.D_CB,
-                                    self.config.r_B_CB)
+                                    self.config.r_B_CB, motion)
 
     def _inflate_biases(self, ekf: Ekf) -> None:
         """Add ``recovery.inflate_fraction`` of the initial bias covariance to the current one."""

@@ -165,7 +165,8 @@ class RecoveryMonitor:
     def check(self, frame: MarkerFrame, fu: FrameUpdate,
               prior: tuple[np.ndarray, np.ndarray] | None = None,
               innovations=None) -> Action | None:
-        """``prior``: the state and covariance the frame was applied to; with it, markers
+        """``prior``: the state and covariance the frame was applied to (with t_d estimated,
+        the update's augmented prior, and ``innovations`` given); with it, markers
         measured by their corners count in the window by their position's NIS
         (:func:`position_nis`). ``innovations``: measurement (7)'s ``(nu, S, H)`` of the
         frame's accepted markers at that prior, in their order, if the caller has them."""

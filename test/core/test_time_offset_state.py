@@ -1,6 +1,7 @@
 """The camera-IMU time offset as a state (core/time_offset.py): its Jacobian columns against
 finite differences along a rotation, the considered (Schmidt) gain, the augmented state's
-bookkeeping through predict, snapshot and restart, and the estimate on a late camera."""
+bookkeeping through predict, snapshot and restart, the estimate on a late camera, and what the
+recovery monitor and the adaptation judge a frame by when t_d is estimated."""
 import math
 from dataclasses import replace
 
@@ -9,9 +10,9 @@ import pytest
 
 from fiducial_ins_ros.core.config import EstimatorConfig
 from fiducial_ins_ros.core.corners import corner_rates, linearize_corners
-from fiducial_ins_ros.core.ekf import Ekf
+from fiducial_ins_ros.core.ekf import Ekf, position_innovations
 from fiducial_ins_ros.core.fusion import FusionEstimator
-from fiducial_ins_ros.core.measurements import ImuSample
+from fiducial_ins_ros.core.measurements import ImuSample, MarkerFrame, MarkerObservation
 from fiducial_ins_ros.core.model import h_markers
 from fiducial_ins_ros.core.rotations import D_to_euler, euler_to_D, rotvec_to_frame_rotation
 from fiducial_ins_ros.core.state import ATT, N_STATE, POS
@@ -146,3 +147,93 @@ def test_a_camera_stamped_20_ms_late_is_estimated_in_aggressive_flight(late_aggr
     # the frames it applied after converging are where the camera saw them (9 mm measured)
     e = rec.error[rec.t > 5.0, 0:3]
     assert np.sqrt(np.mean(np.sum(e ** 2, axis=1))) < 0.015
+
+
+# ---- what watches the update (recovery monitor, adaptation) judges it with t_d --------------
+
+TURN = np.array([0.4, -0.3, 3.0])             # rad/s: a fast turn, t_d's column is large
+P_G = np.array([[0.3, 0.2, 0.0], [-0.4, 0.1, 0.0], [0.0, -0.5, 0.1], [0.6, -0.3, 0.0]])
+
+
+def _turning_filter():
+    """An Ekf with t_d estimated, its navigation state well known (mm, mrad), that has turned
+    at TURN for 0.1 s, with t_d at a sigma of 5 ms and correlated with yaw and the yaw rate's
+    bias (as updates leave it); and a frame of four markers there, its stamp moved by
+    s = -4 ms while t_d's estimate is -10 ms."""
+    cfg = replace(CFG, camera_estimate_time_offset=True, camera_time_offset=-0.01,
+                  camera_time_offset_hold=0.0, update_measurement="position")
+    ekf = Ekf(cfg)
+    x0 = np.zeros(N_STATE)
+    x0[POS], x0[ATT] = [0.2, -0.1, 1.4], [0.1, -0.05, 0.7]
+    sig = np.r_[[1e-3] * 3, [1e-2] * 3, [1e-3] * 3, [1e-2] * 3, [1e-3] * 3]
+    ekf.initialize(0.0, x0, np.diag(sig ** 2))
+    cross = np.zeros(N_STATE)
+    cross[[ATT.start + 2, N_STATE - 1]] = 0.3 * 5e-3 * sig[[ATT.start + 2, N_STATE - 1]]
+    ekf.time_offset = ekf.time_offset._replace(var=5e-3 ** 2, cross=cross)
+    for k in range(1, 21):
+        ekf.predict(ImuSample(0.005 * k, np.array([0.0, 0.0, 9.81]), TURN))
+    y = (h_markers(ekf.x, P_G, cfg.D_CB, cfg.r_B_CB)
+         + np.random.default_rng(5).normal(0.0, 1e-3, (len(P_G), 3)))
+    return ekf, MarkerFrame(ekf.t, tuple(MarkerObservation(i, y[i], np.eye(3) * 1e-6, P_G[i])
+                                         for i in range(len(P_G))), -0.004)
+
+
+def test_the_watchers_s_is_the_s_the_update_gated_each_marker_with():
+    """position_innovations on the augmented prior with the update's motion gives measurement
+    (7)'s nu and S exactly as Ekf.update computed them (t_d's column in H, its variance and cross
+    covariance in P, the innovation shifted by t_d - s); on the 15 states alone S is an order
+    of magnitude too small along the motion (the bug: false divergence for the monitor)."""
+    ekf, frame = _turning_filter()
+    x, P, td = ekf.x, ekf.P, ekf.time_offset
+    motion = ekf.motion(frame, TURN)
+    fu = ekf.update(frame, TURN)
+    cfg = ekf.config
+    nu, S, H = position_innovations(*augmented(x, P, td), frame.observations, cfg.D_CB,
+                                    cfg.r_B_CB, motion)
+    assert H.shape == (len(P_G), 3, N_STATE + 1)
+    assert len(fu.results) == len(P_G) and all(r.dof == 3 for r in fu.results)
+    for j, r in enumerate(fu.results):
+        np.testing.assert_allclose(S[j], r.S, rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(nu[j], r.innovation, rtol=1e-9, atol=1e-12)
+    _, S15, _ = position_innovations(x, P, frame.observations, cfg.D_CB, cfg.r_B_CB)
+    ratio = max(float(np.max(np.linalg.eigvals(np.linalg.solve(a, b)).real))
+                for a, b in zip(S15, S))
+    assert ratio > 10.0, ratio                   # 13 here: one axis of S 13x too small
+    with pytest.raises(ValueError):              # t_d appended without its motion
+        position_innovations(*augmented(x, P, td), frame.observations, cfg.D_CB, cfg.r_B_CB)
+
+
+class _RecordingMonitor:
+    """Stands in for the recovery monitor: records what the policy hands it, asks nothing."""
+
+    def __init__(self):
+        self.calls = []
+
+    def check(self, frame, fu, prior=None, innovations=None):
+        self.calls.append((fu, prior, innovations))
+
+    def reset(self):
+        pass
+
+
+def test_the_estimator_hands_its_watchers_the_update_s_with_t_d():
+    """Through FusionEstimator (the wiring: t_d's prior and the motion recorded beside x, P in
+    _apply_frame): on a 20 ms late camera in aggressive flight, with the adaptation on (so that
+    measurement (7)'s innovations are computed for every frame of two or more markers), the
+    monitor and the adaptation get for every accepted marker the nu and S its update had, and a
+    16-state prior. Before the fix they got the 15-state S."""
+    run = simulate(ScenarioConfig(trajectory="aggressive", duration=3.0, seed=4,
+                                  camera_delay=0.02))
+    cfg = replace(run.estimator, camera_estimate_time_offset=True, adapt_process_noise=True,
+                  update_measurement="position")
+    est = FusionEstimator(cfg)
+    est.policy.recovery = monitor = _RecordingMonitor()
+    run_filter(replace(run, estimator=cfg), est)
+    judged = [(fu, prior, inn) for fu, prior, inn in monitor.calls if inn is not None]
+    assert len(judged) > 60
+    for fu, prior, (nu, S, H) in judged:
+        accepted = [r for r in fu.results if r.accepted]
+        assert prior[0].shape == (N_STATE + 1,) and H.shape[2] == N_STATE + 1
+        for j, r in enumerate(accepted):
+            np.testing.assert_allclose(S[j], r.S, rtol=1e-9, atol=1e-15)
+            np.testing.assert_allclose(nu[j], r.innovation, rtol=1e-9, atol=1e-12)
