@@ -17,7 +17,8 @@ with and without ``adapt.process_noise``, against the well-tuned case (the defau
 for one such table: ``--noise-factor F`` (the four densities times F), ``--camera-delay S``
 (stamps late by S seconds), ``--adapt`` (``adapt.process_noise: true``), ``--estimate-time-offset``
 (``camera.estimate_time_offset: true``), ``--cases
-figure8:dense,hover:sparse``.
+figure8:dense,hover:sparse``, ``--settle S`` (scored from S seconds after the first output, not
+1; alone: the well-tuned realistic table so scored).
 """
 from __future__ import annotations
 
@@ -62,12 +63,13 @@ def parse_cases(text: str) -> list[StudyCase]:
 
 
 def profile_table(profile: str, runs: int, workers: int, params: dict | None = None,
-                  cases: list[StudyCase] | None = None) -> tuple[str, list]:
-    summaries, wall = run_study(cases or CASES, runs=runs, duration=DURATION_S, settle_s=SETTLE_S,
+                  cases: list[StudyCase] | None = None, settle_s: float = SETTLE_S
+                  ) -> tuple[str, list]:
+    summaries, wall = run_study(cases or CASES, runs=runs, duration=DURATION_S, settle_s=settle_s,
                                 smoother=False, workers=workers, profile=profile,
                                 baselines=False, params=params)
     lines = [f"{runs} seeded runs of {DURATION_S:g} s per case, 30 Hz camera, scored from "
-             f"{SETTLE_S:g} s after the EKF's first output; {wall:.0f} s on {workers} processes.\n",
+             f"{settle_s:g} s after the EKF's first output; {wall:.0f} s on {workers} processes.\n",
              "| case | runs | pos RMSE mean / worst [mm] | target | att RMSE [deg] | pose NEES "
              "(6 dof) mean, target [3, 12] | final error worst [mm] (divergence: > 50) "
              "| recoveries | first output [s] |",
@@ -167,6 +169,9 @@ if __name__ == "__main__":
     ap.add_argument("--estimate-time-offset", action="store_true",
                     help="camera.estimate_time_offset: true")
     ap.add_argument("--cases", default=None, help="e.g. figure8:dense,hover:sparse (default: all)")
+    ap.add_argument("--settle", type=float, default=SETTLE_S,
+                    help="score from this long after the EKF's first output [s] (one table: "
+                         "e.g. 10 for issue 12's 'the accuracy then', t_d estimated in 10 s)")
     a = ap.parse_args()
     n_workers = max(1, min(2, os.cpu_count() or 1))
     chosen = parse_cases(a.cases) if a.cases else CASES
@@ -177,6 +182,8 @@ if __name__ == "__main__":
                   for c in chosen]
         print(profile_table("realistic", a.runs, n_workers,
                             off_params(a.noise_factor or 1.0, a.adapt, a.estimate_time_offset),
-                            chosen)[0])
+                            chosen, a.settle)[0])
+    elif a.settle != SETTLE_S:
+        print(profile_table("realistic", a.runs, n_workers, off_params(1.0), chosen, a.settle)[0])
     else:
         print(main(a.runs))
