@@ -31,8 +31,37 @@ log corrected, to 10); gated so, the scale stays at 1 there. q multiplies all fo
 seed (8) and stays within ``[adapt.min_scale^2, adapt.max_scale^2]`` (the bounds are on the
 densities, sqrt(q)). Robust: only accepted markers enter (the gate has removed the outliers;
 gated markers are counted); a frame is clipped; the window holds about 120 frames; the time
-constant is seconds. Frames with fewer than two accepted markers carry no cross term: over a
-sparse map (one marker in view) the scale stays where it is.
+constant is seconds.
+
+One marker in view (a sparse map): no cross term, so the same marker's innovations in successive
+frames are used instead (Mehra's innovation autocorrelation). For a filter with the right Q the
+innovation sequence is white; if the prior error is k times P, the posterior error of frame k
+still holds part of the innovation nu_k and carries it into frame k+1:
+
+    E[e_k^+ nu_k^T] = (k - 1) P_k^+ H_k^T,      E[nu_{k+1} nu_k^T] = (k - 1) H_{k+1} Phi_k P_k^+ H_k^T
+
+(with ``K = P^- H^T S^-1`` and R right: ``(I - K H) k P^- H^T - K R = (k - 1) P^+ H^T``; R does
+not enter at k = 1). The marker's map error b is the same in both frames and would add
+``E[b b^T]`` to that lag, more than the signal (the tuned sparse hover: k 1.6), so the earlier
+innovation is replaced by the increment ``nu_k - nu_{k-1}``, in which b cancels: the statistic
+of a marker seen in three successive frames is
+
+    a = (L_{k+1}^-1 nu_{k+1}) . (L_k^-1 (nu_k - nu_{k-1})),
+    e = tr(L_{k+1}^-1 H_{k+1} Phi_k (G_k - T_k Phi_{k-1} G_{k-1}) L_k^-T),   E[a] = (k - 1) e,
+
+``G_k = P_k^+ H_k^T`` and ``T_k = P_k^+ (P_k^-)^-1`` (the ``I - K H`` of frame k's update, whatever
+measurement it used) carrying ``E[e_{k-1}^+ nu_{k-1}^T]`` through frame k. Phi over a frame
+interval: first order in dt on the rows H reads (``r += v dt``, ``alpha -= A(alpha) beta_g dt``);
+the accelerometer's dt^2 terms are below a micrometre per milliradian at 30 Hz. What b leaves is
+the filter's response to it between the frames (order K H; the tuned sparse hover: k 1.2). Each
+pair enters the window as ``a + e`` against ``e`` (so that ``sum a / sum e`` is k again), clipped
+like a frame's cross term; the window's k weighs the frames' cross terms and the pairs by their
+expectations. Lag terms are taken only from frames with one accepted marker:
+one pair's a spreads 5-10 times its e (the realistic profile's sparse runs, against about 1 for a
+dense frame's cross term), so where a cross term exists it is the better statistic, and the dense
+map's behaviour stays the cross term's. A marker's track breaks when it is not the one accepted
+marker of an applied frame, when frames are more than ``MAX_LAG_GAP`` apart, and at every hold or
+restart.
 
 Observability, what one scale can and cannot separate: marker positions observe position and
 attitude, and between two images their predicted covariance grows from the accelerometer's white
@@ -56,12 +85,15 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from typing import NamedTuple
+
 import numpy as np
 
 from .config import EstimatorConfig
 from .ekf import FrameUpdate, position_innovations
 from .jit import compiled
 from .measurements import MarkerFrame
+from .rotations import A_matrix
 from .state import N_STATE
 from .update_kernel import _cholesky_into
 
@@ -71,6 +103,21 @@ MAX_FRAME_RATIO = 20.0
 MAX_STEP_FACTOR = 20.0
 #: the scale moves only while the window's ratio k is known to this sigma, relative to max(k, 1)
 MAX_RELATIVE_SIGMA = 0.3
+#: a marker's lag term needs it in successive applied frames at most this far apart [s]
+MAX_LAG_GAP = 0.25
+
+
+class _Track(NamedTuple):
+    """One marker's last innovation, for its lag term in the next frame (module docstring)."""
+
+    frame: int                    # index of the applied frame it was seen in (k)
+    t: float
+    nu: np.ndarray                # nu_k (3,)
+    Li: np.ndarray                # L_k^-1 (3, 3)
+    A: np.ndarray                 # A(alpha_k) (3, 3), for Phi_k
+    G: np.ndarray                 # P_k^+ H_k^T (15, 3)
+    TG: np.ndarray | None         # T_k Phi_{k-1} G_{k-1} (15, 3); None: not seen in k - 1
+    d: np.ndarray | None          # L_k^-1 (nu_k - nu_{k-1}) (3,); None likewise
 
 
 class ProcessNoiseAdapter:
@@ -94,6 +141,9 @@ class ProcessNoiseAdapter:
         self.last_ratio_sigma = math.nan   # its sigma from the window's spread
         self.updates = 0                   # frames that moved the scale
         self.markers_gated = 0             # gated markers seen (not used by the statistic)
+        self.lag_pairs = 0                 # lag terms entered (one marker in 3 frames)
+        self._tracks: dict[int, _Track] = {}
+        self._frames = 0                   # applied frames observed
         # compiled now (or loaded from numba's cache), not at the first frame with the GIL held
         _cross_terms_c(np.zeros((2, 3)), np.repeat(np.eye(3)[None], 2, axis=0),
                        np.zeros((2, 3, N_STATE)), np.eye(N_STATE), 0.0)
@@ -114,36 +164,52 @@ class ProcessNoiseAdapter:
         for d in (self._window, self._a, self._e):
             d.clear()
         self._t_last = None
+        self._tracks.clear()
 
     def observe(self, frame: MarkerFrame, fu: FrameUpdate, x_prior: np.ndarray,
-                P_prior: np.ndarray, D_CB: np.ndarray, innovations=None) -> bool:
+                P_prior: np.ndarray, D_CB: np.ndarray, innovations=None,
+                P_post: np.ndarray | None = None) -> bool:
         """Add one applied frame; True when the scale moved. ``x_prior`` (15,) and ``P_prior``
         (15, 15): the state the innovations were computed at. ``innovations``: measurement
         (7)'s ``(nu, S, H)`` of the frame's accepted markers at that prior, in their order
-        (:func:`.ekf.position_innovations`), if the caller has them already."""
+        (:func:`.ekf.position_innovations`), if the caller has them already. ``P_post``: the
+        filter's covariance after this frame's update; without it no lag terms (module
+        docstring), only the cross terms of frames with two or more accepted markers."""
         c = self.config
         t = fu.t
+        self._frames += 1
         if t - self._t_start < c.adapt_settle:
             return False
         idx = [i for i, r in enumerate(fu.results) if r.accepted]
         self.markers_gated += sum(r.reason == "marker_gated" for r in fu.results)
-        if len(idx) >= 2:
+        lag = P_post is not None
+        if len(idx) >= (1 if lag else 2):
             if innovations is None:     # measurement (7)'s innovations at the prior
                 innovations = position_innovations(x_prior, P_prior,
                                                    [frame.observations[i] for i in idx], D_CB,
                                                    c.r_B_CB)
-            nu, S, H = innovations
-            ok, a, e = _cross_terms_c(np.ascontiguousarray(nu), np.ascontiguousarray(S),
-                                      np.ascontiguousarray(H), np.ascontiguousarray(P_prior),
-                                      self.map_sigma)
-            if not ok:                  # an S not positive definite: nothing to learn here
-                return False
-            if math.isfinite(a) and e > 0.0:
+            nu, S, H = (np.ascontiguousarray(v, dtype=float) for v in innovations)
+            a = e = 0.0
+            if len(idx) >= 2:
+                ok, a, e = _cross_terms_c(nu, S, H, np.ascontiguousarray(P_prior),
+                                          self.map_sigma)
+                if not ok:              # an S not positive definite: nothing to learn here
+                    self._tracks.clear()
+                    return False
+                if not (math.isfinite(a) and e > 0.0):
+                    a = e = 0.0
                 # one frame moves the window by at most MAX_FRAME_RATIO times its expectation
                 a = min(max(a, -MAX_FRAME_RATIO * e), MAX_FRAME_RATIO * e)
+                self._tracks.clear()
+            else:
+                ids = [fu.results[i].marker_id for i in idx]
+                a, e = self._lag_terms(t, ids, x_prior, P_prior, P_post, nu, S, H)
+            if e > 0.0:
                 self._window.append(t)
                 self._a.append(a)
                 self._e.append(e)
+        elif lag:
+            self._tracks.clear()
         while self._window and self._window[0] < t - c.adapt_window:
             for d in (self._window, self._a, self._e):
                 d.popleft()
@@ -169,13 +235,59 @@ class ProcessNoiseAdapter:
         self.updates += 1
         return True
 
+    def _lag_terms(self, t, ids, x_prior, P_prior, P_post, nu, S, H) -> tuple[float, float]:
+        """The frame's lag terms ``(sum (a + e), sum e)`` over its accepted markers seen in the
+        two frames before it (module docstring), each pair clipped to MAX_FRAME_RATIO times its
+        e; the markers' tracks updated for the next frame (``ids``: their map ids, in the order
+        of ``nu``, ``S``, ``H``)."""
+        prev = self._tracks
+        tracks: dict[int, _Track] = {}
+        A = A_matrix(x_prior[6:9])
+        try:
+            Li = np.linalg.inv(np.linalg.cholesky(S))          # L_i^-1, (q, 3, 3)
+        except np.linalg.LinAlgError:
+            self._tracks = tracks
+            return 0.0, 0.0
+        chol_P = None
+        a_sum = e_sum = 0.0
+        for j, m in enumerate(ids):
+            tr = prev.get(m)
+            if tr is not None and (tr.frame != self._frames - 1 or t - tr.t > MAX_LAG_GAP
+                                   or t <= tr.t):
+                tr = None
+            w = Li[j] @ nu[j]
+            G = P_post @ H[j].T                                  # P_k^+ H_k^T
+            TG = d = None
+            if tr is not None:
+                dt = t - tr.t
+                if tr.TG is not None:
+                    a, e = lag_pair(w, Li[j], H[j], tr.d, tr.Li, tr.G - tr.TG, tr.A, dt)
+                    if math.isfinite(a) and e > 0.0:
+                        a = min(max(a, -MAX_FRAME_RATIO * e), MAX_FRAME_RATIO * e)
+                        a_sum += a + e
+                        e_sum += e
+                        self.lag_pairs += 1
+                if chol_P is None:
+                    try:
+                        chol_P = np.linalg.cholesky(P_prior)
+                    except np.linalg.LinAlgError:
+                        break
+                # T_k Phi_{k-1} G_{k-1}, T_k = P^+ (P^-)^-1
+                y = np.linalg.solve(chol_P, interval_transition(tr.G, tr.A, dt))
+                TG = P_post @ np.linalg.solve(chol_P.T, y)
+                d = Li[j] @ (nu[j] - tr.nu)
+            tracks[m] = _Track(self._frames, t, nu[j].copy(), Li[j], A, G, TG, d)
+        self._tracks = tracks
+        return a_sum, e_sum
+
     def diagnostics(self) -> dict[str, float]:
         return {"adapt.noise_density_scale": self.density_scale,
                 "adapt.window_ratio": self.last_ratio,
                 "adapt.window_ratio_sigma": self.last_ratio_sigma,
                 "adapt.window_frames": len(self._window),
                 "adapt.updates": self.updates,
-                "adapt.markers_gated": self.markers_gated}
+                "adapt.markers_gated": self.markers_gated,
+                "adapt.lag_pairs": self.lag_pairs}
 
 
 def cross_terms(nu, S, H, P, map_sigma):
@@ -213,6 +325,26 @@ def cross_terms(nu, S, H, P, map_sigma):
     if map_sigma > 0.0:
         a += map_sigma * map_sigma / q * m
     return True, a, e
+
+
+def interval_transition(G, A, dt):
+    """``Phi G`` for a frame interval dt on the rows measurement (7) reads, first order in dt
+    (module docstring): position rows ``+ dt`` velocity rows, attitude rows ``- dt A`` gyro-bias
+    rows; G (15, m), A = A(alpha) (3, 3) at the earlier frame."""
+    out = np.array(G, dtype=float)
+    out[0:3] += dt * G[3:6]
+    out[6:9] -= dt * (A @ G[12:15])
+    return out
+
+
+def lag_pair(w, Li, H, d_prev, Li_prev, D_prev, A_prev, dt):
+    """One marker's lag term ``(a, e)`` (module docstring): ``w = L_{k+1}^-1 nu_{k+1}``, its
+    ``Li = L_{k+1}^-1`` and H (3, n) at frame k+1; of frame k ``d_prev = L_k^-1 (nu_k -
+    nu_{k-1})``, ``Li_prev = L_k^-1``, ``D_prev = G_k - T_k Phi_{k-1} G_{k-1}`` (n, 3) and
+    ``A_prev = A(alpha_k)``; dt the interval from k to k+1. ``E[a] = (k - 1) e``."""
+    J = interval_transition(D_prev, A_prev, dt)          # Phi_k (G_k - T_k Phi_{k-1} G_{k-1})
+    e = float(np.trace(Li @ H @ J @ Li_prev.T))
+    return float(w @ d_prev), e
 
 
 def window_ratio(a, e):

@@ -91,7 +91,7 @@ class FaultPolicy:
         if a is not None:
             if action is not None:
                 a.hold()
-            elif a.observe(frame, fu, x_prior, P_prior, self.config.D_CB, inn):
+            elif a.observe(frame, fu, x_prior, P_prior, self.config.D_CB, inn, ekf.P):
                 ekf.set_process_noise_scale(a.scale)
         if action is not None and action.kind == "inflate":
             self._inflate_biases(ekf)
@@ -103,7 +103,7 @@ class FaultPolicy:
         (:func:`.ekf.position_innovations`), computed once for the monitor and the adaptation
         (both judge every marker by it); None when neither needs them."""
         accepted = [o for r, o in zip(fu.results, frame.observations) if r.accepted]
-        need = ((self.adapter is not None and len(accepted) >= 2)
+        need = ((self.adapter is not None and accepted)
                 or (self.recovery is not None
                     and any(r.accepted and r.dof != 3 for r in fu.results)))
         if not need:
