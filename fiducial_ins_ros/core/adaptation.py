@@ -42,21 +42,27 @@ still holds part of the innovation nu_k and carries it into frame k+1:
 
 (with ``K = P^- H^T S^-1`` and R right: ``(I - K H) k P^- H^T - K R = (k - 1) P^+ H^T``; R does
 not enter at k = 1). The marker's map error b is the same in both frames and would add
-``E[b b^T]`` to that lag, more than the signal (the tuned sparse hover: k 1.6), so the earlier
-innovation is replaced by the increment ``nu_k - nu_{k-1}``, in which b cancels: the statistic
-of a marker seen in three successive frames is
+``E[b b^T]`` to that lag, so the earlier innovation is replaced by its difference to the mean of
+the ones before it, ``nu_k - m_k`` with ``m_k = (1 - w) m_{k-1} + w nu_{k-1}`` (w =
+``LAG_MEAN_WEIGHT``, 1/n while the track holds fewer than 1/w innovations), in which b cancels.
+The statistic of a marker seen in at least three successive frames:
 
-    a = (L_{k+1}^-1 nu_{k+1}) . (L_k^-1 (nu_k - nu_{k-1})),
-    e = tr(L_{k+1}^-1 H_{k+1} Phi_k (G_k - T_k Phi_{k-1} G_{k-1}) L_k^-T),   E[a] = (k - 1) e,
+    a = (L_{k+1}^-1 nu_{k+1}) . (L_k^-1 (nu_k - m_k)),
+    e = tr(L_{k+1}^-1 H_{k+1} Phi_k (G_k - M_k) L_k^-T),      E[a] = (k - 1) e,
 
-``G_k = P_k^+ H_k^T`` and ``T_k = P_k^+ (P_k^-)^-1`` (the ``I - K H`` of frame k's update, whatever
-measurement it used) carrying ``E[e_{k-1}^+ nu_{k-1}^T]`` through frame k. Phi over a frame
-interval: first order in dt on the rows H reads (``r += v dt``, ``alpha -= A(alpha) beta_g dt``);
-the accelerometer's dt^2 terms are below a micrometre per milliradian at 30 Hz. What b leaves is
-the filter's response to it between the frames (order K H; the tuned sparse hover: k 1.2). Each
-pair enters the window as ``a + e`` against ``e`` (so that ``sum a / sum e`` is k again), clipped
-like a frame's cross term; the window's k weighs the frames' cross terms and the pairs by their
-expectations. Lag terms are taken only from frames with one accepted marker:
+``G_k = P_k^+ H_k^T`` and ``M_k = E[e_k^+ m_k^T] / (k - 1) = T_k Phi_{k-1} ((1 - w) M_{k-1} + w
+G_{k-1})``, ``T_k = P_k^+ (P_k^-)^-1`` the ``I - K H`` of frame k's update (whatever measurement
+it used; only the older innovation's own frame needs the hypothesis, the rest is the filter's
+linear response). Phi over a frame interval: first order in dt on the rows H reads (``r += v
+dt``, ``alpha -= A(alpha) beta_g dt``); the accelerometer's dt^2 terms are below a micrometre per
+milliradian at 30 Hz. Against the plain increment (w = 1) the mean doubles e (the lag-1 and
+lag-2 terms nearly cancel in ``G_k - T_k Phi G_{k-1}``) and halves the spread of a: one window's
+k is known to 0.1-0.2 on the realistic sparse runs instead of 0.4-0.55. Measured on them (one
+seed, `bench`-like 30 s runs, k over the run): the same k with the simulated map errors and
+without (the one marker's b is a position offset the filter has absorbed), tuned hover 1.25,
+densities 10x 0.92, 0.1x 3.8; the figure-eight 1.4 / 1.07 / 2.7. Each pair enters the window
+as ``a + e`` against ``e`` (so that ``sum a / sum e`` is k again), clipped like a frame's cross
+term; the window's k weighs the frames' cross terms and the pairs by their expectations. Lag terms are taken only from frames with one accepted marker:
 one pair's a spreads 5-10 times its e (the realistic profile's sparse runs, against about 1 for a
 dense frame's cross term), so where a cross term exists it is the better statistic, and the dense
 map's behaviour stays the cross term's. A marker's track breaks when it is not the one accepted
@@ -105,6 +111,8 @@ MAX_STEP_FACTOR = 20.0
 MAX_RELATIVE_SIGMA = 0.3
 #: a marker's lag term needs it in successive applied frames at most this far apart [s]
 MAX_LAG_GAP = 0.25
+#: weight of the newest innovation in a marker's running mean m_k (about 5 frames)
+LAG_MEAN_WEIGHT = 0.2
 
 
 class _Track(NamedTuple):
@@ -116,8 +124,9 @@ class _Track(NamedTuple):
     Li: np.ndarray                # L_k^-1 (3, 3)
     A: np.ndarray                 # A(alpha_k) (3, 3), for Phi_k
     G: np.ndarray                 # P_k^+ H_k^T (15, 3)
-    TG: np.ndarray | None         # T_k Phi_{k-1} G_{k-1} (15, 3); None: not seen in k - 1
-    d: np.ndarray | None          # L_k^-1 (nu_k - nu_{k-1}) (3,); None likewise
+    mean: np.ndarray | None       # m_k, the weighted mean of nu_{k-1}, nu_{k-2}, ... (3,)
+    M: np.ndarray | None          # E[e_k^+ m_k^T] / (k - 1) (15, 3); both None: first frame
+    n: int                        # innovations of the track before nu_k
 
 
 class ProcessNoiseAdapter:
@@ -237,9 +246,9 @@ class ProcessNoiseAdapter:
 
     def _lag_terms(self, t, ids, x_prior, P_prior, P_post, nu, S, H) -> tuple[float, float]:
         """The frame's lag terms ``(sum (a + e), sum e)`` over its accepted markers seen in the
-        two frames before it (module docstring), each pair clipped to MAX_FRAME_RATIO times its
-        e; the markers' tracks updated for the next frame (``ids``: their map ids, in the order
-        of ``nu``, ``S``, ``H``)."""
+        frames before it (module docstring), each pair clipped to MAX_FRAME_RATIO times its e;
+        the markers' tracks updated for the next frame (``ids``: their map ids, in the order of
+        ``nu``, ``S``, ``H``)."""
         prev = self._tracks
         tracks: dict[int, _Track] = {}
         A = A_matrix(x_prior[6:9])
@@ -255,28 +264,34 @@ class ProcessNoiseAdapter:
             if tr is not None and (tr.frame != self._frames - 1 or t - tr.t > MAX_LAG_GAP
                                    or t <= tr.t):
                 tr = None
-            w = Li[j] @ nu[j]
-            G = P_post @ H[j].T                                  # P_k^+ H_k^T
-            TG = d = None
-            if tr is not None:
-                dt = t - tr.t
-                if tr.TG is not None:
-                    a, e = lag_pair(w, Li[j], H[j], tr.d, tr.Li, tr.G - tr.TG, tr.A, dt)
-                    if math.isfinite(a) and e > 0.0:
-                        a = min(max(a, -MAX_FRAME_RATIO * e), MAX_FRAME_RATIO * e)
-                        a_sum += a + e
-                        e_sum += e
-                        self.lag_pairs += 1
-                if chol_P is None:
-                    try:
-                        chol_P = np.linalg.cholesky(P_prior)
-                    except np.linalg.LinAlgError:
-                        break
-                # T_k Phi_{k-1} G_{k-1}, T_k = P^+ (P^-)^-1
-                y = np.linalg.solve(chol_P, interval_transition(tr.G, tr.A, dt))
-                TG = P_post @ np.linalg.solve(chol_P.T, y)
-                d = Li[j] @ (nu[j] - tr.nu)
-            tracks[m] = _Track(self._frames, t, nu[j].copy(), Li[j], A, G, TG, d)
+            G = P_post @ H[j].T                                  # P_{k+1}^+ H_{k+1}^T
+            if tr is None:
+                tracks[m] = _Track(self._frames, t, nu[j].copy(), Li[j], A, G, None, None, 0)
+                continue
+            dt = t - tr.t
+            if tr.mean is not None:
+                a, e = lag_pair(Li[j] @ nu[j], Li[j], H[j], tr.Li @ (tr.nu - tr.mean), tr.Li,
+                                tr.G - tr.M, tr.A, dt)
+                if math.isfinite(a) and e > 0.0:
+                    a = min(max(a, -MAX_FRAME_RATIO * e), MAX_FRAME_RATIO * e)
+                    a_sum += a + e
+                    e_sum += e
+                    self.lag_pairs += 1
+            if chol_P is None:
+                try:
+                    chol_P = np.linalg.cholesky(P_prior)
+                except np.linalg.LinAlgError:
+                    break
+            # m_{k+1} and E[e_k^+ m_{k+1}^T], carried through frame k+1's update:
+            # M_{k+1} = T_{k+1} Phi_k (...), T = P^+ (P^-)^-1
+            w = max(LAG_MEAN_WEIGHT, 1.0 / (tr.n + 1))
+            if tr.mean is None:
+                mean, M0 = tr.nu.copy(), tr.G
+            else:
+                mean, M0 = (1.0 - w) * tr.mean + w * tr.nu, (1.0 - w) * tr.M + w * tr.G
+            y = np.linalg.solve(chol_P, interval_transition(M0, tr.A, dt))
+            M = P_post @ np.linalg.solve(chol_P.T, y)
+            tracks[m] = _Track(self._frames, t, nu[j].copy(), Li[j], A, G, mean, M, tr.n + 1)
         self._tracks = tracks
         return a_sum, e_sum
 

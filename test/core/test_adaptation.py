@@ -165,49 +165,60 @@ def test_the_compiled_cross_terms_equal_their_plain_source_and_the_matrix_form()
         assert var == pytest.approx(np.sum((a - k * e) ** 2) / e.sum() ** 2, rel=1e-12)
 
 
+
 @pytest.mark.parametrize("k_true", [1.0, 3.0])
 def test_the_lag_term_of_one_marker_has_expectation_k_minus_1_times_e(k_true):
-    """The lag statistic of one marker in three frames (module docstring), Monte Carlo on the
-    linear model: the true prior error is k P at frames k-1 and k (the truth's process noise
-    over the interval ``k Qd + (k - 1) Phi K R K^T Phi^T`` keeps it so), R white and right, the
-    gains the filter's: the mean of a is (k - 1) e, and a constant map error b cancels."""
-    from fiducial_ins_ros.core.adaptation import interval_transition, lag_pair
+    """The lag statistic of one marker (module docstring), Monte Carlo on the linear model
+    through the adapter itself: 1000 independent tracks of 5 frames, the true prior error k P
+    at every frame (the truth's process noise over an interval ``k Qd + (k - 1) Phi K R K^T
+    Phi^T`` keeps it so), R white and right, the filter's gains; a constant map error b. The
+    window's pairs (frames 3-5: the running mean of 1, 2 and 3 earlier innovations) have mean a
+    = (k - 1) e: the window holds a + e against e, so its k is k_true."""
+    from fiducial_ins_ros.core.adaptation import interval_transition
     from fiducial_ins_ros.core.rotations import A_matrix
 
-    dt = 1 / 30
+    dt, n_frames, n = 1 / 30, 5, 1000
     A = A_matrix(X[6:9])
     Phi = interval_transition(np.eye(N_STATE), A, dt)
     Qd = np.diag(np.r_[[1e-8] * 3, [1e-5] * 3, [1e-7] * 3, [1e-8] * 3, [1e-9] * 3])
     Hm = H_markers(X, MARKERS[:1], CFG.D_CB).reshape(3, N_STATE)
+    h = h_markers(X, MARKERS[:1], CFG.D_CB, CFG.r_B_CB)[0]
+    Pm, Pp, S, K = [], [], [], []              # the filter's priors, posteriors, S, gains
     P0 = P.copy()
-    # the filter's three frames: priors, gains, posteriors
-    Pm, K, Pp, S = [], [], [], []
-    for _ in range(3):
+    for _ in range(n_frames):
         Si = Hm @ P0 @ Hm.T + R
         Ki = P0 @ Hm.T @ np.linalg.inv(Si)
         Pm.append(P0), S.append(Si), K.append(Ki)
         Pp.append((np.eye(N_STATE) - Ki @ Hm) @ P0)
         P0 = Phi @ Pp[-1] @ Phi.T + Qd
-    Li = [np.linalg.inv(np.linalg.cholesky(s)) for s in S]
-    G = [p @ Hm.T for p in Pp]
-    TG = Pp[1] @ np.linalg.solve(Pm[1], interval_transition(G[0], A, dt))
-    # truth
     rng = np.random.default_rng(1)
-    n = 40000
-    Q_true = k_true * Qd + (k_true - 1) * Phi @ K[0] @ R @ K[0].T @ Phi.T
-    Lq, LR = np.linalg.cholesky(Q_true), np.linalg.cholesky(R)
+    LR = np.linalg.cholesky(R)
     e = np.linalg.cholesky(k_true * Pm[0]) @ rng.standard_normal((N_STATE, n))
-    b = 2e-3 * rng.standard_normal((3, n))                    # the marker's map error
+    b = 2e-3 * rng.standard_normal((3, n))                      # the marker's map error
     nus = []
-    for i in range(3):
+    for i in range(n_frames):
         nu = Hm @ e + LR @ rng.standard_normal((3, n)) + b
         nus.append(nu)
+        Lq = np.linalg.cholesky(k_true * Qd + (k_true - 1) * Phi @ K[i] @ R @ K[i].T @ Phi.T
+                                + 1e-30 * np.eye(N_STATE))
         e = Phi @ (e - K[i] @ nu) + Lq @ rng.standard_normal((N_STATE, n))
-    a = np.einsum("an,an->n", Li[2] @ nus[2], Li[1] @ (nus[1] - nus[0]))
-    _, e_lag = lag_pair(Li[2] @ nus[2][:, 0], Li[2], Hm, Li[1] @ (nus[1][:, 0] - nus[0][:, 0]),
-                        Li[1], G[1] - TG, A, dt)
-    assert e_lag > 0.05
-    sigma = a.std() / math.sqrt(n)
-    # b cancels to the filter's response to it (order K H; here a small fraction of e)
-    assert abs(a.mean() - (k_true - 1.0) * e_lag) < 4 * sigma + 0.1 * e_lag, (a.mean(), e_lag)
-
+    ad = adapter(adapt_settle=0.0, adapt_window=1e6, adapt_time_constant=1e9)
+    a_win, e_win = [], []
+    for s in range(n):
+        ad.hold()
+        t0 = 10.0 * s
+        for i in range(n_frames):
+            t = t0 + i * dt
+            nu = nus[i][:, s]
+            frame = MarkerFrame(t, (MarkerObservation(0, h + nu, R, MARKERS[0]),))
+            fu = FrameUpdate(t, (UpdateResult(0, nu, S[i], 0.0, True),))
+            ad.observe(frame, fu, X, Pm[i], CFG.D_CB, None, Pp[i])
+        a_win.extend(ad._a)
+        e_win.extend(ad._e)
+    assert ad.lag_pairs == 3 * n and len(a_win) == 3 * n
+    a, ee = np.array(a_win) - np.array(e_win), np.array(e_win)      # the pairs' a and e
+    assert np.all(ee > 0.0) and np.ptp(ee) > 0.0
+    sigma = a.std() / math.sqrt(len(a))
+    # b cancels up to the filter's response to it (order K H; a few % of e here)
+    assert abs(a.mean() - (k_true - 1.0) * ee.mean()) < 4 * sigma + 0.05 * ee.mean(), \
+        (a.mean(), ee.mean(), sigma)
