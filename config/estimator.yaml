@@ -114,7 +114,8 @@ fiducial_ins:
     adapt:
       # Process-noise adaptation (core/adaptation.py): one common factor on the four IMU noise
       # densities above, moved slowly so that the prior's error the markers show (the cross
-      # covariance of the markers of one image, which R does not enter) matches P. Off by
+      # covariance of the markers of one image, which R does not enter; with one marker in view,
+      # the correlation of its successive innovations) matches P. Off by
       # default: the densities above hold on the realistic profile; turn it on when yours are
       # unknown (started 10x off, it comes back within a factor of 2). Reported in /diagnostics
       # (adapt.noise_density_scale) and by `fiducial_ins run`; to freeze it, multiply the four
@@ -131,8 +132,9 @@ fiducial_ins:
       # Largest factor the adaptation may put on the configured densities. Range [1, 1000].
       # Default 20.
       max_scale: 20.0
-      # Frames with a cross term (two or more accepted markers) the window must hold before the
-      # factor may move. Range [1, 10000]. Default 10.
+      # Frames with a statistic (a cross term: two or more accepted markers; or, one marker in
+      # view, its lag term: the same marker in three or more successive frames) the window must
+      # hold before the factor may move. Range [1, 10000]. Default 10.
       min_frames: 10
       # After a start or recovery the factor does not move for this long [s]: a fresh filter's P
       # is its prior's, not Q's. Range [0, 600]. Default 2.0.

@@ -62,12 +62,17 @@ seed, `bench`-like 30 s runs, k over the run): the same k with the simulated map
 without (the one marker's b is a position offset the filter has absorbed), tuned hover 1.25,
 densities 10x 0.92, 0.1x 3.8; the figure-eight 1.4 / 1.07 / 2.7. Each pair enters the window
 as ``a + e`` against ``e`` (so that ``sum a / sum e`` is k again), clipped like a frame's cross
-term; the window's k weighs the frames' cross terms and the pairs by their expectations. Lag terms are taken only from frames with one accepted marker:
-one pair's a spreads 5-10 times its e (the realistic profile's sparse runs, against about 1 for a
-dense frame's cross term), so where a cross term exists it is the better statistic, and the dense
-map's behaviour stays the cross term's. A marker's track breaks when it is not the one accepted
-marker of an applied frame, when frames are more than ``MAX_LAG_GAP`` apart, and at every hold or
-restart.
+term; the window's k weighs the frames' cross terms and the pairs by their expectations.
+
+Lag terms are taken only from frames with one accepted marker; a frame with a cross term uses it
+alone. Why: the cross term is the stronger statistic where it exists (figure-eight, dense map, one
+seed, k over the run: 7.0 / 0.81 / 0.04 for densities 0.1x / 1x / 10x, where the lag terms say
+3.8 / 1.25 / 0.92 on the sparse hover: they see too large a Q only faintly, and read 1.4 on
+the tuned sparse figure-eight, whose NEES is honest; not from the map errors, the same without
+them; the cause is not known); the dense map's behaviour and cost stay as they were (a
+track costs two small solves per marker and frame). A marker's track breaks when it is not the one
+accepted marker of an applied frame, when frames are more than ``MAX_LAG_GAP`` apart, and at every
+hold or restart.
 
 Observability, what one scale can and cannot separate: marker positions observe position and
 attitude, and between two images their predicted covariance grows from the accelerometer's white

@@ -182,8 +182,8 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
               "densities", "", 1e-3, 1.0),
     ParamSpec("adapt.max_scale", 20.0, "largest factor the adaptation may put on the configured "
               "densities", "", 1.0, 1e3),
-    ParamSpec("adapt.min_frames", 10, "frames with a cross term the adaptation's window must hold "
-              "before the scale may move", "", 1, 10000),
+    ParamSpec("adapt.min_frames", 10, "frames with a statistic (a cross term, or one marker's lag "
+              "term) the adaptation's window must hold before the scale may move", "", 1, 10000),
     ParamSpec("adapt.settle", 2.0, "after a start or recovery the scale does not move for this "
               "long (a fresh filter's P is the prior's, not Q's)", "s", 0.0, 600.0),
     # ---- fusion (core/history.py, core/startup.py, core/policy.py) ----

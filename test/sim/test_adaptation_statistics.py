@@ -1,7 +1,8 @@
 """Issue 12 part 2, statistically: the IMU noise densities started 10x too small and 10x too
 large, process-noise adaptation brings the run-averaged pose NEES back inside [0.5, 2] x its dof
 within 20 s on the realistic profile (figure-eight, dense map) and keeps the accuracy within 1.5x
-of the well-tuned filter's; without it the same runs are far outside."""
+of the well-tuned filter's; without it the same runs are far outside. Over the sparse map (one
+marker in view: the lag terms alone) the same for densities 0.1x."""
 from dataclasses import replace
 
 import numpy as np
@@ -68,3 +69,40 @@ def test_adaptation_brings_the_nees_back_within_20_s(runs, tuned, factor):
     off, _, _ = monte_carlo(runs[:2], factor, False)
     off_late = off[GRID >= 20.0].mean()
     assert off_late > 24.0 if factor < 1 else off_late < 1.5, off_late
+
+
+@pytest.fixture(scope="module")
+def sparse_runs():
+    """Two 25 s hovers over the sparse map: one marker in view at a time, no cross term."""
+    return [simulate(StudyCase("hover", 30.0, "sparse").scenario(seed, 25.0, "realistic"))
+            for seed in range(2)]
+
+
+def test_one_marker_in_view_the_lag_terms_bring_too_small_densities_back(sparse_runs):
+    """Densities 0.1x over the sparse map, where the cross term never exists: the lag terms of
+    the one marker's successive innovations (core/adaptation.py) move the factor up and the
+    run-averaged pose NEES over 18-25 s back inside [0.5, 2] x dof; without adaptation the first
+    of the runs stays far outside."""
+    grid = np.arange(0.0, 25.0, 0.25)
+    late = grid >= 18.0
+
+    def nees(adapt, runs):
+        curves, scales, pairs = [], [], []
+        for run in runs:
+            params = {k: DEFAULTS[k] * 0.1 for k in NOISE}
+            params["adapt.process_noise"] = adapt
+            config = replace(EstimatorConfig.from_params(params), D_BI=run.estimator.D_BI)
+            rec = run_filter(run, FusionEstimator(config))
+            curves.append(np.interp(grid, rec.t - run.imu.t[0], pose_nees(rec)))
+            if adapt:
+                scales.append(rec.estimator.adapter.density_scale)
+                pairs.append(rec.estimator.adapter.lag_pairs)
+        return float(np.mean(curves, axis=0)[late].mean()), scales, pairs
+
+    on, scales, pairs = nees(True, sparse_runs)
+    assert all(p > 400 for p in pairs), pairs          # the lag terms were there
+    assert all(s > 3.0 for s in scales), scales
+    assert 3.0 <= on <= 12.0, on
+    # (6.2 with factors 10.8 and 6.9; one run unadapted: 82)
+    off, _, _ = nees(False, sparse_runs[:1])
+    assert off > 3.0 * on, (off, on)
