@@ -65,7 +65,9 @@ as ``a + e`` against ``e`` (so that ``sum a / sum e`` is k again), clipped like 
 term; the window's k weighs the frames' cross terms and the pairs by their expectations.
 
 Lag terms are taken only from frames with one accepted marker; a frame with a cross term uses it
-alone. Why: the cross term is the stronger statistic where it exists (figure-eight, dense map, one
+alone, and a window that holds ``adapt.min_frames`` frames with a cross term takes its k from
+them alone (with the lag terms in it too, densities 10x on the sparse figure-eight, 1-2 markers
+in view, came back less far: RMSE 1.83x the tuned filter's against 1.63x without them). Why: the cross term is the stronger statistic where it exists (figure-eight, dense map, one
 seed, k over the run: 7.0 / 0.81 / 0.04 for densities 0.1x / 1x / 10x, where the lag terms say
 3.8 / 1.25 / 0.92 on the sparse hover: they see too large a Q only faintly, and read 1.4 on
 the tuned sparse figure-eight, whose NEES is honest; not from the map errors, the same without
@@ -149,6 +151,7 @@ class ProcessNoiseAdapter:
         self._window: deque[float] = deque()      # the frames' stamps, and of each frame its
         self._a: deque[float] = deque()           # cross term a
         self._e: deque[float] = deque()           # and its expectation e
+        self._cross: deque[bool] = deque()        # a cross term (True) or lag terms
         self._t_last: float | None = None
         self._t_start = -math.inf
         self.last_ratio = math.nan         # k of the last window
@@ -175,7 +178,7 @@ class ProcessNoiseAdapter:
 
     def hold(self) -> None:
         """A recovery action (bias inflation): forget the window (it predates the larger P)."""
-        for d in (self._window, self._a, self._e):
+        for d in (self._window, self._a, self._e, self._cross):
             d.clear()
         self._t_last = None
         self._tracks.clear()
@@ -222,18 +225,22 @@ class ProcessNoiseAdapter:
                 self._window.append(t)
                 self._a.append(a)
                 self._e.append(e)
+                self._cross.append(len(idx) >= 2)
         elif lag:
             self._tracks.clear()
         while self._window and self._window[0] < t - c.adapt_window:
-            for d in (self._window, self._a, self._e):
+            for d in (self._window, self._a, self._e, self._cross):
                 d.popleft()
         dt = 0.0 if self._t_last is None else t - self._t_last
         self._t_last = t
         if len(self._window) < c.adapt_min_frames or dt <= 0.0:
             return False
         n = len(self._window)
-        ratio, var_k = _window_ratio_c(np.fromiter(self._a, float, n),
-                                       np.fromiter(self._e, float, n))
+        a_w, e_w = np.fromiter(self._a, float, n), np.fromiter(self._e, float, n)
+        cross = np.fromiter(self._cross, bool, n)
+        if c.adapt_min_frames <= cross.sum() < n:   # enough cross terms: they alone (docstring)
+            a_w, e_w = a_w[cross], e_w[cross]
+        ratio, var_k = _window_ratio_c(np.ascontiguousarray(a_w), np.ascontiguousarray(e_w))
         k = min(max(ratio, 1.0 / MAX_STEP_FACTOR), MAX_STEP_FACTOR)
         self.last_ratio = k
         # log k of a noisy k is low by var(k) / (2 k^2) on average (delta method; here bounded,
