@@ -235,9 +235,20 @@ def odometry_values(x: np.ndarray, P: np.ndarray | None, omega_B: Sequence[float
     out = np.empty(85)
     if P is None:
         P, gyro_var = _NO_COVARIANCE, 0.0
-    _FILL_ODOMETRY(np.asarray(x, float), np.asarray(P, float), np.asarray(omega_B, float),
-                   float(gyro_var), _ODOM_J, out)
+    _FILL_ODOMETRY(_read_only(x), _read_only(P), np.asarray(omega_B, float), float(gyro_var),
+                   _ODOM_J, out)
     return out
+
+
+def _read_only(a) -> np.ndarray:
+    """``a`` as a read-only float array: numba compiles one specialisation per writeability,
+    and the filter's estimates are read-only views (:func:`..core.fusion._frozen`) while other
+    callers pass arrays of their own; without this the first run compiled this step twice."""
+    a = np.asarray(a, float)
+    if a.flags.writeable:
+        a = a.view()
+        a.flags.writeable = False
+    return a
 
 
 _ODOM_J = np.zeros((12, N_STATE))            # rows: pose [r, theta_G], twist [v_B, omega_B]
@@ -292,11 +303,13 @@ def _compile_odometry():
     if not AVAILABLE:
         return _fill_odometry
     kernel = compiled(_fill_odometry)       # its callees (D and partials, quaternion) too
-    kernel(np.zeros(N_STATE), np.eye(N_STATE), np.zeros(3), 0.0, _ODOM_J, np.empty(85))  # load now
+    kernel(_read_only(np.zeros(N_STATE)), _read_only(np.eye(N_STATE)), np.zeros(3), 0.0,
+           _ODOM_J, np.empty(85))                                                    # load now
     return kernel
 
 
 _NO_COVARIANCE = np.zeros((N_STATE, N_STATE))
+_NO_COVARIANCE.flags.writeable = False
 _FILL_ODOMETRY = _compile_odometry()
 
 
