@@ -23,6 +23,7 @@ figure8:dense,hover:sparse``, ``--settle S`` (scored from S seconds after the fi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 from pathlib import Path
@@ -172,10 +173,20 @@ if __name__ == "__main__":
     ap.add_argument("--settle", type=float, default=SETTLE_S,
                     help="score from this long after the EKF's first output [s] (one table: "
                          "e.g. 10 for issue 12's 'the accuracy then', t_d estimated in 10 s)")
+    ap.add_argument("--map-error", type=float, default=None, metavar="SIGMA",
+                    help="the realistic profile's map error per axis [m] instead of its 0.002 "
+                         "(0: an exact map; the filter's map.position_sigma stays the default)")
     a = ap.parse_args()
     n_workers = max(1, min(2, os.cpu_count() or 1))
     chosen = parse_cases(a.cases) if a.cases else CASES
-    if a.robustness:
+    if a.map_error is not None:       # the worker processes are forked: they see it too
+        from fiducial_ins_ros.sim import profiles
+
+        profiles.PROFILES["realistic"] = dataclasses.replace(profiles.REALISTIC,
+                                                             map_error_sigma=a.map_error)
+        print(profile_table("realistic", a.runs, n_workers, off_params(1.0), chosen,
+                            a.settle)[0])
+    elif a.robustness:
         print(robustness(a.runs, chosen, n_workers))
     elif a.noise_factor is not None or a.camera_delay or a.adapt or a.estimate_time_offset:
         chosen = [StudyCase(c.trajectory, c.camera_rate, c.map_name, a.camera_delay)
