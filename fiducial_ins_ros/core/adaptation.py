@@ -149,7 +149,7 @@ class ProcessNoiseAdapter:
         self._log_min = 2.0 * math.log(config.adapt_scale_bounds[0])
         self._log_max = 2.0 * math.log(config.adapt_scale_bounds[1])
         self._window: deque[float] = deque()      # the frames' stamps, and of each frame its
-        self._a: deque[float] = deque()           # cross term a
+        self._a: deque[float] = deque()           # cross term a (lag pairs: a + e)
         self._e: deque[float] = deque()           # and its expectation e
         self._cross: deque[bool] = deque()        # a cross term (True) or lag terms
         self._t_last: float | None = None
@@ -191,9 +191,10 @@ class ProcessNoiseAdapter:
         augmented prior, 16 states, and ``innovations`` given: :meth:`.policy.FaultPolicy.
         after_update`). ``innovations``: measurement
         (7)'s ``(nu, S, H)`` of the frame's accepted markers at that prior, in their order
-        (:func:`.ekf.position_innovations`), if the caller has them already. ``P_post``: the
-        filter's covariance after this frame's update; without it no lag terms (module
-        docstring), only the cross terms of frames with two or more accepted markers."""
+        (:func:`.ekf.position_innovations`), if the caller has them already (with t_d it must:
+        they need the update's motion). ``P_post``: the filter's covariance after this frame's
+        update, with t_d appended like the prior; without it no lag terms (module docstring),
+        only the cross terms of frames with two or more accepted markers."""
         c = self.config
         t = fu.t
         self._frames += 1
@@ -204,6 +205,9 @@ class ProcessNoiseAdapter:
         lag = P_post is not None
         if len(idx) >= (1 if lag else 2):
             if innovations is None:     # measurement (7)'s innovations at the prior
+                if np.shape(x_prior)[0] != N_STATE:
+                    raise ValueError("with t_d in the prior, observe() needs the innovations "
+                                     "the update used (policy.FaultPolicy.after_update)")
                 innovations = position_innovations(x_prior, P_prior,
                                                    [frame.observations[i] for i in idx], D_CB,
                                                    c.r_B_CB)
@@ -369,9 +373,11 @@ def interval_transition(G, A, dt):
 def lag_pair(w, Li, H, d_prev, Li_prev, D_prev, A_prev, dt):
     """One marker's lag term ``(a, e)`` (module docstring): ``w = L_{k+1}^-1 nu_{k+1}``, its
     ``Li = L_{k+1}^-1`` and H (3, n) at frame k+1; of frame k ``d_prev = L_k^-1 (nu_k -
-    nu_{k-1})``, ``Li_prev = L_k^-1``, ``D_prev = G_k - T_k Phi_{k-1} G_{k-1}`` (n, 3) and
-    ``A_prev = A(alpha_k)``; dt the interval from k to k+1. ``E[a] = (k - 1) e``."""
-    J = interval_transition(D_prev, A_prev, dt)          # Phi_k (G_k - T_k Phi_{k-1} G_{k-1})
+    m_k)`` (m_k the track's running mean of its innovations before k), ``Li_prev = L_k^-1``,
+    ``D_prev = G_k - M_k`` (n, 3: the cross covariance of the state error with nu_k less that
+    with m_k) and ``A_prev = A(alpha_k)``; dt the interval from k to k+1.
+    ``E[a] = (k - 1) e``."""
+    J = interval_transition(D_prev, A_prev, dt)          # Phi_k (G_k - M_k)
     e = float(np.trace(Li @ H @ J @ Li_prev.T))
     return float(w @ d_prev), e
 

@@ -89,8 +89,10 @@ class FaultPolicy:
         action (a ``recover`` is the caller's to carry out, :meth:`recovery_start`). With t_d
         both judge the frame on the augmented prior the update used (:func:`.time_offset.
         augmented`, :func:`.ekf.position_innovations`)."""
-        if time_offset is not None:
+        P_post = ekf.P
+        if time_offset is not None:       # the prior and the posterior both with t_d appended
             x_prior, P_prior = augmented(x_prior, P_prior, time_offset)
+            P_post = augmented(ekf.x, ekf.P, ekf.time_offset)[1]
         inn = self._accepted_innovations(frame, fu, x_prior, P_prior, motion)
         action = (self.recovery.check(frame, fu, (x_prior, P_prior), inn)
                   if self.recovery is not None else None)
@@ -98,7 +100,7 @@ class FaultPolicy:
         if a is not None:
             if action is not None:
                 a.hold()
-            elif a.observe(frame, fu, x_prior, P_prior, self.config.D_CB, inn, ekf.P):
+            elif a.observe(frame, fu, x_prior, P_prior, self.config.D_CB, inn, P_post):
                 ekf.set_process_noise_scale(a.scale)
         if action is not None and action.kind == "inflate":
             self._inflate_biases(ekf)

@@ -106,3 +106,19 @@ def test_one_marker_in_view_the_lag_terms_bring_too_small_densities_back(sparse_
     # (6.2 with factors 10.8 and 6.9; one run unadapted: 82)
     off, _, _ = nees(False, sparse_runs[:1])
     assert off > 3.0 * on, (off, on)
+
+
+def test_lag_terms_with_the_time_offset_estimated(sparse_runs):
+    """t_d estimated and the adaptation on over the sparse map: the lag terms read the
+    posterior with t_d appended, as the prior (a 15-state posterior against the 16-state
+    prior raised ValueError at the first one-marker frame, found in review)."""
+    run = sparse_runs[0]
+    params = {"adapt.process_noise": True, "camera.estimate_time_offset": True}
+    config = replace(EstimatorConfig.from_params(params), D_BI=run.estimator.D_BI)
+    rec = run_filter(run, FusionEstimator(config))
+    adapter = rec.estimator.adapter
+    assert adapter.lag_pairs > 100, adapter.lag_pairs
+    assert np.isfinite(rec.x).all() and np.isfinite(adapter.density_scale)
+    assert rec.estimator.ekf.time_offset is not None
+    # the honest filter's factor stays near 1 (no cross term here: the lag terms alone)
+    assert 0.3 < adapter.density_scale < 3.0, adapter.density_scale
