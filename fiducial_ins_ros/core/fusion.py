@@ -169,6 +169,12 @@ class FusionEstimator:
         return self.estimate()
 
     # ---- marker frames --------------------------------------------------------------------
+    def camera_shift(self) -> float:
+        """t_d [s], what a camera stamp gets added to reach the IMU clock now: the estimate
+        (:mod:`.time_offset`) or ``camera.time_offset``."""
+        td = self.ekf.time_offset
+        return self.config.camera_time_offset if td is None else td.mean
+
     def add_markers(self, frame: MarkerFrame) -> FrameUpdate | None:
         """Feed one image's markers. Returns the update result when applied now, None when the
         frame waits for the IMU, initialised the filter, or was rejected (see counters)."""
@@ -176,8 +182,7 @@ class FusionEstimator:
             self.counters["frame_non_finite_stamp"] += 1
             return None
         frame = with_map_uncertainty(frame, self.config.map_position_sigma)
-        td = self.ekf.time_offset                   # estimated (core/time_offset) or the prior
-        shift = self.config.camera_time_offset if td is None else td.mean
+        shift = self.camera_shift()
         if shift:                                   # onto the IMU clock: t_IMU = t_cam + t_d
             frame = replace(frame, t=frame.t + shift, time_offset=frame.time_offset + shift)
         if not self.ekf.initialized:

@@ -437,15 +437,14 @@ class EstimatorNode(Node):
                         break
                     self._imu_arrival(got[1])
                     self._on_imu(got[0])
+                if self._max_wait > 0.0:    # reproducible mode: most samples go from here
+                    self._drain_imu_lag()
             except Exception as e:          # context shut down under us (SIGINT), or a bug
                 if self._stop or not self.context.ok():
                     return
                 self.get_logger().error(f"IMU thread: {type(e).__name__}: {e}",
                                         throttle_duration_sec=5.0)
                 time.sleep(0.01)
-                continue
-            if self._max_wait > 0.0:
-                self._drain_imu_lag()
 
     def _imu_arrival(self, info: dict) -> None:
         """Transport figures of one IMU message from its rmw message info: publish -> received
@@ -483,10 +482,11 @@ class EstimatorNode(Node):
         lag = self._imu_lag
         now = time.monotonic()
         silent = now - self._last_imu_wall > 0.3
+        newest = self._newest_image_t + self.pipe.fusion.camera_shift()   # on the IMU clock
         while lag:
             sample, arrived = lag[0]
             if not silent and (len(lag) <= self._imu_lag_n or (
-                    self._newest_image_t <= sample.t and now - arrived < self._max_wait)):
+                    newest <= sample.t and now - arrived < self._max_wait)):
                 return
             lag.popleft()
             self._process_imu(sample, time.perf_counter())
@@ -522,8 +522,9 @@ class EstimatorNode(Node):
     def _wait_for_detection(self, t: float) -> None:
         """Reproducible mode: hold this IMU sample until older images are applied (bounded)."""
         deadline = time.monotonic() + self._max_wait
+        t_cam = t - self.pipe.fusion.camera_shift()     # images are held by their camera stamp
         with self._cond:
-            while self._in_detection and min(self._in_detection) <= t:
+            while self._in_detection and min(self._in_detection) <= t_cam:
                 left = deadline - time.monotonic()
                 if left <= 0.0:
                     self.pipe.count_rejection("imu_wait_for_detection_timeout")
@@ -547,8 +548,10 @@ class EstimatorNode(Node):
             self._in_detection.append(t)
             self._dispatch()
             self._cond.notify_all()
-        if self._max_wait > 0.0 and t > self._newest_image_t:
-            self._newest_image_t = t            # reproducible mode: IMU samples before t may go
+        if self._max_wait > 0.0:
+            # reproducible mode: IMU samples before t may go (the newest, not the largest, stamp:
+            # after a bag restarted the stamps start again; one out of order only holds longer)
+            self._newest_image_t = t
             if self._imu_reader == "thread":
                 self._imu_wake.trigger_guard_condition()
 

@@ -78,7 +78,7 @@ def _check_biases(got: list, odom_stamps: set, n_images: int) -> None:
     """One bias message per applied marker frame (at most one per image; a frame applied by
     the IMU thread is published with the next result), stamped with an IMU stamp, in base_link,
     with positive definite covariances, near the sim's small gyro biases."""
-    assert n_images * 0.3 <= len(got) < n_images, (len(got), n_images)
+    assert n_images * 0.3 <= len(got) <= n_images, (len(got), n_images)
     stamps = [m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec for m in got]
     assert np.all(np.diff(stamps) >= 0)        # two frames may be applied at one IMU stamp
     assert set(stamps) <= odom_stamps           # the estimate's stamp: an IMU stamp
@@ -115,7 +115,7 @@ def test_synthetic_rate_convergence_diagnostics_reset_and_sim_restart(tmp_path, 
             odom1, truth1 = list(probe.odom), list(probe.truth)
         with bias_lock:
             biases1 = list(biases)
-        _check_biases(biases1, {r.stamp_ns for r in odom1}, 5 * 30)
+        _check_biases(biases1, {r.stamp_ns for r in odom1}, 5 * 30 + 1)
         # odometry at the IMU rate: one per IMU sample the estimator took once initialised,
         # from the first image it detected a marker in (at the start, and after the reset) to
         # the sim's last sample. How late that image comes depends on the machine (a busy
@@ -155,6 +155,7 @@ def test_synthetic_rate_convergence_diagnostics_reset_and_sim_restart(tmp_path, 
             odom2 = probe.odom[n1:]
         n_imu2 = int(v["imu_received"]) - n_imu1
         stamps2 = np.array([r.stamp_ns for r in odom2])
+        # the restarted sim repeats the first run's stamps exactly (hence truth_by_stamp below)
         _assert_covers(stamps2, truth1[0].stamp_ns, truth1[-1].stamp_ns, v)
         assert len(odom2) >= n_imu2 - INIT_WITHIN_NS // 5_000_000, (len(odom2), n_imu2)
         assert n_imu2 >= N_IMU - 5 - int(v.get("imu_lost_before_take", 0)), (len(odom2), n_imu2)
