@@ -179,13 +179,17 @@ if __name__ == "__main__":
     a = ap.parse_args()
     n_workers = max(1, min(2, os.cpu_count() or 1))
     chosen = parse_cases(a.cases) if a.cases else CASES
-    if a.map_error is not None:       # the worker processes are forked: they see it too
+    if a.map_error is not None:
+        import multiprocessing
+
         from fiducial_ins_ros.sim import profiles
 
         profiles.PROFILES["realistic"] = dataclasses.replace(profiles.REALISTIC,
                                                              map_error_sigma=a.map_error)
-        print(profile_table("realistic", a.runs, n_workers, off_params(1.0), chosen,
-                            a.settle)[0])
+        # forked workers see the replaced profile; spawned ones would not: then one process
+        forked = multiprocessing.get_start_method() == "fork"
+        print(profile_table("realistic", a.runs, n_workers if forked else 1, off_params(1.0),
+                            chosen, a.settle)[0])
     elif a.robustness:
         print(robustness(a.runs, chosen, n_workers))
     elif a.noise_factor is not None or a.camera_delay or a.adapt or a.estimate_time_offset:

@@ -547,14 +547,14 @@ class MarkerDetector:
             c = decoded.mean(1, keepdims=True)
             for q in np.rint(c + 1.3 * (decoded - c)).astype(np.int32):
                 cv2.fillConvexPoly(dark, q, 0)
-        # outer boundaries only (RETR_CCOMP's top level): the holes a tag's white cells make
-        # in its black square are no tags
+        # RETR_CCOMP's top level: outer boundaries, and dark blobs inside a hole (a tag's
+        # inner black cells), which the perimeter floor below leaves out
         contours, hierarchy = cv2.findContours(dark, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
         if not contours:
             return np.zeros((0, 4, 2))
         outer = hierarchy[0, :, 3] < 0
-        # perimeter in contour pixels: 4 edges of 8 px up to 4 of redecode_max_edge_px
-        # with some slack
+        # perimeter in contour pixels (CHAIN_APPROX_NONE: about 4 (edge - 1)): from edges of
+        # about 9 px up to 4 of redecode_max_edge_px with some slack
         lo, hi = 32, int(5 * cfg.redecode_max_edge_px)
         out = []
         for c, top in zip(contours, outer.tolist()):
