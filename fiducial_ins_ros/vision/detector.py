@@ -283,7 +283,6 @@ class MarkerDetector:
                                                    self.config.aruco_parameters(w))
                            for w in self.config.windows]
         self._mapped = set(int(i) for i in marker_map.ids)
-        self._codes: dict[int, np.ndarray] = {}
 
     def detect(self, image: np.ndarray) -> Detections:
         """Detect, decode and refine. Raises InputRejected for an unusable image."""
@@ -413,7 +412,7 @@ class MarkerDetector:
         0-2 cells nearly always; a wrong decoding (a pattern within ArucoDetector's error
         correction of some code on its coarser sampling) in 10-27 on the rendered frames."""
         bits, det_ok = self._read_cells(image, quads)
-        expected = np.stack([self._code(int(i)) for i in ids])
+        expected = self._code_table()[np.asarray(ids, int)]
         errors = (bits != expected).sum(axis=(1, 2))
         errors[~det_ok] = self.cells * self.cells
         return errors
@@ -470,18 +469,18 @@ class MarkerDetector:
             c = self._centres = np.stack((gx.ravel(), gy.ravel(), np.ones(gx.size)))
         return c
 
-    def _code(self, marker_id: int) -> np.ndarray:
-        """Cells (cells, cells) bool of ``marker_id``, white True, with its black border."""
-        code = self._codes.get(marker_id)
-        if code is None:
+    def _code_table(self) -> np.ndarray:
+        """Cells (N, cells, cells) bool of every code of the dictionary (white True, black border
+        included), built once: the code check looks a frame's ids up in one indexing step."""
+        table = getattr(self, "_table", None)
+        if table is None:
             ms = self.cells - 2
-            inner = self.dictionary.getBitsFromByteList(
-                self.dictionary.bytesList[marker_id:marker_id + 1], ms).reshape(ms, ms) > 0
-            code = np.zeros((self.cells, self.cells), bool)
-            code[1:-1, 1:-1] = inner
-            self._codes[marker_id] = code
-        return code
-
+            bits = _code_words(self.marker_map.dictionary)[:, None] >> np.arange(
+                ms * ms, dtype=np.uint64) & np.uint64(1)
+            table = np.zeros((bits.shape[0], self.cells, self.cells), bool)
+            table[:, 1:-1, 1:-1] = bits.reshape(-1, ms, ms) > 0
+            self._table = table
+        return table
 
     def aruco_candidates(self, image: np.ndarray) -> tuple[list[int], np.ndarray]:
         """ArucoDetector's decoded markers in ``image`` (checked uint8 mono) over every
@@ -552,16 +551,16 @@ class MarkerDetector:
         contours, hierarchy = cv2.findContours(dark, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
         if not contours:
             return np.zeros((0, 4, 2))
-        outer = hierarchy[0, :, 3] < 0
         # perimeter in contour pixels: 4 edges of 8 px up to 4 of redecode_max_edge_px
         # with some slack
         lo, hi = 32, int(5 * cfg.redecode_max_edge_px)
+        length = np.fromiter(map(len, contours), np.int64, len(contours))
         out = []
-        for c, top in zip(contours, outer.tolist()):
-            if top and lo <= len(c) <= hi:
-                a = cv2.approxPolyDP(c, _SMALL_QUAD_EPS * len(c), True)
-                if len(a) == 4 and cv2.isContourConvex(a):
-                    out.append(a)
+        for i in np.flatnonzero((hierarchy[0, :, 3] < 0) & (length >= lo)
+                                & (length <= hi)).tolist():
+            a = cv2.approxPolyDP(contours[i], _SMALL_QUAD_EPS * int(length[i]), True)
+            if len(a) == 4 and cv2.isContourConvex(a):
+                out.append(a)
         if not out:
             return np.zeros((0, 4, 2))
         q = np.array(out, np.float64).reshape(-1, 4, 2)
@@ -636,15 +635,15 @@ _SMALL_QUAD_EPS = 0.045      # approxPolyDP tolerance of the small-quad contours
 
 
 def _minmax_dark(image: np.ndarray, k: int, min_contrast: float) -> np.ndarray:
-    """uint8 mask (1 dark) of the pixels below the mean of the local min and max over a
-    ``k`` x ``k`` window, where that max and min differ by at least ``min_contrast``
+    """uint8 mask (255 dark, else 0) of the pixels below the mean of the local min and max
+    over a ``k`` x ``k`` window, where that max and min differ by at least ``min_contrast``
     (AprilTag 3's threshold, per pixel rather than per tile)."""
     ker = np.ones((k, k), np.uint8)
     hi, lo = cv2.dilate(image, ker), cv2.erode(image, ker)
     mid = cv2.addWeighted(hi, 0.5, lo, 0.5, 0.0)
     dark = cv2.compare(image, mid, cv2.CMP_LT)
     contrast = cv2.compare(cv2.subtract(hi, lo), float(min_contrast), cv2.CMP_GE)
-    return cv2.bitwise_and(dark, contrast, dst=dark) // 255
+    return cv2.bitwise_and(dark, contrast, dst=dark)
 
 
 def _unique_quads(quads: np.ndarray, max_corner_px: float) -> np.ndarray:
@@ -675,11 +674,27 @@ def _unique_quads(quads: np.ndarray, max_corner_px: float) -> np.ndarray:
 
 def _inside_any(points: np.ndarray, quads: np.ndarray) -> np.ndarray:
     """(m,) bool: each point (m, 2) lies inside (or on) at least one of the convex quads
-    (n, 4, 2), whichever their winding."""
-    d = quads.take(_NEXT, axis=1) - quads                                   # (n, 4, 2)
-    rel = points[:, None, None, :] - quads[None]                            # (m, n, 4, 2)
-    cross = d[None, ..., 0] * rel[..., 1] - d[None, ..., 1] * rel[..., 0]   # (m, n, 4)
-    return ((cross >= 0).all(-1) | (cross <= 0).all(-1)).any(-1)
+    (n, 4, 2), whichever their winding. Only the (point, quad) pairs whose point lies in the
+    quad's bounding box are tested (a far frame pairs hundreds of undecoded contours with
+    hundreds of decoded ones, nearly all far apart: the m x n x 4 cross products cost
+    10-15 ms there)."""
+    m = points.shape[0]
+    inside = np.zeros(m, bool)
+    if m == 0 or quads.shape[0] == 0:
+        return inside
+    lo, hi = quads.min(1), quads.max(1)                                     # (n, 2)
+    px, py = points[:, 0:1], points[:, 1:2]
+    pi, qi = np.nonzero((px >= lo[:, 0]) & (px <= hi[:, 0])
+                        & (py >= lo[:, 1]) & (py <= hi[:, 1]))              # in a box
+    if pi.size == 0:
+        return inside
+    q = quads[qi]                                                           # (p, 4, 2)
+    d = q.take(_NEXT, axis=1) - q
+    rel = points[pi][:, None, :] - q
+    cross = d[..., 0] * rel[..., 1] - d[..., 1] * rel[..., 0]               # (p, 4)
+    hit = (cross >= 0).all(-1) | (cross <= 0).all(-1)
+    inside[pi[hit]] = True
+    return inside
 
 
 def _merge_coincident(ids: np.ndarray, quads: np.ndarray, refined: np.ndarray,
@@ -695,25 +710,18 @@ def _merge_coincident(ids: np.ndarray, quads: np.ndarray, refined: np.ndarray,
         return ids, quads, refined
     order = np.argsort(~refined, kind="stable")           # refined first
     ids, quads, refined = ids[order], quads[order], refined[order]
+    # pairs (a, b), a before b in priority order, of the same id, in order of a then b
+    a, b = np.nonzero(np.triu(ids[:, None] == ids[None, :], 1))
+    if max_corner_px is None:
+        c = quads.mean(axis=1)
+        edge = np.linalg.norm(quads - np.roll(quads, 1, axis=1), axis=2).mean(axis=1)
+        close = np.linalg.norm(c[a] - c[b], axis=1) < 0.25 * np.minimum(edge[a], edge[b])
+    else:
+        close = np.linalg.norm(quads[a] - quads[b], axis=2).max(axis=1) < max_corner_px
     keep = np.ones(ids.size, bool)
-    by_id = np.argsort(ids, kind="stable")                # each id's copies, refined first
-    starts = np.flatnonzero(np.r_[True, ids[by_id][1:] != ids[by_id][:-1]])
-    for members in np.split(by_id, starts[1:]):
-        if members.size < 2:
-            continue
-        q = quads[members]
-        if max_corner_px is None:
-            c = q.mean(axis=1)
-            edge = np.linalg.norm(q - np.roll(q, 1, axis=1), axis=2).mean(axis=1)
-            close = (np.linalg.norm(c[:, None] - c[None], axis=2)
-                     < 0.25 * np.minimum(edge[:, None], edge[None]))
-        else:
-            close = np.linalg.norm(q[:, None] - q[None], axis=3).max(axis=2) < max_corner_px
-        for i in range(members.size):                     # in priority order
-            if keep[members[i]]:
-                later = close[i].copy()
-                later[:i + 1] = False
-                keep[members[later]] = False
+    for i, j in zip(a[close].tolist(), b[close].tolist()):
+        if keep[i]:                                       # a kept copy drops its later ones
+            keep[j] = False
     return ids[keep], quads[keep], refined[keep]
 
 

@@ -306,3 +306,78 @@ def test_unique_quads_matches_the_pairwise_rule():
     expected = pairwise(quads, 1.5)
     assert 40 <= len(kept) < len(quads)
     np.testing.assert_array_equal(kept, expected)
+
+
+def test_inside_any_matches_every_pair_tested():
+    """_inside_any (only the pairs whose point is in the quad's bounding box tested) gives what
+    testing each point against every quad gives: points inside, on an edge, on a corner and
+    outside of quads of both windings, near and far."""
+    from fiducial_ins_ros.vision.detector import _NEXT, _inside_any
+
+    def every_pair(points, quads):
+        out = np.zeros(len(points), bool)
+        for k, p in enumerate(points):
+            for q in quads:
+                d = q[_NEXT] - q
+                cross = d[:, 0] * (p[1] - q[:, 1]) - d[:, 1] * (p[0] - q[:, 0])
+                out[k] |= bool((cross >= 0).all() or (cross <= 0).all())
+        return out
+
+    rng = np.random.default_rng(5)
+    square = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
+    quads = np.array([square[::1 - 2 * int(rng.integers(0, 2))] + c
+                      + rng.normal(0.0, 1.0, (4, 2)) for c in rng.uniform(0, 200, (30, 2))])
+    points = np.concatenate((rng.uniform(-10, 210, (400, 2)), quads[:, 0],
+                             0.5 * (quads[:, 0] + quads[:, 1]), quads.mean(1)))
+    got = _inside_any(points, quads)
+    expected = every_pair(points, quads)
+    assert 60 < expected.sum() < len(points)
+    np.testing.assert_array_equal(got, expected)
+    assert not _inside_any(points, np.zeros((0, 4, 2))).any()
+    assert _inside_any(np.zeros((0, 2)), quads).shape == (0,)
+
+
+def test_merge_coincident_matches_the_per_id_rule():
+    """_merge_coincident (all same-id pairs at once) keeps what the rule applied id by id keeps:
+    copies in priority order (refined first, then as given), each kept copy dropping the later
+    ones close to it (centres within a quarter of the edge, or all corners within
+    max_corner_px), a dropped copy dropping none."""
+    from fiducial_ins_ros.vision.detector import _merge_coincident
+
+    def per_id(ids, quads, refined, max_corner_px):
+        order = np.argsort(~refined, kind="stable")
+        ids, quads, refined = ids[order], quads[order], refined[order]
+        keep = np.ones(ids.size, bool)
+        for a in range(ids.size):
+            if not keep[a]:
+                continue
+            for b in range(a + 1, ids.size):
+                if ids[b] != ids[a]:
+                    continue
+                if max_corner_px is None:
+                    edge = [np.linalg.norm(q - np.roll(q, 1, axis=0), axis=1).mean()
+                            for q in (quads[a], quads[b])]
+                    close = (np.linalg.norm(quads[a].mean(0) - quads[b].mean(0))
+                             < 0.25 * min(edge))
+                else:
+                    close = np.linalg.norm(quads[a] - quads[b], axis=1).max() < max_corner_px
+                if close:
+                    keep[b] = False
+        return ids[keep], quads[keep], refined[keep]
+
+    rng = np.random.default_rng(8)
+    square = np.array([[0.0, 0.0], [20.0, 0.0], [20.0, 20.0], [0.0, 20.0]])
+    ids, quads = [], []
+    for i, c in enumerate(rng.uniform(0, 300, (25, 2))):
+        for _ in range(rng.integers(1, 6)):          # near and far copies, some ids twice
+            ids.append(i % 18)
+            sigma = rng.choice((0.3, 1.0, 3.0))
+            quads.append(square * rng.uniform(0.95, 1.05) + c + rng.normal(0.0, sigma, (4, 2)))
+    ids, quads = np.array(ids), np.array(quads)
+    refined = rng.random(ids.size) < 0.6
+    for max_corner_px in (None, 1.5, 4.0):
+        got = _merge_coincident(ids, quads, refined, max_corner_px)
+        expected = per_id(ids, quads, refined, max_corner_px)
+        assert len(set(ids.tolist())) <= got[0].size < ids.size
+        for g, e in zip(got, expected):
+            np.testing.assert_array_equal(g, e)
