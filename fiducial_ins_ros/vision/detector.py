@@ -37,7 +37,8 @@ border ArucoDetector's mean threshold leaves open, or joins to a dark neighbour 
 AprilTag 3's 47 photograph tags: its corner touches the floor, darker than the mean beside a
 white line), is closed in a min/max threshold (AprilTag 3's: below the mean of the local
 minimum and maximum, where they differ enough); the outer four-corner contours of that
-threshold, outside the decoded markers, go to the second pass with ArucoDetector's.
+threshold, outside the decoded markers, go to the second pass with ArucoDetector's (in a
+frame with something small: a small undecoded contour or a small decoded marker).
 
 Corners are in OpenCV's ArUco order (top-left, top-right, bottom-right, bottom-left of the
 printed marker) and pixel-centre convention (integer coordinates are pixel centres). No rclpy.
@@ -171,7 +172,10 @@ class DetectorConfig:
     71.7 %); small_quad_min_contrast: the local max - min [DN] below which a pixel is not
     dark (20; 40 halves the contours on the far renders and finds 70.9 %). It costs a
     contour pass over the frame's dark pixels (decoded markers blanked out first), about a
-    tenth of ArucoDetector's time on the realistic renders (BENCHMARKS.md, real photographs);
+    tenth of ArucoDetector's time on the realistic renders, 5-10 % of detection +
+    measurement on the clean benchmark frames; it runs only in a frame with a small
+    undecoded contour or a small decoded marker (:meth:`MarkerDetector._undecoded`;
+    BENCHMARKS.md, real photographs);
     refine_iterations: re-centred fine passes after the coarse one (one is enough: a second
     changed the median corner error by < 0.001 px on the rendered frames); use_aruco3: ArucoDetector's faster
     pyramid search (misses small markers; off by default).
@@ -327,7 +331,7 @@ class MarkerDetector:
         id_list, quads, rejected = self._aruco_pass(image)
         undecoded = np.zeros((0, 4, 2))
         if self.config.refine and self.config.redecode_max_edge_px > 0:
-            undecoded = self._undecoded(rejected, quads, self._small_quads(image, quads))
+            undecoded = self._undecoded(rejected, quads, image)
         if len(self._detectors) > 1 and len(id_list) > 1:
             # the same contour found in several windows (corners on the same or adjacent
             # pixels): refine and check it once (copies that differ, e.g. a ring's inner
@@ -505,28 +509,32 @@ class MarkerDetector:
         return id_list, quads, rej
 
     def _undecoded(self, rejected: np.ndarray, decoded: np.ndarray,
-                   small: np.ndarray | None = None) -> np.ndarray:
+                   image: np.ndarray | None = None) -> np.ndarray:
         """The second pass's candidates (module docstring) among the contours ArucoDetector
         could not decode, ``rejected`` (m, 4, 2): the small ones (mean edge <=
         ``redecode_max_edge_px``) that lie inside no decoded quad (``decoded`` (n, 4, 2): not
-        a cell of a found marker), then the small-quad finder's ``small`` (k, 4, 2; found
-        outside the decoded quads already, :meth:`_small_quads`), each contour once (several
-        windows find it, and the finder mostly the same ones again)."""
+        a cell of a found marker), then, when ``image`` is given and the frame has small
+        things (such a contour, or a decoded quad that small), the small-quad finder's quads
+        in ``image`` (:meth:`_small_quads`, found outside the decoded quads already), each
+        contour once (several windows find it, and the finder mostly the same ones again).
+
+        The finder is skipped in a frame with nothing small: it skipped 16 / 35 / 33 of the
+        100 clean benchmark frames at ~5 / ~20 / ~50 markers (30-120 px markers) and 1 of the
+        72 realistic renders of 10-40 px markers, none of AprilTag 3's photographs; of those
+        skipped it changed the detections in one (a marker cut by the image border, 0.5 px
+        from its edge, no longer decoded). It saves 1-2.5 % of a benchmark frame's
+        detection + measurement time (BENCHMARKS.md, real photographs)."""
         cfg = self.config
         if cfg.redecode_max_edge_px <= 0:
             return np.zeros((0, 4, 2))
-        parts = []
-        for quads, check_inside in ((rejected, True), (small, False)):
-            if quads is None or quads.shape[0] == 0:
-                continue
-            edge = np.sqrt(((quads - quads.take(_NEXT, axis=1)) ** 2).sum(-1)).mean(1)
-            cand = quads[edge <= cfg.redecode_max_edge_px]
-            if check_inside and cand.shape[0] and decoded.shape[0]:
-                cand = cand[~_inside_any(cand.mean(1), decoded)]
-            parts.append(cand)
-        if not parts:
-            return np.zeros((0, 4, 2))
-        return _unique_quads(np.concatenate(parts), 1.5)
+        cand = rejected[_mean_edge(rejected) <= cfg.redecode_max_edge_px]
+        if cand.shape[0] and decoded.shape[0]:
+            cand = cand[~_inside_any(cand.mean(1), decoded)]
+        if image is not None and (cand.shape[0] or
+                                  (_mean_edge(decoded) <= cfg.redecode_max_edge_px).any()):
+            small = self._small_quads(image, decoded)
+            cand = np.concatenate((cand, small[_mean_edge(small) <= cfg.redecode_max_edge_px]))
+        return _unique_quads(cand, 1.5)
 
     def _small_quads(self, image: np.ndarray, decoded: np.ndarray) -> np.ndarray:
         """The small tags' quads whose contour ArucoDetector's mean threshold does not close
@@ -644,6 +652,11 @@ def _minmax_dark(image: np.ndarray, k: int, min_contrast: float) -> np.ndarray:
     dark = cv2.compare(image, mid, cv2.CMP_LT)
     contrast = cv2.compare(cv2.subtract(hi, lo), float(min_contrast), cv2.CMP_GE)
     return cv2.bitwise_and(dark, contrast, dst=dark)
+
+
+def _mean_edge(quads: np.ndarray) -> np.ndarray:
+    """Mean edge length (n,) [px] of quads (n, 4, 2)."""
+    return np.sqrt(((quads - quads.take(_NEXT, axis=1)) ** 2).sum(-1)).mean(1)
 
 
 def _unique_quads(quads: np.ndarray, max_corner_px: float) -> np.ndarray:

@@ -381,3 +381,41 @@ def test_merge_coincident_matches_the_per_id_rule():
         assert len(set(ids.tolist())) <= got[0].size < ids.size
         for g, e in zip(got, expected):
             np.testing.assert_array_equal(g, e)
+
+
+def test_small_quad_finder_runs_only_in_a_frame_with_something_small(dense_map, camera,
+                                                                     monkeypatch):
+    """The second pass's candidates: the finder's quads (up to redecode_max_edge_px) join the
+    small undecoded contours outside the decoded markers when the frame has such a contour
+    or a decoded marker that small; with only large decoded markers and no small contour the
+    finder is not run."""
+    from fiducial_ins_ros.vision.detector import _unique_quads
+
+    det = MarkerDetector(dense_map, camera)
+    square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    large = np.array([square * 60.0 + (100.0, 100.0), square * 50.0 + (300.0, 200.0)])
+    small_decoded = square[None] * 14.0 + (400.0, 50.0)
+    found = np.array([square * 12.0 + (20.0, 30.0), square * 40.0 + (200.0, 400.0),
+                      square * 12.0 + (20.4, 30.3)])                # a 40 px one, a repeat
+    calls = []
+
+    def finder(image, decoded):
+        calls.append(decoded.shape[0])
+        return found
+
+    monkeypatch.setattr(det, "_small_quads", finder)
+    image = np.zeros((480, 640), np.uint8)
+    inside = square[None] * 10.0 + (120.0, 120.0)                   # a cell of a decoded one
+    outside = square[None] * 16.0 + (500.0, 300.0)
+    big_rejected = square[None] * 45.0 + (500.0, 50.0)
+    for rejected, decoded, runs in ((np.concatenate((inside, big_rejected)), large, False),
+                                    (np.zeros((0, 4, 2)), large, False),
+                                    (np.concatenate((inside, outside)), large, True),
+                                    (inside, np.concatenate((large, small_decoded)), True)):
+        calls.clear()
+        got = det._undecoded(rejected, decoded, image)
+        rej = outside if rejected.shape[0] == 2 and runs else np.zeros((0, 4, 2))
+        expected = _unique_quads(np.concatenate((rej, found[[0, 2]])), 1.5) if runs else rej
+        assert calls == ([decoded.shape[0]] if runs else [])
+        np.testing.assert_array_equal(got, expected)
+    assert det._undecoded(outside, large).shape == (1, 4, 2)         # no image: no finder
