@@ -161,9 +161,14 @@ class EstimatorNode(Node):
         # waits for subscribers (sim_node's wait_for_subscribers) waits until it is ready.
         self._create_outputs()
         self._create_pipeline(values)
-        self._start_worker()
+        # the detection worker imports cv2 and the vision code while this process warms up
+        self._detector = DetectorProcess(self.pipe.marker_map, self.pipe.settings.measurement,
+                                         slots=2)
+        t_worker = time.monotonic()
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         try:
+            self._warm_up(values)
+            self._await_worker(t_worker)
             self._subscribe(values, steady)
             self._start_detection(values, steady)
             self._init_output_state(values)
@@ -189,10 +194,13 @@ class EstimatorNode(Node):
         self._bias_due = False
 
     def _create_pipeline(self, values: dict[str, Any]) -> None:
-        """The pipeline, warmed up (``warm_up``) before any input is subscribed."""
+        """The pipeline (warmed up by :meth:`_warm_up` before any input is subscribed)."""
         self.compressed = bool(values["image.compressed"])
         self.pipe: Pipeline = pipeline_from_params(values)
         self.pipe.frame_listeners.append(self._on_frame_update)
+
+    def _warm_up(self, values: dict[str, Any]) -> None:
+        """:func:`warm_up` along the pipeline's paths, unless ``warm_up`` is false."""
         if values["warm_up"]:
             w = warm_up(values)
             self.get_logger().info(
@@ -245,12 +253,10 @@ class EstimatorNode(Node):
                 self.get_logger().warning("TF is off: tf2_ros is not importable here; world -> "
                                           "body is still published as /fiducial_ins/odom")
 
-    def _start_worker(self) -> None:
-        """The detection worker process, ready (imports done) before the node subscribes to
-        images: one still starting on a busy machine made the node drop its first images."""
-        self._detector = DetectorProcess(self.pipe.marker_map, self.pipe.settings.measurement,
-                                         slots=2)
-        t0 = time.monotonic()
+    def _await_worker(self, t0: float) -> None:
+        """The detection worker process (started at ``t0``) ready (imports done) before the node
+        subscribes to images: one still starting on a busy machine made the node drop its first
+        images."""
         try:
             ready = self._detector.wait_ready(WORKER_READY_TIMEOUT_S)
         except WorkerDied as e:                 # the result thread restarts it
@@ -264,7 +270,7 @@ class EstimatorNode(Node):
                                       f"after {WORKER_READY_TIMEOUT_S:.0f} s; going on")
 
     def _start_detection(self, values: dict[str, Any], steady: Clock) -> None:
-        """The detection worker's result thread (the worker runs: _start_worker) and the IMU
+        """The detection worker's result thread (the worker runs: _await_worker) and the IMU
         thread."""
         self._cond = threading.Condition()
         self._queue: deque[tuple[int, float, np.ndarray, Any, int]] = deque()  # waiting images
