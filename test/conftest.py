@@ -23,24 +23,26 @@ else:
 
 
 #: The files that take longest, slowest first (seconds of one xdist worker, `pytest --durations`,
-#: 2026-12-17, session 7, quiet machine). `make test` hands whole files to two workers in
+#: 2026-12-21, session 8, quiet machine). `make test` hands whole files to two workers in
 #: collection order (--dist loadfile --no-loadscope-reorder): long files first, so that both
 #: workers end together; xdist's own order (by number of tests) handed test_first_run.py (one
 #: test, most of a minute) out last, to run alone at the end.
 SLOW_FILES_FIRST = (
-    "test/ros/test_end_to_end.py",                # 87
-    "test/sim/test_consistency.py",               # 51 (before its 10 -> 5 run cut)
-    "test/ros/test_first_run.py",                 # 44
-    "test/sim/test_adaptation_statistics.py",     # 37 (before its 4 -> 2 seed cut)
-    "test/eval/test_tune.py",                     # 36
-    "test/vision/test_detector.py",               # 33
-    "test/sim/test_render.py",                    # 31
-    "test/eval/test_cli_eval.py",                 # 30
-    "test/test_pipeline.py",                      # 21
+    "test/ros/test_end_to_end.py",                # 89
+    "test/ros/test_first_run.py",                 # 51
+    "test/sim/test_adaptation_statistics.py",     # 43
+    "test/sim/test_consistency.py",               # 36
+    "test/vision/test_detector.py",               # 27
+    "test/eval/test_tune.py",                     # 26
+    "test/sim/test_render.py",                    # 19
     "test/sim/test_full_chain.py",                # 18
-    "test/ros/test_detect_worker.py",             # 15
-    "test/ros/test_node_params.py",               # 14
-    "test/test_pipeline_records.py",              # 12
+    "test/test_pipeline.py",                      # 16
+    "test/ros/test_detect_worker.py",             # 12
+    "test/test_pipeline_records.py",              # 11
+    "test/ros/test_colcon_build.py",              # 10
+    "test/ros/test_sim_node.py",                  # 8
+    "test/vision/test_batch.py",                  # 7
+    "test/eval/test_cli_eval.py",                 # 6
 )
 
 

@@ -279,7 +279,7 @@ def test_replay_of_a_damaged_bag_stops_with_a_clear_error(tmp_path, domain_id, r
 
 
 def test_camera_outage_over_dds_warns_then_errors_then_recovers(tmp_path, domain_id, probe):
-    """Issue 6 case 8 at the node: the sim node publishes no images for 5 s of sim time; the
+    """Issue 6 case 8 at the node: the sim node publishes no images for 3 s of sim time; the
     estimator keeps publishing odometry at the IMU rate, its /diagnostics go WARN then ERROR,
     and OK again with the estimate back on the truth once images return. At real-time rate: at
     twice it, on a machine whose other core compiled numba for a minute, the node fell so far
@@ -287,12 +287,13 @@ def test_camera_outage_over_dds_warns_then_errors_then_recovers(tmp_path, domain
     est, est_log = _start_estimator(tmp_path, domain_id, 0.1)
     try:
         probe.wait_for_publisher("/fiducial_ins/odom")
-        sim = start_node(SIM, ["-p", "duration:=10.0", "-p", "rate:=1.0",
+        # 3 s: WARN after 0.5 s without a marker update, ERROR after 2 s (the defaults)
+        sim = start_node(SIM, ["-p", "duration:=7.0", "-p", "rate:=1.0",
                                "-p", "wait_for_subscribers:=1", "-p", "start_delay:=0.5",
-                               "-p", "camera_outage_start:=2.0", "-p", "camera_outage_duration:=5.0"],
+                               "-p", "camera_outage_start:=2.0", "-p", "camera_outage_duration:=3.0"],
                          domain_id, tmp_path / "sim.log")
         assert sim.wait(180) == 0, (tmp_path / "sim.log").read_text()[-2000:]
-        probe.wait_for(lambda: len(probe.truth) == 2001, 60.0, "every ground-truth message")
+        probe.wait_for(lambda: len(probe.truth) == 1401, 60.0, "every ground-truth message")
         v = wait_until_estimator_idle(probe)
         with probe.lock:
             odom, truth, diag = list(probe.odom), list(probe.truth), list(probe.diag)
@@ -300,9 +301,9 @@ def test_camera_outage_over_dds_warns_then_errors_then_recovers(tmp_path, domain
         t_of = lambda r: (r.stamp_ns - t0) * 1e-9  # noqa: E731
         # odometry never stopped: every IMU sample the estimator took during the outage has
         # its odometry (the samples lost before it took them, if any, are counted)
-        during = [r for r in odom if 2.2 <= t_of(r) <= 6.9]
+        during = [r for r in odom if 2.2 <= t_of(r) <= 4.9]
         lost = int(v.get("imu_lost_before_take", 0))
-        assert len(during) >= 4.7 * 200 - lost, (len(during), lost)
+        assert len(during) >= 2.7 * 200 - lost, (len(during), lost)
         assert len(odom) == int(v["states_out"])
         levels = [(d.level, d.message) for d in diag]
         ok = [i for i, (lv, _) in enumerate(levels) if lv == b"\x00"]
@@ -313,9 +314,9 @@ def test_camera_outage_over_dds_warns_then_errors_then_recovers(tmp_path, domain
                                                               "image_", "filter."))}
         assert ok and warn and err and ok[0] < warn[0] < err[0] < ok[-1], (levels[-5:], said)
         assert levels[-1][0] == b"\x00", (levels[-3:], said)
-        # one second after the images return (7 s) the estimate is back on the truth
+        # one second after the images return (5 s) the estimate is back on the truth
         by_stamp = {r.stamp_ns: r for r in truth}
-        late = [r for r in odom if 8.0 <= t_of(r) <= 10.0]
+        late = [r for r in odom if 6.0 <= t_of(r) <= 7.0]
         e = np.array([r.r_G - by_stamp[r.stamp_ns].r_G for r in late])
         assert np.sqrt((e ** 2).sum(1).mean()) < 0.01, e[-3:]
     finally:

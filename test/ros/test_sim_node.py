@@ -25,6 +25,11 @@ def test_camera_node_gets_the_topic_remappings_only():
     assert camera_node_args(["sim_node", "--ros-args", "-r", "__node:=s"]) == []
 
 
+def _named_publishers(node, topic: str) -> set[str]:
+    return {i.node_name for i in node.get_publishers_info_by_topic(topic)} - {
+        "_NODE_NAME_UNKNOWN_"}
+
+
 def test_images_come_from_a_second_participant_and_follow_remaps(tmp_path, domain_id):
     import rclpy
     from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -53,10 +58,12 @@ def test_images_come_from_a_second_participant_and_follow_remaps(tmp_path, domai
         t_end = time.monotonic() + 180
         while sim.poll() is None and time.monotonic() < t_end:
             ex.spin_once(timeout_sec=0.05)
-            if not node.get_publishers_info_by_topic("/cam/img"):
-                continue
-            img_nodes = {i.node_name for i in node.get_publishers_info_by_topic("/cam/img")}
-            imu_nodes = {i.node_name for i in node.get_publishers_info_by_topic("/imu/data")}
+            # every publisher seen while the sim runs (the union: as it exits, its two
+            # participants leave the graph one after the other, and a look at that moment saw
+            # the camera's but no longer the IMU's); a participant whose node is not discovered
+            # yet shows as rmw's _NODE_NAME_UNKNOWN_
+            img_nodes |= _named_publishers(node, "/cam/img")
+            imu_nodes |= _named_publishers(node, "/imu/data")
         t_end = time.monotonic() + 30                # the last messages in flight
         while (got["imu"], got["img"]) != (401, 60) and time.monotonic() < t_end:
             ex.spin_once(timeout_sec=0.05)
