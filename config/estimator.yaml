@@ -269,7 +269,8 @@ fiducial_ins:
       # Range [0.0, 5.0]. Default 0.0.
       max_wait_for_detection: 0.0
       # With image.max_wait_for_detection > 0: an IMU sample is processed only after this many newer
-      # ones arrived as well; the lag is flushed when the IMU stops. Range [0, 1000]. Default 5.
+      # ones arrived as well (or it waited image.max_wait_for_detection). Range [0, 1000].
+      # Default 5.
       imu_lag_samples: 5
 
     history:

@@ -286,7 +286,6 @@ class EstimatorNode(Node):
         self._imu_lag: deque[tuple[ImuSample, float]] = deque()   # (sample, arrival monotonic)
         self._imu_lag_n = int(values["image.imu_lag_samples"])
         self._newest_image_t = -math.inf               # the newest image stamp received [s]
-        self._last_imu_wall = time.monotonic()
         if self._max_wait > 0.0 and self._imu_reader != "thread":
             self.create_timer(0.1, self._drain_imu_lag, clock=steady)
         self._stop = False
@@ -435,7 +434,7 @@ class EstimatorNode(Node):
                 ws.clear_entities()
                 ws.add_subscription(h)
                 ws.add_guard_condition(self._imu_wake)
-                ws.wait(100_000_000)                # 0.1 s: also the lag flush period
+                ws.wait(100_000_000)                # 0.1 s: also the lag drain period
                 while not self._stop:
                     with h:
                         got = h.take_message(Imu, True)      # CDR bytes: io.cdr reads them
@@ -475,25 +474,28 @@ class EstimatorNode(Node):
         if self._max_wait <= 0.0:
             self._process_imu(sample, t_cb)
             return
-        self._last_imu_wall = time.monotonic()     # reproducible mode (module docstring)
-        self._imu_lag.append((sample, self._last_imu_wall))
+        self._imu_lag.append((sample, time.monotonic()))   # reproducible mode (docstring)
         self._drain_imu_lag()
 
     def _drain_imu_lag(self) -> None:
         """Reproducible mode: process the lag's samples that may go, in order: one with
         ``image.imu_lag_samples`` newer ones behind it and an image stamped after it received
-        (the images arrive in stamp order: every image before it is here), or waiting longer
-        than ``image.max_wait_for_detection`` for such an image; everything once the IMU
-        stopped for 0.3 s (the end of a replay)."""
+        (the images arrive in stamp order: every image before it is here), or one that waited
+        ``image.max_wait_for_detection`` for them (the end of a replay, a camera that stopped;
+        without the image counted as ``imu_wait_for_image_timeout``). A pause of the IMU
+        stream releases nothing: a publisher stalled for 0.3 s on a loaded machine did, and the
+        samples passed images still on their way."""
         lag = self._imu_lag
         now = time.monotonic()
-        silent = now - self._last_imu_wall > 0.3
         newest = self._newest_image_t + self.pipe.fusion.camera_shift()   # on the IMU clock
         while lag:
             sample, arrived = lag[0]
-            if not silent and (len(lag) <= self._imu_lag_n or (
-                    newest <= sample.t and now - arrived < self._max_wait)):
-                return
+            imaged = newest > sample.t
+            if now - arrived < self._max_wait:
+                if len(lag) <= self._imu_lag_n or not imaged:
+                    return
+            elif not imaged:
+                self.pipe.count_rejection("imu_wait_for_image_timeout")
             lag.popleft()
             self._process_imu(sample, time.perf_counter())
 

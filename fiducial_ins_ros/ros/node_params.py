@@ -80,8 +80,8 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
               "an image stamped after it has arrived and the images before it are applied, up to "
               "this long for each", "s", 0.0, 5.0),
     ParamSpec("image.imu_lag_samples", 5, "with image.max_wait_for_detection > 0: an IMU sample is "
-              "processed only after this many newer ones arrived as well; the lag is flushed when "
-              "the IMU stops", "", 0, 1000),
+              "processed only after this many newer ones arrived as well (or it waited "
+              "image.max_wait_for_detection)", "", 0, 1000),
     ParamSpec("init.use_given_pose", False, "start from init.position / init.orientation_xyzw at "
               "the first IMU sample instead of waiting for markers (sigmas: initial.*)"),
     ParamSpec("init.position", [0.0, 0.0, 0.0], "the given initial position of B in G", "m",
