@@ -576,7 +576,9 @@ def _stack_observations(obs) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None
     q = len(obs)
     if YG.shape != (q, 2, 3) or R.shape != (q, 3, 3):
         return None
-    return YG[:, 0], R, YG[:, 1]
+    # contiguous copies, not strided views: numba compiles the update once per array layout,
+    # and the views made a first run with update.measurement position compile it again (30 s)
+    return np.ascontiguousarray(YG[:, 0]), R, np.ascontiguousarray(YG[:, 1])
 
 
 def time_offset_column(x: np.ndarray, r_G: np.ndarray, D_CB: np.ndarray, motion,
