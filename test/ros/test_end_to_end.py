@@ -74,14 +74,16 @@ def _listen_to_biases(probe) -> tuple[list, threading.Lock]:
     return biases, lock
 
 
-def _check_biases(got: list, odom_stamps: set, n_images: int) -> None:
+def _check_biases(got: list, imu_stamps: set, n_images: int) -> None:
     """One bias message per applied marker frame (at most one per image; a frame applied by
-    the IMU thread is published with the next result), stamped with an IMU stamp, in base_link,
-    with positive definite covariances, near the sim's small gyro biases."""
+    the IMU thread is published with the next result), stamped with an IMU stamp (not always
+    one with odometry: the estimate of a frame applied just before the reset is published, its
+    odometry not), in base_link, with positive definite covariances, near the sim's small gyro
+    biases."""
     assert n_images * 0.3 <= len(got) <= n_images, (len(got), n_images)
     stamps = [m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec for m in got]
     assert np.all(np.diff(stamps) >= 0)        # two frames may be applied at one IMU stamp
-    assert set(stamps) <= odom_stamps           # the estimate's stamp: an IMU stamp
+    assert set(stamps) <= imu_stamps            # the estimate's stamp: an IMU stamp
     for m in got:
         assert m.header.frame_id == "base_link" and m.orientation_covariance[0] == -1.0
         for cov in (m.linear_acceleration_covariance, m.angular_velocity_covariance):
@@ -115,7 +117,7 @@ def test_synthetic_rate_convergence_diagnostics_reset_and_sim_restart(tmp_path, 
             odom1, truth1 = list(probe.odom), list(probe.truth)
         with bias_lock:
             biases1 = list(biases)
-        _check_biases(biases1, {r.stamp_ns for r in odom1}, 5 * 30 + 1)
+        _check_biases(biases1, {r.stamp_ns for r in truth1}, 5 * 30 + 1)
         # odometry at the IMU rate: one per IMU sample the estimator took once initialised,
         # from the first image it detected a marker in (at the start, and after the reset) to
         # the sim's last sample. How late that image comes depends on the machine (a busy
@@ -208,8 +210,13 @@ def _replay_equals(tmp_path, domain_id, probe, bag, offline, extra: list[str]) -
     # a queue that never drops an image for a newer one: on a loaded machine the worker can
     # fall two images behind, and a dropped image (or, with tracking, the keyframe schedule
     # shifted by it) makes the node differ from the run for reasons of timing, not of code
-    est = start_node(EST, ["-p", "use_sim_time:=true", "-p", "image.max_wait_for_detection:=1.0",
-                           "-p", "image.queue_size:=100", *extra], domain_id, est_log)
+    # and an IMU sample may wait up to 5 s for the images before it (the most the parameter
+    # allows) with room for 20 s of IMU in the subscription queue meanwhile: on a loaded machine
+    # (a fresh clone's suite, numba compiling beside it) 1 s and the default 200 messages (2 s
+    # at this rate) lost 43 IMU messages while the IMU thread waited, and the odometry with them
+    est = start_node(EST, ["-p", "use_sim_time:=true", "-p", "image.max_wait_for_detection:=5.0",
+                           "-p", "image.queue_size:=100", "-p", "imu_queue_depth:=2000", *extra],
+                     domain_id, est_log)
     try:
         wait_for_log(est_log, "waiting for data")
         probe.wait_for_publisher("/fiducial_ins/odom")
