@@ -107,7 +107,7 @@ from .ekf import FrameUpdate, position_innovations
 from .jit import compiled
 from .measurements import MarkerFrame
 from .rotations import A_matrix
-from .state import N_STATE
+from .state import ATT, BIAS_GYR, N_STATE, POS, VEL
 from .update_kernel import _cholesky_into
 
 #: one frame's cross term is clipped to this many times its expectation
@@ -269,7 +269,7 @@ class ProcessNoiseAdapter:
         ``nu``, ``S``, ``H``)."""
         prev = self._tracks
         tracks: dict[int, _Track] = {}
-        A = A_matrix(x_prior[6:9])
+        A = A_matrix(x_prior[ATT])
         try:
             Li = np.linalg.inv(np.linalg.cholesky(S))          # L_i^-1, (q, 3, 3)
         except np.linalg.LinAlgError:
@@ -365,8 +365,8 @@ def interval_transition(G, A, dt):
     (module docstring): position rows ``+ dt`` velocity rows, attitude rows ``- dt A`` gyro-bias
     rows; G (15, m), A = A(alpha) (3, 3) at the earlier frame."""
     out = np.array(G, dtype=float)
-    out[0:3] += dt * G[3:6]
-    out[6:9] -= dt * (A @ G[12:15])
+    out[POS] += dt * G[VEL]
+    out[ATT] -= dt * (A @ G[BIAS_GYR])
     return out
 
 

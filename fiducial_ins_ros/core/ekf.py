@@ -608,8 +608,9 @@ def position_innovations(x: np.ndarray, P: np.ndarray, observations, D_CB: np.nd
     :func:`.time_offset.augmented`) and ``motion`` the update's (:meth:`Ekf.motion`): H then has t_d's
     column and nu the update's shift (:func:`time_offset_column`), so that S is the S the
     update gated the marker with (measurement (7)). Judged by the 15 states alone, S lacks
-    t_d's variance: with a t_d sigma of a few ms and a fast turn one axis came out about 90x
-    too small, and the monitor and the adaptation saw divergence that was not there."""
+    t_d's variance: with a t_d sigma of 5 ms and a 3 rad/s turn one axis came out 13x too
+    small (test/core/test_time_offset_state.py), and the monitor and the adaptation saw
+    divergence that was not there."""
     n = np.shape(x)[0]
     if (n > N_STATE) != (motion is not None):
         raise ValueError("t_d appended to the state and its motion go together "

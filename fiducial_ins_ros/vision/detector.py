@@ -287,6 +287,7 @@ class MarkerDetector:
                                                    self.config.aruco_parameters(w))
                            for w in self.config.windows]
         self._mapped = set(int(i) for i in marker_map.ids)
+        self._table: np.ndarray | None = None        # every code's cells (_code_table)
 
     def detect(self, image: np.ndarray) -> Detections:
         """Detect, decode and refine. Raises InputRejected for an unusable image."""
@@ -476,7 +477,7 @@ class MarkerDetector:
     def _code_table(self) -> np.ndarray:
         """Cells (N, cells, cells) bool of every code of the dictionary (white True, black border
         included), built once: the code check looks a frame's ids up in one indexing step."""
-        table = getattr(self, "_table", None)
+        table = self._table
         if table is None:
             ms = self.cells - 2
             bits = _code_words(self.marker_map.dictionary)[:, None] >> np.arange(
@@ -727,7 +728,7 @@ def _merge_coincident(ids: np.ndarray, quads: np.ndarray, refined: np.ndarray,
     a, b = np.nonzero(np.triu(ids[:, None] == ids[None, :], 1))
     if max_corner_px is None:
         c = quads.mean(axis=1)
-        edge = np.linalg.norm(quads - np.roll(quads, 1, axis=1), axis=2).mean(axis=1)
+        edge = _mean_edge(quads)
         close = np.linalg.norm(c[a] - c[b], axis=1) < 0.25 * np.minimum(edge[a], edge[b])
     else:
         close = np.linalg.norm(quads[a] - quads[b], axis=2).max(axis=1) < max_corner_px
