@@ -26,7 +26,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from .core.config import ESTIMATOR_PARAMS, EstimatorConfig
-from .core.ekf import SINGULARITY_COS, FrameUpdate
+from .core.ekf import FrameUpdate
 from .core.fusion import Event, FusionEstimator
 from .core.measurements import ImuSample, MarkerFrame
 from .core.rotations import quat_xyzw_to_euler
@@ -416,7 +416,7 @@ class Pipeline:
                     f.t - f.last_recovery_t < RECOVERY_WARN_S:
                 return WARN, (f"recovered from divergence {f.t - f.last_recovery_t:.1f} s ago "
                               f"({f.recovery.reason})"), values
-            if abs(math.cos(theta)) < SINGULARITY_COS:
+            if f.ekf.near_singularity:
                 return WARN, (f"attitude near the Euler singularity (theta {math.degrees(theta):.1f}"
                               " deg): attitude covariance unreliable"), values
             return OK, "tracking", values

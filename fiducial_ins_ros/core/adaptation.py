@@ -108,7 +108,7 @@ from .jit import compiled
 from .measurements import MarkerFrame
 from .rotations import A_matrix
 from .state import ATT, BIAS_GYR, N_STATE, POS, VEL
-from .update_kernel import _cholesky_into
+from .update_kernel import cholesky_into
 
 #: one frame's cross term is clipped to this many times its expectation
 MAX_FRAME_RATIO = 20.0
@@ -165,6 +165,7 @@ class ProcessNoiseAdapter:
         _cross_terms_c(np.zeros((2, 3)), np.repeat(np.eye(3)[None], 2, axis=0),
                        np.zeros((2, 3, N_STATE)), np.eye(N_STATE), 0.0)
         _window_ratio_c(np.ones(2), np.ones(2))
+        _inverse_cholesky_c(np.repeat(np.eye(3)[None], 1, axis=0))
 
     @property
     def density_scale(self) -> float:
@@ -202,38 +203,9 @@ class ProcessNoiseAdapter:
             return False
         idx = [i for i, r in enumerate(fu.results) if r.accepted]
         self.markers_gated += sum(r.reason == "marker_gated" for r in fu.results)
-        lag = P_post is not None
-        if len(idx) >= (1 if lag else 2):
-            if innovations is None:     # measurement (7)'s innovations at the prior
-                if np.shape(x_prior)[0] != N_STATE:
-                    raise ValueError("with t_d in the prior, observe() needs the innovations "
-                                     "the update used (policy.FaultPolicy.after_update)")
-                innovations = position_innovations(x_prior, P_prior,
-                                                   [frame.observations[i] for i in idx], D_CB,
-                                                   c.r_B_CB)
-            nu, S, H = (np.ascontiguousarray(v, dtype=float) for v in innovations)
-            a = e = 0.0
-            if len(idx) >= 2:
-                ok, a, e = _cross_terms_c(nu, S, H, np.ascontiguousarray(P_prior),
-                                          self.map_sigma)
-                if not ok:              # an S not positive definite: nothing to learn here
-                    self._tracks.clear()
-                    return False
-                if not (math.isfinite(a) and e > 0.0):
-                    a = e = 0.0
-                # one frame moves the window by at most MAX_FRAME_RATIO times its expectation
-                a = min(max(a, -MAX_FRAME_RATIO * e), MAX_FRAME_RATIO * e)
-                self._tracks.clear()
-            else:
-                ids = [fu.results[i].marker_id for i in idx]
-                a, e = self._lag_terms(t, ids, x_prior, P_prior, P_post, nu, S, H)
-            if e > 0.0:
-                self._window.append(t)
-                self._a.append(a)
-                self._e.append(e)
-                self._cross.append(len(idx) >= 2)
-        elif lag:
-            self._tracks.clear()
+        if not self._add_frame_terms(t, frame, fu, idx, x_prior, P_prior, D_CB, innovations,
+                                     P_post):
+            return False
         while self._window and self._window[0] < t - c.adapt_window:
             for d in (self._window, self._a, self._e, self._cross):
                 d.popleft()
@@ -241,6 +213,50 @@ class ProcessNoiseAdapter:
         self._t_last = t
         if len(self._window) < c.adapt_min_frames or dt <= 0.0:
             return False
+        return self._step_scale(dt)
+
+    def _add_frame_terms(self, t, frame, fu, idx, x_prior, P_prior, D_CB, innovations,
+                         P_post) -> bool:
+        """The frame's cross terms (two or more accepted markers) or lag terms (one, with
+        ``P_post``) into the window; False where an S was not positive definite (the frame
+        teaches nothing and ends the tracks)."""
+        c = self.config
+        lag = P_post is not None
+        if len(idx) < (1 if lag else 2):
+            if lag:
+                self._tracks.clear()
+            return True
+        if innovations is None:     # measurement (7)'s innovations at the prior
+            if np.shape(x_prior)[0] != N_STATE:
+                raise ValueError("with t_d in the prior, observe() needs the innovations "
+                                 "the update used (policy.FaultPolicy.after_update)")
+            innovations = position_innovations(x_prior, P_prior,
+                                               [frame.observations[i] for i in idx], D_CB,
+                                               c.r_B_CB)
+        nu, S, H = (np.ascontiguousarray(v, dtype=float) for v in innovations)
+        if len(idx) >= 2:
+            ok, a, e = _cross_terms_c(nu, S, H, np.ascontiguousarray(P_prior), self.map_sigma)
+            self._tracks.clear()
+            if not ok:              # an S not positive definite: nothing to learn here
+                return False
+            if not (math.isfinite(a) and e > 0.0):
+                a = e = 0.0
+            # one frame moves the window by at most MAX_FRAME_RATIO times its expectation
+            a = min(max(a, -MAX_FRAME_RATIO * e), MAX_FRAME_RATIO * e)
+        else:
+            ids = [fu.results[i].marker_id for i in idx]
+            a, e = self._lag_terms(t, ids, x_prior, P_prior, P_post, nu, S, H)
+        if e > 0.0:
+            self._window.append(t)
+            self._a.append(a)
+            self._e.append(e)
+            self._cross.append(len(idx) >= 2)
+        return True
+
+    def _step_scale(self, dt: float) -> bool:
+        """One step of log q towards the window's ratio (module docstring); True when it
+        moved."""
+        c = self.config
         n = len(self._window)
         a_w, e_w = np.fromiter(self._a, float, n), np.fromiter(self._e, float, n)
         cross = np.fromiter(self._cross, bool, n)
@@ -270,9 +286,8 @@ class ProcessNoiseAdapter:
         prev = self._tracks
         tracks: dict[int, _Track] = {}
         A = A_matrix(x_prior[ATT])
-        try:
-            Li = np.linalg.inv(np.linalg.cholesky(S))          # L_i^-1, (q, 3, 3)
-        except np.linalg.LinAlgError:
+        ok, Li = _inverse_cholesky_c(S)                         # L_i^-1, (q, 3, 3)
+        if not ok:
             self._tracks = tracks
             return 0.0, 0.0
         chol_P = None
@@ -323,23 +338,34 @@ class ProcessNoiseAdapter:
                 "adapt.lag_pairs": self.lag_pairs}
 
 
+def inverse_cholesky(S):
+    """``(ok, L^-1)`` for 3x3 blocks S (q, 3, 3): each block's inverse Cholesky factor,
+    ``L_i L_i^T = S_i``, by forward substitution; ok False when a block is not positive
+    definite. The whitening of the cross and the lag terms (module docstring)."""
+    q = S.shape[0]
+    L = np.zeros((3, 3))
+    Li = np.zeros((q, 3, 3))
+    for i in range(q):
+        if not cholesky_into(S[i], L):
+            return False, Li
+        for c in range(3):                         # L_i^-1 e_c
+            for r in range(c, 3):
+                s = 1.0 if r == c else 0.0
+                for k in range(c, r):
+                    s -= L[r, k] * Li[i, k, c]
+                Li[i, r, c] = s / L[r, r]
+    return True, Li
+
+
 def cross_terms(nu, S, H, P, map_sigma):
     """The frame's ``(ok, a, e)`` of the module docstring for q accepted markers: measurement
     (7)'s innovations nu (q, 3), their S (q, 3, 3) and Jacobians H (q, 3, n) at the prior P
     (n, n); ``a`` includes the map term ``sigma_m^2 / q sum_{i<j} tr(L_i^-1 L_j^-T)``. ok False
     when an S is not positive definite. Plain loops: numba compiles them (:mod:`.jit`)."""
     q, n = H.shape[0], H.shape[2]
-    L = np.zeros((3, 3))
-    Li = np.zeros((q, 3, 3))                       # L_i^-1, L_i L_i^T = S_i
-    for i in range(q):
-        if not _cholesky_into(S[i], L):
-            return False, 0.0, 0.0
-        for c in range(3):                         # L_i^-1 e_c by forward substitution
-            for r in range(c, 3):
-                s = 1.0 if r == c else 0.0
-                for k in range(c, r):
-                    s -= L[r, k] * Li[i, k, c]
-                Li[i, r, c] = s / L[r, r]
+    ok, Li = inverse_cholesky(S)                   # L_i^-1, L_i L_i^T = S_i
+    if not ok:
+        return False, 0.0, 0.0
     w = np.empty((q, 3))                           # whitened innovations L_i^-1 nu_i
     Hw = np.empty((q, 3, n))                       # whitened Jacobians L_i^-1 H_i
     for i in range(q):
@@ -397,4 +423,5 @@ def window_ratio(a, e):
 
 
 _cross_terms_c = compiled(cross_terms)
+_inverse_cholesky_c = compiled(inverse_cholesky)
 _window_ratio_c = compiled(window_ratio)

@@ -414,6 +414,12 @@ class RecoverySettings:
     fix_agreement_m: float = 0.3
     fix_agreement_rad: float = 0.17
     min_frames_single: int = 15
+    # not parameters: a recovery within holdoff_reset_after holdoffs of the last one doubles
+    # (holdoff_growth) the holdoff, up to max_holdoff_s; its velocity uses the IMU reading at its
+    # fix only when one is within accel_at_fix_max_s [s] of it
+    holdoff_growth: float = 2.0
+    holdoff_reset_after: float = 5.0
+    accel_at_fix_max_s: float = 0.05
 
     @staticmethod
     def from_values(p: Mapping[str, Any]) -> "RecoverySettings":
@@ -464,6 +470,8 @@ class EstimatorConfig:
     still_accel_std: float = 1.5                    # [m/s^2] init.still_accel_std
     still_max_age_s: float = 60.0                   # [s] init.still_max_age
     still_at_start_s: float = 0.25                  # [s] init.still_at_start
+    still_check_fraction: float = 0.25              # the still check runs every this fraction
+    still_coverage_fraction: float = 0.9            # of the window, once samples span this of it
     up_window_s: float = 0.1                        # [s] init.up_window
     start_accel_allowance: float = 1.0              # [m/s^2] init.start_accel_allowance
     max_backward_jump_s: float = 1.0                # [s] time.max_backward_jump
@@ -533,23 +541,8 @@ class EstimatorConfig:
     def default() -> "EstimatorConfig":
         return EstimatorConfig.from_params({})
 
-    @staticmethod
-    def from_yaml(path: str | Path, ignore_prefixes: Iterable[str] = ()) -> "EstimatorConfig":
-        return EstimatorConfig.from_params(load_yaml(path), ignore_prefixes)
-
-    @property
-    def Q_c(self) -> np.ndarray:
-        """Continuous-time PSD of w = [w_a, w_g, w_{beta_a}, w_{beta_g}] (seed 8), (12, 12)."""
-        return np.diag(np.repeat([self.accel_noise_density, self.gyro_noise_density,
-                                  self.accel_bias_random_walk, self.gyro_bias_random_walk], 3) ** 2)
-
     def initial_covariance(self) -> np.ndarray:
         return np.diag(self.initial_sigmas ** 2)
-
-
-def chi2_3_quantile(p: float) -> float:
-    """The ``p`` quantile of chi-square with 3 dof (:func:`chi2_quantile`)."""
-    return chi2_quantile(p, 3)
 
 
 def chi2_upper_tail(x: float, dof: int) -> float:

@@ -77,6 +77,13 @@ def corners_G(r_G_iG: np.ndarray, R_GM: np.ndarray, size: np.ndarray) -> np.ndar
     return _corner_points(r, R, s).reshape(-1, 4, 3)
 
 
+def pinhole_rate(hx, hy, iz, dx, dy, dz):
+    """``Pi_k d``: how the normalised image point ``(hx, hy) = (p_x, p_y) / p_z`` (``iz = 1 /
+    p_z``) moves when the camera-frame point p moves by ``d = (dx, dy, dz)``, ``Pi_k = [[iz, 0,
+    -hx iz], [0, iz, -hy iz]]``; scalars or arrays alike."""
+    return (dx - hx * dz) * iz, (dy - hy * dz) * iz
+
+
 def project_corners(x, r_G_iG, R_GM, size, D_CB, c_C):
     """``(h (q, 8), H (q, 8, 15), J_m (q, 8, 3))`` of :func:`linearize_corners` (its
     docstring), for contiguous float arrays; plain loops that numba compiles (:mod:`.jit`):
@@ -92,9 +99,9 @@ def project_corners(x, r_G_iG, R_GM, size, D_CB, c_C):
         iz = 1.0 / z if z > MIN_DEPTH else np.nan
         hx, hy = p_C[k, 0] * iz, p_C[k, 1] * iz
         h[i, row], h[i, row + 1] = hx, hy
-        for c in range(N_STATE):             # Pi_k dp_C/dx, Pi_k = [[iz, 0, -hx iz], [0, iz, -hy iz]]
-            H[i, row, c] = iz * Hp[3 * k, c] - hx * iz * Hp[3 * k + 2, c]
-            H[i, row + 1, c] = iz * Hp[3 * k + 1, c] - hy * iz * Hp[3 * k + 2, c]
+        for c in range(N_STATE):             # Pi_k dp_C/dx
+            H[i, row, c], H[i, row + 1, c] = pinhole_rate(hx, hy, iz, Hp[3 * k, c],
+                                                          Hp[3 * k + 1, c], Hp[3 * k + 2, c])
         for c in range(3):                   # dp_C/dr_i = -dp_C/dr
             J_m[i, row, c] = -H[i, row, POS.start + c]
             J_m[i, row + 1, c] = -H[i, row + 1, POS.start + c]
@@ -172,7 +179,7 @@ def finite_markers(y, C, r_G_iG, R_GM, size):
 
 
 __all__ = ["UNIT_CORNERS", "MIN_DEPTH", "has_corners", "corner_points", "corners_G",
-           "project_corners", "linearize_corners", "corner_arrays", "corner_noise_blocks",
+           "pinhole_rate", "project_corners", "linearize_corners", "corner_arrays", "corner_noise_blocks",
            "corner_noise", "finite_markers"]
 
 
@@ -187,8 +194,8 @@ def corner_rates(x: np.ndarray, r_G_iG: np.ndarray, R_GM: np.ndarray, size: np.n
     dp = point_rates(x, P_G, D_CB, omega_B)
     z = p_C[:, 2]
     iz = np.divide(1.0, z, out=np.full(z.shape, np.nan), where=z > MIN_DEPTH)
-    rates = np.stack(((dp[:, 0] - p_C[:, 0] * iz * dp[:, 2]) * iz,
-                      (dp[:, 1] - p_C[:, 1] * iz * dp[:, 2]) * iz), axis=1)
+    rates = np.stack(pinhole_rate(p_C[:, 0] * iz, p_C[:, 1] * iz, iz, dp[:, 0], dp[:, 1],
+                                  dp[:, 2]), axis=1)
     return rates.reshape(q, 8)
 
 

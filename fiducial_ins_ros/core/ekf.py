@@ -44,9 +44,10 @@ from .marker_yaw import yaw_measurements
 from .measurements import ImuSample, MarkerFrame, MarkerObservation
 from .model import SINGULARITY_COS, linearize_markers
 from .predict_kernel import predict_step
+from .rotations import wrap_angle
 from .state import ATT, BIAS_ACC, BIAS_GYR, N_STATE, VEL
 from .time_offset import TimeOffset, augmented, point_rates, split
-from .update_kernel import (FrameSolution, GainStep, UpdateStatus, finite_state_c, frame_update,
+from .update_kernel import (FrameSolution, GainStep, finite_state_c, frame_update,
                             gate_blocks_c, innovation_blocks_c, kalman_update_c,
                             positive_definite_blocks_c, positive_definite_c, sequential_update_c)
 
@@ -55,11 +56,7 @@ _NO_HD = np.zeros((0, 3))
 
 
 class PredictResult(NamedTuple):
-    """What one IMU sample did: accepted, or rejected with a reason (state untouched).
-
-    (NamedTuples here rather than frozen dataclasses: as immutable, and cheaper to build, which
-    counts at the IMU rate and per marker.)
-    """
+    """What one IMU sample did: accepted, or rejected with a reason (state untouched)."""
 
     accepted: bool
     reason: str | None = None
@@ -184,6 +181,12 @@ class Ekf:
     def initialized(self) -> bool:
         return self.t is not None
 
+    @property
+    def near_singularity(self) -> bool:
+        """theta within :data:`.model.SINGULARITY_COS` of +-90 deg, where A(alpha) of seed (1)
+        is singular and the attitude covariance unreliable."""
+        return abs(math.cos(self.x[ATT.start + 1])) < SINGULARITY_COS
+
     def initialize(self, t: float, x0: np.ndarray, P0: np.ndarray | None = None,
                    imu: ImuSample | None = None) -> None:
         """Start at time ``t`` [s] from state ``x0`` (15,) and covariance ``P0`` (15, 15).
@@ -292,7 +295,7 @@ class Ekf:
             self._step(u0, u1, dt)
         self.t = float(sample.t)
         self._u_last = u1
-        if abs(math.cos(self.x[ATT.start + 1])) < SINGULARITY_COS:
+        if self.near_singularity:
             self.counters["near_euler_singularity"] += 1
         return _OK if dt <= max_dt else PredictResult(True, "imu_gap", dt)
 
@@ -381,7 +384,7 @@ class Ekf:
         results: list[UpdateResult | None] = [None] * len(obs)
         if arrays is not None:                      # the usual case: every marker usable
             solution = self._solve(*arrays, motion)
-            if solution.status != UpdateStatus.UNUSABLE:
+            if solution.usable:
                 self._take(obs, range(len(obs)), results, solution)
                 return FrameUpdate(frame.t, tuple(results))  # type: ignore[arg-type]
         valid = []
@@ -413,12 +416,11 @@ class Ekf:
             k = 3 * j
             results[i] = UpdateResult(obs[i].marker_id, nu[j], S[k:k + 3, k:k + 3], nis, ok,
                                       None if ok else "marker_gated")
-        if solution.status == UpdateStatus.NONE_KEPT:
+        if not solution.keep.any():     # every marker gated: the prior stays
             return
         if solution.iterations > 1:
             self.counters["update_iterated"] += 1
-        self._accept(solution.x, solution.P, solution.status == UpdateStatus.APPLIED, valid,
-                     results)
+        self._accept(solution.x, solution.P, solution.applied, valid, results)
 
     def _set_state(self, x: np.ndarray, P: np.ndarray) -> None:
         """Take an update's state, the working state of :meth:`_working_state`."""
@@ -539,8 +541,9 @@ class Ekf:
         nu, H, var = yaw_measurements(self.x, observations, self._D_CB)
         if nu.size == 0:
             return 0
-        S = np.einsum("ij,jk,ik->i", H, self.P, H) + var
-        _, keep = gate_blocks_c(S.reshape(-1, 1, 1), nu.reshape(-1, 1), self._gate_1)
+        S = innovation_blocks_c(np.ascontiguousarray(H[:, None, :]), self.P,
+                                np.ascontiguousarray(var[:, None, None]))            # (3)
+        _, keep = gate_blocks_c(S, nu.reshape(-1, 1), self._gate_1)                  # (4)
         self.counters["marker_yaw_gated"] += int((~keep).sum())
         if not keep.any():
             return 0
@@ -576,8 +579,7 @@ def _stack_observations(obs) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None
     q = len(obs)
     if YG.shape != (q, 2, 3) or R.shape != (q, 3, 3):
         return None
-    # contiguous copies, not strided views: numba compiles the update once per array layout,
-    # and the views made a first run with update.measurement position compile it again (30 s)
+    # contiguous copies, not strided views: numba compiles the update once per array layout
     return np.ascontiguousarray(YG[:, 0]), R, np.ascontiguousarray(YG[:, 1])
 
 
@@ -652,8 +654,7 @@ def _normalize_angles(x: np.ndarray) -> np.ndarray:
     i_phi, i_psi = ATT.start, ATT.start + 2
     phi, psi = float(x[i_phi]), float(x[i_psi])
     if not (-math.pi <= phi < math.pi and -math.pi <= psi < math.pi):
-        x[i_phi] = (phi + math.pi) % (2 * math.pi) - math.pi
-        x[i_psi] = (psi + math.pi) % (2 * math.pi) - math.pi
+        x[i_phi], x[i_psi] = wrap_angle(phi), wrap_angle(psi)
     return x
 
 

@@ -39,8 +39,6 @@ from .startup import Startup, describe_start
 from .state import ATT, N_STATE, POS
 
 _POSE = np.r_[POS, ATT]
-#: a recovery's velocity uses the IMU reading at its fix only when one is this close to it [s]
-ACCEL_AT_FIX_MAX_S = 0.05
 
 
 @dataclass(frozen=True, slots=True)
@@ -227,7 +225,8 @@ class FusionEstimator:
     def _recover(self, previous: PoseFix, fix: PoseFix) -> None:
         """Restart from two agreeing pose fixes (:meth:`.policy.FaultPolicy.recovery_start`)."""
         s = self.history.reading_at(fix.t, hold_last=True)
-        accel = s.accel if s is not None and abs(s.t - fix.t) <= ACCEL_AT_FIX_MAX_S else None
+        near = s is not None and abs(s.t - fix.t) <= self.config.recovery.accel_at_fix_max_s
+        accel = s.accel if near else None
         x0, P0 = self.policy.recovery_start(self.ekf, previous, fix, accel)
         self.start(fix.t, x0, P0)
         self.counters["recoveries"] += 1
@@ -320,7 +319,7 @@ _R_C = [f.name for f in fields(MarkerObservation)].index("R_C")
 
 
 def _with_R_C(o: MarkerObservation, R_C: np.ndarray) -> MarkerObservation:
-    """``dataclasses.replace(o, R_C=R_C)`` at half its cost (once per marker and frame)."""
+    """``dataclasses.replace(o, R_C=R_C)``."""
     v = _OBS_FIELDS(o)
     return MarkerObservation(*v[:_R_C], R_C, *v[_R_C + 1:])
 

@@ -19,8 +19,8 @@ from .config import EstimatorConfig
 from .ekf import linear_update
 from .measurements import MarkerFrame, MarkerObservation
 from .model import H_markers, h_markers
-from .rotations import D_to_euler, euler_partials, euler_to_D, rotvec_to_matrix
-from .state import ATT, BIAS_ACC, BIAS_GYR, N_STATE, POS, VEL
+from .rotations import D_to_euler, euler_partials, euler_to_D, rotvec_to_matrix, wrap_angle
+from .state import ATT, BIAS_ACC, BIAS_GYR, FIX_POS, N_STATE, POS, VEL
 
 
 @dataclass(frozen=True)
@@ -95,7 +95,7 @@ def _solve_pose(obs, config: EstimatorConfig, max_condition: float, iterations: 
     W = np.zeros((3 * len(obs), 3 * len(obs)))
     for i, o in enumerate(obs):
         W[3 * i:3 * i + 3, 3 * i:3 * i + 3] = np.linalg.inv(o.R_C)
-    pose = np.r_[0:3, 6:9]
+    pose = np.r_[POS, ATT]
     # (2) Gauss-Newton on the pose
     for _ in range(iterations):
         H = H_markers(x, r_G, config.D_CB)[:, pose]
@@ -133,7 +133,7 @@ def initial_state(fix: PoseFix, config: EstimatorConfig, previous: PoseFix | Non
     x0[POS] = fix.r_G_BG
     x0[ATT] = fix.alpha
     P0 = config.initial_covariance()
-    pose = np.r_[0:3, 6:9]
+    pose = np.r_[POS, ATT]
     P0[np.ix_(pose, pose)] = fix.cov
     if previous is not None and fix.t > previous.t:
         dt = fix.t - previous.t
@@ -141,15 +141,15 @@ def initial_state(fix: PoseFix, config: EstimatorConfig, previous: PoseFix | Non
         half = 0.5 * dt
         if a_G is not None:
             v = v + np.asarray(a_G, float) * half
-            extra = (config.initial_sigmas[9] * half) ** 2           # accel bias
+            extra = (config.initial_sigmas[BIAS_ACC.start] * half) ** 2   # accel bias
         else:
             extra = (2.0 * half) ** 2
         x0[VEL] = v
-        P_vv = (previous.cov[:3, :3] + fix.cov[:3, :3]) / dt ** 2 + np.eye(3) * extra
+        P_vv = (previous.cov[FIX_POS, FIX_POS] + fix.cov[FIX_POS, FIX_POS]) / dt ** 2 + np.eye(3) * extra
         P0[VEL, VEL] = P_vv
-        cross = fix.cov[:, :3] / dt                 # cov([r2, alpha2], v)
-        P0[pose, 3:6] = cross
-        P0[3:6, pose] = cross.T
+        cross = fix.cov[:, FIX_POS] / dt            # cov([r2, alpha2], v)
+        P0[pose, VEL] = cross
+        P0[VEL, pose] = cross.T
     return x0, P0
 
 
@@ -227,11 +227,11 @@ def pose_from_single_marker(frame_t: float, obs: MarkerObservation, config: Esti
         r_C = r_C * (2.0 / (1.0 + math.cos(tilt)))
         poses = [_body_pose(R, r_C, obs, config) for R in candidates]
         (r1, a1), (r2, a2) = poses
-        da = (a2 - a1 + np.pi) % (2 * np.pi) - np.pi
+        da = wrap_angle(a2 - a1)
         d = np.concatenate((r2 - r1, da))
         r0, a0 = 0.5 * (r1 + r2), a1 + 0.5 * da
         cov = cov + 0.25 * np.outer(d, d)
-    cov[:3, :3] += np.eye(3) * config.map_position_sigma ** 2
+    cov[FIX_POS, FIX_POS] += np.eye(3) * config.map_position_sigma ** 2
     return PoseFix(frame_t, r0, a0, cov, 1, 0.0)
 
 
@@ -251,7 +251,7 @@ def _fix_covariance(R_sel: np.ndarray, r_C: np.ndarray, obs: MarkerObservation,
         d[k] = eps
         rp, ap = _body_pose(rotvec_to_matrix(d[:3]) @ R_sel, r_C + d[3:], obs, config)
         rm, am = _body_pose(rotvec_to_matrix(-d[:3]) @ R_sel, r_C - d[3:], obs, config)
-        da = (ap - am + np.pi) % (2 * np.pi) - np.pi
+        da = wrap_angle(ap - am)
         J[:, k] = np.concatenate((rp - rm, da)) / (2 * eps)
     cov = J @ C @ J.T
     cov = 0.5 * (cov + cov.T) + np.eye(6) * 1e-12
@@ -265,7 +265,7 @@ def best_single_marker_fix(frame: MarkerFrame, config: EstimatorConfig,
     best: PoseFix | None = None
     for o in frame.observations:
         fix = pose_from_single_marker(frame.t, o, config, up_B)
-        if fix is not None and (best is None or np.trace(fix.cov[:3, :3]) < np.trace(best.cov[:3, :3])):
+        if fix is not None and (best is None or np.trace(fix.cov[FIX_POS, FIX_POS]) < np.trace(best.cov[FIX_POS, FIX_POS])):
             best = fix
     return best
 

@@ -22,38 +22,12 @@ it stays for markers measured by their position (7).
 """
 from __future__ import annotations
 
-import math
 
 import numpy as np
 
 from .measurements import MarkerObservation
 from .rotations import euler_partials, euler_to_D
 from .state import ATT, N_STATE
-
-
-def rotation_vector(R: np.ndarray) -> np.ndarray:
-    """log of a rotation matrix (3,), its angle in [0, pi]."""
-    c = max(-1.0, min(1.0, 0.5 * (float(np.trace(R)) - 1.0)))
-    angle = math.acos(c)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    s = math.sin(angle)
-    if s < 1e-9:
-        if angle < 1e-6:
-            return 0.5 * w
-        # near pi: the axis from the symmetric part
-        B = 0.5 * (R + np.eye(3))
-        axis = np.sqrt(np.maximum(np.diag(B), 0.0))
-        k = int(np.argmax(axis))
-        axis = B[:, k] / math.sqrt(max(B[k, k], 1e-300))
-        return angle * axis
-    return angle / (2.0 * s) * w
-
-
-def yaw_residual(alpha: np.ndarray, obs: MarkerObservation, D_CB: np.ndarray) -> float:
-    """``n_C . log(R_CM,meas R_CM(alpha)^T)`` [rad] of one marker (module docstring)."""
-    R_pred = D_CB @ euler_to_D(alpha) @ np.asarray(obs.R_GM, float)
-    phi = rotation_vector(np.asarray(obs.R_CM, float) @ R_pred.T)
-    return float(R_pred[:, 2] @ phi)
 
 
 def has_attitude(obs: MarkerObservation) -> bool:
@@ -76,7 +50,7 @@ def yaw_measurements(x: np.ndarray, observations, D_CB: np.ndarray
     (dD_k = dD/d alpha_k, :func:`.rotations.euler_partials`), which moves ``phi = log(E)``,
     ``E = R_CM,meas R_CM(x)^T``, by ``J_r^-1(phi) omega_k`` and the normal by
     ``D^{C/B} dD_k n_G``; so ``-H_k = (D^{C/B} dD_k n_G) . phi + n_C . J_r^-1(phi) omega_k``
-    (checked against central differences of :func:`yaw_residual` in the tests)."""
+    (checked against central differences of a scalar reference in the tests)."""
     obs = [o for o in observations if has_attitude(o)]
     if not obs:
         return np.zeros(0), np.zeros((0, N_STATE)), np.zeros(0)

@@ -239,16 +239,6 @@ def H_markers(x: np.ndarray, r_G_iG: np.ndarray, D_CB: np.ndarray) -> np.ndarray
     return linearize_markers(x, r_G_iG, D_CB, np.zeros(3))[1]
 
 
-def h_marker(x: np.ndarray, r_G_iG: np.ndarray, D_CB: np.ndarray, r_B_CB: np.ndarray) -> np.ndarray:
-    """Seed (9): ``h^i(x) = D^{C/B} (D(alpha) (r_G^{i/G} - r_G^{B/G}) - r_B^{C/B})``, shape (3,)."""
-    return h_markers(x, r_G_iG, D_CB, r_B_CB)[0]
-
-
-def H_marker(x: np.ndarray, r_G_iG: np.ndarray, D_CB: np.ndarray) -> np.ndarray:
-    """``H^i = dh^i/dx`` of seed (9) for one marker, shape (3, 15)."""
-    return H_markers(x, r_G_iG, D_CB)
-
-
 _fill_F = compiled(fill_F)
 _fill_markers = compiled(fill_markers)
 _propagate = compiled(propagate)

@@ -22,9 +22,7 @@ def _predict_step(x, P, u0, u1, dt, g, Qc_const, q_gyr, cross):
     (6 floats each) at the interval's ends: ``(ok, x+, P+, cross+)``, ok False when a number
     came out non-finite (only reachable at the Euler singularity; the caller keeps its state).
     ``cross`` (m, 15): the cross covariances of m constant states (the time offset of
-    :mod:`.time_offset`; m = 0 without) with the 15, propagated as ``Phi c``. A plain tuple,
-    not a NamedTuple: numba boxes a NamedTuple through its class, a cost per IMU sample
-    comparable to the arithmetic."""
+    :mod:`.time_offset`; m = 0 without) with the 15, propagated as ``Phi c``."""
     um = ((u0[0] + u1[0]) * 0.5, (u0[1] + u1[1]) * 0.5, (u0[2] + u1[2]) * 0.5,
           (u0[3] + u1[3]) * 0.5, (u0[4] + u1[4]) * 0.5, (u0[5] + u1[5]) * 0.5)
     Phi = transition_matrix(fill_F(np.zeros((N_STATE, N_STATE)), x, um), dt)

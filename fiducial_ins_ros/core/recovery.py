@@ -47,7 +47,8 @@ from .config import EstimatorConfig
 from .ekf import FrameUpdate, position_innovations
 from .initialization import PoseFix, pose_from_markers, pose_from_single_marker
 from .measurements import MarkerFrame
-from .rotations import euler_to_D
+from .rotations import euler_to_D, wrap_angle
+from .state import FIX_ATT, FIX_POS
 from .update_kernel import gate_blocks_c
 
 
@@ -82,34 +83,34 @@ def position_nis(x: np.ndarray, P: np.ndarray, observations, config: EstimatorCo
 def supported_fix(frame: MarkerFrame, config: EstimatorConfig,
                   allow_single: bool = False) -> PoseFix | None:
     """A pose fix of the frame that at least two of its markers support, else None: the
-    multi-marker solution (>= 3 markers, outliers dropped, residuals inside the gate), or two
-    single-marker fixes whose poses agree within their covariances (chi-square, 6 dof, at the
+    multi-marker solution (>= ``init.min_markers``, outliers dropped, residuals inside the gate),
+    or two single-marker fixes whose poses agree within their covariances (chi-square, 6 dof, at the
     filter's gate probability scaled to 6 dof), fused by their information. With
     ``allow_single``, a frame that shows one marker only gives that marker's fix."""
-    fix = pose_from_markers(frame, config, 3)
-    if fix is not None and fix.n_markers >= 3:
+    fix = pose_from_markers(frame, config, config.init_min_markers)
+    if fix is not None and fix.n_markers >= config.init_min_markers:
         return fix
     singles = [f for f in (pose_from_single_marker(frame.t, o, config) for o in frame.observations)
                if f is not None]
-    best = None
+    best, gate_6 = None, config.gate_nis_dof(6)
     for i in range(len(singles)):
         for j in range(i + 1, len(singles)):
             a, b = singles[i], singles[j]
-            d = np.concatenate((a.r_G_BG - b.r_G_BG,
-                                (a.alpha - b.alpha + np.pi) % (2 * np.pi) - np.pi))
+            d = np.concatenate((a.r_G_BG - b.r_G_BG, wrap_angle(a.alpha - b.alpha)))
             S = a.cov + b.cov
             try:
                 m2 = float(d @ np.linalg.solve(S, d))
             except np.linalg.LinAlgError:
                 continue
-            if m2 > 22.46:                      # chi-square 6 dof, 0.999
+            if m2 > gate_6:
                 continue
             Ia, Ib = np.linalg.inv(a.cov), np.linalg.inv(b.cov)
             cov = np.linalg.inv(Ia + Ib)
             x_a = np.concatenate((a.r_G_BG, a.alpha))
             x = cov @ (Ia @ x_a + Ib @ (x_a - d))          # x_a - d: b on a's branch of angles
-            cand = PoseFix(frame.t, x[:3], x[3:], 0.5 * (cov + cov.T), 2, 0.0)
-            if best is None or np.trace(cand.cov[:3, :3]) < np.trace(best.cov[:3, :3]):
+            cand = PoseFix(frame.t, x[FIX_POS], x[FIX_ATT], 0.5 * (cov + cov.T), 2, 0.0)
+            if best is None or (np.trace(cand.cov[FIX_POS, FIX_POS])
+                                < np.trace(best.cov[FIX_POS, FIX_POS])):
                 best = cand
     if best is None and allow_single and len(frame.observations) == 1 and singles:
         return singles[0]
@@ -215,8 +216,8 @@ class RecoveryMonitor:
                        if self._failed >= s.min_frames else
                        f"NIS per dof {nis / dof:.1f} over the last {len(self._window)} frames")
         # a recovery soon after the last one did not hold: wait twice as long before the next
-        self._holdoff = (min(2.0 * self._holdoff, s.max_holdoff_s) if since < 5.0 * self._holdoff
-                         else s.holdoff_s)
+        self._holdoff = (min(s.holdoff_growth * self._holdoff, s.max_holdoff_s)
+                         if since < s.holdoff_reset_after * self._holdoff else s.holdoff_s)
         self._last_recovery_t = frame.t
         self.reset()
         return Action("recover", (a, b))

@@ -3,15 +3,16 @@
 Conventions (MODEL.md):
 
 * ``D_BG`` (the seed's D^{B/G}) maps G coordinates to B coordinates: ``a_B = D_BG @ a_G``.
-* Elementary frame rotations D1, D2, D3 (seed, "Euler Angles" slide).
+* Elementary frame rotations D1, D2, D3 (seed, "Euler Angles" slide): written out only in the
+  tests' reference (``test/core/filter_reference.py``), which checks :func:`euler_entries`.
 * Euler angles 1-2-3 ``alpha = [phi, theta, psi]`` with ``D(alpha) = D3(psi) D2(theta) D1(phi)``.
   ``D(alpha).T`` equals scipy's ``Rotation.from_euler('XYZ', alpha).as_matrix()``. This is *not*
   the ROS roll-pitch-yaw (3-2-1) convention.
 * Quaternions are ``(x, y, z, w)`` and, as in geometry_msgs, rotate child-frame vectors into the
   parent frame: the body attitude is published as ``quat_from_matrix(D(alpha).T)``.
 
-Everything here is scalar ``math`` on purpose: these run in the IMU-rate predict step, where
-numpy's per-call overhead on 3x3 arrays would dominate.
+Everything here is scalar ``math``, so that numba compiles the same functions the plain path
+runs (:mod:`.jit`).
 """
 from __future__ import annotations
 
@@ -20,30 +21,12 @@ import math
 import numpy as np
 
 __all__ = [
-    "D1", "D2", "D3", "euler_entries", "euler_and_partial_entries", "frame_rotation_entries",
+    "euler_entries", "euler_and_partial_entries", "frame_rotation_entries",
     "euler_to_D", "euler_partials", "A_entries", "A_partial_entries", "A_matrix",
     "euler_from_entries", "D_to_euler", "skew", "rotvec_to_frame_rotation", "quat_from_matrix", "matrix_from_quat",
-    "wrap_angle", "euler_to_quat_xyzw", "quat_xyzw_to_euler", "rotvec_G_from_euler_jacobian",
-    "euler_from_rotvec_G_jacobian",
+    "wrap_angle", "euler_to_quat_xyzw", "quat_xyzw_to_euler", "rotvec_G_from_euler_entries",
+    "rotvec_G_from_euler_jacobian",
 ]
-
-
-def D1(r: float) -> np.ndarray:
-    """Elementary frame rotation about axis 1 by ``r`` [rad] (seed notation)."""
-    c, s = math.cos(r), math.sin(r)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])
-
-
-def D2(r: float) -> np.ndarray:
-    """Elementary frame rotation about axis 2 by ``r`` [rad]."""
-    c, s = math.cos(r), math.sin(r)
-    return np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])
-
-
-def D3(r: float) -> np.ndarray:
-    """Elementary frame rotation about axis 3 by ``r`` [rad]."""
-    c, s = math.cos(r), math.sin(r)
-    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def euler_entries(phi: float, theta: float, psi: float) -> tuple[float, ...]:
@@ -116,8 +99,8 @@ def A_matrix(alpha) -> np.ndarray:
     return np.array(A_entries(theta, float(alpha[2]), math.cos(theta))).reshape(3, 3)
 
 
-def wrap_angle(a: float) -> float:
-    """Wrap an angle to [-pi, pi)."""
+def wrap_angle(a):
+    """Wrap an angle (a float or an array of them) to [-pi, pi)."""
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
@@ -233,17 +216,23 @@ def quat_xyzw_to_euler(q_xyzw) -> np.ndarray:
     return D_to_euler(matrix_from_quat(q_xyzw).T)
 
 
-def rotvec_G_from_euler_jacobian(alpha) -> np.ndarray:
-    """``d(theta_G)/d(alpha)`` (3, 3): small Euler-angle changes as a rotation vector in G.
+def rotvec_G_from_euler_entries(phi: float, theta: float, psi: float) -> tuple[float, ...]:
+    """The 9 row-major entries of ``d(theta_G)/d(alpha)``: small Euler-angle changes as a
+    rotation vector in G, the one place it is written (compiled or not).
 
     geometry_msgs covariances of an orientation are those of a small rotation about the parent
-    (G) frame's fixed axes: ``R_GB' = exp([d theta_G x]) R_GB``. From seed (1), a body-frame
-    rotation ``d theta_B`` changes alpha by ``A(alpha) d theta_B``, and ``d theta_G = D^T d theta_B``;
-    so ``d theta_G = D(alpha)^T A(alpha)^-1 d alpha``. Singular where A is (theta = +-90 deg).
-    """
-    return euler_to_D(alpha).T @ np.linalg.inv(A_matrix(alpha))
+    (G) frame's fixed axes: ``R_GB' = exp([d theta_G x]) R_GB`` with ``R_GB = D(alpha)^T``. For
+    1-2-3 angles ``D = D3 D2 D1``, so the columns are the three rotation axes in G: ``e_1``,
+    ``D1^T e_2 = (0, cos phi, sin phi)`` and ``(D2 D1)^T e_3``, the third row of D. It equals
+    ``D(alpha)^T A(alpha)^-1`` of seed (1) and is singular where A is (theta = +-90 deg)."""
+    d20, d21, d22 = euler_entries(phi, theta, psi)[6:9]
+    cf, sf = math.cos(phi), math.sin(phi)
+    return (1.0, 0.0, d20,
+            0.0, cf, d21,
+            0.0, sf, d22)
 
 
-def euler_from_rotvec_G_jacobian(alpha) -> np.ndarray:
-    """``d(alpha)/d(theta_G) = A(alpha) D(alpha)`` (3, 3), the inverse of the above."""
-    return A_matrix(alpha) @ euler_to_D(alpha)
+def rotvec_G_from_euler_jacobian(alpha) -> np.ndarray:
+    """:func:`rotvec_G_from_euler_entries` as a (3, 3) array."""
+    return np.array(rotvec_G_from_euler_entries(float(alpha[0]), float(alpha[1]),
+                                                float(alpha[2]))).reshape(3, 3)

@@ -26,12 +26,7 @@ from .history import FilterHistory
 from .initialization import (PoseFix, StillWindow, apply_still_window, best_single_marker_fix,
                              gravity_update, initial_state, pose_from_markers, still_window)
 from .measurements import MarkerFrame
-
-#: the still-window check runs every this fraction of the window ...
-STILL_CHECK_FRACTION = 0.25
-#: ... once the kept samples span at least this fraction of it
-STILL_COVERAGE_FRACTION = 0.9
-
+from .state import FIX_ATT
 
 class Startup:
     """Waits for a pose fix and watches the IMU before it; see the module docstring."""
@@ -58,11 +53,11 @@ class Startup:
     def watch_still(self, t: float) -> None:
         """Before the start, every quarter window: is the IMU still over the last window?"""
         c = self.config
-        if t - self._still_checked_t < STILL_CHECK_FRACTION * c.still_window_s:
+        if t - self._still_checked_t < c.still_check_fraction * c.still_window_s:
             return
         self._still_checked_t = t
         ts, gyro, accel = self.history.body_imu(t - c.still_window_s, t, c.D_BI)
-        if len(ts) and ts[-1] - ts[0] >= STILL_COVERAGE_FRACTION * c.still_window_s:
+        if len(ts) and ts[-1] - ts[0] >= c.still_coverage_fraction * c.still_window_s:
             w = still_window(ts, gyro, accel, c.gravity, c.still_gyro_std, c.still_accel_std)
             if w is not None:
                 self.last_still = w
@@ -112,6 +107,6 @@ def describe_start(fix: PoseFix, note: str) -> str:
     """The ``initialized`` event's message: what the fix came from and its sigmas."""
     what = f"{fix.n_markers} markers" if fix.n_markers > 1 else "one marker's corners"
     sigma_r = math.sqrt(max(fix.cov[0, 0], fix.cov[1, 1], fix.cov[2, 2]))
-    sigma_alpha = math.sqrt(max(np.diag(fix.cov)[3:]))
+    sigma_alpha = math.sqrt(max(np.diag(fix.cov)[FIX_ATT]))
     return (f"initialised from {what} (position sigma {1000 * sigma_r:.1f} mm, "
             f"attitude sigma {math.degrees(sigma_alpha):.2f} deg)" + note)

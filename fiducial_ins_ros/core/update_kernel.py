@@ -21,7 +21,6 @@ same functions run as they are.
 from __future__ import annotations
 
 import math
-from enum import IntEnum
 from typing import NamedTuple
 
 import numpy as np
@@ -30,19 +29,9 @@ from .jit import AVAILABLE, compiled
 from .model import fill_markers
 from .state import ATT, N_STATE, POS
 
-__all__ = ["AVAILABLE", "UpdateStatus", "FrameSolution", "GainStep", "cholesky",
+__all__ = ["AVAILABLE", "FrameSolution", "GainStep", "cholesky_into", "cholesky",
            "positive_definite", "positive_definite_blocks", "innovation_blocks", "block_nis", "gate_blocks", "gain_step", "kalman_update",
            "sequential_update", "second_order_error", "finite_state", "frame_update"]
-
-
-class UpdateStatus(IntEnum):
-    """What :func:`frame_update` did with the image."""
-
-    APPLIED = 1        #: the kept markers updated x and P
-    NONE_KEPT = 0      #: every marker was gated: x, P returned unchanged
-    NOT_POSITIVE = -1  #: the kept markers' S is not positive definite: x, P returned unchanged
-    UNUSABLE = -2      #: an observation is non-finite or its R not positive definite: nothing
-                       #: was computed (the caller finds out which, with reasons)
 
 
 class GainStep(NamedTuple):
@@ -54,10 +43,15 @@ class GainStep(NamedTuple):
 
 
 class FrameSolution(NamedTuple):
-    """:func:`frame_update`'s answer: status, x+ (15,), P+ (15, 15), innovations nu (q, 3) and
-    S (3q, 3q) at the prior, NIS (q,), gate decisions (q,), linearisations used."""
+    """:func:`frame_update`'s answer. ``usable``: every observation finite with R positive
+    definite (False: nothing was computed, the caller finds out which and why); ``applied``:
+    the kept markers moved x and P (False: x, P are the prior, because every marker was gated,
+    ``keep`` all False, or because the kept markers' S was not positive definite). Then x+ (15,),
+    P+ (15, 15), innovations nu (q, 3) and S (3q, 3q) at the prior, NIS (q,), gate decisions
+    (q,), linearisations used."""
 
-    status: int        #: an :class:`UpdateStatus` (its int value: numba boxes ints faster)
+    usable: bool
+    applied: bool
     x: np.ndarray
     P: np.ndarray
     nu: np.ndarray
@@ -67,7 +61,7 @@ class FrameSolution(NamedTuple):
     iterations: int
 
 
-def _cholesky_into(S, L):
+def cholesky_into(S, L):
     """Factor ``(S + S^T) / 2 = L L^T`` into the lower triangle of L (m, m); False (L partial)
     when that is not positive definite or not finite."""
     m = S.shape[0]
@@ -89,7 +83,7 @@ def cholesky(S):
     """``(ok, L)`` with ``(S + S^T) / 2 = L L^T``, L lower triangular; ok False (L partial) when
     that is not positive definite or not finite."""
     L = np.zeros(S.shape)
-    return _cholesky_into(S, L), L
+    return cholesky_into(S, L), L
 
 
 def positive_definite(R) -> bool:
@@ -103,7 +97,7 @@ def positive_definite_blocks(R_blocks):
     out = np.zeros(q, np.bool_)
     L = np.zeros((m, m))
     for j in range(q):
-        out[j] = _cholesky_into(R_blocks[j], L)
+        out[j] = cholesky_into(R_blocks[j], L)
     return out
 
 
@@ -162,7 +156,7 @@ def block_nis(S_blocks, nu):
     out = np.full(q, np.inf)
     L, w = np.zeros((m, m)), np.empty(m)
     for j in range(q):
-        if _cholesky_into(S_blocks[j], L):
+        if cholesky_into(S_blocks[j], L):
             v = _forward_norm2(L, nu[j], w)
             if math.isfinite(v):
                 out[j] = v
@@ -249,7 +243,7 @@ def _usable(Y, G, Rm):
         for r in range(3):
             if not (math.isfinite(Y[j, r]) and math.isfinite(G[j, r])):
                 return False, d2_max, var_min
-        if not _cholesky_into(Rm[j], L):
+        if not cholesky_into(Rm[j], L):
             return False, d2_max, var_min
         d2_max = max(d2_max, Y[j, 0] ** 2 + Y[j, 1] ** 2 + Y[j, 2] ** 2)
         var_min = min(var_min, Rm[j, 0, 0], Rm[j, 1, 1], Rm[j, 2, 2])
@@ -307,18 +301,18 @@ def _frame_update(x, P, Y, G, Rm, D_CB, c_C, gate, max_iterations, sequential, H
     """One image's update (module docstring): Y (q, 3) measured, G (q, 3) mapped positions,
     Rm (q, 3, 3) their covariances; with the time offset appended to x, Hd (q, 3) its column
     (:func:`_kept_system`; otherwise unused, may be empty) and ``n_est`` the states that move
-    (:func:`gain_step`). The fields of a :class:`FrameSolution` as a plain tuple (numba boxes a
-    NamedTuple through its class, several microseconds per image): ``FrameSolution(*out)``."""
+    (:func:`gain_step`). The fields of a :class:`FrameSolution` as a plain tuple (numba returns
+    no NamedTuple of the caller's class): ``FrameSolution(*out)``."""
     q = Y.shape[0]
     usable, d2_max, var_min = _usable(Y, G, Rm)
     if not usable:
-        return (UpdateStatus.UNUSABLE.value, x, P, np.zeros((q, 3)),
-                             np.zeros((3 * q, 3 * q)), np.full(q, np.inf), np.zeros(q, np.bool_), 0)
+        return (False, False, x, P, np.zeros((q, 3)), np.zeros((3 * q, 3 * q)),
+                np.full(q, np.inf), np.zeros(q, np.bool_), 0)
     H, HP, S, nu, nis, keep = _gate_markers(x, P, Y, G, Rm, D_CB, c_C, gate, Hd)
     kept = np.flatnonzero(keep)
     nu_q = nu.reshape(q, 3)
     if kept.size == 0:
-        return (UpdateStatus.NONE_KEPT.value, x, P, nu_q, S, nis, keep, 0)
+        return (True, False, x, P, nu_q, S, nis, keep, 0)
     if kept.size < q:
         H, HP, Sk, nuk = _kept_system(x, x, P, Y, G, Rm, D_CB, c_C, kept, Hd)
     else:
@@ -334,8 +328,8 @@ def _frame_update(x, P, Y, G, Rm, D_CB, c_C, gate, max_iterations, sequential, H
         step = _apply(x, P, H, HP, Sk, nuk, Rm, kept, sequential, n_est)
         iterations += 1
     if not step.ok:
-        return (UpdateStatus.NOT_POSITIVE.value, x, P, nu_q, S, nis, keep, iterations)
-    return (UpdateStatus.APPLIED.value, step.x, step.P, nu_q, S, nis, keep, iterations)
+        return (True, False, x, P, nu_q, S, nis, keep, iterations)
+    return (True, True, step.x, step.P, nu_q, S, nis, keep, iterations)
 
 
 frame_update = compiled(_frame_update)

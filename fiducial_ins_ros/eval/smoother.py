@@ -22,7 +22,6 @@ with the Euler-angle differences wrapped to [-pi, pi).
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,6 +32,7 @@ from ..core.fusion import marker_update, with_map_uncertainty
 from ..core.history import interpolate_imu
 from ..core.measurements import ImuSample, MarkerFrame
 from ..core.model import F_matrix, transition_matrix
+from ..core.rotations import wrap_angle
 from ..core.state import ATT, N_STATE
 from ..sim.scenario import SignalRun
 from .metrics import EvaluationError
@@ -61,7 +61,7 @@ class ForwardPass:
 
 
 def _wrap_att(d: np.ndarray) -> np.ndarray:
-    d[..., ATT] = (d[..., ATT] + np.pi) % (2 * np.pi) - np.pi
+    d[..., ATT] = wrap_angle(d[..., ATT])
     return d
 
 
@@ -161,8 +161,8 @@ def rts_smooth(fp: ForwardPass) -> SmootherResult:
         xs[k] = fp.x_post[k] + C @ dx
         Pk = P_kk + C @ (Ps[k + 1] - P_pred) @ C.T
         Ps[k] = 0.5 * (Pk + Pk.T)
-    xs[:, 6] = (xs[:, 6] + math.pi) % (2 * math.pi) - math.pi
-    xs[:, 8] = (xs[:, 8] + math.pi) % (2 * math.pi) - math.pi
+    phi, psi = ATT.start, ATT.start + 2
+    xs[:, phi], xs[:, psi] = wrap_angle(xs[:, phi]), wrap_angle(xs[:, psi])
     return SmootherResult(fp.t, xs, Ps, fp.is_imu)
 
 

@@ -35,6 +35,7 @@ import numpy as np
 
 from ..core.config import EstimatorConfig
 from ..core.fusion import FusionEstimator
+from ..core.rotations import wrap_angle
 from ..core.state import ATT, POS
 from ..sim.scenario import ScenarioConfig, run_filter, simulate
 from ..vision.markers import MarkerMap
@@ -143,7 +144,7 @@ def run_once(case: StudyCase, seed: int, duration: float = 30.0, settle_s: float
     tk = tag.t >= t_settle
     e_tag = np.zeros((int(tk.sum()), 15))
     e_tag[:, POS] = tag.r_G[tk] - tag.x_true[tk, POS]
-    e_tag[:, ATT] = (tag.alpha[tk] - tag.x_true[tk, ATT] + np.pi) % (2 * np.pi) - np.pi
+    e_tag[:, ATT] = wrap_angle(tag.alpha[tk] - tag.x_true[tk, ATT])
     frames_after = sum(1 for f in run.frames if f.t >= t_settle)
     out.update(tag_pos=_pos_rmse(e_tag), tag_att=_att_rmse_deg(e_tag),
                tag_avail=float(tk.sum()) / frames_after if frames_after else 0.0)
@@ -160,7 +161,7 @@ def run_once(case: StudyCase, seed: int, duration: float = 30.0, settle_s: float
         out["ekf_vs_forward"] = float(np.abs(fp.x_prior[imu_nodes] - rec.x).max())
         truth = np.array([run.true_state(k) for k in range(1, len(run.imu.t))])
         e_sm = sm.x[imu_nodes] - truth
-        e_sm[:, ATT] = (e_sm[:, ATT] + np.pi) % (2 * np.pi) - np.pi
+        e_sm[:, ATT] = wrap_angle(e_sm[:, ATT])
         e_sm = e_sm[sm.t[imu_nodes] >= t_settle]
         out.update(smoother_pos=_pos_rmse(e_sm), smoother_att=_att_rmse_deg(e_sm))
     return out

@@ -38,8 +38,8 @@ from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 from ..core.measurements import ImuSample
-from ..core.rotations import (euler_and_partial_entries, euler_partials, euler_to_D,
-                              matrix_from_quat, quat_from_matrix)
+from ..core.rotations import (euler_and_partial_entries, matrix_from_quat, quat_from_matrix,
+                              rotvec_G_from_euler_entries, rotvec_G_from_euler_jacobian)
 from ..core.state import ATT, BIAS_ACC, BIAS_GYR, N_STATE, POS
 from ..errors import ConfigError, InputRejected
 from ..vision.camera import CameraModel
@@ -200,19 +200,10 @@ def camera_model_to_info(model: CameraModel, stamp_ns: int, frame_id: str) -> Ca
 
 
 # ---- covariance mapping (plain numpy) ---------------------------------------------------------
-def _vee(S: np.ndarray) -> np.ndarray:
-    return np.array((S[2, 1], S[0, 2], S[1, 0]))
-
-
 def attitude_rotvec_jacobian(alpha: Sequence[float]) -> np.ndarray:
-    """``J_att = d theta_G / d alpha`` (3, 3): Euler 1-2-3 perturbation -> rotation vector in G.
-
-    With ``R_GB = D(alpha)^T`` (body -> world) and ``R_GB(alpha + d alpha) = exp([dtheta_G x])
-    R_GB(alpha)``, to first order ``[dtheta_G x] = sum_i (dD/dalpha_i)^T D d alpha_i``, so column
-    i is ``vee((dD/dalpha_i)^T D)``. Singular at theta = +-90 deg, like A(alpha) of seed (1).
-    """
-    D = euler_to_D(alpha)
-    return np.column_stack([_vee(dD.T @ D) for dD in euler_partials(alpha)])
+    """``J_att = d theta_G / d alpha`` (3, 3): Euler 1-2-3 perturbation -> rotation vector in G
+    (:func:`..core.rotations.rotvec_G_from_euler_entries`)."""
+    return rotvec_G_from_euler_jacobian(alpha)
 
 
 
@@ -274,9 +265,10 @@ def _fill_odometry(x, P, omega_B, gyro_var, J0, out):
     out[44] = d10 * vx + d11 * vy + d12 * vz
     out[45] = d20 * vx + d21 * vy + d22 * vz
     J = J0.copy()
-    J[3, 6], J[3, 8] = 1.0, d20
-    J[4, 7], J[4, 8] = math.cos(x[a]), d21
-    J[5, 7], J[5, 8] = math.sin(x[a]), d22
+    J_att = rotvec_G_from_euler_entries(x[a], x[a + 1], x[a + 2])
+    for r in range(3):
+        for k in range(3):
+            J[3 + r, 6 + k] = J_att[3 * r + k]
     J[6, 3], J[6, 4], J[6, 5] = d00, d01, d02
     J[7, 3], J[7, 4], J[7, 5] = d10, d11, d12
     J[8, 3], J[8, 4], J[8, 5] = d20, d21, d22

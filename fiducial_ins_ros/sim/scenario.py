@@ -20,7 +20,7 @@ from ..core.measurements import ImuSample, MarkerFrame
 from ..core.state import ATT, N_STATE
 from ..vision.camera import CameraModel
 from ..vision.markers import MarkerMap
-from ..core.rotations import matrix_from_quat
+from ..core.rotations import matrix_from_quat, wrap_angle
 from .fiducials import CornerSimulator, MarkerNoiseModel, MarkerSimulator
 from .profiles import get_profile, perturbed_map
 from .imu import ImuNoiseModel, ImuStream, simulate_imu
@@ -126,7 +126,7 @@ def simulate(cfg: ScenarioConfig) -> SignalRun:
 def state_error(x_hat: np.ndarray, x_true: np.ndarray) -> np.ndarray:
     """``x_hat - x_true`` (15,) with the Euler-angle differences wrapped to [-pi, pi)."""
     e = np.asarray(x_hat, float) - x_true
-    e[ATT] = (e[ATT] + np.pi) % (2 * np.pi) - np.pi
+    e[ATT] = wrap_angle(e[ATT])
     return e
 
 
@@ -144,7 +144,7 @@ class FilterRecord:
     @property
     def error(self) -> np.ndarray:
         e = self.x - self.x_true
-        e[:, ATT] = (e[:, ATT] + np.pi) % (2 * np.pi) - np.pi
+        e[:, ATT] = wrap_angle(e[:, ATT])
         return e
 
     def nees(self) -> np.ndarray:

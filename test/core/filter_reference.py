@@ -3,6 +3,9 @@
 Written directly from the equations, in plain numpy with general solves and inverses, so that a
 test comparing the filter against them checks the filter's re-associated, compiled forms:
 
+* the seed's elementary frame rotations D1-D3 (``D(alpha) = D3(psi) D2(theta) D1(phi)``);
+* seed (9)'s marker position h^i(x) for one marker, and the log of a rotation matrix with the
+  marker-yaw residual of :mod:`.marker_yaw` for one marker;
 * seed (8)'s drift f(x, u) and noise input G(x), ``Qc = G Q G^T`` and the discretisation of :mod:`.model`'s
   docstring, ``Phi = I + F dt + (F dt)^2 / 2``, ``Qd = (Phi Qc Phi^T + Qc) dt / 2``;
 * the EKF update of Bar-Shalom et al. (5.2, 10.5.2): per-marker NIS gate, gain
@@ -15,9 +18,64 @@ import math
 import numpy as np
 
 from fiducial_ins_ros.core.model import F_matrix, gravity_G, linearize_markers, propagate_mean
+from fiducial_ins_ros.core.measurements import MarkerObservation
 from fiducial_ins_ros.core.rotations import A_matrix, euler_to_D
 from fiducial_ins_ros.core.state import (ATT, BIAS_ACC, BIAS_GYR, N_NOISE, N_STATE, POS, VEL,
                                          W_ACC, W_BIAS_ACC, W_BIAS_GYR, W_GYR)
+
+
+def D1(r: float) -> np.ndarray:
+    """Elementary frame rotation about axis 1 by ``r`` [rad] (seed notation)."""
+    c, s = math.cos(r), math.sin(r)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])
+
+
+def D2(r: float) -> np.ndarray:
+    """Elementary frame rotation about axis 2 by ``r`` [rad]."""
+    c, s = math.cos(r), math.sin(r)
+    return np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])
+
+
+def D3(r: float) -> np.ndarray:
+    """Elementary frame rotation about axis 3 by ``r`` [rad]."""
+    c, s = math.cos(r), math.sin(r)
+    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def h_marker(x: np.ndarray, r_G_iG: np.ndarray, D_CB: np.ndarray, r_B_CB: np.ndarray) -> np.ndarray:
+    """Seed (9): ``h^i(x) = D^{C/B} (D(alpha) (r_G^{i/G} - r_G^{B/G}) - r_B^{C/B})``, shape (3,)."""
+    return D_CB @ (euler_to_D(x[ATT]) @ (np.asarray(r_G_iG, float) - x[POS]) - r_B_CB)
+
+
+def rotation_vector(R: np.ndarray) -> np.ndarray:
+    """log of a rotation matrix (3,), its angle in [0, pi]."""
+    c = max(-1.0, min(1.0, 0.5 * (float(np.trace(R)) - 1.0)))
+    angle = math.acos(c)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s = math.sin(angle)
+    if s < 1e-9:
+        if angle < 1e-6:
+            return 0.5 * w
+        # near pi: the axis from the symmetric part
+        B = 0.5 * (R + np.eye(3))
+        axis = np.sqrt(np.maximum(np.diag(B), 0.0))
+        k = int(np.argmax(axis))
+        axis = B[:, k] / math.sqrt(max(B[k, k], 1e-300))
+        return angle * axis
+    return angle / (2.0 * s) * w
+
+
+def yaw_residual(alpha: np.ndarray, obs: MarkerObservation, D_CB: np.ndarray) -> float:
+    """``n_C . log(R_CM,meas R_CM(alpha)^T)`` [rad] of one marker (module docstring)."""
+    R_pred = D_CB @ euler_to_D(alpha) @ np.asarray(obs.R_GM, float)
+    phi = rotation_vector(np.asarray(obs.R_CM, float) @ R_pred.T)
+    return float(R_pred[:, 2] @ phi)
+
+
+def Q_c(config) -> np.ndarray:
+    """Continuous-time PSD of w = [w_a, w_g, w_{beta_a}, w_{beta_g}] (seed 8), (12, 12)."""
+    return np.diag(np.repeat([config.accel_noise_density, config.gyro_noise_density,
+                              config.accel_bias_random_walk, config.gyro_bias_random_walk], 3) ** 2)
 
 
 def drift(x: np.ndarray, u: np.ndarray, g: float) -> np.ndarray:
@@ -58,7 +116,7 @@ def predict(x, P, u0, u1, dt, config):
     """One interval of steps (1)-(2): ``P = Phi P Phi^T + Qd``."""
     u0, u1 = np.asarray(u0, float), np.asarray(u1, float)
     F = F_matrix(x, 0.5 * (u0 + u1))
-    Phi, Qd = discretize(F, process_noise_c(x, config.Q_c), dt)
+    Phi, Qd = discretize(F, process_noise_c(x, Q_c(config)), dt)
     P = Phi @ P @ Phi.T + Qd
     return propagate_mean(x, u0, u1, dt, config.gravity), 0.5 * (P + P.T)
 

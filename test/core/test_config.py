@@ -70,9 +70,9 @@ def test_malformed_yaml_file_is_a_config_error(tmp_path):
 def test_chi2_quantile_for_three_dof_is_scipys(p):
     from scipy.stats import chi2
 
-    from fiducial_ins_ros.core.config import chi2_3_quantile
+    from fiducial_ins_ros.core.config import chi2_quantile
 
-    assert chi2_3_quantile(p) == pytest.approx(chi2.ppf(p, 3), rel=1e-14)
+    assert chi2_quantile(p, 3) == pytest.approx(chi2.ppf(p, 3), rel=1e-14)
 
 
 @pytest.mark.parametrize("dof", [1, 2, 3, 4, 5, 8, 16, 24])
@@ -88,11 +88,11 @@ def test_chi2_quantile_for_any_dof_is_scipys(p, dof):
 
 
 def test_chi2_quantile_rejects_p_outside_0_1():
-    from fiducial_ins_ros.core.config import chi2_3_quantile
+    from fiducial_ins_ros.core.config import chi2_quantile
 
     for p in (0.0, 1.0, -0.1, float("nan")):
         with pytest.raises(ValueError, match="must be in"):
-            chi2_3_quantile(p)
+            chi2_quantile(p, 3)
 
 
 def test_the_filter_does_not_import_scipy_stats_at_start():

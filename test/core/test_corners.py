@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from filter_reference import D1
 
 from fiducial_ins_ros.core.config import EstimatorConfig
 from fiducial_ins_ros.core.corners import corner_noise, corners_G, has_corners, linearize_corners
@@ -13,7 +14,7 @@ from fiducial_ins_ros.core.ekf import Ekf
 from fiducial_ins_ros.core.fusion import marker_update
 from fiducial_ins_ros.core.jit import AVAILABLE as JIT_AVAILABLE
 from fiducial_ins_ros.core.measurements import MarkerFrame, MarkerObservation
-from fiducial_ins_ros.core.rotations import D1, euler_to_D
+from fiducial_ins_ros.core.rotations import euler_to_D
 from fiducial_ins_ros.core.state import ATT, N_STATE, POS
 from fiducial_ins_ros.core.update_kernel import block_nis
 

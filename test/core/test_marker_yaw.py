@@ -3,9 +3,10 @@ to central differences, and untouched by the planar pose ambiguity."""
 import numpy as np
 
 from fiducial_ins_ros.core.initialization import mirrored_solution
-from fiducial_ins_ros.core.marker_yaw import yaw_measurements, yaw_residual
+from filter_reference import D1, yaw_residual
+from fiducial_ins_ros.core.marker_yaw import yaw_measurements
 from fiducial_ins_ros.core.measurements import MarkerObservation
-from fiducial_ins_ros.core.rotations import D1, euler_to_D
+from fiducial_ins_ros.core.rotations import euler_to_D
 from fiducial_ins_ros.core.state import ATT, N_STATE, POS
 
 RNG = np.random.default_rng(8)

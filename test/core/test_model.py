@@ -2,12 +2,12 @@
 import numpy as np
 import pytest
 
-from filter_reference import G_matrix, discretize, drift, process_noise_c
+from filter_reference import D1, D3, G_matrix, Q_c, discretize, drift, h_marker, process_noise_c
 from fiducial_ins_ros.core.config import EstimatorConfig
 from fiducial_ins_ros.core.ekf import Ekf
-from fiducial_ins_ros.core.model import (F_matrix, H_marker, H_markers, h_marker, h_markers,
+from fiducial_ins_ros.core.model import (F_matrix, H_markers, h_markers,
                                          half_process_noise, propagate_mean, transition_matrix)
-from fiducial_ins_ros.core.rotations import D1, D3, euler_to_D
+from fiducial_ins_ros.core.rotations import euler_to_D
 from fiducial_ins_ros.core.state import ATT, BIAS_ACC, BIAS_GYR, N_STATE, POS, VEL
 from fiducial_ins_ros.sim.imu import ImuNoiseModel, simulate_imu
 from fiducial_ins_ros.sim.trajectory import figure_eight
@@ -49,9 +49,9 @@ def test_H_against_central_differences(trial):
         e = np.zeros(N_STATE)
         e[k] = 1e-6
         num[:, k] = (h_marker(x + e, r_G, D_CB, r_B_CB) - h_marker(x - e, r_G, D_CB, r_B_CB)) / 2e-6
-    assert rel_err(H_marker(x, r_G, D_CB), num) < 1e-6
+    assert rel_err(H_markers(x, r_G, D_CB), num) < 1e-6
     # only the position and attitude blocks are nonzero
-    H = H_marker(x, r_G, D_CB)
+    H = H_markers(x, r_G, D_CB)
     assert not H[:, VEL].any() and not H[:, BIAS_ACC].any() and not H[:, BIAS_GYR].any()
 
 
@@ -63,7 +63,7 @@ def test_h_is_the_seed_equation_9_and_stacks():
     np.testing.assert_allclose(h_markers(x, r_G, D_CB, r_B_CB), want, atol=1e-14)
     H = H_markers(x, r_G, D_CB)
     for i in range(5):
-        np.testing.assert_allclose(H[3 * i:3 * i + 3], H_marker(x, r_G[i], D_CB), atol=1e-14)
+        np.testing.assert_allclose(H[3 * i:3 * i + 3], H_markers(x, r_G[i], D_CB), atol=1e-14)
 
 
 def test_filter_process_noise_is_G_Q_Gt():
@@ -71,7 +71,7 @@ def test_filter_process_noise_is_G_Q_Gt():
     ekf = Ekf(cfg)
     for _ in range(10):
         x = random_state()
-        want = process_noise_c(x, cfg.Q_c)
+        want = process_noise_c(x, Q_c(cfg))
         np.testing.assert_allclose(2 * half_process_noise(ekf._Qc_const, x, ekf._q_gyr, 1.0), want,
                                    rtol=1e-12, atol=1e-15 * np.abs(want).max())
     assert G_matrix(x).shape == (15, 12)

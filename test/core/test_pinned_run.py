@@ -129,3 +129,32 @@ def test_the_run_is_what_it_was_before_the_speed_ups():
     np.testing.assert_allclose(xs.sum(axis=0), PINNED_X_SUM, rtol=1e-9, atol=1e-10)
     np.testing.assert_allclose(sig.sum(axis=0), PINNED_SIGMA_SUM, rtol=1e-9, atol=1e-13)
     assert abs(est.adapter.scale / PINNED_SCALE - 1.0) < 1e-9
+
+
+def test_the_plain_path_gives_the_same_numbers():
+    """One source for both paths (core/jit.py): the same run with numba disabled, in a fresh
+    process (the switch is read at import), equals the pinned numbers the compiled path gives."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import sys, numpy as np, test_pinned_run as t\n"
+            "from fiducial_ins_ros.core import jit\n"
+            "assert not jit.AVAILABLE\n"
+            "est, xs, sig = t.run()\n"
+            "np.testing.assert_allclose(xs[-1], t.PINNED_X_END, rtol=1e-9, atol=1e-12)\n"
+            "np.testing.assert_allclose(sig[-1], t.PINNED_SIGMA_END, rtol=1e-9, atol=1e-15)\n"
+            "np.testing.assert_allclose(xs.sum(axis=0), t.PINNED_X_SUM, rtol=1e-9, atol=1e-10)\n"
+            "np.testing.assert_allclose(sig.sum(axis=0), t.PINNED_SIGMA_SUM, rtol=1e-9, "
+            "atol=1e-13)\n"
+            "assert abs(est.adapter.scale / t.PINNED_SCALE - 1.0) < 1e-9\n"
+            "print('plain path ok')\n")
+    here = Path(__file__).resolve().parent
+    env = dict(os.environ, NUMBA_DISABLE_JIT="1",
+               PYTHONPATH=os.pathsep.join([str(here), str(here.parents[1]),
+                                           os.environ.get("PYTHONPATH", "")]))
+    r = subprocess.run([sys.executable, "-c", code], cwd=here, env=env, capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "plain path ok" in r.stdout

@@ -3,9 +3,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from fiducial_ins_ros.core.rotations import (A_entries, A_matrix, A_partial_entries, D1, D2, D3, D_to_euler, euler_partials,
+from filter_reference import D1, D2, D3
+from fiducial_ins_ros.core.rotations import (A_entries, A_matrix, A_partial_entries, D_to_euler, euler_partials,
                                              euler_to_D, euler_to_quat_xyzw,
-                                             euler_from_rotvec_G_jacobian, matrix_from_quat,
+                                             matrix_from_quat,
                                              quat_from_matrix, quat_xyzw_to_euler,
                                              rotvec_G_from_euler_jacobian,
                                              rotvec_to_frame_rotation, skew)
@@ -115,4 +116,5 @@ def test_rotation_vector_jacobians():
             e[k] = 1e-6
             d_theta = Rotation.from_matrix(euler_to_D(alpha + e).T @ R.T).as_rotvec() / 1e-6
             np.testing.assert_allclose(d_theta, J[:, k], atol=1e-5)
-        np.testing.assert_allclose(J @ euler_from_rotvec_G_jacobian(alpha), np.eye(3), atol=1e-10)
+        # seed (1): d alpha = A(alpha) d theta_B, d theta_G = D^T d theta_B
+        np.testing.assert_allclose(J @ A_matrix(alpha) @ euler_to_D(alpha), np.eye(3), atol=1e-10)
