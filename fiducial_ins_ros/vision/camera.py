@@ -140,11 +140,17 @@ class CameraModel:
         """Pixels (n, 2) of camera-frame points ``p_C`` (n, 3); points behind the camera give NaN."""
         p = np.atleast_2d(np.asarray(p_C, dtype=float))
         z = p[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x = np.where(z > 1e-9, p[:, 0] / z, np.nan)
-            y = np.where(z > 1e-9, p[:, 1] / z, np.nan)
+        # (divisions only in front, written into NaN: the per-call cost, not the points',
+        # is what the tracked frames' few-dozen-point projections pay)
+        front = z > 1e-9
+        x = np.divide(p[:, 0], z, out=np.full(z.shape, np.nan), where=front)
+        y = np.divide(p[:, 1], z, out=np.full(z.shape, np.nan), where=front)
         xd, yd = self.distort_normalized(x, y)
-        return np.column_stack((self.fx * xd + self.K[0, 1] * yd + self.cx, self.fy * yd + self.cy))
+        fx, fy, cx, cy, sk = self._intrinsics
+        uv = np.empty((z.shape[0], 2))
+        uv[:, 0] = fx * xd + sk * yd + cx
+        uv[:, 1] = fy * yd + cy
+        return uv
 
     def distort_normalized(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         D = self.D

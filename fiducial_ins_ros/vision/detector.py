@@ -430,22 +430,23 @@ class MarkerDetector:
         n = quads.shape[0]
         pts = quads if not self.camera.is_distorted else \
             undistort_pixels(self.camera, quads.reshape(-1, 2)).reshape(n, 4, 2)
-        src = np.array([[0.0, 0.0], [cells, 0.0], [cells, cells], [0.0, cells]])
-        A = np.zeros((n, 8, 8))
-        b = np.zeros((n, 8))
-        for k, (x, y) in enumerate(src):
-            u, v = pts[:, k, 0], pts[:, k, 1]
-            A[:, 2 * k, 0:3] = (x, y, 1.0)
-            A[:, 2 * k + 1, 3:6] = (x, y, 1.0)
-            A[:, 2 * k, 6], A[:, 2 * k, 7] = -u * x, -u * y
-            A[:, 2 * k + 1, 6], A[:, 2 * k + 1, 7] = -v * x, -v * y
-            b[:, 2 * k], b[:, 2 * k + 1] = u, v
-        det_ok = np.abs(np.linalg.det(A)) > 1e-12
-        A[~det_ok] = np.eye(8)
-        h = np.linalg.solve(A, b[..., None])[..., 0]
-        Hm = np.concatenate((h, np.ones((n, 1))), axis=1).reshape(n, 3, 3)
-        centres = self._cell_centres()                                       # (3, c^2)
-        p = Hm @ centres
+        # the homography of the unit square onto the corners in closed form (Heckbert's
+        # square-to-quad; 8 x 8 solves per quad cost a tenth of a tracked frame), applied to
+        # the cell centres in unit-square coordinates
+        x0, x1, x2, x3 = pts[..., 0].T
+        y0, y1, y2, y3 = pts[..., 1].T
+        dx1, dx2, dx3 = x1 - x2, x3 - x2, x0 - x1 + x2 - x3
+        dy1, dy2, dy3 = y1 - y2, y3 - y2, y0 - y1 + y2 - y3
+        den = dx1 * dy2 - dx2 * dy1
+        det_ok = np.abs(den) > 1e-12 * (np.abs(dx1 * dy2) + np.abs(dx2 * dy1) + 1e-300)
+        den = np.where(det_ok, den, 1.0)
+        g, h = (dx3 * dy2 - dx2 * dy3) / den, (dx1 * dy3 - dx3 * dy1) / den
+        Hm = np.empty((n, 3, 3))
+        Hm[:, 0, 0], Hm[:, 0, 1], Hm[:, 0, 2] = x1 - x0 + g * x1, x3 - x0 + h * x3, x0
+        Hm[:, 1, 0], Hm[:, 1, 1], Hm[:, 1, 2] = y1 - y0 + g * y1, y3 - y0 + h * y3, y0
+        Hm[:, 2, 0], Hm[:, 2, 1], Hm[:, 2, 2] = g, h, 1.0
+        det_ok &= np.isfinite(Hm).reshape(n, 9).all(1)
+        p = Hm @ self._cell_centres()
         with np.errstate(divide="ignore", invalid="ignore"):
             uv = (p[:, :2] / p[:, 2:]).transpose(0, 2, 1).reshape(-1, 2)
         if self.camera.is_distorted:
@@ -466,10 +467,11 @@ class MarkerDetector:
         return (samples > thr[:, None]).reshape(n, cells, cells), det_ok
 
     def _cell_centres(self) -> np.ndarray:
-        """Homogeneous cell-centre coordinates (3, cells^2) of the canonical marker square."""
+        """Homogeneous cell-centre coordinates (3, cells^2) of the unit marker square (corner 0
+        at (0, 0), corner 2 at (1, 1)), row-major."""
         c = getattr(self, "_centres", None)
         if c is None:
-            g = np.arange(self.cells) + 0.5
+            g = (np.arange(self.cells) + 0.5) / self.cells
             gx, gy = np.meshgrid(g, g)
             c = self._centres = np.stack((gx.ravel(), gy.ravel(), np.ones(gx.size)))
         return c

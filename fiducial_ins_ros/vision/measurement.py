@@ -144,8 +144,8 @@ class MarkerSolutions(NamedTuple):
 
 
 def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.ndarray,
-                           sigma_px: float | np.ndarray, iterations: int = 5
-                           ) -> MarkerSolutions:
+                           sigma_px: float | np.ndarray, iterations: int = 5,
+                           xn: np.ndarray | None = None) -> MarkerSolutions:
     """Measurement (7) for n markers: corners (n, 4, 2) [px], edge sizes (n,) [m] and corner
     noise sigma_px (scalar or (n,)) [px] -> :class:`MarkerSolutions`
     ``(r_C_iC (n, 3), R_C (n, 3, 3), R_CM (n, 3, 3) marker attitudes, ok (n,) bool,
@@ -162,14 +162,15 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     error is not taken); the Jacobian at the solution gives the covariance.
 
     The work is a fixed number of small numpy operations per call (whatever n), so the common
-    case (every marker solvable, every step taken) skips the index bookkeeping."""
+    case (every marker solvable, every step taken) skips the index bookkeeping. ``xn``: the
+    corners' :func:`normalized_points` when the caller has them already."""
     corners = np.ascontiguousarray(corners, np.float64).reshape(-1, 4, 2)
     sizes = np.asarray(sizes, float).reshape(-1)
     n = corners.shape[0]
     sig = np.asarray(sigma_px, float)
     if sig.shape != (n,):
         sig = np.broadcast_to(sig, (n,))
-    r_C, cov, R_CM, ok, resid2, pose_cov = _ippe_start(camera, corners, sizes)
+    r_C, cov, R_CM, ok, resid2, pose_cov = _ippe_start(camera, corners, sizes, xn)
     # (ippe_square's ok includes a finite R and t)
     idx = np.nonzero(ok)[0]
     m = idx.size
@@ -199,9 +200,11 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     return MarkerSolutions(r_C, cov, R_CM, ok, resid2, pose_cov)
 
 
-def _ippe_start(camera: CameraModel, corners: np.ndarray, sizes: np.ndarray) -> MarkerSolutions:
+def _ippe_start(camera: CameraModel, corners: np.ndarray, sizes: np.ndarray,
+                xn: np.ndarray | None = None) -> MarkerSolutions:
     """:func:`ippe_square` of the markers with finite corners and a positive size: their r_C,
-    R_CM and ok filled in, the other fields NaN (solve_marker_positions fills them)."""
+    R_CM and ok filled in, the other fields NaN (solve_marker_positions fills them). ``xn``:
+    the corners' :func:`normalized_points` (computed when None)."""
     n = corners.shape[0]
     r_C = np.full((n, 3), np.nan)
     R_CM = np.full((n, 3, 3), np.nan)
@@ -209,10 +212,12 @@ def _ippe_start(camera: CameraModel, corners: np.ndarray, sizes: np.ndarray) -> 
     if n:
         finite = np.isfinite(corners).reshape(n, 8).all(1) & np.isfinite(sizes) & (sizes > 0)
         if finite.all():
-            R_CM[:], r_C[:], ok[:] = ippe_square(normalized_points(camera, corners), sizes)
+            R_CM[:], r_C[:], ok[:] = ippe_square(
+                normalized_points(camera, corners) if xn is None else xn, sizes)
         elif finite.any():
             k = np.nonzero(finite)[0]
-            R_CM[k], r_C[k], ok[k] = ippe_square(normalized_points(camera, corners[k]), sizes[k])
+            R_CM[k], r_C[k], ok[k] = ippe_square(
+                normalized_points(camera, corners[k]) if xn is None else xn[k], sizes[k])
     return MarkerSolutions(r_C, np.full((n, 3, 3), np.nan), R_CM, ok, np.full(n, np.nan),
                            np.full((n, 6, 6), np.nan))
 
@@ -702,7 +707,7 @@ class MarkerMeasurer:
         ok = [k for k, st in enumerate(p.status) if st == "ok"]
         ids = set(p.ids)
         pose = camera_pose(self.camera, self._table(), p.t, [p.ids[k] for k in ok],
-                           p.corners[ok]) if ok else None
+                           p.corners[ok], p.sol[ok, SOL["corners_n"]]) if ok else None
         if mode == "tracked":
             unseen = tuple(sorted(set(prior.excused) - ids))
         elif pose is not None:
@@ -786,8 +791,9 @@ class MarkerMeasurer:
         if unref.any():
             sigma = np.where(unref, cfg.sigma_unrefined_px, sigma)
         sigma, mine = sigma[todo], corners[todo]
+        xn = normalized_points(self.camera, mine)           # once: IPPE's start and the rows
         r_C, R_C, R_CM, ok, resid2, pose_cov = solve_marker_positions(self.camera, mine, sizes,
-                                                                      sigma)
+                                                                      sigma, xn=xn)
         rng = np.sqrt((r_C * r_C).sum(1))
         if self._scale_los:
             los = r_C / np.where(ok, rng, 1.0)[:, None]
@@ -797,7 +803,6 @@ class MarkerMeasurer:
         with np.errstate(invalid="ignore"):
             far = ~((r_C[:, 2] > 0) & (rng <= cfg.max_range_m))
             oblique = -(R_CM[:, :, 2] * r_C).sum(1) / rng < self._cos_max
-        xn = normalized_points(self.camera, mine)
         rows = sol[todo]
         rows[:, SOL["r_C"]], rows[:, SOL["R_C"]] = r_C, R_C.reshape(-1, 9)
         rows[:, SOL["resid2"]], rows[:, SOL["sigma"]] = resid2, sigma

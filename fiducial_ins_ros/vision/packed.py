@@ -131,29 +131,41 @@ def pack_frame(frame: MarkerFrame, report: FrameReport) -> PackedFrame:
 
 def unpack_frame(p: PackedFrame) -> tuple[MarkerFrame, FrameReport]:
     """The :class:`MarkerFrame` and :class:`FrameReport` of a :class:`PackedFrame` (each
-    result's arrays are views of the packed rows)."""
-    results: list[MarkerResult] = []
-    obs: list[MarkerObservation] = []
+    result's arrays are views of the packed rows; the accepted ones' (8, 8) corner covariances
+    are views of one array made for the frame). The columns are sliced and reshaped once for
+    all rows and the scalars converted with ``tolist`` (per marker only the indexing and the
+    objects: this ran at 10 us a marker, a sixth of a tracked frame at ~50 markers)."""
     corners, sol, has = p.corners, p.sol, p.has
-    for k, (mid, st) in enumerate(zip(p.ids, p.status)):
-        if not has[k]:
-            results.append(MarkerResult(mid, corners[k], st))
-            continue
-        row = sol[k]
-        results.append(MarkerResult(mid, corners[k], st, row[SOL["r_C"]],
-                                    row[SOL["R_C"]].reshape(3, 3), float(row[SOL["resid2"]]),
-                                    float(row[SOL["sigma"]]), bool(row[SOL["refined"]] > 0.5)))
-        if st == "ok":
-            obs.append(MarkerObservation(mid, row[SOL["r_C"]], row[SOL["R_C"]].reshape(3, 3),
-                                         row[SOL["r_G"]], row[SOL["R_CM"]].reshape(3, 3),
-                                         row[SOL["R_GM"]].reshape(3, 3),
-                                         row[SOL["pose_cov"]].reshape(6, 6),
-                                         row[SOL["corners_n"]].reshape(4, 2),
-                                         corner_blocks(row[SOL["corners_cov"]]),
-                                         float(row[SOL["size"]])))
+    ids, status = p.ids, p.status
+    n = len(ids)
     t = p.t
+    if n == 0:
+        return (MarkerFrame(t, ()), FrameReport(t, (), p.rejections, p.unmapped_ids, p.error,
+                                                p.detect_ms, p.measure_ms, p.track))
+    r_C = sol[:, SOL["r_C"]]
+    R_C = sol[:, SOL["R_C"]].reshape(n, 3, 3)
+    resid2 = sol[:, SOL["resid2"]].tolist()
+    sigma = sol[:, SOL["sigma"]].tolist()
+    refined = (sol[:, SOL["refined"]] > 0.5).tolist()
+    ok = [k for k, st in enumerate(status) if st == "ok" and has[k]]
+    obs: list[MarkerObservation] = []
+    if ok:
+        rows = sol[ok]
+        m = len(ok)
+        blocks = np.zeros((m, 8, 8))
+        blocks[:, _BLOCK_ROWS, _BLOCK_COLS] = rows[:, SOL["corners_cov"]].reshape(m, 4, 2, 2)
+        # views of sol's rows (as a row's slices are), not of the copy ``rows``
+        r_G, R_CM = sol[:, SOL["r_G"]], sol[:, SOL["R_CM"]].reshape(n, 3, 3)
+        R_GM = sol[:, SOL["R_GM"]].reshape(n, 3, 3)
+        pose_cov = sol[:, SOL["pose_cov"]].reshape(n, 6, 6)
+        corners_n, size = sol[:, SOL["corners_n"]].reshape(n, 4, 2), sol[:, SOL["size"]].tolist()
+        obs = [MarkerObservation(ids[k], r_C[k], R_C[k], r_G[k], R_CM[k], R_GM[k], pose_cov[k],
+                                 corners_n[k], blocks[j], size[k]) for j, k in enumerate(ok)]
+    results = tuple(MarkerResult(mid, corners[k], st, r_C[k], R_C[k], resid2[k], sigma[k],
+                                 refined[k]) if has[k] else MarkerResult(mid, corners[k], st)
+                    for k, (mid, st) in enumerate(zip(ids, status)))
     return (MarkerFrame(t, tuple(obs)),
-            FrameReport(t, tuple(results), p.rejections, p.unmapped_ids, p.error, p.detect_ms,
+            FrameReport(t, results, p.rejections, p.unmapped_ids, p.error, p.detect_ms,
                         p.measure_ms, p.track))
 
 

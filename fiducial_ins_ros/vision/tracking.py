@@ -132,17 +132,19 @@ _MAX_POSE_RMS_PX = 3.0      # a frame pose fitting its corners worse than this i
 
 
 def camera_pose(camera: CameraModel, table: MarkerTable, t: float, ids: Sequence[int],
-                corners: np.ndarray) -> CameraPose | None:
+                corners: np.ndarray, xn: np.ndarray | None = None) -> CameraPose | None:
     """The camera pose that best reprojects the measured ``corners`` (n, 4, 2) [px] of the
     mapped markers ``ids`` (cv2 SQPnP on the undistorted normalised corners, all markers
     together), or None when there are none or the fit's RMS reprojection error exceeds 3 px (a
-    misplaced map entry, a wrong corner)."""
-    from .measurement import normalized_points
-
+    misplaced map entry, a wrong corner). ``xn``: the corners' normalised coordinates when the
+    caller has them (a measured frame's ``corners_n``, the same numbers)."""
     rows = [table.row[i] for i in ids if i in table.row]
     if not rows or len(rows) != len(ids):
         return None
-    xn = normalized_points(camera, np.asarray(corners, float).reshape(-1, 4, 2)).reshape(-1, 2)
+    if xn is None:
+        from .measurement import normalized_points
+        xn = normalized_points(camera, np.asarray(corners, float).reshape(-1, 4, 2))
+    xn = np.ascontiguousarray(xn, float).reshape(-1, 2)
     X = table.corners_G[rows].reshape(-1, 3)
     try:
         ok, rvec, tvec = cv2.solvePnP(X, xn, np.eye(3), None, flags=cv2.SOLVEPNP_SQPNP)
@@ -156,7 +158,7 @@ def camera_pose(camera: CameraModel, table: MarkerTable, t: float, ids: Sequence
     if (p[:, 2] <= 1e-6).any():
         return None
     err = (p[:, :2] / p[:, 2:] - xn) * np.array([camera.fx, camera.fy])
-    if math.sqrt(float((err * err).sum(1).mean())) > _MAX_POSE_RMS_PX:
+    if math.sqrt(float(np.dot(err.ravel(), err.ravel())) / p.shape[0]) > _MAX_POSE_RMS_PX:
         return None
     return CameraPose(float(t), R_CG, t_C)
 
@@ -221,7 +223,7 @@ def predict_quads(camera: CameraModel, table: MarkerTable, poses: Sequence[Camer
         keep = ((p[:, 2].reshape(-1, 4) > 1e-3).all(1) & (edges.min(1) >= min_edge_px)
                 & (lo >= 1.5).all(1) & (hi[:, 0] <= w - 2.5) & (hi[:, 1] <= h - 2.5))
     k, uv_k, edges, lo, hi = k[keep], uv_k[keep], edges[keep], lo[keep], hi[keep]
-    cell = edges.mean(1) / cells
+    cell = edges.sum(1) / 4 / cells                  # (np.mean's numbers, without its call)
     unc = np.full(k.size, np.nan)
     if moving:
         p1 = poses[0]
@@ -232,7 +234,7 @@ def predict_quads(camera: CameraModel, table: MarkerTable, poses: Sequence[Camer
     deep = ((lo[:, 0] >= margin - 0.5) & (lo[:, 1] >= margin - 0.5)
             & (hi[:, 0] <= w - 0.5 - margin) & (hi[:, 1] <= h - 0.5 - margin))
     ids = table.ids[k]
-    required = deep & ~np.isin(ids, np.asarray(list(excused), int))
+    required = deep & ~np.isin(ids, np.asarray(list(excused), int)) if len(excused) else deep
     return Prediction(ids, uv_k, unc, cell, required)
 
 
