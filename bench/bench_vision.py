@@ -249,8 +249,10 @@ def _tracking_lines(rows: list[dict]) -> list[str]:
               "(vision.tracking, vision.keyframe_interval); per frame the fastest of "
               f"{REPEATS} alternating runs of ours with tracking, ours full-frame and AprilTag 3, "
               "all three detection + measurement (7) except AprilTag 3 (detection only). The "
-              "frame after each keyframe has no velocity yet and falls back at this speed; "
-              "'all frames' is the mean over keyframes, fall-backs and tracked frames."]
+              "frame after each keyframe has no velocity yet: its markers are searched for "
+              "near the keyframe's pose first (vision/tracking.py), a fall-back only when "
+              "that fails; 'all frames' is the mean over keyframes, fall-backs and tracked "
+              "frames."]
     return lines
 
 

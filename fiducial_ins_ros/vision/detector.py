@@ -410,6 +410,67 @@ class MarkerDetector:
             out.append((q, good))
         return out
 
+    def search_shift(self, image: np.ndarray, marker_id: int, quad: np.ndarray,
+                     search_cells: float) -> tuple[np.ndarray, float] | None:
+        """Where the marker ``marker_id`` predicted at ``quad`` (4, 2) [px] lies in ``image``
+        (checked uint8 mono), searched up to ``search_cells`` code cells of the prediction
+        either way (tracking without a velocity, :mod:`.tracking`): the image shift (2,) [px]
+        of the best normalised cross-correlation (cv2.matchTemplate TM_CCOEFF_NORMED) of the
+        region with the marker's own pattern (its cells, black border included, and a
+        one-cell white quiet zone) drawn at the predicted quad, and that correlation. Both are
+        first reduced (INTER_AREA) by a whole factor that leaves a code cell 2.5-5 px wide;
+        the peak is located to a fraction of a reduced pixel by a parabola through it and its
+        neighbours. None when the searched region leaves the image or the quad is degenerate.
+        A translation only: the caller refines the quads it shifts (and a wrong peak fails
+        their code check)."""
+        cells = self.cells
+        q = np.asarray(quad, np.float64).reshape(4, 2)
+        cell = float(_mean_edge(q[None])[0]) / cells
+        if not (cell > 0.5) or not np.isfinite(q).all():
+            return None
+        f = max(1, int(cell / 2.5))
+        # the pattern (cells + 2 with the quiet zone) mapped onto the quad extended by a cell:
+        # pattern pixel j's centre is cell coordinate j - 0.5 (the black square is 0..cells)
+        c = q.mean(0)
+        outer = c + (q - c) * ((cells + 2.0) / cells)                 # the quiet zone's corners
+        lo = np.floor(outer.min(0)).astype(int)
+        size = np.ceil(outer.max(0)).astype(int) - lo + 1
+        size = -(-size // f) * f                                      # whole reduced pixels
+        m = max(1, int(np.ceil(search_cells * cell / f)))             # search [reduced px]
+        x0, y0 = lo - m * f
+        x1, y1 = lo + size + m * f
+        h, w = image.shape
+        if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
+            return None
+        pattern = np.full((cells + 2, cells + 2), 255, np.uint8)
+        pattern[1:-1, 1:-1] = self._code_table()[int(marker_id)] * np.uint8(255)
+        e = cells + 1.5
+        src = np.array([[-0.5, -0.5], [e, -0.5], [e, e], [-0.5, e]], np.float32)
+        H = cv2.getPerspectiveTransform(src, (outer - lo).astype(np.float32))
+        tpl = cv2.warpPerspective(pattern, H, (int(size[0]), int(size[1])),
+                                  flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                                  borderValue=255)
+        roi = image[y0:y1, x0:x1]
+        if f > 1:
+            tpl = cv2.resize(tpl, (int(size[0]) // f, int(size[1]) // f),
+                             interpolation=cv2.INTER_AREA)
+            roi = cv2.resize(roi, ((x1 - x0) // f, (y1 - y0) // f), interpolation=cv2.INTER_AREA)
+        if float(tpl.std()) < 1.0:
+            return None
+        r = cv2.matchTemplate(roi, tpl, cv2.TM_CCOEFF_NORMED)         # (2m + 1)^2
+        r = np.where(np.isfinite(r), r, -1.0)
+        iy, ix = np.unravel_index(int(np.argmax(r)), r.shape)
+        sub = []
+        for i, n, line in ((ix, r.shape[1], r[iy]), (iy, r.shape[0], r[:, ix])):
+            d = 0.0
+            if 0 < i < n - 1:
+                a, b, cc = float(line[i - 1]), float(line[i]), float(line[i + 1])
+                den = a - 2.0 * b + cc
+                if den < 0:
+                    d = min(0.5, max(-0.5, 0.5 * (a - cc) / den))
+            sub.append(i + d - m)
+        return np.array(sub) * f, float(r[iy, ix])
+
     def _code_errors(self, image: np.ndarray, ids: np.ndarray, quads: np.ndarray) -> np.ndarray:
         """Cells (n,) of each quad, sampled at its cell centres through the homography of its
         (refined) corners and thresholded at the quad's own Otsu level, that disagree with the
@@ -446,6 +507,14 @@ class MarkerDetector:
         Hm[:, 1, 0], Hm[:, 1, 1], Hm[:, 1, 2] = y1 - y0 + g * y1, y3 - y0 + h * y3, y0
         Hm[:, 2, 0], Hm[:, 2, 1], Hm[:, 2, 2] = g, h, 1.0
         det_ok &= np.isfinite(Hm).reshape(n, 9).all(1)
+        return self._cells_through(image, Hm), det_ok
+
+    def _cells_through(self, image: np.ndarray, Hm: np.ndarray) -> np.ndarray:
+        """The cells (n, cells, cells) bool (white True) of the quads onto which the
+        homographies ``Hm`` (n, 3, 3) map the unit marker square (in undistorted pixels):
+        sampled at the cell centres and thresholded at each quad's own Otsu level."""
+        cells = self.cells
+        n = Hm.shape[0]
         p = Hm @ self._cell_centres()
         with np.errstate(divide="ignore", invalid="ignore"):
             uv = (p[:, :2] / p[:, 2:]).transpose(0, 2, 1).reshape(-1, 2)
@@ -464,7 +533,7 @@ class MarkerDetector:
         mu1 = (cs[:, -1:] - cs[:, :-1]) / (m - k)
         j = np.argmax(w0 * (1.0 - w0) * (mu0 - mu1) ** 2, axis=1)
         thr = 0.5 * (srt[np.arange(n), j] + srt[np.arange(n), j + 1])
-        return (samples > thr[:, None]).reshape(n, cells, cells), det_ok
+        return (samples > thr[:, None]).reshape(n, cells, cells)
 
     def _cell_centres(self) -> np.ndarray:
         """Homogeneous cell-centre coordinates (3, cells^2) of the unit marker square (corner 0

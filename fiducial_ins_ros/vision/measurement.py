@@ -656,6 +656,7 @@ class MarkerMeasurer:
         modes: list[str | None] = [None if p is None else "keyframe" for p in tracks]
         tried = []                                  # (k, image, Prediction)
         limit = self.config.tracking.max_uncertainty_cells
+        search = self.config.tracking.search_cells > 0
         for k, ((t, image), prior) in enumerate(zip(items, tracks)):
             if prior is None or not prior.poses:
                 continue
@@ -666,6 +667,10 @@ class MarkerMeasurer:
                 continue
             modes[k] = "fallback"
             pred = self._predict(t, prior.poses, prior.excused)
+            if pred.ids.size and search and np.isnan(pred.uncertainty).all():
+                pred = self._searched(t, image, prior, pred)    # no velocity: search first
+                if pred is None:
+                    continue                        # not found near the prediction
             if pred.ids.size == 0 or (pred.required
                                       & (pred.uncertainty > limit * pred.cell_px)).any():
                 continue                            # nothing to track, or too uncertain
@@ -699,6 +704,47 @@ class MarkerMeasurer:
             for k, d in zip(full, self.detector.detect_many([items[k][1] for k in full])):
                 dets[k] = d
         return dets, modes
+
+    def _searched(self, t: float, image: np.ndarray, prior: TrackPrior, pred: Any) -> Any:
+        """A prediction without a velocity (:mod:`.tracking`: the frame after a keyframe)
+        corrected by searching: up to ``search_markers`` required markers, the largest first
+        and then each the farthest from those chosen, are searched for within
+        ``search_cells`` code cells (:meth:`~.detector.MarkerDetector.search_shift`), their
+        shifted quads refined and verified as tracked quads are, and the camera pose of the
+        verified ones (:func:`~.tracking.camera_pose`) predicts every marker again (still
+        without a velocity: the refinement's symmetric coarse pass, and its verification,
+        decide as for any tracked quad). None when no marker is found and verified, or the
+        pose fails: the frame then falls back to a full-frame detection."""
+        cfg = self.config.tracking
+        cand = np.flatnonzero(pred.required)
+        cand = cand[np.argsort(-pred.cell_px[cand], kind="stable")]
+        centres = pred.quads.mean(1)
+        chosen, shifts = [], []
+        tries = 0
+        while cand.size and len(chosen) < cfg.search_markers and tries < 2 * cfg.search_markers:
+            j = 0
+            if chosen:
+                d2 = ((centres[cand][:, None] - centres[chosen][None]) ** 2).sum(-1).min(1)
+                j = int(np.argmax(d2))
+            i, cand = int(cand[j]), np.delete(cand, j)
+            tries += 1
+            found = self.detector.search_shift(image, int(pred.ids[i]), pred.quads[i],
+                                               cfg.search_cells)
+            if found is not None and found[1] >= _MIN_SEARCH_SCORE:
+                chosen.append(i)
+                shifts.append(found[0])
+        if not chosen:
+            return None
+        idx = np.array(chosen)
+        q, good = self.detector.track_many([(image, pred.ids[idx],
+                                             pred.quads[idx] + np.array(shifts)[:, None, :])],
+                                           0.7)[0]
+        if not good.any():
+            return None
+        pose = camera_pose(self.camera, self._table(), t, pred.ids[idx][good].tolist(), q[good])
+        if pose is None:
+            return None
+        return self._predict(t, (pose,), prior.excused)
 
     def _track_info(self, p: PackedFrame, mode: str, prior: TrackPrior) -> TrackInfo:
         """The :class:`~.tracking.TrackInfo` of a measured frame: its camera pose from the
@@ -837,4 +883,5 @@ class MarkerMeasurer:
 
 
 _NO_SOLUTIONS = np.zeros((0, SOL_COLUMNS))
+_MIN_SEARCH_SCORE = 0.5     # a search's correlation below this finds nothing (found: 0.7-0.8)
 _NEXT_CORNER = np.array([1, 2, 3, 0])

@@ -35,6 +35,18 @@ full-frame detection when
   plus half a pixel: constant velocity is assumed good to that fraction of one frame's motion;
   with only one previous pose in the chain the prediction is that pose, and the verification
   alone decides), or
+* with only one previous pose (the frame after a keyframe: no velocity yet), the search finds
+  nothing. A constant-position prediction is off by a frame's motion, at 1 m/s and 30 Hz
+  over the 0.2 m tags 1.3 code cells at any height, beyond the refinement's symmetric
+  window (0.7 cell; it cannot be wider than the one-cell black border), so such a frame
+  used to fall back every time. Now up to ``search_markers`` (3) required markers, the
+  largest and then the farthest apart, are first searched for within ``search_cells`` (3)
+  code cells by normalised cross-correlation with their own pattern drawn at the predicted
+  quad (:meth:`~.detector.MarkerDetector.search_shift`, on the region only, reduced to cells
+  of 2.5-5 px; 0.03-0.4 ms a marker), their shifted quads refined and verified, and the
+  camera pose of those verified (:func:`camera_pose`) predicts every marker again, which is
+  then tracked as any frame without a velocity (bench_tracking: the 5 fall-backs of 100
+  frames at each height tracked, the same ids and corner errors as the full frames'), or
 * a marker predicted in view (all corners a code cell inside the image, facing the camera,
   edges above ``vision.min_edge_px``) is not verified, unless frame k-1 also predicted it in
   view and did not find it (an occluded or damaged marker does not force every frame to a full
@@ -68,18 +80,26 @@ class TrackingConfig:
     against 6.3 ms without tracking, and the run reads ahead three intervals per worker);
     ``motion_fraction``: how far off [fraction of one frame's predicted corner motion] a
     constant-velocity prediction is assumed to be; ``max_uncertainty_cells``: fall back to a
-    full-frame detection when a predicted corner's uncertainty exceeds this many code cells."""
+    full-frame detection when a predicted corner's uncertainty exceeds this many code cells;
+    ``search_cells``, ``search_markers``: without a velocity (the frame after a keyframe) the
+    prediction is first corrected by searching this many code cells either way for up to
+    this many markers (module docstring; 0: no search, the constant-position prediction as
+    it is)."""
 
     enabled: bool = False
     keyframe_interval: int = 20
     motion_fraction: float = 0.1
     max_uncertainty_cells: float = 0.7
+    search_cells: float = 3.0
+    search_markers: int = 3
 
     def __post_init__(self) -> None:
         if int(self.keyframe_interval) < 1 or not (self.motion_fraction >= 0) \
-                or not (self.max_uncertainty_cells > 0):
+                or not (self.max_uncertainty_cells > 0) or not (self.search_cells >= 0) \
+                or int(self.search_markers) < 1:
             raise ConfigError(f"tracking config: need keyframe_interval >= 1, motion_fraction "
-                              f">= 0 and max_uncertainty_cells > 0; got {self}")
+                              f">= 0, max_uncertainty_cells > 0, search_cells >= 0 and "
+                              f"search_markers >= 1; got {self}")
 
 
 class CameraPose(NamedTuple):

@@ -419,3 +419,47 @@ def test_small_quad_finder_runs_only_in_a_frame_with_something_small(dense_map, 
         assert calls == ([decoded.shape[0]] if runs else [])
         np.testing.assert_array_equal(got, expected)
     assert det._undecoded(outside, large).shape == (1, 4, 2)         # no image: no finder
+
+
+
+def _cells_by_8x8_solve(det, image, quads):
+    """The code check's cells as read before the closed-form homography: the homography of
+    the canonical square (0..cells) onto each quad by an 8 x 8 linear solve (scaled to the
+    unit square), then the same sampling and threshold."""
+    cells, n = det.cells, quads.shape[0]
+    src = np.array([[0.0, 0.0], [cells, 0.0], [cells, cells], [0.0, cells]])
+    A, b = np.zeros((n, 8, 8)), np.zeros((n, 8))
+    for k, (x, y) in enumerate(src):
+        u, v = quads[:, k, 0], quads[:, k, 1]
+        A[:, 2 * k, 0:3] = (x, y, 1.0)
+        A[:, 2 * k + 1, 3:6] = (x, y, 1.0)
+        A[:, 2 * k, 6], A[:, 2 * k, 7] = -u * x, -u * y
+        A[:, 2 * k + 1, 6], A[:, 2 * k + 1, 7] = -v * x, -v * y
+        b[:, 2 * k], b[:, 2 * k + 1] = u, v
+    h = np.linalg.solve(A, b[..., None])[..., 0]
+    Hm = np.concatenate((h, np.ones((n, 1))), axis=1).reshape(n, 3, 3)
+    return det._cells_through(image, Hm @ np.diag([cells, cells, 1.0]))
+
+
+def test_code_check_cells_are_read_through_the_quads_homography(dense_map, camera,
+                                                                rendered_frames):
+    """The code check's closed-form homography (Heckbert's square-to-quad) reads the same
+    cells as the 8 x 8 solve it replaced, on the detected markers of rendered frames and on
+    quads moved off them by a few pixels; each marker's own code within the tracked check's
+    limit; a degenerate quad is not ok."""
+    det = MarkerDetector(dense_map, camera)
+    rng = np.random.default_rng(4)
+    n = 0
+    for image, _, _ in rendered_frames[:10]:
+        d = det.detect(image)
+        if not len(d):
+            continue
+        quads = np.concatenate((d.corners, d.corners + rng.normal(0.0, 3.0, d.corners.shape)))
+        bits, ok = det._read_cells(image, quads)
+        assert ok.all()
+        assert np.array_equal(bits, _cells_by_8x8_solve(det, image, quads))
+        assert (det._code_errors(image, d.ids, d.corners) <= det.tracked_max_code_errors).all()
+        n += len(d)
+    assert n >= 50
+    flat = np.array([[[10.0, 10.0], [20.0, 10.0], [30.0, 10.0], [40.0, 10.0]]])
+    assert not det._read_cells(rendered_frames[0][0], flat)[1].any()

@@ -148,6 +148,75 @@ def test_a_fast_motion_falls_back_to_a_full_frame(dense_map, camera, sequence):
     assert rep.track.mode == "fallback"
 
 
+def test_the_frame_after_a_keyframe_is_found_by_searching_not_a_full_frame(dense_map, camera,
+                                                                           sequence):
+    """Without a velocity (one pose in the prior) the constant-position prediction is a frame's
+    motion off, 1.3 code cells at this speed, beyond the refinement's window: the search
+    (TrackingConfig.search_cells) finds the markers first. Every frame but the keyframes is
+    tracked, the frames after a keyframe with the full frame's markers within a fraction of a
+    pixel; without the search those frames fall back as before."""
+    full = MarkerMeasurer(dense_map, camera)
+    reports, sched = _run_chain(MarkerMeasurer(dense_map, camera, TRACKING), sequence)
+    assert sched.counts == {"keyframe": 4, "tracked": 36, "fallback": 0}, sched.counts
+    for j in (1, 11, 21, 31):
+        image, D, r = sequence[j]
+        truth = markers_fully_in_view(dense_map, camera, D, r, min_edge_px=20.0)
+        got = {m.marker_id: m.corners for m in reports[j].results}
+        _, ref = full.process(j / RATE, image)
+        want = {m.marker_id: m.corners for m in ref.results}
+        assert set(truth) <= set(got) <= set(want), j
+        assert max(np.abs(got[i] - want[i]).max() for i in got) < 0.3
+        assert max(np.abs(got[i] - truth[i]).max() for i in truth) < 0.5
+    no_search = MeasurementConfig(tracking=TrackingConfig(enabled=True, keyframe_interval=10,
+                                                          search_cells=0.0))
+    prior = TrackPrior((reports[0].track.pose,))
+    _, rep = MarkerMeasurer(dense_map, camera, no_search).process(1 / RATE, sequence[1][0], prior)
+    assert rep.track.mode == "fallback"
+    # with a velocity there is no search: the same numbers with and without it
+    prior = TrackPrior((reports[2].track.pose, reports[1].track.pose))
+    a = pack_frame(*MarkerMeasurer(dense_map, camera, TRACKING).process(3 / RATE,
+                                                                        sequence[3][0], prior))
+    b = pack_frame(*MarkerMeasurer(dense_map, camera, no_search).process(3 / RATE,
+                                                                         sequence[3][0], prior))
+    assert a.track.mode == b.track.mode == "tracked"
+    assert a.ids == b.ids and np.array_equal(a.sol, b.sol, equal_nan=True)
+
+
+def test_the_search_finds_a_marker_shifted_from_its_prediction(dense_map, camera, sequence):
+    """MarkerDetector.search_shift: the true quads moved by a few pixels are found back to a
+    fraction of a pixel, with a clear correlation; a region leaving the image is not searched;
+    a search from a pose one marker spacing off finds only markers of other ids, which the
+    code check rejects: the frame falls back, never a wrong id."""
+    measurer = MarkerMeasurer(dense_map, camera, TRACKING)
+    image, D, r = sequence[4]
+    exact = measurer._predict(4 / RATE, (_pose(D, r, 4 / RATE),))
+    inside = np.flatnonzero(exact.required)
+    assert inside.size >= 5
+    for shift in (np.array([4.0, -2.5]), np.array([-7.0, 6.0])):
+        n_found = 0
+        for k in inside:
+            found = measurer.detector.search_shift(image, int(exact.ids[k]),
+                                                   exact.quads[k] - shift, 3.0)
+            if found is None:
+                # the searched region (the quiet zone and 3 cells) leaves the image
+                margin = 4.0 * exact.cell_px[k]
+                lo, hi = exact.quads[k].min(0) - shift, exact.quads[k].max(0) - shift
+                assert (lo < margin + 3).any() or (hi > np.array([640, 480]) - margin - 3).any()
+                continue
+            n_found += 1
+            assert np.abs(found[0] - shift).max() < 0.5, (k, found, shift)
+            assert found[1] > 0.6
+        assert n_found >= inside.size - 3 and n_found >= 3
+    edge = np.array([[-3.0, 10.0], [30.0, 10.0], [30.0, 43.0], [-3.0, 43.0]])
+    assert measurer.detector.search_shift(image, int(exact.ids[0]), edge, 3.0) is None
+    image, D, r = sequence[5]
+    wrong = TrackPrior((_pose(D, r + np.array([0.5, 0.0, 0.0]), 5 / RATE),))
+    _, rep = measurer.process(6 / RATE, image, wrong)
+    _, ref = MarkerMeasurer(dense_map, camera).process(6 / RATE, image)
+    assert rep.track.mode == "fallback"
+    assert [m.marker_id for m in rep.results] == [m.marker_id for m in ref.results]
+
+
 def test_a_marker_leaving_the_view_is_dropped_without_a_fall_back(dense_map, camera):
     """A pass along x: markers leave at one side of the image. Tracked frames keep tracking
     (a marker near the edge is no longer required) and never report one out of view."""
