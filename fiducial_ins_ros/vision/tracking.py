@@ -43,10 +43,11 @@ full-frame detection when
   largest and then the farthest apart, are first searched for within ``search_cells`` (3)
   code cells by normalised cross-correlation with their own pattern drawn at the predicted
   quad (:meth:`~.detector.MarkerDetector.search_shift`, on the region only, reduced to cells
-  of 2.5-5 px; 0.03-0.4 ms a marker), their shifted quads refined and verified, and the
+  of 2.5-5 px; 0.02-0.2 ms a marker), their shifted quads refined and verified, and the
   camera pose of those verified (:func:`camera_pose`) predicts every marker again, which is
   then tracked as any frame without a velocity (bench_tracking: the 5 fall-backs of 100
-  frames at each height tracked, the same ids and corner errors as the full frames'), or
+  frames at each height tracked, every required marker found and the corner errors
+  against the truth those of the full frames'), or
 * a marker predicted in view (all corners a code cell inside the image, facing the camera,
   edges above ``vision.min_edge_px``) is not verified, unless frame k-1 also predicted it in
   view and did not find it (an occluded or damaged marker does not force every frame to a full
