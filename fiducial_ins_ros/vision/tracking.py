@@ -35,6 +35,19 @@ full-frame detection when
   plus half a pixel: constant velocity is assumed good to that fraction of one frame's motion;
   with only one previous pose in the chain the prediction is that pose, and the verification
   alone decides), or
+* with only one previous pose (the frame after a keyframe: no velocity yet), the search finds
+  nothing. A constant-position prediction is off by a frame's motion, at 1 m/s and 30 Hz
+  over the 0.2 m tags 1.3 code cells at any height, beyond the refinement's symmetric
+  window (0.7 cell; it cannot be wider than the one-cell black border), so such a frame
+  used to fall back every time. Now up to ``search_markers`` (3) required markers, the
+  largest and then the farthest apart, are first searched for within ``search_cells`` (3)
+  code cells by normalised cross-correlation with their own pattern drawn at the predicted
+  quad (:meth:`~.detector.MarkerDetector.search_shift`, on the region only, reduced to cells
+  of 2.5-5 px; 0.02-0.2 ms a marker), their shifted quads refined and verified, and the
+  camera pose of those verified (:func:`camera_pose`) predicts every marker again, which is
+  then tracked as any frame without a velocity (bench_tracking: the 5 fall-backs of 100
+  frames at each height tracked, every required marker found and the corner errors
+  against the truth those of the full frames'), or
 * a marker predicted in view (all corners a code cell inside the image, facing the camera,
   edges above ``vision.min_edge_px``) is not verified, unless frame k-1 also predicted it in
   view and did not find it (an occluded or damaged marker does not force every frame to a full
@@ -68,18 +81,26 @@ class TrackingConfig:
     against 6.3 ms without tracking, and the run reads ahead three intervals per worker);
     ``motion_fraction``: how far off [fraction of one frame's predicted corner motion] a
     constant-velocity prediction is assumed to be; ``max_uncertainty_cells``: fall back to a
-    full-frame detection when a predicted corner's uncertainty exceeds this many code cells."""
+    full-frame detection when a predicted corner's uncertainty exceeds this many code cells;
+    ``search_cells``, ``search_markers``: without a velocity (the frame after a keyframe) the
+    prediction is first corrected by searching this many code cells either way for up to
+    this many markers (module docstring; 0: no search, the constant-position prediction as
+    it is)."""
 
     enabled: bool = False
     keyframe_interval: int = 20
     motion_fraction: float = 0.1
     max_uncertainty_cells: float = 0.7
+    search_cells: float = 3.0
+    search_markers: int = 3
 
     def __post_init__(self) -> None:
         if int(self.keyframe_interval) < 1 or not (self.motion_fraction >= 0) \
-                or not (self.max_uncertainty_cells > 0):
+                or not (self.max_uncertainty_cells > 0) or not (self.search_cells >= 0) \
+                or int(self.search_markers) < 1:
             raise ConfigError(f"tracking config: need keyframe_interval >= 1, motion_fraction "
-                              f">= 0 and max_uncertainty_cells > 0; got {self}")
+                              f">= 0, max_uncertainty_cells > 0, search_cells >= 0 and "
+                              f"search_markers >= 1; got {self}")
 
 
 class CameraPose(NamedTuple):
@@ -132,17 +153,19 @@ _MAX_POSE_RMS_PX = 3.0      # a frame pose fitting its corners worse than this i
 
 
 def camera_pose(camera: CameraModel, table: MarkerTable, t: float, ids: Sequence[int],
-                corners: np.ndarray) -> CameraPose | None:
+                corners: np.ndarray, xn: np.ndarray | None = None) -> CameraPose | None:
     """The camera pose that best reprojects the measured ``corners`` (n, 4, 2) [px] of the
     mapped markers ``ids`` (cv2 SQPnP on the undistorted normalised corners, all markers
     together), or None when there are none or the fit's RMS reprojection error exceeds 3 px (a
-    misplaced map entry, a wrong corner)."""
-    from .measurement import normalized_points
-
+    misplaced map entry, a wrong corner). ``xn``: the corners' normalised coordinates when the
+    caller has them (a measured frame's ``corners_n``, the same numbers)."""
     rows = [table.row[i] for i in ids if i in table.row]
     if not rows or len(rows) != len(ids):
         return None
-    xn = normalized_points(camera, np.asarray(corners, float).reshape(-1, 4, 2)).reshape(-1, 2)
+    if xn is None:
+        from .measurement import normalized_points
+        xn = normalized_points(camera, np.asarray(corners, float).reshape(-1, 4, 2))
+    xn = np.ascontiguousarray(xn, float).reshape(-1, 2)
     X = table.corners_G[rows].reshape(-1, 3)
     try:
         ok, rvec, tvec = cv2.solvePnP(X, xn, np.eye(3), None, flags=cv2.SOLVEPNP_SQPNP)
@@ -156,7 +179,7 @@ def camera_pose(camera: CameraModel, table: MarkerTable, t: float, ids: Sequence
     if (p[:, 2] <= 1e-6).any():
         return None
     err = (p[:, :2] / p[:, 2:] - xn) * np.array([camera.fx, camera.fy])
-    if math.sqrt(float((err * err).sum(1).mean())) > _MAX_POSE_RMS_PX:
+    if math.sqrt(float(np.dot(err.ravel(), err.ravel())) / p.shape[0]) > _MAX_POSE_RMS_PX:
         return None
     return CameraPose(float(t), R_CG, t_C)
 
@@ -221,7 +244,7 @@ def predict_quads(camera: CameraModel, table: MarkerTable, poses: Sequence[Camer
         keep = ((p[:, 2].reshape(-1, 4) > 1e-3).all(1) & (edges.min(1) >= min_edge_px)
                 & (lo >= 1.5).all(1) & (hi[:, 0] <= w - 2.5) & (hi[:, 1] <= h - 2.5))
     k, uv_k, edges, lo, hi = k[keep], uv_k[keep], edges[keep], lo[keep], hi[keep]
-    cell = edges.mean(1) / cells
+    cell = edges.sum(1) / 4 / cells                  # (np.mean's numbers, without its call)
     unc = np.full(k.size, np.nan)
     if moving:
         p1 = poses[0]
@@ -232,7 +255,7 @@ def predict_quads(camera: CameraModel, table: MarkerTable, poses: Sequence[Camer
     deep = ((lo[:, 0] >= margin - 0.5) & (lo[:, 1] >= margin - 0.5)
             & (hi[:, 0] <= w - 0.5 - margin) & (hi[:, 1] <= h - 0.5 - margin))
     ids = table.ids[k]
-    required = deep & ~np.isin(ids, np.asarray(list(excused), int))
+    required = deep & ~np.isin(ids, np.asarray(list(excused), int)) if len(excused) else deep
     return Prediction(ids, uv_k, unc, cell, required)
 
 
