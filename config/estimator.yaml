@@ -265,7 +265,8 @@ fiducial_ins:
       queue_size: 2
       # 0: the IMU path never waits (default). > 0: reproducible replays, the published odometry
       # exactly that of the offline 'fiducial_ins run': an IMU sample waits until an image stamped
-      # after it has arrived and the images before it are applied, up to this long for each [s].
+      # after it has arrived and the images before it are applied, up to this long after it arrived
+      # [s].
       # Range [0.0, 5.0]. Default 0.0.
       max_wait_for_detection: 0.0
       # With image.max_wait_for_detection > 0: an IMU sample is processed only after this many newer

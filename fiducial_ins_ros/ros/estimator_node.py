@@ -24,9 +24,9 @@ The IMU path
 never waits for detection (unless
 ``image.max_wait_for_detection`` > 0 asks for reproducible replays: then each IMU sample is
 processed once ``image.imu_lag_samples`` newer ones and an image stamped after it have arrived
-(however late a loaded machine delivers the images; without one, ``max_wait_for_detection``
-after the sample came), and waits for the images older than it that are still in detection, so
-that the published odometry is that of the offline run). Every callback only converts
+and the images at or before it are out of detection (however late a loaded machine delivers
+and detects them; at the latest ``max_wait_for_detection`` after the sample came), so that the
+published odometry is that of the offline run; the IMU thread is held by none of it). Every callback only converts
 the message (:mod:`.feed`, :mod:`.conversions`) and feeds the shared
 :class:`~fiducial_ins_ros.pipeline.Pipeline`.
 
@@ -479,29 +479,40 @@ class EstimatorNode(Node):
 
     def _drain_imu_lag(self) -> None:
         """Reproducible mode: process the lag's samples that may go, in order: one with
-        ``image.imu_lag_samples`` newer ones behind it and an image stamped after it received
-        (the images arrive in stamp order: every image before it is here), or one that waited
-        ``image.max_wait_for_detection`` for them (the end of a replay, a camera that stopped;
-        without the image counted as ``imu_wait_for_image_timeout``). A pause of the IMU
-        stream releases nothing: a publisher stalled for 0.3 s on a loaded machine did, and the
-        samples passed images still on their way."""
+        ``image.imu_lag_samples`` newer ones behind it, an image stamped after it received (the
+        images arrive in stamp order: every image before it is here) and no image stamped at or
+        before it still in detection; or one that waited ``image.max_wait_for_detection`` since
+        it arrived (the end of a replay, a camera that stopped, a worker far behind; counted as
+        ``imu_wait_for_image_timeout`` or ``imu_wait_for_detection_timeout``). Nothing here
+        blocks: the thread goes on taking IMU messages from the subscription (a blocked thread
+        let its queue overflow on a loaded machine), and a detection result wakes it
+        (:meth:`_result_loop`). A pause of the IMU stream releases nothing: a publisher stalled
+        for 0.3 s on a loaded machine did, and the samples passed images still on their way."""
         lag = self._imu_lag
         now = time.monotonic()
-        newest = self._newest_image_t + self.pipe.fusion.camera_shift()   # on the IMU clock
+        shift = self.pipe.fusion.camera_shift()
+        newest = self._newest_image_t + shift                  # on the IMU clock
         while lag:
             sample, arrived = lag[0]
             imaged = newest > sample.t
+            detecting = self._detecting_at_or_before(sample.t - shift)
             if now - arrived < self._max_wait:
-                if len(lag) <= self._imu_lag_n or not imaged:
+                if len(lag) <= self._imu_lag_n or not imaged or detecting:
                     return
             elif not imaged:
                 self.pipe.count_rejection("imu_wait_for_image_timeout")
+            elif detecting:
+                self.pipe.count_rejection("imu_wait_for_detection_timeout")
             lag.popleft()
             self._process_imu(sample, time.perf_counter())
 
+    def _detecting_at_or_before(self, t_cam: float) -> bool:
+        """An image stamped at or before ``t_cam`` (camera clock: images are held by their
+        camera stamp) is queued or in detection."""
+        with self._cond:
+            return bool(self._in_detection) and min(self._in_detection) <= t_cam
+
     def _process_imu(self, sample: ImuSample, t_cb: float) -> None:
-        if self._max_wait > 0.0:
-            self._wait_for_detection(sample.t)
         out = self.pipe.add_imu(sample)
         self._log_events()
         if out is None:
@@ -526,18 +537,6 @@ class EstimatorNode(Node):
                 or out.stamp_ns < self._last_path_ns:
             self._last_path_ns = out.stamp_ns
             self._path.append((out.stamp_ns, v[0:7].tolist()))
-
-    def _wait_for_detection(self, t: float) -> None:
-        """Reproducible mode: hold this IMU sample until older images are applied (bounded)."""
-        deadline = time.monotonic() + self._max_wait
-        t_cam = t - self.pipe.fusion.camera_shift()     # images are held by their camera stamp
-        with self._cond:
-            while self._in_detection and min(self._in_detection) <= t_cam:
-                left = deadline - time.monotonic()
-                if left <= 0.0:
-                    self.pipe.count_rejection("imu_wait_for_detection_timeout")
-                    return
-                self._cond.wait(left)
 
     def _on_image(self, msg: Any) -> None:
         """Convert and check (executor thread), then queue for the worker; when the worker falls
@@ -631,6 +630,8 @@ class EstimatorNode(Node):
                         self._in_detection.remove(t)
                     self._dispatch()
                     self._cond.notify_all()
+                if self._max_wait > 0.0 and self._imu_reader == "thread":
+                    self._imu_wake.trigger_guard_condition()    # held IMU samples may go
 
     def _restart_worker(self, lost_reason: str) -> int:
         """Start a new detection worker (with ``self._detector.config``); the images the old one

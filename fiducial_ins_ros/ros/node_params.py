@@ -78,7 +78,7 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
               "0: the IMU path never waits (default). > 0: reproducible replays, the published "
               "odometry exactly that of the offline 'fiducial_ins run': an IMU sample waits until "
               "an image stamped after it has arrived and the images before it are applied, up to "
-              "this long for each", "s", 0.0, 5.0),
+              "this long after it arrived", "s", 0.0, 5.0),
     ParamSpec("image.imu_lag_samples", 5, "with image.max_wait_for_detection > 0: an IMU sample is "
               "processed only after this many newer ones arrived as well (or it waited "
               "image.max_wait_for_detection)", "", 0, 1000),
