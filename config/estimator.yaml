@@ -284,7 +284,8 @@ fiducial_ins:
       extra_samples: 64
 
     init:
-      # Markers needed in one image to initialise automatically from it. Range [3, 100]. Default 3.
+      # Markers needed in one image to initialise automatically from it (and for a recovery's
+      # multi-marker fix). Range [3, 100]. Default 3.
       min_markers: 3
       # When no image shows init.min_markers markers, start from the best single marker's four
       # corners (the planar ambiguity resolved by the accelerometer's up direction). Default true.

@@ -194,7 +194,7 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
               "many, one list deletion per batch instead of one per IMU sample", "",
               1, 100000),
     ParamSpec("init.min_markers", 3, "markers needed in one image to initialise automatically "
-              "from it", "", 3, 100),
+              "from it (and for a recovery's multi-marker fix)", "", 3, 100),
     ParamSpec("init.single_marker", True, "when no image shows init.min_markers markers, start "
               "from the best single marker's four corners (the planar ambiguity resolved by the "
               "accelerometer's up direction)"),

@@ -179,8 +179,8 @@ def finite_markers(y, C, r_G_iG, R_GM, size):
 
 
 __all__ = ["UNIT_CORNERS", "MIN_DEPTH", "has_corners", "corner_points", "corners_G",
-           "pinhole_rate", "project_corners", "linearize_corners", "corner_arrays", "corner_noise_blocks",
-           "corner_noise", "finite_markers"]
+           "pinhole_rate", "project_corners", "linearize_corners", "corner_arrays",
+           "corner_noise_blocks", "corner_noise", "finite_markers"]
 
 
 def corner_rates(x: np.ndarray, r_G_iG: np.ndarray, R_GM: np.ndarray, size: np.ndarray,

@@ -38,8 +38,8 @@ from typing import NamedTuple
 import numpy as np
 
 from .config import EstimatorConfig
-from .corners import (corner_arrays, corner_noise, corner_rates, finite_markers_c, has_corners,
-                      linearize_corners)
+from .corners import (corner_arrays, corner_noise, corner_rates, corners_G, finite_markers_c,
+                      has_corners, linearize_corners)
 from .marker_yaw import yaw_measurements
 from .measurements import ImuSample, MarkerFrame, MarkerObservation
 from .model import SINGULARITY_COS, linearize_markers
@@ -168,6 +168,8 @@ class Ekf:
         positive_definite_blocks_c(np.eye(8)[None])
         h, H, J_m = linearize_corners(x, np.zeros((1, 3)), np.eye(3)[None], np.ones(1),
                                       self._D_CB, self._r_B_CB, self._c_C)
+        linearize_markers(x, np.zeros((1, 3)), self._D_CB, self._r_B_CB)   # the watchers' (7)
+        corners_G(np.zeros((1, 3)), np.eye(3)[None], np.ones(1))            # t_d's corner rates
         R8 = corner_noise(np.eye(8)[None], J_m, 1e-3)
         finite_markers_c(h, R8, np.zeros((1, 3)), np.eye(3)[None], np.ones(1))
         innovation_blocks_c(H, P, R8)

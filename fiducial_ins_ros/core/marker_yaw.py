@@ -22,7 +22,6 @@ it stays for markers measured by their position (7).
 """
 from __future__ import annotations
 
-
 import numpy as np
 
 from .measurements import MarkerObservation

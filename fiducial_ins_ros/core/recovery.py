@@ -12,8 +12,8 @@ says when to re-initialise (its numbers, named below by their
   0.7-1.4 for 15 frames of a few markers; each marker counts by its position's NIS, 3 dof,
   also where the corners measured it: :func:`position_nis`), and
 * a fresh pose fix from those same frames is self-consistent: at least two markers support it
-  (three or more solved together with their residuals inside the gate, or two single-marker
-  fixes that agree), and the fixes of the last two failing frames agree with each other; after
+  (``init.min_markers`` (3) or more solved together with their residuals inside the gate, or
+  two single-marker fixes that agree), and the fixes of the last two failing frames agree with each other; after
   ``min_frames_single`` failing frames in a row a frame that shows one marker only may give it
   (a sparse map: there a diverged filter may not see two markers at once for a long time).
 

@@ -28,6 +28,7 @@ from .initialization import (PoseFix, StillWindow, apply_still_window, best_sing
 from .measurements import MarkerFrame
 from .state import FIX_ATT
 
+
 class Startup:
     """Waits for a pose fix and watches the IMU before it; see the module docstring."""
 

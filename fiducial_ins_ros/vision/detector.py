@@ -283,6 +283,11 @@ class MarkerDetector:
         self.config = config or DetectorConfig()
         self.dictionary = aruco_dictionary(marker_map.dictionary)
         self.cells = int(self.dictionary.markerSize) + 2
+        n_codes = int(self.dictionary.bytesList.shape[0])
+        beyond = sorted(int(i) for i in marker_map.ids if not 0 <= int(i) < n_codes)
+        if beyond:
+            raise ConfigError(f"marker map: ids {beyond[:10]} are not in dictionary "
+                              f"{marker_map.dictionary} (ids 0-{n_codes - 1})")
         self._detectors = [cv2.aruco.ArucoDetector(self.dictionary,
                                                    self.config.aruco_parameters(w))
                            for w in self.config.windows]

@@ -668,9 +668,9 @@ class MarkerMeasurer:
             modes[k] = "fallback"
             pred = self._predict(t, prior.poses, prior.excused)
             if pred.ids.size and search and np.isnan(pred.uncertainty).all():
-                pred = self._searched(t, image, prior, pred)    # no velocity: search first
-                if pred is None:
-                    continue                        # not found near the prediction
+                found = self._searched(t, image, prior, pred)   # no velocity: search first
+                if found is not None:               # else the prediction as it is decides
+                    pred = found
             if pred.ids.size == 0 or (pred.required
                                       & (pred.uncertainty > limit * pred.cell_px)).any():
                 continue                            # nothing to track, or too uncertain
@@ -707,14 +707,16 @@ class MarkerMeasurer:
 
     def _searched(self, t: float, image: np.ndarray, prior: TrackPrior, pred: Any) -> Any:
         """A prediction without a velocity (:mod:`.tracking`: the frame after a keyframe)
-        corrected by searching: up to ``search_markers`` required markers, the largest first
-        and then each the farthest from those chosen, are searched for within
+        corrected by searching: required markers, the largest first and then each the farthest
+        from those found, are searched for (up to twice ``search_markers`` tries, until
+        ``search_markers`` are found) within
         ``search_cells`` code cells (:meth:`~.detector.MarkerDetector.search_shift`), their
         shifted quads refined and verified as tracked quads are, and the camera pose of the
         verified ones (:func:`~.tracking.camera_pose`) predicts every marker again (still
         without a velocity: the refinement's symmetric coarse pass, and its verification,
         decide as for any tracked quad). None when no marker is found and verified, or the
-        pose fails: the frame then falls back to a full-frame detection."""
+        pose fails: the constant-position prediction then decides as before (tracked if
+        certain enough, else a full-frame detection)."""
         cfg = self.config.tracking
         cand = np.flatnonzero(pred.required)
         cand = cand[np.argsort(-pred.cell_px[cand], kind="stable")]
@@ -883,5 +885,7 @@ class MarkerMeasurer:
 
 
 _NO_SOLUTIONS = np.zeros((0, SOL_COLUMNS))
-_MIN_SEARCH_SCORE = 0.5     # a search's correlation below this finds nothing (found: 0.7-0.8)
+# a search's correlation below this finds nothing (true markers: 0.7-0.8; another id's pattern or
+# the quad turned: up to about 0.53, and the code check of the refined quad rejects those)
+_MIN_SEARCH_SCORE = 0.6
 _NEXT_CORNER = np.array([1, 2, 3, 0])

@@ -39,8 +39,9 @@ full-frame detection when
   nothing. A constant-position prediction is off by a frame's motion, at 1 m/s and 30 Hz
   over the 0.2 m tags 1.3 code cells at any height, beyond the refinement's symmetric
   window (0.7 cell; it cannot be wider than the one-cell black border), so such a frame
-  used to fall back every time. Now up to ``search_markers`` (3) required markers, the
-  largest and then the farthest apart, are first searched for within ``search_cells`` (3)
+  used to fall back every time. Now required markers, the largest and then the farthest
+  apart, are first searched for (until ``search_markers`` (3) are found, of at most twice as
+  many tried) within ``search_cells`` (3)
   code cells by normalised cross-correlation with their own pattern drawn at the predicted
   quad (:meth:`~.detector.MarkerDetector.search_shift`, on the region only, reduced to cells
   of 2.5-5 px; 0.02-0.2 ms a marker), their shifted quads refined and verified, and the
@@ -83,9 +84,9 @@ class TrackingConfig:
     constant-velocity prediction is assumed to be; ``max_uncertainty_cells``: fall back to a
     full-frame detection when a predicted corner's uncertainty exceeds this many code cells;
     ``search_cells``, ``search_markers``: without a velocity (the frame after a keyframe) the
-    prediction is first corrected by searching this many code cells either way for up to
-    this many markers (module docstring; 0: no search, the constant-position prediction as
-    it is)."""
+    prediction is first corrected by searching this many code cells either way until this
+    many markers are found (of at most twice as many tried; module docstring; 0: no search,
+    the constant-position prediction as it is)."""
 
     enabled: bool = False
     keyframe_interval: int = 20

@@ -463,3 +463,18 @@ def test_code_check_cells_are_read_through_the_quads_homography(dense_map, camer
     assert n >= 50
     flat = np.array([[[10.0, 10.0], [20.0, 10.0], [30.0, 10.0], [40.0, 10.0]]])
     assert not det._read_cells(rendered_frames[0][0], flat)[1].any()
+
+
+def test_a_map_id_outside_its_dictionary_is_a_clear_error():
+    """36h11 has 587 codes: a map entry 1000 cannot be detected, and used to raise IndexError
+    deep in the code check; now the detector refuses the map, naming the ids."""
+    from fiducial_ins_ros.errors import ConfigError
+    from fiducial_ins_ros.vision.markers import Marker
+
+    grid = MarkerMap.grid(2, 1)
+    markers = dict(grid.markers)
+    markers[1000] = Marker(1000, np.array([5.0, 0.0, 0.0]), grid.default_size)
+    bad = MarkerMap(grid.dictionary, grid.default_size, markers)
+    with pytest.raises(ConfigError, match=r"ids \[1000\] are not in dictionary .*0-586"):
+        MarkerDetector(bad, CameraModel.from_fov())
+    MarkerDetector(grid, CameraModel.from_fov())            # the grid itself is fine

@@ -185,8 +185,8 @@ def test_the_frame_after_a_keyframe_is_found_by_searching_not_a_full_frame(dense
 def test_the_search_finds_a_marker_shifted_from_its_prediction(dense_map, camera, sequence):
     """MarkerDetector.search_shift: the true quads moved by a few pixels are found back to a
     fraction of a pixel, with a clear correlation; a region leaving the image is not searched;
-    a search from a pose one marker spacing off finds only markers of other ids, which the
-    code check rejects: the frame falls back, never a wrong id."""
+    from a pose one marker spacing off the frame falls back (whatever the search matched, no
+    refined quad passes the code check) and reports the full frame's ids: never a wrong id."""
     measurer = MarkerMeasurer(dense_map, camera, TRACKING)
     image, D, r = sequence[4]
     exact = measurer._predict(4 / RATE, (_pose(D, r, 4 / RATE),))
