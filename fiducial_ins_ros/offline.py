@@ -9,7 +9,8 @@ results are applied in bag order, so the output does not depend on how many ther
 ``vision.tracking`` an image between keyframes is sent only once the result of the image before
 it is back (its prior is built from that result, :class:`~.vision.tracking.TrackScheduler`):
 the images of one keyframe interval are a serial chain, the chains run in parallel, and the run
-reads ahead three intervals per worker so that each worker has several chains to batch.
+reads ahead as many intervals as the workers have slots, so that each worker always has a batch
+of chains waiting (:meth:`_Detection.ahead`).
 
 What the run writes (:data:`RUN_OUTPUT_TOPICS`): the odometry, ``/diagnostics`` (the key/values
 the node publishes, once per second of bag time and at the end), ``/fiducial_ins/imu_bias`` (the
@@ -58,6 +59,7 @@ _DIAG_PERIOD_NS = 1_000_000_000                   # /diagnostics once per second
 # images sent to a detection worker at a time (each worker holds two such batches: one being
 # measured, one filling)
 _BATCH = 6
+_SLOTS = 2 * _BATCH
 # the detection workers run at nice 10: the main process (bag, filter, output) is the run's one
 # serial path, and with three busy processes on two cores it otherwise got two thirds of a
 # core; 11 % faster on the default bag (median of 8 alternating pairs, 30.2x -> 33.0x). On a
@@ -259,7 +261,7 @@ def run_bag(bag_in: str | Path, bag_out: str | Path, params: Mapping[str, Any] |
         # the workers start first: their interpreters start while this process opens the bags
         # and builds the filter
         for _ in range(max(0, workers)):
-            dets.append(DetectorProcess(marker_map, measurement, slots=2 * _BATCH,
+            dets.append(DetectorProcess(marker_map, measurement, slots=_SLOTS,
                                         batch=_BATCH, nice=_WORKER_NICE))
         reader = BagReader(bag_in)
         return _run(reader, bag_out, values, marker_map, dets, progress, on_output, t_wall,
@@ -304,6 +306,7 @@ class _Detection:
         self.sched = TrackScheduler(pipe.settings.measurement.tracking)
         self.frame_of: dict[int, int] = {}         # job -> tracking frame index
         self.held: dict[int, tuple] = {}           # frame -> (job, t, image, camera)
+        self._unblocked: deque[int] = deque()      # held frames whose previous result came
         self._releasing = False
         self._poller: Any = None                   # a select.poll over the workers' pipes
         self._poll_fds: tuple = ()
@@ -312,8 +315,13 @@ class _Detection:
         """How many jobs may be in flight before the oldest is waited for."""
         n = 2 * _BATCH * max(1, len(self.dets))
         if self.sched.enabled:
-            # chains are serial: enough of them in flight to keep every worker busy
-            n = max(n, 3 * int(self.sched.config.keyframe_interval) * max(1, len(self.dets)))
+            # chains are serial, one job of each at a worker at a time: as many chains in
+            # flight as the workers have slots (two batches each), so that a worker's next
+            # batch is waiting while it measures one and this process answers the other. With
+            # three intervals per worker (6 chains in all, each worker's one batch) a worker
+            # idled while its answers came back and the next frames went out: on the default
+            # bag one of the two workers did all the work, at half a core (issue 13)
+            n = max(n, _SLOTS * int(self.sched.config.keyframe_interval) * max(1, len(self.dets)))
         return n
 
     def in_flight(self) -> int:
@@ -341,15 +349,20 @@ class _Detection:
         i = self.frame_of.pop(res[1], None)
         if i is not None:
             self.sched.record(i, res[3].track if res[0] == "ok" else None)
+            if i + 1 in self.held:                  # the only frame this result can unblock
+                self._unblocked.append(i + 1)
 
     def _release(self) -> None:
-        """Send the held frames whose prior can now be built (in frame order)."""
+        """Send the held frames whose prior can now be built (in the order their previous
+        results came; with hundreds of frames held, scanning them all per call cost more than
+        the sends)."""
         if self._releasing:
             return
         self._releasing = True
         try:
-            for i in sorted(self.held):
-                if self.sched.ready(i):
+            while self._unblocked:
+                i = self._unblocked.popleft()
+                if i in self.held and self.sched.ready(i):
                     self._send(i, *self.held.pop(i))
         finally:
             self._releasing = False
@@ -418,11 +431,12 @@ class _Detection:
         while True:
             free = [d for d in self.dets if d.has_free_slot()]
             if free:
-                # the busiest worker with a free slot, and the jobs are sent ``_BATCH`` at a
-                # time: the worker measures them as one batch, cheaper per image than alone
-                # (detection_worker; 1.1 ms per image in sixes, 2.0 ms alone, on the default
-                # bag's frames)
-                d = max(free, key=lambda x: x.busy)
+                # the least busy worker with a free slot (the busiest, as before, kept every
+                # tracked frame on one worker: its chains never filled its slots), and the jobs
+                # are sent ``_BATCH`` at a time (a tracked frame at once): the worker measures
+                # what waits as one batch, cheaper per image than alone (detection_worker; 1.1
+                # ms per image in sixes, 2.0 ms alone, on the default bag's frames)
+                d = min(free, key=lambda x: x.busy)
                 try:
                     d.submit(job, t, img, camera, send=False, track=track)
                     self.sched.sent(i)

@@ -121,6 +121,28 @@ def test_run_with_tracking_is_deterministic_and_as_accurate(sim_bag, tmp_path):
     assert summaries[0].markers_accepted > 0.9 * s_full.markers_accepted
 
 
+def test_tracked_chains_are_spread_over_the_workers(sim_bag, tmp_path, monkeypatch):
+    """With tracking, the run's chains go to both workers, about half each: the busiest-first
+    choice sent every tracked frame to the first worker (its slots never filled), and the other
+    one idled through the run (issue 13)."""
+    from fiducial_ins_ros.detection_worker import DetectorProcess
+
+    jobs: dict[int, int] = {}
+    submit = DetectorProcess.submit
+
+    def counted(self, *args, **kwargs):
+        jobs[id(self)] = jobs.get(id(self), 0) + 1
+        return submit(self, *args, **kwargs)
+
+    monkeypatch.setattr(DetectorProcess, "submit", counted)
+    params = load_params_file(None)
+    params["vision.tracking"] = True
+    s = run_bag(sim_bag, tmp_path / "o.mcap", params, progress=False, workers=2)
+    assert s.error == "" and s.detector_restarts == 0
+    assert sum(jobs.values()) == s.images and len(jobs) == 2
+    assert min(jobs.values()) > 0.35 * s.images, jobs
+
+
 def test_a_detection_worker_killed_during_a_run_is_restarted_and_counted(sim_bag, tmp_path):
     """The run goes on to the end: the images the dead worker had are counted as detector
     errors, the worker is restarted, and odometry keeps coming at every IMU sample."""
