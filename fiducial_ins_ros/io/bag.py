@@ -132,6 +132,7 @@ class BagWriter:
         self._writer = Writer(self._dir, version=_DISTROS[distro], storage_plugin=StoragePlugin.MCAP)
         self._connections: dict[str, Any] = {}
         self._open = False
+        self._append: _McapAppend | None = None
         self.count = 0
 
     def __enter__(self) -> "BagWriter":
@@ -144,6 +145,7 @@ class BagWriter:
     def open(self) -> None:
         self._writer.open()
         self._open = True
+        self._append = _McapAppend.of(self._writer)
 
     def _connection(self, topic: str, msgtype: str) -> Any:
         conn = self._connections.get(topic)
@@ -165,7 +167,13 @@ class BagWriter:
 
     def write_raw(self, topic: str, msgtype: str, data: bytes, stamp_ns: int) -> None:
         """Store already serialised CDR ``data``."""
-        self._writer.write(self._connection(topic, msgtype), int(stamp_ns), data)
+        conn = self._connections.get(topic)
+        if conn is None or conn.msgtype != msgtype:
+            conn = self._connection(topic, msgtype)
+        if self._append is not None:
+            self._append.write(conn.id, int(stamp_ns), data)
+        else:
+            self._writer.write(conn, int(stamp_ns), data)
         self.count += 1
 
     def close(self) -> None:
@@ -178,6 +186,66 @@ class BagWriter:
             inner = self._dir / f"{self._dir.name}.mcap"
             inner.replace(self.path)
             shutil.rmtree(self._tmp, ignore_errors=True)
+
+
+class _McapAppend:
+    """What rosbags' ``Writer.write`` and its mcap storage's ``write`` do for one message
+    (rosbags 0.11: counts and time ranges kept, the Message record appended to the open chunk,
+    the chunk closed past 1 MiB), in one function with one ``struct`` pack: the same bytes in
+    the file (test/io/test_bag.py), at 2 us a message instead of 7-10 (the offline run writes
+    about 29000 messages for the 60 s default bag: 0.2-0.3 s of its main process). Used only
+    when the writer has exactly the parts this relies on (:meth:`of`); otherwise BagWriter
+    calls rosbags."""
+
+    _HEAD = struct.Struct("<BQHIQQ")   # opcode, record length, channel, sequence, log, publish
+    _CHUNK_LIMIT = 1 << 20             # rosbags closes a chunk past this many bytes
+
+    def __init__(self, writer: Any, storage: Any) -> None:
+        self._w = writer
+        self._st = storage
+
+    @classmethod
+    def of(cls, writer: Any) -> "_McapAppend | None":
+        try:
+            from rosbags.rosbag2.enums import CompressionMode
+            from rosbags.rosbag2.storage_mcap import McapWriter, PendingChunk
+        except ImportError:
+            return None
+        st = getattr(writer, "storage", None)
+        if type(st) is not McapWriter or getattr(writer, "compression_mode", None) \
+                is not CompressionMode.NONE or not isinstance(getattr(st, "chunk", None),
+                                                             PendingChunk) \
+                or st.compression != "" or not all(hasattr(st, a) for a in (
+                    "channel_stats", "message_start_time", "message_end_time", "close_chunk")) \
+                or not isinstance(getattr(writer, "counts", None), dict) \
+                or not all(hasattr(writer, a) for a in ("min_timestamp", "max_timestamp")):
+            return None
+        return cls(writer, st)
+
+    def write(self, cid: int, t: int, data: bytes | memoryview) -> None:
+        st = self._st
+        if t < st.message_start_time:
+            st.message_start_time = t
+        if t > st.message_end_time:
+            st.message_end_time = t
+        st.channel_stats[cid] += 1
+        chunk = st.chunk                        # close_chunk replaces it
+        if t < chunk.message_start_time:
+            chunk.message_start_time = t
+        if t > chunk.message_end_time:
+            chunk.message_end_time = t
+        bio = chunk.bio
+        chunk.msgs[cid].append((t, bio.tell()))
+        bio.write(self._HEAD.pack(0x05, 22 + len(data), cid, 0, t, t))
+        bio.write(data)
+        if bio.tell() > self._CHUNK_LIMIT:
+            st.close_chunk()
+        w = self._w
+        w.counts[cid] += 1
+        if t < w.min_timestamp:
+            w.min_timestamp = t
+        if t > w.max_timestamp:
+            w.max_timestamp = t
 
 
 @dataclass(frozen=True, slots=True)

@@ -298,3 +298,37 @@ def test_bag_reader_raises_only_bag_error_on_random_lengths(small_bag, tmp_path,
     p = tmp_path / "l.mcap"
     p.write_bytes(bytes(raw))
     _read_all(p)
+
+
+def test_fast_message_writes_give_the_bytes_rosbags_writes(tmp_path):
+    """BagWriter appends each message itself (io.bag._McapAppend) where rosbags would: the file
+    is the same, byte for byte, as rosbags' own Writer.write gives, across chunk boundaries (the
+    images fill a 1 MiB chunk every few messages), out-of-order stamps and two topics."""
+    from rclpy.serialization import serialize_message
+
+    rng = np.random.default_rng(3)
+    msgs = []                   # serialised once: rclpy leaves CDR padding bytes uninitialised
+    for k in range(400):
+        ns = 1_000_000_000 + k * 5_000_000 - (3_000_000 if k % 7 == 3 else 0)
+        msgs.append(("/imu/data", "sensor_msgs/msg/Imu", serialize_message(
+            cv.sample_to_imu([0.0, 0.1 * k, 9.8], [0.0, 0.0, 0.0], ns, "imu")), ns))
+        if k % 5 == 0:
+            img = rng.integers(0, 255, (120, 640), np.uint8)
+            msgs.append(("/camera/image_raw", "sensor_msgs/msg/Image",
+                         memoryview(serialize_message(cv.mono_to_image(img, ns, "cam"))), ns))
+
+    def write(path, fast):
+        path.parent.mkdir()                 # one file name: the metadata holds it
+        with BagWriter(path) as w:
+            assert w._append is not None
+            if not fast:
+                w._append = None
+            for m in msgs:
+                w.write_raw(*m)
+        return path.read_bytes()
+
+    fast = write(tmp_path / "fast" / "b.mcap", True)
+    slow = write(tmp_path / "slow" / "b.mcap", False)
+    assert len(fast) > 3 << 20 and fast == slow
+    with BagReader(tmp_path / "fast" / "b.mcap") as r:
+        assert sum(1 for _ in r.messages()) == 480
