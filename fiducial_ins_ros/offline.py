@@ -573,7 +573,9 @@ class _BagRun:
         det, pending = self.detection, self.pending
         ahead = det.ahead()
         try:
-            for m in self.reader.messages(self.wanted):
+            # views of the memory-mapped bag: the images read ahead are not copied until they
+            # go to a worker's shared memory
+            for m in self.reader.messages(self.wanted, views=True):
                 first_ns = m.log_time_ns if first_ns is None else first_ns
                 if bar is not None:
                     bar.update((m.log_time_ns - first_ns) * 1e-9)

@@ -250,19 +250,20 @@ class _McapAppend:
 
 @dataclass(frozen=True, slots=True)
 class BagMessage:
-    """One stored message: topic, type (``pkg/msg/Name``), log time [ns], CDR bytes."""
+    """One stored message: topic, type (``pkg/msg/Name``), log time [ns], CDR bytes (a
+    memoryview of the file with ``BagReader.messages(..., views=True)``)."""
 
     topic: str
     msgtype: str
     log_time_ns: int
-    data: bytes
+    data: bytes | memoryview
 
     def decode(self) -> Any:
         """The rclpy message (BagError if the bytes do not decode as its type)."""
         from rclpy.serialization import deserialize_message
 
         try:
-            return deserialize_message(self.data, message_class(self.msgtype))
+            return deserialize_message(bytes(self.data), message_class(self.msgtype))
         except BagError:
             raise
         except Exception as e:
@@ -339,8 +340,12 @@ class BagReader:
             return {c.topic: c.msgtype for c in self._reader.connections}
         return dict(self._stream_topics or {})
 
-    def messages(self, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
-        """Messages of ``topics`` (all when None) in log-time order."""
+    def messages(self, topics: Iterable[str] | None = None, views: bool = False
+                 ) -> Iterator[BagMessage]:
+        """Messages of ``topics`` (all when None) in log-time order. ``views``: where the file
+        is memory-mapped (:class:`_IndexedMcap`), each message's ``data`` is a read-only
+        memoryview of the map instead of a copy (the offline run holds hundreds of images read
+        ahead; as copies they cost 300 KB and ~75 page faults each)."""
         wanted = None if topics is None else set(topics)
         if self._reader is not None:
             conns = [c for c in self._reader.connections if wanted is None or c.topic in wanted]
@@ -349,7 +354,7 @@ class BagReader:
             n = 0
             try:
                 if self._fast is not None:
-                    source = self._fast.messages({c.topic for c in conns})
+                    source = self._fast.messages({c.topic for c in conns}, views)
                 else:
                     source = ((c.topic, c.msgtype, int(t), bytes(d))
                               for c, t, d in self._reader.messages(connections=conns))
@@ -424,6 +429,7 @@ class _IndexedMcap:
                  channels: dict[int, tuple[str, str]]) -> None:
         self.path = path
         self._file, self._mm = f, mm
+        self._view = memoryview(mm)
         self._chunks = chunks
         self._channels = channels
 
@@ -451,35 +457,43 @@ class _IndexedMcap:
         return cls(path, f, mm, chunks, channels)
 
     def close(self) -> None:
-        self._mm.close()
+        self._view.release()
+        try:
+            self._mm.close()
+        except BufferError:         # views given out are still referenced: the map closes
+            pass                    # when the last of them goes
         self._file.close()
 
-    def messages(self, topics: set[str]) -> Iterator[tuple[str, str, int, bytes]]:
-        """(topic, type, log time [ns], CDR bytes) of ``topics``, in log-time order."""
+    def messages(self, topics: set[str], views: bool = False
+                 ) -> Iterator[tuple[str, str, int, bytes | memoryview]]:
+        """(topic, type, log time [ns], CDR bytes) of ``topics``, in log-time order; ``views``:
+        memoryviews of the map instead of bytes."""
         wanted = {cid: tc for cid, tc in self._channels.items() if tc[0] in topics}
         chunks = [c for c in self._chunks if any(cid in wanted for cid in c.message_index_offsets)]
         overlap = any(b.message_start_time < a.message_end_time
                       for a, b in zip(chunks, chunks[1:]))
         if not overlap:
             for c in chunks:
-                yield from self._chunk(c, wanted)
+                yield from self._chunk(c, wanted, views)
             return
         import heapq
 
         def keyed(c: Any, rank: int) -> Iterator[tuple[int, int, tuple]]:
             yield c.message_start_time, rank, ()                  # opens the chunk in turn
-            for m in self._chunk(c, wanted):
+            for m in self._chunk(c, wanted, views):
                 yield m[2], rank, m
 
         for _, _, m in heapq.merge(*(keyed(c, c.chunk_start_offset) for c in chunks)):
             if m:
                 yield m
 
-    def _chunk(self, c: Any, wanted: dict[int, tuple[str, str]]) -> list[tuple]:
+    def _chunk(self, c: Any, wanted: dict[int, tuple[str, str]], views: bool = False
+               ) -> list[tuple]:
         """One chunk's messages of the ``wanted`` channels, by log time (ties in file order)."""
         import zlib
 
         mm, rec, msg = self._mm, self._REC, self._MSG
+        src = self._view if views else mm
         size = len(mm)
         out: list[tuple] = []
         off = c.chunk_start_offset
@@ -511,7 +525,7 @@ class _IndexedMcap:
                     if t < last:
                         ordered = False
                     last = t
-                    out.append((tc[0], tc[1], t, mm[body + 22:pos]))
+                    out.append((tc[0], tc[1], t, src[body + 22:pos]))
         if not ordered:
             out.sort(key=lambda m: m[2])                          # stable: ties in file order
         return out

@@ -161,6 +161,19 @@ def test_fast_reader_gives_what_rosbags_gives(bag_file):
         assert all(type(m[3]) is bytes for m in got)
 
 
+def test_fast_reader_views_are_the_same_bytes_and_outlive_close(bag_file):
+    """messages(views=True): memoryviews of the mapped file, equal to the copies; the reader
+    closes with views still held (the map then goes with the last of them)."""
+    with BagReader(bag_file) as r:
+        copies = [(m.topic, m.log_time_ns, m.data) for m in r.messages()]
+        views = [(m.topic, m.log_time_ns, m.data) for m in r.messages(views=True)]
+        decoded = next(m for m in r.messages(["/imu/data"], views=True)).decode()
+    assert all(type(v[2]) is memoryview and v[2].readonly for v in views)
+    assert [(t, ns, bytes(d)) for t, ns, d in views] == copies
+    assert decoded.linear_acceleration.z == 9.8
+    assert bytes(views[-1][2]) == copies[-1][2]          # still readable after close
+
+
 def test_fast_reader_orders_out_of_order_messages_and_overlapping_chunks_as_rosbags(tmp_path):
     """Stamps written out of order: within chunks (sorted by time, ties in file order) and
     across chunks whose time ranges overlap (merged by time)."""
