@@ -132,6 +132,7 @@ class BagWriter:
         self._writer = Writer(self._dir, version=_DISTROS[distro], storage_plugin=StoragePlugin.MCAP)
         self._connections: dict[str, Any] = {}
         self._open = False
+        self._append: _McapAppend | None = None
         self.count = 0
 
     def __enter__(self) -> "BagWriter":
@@ -144,6 +145,7 @@ class BagWriter:
     def open(self) -> None:
         self._writer.open()
         self._open = True
+        self._append = _McapAppend.of(self._writer)
 
     def _connection(self, topic: str, msgtype: str) -> Any:
         conn = self._connections.get(topic)
@@ -165,7 +167,13 @@ class BagWriter:
 
     def write_raw(self, topic: str, msgtype: str, data: bytes, stamp_ns: int) -> None:
         """Store already serialised CDR ``data``."""
-        self._writer.write(self._connection(topic, msgtype), int(stamp_ns), data)
+        conn = self._connections.get(topic)
+        if conn is None or conn.msgtype != msgtype:
+            conn = self._connection(topic, msgtype)
+        if self._append is not None:
+            self._append.write(conn.id, int(stamp_ns), data)
+        else:
+            self._writer.write(conn, int(stamp_ns), data)
         self.count += 1
 
     def close(self) -> None:
@@ -180,21 +188,82 @@ class BagWriter:
             shutil.rmtree(self._tmp, ignore_errors=True)
 
 
+class _McapAppend:
+    """What rosbags' ``Writer.write`` and its mcap storage's ``write`` do for one message
+    (rosbags 0.11: counts and time ranges kept, the Message record appended to the open chunk,
+    the chunk closed past 1 MiB), in one function with one ``struct`` pack: the same bytes in
+    the file (test/io/test_bag.py), at 2 us a message instead of 7-10 (the offline run writes
+    about 29000 messages for the 60 s default bag: 0.2-0.3 s of its main process). Used only
+    when the writer has exactly the parts this relies on (:meth:`of`); otherwise BagWriter
+    calls rosbags."""
+
+    _HEAD = struct.Struct("<BQHIQQ")   # opcode, record length, channel, sequence, log, publish
+    _CHUNK_LIMIT = 1 << 20             # rosbags closes a chunk past this many bytes
+
+    def __init__(self, writer: Any, storage: Any) -> None:
+        self._w = writer
+        self._st = storage
+
+    @classmethod
+    def of(cls, writer: Any) -> "_McapAppend | None":
+        try:
+            from rosbags.rosbag2.enums import CompressionMode
+            from rosbags.rosbag2.storage_mcap import McapWriter, PendingChunk
+        except ImportError:
+            return None
+        st = getattr(writer, "storage", None)
+        if type(st) is not McapWriter or getattr(writer, "compression_mode", None) \
+                is not CompressionMode.NONE or not isinstance(getattr(st, "chunk", None),
+                                                             PendingChunk) \
+                or st.compression != "" or not all(hasattr(st, a) for a in (
+                    "channel_stats", "message_start_time", "message_end_time", "close_chunk")) \
+                or not isinstance(getattr(writer, "counts", None), dict) \
+                or not all(hasattr(writer, a) for a in ("min_timestamp", "max_timestamp")):
+            return None
+        return cls(writer, st)
+
+    def write(self, cid: int, t: int, data: bytes | memoryview) -> None:
+        st = self._st
+        if t < st.message_start_time:
+            st.message_start_time = t
+        if t > st.message_end_time:
+            st.message_end_time = t
+        st.channel_stats[cid] += 1
+        chunk = st.chunk                        # close_chunk replaces it
+        if t < chunk.message_start_time:
+            chunk.message_start_time = t
+        if t > chunk.message_end_time:
+            chunk.message_end_time = t
+        bio = chunk.bio
+        chunk.msgs[cid].append((t, bio.tell()))
+        bio.write(self._HEAD.pack(0x05, 22 + len(data), cid, 0, t, t))
+        bio.write(data)
+        if bio.tell() > self._CHUNK_LIMIT:
+            st.close_chunk()
+        w = self._w
+        w.counts[cid] += 1
+        if t < w.min_timestamp:
+            w.min_timestamp = t
+        if t > w.max_timestamp:
+            w.max_timestamp = t
+
+
 @dataclass(frozen=True, slots=True)
 class BagMessage:
-    """One stored message: topic, type (``pkg/msg/Name``), log time [ns], CDR bytes."""
+    """One stored message: topic, type (``pkg/msg/Name``), log time [ns], CDR bytes (a
+    memoryview of the file with ``BagReader.messages(..., views=True)``)."""
 
     topic: str
     msgtype: str
     log_time_ns: int
-    data: bytes
+    data: bytes | memoryview
 
     def decode(self) -> Any:
         """The rclpy message (BagError if the bytes do not decode as its type)."""
         from rclpy.serialization import deserialize_message
 
         try:
-            return deserialize_message(self.data, message_class(self.msgtype))
+            return deserialize_message(bytes(self.data), message_class(self.msgtype))
         except BagError:
             raise
         except Exception as e:
@@ -271,8 +340,12 @@ class BagReader:
             return {c.topic: c.msgtype for c in self._reader.connections}
         return dict(self._stream_topics or {})
 
-    def messages(self, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
-        """Messages of ``topics`` (all when None) in log-time order."""
+    def messages(self, topics: Iterable[str] | None = None, views: bool = False
+                 ) -> Iterator[BagMessage]:
+        """Messages of ``topics`` (all when None) in log-time order. ``views``: where the file
+        is memory-mapped (:class:`_IndexedMcap`), each message's ``data`` is a read-only
+        memoryview of the map instead of a copy (the offline run holds hundreds of images read
+        ahead; as copies they cost 300 KB and ~75 page faults each)."""
         wanted = None if topics is None else set(topics)
         if self._reader is not None:
             conns = [c for c in self._reader.connections if wanted is None or c.topic in wanted]
@@ -281,7 +354,7 @@ class BagReader:
             n = 0
             try:
                 if self._fast is not None:
-                    source = self._fast.messages({c.topic for c in conns})
+                    source = self._fast.messages({c.topic for c in conns}, views)
                 else:
                     source = ((c.topic, c.msgtype, int(t), bytes(d))
                               for c, t, d in self._reader.messages(connections=conns))
@@ -356,6 +429,7 @@ class _IndexedMcap:
                  channels: dict[int, tuple[str, str]]) -> None:
         self.path = path
         self._file, self._mm = f, mm
+        self._view = memoryview(mm)
         self._chunks = chunks
         self._channels = channels
 
@@ -383,35 +457,43 @@ class _IndexedMcap:
         return cls(path, f, mm, chunks, channels)
 
     def close(self) -> None:
-        self._mm.close()
+        self._view.release()
+        try:
+            self._mm.close()
+        except BufferError:         # views given out are still referenced: the map closes
+            pass                    # when the last of them goes
         self._file.close()
 
-    def messages(self, topics: set[str]) -> Iterator[tuple[str, str, int, bytes]]:
-        """(topic, type, log time [ns], CDR bytes) of ``topics``, in log-time order."""
+    def messages(self, topics: set[str], views: bool = False
+                 ) -> Iterator[tuple[str, str, int, bytes | memoryview]]:
+        """(topic, type, log time [ns], CDR bytes) of ``topics``, in log-time order; ``views``:
+        memoryviews of the map instead of bytes."""
         wanted = {cid: tc for cid, tc in self._channels.items() if tc[0] in topics}
         chunks = [c for c in self._chunks if any(cid in wanted for cid in c.message_index_offsets)]
         overlap = any(b.message_start_time < a.message_end_time
                       for a, b in zip(chunks, chunks[1:]))
         if not overlap:
             for c in chunks:
-                yield from self._chunk(c, wanted)
+                yield from self._chunk(c, wanted, views)
             return
         import heapq
 
         def keyed(c: Any, rank: int) -> Iterator[tuple[int, int, tuple]]:
             yield c.message_start_time, rank, ()                  # opens the chunk in turn
-            for m in self._chunk(c, wanted):
+            for m in self._chunk(c, wanted, views):
                 yield m[2], rank, m
 
         for _, _, m in heapq.merge(*(keyed(c, c.chunk_start_offset) for c in chunks)):
             if m:
                 yield m
 
-    def _chunk(self, c: Any, wanted: dict[int, tuple[str, str]]) -> list[tuple]:
+    def _chunk(self, c: Any, wanted: dict[int, tuple[str, str]], views: bool = False
+               ) -> list[tuple]:
         """One chunk's messages of the ``wanted`` channels, by log time (ties in file order)."""
         import zlib
 
         mm, rec, msg = self._mm, self._REC, self._MSG
+        src = self._view if views else mm
         size = len(mm)
         out: list[tuple] = []
         off = c.chunk_start_offset
@@ -443,7 +525,7 @@ class _IndexedMcap:
                     if t < last:
                         ordered = False
                     last = t
-                    out.append((tc[0], tc[1], t, mm[body + 22:pos]))
+                    out.append((tc[0], tc[1], t, src[body + 22:pos]))
         if not ordered:
             out.sort(key=lambda m: m[2])                          # stable: ties in file order
         return out
