@@ -206,7 +206,7 @@ def _odom_reader(node, got: list, stop: threading.Event) -> threading.Thread:
 
 
 def bench_dds(duration: float = 15.0, executor: str = "single", monitor=None,
-              raw: dict | None = None) -> dict[str, float]:
+              raw: dict | None = None, node_params: tuple[str, ...] = ()) -> dict[str, float]:
     """The DDS run (module docstring). ``monitor(pid)`` is called about once a second while the
     stream runs (the soak samples the estimator's memory); ``raw`` receives the IMU stamps sent
     (``sent``, ns) and the odometry received (``odom``: stamp ns -> receive wall time ns)."""
@@ -231,7 +231,8 @@ def bench_dds(duration: float = 15.0, executor: str = "single", monitor=None,
                           daemon=True)
     th.start()
     est = subprocess.Popen([sys.executable, "-m", "fiducial_ins_ros.ros.estimator_node", "--ros-args",
-                            "-p", f"executor:={executor}", "-p", "diagnostics.period:=1.0"],
+                            "-p", f"executor:={executor}", "-p", "diagnostics.period:=1.0",
+                            *[a for p in node_params for a in ("-p", p)]],
                            env=env, stdout=open(tmp / "est.log", "wb"), stderr=subprocess.STDOUT)
     try:
         t_end = time.monotonic() + 30
@@ -380,13 +381,14 @@ def bench_run(duration: float = 60.0, commands: int = 3) -> dict[str, float]:
 
 
 def main(duration: float = 15.0, run_duration: float = 60.0, executor: str = "single",
-         repeats: int = 3) -> str:
-    runs = [bench_dds(duration, executor) for _ in range(repeats)]
+         repeats: int = 3, node_params: tuple[str, ...] = (), offline: bool = True) -> str:
+    runs = [bench_dds(duration, executor, node_params=node_params) for _ in range(repeats)]
     r = runs[-1]
-    o = bench_run(run_duration)
+    o = bench_run(run_duration) if offline else None
     each = lambda fmt, key: " / ".join(fmt.format(x[key]) for x in runs)  # noqa: E731
     rows = [
         "| measure | value | target |", "| --- | --- | --- |",
+        f"| estimator_node parameters given | {', '.join(node_params) or 'none (defaults)'} | |",
         f"| {repeats} DDS runs of {duration:.0f} s each: IMU messages dropped | {each('{:.0f}', 'dropped')} | 0 each |",
         f"| in-node latency IMU stamp -> odometry publish, p99 over the whole run (start-up included), each run | {each('{:.2f}', 'pub_p99_ms')} ms | < 5 ms each |",
         f"| the same in the first 10 s after the first odometry (start-up), each run | {each('{:.2f}', 'startup_p99_ms')} ms | |",
@@ -409,13 +411,16 @@ def main(duration: float = 15.0, run_duration: float = 60.0, executor: str = "si
         f"| detection worker restarts | {r['detector_restarts']:.0f} | 0 |",
         f"| image applied without roll-back, mean | {r['update_mean_ms']:.2f} ms | |",
         f"| frames rolled back / IMU steps replayed | {r['frames_rolled_back']:.0f} / {r['replayed']:.0f} | |",
-        f"| `fiducial_ins run` over {o['duration_s']:.0f} s (200 Hz IMU, 30 Hz 640x480, {o['bag_mb']:.0f} MB): the speed it prints, median of {o['commands']:.0f} fresh commands (min / max) | {o['speed']:.1f}x real time ({o['speed_min']:.1f} / {o['speed_max']:.1f}) | >= 20x |",
-        f"| the same commands' whole wall time, Python start and imports included, median | {o['whole_s']:.2f} s ({o['whole_speed']:.1f}x) | |",
-        f"| one more run inside this benchmark's process (imports done), for the CPU split below | {o['inproc_speed']:.1f}x ({o['inproc_wall_s']:.2f} s) | |",
-        f"| run: CPU per second of bag, main process (read, decode, filter, write) | {1e3 * o['main_cpu_per_s']:.0f} ms | |",
-        f"| run: CPU per second of bag, detection workers ({o['worker_ms_per_image']:.1f} ms per image) | {1e3 * o['worker_cpu_per_s']:.0f} ms | |",
-        f"| run: bound on {os.cpu_count()} cores from that CPU alone | {os.cpu_count() / (o['main_cpu_per_s'] + o['worker_cpu_per_s']):.1f}x | |",
     ]
+    if o is not None:
+        rows += [
+            f"| `fiducial_ins run` over {o['duration_s']:.0f} s (200 Hz IMU, 30 Hz 640x480, {o['bag_mb']:.0f} MB): the speed it prints, median of {o['commands']:.0f} fresh commands (min / max) | {o['speed']:.1f}x real time ({o['speed_min']:.1f} / {o['speed_max']:.1f}) | >= 20x |",
+            f"| the same commands' whole wall time, Python start and imports included, median | {o['whole_s']:.2f} s ({o['whole_speed']:.1f}x) | |",
+            f"| one more run inside this benchmark's process (imports done), for the CPU split below | {o['inproc_speed']:.1f}x ({o['inproc_wall_s']:.2f} s) | |",
+            f"| run: CPU per second of bag, main process (read, decode, filter, write) | {1e3 * o['main_cpu_per_s']:.0f} ms | |",
+            f"| run: CPU per second of bag, detection workers ({o['worker_ms_per_image']:.1f} ms per image) | {1e3 * o['worker_cpu_per_s']:.0f} ms | |",
+            f"| run: bound on {os.cpu_count()} cores from that CPU alone | {os.cpu_count() / (o['main_cpu_per_s'] + o['worker_cpu_per_s']):.1f}x | |",
+        ]
     return "\n".join(rows)
 
 
@@ -425,8 +430,12 @@ if __name__ == "__main__":
     ap.add_argument("--duration", type=float, default=15.0)
     ap.add_argument("--executor", default="single")
     ap.add_argument("--repeats", type=int, default=3, help="DDS runs (default 3)")
+    ap.add_argument("-p", dest="node_params", action="append", default=[], metavar="NAME:=VALUE",
+                    help="an estimator_node parameter for the DDS runs (repeatable)")
+    ap.add_argument("--no-run", action="store_true", help="the DDS runs only, no fiducial_ins run")
     a = ap.parse_args()
     if a.publish:
         publish(float(a.publish[0]), a.publish[1])
     else:
-        print(main(a.duration, executor=a.executor, repeats=a.repeats))
+        print(main(a.duration, executor=a.executor, repeats=a.repeats,
+                   node_params=tuple(a.node_params), offline=not a.no_run))

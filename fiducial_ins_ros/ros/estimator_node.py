@@ -163,7 +163,7 @@ class EstimatorNode(Node):
         self._create_pipeline(values)
         # the detection worker imports cv2 and the vision code while this process warms up
         self._detector = DetectorProcess(self.pipe.marker_map, self.pipe.settings.measurement,
-                                         slots=2)
+                                         slots=2, nice=int(values["image.worker_nice"]))
         t_worker = time.monotonic()
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         try:

@@ -74,6 +74,10 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("image.queue_size", 2, "images waiting for detection; when the detector falls "
               "behind the oldest waiting image is dropped and counted (image_dropped_busy)", "",
               1, 100),
+    ParamSpec("image.worker_nice", 5, "the detection worker process runs this much below the "
+              "node in scheduling priority (nice): when the cores are busy the IMU path gets one "
+              "first and detection waits (its images are dropped and counted when it falls "
+              "behind)", "", 0, 19),
     ParamSpec("image.max_wait_for_detection", 0.0,
               "0: the IMU path never waits (default). > 0: reproducible replays, the published "
               "odometry exactly that of the offline 'fiducial_ins run': an IMU sample waits until "

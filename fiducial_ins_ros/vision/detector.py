@@ -50,7 +50,6 @@ from typing import Sequence
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..errors import ConfigError, InputRejected
 from .camera import CameraModel
@@ -736,6 +735,29 @@ def _mean_edge(quads: np.ndarray) -> np.ndarray:
     return np.sqrt(((quads - quads.take(_NEXT, axis=1)) ** 2).sum(-1)).mean(1)
 
 
+def _close_pairs(c: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
+    """The pairs ``i < j`` of points c (n, 2) closer than ``r``, ordered by i then j: a sweep
+    along x (each point against those sorted after it within r in x), so the second pass's
+    hundreds of candidates make no n x n matrix (and no k-d tree: scipy.spatial costs each
+    detection worker 0.4 s of import)."""
+    n = c.shape[0]
+    order = np.argsort(c[:, 0], kind="stable")
+    xs = c[order, 0]
+    ends = np.searchsorted(xs, xs + r, side="right")
+    counts = ends - np.arange(n) - 1
+    total = int(counts.sum())
+    if total == 0:
+        return np.zeros(0, np.intp), np.zeros(0, np.intp)
+    ks = np.repeat(np.arange(n), counts)
+    js = ks + 1 + (np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts))
+    a, b = order[ks], order[js]
+    i, j = np.minimum(a, b), np.maximum(a, b)
+    close = ((c[i] - c[j]) ** 2).sum(-1) < r * r
+    i, j = i[close], j[close]
+    o = np.lexsort((j, i))
+    return i[o], j[o]
+
+
 def _unique_quads(quads: np.ndarray, max_corner_px: float) -> np.ndarray:
     """``quads`` (n, 4, 2) without repeats: a quad whose corners all lie within
     ``max_corner_px`` of an earlier kept one's (in some rolled order) is dropped. Only
@@ -744,15 +766,9 @@ def _unique_quads(quads: np.ndarray, max_corner_px: float) -> np.ndarray:
     if n < 2:
         return quads
     c = quads.mean(1)
-    # close pairs i < j in (i, j) order, from a k-d tree (the second pass can hold hundreds
-    # of candidates: no n x n matrix)
-    pairs = cKDTree(c).query_pairs(max_corner_px, output_type="ndarray")
-    if pairs.shape[0] == 0:
+    i, j = _close_pairs(c, max_corner_px)
+    if i.size == 0:
         return quads
-    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
-    i, j = pairs[:, 0], pairs[:, 1]
-    close = ((c[i] - c[j]) ** 2).sum(-1) < max_corner_px ** 2
-    i, j = i[close], j[close]
     # the largest corner gap of each close pair in its best-matching roll of the corners
     gap = np.abs(quads[j][:, _ROLLS] - quads[i][:, None]).max((2, 3)).min(1)
     keep = np.ones(n, bool)

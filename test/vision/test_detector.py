@@ -478,3 +478,19 @@ def test_a_map_id_outside_its_dictionary_is_a_clear_error():
     with pytest.raises(ConfigError, match=r"ids \[1000\] are not in dictionary .*0-586"):
         MarkerDetector(bad, CameraModel.from_fov())
     MarkerDetector(grid, CameraModel.from_fov())            # the grid itself is fine
+
+
+def test_close_pairs_are_those_of_the_full_distance_matrix():
+    """The second pass's duplicate check pairs candidates by a sweep along x (no k-d tree, no
+    n x n matrix in the detector): the same pairs, in (i, j) order, as all n x n distances."""
+    from fiducial_ins_ros.vision.detector import _close_pairs
+
+    rng = np.random.default_rng(3)
+    for n, r in ((2, 5.0), (40, 3.0), (300, 12.0), (300, 0.5)):
+        c = rng.uniform(0.0, 200.0, (n, 2))
+        c[1::2, 0] = c[::2, 0][: n // 2]                 # pairs of points with equal x: ties
+        d2 = ((c[:, None] - c[None]) ** 2).sum(-1)
+        want_i, want_j = np.nonzero(np.triu(d2 < r * r, 1))
+        i, j = _close_pairs(c, r)
+        np.testing.assert_array_equal(i, want_i)
+        np.testing.assert_array_equal(j, want_j)
