@@ -47,6 +47,9 @@ class CameraModel:
                            or self.distortion_model == "equidistant")
         object.__setattr__(self, "_intrinsics", (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
                                                  float(K[1, 2]), float(K[0, 1])))
+        # (fx, fy) and (cx, cy) as arrays: a pinhole without skew projects in two operations
+        object.__setattr__(self, "_focal", np.array([float(K[0, 0]), float(K[1, 1])]))
+        object.__setattr__(self, "_centre", np.array([float(K[0, 2]), float(K[1, 2])]))
 
     def __setstate__(self, state: dict) -> None:
         # unpickling (also of a model pickled before the derived constants existed)
@@ -140,13 +143,14 @@ class CameraModel:
         """Pixels (n, 2) of camera-frame points ``p_C`` (n, 3); points behind the camera give NaN."""
         p = np.atleast_2d(np.asarray(p_C, dtype=float))
         z = p[:, 2]
-        # (divisions only in front, written into NaN: the per-call cost, not the points',
-        # is what the tracked frames' few-dozen-point projections pay)
-        front = z > 1e-9
-        x = np.divide(p[:, 0], z, out=np.full(z.shape, np.nan), where=front)
-        y = np.divide(p[:, 1], z, out=np.full(z.shape, np.nan), where=front)
-        xd, yd = self.distort_normalized(x, y)
+        # (a NaN depth behind the camera: dividing by it gives NaN without a warning. The
+        # per-call cost, not the points', is what the tracked frames' few-dozen-point
+        # projections pay, so the operations are few)
+        xy = p[:, :2] / np.where(z > 1e-9, z, np.nan)[:, None]
         fx, fy, cx, cy, sk = self._intrinsics
+        if not self._distorted and not sk:
+            return xy * self._focal + self._centre          # fx x + cx, fy y + cy
+        xd, yd = self.distort_normalized(xy[:, 0], xy[:, 1])
         uv = np.empty((z.shape[0], 2))
         uv[:, 0] = fx * xd + sk * yd + cx
         uv[:, 1] = fy * yd + cy

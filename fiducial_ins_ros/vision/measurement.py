@@ -44,6 +44,7 @@ image itself is unusable (wrong type, shape or size). No rclpy here.
 """
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -170,6 +171,21 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     sig = np.asarray(sigma_px, float)
     if sig.shape != (n,):
         sig = np.broadcast_to(sig, (n,))
+    if n and np.isfinite(corners).all() and np.isfinite(sizes).all() and (sizes > 0).all():
+        # the common case (a tracked frame's): IPPE on every marker, no NaN fields to fill
+        R_CM, r_C, ok = ippe_square(normalized_points(camera, corners) if xn is None else xn,
+                                    sizes)
+        if ok.all():
+            R, t, J, err = _gauss_newton(camera, R_CM, r_C, _object_points(sizes),
+                                         corners.reshape(-1, 8), iterations)
+            cov_t, full, good = _pose_covariance(J, sig)
+            if good.all():
+                return MarkerSolutions(t, cov_t, R, good, err, full)
+            cov_t[~good] = np.nan
+            if full is None:
+                full = np.full((n, 6, 6), np.nan)
+            err[~good] = np.nan
+            return MarkerSolutions(t, cov_t, R, good, err, full)
     r_C, cov, R_CM, ok, resid2, pose_cov = _ippe_start(camera, corners, sizes, xn)
     # (ippe_square's ok includes a finite R and t)
     idx = np.nonzero(ok)[0]
@@ -293,7 +309,7 @@ def _pose_covariance(J: np.ndarray, sig: np.ndarray
     m = J.shape[0]
     JtJ = J.transpose(0, 2, 1) @ J
     good = np.isfinite(JtJ).reshape(-1, 36).all(1)
-    cov_t = np.full((m, 3, 3), np.nan)
+    cov_t = None
     full_sym = None
     A = JtJ if good.all() else JtJ[good]
     if A.shape[0]:
@@ -307,14 +323,16 @@ def _pose_covariance(J: np.ndarray, sig: np.ndarray
         well = np.isfinite(cond1) & (cond1 < 1e12)
         good[good] = well
         s2 = sig ** 2
-        if well.all() and A.shape[0] == m:
-            cov_t = A_inv[:, 3:, 3:] * s2[:, None, None]
+        if well.all() and A.shape[0] == m:          # every marker (a tracked frame's case)
+            full_sym = A_inv * s2[:, None, None]
         else:
-            cov_t[good] = A_inv[well][:, 3:, 3:] * s2[good][:, None, None]
-        full = np.full((m, 6, 6), np.nan)
-        full[good] = A_inv[well] * s2[good][:, None, None]
-        full_sym = 0.5 * (full + full.transpose(0, 2, 1))
-    cov_t = 0.5 * (cov_t + cov_t.transpose(0, 2, 1))
+            full_sym = np.full((m, 6, 6), np.nan)
+            full_sym[good] = A_inv[well] * s2[good][:, None, None]
+        full_sym = 0.5 * (full_sym + full_sym.transpose(0, 2, 1))
+        # the translation block: the same numbers as symmetrising that block alone
+        cov_t = full_sym[:, 3:, 3:].copy()
+    else:
+        cov_t = np.full((m, 3, 3), np.nan)
     return cov_t, full_sym, good
 
 
@@ -354,11 +372,24 @@ def normalized_corner_cov(camera: CameraModel, xn: np.ndarray, sigma_px) -> np.n
         uv = camera.project(np.column_stack((p, np.ones(len(p))))).reshape(n, 4, 4, 2)
         J = np.stack(((uv[:, :, 0] - uv[:, :, 1]), (uv[:, :, 2] - uv[:, :, 3])), axis=-1) / (2 * h)
     else:                                   # J is K's: one 2 x 2 for every corner
-        J = np.array([[fx, sk], [0.0, fy]])
+        s2 = np.asarray(sigma_px, float) ** 2
+        if s2.ndim:
+            s2 = s2.reshape(-1)[:, None, None, None]
+        return np.multiply(s2, _pinhole_corner_cov(fx, fy, sk), out=np.empty((n, 4, 2, 2)))
     with np.errstate(invalid="ignore"):
         Ji = np.linalg.inv(np.where(np.isfinite(J), J, np.nan))
     s2 = np.broadcast_to(np.asarray(sigma_px, float) ** 2, (n,))[:, None, None, None]
     return s2 * np.broadcast_to(Ji @ np.swapaxes(Ji, -1, -2), (n, 4, 2, 2))
+
+
+@functools.lru_cache(maxsize=8)
+def _pinhole_corner_cov(fx: float, fy: float, sk: float) -> np.ndarray:
+    """K^-1 K^-T of a pinhole's K (the normalised covariance of a pixel of unit noise), once
+    per camera (:func:`normalized_corner_cov`)."""
+    Ji = np.linalg.inv(np.array([[fx, sk], [0.0, fy]]))
+    out = Ji @ Ji.T
+    out.flags.writeable = False
+    return out
 
 
 def ippe_square(xn: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -534,7 +565,7 @@ def _pinhole_with_jacobian(camera: CameraModel, RX: np.ndarray, P: np.ndarray
     (RX x a, a) (a rotation exp(dtheta) moves P by dtheta x RX)."""
     m = P.shape[0]
     z = P[..., 2]
-    iz = np.divide(1.0, z, out=np.full(z.shape, np.nan), where=z > 1e-9)    # (m, 4)
+    iz = 1.0 / np.where(z > 1e-9, z, np.nan)            # (m, 4); NaN behind the camera
     x, y = P[..., 0] * iz, P[..., 1] * iz
     fx, fy, cx, cy, sk = camera.intrinsics
     J = np.zeros((m, 4, 2, 6))
@@ -575,10 +606,16 @@ class MarkerMeasurer:
         self.detector = MarkerDetector(marker_map, camera, detector_config)
         self._cos_max = math.cos(math.radians(self.config.max_view_angle_deg))
         self._scale_los = self.config.k_los != 1.0 or self.config.k_lat != 1.0
-        # per mapped id: (edge size [m], mapped position (3,) [m], mapped attitude R_GM (9,))
-        self._mapped = {int(i): (float(m.size), np.array(m.r_G_iG, float).reshape(3),
-                                 np.array(m.R_GM, float).reshape(9))
-                        for i, m in marker_map.markers.items()}
+        # per mapped id: (edge size [m], mapped position (3,) [m], mapped attitude R_GM (9,),
+        # its row in _map_rows); _map_rows: per mapped id r_G and R_GM (M, 12), so that a
+        # frame's accepted rows get theirs in one indexing step
+        ids = list(marker_map.markers)
+        self._mapped = {int(i): (float(marker_map.markers[i].size),
+                                 np.array(marker_map.markers[i].r_G_iG, float).reshape(3),
+                                 np.array(marker_map.markers[i].R_GM, float).reshape(9), j)
+                        for j, i in enumerate(ids)}
+        self._map_rows = np.array([np.concatenate(self._mapped[int(i)][1:3]) for i in ids],
+                                  float).reshape(-1, 12)
 
     def process(self, t: float, image: np.ndarray, track: TrackPrior | None = None
                 ) -> tuple[MarkerFrame, FrameReport]:
@@ -834,11 +871,15 @@ class MarkerMeasurer:
         SOL_COLUMNS) (their ``status`` and ``has`` updated: pnp_failed, too_far, too_oblique
         or ok; the caller clears what a rejected row must not carry)."""
         cfg = self.config
+        every = len(todo) == corners.shape[0]          # (a tracked frame's case: no copies)
         sizes = np.array([found_all[k][0] for k in todo], float)
         sigma = cfg.corner_sigma(0.25 * edge_len.sum(1))
         if unref.any():
             sigma = np.where(unref, cfg.sigma_unrefined_px, sigma)
-        sigma, mine = sigma[todo], corners[todo]
+        if every:
+            mine, rows, refined = corners, sol, ~unref
+        else:
+            sigma, mine, rows, refined = sigma[todo], corners[todo], sol[todo], ~unref[todo]
         xn = normalized_points(self.camera, mine)           # once: IPPE's start and the rows
         r_C, R_C, R_CM, ok, resid2, pose_cov = solve_marker_positions(self.camera, mine, sizes,
                                                                       sigma, xn=xn)
@@ -851,21 +892,26 @@ class MarkerMeasurer:
         with np.errstate(invalid="ignore"):
             far = ~((r_C[:, 2] > 0) & (rng <= cfg.max_range_m))
             oblique = -(R_CM[:, :, 2] * r_C).sum(1) / rng < self._cos_max
-        rows = sol[todo]
         rows[:, SOL["r_C"]], rows[:, SOL["R_C"]] = r_C, R_C.reshape(-1, 9)
         rows[:, SOL["resid2"]], rows[:, SOL["sigma"]] = resid2, sigma
-        rows[:, SOL["refined"]] = ~unref[todo]
+        rows[:, SOL["refined"]] = refined
         rows[:, SOL["R_CM"]], rows[:, SOL["pose_cov"]] = R_CM.reshape(-1, 9), pose_cov.reshape(-1, 36)
         rows[:, SOL["corners_n"]], rows[:, SOL["size"]] = xn.reshape(-1, 8), sizes
         rows[:, SOL["corners_cov"]] = normalized_corner_cov(self.camera, xn, sigma).reshape(-1, 16)
+        accepted, map_rows = [], []
         for j, (k, g, f, o) in enumerate(zip(todo, ok.tolist(), far.tolist(), oblique.tolist())):
             has[k] = g
-            status[k] = "pnp_failed" if not g else "too_far" if f else \
+            status[k] = st = "pnp_failed" if not g else "too_far" if f else \
                 "too_oblique" if o else "ok"
-            if status[k] == "ok":
-                rows[j, SOL["r_G"]] = found_all[k][1]
-                rows[j, SOL["R_GM"]] = found_all[k][2]
-        sol[todo] = rows
+            if st == "ok":
+                accepted.append(j)
+                map_rows.append(found_all[k][3])
+        if accepted:
+            mapped = self._map_rows[map_rows]
+            rows[accepted, SOL["r_G"]] = mapped[:, :3]
+            rows[accepted, SOL["R_GM"]] = mapped[:, 3:]
+        if not every:
+            sol[todo] = rows
 
     @staticmethod
     def _frame_packed(t: float, d: Detections, status: list[str], corners: np.ndarray,

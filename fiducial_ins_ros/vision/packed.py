@@ -142,8 +142,11 @@ def unpack_frame(p: PackedFrame) -> tuple[MarkerFrame, FrameReport]:
     if n == 0:
         return (MarkerFrame(t, ()), FrameReport(t, (), p.rejections, p.unmapped_ids, p.error,
                                                 p.detect_ms, p.measure_ms, p.track))
-    r_C = sol[:, SOL["r_C"]]
-    R_C = sol[:, SOL["R_C"]].reshape(n, 3, 3)
+    # each row's views made by iterating over the reshaped columns (list(a): the views a[k]
+    # for every k in one call, cheaper than indexing per marker)
+    r_C = list(sol[:, SOL["r_C"]])
+    R_C = list(sol[:, SOL["R_C"]].reshape(n, 3, 3))
+    corner_rows = list(corners)
     resid2 = sol[:, SOL["resid2"]].tolist()
     sigma = sol[:, SOL["sigma"]].tolist()
     refined = (sol[:, SOL["refined"]] > 0.5).tolist()
@@ -155,15 +158,16 @@ def unpack_frame(p: PackedFrame) -> tuple[MarkerFrame, FrameReport]:
         blocks = np.zeros((m, 8, 8))
         blocks[:, _BLOCK_ROWS, _BLOCK_COLS] = rows[:, SOL["corners_cov"]].reshape(m, 4, 2, 2)
         # views of sol's rows (as a row's slices are), not of the copy ``rows``
-        r_G, R_CM = sol[:, SOL["r_G"]], sol[:, SOL["R_CM"]].reshape(n, 3, 3)
-        R_GM = sol[:, SOL["R_GM"]].reshape(n, 3, 3)
-        pose_cov = sol[:, SOL["pose_cov"]].reshape(n, 6, 6)
-        corners_n, size = sol[:, SOL["corners_n"]].reshape(n, 4, 2), sol[:, SOL["size"]].tolist()
+        r_G, R_CM = list(sol[:, SOL["r_G"]]), list(sol[:, SOL["R_CM"]].reshape(n, 3, 3))
+        R_GM = list(sol[:, SOL["R_GM"]].reshape(n, 3, 3))
+        pose_cov = list(sol[:, SOL["pose_cov"]].reshape(n, 6, 6))
+        corners_n = list(sol[:, SOL["corners_n"]].reshape(n, 4, 2))
+        size = sol[:, SOL["size"]].tolist()
         obs = [MarkerObservation(ids[k], r_C[k], R_C[k], r_G[k], R_CM[k], R_GM[k], pose_cov[k],
-                                 corners_n[k], blocks[j], size[k]) for j, k in enumerate(ok)]
-    results = tuple(MarkerResult(mid, corners[k], st, r_C[k], R_C[k], resid2[k], sigma[k],
-                                 refined[k]) if has[k] else MarkerResult(mid, corners[k], st)
-                    for k, (mid, st) in enumerate(zip(ids, status)))
+                                 corners_n[k], b, size[k]) for b, k in zip(list(blocks), ok)]
+    results = tuple(MarkerResult(mid, c, st, rc, Rc, e2, sg, rf) if h else MarkerResult(mid, c, st)
+                    for mid, c, st, rc, Rc, e2, sg, rf, h in zip(ids, corner_rows, status, r_C,
+                                                                 R_C, resid2, sigma, refined, has))
     return (MarkerFrame(t, tuple(obs)),
             FrameReport(t, results, p.rejections, p.unmapped_ids, p.error, p.detect_ms,
                         p.measure_ms, p.track))

@@ -150,6 +150,8 @@ class MarkerTable:
 
 
 _NEXT = np.array([1, 2, 3, 0])
+# the reductions without ndarray.sum's and .all's Python wrappers (the same numbers)
+_sum, _all = np.add.reduce, np.logical_and.reduce
 _MAX_POSE_RMS_PX = 3.0      # a frame pose fitting its corners worse than this is no prior
 
 
@@ -223,38 +225,39 @@ def predict_quads(camera: CameraModel, table: MarkerTable, poses: Sequence[Camer
     pose, moving = predict_pose(poses, t)
     R, tc = pose.R_CG, pose.t_C
     # markers whose centre is in front, facing the camera and within a marker's reach of the
-    # image; then their corners
+    # image; then their corners (comparisons with NaN give False without a warning)
     centre_C = table.centres_G @ R.T + tc                                  # (M, 3)
-    rng = np.sqrt((centre_C * centre_C).sum(1))
-    facing = -(table.normals_G @ R.T * centre_C).sum(1) >= \
+    rng = np.sqrt(_sum(centre_C * centre_C, 1))
+    facing = -_sum(table.normals_G @ R.T * centre_C, 1) >= \
         math.cos(math.radians(max_view_angle_deg)) * rng
     near = np.flatnonzero(facing & (centre_C[:, 2] > 1e-3))
-    c_uv = camera.project(centre_C[near])
-    reach = table.radius[near] / centre_C[near, 2] * max(camera.fx, camera.fy)
-    w, h = camera.width, camera.height
-    with np.errstate(invalid="ignore"):
-        close = ((c_uv[:, 0] > -reach) & (c_uv[:, 0] < w + reach)
-                 & (c_uv[:, 1] > -reach) & (c_uv[:, 1] < h + reach))
-    k = near[close]
-    X = table.corners_G[k]                                                 # (n, 4, 3)
-    p = X.reshape(-1, 3) @ R.T + tc
-    uv_k = camera.project(p).reshape(-1, 4, 2)
-    edges = np.sqrt(((uv_k - uv_k[:, _NEXT]) ** 2).sum(-1))               # (n, 4)
-    lo, hi = uv_k.min(1), uv_k.max(1)                                      # (n, 2)
-    with np.errstate(invalid="ignore"):
-        keep = ((p[:, 2].reshape(-1, 4) > 1e-3).all(1) & (edges.min(1) >= min_edge_px)
-                & (lo >= 1.5).all(1) & (hi[:, 0] <= w - 2.5) & (hi[:, 1] <= h - 2.5))
-    k, uv_k, edges, lo, hi = k[keep], uv_k[keep], edges[keep], lo[keep], hi[keep]
-    cell = edges.sum(1) / 4 / cells                  # (np.mean's numbers, without its call)
-    unc = np.full(k.size, np.nan)
-    if moving:
+    cn = centre_C[near]
+    c_uv = camera.project(cn)
+    reach = (table.radius[near] / cn[:, 2] * max(camera.fx, camera.fy))[:, None]
+    size = np.array([camera.width, camera.height], float)
+    k = near[_all((c_uv > -reach) & (c_uv < size + reach), 1)]
+    X = table.corners_G[k].reshape(-1, 3)                                  # (4n, 3)
+    p = X @ R.T + tc
+    if moving:          # the corners from frame k-1's pose too, in the same projection
         p1 = poses[0]
-        uv_last = camera.project(table.corners_G[k].reshape(-1, 3) @ p1.R_CG.T + p1.t_C)
-        motion = np.sqrt(((uv_k.reshape(-1, 2) - uv_last) ** 2).sum(-1)).reshape(-1, 4).max(1)
-        unc = 0.5 + motion_fraction * motion
-    margin = cell + 2.0                     # a code cell (and 2 px) inside the image
-    deep = ((lo[:, 0] >= margin - 0.5) & (lo[:, 1] >= margin - 0.5)
-            & (hi[:, 0] <= w - 0.5 - margin) & (hi[:, 1] <= h - 0.5 - margin))
+        uv_both = camera.project(np.concatenate((p, X @ p1.R_CG.T + p1.t_C)))
+        uv_k, uv_last = uv_both[:p.shape[0]].reshape(-1, 4, 2), uv_both[p.shape[0]:]
+    else:
+        uv_k = camera.project(p).reshape(-1, 4, 2)
+    d = uv_k - uv_k.take(_NEXT, axis=1)
+    edges = np.sqrt(_sum(d * d, -1))                                       # (n, 4)
+    lo, hi = uv_k.min(1), uv_k.max(1)                                      # (n, 2)
+    keep = np.flatnonzero(_all(p[:, 2].reshape(-1, 4) > 1e-3, 1) & (edges.min(1) >= min_edge_px)
+                          & _all(lo >= 1.5, 1) & _all(hi <= size - 2.5, 1))
+    k, uv_k, edges, lo, hi = k[keep], uv_k[keep], edges[keep], lo[keep], hi[keep]
+    cell = _sum(edges, 1) / 4 / cells                # (np.mean's numbers, without its call)
+    if moving:
+        d = uv_k - uv_last.reshape(-1, 4, 2)[keep]
+        unc = 0.5 + motion_fraction * np.sqrt(_sum(d * d, -1)).max(1)
+    else:
+        unc = np.full(k.size, np.nan)
+    margin = (cell + 2.0)[:, None]          # a code cell (and 2 px) inside the image
+    deep = _all(lo >= margin - 0.5, 1) & _all(hi <= (size - 0.5) - margin, 1)
     ids = table.ids[k]
     required = deep & ~np.isin(ids, np.asarray(list(excused), int)) if len(excused) else deep
     return Prediction(ids, uv_k, unc, cell, required)
