@@ -147,6 +147,10 @@ class MarkerTable:
         self.centres_G = self.corners_G.mean(1)
         self.radius = np.sqrt(((self.corners_G - self.centres_G[:, None]) ** 2).sum(-1)).max(1)
         self.row = {i: k for k, i in enumerate(ids)}
+        # for predict_quads' first screening of every marker: the centres as rows (3, M)
+        # (contiguous per coordinate) and each normal's offset n . c (M,)
+        self.centres_GT = np.ascontiguousarray(self.centres_G.T)
+        self.normal_offsets = (self.normals_G * self.centres_G).sum(1)
 
 
 _NEXT = np.array([1, 2, 3, 0])
@@ -225,17 +229,23 @@ def predict_quads(camera: CameraModel, table: MarkerTable, poses: Sequence[Camer
     pose, moving = predict_pose(poses, t)
     R, tc = pose.R_CG, pose.t_C
     # markers whose centre is in front, facing the camera and within a marker's reach of the
-    # image; then their corners (comparisons with NaN give False without a warning)
-    centre_C = table.centres_G @ R.T + tc                                  # (M, 3)
-    rng = np.sqrt(_sum(centre_C * centre_C, 1))
-    facing = -_sum(table.normals_G @ R.T * centre_C, 1) >= \
-        math.cos(math.radians(max_view_angle_deg)) * rng
-    near = np.flatnonzero(facing & (centre_C[:, 2] > 1e-3))
-    cn = centre_C[near]
-    c_uv = camera.project(cn)
-    reach = (table.radius[near] / cn[:, 2] * max(camera.fx, camera.fy))[:, None]
+    # image; then their corners. The screening of every mapped marker is per coordinate row
+    # (3, M), and the facing test n_C . c_C = n_G . (c_G - camera_G) is one product with the
+    # map's normals (comparisons with NaN give False without a warning)
+    cT = R @ table.centres_GT + tc[:, None]                                # (3, M)
+    x, y, z = cT
+    rng = np.sqrt(x * x + y * y + z * z)
+    facing = np.matmul(table.normals_G, R.T @ tc) + table.normal_offsets <= \
+        -math.cos(math.radians(max_view_angle_deg)) * rng
+    near = np.flatnonzero(facing & (z > 1e-3))
+    zn = z[near]
+    if camera.is_distorted or camera.intrinsics[4]:
+        c_uv = camera.project(cT[:, near].T).T
+    else:
+        c_uv = cT[:2, near] / zn * camera._focal[:, None] + camera._centre[:, None]
+    reach = table.radius[near] / zn * max(camera.fx, camera.fy)
     size = np.array([camera.width, camera.height], float)
-    k = near[_all((c_uv > -reach) & (c_uv < size + reach), 1)]
+    k = near[_all((c_uv > -reach) & (c_uv < size[:, None] + reach), 0)]
     X = table.corners_G[k].reshape(-1, 3)                                  # (4n, 3)
     p = X @ R.T + tc
     if moving:          # the corners from frame k-1's pose too, in the same projection
