@@ -203,3 +203,66 @@ def test_each_result_carries_its_fit_residual_corner_sigma_and_refinement():
     bad = Detections(np.array([12]), np.full((1, 4, 2), np.nan), np.array([True]))
     _, rep_bad = m.measure(0.0, bad)
     assert rep_bad.results[0].status != "ok" and np.isnan(rep_bad.results[0].resid2_px2)
+
+
+def test_projection_matches_opencv_and_is_nan_behind_the_camera():
+    """CameraModel.project (a skew-free pinhole in two operations, else the full model) gives
+    cv2.projectPoints' pixels in front of the camera (K applied to x / z with a skewed K,
+    whose skew projectPoints ignores) and NaN at or behind it."""
+    import cv2
+    rng = np.random.default_rng(3)
+    p = np.column_stack((rng.uniform(-1, 1, (50, 2)), rng.uniform(0.3, 3.0, 50)))
+    p[:3, 2] = [0.0, -1.0, 1e-12]
+    for cam in (CameraModel.from_fov(), CameraModel.from_fov(D=[-0.25, 0.07, 0.001, -0.0005, 0.0]),
+                CameraModel(np.array([[400.0, 2.0, 320.0], [0.0, 410.0, 240.0], [0, 0, 1]]),
+                            640, 480)):
+        uv = cam.project(p)
+        assert np.isnan(uv[:3]).all() and np.isfinite(uv[3:]).all()
+        if cam.K[0, 1]:
+            ref = (p[3:] / p[3:, 2:]) @ cam.K.T
+        else:
+            ref, _ = cv2.projectPoints(p[3:], np.zeros(3), np.zeros(3), cam.K,
+                                       cam.D if cam.is_distorted else None)
+        np.testing.assert_allclose(uv[3:], ref.reshape(-1, 3 if cam.K[0, 1] else 2)[:, :2],
+                                   atol=1e-9)
+
+
+def test_a_batch_solves_each_marker_as_alone_whatever_else_is_in_it():
+    """solve_marker_positions' common case (every marker finite and solvable: no placeholders,
+    no index bookkeeping) gives the same numbers, bit for bit, as the general path that a
+    marker with NaN corners or without a size in the batch takes for the others."""
+    cam = CameraModel.from_fov()
+    mm = MarkerMap.grid(3, 3, 0.5, 0.2)
+    ids, uv, _ = true_corners_px(mm, cam, DOWN, np.array([0.1, -0.05, 1.6]))
+    uv = uv + np.random.default_rng(1).normal(0.0, 0.1, uv.shape)
+    n = len(ids)
+    sizes, sigma = np.full(n, 0.2), np.linspace(0.1, 0.3, n)
+    alone = solve_marker_positions(cam, uv, sizes, sigma)
+    assert alone.ok.all()
+    for bad_corners, bad_size in ((np.full((1, 4, 2), np.nan), 0.2), (uv[:1], 0.0)):
+        mixed = solve_marker_positions(cam, np.concatenate((uv, bad_corners)),
+                                       np.append(sizes, bad_size), np.append(sigma, 0.2))
+        assert not mixed.ok[-1] and np.isnan(mixed.r_C_iC[-1]).all()
+        for a, b in zip(alone, mixed):
+            assert np.array_equal(a, b[:n])
+
+
+def test_rows_of_a_frame_do_not_depend_on_its_rejected_detections():
+    """The measurement writes straight into the batch's rows when every detection is solved,
+    else through the solved ones' rows: an unmapped and a too-small detection in the frame
+    leave the others' rows bit-identical."""
+    cam = CameraModel.from_fov()
+    mm = MarkerMap.grid(3, 3, 0.5, 0.2)
+    ids, uv, _ = true_corners_px(mm, cam, DOWN, np.array([0.1, -0.05, 1.6]))
+    measurer = MarkerMeasurer(mm, cam)
+    tiny = uv[:1].mean(1, keepdims=True) + np.array([[0, 0], [2, 0], [2, 2], [0, 2]])
+    more = np.array([9999, int(ids[0])])     # an unmapped id, and a mapped one seen too small
+    mixed = measurer.measure_many_packed([0.0], [Detections(
+        np.append(ids[1:], more), np.concatenate((uv[1:], uv[:1], tiny)),
+        np.ones(len(ids) + 1, bool))])[0]
+    assert mixed.status[len(ids) - 1:] == ["unmapped", "too_small"]
+    clean = measurer.measure_many_packed([0.0], [Detections(ids[1:], uv[1:],
+                                                            np.ones(len(ids) - 1, bool))])[0]
+    ids = ids[1:]
+    assert mixed.status[:len(ids)] == clean.status == ["ok"] * len(ids)
+    assert np.array_equal(mixed.sol[:len(ids)], clean.sol, equal_nan=True)

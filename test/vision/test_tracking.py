@@ -293,3 +293,37 @@ def test_the_keyframe_schedule_and_forced_keyframes():
     assert not two._info
     off = TrackScheduler(TrackingConfig(enabled=False))
     assert off.prior(5) is None and off.depends_on(5) is None and off.ready(5)
+
+
+def test_predicted_quads_are_every_marker_in_view_facing_the_camera(dense_map, camera, sequence):
+    """predict_quads' screening (every mapped marker's centre per coordinate row, the facing
+    test through the map's normals) keeps exactly the markers a direct per-marker check of
+    their projected corners keeps: all in front, all 2 px inside the image, the shortest edge
+    at least min_edge_px, the normal within max_view_angle_deg of the line of sight."""
+    table = MarkerTable(dense_map)
+    w, h = camera.width, camera.height
+    cos_max = np.cos(np.radians(75.0))
+    for j, (_, D, r) in enumerate(sequence[::5]):
+        for tilt in (0.0, 0.6):                   # straight down, and oblique views
+            c, s = np.cos(tilt), np.sin(tilt)
+            D_t = np.array([[1, 0, 0], [0, c, -s], [0, s, c]]) @ D
+            pose = _pose(D_t, r, 0.1 * j)
+            pred = predict_quads(camera, table, (pose,), 0.1 * j, 8, 12.0, 75.0, 0.1)
+            want, quads = [], []
+            for k, i in enumerate(table.ids):
+                p = table.corners_G[k] @ pose.R_CG.T + pose.t_C
+                if (p[:, 2] <= 1e-3).any():
+                    continue
+                uv = camera.project(p)
+                edges = np.linalg.norm(uv - np.roll(uv, -1, axis=0), axis=1)
+                centre = table.centres_G[k] @ pose.R_CG.T + pose.t_C
+                facing = -(pose.R_CG @ table.normals_G[k]) @ centre >= \
+                    cos_max * np.linalg.norm(centre)
+                if (facing and edges.min() >= 12.0 and (uv >= 1.5).all()
+                        and (uv[:, 0] <= w - 2.5).all() and (uv[:, 1] <= h - 2.5).all()):
+                    want.append(int(i))
+                    quads.append(uv)
+            assert pred.ids.tolist() == want
+            assert len(want) > 0
+            np.testing.assert_allclose(pred.quads, np.array(quads).reshape(-1, 4, 2),
+                                       atol=1e-9)
