@@ -337,6 +337,9 @@ def _pose_covariance(J: np.ndarray, sig: np.ndarray
 
 
 _EYE6_DAMP = 1e-9 * np.eye(6)
+_EYE2 = np.eye(2)
+# the reductions without ndarray.sum's Python wrapper (the same numbers)
+_sum = np.add.reduce
 _UNIT_SQUARE = np.array([[-1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])
 _UNIT_OBJECT = UNIT_CORNERS
 # phi (m, 3) @ _SKEW_MAP -> [phi x] (m, 9), row-major
@@ -408,10 +411,9 @@ def ippe_square(xn: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarr
     finite = np.isfinite(xn).reshape(n, 8).all(1)
     if not finite.all():
         xn = np.where(finite[:, None, None], xn, 0.1 * _UNIT_SQUARE)  # placeholder, not ok
-    u, v = xn[..., 0], xn[..., 1]
     with np.errstate(divide="ignore", invalid="ignore"):
-        p, q, jac, solvable = _square_homography(u, v, finite)
-        R2 = _ippe_rotations(p, q, jac)                                     # (2, n, 3, 3)
+        pq, jac, solvable = _square_homography(xn, finite)
+        R2 = _ippe_rotations(pq, jac)                                       # (2, n, 3, 3)
         t2, e2, spread_ok = _ippe_translations(R2, xn, sizes)
         solvable &= spread_ok
     e2 = np.where(np.isfinite(e2), e2, np.inf)
@@ -423,64 +425,78 @@ def ippe_square(xn: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return R, t, ok
 
 
-def _square_homography(u: np.ndarray, v: np.ndarray, finite: np.ndarray) -> tuple:
-    """IPPE's first step for n squares with normalised corners u, v (n, 4): the image (p, q) of
-    the square's centre, the Jacobian ``(j00, j01, j10, j11)`` of the homography H from the
-    +-1 square to the image there, and which squares have one (``finite`` and a regular H)."""
-    u0, u1, u2, u3 = u.T
-    v0, v1, v2, v3 = v.T
+def _square_homography(xn: np.ndarray, finite: np.ndarray) -> tuple:
+    """IPPE's first step for n squares with normalised corners xn (n, 4, 2): the image (p, q)
+    (n, 2) of the square's centre, the Jacobian (n, 2, 2) of the homography H from the +-1
+    square to the image there, and which squares have one (``finite`` and a regular H). The
+    u and v halves of each step are one operation on (n, 2) columns (the same numbers as one
+    per coordinate)."""
+    c0, c1, c2, c3 = xn[:, 0], xn[:, 1], xn[:, 2], xn[:, 3]                 # (n, 2) each
     # H from the unit square (s, t) in [0, 1]^2 to the four points, in closed form (Heckbert's
     # square-to-quad), then composed with (x, y) = (2 s - 1, 1 - 2 t) for the +-1 square
-    dx1, dx2, dx3 = u1 - u2, u3 - u2, u0 - u1 + u2 - u3
-    dy1, dy2, dy3 = v1 - v2, v3 - v2, v0 - v1 + v2 - v3
-    den = dx1 * dy2 - dx2 * dy1
-    solvable = finite & (np.abs(den) > 1e-12 * (np.abs(dx1 * dy2) + np.abs(dx2 * dy1) + 1e-300))
+    d1, d2, d3 = c1 - c2, c3 - c2, c0 - c1 + c2 - c3          # (dx_i, dy_i)
+    dx1, dy1, dx2, dy2, dx3, dy3 = d1[:, 0], d1[:, 1], d2[:, 0], d2[:, 1], d3[:, 0], d3[:, 1]
+    a, b = dx1 * dy2, dx2 * dy1
+    den = a - b
+    solvable = finite & (np.abs(den) > 1e-12 * (np.abs(a) + np.abs(b) + 1e-300))
     den = np.where(solvable, den, 1.0)
     g, h = (dx3 * dy2 - dx2 * dy3) / den, (dx1 * dy3 - dx3 * dy1) / den
-    h00, h01 = u1 - u0 + g * u1, u3 - u0 + h * u3
-    h10, h11 = v1 - v0 + g * v1, v3 - v0 + h * v3
+    hg = c1 - c0 + g[:, None] * c1                            # (h00, h10)
+    hh = c3 - c0 + h[:, None] * c3                            # (h01, h11)
     # H_sq @ [[1/2, 0, 1/2], [0, -1/2, 1/2], [0, 0, 1]], scaled to H[2, 2] = 1
     k = 1.0 / (0.5 * (g + h) + 1.0)
-    p = (0.5 * (h00 + h01) + u0) * k          # the centre's image
-    q = (0.5 * (h10 + h11) + v0) * k
-    H00, H01, H10, H11 = 0.5 * h00 * k, -0.5 * h01 * k, 0.5 * h10 * k, -0.5 * h11 * k
+    kc = k[:, None]
+    pq = (0.5 * (hg + hh) + c0) * kc                           # the centre's image (p, q)
+    H0, H1 = 0.5 * hg * kc, -0.5 * hh * kc                    # (H00, H10), (H01, H11)
     H20, H21 = 0.5 * g * k, -0.5 * h * k
     solvable &= np.isfinite(k)
-    jac = (H00 - H20 * p, H01 - H21 * p, H10 - H20 * q, H11 - H21 * q)
-    return p, q, jac, solvable
+    jac = np.empty((xn.shape[0], 2, 2))
+    jac[:, :, 0] = H0 - H20[:, None] * pq                     # (j00, j10)
+    jac[:, :, 1] = H1 - H21[:, None] * pq                     # (j01, j11)
+    return pq, jac, solvable
 
 
-def _ippe_rotations(p: np.ndarray, q: np.ndarray, jac: tuple) -> np.ndarray:
+def _ippe_rotations(pq: np.ndarray, jac: np.ndarray) -> np.ndarray:
     """IPPE's two rotations (2, n, 3, 3) (mirror images about the line of sight) from the
-    centre's image (p, q) and the homography's Jacobian there (:func:`_square_homography`)."""
-    j00, j01, j10, j11 = jac
-    n = p.shape[0]
-    # Rv: rotation taking the z axis to the centre's line of sight
-    nrm = np.sqrt(p * p + q * q + 1.0)
-    ax, ay, az = p / nrm, q / nrm, 1.0 / nrm
-    d = 1.0 / (1.0 + az)
+    centre's image pq (n, 2) and the homography's Jacobian jac (n, 2, 2) there
+    (:func:`_square_homography`). Each step works on whole 2-vectors or 2 x 2 blocks, the
+    same operations per element as written out per entry (Collins & Bartoli's equations)."""
+    n = pq.shape[0]
+    # Rv: rotation taking the z axis to the centre's line of sight a = (p, q, 1) / |.|
+    nrm = np.sqrt(_sum(pq * pq, 1) + 1.0)
+    a = pq / nrm[:, None]                                                 # (ax, ay)
+    d = 1.0 / (1.0 + 1.0 / nrm)
+    aa = a[:, :, None] * a[:, None, :]
     Rv = np.empty((n, 3, 3))
-    Rv[:, 0, 0], Rv[:, 1, 0], Rv[:, 2, 0] = 1.0 - ax * ax * d, -ax * ay * d, -ax
-    Rv[:, 0, 1], Rv[:, 1, 1], Rv[:, 2, 1] = -ax * ay * d, 1.0 - ay * ay * d, -ay
-    Rv[:, 0, 2], Rv[:, 1, 2], Rv[:, 2, 2] = ax, ay, 1.0 - (ax * ax + ay * ay) * d
-    b00, b01 = Rv[:, 0, 0] - p * Rv[:, 2, 0], Rv[:, 0, 1] - p * Rv[:, 2, 1]
-    b10, b11 = Rv[:, 1, 0] - q * Rv[:, 2, 0], Rv[:, 1, 1] - q * Rv[:, 2, 1]
-    det = b00 * b11 - b01 * b10
-    a00, a01 = (b11 * j00 - b01 * j10) / det, (b11 * j01 - b01 * j11) / det
-    a10, a11 = (b00 * j10 - b10 * j00) / det, (b00 * j11 - b10 * j01) / det
-    s00, s01, s11 = a00 * a00 + a01 * a01, a00 * a10 + a01 * a11, a10 * a10 + a11 * a11
+    Rv[:, :2, :2] = _EYE2 - aa * d[:, None, None]
+    Rv[:, :2, 2] = a
+    Rv[:, 2, :2] = -a
+    Rv[:, 2, 2] = 1.0 - (aa[:, 0, 0] + aa[:, 1, 1]) * d
+    # A = B^-1 jac with B = Rv's top rows minus (p, q) times its bottom row (2 x 2 blocks)
+    B = Rv[:, :2, :2] - pq[:, :, None] * Rv[:, 2, None, :2]
+    b00, b01, b10, b11 = B[:, 0, 0], B[:, 0, 1], B[:, 1, 0], B[:, 1, 1]
+    det = (b00 * b11 - b01 * b10)[:, None]
+    A = np.empty((n, 2, 2))
+    A[:, 0] = (b11[:, None] * jac[:, 0] - b01[:, None] * jac[:, 1]) / det
+    A[:, 1] = (b00[:, None] * jac[:, 1] - b10[:, None] * jac[:, 0]) / det
+    s00, s11 = _sum(A * A, 2).T
+    s01 = _sum(A[:, 0] * A[:, 1], 1)
     gamma = np.sqrt(0.5 * (s00 + s11 + np.sqrt((s00 - s11) ** 2 + 4.0 * s01 * s01)))
-    r00, r01, r10, r11 = a00 / gamma, a01 / gamma, a10 / gamma, a11 / gamma
-    b0 = np.sqrt(np.maximum(1.0 - r00 * r00 - r10 * r10, 0.0))
-    b1 = np.sqrt(np.maximum(1.0 - r01 * r01 - r11 * r11, 0.0))
-    b1 = np.where(r00 * r01 + r10 * r11 > 0, -b1, b1)     # orthogonal columns
+    r = A / gamma[:, None, None]                                          # (r00 r01; r10 r11)
+    bb = np.sqrt(np.maximum(1.0 - r[:, 0] * r[:, 0] - r[:, 1] * r[:, 1], 0.0))   # (b0, b1)
+    r00, r01, r10, r11 = r[:, 0, 0], r[:, 0, 1], r[:, 1, 0], r[:, 1, 1]
+    bb[:, 1] = np.where(r00 * r01 + r10 * r11 > 0, -bb[:, 1], bb[:, 1])  # orthogonal columns
+    b0, b1 = bb[:, 0], bb[:, 1]
     # both solutions at once along a leading axis of 2 (b -> -b): columns c0 = (r00, r10,
     # +-b0), c1 = (r01, r11, +-b1) and c2 = c0 x c1 of the rotation in Rv's frame
     C = np.empty((2, n, 3, 3))
-    C[:, :, 0, 0], C[:, :, 1, 0], C[0, :, 2, 0], C[1, :, 2, 0] = r00, r10, b0, -b0
-    C[:, :, 0, 1], C[:, :, 1, 1], C[0, :, 2, 1], C[1, :, 2, 1] = r01, r11, b1, -b1
-    cx, cy = r10 * b1 - b0 * r11, b0 * r01 - r00 * b1
-    C[0, :, 0, 2], C[1, :, 0, 2], C[0, :, 1, 2], C[1, :, 1, 2] = cx, -cx, cy, -cy
+    C[:, :, :2, :2] = r
+    C[0, :, 2, :2] = bb
+    C[1, :, 2, :2] = -bb
+    cxy = np.empty((n, 2))
+    cxy[:, 0], cxy[:, 1] = r10 * b1 - b0 * r11, b0 * r01 - r00 * b1
+    C[0, :, :2, 2] = cxy
+    C[1, :, :2, 2] = -cxy
     C[:, :, 2, 2] = r00 * r11 - r10 * r01
     return Rv @ C
 
@@ -490,18 +506,17 @@ def _ippe_translations(R2: np.ndarray, xn: np.ndarray, sizes: np.ndarray) -> tup
     squares on the normalised corners xn (n, 4, 2), their squared reprojection errors (2, n)
     and which squares have a finite corner spread."""
     n = xn.shape[0]
-    u, v = xn[..., 0], xn[..., 1]
     obj = _UNIT_SQUARE[None] * (0.5 * np.asarray(sizes, float))[:, None, None]  # (n, 4, 2)
     RX = obj @ R2[..., :2].transpose(0, 1, 3, 2)                          # (2, n, 4, 3)
     # translation: (R X + t)_xy - x (R X + t)_z = 0 in the least-squares sense, in closed
     # form (eliminating t_x, t_y leaves one equation in t_z)
-    du, dv = u - 0.25 * u.sum(1, keepdims=True), v - 0.25 * v.sum(1, keepdims=True)
-    inv_spread = 1.0 / (du * du + dv * dv).sum(1)
-    bx, by = u * RX[..., 2] - RX[..., 0], v * RX[..., 2] - RX[..., 1]
-    tz = -((du * bx + dv * by).sum(-1)) * inv_spread                      # (2, n)
+    # (u and v as the last axis of 2: one operation for both, the same numbers)
+    duv = xn - 0.25 * _sum(xn, 1)[:, None]                                # (du, dv)
+    inv_spread = 1.0 / _sum(_sum(duv * duv, 2), 1)
+    b = xn * RX[..., 2:] - RX[..., :2]                                    # (bx, by)
+    tz = -_sum(_sum(duv * b, 3), 2) * inv_spread                          # (2, n)
     t2 = np.empty((2, n, 3))
-    t2[..., 0] = 0.25 * (bx + u * tz[..., None]).sum(-1)
-    t2[..., 1] = 0.25 * (by + v * tz[..., None]).sum(-1)
+    t2[..., :2] = 0.25 * _sum(b + xn * tz[..., None, None], 2)
     t2[..., 2] = tz
     P = RX + t2[..., None, :]
     e2 = ((P[..., :2] / P[..., 2:3] - xn) ** 2).sum(axis=(-2, -1))            # (2, n)
@@ -524,12 +539,15 @@ _EYE3 = np.eye(3)
 
 def _exp_so3(phi: np.ndarray) -> np.ndarray:
     """Rotation matrices exp([phi x]) (m, 3, 3) for rotation vectors phi (m, 3) (Rodrigues)."""
-    th = np.sqrt((phi * phi).sum(1))
+    th = np.sqrt(_sum(phi * phi, 1))
     K = (phi @ _SKEW_MAP).reshape(-1, 3, 3)
     small = th < 1e-8
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 1.0, np.sin(ths) / ths)
-    b = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths ** 2)
+    if small.any():
+        ths = np.where(small, 1.0, th)
+        a = np.where(small, 1.0, np.sin(ths) / ths)
+        b = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths ** 2)
+    else:                                   # (the same numbers without the placeholders)
+        a, b = np.sin(th) / th, (1.0 - np.cos(th)) / th ** 2
     return _EYE3 + a[:, None, None] * K + b[:, None, None] * (K @ K)
 
 
@@ -566,20 +584,24 @@ def _pinhole_with_jacobian(camera: CameraModel, RX: np.ndarray, P: np.ndarray
     m = P.shape[0]
     z = P[..., 2]
     iz = 1.0 / np.where(z > 1e-9, z, np.nan)            # (m, 4); NaN behind the camera
-    x, y = P[..., 0] * iz, P[..., 1] * iz
     fx, fy, cx, cy, sk = camera.intrinsics
     J = np.zeros((m, 4, 2, 6))
     a = J[..., 3:]                          # the translation columns: d(pixel)/dP
-    u = fx * x + sk * y if sk else fx * x
-    uv = np.empty((m, 4, 2))
-    uv[..., 0] = u + cx
-    uv[..., 1] = fy * y + cy
-    a[:, :, 0, 0] = fx * iz
     if sk:
+        x, y = P[..., 0] * iz, P[..., 1] * iz
+        u = fx * x + sk * y
+        uv = np.empty((m, 4, 2))
+        uv[..., 0] = u + cx
+        uv[..., 1] = fy * y + cy
         a[:, :, 0, 1] = sk * iz
-    a[:, :, 0, 2] = -u * iz
+        a[:, :, 0, 2] = -u * iz
+        a[:, :, 1, 2] = -fy * y * iz
+    else:                                   # (u, v) as one axis: the same numbers
+        fxy = P[..., :2] * iz[..., None] * camera._focal                 # (fx x, fy y)
+        uv = fxy + camera._centre
+        a[..., 2] = -fxy * iz[..., None]
+    a[:, :, 0, 0] = fx * iz
     a[:, :, 1, 1] = fy * iz
-    a[:, :, 1, 2] = -fy * y * iz
     w = RX[:, :, None, :]
     J[..., 0] = w[..., 1] * a[..., 2] - w[..., 2] * a[..., 1]
     J[..., 1] = w[..., 2] * a[..., 0] - w[..., 0] * a[..., 2]
