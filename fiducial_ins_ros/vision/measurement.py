@@ -44,6 +44,7 @@ image itself is unusable (wrong type, shape or size). No rclpy here.
 """
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -170,6 +171,21 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     sig = np.asarray(sigma_px, float)
     if sig.shape != (n,):
         sig = np.broadcast_to(sig, (n,))
+    if n and np.isfinite(corners).all() and np.isfinite(sizes).all() and (sizes > 0).all():
+        # the common case (a tracked frame's): IPPE on every marker, no NaN fields to fill
+        R_CM, r_C, ok = ippe_square(normalized_points(camera, corners) if xn is None else xn,
+                                    sizes)
+        if ok.all():
+            R, t, J, err = _gauss_newton(camera, R_CM, r_C, _object_points(sizes),
+                                         corners.reshape(-1, 8), iterations)
+            cov_t, full, good = _pose_covariance(J, sig)
+            if good.all():
+                return MarkerSolutions(t, cov_t, R, good, err, full)
+            cov_t[~good] = np.nan
+            if full is None:
+                full = np.full((n, 6, 6), np.nan)
+            err[~good] = np.nan
+            return MarkerSolutions(t, cov_t, R, good, err, full)
     r_C, cov, R_CM, ok, resid2, pose_cov = _ippe_start(camera, corners, sizes, xn)
     # (ippe_square's ok includes a finite R and t)
     idx = np.nonzero(ok)[0]
@@ -293,7 +309,7 @@ def _pose_covariance(J: np.ndarray, sig: np.ndarray
     m = J.shape[0]
     JtJ = J.transpose(0, 2, 1) @ J
     good = np.isfinite(JtJ).reshape(-1, 36).all(1)
-    cov_t = np.full((m, 3, 3), np.nan)
+    cov_t = None
     full_sym = None
     A = JtJ if good.all() else JtJ[good]
     if A.shape[0]:
@@ -307,18 +323,23 @@ def _pose_covariance(J: np.ndarray, sig: np.ndarray
         well = np.isfinite(cond1) & (cond1 < 1e12)
         good[good] = well
         s2 = sig ** 2
-        if well.all() and A.shape[0] == m:
-            cov_t = A_inv[:, 3:, 3:] * s2[:, None, None]
+        if well.all() and A.shape[0] == m:          # every marker (a tracked frame's case)
+            full_sym = A_inv * s2[:, None, None]
         else:
-            cov_t[good] = A_inv[well][:, 3:, 3:] * s2[good][:, None, None]
-        full = np.full((m, 6, 6), np.nan)
-        full[good] = A_inv[well] * s2[good][:, None, None]
-        full_sym = 0.5 * (full + full.transpose(0, 2, 1))
-    cov_t = 0.5 * (cov_t + cov_t.transpose(0, 2, 1))
+            full_sym = np.full((m, 6, 6), np.nan)
+            full_sym[good] = A_inv[well] * s2[good][:, None, None]
+        full_sym = 0.5 * (full_sym + full_sym.transpose(0, 2, 1))
+        # the translation block: the same numbers as symmetrising that block alone
+        cov_t = full_sym[:, 3:, 3:].copy()
+    else:
+        cov_t = np.full((m, 3, 3), np.nan)
     return cov_t, full_sym, good
 
 
 _EYE6_DAMP = 1e-9 * np.eye(6)
+_EYE2 = np.eye(2)
+# the reductions without ndarray.sum's Python wrapper (the same numbers)
+_sum = np.add.reduce
 _UNIT_SQUARE = np.array([[-1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])
 _UNIT_OBJECT = UNIT_CORNERS
 # phi (m, 3) @ _SKEW_MAP -> [phi x] (m, 9), row-major
@@ -354,11 +375,24 @@ def normalized_corner_cov(camera: CameraModel, xn: np.ndarray, sigma_px) -> np.n
         uv = camera.project(np.column_stack((p, np.ones(len(p))))).reshape(n, 4, 4, 2)
         J = np.stack(((uv[:, :, 0] - uv[:, :, 1]), (uv[:, :, 2] - uv[:, :, 3])), axis=-1) / (2 * h)
     else:                                   # J is K's: one 2 x 2 for every corner
-        J = np.array([[fx, sk], [0.0, fy]])
+        s2 = np.asarray(sigma_px, float) ** 2
+        if s2.ndim:
+            s2 = s2.reshape(-1)[:, None, None, None]
+        return np.multiply(s2, _pinhole_corner_cov(fx, fy, sk), out=np.empty((n, 4, 2, 2)))
     with np.errstate(invalid="ignore"):
         Ji = np.linalg.inv(np.where(np.isfinite(J), J, np.nan))
     s2 = np.broadcast_to(np.asarray(sigma_px, float) ** 2, (n,))[:, None, None, None]
     return s2 * np.broadcast_to(Ji @ np.swapaxes(Ji, -1, -2), (n, 4, 2, 2))
+
+
+@functools.lru_cache(maxsize=8)
+def _pinhole_corner_cov(fx: float, fy: float, sk: float) -> np.ndarray:
+    """K^-1 K^-T of a pinhole's K (the normalised covariance of a pixel of unit noise), once
+    per camera (:func:`normalized_corner_cov`)."""
+    Ji = np.linalg.inv(np.array([[fx, sk], [0.0, fy]]))
+    out = Ji @ Ji.T
+    out.flags.writeable = False
+    return out
 
 
 def ippe_square(xn: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -377,10 +411,9 @@ def ippe_square(xn: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarr
     finite = np.isfinite(xn).reshape(n, 8).all(1)
     if not finite.all():
         xn = np.where(finite[:, None, None], xn, 0.1 * _UNIT_SQUARE)  # placeholder, not ok
-    u, v = xn[..., 0], xn[..., 1]
     with np.errstate(divide="ignore", invalid="ignore"):
-        p, q, jac, solvable = _square_homography(u, v, finite)
-        R2 = _ippe_rotations(p, q, jac)                                     # (2, n, 3, 3)
+        pq, jac, solvable = _square_homography(xn, finite)
+        R2 = _ippe_rotations(pq, jac)                                       # (2, n, 3, 3)
         t2, e2, spread_ok = _ippe_translations(R2, xn, sizes)
         solvable &= spread_ok
     e2 = np.where(np.isfinite(e2), e2, np.inf)
@@ -392,64 +425,78 @@ def ippe_square(xn: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return R, t, ok
 
 
-def _square_homography(u: np.ndarray, v: np.ndarray, finite: np.ndarray) -> tuple:
-    """IPPE's first step for n squares with normalised corners u, v (n, 4): the image (p, q) of
-    the square's centre, the Jacobian ``(j00, j01, j10, j11)`` of the homography H from the
-    +-1 square to the image there, and which squares have one (``finite`` and a regular H)."""
-    u0, u1, u2, u3 = u.T
-    v0, v1, v2, v3 = v.T
+def _square_homography(xn: np.ndarray, finite: np.ndarray) -> tuple:
+    """IPPE's first step for n squares with normalised corners xn (n, 4, 2): the image (p, q)
+    (n, 2) of the square's centre, the Jacobian (n, 2, 2) of the homography H from the +-1
+    square to the image there, and which squares have one (``finite`` and a regular H). The
+    u and v halves of each step are one operation on (n, 2) columns (the same numbers as one
+    per coordinate)."""
+    c0, c1, c2, c3 = xn[:, 0], xn[:, 1], xn[:, 2], xn[:, 3]                 # (n, 2) each
     # H from the unit square (s, t) in [0, 1]^2 to the four points, in closed form (Heckbert's
     # square-to-quad), then composed with (x, y) = (2 s - 1, 1 - 2 t) for the +-1 square
-    dx1, dx2, dx3 = u1 - u2, u3 - u2, u0 - u1 + u2 - u3
-    dy1, dy2, dy3 = v1 - v2, v3 - v2, v0 - v1 + v2 - v3
-    den = dx1 * dy2 - dx2 * dy1
-    solvable = finite & (np.abs(den) > 1e-12 * (np.abs(dx1 * dy2) + np.abs(dx2 * dy1) + 1e-300))
+    d1, d2, d3 = c1 - c2, c3 - c2, c0 - c1 + c2 - c3          # (dx_i, dy_i)
+    dx1, dy1, dx2, dy2, dx3, dy3 = d1[:, 0], d1[:, 1], d2[:, 0], d2[:, 1], d3[:, 0], d3[:, 1]
+    a, b = dx1 * dy2, dx2 * dy1
+    den = a - b
+    solvable = finite & (np.abs(den) > 1e-12 * (np.abs(a) + np.abs(b) + 1e-300))
     den = np.where(solvable, den, 1.0)
     g, h = (dx3 * dy2 - dx2 * dy3) / den, (dx1 * dy3 - dx3 * dy1) / den
-    h00, h01 = u1 - u0 + g * u1, u3 - u0 + h * u3
-    h10, h11 = v1 - v0 + g * v1, v3 - v0 + h * v3
+    hg = c1 - c0 + g[:, None] * c1                            # (h00, h10)
+    hh = c3 - c0 + h[:, None] * c3                            # (h01, h11)
     # H_sq @ [[1/2, 0, 1/2], [0, -1/2, 1/2], [0, 0, 1]], scaled to H[2, 2] = 1
     k = 1.0 / (0.5 * (g + h) + 1.0)
-    p = (0.5 * (h00 + h01) + u0) * k          # the centre's image
-    q = (0.5 * (h10 + h11) + v0) * k
-    H00, H01, H10, H11 = 0.5 * h00 * k, -0.5 * h01 * k, 0.5 * h10 * k, -0.5 * h11 * k
+    kc = k[:, None]
+    pq = (0.5 * (hg + hh) + c0) * kc                           # the centre's image (p, q)
+    H0, H1 = 0.5 * hg * kc, -0.5 * hh * kc                    # (H00, H10), (H01, H11)
     H20, H21 = 0.5 * g * k, -0.5 * h * k
     solvable &= np.isfinite(k)
-    jac = (H00 - H20 * p, H01 - H21 * p, H10 - H20 * q, H11 - H21 * q)
-    return p, q, jac, solvable
+    jac = np.empty((xn.shape[0], 2, 2))
+    jac[:, :, 0] = H0 - H20[:, None] * pq                     # (j00, j10)
+    jac[:, :, 1] = H1 - H21[:, None] * pq                     # (j01, j11)
+    return pq, jac, solvable
 
 
-def _ippe_rotations(p: np.ndarray, q: np.ndarray, jac: tuple) -> np.ndarray:
+def _ippe_rotations(pq: np.ndarray, jac: np.ndarray) -> np.ndarray:
     """IPPE's two rotations (2, n, 3, 3) (mirror images about the line of sight) from the
-    centre's image (p, q) and the homography's Jacobian there (:func:`_square_homography`)."""
-    j00, j01, j10, j11 = jac
-    n = p.shape[0]
-    # Rv: rotation taking the z axis to the centre's line of sight
-    nrm = np.sqrt(p * p + q * q + 1.0)
-    ax, ay, az = p / nrm, q / nrm, 1.0 / nrm
-    d = 1.0 / (1.0 + az)
+    centre's image pq (n, 2) and the homography's Jacobian jac (n, 2, 2) there
+    (:func:`_square_homography`). Each step works on whole 2-vectors or 2 x 2 blocks, the
+    same operations per element as written out per entry (Collins & Bartoli's equations)."""
+    n = pq.shape[0]
+    # Rv: rotation taking the z axis to the centre's line of sight a = (p, q, 1) / |.|
+    nrm = np.sqrt(_sum(pq * pq, 1) + 1.0)
+    a = pq / nrm[:, None]                                                 # (ax, ay)
+    d = 1.0 / (1.0 + 1.0 / nrm)
+    aa = a[:, :, None] * a[:, None, :]
     Rv = np.empty((n, 3, 3))
-    Rv[:, 0, 0], Rv[:, 1, 0], Rv[:, 2, 0] = 1.0 - ax * ax * d, -ax * ay * d, -ax
-    Rv[:, 0, 1], Rv[:, 1, 1], Rv[:, 2, 1] = -ax * ay * d, 1.0 - ay * ay * d, -ay
-    Rv[:, 0, 2], Rv[:, 1, 2], Rv[:, 2, 2] = ax, ay, 1.0 - (ax * ax + ay * ay) * d
-    b00, b01 = Rv[:, 0, 0] - p * Rv[:, 2, 0], Rv[:, 0, 1] - p * Rv[:, 2, 1]
-    b10, b11 = Rv[:, 1, 0] - q * Rv[:, 2, 0], Rv[:, 1, 1] - q * Rv[:, 2, 1]
-    det = b00 * b11 - b01 * b10
-    a00, a01 = (b11 * j00 - b01 * j10) / det, (b11 * j01 - b01 * j11) / det
-    a10, a11 = (b00 * j10 - b10 * j00) / det, (b00 * j11 - b10 * j01) / det
-    s00, s01, s11 = a00 * a00 + a01 * a01, a00 * a10 + a01 * a11, a10 * a10 + a11 * a11
+    Rv[:, :2, :2] = _EYE2 - aa * d[:, None, None]
+    Rv[:, :2, 2] = a
+    Rv[:, 2, :2] = -a
+    Rv[:, 2, 2] = 1.0 - (aa[:, 0, 0] + aa[:, 1, 1]) * d
+    # A = B^-1 jac with B = Rv's top rows minus (p, q) times its bottom row (2 x 2 blocks)
+    B = Rv[:, :2, :2] - pq[:, :, None] * Rv[:, 2, None, :2]
+    b00, b01, b10, b11 = B[:, 0, 0], B[:, 0, 1], B[:, 1, 0], B[:, 1, 1]
+    det = (b00 * b11 - b01 * b10)[:, None]
+    A = np.empty((n, 2, 2))
+    A[:, 0] = (b11[:, None] * jac[:, 0] - b01[:, None] * jac[:, 1]) / det
+    A[:, 1] = (b00[:, None] * jac[:, 1] - b10[:, None] * jac[:, 0]) / det
+    s00, s11 = _sum(A * A, 2).T
+    s01 = _sum(A[:, 0] * A[:, 1], 1)
     gamma = np.sqrt(0.5 * (s00 + s11 + np.sqrt((s00 - s11) ** 2 + 4.0 * s01 * s01)))
-    r00, r01, r10, r11 = a00 / gamma, a01 / gamma, a10 / gamma, a11 / gamma
-    b0 = np.sqrt(np.maximum(1.0 - r00 * r00 - r10 * r10, 0.0))
-    b1 = np.sqrt(np.maximum(1.0 - r01 * r01 - r11 * r11, 0.0))
-    b1 = np.where(r00 * r01 + r10 * r11 > 0, -b1, b1)     # orthogonal columns
+    r = A / gamma[:, None, None]                                          # (r00 r01; r10 r11)
+    bb = np.sqrt(np.maximum(1.0 - r[:, 0] * r[:, 0] - r[:, 1] * r[:, 1], 0.0))   # (b0, b1)
+    r00, r01, r10, r11 = r[:, 0, 0], r[:, 0, 1], r[:, 1, 0], r[:, 1, 1]
+    bb[:, 1] = np.where(r00 * r01 + r10 * r11 > 0, -bb[:, 1], bb[:, 1])  # orthogonal columns
+    b0, b1 = bb[:, 0], bb[:, 1]
     # both solutions at once along a leading axis of 2 (b -> -b): columns c0 = (r00, r10,
     # +-b0), c1 = (r01, r11, +-b1) and c2 = c0 x c1 of the rotation in Rv's frame
     C = np.empty((2, n, 3, 3))
-    C[:, :, 0, 0], C[:, :, 1, 0], C[0, :, 2, 0], C[1, :, 2, 0] = r00, r10, b0, -b0
-    C[:, :, 0, 1], C[:, :, 1, 1], C[0, :, 2, 1], C[1, :, 2, 1] = r01, r11, b1, -b1
-    cx, cy = r10 * b1 - b0 * r11, b0 * r01 - r00 * b1
-    C[0, :, 0, 2], C[1, :, 0, 2], C[0, :, 1, 2], C[1, :, 1, 2] = cx, -cx, cy, -cy
+    C[:, :, :2, :2] = r
+    C[0, :, 2, :2] = bb
+    C[1, :, 2, :2] = -bb
+    cxy = np.empty((n, 2))
+    cxy[:, 0], cxy[:, 1] = r10 * b1 - b0 * r11, b0 * r01 - r00 * b1
+    C[0, :, :2, 2] = cxy
+    C[1, :, :2, 2] = -cxy
     C[:, :, 2, 2] = r00 * r11 - r10 * r01
     return Rv @ C
 
@@ -459,18 +506,17 @@ def _ippe_translations(R2: np.ndarray, xn: np.ndarray, sizes: np.ndarray) -> tup
     squares on the normalised corners xn (n, 4, 2), their squared reprojection errors (2, n)
     and which squares have a finite corner spread."""
     n = xn.shape[0]
-    u, v = xn[..., 0], xn[..., 1]
     obj = _UNIT_SQUARE[None] * (0.5 * np.asarray(sizes, float))[:, None, None]  # (n, 4, 2)
     RX = obj @ R2[..., :2].transpose(0, 1, 3, 2)                          # (2, n, 4, 3)
     # translation: (R X + t)_xy - x (R X + t)_z = 0 in the least-squares sense, in closed
     # form (eliminating t_x, t_y leaves one equation in t_z)
-    du, dv = u - 0.25 * u.sum(1, keepdims=True), v - 0.25 * v.sum(1, keepdims=True)
-    inv_spread = 1.0 / (du * du + dv * dv).sum(1)
-    bx, by = u * RX[..., 2] - RX[..., 0], v * RX[..., 2] - RX[..., 1]
-    tz = -((du * bx + dv * by).sum(-1)) * inv_spread                      # (2, n)
+    # (u and v as the last axis of 2: one operation for both, the same numbers)
+    duv = xn - 0.25 * _sum(xn, 1)[:, None]                                # (du, dv)
+    inv_spread = 1.0 / _sum(_sum(duv * duv, 2), 1)
+    b = xn * RX[..., 2:] - RX[..., :2]                                    # (bx, by)
+    tz = -_sum(_sum(duv * b, 3), 2) * inv_spread                          # (2, n)
     t2 = np.empty((2, n, 3))
-    t2[..., 0] = 0.25 * (bx + u * tz[..., None]).sum(-1)
-    t2[..., 1] = 0.25 * (by + v * tz[..., None]).sum(-1)
+    t2[..., :2] = 0.25 * _sum(b + xn * tz[..., None, None], 2)
     t2[..., 2] = tz
     P = RX + t2[..., None, :]
     e2 = ((P[..., :2] / P[..., 2:3] - xn) ** 2).sum(axis=(-2, -1))            # (2, n)
@@ -493,12 +539,15 @@ _EYE3 = np.eye(3)
 
 def _exp_so3(phi: np.ndarray) -> np.ndarray:
     """Rotation matrices exp([phi x]) (m, 3, 3) for rotation vectors phi (m, 3) (Rodrigues)."""
-    th = np.sqrt((phi * phi).sum(1))
+    th = np.sqrt(_sum(phi * phi, 1))
     K = (phi @ _SKEW_MAP).reshape(-1, 3, 3)
     small = th < 1e-8
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 1.0, np.sin(ths) / ths)
-    b = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths ** 2)
+    if small.any():
+        ths = np.where(small, 1.0, th)
+        a = np.where(small, 1.0, np.sin(ths) / ths)
+        b = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths ** 2)
+    else:                                   # (the same numbers without the placeholders)
+        a, b = np.sin(th) / th, (1.0 - np.cos(th)) / th ** 2
     return _EYE3 + a[:, None, None] * K + b[:, None, None] * (K @ K)
 
 
@@ -534,21 +583,25 @@ def _pinhole_with_jacobian(camera: CameraModel, RX: np.ndarray, P: np.ndarray
     (RX x a, a) (a rotation exp(dtheta) moves P by dtheta x RX)."""
     m = P.shape[0]
     z = P[..., 2]
-    iz = np.divide(1.0, z, out=np.full(z.shape, np.nan), where=z > 1e-9)    # (m, 4)
-    x, y = P[..., 0] * iz, P[..., 1] * iz
+    iz = 1.0 / np.where(z > 1e-9, z, np.nan)            # (m, 4); NaN behind the camera
     fx, fy, cx, cy, sk = camera.intrinsics
     J = np.zeros((m, 4, 2, 6))
     a = J[..., 3:]                          # the translation columns: d(pixel)/dP
-    u = fx * x + sk * y if sk else fx * x
-    uv = np.empty((m, 4, 2))
-    uv[..., 0] = u + cx
-    uv[..., 1] = fy * y + cy
-    a[:, :, 0, 0] = fx * iz
     if sk:
+        x, y = P[..., 0] * iz, P[..., 1] * iz
+        u = fx * x + sk * y
+        uv = np.empty((m, 4, 2))
+        uv[..., 0] = u + cx
+        uv[..., 1] = fy * y + cy
         a[:, :, 0, 1] = sk * iz
-    a[:, :, 0, 2] = -u * iz
+        a[:, :, 0, 2] = -u * iz
+        a[:, :, 1, 2] = -fy * y * iz
+    else:                                   # (u, v) as one axis: the same numbers
+        fxy = P[..., :2] * iz[..., None] * camera._focal                 # (fx x, fy y)
+        uv = fxy + camera._centre
+        a[..., 2] = -fxy * iz[..., None]
+    a[:, :, 0, 0] = fx * iz
     a[:, :, 1, 1] = fy * iz
-    a[:, :, 1, 2] = -fy * y * iz
     w = RX[:, :, None, :]
     J[..., 0] = w[..., 1] * a[..., 2] - w[..., 2] * a[..., 1]
     J[..., 1] = w[..., 2] * a[..., 0] - w[..., 0] * a[..., 2]
@@ -575,10 +628,16 @@ class MarkerMeasurer:
         self.detector = MarkerDetector(marker_map, camera, detector_config)
         self._cos_max = math.cos(math.radians(self.config.max_view_angle_deg))
         self._scale_los = self.config.k_los != 1.0 or self.config.k_lat != 1.0
-        # per mapped id: (edge size [m], mapped position (3,) [m], mapped attitude R_GM (9,))
-        self._mapped = {int(i): (float(m.size), np.array(m.r_G_iG, float).reshape(3),
-                                 np.array(m.R_GM, float).reshape(9))
-                        for i, m in marker_map.markers.items()}
+        # per mapped id: (edge size [m], mapped position (3,) [m], mapped attitude R_GM (9,),
+        # its row in _map_rows); _map_rows: per mapped id r_G and R_GM (M, 12), so that a
+        # frame's accepted rows get theirs in one indexing step
+        ids = list(marker_map.markers)
+        self._mapped = {int(i): (float(marker_map.markers[i].size),
+                                 np.array(marker_map.markers[i].r_G_iG, float).reshape(3),
+                                 np.array(marker_map.markers[i].R_GM, float).reshape(9), j)
+                        for j, i in enumerate(ids)}
+        self._map_rows = np.array([np.concatenate(self._mapped[int(i)][1:3]) for i in ids],
+                                  float).reshape(-1, 12)
 
     def process(self, t: float, image: np.ndarray, track: TrackPrior | None = None
                 ) -> tuple[MarkerFrame, FrameReport]:
@@ -834,11 +893,15 @@ class MarkerMeasurer:
         SOL_COLUMNS) (their ``status`` and ``has`` updated: pnp_failed, too_far, too_oblique
         or ok; the caller clears what a rejected row must not carry)."""
         cfg = self.config
+        every = len(todo) == corners.shape[0]          # (a tracked frame's case: no copies)
         sizes = np.array([found_all[k][0] for k in todo], float)
         sigma = cfg.corner_sigma(0.25 * edge_len.sum(1))
         if unref.any():
             sigma = np.where(unref, cfg.sigma_unrefined_px, sigma)
-        sigma, mine = sigma[todo], corners[todo]
+        if every:
+            mine, rows, refined = corners, sol, ~unref
+        else:
+            sigma, mine, rows, refined = sigma[todo], corners[todo], sol[todo], ~unref[todo]
         xn = normalized_points(self.camera, mine)           # once: IPPE's start and the rows
         r_C, R_C, R_CM, ok, resid2, pose_cov = solve_marker_positions(self.camera, mine, sizes,
                                                                       sigma, xn=xn)
@@ -851,21 +914,26 @@ class MarkerMeasurer:
         with np.errstate(invalid="ignore"):
             far = ~((r_C[:, 2] > 0) & (rng <= cfg.max_range_m))
             oblique = -(R_CM[:, :, 2] * r_C).sum(1) / rng < self._cos_max
-        rows = sol[todo]
         rows[:, SOL["r_C"]], rows[:, SOL["R_C"]] = r_C, R_C.reshape(-1, 9)
         rows[:, SOL["resid2"]], rows[:, SOL["sigma"]] = resid2, sigma
-        rows[:, SOL["refined"]] = ~unref[todo]
+        rows[:, SOL["refined"]] = refined
         rows[:, SOL["R_CM"]], rows[:, SOL["pose_cov"]] = R_CM.reshape(-1, 9), pose_cov.reshape(-1, 36)
         rows[:, SOL["corners_n"]], rows[:, SOL["size"]] = xn.reshape(-1, 8), sizes
         rows[:, SOL["corners_cov"]] = normalized_corner_cov(self.camera, xn, sigma).reshape(-1, 16)
+        accepted, map_rows = [], []
         for j, (k, g, f, o) in enumerate(zip(todo, ok.tolist(), far.tolist(), oblique.tolist())):
             has[k] = g
-            status[k] = "pnp_failed" if not g else "too_far" if f else \
+            status[k] = st = "pnp_failed" if not g else "too_far" if f else \
                 "too_oblique" if o else "ok"
-            if status[k] == "ok":
-                rows[j, SOL["r_G"]] = found_all[k][1]
-                rows[j, SOL["R_GM"]] = found_all[k][2]
-        sol[todo] = rows
+            if st == "ok":
+                accepted.append(j)
+                map_rows.append(found_all[k][3])
+        if accepted:
+            mapped = self._map_rows[map_rows]
+            rows[accepted, SOL["r_G"]] = mapped[:, :3]
+            rows[accepted, SOL["R_GM"]] = mapped[:, 3:]
+        if not every:
+            sol[todo] = rows
 
     @staticmethod
     def _frame_packed(t: float, d: Detections, status: list[str], corners: np.ndarray,
