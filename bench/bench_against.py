@@ -20,8 +20,9 @@ set to each tree:
 - **``fiducial_ins run``** on one bag (``--bag``, else a 60 s default bag made by this tree's
   ``fiducial_ins simulate`` in the cache folder): the real-time factor the command prints, one
   untimed run per tree first (numba's caches warm), then ``--rounds`` alternating runs; medians
-  compared. This tree is run at its defaults and, where the old tree lacks it, with
-  ``update.measurement: position`` as well.
+  compared. Both trees run at their defaults and, where they have it, with
+  ``update.measurement: position`` as well (the same measurement on both sides; a tree
+  without the parameter measures (7) anyway).
 
 Prints a markdown table with the ratios (this tree / old; under 1 is faster for the steps,
 over 1 is faster for the run's real-time factor). Nothing here is asserted: the figures go to
@@ -160,9 +161,11 @@ def main(argv=None) -> int:
     bag = a.bag or _default_bag()
     variants = [("old", old, None, f"{a.rev}, its defaults"),
                 ("new", ROOT, None, "this tree, its defaults")]
-    if not _has_param(old, "update.measurement") and _has_param(ROOT, "update.measurement"):
+    if _has_param(ROOT, "update.measurement"):     # the same work on both sides: (7)
         pos = CACHE / "position.yaml"
         pos.write_text("fiducial_ins:\n  ros__parameters:\n    update:\n      measurement: position\n")
+        if _has_param(old, "update.measurement"):
+            variants.append(("old", old, pos, f"{a.rev}, `update.measurement: position`"))
         variants.append(("new", ROOT, pos, "this tree, `update.measurement: position`"))
     for _, tree, params, _ in variants:     # untimed: caches warm
         _run(tree, bag, params)
