@@ -13,9 +13,8 @@ BIAS_GYR = slice(12, 15)
 N_STATE = 15
 
 #: A pose fix's 6-vector [r_G^{B/G}, alpha^{B/G}] and its (6, 6) covariance
-#: (:class:`.initialization.PoseFix`).
-FIX_POS = slice(0, 3)
-FIX_ATT = slice(3, 6)
+#: (:class:`.initialization.PoseFix`): position, attitude.
+FIX_POS, FIX_ATT = slice(0, 3), slice(3, 6)
 
 #: The process noise vector w of seed (8): [w_a, w_g, w_{beta_a}, w_{beta_g}].
 W_ACC = slice(0, 3)

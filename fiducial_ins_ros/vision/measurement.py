@@ -176,16 +176,32 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
         R_CM, r_C, ok = ippe_square(normalized_points(camera, corners) if xn is None else xn,
                                     sizes)
         if ok.all():
-            R, t, J, err = _gauss_newton(camera, R_CM, r_C, _object_points(sizes),
-                                         corners.reshape(-1, 8), iterations)
-            cov_t, full, good = _pose_covariance(J, sig)
-            if good.all():
-                return MarkerSolutions(t, cov_t, R, good, err, full)
-            cov_t[~good] = np.nan
-            if full is None:
-                full = np.full((n, 6, 6), np.nan)
-            err[~good] = np.nan
-            return MarkerSolutions(t, cov_t, R, good, err, full)
+            return _refine_all(camera, corners, sizes, sig, iterations, R_CM, r_C)
+    return _solve_some(camera, corners, sizes, sig, iterations, xn)
+
+
+def _refine_all(camera: CameraModel, corners: np.ndarray, sizes: np.ndarray, sig: np.ndarray,
+                iterations: int, R_CM: np.ndarray, r_C: np.ndarray) -> MarkerSolutions:
+    """:func:`solve_marker_positions` where IPPE solved every marker (R_CM, r_C): the
+    Gauss-Newton steps and the covariance without index bookkeeping."""
+    n = corners.shape[0]
+    R, t, J, err = _gauss_newton(camera, R_CM, r_C, _object_points(sizes),
+                                 corners.reshape(-1, 8), iterations)
+    cov_t, full, good = _pose_covariance(J, sig)
+    if good.all():
+        return MarkerSolutions(t, cov_t, R, good, err, full)
+    cov_t[~good] = np.nan
+    if full is None:
+        full = np.full((n, 6, 6), np.nan)
+    err[~good] = np.nan
+    return MarkerSolutions(t, cov_t, R, good, err, full)
+
+
+def _solve_some(camera: CameraModel, corners: np.ndarray, sizes: np.ndarray, sig: np.ndarray,
+                iterations: int, xn: np.ndarray | None) -> MarkerSolutions:
+    """:func:`solve_marker_positions` in general: only the markers IPPE could solve refined,
+    the others' fields NaN and ok False."""
+    n = corners.shape[0]
     r_C, cov, R_CM, ok, resid2, pose_cov = _ippe_start(camera, corners, sizes, xn)
     # (ippe_square's ok includes a finite R and t)
     idx = np.nonzero(ok)[0]
@@ -734,10 +750,25 @@ class MarkerMeasurer:
                                       & (pred.uncertainty > limit * pred.cell_px)).any():
                 continue                            # nothing to track, or too uncertain
             tried.append((k, image, pred))
-        # the coarse pass is needed only where a prediction may lie outside the fine pass's
-        # window (0.7 cell, at most 5 px): skipped for the markers known to within 60 % of it.
-        # Decided per marker (each quad's refinement is independent of the others in its
-        # batch), so a frame's result does not depend on the frames batched with it
+        quads, ok = self._refine_predicted(tried)
+        for (k, _, pred), q, good in zip(tried, quads, ok):
+            if (pred.required & ~good).any():
+                continue                            # a marker predicted in view is not there
+            modes[k] = "tracked"
+            dets[k] = Detections(pred.ids[good], q[good], np.ones(int(good.sum()), bool))
+        full = [k for k in range(n) if dets[k] is None]
+        if full:
+            for k, d in zip(full, self.detector.detect_many([items[k][1] for k in full])):
+                dets[k] = d
+        return dets, modes
+
+    def _refine_predicted(self, tried: list) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """The predicted quads of ``tried`` ((k, image, Prediction) per frame) refined and
+        verified: per frame the quads (q, 4, 2) and their ok flags (q,). The coarse pass is
+        needed only where a prediction may lie outside the fine pass's window (0.7 cell, at
+        most 5 px): skipped for the markers known to within 60 % of it. Decided per marker
+        (each quad's refinement is independent of the others in its batch), so a frame's
+        result does not depend on the frames batched with it."""
         split = []
         for _, image, pred in tried:
             fine = np.minimum(0.7 * pred.cell_px, 5.0)
@@ -753,16 +784,7 @@ class MarkerMeasurer:
                                                tried[f][2].quads[i]) for f, i in batch], coarse)
             for (f, i), (q, good) in zip(batch, found):
                 quads[f][i], ok[f][i] = q, good
-        for (k, _, pred), q, good in zip(tried, quads, ok):
-            if (pred.required & ~good).any():
-                continue                            # a marker predicted in view is not there
-            modes[k] = "tracked"
-            dets[k] = Detections(pred.ids[good], q[good], np.ones(int(good.sum()), bool))
-        full = [k for k in range(n) if dets[k] is None]
-        if full:
-            for k, d in zip(full, self.detector.detect_many([items[k][1] for k in full])):
-                dets[k] = d
-        return dets, modes
+        return quads, ok
 
     def _searched(self, t: float, image: np.ndarray, prior: TrackPrior, pred: Any) -> Any:
         """A prediction without a velocity (:mod:`.tracking`: the frame after a keyframe)
