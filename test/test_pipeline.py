@@ -122,25 +122,36 @@ def test_run_with_tracking_is_deterministic_and_as_accurate(sim_bag, tmp_path):
 
 
 def test_tracked_chains_are_spread_over_the_workers(sim_bag, tmp_path, monkeypatch):
-    """With tracking, the run's chains go to both workers, about half each: the busiest-first
-    choice sent every tracked frame to the first worker (its slots never filled), and the other
-    one idled through the run (issue 13)."""
+    """With tracking, the run's chains go to both workers: the busiest-first choice sent every
+    tracked frame to the first worker (its slots never filled), and the other one idled through
+    the run (issue 13). Now every job goes to the least busy worker that has a free slot:
+    checked at each submission, which holds whatever the machine's speed (how the jobs split
+    follows how fast each worker answers: about half each on a quiet machine, 33 / 87 of 120
+    seen with another test file beside it, which a test must not depend on)."""
     from fiducial_ins_ros.detection_worker import DetectorProcess
 
-    jobs: dict[int, int] = {}
-    submit = DetectorProcess.submit
+    workers: list = []
+    loads: list[tuple[int, int]] = []              # (the chosen one's jobs, the least of all)
+    init, submit = DetectorProcess.__init__, DetectorProcess.submit
 
-    def counted(self, *args, **kwargs):
-        jobs[id(self)] = jobs.get(id(self), 0) + 1
+    def registered(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        workers.append(self)
+
+    def checked(self, *args, **kwargs):
+        loads.append((self.busy, min(d.busy for d in workers if d.has_free_slot())))
         return submit(self, *args, **kwargs)
 
-    monkeypatch.setattr(DetectorProcess, "submit", counted)
+    monkeypatch.setattr(DetectorProcess, "__init__", registered)
+    monkeypatch.setattr(DetectorProcess, "submit", checked)
     params = load_params_file(None)
     params["vision.tracking"] = True
     s = run_bag(sim_bag, tmp_path / "o.mcap", params, progress=False, workers=2)
     assert s.error == "" and s.detector_restarts == 0
-    assert sum(jobs.values()) == s.images and len(jobs) == 2
-    assert min(jobs.values()) > 0.35 * s.images, jobs
+    assert len(workers) == 2 and len(loads) == s.images
+    assert all(chosen == least for chosen, least in loads), \
+        [k for k, (c, m) in enumerate(loads) if c != m][:10]
+    assert any(chosen > 0 for chosen, _ in loads)     # jobs were in flight together
 
 
 def test_a_detection_worker_killed_during_a_run_is_restarted_and_counted(sim_bag, tmp_path):
