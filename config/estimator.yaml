@@ -264,9 +264,11 @@ fiducial_ins:
       # dropped and counted (image_dropped_busy). Range [1, 100]. Default 2.
       queue_size: 2
       # The detection worker process runs this much below the node in scheduling priority (nice):
-      # when the cores are busy the IMU path gets one first and detection waits (its images are
-      # dropped and counted when it falls behind). Range [0, 19]. Default 5.
-      worker_nice: 5
+      # when the cores are busy the IMU path gets one first (a shorter latency tail at start-up)
+      # and detection waits: its images are dropped and counted (image_dropped_busy) and the
+      # position is worse, so 0 unless the latency matters more than the accuracy. Range [0, 19].
+      # Default 0.
+      worker_nice: 0
       # 0: the IMU path never waits (default). > 0: reproducible replays, the published odometry
       # exactly that of the offline 'fiducial_ins run': an IMU sample waits until an image stamped
       # after it has arrived and the images before it are applied, up to this long after it arrived

@@ -74,10 +74,11 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("image.queue_size", 2, "images waiting for detection; when the detector falls "
               "behind the oldest waiting image is dropped and counted (image_dropped_busy)", "",
               1, 100),
-    ParamSpec("image.worker_nice", 5, "the detection worker process runs this much below the "
+    ParamSpec("image.worker_nice", 0, "the detection worker process runs this much below the "
               "node in scheduling priority (nice): when the cores are busy the IMU path gets one "
-              "first and detection waits (its images are dropped and counted when it falls "
-              "behind)", "", 0, 19),
+              "first (a shorter latency tail at start-up) and detection waits: its images are "
+              "dropped and counted (image_dropped_busy) and the position is worse, so 0 unless "
+              "the latency matters more than the accuracy", "", 0, 19),
     ParamSpec("image.max_wait_for_detection", 0.0,
               "0: the IMU path never waits (default). > 0: reproducible replays, the published "
               "odometry exactly that of the offline 'fiducial_ins run': an IMU sample waits until "
