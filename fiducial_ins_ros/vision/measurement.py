@@ -121,8 +121,13 @@ def marker_object_points(size: float) -> np.ndarray:
     return float(size) * UNIT_CORNERS
 
 
-_GN_TOL_PX = 1e-2
-"""Gauss-Newton stops for a marker once a step moved its corners by less than this [px]."""
+_GN_TOL_PX = 5e-2
+"""Gauss-Newton stops for a marker once a step moved its corners by less than this [px]: a
+sixth of the lowest real corner noise (0.3-1 px), and the step after one of under 0.05 px is
+smaller still (the error falls quadratically from IPPE's start), so stopping there moves r_C
+by a few thousandths of its sigma (bench_tracking's tracked markers: 99th percentile 0.002,
+at most 0.05 of sigma_px 0.2's R_C, against fully converged); at 0.01 px one marker of a
+frame's ~5 nearly always took a second step (1.9 steps a frame against 1.05)."""
 
 
 class MarkerSolutions(NamedTuple):
@@ -146,7 +151,8 @@ class MarkerSolutions(NamedTuple):
 
 def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.ndarray,
                            sigma_px: float | np.ndarray, iterations: int = 5,
-                           xn: np.ndarray | None = None) -> MarkerSolutions:
+                           xn: np.ndarray | None = None,
+                           start: tuple | None = None) -> MarkerSolutions:
     """Measurement (7) for n markers: corners (n, 4, 2) [px], edge sizes (n,) [m] and corner
     noise sigma_px (scalar or (n,)) [px] -> :class:`MarkerSolutions`
     ``(r_C_iC (n, 3), R_C (n, 3, 3), R_CM (n, 3, 3) marker attitudes, ok (n,) bool,
@@ -156,28 +162,38 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     solutions) on the undistorted corners, then up to ``iterations``
     (on 1020 rendered detections one step brings the median difference to a converged
     solvePnPRefineLM to 1 um; markers stop iterating once a step moves their corners by
-    under ``_GN_TOL_PX`` = 0.01 px, so nearly all stop after two; the positions are then within
-    0.03 um (median; 40 um at most over 2,000 detections) of fully converged ones)
+    under ``_GN_TOL_PX`` = 0.05 px, so nearly all stop after one)
     Gauss-Newton steps on the reprojection error in the *raw* (distorted) pixels through
     :meth:`CameraModel.project`, for all markers at once (a step that does not lower a marker's
     error is not taken); the Jacobian at the solution gives the covariance.
 
     The work is a fixed number of small numpy operations per call (whatever n), so the common
     case (every marker solvable, every step taken) skips the index bookkeeping. ``xn``: the
-    corners' :func:`normalized_points` when the caller has them already."""
+    corners' :func:`normalized_points` when the caller has them already. ``start``: ``(R_CM
+    (n, 3, 3), r_C (n, 3), has (n,) bool)``, Gauss-Newton starts that replace IPPE's where
+    ``has`` (a tracked frame's: its camera pose composed with the map; IPPE is a third of the
+    solve); each marker's result depends only on its own start, never on the other rows."""
     corners = np.ascontiguousarray(corners, np.float64).reshape(-1, 4, 2)
     sizes = np.asarray(sizes, float).reshape(-1)
     n = corners.shape[0]
     sig = np.asarray(sigma_px, float)
     if sig.shape != (n,):
         sig = np.broadcast_to(sig, (n,))
+    every = start is not None and bool(start[2].all())
     if n and np.isfinite(corners).all() and np.isfinite(sizes).all() and (sizes > 0).all():
-        # the common case (a tracked frame's): IPPE on every marker, no NaN fields to fill
+        # the common case (a tracked frame's): IPPE (or the given starts) on every marker, no
+        # NaN fields to fill
+        if every:
+            return _refine_all(camera, corners, sizes, sig, iterations, start[0].copy(),
+                               start[1].copy())
         R_CM, r_C, ok = ippe_square(normalized_points(camera, corners) if xn is None else xn,
                                     sizes)
+        if start is not None:
+            has = start[2]
+            R_CM[has], r_C[has], ok[has] = start[0][has], start[1][has], True
         if ok.all():
             return _refine_all(camera, corners, sizes, sig, iterations, R_CM, r_C)
-    return _solve_some(camera, corners, sizes, sig, iterations, xn)
+    return _solve_some(camera, corners, sizes, sig, iterations, xn, start)
 
 
 def _refine_all(camera: CameraModel, corners: np.ndarray, sizes: np.ndarray, sig: np.ndarray,
@@ -198,11 +214,16 @@ def _refine_all(camera: CameraModel, corners: np.ndarray, sizes: np.ndarray, sig
 
 
 def _solve_some(camera: CameraModel, corners: np.ndarray, sizes: np.ndarray, sig: np.ndarray,
-                iterations: int, xn: np.ndarray | None) -> MarkerSolutions:
-    """:func:`solve_marker_positions` in general: only the markers IPPE could solve refined,
-    the others' fields NaN and ok False."""
+                iterations: int, xn: np.ndarray | None, start: tuple | None = None
+                ) -> MarkerSolutions:
+    """:func:`solve_marker_positions` in general: only the markers IPPE could solve (or with a
+    ``start`` and finite corners) refined, the others' fields NaN and ok False."""
     n = corners.shape[0]
     r_C, cov, R_CM, ok, resid2, pose_cov = _ippe_start(camera, corners, sizes, xn)
+    if start is not None:
+        has = start[2] & np.isfinite(corners).reshape(n, 8).all(1) & np.isfinite(sizes) \
+            & (sizes > 0)
+        R_CM[has], r_C[has], ok[has] = start[0][has], start[1][has], True
     # (ippe_square's ok includes a finite R and t)
     idx = np.nonzero(ok)[0]
     m = idx.size
@@ -683,12 +704,14 @@ class MarkerMeasurer:
         if tracks is None or all(p is None for p in tracks):
             dets = self.detector.detect_many([image for _, image in items])
             infos: list[Any] = [None] * len(items)
+            poses: list[Any] = infos
         else:
-            dets, infos = self._detect_tracked(items, tracks)
+            dets, infos, poses = self._detect_tracked(items, tracks)
         t1 = time.perf_counter()
         good = [k for k, d in enumerate(dets) if not isinstance(d, InputRejected)]
         measured = self.measure_many_packed([items[k][0] for k in good],
-                                            [dets[k] for k in good])  # type: ignore[misc]
+                                            [dets[k] for k in good],  # type: ignore[misc]
+                                            [poses[k] for k in good])
         t2 = time.perf_counter()
         detect_ms, measure_ms = (t1 - t0) * 1e3 / len(items), (t2 - t1) * 1e3 / max(len(good), 1)
         out: list[PackedFrame] = []
@@ -700,7 +723,8 @@ class MarkerMeasurer:
             else:
                 p = next(it)._replace(detect_ms=detect_ms, measure_ms=measure_ms)
             if infos[k] is not None:
-                p = p._replace(track=self._track_info(p, infos[k], tracks[k]))  # type: ignore
+                p = p._replace(track=self._track_info(p, infos[k], tracks[k],  # type: ignore
+                                                      poses[k]))
             out.append(p)
         return out
 
@@ -719,15 +743,18 @@ class MarkerMeasurer:
 
     def _detect_tracked(self, items: Sequence[tuple[float, np.ndarray]],
                         tracks: Sequence[TrackPrior | None]
-                        ) -> tuple[list[Detections | InputRejected], list[str | None]]:
+                        ) -> tuple[list[Detections | InputRejected], list[str | None], list]:
         """Detections of ``items`` with tracking (:mod:`.tracking`): the frames with poses in
         their prior are tracked (their quads refined in at most two batches: with and without
         the coarse pass), those that fall back and the keyframes are detected in full (one
-        batch). Returns the detections and each frame's mode (None: no tracking asked)."""
+        batch). Returns the detections, each frame's mode (None: no tracking asked) and each
+        tracked frame's camera pose from its verified quads (:func:`~.tracking.camera_pose`,
+        else None: the measurement's Gauss-Newton starts, and the frame's pose)."""
         from .detector import check_mono_image
 
         n = len(items)
         dets: list[Any] = [None] * n
+        poses: list[Any] = [None] * n
         modes: list[str | None] = [None if p is None else "keyframe" for p in tracks]
         tried = []                                  # (k, image, Prediction)
         limit = self.config.tracking.max_uncertainty_cells
@@ -756,11 +783,13 @@ class MarkerMeasurer:
                 continue                            # a marker predicted in view is not there
             modes[k] = "tracked"
             dets[k] = Detections(pred.ids[good], q[good], np.ones(int(good.sum()), bool))
+            poses[k] = camera_pose(self.camera, self._table(), items[k][0],
+                                   dets[k].ids.tolist(), dets[k].corners)
         full = [k for k in range(n) if dets[k] is None]
         if full:
             for k, d in zip(full, self.detector.detect_many([items[k][1] for k in full])):
                 dets[k] = d
-        return dets, modes
+        return dets, modes, poses
 
     def _refine_predicted(self, tried: list) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """The predicted quads of ``tried`` ((k, image, Prediction) per frame) refined and
@@ -829,14 +858,19 @@ class MarkerMeasurer:
             return None
         return self._predict(t, (pose,), prior.excused)
 
-    def _track_info(self, p: PackedFrame, mode: str, prior: TrackPrior) -> TrackInfo:
+    def _track_info(self, p: PackedFrame, mode: str, prior: TrackPrior,
+                    tracked_pose: Any = None) -> TrackInfo:
         """The :class:`~.tracking.TrackInfo` of a measured frame: its camera pose from the
-        markers measured ok, and the markers predicted in view (from that pose, or for a
-        tracked frame its prior's excused ones) that were not found."""
+        markers measured ok (``tracked_pose``, a tracked frame's from all its verified quads,
+        when every one was: the same numbers), and the markers predicted in view (from that
+        pose, or for a tracked frame its prior's excused ones) that were not found."""
         ok = [k for k, st in enumerate(p.status) if st == "ok"]
         ids = set(p.ids)
-        pose = camera_pose(self.camera, self._table(), p.t, [p.ids[k] for k in ok],
-                           p.corners[ok], p.sol[ok, SOL["corners_n"]]) if ok else None
+        if tracked_pose is not None and len(ok) == len(p.status):
+            pose = tracked_pose
+        else:
+            pose = camera_pose(self.camera, self._table(), p.t, [p.ids[k] for k in ok],
+                               p.corners[ok], p.sol[ok, SOL["corners_n"]]) if ok else None
         if mode == "tracked":
             unseen = tuple(sorted(set(prior.excused) - ids))
         elif pose is not None:
@@ -855,10 +889,12 @@ class MarkerMeasurer:
         """:meth:`measure` of several frames, their markers solved in one batch."""
         return [unpack_frame(p) for p in self.measure_many_packed(ts, detections)]
 
-    def measure_many_packed(self, ts: Sequence[float], detections: Sequence[Detections]
-                            ) -> list[PackedFrame]:
+    def measure_many_packed(self, ts: Sequence[float], detections: Sequence[Detections],
+                            poses: Sequence[Any] | None = None) -> list[PackedFrame]:
         """:meth:`measure_many` as one :class:`~.packed.PackedFrame` per frame: the solutions
-        are written straight into the rows of one array (each frame gets its rows)."""
+        are written straight into the rows of one array (each frame gets its rows).
+        ``poses``: per frame None or its camera pose (a tracked frame's), whose composition
+        with the map starts its markers' Gauss-Newton steps instead of IPPE."""
         frames = []                   # per frame: id list, found, statuses, rows of the batch
         corner_list, unrefined = [], []
         start = 0
@@ -884,7 +920,11 @@ class MarkerMeasurer:
             todo = [k for k, st in enumerate(status) if st == "ok"]
             if todo:
                 unref = np.concatenate(unrefined) if len(unrefined) > 1 else unrefined[0]
-                self._solve_rows(corners, edge_len, unref, todo, found_all, sol, status, has)
+                start = None
+                if poses is not None and any(q is not None for q in poses):
+                    start = self._pose_starts(poses, frames, N)
+                self._solve_rows(corners, edge_len, unref, todo, found_all, sol, status, has,
+                                 start)
                 sol[~np.array(has)] = np.nan
                 rejected = [k for k in todo if status[k] != "ok"]
                 if rejected:
@@ -892,6 +932,21 @@ class MarkerMeasurer:
                         sol[rejected, SOL[name]] = np.nan
         return [self._frame_packed(t, d, status, corners, sol, has, fr)
                 for t, d, fr in zip(ts, detections, frames)]
+
+    def _pose_starts(self, poses: Sequence[Any], frames: list, N: int) -> tuple:
+        """Gauss-Newton starts (R_CM (N, 3, 3), r_C (N, 3), has (N,)) of the batch's rows from
+        their frame's camera pose (None: no start) composed with each mapped marker's pose."""
+        R0, t0, has = np.full((N, 3, 3), np.nan), np.full((N, 3), np.nan), np.zeros(N, bool)
+        for pose, (_, found, _, s0, n) in zip(poses, frames):
+            idx = [j for j in range(n) if found[j] is not None] if pose is not None else ()
+            if not idx:
+                continue
+            mapped = self._map_rows[[found[j][3] for j in idx]]
+            rows = np.array(idx) + s0
+            R0[rows] = pose.R_CG @ mapped[:, 3:].reshape(-1, 3, 3)
+            t0[rows] = mapped[:, :3] @ pose.R_CG.T + pose.t_C
+            has[rows] = True
+        return R0, t0, has
 
     def _screen(self, corners: np.ndarray, frames: list) -> tuple[np.ndarray, list[str], list]:
         """Edge lengths (N, 4) [px] of the batch's corners, each detection's status before the
@@ -910,7 +965,7 @@ class MarkerMeasurer:
 
     def _solve_rows(self, corners: np.ndarray, edge_len: np.ndarray, unref: np.ndarray,
                     todo: list[int], found_all: list, sol: np.ndarray, status: list[str],
-                    has: list[bool]) -> None:
+                    has: list[bool], start: tuple | None = None) -> None:
         """Measurement (7) of the detections ``todo`` into their rows of ``sol`` (N,
         SOL_COLUMNS) (their ``status`` and ``has`` updated: pnp_failed, too_far, too_oblique
         or ok; the caller clears what a rejected row must not carry)."""
@@ -924,9 +979,11 @@ class MarkerMeasurer:
             mine, rows, refined = corners, sol, ~unref
         else:
             sigma, mine, rows, refined = sigma[todo], corners[todo], sol[todo], ~unref[todo]
+            if start is not None:
+                start = tuple(a[todo] for a in start)
         xn = normalized_points(self.camera, mine)           # once: IPPE's start and the rows
         r_C, R_C, R_CM, ok, resid2, pose_cov = solve_marker_positions(self.camera, mine, sizes,
-                                                                      sigma, xn=xn)
+                                                                      sigma, xn=xn, start=start)
         rng = np.sqrt((r_C * r_C).sum(1))
         if self._scale_los:
             los = r_C / np.where(ok, rng, 1.0)[:, None]

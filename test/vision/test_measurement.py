@@ -247,6 +247,39 @@ def test_a_batch_solves_each_marker_as_alone_whatever_else_is_in_it():
             assert np.array_equal(a, b[:n])
 
 
+def test_a_start_from_the_camera_pose_converges_where_ippe_does_and_only_for_its_rows():
+    """A tracked frame's markers start Gauss-Newton from the frame's camera pose composed with
+    the map instead of IPPE: the same optimum to far below sigma (a start 1-2 px off), and a
+    row without a start (mixed in the batch, NaN corners beside it) is IPPE's, bit for bit."""
+    cam = CameraModel.from_fov()
+    mm = MarkerMap.grid(3, 3, 0.5, 0.2)
+    D, r = DOWN, np.array([0.1, -0.05, 1.6])
+    ids, uv, r_true = true_corners_px(mm, cam, D, r)
+    uv = uv + np.random.default_rng(2).normal(0.0, 0.3, uv.shape)
+    n = len(ids)
+    sizes, sigma = np.full(n, 0.2), np.full(n, 0.3)
+    ippe = solve_marker_positions(cam, uv, sizes, sigma, iterations=20)
+    # the camera pose off by ~1.5 mm and 2 mrad (1-2 px at 1.6 m)
+    D_off = np.array([[1.0, -2e-3, 0.0], [2e-3, 1.0, 0.0], [0.0, 0.0, 1.0]]) @ D
+    R0 = np.array([D_off @ np.asarray(mm.markers[int(i)].R_GM) for i in ids])
+    t0 = (np.array([mm.markers[int(i)].r_G_iG for i in ids]) - (r + 1.5e-3)) @ D_off.T
+    has = np.ones(n, bool)
+    has[0] = False
+    got = solve_marker_positions(cam, uv, sizes, sigma, start=(R0, t0, has))
+    assert got.ok.all()
+    d = got.r_C_iC - ippe.r_C_iC
+    assert (np.einsum("ni,nij,nj->n", d, np.linalg.inv(ippe.R_C), d) < 1e-4).all()
+    assert np.allclose(got.R_C, ippe.R_C, rtol=1e-3)
+    alone = solve_marker_positions(cam, uv[:1], sizes[:1], sigma[:1])
+    mixed = solve_marker_positions(cam, np.concatenate((uv, np.full((1, 4, 2), np.nan))),
+                                   np.append(sizes, 0.2), np.append(sigma, 0.3),
+                                   start=(np.concatenate((R0, R0[:1])),
+                                          np.concatenate((t0, t0[:1])), np.append(has, True)))
+    assert not mixed.ok[-1]
+    for a, b, c in zip(alone, mixed, got):
+        assert np.array_equal(a[0], b[0]) and np.array_equal(c, b[:n])
+
+
 def test_rows_of_a_frame_do_not_depend_on_its_rejected_detections():
     """The measurement writes straight into the batch's rows when every detection is solved,
     else through the solved ones' rows: an unmapped and a too-small detection in the frame
