@@ -10,7 +10,9 @@ isotropic Gaussian corner noise; vectorised over the markers of a frame, which i
 than one ``solvePnPRefineLM`` call per marker), using the marker's own size from the map and the
 camera's distortion: the corners are undistorted (``cv2.undistortPoints``, or
 ``cv2.fisheye.undistortPoints`` for equidistant) for the IPPE start and the Gauss-Newton steps
-use the full model.
+use the full model. In a tracked frame the start is instead the frame's camera pose (SQPnP over
+its verified quads, :func:`~.tracking.camera_pose`) composed with each marker's mapped pose:
+within the corner noise of the marker's own optimum, and it saves IPPE (a third of the solve).
 
 Covariance (the R of (7)): the corner pixels are modelled as independent with standard
 deviation ``sigma(e) = sqrt(sigma_px^2 + (sigma_edge_px / e)^2)`` per coordinate, e the marker's
