@@ -181,6 +181,7 @@ class BagWriter:
         if not self._open:
             return
         self._open = False
+        self._append = None                     # a late write goes to rosbags, which refuses it
         self._writer.close()
         if self._single_file:
             inner = self._dir / f"{self._dir.name}.mcap"
@@ -207,6 +208,9 @@ class _McapAppend:
     @classmethod
     def of(cls, writer: Any) -> "_McapAppend | None":
         try:
+            from importlib.metadata import version
+            if not version("rosbags").startswith("0.11."):   # the record layout tested
+                return None
             from rosbags.rosbag2.enums import CompressionMode
             from rosbags.rosbag2.storage_mcap import McapWriter, PendingChunk
         except ImportError:

@@ -26,7 +26,7 @@ never waits for detection (unless
 processed once ``image.imu_lag_samples`` newer ones and an image stamped after it have arrived
 and the images at or before it are out of detection (however late a loaded machine delivers
 and detects them; at the latest ``max_wait_for_detection`` after the sample came), so that the
-published odometry is that of the offline run; the IMU thread is held by none of it). Every callback only converts
+published odometry is that of the offline run; the IMU thread does not wait for any of it). Every callback only converts
 the message (:mod:`.feed`, :mod:`.conversions`) and feeds the shared
 :class:`~fiducial_ins_ros.pipeline.Pipeline`.
 
@@ -484,18 +484,22 @@ class EstimatorNode(Node):
         before it still in detection; or one that waited ``image.max_wait_for_detection`` since
         it arrived (the end of a replay, a camera that stopped, a worker far behind; counted as
         ``imu_wait_for_image_timeout`` or ``imu_wait_for_detection_timeout``). Nothing here
-        blocks: the thread goes on taking IMU messages from the subscription (a blocked thread
-        let its queue overflow on a loaded machine), and a detection result wakes it
-        (:meth:`_result_loop`). A pause of the IMU stream releases nothing: a publisher stalled
+        waits for detection: the thread goes on taking IMU messages from the subscription (a
+        thread that waited let its queue overflow on a loaded machine), and a detection result
+        wakes it (:meth:`_result_loop`); it only takes the image lock once per call, briefly. A pause of the IMU stream releases nothing: a publisher stalled
         for 0.3 s on a loaded machine did, and the samples passed images still on their way."""
         lag = self._imu_lag
         now = time.monotonic()
         shift = self.pipe.fusion.camera_shift()
         newest = self._newest_image_t + shift                  # on the IMU clock
+        # the oldest image in detection, on the IMU clock: a snapshot serves the whole call
+        # (images only leave detection, or join it newer than every sample here)
+        with self._cond:
+            oldest = min(self._in_detection, default=math.inf) + shift
         while lag:
             sample, arrived = lag[0]
             imaged = newest > sample.t
-            detecting = self._detecting_at_or_before(sample.t - shift)
+            detecting = oldest <= sample.t
             if now - arrived < self._max_wait:
                 if len(lag) <= self._imu_lag_n or not imaged or detecting:
                     return
@@ -505,12 +509,6 @@ class EstimatorNode(Node):
                 self.pipe.count_rejection("imu_wait_for_detection_timeout")
             lag.popleft()
             self._process_imu(sample, time.perf_counter())
-
-    def _detecting_at_or_before(self, t_cam: float) -> bool:
-        """An image stamped at or before ``t_cam`` (camera clock: images are held by their
-        camera stamp) is queued or in detection."""
-        with self._cond:
-            return bool(self._in_detection) and min(self._in_detection) <= t_cam
 
     def _process_imu(self, sample: ImuSample, t_cb: float) -> None:
         out = self.pipe.add_imu(sample)
@@ -813,7 +811,8 @@ class EstimatorNode(Node):
             self._imu_thread.join(timeout=2.0)
         self._worker.join(timeout=2.0)
         self._detector.close()
-        if self._imu_handle is not None and not self._imu_thread.is_alive():
+        if self._imu_handle is not None and not self._imu_thread.is_alive() \
+                and not self._worker.is_alive():   # the result thread triggers the wake too
             self._imu_handle.destroy_when_not_in_use()
             self._imu_wake.destroy_when_not_in_use()
             self._imu_handle = None

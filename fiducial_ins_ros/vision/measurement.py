@@ -174,7 +174,10 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     corners' :func:`normalized_points` when the caller has them already. ``start``: ``(R_CM
     (n, 3, 3), r_C (n, 3), has (n,) bool)``, Gauss-Newton starts that replace IPPE's where
     ``has`` (a tracked frame's: its camera pose composed with the map; IPPE is a third of the
-    solve); each marker's result depends only on its own start, never on the other rows."""
+    solve); each marker's result depends only on its own start, never on the other rows
+    (the start itself, a tracked frame's camera pose, comes from all of the frame's verified
+    quads: through the 0.05 px stop a marker's last digits depend a little on that pose,
+    deterministically)."""
     corners = np.ascontiguousarray(corners, np.float64).reshape(-1, 4, 2)
     sizes = np.asarray(sizes, float).reshape(-1)
     n = corners.shape[0]
@@ -922,11 +925,11 @@ class MarkerMeasurer:
             todo = [k for k, st in enumerate(status) if st == "ok"]
             if todo:
                 unref = np.concatenate(unrefined) if len(unrefined) > 1 else unrefined[0]
-                start = None
+                starts = None
                 if poses is not None and any(q is not None for q in poses):
-                    start = self._pose_starts(poses, frames, N)
+                    starts = self._pose_starts(poses, frames, corners, edge_len)
                 self._solve_rows(corners, edge_len, unref, todo, found_all, sol, status, has,
-                                 start)
+                                 starts)
                 sol[~np.array(has)] = np.nan
                 rejected = [k for k in todo if status[k] != "ok"]
                 if rejected:
@@ -935,9 +938,15 @@ class MarkerMeasurer:
         return [self._frame_packed(t, d, status, corners, sol, has, fr)
                 for t, d, fr in zip(ts, detections, frames)]
 
-    def _pose_starts(self, poses: Sequence[Any], frames: list, N: int) -> tuple:
+    def _pose_starts(self, poses: Sequence[Any], frames: list, corners: np.ndarray,
+                     edge_len: np.ndarray) -> tuple:
         """Gauss-Newton starts (R_CM (N, 3, 3), r_C (N, 3), has (N,)) of the batch's rows from
-        their frame's camera pose (None: no start) composed with each mapped marker's pose."""
+        their frame's camera pose (None: no start) composed with each mapped marker's pose.
+        A marker whose own corners the start reprojects worse than half a code cell (at most
+        3 px) starts from IPPE instead: a misplaced map entry (the frame's pose fits the others)
+        must be measured from its image, not from the map, or the filter's gate, predicting
+        from the same wrong entry, could not see it."""
+        N = corners.shape[0]
         R0, t0, has = np.full((N, 3, 3), np.nan), np.full((N, 3), np.nan), np.zeros(N, bool)
         for pose, (_, found, _, s0, n) in zip(poses, frames):
             idx = [j for j in range(n) if found[j] is not None] if pose is not None else ()
@@ -945,9 +954,15 @@ class MarkerMeasurer:
                 continue
             mapped = self._map_rows[[found[j][3] for j in idx]]
             rows = np.array(idx) + s0
-            R0[rows] = pose.R_CG @ mapped[:, 3:].reshape(-1, 3, 3)
-            t0[rows] = mapped[:, :3] @ pose.R_CG.T + pose.t_C
-            has[rows] = True
+            R = pose.R_CG @ mapped[:, 3:].reshape(-1, 3, 3)
+            t = mapped[:, :3] @ pose.R_CG.T + pose.t_C
+            X = _object_points(np.array([found[j][0] for j in idx], float))       # (m, 4, 3)
+            uv = self.camera.project((X @ R.transpose(0, 2, 1) + t[:, None]).reshape(-1, 3))
+            d2 = ((uv.reshape(-1, 4, 2) - corners[rows]) ** 2).sum(-1).mean(1)
+            limit = np.minimum(3.0, 0.5 * edge_len[rows].mean(1) / self.detector.cells)
+            near = d2 <= limit * limit                                 # NaN (behind): IPPE
+            R0[rows[near]], t0[rows[near]] = R[near], t[near]
+            has[rows[near]] = True
         return R0, t0, has
 
     def _screen(self, corners: np.ndarray, frames: list) -> tuple[np.ndarray, list[str], list]:

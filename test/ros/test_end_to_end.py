@@ -213,7 +213,8 @@ def _replay_equals(tmp_path, domain_id, probe, bag, offline, extra: list[str]) -
     # and an IMU sample may wait up to 5 s for the images before it (the most the parameter
     # allows) with room for 20 s of IMU in the subscription queue meanwhile: on a loaded machine
     # (a fresh clone's suite, numba compiling beside it) 1 s and the default 200 messages (2 s
-    # at this rate) lost 43 IMU messages while the IMU thread waited, and the odometry with them
+    # at this rate) lost 43 IMU messages while the IMU thread waited (it no longer waits for
+    # detection, session 9, but a busy thread can still fall behind), and the odometry with them
     est = start_node(EST, ["-p", "use_sim_time:=true", "-p", "image.max_wait_for_detection:=5.0",
                            "-p", "image.queue_size:=100", "-p", "imu_queue_depth:=2000", *extra],
                      domain_id, est_log)

@@ -299,3 +299,36 @@ def test_rows_of_a_frame_do_not_depend_on_its_rejected_detections():
     ids = ids[1:]
     assert mixed.status[:len(ids)] == clean.status == ["ok"] * len(ids)
     assert np.array_equal(mixed.sol[:len(ids)], clean.sol, equal_nan=True)
+
+
+def test_a_misplaced_map_entry_is_measured_from_its_image_not_from_the_map():
+    """A tracked frame starts each marker from the frame's camera pose composed with the map.
+    A map entry 8 cm off (the frame's pose fits the other markers) must not start there, where a
+    rejected Gauss-Newton step could leave it at the map's claim, which the filter's gate,
+    predicting from the same entry, cannot see: it starts from IPPE, and its measurement is the
+    one without any pose, bit for bit; the others still start from the pose."""
+    from dataclasses import replace as dc_replace
+
+    from fiducial_ins_ros.vision.packed import SOL
+    from fiducial_ins_ros.vision.tracking import CameraPose
+
+    cam = CameraModel.from_fov()
+    truth = MarkerMap.grid(3, 3, 0.5, 0.2)
+    D, r = DOWN, np.array([0.1, -0.05, 1.6])
+    ids, uv, _ = true_corners_px(truth, cam, D, r)
+    uv = uv + np.random.default_rng(4).normal(0.0, 0.3, uv.shape)
+    moved = int(ids[4])
+    markers = dict(truth.markers)
+    markers[moved] = dc_replace(markers[moved],
+                                r_G_iG=np.asarray(markers[moved].r_G_iG) + [0.08, 0.0, 0.0])
+    wrong = MarkerMap(truth.dictionary, truth.default_size, markers)
+    measurer = MarkerMeasurer(wrong, cam, RENDER_MEASUREMENT)
+    det = Detections(np.asarray(ids), uv, np.ones(len(ids), bool))
+    pose = CameraPose(0.0, D, -D @ r)                        # x_C = D (x_G - r)
+    with_pose = measurer.measure_many_packed([0.0], [det], [pose])[0]
+    without = measurer.measure_many_packed([0.0], [det])[0]
+    k = list(with_pose.ids).index(moved)
+    assert with_pose.status[k] == without.status[k] == "ok"
+    assert np.array_equal(with_pose.sol[k], without.sol[k])
+    others = [j for j in range(len(ids)) if j != k]
+    assert np.abs(with_pose.sol[others, SOL["r_C"]] - without.sol[others, SOL["r_C"]]).max() < 1e-4
