@@ -30,8 +30,9 @@ from .model import fill_markers
 from .state import ATT, N_STATE, POS
 
 __all__ = ["AVAILABLE", "FrameSolution", "GainStep", "cholesky_into", "cholesky",
-           "positive_definite", "positive_definite_blocks", "innovation_blocks", "block_nis", "gate_blocks", "gain_step", "kalman_update",
-           "sequential_update", "second_order_error", "finite_state", "frame_update"]
+           "positive_definite", "positive_definite_blocks", "innovation_blocks", "block_nis",
+           "gate_blocks", "gain_step", "kalman_update", "sequential_update", "second_order_error",
+           "finite_state", "frame_update"]
 
 
 class GainStep(NamedTuple):

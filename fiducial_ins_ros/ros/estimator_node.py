@@ -26,8 +26,8 @@ never waits for detection (unless
 processed once ``image.imu_lag_samples`` newer ones and an image stamped after it have arrived
 and the images at or before it are out of detection (however late a loaded machine delivers
 and detects them; at the latest ``max_wait_for_detection`` after the sample came), so that the
-published odometry is that of the offline run; the IMU thread does not wait for any of it). Every callback only converts
-the message (:mod:`.feed`, :mod:`.conversions`) and feeds the shared
+published odometry is that of the offline run; the IMU thread does not wait for any of it).
+Every callback only converts the message (:mod:`.feed`, :mod:`.conversions`) and feeds the shared
 :class:`~fiducial_ins_ros.pipeline.Pipeline`.
 
 Start-up: parameters (with ``extrinsics_from_tf``, the IMU and camera mountings from TF), the
