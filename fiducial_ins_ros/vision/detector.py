@@ -56,7 +56,7 @@ from .camera import CameraModel
 from .markers import MarkerMap
 
 __all__ = ["Detections", "DetectorConfig", "MarkerDetector", "aruco_dictionary",
-           "check_mono_image", "undistort_pixels"]
+           "check_mono_image", "undistort_pixels", "unit_square_homography"]
 
 
 def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
@@ -495,21 +495,10 @@ class MarkerDetector:
         n = quads.shape[0]
         pts = quads if not self.camera.is_distorted else \
             undistort_pixels(self.camera, quads.reshape(-1, 2)).reshape(n, 4, 2)
-        # the homography of the unit square onto the corners in closed form (Heckbert's
-        # square-to-quad; 8 x 8 solves per quad cost a tenth of a tracked frame), applied to
-        # the cell centres in unit-square coordinates
-        x0, x1, x2, x3 = pts[..., 0].T
-        y0, y1, y2, y3 = pts[..., 1].T
-        dx1, dx2, dx3 = x1 - x2, x3 - x2, x0 - x1 + x2 - x3
-        dy1, dy2, dy3 = y1 - y2, y3 - y2, y0 - y1 + y2 - y3
-        den = dx1 * dy2 - dx2 * dy1
-        det_ok = np.abs(den) > 1e-12 * (np.abs(dx1 * dy2) + np.abs(dx2 * dy1) + 1e-300)
-        den = np.where(det_ok, den, 1.0)
-        g, h = (dx3 * dy2 - dx2 * dy3) / den, (dx1 * dy3 - dx3 * dy1) / den
-        Hm = np.empty((n, 3, 3))
-        Hm[:, 0, 0], Hm[:, 0, 1], Hm[:, 0, 2] = x1 - x0 + g * x1, x3 - x0 + h * x3, x0
-        Hm[:, 1, 0], Hm[:, 1, 1], Hm[:, 1, 2] = y1 - y0 + g * y1, y3 - y0 + h * y3, y0
-        Hm[:, 2, 0], Hm[:, 2, 1], Hm[:, 2, 2] = g, h, 1.0
+        # the homography of the unit square onto the corners in closed form (8 x 8 solves per
+        # quad cost a tenth of a tracked frame), applied to the cell centres in unit-square
+        # coordinates
+        Hm, det_ok = unit_square_homography(pts)
         det_ok &= np.isfinite(Hm).reshape(n, 9).all(1)
         return self._cells_through(image, Hm), det_ok
 
@@ -733,6 +722,32 @@ def _minmax_dark(image: np.ndarray, k: int, min_contrast: float) -> np.ndarray:
 def _mean_edge(quads: np.ndarray) -> np.ndarray:
     """Mean edge length (n,) [px] of quads (n, 4, 2)."""
     return np.sqrt(((quads - quads.take(_NEXT, axis=1)) ** 2).sum(-1)).mean(1)
+
+
+def unit_square_homography(pts: np.ndarray, valid: np.ndarray | None = None
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """Heckbert's square-to-quad in closed form for n quads pts (n, 4, 2): the homographies
+    Hm (n, 3, 3), ``Hm[2, 2] = 1``, that map the unit square's (s, t, 1) (corner 0 at (0, 0),
+    1 at (1, 0), 2 at (1, 1), 3 at (0, 1)) onto the corners, and regular (n,): the quad has
+    one (and ``valid``, where given; the others are computed with a placeholder
+    denominator). The one implementation for the code check here and IPPE's first step
+    (:func:`.measurement.ippe_square`)."""
+    c0, c1, c2, c3 = pts[:, 0], pts[:, 1], pts[:, 2], pts[:, 3]             # (n, 2) each
+    d1, d2, d3 = c1 - c2, c3 - c2, c0 - c1 + c2 - c3                          # (dx_i, dy_i)
+    dx1, dy1, dx2, dy2, dx3, dy3 = d1[:, 0], d1[:, 1], d2[:, 0], d2[:, 1], d3[:, 0], d3[:, 1]
+    a, b = dx1 * dy2, dx2 * dy1
+    den = a - b
+    regular = np.abs(den) > 1e-12 * (np.abs(a) + np.abs(b) + 1e-300)
+    if valid is not None:
+        regular &= valid
+    den = np.where(regular, den, 1.0)
+    g, h = (dx3 * dy2 - dx2 * dy3) / den, (dx1 * dy3 - dx3 * dy1) / den
+    Hm = np.empty((pts.shape[0], 3, 3))
+    Hm[:, :2, 0] = c1 - c0 + g[:, None] * c1
+    Hm[:, :2, 1] = c3 - c0 + h[:, None] * c3
+    Hm[:, :2, 2] = c0
+    Hm[:, 2, 0], Hm[:, 2, 1], Hm[:, 2, 2] = g, h, 1.0
+    return Hm, regular
 
 
 def _close_pairs(c: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:

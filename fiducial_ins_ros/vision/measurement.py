@@ -57,7 +57,8 @@ import numpy as np
 from ..core.measurements import UNIT_CORNERS, MarkerFrame
 from ..errors import ConfigError, InputRejected
 from .camera import CameraModel
-from .detector import Detections, DetectorConfig, MarkerDetector, undistort_pixels
+from .detector import (Detections, DetectorConfig, MarkerDetector, undistort_pixels,
+                       unit_square_homography)
 from .markers import MarkerMap
 from .packed import (_NO_CORNERS, ACCEPTED_ONLY, SOL, SOL_COLUMNS, FrameReport, MarkerResult,
                      PackedFrame, unpack_frame)
@@ -128,8 +129,10 @@ _GN_TOL_PX = 5e-2
 sixth of the lowest real corner noise (0.3-1 px), and the step after one of under 0.05 px is
 smaller still (the error falls quadratically from IPPE's start), so stopping there moves r_C
 by a few thousandths of its sigma (bench_tracking's tracked markers: 99th percentile 0.002,
-at most 0.05 of sigma_px 0.2's R_C, against fully converged); at 0.01 px one marker of a
-frame's ~5 nearly always took a second step (1.9 steps a frame against 1.05)."""
+at most 0.05 of sigma_px 0.2's R_C, against fully converged; tagslam_test_16's 1471 real
+detections at sigma_px 0.5: median 2.5e-5, 99th percentile 0.021, at most 0.053 of sigma,
+against 0.0067 and 0.021 at 0.01 px); at 0.01 px one marker of a frame's ~5 nearly always
+took a second step (1.9 steps a frame against 1.05)."""
 
 
 class MarkerSolutions(NamedTuple):
@@ -203,8 +206,8 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
 
 def _refine_all(camera: CameraModel, corners: np.ndarray, sizes: np.ndarray, sig: np.ndarray,
                 iterations: int, R_CM: np.ndarray, r_C: np.ndarray) -> MarkerSolutions:
-    """:func:`solve_marker_positions` where IPPE solved every marker (R_CM, r_C): the
-    Gauss-Newton steps and the covariance without index bookkeeping."""
+    """:func:`solve_marker_positions` where every marker has a start (R_CM, r_C: IPPE's or the
+    given ones): the Gauss-Newton steps and the covariance without index bookkeeping."""
     n = corners.shape[0]
     R, t, J, err = _gauss_newton(camera, R_CM, r_C, _object_points(sizes),
                                  corners.reshape(-1, 8), iterations)
@@ -473,18 +476,13 @@ def _square_homography(xn: np.ndarray, finite: np.ndarray) -> tuple:
     square to the image there, and which squares have one (``finite`` and a regular H). The
     u and v halves of each step are one operation on (n, 2) columns (the same numbers as one
     per coordinate)."""
-    c0, c1, c2, c3 = xn[:, 0], xn[:, 1], xn[:, 2], xn[:, 3]                 # (n, 2) each
-    # H from the unit square (s, t) in [0, 1]^2 to the four points, in closed form (Heckbert's
-    # square-to-quad), then composed with (x, y) = (2 s - 1, 1 - 2 t) for the +-1 square
-    d1, d2, d3 = c1 - c2, c3 - c2, c0 - c1 + c2 - c3          # (dx_i, dy_i)
-    dx1, dy1, dx2, dy2, dx3, dy3 = d1[:, 0], d1[:, 1], d2[:, 0], d2[:, 1], d3[:, 0], d3[:, 1]
-    a, b = dx1 * dy2, dx2 * dy1
-    den = a - b
-    solvable = finite & (np.abs(den) > 1e-12 * (np.abs(a) + np.abs(b) + 1e-300))
-    den = np.where(solvable, den, 1.0)
-    g, h = (dx3 * dy2 - dx2 * dy3) / den, (dx1 * dy3 - dx3 * dy1) / den
-    hg = c1 - c0 + g[:, None] * c1                            # (h00, h10)
-    hh = c3 - c0 + h[:, None] * c3                            # (h01, h11)
+    # H from the unit square (s, t) in [0, 1]^2 to the four points
+    # (:func:`~.detector.unit_square_homography`), then composed with (x, y) = (2 s - 1,
+    # 1 - 2 t) for the +-1 square
+    Hsq, solvable = unit_square_homography(xn, finite)
+    c0 = xn[:, 0]
+    g, h = Hsq[:, 2, 0], Hsq[:, 2, 1]
+    hg, hh = Hsq[:, :2, 0], Hsq[:, :2, 1]                    # (h00, h10), (h01, h11)
     # H_sq @ [[1/2, 0, 1/2], [0, -1/2, 1/2], [0, 0, 1]], scaled to H[2, 2] = 1
     k = 1.0 / (0.5 * (g + h) + 1.0)
     kc = k[:, None]
