@@ -156,6 +156,16 @@ class CameraModel:
         uv[:, 1] = fy * yd + cy
         return uv
 
+    def project_columns(self, p_C: np.ndarray) -> np.ndarray:
+        """:meth:`project` of points as columns: pixels (2, m) of ``p_C`` (3, m), the same
+        numbers (a pinhole without skew divides the rows in place of transposing them)."""
+        p = np.asarray(p_C, dtype=float)
+        if self._distorted or self._intrinsics[4]:
+            return self.project(p.T).T
+        z = p[2]
+        return p[:2] / np.where(z > 1e-9, z, np.nan) * self._focal[:, None] \
+            + self._centre[:, None]
+
     def distort_normalized(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         D = self.D
         if not self.is_distorted:

@@ -239,10 +239,7 @@ def predict_quads(camera: CameraModel, table: MarkerTable, poses: Sequence[Camer
         -math.cos(math.radians(max_view_angle_deg)) * rng
     near = np.flatnonzero(facing & (z > 1e-3))
     zn = z[near]
-    if camera.is_distorted or camera.intrinsics[4]:
-        c_uv = camera.project(cT[:, near].T).T
-    else:
-        c_uv = cT[:2, near] / zn * camera._focal[:, None] + camera._centre[:, None]
+    c_uv = camera.project_columns(cT[:, near])
     reach = table.radius[near] / zn * max(camera.fx, camera.fy)
     size = np.array([camera.width, camera.height], float)
     k = near[_all((c_uv > -reach) & (c_uv < size[:, None] + reach), 0)]
