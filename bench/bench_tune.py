@@ -31,7 +31,9 @@ def _row(name: str, dur: float, profile: str, r: T.TuneResult, wall: float) -> s
     return (f"| {name}, {profile}, {dur:g} s (3 s still) | {still} "
             f"| {a['imu.gyro_noise_density']:.3g} ({n.gyro_noise_density:.3g}) "
             f"| {a['imu.accel_noise_density']:.3g} ({n.accel_noise_density:.3g}) "
-            f"| {1e3 * a['camera.time_offset']:.2f} "
+            f"| {1e3 * a['camera.time_offset']:.2f}, " + (
+                f"online (prior sigma {1e3 * a['camera.time_offset_sigma']:.1f})"
+                if a["camera.estimate_time_offset"] else "held") + " "
             f"| {a['vision.sigma_px']:.3g} + {a['vision.sigma_edge_px']:.3g}/e "
             f"| {1e3 * a['map.position_sigma']:.3g} "
             f"| {e0.nis_per_dof:.2f} -> {e1.nis_per_dof:.2f} | {e0.nees:.0f} -> {e1.nees:.1f} "
@@ -67,7 +69,8 @@ def main() -> str:
                              f"{wall:.0f} s in 2 local processes; the same answer to the last "
                              f"bit: {'yes' if same else 'NO'}.")
     head = ("| bag | Allan, still: gyro / accel | gyro density [rad/s/sqrt(Hz)] (truth, white) "
-            "| accel density [m/s^2/sqrt(Hz)] (truth, white) | time offset [ms] (truth -20) "
+            "| accel density [m/s^2/sqrt(Hz)] (truth, white) | time offset [ms] (truth -20), "
+            "how the file has the filter treat it "
             "| corner model [px] | map sigma [mm] (truth: ideal 0, realistic 2) "
             "| NIS per dof before -> after | position NEES (3) before -> after | filter runs |\n"
             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")

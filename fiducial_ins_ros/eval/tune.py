@@ -38,6 +38,14 @@ steps gains less than 3.84 (chi-square 1 dof, 95 %). Then one more batch probes 
 interval; a density the innovations cannot pin within a factor of 2 keeps its
 start (Allan's, or the params') and says so in the params file.
 
+**How the file treats t_d** (:func:`time_offset_mode`): held at the value found where its 95 %
+interval moves the markers (the bag's RMS speed times the half width) by less than the tuned
+filter's own position sigma; otherwise the file sets ``camera.estimate_time_offset`` with the
+value found as the online estimate's prior (sigma: the half width, at least
+``TIME_OFFSET_SIGMA_FLOOR``), because the likelihood's interval along t_d understates what the
+bag leaves open (the gate makes the objective ragged there). "After" is evaluated as the file
+has the filter run.
+
 Also tuned: ``map.position_sigma`` (log scale from 10 um; an exact map ends at the floor). Not
 tuned: the bias random walks (a short bag cannot see them; the Allan fit reports them from a
 still segment of 30 s or more), the gate, the initial sigmas (the params' as given). The filter
@@ -58,7 +66,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from ..core.measurements import ImuSample, MarkerFrame
-from ..core.state import POS
+from ..core.state import POS, VEL
 from ..errors import BagError, ConfigError, InputRejected
 
 __all__ = ["allan_deviation", "AllanFit", "fit_allan", "still_segments", "ImuNoiseFit",
@@ -81,8 +89,16 @@ MIN_STILL_S = 2.0
 #: shortest still segment [s] whose Allan deviation is read for the bias random walk
 MIN_STILL_RANDOM_WALK_S = 30.0
 
+#: least prior sigma [s] of t_d where the written file has the filter estimate it: what one
+#: bag's likelihood was wrong by (the figure-eight's ideal bag: 1.7 ms, see
+#: :func:`time_offset_mode`); also about what an auto-exposure camera's stamp moves by, its
+#: exposure's mid-point shifting by half the change of a 5-20 ms exposure
+TIME_OFFSET_SIGMA_FLOOR = 0.002
+
+#: the keys the written params file sets (the last two: how the filter treats t_d)
 TUNED_KEYS = ("imu.accel_noise_density", "imu.gyro_noise_density", "vision.sigma_px",
-              "vision.sigma_edge_px", "map.position_sigma", "camera.time_offset")
+              "vision.sigma_edge_px", "map.position_sigma", "camera.time_offset",
+              "camera.estimate_time_offset", "camera.time_offset_sigma")
 
 
 # ---- Allan deviation -------------------------------------------------------------------------
@@ -376,6 +392,9 @@ class Evaluation:
     nees: float = math.nan
     nees_n: int = 0
     recoveries: int = 0
+    rmse: float = math.nan            # position RMSE [m] against the truth (NaN without)
+    speed_rms: float = math.nan       # the output's RMS speed [m/s] (with ``nees``)
+    position_sigma: float = math.nan  # the output's median position sigma [m] (with ``nees``)
 
     @property
     def nis_per_dof(self) -> float:
@@ -396,10 +415,14 @@ def candidate_values(values: Mapping[str, Any], candidate: Mapping[str, float]) 
 
 
 def evaluate(data: TuneData, candidate: Mapping[str, float], nees: bool = False,
-             recovery: bool = False) -> Evaluation:
+             recovery: bool = False, time_offset_sigma: float | None = None) -> Evaluation:
     """The filter over ``data`` with ``candidate`` (:func:`candidate_values`), scored (module
     docstring). A module-level function of picklable arguments: the job the tuner distributes.
 
+    ``nees``: also the statistics of the filter's output against the truth (NEES, RMSE) and its
+    own (speed, position sigma). ``time_offset_sigma``: the filter estimates t_d online from
+    the candidate's ``camera.time_offset`` with this prior sigma [s], as a params file with
+    ``camera.estimate_time_offset`` runs it; None: t_d held at the candidate's (the search).
     ``recovery`` False (the default here): without the divergence monitor's bias inflations and
     restarts, which are discrete events that made the objective jump by hundreds between time
     offsets 0.5 ms apart (a 20 s figure-eight) where the filter itself is smooth in them."""
@@ -408,10 +431,11 @@ def evaluate(data: TuneData, candidate: Mapping[str, float], nees: bool = False,
     from ..vision.corner_noise import scaled_corner_variance
 
     # scored on the position measurement (7) whatever the user's update.measurement: the
-    # parameters tuned (IMU densities, corner and map sigma, time offset) are those of both
-    # modes; the time offset is a candidate here, so the filter holds it fixed
+    # parameters tuned (IMU densities, corner and map sigma, time offset) are those of both modes
     values = {**candidate_values(data.values, candidate), "update.measurement": "position",
-              "camera.estimate_time_offset": False}
+              "camera.estimate_time_offset": time_offset_sigma is not None}
+    if time_offset_sigma is not None:
+        values["camera.time_offset_sigma"] = float(time_offset_sigma)
     cfg = PipelineConfig.from_params(values).estimator
     est = FusionEstimator(cfg, recovery=recovery)
     k2 = float(candidate.get("corner_scale", 1.0)) ** 2
@@ -432,33 +456,43 @@ def evaluate(data: TuneData, candidate: Mapping[str, float], nees: bool = False,
         return fu
 
     ekf.update = scored_update
-    want_nees = nees and data.truth_t is not None
-    ts, rs, Ps = [], [], []
+    outputs = []
     for e in data.events:
         if isinstance(e, ImuSample):
             out = est.add_imu(e)
-            if want_nees and out is not None and out.t >= data.score_from:
-                ts.append(out.t)
-                rs.append(out.x[POS])
-                Ps.append(out.P[POS, POS])
+            if nees and out is not None and out.t >= data.score_from:
+                outputs.append(out)
         else:
             est.add_markers(scaled_corner_variance(e, k2))
     ekf.update = ekf_update
-    nees_mean, nees_n = math.nan, 0
-    if ts:
-        t = np.array(ts)
-        inside = (t >= data.truth_t[0]) & (t <= data.truth_t[-1])
-        if inside.any():
-            truth = np.column_stack([np.interp(t[inside], data.truth_t, data.truth_r[:, k])
-                                     for k in range(3)])
-            err = np.array(rs)[inside] - truth
-            P = np.array(Ps)[inside]
-            nees_v = np.einsum("ni,ni->n", err, np.linalg.solve(P, err[:, :, None])[:, :, 0])
-            nees_mean, nees_n = float(nees_v.mean()), int(inside.sum())
     obj = score["obj"] if score["n"] else math.inf
     return Evaluation(obj, score["n"], score["acc"], score["gated"], score["nis"],
-                      3 * score["acc"], nees_mean, nees_n,
-                      int(est.all_counters().get("recoveries", 0)))
+                      3 * score["acc"], recoveries=int(est.all_counters().get("recoveries", 0)),
+                      **_output_statistics(data, outputs))
+
+
+def _output_statistics(data: TuneData, outputs: list) -> dict[str, Any]:
+    """The filter's outputs' RMS speed and median position sigma, and against the truth (where
+    the bag has it) the position NEES (3 dof) and RMSE: :class:`Evaluation`'s fields."""
+    if not outputs:
+        return {}
+    t = np.array([o.t for o in outputs])
+    r = np.array([o.x[POS] for o in outputs])
+    P = np.array([o.P[POS, POS] for o in outputs])
+    v = np.array([o.x[VEL] for o in outputs])
+    out = {"speed_rms": float(np.sqrt(np.mean(np.sum(v ** 2, axis=1)))),
+           "position_sigma": float(np.median(np.sqrt(np.trace(P, axis1=1, axis2=2) / 3.0)))}
+    if data.truth_t is None:
+        return out
+    inside = (t >= data.truth_t[0]) & (t <= data.truth_t[-1])
+    if inside.any():
+        truth = np.column_stack([np.interp(t[inside], data.truth_t, data.truth_r[:, k])
+                                 for k in range(3)])
+        err = r[inside] - truth
+        nees_v = np.einsum("ni,ni->n", err, np.linalg.solve(P[inside], err[:, :, None])[:, :, 0])
+        out.update(nees=float(nees_v.mean()), nees_n=int(inside.sum()),
+                   rmse=float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))))
+    return out
 
 
 def _score_frame(frame: MarkerFrame, fu: Any, x: np.ndarray, P: np.ndarray, cfg: Any,
@@ -722,14 +756,55 @@ def tune(bag: str | Path, values: Mapping[str, Any], remap: Mapping[str, str] | 
                 how[p.key] = (f"maximum likelihood of the innovations, 95 % within "
                               f"+-{1e3 * w:.2f} ms" if math.isfinite(w) else
                               "maximum likelihood of the innovations")
-    ev_before = evaluate(data, {}, nees=True)
-    ev_after = evaluate(data, final, nees=True)
+    user_sigma = (float(data.values["camera.time_offset_sigma"])
+                  if data.values.get("camera.estimate_time_offset") else None)
+    ev_before = evaluate(data, {}, nees=True, time_offset_sigma=user_sigma)
+    sigma, how_td = time_offset_mode(res.half_width.get("camera.time_offset", math.inf),
+                                     evaluate(data, final, nees=True), user_sigma)
+    ev_after = evaluate(data, final, nees=True, time_offset_sigma=sigma)
     before = {k: data.values[k] for k in TUNED_KEYS}
     after = candidate_values(data.values, final)
+    after["camera.estimate_time_offset"] = sigma is not None
+    if sigma is not None:
+        after["camera.time_offset_sigma"] = sigma
+        log(f"t_d: {how_td}")
     after = {k: after[k] for k in TUNED_KEYS}
     how["vision.sigma_px"] = how["vision.sigma_edge_px"] = (
         f"corner model scaled x{final['corner_scale']:.3f}: " + how.pop("corner_scale"))
+    how["camera.estimate_time_offset"] = how_td
+    how["camera.time_offset_sigma"] = ("the online estimate's prior sigma (above)"
+                                       if sigma is not None else "not used (t_d held)")
     return TuneResult(allan, res, before, after, ev_before, ev_after, how, data, where)
+
+
+def time_offset_mode(half_width: float, held: Evaluation, user_sigma: float | None
+                     ) -> tuple[float | None, str]:
+    """Whether the written file holds t_d at the value found or has the filter estimate it
+    online from there: the prior sigma [s] (None: held) and why.
+
+    The likelihood's 95 % half width of t_d (``half_width`` [s]) understates what a bag leaves
+    open: the filter's gate decisions change with t_d, so the objective is ragged along it (on
+    the figure-eight's ideal bag it steps by ~20 where one marker changes sides of the gate), and
+    the figure-eight's ideal bag put t_d 1.7 ms off at a half width of 0.48 ms. A t_d held that
+    far off is a bias the covariance does not hold (position NEES 632 there). Where the markers
+    move by more than the filter's own position sigma over that half width (speed times half
+    width, from the ``held`` evaluation: t_d matters), the file has the filter estimate t_d,
+    with a prior sigma of the half width and at least ``TIME_OFFSET_SIGMA_FLOOR``. A user's own
+    online estimate (``user_sigma``) stays on with its sigma."""
+    moved = held.speed_rms * half_width
+    if not (moved <= held.position_sigma):          # NaN and inf included: not shown held
+        sigma = max(half_width, TIME_OFFSET_SIGMA_FLOOR) if math.isfinite(half_width) \
+            else max(user_sigma or 0.0, TIME_OFFSET_SIGMA_FLOOR)
+        return sigma, (f"estimated online: over t_d's 95 % interval (+-{1e3 * half_width:.2f} "
+                       f"ms) the markers move {1e3 * moved:.2f} mm at the bag's "
+                       f"{held.speed_rms:.2f} m/s RMS speed, more than the filter's position "
+                       f"sigma ({1e3 * held.position_sigma:.3f} mm): the value found is the "
+                       f"prior, with sigma {1e3 * sigma:.1f} ms")
+    if user_sigma is not None:
+        return user_sigma, "estimated online, as your params have it (the value found is the prior)"
+    return None, (f"held: over t_d's 95 % interval (+-{1e3 * half_width:.2f} ms) the markers "
+                  f"move {1e3 * moved:.3f} mm at the bag's {held.speed_rms:.2f} m/s RMS speed, "
+                  f"within the filter's position sigma ({1e3 * held.position_sigma:.3f} mm)")
 
 
 def params_file_text(result: TuneResult, user_values: Mapping[str, Any], bag: str,

@@ -96,6 +96,9 @@ def test_tune_recovers_densities_and_time_offset(data, tuned):
     assert after["imu.gyro_noise_density"] == pytest.approx(TRUE_GYRO, rel=0.3)
     assert after["imu.accel_noise_density"] == pytest.approx(TRUE_ACCEL, rel=0.3)
     assert abs(after["camera.time_offset"] + DELAY) < 1e-3
+    # fast turns pin t_d: the file holds it (time_offset_mode), and says why
+    assert after["camera.estimate_time_offset"] is False
+    assert tuned.how["camera.estimate_time_offset"].startswith("held")
     # the tuned filter is consistent on the innovations, the defaults' was not
     assert tuned.eval_before.nis_per_dof < 0.5
     assert 0.5 < tuned.eval_after.nis_per_dof < 2.0
@@ -227,3 +230,26 @@ def test_tune_scores_the_position_measurement_whatever_the_update_mode(data):
     a, b, c = T.evaluate(position, {}), T.evaluate(corners, {}), T.evaluate(estimating, {})
     assert a.accepted > 1000 and a.objective == b.objective and a.nis == b.nis and a.dof == b.dof
     assert c.objective == a.objective and c.nis == a.nis
+
+
+def _held(speed: float, sigma: float) -> T.Evaluation:
+    return T.Evaluation(0.0, 1, 1, 0, 3.0, 3, speed_rms=speed, position_sigma=sigma)
+
+
+def test_time_offset_mode_estimates_t_d_online_where_its_interval_matters():
+    """The figure-eight's ideal bag (BENCHMARKS): 1 m/s, position sigma 0.07 mm, t_d's half
+    width 0.48 ms (it was 1.7 ms off): online, from the value found, sigma at least 2 ms."""
+    sigma, how = T.time_offset_mode(4.8e-4, _held(1.0, 7e-5), None)
+    assert sigma == T.TIME_OFFSET_SIGMA_FLOOR and how.startswith("estimated online")
+    sigma, _ = T.time_offset_mode(5e-3, _held(1.0, 7e-5), None)
+    assert sigma == 5e-3                              # a wider interval is its own prior
+    # the aggressive bag: 2.2 m/s over +-0.03 ms moves the markers less than the sigma: held
+    sigma, how = T.time_offset_mode(3e-5, _held(2.2, 9e-5), None)
+    assert sigma is None and how.startswith("held")
+    # the user's own online estimate stays on with their sigma
+    assert T.time_offset_mode(3e-5, _held(2.2, 9e-5), 0.01)[0] == 0.01
+    # not identified (no curvature) or no output to judge by: online
+    assert T.time_offset_mode(math.inf, _held(2.2, 9e-5), None)[0] == T.TIME_OFFSET_SIGMA_FLOOR
+    assert T.time_offset_mode(math.inf, _held(2.2, 9e-5), 0.05)[0] == 0.05
+    no_output = T.Evaluation(0.0, 0, 0, 0, 0.0, 0)
+    assert T.time_offset_mode(3e-5, no_output, None)[0] == T.TIME_OFFSET_SIGMA_FLOOR
