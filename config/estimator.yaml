@@ -46,9 +46,9 @@ fiducial_ins:
       # Estimate t_d online (a 16th, calibration state beside the 15; time_offset is then its
       # prior), for a camera whose stamps are suspect. Rotation makes it observable: within
       # 1 ms in a few seconds of aggressive flight; after 14 s of a 1 m/s figure-eight its
-      # sigma is still 3-4 ms; hovering, it stays near its prior (README). Each image then
-      # waits time_offset_rate_window for the IMU, which costs the real-time output some
-      # accuracy in fast flight. Default false.
+      # sigma is still 3-4 ms; hovering, it stays near its prior (README). Each image's update
+      # then waits time_offset_rate_window for the IMU; the output meanwhile has the waiting
+      # images applied ahead (core/preview.py). Default false.
       estimate_time_offset: false
       # Prior 1-sigma of t_d when it is estimated. Range [1e-06, 0.5]. Default 0.02.
       time_offset_sigma: 0.02

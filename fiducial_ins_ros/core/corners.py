@@ -184,14 +184,18 @@ __all__ = ["UNIT_CORNERS", "MIN_DEPTH", "has_corners", "corner_points", "corners
 
 
 def corner_rates(x: np.ndarray, r_G_iG: np.ndarray, R_GM: np.ndarray, size: np.ndarray,
-                 D_CB: np.ndarray, r_B_CB: np.ndarray, omega_B: np.ndarray) -> np.ndarray:
-    """``dh/dt (q, 8)``: how fast the corners of q markers move in the image as the body moves
-    (velocity of the state, body rate ``omega_B``): ``Pi_k dp_C^k/dt`` with
-    :func:`.time_offset.point_rates` (the column for the time offset t_d)."""
+                 D_CB: np.ndarray, r_B_CB: np.ndarray, omega_B: np.ndarray | None,
+                 point_rate: np.ndarray | None = None) -> np.ndarray:
+    """``dh/dt (q, 8)``: how fast the corners of q markers move in the image as the body moves:
+    ``Pi_k dp_C^k/dt``, with dp_C/dt from the body rate ``omega_B``
+    (:func:`.time_offset.point_rates`: the column for the time offset t_d), or, given
+    ``point_rate`` (3,), that rate for every corner (the translation's part,
+    :attr:`.time_offset.Motion.v_rate`)."""
     q = np.asarray(r_G_iG).reshape(-1, 3).shape[0]
     P_G = corners_G(np.asarray(r_G_iG, float).reshape(-1, 3), R_GM, size).reshape(-1, 3)
     p_C = linearize_markers(x, P_G, D_CB, r_B_CB)[0]
-    dp = point_rates(x, P_G, D_CB, omega_B)
+    dp = (point_rates(x, P_G, D_CB, omega_B) if point_rate is None
+          else np.broadcast_to(np.asarray(point_rate, float), p_C.shape))
     z = p_C[:, 2]
     iz = np.divide(1.0, z, out=np.full(z.shape, np.nan), where=z > MIN_DEPTH)
     rates = np.stack(pinhole_rate(p_C[:, 0] * iz, p_C[:, 1] * iz, iz, dp[:, 0], dp[:, 1],

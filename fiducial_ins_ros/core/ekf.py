@@ -46,7 +46,8 @@ from .model import SINGULARITY_COS, linearize_markers
 from .predict_kernel import predict_step
 from .rotations import wrap_angle
 from .state import ATT, BIAS_ACC, BIAS_GYR, N_STATE, VEL
-from .time_offset import TimeOffset, augmented, point_rates, split
+from .time_offset import (Motion, TimeOffset, augmented, point_rates, split, translation_noise,
+                          translation_rate)
 from .update_kernel import (FrameSolution, GainStep, finite_state_c, frame_update,
                             gate_blocks_c, innovation_blocks_c, kalman_update_c,
                             positive_definite_blocks_c, positive_definite_c, sequential_update_c)
@@ -357,10 +358,10 @@ class Ekf:
             results[i] = r
         return FrameUpdate(frame.t, tuple(results))  # type: ignore[arg-type]
 
-    def motion(self, frame: MarkerFrame, rate: np.ndarray | None = None
-               ) -> tuple[np.ndarray, float] | None:
-        """With t_d estimated: (the bias-corrected body rate for its Jacobian, the offset s the
-        frame's stamp was moved by) at the current state, as :meth:`update` takes them; None
+    def motion(self, frame: MarkerFrame, rate: np.ndarray | None = None) -> Motion | None:
+        """With t_d estimated: the :class:`~.time_offset.Motion` at the current state (the
+        bias-corrected body rate for its Jacobian, the offset s the frame's stamp was moved by,
+        the translation's rate and t_d's variance), as :meth:`update` takes it; None
         otherwise. What watches an update (:mod:`.policy`) asks for it at the prior, with the
         same ``rate``, to judge the frame as the update did (:func:`position_innovations`)."""
         if self.time_offset is None:
@@ -368,7 +369,8 @@ class Ekf:
         if rate is None:                        # the last reading (none yet: at rest)
             rate = self._u_last[3:6] if self._u_last is not None else (0.0, 0.0, 0.0)
         w = np.asarray(rate, float) - self.x[BIAS_GYR]
-        return w, float(frame.time_offset)
+        return Motion(w, float(frame.time_offset), translation_rate(self.x, self._D_CB),
+                      float(self.time_offset.var))
 
     def _working_state(self) -> tuple[np.ndarray, np.ndarray, int]:
         """``(x, P, n_est)`` an update works on: the 15 navigation states, or with t_d appended
@@ -406,6 +408,8 @@ class Ekf:
                ) -> FrameSolution:
         x, P, n_est = self._working_state()
         Hd, Y = time_offset_column(self.x, r_G, self._D_CB, motion, Y)
+        if motion is not None:
+            Rm = Rm + translation_noise(motion)
         return FrameSolution(*frame_update(x, P, Y, r_G, Rm, self._D_CB, self._c_C, self._gate,
                                            self._max_iterations, self._sequential, Hd, n_est))
 
@@ -473,8 +477,8 @@ class Ekf:
         args = (*markers, self._D_CB, self._r_B_CB, self._c_C)
         if motion is None:
             return lambda x: linearize_corners(x, *args)
-        col = corner_rates(self.x, *markers, self._D_CB, self._r_B_CB, motion[0])
-        s = motion[1]
+        col = corner_rates(self.x, *markers, self._D_CB, self._r_B_CB, motion.omega)
+        s = motion.s
 
         def lin(x):
             h, H, J_m = linearize_corners(x[:N_STATE], *args)
@@ -492,7 +496,8 @@ class Ekf:
         x, P, _ = self._working_state()
         model = self._corner_model((r_G, R_GM, size), motion)
         h, H, J_m = model(x)
-        R = corner_noise(C, J_m, self.config.map_position_sigma)
+        R_td = self._translation_noise((r_G, R_GM, size), motion)
+        R = corner_noise(C, J_m, self.config.map_position_sigma) + R_td
         nu = y - h                                                                    # (3)
         S_blocks = innovation_blocks_c(H, P, R)
         nis, keep = gate_blocks_c(S_blocks, nu, self._gate_8)                         # (4)
@@ -504,14 +509,25 @@ class Ekf:
         if keep.any():
             if not keep.all():
                 y, C, h, H, R = y[keep], C[keep], h[keep], H[keep], R[keep]
+                R_td = R_td[keep] if motion is not None else R_td
                 model = self._corner_model((r_G[keep], R_GM[keep], size[keep]), motion)
-            step = self._apply_corners(y, C, model, h, H, R)
+            step = self._apply_corners(y, C, model, h, H, R, R_td)
             self._accept(step.x, step.P, step.ok, valid, results)
         return results
 
-    def _apply_corners(self, y, C, lin, h, H, R) -> GainStep:
+    def _translation_noise(self, markers, motion) -> np.ndarray | float:
+        """What t_d's uncertainty adds to the corners' R through the translation, ``var(t_d)
+        r r^T`` per marker (q, 8, 8), r its corners' rate from the velocity
+        (:func:`.time_offset.translation_noise` for positions); 0 without t_d."""
+        if motion is None:
+            return 0.0
+        r = corner_rates(self.x, *markers, self._D_CB, self._r_B_CB, None, motion.v_rate)
+        return motion.var * (r[:, :, None] * r[:, None, :])
+
+    def _apply_corners(self, y, C, lin, h, H, R, R_td=0.0) -> GainStep:
         """Steps (5)-(7) for the kept corner measurements y (q, 8) with noise C (q, 8, 8),
-        modelled by ``lin`` (:meth:`_corner_model`), linearised at the prior as h, H, R.
+        modelled by ``lin`` (:meth:`_corner_model`), linearised at the prior as h, H, R
+        (``R_td``: t_d's part of R, :meth:`_translation_noise`, kept as relinearised).
 
         Applied marker after marker about one linearisation (:func:`.update_kernel.
         sequential_update`: the stacked result, R being block diagonal, at a fraction of one
@@ -530,7 +546,8 @@ class Ekf:
             x_lin, h, H = step.x, h2, H2
             nu = y - h - H @ (x - x_lin)                        # the innovation about the prior
             step = sequential_update_c(x, P, H.reshape(-1, n), nu.ravel(),
-                                       corner_noise(C, J2, self.config.map_position_sigma), n_est)
+                                       corner_noise(C, J2, self.config.map_position_sigma) + R_td,
+                                       n_est)
             iterations += 1
         if iterations > 1:
             self.counters["update_iterated"] += 1
@@ -589,14 +606,14 @@ def time_offset_column(x: np.ndarray, r_G: np.ndarray, D_CB: np.ndarray, motion,
                        Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(Hd (q, 3), Y + Hd s)``: measurement (7)'s column for t_d of the markers mapped at r_G
     (q, 3) seen from the navigation state x (15,) (:func:`.time_offset.point_rates` at the
-    bias-corrected rate of ``motion = (omega, s)``, :meth:`Ekf.motion`), and the measurements
+    bias-corrected rate of ``motion``, :meth:`Ekf.motion`), and the measurements
     Y (q, 3) shifted by it, so that with t_d appended to the state marker j predicts
     ``h_j + Hd_j t_d`` against ``y_j + Hd_j s`` (:func:`.update_kernel._kept_system`):
     innovation ``y - h - Hd (t_d - s)``. No motion (t_d not estimated): no column, Y as it is."""
     if motion is None:
         return _NO_HD, Y
-    Hd = point_rates(x, r_G, D_CB, motion[0])
-    return Hd, Y + Hd * motion[1]
+    Hd = point_rates(x, r_G, D_CB, motion.omega)
+    return Hd, Y + Hd * motion.s
 
 
 def position_innovations(x: np.ndarray, P: np.ndarray, observations, D_CB: np.ndarray,
@@ -628,8 +645,10 @@ def position_innovations(x: np.ndarray, P: np.ndarray, observations, D_CB: np.nd
     if n > N_STATE:
         H = np.concatenate((H, Hd[:, :, None]), axis=2)
         h = h + Hd * x[N_STATE]
-    S = innovation_blocks_c(H, np.ascontiguousarray(P, dtype=float),
-                            np.array([o.R_C for o in observations], float))
+    R = np.array([o.R_C for o in observations], float).reshape(-1, 3, 3)
+    if motion is not None:
+        R = R + translation_noise(motion)
+    S = innovation_blocks_c(H, np.ascontiguousarray(P, dtype=float), R)
     return Y - h, S, H
 
 

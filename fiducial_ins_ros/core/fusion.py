@@ -35,6 +35,7 @@ from .history import FilterHistory
 from .initialization import PoseFix
 from .measurements import ImuSample, MarkerFrame, MarkerObservation
 from .policy import FaultPolicy, imu_stamp_verdict, with_biases_of
+from .preview import WaitingFramesPreview
 from .startup import Startup, describe_start
 from .state import ATT, N_STATE, POS
 
@@ -76,6 +77,14 @@ class FusionEstimator:
         #: in t_d's Jacobian (:mod:`.time_offset`), so that the window is centred on it
         self._wait = (self.config.camera_time_offset_rate_window
                       if self.config.camera_estimate_time_offset else 0.0)
+        #: the output while frames wait (:mod:`.preview`); ``_generation`` counts the filter's
+        #: changes other than IMU steps, after which the preview is rebuilt
+        self.preview = (WaitingFramesPreview(Ekf(preview_config(self.config)), self.history,
+                                             marker_update)
+                        if self._wait > 0.0 else None)
+        self._generation = 0
+        self._preview_out: StateEstimate | None = None
+        self._preview_generation = -1
         self.last_frame_update: FrameUpdate | None = None
         self.last_marker_update_t: float | None = None
         self.last_pose_fix: PoseFix | None = None
@@ -114,9 +123,25 @@ class FusionEstimator:
         return self.history.replayed_steps
 
     def estimate(self) -> StateEstimate | None:
+        """The estimate at the latest IMU sample: the filter's, or while frames wait for t_d's
+        gyro window, the filter's with them applied ahead (:mod:`.preview`)."""
         if not self.ekf.initialized:
             return None
+        out = self._preview_out
+        if out is not None and self._preview_generation == self._generation:
+            return out
         return StateEstimate(self.ekf.t, _frozen(self.ekf.x), _frozen(self.ekf.P))
+
+    def _update_preview(self, t: float) -> None:
+        """The preview at IMU stamp ``t`` from the waiting frames the IMU has reached."""
+        self._preview_out = None
+        if self.preview is None:
+            return
+        ready = self._pending[:bisect.bisect_right(self._pending, t, key=attrgetter("t"))]
+        snap = self.preview.update(ready, self._generation)
+        if snap is not None:
+            self._preview_out = StateEstimate(snap.t, _frozen(snap.x), _frozen(snap.P))
+            self._preview_generation = self._generation
 
     def all_counters(self) -> Counter[str]:
         """Fusion-level and filter-level rejection/event counts by reason."""
@@ -129,6 +154,7 @@ class FusionEstimator:
 
     def reset(self, reason: str = "reset requested", t: float | None = None) -> None:
         """Forget everything but the counters; the next good marker frame re-initialises."""
+        self._generation += 1
         self.ekf.reset()
         self.history.clear()
         self._pending.clear()
@@ -164,6 +190,7 @@ class FusionEstimator:
             return None
         while self._pending and self._pending[0].t + self._wait <= sample.t:
             self._apply_frame(self._pending.pop(0))
+        self._update_preview(sample.t)
         return self.estimate()
 
     # ---- marker frames --------------------------------------------------------------------
@@ -196,6 +223,7 @@ class FusionEstimator:
 
     def _apply_frame(self, frame: MarkerFrame) -> FrameUpdate | None:
         """The frame's update at its stamp (:mod:`.history`), watched by the policy."""
+        self._generation += 1
         latest = self.history.roll_back(frame.t)
         if latest is None:
             self.counters["frame_older_than_history"] += 1
@@ -262,6 +290,7 @@ class FusionEstimator:
     def start(self, t: float, x0: np.ndarray, P0: np.ndarray) -> None:
         """Start the filter at stamp ``t`` from ``x0`` (15,), ``P0`` (15, 15); buffered IMU samples
         after ``t`` are replayed."""
+        self._generation += 1
         self.ekf.initialize(t, x0, P0, self.history.reading_at(t))
         self.startup.pending = None
         self.policy.restart(t)
@@ -275,6 +304,14 @@ class FusionEstimator:
         if self.last_marker_update_t is None or now is None:
             return math.inf
         return max(0.0, now - self.last_marker_update_t)
+
+
+def preview_config(config: EstimatorConfig) -> EstimatorConfig:
+    """The preview's filter (:mod:`.preview`): the filter's, with the provisional updates made
+    by the markers' positions (7) in one linearisation (a frame counts there for about 0.1 s,
+    and the corners' update costs about ten times as much; the filter's own update replaces
+    it)."""
+    return replace(config, update_max_iterations=1)
 
 
 def marker_update(ekf: Ekf, frame: MarkerFrame, rate: np.ndarray | None = None) -> FrameUpdate:

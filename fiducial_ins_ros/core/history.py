@@ -46,6 +46,20 @@ class FilterHistory:
         """Stamp of the latest IMU sample (None when empty)."""
         return self._imu_t[-1] if self._imu_t else None
 
+    @property
+    def samples(self) -> list[ImuSample]:
+        """The kept IMU samples, stamp order (read only; :attr:`sample_times` their stamps)."""
+        return self._imu
+
+    @property
+    def sample_times(self) -> list[float]:
+        return self._imu_t
+
+    def snapshot_at(self, t: float) -> EkfSnapshot | None:
+        """The last kept filter state at or before ``t`` (None: the history starts later)."""
+        k = bisect.bisect_right(self._snap_t, t) - 1
+        return self._snaps[k] if k >= 0 else None
+
     def clear(self) -> None:
         self._imu.clear()
         self._imu_t.clear()

@@ -33,6 +33,12 @@ them t_d's sigma shrank to 0.7 ms while the estimate stayed 17 ms off:
   ``camera.time_offset_rate_window``; a frame waits until the IMU has passed the window), not one sample: a sample's white
   noise and vibration give the Jacobian a new random direction at every image that no
   navigation state can absorb, which the filter reads as information about t_d;
+* the translation's part of the rate, ``-D^{C/B} D v``, is left out of t_d's column (its
+  velocity noise would inform t_d) but its effect is *considered*: each marker's R gets
+  ``var(t_d) r r^T``, r that rate (for corners, its projection), so that a t_d still uncertain
+  counts as the position error ``v (t_d - s)`` it causes (:class:`Motion`, :func:`translation_noise`).
+  Without it the realistic figure-eight's output (camera on time, t_d estimated) had a pose NEES
+  of 17 (5 runs; 12 with it; the 15-state filter without t_d: 6.4);
 * for ``camera.time_offset_hold`` seconds after each (re)start t_d is *considered*, not
   estimated (a Schmidt state): its variance widens S and its cross covariance is kept, but the
   update does not move it, because a filter that has just started (its velocity poorly known)
@@ -45,7 +51,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .rotations import euler_to_D
-from .state import ATT, N_STATE, POS
+from .state import ATT, N_STATE, POS, VEL
 
 
 class TimeOffset(NamedTuple):
@@ -68,11 +74,38 @@ class TimeOffset(NamedTuple):
         return TimeOffset(self.mean, self.var, np.zeros(N_STATE), float(t) + hold)
 
 
+class Motion(NamedTuple):
+    """What an update with t_d estimated takes of the motion at the image
+    (:meth:`.ekf.Ekf.motion`): the bias-corrected body rate ``omega`` (3,) [rad/s] for t_d's
+    column, the offset ``s`` [s] the frame's stamp was moved by, and for the translation's
+    considered part the rate of every point in C from the velocity, ``v_rate = -D^{C/B} D v``
+    (3,) [m/s] (:func:`translation_rate`), and t_d's variance ``var`` [s^2]."""
+
+    omega: np.ndarray
+    s: float
+    v_rate: np.ndarray
+    var: float
+
+
+def translation_rate(x: np.ndarray, D_CB: np.ndarray) -> np.ndarray:
+    """``-D^{C/B} D(alpha) v`` (3,): how fast every point moves in the camera from the
+    body's velocity (the part of the rate :func:`point_rates` leaves out)."""
+    return -(np.asarray(D_CB, float) @ (euler_to_D(x[ATT]) @ np.asarray(x[VEL], float)))
+
+
+def translation_noise(motion: Motion) -> np.ndarray:
+    """``var(t_d) r r^T`` (3, 3), r = ``motion.v_rate``: what t_d's uncertainty adds to a
+    marker position's R through the translation (module docstring)."""
+    r = np.asarray(motion.v_rate, float)
+    return motion.var * np.outer(r, r)
+
+
 def point_rates(x: np.ndarray, p_G: np.ndarray, D_CB: np.ndarray, omega_B: np.ndarray
                 ) -> np.ndarray:
     """``dp_C/dt`` (n, 3) of the points p_G (n, 3) in the camera from the body's rotation at the
     bias-corrected rate ``omega_B``: ``-D^{C/B} [omega x] D (p_G - r)``: t_d's column (module
-    docstring). The translation's part ``-D^{C/B} D v`` is left out: a lag at a steady velocity
+    docstring). The translation's part ``-D^{C/B} D v`` is left out (and considered instead,
+    :func:`translation_noise`): a lag at a steady velocity
     is a steady position offset, which the position state takes up, while the velocity
     estimate's frame-to-frame noise in that column would read as information about t_d (on the
     realistic profile's figure-eight the estimates came out 11-22 ms off at a sigma of 3-4 ms

@@ -15,8 +15,9 @@ from fiducial_ins_ros.core.fusion import FusionEstimator
 from fiducial_ins_ros.core.measurements import ImuSample, MarkerFrame, MarkerObservation
 from fiducial_ins_ros.core.model import h_markers
 from fiducial_ins_ros.core.rotations import D_to_euler, euler_to_D, rotvec_to_frame_rotation
-from fiducial_ins_ros.core.state import ATT, N_STATE, POS
-from fiducial_ins_ros.core.time_offset import TimeOffset, augmented, point_rates, split
+from fiducial_ins_ros.core.state import ATT, N_STATE, POS, VEL
+from fiducial_ins_ros.core.time_offset import (TimeOffset, augmented, point_rates, split,
+                                               translation_rate)
 from fiducial_ins_ros.core.update_kernel import gain_step
 from fiducial_ins_ros.sim.scenario import ScenarioConfig, run_filter, simulate
 
@@ -59,6 +60,50 @@ def test_the_corner_column_is_the_rate_of_the_projected_corners(state):
     fd = (h(rotated(x, omega, dt)) - h(rotated(x, omega, -dt))) / (2 * dt)
     got = corner_rates(x, r_G, R_GM, size, CFG.D_CB, CFG.r_B_CB, omega)
     assert got.shape == (2, 8) and np.allclose(got, fd, rtol=1e-6, atol=1e-8)
+
+
+def test_the_translation_rate_is_the_corners_motion_along_the_velocity(state):
+    """The translation's part of the rate (considered, not in t_d's column): the corners' image
+    rate from ``-D^{C/B} D v`` equals finite differences of the body moved along v."""
+    x, _ = state
+    x = x.copy()
+    x[VEL] = [0.8, -0.4, 0.3]
+    r_G = np.array([[0.1, 0.0, 0.0], [-0.3, 0.2, 0.0]])
+    R_GM = np.stack([np.eye(3)] * 2)
+    size = np.array([0.16, 0.1])
+    dt = 1e-6
+
+    def h(d):
+        y = x.copy()
+        y[POS] = x[POS] + d * x[VEL]
+        return linearize_corners(y, r_G, R_GM, size, CFG.D_CB, CFG.r_B_CB)[0]
+    fd = (h(dt) - h(-dt)) / (2 * dt)
+    v_rate = translation_rate(x, CFG.D_CB)
+    got = corner_rates(x, r_G, R_GM, size, CFG.D_CB, CFG.r_B_CB, None, v_rate)
+    assert np.allclose(got, fd, rtol=1e-6, atol=1e-6)
+    p_G = np.array([[0.3, 0.2, 0.0]])
+    fd_p = (h_markers(np.r_[x[POS] + dt * x[VEL], x[3:]], p_G, CFG.D_CB, CFG.r_B_CB)
+            - h_markers(np.r_[x[POS] - dt * x[VEL], x[3:]], p_G, CFG.D_CB, CFG.r_B_CB)) / (2 * dt)
+    assert np.allclose(v_rate, fd_p[0], rtol=1e-6, atol=1e-9)
+
+
+def test_an_uncertain_t_d_counts_in_s_through_the_velocity():
+    """A marker's S with t_d estimated holds ``var(t_d) r r^T``, r the translation's rate: the
+    position error v (t_d - s) along the velocity (18 mm here, at 3.6 m/s and 5 ms)."""
+    ekf, frame = _turning_filter()
+    ekf.x = ekf.x.copy()
+    ekf.x[VEL] = [3.0, -2.0, 0.5]
+    x, P, td = ekf.x, ekf.P, ekf.time_offset
+    motion = ekf.motion(frame, TURN)
+    r = translation_rate(x, ekf.config.D_CB)
+    assert np.allclose(motion.v_rate, r) and motion.var == td.var
+    fu = ekf.update(frame, TURN)
+    cfg = ekf.config
+    _, S0, _ = position_innovations(*augmented(x, P, td), frame.observations, cfg.D_CB,
+                                    cfg.r_B_CB, motion._replace(var=0.0))
+    for j, res in enumerate(fu.results):
+        np.testing.assert_allclose(res.S - S0[j], td.var * np.outer(r, r), rtol=1e-9, atol=1e-15)
+    assert math.sqrt(td.var) * np.linalg.norm(r) > 0.015
 
 
 def test_a_considered_state_does_not_move_and_keeps_the_joseph_covariance():
