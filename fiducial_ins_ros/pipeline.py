@@ -399,10 +399,11 @@ class Pipeline:
                 return WARN, self.waiting_reason(), values
             tsm = f.time_since_marker_update()
             values["time_since_marker_update"] = tsm
-            P = f.ekf.P
+            est = f.estimate()                 # what the odometry publishes (core/preview.py)
+            P = est.P
             sigma = float(np.sqrt(max(P[0, 0], P[1, 1], P[2, 2])))
             values["position_sigma_max"] = sigma
-            theta = float(f.ekf.x[ATT][1])
+            theta = float(est.x[ATT][1])
             values["theta_deg"] = math.degrees(theta)
             if f.last_marker_update_t is None:
                 return ERROR, "no marker update yet (started from the given pose)", values

@@ -191,6 +191,8 @@ def corner_rates(x: np.ndarray, r_G_iG: np.ndarray, R_GM: np.ndarray, size: np.n
     (:func:`.time_offset.point_rates`: the column for the time offset t_d), or, given
     ``point_rate`` (3,), that rate for every corner (the translation's part,
     :attr:`.time_offset.Motion.v_rate`)."""
+    if (omega_B is None) == (point_rate is None):
+        raise ValueError("corner_rates takes either omega_B or point_rate")
     q = np.asarray(r_G_iG).reshape(-1, 3).shape[0]
     P_G = corners_G(np.asarray(r_G_iG, float).reshape(-1, 3), R_GM, size).reshape(-1, 3)
     p_C = linearize_markers(x, P_G, D_CB, r_B_CB)[0]

@@ -46,8 +46,8 @@ from .model import SINGULARITY_COS, linearize_markers
 from .predict_kernel import predict_step
 from .rotations import wrap_angle
 from .state import ATT, BIAS_ACC, BIAS_GYR, N_STATE, VEL
-from .time_offset import (Motion, TimeOffset, augmented, point_rates, split, translation_noise,
-                          translation_rate)
+from .time_offset import (Motion, TimeOffset, augmented, point_rates, split, translation_rate,
+                          with_translation_noise)
 from .update_kernel import (FrameSolution, GainStep, finite_state_c, frame_update,
                             gate_blocks_c, innovation_blocks_c, kalman_update_c,
                             positive_definite_blocks_c, positive_definite_c, sequential_update_c)
@@ -370,7 +370,7 @@ class Ekf:
             rate = self._u_last[3:6] if self._u_last is not None else (0.0, 0.0, 0.0)
         w = np.asarray(rate, float) - self.x[BIAS_GYR]
         return Motion(w, float(frame.time_offset), translation_rate(self.x, self._D_CB),
-                      float(self.time_offset.var))
+                      float(self.time_offset.var), len(frame.observations))
 
     def _working_state(self) -> tuple[np.ndarray, np.ndarray, int]:
         """``(x, P, n_est)`` an update works on: the 15 navigation states, or with t_d appended
@@ -408,8 +408,7 @@ class Ekf:
                ) -> FrameSolution:
         x, P, n_est = self._working_state()
         Hd, Y = time_offset_column(self.x, r_G, self._D_CB, motion, Y)
-        if motion is not None:
-            Rm = Rm + translation_noise(motion)
+        Rm = with_translation_noise(Rm, motion)
         return FrameSolution(*frame_update(x, P, Y, r_G, Rm, self._D_CB, self._c_C, self._gate,
                                            self._max_iterations, self._sequential, Hd, n_est))
 
@@ -516,18 +515,20 @@ class Ekf:
         return results
 
     def _translation_noise(self, markers, motion) -> np.ndarray | float:
-        """What t_d's uncertainty adds to the corners' R through the translation, ``var(t_d)
-        r r^T`` per marker (q, 8, 8), r its corners' rate from the velocity
-        (:func:`.time_offset.translation_noise` for positions); 0 without t_d."""
+        """What t_d's uncertainty adds to the corners' R through the translation, ``q var(t_d)
+        r r^T`` per marker (q, 8, 8), r its corners' rate from the velocity, q the markers
+        (the error is common to them: :func:`.time_offset.with_translation_noise`, the same
+        for positions); 0 without t_d."""
         if motion is None:
             return 0.0
         r = corner_rates(self.x, *markers, self._D_CB, self._r_B_CB, None, motion.v_rate)
-        return motion.var * (r[:, :, None] * r[:, None, :])
+        return (motion.markers * motion.var) * (r[:, :, None] * r[:, None, :])
 
     def _apply_corners(self, y, C, lin, h, H, R, R_td=0.0) -> GainStep:
         """Steps (5)-(7) for the kept corner measurements y (q, 8) with noise C (q, 8, 8),
         modelled by ``lin`` (:meth:`_corner_model`), linearised at the prior as h, H, R
-        (``R_td``: t_d's part of R, :meth:`_translation_noise`, kept as relinearised).
+        (``R_td``: t_d's part of R, :meth:`_translation_noise`, held at the prior's while the
+        update relinearises).
 
         Applied marker after marker about one linearisation (:func:`.update_kernel.
         sequential_update`: the stacked result, R being block diagonal, at a fraction of one
@@ -645,9 +646,8 @@ def position_innovations(x: np.ndarray, P: np.ndarray, observations, D_CB: np.nd
     if n > N_STATE:
         H = np.concatenate((H, Hd[:, :, None]), axis=2)
         h = h + Hd * x[N_STATE]
-    R = np.array([o.R_C for o in observations], float).reshape(-1, 3, 3)
-    if motion is not None:
-        R = R + translation_noise(motion)
+    R = with_translation_noise(np.array([o.R_C for o in observations], float).reshape(-1, 3, 3),
+                               motion)
     S = innovation_blocks_c(H, np.ascontiguousarray(P, dtype=float), R)
     return Y - h, S, H
 

@@ -138,6 +138,8 @@ class FusionEstimator:
         if self.preview is None:
             return
         ready = self._pending[:bisect.bisect_right(self._pending, t, key=attrgetter("t"))]
+        if self.preview.ekf.process_noise_scale != self.ekf.process_noise_scale:
+            self.preview.ekf.set_process_noise_scale(self.ekf.process_noise_scale)  # adaptation
         snap = self.preview.update(ready, self._generation)
         if snap is not None:
             self._preview_out = StateEstimate(snap.t, _frozen(snap.x), _frozen(snap.P))
@@ -307,10 +309,10 @@ class FusionEstimator:
 
 
 def preview_config(config: EstimatorConfig) -> EstimatorConfig:
-    """The preview's filter (:mod:`.preview`): the filter's, with the provisional updates made
-    by the markers' positions (7) in one linearisation (a frame counts there for about 0.1 s,
-    and the corners' update costs about ten times as much; the filter's own update replaces
-    it)."""
+    """The preview's filter (:mod:`.preview`): the filter's, its measurement included, with
+    the provisional updates in one linearisation (a frame counts there for about 0.1 s before
+    the filter's own update replaces it; by the markers' positions (7) instead of the default
+    corners the one seed measured gave 4.97 mm against 4.43)."""
     return replace(config, update_max_iterations=1)
 
 

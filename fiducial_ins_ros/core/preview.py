@@ -19,7 +19,9 @@ held at the truth (prior sigma 1e-6), the wait alone took the position RMSE from
 
 Cost: each rebuild replays the IMU samples from the first waiting frame (about the window), and
 a frame that arrives (or whose stamp the IMU reaches) replays from its stamp; between those, one
-predict per sample. Its snapshots are kept only back to the first waiting frame.
+predict per sample. Its snapshots (one per IMU step since the last rebuild) go at the next.
+The process-noise scale of the adaptation is the filter's (:meth:`.fusion.FusionEstimator.
+_update_preview` hands it over).
 """
 from __future__ import annotations
 
@@ -31,8 +33,9 @@ from .history import FilterHistory, interpolate_imu
 from .measurements import MarkerFrame
 
 #: ``apply(ekf, frame, rate)``: one frame's update, the filter's own (:func:`.fusion.marker_update`);
-#: the preview passes no rate (t_d's column from the reading at the stamp, :meth:`.ekf.Ekf.motion`)
-ApplyFrame = Callable[[Ekf, MarkerFrame, None], object]
+#: the preview passes ``rate=None`` (t_d's column from the reading at the stamp,
+#: :meth:`.ekf.Ekf.motion`)
+ApplyFrame = Callable[..., object]
 
 
 class WaitingFramesPreview:
@@ -65,6 +68,9 @@ class WaitingFramesPreview:
         reached, stamp order) applied; ``generation`` counts the filter's changes other than IMU
         steps (a change rebuilds from the filter). None (and cleared) without frames or when
         the filter's history does not reach back to the first of them."""
+        ready = list(ready)
+        while ready and self.history.snapshot_at(ready[0].t) is None:
+            ready.pop(0)                 # older than the history: the filter will refuse it
         if not ready:
             self.clear()
             return None
@@ -90,7 +96,10 @@ class WaitingFramesPreview:
             del self._snaps[k:], self._snap_t[k:], self._snap_applied[k:]
             del self._frames[n:]
         self._generation = generation
-        return self._replay(base, list(ready[n:]))
+        snap = self._replay(base, ready[n:])
+        if snap is None:
+            self.clear()
+        return snap
 
     # ---- the replay -----------------------------------------------------------------------
     def _own_snapshot(self, t: float, applied: int) -> EkfSnapshot | None:
@@ -112,7 +121,10 @@ class WaitingFramesPreview:
         self.replayed_steps += 1
         self._push()
 
-    def _replay(self, base: EkfSnapshot, frames: list[MarkerFrame]) -> EkfSnapshot:
+    def _replay(self, base: EkfSnapshot, frames: list[MarkerFrame]) -> EkfSnapshot | None:
+        """From ``base``, the frames applied at their stamps between the kept IMU samples, up
+        to the latest sample; None where no kept sample is at or before a frame (as
+        :meth:`.history.FilterHistory.roll_back` refuses)."""
         imu, imu_t, ekf = self.history.samples, self.history.sample_times, self.ekf
         ekf.restore(base)
         i = bisect.bisect_right(imu_t, base.t)
@@ -120,7 +132,9 @@ class WaitingFramesPreview:
             while i < len(imu) and imu_t[i] <= f.t:
                 self._step(imu[i])
                 i += 1
-            if ekf.t < f.t and 0 < i < len(imu):          # to the stamp, the filter's hold
+            if ekf.t < f.t:                                  # to the stamp, the filter's hold
+                if not 0 < i < len(imu):
+                    return None
                 ekf.predict(interpolate_imu(imu[i - 1], imu[i], f.t), checked=True)
             self.apply(ekf, f, None)         # t_d's column: the reading at the stamp
             self._frames.append(f)

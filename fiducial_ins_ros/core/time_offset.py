@@ -35,10 +35,11 @@ them t_d's sigma shrank to 0.7 ms while the estimate stayed 17 ms off:
   navigation state can absorb, which the filter reads as information about t_d;
 * the translation's part of the rate, ``-D^{C/B} D v``, is left out of t_d's column (its
   velocity noise would inform t_d) but its effect is *considered*: each marker's R gets
-  ``var(t_d) r r^T``, r that rate (for corners, its projection), so that a t_d still uncertain
-  counts as the position error ``v (t_d - s)`` it causes (:class:`Motion`, :func:`translation_noise`).
-  Without it the realistic figure-eight's output (camera on time, t_d estimated) had a pose NEES
-  of 17 (5 runs; 12 with it; the 15-state filter without t_d: 6.4);
+  ``q var(t_d) r r^T`` (q markers in the image: the error is common to them, see
+  :func:`with_translation_noise`), r that rate (for corners, its projection), so that a t_d
+  still uncertain counts as the position error ``v (t_d - s)`` it causes (:class:`Motion`).
+  Without it the realistic dense figure-eight's output (camera on time, t_d estimated) had a
+  pose NEES of 17 (5 runs; 9.2 with it; the 15-state filter without t_d: 6.4);
 * for ``camera.time_offset_hold`` seconds after each (re)start t_d is *considered*, not
   estimated (a Schmidt state): its variance widens S and its cross covariance is kept, but the
   update does not move it, because a filter that has just started (its velocity poorly known)
@@ -79,12 +80,14 @@ class Motion(NamedTuple):
     (:meth:`.ekf.Ekf.motion`): the bias-corrected body rate ``omega`` (3,) [rad/s] for t_d's
     column, the offset ``s`` [s] the frame's stamp was moved by, and for the translation's
     considered part the rate of every point in C from the velocity, ``v_rate = -D^{C/B} D v``
-    (3,) [m/s] (:func:`translation_rate`), and t_d's variance ``var`` [s^2]."""
+    (3,) [m/s] (:func:`translation_rate`), t_d's variance ``var`` [s^2] and the image's number
+    of markers ``markers`` (:func:`with_translation_noise`)."""
 
     omega: np.ndarray
     s: float
     v_rate: np.ndarray
     var: float
+    markers: int = 1
 
 
 def translation_rate(x: np.ndarray, D_CB: np.ndarray) -> np.ndarray:
@@ -93,11 +96,21 @@ def translation_rate(x: np.ndarray, D_CB: np.ndarray) -> np.ndarray:
     return -(np.asarray(D_CB, float) @ (euler_to_D(x[ATT]) @ np.asarray(x[VEL], float)))
 
 
-def translation_noise(motion: Motion) -> np.ndarray:
-    """``var(t_d) r r^T`` (3, 3), r = ``motion.v_rate``: what t_d's uncertainty adds to a
-    marker position's R through the translation (module docstring)."""
+def with_translation_noise(R: np.ndarray, motion: Motion | None) -> np.ndarray:
+    """The marker positions' R (n, 3, 3) with t_d's uncertainty through the translation added
+    (module docstring): ``q var(t_d) r r^T`` each, r = ``motion.v_rate``, q =
+    ``motion.markers``; R as it is without t_d.
+
+    The error ``r (t_d - s)`` is the same for every marker of the image, where R is block
+    diagonal per marker: each block gets q times the variance, which gives the image's q
+    markers together the information along r that one common error of ``var(t_d)`` leaves
+    them (``q / (q var |r|^2 + sigma^2) = 1 / (var |r|^2 + sigma^2 / q)`` for equal markers).
+    q counts every marker of the image (the update and the monitors judging it then agree
+    whichever are gated), a little more than the common error where some are gated."""
+    if motion is None:
+        return R
     r = np.asarray(motion.v_rate, float)
-    return motion.var * np.outer(r, r)
+    return R + (motion.markers * motion.var) * np.outer(r, r)
 
 
 def point_rates(x: np.ndarray, p_G: np.ndarray, D_CB: np.ndarray, omega_B: np.ndarray
@@ -105,7 +118,7 @@ def point_rates(x: np.ndarray, p_G: np.ndarray, D_CB: np.ndarray, omega_B: np.nd
     """``dp_C/dt`` (n, 3) of the points p_G (n, 3) in the camera from the body's rotation at the
     bias-corrected rate ``omega_B``: ``-D^{C/B} [omega x] D (p_G - r)``: t_d's column (module
     docstring). The translation's part ``-D^{C/B} D v`` is left out (and considered instead,
-    :func:`translation_noise`): a lag at a steady velocity
+    :func:`with_translation_noise`): a lag at a steady velocity
     is a steady position offset, which the position state takes up, while the velocity
     estimate's frame-to-frame noise in that column would read as information about t_d (on the
     realistic profile's figure-eight the estimates came out 11-22 ms off at a sigma of 3-4 ms

@@ -760,7 +760,8 @@ def tune(bag: str | Path, values: Mapping[str, Any], remap: Mapping[str, str] | 
                   if data.values.get("camera.estimate_time_offset") else None)
     ev_before = evaluate(data, {}, nees=True, time_offset_sigma=user_sigma)
     sigma, how_td = time_offset_mode(res.half_width.get("camera.time_offset", math.inf),
-                                     evaluate(data, final, nees=True), user_sigma)
+                                     evaluate(data, final, nees=True), user_sigma,
+                                     float(data.values["camera.time_offset_sigma"]))
     ev_after = evaluate(data, final, nees=True, time_offset_sigma=sigma)
     before = {k: data.values[k] for k in TUNED_KEYS}
     after = candidate_values(data.values, final)
@@ -777,8 +778,8 @@ def tune(bag: str | Path, values: Mapping[str, Any], remap: Mapping[str, str] | 
     return TuneResult(allan, res, before, after, ev_before, ev_after, how, data, where)
 
 
-def time_offset_mode(half_width: float, held: Evaluation, user_sigma: float | None
-                     ) -> tuple[float | None, str]:
+def time_offset_mode(half_width: float, held: Evaluation, user_sigma: float | None,
+                     prior_sigma: float = 0.02) -> tuple[float | None, str]:
     """Whether the written file holds t_d at the value found or has the filter estimate it
     online from there: the prior sigma [s] (None: held) and why.
 
@@ -789,12 +790,17 @@ def time_offset_mode(half_width: float, held: Evaluation, user_sigma: float | No
     far off is a bias the covariance does not hold (position NEES 632 there). Where the markers
     move by more than the filter's own position sigma over that half width (speed times half
     width, from the ``held`` evaluation: t_d matters), the file has the filter estimate t_d,
-    with a prior sigma of the half width and at least ``TIME_OFFSET_SIGMA_FLOOR``. A user's own
-    online estimate (``user_sigma``) stays on with its sigma."""
+    with a prior sigma of the half width and at least ``TIME_OFFSET_SIGMA_FLOOR`` (also in
+    place of a user's own, ``user_sigma``); where the innovations did not identify t_d (an
+    infinite half width), with the params' ``prior_sigma``. Where t_d does not matter a user's
+    own online estimate stays on with its sigma."""
+    if not math.isfinite(half_width):
+        return prior_sigma, ("estimated online: t_d not identified by the innovations, the "
+                             f"value found is the prior with the params' sigma "
+                             f"{1e3 * prior_sigma:.1f} ms")
     moved = held.speed_rms * half_width
-    if not (moved <= held.position_sigma):          # NaN and inf included: not shown held
-        sigma = max(half_width, TIME_OFFSET_SIGMA_FLOOR) if math.isfinite(half_width) \
-            else max(user_sigma or 0.0, TIME_OFFSET_SIGMA_FLOOR)
+    if not (moved <= held.position_sigma):          # NaN included: not shown to be held
+        sigma = max(half_width, TIME_OFFSET_SIGMA_FLOOR)
         return sigma, (f"estimated online: over t_d's 95 % interval (+-{1e3 * half_width:.2f} "
                        f"ms) the markers move {1e3 * moved:.2f} mm at the bag's "
                        f"{held.speed_rms:.2f} m/s RMS speed, more than the filter's position "

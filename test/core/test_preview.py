@@ -22,12 +22,20 @@ def late_run():
     return replace(run, estimator=cfg)
 
 
-def delivered_late(run, seed=5):
+def delivered_late(run, seed=5, on_imu_stamps=False):
     """The run's events with every frame delivered 5-60 ms after its stamp (so out of order
-    where the delays cross), as detection delivers them."""
+    where the delays cross), as detection delivers them. ``on_imu_stamps``: every frame
+    stamped at an IMU sample's stamp instead, and some delivered up to 10 ms before the IMU
+    reaches them (a frame then waits exactly at the latest sample's stamp)."""
     rng = np.random.default_rng(seed)
     imu = [e for e in run.events() if isinstance(e, ImuSample)]
-    frames = sorted(((f.t + rng.uniform(0.005, 0.06), k, f) for k, f in enumerate(run.frames)),
+    frames = list(run.frames)
+    delay = (0.005, 0.06)
+    if on_imu_stamps:
+        t_imu = np.array([s.t for s in imu])
+        frames = [replace(f, t=float(t_imu[np.argmin(np.abs(t_imu - f.t))])) for f in frames]
+        delay = (-0.01, 0.03)
+    frames = sorted(((f.t + rng.uniform(*delay), k, f) for k, f in enumerate(frames)),
                     key=lambda d: d[:2])
     out, j = [], 0
     for s in imu:
@@ -85,8 +93,13 @@ def reference(est: FusionEstimator):
     return c.ekf.x, c.ekf.P, len(ready)
 
 
-def test_each_output_is_the_filter_with_the_waiting_frames_applied(late_run):
-    est = FusionEstimator(late_run.estimator, recovery=False)   # nothing acts but the filter
+@pytest.mark.parametrize("adapt, on_imu_stamps", [(False, False), (True, True)])
+def test_each_output_is_the_filter_with_the_waiting_frames_applied(late_run, adapt,
+                                                                   on_imu_stamps):
+    """Also with the process-noise adaptation moving Q (the preview predicts with the filter's
+    scale) and with frames waiting exactly at the latest IMU sample's stamp."""
+    cfg = replace(late_run.estimator, adapt_process_noise=adapt)
+    est = FusionEstimator(cfg, recovery=False)                # nothing acts but the filter
     checked = []
     step = [0]
 
@@ -98,10 +111,13 @@ def test_each_output_is_the_filter_with_the_waiting_frames_applied(late_run):
         assert np.allclose(out.x, x, rtol=0, atol=1e-9), step[0]
         assert np.allclose(out.P, P, rtol=0, atol=1e-12), step[0]
         checked.append(n)
-    feed(est, delivered_late(late_run), check)
+    feed(est, delivered_late(late_run, on_imu_stamps=on_imu_stamps), check)
     assert len(checked) > 40
     assert sum(n > 0 for n in checked) > 0.8 * len(checked)   # frames were waiting
     assert max(checked) >= 3
+    if adapt:
+        assert est.adapter.updates > 0 and est.ekf.process_noise_scale != 1.0
+        assert est.preview.ekf.process_noise_scale == est.ekf.process_noise_scale
 
 
 def test_the_preview_takes_the_wait_out_of_the_output(late_run):

@@ -88,8 +88,10 @@ def test_the_translation_rate_is_the_corners_motion_along_the_velocity(state):
 
 
 def test_an_uncertain_t_d_counts_in_s_through_the_velocity():
-    """A marker's S with t_d estimated holds ``var(t_d) r r^T``, r the translation's rate: the
-    position error v (t_d - s) along the velocity (18 mm here, at 3.6 m/s and 5 ms)."""
+    """A marker's S with t_d estimated holds ``q var(t_d) r r^T``, r the translation's rate, q
+    the image's markers: the position error v (t_d - s) along the velocity (18 mm here, at 3.6
+    m/s and 5 ms), common to the q markers (each block q times, so that together they carry
+    the information one common error leaves)."""
     ekf, frame = _turning_filter()
     ekf.x = ekf.x.copy()
     ekf.x[VEL] = [3.0, -2.0, 0.5]
@@ -97,12 +99,14 @@ def test_an_uncertain_t_d_counts_in_s_through_the_velocity():
     motion = ekf.motion(frame, TURN)
     r = translation_rate(x, ekf.config.D_CB)
     assert np.allclose(motion.v_rate, r) and motion.var == td.var
+    assert motion.markers == len(frame.observations) == 4
     fu = ekf.update(frame, TURN)
     cfg = ekf.config
     _, S0, _ = position_innovations(*augmented(x, P, td), frame.observations, cfg.D_CB,
                                     cfg.r_B_CB, motion._replace(var=0.0))
     for j, res in enumerate(fu.results):
-        np.testing.assert_allclose(res.S - S0[j], td.var * np.outer(r, r), rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(res.S - S0[j], 4 * td.var * np.outer(r, r), rtol=1e-9,
+                                   atol=1e-15)
     assert math.sqrt(td.var) * np.linalg.norm(r) > 0.015
 
 

@@ -246,10 +246,14 @@ def test_time_offset_mode_estimates_t_d_online_where_its_interval_matters():
     # the aggressive bag: 2.2 m/s over +-0.03 ms moves the markers less than the sigma: held
     sigma, how = T.time_offset_mode(3e-5, _held(2.2, 9e-5), None)
     assert sigma is None and how.startswith("held")
-    # the user's own online estimate stays on with their sigma
+    # the user's own online estimate stays on with their sigma where t_d does not matter,
+    # and takes the interval found where it does
     assert T.time_offset_mode(3e-5, _held(2.2, 9e-5), 0.01)[0] == 0.01
-    # not identified (no curvature) or no output to judge by: online
-    assert T.time_offset_mode(math.inf, _held(2.2, 9e-5), None)[0] == T.TIME_OFFSET_SIGMA_FLOOR
-    assert T.time_offset_mode(math.inf, _held(2.2, 9e-5), 0.05)[0] == 0.05
+    assert T.time_offset_mode(5e-3, _held(1.0, 7e-5), 0.01)[0] == 5e-3
+    # not identified (no curvature): online from the params' prior sigma; no output to judge
+    # by: online with the interval found
+    sigma, how = T.time_offset_mode(math.inf, _held(2.2, 9e-5), None, 0.02)
+    assert sigma == 0.02 and "not identified" in how and "inf" not in how
+    assert T.time_offset_mode(math.inf, _held(2.2, 9e-5), 0.05, 0.05)[0] == 0.05
     no_output = T.Evaluation(0.0, 0, 0, 0, 0.0, 0)
     assert T.time_offset_mode(3e-5, no_output, None)[0] == T.TIME_OFFSET_SIGMA_FLOOR
