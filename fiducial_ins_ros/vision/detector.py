@@ -517,15 +517,15 @@ class MarkerDetector:
         m = cells * cells
         samples = cv2.remap(image, uv.reshape(n, m, 2), None, cv2.INTER_LINEAR,
                             borderMode=cv2.BORDER_REPLICATE).reshape(n, m).astype(np.float64)
-        # Otsu's threshold per quad over its m samples
+        # Otsu's threshold per quad over its m samples (the split j's class sizes k, m - k and
+        # weight w0 (1 - w0), w0 = k / m, once per marker size: _otsu_constants)
         srt = np.sort(samples, axis=1)
         cs = np.cumsum(srt, axis=1)
-        k = np.arange(1, m)
-        w0 = k / m
+        k, rest, w01 = _otsu_constants(m)
         mu0 = cs[:, :-1] / k
-        mu1 = (cs[:, -1:] - cs[:, :-1]) / (m - k)
-        j = np.argmax(w0 * (1.0 - w0) * (mu0 - mu1) ** 2, axis=1)
-        thr = 0.5 * (srt[np.arange(n), j] + srt[np.arange(n), j + 1])
+        mu1 = (cs[:, -1:] - cs[:, :-1]) / rest
+        j = np.argmax(w01 * (mu0 - mu1) ** 2, axis=1) + m * np.arange(n)
+        thr = 0.5 * (srt.take(j) + srt.take(j + 1))                    # (row i's j, j + 1)
         return (samples > thr[:, None]).reshape(n, cells, cells)
 
     def _cell_centres(self) -> np.ndarray:
@@ -682,6 +682,21 @@ class MarkerDetector:
         k, ids = np.divmod(dist.argmin(1), words.size)
         return ids, k, two[:, 0] + border, two[:, 1] - two[:, 0]
 
+
+
+_OTSU: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _otsu_constants(m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For Otsu's threshold over m sorted samples: the lower class sizes k = 1..m-1, the
+    upper ones m - k and w0 (1 - w0) with w0 = k / m (the numbers the per-call expressions
+    give), made once per m."""
+    c = _OTSU.get(m)
+    if c is None:
+        k = np.arange(1, m)
+        w0 = k / m
+        c = _OTSU[m] = (k, m - k, w0 * (1.0 - w0))
+    return c
 
 
 _WORDS: dict[str, np.ndarray] = {}

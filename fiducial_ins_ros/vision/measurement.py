@@ -57,8 +57,8 @@ import numpy as np
 from ..core.measurements import UNIT_CORNERS, MarkerFrame
 from ..errors import ConfigError, InputRejected
 from .camera import CameraModel
-from .detector import (Detections, DetectorConfig, MarkerDetector, undistort_pixels,
-                       unit_square_homography)
+from .detector import (Detections, DetectorConfig, MarkerDetector, check_mono_image,
+                       undistort_pixels, unit_square_homography)
 from .markers import MarkerMap
 from .packed import (_NO_CORNERS, ACCEPTED_ONLY, SOL, SOL_COLUMNS, FrameReport, MarkerResult,
                      PackedFrame, unpack_frame)
@@ -382,6 +382,7 @@ def _pose_covariance(J: np.ndarray, sig: np.ndarray
 
 
 _EYE6_DAMP = 1e-9 * np.eye(6)
+_CROSS_A, _CROSS_B = np.array([1, 2, 0]), np.array([2, 0, 1])   # a x b = a[A] b[B] - a[B] b[A]
 _EYE2 = np.eye(2)
 # the reductions without ndarray.sum's Python wrapper (the same numbers)
 _sum = np.add.reduce
@@ -642,10 +643,11 @@ def _pinhole_with_jacobian(camera: CameraModel, RX: np.ndarray, P: np.ndarray
         a[..., 2] = -fxy * iz[..., None]
     a[:, :, 0, 0] = fx * iz
     a[:, :, 1, 1] = fy * iz
+    # the rotation columns RX x a, the three components in one operation each (w[1] a[2] -
+    # w[2] a[1], w[2] a[0] - w[0] a[2], w[0] a[1] - w[1] a[0]: the same numbers)
     w = RX[:, :, None, :]
-    J[..., 0] = w[..., 1] * a[..., 2] - w[..., 2] * a[..., 1]
-    J[..., 1] = w[..., 2] * a[..., 0] - w[..., 0] * a[..., 2]
-    J[..., 2] = w[..., 0] * a[..., 1] - w[..., 1] * a[..., 0]
+    J[..., :3] = (w.take(_CROSS_A, axis=-1) * a.take(_CROSS_B, axis=-1)
+                  - w.take(_CROSS_B, axis=-1) * a.take(_CROSS_A, axis=-1))
     return uv, J.reshape(m, 8, 6)
 
 
@@ -753,8 +755,6 @@ class MarkerMeasurer:
         batch). Returns the detections, each frame's mode (None: no tracking asked) and each
         tracked frame's camera pose from its verified quads (:func:`~.tracking.camera_pose`,
         else None: the measurement's Gauss-Newton starts, and the frame's pose)."""
-        from .detector import check_mono_image
-
         n = len(items)
         dets: list[Any] = [None] * n
         poses: list[Any] = [None] * n
@@ -787,7 +787,8 @@ class MarkerMeasurer:
             modes[k] = "tracked"
             dets[k] = Detections(pred.ids[good], q[good], np.ones(int(good.sum()), bool))
             poses[k] = camera_pose(self.camera, self._table(), items[k][0],
-                                   dets[k].ids.tolist(), dets[k].corners)
+                                   dets[k].ids.tolist(), dets[k].corners,
+                                   normalized_points(self.camera, dets[k].corners))
         full = [k for k in range(n) if dets[k] is None]
         if full:
             for k, d in zip(full, self.detector.detect_many([items[k][1] for k in full])):
@@ -856,7 +857,8 @@ class MarkerMeasurer:
                                            0.7)[0]
         if not good.any():
             return None
-        pose = camera_pose(self.camera, self._table(), t, pred.ids[idx][good].tolist(), q[good])
+        pose = camera_pose(self.camera, self._table(), t, pred.ids[idx][good].tolist(), q[good],
+                           normalized_points(self.camera, q[good]))
         if pose is None:
             return None
         return self._predict(t, (pose,), prior.excused)
@@ -951,7 +953,8 @@ class MarkerMeasurer:
             if not idx:
                 continue
             mapped = self._map_rows[[found[j][3] for j in idx]]
-            rows = np.array(idx) + s0
+            # every row mapped (a tracked frame's case): its rows as a slice
+            rows = slice(s0, s0 + n) if len(idx) == n else np.array(idx) + s0
             R = pose.R_CG @ mapped[:, 3:].reshape(-1, 3, 3)
             t = mapped[:, :3] @ pose.R_CG.T + pose.t_C
             X = _object_points(np.array([found[j][0] for j in idx], float))       # (m, 4, 3)
@@ -959,8 +962,10 @@ class MarkerMeasurer:
             d2 = ((uv.reshape(-1, 4, 2) - corners[rows]) ** 2).sum(-1).mean(1)
             limit = np.minimum(3.0, 0.5 * edge_len[rows].mean(1) / self.detector.cells)
             near = d2 <= limit * limit                                 # NaN (behind): IPPE
-            R0[rows[near]], t0[rows[near]] = R[near], t[near]
-            has[rows[near]] = True
+            if not near.all():
+                rows = np.arange(s0, s0 + n)[rows][near]
+                R, t = R[near], t[near]
+            R0[rows], t0[rows], has[rows] = R, t, True
         return R0, t0, has
 
     def _screen(self, corners: np.ndarray, frames: list) -> tuple[np.ndarray, list[str], list]:

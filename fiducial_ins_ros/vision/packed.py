@@ -11,7 +11,10 @@ goes the other way, for objects made elsewhere. No rclpy, no cv2.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import operator
+from collections import deque
+from dataclasses import dataclass, fields
+from itertools import repeat
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -163,14 +166,46 @@ def unpack_frame(p: PackedFrame) -> tuple[MarkerFrame, FrameReport]:
         pose_cov = list(sol[:, SOL["pose_cov"]].reshape(n, 6, 6))
         corners_n = list(sol[:, SOL["corners_n"]].reshape(n, 4, 2))
         size = sol[:, SOL["size"]].tolist()
-        obs = [MarkerObservation(ids[k], r_C[k], R_C[k], r_G[k], R_CM[k], R_GM[k], pose_cov[k],
-                                 corners_n[k], b, size[k]) for b, k in zip(list(blocks), ok)]
-    results = tuple(MarkerResult(mid, c, st, rc, Rc, e2, sg, rf) if h else MarkerResult(mid, c, st)
-                    for mid, c, st, rc, Rc, e2, sg, rf, h in zip(ids, corner_rows, status, r_C,
-                                                                 R_C, resid2, sigma, refined, has))
+        columns = (ids, r_C, R_C, r_G, R_CM, R_GM, pose_cov, corners_n, size)
+        if m < n:
+            columns = tuple([c[k] for k in ok] for c in columns)
+        obs = _build(MarkerObservation, m, columns[:8] + (list(blocks), columns[8]))
+    if not all(has):                   # MarkerResult's defaults where there is no solution
+        r_C = [x if h else None for x, h in zip(r_C, has)]
+        R_C = [x if h else None for x, h in zip(R_C, has)]
+        resid2 = [x if h else math.nan for x, h in zip(resid2, has)]
+        sigma = [x if h else math.nan for x, h in zip(sigma, has)]
+        refined = [x if h else True for x, h in zip(refined, has)]
+    results = tuple(_build(MarkerResult, n, (ids, corner_rows, status, r_C, R_C, resid2, sigma,
+                                             refined)))
     return (MarkerFrame(t, tuple(obs)),
             FrameReport(t, results, p.rejections, p.unmapped_ids, p.error, p.detect_ms,
                         p.measure_ms, p.track))
+
+
+def _build(cls, n: int, columns: tuple) -> list:
+    """n instances of the frozen dataclass ``cls`` (no ``__post_init__``) from one list per
+    field (all fields, in order): the objects ``cls(*row)`` makes, filled a field at a time
+    (a slot through its descriptor, else the instance dict). The generated ``__init__`` of a
+    frozen dataclass costs 1.6-2 us an object in per-field ``object.__setattr__`` calls: 0.19
+    ms of a tracked frame at ~50 markers for MarkerResult and MarkerObservation together,
+    about a third of that this way."""
+    objs = [object.__new__(cls) for _ in range(n)]
+    slots = _SLOTS.get(cls)
+    if slots is not None:
+        for put, values in zip(slots, columns):
+            deque(map(put, objs, values), maxlen=0)
+    else:
+        dicts = [o.__dict__ for o in objs]
+        for name, values in zip(_FIELDS[cls], columns):
+            deque(map(operator.setitem, dicts, repeat(name, n), values), maxlen=0)
+    return objs
+
+
+_FIELDS = {c: tuple(f.name for f in fields(c)) for c in (MarkerResult, MarkerObservation)}
+# per slotted class: each field's slot descriptor's __set__
+_SLOTS = {c: tuple(c.__dict__[name].__set__ for name in _FIELDS[c])
+          for c in _FIELDS if "__slots__" in c.__dict__}
 
 
 def corner_blocks(c: np.ndarray) -> np.ndarray:
