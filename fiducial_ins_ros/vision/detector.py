@@ -408,7 +408,9 @@ class MarkerDetector:
         for (image, ids, _), c in zip(items, counts):
             q, good = refined[start:start + c], ok[start:start + c].copy()
             start += c
-            if good.any():
+            if good.all():                  # (the same numbers: each quad is read alone)
+                good = self._code_errors(image, np.asarray(ids, int), q) <= limit
+            elif good.any():
                 k = np.flatnonzero(good)
                 good[k] = self._code_errors(image, np.asarray(ids, int)[k], q[k]) <= limit
             out.append((q, good))
@@ -874,6 +876,7 @@ _CONTRAST[:2], _CONTRAST[-2:] = -1.0, 1.0
 
 
 _NEXT = np.array([1, 2, 3, 0])         # corner k+1 (the end of edge k)
+_sum = np.add.reduce                   # ndarray.sum without its wrapper (the same numbers)
 _PREV = np.array([3, 0, 1, 2])         # edge k-1 (corner k is where edges k-1 and k meet)
 _OPP = np.array([2, 3, 0, 1])          # the opposite edge
 _RIGHT = np.array([1.0, -1.0])         # e[..., ::-1] * _RIGHT = (e_y, -e_x), the right normal
@@ -1133,5 +1136,8 @@ def _fit_lines(t: np.ndarray, d: np.ndarray, valid: np.ndarray, powers: np.ndarr
         if not (kept != w).any():
             break                      # nothing rejected: the refit would be this fit again
         w = kept
-    ok = (kept.sum(0) >= 4) & np.isfinite(alpha) & np.isfinite(beta)
+    else:
+        sw = _sum(kept, 0)
+    # (without a refit sw counts kept's points: exact sums of 0 and 1, 1e-9 for none)
+    ok = (sw >= 4) & np.isfinite(alpha) & np.isfinite(beta)
     return alpha, beta, ok

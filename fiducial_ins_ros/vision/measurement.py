@@ -785,7 +785,10 @@ class MarkerMeasurer:
             if (pred.required & ~good).any():
                 continue                            # a marker predicted in view is not there
             modes[k] = "tracked"
-            dets[k] = Detections(pred.ids[good], q[good], np.ones(int(good.sum()), bool))
+            if not good.all():
+                q = q[good]
+            dets[k] = Detections(pred.ids if q.shape[0] == good.size else pred.ids[good], q,
+                                 np.ones(q.shape[0], bool))
             poses[k] = camera_pose(self.camera, self._table(), items[k][0],
                                    dets[k].ids.tolist(), dets[k].corners,
                                    normalized_points(self.camera, dets[k].corners))
@@ -816,7 +819,10 @@ class MarkerMeasurer:
             found = self.detector.track_many([(tried[f][1], tried[f][2].ids[i],
                                                tried[f][2].quads[i]) for f, i in batch], coarse)
             for (f, i), (q, good) in zip(batch, found):
-                quads[f][i], ok[f][i] = q, good
+                if i.size == ok[f].size:    # the frame's quads in one batch: as they are
+                    quads[f], ok[f] = q, good
+                else:
+                    quads[f][i], ok[f][i] = q, good
         return quads, ok
 
     def _searched(self, t: float, image: np.ndarray, prior: TrackPrior, pred: Any) -> Any:
@@ -1019,16 +1025,24 @@ class MarkerMeasurer:
         rows[:, SOL["R_CM"]], rows[:, SOL["pose_cov"]] = R_CM.reshape(-1, 9), pose_cov.reshape(-1, 36)
         rows[:, SOL["corners_n"]], rows[:, SOL["size"]] = xn.reshape(-1, 8), sizes
         rows[:, SOL["corners_cov"]] = normalized_corner_cov(self.camera, xn, sigma).reshape(-1, 16)
-        accepted, map_rows = [], []
-        for j, (k, g, f, o) in enumerate(zip(todo, ok.tolist(), far.tolist(), oblique.tolist())):
-            has[k] = g
-            status[k] = st = "pnp_failed" if not g else "too_far" if f else \
-                "too_oblique" if o else "ok"
-            if st == "ok":
-                accepted.append(j)
-                map_rows.append(found_all[k][3])
-        if accepted:
-            mapped = self._map_rows[map_rows]
+        if every and ok.all() and not (far.any() or oblique.any()):
+            # every row solved and accepted (a tracked frame's case): the lists and the
+            # mapped columns in one step each
+            has[:], status[:] = [True] * len(todo), ["ok"] * len(todo)
+            accepted = slice(None)
+            mapped = self._map_rows[[f[3] for f in found_all]]
+        else:
+            accepted, map_rows = [], []
+            for j, (k, g, f, o) in enumerate(zip(todo, ok.tolist(), far.tolist(),
+                                                 oblique.tolist())):
+                has[k] = g
+                status[k] = st = "pnp_failed" if not g else "too_far" if f else \
+                    "too_oblique" if o else "ok"
+                if st == "ok":
+                    accepted.append(j)
+                    map_rows.append(found_all[k][3])
+            mapped = self._map_rows[map_rows] if accepted else None
+        if mapped is not None:
             rows[accepted, SOL["r_G"]] = mapped[:, :3]
             rows[accepted, SOL["R_GM"]] = mapped[:, 3:]
         if not every:
