@@ -485,7 +485,7 @@ class MarkerDetector:
         correction of some code on its coarser sampling) in 10-27 on the rendered frames."""
         bits, det_ok = self._read_cells(image, quads)
         expected = self._code_table()[np.asarray(ids, int)]
-        errors = (bits != expected).sum(axis=(1, 2))
+        errors = _sum(bits != expected, axis=(1, 2))
         errors[~det_ok] = self.cells * self.cells
         return errors
 
@@ -501,7 +501,7 @@ class MarkerDetector:
         # quad cost a tenth of a tracked frame), applied to the cell centres in unit-square
         # coordinates
         Hm, det_ok = unit_square_homography(pts)
-        det_ok &= np.isfinite(Hm).reshape(n, 9).all(1)
+        det_ok &= _all(np.isfinite(Hm).reshape(n, 9), 1)
         return self._cells_through(image, Hm), det_ok
 
     def _cells_through(self, image: np.ndarray, Hm: np.ndarray) -> np.ndarray:
@@ -876,7 +876,8 @@ _CONTRAST[:2], _CONTRAST[-2:] = -1.0, 1.0
 
 
 _NEXT = np.array([1, 2, 3, 0])         # corner k+1 (the end of edge k)
-_sum = np.add.reduce                   # ndarray.sum without its wrapper (the same numbers)
+# the reductions without ndarray.sum's (.all's, .min's, .max's) Python wrappers (the same numbers)
+_sum, _all, _min, _max = np.add.reduce, np.logical_and.reduce, np.minimum.reduce, np.maximum.reduce
 _PREV = np.array([3, 0, 1, 2])         # edge k-1 (corner k is where edges k-1 and k meet)
 _OPP = np.array([2, 3, 0, 1])          # the opposite edge
 _RIGHT = np.array([1.0, -1.0])         # e[..., ::-1] * _RIGHT = (e_y, -e_x), the right normal
@@ -939,7 +940,7 @@ def _refine_edges(images: Sequence[np.ndarray], counts: Sequence[int], quads: np
     if n == 0:
         return cur, ok
     d0 = quads.take(_NEXT, axis=1) - quads
-    max_move2 = np.maximum(2.5, 0.2 * np.sqrt((d0 * d0).sum(-1)).min(1)) ** 2
+    max_move2 = np.maximum(2.5, 0.2 * _min(np.sqrt(_sum(d0 * d0, -1)), 1)) ** 2
     for it in range(0 if coarse_cells != 0 else 1, 1 + max(1, iterations)):
         coarse = it == 0
         coef, t, t_col, powers = _pass_constants(_N_ALONG_COARSE if coarse else _N_ALONG)
@@ -956,8 +957,8 @@ def _refine_edges(images: Sequence[np.ndarray], counts: Sequence[int], quads: np
         new, good = _intersect_lines(alpha, beta, *frames, n)
         if camera.is_distorted:
             new = _distort_pixels(camera, new.reshape(-1, 2)).reshape(n, 4, 2)
-        moved = ((new - quads) ** 2).sum(-1).max(1)
-        ok &= (line_ok.reshape(n, 4).all(1) & good.all(1)
+        moved = _max(_sum((new - quads) ** 2, -1), 1)
+        ok &= (_all(line_ok.reshape(n, 4), 1) & _all(good, 1)
                & (moved < max_move2))                                    # NaN fails too
         cur = np.where(ok[:, None, None], new, quads)
     return cur, ok
@@ -984,14 +985,14 @@ def _pass_window(cur: np.ndarray, cells: int, coarse: bool, coarse_cells: float 
     """Where one pass of :func:`_refine_edges` looks for each edge of the quads ``cur``."""
     # edge k from corner k to k+1: vector ab, length L, unit direction e, outward normal
     ab = cur.take(_NEXT, axis=1) - cur                                         # (n, 4, 2)
-    L = np.sqrt((ab * ab).sum(-1))                                             # (n, 4)
+    L = np.sqrt(_sum(ab * ab, -1))                                             # (n, 4)
     e = ab / np.maximum(L, 1e-9)[..., None]
     nrm = e[..., ::-1] * _RIGHT
     mid = cur + 0.5 * ab
-    inward = ((mid - 0.25 * cur.sum(1, keepdims=True)) * nrm).sum(-1) < 0
+    inward = _sum((mid - 0.25 * _sum(cur, 1, keepdims=True)) * nrm, -1) < 0
     nrm = np.where(inward[..., None], -nrm, nrm)
     # one code cell across this edge [px]: the quad's width normal to the edge over cells
-    cell = np.abs(((mid.take(_OPP, axis=1) - mid) * nrm).sum(-1)) / cells       # (n, 4)
+    cell = np.abs(_sum((mid.take(_OPP, axis=1) - mid) * nrm, -1)) / cells       # (n, 4)
     if coarse and coarse_cells is not None:
         # a predicted quad: symmetric about the prediction (its error has either sign).
         # The window's inner end must stay on the one-cell black border (a profile needs
@@ -1040,7 +1041,7 @@ def _edge_offsets(prof: np.ndarray, half: np.ndarray, m_along: int
     step of over 15 DN, inside the window); ``half`` (E,) the windows' half-widths."""
     E = half.size
     grad = prof[1:] - prof[:-1]
-    grad -= 0.2 * grad.max(axis=0)
+    grad -= 0.2 * _max(grad, 0)
     np.maximum(grad, 0.0, out=grad)
     wsum, first = _MOMENTS_T @ grad                              # per profile: sum, first
     contrast = _CONTRAST @ prof                                  # 2 x (bright out - dark in)
@@ -1084,12 +1085,12 @@ def _intersect_lines(alpha: np.ndarray, beta: np.ndarray, o: np.ndarray, e_dir: 
     (l_x, l_y, -(l . o) - alpha); the corner is their cross product."""
     lines = np.empty((4 * n, 3))
     lines[:, :2] = nrm - beta[:, None] * e_dir
-    lines[:, 2] = -(lines[:, :2] * o).sum(-1) - alpha
+    lines[:, 2] = -_sum(lines[:, :2] * o, -1) - alpha
     lines = lines.reshape(n, 4, 3)
     lp = lines.take(_PREV, axis=1)
     P = (lp.take(_CROSS_A, axis=2) * lines.take(_CROSS_B, axis=2)
          - lp.take(_CROSS_B, axis=2) * lines.take(_CROSS_A, axis=2))             # (n, 4, 3)
-    good = np.abs(P[..., 2]) > 1e-12 * np.abs(P[..., :2]).max(-1)
+    good = np.abs(P[..., 2]) > 1e-12 * _max(np.abs(P[..., :2]), -1)
     return P[..., :2] / np.where(good, P[..., 2], 1.0)[..., None], good
 
 
@@ -1131,7 +1132,7 @@ def _fit_lines(t: np.ndarray, d: np.ndarray, valid: np.ndarray, powers: np.ndarr
         beta = np.divide(sw * std - st * sd, det, out=np.full(det.shape, np.nan), where=det > 0)
         alpha = (sd - beta * st) / sw
         res = d - alpha - beta * t
-        thr = np.maximum(3.0 * np.sqrt((w * res * res).sum(0) / sw), 0.25)
+        thr = np.maximum(3.0 * np.sqrt(_sum(w * res * res, 0) / sw), 0.25)
         kept = w * (np.abs(res) <= thr)
         if not (kept != w).any():
             break                      # nothing rejected: the refit would be this fit again

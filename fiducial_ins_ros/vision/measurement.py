@@ -307,7 +307,7 @@ def _gauss_newton(camera: CameraModel, R: np.ndarray, t: np.ndarray, X: np.ndarr
         err_new = _sq_error(obs_a, uv_new)
         take = good & (err_new <= err_a)
         # converged: the step moved the corners by under _GN_TOL_PX (or was not taken)
-        moving = take & (np.abs(Ja @ delta[..., None]).reshape(-1, 8).max(1) > _GN_TOL_PX)
+        moving = take & (_max(np.abs(Ja @ delta[..., None]).reshape(-1, 8), 1) > _GN_TOL_PX)
         if act is None and take.all():
             R, t, uv, J, err = R_new, t_new, uv_new, J_new, err_new
         else:
@@ -334,7 +334,7 @@ def _damped_step(Ja: np.ndarray, residual: np.ndarray) -> tuple[np.ndarray, np.n
     # lower the error (or is not finite) is dropped by the caller (a non-finite J gives a
     # non-finite JtJ, a non-finite residual a non-finite step)
     diag = JtJ.reshape(-1, 36)[:, ::7]                                       # (a, 6)
-    good = np.isfinite(JtJ).reshape(-1, 36).all(1) & (diag.min(1) > 0)
+    good = _all(np.isfinite(JtJ).reshape(-1, 36), 1) & (_min(diag, 1) > 0)
     A = JtJ + diag[:, :, None] * _EYE6_DAMP
     if good.all():
         delta = np.linalg.solve(A, Jtr)[..., 0]
@@ -342,7 +342,7 @@ def _damped_step(Ja: np.ndarray, residual: np.ndarray) -> tuple[np.ndarray, np.n
         delta = np.zeros((good.size, 6))
         if np.any(good):
             delta[good] = np.linalg.solve(A[good], Jtr[good])[..., 0]
-    good &= np.isfinite(delta).all(1)
+    good &= _all(np.isfinite(delta), 1)
     return delta, good
 
 
@@ -353,7 +353,7 @@ def _pose_covariance(J: np.ndarray, sig: np.ndarray
     (m, 6, 6; None when no J is finite) and which markers are well conditioned (m,)."""
     m = J.shape[0]
     JtJ = J.transpose(0, 2, 1) @ J
-    good = np.isfinite(JtJ).reshape(-1, 36).all(1)
+    good = _all(np.isfinite(JtJ).reshape(-1, 36), 1)
     cov_t = None
     full_sym = None
     A = JtJ if good.all() else JtJ[good]
@@ -364,9 +364,11 @@ def _pose_covariance(J: np.ndarray, sig: np.ndarray
             A_inv = np.array([np.linalg.pinv(a) if np.linalg.cond(a) >= 1e12 else np.linalg.inv(a)
                               for a in A])
         # condition number in the 1-norm from the inverse (no SVD): singular or nearly so fails
-        cond1 = np.abs(A).sum(1).max(1) * np.abs(A_inv).sum(1).max(1)
-        well = np.isfinite(cond1) & (cond1 < 1e12)
-        good[good] = well
+        # (NaN and inf compare False: no isfinite needed)
+        cond1 = _max(_sum(np.abs(A), 1), 1) * _max(_sum(np.abs(A_inv), 1), 1)
+        well = cond1 < 1e12
+        if not well.all():
+            good[good] = well
         s2 = sig ** 2
         if well.all() and A.shape[0] == m:          # every marker (a tracked frame's case)
             full_sym = A_inv * s2[:, None, None]
@@ -384,8 +386,8 @@ def _pose_covariance(J: np.ndarray, sig: np.ndarray
 _EYE6_DAMP = 1e-9 * np.eye(6)
 _CROSS_A, _CROSS_B = np.array([1, 2, 0]), np.array([2, 0, 1])   # a x b = a[A] b[B] - a[B] b[A]
 _EYE2 = np.eye(2)
-# the reductions without ndarray.sum's Python wrapper (the same numbers)
-_sum = np.add.reduce
+# the reductions without ndarray.sum's (.all's, .min's, .max's) Python wrappers (the same numbers)
+_sum, _all, _min, _max = np.add.reduce, np.logical_and.reduce, np.minimum.reduce, np.maximum.reduce
 _UNIT_SQUARE = np.array([[-1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])
 _UNIT_OBJECT = UNIT_CORNERS
 # phi (m, 3) @ _SKEW_MAP -> [phi x] (m, 9), row-major
@@ -571,7 +573,7 @@ def _object_points(sizes: np.ndarray) -> np.ndarray:
 
 def _sq_error(obs: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Sum of squared reprojection errors per marker (NaN counts as infinite)."""
-    e = ((obs - uv.reshape(obs.shape)) ** 2).sum(1)
+    e = _sum((obs - uv.reshape(obs.shape)) ** 2, 1)
     return np.where(np.isfinite(e), e, np.inf)
 
 
@@ -722,15 +724,15 @@ class MarkerMeasurer:
         out: list[PackedFrame] = []
         it = iter(measured)
         for k, ((t, _), d) in enumerate(zip(items, dets)):
-            if isinstance(d, InputRejected):
-                p = PackedFrame(float(t), [], [], _NO_CORNERS, _NO_SOLUTIONS, [],
-                                {"bad_image": 1}, (), str(d))
-            else:
-                p = next(it)._replace(detect_ms=detect_ms, measure_ms=measure_ms)
+            rejected = isinstance(d, InputRejected)
+            p = PackedFrame(float(t), [], [], _NO_CORNERS, _NO_SOLUTIONS, [], {"bad_image": 1},
+                            (), str(d)) if rejected else next(it)
+            # the times and the tracking info in one _replace
+            extra = {} if rejected else {"detect_ms": detect_ms, "measure_ms": measure_ms}
             if infos[k] is not None:
-                p = p._replace(track=self._track_info(p, infos[k], tracks[k],  # type: ignore
-                                                      poses[k]))
-            out.append(p)
+                extra["track"] = self._track_info(p, infos[k], tracks[k],  # type: ignore
+                                                  poses[k])
+            out.append(p._replace(**extra) if extra else p)
         return out
 
     # ---- tracking (.tracking) ------------------------------------------------------------------
@@ -936,7 +938,8 @@ class MarkerMeasurer:
                     starts = self._pose_starts(poses, frames, corners, edge_len)
                 self._solve_rows(corners, edge_len, unref, todo, found_all, sol, status, has,
                                  starts)
-                sol[~np.array(has)] = np.nan
+                if not all(has):
+                    sol[~np.array(has)] = np.nan
                 rejected = [k for k in todo if status[k] != "ok"]
                 if rejected:
                     for name in ACCEPTED_ONLY:
@@ -965,8 +968,9 @@ class MarkerMeasurer:
             t = mapped[:, :3] @ pose.R_CG.T + pose.t_C
             X = _object_points(np.array([found[j][0] for j in idx], float))       # (m, 4, 3)
             uv = self.camera.project((X @ R.transpose(0, 2, 1) + t[:, None]).reshape(-1, 3))
-            d2 = ((uv.reshape(-1, 4, 2) - corners[rows]) ** 2).sum(-1).mean(1)
-            limit = np.minimum(3.0, 0.5 * edge_len[rows].mean(1) / self.detector.cells)
+            # (the means as their sums over 4: np.mean's numbers)
+            d2 = _sum(_sum((uv.reshape(-1, 4, 2) - corners[rows]) ** 2, -1), 1) / 4
+            limit = np.minimum(3.0, 0.5 * (_sum(edge_len[rows], 1) / 4) / self.detector.cells)
             near = d2 <= limit * limit                                 # NaN (behind): IPPE
             if not near.all():
                 rows = np.arange(s0, s0 + n)[rows][near]
@@ -979,9 +983,9 @@ class MarkerMeasurer:
         solve (unmapped, duplicate, too_small or ok) and its map entry (None: unmapped)."""
         N = corners.shape[0]
         sides = corners - corners.take(_NEXT_CORNER, axis=1)
-        edge_len = np.sqrt((sides * sides).sum(-1))                              # (N, 4)
-        small = (~(np.isfinite(corners).reshape(N, 8).all(1)
-                   & (edge_len.min(1) >= self.config.min_edge_px))).tolist()
+        edge_len = np.sqrt(_sum(sides * sides, -1))                              # (N, 4)
+        small = (~(_all(np.isfinite(corners).reshape(N, 8), 1)
+                   & (_min(edge_len, 1) >= self.config.min_edge_px))).tolist()
         status: list[str] = []
         for id_list, found, dup, s0, n in frames:
             status += ["unmapped" if f is None else "duplicate" if i in dup else
@@ -998,7 +1002,7 @@ class MarkerMeasurer:
         cfg = self.config
         every = len(todo) == corners.shape[0]          # (a tracked frame's case: no copies)
         sizes = np.array([found_all[k][0] for k in todo], float)
-        sigma = cfg.corner_sigma(0.25 * edge_len.sum(1))
+        sigma = cfg.corner_sigma(0.25 * _sum(edge_len, 1))
         if unref.any():
             sigma = np.where(unref, cfg.sigma_unrefined_px, sigma)
         if every:
@@ -1010,7 +1014,7 @@ class MarkerMeasurer:
         xn = normalized_points(self.camera, mine)           # once: IPPE's start and the rows
         r_C, R_C, R_CM, ok, resid2, pose_cov = solve_marker_positions(self.camera, mine, sizes,
                                                                       sigma, xn=xn, start=start)
-        rng = np.sqrt((r_C * r_C).sum(1))
+        rng = np.sqrt(_sum(r_C * r_C, 1))
         if self._scale_los:
             los = r_C / np.where(ok, rng, 1.0)[:, None]
             P = los[:, :, None] * los[:, None, :]
@@ -1018,7 +1022,7 @@ class MarkerMeasurer:
             R_C = S @ R_C @ S
         with np.errstate(invalid="ignore"):
             far = ~((r_C[:, 2] > 0) & (rng <= cfg.max_range_m))
-            oblique = -(R_CM[:, :, 2] * r_C).sum(1) / rng < self._cos_max
+            oblique = -_sum(R_CM[:, :, 2] * r_C, 1) / rng < self._cos_max
         rows[:, SOL["r_C"]], rows[:, SOL["R_C"]] = r_C, R_C.reshape(-1, 9)
         rows[:, SOL["resid2"]], rows[:, SOL["sigma"]] = resid2, sigma
         rows[:, SOL["refined"]] = refined
