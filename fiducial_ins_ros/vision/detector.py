@@ -46,7 +46,7 @@ printed marker) and pixel-centre convention (integer coordinates are pixel centr
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import cv2
 import numpy as np
@@ -948,8 +948,10 @@ def _refine_edges(images: Sequence[np.ndarray], counts: Sequence[int], quads: np
         # sample positions base + t_j ab + s_k half nrm (float32) for the M profiles x S
         # samples of each edge, laid out (S, M*E): sample k of every profile in one row, so
         # the per-profile reductions run across rows; one interleaved (x, y) map
-        basis = np.stack((win.base, win.ab, win.half[..., None] * win.nrm)
-                         ).astype(np.float32).reshape(3, 8 * n)
+        # (written into float32 rows: the float32 values np.stack(...).astype gave)
+        basis = np.empty((3, n, 4, 2), np.float32)
+        basis[0], basis[1], basis[2] = win.base, win.ab, win.half[..., None] * win.nrm
+        basis = basis.reshape(3, 8 * n)
         prof = _sample_profiles(images, counts, coef @ basis, t.size)
         s_hat, valid = _edge_offsets(prof, win.half.reshape(4 * n), t.size)
         alpha, beta, line_ok, frames = _fit_edge_lines(camera, cur, win, t, t_col, powers,
@@ -964,8 +966,7 @@ def _refine_edges(images: Sequence[np.ndarray], counts: Sequence[int], quads: np
     return cur, ok
 
 
-@dataclass(frozen=True)
-class _Window:
+class _Window(NamedTuple):
     """One pass's search window per edge (n, 4, ...): edge start ``base`` (shifted by ``off``
     along the outward normal ``nrm``), edge vector ``ab``, length ``L``, unit direction ``e``,
     half-width ``half`` [px] and the window centre's offset ``off`` [px] from the edge (0, or

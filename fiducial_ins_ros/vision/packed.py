@@ -156,11 +156,11 @@ def unpack_frame(p: PackedFrame) -> tuple[MarkerFrame, FrameReport]:
     ok = [k for k, st in enumerate(status) if st == "ok" and has[k]]
     obs: list[MarkerObservation] = []
     if ok:
-        rows = sol[ok]
         m = len(ok)
+        cov = sol[:, SOL["corners_cov"]] if m == n else sol[ok, SOL["corners_cov"]]
         blocks = np.zeros((m, 8, 8))
-        blocks[:, _BLOCK_ROWS, _BLOCK_COLS] = rows[:, SOL["corners_cov"]].reshape(m, 4, 2, 2)
-        # views of sol's rows (as a row's slices are), not of the copy ``rows``
+        blocks[:, _BLOCK_ROWS, _BLOCK_COLS] = cov.reshape(m, 4, 2, 2)
+        # views of sol's rows (as a row's slices are)
         r_G, R_CM = list(sol[:, SOL["r_G"]]), list(sol[:, SOL["R_CM"]].reshape(n, 3, 3))
         R_GM = list(sol[:, SOL["R_GM"]].reshape(n, 3, 3))
         pose_cov = list(sol[:, SOL["pose_cov"]].reshape(n, 6, 6))

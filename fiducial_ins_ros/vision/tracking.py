@@ -155,7 +155,7 @@ class MarkerTable:
 
 _NEXT = np.array([1, 2, 3, 0])
 # the reductions without ndarray.sum's and .all's Python wrappers (the same numbers)
-_sum, _all = np.add.reduce, np.logical_and.reduce
+_sum, _all, _min, _max = np.add.reduce, np.logical_and.reduce, np.minimum.reduce, np.maximum.reduce
 _MAX_POSE_RMS_PX = 3.0      # a frame pose fitting its corners worse than this is no prior
 
 
@@ -178,12 +178,12 @@ def camera_pose(camera: CameraModel, table: MarkerTable, t: float, ids: Sequence
         ok, rvec, tvec = cv2.solvePnP(X, xn, np.eye(3), None, flags=cv2.SOLVEPNP_SQPNP)
     except cv2.error:
         return None
-    if not ok or not (np.isfinite(rvec).all() and np.isfinite(tvec).all()):
+    if not ok or not _all(np.isfinite(rvec), None) or not _all(np.isfinite(tvec), None):
         return None
     R_CG = cv2.Rodrigues(rvec)[0]
     t_C = tvec.reshape(3)
     p = X @ R_CG.T + t_C
-    if (p[:, 2] <= 1e-6).any():
+    if np.logical_or.reduce(p[:, 2] <= 1e-6, None):
         return None
     err = (p[:, :2] / p[:, 2:] - xn) * np.array([camera.fx, camera.fy])
     if math.sqrt(float(np.dot(err.ravel(), err.ravel())) / p.shape[0]) > _MAX_POSE_RMS_PX:
@@ -253,14 +253,14 @@ def predict_quads(camera: CameraModel, table: MarkerTable, poses: Sequence[Camer
         uv_k = camera.project(p).reshape(-1, 4, 2)
     d = uv_k - uv_k.take(_NEXT, axis=1)
     edges = np.sqrt(_sum(d * d, -1))                                       # (n, 4)
-    lo, hi = uv_k.min(1), uv_k.max(1)                                      # (n, 2)
-    keep = np.flatnonzero(_all(p[:, 2].reshape(-1, 4) > 1e-3, 1) & (edges.min(1) >= min_edge_px)
+    lo, hi = _min(uv_k, 1), _max(uv_k, 1)                                  # (n, 2)
+    keep = np.flatnonzero(_all(p[:, 2].reshape(-1, 4) > 1e-3, 1) & (_min(edges, 1) >= min_edge_px)
                           & _all(lo >= 1.5, 1) & _all(hi <= size - 2.5, 1))
     k, uv_k, edges, lo, hi = k[keep], uv_k[keep], edges[keep], lo[keep], hi[keep]
     cell = _sum(edges, 1) / 4 / cells                # (np.mean's numbers, without its call)
     if moving:
         d = uv_k - uv_last.reshape(-1, 4, 2)[keep]
-        unc = 0.5 + motion_fraction * np.sqrt(_sum(d * d, -1)).max(1)
+        unc = 0.5 + motion_fraction * _max(np.sqrt(_sum(d * d, -1)), 1)
     else:
         unc = np.full(k.size, np.nan)
     margin = (cell + 2.0)[:, None]          # a code cell (and 2 px) inside the image
