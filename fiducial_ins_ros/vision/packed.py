@@ -203,6 +203,9 @@ def _build(cls, n: int, columns: tuple) -> list:
 
 
 _FIELDS = {c: tuple(f.name for f in fields(c)) for c in (MarkerResult, MarkerObservation)}
+if any(hasattr(c, "__post_init__") for c in _FIELDS):      # _build would skip it
+    raise TypeError("packed._build fills MarkerResult / MarkerObservation without __init__: "
+                    "a __post_init__ needs the constructor")
 # per slotted class: each field's slot descriptor's __set__
 _SLOTS = {c: tuple(c.__dict__[name].__set__ for name in _FIELDS[c])
           for c in _FIELDS if "__slots__" in c.__dict__}

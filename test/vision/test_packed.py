@@ -100,3 +100,47 @@ def test_the_measurement_writes_what_packing_its_objects_gives():
     for name in ACCEPTED_ONLY:                              # solved, but not accepted
         assert np.isnan(too_far.sol[0, SOL[name]]).all(), name
     assert np.isfinite(too_far.sol[0, SOL["r_C"]]).all()
+
+
+def test_unpacked_objects_equal_the_constructors():
+    """unpack_frame fills its MarkerResult / MarkerObservation objects a field at a time
+    (packed._build): each field, and its type, is what the constructor given the packed
+    row's numbers holds, and a detection without a solution has the constructor's defaults
+    (a field set out of order fails here)."""
+    import dataclasses
+
+    from fiducial_ins_ros.core.measurements import MarkerObservation
+    from fiducial_ins_ros.vision.packed import MarkerResult
+    mm = MarkerMap.grid(3, 3, 0.5, 0.2)
+    cam = CameraModel.from_fov(640, 480, 90.0)
+    meas = MarkerMeasurer(mm, cam, MeasurementConfig())
+    ids, corners, _ = true_corners_px(mm, cam, DOWN, np.array([0.5, 0.5, 1.2]),
+                                      sorted(mm.markers)[:3])
+    det = Detections(np.append(ids, 999), np.concatenate((corners, corners[:1] + 40.0)),
+                     np.ones(4, bool))
+    p = meas.measure_many_packed([1.0], [det])[0]
+    frame, report = unpack_frame(p)
+    assert len(frame.observations) == 3 and len(report.results) == 4
+    for k, r in enumerate(report.results[:3]):
+        o = frame.observations[k]
+        want_r = MarkerResult(p.ids[k], p.corners[k], "ok", p.sol[k, SOL["r_C"]],
+                              p.sol[k, SOL["R_C"]].reshape(3, 3), float(p.sol[k, SOL["resid2"]]),
+                              float(p.sol[k, SOL["sigma"]]), True)
+        want_o = MarkerObservation(p.ids[k], p.sol[k, SOL["r_C"]],
+                                   p.sol[k, SOL["R_C"]].reshape(3, 3), p.sol[k, SOL["r_G"]],
+                                   p.sol[k, SOL["R_CM"]].reshape(3, 3),
+                                   p.sol[k, SOL["R_GM"]].reshape(3, 3),
+                                   p.sol[k, SOL["pose_cov"]].reshape(6, 6),
+                                   p.sol[k, SOL["corners_n"]].reshape(4, 2), o.corners_cov,
+                                   float(p.sol[k, SOL["size"]]))
+        for obj, want in ((r, want_r), (o, want_o)):
+            assert type(obj) is type(want)
+            for f in dataclasses.fields(want):
+                v, w = getattr(obj, f.name), getattr(want, f.name)
+                assert type(v) is type(w) and (v == w if not isinstance(w, np.ndarray)
+                                               else np.array_equal(v, w)), f.name
+    unsolved = report.results[3]
+    default = MarkerResult(unsolved.marker_id, unsolved.corners, unsolved.status)
+    assert unsolved.status == "unmapped" and unsolved.r_C_iC is None and unsolved.R_C is None
+    assert math.isnan(unsolved.resid2_px2) and math.isnan(unsolved.sigma_px)
+    assert unsolved.refined is default.refined is True
