@@ -219,6 +219,11 @@ fiducial_ins:
     # Subscription depth of /imu/data (best effort, volatile: sensor-data QoS with a deeper queue,
     # so that a 1 kHz burst is not dropped). Range [1, 10000]. Default 200.
     imu_queue_depth: 200
+    # History depth of the /fiducial_ins/odom publisher (reliable): a subscriber further behind
+    # than this loses states. Raise it where states come in bursts to a recorder, as in a
+    # reproducible replay (image.max_wait_for_detection > 0 releases held IMU samples together).
+    # Range [1, 100000]. Default 100.
+    odom_queue_depth: 100
 
     vision:
       # Auto: the corner noise of R (7) is scaled to what the markers' own pose-fit residuals
@@ -272,7 +277,7 @@ fiducial_ins:
       # 0: the IMU path never waits (default). > 0: reproducible replays, the published odometry
       # exactly that of the offline 'fiducial_ins run': an IMU sample waits until an image stamped
       # after it has arrived and the images before it are applied, up to this long after it arrived
-      # [s].
+      # [s] (held samples go out together: a recorder may need odom_queue_depth raised).
       # Range [0.0, 5.0]. Default 0.0.
       max_wait_for_detection: 0.0
       # With image.max_wait_for_detection > 0: an IMU sample is processed only after this many newer

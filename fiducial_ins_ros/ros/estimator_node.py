@@ -159,6 +159,7 @@ class EstimatorNode(Node):
         # Outputs first, then the pipeline and the warm-up, then the inputs: the node subscribes
         # to its sensors only once it can process them at their rate, so that a publisher that
         # waits for subscribers (sim_node's wait_for_subscribers) waits until it is ready.
+        self._odom_depth = int(values["odom_queue_depth"])
         self._create_outputs()
         self._create_pipeline(values)
         # the detection worker imports cv2 and the vision code while this process warms up
@@ -181,7 +182,7 @@ class EstimatorNode(Node):
 
     def _create_outputs(self) -> None:
         """The publishers: odometry, path, markers, diagnostics, bias estimates."""
-        out_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+        out_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self._odom_depth,
                              reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.VOLATILE)
         self.pub_odom = self.create_publisher(Odometry, "/fiducial_ins/odom", out_qos)

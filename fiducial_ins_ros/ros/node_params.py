@@ -83,7 +83,8 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
               "0: the IMU path never waits (default). > 0: reproducible replays, the published "
               "odometry exactly that of the offline 'fiducial_ins run': an IMU sample waits until "
               "an image stamped after it has arrived and the images before it are applied, up to "
-              "this long after it arrived", "s", 0.0, 5.0),
+              "this long after it arrived (held samples go out together: a recorder may need "
+              "odom_queue_depth raised)", "s", 0.0, 5.0),
     ParamSpec("image.imu_lag_samples", 5, "with image.max_wait_for_detection > 0: an IMU sample is "
               "processed only after this many newer ones arrived as well (or it waited "
               "image.max_wait_for_detection)", "", 0, 1000),
@@ -123,6 +124,11 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("imu_queue_depth", 200, "subscription depth of /imu/data (best effort, volatile: "
               "sensor-data QoS with a deeper queue, so that a 1 kHz burst is not dropped)", "",
               1, 10000),
+    ParamSpec("odom_queue_depth", 100, "history depth of the /fiducial_ins/odom publisher "
+              "(reliable): a subscriber further behind than this loses states. Raise it where "
+              "states come in bursts to a recorder, as in a reproducible replay "
+              "(image.max_wait_for_detection > 0 releases held IMU samples together)", "", 1,
+              100000),
 )
 
 ALL_ESTIMATOR_NODE_PARAMS: tuple[ParamSpec, ...] = ESTIMATOR_PARAMS + NODE_PARAMS

@@ -139,16 +139,19 @@ class Probe:
             time.sleep(0.1)
         time.sleep(1.0)
 
-    def wait_for(self, condition, timeout: float, what: str = "") -> None:
+    def wait_for(self, condition, timeout: float, what: str = "", detail=None) -> None:
         """Until ``condition()`` (called with :attr:`lock` held) is true; AssertionError after
-        ``timeout`` s. For counts that arrive late on a busy machine: wait, do not sleep."""
+        ``timeout`` s, with ``detail()`` (what was reached instead) when given. For counts that
+        arrive late on a busy machine: wait, do not sleep."""
         t_end = time.monotonic() + timeout
         while True:
             with self.lock:
                 if condition():
                     return
             if time.monotonic() > t_end:
-                raise AssertionError(f"not reached after {timeout} s: {what or condition}")
+                with self.lock:
+                    extra = f"; {detail()}" if detail is not None else ""
+                raise AssertionError(f"not reached after {timeout} s: {what or condition}{extra}")
             time.sleep(0.05)
 
     def close(self) -> None:

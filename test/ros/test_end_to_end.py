@@ -215,8 +215,11 @@ def _replay_equals(tmp_path, domain_id, probe, bag, offline, extra: list[str]) -
     # (a fresh clone's suite, numba compiling beside it) 1 s and the default 200 messages (2 s
     # at this rate) lost 43 IMU messages while the IMU thread waited (it no longer waits for
     # detection, session 9, but a busy thread can still fall behind), and the odometry with them
+    # and the held samples go out together: a reliable publisher's history of 100 lost states
+    # to a probe behind by more (a fresh clone's suite under load timed out waiting for them)
     est = start_node(EST, ["-p", "use_sim_time:=true", "-p", "image.max_wait_for_detection:=5.0",
-                           "-p", "image.queue_size:=100", "-p", "imu_queue_depth:=2000", *extra],
+                           "-p", "image.queue_size:=100", "-p", "imu_queue_depth:=2000",
+                           "-p", "odom_queue_depth:=20000", *extra],
                      domain_id, est_log)
     try:
         wait_for_log(est_log, "waiting for data")
@@ -226,7 +229,10 @@ def _replay_equals(tmp_path, domain_id, probe, bag, offline, extra: list[str]) -
                          domain_id, tmp_path / "sim.log")
         assert sim.wait(180) == 0, (tmp_path / "sim.log").read_text()[-2000:]
         # the IMU lag of the reproducible mode is flushed once the IMU is silent: wait for it
-        probe.wait_for(lambda: len(probe.odom) >= len(offline), 60.0, "the replay's odometry")
+        probe.wait_for(lambda: len(probe.odom) >= len(offline), 60.0,
+                       f"the replay's odometry ({len(offline)} states in the run)",
+                       lambda: f"{len(probe.odom)} received; node log: "
+                               f"{est_log.read_text()[-1500:]}")
         diag = wait_until_estimator_idle(probe)
     finally:
         code = stop_node(est)
