@@ -28,14 +28,16 @@ from __future__ import annotations
 import bisect
 from typing import Callable, Sequence
 
-from .ekf import Ekf, EkfSnapshot
+from .ekf import Ekf, EkfSnapshot, FrameUpdate
 from .history import FilterHistory, interpolate_imu
 from .measurements import MarkerFrame
 
-#: ``apply(ekf, frame, rate)``: one frame's update, the filter's own (:func:`.fusion.marker_update`);
-#: the preview passes ``rate=None`` (t_d's column from the reading at the stamp,
-#: :meth:`.ekf.Ekf.motion`)
-ApplyFrame = Callable[..., object]
+#: ``apply(ekf, frame, rate) -> FrameUpdate``: one frame's update, the filter's own
+#: (:func:`.fusion.marker_update`); the preview passes ``rate=None`` (t_d's column from the
+#: reading at the stamp, :meth:`.ekf.Ekf.motion`). A frame that accepted nothing is undone, as
+#: the filter undoes it (:meth:`.history.FilterHistory.undo`), so that the IMU step it fell in
+#: is not split at its stamp.
+ApplyFrame = Callable[..., FrameUpdate]
 
 
 class WaitingFramesPreview:
@@ -132,11 +134,14 @@ class WaitingFramesPreview:
             while i < len(imu) and imu_t[i] <= f.t:
                 self._step(imu[i])
                 i += 1
+            before = ekf.snapshot()
             if ekf.t < f.t:                                  # to the stamp, the filter's hold
                 if not 0 < i < len(imu):
                     return None
                 ekf.predict(interpolate_imu(imu[i - 1], imu[i], f.t), checked=True)
-            self.apply(ekf, f, None)         # t_d's column: the reading at the stamp
+            fu = self.apply(ekf, f, None)    # t_d's column: the reading at the stamp
+            if not fu.n_accepted:            # it changed nothing: as the filter, no step split
+                ekf.restore(before)
             self._frames.append(f)
         while i < len(imu):
             self._step(imu[i])

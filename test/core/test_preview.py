@@ -139,3 +139,37 @@ def test_the_preview_takes_the_wait_out_of_the_output(late_run):
 def test_no_preview_where_frames_do_not_wait(late_run):
     est = FusionEstimator(replace(late_run.estimator, camera_estimate_time_offset=False))
     assert est.preview is None
+
+
+def test_after_a_restart_and_a_recovery_the_output_is_the_filter_with_the_waiting_frames(
+        late_run):
+    """A 1 m position error put into the filter at 3 s (a restart), which the divergence
+    monitor then recovers from (another restart) while frames wait: before, between and after,
+    each output checked is the filter's state with the waiting frames applied, and none is left
+    over from before a restart."""
+    est = FusionEstimator(late_run.estimator)
+    events = delivered_late(late_run)
+    faulted, checked, step = False, [], 0
+    for e in events:
+        if not isinstance(e, ImuSample):
+            est.add_markers(e)
+            continue
+        out = est.add_imu(e)
+        if out is None:
+            continue
+        if not faulted and e.t >= 3.0:
+            x = est.ekf.x.copy()
+            x[0] += 1.0
+            est.start(e.t, x, est.ekf.P)
+            faulted = True
+            out = est.estimate()
+            assert out.t == e.t and out.x[0] == x[0]     # the restarted filter, no old preview
+        step += 1
+        if step % 7 == 0:
+            x_ref, _, n = reference(est)
+            assert np.allclose(out.x, x_ref, rtol=0, atol=1e-9), e.t
+            checked.append((e.t, n))
+    recoveries = [ev.t for ev in est.events if ev.kind == "recovery"]
+    assert est.all_counters()["recoveries"] >= 1 and recoveries[0] > 3.0
+    after = [n for t, n in checked if t > recoveries[0] + 0.2]
+    assert len(after) > 20 and sum(n > 0 for n in after) > 0.5 * len(after)
