@@ -68,8 +68,9 @@ class WaitingFramesPreview:
     def update(self, ready: Sequence[MarkerFrame], generation: int) -> EkfSnapshot | None:
         """The preview at the latest IMU sample with ``ready`` (the waiting frames the IMU has
         reached, stamp order) applied; ``generation`` counts the filter's changes other than IMU
-        steps (a change rebuilds from the filter). None (and cleared) without frames or when
-        the filter's history does not reach back to the first of them."""
+        steps (a change rebuilds from the filter). Frames older than the filter's history are
+        left out; None (and cleared) without frames, or where no kept IMU sample is at or
+        before one (:meth:`_replay`)."""
         ready = list(ready)
         while ready and self.history.snapshot_at(ready[0].t) is None:
             ready.pop(0)                 # older than the history: the filter will refuse it
@@ -87,10 +88,7 @@ class WaitingFramesPreview:
             base = None
         if base is None:                 # from the filter's own state before the first frame
             n = 0
-            base = self.history.snapshot_at(ready[0].t)
-            if base is None:
-                self.clear()
-                return None
+            base = self.history.snapshot_at(ready[0].t)      # there is one (above)
             self.clear()
             self.rebuilds += 1
         else:                            # keep the preview up to the new frames

@@ -159,8 +159,7 @@ class EstimatorNode(Node):
         # Outputs first, then the pipeline and the warm-up, then the inputs: the node subscribes
         # to its sensors only once it can process them at their rate, so that a publisher that
         # waits for subscribers (sim_node's wait_for_subscribers) waits until it is ready.
-        self._odom_depth = int(values["odom_queue_depth"])
-        self._create_outputs()
+        self._create_outputs(values)
         self._create_pipeline(values)
         # the detection worker imports cv2 and the vision code while this process warms up
         self._detector = DetectorProcess(self.pipe.marker_map, self.pipe.settings.measurement,
@@ -180,9 +179,10 @@ class EstimatorNode(Node):
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.get_logger().info(f"ready; waiting for data: {self.pipe.waiting_reason()}")
 
-    def _create_outputs(self) -> None:
-        """The publishers: odometry, path, markers, diagnostics, bias estimates."""
-        out_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self._odom_depth,
+    def _create_outputs(self, values: dict) -> None:
+        """The publishers: odometry (history ``odom_queue_depth``), path, markers, diagnostics,
+        bias estimates."""
+        out_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(values["odom_queue_depth"]),
                              reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.VOLATILE)
         self.pub_odom = self.create_publisher(Odometry, "/fiducial_ins/odom", out_qos)
@@ -487,8 +487,9 @@ class EstimatorNode(Node):
         ``imu_wait_for_image_timeout`` or ``imu_wait_for_detection_timeout``). Nothing here
         waits for detection: the thread goes on taking IMU messages from the subscription (a
         thread that waited let its queue overflow on a loaded machine), and a detection result
-        wakes it (:meth:`_result_loop`); it only takes the image lock once per call, briefly. A pause of the IMU stream releases nothing: a publisher stalled
-        for 0.3 s on a loaded machine did, and the samples passed images still on their way."""
+        wakes it (:meth:`_result_loop`); it only takes the image lock once per call, briefly.
+        A pause of the IMU stream releases nothing: a publisher stalled for 0.3 s on a loaded
+        machine did, and the samples passed images still on their way."""
         lag = self._imu_lag
         now = time.monotonic()
         shift = self.pipe.fusion.camera_shift()

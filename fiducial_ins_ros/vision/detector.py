@@ -493,7 +493,6 @@ class MarkerDetector:
         """The cells (n, cells, cells) bool (white True) of quads (n, 4, 2): sampled at their
         centres through the homography of the corners and thresholded at each quad's own Otsu
         level; and ok (n,): the homography exists."""
-        cells = self.cells
         n = quads.shape[0]
         pts = quads if not self.camera.is_distorted else \
             undistort_pixels(self.camera, quads.reshape(-1, 2)).reshape(n, 4, 2)
@@ -876,7 +875,8 @@ _CONTRAST[:2], _CONTRAST[-2:] = -1.0, 1.0
 
 
 _NEXT = np.array([1, 2, 3, 0])         # corner k+1 (the end of edge k)
-# the reductions without ndarray.sum's (.all's, .min's, .max's) Python wrappers (the same numbers)
+# the reductions without ndarray.sum's (.all's, .min's, .max's) Python wrappers (the same
+# numbers; tracking and measurement use these too)
 _sum, _all, _min, _max = np.add.reduce, np.logical_and.reduce, np.minimum.reduce, np.maximum.reduce
 _PREV = np.array([3, 0, 1, 2])         # edge k-1 (corner k is where edges k-1 and k meet)
 _OPP = np.array([2, 3, 0, 1])          # the opposite edge

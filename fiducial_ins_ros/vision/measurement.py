@@ -57,8 +57,8 @@ import numpy as np
 from ..core.measurements import UNIT_CORNERS, MarkerFrame
 from ..errors import ConfigError, InputRejected
 from .camera import CameraModel
-from .detector import (Detections, DetectorConfig, MarkerDetector, check_mono_image,
-                       undistort_pixels, unit_square_homography)
+from .detector import (_all, _max, _min, _sum, Detections, DetectorConfig, MarkerDetector,
+                       check_mono_image, undistort_pixels, unit_square_homography)
 from .markers import MarkerMap
 from .packed import (_NO_CORNERS, ACCEPTED_ONLY, SOL, SOL_COLUMNS, FrameReport, MarkerResult,
                      PackedFrame, unpack_frame)
@@ -386,8 +386,6 @@ def _pose_covariance(J: np.ndarray, sig: np.ndarray
 _EYE6_DAMP = 1e-9 * np.eye(6)
 _CROSS_A, _CROSS_B = np.array([1, 2, 0]), np.array([2, 0, 1])   # a x b = a[A] b[B] - a[B] b[A]
 _EYE2 = np.eye(2)
-# the reductions without ndarray.sum's (.all's, .min's, .max's) Python wrappers (the same numbers)
-_sum, _all, _min, _max = np.add.reduce, np.logical_and.reduce, np.minimum.reduce, np.maximum.reduce
 _UNIT_SQUARE = np.array([[-1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])
 _UNIT_OBJECT = UNIT_CORNERS
 # phi (m, 3) @ _SKEW_MAP -> [phi x] (m, 9), row-major

@@ -68,6 +68,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from .camera import CameraModel
+from .detector import _NEXT, _all, _max, _min, _sum
 from .markers import MarkerMap
 
 __all__ = ["TrackingConfig", "CameraPose", "TrackPrior", "TrackInfo", "TrackScheduler",
@@ -153,9 +154,6 @@ class MarkerTable:
         self.normal_offsets = (self.normals_G * self.centres_G).sum(1)
 
 
-_NEXT = np.array([1, 2, 3, 0])
-# the reductions without ndarray.sum's and .all's Python wrappers (the same numbers)
-_sum, _all, _min, _max = np.add.reduce, np.logical_and.reduce, np.minimum.reduce, np.maximum.reduce
 _MAX_POSE_RMS_PX = 3.0      # a frame pose fitting its corners worse than this is no prior
 
 
