@@ -18,7 +18,8 @@ from fiducial_ins_ros.ros.sim_source import SimSettings
 
 DELAY = 0.02
 SEED = 4
-BAGS = (("figure8", 20.0, "ideal"), ("aggressive", 10.0, "ideal"), ("aggressive", 10.0, "realistic"))
+BAGS = (("figure8", 20.0, "ideal"), ("aggressive", 10.0, "ideal"), ("aggressive", 10.0, "realistic"),
+        ("figure8", 20.0, "realistic"))
 
 
 def _row(name: str, dur: float, profile: str, r: T.TuneResult, wall: float) -> str:
