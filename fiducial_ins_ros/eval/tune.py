@@ -793,7 +793,11 @@ def time_offset_mode(half_width: float, held: Evaluation, user_sigma: float | No
     with a prior sigma of the half width and at least ``TIME_OFFSET_SIGMA_FLOOR`` (also in
     place of a user's own, ``user_sigma``); where the innovations did not identify t_d (an
     infinite half width), with the params' ``prior_sigma``. Where t_d does not matter a user's
-    own online estimate stays on with its sigma."""
+    own online estimate stays on with its sigma.
+
+    Known short: derived on the ideal figure-eight. On the realistic figure-eight (map errors,
+    slow rotation) the search put t_d 9-11 ms off at a half width of 0.3-0.6 ms, and this holds
+    it (position NEES 43-51 after tuning, BENCHMARKS.md)."""
     if not math.isfinite(half_width):
         return prior_sigma, ("estimated online: t_d not identified by the innovations, the "
                              f"value found is the prior with the params' sigma "
