@@ -277,8 +277,9 @@ fiducial_ins:
       # 0: the IMU path never waits (default). > 0: reproducible replays, the published odometry
       # exactly that of the offline 'fiducial_ins run': an IMU sample waits until an image stamped
       # after it has arrived and the images before it are applied, up to this long after it arrived
-      # [s] (held samples go out together: a recorder may need odom_queue_depth raised).
-      # Range [0.0, 5.0]. Default 0.0.
+      # [s] (held samples go out together: a recorder may need odom_queue_depth raised; at the end
+      # of a replay, once the IMU and camera publishers are gone, they go at once).
+      # Range [0.0, 60.0]. Default 0.0.
       max_wait_for_detection: 0.0
       # With image.max_wait_for_detection > 0: an IMU sample is processed only after this many newer
       # ones arrived as well (or it waited image.max_wait_for_detection). Range [0, 1000].

@@ -25,8 +25,8 @@ never waits for detection (unless
 ``image.max_wait_for_detection`` > 0 asks for reproducible replays: then each IMU sample is
 processed once ``image.imu_lag_samples`` newer ones and an image stamped after it have arrived
 and the images at or before it are out of detection (however late a loaded machine delivers
-and detects them; at the latest ``max_wait_for_detection`` after the sample came), so that the
-published odometry is that of the offline run; the IMU thread does not wait for any of it).
+and detects them; at the latest ``max_wait_for_detection`` after the sample came, or once the
+IMU and camera publishers are gone), so that the published odometry is that of the offline run; the IMU thread does not wait for any of it).
 Every callback only converts the message (:mod:`.feed`, :mod:`.conversions`) and feeds the shared
 :class:`~fiducial_ins_ros.pipeline.Pipeline`.
 
@@ -287,6 +287,11 @@ class EstimatorNode(Node):
         self._imu_lag: deque[tuple[ImuSample, float]] = deque()   # (sample, arrival monotonic)
         self._imu_lag_n = int(values["image.imu_lag_samples"])
         self._newest_image_t = -math.inf               # the newest image stamp received [s]
+        # the inputs' publishers, looked up when the held samples went quiet (_stream_ended)
+        self._input_topics = [self.resolve_topic_name(t) for t in (
+            "/imu/data", "/camera/image_raw/compressed" if self.compressed
+            else "/camera/image_raw")]
+        self._ended_logged = False
         if self._max_wait > 0.0 and self._imu_reader != "thread":
             self.create_timer(0.1, self._drain_imu_lag, clock=steady)
         self._stop = False
@@ -476,6 +481,7 @@ class EstimatorNode(Node):
             self._process_imu(sample, t_cb)
             return
         self._imu_lag.append((sample, time.monotonic()))   # reproducible mode (docstring)
+        self._ended_logged = False
         self._drain_imu_lag()
 
     def _drain_imu_lag(self) -> None:
@@ -483,8 +489,9 @@ class EstimatorNode(Node):
         ``image.imu_lag_samples`` newer ones behind it, an image stamped after it received (the
         images arrive in stamp order: every image before it is here) and no image stamped at or
         before it still in detection; or one that waited ``image.max_wait_for_detection`` since
-        it arrived (the end of a replay, a camera that stopped, a worker far behind; counted as
-        ``imu_wait_for_image_timeout`` or ``imu_wait_for_detection_timeout``). Nothing here
+        it arrived (a camera that stopped, a worker far behind; counted as
+        ``imu_wait_for_image_timeout`` or ``imu_wait_for_detection_timeout``); at the end of a
+        replay (:meth:`_stream_ended`) every sample whose images are out of detection. Nothing here
         waits for detection: the thread goes on taking IMU messages from the subscription (a
         thread that waited let its queue overflow on a loaded machine), and a detection result
         wakes it (:meth:`_result_loop`); it only takes the image lock once per call, briefly.
@@ -492,6 +499,7 @@ class EstimatorNode(Node):
         machine did, and the samples passed images still on their way."""
         lag = self._imu_lag
         now = time.monotonic()
+        ended = self._stream_ended(now)
         shift = self.pipe.fusion.camera_shift()
         newest = self._newest_image_t + shift                  # on the IMU clock
         # the oldest image in detection, on the IMU clock: a snapshot serves the whole call
@@ -500,7 +508,7 @@ class EstimatorNode(Node):
             oldest = min(self._in_detection, default=math.inf) + shift
         while lag:
             sample, arrived = lag[0]
-            imaged = newest > sample.t
+            imaged = newest > sample.t or ended
             detecting = oldest <= sample.t
             if now - arrived < self._max_wait:
                 if len(lag) <= self._imu_lag_n or not imaged or detecting:
@@ -511,6 +519,24 @@ class EstimatorNode(Node):
                 self.pipe.count_rejection("imu_wait_for_detection_timeout")
             lag.popleft()
             self._process_imu(sample, time.perf_counter())
+
+    def _stream_ended(self, now: float) -> bool:
+        """Reproducible mode: whether the held samples can have no image after them any more:
+        they went quiet (0.1 s since the newest arrived) and neither input topic has a publisher
+        left (the bag's player ended or the camera and IMU drivers are gone). The held samples
+        then go without waiting ``image.max_wait_for_detection`` for it, which can therefore be
+        long enough for a machine that stalls the player for seconds (a CI run did, for 5 s: 7
+        samples timed out and the replay differed from the run)."""
+        lag = self._imu_lag
+        if not lag or now - lag[-1][1] < 0.1:
+            return False
+        if any(self.count_publishers(t) for t in self._input_topics):
+            return False
+        if not self._ended_logged:
+            self._ended_logged = True
+            self.get_logger().info(f"the IMU and image publishers are gone: {len(lag)} held IMU "
+                                   "samples go without waiting for an image after them")
+        return True
 
     def _process_imu(self, sample: ImuSample, t_cb: float) -> None:
         out = self.pipe.add_imu(sample)

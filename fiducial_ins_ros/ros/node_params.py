@@ -84,7 +84,8 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
               "odometry exactly that of the offline 'fiducial_ins run': an IMU sample waits until "
               "an image stamped after it has arrived and the images before it are applied, up to "
               "this long after it arrived (held samples go out together: a recorder may need "
-              "odom_queue_depth raised)", "s", 0.0, 5.0),
+              "odom_queue_depth raised; at the end of a replay, once the IMU and camera "
+              "publishers are gone, they go at once)", "s", 0.0, 60.0),
     ParamSpec("image.imu_lag_samples", 5, "with image.max_wait_for_detection > 0: an IMU sample is "
               "processed only after this many newer ones arrived as well (or it waited "
               "image.max_wait_for_detection)", "", 0, 1000),

@@ -210,14 +210,16 @@ def _replay_equals(tmp_path, domain_id, probe, bag, offline, extra: list[str]) -
     # a queue that never drops an image for a newer one: on a loaded machine the worker can
     # fall two images behind, and a dropped image (or, with tracking, the keyframe schedule
     # shifted by it) makes the node differ from the run for reasons of timing, not of code
-    # and an IMU sample may wait up to 5 s for the images before it (the most the parameter
-    # allows) with room for 20 s of IMU in the subscription queue meanwhile: on a loaded machine
-    # (a fresh clone's suite, numba compiling beside it) 1 s and the default 200 messages (2 s
-    # at this rate) lost 43 IMU messages while the IMU thread waited (it no longer waits for
-    # detection, session 9, but a busy thread can still fall behind), and the odometry with them
+    # and an IMU sample may wait up to 30 s for the images before it, with room for 20 s of IMU
+    # in the subscription queue meanwhile: on a loaded machine (a fresh clone's suite, numba
+    # compiling beside it) 1 s and the default 200 messages (2 s at this rate) lost 43 IMU
+    # messages while the IMU thread waited (it no longer waits for detection, session 9, but a
+    # busy thread can still fall behind), and a CI run's replay stalled for 5 s (7 samples went
+    # without their image: the node releases them at once when the player is gone, so the wait
+    # costs nothing at the end of the bag); and the odometry with them
     # and the held samples go out together: a reliable publisher's history of 100 lost states
     # to a probe behind by more (a fresh clone's suite under load timed out waiting for them)
-    est = start_node(EST, ["-p", "use_sim_time:=true", "-p", "image.max_wait_for_detection:=5.0",
+    est = start_node(EST, ["-p", "use_sim_time:=true", "-p", "image.max_wait_for_detection:=30.0",
                            "-p", "image.queue_size:=100", "-p", "imu_queue_depth:=2000",
                            "-p", "odom_queue_depth:=20000", *extra],
                      domain_id, est_log)
@@ -251,6 +253,9 @@ def _replay_equals(tmp_path, domain_id, probe, bag, offline, extra: list[str]) -
     first = next((k for k, d in enumerate(diffs) if d > 1e-9), None)
     assert max(diffs) <= 1e-9, (f"{sum(d > 1e-9 for d in diffs)} of {len(diffs)} states "
                                 f"differ, the first at {first}; node: {odd}")
+    # the bag's last samples went when the player left, not after the 30 s wait (a timeout)
+    assert "imu_wait_for_image_timeout" not in odd, odd
+    assert "the IMU and image publishers are gone" in est_log.read_text()
     return diag
 
 
