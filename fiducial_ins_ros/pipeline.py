@@ -46,6 +46,7 @@ RECOVERY_WARN_S = 5.0
 LEVEL_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR"}
 _REJECTION_PREFIXES = ("image_", "camera_info_", "imu_", "odom_", "output_", "set_pose_")
 _NOT_REJECTIONS = {"imu_received", "camera_info_set", "camera_info_changes"}
+_add = np.add.reduce
 
 
 class TimeBase:
@@ -294,7 +295,8 @@ class Pipeline:
             x, P = est.x, est.P
             g = sample.gyro if self._D_BI is None else self._D_BI @ sample.gyro
             omega_B = g - x[BIAS_GYR]
-            if not math.isfinite(x.sum() + P.sum() + omega_B.sum()):
+            # a.sum() without its Python wrapper: the same reduction, the same number
+            if not math.isfinite(_add(x, None) + _add(P, None) + _add(omega_B, None)):
                 self.counters["output_non_finite"] += 1
                 return None
             self.counters["states_out"] += 1

@@ -43,10 +43,16 @@ def has_corners(obs: MarkerObservation) -> bool:
     those of its position measurement (7), which the recovery monitor and the adaptation read
     for every accepted marker: without them it goes to (7), which rejects it by reason)."""
     return (obs.corners_n is not None and obs.corners_cov is not None and obs.R_GM is not None
-            and np.shape(obs.corners_n) == (4, 2) and np.shape(obs.corners_cov) == (8, 8)
-            and np.shape(obs.R_GM) == (3, 3) and np.shape(obs.r_G_iG) == (3,)
-            and np.shape(obs.r_C_iC) == (3,) and np.shape(obs.R_C) == (3, 3)
+            and _shape(obs.corners_n) == (4, 2) and _shape(obs.corners_cov) == (8, 8)
+            and _shape(obs.R_GM) == (3, 3) and _shape(obs.r_G_iG) == (3,)
+            and _shape(obs.r_C_iC) == (3,) and _shape(obs.R_C) == (3, 3)
             and obs.size is not None and obs.size > 0.0)
+
+
+def _shape(a) -> tuple[int, ...]:
+    """``np.shape(a)``, an array's own attribute read without the call (every marker of every
+    image is checked)."""
+    return a.shape if type(a) is np.ndarray else np.shape(a)
 
 
 def corner_points(r_G_iG, R_GM, size):

@@ -23,7 +23,7 @@ from __future__ import annotations
 import bisect
 import math
 from collections import Counter, deque
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from operator import attrgetter
 from typing import Callable, Deque
 
@@ -33,7 +33,7 @@ from .config import EstimatorConfig
 from .ekf import Ekf, FrameUpdate
 from .history import FilterHistory
 from .initialization import PoseFix
-from .measurements import ImuSample, MarkerFrame, MarkerObservation
+from .measurements import ImuSample, MarkerFrame, replace_observation
 from .policy import FaultPolicy, imu_stamp_verdict, with_biases_of
 from .preview import WaitingFramesPreview
 from .startup import Startup, describe_start
@@ -175,7 +175,7 @@ class FusionEstimator:
         if reason is not None:
             self.counters[reason] += 1
             return None
-        last = self.t
+        last = self.history.latest_t
         if last is not None:
             reset, rejection = imu_stamp_verdict(sample.t - last, self.config)
             if rejection is not None:
@@ -350,17 +350,8 @@ def with_map_uncertainty(frame: MarkerFrame, sigma: float) -> MarkerFrame:
         R_C = R_C + add
     else:                                # a malformed R_C is kept: the update rejects it by reason
         R_C = [o.R_C + add if np.shape(o.R_C) == (3, 3) else o.R_C for o in obs]
-    return replace(frame, observations=tuple(_with_R_C(o, R) for o, R in zip(obs, R_C)))
-
-
-_OBS_FIELDS = attrgetter(*(f.name for f in fields(MarkerObservation)))
-_R_C = [f.name for f in fields(MarkerObservation)].index("R_C")
-
-
-def _with_R_C(o: MarkerObservation, R_C: np.ndarray) -> MarkerObservation:
-    """``dataclasses.replace(o, R_C=R_C)``."""
-    v = _OBS_FIELDS(o)
-    return MarkerObservation(*v[:_R_C], R_C, *v[_R_C + 1:])
+    return replace(frame, observations=tuple(replace_observation(o, R_C=R)
+                                                     for o, R in zip(obs, R_C)))
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:

@@ -86,13 +86,17 @@ class FilterHistory:
 
     def _trim(self, t_now: float) -> None:
         horizon = t_now - self.seconds
-        # keep one sample at or before the horizon so that frames at the horizon interpolate
-        k = bisect.bisect_right(self._imu_t, horizon) - 1
-        if k > self.extra_samples:
-            del self._imu[:k], self._imu_t[:k]
-        j = bisect.bisect_right(self._snap_t, horizon) - 1
-        if j > self.extra_samples:
-            del self._snaps[:j], self._snap_t[:j]
+        # keep one sample at or before the horizon so that frames at the horizon interpolate;
+        # trimmed once more than extra_samples + 1 are at or before it (looked up only then:
+        # this runs at every sample)
+        e = self.extra_samples + 1
+        imu_t, snap_t = self._imu_t, self._snap_t
+        if len(imu_t) > e and imu_t[e] <= horizon:
+            k = bisect.bisect_right(imu_t, horizon) - 1
+            del self._imu[:k], imu_t[:k]
+        if len(snap_t) > e and snap_t[e] <= horizon:
+            j = bisect.bisect_right(snap_t, horizon) - 1
+            del self._snaps[:j], snap_t[:j]
 
     def reading_at(self, t: float, hold_last: bool = False) -> ImuSample | None:
         """The reading at ``t``: interpolated between the kept samples around it, the sample

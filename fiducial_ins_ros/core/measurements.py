@@ -1,7 +1,8 @@
 """Plain sample types that simulation, bag replay and live topics all feed into the filter."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from operator import attrgetter
 
 import numpy as np
 
@@ -64,3 +65,17 @@ class MarkerFrame:
     t: float
     observations: tuple[MarkerObservation, ...]
     time_offset: float = 0.0
+
+
+_OBS_NAMES = tuple(f.name for f in fields(MarkerObservation))
+_OBS_VALUES = attrgetter(*_OBS_NAMES)
+_OBS_INDEX = {name: i for i, name in enumerate(_OBS_NAMES)}
+
+
+def replace_observation(o: MarkerObservation, **changes) -> MarkerObservation:
+    """``dataclasses.replace(o, **changes)`` at a third of its cost (no field introspection per
+    call): the update path rebuilds every marker of every image once or twice."""
+    v = list(_OBS_VALUES(o))
+    for name, value in changes.items():
+        v[_OBS_INDEX[name]] = value
+    return MarkerObservation(*v)

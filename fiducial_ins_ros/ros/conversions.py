@@ -500,7 +500,7 @@ def output_values(out: Any) -> np.ndarray | None:
     """The 85 Odometry numbers of a pipeline OdometryOutput (:func:`odometry_values`), or None
     when any of them, or of the state, is not finite: the one gate before odometry leaves."""
     v = odometry_values(out.x, out.P, out.omega_B, out.gyro_var)
-    if not math.isfinite(float(v.sum()) + float(out.x.sum())):
+    if not math.isfinite(float(np.add.reduce(v, None)) + float(np.add.reduce(out.x, None))):
         return None
     return v
 

@@ -60,12 +60,12 @@ No rclpy and no cv2 here.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from ..core.measurements import MarkerFrame
+from ..core.measurements import MarkerFrame, replace_observation
 from ..errors import ConfigError, InputRejected
 
 __all__ = ["CORNER_NOISE_MODES", "CornerNoiseConfig", "CornerNoiseEstimator", "TRIM_CHI2",
@@ -143,8 +143,10 @@ def scaled_corner_variance(frame: MarkerFrame, k2: float, which: Any = None,
         return frame
     flags = which if which is not None else (True,) * len(frame.observations)
     return MarkerFrame(frame.t, tuple(
-        replace(o, R_C=o.R_C * k2, pose_cov=None if o.pose_cov is None else o.pose_cov * k2,
-                corners_cov=None if o.corners_cov is None else o.corners_cov * kc2) if f else o
+        replace_observation(o, R_C=o.R_C * k2,
+                            pose_cov=None if o.pose_cov is None else o.pose_cov * k2,
+                            corners_cov=None if o.corners_cov is None else o.corners_cov * kc2)
+        if f else o
         for o, f in zip(frame.observations, flags)))
 
 
