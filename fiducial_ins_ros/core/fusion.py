@@ -192,7 +192,8 @@ class FusionEstimator:
             return None
         while self._pending and self._pending[0].t + self._wait <= sample.t:
             self._apply_frame(self._pending.pop(0))
-        self._update_preview(sample.t)
+        if self.preview is not None:          # without one there is never a preview to drop
+            self._update_preview(sample.t)
         return self.estimate()
 
     # ---- marker frames --------------------------------------------------------------------
