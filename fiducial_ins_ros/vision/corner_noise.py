@@ -125,11 +125,23 @@ def robust_chi2_scale(z: np.ndarray) -> float:
     z = z[np.isfinite(z) & (z >= 0)]
     if z.size == 0:
         return math.nan
-    c0 = float(np.median(z)) / MEDIAN_CHI2_2
+    c0 = _median(z) / MEDIAN_CHI2_2
     if c0 <= 0.0:
         return float(z.mean()) / 2.0
     kept = z[z < TRIM_CHI2 * c0]
     return float(kept.mean()) / _TRUNC_MEAN
+
+
+def _median(z: np.ndarray) -> float:
+    """``float(np.median(z))`` of a 1-D array without NaN, the same number (the middle order
+    statistic, or the two middle ones' sum over 2, as numpy's mean takes it) without
+    np.median's Python machinery, half of :func:`robust_chi2_scale`'s cost (it runs every
+    ``update_every`` markers)."""
+    h = z.size // 2
+    if z.size % 2:
+        return float(np.partition(z, h)[h])
+    p = np.partition(z, (h - 1, h))
+    return float((p[h - 1] + p[h]) / 2.0)
 
 
 def scaled_corner_variance(frame: MarkerFrame, k2: float, which: Any = None,
