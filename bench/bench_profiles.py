@@ -28,6 +28,8 @@ import os
 import sys
 from pathlib import Path
 
+import yaml
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fiducial_ins_ros.core.config import ESTIMATOR_PARAMS  # noqa: E402
@@ -176,7 +178,10 @@ if __name__ == "__main__":
     ap.add_argument("--map-error", type=float, default=None, metavar="SIGMA",
                     help="the realistic profile's map error per axis [m] instead of its 0.002 "
                          "(0: an exact map; the filter's map.position_sigma stays the default)")
+    ap.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE",
+                    help="an estimator parameter over the table's own (YAML value), repeatable")
     a = ap.parse_args()
+    extra = {k: yaml.safe_load(v) for k, v in (x.split(":=", 1) for x in a.param)}
     n_workers = max(1, min(2, os.cpu_count() or 1))
     chosen = parse_cases(a.cases) if a.cases else CASES
     if a.map_error is not None:
@@ -192,12 +197,13 @@ if __name__ == "__main__":
                             chosen, a.settle)[0])
     elif a.robustness:
         print(robustness(a.runs, chosen, n_workers))
-    elif a.noise_factor is not None or a.camera_delay or a.adapt or a.estimate_time_offset:
+    elif a.noise_factor is not None or a.camera_delay or a.adapt or a.estimate_time_offset \
+            or extra:
         chosen = [StudyCase(c.trajectory, c.camera_rate, c.map_name, a.camera_delay)
                   for c in chosen]
         print(profile_table("realistic", a.runs, n_workers,
-                            off_params(a.noise_factor or 1.0, a.adapt, a.estimate_time_offset),
-                            chosen, a.settle)[0])
+                            {**off_params(a.noise_factor or 1.0, a.adapt, a.estimate_time_offset),
+                             **extra}, chosen, a.settle)[0])
     elif a.settle != SETTLE_S:
         print(profile_table("realistic", a.runs, n_workers, off_params(1.0), chosen, a.settle)[0])
     else:
