@@ -878,6 +878,7 @@ _NEXT = np.array([1, 2, 3, 0])         # corner k+1 (the end of edge k)
 # the reductions without ndarray.sum's (.all's, .min's, .max's) Python wrappers (the same
 # numbers; tracking and measurement use these too)
 _sum, _all, _min, _max = np.add.reduce, np.logical_and.reduce, np.minimum.reduce, np.maximum.reduce
+_any = np.logical_or.reduce
 _PREV = np.array([3, 0, 1, 2])         # edge k-1 (corner k is where edges k-1 and k meet)
 _OPP = np.array([2, 3, 0, 1])          # the opposite edge
 _RIGHT = np.array([1.0, -1.0])         # e[..., ::-1] * _RIGHT = (e_y, -e_x), the right normal

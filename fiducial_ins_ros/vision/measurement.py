@@ -54,10 +54,15 @@ from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
+try:                                # np.linalg.solve's and inv's own gufuncs (_solve, _inv)
+    from numpy.linalg import _umath_linalg
+except ImportError:                 # pragma: no cover - a numpy without the module
+    _umath_linalg = None
+
 from ..core.measurements import UNIT_CORNERS, MarkerFrame
 from ..errors import ConfigError, InputRejected
 from .camera import CameraModel
-from .detector import (_all, _max, _min, _sum, Detections, DetectorConfig, MarkerDetector,
+from .detector import (_all, _any, _max, _min, _sum, Detections, DetectorConfig, MarkerDetector,
                        check_mono_image, undistort_pixels, unit_square_homography)
 from .markers import MarkerMap
 from .packed import (_NO_CORNERS, ACCEPTED_ONLY, SOL, SOL_COLUMNS, FrameReport, MarkerResult,
@@ -337,11 +342,11 @@ def _damped_step(Ja: np.ndarray, residual: np.ndarray) -> tuple[np.ndarray, np.n
     good = _all(np.isfinite(JtJ).reshape(-1, 36), 1) & (_min(diag, 1) > 0)
     A = JtJ + diag[:, :, None] * _EYE6_DAMP
     if good.all():
-        delta = np.linalg.solve(A, Jtr)[..., 0]
+        delta = _solve(A, Jtr)[..., 0]
     else:
         delta = np.zeros((good.size, 6))
         if np.any(good):
-            delta[good] = np.linalg.solve(A[good], Jtr[good])[..., 0]
+            delta[good] = _solve(A[good], Jtr[good])[..., 0]
     good &= _all(np.isfinite(delta), 1)
     return delta, good
 
@@ -359,7 +364,7 @@ def _pose_covariance(J: np.ndarray, sig: np.ndarray
     A = JtJ if good.all() else JtJ[good]
     if A.shape[0]:
         try:
-            A_inv = np.linalg.inv(A)
+            A_inv = _inv(A)
         except np.linalg.LinAlgError:                  # an exactly singular one: one by one
             A_inv = np.array([np.linalg.pinv(a) if np.linalg.cond(a) >= 1e12 else np.linalg.inv(a)
                               for a in A])
@@ -381,6 +386,31 @@ def _pose_covariance(J: np.ndarray, sig: np.ndarray
     else:
         cov_t = np.full((m, 3, 3), np.nan)
     return cov_t, full_sym, good
+
+
+def _raise_singular(err: Any, flag: Any) -> None:
+    raise np.linalg.LinAlgError("Singular matrix")
+
+
+def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.linalg.solve`` of stacked float64 systems A (a, k, k), b (a, k, 1): its gufunc
+    under the same error state, without the wrapper's checks and conversions (their cost is
+    most of the call at a tracked frame's few markers): the same numbers, and the same
+    LinAlgError for a singular one."""
+    if _umath_linalg is None:
+        return np.linalg.solve(A, b)
+    with np.errstate(call=_raise_singular, invalid="call", over="ignore", divide="ignore",
+                     under="ignore"):
+        return _umath_linalg.solve(A, b, signature="dd->d")
+
+
+def _inv(A: np.ndarray) -> np.ndarray:
+    """``np.linalg.inv`` of stacked float64 matrices A (a, k, k), as :func:`_solve`."""
+    if _umath_linalg is None:
+        return np.linalg.inv(A)
+    with np.errstate(call=_raise_singular, invalid="call", over="ignore", divide="ignore",
+                     under="ignore"):
+        return _umath_linalg.inv(A, signature="d->d")
 
 
 _EYE6_DAMP = 1e-9 * np.eye(6)
@@ -710,13 +740,14 @@ class MarkerMeasurer:
             dets = self.detector.detect_many([image for _, image in items])
             infos: list[Any] = [None] * len(items)
             poses: list[Any] = infos
+            xns: list[Any] = infos
         else:
-            dets, infos, poses = self._detect_tracked(items, tracks)
+            dets, infos, poses, xns = self._detect_tracked(items, tracks)
         t1 = time.perf_counter()
         good = [k for k, d in enumerate(dets) if not isinstance(d, InputRejected)]
         measured = self.measure_many_packed([items[k][0] for k in good],
                                             [dets[k] for k in good],  # type: ignore[misc]
-                                            [poses[k] for k in good])
+                                            [poses[k] for k in good], [xns[k] for k in good])
         t2 = time.perf_counter()
         detect_ms, measure_ms = (t1 - t0) * 1e3 / len(items), (t2 - t1) * 1e3 / max(len(good), 1)
         out: list[PackedFrame] = []
@@ -748,16 +779,19 @@ class MarkerMeasurer:
 
     def _detect_tracked(self, items: Sequence[tuple[float, np.ndarray]],
                         tracks: Sequence[TrackPrior | None]
-                        ) -> tuple[list[Detections | InputRejected], list[str | None], list]:
+                        ) -> tuple[list[Detections | InputRejected], list[str | None], list,
+                                   list]:
         """Detections of ``items`` with tracking (:mod:`.tracking`): the frames with poses in
         their prior are tracked (their quads refined in at most two batches: with and without
         the coarse pass), those that fall back and the keyframes are detected in full (one
         batch). Returns the detections, each frame's mode (None: no tracking asked) and each
         tracked frame's camera pose from its verified quads (:func:`~.tracking.camera_pose`,
-        else None: the measurement's Gauss-Newton starts, and the frame's pose)."""
+        else None: the measurement's Gauss-Newton starts, and the frame's pose) and those
+        quads' normalised corners (:func:`normalized_points`, the measurement's too)."""
         n = len(items)
         dets: list[Any] = [None] * n
         poses: list[Any] = [None] * n
+        xns: list[Any] = [None] * n
         modes: list[str | None] = [None if p is None else "keyframe" for p in tracks]
         tried = []                                  # (k, image, Prediction)
         limit = self.config.tracking.max_uncertainty_cells
@@ -789,14 +823,14 @@ class MarkerMeasurer:
                 q = q[good]
             dets[k] = Detections(pred.ids if q.shape[0] == good.size else pred.ids[good], q,
                                  np.ones(q.shape[0], bool))
+            xns[k] = normalized_points(self.camera, q)
             poses[k] = camera_pose(self.camera, self._table(), items[k][0],
-                                   dets[k].ids.tolist(), dets[k].corners,
-                                   normalized_points(self.camera, dets[k].corners))
+                                   dets[k].ids.tolist(), q, xns[k])
         full = [k for k in range(n) if dets[k] is None]
         if full:
             for k, d in zip(full, self.detector.detect_many([items[k][1] for k in full])):
                 dets[k] = d
-        return dets, modes, poses
+        return dets, modes, poses, xns
 
     def _refine_predicted(self, tried: list) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """The predicted quads of ``tried`` ((k, image, Prediction) per frame) refined and
@@ -901,11 +935,14 @@ class MarkerMeasurer:
         return [unpack_frame(p) for p in self.measure_many_packed(ts, detections)]
 
     def measure_many_packed(self, ts: Sequence[float], detections: Sequence[Detections],
-                            poses: Sequence[Any] | None = None) -> list[PackedFrame]:
+                            poses: Sequence[Any] | None = None,
+                            xns: Sequence[np.ndarray | None] | None = None) -> list[PackedFrame]:
         """:meth:`measure_many` as one :class:`~.packed.PackedFrame` per frame: the solutions
         are written straight into the rows of one array (each frame gets its rows).
         ``poses``: per frame None or its camera pose (a tracked frame's), whose composition
-        with the map starts its markers' Gauss-Newton steps instead of IPPE."""
+        with the map starts its markers' Gauss-Newton steps instead of IPPE. ``xns``: per frame
+        None or its corners' :func:`normalized_points` (a tracked frame's, computed for its
+        pose), used when every frame has them."""
         frames = []                   # per frame: id list, found, statuses, rows of the batch
         corner_list, unrefined = [], []
         start = 0
@@ -927,15 +964,18 @@ class MarkerMeasurer:
         status: list[str] = []
         has = [False] * N
         if N:
-            edge_len, status, found_all = self._screen(corners, frames)
+            edge, status, found_all = self._screen(corners, frames)
             todo = [k for k, st in enumerate(status) if st == "ok"]
             if todo:
                 unref = np.concatenate(unrefined) if len(unrefined) > 1 else unrefined[0]
                 starts = None
                 if poses is not None and any(q is not None for q in poses):
-                    starts = self._pose_starts(poses, frames, corners, edge_len)
-                self._solve_rows(corners, edge_len, unref, todo, found_all, sol, status, has,
-                                 starts)
+                    starts = self._pose_starts(poses, frames, corners, edge)
+                xn = None
+                if xns is not None and xns and all(x is not None for x in xns):
+                    xn = xns[0] if len(xns) == 1 else np.concatenate(xns)
+                self._solve_rows(corners, edge, unref, todo, found_all, sol, status, has,
+                                 starts, xn)
                 if not all(has):
                     sol[~np.array(has)] = np.nan
                 rejected = [k for k in todo if status[k] != "ok"]
@@ -946,15 +986,16 @@ class MarkerMeasurer:
                 for t, d, fr in zip(ts, detections, frames)]
 
     def _pose_starts(self, poses: Sequence[Any], frames: list, corners: np.ndarray,
-                     edge_len: np.ndarray) -> tuple:
+                     edge: np.ndarray) -> tuple:
         """Gauss-Newton starts (R_CM (N, 3, 3), r_C (N, 3), has (N,)) of the batch's rows from
-        their frame's camera pose (None: no start) composed with each mapped marker's pose.
+        their frame's camera pose (None: no start) composed with each mapped marker's pose
+        (``edge`` (N,): the rows' mean edges [px]).
         A marker whose own corners the start reprojects worse than half a code cell (at most
         3 px) starts from IPPE instead: a misplaced map entry (the frame's pose fits the others)
         must be measured from its image, not from the map, or the filter's gate, predicting
         from the same wrong entry, could not see it."""
         N = corners.shape[0]
-        R0, t0, has = np.full((N, 3, 3), np.nan), np.full((N, 3), np.nan), np.zeros(N, bool)
+        starts = []                                 # per frame with a start: rows, R, t
         for pose, (_, found, _, s0, n) in zip(poses, frames):
             idx = [j for j in range(n) if found[j] is not None] if pose is not None else ()
             if not idx:
@@ -968,17 +1009,22 @@ class MarkerMeasurer:
             uv = self.camera.project((X @ R.transpose(0, 2, 1) + t[:, None]).reshape(-1, 3))
             # (the means as their sums over 4: np.mean's numbers)
             d2 = _sum(_sum((uv.reshape(-1, 4, 2) - corners[rows]) ** 2, -1), 1) / 4
-            limit = np.minimum(3.0, 0.5 * (_sum(edge_len[rows], 1) / 4) / self.detector.cells)
+            limit = np.minimum(3.0, 0.5 * edge[rows] / self.detector.cells)
             near = d2 <= limit * limit                                 # NaN (behind): IPPE
-            if not near.all():
+            if not _all(near, None):
                 rows = np.arange(s0, s0 + n)[rows][near]
                 R, t = R[near], t[near]
+            starts.append((rows, R, t))
+        if len(starts) == 1 and isinstance(starts[0][0], slice) and starts[0][0] == slice(0, N):
+            return starts[0][1], starts[0][2], np.ones(N, bool)   # every row (a tracked frame)
+        R0, t0, has = np.full((N, 3, 3), np.nan), np.full((N, 3), np.nan), np.zeros(N, bool)
+        for rows, R, t in starts:
             R0[rows], t0[rows], has[rows] = R, t, True
         return R0, t0, has
 
     def _screen(self, corners: np.ndarray, frames: list) -> tuple[np.ndarray, list[str], list]:
-        """Edge lengths (N, 4) [px] of the batch's corners, each detection's status before the
-        solve (unmapped, duplicate, too_small or ok) and its map entry (None: unmapped)."""
+        """Mean edge lengths (N,) [px] of the batch's corners, each detection's status before
+        the solve (unmapped, duplicate, too_small or ok) and its map entry (None: unmapped)."""
         N = corners.shape[0]
         sides = corners - corners.take(_NEXT_CORNER, axis=1)
         edge_len = np.sqrt(_sum(sides * sides, -1))                              # (N, 4)
@@ -989,18 +1035,21 @@ class MarkerMeasurer:
             status += ["unmapped" if f is None else "duplicate" if i in dup else
                        "too_small" if s else "ok"
                        for i, f, s in zip(id_list, found, small[s0:s0 + n])]
-        return edge_len, status, [f for fr in frames for f in fr[1]]
+        # (the mean as the sum over 4 times 0.25: np.mean's numbers)
+        return 0.25 * _sum(edge_len, 1), status, [f for fr in frames for f in fr[1]]
 
-    def _solve_rows(self, corners: np.ndarray, edge_len: np.ndarray, unref: np.ndarray,
+    def _solve_rows(self, corners: np.ndarray, edge: np.ndarray, unref: np.ndarray,
                     todo: list[int], found_all: list, sol: np.ndarray, status: list[str],
-                    has: list[bool], start: tuple | None = None) -> None:
+                    has: list[bool], start: tuple | None = None,
+                    xn: np.ndarray | None = None) -> None:
         """Measurement (7) of the detections ``todo`` into their rows of ``sol`` (N,
         SOL_COLUMNS) (their ``status`` and ``has`` updated: pnp_failed, too_far, too_oblique
-        or ok; the caller clears what a rejected row must not carry)."""
+        or ok; the caller clears what a rejected row must not carry). ``xn``: every row's
+        :func:`normalized_points` when the caller has them (a tracked frame's)."""
         cfg = self.config
         every = len(todo) == corners.shape[0]          # (a tracked frame's case: no copies)
         sizes = np.array([found_all[k][0] for k in todo], float)
-        sigma = cfg.corner_sigma(0.25 * _sum(edge_len, 1))
+        sigma = cfg.corner_sigma(edge)
         if unref.any():
             sigma = np.where(unref, cfg.sigma_unrefined_px, sigma)
         if every:
@@ -1009,7 +1058,10 @@ class MarkerMeasurer:
             sigma, mine, rows, refined = sigma[todo], corners[todo], sol[todo], ~unref[todo]
             if start is not None:
                 start = tuple(a[todo] for a in start)
-        xn = normalized_points(self.camera, mine)           # once: IPPE's start and the rows
+        if xn is None:                                  # once: IPPE's start and the rows
+            xn = normalized_points(self.camera, mine)
+        elif not every:
+            xn = xn[todo]
         r_C, R_C, R_CM, ok, resid2, pose_cov = solve_marker_positions(self.camera, mine, sizes,
                                                                       sigma, xn=xn, start=start)
         rng = np.sqrt(_sum(r_C * r_C, 1))
@@ -1021,30 +1073,30 @@ class MarkerMeasurer:
         with np.errstate(invalid="ignore"):
             far = ~((r_C[:, 2] > 0) & (rng <= cfg.max_range_m))
             oblique = -_sum(R_CM[:, :, 2] * r_C, 1) / rng < self._cos_max
-        rows[:, SOL["r_C"]], rows[:, SOL["R_C"]] = r_C, R_C.reshape(-1, 9)
-        rows[:, SOL["resid2"]], rows[:, SOL["sigma"]] = resid2, sigma
-        rows[:, SOL["refined"]] = refined
-        rows[:, SOL["R_CM"]], rows[:, SOL["pose_cov"]] = R_CM.reshape(-1, 9), pose_cov.reshape(-1, 36)
-        rows[:, SOL["corners_n"]], rows[:, SOL["size"]] = xn.reshape(-1, 8), sizes
-        rows[:, SOL["corners_cov"]] = normalized_corner_cov(self.camera, xn, sigma).reshape(-1, 16)
-        if every and ok.all() and not (far.any() or oblique.any()):
-            # every row solved and accepted (a tracked frame's case): the lists and the
-            # mapped columns in one step each
-            has[:], status[:] = [True] * len(todo), ["ok"] * len(todo)
-            accepted = slice(None)
+        cols = (r_C, R_C.reshape(-1, 9), None, resid2[:, None], sigma[:, None], refined[:, None],
+                R_CM.reshape(-1, 9), None, pose_cov.reshape(-1, 36), xn.reshape(-1, 8),
+                normalized_corner_cov(self.camera, xn, sigma).reshape(-1, 16), sizes[:, None])
+        if every and _all(ok, None) and not (_any(far, None) or _any(oblique, None)):
+            # every row solved and accepted (a tracked frame's case): all the columns in
+            # one step (in SOL's order, _SOL_ORDER), the lists in one each
             mapped = self._map_rows[[f[3] for f in found_all]]
-        else:
-            accepted, map_rows = [], []
-            for j, (k, g, f, o) in enumerate(zip(todo, ok.tolist(), far.tolist(),
-                                                 oblique.tolist())):
-                has[k] = g
-                status[k] = st = "pnp_failed" if not g else "too_far" if f else \
-                    "too_oblique" if o else "ok"
-                if st == "ok":
-                    accepted.append(j)
-                    map_rows.append(found_all[k][3])
-            mapped = self._map_rows[map_rows] if accepted else None
-        if mapped is not None:
+            np.concatenate(cols[:2] + (mapped[:, :3],) + cols[3:7] + (mapped[:, 3:],) + cols[8:],
+                           axis=1, out=sol)
+            has[:], status[:] = [True] * len(todo), ["ok"] * len(todo)
+            return
+        for name, col in zip(_SOL_ORDER, cols):
+            if col is not None:
+                rows[:, SOL[name]] = col if col.shape[1] > 1 else col[:, 0]
+        accepted, map_rows = [], []
+        for j, (k, g, f, o) in enumerate(zip(todo, ok.tolist(), far.tolist(), oblique.tolist())):
+            has[k] = g
+            status[k] = st = "pnp_failed" if not g else "too_far" if f else \
+                "too_oblique" if o else "ok"
+            if st == "ok":
+                accepted.append(j)
+                map_rows.append(found_all[k][3])
+        if accepted:
+            mapped = self._map_rows[map_rows]
             rows[accepted, SOL["r_G"]] = mapped[:, :3]
             rows[accepted, SOL["R_GM"]] = mapped[:, 3:]
         if not every:
@@ -1068,6 +1120,26 @@ class MarkerMeasurer:
 
 
 _NO_SOLUTIONS = np.zeros((0, SOL_COLUMNS))
+# SOL's fields in their column order (_solve_rows writes an accepted frame's rows in one step)
+_SOL_ORDER = ("r_C", "R_C", "r_G", "resid2", "sigma", "refined", "R_CM", "R_GM", "pose_cov",
+              "corners_n", "corners_cov", "size")
+
+
+def _check_sol_order() -> None:
+    """_SOL_ORDER against packed.SOL, at import."""
+    col = 0
+    for name in _SOL_ORDER:
+        c = SOL[name]
+        start, stop = (c, c + 1) if isinstance(c, int) else (c.start, c.stop)
+        if start != col:
+            raise RuntimeError(f"packed.SOL's layout changed at {name}: update _SOL_ORDER")
+        col = stop
+    if col != SOL_COLUMNS:
+        raise RuntimeError("packed.SOL's layout changed: update _SOL_ORDER")
+
+
+_check_sol_order()
+
 # a search's correlation below this finds nothing (true markers: 0.7-0.8; another id's pattern or
 # the quad turned: up to about 0.53, and the code check of the refined quad rejects those)
 _MIN_SEARCH_SCORE = 0.6
