@@ -141,7 +141,9 @@ class CameraModel:
     # ---- projection (numpy; matches cv2.projectPoints / cv2.fisheye.projectPoints) ---------
     def project(self, p_C: np.ndarray) -> np.ndarray:
         """Pixels (n, 2) of camera-frame points ``p_C`` (n, 3); points behind the camera give NaN."""
-        p = np.atleast_2d(np.asarray(p_C, dtype=float))
+        p = np.asarray(p_C, dtype=float)
+        if p.ndim < 2:                                  # (np.atleast_2d's shapes)
+            p = p.reshape(1, -1)
         z = p[:, 2]
         # (a NaN depth behind the camera: dividing by it gives NaN without a warning. The
         # per-call cost, not the points', is what the tracked frames' few-dozen-point
@@ -156,15 +158,15 @@ class CameraModel:
         uv[:, 1] = fy * yd + cy
         return uv
 
-    def project_columns(self, p_C: np.ndarray) -> np.ndarray:
+    def project_columns(self, p_C: np.ndarray, in_front: bool = False) -> np.ndarray:
         """:meth:`project` of points as columns: pixels (2, m) of ``p_C`` (3, m), the same
-        numbers (a pinhole without skew divides the rows in place of transposing them)."""
+        numbers (a pinhole without skew divides the rows in place of transposing them).
+        ``in_front``: the caller knows every depth is above 1e-9 (none to replace by NaN)."""
         p = np.asarray(p_C, dtype=float)
         if self._distorted or self._intrinsics[4]:
             return self.project(p.T).T
-        z = p[2]
-        return p[:2] / np.where(z > 1e-9, z, np.nan) * self._focal[:, None] \
-            + self._centre[:, None]
+        z = p[2] if in_front else np.where(p[2] > 1e-9, p[2], np.nan)
+        return p[:2] / z * self._focal[:, None] + self._centre[:, None]
 
     def distort_normalized(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         D = self.D

@@ -400,7 +400,8 @@ class MarkerDetector:
         out: list[tuple[np.ndarray, np.ndarray]] = []
         if not sum(counts):
             return [(np.zeros((0, 4, 2)), np.zeros(0, bool)) for _ in items]
-        quads = np.concatenate([np.asarray(q, float).reshape(-1, 4, 2) for _, _, q in items])
+        quads = np.asarray(items[0][2], float).reshape(-1, 4, 2) if len(items) == 1 else \
+            np.concatenate([np.asarray(q, float).reshape(-1, 4, 2) for _, _, q in items])
         refined, ok = _refine_edges([im for im, _, _ in items], counts, quads, self.cells,
                                     self.camera, self.config.refine_iterations, coarse_cells)
         limit = self.tracked_max_code_errors
@@ -485,9 +486,7 @@ class MarkerDetector:
         correction of some code on its coarser sampling) in 10-27 on the rendered frames."""
         bits, det_ok = self._read_cells(image, quads)
         expected = self._code_table()[np.asarray(ids, int)]
-        errors = _sum(bits != expected, axis=(1, 2))
-        errors[~det_ok] = self.cells * self.cells
-        return errors
+        return np.where(det_ok, _sum(bits != expected, axis=(1, 2)), self.cells * self.cells)
 
     def _read_cells(self, image: np.ndarray, quads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The cells (n, cells, cells) bool (white True) of quads (n, 4, 2): sampled at their
@@ -520,12 +519,13 @@ class MarkerDetector:
                             borderMode=cv2.BORDER_REPLICATE).reshape(n, m).astype(np.float64)
         # Otsu's threshold per quad over its m samples (the split j's class sizes k, m - k and
         # weight w0 (1 - w0), w0 = k / m, once per marker size: _otsu_constants)
-        srt = np.sort(samples, axis=1)
-        cs = np.cumsum(srt, axis=1)
+        srt = samples.copy()
+        srt.sort(axis=1)
+        cs = srt.cumsum(axis=1)
         k, rest, w01 = _otsu_constants(m)
         mu0 = cs[:, :-1] / k
         mu1 = (cs[:, -1:] - cs[:, :-1]) / rest
-        j = np.argmax(w01 * (mu0 - mu1) ** 2, axis=1) + m * np.arange(n)
+        j = (w01 * (mu0 - mu1) ** 2).argmax(axis=1) + np.arange(0, m * n, m)
         thr = 0.5 * (srt.take(j) + srt.take(j + 1))                    # (row i's j, j + 1)
         return (samples > thr[:, None]).reshape(n, cells, cells)
 
@@ -940,12 +940,13 @@ def _refine_edges(images: Sequence[np.ndarray], counts: Sequence[int], quads: np
     ok = np.ones(n, bool)
     if n == 0:
         return cur, ok
-    d0 = quads.take(_NEXT, axis=1) - quads
-    max_move2 = np.maximum(2.5, 0.2 * _min(np.sqrt(_sum(d0 * d0, -1)), 1)) ** 2
+    max_move2 = None
     for it in range(0 if coarse_cells != 0 else 1, 1 + max(1, iterations)):
         coarse = it == 0
         coef, t, t_col, powers = _pass_constants(_N_ALONG_COARSE if coarse else _N_ALONG)
         win = _pass_window(cur, cells, coarse, coarse_cells)
+        if max_move2 is None:       # (the first pass's edges are the input quads')
+            max_move2 = np.maximum(2.5, 0.2 * _min(win.L, 1)) ** 2
         # sample positions base + t_j ab + s_k half nrm (float32) for the M profiles x S
         # samples of each edge, laid out (S, M*E): sample k of every profile in one row, so
         # the per-profile reductions run across rows; one interleaved (x, y) map

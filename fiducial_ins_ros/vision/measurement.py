@@ -196,9 +196,8 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     if n and np.isfinite(corners).all() and np.isfinite(sizes).all() and (sizes > 0).all():
         # the common case (a tracked frame's): IPPE (or the given starts) on every marker, no
         # NaN fields to fill
-        if every:
-            return _refine_all(camera, corners, sizes, sig, iterations, start[0].copy(),
-                               start[1].copy())
+        if every:                   # (the steps leave the starts as they are)
+            return _refine_all(camera, corners, sizes, sig, iterations, start[0], start[1])
         R_CM, r_C, ok = ippe_square(normalized_points(camera, corners) if xn is None else xn,
                                     sizes)
         if start is not None:
@@ -292,40 +291,35 @@ def _gauss_newton(camera: CameraModel, R: np.ndarray, t: np.ndarray, X: np.ndarr
                   obs: np.ndarray, iterations: int
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Up to ``iterations`` Gauss-Newton steps on the raw-pixel reprojection error of m markers
-    from ``R`` (m, 3, 3), ``t`` (m, 3) (edited in place where a step is taken), object points
+    from ``R`` (m, 3, 3), ``t`` (m, 3), object points
     X (m, 4, 3) and observed corners obs (m, 8): ``(R, t, J (m, 8, 6), err (m,))`` at the
     result (:func:`solve_marker_positions`)."""
-    m = R.shape[0]
     uv, J = _project_with_jacobian(camera, R, t, X)
     err = _sq_error(obs, uv)
-    act = None                                # markers still moving (None: all of them)
+    act = None                      # markers still moving (None: all of them)
     for _ in range(max(0, iterations)):
-        if act is None:
-            Ja, obs_a, uv_a, R_a, t_a, X_a, err_a = J, obs, uv, R, t, X, err
-        else:
-            Ja, obs_a, uv_a, R_a, t_a, X_a, err_a = (J[act], obs[act], uv[act], R[act], t[act],
-                                                     X[act], err[act])
-        delta, good = _damped_step(Ja, obs_a - uv_a.reshape(-1, 8))
-        R_new = _exp_so3(delta[:, :3]) @ R_a
-        t_new = t_a + delta[:, 3:]
-        uv_new, J_new = _project_with_jacobian(camera, R_new, t_new, X_a)
-        err_new = _sq_error(obs_a, uv_new)
-        take = good & (err_new <= err_a)
+        # every marker's step, those that stopped moving included (each marker's numbers are
+        # its own; computing and dropping theirs costs less than picking the others out)
+        delta, good = _damped_step(J, obs - uv.reshape(-1, 8))
+        R_new = _exp_so3(delta[:, :3]) @ R
+        t_new = t + delta[:, 3:]
+        uv_new, J_new = _project_with_jacobian(camera, R_new, t_new, X)
+        err_new = _sq_error(obs, uv_new)
+        take = good & (err_new <= err)
+        if act is not None:
+            take &= act
         # converged: the step moved the corners by under _GN_TOL_PX (or was not taken)
-        moving = take & (_max(np.abs(Ja @ delta[..., None]).reshape(-1, 8), 1) > _GN_TOL_PX)
-        if act is None and take.all():
+        moving = take & (_max(np.abs(J @ delta[..., None]).reshape(-1, 8), 1) > _GN_TOL_PX)
+        if _all(take, None):
             R, t, uv, J, err = R_new, t_new, uv_new, J_new, err_new
         else:
-            k = (np.arange(m) if act is None else act)
-            kt = k[take]
-            R[kt], t[kt], uv[kt], J[kt], err[kt] = (R_new[take], t_new[take], uv_new[take],
-                                                    J_new[take], err_new[take])
-            act = k
-        if moving.all():
-            continue
-        act = (np.arange(m) if act is None else act)[moving]
-        if act.size == 0:
+            c = take[:, None, None]
+            R, t, uv, J, err = (np.where(c, R_new, R), np.where(take[:, None], t_new, t),
+                                np.where(c, uv_new, uv), np.where(c, J_new, J),
+                                np.where(take, err_new, err))
+        if not _any(moving, None):
             break
+        act = None if _all(moving, None) else moving
     return R, t, J, err
 
 
@@ -843,20 +837,27 @@ class MarkerMeasurer:
         for _, image, pred in tried:
             fine = np.minimum(0.7 * pred.cell_px, 5.0)
             skip = pred.uncertainty <= 0.6 * fine                   # NaN (unknown): coarse
-            split.append((np.flatnonzero(skip), np.flatnonzero(~skip)))
-        quads = [np.empty_like(p.quads) for _, _, p in tried]
-        ok = [np.zeros(p.ids.size, bool) for _, _, p in tried]
+            split.append((skip.nonzero()[0], (~skip).nonzero()[0]))
+        quads: list[Any] = [None] * len(tried)
+        ok: list[Any] = [None] * len(tried)
         for g, coarse in ((0, 0.0), (1, 0.7)):
             batch = [(f, idx[g]) for f, idx in enumerate(split) if idx[g].size]
             if not batch:
                 continue
-            found = self.detector.track_many([(tried[f][1], tried[f][2].ids[i],
-                                               tried[f][2].quads[i]) for f, i in batch], coarse)
-            for (f, i), (q, good) in zip(batch, found):
-                if i.size == ok[f].size:    # the frame's quads in one batch: as they are
+            jobs = []
+            for f, i in batch:
+                p = tried[f][2]
+                whole = i.size == p.ids.size    # the frame's quads in one batch: as they are
+                jobs.append((tried[f][1], p.ids if whole else p.ids[i],
+                             p.quads if whole else p.quads[i]))
+            for (f, i), (q, good) in zip(batch, self.detector.track_many(jobs, coarse)):
+                p = tried[f][2]
+                if i.size == p.ids.size:
                     quads[f], ok[f] = q, good
-                else:
-                    quads[f][i], ok[f][i] = q, good
+                    continue
+                if quads[f] is None:
+                    quads[f], ok[f] = np.empty_like(p.quads), np.zeros(p.ids.size, bool)
+                quads[f][i], ok[f][i] = q, good
         return quads, ok
 
     def _searched(self, t: float, image: np.ndarray, prior: TrackPrior, pred: Any) -> Any:
@@ -1084,11 +1085,21 @@ class MarkerMeasurer:
                            axis=1, out=sol)
             has[:], status[:] = [True] * len(todo), ["ok"] * len(todo)
             return
+        self._write_rows(rows, cols, todo, (ok, far, oblique), found_all, status, has)
+        if not every:
+            sol[todo] = rows
+
+    def _write_rows(self, rows: np.ndarray, cols: tuple, todo: list[int], fates: tuple,
+                    found_all: list, status: list[str], has: list[bool]) -> None:
+        """:meth:`_solve_rows`' general case: the solved columns ``cols`` (in _SOL_ORDER, None
+        for the mapped ones) into ``rows`` (one per ``todo``), each detection's status from
+        ``fates`` (ok, far, oblique: (len(todo),) each) and the mapped columns of the
+        accepted ones."""
         for name, col in zip(_SOL_ORDER, cols):
             if col is not None:
                 rows[:, SOL[name]] = col if col.shape[1] > 1 else col[:, 0]
         accepted, map_rows = [], []
-        for j, (k, g, f, o) in enumerate(zip(todo, ok.tolist(), far.tolist(), oblique.tolist())):
+        for j, (k, g, f, o) in enumerate(zip(todo, *(a.tolist() for a in fates))):
             has[k] = g
             status[k] = st = "pnp_failed" if not g else "too_far" if f else \
                 "too_oblique" if o else "ok"
@@ -1099,8 +1110,6 @@ class MarkerMeasurer:
             mapped = self._map_rows[map_rows]
             rows[accepted, SOL["r_G"]] = mapped[:, :3]
             rows[accepted, SOL["R_GM"]] = mapped[:, 3:]
-        if not every:
-            sol[todo] = rows
 
     @staticmethod
     def _frame_packed(t: float, d: Detections, status: list[str], corners: np.ndarray,

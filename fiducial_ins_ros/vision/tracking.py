@@ -155,6 +155,7 @@ class MarkerTable:
 
 
 _MAX_POSE_RMS_PX = 3.0      # a frame pose fitting its corners worse than this is no prior
+_EYE3 = np.eye(3)
 
 
 def camera_pose(camera: CameraModel, table: MarkerTable, t: float, ids: Sequence[int],
@@ -173,17 +174,17 @@ def camera_pose(camera: CameraModel, table: MarkerTable, t: float, ids: Sequence
     xn = np.ascontiguousarray(xn, float).reshape(-1, 2)
     X = table.corners_G[rows].reshape(-1, 3)
     try:
-        ok, rvec, tvec = cv2.solvePnP(X, xn, np.eye(3), None, flags=cv2.SOLVEPNP_SQPNP)
+        ok, rvec, tvec = cv2.solvePnP(X, xn, _EYE3, None, flags=cv2.SOLVEPNP_SQPNP)
     except cv2.error:
         return None
-    if not ok or not _all(np.isfinite(rvec), None) or not _all(np.isfinite(tvec), None):
+    if not ok or not all(map(math.isfinite, rvec.ravel().tolist() + tvec.ravel().tolist())):
         return None
     R_CG = cv2.Rodrigues(rvec)[0]
     t_C = tvec.reshape(3)
     p = X @ R_CG.T + t_C
     if np.logical_or.reduce(p[:, 2] <= 1e-6, None):
         return None
-    err = (p[:, :2] / p[:, 2:] - xn) * np.array([camera.fx, camera.fy])
+    err = (p[:, :2] / p[:, 2:] - xn) * camera._focal                  # (fx, fy)
     if math.sqrt(float(np.dot(err.ravel(), err.ravel())) / p.shape[0]) > _MAX_POSE_RMS_PX:
         return None
     return CameraPose(float(t), R_CG, t_C)
@@ -228,16 +229,16 @@ def predict_quads(camera: CameraModel, table: MarkerTable, poses: Sequence[Camer
     R, tc = pose.R_CG, pose.t_C
     # markers whose centre is in front, facing the camera and within a marker's reach of the
     # image; then their corners. The screening of every mapped marker is per coordinate row
-    # (3, M), and the facing test n_C . c_C = n_G . (c_G - camera_G) is one product with the
-    # map's normals (comparisons with NaN give False without a warning)
+    # (3, M) (the range's sum over the rows adds x x, y y and z z in that order), and the
+    # facing test n_C . c_C = n_G . (c_G - camera_G) is one product with the map's normals
+    # (comparisons with NaN give False without a warning)
     cT = R @ table.centres_GT + tc[:, None]                                # (3, M)
-    x, y, z = cT
-    rng = np.sqrt(x * x + y * y + z * z)
+    z = cT[2]
     facing = np.matmul(table.normals_G, R.T @ tc) + table.normal_offsets <= \
-        -math.cos(math.radians(max_view_angle_deg)) * rng
-    near = np.flatnonzero(facing & (z > 1e-3))
+        -math.cos(math.radians(max_view_angle_deg)) * np.sqrt(_sum(cT * cT, 0))
+    near = (facing & (z > 1e-3)).nonzero()[0]
     zn = z[near]
-    c_uv = camera.project_columns(cT[:, near])
+    c_uv = camera.project_columns(cT[:, near], in_front=True)
     reach = table.radius[near] / zn * max(camera.fx, camera.fy)
     size = np.array([camera.width, camera.height], float)
     k = near[_all((c_uv > -reach) & (c_uv < size[:, None] + reach), 0)]
@@ -252,17 +253,19 @@ def predict_quads(camera: CameraModel, table: MarkerTable, poses: Sequence[Camer
     d = uv_k - uv_k.take(_NEXT, axis=1)
     edges = np.sqrt(_sum(d * d, -1))                                       # (n, 4)
     lo, hi = _min(uv_k, 1), _max(uv_k, 1)                                  # (n, 2)
-    keep = np.flatnonzero(_all(p[:, 2].reshape(-1, 4) > 1e-3, 1) & (_min(edges, 1) >= min_edge_px)
-                          & _all(lo >= 1.5, 1) & _all(hi <= size - 2.5, 1))
-    k, uv_k, edges, lo, hi = k[keep], uv_k[keep], edges[keep], lo[keep], hi[keep]
     cell = _sum(edges, 1) / 4 / cells                # (np.mean's numbers, without its call)
     if moving:
-        d = uv_k - uv_last.reshape(-1, 4, 2)[keep]
+        d = uv_k - uv_last.reshape(-1, 4, 2)
         unc = 0.5 + motion_fraction * _max(np.sqrt(_sum(d * d, -1)), 1)
     else:
         unc = np.full(k.size, np.nan)
     margin = (cell + 2.0)[:, None]          # a code cell (and 2 px) inside the image
     deep = _all(lo >= margin - 0.5, 1) & _all(hi <= (size - 0.5) - margin, 1)
+    # kept: every corner in front and 2 px inside the image, the shortest edge long enough
+    keep = (_all(p[:, 2].reshape(-1, 4) > 1e-3, 1) & (_min(edges, 1) >= min_edge_px)
+            & _all(lo >= 1.5, 1) & _all(hi <= size - 2.5, 1))
+    if not _all(keep, None):
+        k, uv_k, unc, cell, deep = k[keep], uv_k[keep], unc[keep], cell[keep], deep[keep]
     ids = table.ids[k]
     required = deep & ~np.isin(ids, np.asarray(list(excused), int)) if len(excused) else deep
     return Prediction(ids, uv_k, unc, cell, required)
