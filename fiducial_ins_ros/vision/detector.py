@@ -409,10 +409,10 @@ class MarkerDetector:
         for (image, ids, _), c in zip(items, counts):
             q, good = refined[start:start + c], ok[start:start + c].copy()
             start += c
-            if good.all():                  # (the same numbers: each quad is read alone)
+            if _all(good, None):            # (the same numbers: each quad is read alone)
                 good = self._code_errors(image, np.asarray(ids, int), q) <= limit
-            elif good.any():
-                k = np.flatnonzero(good)
+            elif _any(good, None):
+                k = good.nonzero()[0]
                 good[k] = self._code_errors(image, np.asarray(ids, int)[k], q[k]) <= limit
             out.append((q, good))
         return out
@@ -1137,7 +1137,7 @@ def _fit_lines(t: np.ndarray, d: np.ndarray, valid: np.ndarray, powers: np.ndarr
         res = d - alpha - beta * t
         thr = np.maximum(3.0 * np.sqrt(_sum(w * res * res, 0) / sw), 0.25)
         kept = w * (np.abs(res) <= thr)
-        if not (kept != w).any():
+        if not _any(kept != w, None):
             break                      # nothing rejected: the refit would be this fit again
         w = kept
     else:

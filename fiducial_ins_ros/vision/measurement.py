@@ -192,8 +192,9 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
     sig = np.asarray(sigma_px, float)
     if sig.shape != (n,):
         sig = np.broadcast_to(sig, (n,))
-    every = start is not None and bool(start[2].all())
-    if n and np.isfinite(corners).all() and np.isfinite(sizes).all() and (sizes > 0).all():
+    every = start is not None and bool(_all(start[2], None))
+    if n and _all(np.isfinite(corners), None) and _all(np.isfinite(sizes), None) \
+            and _all(sizes > 0, None):
         # the common case (a tracked frame's): IPPE (or the given starts) on every marker, no
         # NaN fields to fill
         if every:                   # (the steps leave the starts as they are)
@@ -203,7 +204,7 @@ def solve_marker_positions(camera: CameraModel, corners: np.ndarray, sizes: np.n
         if start is not None:
             has = start[2]
             R_CM[has], r_C[has], ok[has] = start[0][has], start[1][has], True
-        if ok.all():
+        if _all(ok, None):
             return _refine_all(camera, corners, sizes, sig, iterations, R_CM, r_C)
     return _solve_some(camera, corners, sizes, sig, iterations, xn, start)
 
@@ -216,7 +217,7 @@ def _refine_all(camera: CameraModel, corners: np.ndarray, sizes: np.ndarray, sig
     R, t, J, err = _gauss_newton(camera, R_CM, r_C, _object_points(sizes),
                                  corners.reshape(-1, 8), iterations)
     cov_t, full, good = _pose_covariance(J, sig)
-    if good.all():
+    if _all(good, None):
         return MarkerSolutions(t, cov_t, R, good, err, full)
     cov_t[~good] = np.nan
     if full is None:
@@ -335,7 +336,7 @@ def _damped_step(Ja: np.ndarray, residual: np.ndarray) -> tuple[np.ndarray, np.n
     diag = JtJ.reshape(-1, 36)[:, ::7]                                       # (a, 6)
     good = _all(np.isfinite(JtJ).reshape(-1, 36), 1) & (_min(diag, 1) > 0)
     A = JtJ + diag[:, :, None] * _EYE6_DAMP
-    if good.all():
+    if _all(good, None):
         delta = _solve(A, Jtr)[..., 0]
     else:
         delta = np.zeros((good.size, 6))
@@ -355,7 +356,7 @@ def _pose_covariance(J: np.ndarray, sig: np.ndarray
     good = _all(np.isfinite(JtJ).reshape(-1, 36), 1)
     cov_t = None
     full_sym = None
-    A = JtJ if good.all() else JtJ[good]
+    A = JtJ if _all(good, None) else JtJ[good]
     if A.shape[0]:
         try:
             A_inv = _inv(A)
@@ -366,10 +367,11 @@ def _pose_covariance(J: np.ndarray, sig: np.ndarray
         # (NaN and inf compare False: no isfinite needed)
         cond1 = _max(_sum(np.abs(A), 1), 1) * _max(_sum(np.abs(A_inv), 1), 1)
         well = cond1 < 1e12
-        if not well.all():
+        all_well = _all(well, None)
+        if not all_well:
             good[good] = well
         s2 = sig ** 2
-        if well.all() and A.shape[0] == m:          # every marker (a tracked frame's case)
+        if all_well and A.shape[0] == m:          # every marker (a tracked frame's case)
             full_sym = A_inv * s2[:, None, None]
         else:
             full_sym = np.full((m, 6, 6), np.nan)
@@ -607,7 +609,7 @@ def _exp_so3(phi: np.ndarray) -> np.ndarray:
     th = np.sqrt(_sum(phi * phi, 1))
     K = (phi @ _SKEW_MAP).reshape(-1, 3, 3)
     small = th < 1e-8
-    if small.any():
+    if _any(small, None):
         ths = np.where(small, 1.0, th)
         a = np.where(small, 1.0, np.sin(ths) / ths)
         b = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths ** 2)
@@ -800,20 +802,20 @@ class MarkerMeasurer:
                 continue
             modes[k] = "fallback"
             pred = self._predict(t, prior.poses, prior.excused)
-            if pred.ids.size and search and np.isnan(pred.uncertainty).all():
+            if pred.ids.size and search and _all(np.isnan(pred.uncertainty), None):
                 found = self._searched(t, image, prior, pred)   # no velocity: search first
                 if found is not None:               # else the prediction as it is decides
                     pred = found
-            if pred.ids.size == 0 or (pred.required
-                                      & (pred.uncertainty > limit * pred.cell_px)).any():
+            if pred.ids.size == 0 or _any(pred.required
+                                          & (pred.uncertainty > limit * pred.cell_px), None):
                 continue                            # nothing to track, or too uncertain
             tried.append((k, image, pred))
         quads, ok = self._refine_predicted(tried)
         for (k, _, pred), q, good in zip(tried, quads, ok):
-            if (pred.required & ~good).any():
+            if _any(pred.required & ~good, None):
                 continue                            # a marker predicted in view is not there
             modes[k] = "tracked"
-            if not good.all():
+            if not _all(good, None):
                 q = q[good]
             dets[k] = Detections(pred.ids if q.shape[0] == good.size else pred.ids[good], q,
                                  np.ones(q.shape[0], bool))
@@ -1051,7 +1053,7 @@ class MarkerMeasurer:
         every = len(todo) == corners.shape[0]          # (a tracked frame's case: no copies)
         sizes = np.array([found_all[k][0] for k in todo], float)
         sigma = cfg.corner_sigma(edge)
-        if unref.any():
+        if _any(unref, None):
             sigma = np.where(unref, cfg.sigma_unrefined_px, sigma)
         if every:
             mine, rows, refined = corners, sol, ~unref
