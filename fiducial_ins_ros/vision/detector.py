@@ -937,10 +937,9 @@ def _refine_edges(images: Sequence[np.ndarray], counts: Sequence[int], quads: np
     quads = np.asarray(quads, np.float64).reshape(-1, 4, 2)
     n = quads.shape[0]
     cur = quads.copy()
-    ok = np.ones(n, bool)
     if n == 0:
-        return cur, ok
-    max_move2 = None
+        return cur, np.ones(0, bool)
+    ok = max_move2 = None                       # (ok: every quad so far, until the first pass)
     for it in range(0 if coarse_cells != 0 else 1, 1 + max(1, iterations)):
         coarse = it == 0
         coef, t, t_col, powers = _pass_constants(_N_ALONG_COARSE if coarse else _N_ALONG)
@@ -962,8 +961,9 @@ def _refine_edges(images: Sequence[np.ndarray], counts: Sequence[int], quads: np
         if camera.is_distorted:
             new = _distort_pixels(camera, new.reshape(-1, 2)).reshape(n, 4, 2)
         moved = _max(_sum((new - quads) ** 2, -1), 1)
-        ok &= (_all(line_ok.reshape(n, 4), 1) & _all(good, 1)
-               & (moved < max_move2))                                    # NaN fails too
+        passed = (_all(line_ok.reshape(n, 4), 1) & _all(good, 1)
+                  & (moved < max_move2))                                 # NaN fails too
+        ok = passed if ok is None else ok & passed
         cur = np.where(ok[:, None, None], new, quads)
     return cur, ok
 
@@ -1132,7 +1132,9 @@ def _fit_lines(t: np.ndarray, d: np.ndarray, valid: np.ndarray, powers: np.ndarr
             sd, std = wd.sum(0), (wd * t).sum(0)
         sw = np.maximum(sw, 1e-9)
         det = sw * stt - st * st
-        beta = np.divide(sw * std - st * sd, det, out=np.full(det.shape, np.nan), where=det > 0)
+        num, pos = sw * std - st * sd, det > 0
+        beta = num / det if _all(pos, None) else \
+            np.divide(num, det, out=np.full(det.shape, np.nan), where=pos)
         alpha = (sd - beta * st) / sw
         res = d - alpha - beta * t
         thr = np.maximum(3.0 * np.sqrt(_sum(w * res * res, 0) / sw), 0.25)

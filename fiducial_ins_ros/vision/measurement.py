@@ -957,7 +957,7 @@ class MarkerMeasurer:
             refined = np.asarray(d.refined, bool).ravel()
             unrefined.append(~refined if refined.size == n else np.zeros(n, bool))
             frames.append((id_list, [self._mapped.get(i) for i in id_list],
-                           set(d.duplicate_ids), start, n))
+                           set(d.duplicate_ids) if len(set(id_list)) < n else set(), start, n))
             start += n
         N = start
         # one copy of all the corners: each frame and result gets its own rows of it
