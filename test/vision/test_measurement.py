@@ -332,3 +332,26 @@ def test_a_misplaced_map_entry_is_measured_from_its_image_not_from_the_map():
     assert np.array_equal(with_pose.sol[k], without.sol[k])
     others = [j for j in range(len(ids)) if j != k]
     assert np.abs(with_pose.sol[others, SOL["r_C"]] - without.sol[others, SOL["r_C"]]).max() < 1e-4
+
+
+def test_the_stacked_solve_and_inverse_are_numpys():
+    """The Gauss-Newton step's and the covariance's linear algebra calls numpy's own gufuncs
+    without np.linalg's wrappers (measurement._solve, _inv): the same numbers bit for bit, and
+    the same LinAlgError for a singular matrix, with no warning."""
+    import warnings
+
+    from fiducial_ins_ros.vision.measurement import _inv, _solve
+    rng = np.random.default_rng(5)
+    J = rng.normal(size=(7, 8, 6))
+    A = J.transpose(0, 2, 1) @ J
+    b = rng.normal(size=(7, 6, 1))
+    assert np.array_equal(_solve(A, b), np.linalg.solve(A, b))
+    assert np.array_equal(_inv(A), np.linalg.inv(A))
+    singular = A.copy()
+    singular[3] = 0.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(np.linalg.LinAlgError):
+            _solve(singular, b)
+        with pytest.raises(np.linalg.LinAlgError):
+            _inv(singular)
