@@ -249,7 +249,8 @@ def main() -> None:
             data, imu_variant(SETTINGS, frozenset({f"white_seed:{j}"}))))
     names = list(variants) if a.variants == "all" else a.variants.split(",")
     print(f"gate.probability {values['gate.probability']}")
-    print("| variant | t_d argmax [ms] (truth -20) | -2 log L at argmax - at truth | gated at argmax / at truth |")
+    print("| variant | t_d argmax [ms] (truth -20) | -2 log L at argmax - at truth "
+          "| gated at argmax / at truth |")
     print("|---|---:|---:|---:|")
     for name in names:
         t1 = time.perf_counter()

@@ -38,6 +38,12 @@ steps gains less than 3.84 (chi-square 1 dof, 95 %). Then one more batch probes 
 interval; a density the innovations cannot pin within a factor of 2 keeps its
 start (Allan's, or the params') and says so in the params file.
 
+**t_d's value and interval** come from a second look (:func:`profile_time_offset`): the
+innovations' profile along t_d with the other parameters at the optimum and the gate open
+(``TIME_OFFSET_PROFILE_GATE``), a parabola fitted over a grid: with the params' gate the
+objective steps where markers change sides of the gate, which put the search's t_d 11 ms off on
+the realistic figure-eight at a half width of 0.3 ms.
+
 **How the file treats t_d** (:func:`time_offset_mode`): held at the value found where its 95 %
 interval moves the markers (the bag's RMS speed times the half width) by less than the tuned
 filter's own position sigma; otherwise the file sets ``camera.estimate_time_offset`` with the
@@ -72,7 +78,7 @@ from ..errors import BagError, ConfigError, InputRejected
 __all__ = ["allan_deviation", "AllanFit", "fit_allan", "still_segments", "ImuNoiseFit",
            "imu_noise_from_still", "TuneData", "measure_bag", "Evaluation", "evaluate",
            "TuneParameter", "optimise", "TuneResult", "tune", "params_file_text", "TUNED_KEYS",
-           "MIN_GAIN"]
+           "MIN_GAIN", "profile_time_offset"]
 
 #: objective decrease [-2 log L] a move must bring to be taken (a likelihood-ratio step: 1 is
 #: e^0.5 in likelihood); smaller gains are noise of the search, not information
@@ -94,6 +100,16 @@ MIN_STILL_RANDOM_WALK_S = 30.0
 #: :func:`time_offset_mode`); also about what an auto-exposure camera's stamp moves by, its
 #: exposure's mid-point shifting by half the change of a 5-20 ms exposure
 TIME_OFFSET_SIGMA_FLOOR = 0.002
+
+#: the gate (chi-square quantile, 3 dof) of the runs of t_d's profile (:func:`profile_time_offset`):
+#: open enough that the filter's gate decisions do not change along t_d (the params' 0.999 gated
+#: 23-51 of 3951 markers on the realistic figure-eight, depending on t_d; this 2-5)
+TIME_OFFSET_PROFILE_GATE = 1.0 - 1e-6
+#: half span [s] and step [s] of the profile's first grid (the second is fitted to its interval)
+TIME_OFFSET_PROFILE_SPAN = 0.008
+TIME_OFFSET_PROFILE_POINTS = 8
+#: the narrowest half span [s] the profile's grid is refitted over (the search's last step)
+TIME_OFFSET_PROFILE_MIN_SPAN = 2e-4
 
 #: the keys the written params file sets (the last two: how the filter treats t_d)
 TUNED_KEYS = ("imu.accel_noise_density", "imu.gyro_noise_density", "vision.sigma_px",
@@ -662,6 +678,61 @@ def _parabola_move(z0: float, zm: float, zp: float, f0: float, fm: float, fp: fl
     return float(min(max(-c1 / (2.0 * c2), -limit), limit))
 
 
+def profile_time_offset(candidate: Mapping[str, float], objective_batch,
+                        span: float = TIME_OFFSET_PROFILE_SPAN,
+                        points: int = TIME_OFFSET_PROFILE_POINTS) -> tuple[float, float]:
+    """t_d and its 95 % half width [s] from the innovations' profile along t_d, the other
+    parameters held at ``candidate``'s, the gate at ``TIME_OFFSET_PROFILE_GATE``: a parabola
+    fitted (least squares) to ``2 points + 1`` evaluations over ``+-span`` around the
+    candidate's t_d (moved to an end while the end is the best point, by more than
+    ``MIN_GAIN`` below the centre; twice at most), then again over ``+-`` twice the last fit's
+    half width (``TIME_OFFSET_PROFILE_MIN_SPAN`` to ``span``) around its vertex while that narrows the grid by more than a fifth (three times at
+    most): far from its minimum the objective is not a parabola (the filter loses the markers).
+    Half width inf: no upward curvature (t_d not identified; the candidate's t_d is kept).
+
+    Why not the search's own value and curvature: with the params' gate the objective along t_d
+    is piecewise smooth with steps where a few markers change sides of the gate (and the filter's
+    trajectory with them): on the realistic figure-eight (issue 12) a step of 80 at -31 ms put the
+    search's t_d 11 ms off, and its +-1 ms probe straddled the step (half width 0.3 ms). With the
+    gate open the objective is smooth; its argmax over 9 white-noise draws of that bag was
+    -23.1 ms on average (truth -20), spread 2.8 ms, against a curvature's half width of about
+    3.5 ms (bench/bench_td_attribution.py)."""
+    def batch(centre: float, half: float) -> tuple[np.ndarray, np.ndarray]:
+        grid = centre + half * np.arange(-points, points + 1) / points
+        f = np.array(objective_batch([{**candidate, "camera.time_offset": float(g),
+                                       "gate.probability": TIME_OFFSET_PROFILE_GATE}
+                                      for g in grid]), float)
+        return grid, f
+
+    def fit(grid: np.ndarray, f: np.ndarray) -> tuple[float, float]:
+        ok = np.isfinite(f)
+        if ok.sum() < 3:
+            return float(grid[points]), math.inf
+        x = (grid[ok] - grid[points]) * 1e3                      # ms, about the centre
+        c2, c1, _ = np.polyfit(x, f[ok] - f[ok].min(), 2)
+        if not c2 > 0.0:
+            return float(grid[points]), math.inf
+        v = float(np.clip(-c1 / (2.0 * c2), x.min(), x.max()))
+        return float(grid[points] + 1e-3 * v), 1e-3 * math.sqrt(CHI2_1_95 / c2)
+
+    centre = float(candidate["camera.time_offset"])
+    for _ in range(3):
+        grid, f = batch(centre, span)
+        i = int(np.argmin(np.where(np.isfinite(f), f, np.inf)))
+        if 0 < i < grid.size - 1 or not f[i] < f[points] - MIN_GAIN:
+            break
+        centre = float(grid[i])
+    td, half = fit(grid, f)
+    width = span
+    for _ in range(3):                   # narrower while the fit says the grid is too wide
+        nxt = min(max(2.0 * half, TIME_OFFSET_PROFILE_MIN_SPAN), span)
+        if not math.isfinite(half) or nxt > 0.8 * width:
+            break
+        width = nxt
+        td, half = fit(*batch(td, width))
+    return td, half
+
+
 # ---- the whole command -----------------------------------------------------------------------
 @dataclass
 class TuneResult:
@@ -732,6 +803,15 @@ def tune(bag: str | Path, values: Mapping[str, Any], remap: Mapping[str, str] | 
         res = optimise(params, lambda cands: runner.map((c,) for c in cands),
                        max_rounds=max_rounds, log=log)
         final = dict(res.values)
+        td_search = final["camera.time_offset"]
+
+        def counted(cands: list) -> list:
+            res.evaluations += len(cands)
+            return runner.map((c,) for c in cands)
+        final["camera.time_offset"], res.half_width["camera.time_offset"] = \
+            profile_time_offset(final, counted)
+        log(f"t_d: {1e3 * td_search:.2f} ms from the search, "
+            f"{1e3 * final['camera.time_offset']:.2f} ms from its profile with the gate open")
         how = {}
         for p in params:
             w = res.half_width.get(p.key, math.inf)
@@ -753,9 +833,10 @@ def tune(bag: str | Path, values: Mapping[str, Any], remap: Mapping[str, str] | 
                 how[p.key] = (f"maximum likelihood of the innovations from {origin}{p.start:.4g}"
                               f", 95 % within x/{math.exp(w):.2f}")
             else:
-                how[p.key] = (f"maximum likelihood of the innovations, 95 % within "
-                              f"+-{1e3 * w:.2f} ms" if math.isfinite(w) else
-                              "maximum likelihood of the innovations")
+                how[p.key] = ("maximum likelihood of the innovations along t_d with the gate open "
+                              f"(the search's: {1e3 * td_search:.2f} ms), "
+                              + (f"95 % within +-{1e3 * w:.2f} ms" if math.isfinite(w) else
+                                 "not identified"))
     user_sigma = (float(data.values["camera.time_offset_sigma"])
                   if data.values.get("camera.estimate_time_offset") else None)
     ev_before = evaluate(data, {}, nees=True, time_offset_sigma=user_sigma)
@@ -795,9 +876,11 @@ def time_offset_mode(half_width: float, held: Evaluation, user_sigma: float | No
     infinite half width), with the params' ``prior_sigma``. Where t_d does not matter a user's
     own online estimate stays on with its sigma.
 
-    Known short: derived on the ideal figure-eight. On the realistic figure-eight (map errors,
-    slow rotation) the search put t_d 9-11 ms off at a half width of 0.3-0.6 ms, and this holds
-    it (position NEES 43-51 after tuning, BENCHMARKS.md)."""
+    ``half_width`` is :func:`profile_time_offset`'s (the gate open). On the realistic
+    figure-eight the search's own had been 0.3-0.6 ms at 9-11 ms off (a step of the gate), and
+    this held it (position NEES 43-51); the profile's is 4.0-4.4 ms at 5.4-6.5 ms off, online
+    (NEES 10-17; two seeds, BENCHMARKS.md). Still short there: the profile's interval does not
+    hold the truth on either seed (the argmax moves with the IMU's white-noise level)."""
     if not math.isfinite(half_width):
         return prior_sigma, ("estimated online: t_d not identified by the innovations, the "
                              f"value found is the prior with the params' sigma "

@@ -257,3 +257,54 @@ def test_time_offset_mode_estimates_t_d_online_where_its_interval_matters():
     assert T.time_offset_mode(math.inf, _held(2.2, 9e-5), 0.05, 0.05)[0] == 0.05
     no_output = T.Evaluation(0.0, 0, 0, 0, 0.0, 0)
     assert T.time_offset_mode(3e-5, no_output, None)[0] == T.TIME_OFFSET_SIGMA_FLOOR
+
+
+def _profile_batch(objective, seen):
+    def batch(cands):
+        seen.extend(cands)
+        return [objective(c["camera.time_offset"]) for c in cands]
+    return batch
+
+
+def test_time_offset_profile_fits_the_smooth_likelihood_with_the_gate_open():
+    """t_d's profile: a parabola over a grid, not the search's own value and +-1 ms curvature.
+    The realistic figure-eight's objective along t_d (issue 12) stepped by 80 where a few markers
+    changed sides of the gate; a step straddled by the search's probes made its half width
+    0.3 ms at 11 ms off. Here: a -2 log L with its minimum at -20 ms and a 95 % half width of
+    3 ms, plus a small ripple; the candidate starts 11 ms off."""
+    seen: list = []
+    true_td, half = -0.020, 0.003
+    f = lambda td: CHI2 * ((td - true_td) / half) ** 2 + 0.3 * math.sin(td / 7e-4)  # noqa: E731
+    cand = {"imu.gyro_noise_density": 1e-3, "corner_scale": 0.5, "camera.time_offset": -0.031}
+    td, hw = T.profile_time_offset(cand, _profile_batch(f, seen))
+    assert td == pytest.approx(true_td, abs=3e-4)
+    assert hw == pytest.approx(half, rel=0.1)
+    # every run has the gate open and the other parameters as given
+    assert all(c["gate.probability"] == T.TIME_OFFSET_PROFILE_GATE for c in seen)
+    assert all(c["imu.gyro_noise_density"] == 1e-3 and c["corner_scale"] == 0.5 for c in seen)
+    # 11 ms off, beyond the first grid's +-8 ms: the grid moved once, then the fine fit
+    assert len(seen) == 3 * (2 * T.TIME_OFFSET_PROFILE_POINTS + 1)
+    # a narrow likelihood (the aggressive bag) is refitted over twice its half width
+    seen.clear()
+    g = lambda td: CHI2 * ((td - true_td) / 3e-4) ** 2  # noqa: E731
+    td, hw = T.profile_time_offset({**cand, "camera.time_offset": -0.0215}, _profile_batch(g, seen))
+    assert td == pytest.approx(true_td, abs=2e-5) and hw == pytest.approx(3e-4, rel=0.05)
+    assert max(c["camera.time_offset"] for c in seen[-17:]) - td == pytest.approx(6e-4, abs=2e-5)
+
+
+def test_time_offset_profile_moves_its_grid_to_the_minimum_and_says_when_flat():
+    seen: list = []
+    f = lambda td: 100.0 * (td + 0.020) ** 2 / 1e-4  # noqa: E731
+    td, hw = T.profile_time_offset({"camera.time_offset": 0.0}, _profile_batch(f, seen))
+    assert td == pytest.approx(-0.020, abs=1e-4)      # 20 ms off: the grid moved twice
+    assert min(c["camera.time_offset"] for c in seen) < -0.020
+    td, hw = T.profile_time_offset({"camera.time_offset": -0.01}, _profile_batch(lambda t: 5.0,
+                                                                                []))
+    assert (td, hw) == (-0.01, math.inf)             # flat: not identified, not moved
+    # not one finite objective: not identified, the candidate's t_d kept
+    td, hw = T.profile_time_offset({"camera.time_offset": -0.01},
+                                   _profile_batch(lambda t: math.inf, []))
+    assert (td, hw) == (-0.01, math.inf)
+
+
+CHI2 = T.CHI2_1_95
