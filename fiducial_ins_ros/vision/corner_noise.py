@@ -42,8 +42,9 @@ model on the blurred ones), 2.1 on tagslam_test_16 (8.5 fixed);
 test/vision/test_corner_noise.py and test_real_data.py measure it again.
 
 Until ``min_markers`` were seen the estimate is the prior (``k = 1``: the configured
-``sigma_px``); after, the prior counts as ``prior_markers`` markers, and ``k sigma_px`` never
-goes below ``floor_px``. The estimate is recomputed every ``update_every`` markers, so it depends
+``sigma_px``; R is scaled by ``start_scale`` meanwhile, below); after, the prior (the start
+scale) counts as ``prior_markers`` markers in a weighted mean of ``log k^2``, and ``k sigma_px``
+never goes below ``floor_px``. The estimate is recomputed every ``update_every`` markers, so it depends
 only on the sequence of frames fed: the pipeline feeds it where frames are applied, in their
 order, so the node (detection in a worker process) and the offline run (in workers or in
 process) compute the same numbers. In the main process it costs about 70 us per image of 12
@@ -52,11 +53,27 @@ markers (0.04 ms per recomputation of a 1,000-marker window, every 10 markers).
 ``min_markers`` and ``update_every`` are 10 (they were 50): over a sparse map that is one marker
 per frame, so 50 kept the prior for 1.7 s, and a camera with 1 px corners against the prior's
 0.39 px had its first frames gated (with the corners measurement, 8 dof, a recovery at 0.17 s
-in 2 of 10 dense hovers; none with 10, bench/bench_measurement.py). The prior still weighs
-``prior_markers`` (20) markers, so ten noisy residuals move the scale by a third of their say.
+in 2 of 10 dense hovers; none with 10, bench/bench_measurement.py). The prior weighs
+``prior_markers`` (10) markers, so ten noisy residuals move the log scale by half of their say.
+
+Until those first ``min_markers`` (mode ``auto``), R is scaled by ``start_scale`` (2.5: the
+default model's 0.39 px at a 30 px edge becomes 0.98 px, the top of the 0.3-1 px that real
+cameras give, issue 11), not left at the prior: a camera noisier than the prior had its second
+and third images' single marker pull a hover start over a sparse map onto the mirrored planar
+solution (NIS 34 and 21 of 8 dof, 10 deg and 0.35 m off at a sigma of 1.4 deg; a recovery at
+0.6-0.8 s in 5 of 50 realistic sparse hovers). Discounting the first third of a second costs
+little that the next images do not give back; trusting them too much lost the start. The
+prior that the estimate then blends in (``prior_markers``) is that start scale too: blended
+with scale 1, ten residuals of a 1 px camera gave k = 1.6 and the next images were gated (NIS
+30-80 of 8 dof) until a recovery. The blend is geometric (of ``log k^2``), because k is a scale:
+an arithmetic mean of k^2 let the start's 6.25 dominate a good camera's small k^2 for the whole
+window (a camera at k = 0.1 read 0.36 after 500 markers, 0.27 with a full window; the package's
+renders need 0.1). Geometric, a camera at the model's k = 1 reads 1.58 / 1.09 / 1.01 after 10 /
+100 / 1000 markers, one at k = 0.1 reads 0.50 / 0.14 / 0.10.
 
 No rclpy and no cv2 here.
 """
+
 from __future__ import annotations
 
 import math
@@ -67,6 +84,10 @@ import numpy as np
 
 from ..core.measurements import MarkerFrame, replace_observation
 from ..errors import ConfigError, InputRejected
+
+#: R's scale in mode auto before the camera's corner noise was measured (module docstring)
+START_SCALE = 2.5
+
 
 __all__ = ["CORNER_NOISE_MODES", "CornerNoiseConfig", "CornerNoiseEstimator", "TRIM_CHI2",
            "robust_chi2_scale", "scaled_corner_variance"]
@@ -92,17 +113,19 @@ class CornerNoiseConfig:
     min_markers: markers before the estimate replaces the prior; prior_markers: weight of the
     prior [markers]; floor_px: lowest corner noise floor [px]; residual_factor: residual sigma
     per consistent corner sigma (module docstring); update_every: markers between
-    recomputations."""
+    recomputations; start_scale: in mode ``auto``, the scale of R until ``min_markers`` were
+    seen (the camera not measured yet: the top of real cameras' range, module docstring)."""
 
     mode: str = "auto"
     prior_px: float = 0.045
     prior_edge_px: float = 1.43
     window: int = 1000
     min_markers: int = 10
-    prior_markers: float = 20.0
+    prior_markers: float = 10.0
     floor_px: float = 0.01
     residual_factor: float = 0.85
     update_every: int = 10
+    start_scale: float = START_SCALE
 
     def __post_init__(self) -> None:
         if self.mode not in CORNER_NOISE_MODES:
@@ -110,10 +133,12 @@ class CornerNoiseConfig:
                               f"got {self.mode!r}")
         if not (self.prior_px > 0 and self.prior_edge_px >= 0 and self.window >= 10
                 and self.min_markers >= 1 and self.prior_markers >= 0 and self.floor_px > 0
-                and self.residual_factor > 0 and self.update_every >= 1):
+                and self.residual_factor > 0 and self.update_every >= 1
+                and self.start_scale > 0):
             raise ConfigError("corner noise config: need prior_px > 0, prior_edge_px >= 0, "
                               "window >= 10, min_markers >= 1, prior_markers >= 0, "
-                              f"floor_px > 0, residual_factor > 0, update_every >= 1; got {self}")
+                              f"floor_px > 0, residual_factor > 0, update_every >= 1, start_scale > 0; "
+                              f"got {self}")
 
 
 def robust_chi2_scale(z: np.ndarray) -> float:
@@ -221,7 +246,11 @@ class CornerNoiseEstimator:
         self._since = 0
         if not math.isfinite(k2):
             return
-        k2 = (c.prior_markers + m * k2) / (c.prior_markers + m)      # the prior: scale 1
+        # blended with the prior, the start scale, as a scale: on the log (module docstring);
+        # in both modes, so that they report the same estimate
+        w = c.prior_markers
+        k2 = math.exp((w * 2.0 * math.log(c.start_scale) + m * math.log(max(k2, 1e-300)))
+                      / (w + m))
         self.scale = max(math.sqrt(k2), c.floor_px / c.prior_px)
         self.n_markers = m
 
@@ -241,11 +270,14 @@ class CornerNoiseEstimator:
             return frame
         fed = ok if all(refined) else [r for r in ok if r.refined]
         self.feed(np.array([r.resid2_px2 for r in fed]), np.array([r.sigma_px for r in fed]))
-        if not self.active:
+        if self.active:
+            k2 = self.scale ** 2
+        elif self.config.mode == "auto" and self.config.start_scale != 1.0:
+            k2 = self.config.start_scale ** 2       # not measured yet (module docstring)
+        else:
             return frame
         # the corners themselves (update.measurement corners) take the corner sigma the
         # residuals measure, k f sigma_model: f calibrates the R of (7) (module docstring)
-        k2 = self.scale ** 2
         return scaled_corner_variance(frame, k2, refined, k2 * self.config.residual_factor ** 2)
 
     def diagnostics(self) -> dict[str, float | int | str]:

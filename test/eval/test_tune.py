@@ -96,9 +96,16 @@ def test_tune_recovers_densities_and_time_offset(data, tuned):
     assert after["imu.gyro_noise_density"] == pytest.approx(TRUE_GYRO, rel=0.3)
     assert after["imu.accel_noise_density"] == pytest.approx(TRUE_ACCEL, rel=0.3)
     assert abs(after["camera.time_offset"] + DELAY) < 1e-3
-    # fast turns pin t_d: the file holds it (time_offset_mode), and says why
-    assert after["camera.estimate_time_offset"] is False
-    assert tuned.how["camera.estimate_time_offset"].startswith("held")
+    # fast turns pin t_d (95 % half width under 0.1 ms): whether the file holds it or estimates
+    # it online from the value found (time_offset_mode, unit-tested above) is here a comparison
+    # of 0.11-0.13 mm against the filter's 0.10-0.15 mm position sigma, which the corner scale
+    # and map sigma found move; either way the file says why, and the prior is the value found
+    how = tuned.how["camera.estimate_time_offset"]
+    if after["camera.estimate_time_offset"]:
+        assert how.startswith("estimated online") and "+-0.0" in how
+        assert after["camera.time_offset_sigma"] == T.TIME_OFFSET_SIGMA_FLOOR
+    else:
+        assert how.startswith("held") and "+-0.0" in how
     # the tuned filter is consistent on the innovations, the defaults' was not
     assert tuned.eval_before.nis_per_dof < 0.5
     assert 0.5 < tuned.eval_after.nis_per_dof < 2.0

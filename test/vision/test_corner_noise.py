@@ -93,16 +93,20 @@ def _feed_chi2(est: CornerNoiseEstimator, k: float, n: int, rng, sigma_model: fl
 
 
 def test_estimator_prior_window_floor_and_robustness():
+    """The estimate's blend with its prior, window, floor and robustness, with a prior at the
+    model's own scale (start_scale 1; the default's start scale: the next test)."""
     rng = np.random.default_rng(3)
-    cfg = CornerNoiseConfig(window=400, min_markers=50, prior_markers=20, update_every=50)
+    cfg = CornerNoiseConfig(window=400, min_markers=50, prior_markers=20, update_every=50,
+                            start_scale=1.0)
     est = CornerNoiseEstimator(cfg)
     assert est.scale == 1.0 and not est.active and est.sigma_px == cfg.prior_px
     _feed_chi2(est, 6.0, 49, rng)
     assert not est.active and est.scale == 1.0           # the prior until min_markers
     _feed_chi2(est, 6.0, 1, rng)
     assert est.active and est.n_markers == 50
-    # the prior weighs as 20 markers: k^2 = (20 * 1 + 50 * 36) / 70 (up to the sampling error)
-    assert est.scale == pytest.approx(math.sqrt((20 + 50 * 36) / 70), rel=0.15)
+    # the prior weighs as 20 markers of log k^2: log k^2 = (20 * 0 + 50 log 36) / 70 (up to
+    # the sampling error)
+    assert est.scale == pytest.approx(math.exp(50 * math.log(36) / 70) ** 0.5, rel=0.15)
     _feed_chi2(est, 6.0, 400, rng)
     assert est.n_markers == 400 and est.scale == pytest.approx(6.0, rel=0.08)
     # a window later the old noise is forgotten
@@ -123,6 +127,37 @@ def test_estimator_prior_window_floor_and_robustness():
     assert est.n_seen == n0
     with pytest.raises(ConfigError):
         CornerNoiseConfig(mode="manual")
+
+
+def test_until_measured_R_takes_the_start_scale_and_the_estimate_blends_from_it(
+        measured_frames):
+    """Mode auto, before min_markers: each refined marker's R (and its corners' covariance) is
+    scaled by start_scale^2, the camera not measured yet; fixed: untouched. Once measured, the
+    prior blended in is the start scale, geometrically: ten residuals of a camera at the model's
+    scale give log k^2 = (10 log 2.5^2 + 10 log 1) / 20, a camera at k = 0.5 reads 0.5 after a
+    window."""
+    frame, report, _, _ = measured_frames[0]
+    waiting = CornerNoiseEstimator(CornerNoiseConfig(min_markers=10 ** 6))
+    assert waiting.config.start_scale == 2.5
+    scaled = waiting.apply(frame, report)
+    assert not waiting.active and len(frame.observations) > 0
+    for a, b in zip(scaled.observations, frame.observations):
+        np.testing.assert_allclose(a.R_C, b.R_C * 6.25, rtol=1e-12)
+        if b.corners_cov is not None:
+            f2 = waiting.config.residual_factor ** 2
+            np.testing.assert_allclose(a.corners_cov, b.corners_cov * 6.25 * f2, rtol=1e-12)
+    fixed = CornerNoiseEstimator(CornerNoiseConfig(mode="fixed", min_markers=10 ** 6))
+    assert fixed.apply(frame, report) is frame
+    rng = np.random.default_rng(5)
+    est = CornerNoiseEstimator(CornerNoiseConfig(min_markers=10, update_every=10))
+    _feed_chi2(est, 0.5, 1000, rng)             # better than the model: not held up by the prior
+    assert est.active and est.scale == pytest.approx(0.5 * 6.25 ** (10 / 1010 / 2), rel=0.05)
+    log_k2 = []
+    for seed in range(40):                      # ten markers: the blend, over sampling noise
+        e = CornerNoiseEstimator(CornerNoiseConfig(min_markers=10, update_every=10))
+        _feed_chi2(e, 1.0, 10, np.random.default_rng(100 + seed))
+        log_k2.append(math.log(e.scale ** 2))
+    assert np.mean(log_k2) == pytest.approx(math.log(6.25) / 2, abs=0.15)
 
 
 def test_estimate_depends_only_on_the_sequence_fed():
