@@ -45,7 +45,8 @@ OK, WARN, ERROR = 0, 1, 2
 RECOVERY_WARN_S = 5.0
 LEVEL_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR"}
 _REJECTION_PREFIXES = ("image_", "camera_info_", "imu_", "odom_", "output_", "set_pose_")
-_NOT_REJECTIONS = {"imu_received", "camera_info_set", "camera_info_changes"}
+_NOT_REJECTIONS = {"imu_received", "camera_info_set", "camera_info_changes",
+                   "imu_released_at_stream_end"}
 _add = np.add.reduce
 
 

@@ -688,7 +688,8 @@ def profile_time_offset(candidate: Mapping[str, float], objective_batch,
     ``MIN_GAIN`` below the centre; twice at most), then again over ``+-`` twice the last fit's
     half width (``TIME_OFFSET_PROFILE_MIN_SPAN`` to ``span``) around its vertex while that narrows the grid by more than a fifth (three times at
     most): far from its minimum the objective is not a parabola (the filter loses the markers).
-    Half width inf: no upward curvature (t_d not identified; the candidate's t_d is kept).
+    Half width inf: no upward curvature, or the vertex beyond the last grid (t_d not identified;
+    the candidate's t_d is kept); a narrower refit without one keeps the wider fit.
 
     Why not the search's own value and curvature: with the params' gate the objective along t_d
     is piecewise smooth with steps where a few markers change sides of the gate (and the filter's
@@ -710,12 +711,13 @@ def profile_time_offset(candidate: Mapping[str, float], objective_batch,
             return float(grid[points]), math.inf
         x = (grid[ok] - grid[points]) * 1e3                      # ms, about the centre
         c2, c1, _ = np.polyfit(x, f[ok] - f[ok].min(), 2)
-        if not c2 > 0.0:
+        v = -c1 / (2.0 * c2) if c2 > 0.0 else math.nan
+        if not x.min() < v < x.max():    # no upward curvature, or the vertex off the grid
             return float(grid[points]), math.inf
-        v = float(np.clip(-c1 / (2.0 * c2), x.min(), x.max()))
         return float(grid[points] + 1e-3 * v), 1e-3 * math.sqrt(CHI2_1_95 / c2)
 
-    centre = float(candidate["camera.time_offset"])
+    start = float(candidate["camera.time_offset"])
+    centre = start
     for _ in range(3):
         grid, f = batch(centre, span)
         i = int(np.argmin(np.where(np.isfinite(f), f, np.inf)))
@@ -723,13 +725,18 @@ def profile_time_offset(candidate: Mapping[str, float], objective_batch,
             break
         centre = float(grid[i])
     td, half = fit(grid, f)
+    if not math.isfinite(half):          # not identified, or still falling at the last grid's
+        return start, math.inf           # end (review finding: a clipped vertex read +-1 ms)
     width = span
     for _ in range(3):                   # narrower while the fit says the grid is too wide
         nxt = min(max(2.0 * half, TIME_OFFSET_PROFILE_MIN_SPAN), span)
-        if not math.isfinite(half) or nxt > 0.8 * width:
+        if nxt > 0.8 * width:
             break
         width = nxt
-        td, half = fit(*batch(td, width))
+        td_n, half_n = fit(*batch(td, width))
+        if not math.isfinite(half_n):    # a ragged narrow grid: the wider fit stands
+            break
+        td, half = td_n, half_n
     return td, half
 
 

@@ -26,7 +26,8 @@ never waits for detection (unless
 processed once ``image.imu_lag_samples`` newer ones and an image stamped after it have arrived
 and the images at or before it are out of detection (however late a loaded machine delivers
 and detects them; at the latest ``max_wait_for_detection`` after the sample came, or once the
-IMU and camera publishers are gone), so that the published odometry is that of the offline run; the IMU thread does not wait for any of it).
+IMU and camera publishers are gone), so that the published odometry is that of the offline
+run; the IMU thread does not wait for any of it).
 Every callback only converts the message (:mod:`.feed`, :mod:`.conversions`) and feeds the shared
 :class:`~fiducial_ins_ros.pipeline.Pipeline`.
 
@@ -292,8 +293,13 @@ class EstimatorNode(Node):
             "/imu/data", "/camera/image_raw/compressed" if self.compressed
             else "/camera/image_raw")]
         self._ended_logged = False
-        if self._max_wait > 0.0 and self._imu_reader != "thread":
-            self.create_timer(0.1, self._drain_imu_lag, clock=steady)
+        # the executor's 0.1 s ticks (reproducible mode): the tick of the last image taken, and
+        # the tick at which the publishers were first seen gone (_stream_ended)
+        self._ticks = 0
+        self._image_tick = 0
+        self._gone_tick: int | None = None
+        if self._max_wait > 0.0:
+            self.create_timer(0.1, self._lag_tick, clock=steady)
         self._stop = False
         self._detector_config: Any = None          # vision settings changed at runtime, to apply
         self._restart_walls: deque[float] = deque(maxlen=5)
@@ -484,6 +490,13 @@ class EstimatorNode(Node):
         self._ended_logged = False
         self._drain_imu_lag()
 
+    def _lag_tick(self) -> None:
+        """Reproducible mode, every 0.1 s on the executor: count the tick (:meth:`_stream_ended`)
+        and, when the IMU is read on the executor, drain the lag."""
+        self._ticks += 1
+        if self._imu_reader != "thread":
+            self._drain_imu_lag()
+
     def _drain_imu_lag(self) -> None:
         """Reproducible mode: process the lag's samples that may go, in order: one with
         ``image.imu_lag_samples`` newer ones behind it, an image stamped after it received (the
@@ -511,26 +524,37 @@ class EstimatorNode(Node):
             imaged = newest > sample.t or ended
             detecting = oldest <= sample.t
             if now - arrived < self._max_wait:
-                if len(lag) <= self._imu_lag_n or not imaged or detecting:
+                if (len(lag) <= self._imu_lag_n and not ended) or not imaged or detecting:
                     return
             elif not imaged:
                 self.pipe.count_rejection("imu_wait_for_image_timeout")
             elif detecting:
                 self.pipe.count_rejection("imu_wait_for_detection_timeout")
+            if ended:
+                self.pipe.count_rejection("imu_released_at_stream_end")
             lag.popleft()
             self._process_imu(sample, time.perf_counter())
 
     def _stream_ended(self, now: float) -> bool:
         """Reproducible mode: whether the held samples can have no image after them any more:
-        they went quiet (0.1 s since the newest arrived) and neither input topic has a publisher
-        left (the bag's player ended or the camera and IMU drivers are gone). The held samples
-        then go without waiting ``image.max_wait_for_detection`` for it, which can therefore be
-        long enough for a machine that stalls the player for seconds (a CI run did, for 5 s: 7
-        samples timed out and the replay differed from the run)."""
+        they went quiet (0.1 s since the newest arrived), neither input topic has a publisher
+        left (the bag's player ended or the camera and IMU drivers are gone), and the executor
+        ticked twice since that was first seen without taking an image (an image delivered
+        before the player left but not taken yet, the executor busy or stalled, is taken in
+        the executor's wait before its second tick). The held samples then go, those whose
+        images are out of detection, without waiting ``image.max_wait_for_detection`` or for
+        ``image.imu_lag_samples`` newer ones; counted as ``imu_released_at_stream_end``. So the
+        wait can be long enough for a machine that stalls the player for seconds (a CI run
+        did, for 5 s: 7 samples timed out and the replay differed from the run)."""
         lag = self._imu_lag
-        if not lag or now - lag[-1][1] < 0.1:
+        if not lag or now - lag[-1][1] < 0.1 \
+                or any(self.count_publishers(t) for t in self._input_topics):
+            self._gone_tick = None
             return False
-        if any(self.count_publishers(t) for t in self._input_topics):
+        if self._gone_tick is None or self._image_tick > self._gone_tick:
+            self._gone_tick = self._ticks       # (re)start: two ticks with no image from here
+            return False
+        if self._ticks - self._gone_tick < 2:
             return False
         if not self._ended_logged:
             self._ended_logged = True
@@ -585,6 +609,7 @@ class EstimatorNode(Node):
             # reproducible mode: IMU samples before t may go (the newest, not the largest, stamp:
             # after a bag restarted the stamps start again; one out of order only holds longer)
             self._newest_image_t = t
+            self._image_tick = self._ticks
             if self._imu_reader == "thread":
                 self._imu_wake.trigger_guard_condition()
 

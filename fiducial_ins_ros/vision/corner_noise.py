@@ -44,8 +44,8 @@ test/vision/test_corner_noise.py and test_real_data.py measure it again.
 Until ``min_markers`` were seen the estimate is the prior (``k = 1``: the configured
 ``sigma_px``; R is scaled by ``start_scale`` meanwhile, below); after, the prior (the start
 scale) counts as ``prior_markers`` markers in a weighted mean of ``log k^2``, and ``k sigma_px``
-never goes below ``floor_px``. The estimate is recomputed every ``update_every`` markers, so it depends
-only on the sequence of frames fed: the pipeline feeds it where frames are applied, in their
+never goes below ``floor_px``. The estimate is recomputed every ``update_every`` markers, so it
+depends only on the sequence of frames fed: the pipeline feeds it where frames are applied, in their
 order, so the node (detection in a worker process) and the offline run (in workers or in
 process) compute the same numbers. In the main process it costs about 70 us per image of 12
 markers (0.04 ms per recomputation of a 1,000-marker window, every 10 markers).
@@ -69,7 +69,7 @@ with scale 1, ten residuals of a 1 px camera gave k = 1.6 and the next images we
 an arithmetic mean of k^2 let the start's 6.25 dominate a good camera's small k^2 for the whole
 window (a camera at k = 0.1 read 0.36 after 500 markers, 0.27 with a full window; the package's
 renders need 0.1). Geometric, a camera at the model's k = 1 reads 1.58 / 1.09 / 1.01 after 10 /
-100 / 1000 markers, one at k = 0.1 reads 0.50 / 0.14 / 0.10.
+100 / 1000 markers, one at k = 0.1 reads 0.50 / 0.13 / 0.10.
 
 No rclpy and no cv2 here.
 """
@@ -134,11 +134,11 @@ class CornerNoiseConfig:
         if not (self.prior_px > 0 and self.prior_edge_px >= 0 and self.window >= 10
                 and self.min_markers >= 1 and self.prior_markers >= 0 and self.floor_px > 0
                 and self.residual_factor > 0 and self.update_every >= 1
-                and self.start_scale > 0):
+                and 0 < self.start_scale < math.inf):
             raise ConfigError("corner noise config: need prior_px > 0, prior_edge_px >= 0, "
                               "window >= 10, min_markers >= 1, prior_markers >= 0, "
-                              f"floor_px > 0, residual_factor > 0, update_every >= 1, start_scale > 0; "
-                              f"got {self}")
+                              "floor_px > 0, residual_factor > 0, update_every >= 1, "
+                              f"0 < start_scale < inf; got {self}")
 
 
 def robust_chi2_scale(z: np.ndarray) -> float:
@@ -284,8 +284,9 @@ class CornerNoiseEstimator:
         """The /diagnostics values: ``vision.corner_sigma_px`` and ``vision.corner_sigma_edge_px``
         (the corner model the estimate implies: the values of ``vision.sigma_px`` and
         ``vision.sigma_edge_px`` that freeze it; the prior before ``min_markers``),
-        ``vision.corner_sigma_scale`` (over the configured model), ``vision.corner_sigma_markers``
-        (markers it is based on) and ``vision.corner_noise`` (the mode)."""
+        ``vision.corner_sigma_scale`` (over the configured model; before ``min_markers`` R is
+        the model's times ``start_scale``, which is not reported here),
+        ``vision.corner_sigma_markers`` (markers it is based on) and ``vision.corner_noise`` (the mode)."""
         return {"vision.corner_sigma_px": float(self.sigma_px),
                 "vision.corner_sigma_edge_px": float(self.scale * self.config.prior_edge_px),
                 "vision.corner_sigma_scale": float(self.scale),

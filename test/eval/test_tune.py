@@ -314,4 +314,20 @@ def test_time_offset_profile_moves_its_grid_to_the_minimum_and_says_when_flat():
     assert (td, hw) == (-0.01, math.inf)
 
 
+def test_time_offset_profile_beyond_its_grids_or_ragged_narrow_is_not_overconfident():
+    """Review findings: a minimum beyond the grid's last move (40 ms off) gave the vertex
+    clipped to the edge with a finite +-1 ms; now not identified. A narrow refit that finds no
+    curvature (a step in the objective) discarded the wider fit; now the wider fit stands."""
+    f = lambda td: CHI2 * ((td + 0.020) / 0.001) ** 2  # noqa: E731
+    td, hw = T.profile_time_offset({"camera.time_offset": 0.020}, _profile_batch(f, []))
+    assert (td, hw) == (0.020, math.inf)
+    # a wide parabola (half width 1.5 ms) that is flat within +-0.6 ms of its minimum: the
+    # first fit is finite, the narrow refit over +-3 ms sees no curvature in its middle
+    seen: list = []
+    wide = lambda td: CHI2 * ((td + 0.020) / 0.0015) ** 2  # noqa: E731
+    g = lambda td: 0.0 if abs(td + 0.020) < 0.0031 else wide(td)  # noqa: E731
+    td, hw = T.profile_time_offset({"camera.time_offset": -0.020}, _profile_batch(g, seen))
+    assert math.isfinite(hw) and td == pytest.approx(-0.020, abs=1e-3)
+
+
 CHI2 = T.CHI2_1_95

@@ -230,7 +230,8 @@ def _replay_equals(tmp_path, domain_id, probe, bag, offline, extra: list[str]) -
                                "-p", "wait_for_subscribers:=1", "-p", "start_delay:=0.5"],
                          domain_id, tmp_path / "sim.log")
         assert sim.wait(180) == 0, (tmp_path / "sim.log").read_text()[-2000:]
-        # the IMU lag of the reproducible mode is flushed once the IMU is silent: wait for it
+        # the IMU lag of the reproducible mode is flushed once the player is gone: wait for it
+        # (without that release the bag's last samples go after their 30 s, counted below)
         probe.wait_for(lambda: len(probe.odom) >= len(offline), 60.0,
                        f"the replay's odometry ({len(offline)} states in the run)",
                        lambda: f"{len(probe.odom)} received; node log: "
@@ -255,6 +256,7 @@ def _replay_equals(tmp_path, domain_id, probe, bag, offline, extra: list[str]) -
                                 f"differ, the first at {first}; node: {odd}")
     # the bag's last samples went when the player left, not after the 30 s wait (a timeout)
     assert "imu_wait_for_image_timeout" not in odd, odd
+    assert int(diag["imu_released_at_stream_end"]) >= 1, diag
     assert "the IMU and image publishers are gone" in est_log.read_text()
     return diag
 

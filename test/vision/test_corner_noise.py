@@ -151,7 +151,8 @@ def test_until_measured_R_takes_the_start_scale_and_the_estimate_blends_from_it(
     rng = np.random.default_rng(5)
     est = CornerNoiseEstimator(CornerNoiseConfig(min_markers=10, update_every=10))
     _feed_chi2(est, 0.5, 1000, rng)             # better than the model: not held up by the prior
-    assert est.active and est.scale == pytest.approx(0.5 * 6.25 ** (10 / 1010 / 2), rel=0.05)
+    expected = math.exp((10 * math.log(6.25) + 1000 * math.log(0.25)) / 1010 / 2)
+    assert est.active and est.scale == pytest.approx(expected, rel=0.05)
     log_k2 = []
     for seed in range(40):                      # ten markers: the blend, over sampling noise
         e = CornerNoiseEstimator(CornerNoiseConfig(min_markers=10, update_every=10))
