@@ -1014,8 +1014,8 @@ class MarkerMeasurer:
             d2 = _sum(_sum((uv.reshape(-1, 4, 2) - corners[rows]) ** 2, -1), 1) / 4
             limit = np.minimum(3.0, 0.5 * edge[rows] / self.detector.cells)
             near = d2 <= limit * limit                                 # NaN (behind): IPPE
-            if not _all(near, None):
-                rows = np.arange(s0, s0 + n)[rows][near]
+            if not _all(near, None):      # the batch's own rows (s0 on) of the near ones
+                rows = (np.arange(s0, s0 + n) if isinstance(rows, slice) else rows)[near]
                 R, t = R[near], t[near]
             starts.append((rows, R, t))
         if len(starts) == 1 and isinstance(starts[0][0], slice) and starts[0][0] == slice(0, N):

@@ -332,6 +332,20 @@ def test_a_misplaced_map_entry_is_measured_from_its_image_not_from_the_map():
     assert np.array_equal(with_pose.sol[k], without.sol[k])
     others = [j for j in range(len(ids)) if j != k]
     assert np.abs(with_pose.sol[others, SOL["r_C"]] - without.sol[others, SOL["r_C"]]).max() < 1e-4
+    # the same frame after others in one batch (as a worker measures what waits): its rows start
+    # at s0 > 0; the starts it keeps were picked by in-frame indices (review finding: an
+    # IndexError, or the wrong rows), now bit for bit as alone; also with an unmapped detection
+    # (its rows then an index array, not a slice)
+    first = Detections(np.asarray(ids[:3]), uv[:3], np.ones(3, bool))
+    batch = measurer.measure_many_packed([0.0, 0.0, 0.0], [first, first, det], [pose, None, pose])
+    assert batch[2].status == with_pose.status
+    assert np.array_equal(batch[2].sol, with_pose.sol, equal_nan=True)
+    extra = Detections(np.append(np.asarray(ids), 999), np.concatenate([uv, uv[:1] + 40.0]),
+                       np.ones(len(ids) + 1, bool))
+    alone = measurer.measure_many_packed([0.0], [extra], [pose])[0]
+    batched = measurer.measure_many_packed([0.0, 0.0], [first, extra], [pose, pose])[1]
+    assert alone.status[-1] == "unmapped" and batched.status == alone.status
+    assert np.array_equal(batched.sol, alone.sol, equal_nan=True)
 
 
 def test_the_stacked_solve_and_inverse_are_numpys():
