@@ -179,9 +179,17 @@ if __name__ == "__main__":
                     help="the realistic profile's map error per axis [m] instead of its 0.002 "
                          "(0: an exact map; the filter's map.position_sigma stays the default)")
     ap.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE",
-                    help="an estimator parameter over the table's own (YAML value), repeatable")
+                    help="an estimator parameter over the table's own (YAML value), repeatable; "
+                         "alone it gives the realistic table with the defaults and these")
     a = ap.parse_args()
+    bad = [x for x in a.param if ":=" not in x]
+    if bad:
+        ap.error(f"-p takes NAME:=VALUE, got {bad}")
     extra = {k: yaml.safe_load(v) for k, v in (x.split(":=", 1) for x in a.param)}
+    if extra and (a.map_error is not None or a.robustness):
+        ap.error("-p applies to the realistic table alone (with or without --noise-factor, "
+                 "--camera-delay, --adapt, --estimate-time-offset), not to --map-error or "
+                 "--robustness")
     n_workers = max(1, min(2, os.cpu_count() or 1))
     chosen = parse_cases(a.cases) if a.cases else CASES
     if a.map_error is not None:

@@ -233,8 +233,10 @@ def main() -> None:
              "corner_scale": k, "map.position_sigma": ms}
     own = imu_variant(SETTINGS)
     bag_acc = np.array([e.accel for e in data.imu])
-    print(f"check: redrawn IMU = bag's to {np.abs(bag_acc - own.accel).max():.2g} m/s^2",
-          flush=True)
+    redraw = float(np.abs(bag_acc - own.accel).max())
+    print(f"check: redrawn IMU = bag's to {redraw:.2g} m/s^2", flush=True)
+    if not redraw <= 1e-9:     # the simulator's random stream changed: every variant would be off
+        raise SystemExit(f"the redrawn IMU record is not the bag's ({redraw:.3g} m/s^2 off)")
     variants = {"full": lambda: data,
                 "map_off": lambda: with_true_map(data, SETTINGS),
                 "imu_off": lambda: with_imu(data, imu_variant(SETTINGS, frozenset(IMU_EFFECTS))),
