@@ -393,7 +393,7 @@ def main(duration: float = 15.0, run_duration: float = 60.0, executor: str = "si
         f"| in-node latency IMU stamp -> odometry publish, p99 over the whole run (start-up included), each run | {each('{:.2f}', 'pub_p99_ms')} ms | < 5 ms each |",
         f"| the same in the first 10 s after the first odometry (start-up), each run | {each('{:.2f}', 'startup_p99_ms')} ms | |",
         f"| the same after it (steady state), each run | {each('{:.2f}', 'steady_p99_ms')} ms | < 2 ms each |",
-        f"| worst one-second window p99 (at s after the first odometry) / its max, each run | " + " / ".join(f"{x['worst_window_p99_ms']:.2f} ({x['worst_window_at_s']:.0f} s), max {x['worst_window_max_ms']:.1f}" for x in runs) + " ms | |",
+        "| worst one-second window p99 (at s after the first odometry) / its max, each run | " + " / ".join(f"{x['worst_window_p99_ms']:.2f} ({x['worst_window_at_s']:.0f} s), max {x['worst_window_max_ms']:.1f}" for x in runs) + " ms | |",
         f"| one-second windows with p99 > 2 ms (of about {r['windows']:.0f}), each run; when (last run, s) | {each('{:.0f}', 'windows_p99_over_2ms')}; {r['windows_over_2ms_at_s'] or '-'} | |",
         "| **the last run in detail** | | |",
         f"| IMU messages dropped (of {r['imu_sent']:.0f} at 1 kHz) | {r['dropped']:.0f} | 0 |",

@@ -34,7 +34,6 @@ average, spread 2.8 ms.
 from __future__ import annotations
 
 import argparse
-import math
 import pickle
 import tempfile
 import time

@@ -7,7 +7,6 @@ import math
 import numpy as np
 import pytest
 
-from fiducial_ins_ros.core.config import EstimatorConfig
 from fiducial_ins_ros.errors import ConfigError
 from fiducial_ins_ros.pipeline import Pipeline, PipelineConfig
 from fiducial_ins_ros.sim.profiles import RENDER_MEASUREMENT
