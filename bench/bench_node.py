@@ -27,7 +27,7 @@ adds nothing to the measured latency.
 
 Offline part: ``fiducial_ins run`` over the default simulated bag (``fiducial_ins simulate``:
 figure8, 60 s, 200 Hz IMU, 30 Hz rendered 640x480 images), as a multiple of real time (target
->= 20x): three fresh ``fiducial_ins run`` commands, as a user types them (the speed the command
+>= 40x, issue 13; 20x before it): three fresh ``fiducial_ins run`` commands, as a user types them (the speed the command
 prints, timed from the call of run_bag, so the detection workers' start and the filter's
 construction are in it; and the whole command's wall time, interpreter start and imports
 included); then one run in this process for the CPU seconds of the main process (bag read and
@@ -414,7 +414,7 @@ def main(duration: float = 15.0, run_duration: float = 60.0, executor: str = "si
     ]
     if o is not None:
         rows += [
-            f"| `fiducial_ins run` over {o['duration_s']:.0f} s (200 Hz IMU, 30 Hz 640x480, {o['bag_mb']:.0f} MB): the speed it prints, median of {o['commands']:.0f} fresh commands (min / max) | {o['speed']:.1f}x real time ({o['speed_min']:.1f} / {o['speed_max']:.1f}) | >= 20x |",
+            f"| `fiducial_ins run` over {o['duration_s']:.0f} s (200 Hz IMU, 30 Hz 640x480, {o['bag_mb']:.0f} MB): the speed it prints, median of {o['commands']:.0f} fresh commands (min / max) | {o['speed']:.1f}x real time ({o['speed_min']:.1f} / {o['speed_max']:.1f}) | >= 40x |",
             f"| the same commands' whole wall time, Python start and imports included, median | {o['whole_s']:.2f} s ({o['whole_speed']:.1f}x) | |",
             f"| one more run inside this benchmark's process (imports done), for the CPU split below | {o['inproc_speed']:.1f}x ({o['inproc_wall_s']:.2f} s) | |",
             f"| run: CPU per second of bag, main process (read, decode, filter, write) | {1e3 * o['main_cpu_per_s']:.0f} ms | |",
