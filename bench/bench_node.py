@@ -28,9 +28,9 @@ adds nothing to the measured latency.
 Offline part: ``fiducial_ins run`` over the default simulated bag (``fiducial_ins simulate``:
 figure8, 60 s, 200 Hz IMU, 30 Hz rendered 640x480 images), as a multiple of real time (target
 >= 40x, issue 13; 20x before it): three fresh ``fiducial_ins run`` commands, as a user types
-them (the speed the command prints, timed from the call of run_bag, so the detection workers' start and the filter's
-construction are in it; and the whole command's wall time, interpreter start and imports
-included); then one run in this process for the CPU seconds of the main process (bag read and
+them (the speed the command prints, timed from the call of run_bag, so the detection workers'
+start and the filter's construction are in it; and the whole command's wall time, interpreter
+start and imports included); then one run in this process for the CPU seconds of the main process (bag read and
 decode, filter, odometry, bag write) and of the detection workers per second of bag.
 
 DDS stays on localhost with a domain id of its own (ROS_DOMAIN_ID from the caller, else drawn).
