@@ -686,8 +686,8 @@ def profile_time_offset(candidate: Mapping[str, float], objective_batch,
     fitted (least squares) to ``2 points + 1`` evaluations over ``+-span`` around the
     candidate's t_d (moved to an end while the end is the best point, by more than
     ``MIN_GAIN`` below the centre; twice at most), then again over ``+-`` twice the last fit's
-    half width (``TIME_OFFSET_PROFILE_MIN_SPAN`` to ``span``) around its vertex while that narrows the grid by more than a fifth (three times at
-    most): far from its minimum the objective is not a parabola (the filter loses the markers).
+    half width (``TIME_OFFSET_PROFILE_MIN_SPAN`` to ``span``) around its vertex while that
+    narrows the grid by more than a fifth (three times at most): far from its minimum the objective is not a parabola (the filter loses the markers).
     Half width inf: no upward curvature, or the vertex beyond the last grid (t_d not identified;
     the candidate's t_d is kept); a narrower refit without one keeps the wider fit.
 

@@ -286,7 +286,8 @@ class CornerNoiseEstimator:
         ``vision.sigma_edge_px`` that freeze it; the prior before ``min_markers``),
         ``vision.corner_sigma_scale`` (over the configured model; before ``min_markers`` R is
         the model's times ``start_scale``, which is not reported here),
-        ``vision.corner_sigma_markers`` (markers it is based on) and ``vision.corner_noise`` (the mode)."""
+        ``vision.corner_sigma_markers`` (markers it is based on) and ``vision.corner_noise``
+        (the mode)."""
         return {"vision.corner_sigma_px": float(self.sigma_px),
                 "vision.corner_sigma_edge_px": float(self.scale * self.config.prior_edge_px),
                 "vision.corner_sigma_scale": float(self.scale),
