@@ -298,6 +298,7 @@ class EstimatorNode(Node):
         self._ticks = 0
         self._image_tick = 0
         self._gone_tick: int | None = None
+        self._publishers_seen = False     # an input publisher was in the graph (_lag_tick)
         if self._max_wait > 0.0:
             self.create_timer(0.1, self._lag_tick, clock=steady)
         self._stop = False
@@ -494,6 +495,8 @@ class EstimatorNode(Node):
         """Reproducible mode, every 0.1 s on the executor: count the tick (:meth:`_stream_ended`)
         and, when the IMU is read on the executor, drain the lag."""
         self._ticks += 1
+        if not self._publishers_seen:
+            self._publishers_seen = any(self.count_publishers(t) for t in self._input_topics)
         if self._imu_reader != "thread":
             self._drain_imu_lag()
 
@@ -538,7 +541,8 @@ class EstimatorNode(Node):
     def _stream_ended(self, now: float) -> bool:
         """Reproducible mode: whether the held samples can have no image after them any more:
         they went quiet (0.1 s since the newest arrived), neither input topic has a publisher
-        left (the bag's player ended or the camera and IMU drivers are gone), and the executor
+        left of those once seen (the bag's player ended or the camera and IMU drivers are gone),
+        and the executor
         ticked twice since that was first seen without taking an image (an image delivered
         before the player left but not taken yet, the executor busy or stalled, is taken in
         the executor's wait before its second tick). The held samples then go, those whose
@@ -547,7 +551,10 @@ class EstimatorNode(Node):
         wait can be long enough for a machine that stalls the player for seconds (a CI run
         did, for 5 s: 7 samples timed out and the replay differed from the run)."""
         lag = self._imu_lag
-        if not lag or now - lag[-1][1] < 0.1 \
+        # "gone" only after they were seen: at the start the graph can list a player's
+        # publishers later than their first messages arrive (a fresh clone's replay released its
+        # first samples before the first image so, and rolled back 88 steps)
+        if not lag or not self._publishers_seen or now - lag[-1][1] < 0.1 \
                 or any(self.count_publishers(t) for t in self._input_topics):
             self._gone_tick = None
             return False
