@@ -219,6 +219,10 @@ fiducial_ins:
     # Subscription depth of /imu/data (best effort, volatile: sensor-data QoS with a deeper queue,
     # so that a 1 kHz burst is not dropped). Range [1, 10000]. Default 200.
     imu_queue_depth: 200
+    # Subscription depth of the image topic (best effort, volatile: sensor-data QoS); an image
+    # overwritten in it before the executor took it is counted as image_lost_before_take. Range [1,
+    # 1000]. Default 5.
+    image_queue_depth: 5
     # History depth of the /fiducial_ins/odom publisher (reliable): a subscriber further behind
     # than this loses states. Raise it where states come in bursts to a recorder, as in a
     # reproducible replay (image.max_wait_for_detection > 0 releases held IMU samples together).

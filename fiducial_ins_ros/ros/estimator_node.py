@@ -235,12 +235,18 @@ class EstimatorNode(Node):
             self._imu_wake = _rclpy.GuardCondition(self.context.handle)
         else:
             self.create_subscription(Imu, "/imu/data", self._on_imu, imu_qos)
+        image_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST,
+                               depth=values["image_queue_depth"],
+                               reliability=ReliabilityPolicy.BEST_EFFORT,
+                               durability=DurabilityPolicy.VOLATILE)
+        def on_image(msg: Any, info: Any) -> None:     # two arguments: rclpy passes the info
+            self._on_image(msg, info)
+
         if self.compressed:
-            self.create_subscription(CompressedImage, "/camera/image_raw/compressed",
-                                     self._on_image, qos_profile_sensor_data)
+            self.create_subscription(CompressedImage, "/camera/image_raw/compressed", on_image,
+                                     image_qos)
         else:
-            self.create_subscription(Image, "/camera/image_raw", self._on_image,
-                                     qos_profile_sensor_data)
+            self.create_subscription(Image, "/camera/image_raw", on_image, image_qos)
         self.create_subscription(PoseWithCovarianceStamped, "~/set_pose", self._on_set_pose, 10)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_timer(values["diagnostics.period"], self._publish_diagnostics, clock=steady)
@@ -325,6 +331,7 @@ class EstimatorNode(Node):
         self._imu_transport_ms: deque[float] = deque(maxlen=5000)
         self._imu_wakeup_ms: deque[float] = deque(maxlen=5000)
         self._imu_seq = SequenceGaps()
+        self._image_seq = SequenceGaps()
         self._latency = LatencyTimeline()           # run, start-up, steady state, per second
         self._minute_hist = LatencyHistogram()       # the current wall-clock minute
         self._minute_start = time.monotonic()
@@ -595,9 +602,17 @@ class EstimatorNode(Node):
             self._last_path_ns = out.stamp_ns
             self._path.append((out.stamp_ns, v[0:7].tolist()))
 
-    def _on_image(self, msg: Any) -> None:
+    def _on_image(self, msg: Any, info: Any = None) -> None:
         """Convert and check (executor thread), then queue for the worker; when the worker falls
-        behind, the oldest waiting image is dropped and counted (image_dropped_busy)."""
+        behind, the oldest waiting image is dropped and counted (image_dropped_busy). Images
+        lost before the executor took them (overwritten in the ``image_queue_depth`` queue, or
+        in transport) are counted from gaps in the publication sequence numbers
+        (``image_lost_before_take``; ``info`` is the rmw message info, which rclpy passes to the
+        subscription's two-argument callback)."""
+        lost = self._image_seq.feed(info.get("publication_sequence_number")
+                                    if isinstance(info, dict) else None)
+        if lost:
+            self.pipe.count_rejection("image_lost_before_take", lost)
         got = feed.image_mono(self.pipe, msg, self.compressed)
         if got is None:
             return

@@ -125,6 +125,9 @@ NODE_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("imu_queue_depth", 200, "subscription depth of /imu/data (best effort, volatile: "
               "sensor-data QoS with a deeper queue, so that a 1 kHz burst is not dropped)", "",
               1, 10000),
+    ParamSpec("image_queue_depth", 5, "subscription depth of the image topic (best effort, "
+              "volatile: sensor-data QoS); an image overwritten in it before the executor took it "
+              "is counted as image_lost_before_take", "", 1, 1000),
     ParamSpec("odom_queue_depth", 100, "history depth of the /fiducial_ins/odom publisher "
               "(reliable): a subscriber further behind than this loses states. Raise it where "
               "states come in bursts to a recorder, as in a reproducible replay "

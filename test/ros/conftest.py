@@ -21,6 +21,17 @@ def domain_id() -> int:
 
 
 @pytest.fixture
+def rclpy_context(domain_id):
+    """An initialised rclpy context in the test's domain, for in-process nodes."""
+    import rclpy
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+
+
+@pytest.fixture
 def probe(domain_id):
     """An in-process node in the test's domain recording odometry, truth, diagnostics, /clock."""
     p = Probe()

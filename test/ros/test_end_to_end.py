@@ -219,9 +219,16 @@ def _replay_equals(tmp_path, domain_id, probe, bag, offline, extra: list[str]) -
     # costs nothing at the end of the bag); and the odometry with them
     # and the held samples go out together: a reliable publisher's history of 100 lost states
     # to a probe behind by more (a fresh clone's suite under load timed out waiting for them)
+    # and the images' subscription as deep (sensor-data QoS keeps 5: a fresh clone's suite
+    # differed from the run at state 13 with nothing counted, likely an image overwritten
+    # there; such losses are now counted, image_lost_before_take)
+    # and the images' subscription deeper than sensor-data QoS's 5 (a fresh clone's suite
+    # differed from the run from state 13 on with nothing counted: most likely an image
+    # overwritten there; such losses are counted now, image_lost_before_take)
     est = start_node(EST, ["-p", "use_sim_time:=true", "-p", "image.max_wait_for_detection:=30.0",
                            "-p", "image.queue_size:=100", "-p", "imu_queue_depth:=2000",
-                           "-p", "odom_queue_depth:=20000", *extra],
+                           "-p", "odom_queue_depth:=20000", "-p", "image_queue_depth:=200",
+                           *extra],
                      domain_id, est_log)
     try:
         wait_for_log(est_log, "waiting for data")

@@ -59,16 +59,6 @@ def test_every_node_parameter_is_used_somewhere():
         assert f'"{spec.name}"' in code, f"parameter {spec.name} is declared but never read"
 
 
-@pytest.fixture
-def rclpy_context(domain_id):
-    import rclpy
-
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
-
-
 def test_node_declares_descriptors_with_ranges(rclpy_context):
     from rclpy.parameter import Parameter
 
