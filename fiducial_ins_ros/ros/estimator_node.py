@@ -239,6 +239,7 @@ class EstimatorNode(Node):
                                depth=values["image_queue_depth"],
                                reliability=ReliabilityPolicy.BEST_EFFORT,
                                durability=DurabilityPolicy.VOLATILE)
+
         def on_image(msg: Any, info: Any) -> None:     # two arguments: rclpy passes the info
             self._on_image(msg, info)
 
