@@ -183,7 +183,8 @@ class EstimatorNode(Node):
     def _create_outputs(self, values: dict) -> None:
         """The publishers: odometry (history ``odom_queue_depth``), path, markers, diagnostics,
         bias estimates."""
-        out_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(values["odom_queue_depth"]),
+        out_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST,
+                             depth=int(values["odom_queue_depth"]),
                              reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.VOLATILE)
         self.pub_odom = self.create_publisher(Odometry, "/fiducial_ins/odom", out_qos)
@@ -213,9 +214,7 @@ class EstimatorNode(Node):
     def _subscribe(self, values: dict[str, Any], steady: Clock) -> None:
         """The inputs (the IMU on its own thread or the executor's, camera, commands), TF and
         the timers."""
-        imu_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=values["imu_queue_depth"],
-                             reliability=ReliabilityPolicy.BEST_EFFORT,
-                             durability=DurabilityPolicy.VOLATILE)
+        imu_qos = _sensor_qos(values["imu_queue_depth"])
         # camera_info first: when both are ready in one executor round, it is taken first
         self.create_subscription(CameraInfo, "/camera/camera_info", self._on_camera_info,
                                  qos_profile_sensor_data)
@@ -235,10 +234,7 @@ class EstimatorNode(Node):
             self._imu_wake = _rclpy.GuardCondition(self.context.handle)
         else:
             self.create_subscription(Imu, "/imu/data", self._on_imu, imu_qos)
-        image_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST,
-                               depth=values["image_queue_depth"],
-                               reliability=ReliabilityPolicy.BEST_EFFORT,
-                               durability=DurabilityPolicy.VOLATILE)
+        image_qos = _sensor_qos(values["image_queue_depth"])
 
         def on_image(msg: Any, info: Any) -> None:     # two arguments: rclpy passes the info
             self._on_image(msg, info)
@@ -550,18 +546,16 @@ class EstimatorNode(Node):
         """Reproducible mode: whether the held samples can have no image after them any more:
         they went quiet (0.1 s since the newest arrived), neither input topic has a publisher
         left of those once seen (the bag's player ended or the camera and IMU drivers are gone),
-        and the executor
-        ticked twice since that was first seen without taking an image (an image delivered
-        before the player left but not taken yet, the executor busy or stalled, is taken in
-        the executor's wait before its second tick). The held samples then go, those whose
+        and the executor ticked twice since that was first seen without taking an image (an
+        image delivered before the player left but not taken yet, the executor busy or stalled,
+        is taken in the executor's wait before its second tick). The held samples then go, those whose
         images are out of detection, without waiting ``image.max_wait_for_detection`` or for
         ``image.imu_lag_samples`` newer ones; counted as ``imu_released_at_stream_end``. So the
         wait can be long enough for a machine that stalls the player for seconds (a CI run
         did, for 5 s: 7 samples timed out and the replay differed from the run)."""
         lag = self._imu_lag
-        # "gone" only after they were seen: at the start the graph can list a player's
-        # publishers later than their first messages arrive (a fresh clone's replay released its
-        # first samples before the first image so, and rolled back 88 steps)
+        # "gone" only after they were seen: a precaution (not observed), since the graph may
+        # list a player's publishers later than their first messages arrive
         if not lag or not self._publishers_seen or now - lag[-1][1] < 0.1 \
                 or any(self.count_publishers(t) for t in self._input_topics):
             self._gone_tick = None
@@ -931,6 +925,13 @@ def adopt_configuration(obj: Any, old_fresh: Any, new_fresh: Any) -> list[str]:
     for k in changed:
         setattr(obj, k, b[k])
     return changed
+
+
+def _sensor_qos(depth: int) -> QoSProfile:
+    """Sensor-data QoS (best effort, volatile) with a queue of ``depth`` messages."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth),
+                      reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.VOLATILE)
 
 
 def make_executor(kind: str) -> Any:
